@@ -1,0 +1,161 @@
+"""Step 1 of the method: per-frame instrument pose from 2D keypoints by EPnP + RANSAC (OpenCV).
+
+The 3D model keypoints come from the forward kinematics of the *raw* joints, expressed in the shaft
+frame (they depend only on the wrist and jaw joints, α = q5, θ_l/θ_r = q6 ± jaw/2); OpenCV's
+``solvePnPRansac`` (EPnP minimal solver) then ``solvePnPRefineLM`` on the inliers gives
+``T_cam_shaft``. Tip labels swap on some frames, so both tip orders are tried and the one with the
+lower reprojection error is kept. Frames where this fails are excluded and counted by reason.
+Conventions: docs/conventions.md (OpenCV camera, ``T_cam_shaft`` maps shaft into camera coordinates).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from surgcalib.errors import ShapeError
+from surgcalib.kinematics import PaperPose
+
+TIP_IDS = (4, 5)
+"""Per-arm keypoint numbers of the jaw tips (left, right), whose labels may be swapped."""
+
+
+@dataclass
+class PnPInit:
+    """Per-frame PnP initialisation of one arm.
+
+    Attributes:
+        T_cam_shaft: ``[N, 4, 4]`` float64, NaN where ``ok`` is False.
+        alpha, theta_l, theta_r: ``[N]`` the paper's joint parameters from the reported joints.
+        ok: ``[N]`` bool, PnP succeeded and passed the checks.
+        rms_px: ``[N]`` reprojection RMS over the inliers (NaN where no solution).
+        n_points: ``[N]`` keypoints available; ``n_inliers``: ``[N]`` RANSAC inliers.
+        swapped: ``[N]`` bool, the tip labels were used in swapped order.
+        failures: reason -> count of the frames that failed.
+    """
+
+    T_cam_shaft: np.ndarray
+    alpha: np.ndarray
+    theta_l: np.ndarray
+    theta_r: np.ndarray
+    ok: np.ndarray
+    rms_px: np.ndarray
+    n_points: np.ndarray
+    n_inliers: np.ndarray
+    swapped: np.ndarray
+    failures: dict[str, int] = field(default_factory=dict)
+
+
+def paper_joints(joints: np.ndarray, jaw: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(α, θ_l, θ_r) from dVRK joints ``[N, 6]`` and jaw opening ``[N]`` (None = closed; clamped at 0)."""
+    joints = np.asarray(joints, dtype=np.float64)
+    if joints.ndim != 2 or joints.shape[1] != 6:
+        raise ShapeError(f"joints: expected [N, 6], got {list(joints.shape)}")
+    opening = np.zeros(len(joints)) if jaw is None else np.clip(np.asarray(jaw, dtype=np.float64), 0, None)
+    return joints[:, 4].copy(), joints[:, 5] + opening / 2, joints[:, 5] - opening / 2
+
+
+def shaft_keypoints(psm, alpha: np.ndarray, theta_l: np.ndarray, theta_r: np.ndarray) -> np.ndarray:
+    """Model keypoints 1..7 in the shaft frame, ``[N, 7, 3]`` (m), for the given wrist/jaw angles."""
+    n = len(alpha)
+    eye = torch.eye(4, dtype=torch.float64).expand(n, 4, 4)
+    pose = PaperPose(eye, torch.as_tensor(alpha, dtype=torch.float64),
+                     torch.as_tensor(theta_l, dtype=torch.float64),
+                     torch.as_tensor(theta_r, dtype=torch.float64))
+    return psm.keypoints_from_paper(pose).detach().cpu().numpy()
+
+
+def _solve(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray | None, thr: float,
+           seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """EPnP-RANSAC then LM refinement; (rvec, tvec, inlier idx, rms) or None."""
+    cv2.setRNGSeed(seed)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, K, dist, iterationsCount=200, reprojectionError=thr, confidence=0.999,
+            flags=cv2.SOLVEPNP_EPNP)
+    except cv2.error:
+        return None
+    if not ok or inl is None or len(inl) < 4:
+        return None
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, dist, rvec, tvec)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+    # Re-collect inliers after refinement (refinement can bring an outlier back in).
+    inl = np.flatnonzero(err < thr)
+    if len(inl) < 4:
+        return None
+    return rvec, tvec, inl, float(np.sqrt(np.mean(err[inl] ** 2)))
+
+
+def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, K: np.ndarray,
+             dist: np.ndarray | None = None, keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7),
+             reproj_px: float = 8.0, max_rms_px: float = 6.0, min_points: int = 4,
+             depth_range: tuple[float, float] = (0.02, 0.4), seed: int = 0) -> PnPInit:
+    """EPnP + RANSAC initialisation of ``T_cam_shaft`` for every frame of one arm.
+
+    Args:
+        psm: a :class:`surgcalib.kinematics.PSM`.
+        joints: ``[N, 6]`` raw (reported) joints; ``jaw``: ``[N]`` or None.
+        kp2d: ``[N, 7, 2]`` this arm's keypoints 1..7 in pixels (NaN = missing), undistorted when
+            ``dist`` is None.
+        K: ``[3, 3]`` intrinsics of the image the keypoints are in.
+        keypoints: which of 1..7 may be used.
+    Returns:
+        :class:`PnPInit`; frames that fail are flagged, never dropped silently.
+    """
+    kp2d = np.asarray(kp2d, dtype=np.float64)
+    n = len(joints)
+    if kp2d.shape != (n, 7, 2):
+        raise ShapeError(f"kp2d: expected [{n}, 7, 2] (keypoints 1..7 of one arm), got {list(kp2d.shape)}")
+    K = np.asarray(K, dtype=np.float64)
+    dist = None if dist is None else np.asarray(dist, dtype=np.float64)
+    alpha, th_l, th_r = paper_joints(joints, jaw)
+    model = shaft_keypoints(psm, alpha, th_l, th_r)
+    use = np.zeros(7, bool)
+    use[[k - 1 for k in keypoints]] = True
+    T = np.full((n, 4, 4), np.nan)
+    ok = np.zeros(n, bool)
+    rms = np.full(n, np.nan)
+    n_pts = np.zeros(n, int)
+    n_inl = np.zeros(n, int)
+    swapped = np.zeros(n, bool)
+    fail: Counter[str] = Counter()
+    swap_idx = np.arange(7)
+    swap_idx[[3, 4]] = [4, 3]
+    for i in range(n):
+        have = use & np.isfinite(kp2d[i]).all(axis=1)
+        n_pts[i] = have.sum()
+        if n_pts[i] < min_points:
+            fail["too few keypoints"] += 1
+            continue
+        obj = np.ascontiguousarray(model[i][have])
+        best = None
+        for sw in (False, True):
+            if sw and not (have[3] and have[4]):
+                continue
+            img = np.ascontiguousarray((kp2d[i][swap_idx] if sw else kp2d[i])[have])
+            sol = _solve(obj, img, K, dist, reproj_px, seed + i)
+            if sol is not None and (best is None or (len(sol[2]), -sol[3]) > (len(best[0][2]), -best[0][3])):
+                best = (sol, sw)
+        if best is None:
+            fail["PnP found no solution"] += 1
+            continue
+        (rvec, tvec, inl, err), sw = best
+        R, _ = cv2.Rodrigues(rvec)
+        Ti = np.eye(4)
+        Ti[:3, :3], Ti[:3, 3] = R, tvec.ravel()
+        z = Ti[2, 3]
+        rms[i], n_inl[i], swapped[i] = err, len(inl), sw
+        if not depth_range[0] <= z <= depth_range[1]:
+            fail["depth out of range"] += 1
+            continue
+        if err > max_rms_px:
+            fail["reprojection RMS too high"] += 1
+            continue
+        T[i], ok[i] = Ti, True
+    return PnPInit(T, alpha, th_l, th_r, ok, rms, n_pts, n_inl, swapped, dict(fail))

@@ -1,0 +1,183 @@
+"""One arm's render-and-compare problem: per-frame parameters -> poses -> renders -> per-frame losses.
+
+Each selected frame n has 9 parameters ``x_n = (ρ [3] m, ω [3] rad, δα, δθ_l, δθ_r)``: the instrument
+pose is ``T_cam_shaft,n = T_init,n · [exp(ω) | ρ]`` (increment in the shaft frame, so ω turns the shaft
+about its own wrist-pitch point) and the joints are the reported ones plus the δ's. Both optimisers
+(:mod:`surgcalib.calib.optim`) only see :meth:`ArmProblem.losses` (Adam, autograd) and
+:meth:`ArmProblem.residuals` (Levenberg-Marquardt). Every render is counted in ``n_renders``.
+Conventions: docs/conventions.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.losses import keypoint_chamfer, mask_iou, photometric_l1, rcm_loss, silhouette_l1
+from surgcalib.calib.rcm import line_distance_sq
+from surgcalib.geometry.camera import project_points
+from surgcalib.geometry.se3 import so3_exp
+from surgcalib.kinematics import PaperPose
+
+N_PARAMS = 9
+LOSS_KEYPOINTS = (3, 4, 5)
+"""Keypoints in L_kpt: the jaw pivot and the two tips (order-free). The dots around the shaft/wrist are
+placed at an azimuth that is the model's choice (docs/conventions.md), so they only serve PnP."""
+
+
+@dataclass
+class ArmObservations:
+    """What the images say about one arm on the selected frames, at the optimisation size.
+
+    Attributes:
+        frames: ``[N]`` recording frame indices.
+        T_init: ``[N, 4, 4]`` float64 T_cam_shaft initialisation.
+        q_init: ``[N, 3]`` float64 (α, θ_l, θ_r) from the reported joints.
+        kp: ``[N, 7, 2]`` keypoints 1..7 in pixels of the optimisation size (NaN = missing).
+        mask: ``[N, H, W]`` float32 this arm's mask (soft after downsampling).
+        valid: ``[N, H, W]`` float32, 0 where the other arm covers the pixel.
+        image: ``[N, H, W, 3]`` float32 in [0, 1], or None when L_px is off.
+    """
+
+    frames: np.ndarray
+    T_init: torch.Tensor
+    q_init: torch.Tensor
+    kp: torch.Tensor
+    mask: torch.Tensor
+    valid: torch.Tensor
+    image: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+class ArmProblem:
+    """Losses and residuals of the per-frame parameters of one arm.
+
+    Args:
+        model: an :class:`surgcalib.instrument.InstrumentModel`.
+        psm: the :class:`surgcalib.kinematics.PSM`.
+        camera: the :class:`surgcalib.render.PinholeCamera` at the optimisation size.
+        obs: :class:`ArmObservations`.
+        cfg: the :class:`CalibConfig` (loss weights and scales).
+    """
+
+    def __init__(self, model, psm, camera, obs: ArmObservations, cfg: CalibConfig) -> None:
+        self.model, self.psm, self.camera, self.obs, self.cfg = model, psm, camera, obs, cfg
+        self.K = torch.as_tensor(camera.K, dtype=torch.float64)
+        self.n_renders = 0
+
+    # --- parameters -> poses ---
+    def pose(self, idx: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``T_cam_shaft [B,4,4]`` and (α, θ_l, θ_r) ``[B,3]`` of frames ``idx`` with parameters ``x [B,9]``."""
+        inc = torch.zeros(x.shape[0], 4, 4, dtype=x.dtype)
+        inc[:, :3, :3] = so3_exp(x[:, 3:6])
+        inc[:, :3, 3] = x[:, :3]
+        inc[:, 3, 3] = 1.0
+        T = self.obs.T_init[idx] @ inc
+        return T, self.obs.q_init[idx] + x[:, 6:9]
+
+    def paper_pose(self, idx: torch.Tensor, x: torch.Tensor) -> PaperPose:
+        T, q = self.pose(idx, x)
+        return PaperPose(T, q[:, 0], q[:, 1], q[:, 2])
+
+    def render(self, idx: torch.Tensor, x: torch.Tensor, colour: bool = False):
+        """Render the arm for frames ``idx``; returns the renderer's ``RenderOutput``."""
+        parts = self.psm.parts_from_paper(self.paper_pose(idx, x)).to(torch.float32)
+        self.n_renders += int(x.shape[0])
+        return self.model.render(parts, self.camera, mode="full" if colour else "silhouette")
+
+    def project_keypoints(self, idx: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Projected model keypoints 1..7 ``[B, 7, 2]`` (px, optimisation size)."""
+        kp = self.psm.keypoints_from_paper(self.paper_pose(idx, x))
+        return project_points(kp, self.K)
+
+    # --- Adam: differentiable per-frame losses ---
+    def losses(self, idx: torch.Tensor, x: torch.Tensor, p_rcm: torch.Tensor | None = None,
+               with_iou: bool = False) -> dict[str, torch.Tensor]:
+        """Weighted loss terms ``[B]`` and their sum ``"total"``; RCM term only when ``p_rcm`` is given."""
+        cfg, o = self.cfg, self.obs
+        colour = cfg.lambda_px > 0 and o.image is not None
+        out = self.render(idx, x, colour=colour)
+        alpha = out.alpha.to(torch.float64)
+        mask, valid = o.mask[idx].to(torch.float64), o.valid[idx].to(torch.float64)
+        terms = {"silh": cfg.lambda_silh * silhouette_l1(alpha, mask, valid)}
+        if colour:
+            terms["px"] = cfg.lambda_px * photometric_l1(out.rgb.to(torch.float64),
+                                                         o.image[idx].to(torch.float64), mask * valid)
+        if cfg.lambda_kpt > 0:
+            terms["kpt"] = cfg.lambda_kpt * keypoint_chamfer(
+                self.project_keypoints(idx, x), o.kp[idx], ids=LOSS_KEYPOINTS,
+                scale_px=cfg.kpt_scale_px, huber_px=cfg.kpt_huber_px)
+        if cfg.lambda_joint > 0:
+            terms["joint"] = cfg.lambda_joint * (x[:, 6:9] / cfg.joint_scale).square().sum(1)
+        if p_rcm is not None and cfg.lambda_rcm > 0:
+            T, _ = self.pose(idx, x)
+            terms["rcm"] = cfg.lambda_rcm * rcm_loss(T, p_rcm, cfg.rcm_scale)
+        terms["total"] = sum(terms.values())
+        if with_iou:
+            terms["iou"] = mask_iou(alpha.detach(), mask, valid)
+        return terms
+
+    # --- LM: residual vectors whose squared norm is the (L2 form of the) same loss ---
+    def residuals(self, idx: torch.Tensor, x: torch.Tensor, p_rcm: torch.Tensor | None = None,
+                  tip_order: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Residuals ``[B, R]`` and the tip assignment used ``[B]`` (True = swapped).
+
+        The silhouette residual is ``(α − m)·v / sqrt(area)`` per pixel (L2 instead of the L1 of
+        :meth:`losses`: Gauss-Newton needs squares); keypoints are pixel offsets / scale; the RCM term is
+        the 3-vector from the line to p_rcm / scale; the joint prior the δ's / scale. ``tip_order``
+        fixes the tip assignment (so that a finite-difference Jacobian does not jump between them).
+        """
+        cfg, o = self.cfg, self.obs
+        with torch.no_grad():
+            out = self.render(idx, x)
+        alpha = out.alpha.to(torch.float64)
+        mask, valid = o.mask[idx].to(torch.float64), o.valid[idx].to(torch.float64)
+        area = (mask * valid).flatten(1).sum(1).clamp_min(25.0)
+        res = [((alpha - mask) * valid).flatten(1) * (cfg.lambda_silh / area).sqrt()[:, None]]
+        if cfg.lambda_kpt > 0:
+            pred = self.project_keypoints(idx, x)  # [B,7,2]
+            obs = o.kp[idx]
+            swapped = obs[:, [4, 3]]
+            d_keep = (pred[:, 3:5] - obs[:, 3:5]).norm(dim=-1).nan_to_num(0).sum(1)
+            d_swap = (pred[:, 3:5] - swapped).norm(dim=-1).nan_to_num(0).sum(1)
+            if tip_order is None:
+                tip_order = d_swap < d_keep
+            obs = obs.clone()
+            obs[tip_order, 3:5] = swapped[tip_order]
+            sel = [i - 1 for i in LOSS_KEYPOINTS]
+            diff = (pred[:, sel] - obs[:, sel])  # [B, k, 2]
+            have = torch.isfinite(diff).all(-1, keepdim=True)
+            count = have.squeeze(-1).sum(1).clamp_min(1).to(x.dtype)
+            diff = torch.where(have, diff, torch.zeros_like(diff)).flatten(1)
+            res.append(diff * (cfg.lambda_kpt / count).sqrt()[:, None] / cfg.kpt_scale_px)
+        else:
+            tip_order = torch.zeros(x.shape[0], dtype=torch.bool)
+        if cfg.lambda_joint > 0:
+            res.append(x[:, 6:9] * (cfg.lambda_joint ** 0.5) / cfg.joint_scale)
+        if p_rcm is not None and cfg.lambda_rcm > 0:
+            T, _ = self.pose(idx, x)
+            o_, d = T[:, :3, 3], T[:, :3, 2]
+            v = p_rcm - o_
+            perp = v - (v * d).sum(-1, keepdim=True) * d
+            res.append(perp * (cfg.lambda_rcm ** 0.5) / cfg.rcm_scale)
+        return torch.cat(res, dim=1), tip_order
+
+    # --- read-outs ---
+    def shaft_poses(self, x: torch.Tensor) -> torch.Tensor:
+        """``T_cam_shaft [N,4,4]`` of all frames."""
+        with torch.no_grad():
+            return self.pose(torch.arange(len(self.obs)), x)[0]
+
+    def pivots(self, x: torch.Tensor) -> torch.Tensor:
+        """End-effector origins (jaw pivot) in the camera ``[N, 3]``."""
+        with torch.no_grad():
+            return self.psm.ee_from_paper(self.paper_pose(torch.arange(len(self.obs)), x))[:, :3, 3]
+
+    def rcm_distances(self, x: torch.Tensor, p_rcm: torch.Tensor) -> torch.Tensor:
+        """Distance (m) of each frame's shaft line to ``p_rcm``; ``[N]``."""
+        return line_distance_sq(self.shaft_poses(x), p_rcm).sqrt()
