@@ -1,0 +1,164 @@
+"""Reading and writing ``calibration.json``, the hand-eye result that ``calibrate`` writes.
+
+The schema is documented in ``docs/calibration-format.md`` and kept stable: version 1 readers accept
+every version-1 file, unknown keys are preserved on a read/write round trip. ``T_cam_base`` (per arm)
+maps the arm's reported frame (the frame of ``api_cp_data.yaml`` / dVRK ``measured_cp``) into the left
+OpenCV camera frame of the raw images, in metres (``docs/conventions.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from surgcalib.errors import DataError
+
+FORMAT = "surgcalib-calibration"
+VERSION = 1
+#: ``T_dvrkcam_cvcam``: the dVRK camera convention (x left, y up) from the OpenCV one.
+DVRK_FROM_OPENCV = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+@dataclass
+class ArmCalibration:
+    """One arm's result.
+
+    Attributes:
+        T_cam_base: ``[4, 4]`` float64, maps the arm's reported frame into the left OpenCV camera (m).
+        extra: every other key of the arm's entry (diagnostics such as ``rcm_cam``, ``n_frames_used``),
+            kept verbatim.
+    """
+
+    T_cam_base: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def dvrk_base_frame(self) -> np.ndarray:
+        """``[4, 4]`` the same transform in the dVRK camera convention (``diag(-1,-1,1,1) @ T``)."""
+        return DVRK_FROM_OPENCV @ self.T_cam_base
+
+
+@dataclass
+class Calibration:
+    """A whole ``calibration.json``.
+
+    Attributes:
+        arms: arm name (``"PSM1"``, ``"PSM3"``) -> :class:`ArmCalibration`.
+        method: what produced it (``"surgcalib"``, ``"pnp-kabsch"``, ...), or ``None``.
+        camera: the camera the calibration was computed with (free-form, see the docs), or ``None``.
+        extra: every other top-level key, kept verbatim.
+        path: where it was read from, if it was.
+    """
+
+    arms: dict[str, ArmCalibration]
+    method: str | None = None
+    camera: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    @classmethod
+    def from_transforms(cls, transforms: dict[str, np.ndarray], method: str | None = None,
+                        **extra: Any) -> Calibration:
+        """Build a calibration from ``{arm: T_cam_base [4, 4]}`` (metres)."""
+        arms = {arm: ArmCalibration(_check_T(np.asarray(T, dtype=np.float64), f"arm {arm}"))
+                for arm, T in transforms.items()}
+        return cls(arms=arms, method=method, extra=dict(extra))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object, with ``T_cam_base`` and the derived ``dvrk_base_frame`` as nested lists."""
+        out: dict[str, Any] = {"format": FORMAT, "version": VERSION}
+        if self.method is not None:
+            out["method"] = self.method
+        arms: dict[str, Any] = {}
+        for name, arm in self.arms.items():
+            entry = dict(arm.extra)
+            entry["T_cam_base"] = arm.T_cam_base.tolist()
+            entry["dvrk_base_frame"] = arm.dvrk_base_frame.tolist()
+            arms[name] = entry
+        out["arms"] = arms
+        if self.camera is not None:
+            out["camera"] = self.camera
+        for key, value in self.extra.items():
+            out.setdefault(key, value)
+        return out
+
+
+def _check_T(T: np.ndarray, where: str) -> np.ndarray:
+    if T.shape != (4, 4):
+        raise DataError(f"{where}: T_cam_base must be 4x4, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise DataError(f"{where}: T_cam_base holds NaN or inf")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+        raise DataError(f"{where}: T_cam_base's rotation block is not a rotation (RᵀR ≠ I or det < 0)")
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        raise DataError(f"{where}: T_cam_base's last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    return T
+
+
+def read_calibration(path: str | os.PathLike[str]) -> Calibration:
+    """Read and validate a ``calibration.json``.
+
+    Accepts the minimal form ``{"arms": {"PSM1": {"T_cam_base": [[...]]}}}`` as well as full files.
+
+    Raises:
+        DataError: missing file, invalid JSON, wrong ``format``/``version``, or a ``T_cam_base`` that is
+            not a 4x4 rigid transform (the message names the file and the arm).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: calibration file not found")
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
+    if not isinstance(obj, dict) or not isinstance(obj.get("arms"), dict) or not obj["arms"]:
+        raise DataError(f"{path}: expected an object with a non-empty 'arms' mapping")
+    fmt = obj.get("format", FORMAT)
+    if fmt != FORMAT:
+        raise DataError(f"{path}: 'format' is {fmt!r}, expected {FORMAT!r}")
+    version = obj.get("version", VERSION)
+    if version != VERSION:
+        raise DataError(f"{path}: 'version' is {version!r}; this surgcalib reads version {VERSION}")
+    arms = {}
+    for name, entry in obj["arms"].items():
+        if not isinstance(entry, dict) or "T_cam_base" not in entry:
+            raise DataError(f"{path}: arm {name!r} has no 'T_cam_base'")
+        try:
+            T = np.asarray(entry["T_cam_base"], dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{path}: arm {name!r}: T_cam_base is not a 4x4 list of numbers") from exc
+        T = _check_T(T, f"{path}: arm {name!r}")
+        extra = {k: v for k, v in entry.items() if k not in ("T_cam_base", "dvrk_base_frame")}
+        arms[str(name)] = ArmCalibration(T, extra)
+    extra = {k: v for k, v in obj.items() if k not in ("format", "version", "arms", "method", "camera")}
+    return Calibration(arms=arms, method=obj.get("method"), camera=obj.get("camera"), extra=extra,
+                       path=path)
+
+
+def write_calibration(path: str | os.PathLike[str], calibration: Calibration) -> Path:
+    """Write ``calibration`` atomically (temporary file + ``os.replace``); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(calibration.to_dict(), indent=2, default=_json_default)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to calibration.json")

@@ -1,0 +1,58 @@
+"""The lag file: per-arm video/kinematics lag (frames) that ``surgcalib lag`` writes and the loader reads.
+
+Lag ``L`` of an arm: image frame ``n`` is paired with kinematics sample ``n + L`` (``docs/conventions.md``).
+File ``<trajectory folder>/surgcalib_lag.json`` (picked up by ``load_recording(lag=None)``) or any path
+passed as ``lag=``::
+
+    {"format": "surgcalib-lag", "version": 1, "lags": {"PSM1": 12, "PSM3": 9},
+     "estimate": {...diagnostics, optional...}}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from surgcalib.errors import DataError
+
+LAG_FILE_NAME = "surgcalib_lag.json"
+FORMAT = "surgcalib-lag"
+
+
+def read_lag_file(path: Path) -> dict[str, int]:
+    """``{arm: lag}`` from a lag file.
+
+    Raises:
+        DataError: missing file, invalid JSON, or a lag that is not an integer.
+    """
+    if not path.is_file():
+        raise DataError(f"{path}: lag file not found")
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: invalid JSON at line {exc.lineno}: {exc.msg}") from exc
+    if not isinstance(obj, dict) or obj.get("format", FORMAT) != FORMAT or not isinstance(obj.get("lags"), dict):
+        raise DataError(f"{path}: expected {{'format': '{FORMAT}', 'lags': {{arm: int}}}}")
+    lags = {}
+    for arm, value in obj["lags"].items():
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise DataError(f"{path}: lag of {arm} is {value!r}, expected an integer number of frames")
+        lags[str(arm)] = value
+    return lags
+
+
+def write_lag_file(path: Path, lags: dict[str, int], estimate: dict[str, Any] | None = None) -> Path:
+    """Write ``{arm: lag}`` (and optional diagnostics) atomically; returns the path."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    obj: dict[str, Any] = {"format": FORMAT, "version": 1, "lags": {k: int(v) for k, v in lags.items()}}
+    if estimate is not None:
+        obj["estimate"] = estimate
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(obj, fh, indent=2)
+        fh.write("\n")
+    os.replace(tmp, path)
+    return path
