@@ -132,11 +132,15 @@ class DHChain:
     def check_q(self, q: torch.Tensor | Sequence[float], what: str = "q") -> torch.Tensor:
         """Validate and convert joint values to a floating tensor ``[..., n]``.
 
+        Tensors keep their floating dtype and device; lists, numpy arrays and integer tensors become
+        float64.
+
         Raises:
             ShapeError: when the last dimension is not ``n``.
             SurgcalibError: when ``q`` holds NaN or infinity.
         """
-        q = torch.as_tensor(q)
+        if not isinstance(q, torch.Tensor):
+            q = torch.as_tensor(q, dtype=torch.float64)  # lists / numpy arrays: float64
         if not q.is_floating_point():
             q = q.to(torch.float64)
         if q.ndim == 0 or q.shape[-1] != self.n_joints:

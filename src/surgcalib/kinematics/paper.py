@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import torch
 
 from surgcalib.errors import ConfigError, ShapeError
+from surgcalib.geometry.se3 import invert
 
 if TYPE_CHECKING:
     from surgcalib.kinematics.psm import PSM
@@ -147,7 +148,7 @@ def joints_from_paper(
     T_cam_shaft = _check_T(pose.T_cam_shaft, "pose.T_cam_shaft")
     like = dict(dtype=T_cam_shaft.dtype, device=T_cam_shaft.device)
     T_cam_rcm = _check_T(T_cam_rcm, "T_cam_rcm").to(**like)
-    T_rcm_shaft = torch.linalg.solve(T_cam_rcm, T_cam_shaft)
+    T_rcm_shaft = invert(T_cam_rcm) @ T_cam_shaft
     j1, j2, j3 = psm.arm.joints
     j4 = psm.tool.joints[0]
     o, d = shaft_line(T_rcm_shaft)
