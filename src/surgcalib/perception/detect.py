@@ -1,0 +1,182 @@
+"""Running a perception model over a recording: keypoints + confidences + masks, written to disk.
+
+Output folder (``DIR``)::
+
+    DIR/keypoints_left.yaml             SurgPose format at the raw image size; low confidence -> null
+    DIR/keypoints_left_confidence.yaml  the same layout, one confidence in [0, 1] per point
+    DIR/masks_left/frame{N}.png         uint8, 0 background, 1 = PSM1, 3 = PSM3, raw size
+    DIR/detect.json                     model, threshold, frames, speed, nulls per id
+
+``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
+
+The two tips of an arm come from one two-peak heatmap, so which is "left" (id 4/11) and which "right"
+(5/12) is not known from one frame; the detector keeps the order that moves the tips least from the
+previous frame, so the ids follow each jaw through a video (consumers match tips order-free anyway).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from surgcalib.perception.decode import decode_keypoints, decode_masks
+from surgcalib.perception.io import write_confidence_yaml, write_keypoints_yaml, write_mask
+from surgcalib.perception.layout import DETECTED_IDS, classes_to_mask_values, rescale_points
+from surgcalib.perception.model import ModelFile
+
+_TIP_SLOTS = tuple((DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in ((4, 5), (11, 12)))
+
+
+@dataclass
+class FrameDetection:
+    """Detections of one frame, at that frame's own image size."""
+
+    frame: int
+    uv: np.ndarray  # [K, 2] pixels, K = len(DETECTED_IDS) (never NaN: see confidence)
+    confidence: np.ndarray  # [K]
+    mask: np.ndarray  # uint8 [H, W] values 0/1/3
+
+
+class Detector:
+    """A loaded model ready to run on RGB frames of any size.
+
+    Args:
+        model_file: from :func:`~surgcalib.perception.model.load_model`.
+        threads: torch CPU threads.
+        device: torch device (``"cpu"`` or a CUDA device where there is one).
+    """
+
+    def __init__(self, model_file: ModelFile, threads: int | None = None, device: str | torch.device = "cpu"):
+        self.model = model_file.model.to(device).eval()
+        self.config = model_file.config
+        self.device = torch.device(device)
+        if threads:
+            torch.set_num_threads(int(threads))
+
+    @torch.no_grad()
+    def predict(self, images: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Run on a batch of frames.
+
+        Args:
+            images: ``uint8 [H, W, 3]`` RGB frames (all of one size).
+
+        Returns:
+            Per frame ``(uv [K, 2], confidence [K], mask values uint8 [H, W])`` at the frames' size.
+        """
+        w_in, h_in = self.config.input_size
+        h, w = images[0].shape[:2]
+        x = np.stack([cv2.resize(im, (w_in, h_in), interpolation=cv2.INTER_AREA) if (im.shape[1], im.shape[0]) !=
+                      (w_in, h_in) else im for im in images])
+        xt = torch.from_numpy(x).to(self.device).permute(0, 3, 1, 2).float().div_(255.0)
+        out = self.model(xt)
+        kp = decode_keypoints(out.heatmap, out.offset, self.config.head_stride)
+        uv = rescale_points(kp.uv.cpu().numpy().astype(np.float64), (w_in, h_in), (w, h))
+        conf = kp.confidence.cpu().numpy()
+        classes = decode_masks(out.mask, (w, h)).cpu().numpy()
+        return [(uv[i], conf[i], classes_to_mask_values(classes[i])) for i in range(len(images))]
+
+    def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
+        """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept
+        consistent from frame to frame."""
+        prev: np.ndarray | None = None
+        buf: list[tuple[int, np.ndarray]] = []
+
+        def flush() -> Iterator[FrameDetection]:
+            nonlocal prev
+            for (n, _), (uv, conf, mask) in zip(buf, self.predict([f for _, f in buf])):
+                if prev is not None:
+                    for i, j in _TIP_SLOTS:
+                        keep = np.linalg.norm(uv[i] - prev[i]) + np.linalg.norm(uv[j] - prev[j])
+                        swap = np.linalg.norm(uv[j] - prev[i]) + np.linalg.norm(uv[i] - prev[j])
+                        if swap < keep:
+                            uv[[i, j]], conf[[i, j]] = uv[[j, i]], conf[[j, i]]
+                prev = uv.copy()
+                yield FrameDetection(n, uv, conf, mask)
+            buf.clear()
+
+        for item in frames:
+            buf.append(item)
+            if len(buf) == batch_size:
+                yield from flush()
+        if buf:
+            yield from flush()
+
+
+@dataclass
+class DetectResult:
+    """What :func:`detect_recording` wrote and measured."""
+
+    out_dir: Path
+    keypoints_path: Path
+    confidence_path: Path
+    masks_dir: Path | None
+    n_frames: int
+    frames_per_s: float
+    """Frames per second of the whole loop (decode + resize + network + post-processing), not writing."""
+    null_fraction: dict[int, float] = field(default_factory=dict)
+
+
+def detect_recording(detector: Detector, recording, out_dir: str | Path, frames: Iterable[int] | None = None,
+                     threshold: float = 0.3, write_masks: bool = True, batch_size: int = 4,
+                     model_path: str = "", progress: bool = True) -> DetectResult:
+    """Detect keypoints and masks on every (or the given) frame of a recording and write them.
+
+    Args:
+        detector: the model.
+        recording: a :class:`surgcalib.data.Recording`, loaded at the raw size (``size=None``) so that
+            coordinates and masks are in the raw image's pixels, as the SurgPose files are.
+        out_dir: output folder (see the module docstring).
+        frames: frame indices (default all).
+        threshold: points with confidence below it are written as ``null``.
+        write_masks: also write ``masks_left/``.
+        batch_size: frames per network call.
+
+    Returns:
+        :class:`DetectResult`.
+    """
+    out_dir = Path(out_dir)
+    idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
+    kp_out: dict[int, dict[int, list[float] | None]] = {}
+    conf_out: dict[int, dict[int, float]] = {}
+    nulls = np.zeros(len(DETECTED_IDS))
+    mask_dir = out_dir / "masks_left" if write_masks else None
+    t_run = 0.0
+    t0 = time.perf_counter()
+    it = detector.run(recording.iter_frames(idx), batch_size=batch_size)
+    for det in tqdm(it, total=len(idx), desc=f"detect video {recording.video}", disable=not progress):
+        t_run += time.perf_counter() - t0
+        kp_out[det.frame] = {}
+        conf_out[det.frame] = {}
+        for k, i in enumerate(DETECTED_IDS):
+            c = float(det.confidence[k])
+            conf_out[det.frame][i] = c
+            ok = c >= threshold
+            nulls[k] += not ok
+            kp_out[det.frame][i] = [round(float(det.uv[k, 0]), 2), round(float(det.uv[k, 1]), 2)] if ok else None
+        if mask_dir is not None:
+            write_mask(mask_dir, det.frame, det.mask)
+        t0 = time.perf_counter()
+    fps = len(idx) / t_run if t_run > 0 else float("nan")
+    kp_path = out_dir / "keypoints_left.yaml"
+    conf_path = out_dir / "keypoints_left_confidence.yaml"
+    write_keypoints_yaml(kp_path, kp_out)
+    write_confidence_yaml(conf_path, conf_out)
+    null_fraction = {i: float(nulls[k] / max(1, len(idx))) for k, i in enumerate(DETECTED_IDS)}
+    report = {"model": model_path, "recording": str(recording.folder), "video": int(recording.video),
+              "image_size": list(recording.size), "threshold": threshold, "n_frames": len(idx),
+              "frames_per_s": fps, "threads": torch.get_num_threads(), "null_fraction": null_fraction,
+              "keypoints": kp_path.name, "confidence": conf_path.name,
+              "masks": "masks_left" if write_masks else None}
+    tmp = out_dir / "detect.json.tmp"
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, out_dir / "detect.json")
+    return DetectResult(out_dir, kp_path, conf_path, mask_dir, len(idx), fps, null_fraction)

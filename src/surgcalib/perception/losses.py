@@ -1,0 +1,137 @@
+"""Training targets and losses of the perception network.
+
+Keypoints: a penalty-reduced focal loss on Gaussian heatmaps (as in CenterNet/CornerNet) centred on the
+keypoint's nearest grid cell, plus an L1 loss on the sub-cell offsets in the 3x3 cells around each
+keypoint (so a peak found one cell off still gets the right offset). A channel with two peaks (the jaw
+tips) takes the max of its Gaussians, and each offset cell points to its nearer tip: the loss does not
+depend on which tip is labelled "left" (the labels swap on ~5% of SurgPose frames).
+
+Masks: cross-entropy + soft Dice on the instrument classes, skipped for samples without a mask.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from surgcalib.perception.layout import image_to_grid
+from surgcalib.perception.model import PerceptionOutput
+
+
+class Targets(NamedTuple):
+    """Dense keypoint targets on the head grid."""
+
+    heat: torch.Tensor  # [B, C, Hg, Wg] in [0, 1], exactly 1 at keypoint cells
+    pos: torch.Tensor  # [B, C, Hg, Wg] bool, the keypoint cells
+    offset: torch.Tensor  # [B, C, 2, Hg, Wg] (dx, dy) from cell centre to keypoint, grid cells
+    offset_weight: torch.Tensor  # [B, C, Hg, Wg] 1 in the 3x3 cells around keypoints
+
+
+def build_targets(peaks: torch.Tensor, grid: tuple[int, int], stride: int, sigma: float) -> Targets:
+    """Heatmap and offset targets from keypoints.
+
+    Args:
+        peaks: ``[B, C, P, 2]`` keypoints in input-image pixels, NaN where missing (P = peaks/channel).
+        grid: head grid (Wg, Hg).
+        stride: grid stride in input pixels.
+        sigma: Gaussian std in grid cells.
+    """
+    wg, hg = grid
+    p = image_to_grid(peaks, stride)  # [B,C,P,2]
+    valid = torch.isfinite(p).all(-1) & (p[..., 0] > -0.5) & (p[..., 0] < wg - 0.5) \
+        & (p[..., 1] > -0.5) & (p[..., 1] < hg - 0.5)
+    p = torch.where(valid[..., None], p, torch.zeros_like(p))
+    r = torch.round(p)
+    xs = torch.arange(wg, dtype=p.dtype, device=p.device).view(1, 1, 1, 1, wg)
+    ys = torch.arange(hg, dtype=p.dtype, device=p.device).view(1, 1, 1, hg, 1)
+    rx, ry = r[..., 0, None, None], r[..., 1, None, None]  # [B,C,P,1,1]
+    g = torch.exp(-((xs - rx) ** 2 + (ys - ry) ** 2) / (2 * sigma**2))
+    v5 = valid[..., None, None]
+    g = torch.where(v5, g, torch.zeros_like(g))
+    heat = g.amax(2)
+    pos = ((xs == rx) & (ys == ry) & v5).any(2)
+    full = (*p.shape[:3], hg, wg)
+    dx = (p[..., 0, None, None] - xs).expand(full)  # [B,C,P,Hg,Wg]
+    dy = (p[..., 1, None, None] - ys).expand(full)
+    near = ((xs - rx).abs() <= 1) & ((ys - ry).abs() <= 1) & v5
+    d2 = torch.where(near, dx**2 + dy**2, torch.full_like(dx, float("inf")))
+    k = d2.argmin(2, keepdim=True)
+    off = torch.stack([dx.gather(2, k).squeeze(2), dy.gather(2, k).squeeze(2)], 2)
+    return Targets(heat, pos, off, near.any(2).to(p.dtype))
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, alpha: float = 2.0,
+               beta: float = 4.0) -> torch.Tensor:
+    """Penalty-reduced pixel-wise focal loss, normalised by the number of keypoints.
+
+    Args:
+        logits, target, pos: ``[B, C, Hg, Wg]``.
+    """
+    logp = F.logsigmoid(logits)
+    log1mp = F.logsigmoid(-logits)
+    prob = logp.exp()
+    pos_f = pos.to(logits.dtype)
+    l_pos = -((1 - prob) ** alpha) * logp * pos_f
+    l_neg = -(prob**alpha) * log1mp * (1 - target) ** beta * (1 - pos_f)
+    return (l_pos.sum() + l_neg.sum()) / pos_f.sum().clamp(min=1.0)
+
+
+def offset_loss(pred: torch.Tensor, t: Targets) -> torch.Tensor:
+    """L1 on offsets in the cells around keypoints. ``pred`` ``[B, C, 2, Hg, Wg]``."""
+    w = t.offset_weight[:, :, None]
+    return ((pred - t.offset).abs() * w).sum() / w.sum().clamp(min=1.0)
+
+
+def mask_loss(logits: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cross-entropy and soft Dice (instrument classes) over the samples that have a mask.
+
+    Args:
+        logits: ``[B, K, H, W]``.
+        classes: ``[B, H, W]`` int64 class per pixel.
+        has_mask: ``[B]`` bool.
+
+    Returns:
+        (ce, dice_loss), each 0 when no sample has a mask.
+    """
+    if not bool(has_mask.any()):
+        z = logits.sum() * 0.0
+        return z, z
+    lg, cl = logits[has_mask], classes[has_mask]
+    ce = F.cross_entropy(lg, cl)
+    prob = lg.softmax(1)[:, 1:]
+    onehot = F.one_hot(cl, lg.shape[1]).permute(0, 3, 1, 2)[:, 1:].to(prob.dtype)
+    inter = (prob * onehot).sum((0, 2, 3))
+    denom = prob.sum((0, 2, 3)) + onehot.sum((0, 2, 3))
+    dice = 1 - ((2 * inter + 1.0) / (denom + 1.0)).mean()
+    return ce, dice
+
+
+class LossTerms(NamedTuple):
+    """The loss and its parts (for logging)."""
+
+    total: torch.Tensor
+    heat: torch.Tensor
+    offset: torch.Tensor
+    ce: torch.Tensor
+    dice: torch.Tensor
+
+
+def perception_loss(out: PerceptionOutput, peaks: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tensor,
+                    stride: int, sigma: float, weights: tuple[float, float, float, float] = (1, 1, 1, 1)) -> LossTerms:
+    """All training losses of one batch.
+
+    Args:
+        out: network outputs.
+        peaks: ``[B, C, P, 2]`` keypoints in input pixels (NaN = missing).
+        classes: ``[B, H, W]`` mask classes. has_mask: ``[B]`` bool.
+        weights: (heatmap, offset, cross-entropy, dice).
+    """
+    hg, wg = out.heatmap.shape[-2:]
+    t = build_targets(peaks, (wg, hg), stride, sigma)
+    lh = focal_loss(out.heatmap, t.heat, t.pos)
+    lo = offset_loss(out.offset, t)
+    ce, dice = mask_loss(out.mask, classes, has_mask)
+    total = weights[0] * lh + weights[1] * lo + weights[2] * ce + weights[3] * dice
+    return LossTerms(total, lh, lo, ce, dice)

@@ -1,0 +1,260 @@
+"""SAM 2 adapter: instrument masks from keypoint prompts, propagated through a video.
+
+For users who have SAM 2 (``pip install 'surgcalib[sam2]'`` on a machine where torch and torchvision
+builds match, and a checkpoint such as ``sam2.1_hiera_large.pt``). ``sam2`` is imported only inside
+:func:`build_sam2_predictor`; everything else talks to any object with the ``SAM2VideoPredictor``
+interface (``init_state``, ``add_new_points_or_box``, ``propagate_in_video``), which is how it is tested.
+
+Procedure (:func:`segment_video`):
+
+1. Frames are written as ``{n:05d}.jpg`` into a temporary folder (SAM 2's video loader reads a JPEG
+   folder sorted by the integer stem).
+2. Prompts (:func:`build_prompts`): on each prompt frame, one SAM 2 object per arm (object id = arm
+   number, 1 or 3) with the arm's labelled/detected keypoints as positive clicks, one extra positive
+   click further up the shaft (the shaft dot -> away from the jaw pivot, kept only inside the image),
+   and the other arm's keypoints as negative clicks so that crossing instruments stay apart.
+   Prompt frames: the first frame after frame 0 where an arm has at least ``min_points`` points (the
+   first frame's labels can be inaccurate in SurgPose), plus every ``every`` frames if asked.
+3. Propagation forwards from the first prompt frame, then backwards from it when it is not frame 0.
+4. Post-processing (:func:`masks_from_logits`): each pixel goes to the arm with the largest positive
+   logit; components smaller than ``min_area`` pixels are removed; written as ``masks_left/frame{N}.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from surgcalib.errors import ConfigError, SurgcalibError
+from surgcalib.perception.io import write_mask
+
+ARM_NUMBERS = {"PSM1": 1, "PSM3": 3}
+ARM_IDS = {"PSM1": (1, 2, 3, 4, 5, 6, 7), "PSM3": (8, 9, 10, 11, 12, 13, 14)}
+DEFAULT_MODEL_CFG = "configs/sam2.1/sam2.1_hiera_l.yaml"
+
+
+@dataclass
+class Prompt:
+    """Clicks for one SAM 2 object on one frame (pixels of the frames given to SAM 2)."""
+
+    frame: int
+    arm: str
+    obj_id: int
+    points: np.ndarray  # [P, 2] float32 (x, y)
+    labels: np.ndarray  # [P] int32, 1 positive, 0 negative
+
+
+def _inside(p: np.ndarray, size: tuple[int, int]) -> bool:
+    return bool(np.isfinite(p).all() and 0 <= p[0] <= size[0] - 1 and 0 <= p[1] <= size[1] - 1)
+
+
+def build_prompts(keypoints: np.ndarray, size: tuple[int, int], arms: Iterable[str] = ("PSM1", "PSM3"),
+                  frames: Iterable[int] | None = None, every: int = 0, min_points: int = 3,
+                  negatives: bool = True, shaft_point: bool = True) -> list[Prompt]:
+    """Point prompts per arm from keypoints (labels or detections).
+
+    Args:
+        keypoints: ``[N, 14, 2]`` pixels at the size of the frames SAM 2 sees, NaN = missing.
+        size: those frames' (W, H).
+        arms: arms to segment.
+        frames: explicit prompt frames; default: the first frame >= 1 where the arm has ``min_points``
+            points (frame 0 only if no other qualifies), plus every ``every``-th frame after it.
+        every: re-prompt period in frames (0 = once).
+        min_points: fewest keypoints of an arm on a prompt frame.
+        negatives: add the other arms' keypoints as negative clicks.
+        shaft_point: add a positive click up the shaft (shaft dot + 1.5 x (shaft dot - jaw pivot)).
+
+    Returns:
+        Prompts sorted by frame then arm. An arm with no qualifying frame gets none.
+
+    Raises:
+        ConfigError: an unknown arm.
+    """
+    arms = list(arms)
+    for a in arms:
+        if a not in ARM_NUMBERS:
+            raise ConfigError(f"SAM 2 prompts: unknown arm {a!r}; expected one of {sorted(ARM_NUMBERS)}")
+    kp = np.asarray(keypoints, dtype=np.float64)
+    n = kp.shape[0]
+    out: list[Prompt] = []
+    for arm in arms:
+        idx = np.asarray(ARM_IDS[arm]) - 1
+        pts_ok = np.isfinite(kp[:, idx]).all(-1)  # [N, 7]
+        count = pts_ok.sum(1)
+        if frames is not None:
+            chosen = [int(f) for f in frames if 0 <= int(f) < n and count[int(f)] > 0]
+        else:
+            good = np.flatnonzero(count >= min_points)
+            later = good[good >= 1]
+            first = int(later[0]) if len(later) else (int(good[0]) if len(good) else None)
+            chosen = [] if first is None else [first]
+            if first is not None and every > 0:
+                chosen += [int(f) for f in good if f > first and (f - first) % every == 0]
+        for f in chosen:
+            pos = [kp[f, i] for i in idx if np.isfinite(kp[f, i]).all()]
+            shaft, pivot = kp[f, idx[0]], kp[f, idx[2]]
+            if shaft_point and np.isfinite(shaft).all() and np.isfinite(pivot).all():
+                extra = shaft + 1.5 * (shaft - pivot)
+                if _inside(extra, size):
+                    pos.append(extra)
+            neg = []
+            if negatives:
+                for other in arms:
+                    if other != arm:
+                        neg += [kp[f, i - 1] for i in ARM_IDS[other] if np.isfinite(kp[f, i - 1]).all()]
+            pts = np.asarray(pos + neg, dtype=np.float32).reshape(-1, 2)
+            labels = np.asarray([1] * len(pos) + [0] * len(neg), dtype=np.int32)
+            out.append(Prompt(f, arm, ARM_NUMBERS[arm], pts, labels))
+    out.sort(key=lambda p: (p.frame, p.obj_id))
+    return out
+
+
+def masks_from_logits(logits: np.ndarray, obj_ids: list[int], min_area: int = 50) -> np.ndarray:
+    """SAM 2 per-object logits of one frame -> a ``masks_left/`` mask.
+
+    Args:
+        logits: ``[n_obj, H, W]`` (or ``[n_obj, 1, H, W]``) mask logits; > 0 is inside.
+        obj_ids: object id (= arm number) of each row.
+        min_area: connected components smaller than this (pixels) are dropped.
+
+    Returns:
+        ``uint8 [H, W]``: 0 background, else the arm number of the pixel's most confident object.
+    """
+    lg = np.asarray(logits, dtype=np.float32)
+    if lg.ndim == 4:
+        lg = lg[:, 0]
+    h, w = lg.shape[-2:]
+    out = np.zeros((h, w), np.uint8)
+    if lg.shape[0] == 0:
+        return out
+    best = lg.argmax(0)
+    inside = lg.max(0) > 0
+    for k, oid in enumerate(obj_ids):
+        m = (inside & (best == k)).astype(np.uint8)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        for c in range(1, n):
+            if stats[c, cv2.CC_STAT_AREA] >= min_area:
+                out[lab == c] = oid
+    return out
+
+
+def build_sam2_predictor(checkpoint: str | Path, model_cfg: str = DEFAULT_MODEL_CFG, device: str = "cuda"):
+    """Build SAM 2's video predictor from its config and a local checkpoint (no downloads).
+
+    Raises:
+        SurgcalibError: sam2 is not installed / not importable, or the checkpoint is missing.
+    """
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise ConfigError(f"{checkpoint}: SAM 2 checkpoint not found (download one from the SAM 2 "
+                          f"release page yourself; surgcalib never downloads weights)")
+    try:
+        from sam2.build_sam import build_sam2_video_predictor
+    except Exception as exc:  # ImportError, or torchvision's operator errors at import time
+        raise SurgcalibError(f"SAM 2 is not usable here ({type(exc).__name__}: {exc}). Install it with "
+                             f"pip install 'surgcalib[sam2]' next to matching torch/torchvision builds.") from exc
+    return build_sam2_video_predictor(model_cfg, str(checkpoint), device=device)
+
+
+@dataclass
+class SegmentResult:
+    """What :func:`segment_video` wrote."""
+
+    masks_dir: Path
+    n_frames: int
+    prompts: list[Prompt]
+    area_fraction: dict[str, float] = field(default_factory=dict)
+    """Mean fraction of the image each arm covers."""
+    empty_frames: dict[str, int] = field(default_factory=dict)
+    """Frames where an arm has no mask at all."""
+
+
+def _write_jpeg_folder(frames: Iterable[tuple[int, np.ndarray]], folder: Path, progress: bool) -> tuple[int, tuple[int, int]]:
+    n, size = 0, (0, 0)
+    for k, (i, img) in enumerate(tqdm(frames, desc="frames for SAM 2", disable=not progress)):
+        if i != k:
+            raise SurgcalibError(f"SAM 2 needs the frames in order from 0; got frame {i} at position {k}")
+        cv2.imwrite(str(folder / f"{i:05d}.jpg"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        n, size = k + 1, (img.shape[1], img.shape[0])
+    return n, size
+
+
+def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keypoints: np.ndarray, out_dir: str | Path,
+                  arms: Iterable[str] = ("PSM1", "PSM3"), every: int = 0, min_area: int = 50,
+                  offload_video_to_cpu: bool = True, work_dir: str | Path | None = None,
+                  progress: bool = True) -> SegmentResult:
+    """Segment the instruments of one video with SAM 2 and write ``out_dir/masks_left/``.
+
+    Args:
+        predictor: a ``SAM2VideoPredictor`` (see :func:`build_sam2_predictor`) or an object with its
+            interface.
+        frames: ``(n, RGB frame)`` for n = 0..N-1 in order (e.g. ``Recording.iter_frames()`` at the raw size).
+        keypoints: ``[N, 14, 2]`` prompts' source at the frames' size (labels or detections), NaN missing.
+        out_dir: output folder; masks go to ``out_dir/masks_left/frame{N}.png``, a summary to
+            ``out_dir/segment.json``.
+        arms, every: see :func:`build_prompts`.
+        min_area: see :func:`masks_from_logits`.
+        offload_video_to_cpu: keep SAM 2's frame tensors in CPU memory (a 1000-frame video at
+            1024x1024 is 12 GB).
+        work_dir: where the temporary JPEG folder goes (default: the system temp folder).
+
+    Returns:
+        :class:`SegmentResult`.
+
+    Raises:
+        SurgcalibError: no arm has a usable prompt.
+    """
+    out_dir = Path(out_dir)
+    masks_dir = out_dir / "masks_left"
+    arms = list(arms)
+    with tempfile.TemporaryDirectory(prefix="surgcalib_sam2_", dir=work_dir) as tmp:
+        n_frames, size = _write_jpeg_folder(frames, Path(tmp), progress)
+        if n_frames == 0:
+            raise SurgcalibError("SAM 2 segmentation: the video has no frames")
+        prompts = build_prompts(keypoints[:n_frames], size, arms, every=every)
+        if not prompts:
+            raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
+        state = predictor.init_state(video_path=tmp, offload_video_to_cpu=offload_video_to_cpu)
+        for p in prompts:
+            predictor.add_new_points_or_box(inference_state=state, frame_idx=p.frame, obj_id=p.obj_id,
+                                            points=p.points, labels=p.labels)
+        start = min(p.frame for p in prompts)
+        area = {a: 0.0 for a in arms}
+        empty = {a: 0 for a in arms}
+        seen: set[int] = set()
+        passes = [False] + ([True] if start > 0 else [])
+        for reverse in passes:
+            for f, obj_ids, logits in predictor.propagate_in_video(state, start_frame_idx=start, reverse=reverse):
+                f = int(f)
+                if f in seen:
+                    continue
+                seen.add(f)
+                lg = logits.detach().float().cpu().numpy() if hasattr(logits, "detach") else np.asarray(logits)
+                mask = masks_from_logits(lg, [int(o) for o in obj_ids], min_area)
+                write_mask(masks_dir, f, mask)
+                for a in arms:
+                    frac = float((mask == ARM_NUMBERS[a]).mean())
+                    area[a] += frac
+                    empty[a] += frac == 0.0
+    missing = sorted(set(range(n_frames)) - seen)
+    if missing:
+        raise SurgcalibError(f"SAM 2 returned no masks for {len(missing)} frames (first {missing[:5]})")
+    res = SegmentResult(masks_dir, n_frames, prompts, {a: area[a] / n_frames for a in arms}, empty)
+    summary = {"n_frames": n_frames, "image_size": list(size), "arms": arms, "min_area": min_area,
+               "prompt_frames": sorted({p.frame for p in prompts}),
+               "prompts": [{"frame": p.frame, "arm": p.arm, "points": p.points.tolist(), "labels": p.labels.tolist()}
+                           for p in prompts],
+               "area_fraction": res.area_fraction, "empty_frames": empty}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmpf = out_dir / "segment.json.tmp"
+    tmpf.write_text(json.dumps(summary, indent=2))
+    os.replace(tmpf, out_dir / "segment.json")
+    return res

@@ -1,0 +1,245 @@
+"""Training the perception network from recordings.
+
+One epoch is one pass over the training frames in a seeded random order. Each sample is augmented
+(:mod:`~surgcalib.perception.augment`), the batch loss is :func:`~surgcalib.perception.losses.perception_loss`,
+the optimiser AdamW with a linear warm-up and a cosine decay over all steps. After every epoch the
+trainer writes, atomically, a checkpoint ``MODEL.ckpt`` (weights, optimiser, scheduler, random states,
+history, wall time so far) and the model file itself, so a killed run leaves a usable model and
+``resume=True`` continues where it stopped with the same result as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from surgcalib.errors import ConfigError
+from surgcalib.perception.augment import AugmentConfig, augment
+from surgcalib.perception.dataset import FrameSet
+from surgcalib.perception.losses import perception_loss
+from surgcalib.perception.model import ModelConfig, PerceptionNet, load_model, save_model
+
+
+@dataclass
+class PerceptionTrainConfig:
+    """Everything that decides a training run (stored in the model file's ``train_info``)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Network architecture and input size."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Augmentation strengths."""
+    epochs: int = 12
+    """Passes over the training frames."""
+    batch_size: int = 8
+    """Frames per optimiser step."""
+    lr: float = 3e-3
+    """Peak AdamW learning rate (after warm-up, then cosine to ``lr * final_lr_fraction``)."""
+    final_lr_fraction: float = 0.02
+    """Learning rate at the end of the cosine, as a fraction of ``lr``."""
+    warmup_steps: int = 100
+    """Linear warm-up steps."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    heatmap_sigma: float = 1.5
+    """Std of the target Gaussians, in heatmap cells."""
+    loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
+    frame_step: int = 2
+    """Use every ``frame_step``-th frame of each training video (neighbours are near-duplicates)."""
+    max_frames_per_video: int | None = None
+    """Cap on frames per video (evenly spread); None = no cap."""
+    seed: int = 0
+    """Seed of initialisation, sample order and augmentation."""
+    threads: int = 2
+    """torch CPU threads."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-python dict (JSON-able)."""
+        d = dataclasses.asdict(self)
+        d["model"] = self.model.to_dict()
+        d["loss_weights"] = list(self.loss_weights)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> "PerceptionTrainConfig":
+        """Build from a (possibly partial) dict; unknown keys raise :class:`ConfigError`."""
+        d = dict(d)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ConfigError(f"{source}: unknown training config keys {sorted(unknown)}; expected some of {sorted(names)}")
+        model = ModelConfig.from_dict(d.pop("model", {}) or {}, source=f"{source} [model]")
+        aug_d = d.pop("augment", {}) or {}
+        aug_names = {f.name for f in dataclasses.fields(AugmentConfig)}
+        if set(aug_d) - aug_names:
+            raise ConfigError(f"{source}: unknown augment keys {sorted(set(aug_d) - aug_names)}")
+        if "loss_weights" in d:
+            d["loss_weights"] = tuple(float(v) for v in d["loss_weights"])
+        try:
+            return cls(model=model, augment=AugmentConfig(**aug_d), **d)
+        except TypeError as exc:
+            raise ConfigError(f"{source}: {exc}") from exc
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "PerceptionTrainConfig":
+        """Read a YAML or JSON file holding (part of) the config."""
+        import yaml
+
+        path = Path(path)
+        try:
+            d = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{path}: cannot read the training config ({exc})") from exc
+        if not isinstance(d, dict):
+            raise ConfigError(f"{path}: the training config must be a mapping of field -> value")
+        return cls.from_dict(d, source=str(path))
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced."""
+
+    model_path: Path
+    checkpoint_path: Path
+    epochs_done: int
+    wall_time_s: float
+    history: list[dict[str, float]]
+
+
+def checkpoint_path(model_path: str | Path) -> Path:
+    """The checkpoint beside a model file: ``MODEL.pt`` -> ``MODEL.ckpt``."""
+    return Path(model_path).with_suffix(".ckpt")
+
+
+def _batch(frames: FrameSet, idx: np.ndarray, rng: np.random.Generator, cfg: PerceptionTrainConfig):
+    imgs, masks, peaks = [], [], []
+    for i in idx:
+        m = frames.masks[i] if frames.has_mask[i] else None
+        img, m, p = augment(rng, frames.images[i], m, frames.peaks[i], cfg.augment)
+        imgs.append(img)
+        masks.append(m if m is not None else np.zeros(img.shape[:2], np.uint8))
+        peaks.append(p)
+    x = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div_(255.0)
+    return (x, torch.from_numpy(np.stack(peaks)), torch.from_numpy(np.stack(masks)).long(),
+            torch.from_numpy(frames.has_mask[idx].copy()))
+
+
+def _lr_lambda(cfg: PerceptionTrainConfig, total_steps: int):
+    def f(step: int) -> float:
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        t = (step - cfg.warmup_steps) / max(1, total_steps - cfg.warmup_steps)
+        lo = cfg.final_lr_fraction
+        return lo + (1 - lo) * 0.5 * (1 + np.cos(np.pi * min(1.0, t)))
+    return f
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str | Path, resume: bool = False,
+                     init_from: str | Path | None = None, data_info: dict[str, Any] | None = None,
+                     progress: bool = True) -> TrainResult:
+    """Train (or continue training) a :class:`PerceptionNet` and write the model file.
+
+    Args:
+        frames: training frames at ``config.model.input_size``.
+        config: the run's configuration.
+        out: model file to write (the checkpoint goes beside it, see :func:`checkpoint_path`).
+        resume: continue from the checkpoint beside ``out`` (must exist and match ``config``).
+        init_from: start from the weights of this model file (same architecture) instead of scratch.
+        data_info: facts about the data (videos, frame counts) stored in ``train_info``.
+        progress: show tqdm bars.
+
+    Returns:
+        :class:`TrainResult`.
+    """
+    out = Path(out)
+    ckpt_path = checkpoint_path(out)
+    if len(frames) == 0:
+        raise ConfigError("no training frames: the recordings have no labelled keypoints or masks")
+    if frames.images.shape[1:3] != (config.model.input_size[1], config.model.input_size[0]):
+        raise ConfigError(f"frames are {frames.images.shape[2]}x{frames.images.shape[1]}, the model input is "
+                          f"{config.model.input_size[0]}x{config.model.input_size[1]}")
+    torch.set_num_threads(max(1, int(config.threads)))
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    model = PerceptionNet(config.model)
+    if init_from is not None:
+        start = load_model(init_from)
+        if start.config != config.model:
+            raise ConfigError(f"{init_from}: its architecture {start.config} differs from the config's {config.model}")
+        model.load_state_dict(start.model.state_dict())
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = int(np.ceil(len(frames) / config.batch_size))
+    total = steps_per_epoch * config.epochs
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, total))
+    history: list[dict[str, float]] = []
+    epoch0, elapsed = 0, 0.0
+    if resume:
+        if not ckpt_path.is_file():
+            raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ck.get("config") != config.to_dict() or ck.get("n_frames") != len(frames):
+            raise ConfigError(f"{ckpt_path}: the checkpoint was made with another config or data "
+                              f"({ck.get('n_frames')} frames); resume with the same settings")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        rng.bit_generator.state = ck["numpy_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
+    info_base = {"config": config.to_dict(), "data": data_info or {}, "n_frames": len(frames),
+                 "n_frames_with_mask": int(frames.has_mask.sum()), "torch": torch.__version__,
+                 "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
+                 "init_from": str(init_from) if init_from else None}
+    for epoch in range(epoch0, config.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        order = rng.permutation(len(frames))
+        sums = {"loss": 0.0, "heat": 0.0, "offset": 0.0, "ce": 0.0, "dice": 0.0}
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress)
+        for s in bar:
+            idx = order[s * config.batch_size:(s + 1) * config.batch_size]
+            x, peaks, classes, has = _batch(frames, idx, rng, config)
+            outp = model(x)
+            terms = perception_loss(outp, peaks, classes, has, config.model.head_stride, config.heatmap_sigma,
+                                    config.loss_weights)
+            opt.zero_grad(set_to_none=True)
+            terms.total.backward()
+            opt.step()
+            sched.step()
+            for k, v in zip(sums, terms):
+                sums[k] += float(v.detach())
+            bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.3f}")
+        elapsed += time.perf_counter() - t0
+        history.append({"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
+                        "lr": float(sched.get_last_lr()[0]), "wall_time_s": elapsed})
+        done = epoch + 1 == config.epochs
+        save_model(out, model, {**info_base, "epochs_done": epoch + 1, "complete": done,
+                                "train_wall_time_s": elapsed, "history": history,
+                                "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+        _atomic_torch_save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
+                            "model": model.state_dict(), "optimizer": opt.state_dict(),
+                            "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
+                            "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "history": history},
+                           ckpt_path)
+    return TrainResult(out, ckpt_path, config.epochs, elapsed, history)
+
+
+def config_json(config: PerceptionTrainConfig) -> str:
+    """The config as pretty JSON (for printing / saving beside a run)."""
+    return json.dumps(config.to_dict(), indent=2)
