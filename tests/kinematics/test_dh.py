@@ -98,6 +98,9 @@ def test_limits():
     with pytest.raises(SurgcalibError, match=r"joint 3 \(insertion\) outside its limits \[0\.0, 0\.24\]: got values in \[0\.1, 0\.3\]"):
         psm.forward(q, check_limits=True)
     psm.forward(q[:1], check_limits=True)
+    with pytest.raises(SurgcalibError, match=r"jaw outside its limits \[-0\.698132, 1\.39626\]"):
+        psm.forward(q[:1], torch.tensor([1.5]), check_limits=True)
+    psm.forward(q[:1], torch.tensor([-0.5]), check_limits=True)  # a squeeze within the tool's range
 
 
 @pytest.mark.parametrize("shape", [(5,), (7,), (2, 5), ()])

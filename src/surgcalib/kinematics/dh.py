@@ -92,7 +92,7 @@ class DHChain:
 
     Example:
         >>> chain = DHChain([DHJoint("z", "prismatic", 0.0, 0.0, 0.0, 0.0)])
-        >>> chain.forward(torch.tensor([0.1]))[-1, 2, 3].item()
+        >>> chain.forward([0.1])[-1, 2, 3].item()  # lists become float64
         0.1
     """
 

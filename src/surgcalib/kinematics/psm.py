@@ -64,7 +64,10 @@ class InstrumentFrames:
 
     def keypoints(self) -> torch.Tensor:
         """``[..., 7, 3]`` SurgPose keypoints (ids 1..7) in frame ``x``."""
-        return keypoints_in_frames(self.__dict__)
+        return keypoints_in_frames(
+            {"shaft": self.shaft, "wrist": self.wrist, "dh6": self.dh6,
+             "jaw_left": self.jaw_left, "jaw_right": self.jaw_right}
+        )
 
 
 @dataclass(frozen=True)
@@ -259,7 +262,7 @@ class PSM:
         Args:
             q: ``[..., 6]`` joints (yaw, pitch rad; insertion m; roll, wrist pitch, wrist yaw rad).
             jaw: ``[...]`` total jaw opening (rad) or ``None`` (closed); clamped at 0 for the geometry.
-            check_limits: raise if a joint (not the jaw) is outside its limits.
+            check_limits: raise if a joint or the jaw is outside its limits (from the dVRK files).
 
         Returns:
             :class:`PSMPose`. Frames and keypoints: ``docs/conventions.md``.
@@ -271,6 +274,12 @@ class PSM:
         jaw = self.check_jaw(jaw, q)
         if check_limits:
             self.chain.check_limits(q)
+            lo, hi = self.jaw_limits
+            if bool(((jaw < lo - 1e-9) | (jaw > hi + 1e-9)).any()):
+                raise SurgcalibError(
+                    f"{self.name}: jaw outside its limits [{lo}, {hi}]: got values in "
+                    f"[{float(jaw.min())}, {float(jaw.max())}]"
+                )
         to_shaft = self._to_shaft.forward(q[..., :4])  # [..., 5, 4, 4]
         jaw_g = torch.clamp(jaw, min=0.0)
         q6 = q[..., 5]
