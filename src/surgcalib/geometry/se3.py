@@ -131,13 +131,21 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     return roma.rotmat_to_rotvec(R)
 
 
+# Below this squared angle the Jacobian coefficients use their Taylor series (3 terms: truncation
+# < 1e-16 in float64); above it the closed forms lose at most ~eps in the assembled matrices.
+_SMALL_ANGLE2 = 1e-4
+
+
 def _se3_coeffs(theta2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``a = (1 - cos t)/t^2`` and ``b = (t - sin t)/t^3`` of the left Jacobian, series near 0."""
-    small = theta2 < 1e-6
+    """``a = (1 - cos t)/t^2`` and ``b = (t - sin t)/t^3`` of the SO(3) left Jacobian."""
+    small = theta2 < _SMALL_ANGLE2
     t2 = torch.where(small, torch.ones_like(theta2), theta2)
     t = torch.sqrt(t2)
-    a = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(t)) / t2)
-    b = torch.where(small, 1.0 / 6.0 - theta2 / 120.0, (t - torch.sin(t)) / (t2 * t))
+    h = 0.5 * t
+    a = torch.where(small, 0.5 - theta2 / 24.0 + theta2 * theta2 / 720.0,
+                    0.5 * (torch.sin(h) / h) ** 2)  # half-angle form: no cancellation in float32
+    b = torch.where(small, 1.0 / 6.0 - theta2 / 120.0 + theta2 * theta2 / 5040.0,
+                    (t - torch.sin(t)) / (t2 * t))
     return a, b
 
 
@@ -178,10 +186,10 @@ def se3_log(T: torch.Tensor) -> torch.Tensor:
     W = hat(omega)
     theta2 = (omega * omega).sum(-1)
     # V^-1 = I - W/2 + c W^2 with c = (1 - (t/2) cot(t/2)) / t^2, finite up to t = pi.
-    small = theta2 < 1e-6
+    small = theta2 < _SMALL_ANGLE2
     t2 = torch.where(small, torch.ones_like(theta2), theta2)
     half = 0.5 * torch.sqrt(t2)
-    c = torch.where(small, 1.0 / 12.0 + theta2 / 720.0,
+    c = torch.where(small, 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0,
                     (1.0 - half * torch.cos(half) / torch.sin(half)) / t2)
     eye = torch.eye(3, dtype=T.dtype, device=T.device)
     V_inv = eye - 0.5 * W + c[..., None, None] * (W @ W)
@@ -256,7 +264,8 @@ def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
 def rotation_angle(R: torch.Tensor, R_ref: torch.Tensor | None = None) -> torch.Tensor:
     """Rotation angle of ``R`` (or of ``R_ref^T R``, the geodesic distance), in ``[0, pi]`` radians.
 
-    Computed as ``2 atan2(|q_xyz|, |q_w|)`` from the quaternion, accurate near 0 and near pi.
+    Computed as ``2 atan2(|q_xyz|, |q_w|)`` from the quaternion, accurate near 0 and near pi. Like any
+    angle it is not differentiable at 0 (use ``(so3_log(R) ** 2).sum(-1)`` as a smooth loss there).
 
     Args:
         R: rotation matrices.  # [..., 3, 3]
