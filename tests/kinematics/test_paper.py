@@ -149,3 +149,17 @@ def test_non_psm_structure_cannot_be_inverted():
     pose = paper_from_joints(psm, q, 0.2, torch.eye(4, dtype=torch.float64))
     with pytest.raises(ConfigError, match=r"odd: joints_from_paper assumes a dVRK PSM chain .*yaw\.A = 0\.01"):
         joints_from_paper(psm, pose, torch.eye(4, dtype=torch.float64))
+
+
+def test_paper_batches_broadcast(psm):
+    """One shaft pose with many jaw angles (a jaw sweep) and many shafts with one articulation."""
+    q, jaw = _random_joints(psm, 5, 9)
+    pose = paper_from_joints(psm, q, jaw, _T_cam_rcm(9))
+    sweep = PaperPose(pose.T_cam_shaft[0], pose.alpha[0], pose.theta_l, pose.theta_r)
+    parts = psm.parts_from_paper(sweep)
+    assert parts.shape == (5, 4, 4, 4)
+    torch.testing.assert_close(parts[:, 0], pose.T_cam_shaft[0].expand(5, 4, 4))
+    many = PaperPose(pose.T_cam_shaft, 0.1, 0.3, -0.2)
+    assert psm.keypoints_from_paper(many).shape == (5, 7, 3)
+    torch.testing.assert_close(psm.keypoints_from_paper(many)[2], psm.keypoints_from_paper(
+        PaperPose(pose.T_cam_shaft[2], 0.1, 0.3, -0.2)), rtol=0, atol=1e-15)

@@ -200,22 +200,24 @@ class PSM:
             raise ShapeError(f"T_x_shaft: expected [..., 4, 4], got {tuple(T_x_shaft.shape)}")
         like = dict(dtype=T_x_shaft.dtype, device=T_x_shaft.device)
         alpha, theta_l, theta_r = (torch.as_tensor(a, **like) for a in (alpha, theta_l, theta_r))
+        batch = T_x_shaft.shape[:-2]
         for nm, a in (("alpha", alpha), ("theta_l", theta_l), ("theta_r", theta_r)):
             try:
-                torch.broadcast_shapes(a.shape, T_x_shaft.shape[:-2])
+                batch = torch.broadcast_shapes(a.shape, batch)
             except RuntimeError:
                 raise ShapeError(
                     f"{nm}: shape {tuple(a.shape)} does not broadcast with the shaft frames' batch "
                     f"{tuple(T_x_shaft.shape[:-2])}"
                 ) from None
+        T_x_shaft = T_x_shaft.expand(*batch, 4, 4)
+        alpha, theta_l, theta_r = (a.expand(batch) for a in (alpha, theta_l, theta_r))
         offset = self.tooltip_offset.to(**like)
         wrist = T_x_shaft @ self._wrist_pitch.links(alpha[..., None])[..., 0, :, :]
         q6 = 0.5 * (theta_l + theta_r)
         yaw = self._wrist_yaw.links(torch.stack([q6, theta_l, theta_r], dim=-1)[..., None])[..., 0, :, :]
-        wrist_b = wrist[..., None, :, :]
-        dh6, left, right = (wrist_b @ yaw).unbind(dim=-3)
+        dh6, left, right = (wrist[..., None, :, :] @ yaw).unbind(dim=-3)  # [..., 4, 4] each
         return InstrumentFrames(
-            shaft=T_x_shaft.expand_as(wrist),
+            shaft=T_x_shaft,
             wrist=wrist,
             dh6=dh6,
             tip=dh6 @ offset,
