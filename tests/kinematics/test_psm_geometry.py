@@ -139,3 +139,12 @@ def test_single_and_multi_batch(psm):
     assert pb.frames.shape == (2, 3, 7, 4, 4) and pb.keypoints.shape == (2, 3, 7, 3)
     torch.testing.assert_close(pb.keypoints[1, 2], p.keypoints, rtol=0, atol=1e-15)
     assert math.isclose(float(psm.measured_cp(q)[2, 3]), float(p.T_rcm_tip[2, 3]))
+
+
+def test_jaw_length_places_the_tips(shared_dir, q):
+    d = shared_dir / "dvrk"
+    longer = PSM.from_dvrk_json(d / "PSM.json", d / "LARGE_NEEDLE_DRIVER_400006.json", jaw_length=0.012)
+    pose, ref = longer.forward(q, torch.full((len(q),), 0.4)), PSM.classic_lnd().forward(q, torch.full((len(q),), 0.4))
+    dist = (pose.tips - pose.T_rcm_tip[:, None, :3, 3]).norm(dim=-1)
+    torch.testing.assert_close(dist, torch.full_like(dist, 0.012))
+    torch.testing.assert_close(pose.keypoints[:, [0, 1, 2, 5, 6]], ref.keypoints[:, [0, 1, 2, 5, 6]], rtol=0, atol=0)

@@ -105,18 +105,20 @@ def keypoint_positions(dtype: torch.dtype = torch.float64, device: torch.device 
     return torch.tensor([k.position for k in KEYPOINTS], dtype=dtype, device=device)
 
 
-def keypoints_in_frames(frames: dict[str, torch.Tensor]) -> torch.Tensor:
+def keypoints_in_frames(frames: dict[str, torch.Tensor], local: torch.Tensor | None = None) -> torch.Tensor:
     """Place the 7 keypoints given the pose of each frame they are attached to.
 
     Args:
         frames: ``{name: T_x_name [..., 4, 4]}`` for every name in :data:`KEYPOINT_FRAMES`
             (all in one frame ``x``).
+        local: ``[7, 3]`` positions in their frames; default :func:`keypoint_positions`.
 
     Returns:
         ``[..., 7, 3]`` keypoint positions in frame ``x`` (ids 1..7 in order).
     """
     ref = frames["shaft"]
-    local = keypoint_positions(ref.dtype, ref.device)
+    local = keypoint_positions() if local is None else local
+    local = local.to(dtype=ref.dtype, device=ref.device)
     pts = []
     for k, p in zip(KEYPOINTS, local):
         T = frames[k.frame]

@@ -30,7 +30,7 @@ from surgcalib.kinematics.dvrk_json import (
     load_tool,
     tool_from_config,
 )
-from surgcalib.kinematics.keypoints import JAW_LENGTH, TIP_INDEX, keypoints_in_frames
+from surgcalib.kinematics.keypoints import JAW_LENGTH, TIP_INDEX, keypoint_positions, keypoints_in_frames
 from surgcalib.kinematics.paper import PaperPose
 
 ARM_JOINTS = ("yaw", "pitch", "insertion")
@@ -62,11 +62,16 @@ class InstrumentFrames:
         """``[..., 4, 4, 4]``: shaft, wrist, jaw_left, jaw_right (the order of ``PARTS``)."""
         return torch.stack([self.shaft, self.wrist, self.jaw_left, self.jaw_right], dim=-3)
 
-    def keypoints(self) -> torch.Tensor:
-        """``[..., 7, 3]`` SurgPose keypoints (ids 1..7) in frame ``x``."""
+    def keypoints(self, local: torch.Tensor | None = None) -> torch.Tensor:
+        """``[..., 7, 3]`` SurgPose keypoints (ids 1..7) in frame ``x``.
+
+        Args:
+            local: ``[7, 3]`` positions in their frames (default: the table in ``keypoints.py``).
+        """
         return keypoints_in_frames(
             {"shaft": self.shaft, "wrist": self.wrist, "dh6": self.dh6,
-             "jaw_left": self.jaw_left, "jaw_right": self.jaw_right}
+             "jaw_left": self.jaw_left, "jaw_right": self.jaw_right},
+            local,
         )
 
 
@@ -102,7 +107,7 @@ class PSM:
         tool: the tool's DH chain (roll R, wrist pitch R, wrist yaw R).
         tooltip_offset: ``[4, 4]`` ``T_dh6_tip``.
         jaw_limits: ``(qmin, qmax)`` of the jaw opening (rad).
-        jaw_length: jaw pivot to jaw tip (m).
+        jaw_length: jaw pivot to jaw tip (m); places keypoints 4 and 5.
         name: a label for messages.
 
     Example:
@@ -136,6 +141,9 @@ class PSM:
         self.jaw_limits = (float(jaw_limits[0]), float(jaw_limits[1]))
         self.jaw_length = float(jaw_length)
         self.name = name
+        local = keypoint_positions()
+        local[list(TIP_INDEX), 2] = self.jaw_length
+        self.keypoint_local = local  # [7, 3] keypoint positions in their frames (docs/conventions.md)
 
     # ----------------------------------------------------------------------------------------------
     # constructors
@@ -287,7 +295,7 @@ class PSM:
         q6 = q[..., 5]
         f = self.instrument_frames(to_shaft[..., 4, :, :], q[..., 4], q6 + 0.5 * jaw_g, q6 - 0.5 * jaw_g)
         frames = torch.cat([to_shaft, torch.stack([f.wrist, f.dh6], dim=-3)], dim=-3)
-        kp = f.keypoints()
+        kp = f.keypoints(self.keypoint_local)
         return PSMPose(
             frames=frames,
             T_rcm_tip=f.tip,
@@ -313,7 +321,7 @@ class PSM:
 
     def keypoints_from_paper(self, pose: PaperPose) -> torch.Tensor:
         """``[..., 7, 3]`` SurgPose keypoints (ids 1..7) in the camera frame (m)."""
-        return self.frames_from_paper(pose).keypoints()
+        return self.frames_from_paper(pose).keypoints(self.keypoint_local)
 
     def tips_from_paper(self, pose: PaperPose) -> torch.Tensor:
         """``[..., 2, 3]`` left and right jaw tips in the camera frame (m)."""
