@@ -9,10 +9,12 @@ import torch
 
 from surgcalib.errors import ShapeError
 from surgcalib.geometry import (
+    distort_normalized,
     pixel_to_ray,
     project_points,
     projection_matrix,
     scale_intrinsics,
+    undistort_normalized,
     undistort_points,
 )
 
@@ -90,6 +92,15 @@ def test_undistort_handles_nan_and_float32(cam):
     assert torch.isnan(und[1]).all() and torch.isfinite(und[[0, 2]]).all()
     ref = undistort_points(uv.double(), K.double(), torch.from_numpy(cam.dist))
     torch.testing.assert_close(und[[0, 2]].double(), ref[[0, 2]], atol=2e-3, rtol=0)
+
+
+def test_undistort_outside_the_invertible_region_is_nan(cam):
+    """SurgPose's radial polynomial folds at r ~ 1.18: distorted radii beyond its maximum have no preimage."""
+    dist = torch.from_numpy(cam.dist)
+    xy_d = torch.tensor([[1.0, 0.0], [1.2, 0.0], [1.5, 0.0], [0.5, 0.5]], dtype=D)
+    xy = undistort_normalized(xy_d, dist)
+    assert torch.isnan(xy[1:3]).all() and torch.isfinite(xy[[0, 3]]).all()
+    torch.testing.assert_close(distort_normalized(xy[[0, 3]], dist), xy_d[[0, 3]], atol=1e-12, rtol=0)
 
 
 def test_pixel_to_ray_inverts_projection(rng, cam, points_in_view):

@@ -59,7 +59,8 @@ def test_exact_lines_weights_nan_and_batch(rng):
     o_bad[0] += 0.05
     w = torch.ones(20, dtype=D)
     w[0] = 0
-    np.testing.assert_allclose(intersect_lines(o_bad, x, weights=w, max_iters=0).point.numpy(), rcm, atol=1e-12)
+    res_w = intersect_lines(o_bad, x, weights=w, max_iters=0)
+    np.testing.assert_allclose(res_w.point.numpy(), rcm, atol=1e-12)
     batch = intersect_lines(torch.stack([o, o + 1.0]), torch.stack([x, x]), max_iters=0)
     np.testing.assert_allclose(batch.point.numpy(), [rcm, rcm + 1.0], atol=1e-12)
 

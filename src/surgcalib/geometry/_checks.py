@@ -14,7 +14,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
-from surgcalib.errors import ShapeError, SurgcalibError
+from surgcalib.errors import ShapeError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -38,14 +38,6 @@ def check_shape(x: torch.Tensor, name: str, tail: Sequence[int | None], min_batc
             raise ShapeError(f"{name}: expected shape {want}, got {list(x.shape)}")
 
 
-def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise SurgcalibError if ``x`` holds NaN or inf."""
-    if not bool(torch.isfinite(x).all()):
-        n_bad = int((~torch.isfinite(x)).sum())
-        raise SurgcalibError(f"{name}: expected finite values, got {n_bad} NaN/inf entries "
-                             f"in a tensor of shape {list(x.shape)}")
-
-
 def _to_numpy(obj: Any) -> Any:
     if isinstance(obj, torch.Tensor):
         return obj.detach().cpu().numpy()
@@ -63,9 +55,9 @@ def numpy_interop(fn: F) -> F:
     """Let a torch function take numpy arrays too.
 
     numpy array arguments become tensors with the dtype and device of the first torch tensor argument
-    (float64 on the CPU when there is none; bool arrays stay bool, every other array becomes float). When no argument
-    was a torch tensor and at least one was a numpy array, tensor results come back as numpy arrays
-    (also inside named tuples and dataclasses), so numpy callers stay in numpy.
+    (float64 on the CPU when there is none; bool arrays stay bool, every other array becomes float).
+    When no argument was a torch tensor and at least one was a numpy array, tensor results come back
+    as numpy arrays (also inside named tuples and dataclasses), so numpy callers stay in numpy.
     """
 
     @functools.wraps(fn)

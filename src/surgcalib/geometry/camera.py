@@ -77,7 +77,8 @@ def _solve2(J: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
     """``J^-1 r`` for a batch of 2x2 systems, in closed form (singular gives inf/NaN, never raises)."""
     j00, j01, j10, j11 = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
     det = j00 * j11 - j01 * j10
-    return torch.stack([j11 * r[..., 0] - j01 * r[..., 1], j00 * r[..., 1] - j10 * r[..., 0]], -1) / det[..., None]
+    x = torch.stack([j11 * r[..., 0] - j01 * r[..., 1], j00 * r[..., 1] - j10 * r[..., 0]], dim=-1)
+    return x / det[..., None]
 
 
 @numpy_interop

@@ -48,9 +48,10 @@ def _check_spread(x: torch.Tensor, w: torch.Tensor, name: str) -> None:
         ev = torch.linalg.eigvalsh(cov)  # ascending
         bad = ev[..., 1] <= 1e-12 * ev[..., 2].clamp_min(torch.finfo(x.dtype).tiny)
     if bool(bad.any()):
+        spread = f"{float(ev[..., 1].min()):.3g} vs largest {float(ev[..., 2].max()):.3g}"
         raise SurgcalibError(f"kabsch_umeyama: {name} points are collinear or coincide (second principal "
-                             f"spread {float(ev[..., 1].min()):.3g} vs largest {float(ev[..., 2].max()):.3g}); "
-                             "a rotation needs at least 3 non-collinear points with positive weight")
+                             f"spread {spread}); a rotation needs at least 3 non-collinear points "
+                             "with positive weight")
 
 
 @numpy_interop
