@@ -20,6 +20,7 @@ import torch
 
 from surgcalib.errors import ConfigError, ShapeError
 from surgcalib.geometry.se3 import invert
+from surgcalib.kinematics.dh import DHJoint
 
 if TYPE_CHECKING:
     from surgcalib.kinematics.psm import PSM
@@ -200,7 +201,8 @@ def _wrap(a: torch.Tensor) -> torch.Tensor:
     return a - 2 * math.pi * torch.ceil((a - math.pi) / (2 * math.pi))
 
 
-def _mid(joint) -> float:
+def _mid(joint: DHJoint) -> float:
+    """Middle of the joint range (0 when unbounded): the branch the closed-form solution prefers."""
     if math.isfinite(joint.qmin) and math.isfinite(joint.qmax):
         return 0.5 * (joint.qmin + joint.qmax)
     return 0.0
