@@ -15,21 +15,26 @@ K_TEST = np.array([[830.0, 0.0, 320.0], [0.0, 830.0, 256.0], [0.0, 0.0, 1.0]])
 
 
 def random_joints(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Joints ``[n, 6]`` and jaw ``[n]`` in a realistic range (instrument 8-16 cm past the RCM)."""
+    """Joints ``[n, 6]`` and jaw ``[n]`` in a realistic range (wrist 8-12 cm past the RCM)."""
     rng = np.random.default_rng(seed)
-    q = np.stack([rng.uniform(-0.35, 0.35, n), rng.uniform(-0.35, 0.35, n), rng.uniform(0.12, 0.18, n),
+    q = np.stack([rng.uniform(-0.25, 0.25, n), rng.uniform(-0.25, 0.25, n), rng.uniform(0.10, 0.14, n),
                   rng.uniform(-1.5, 1.5, n), rng.uniform(-0.8, 0.8, n), rng.uniform(-0.8, 0.8, n)], 1)
     return q, rng.uniform(0.1, 0.8, n)
 
 
 def camera_from_rcm(seed: int = 0) -> np.ndarray:
-    """A ``T_cam_rcm`` that puts the tool tips ~8-14 cm in front of the camera."""
+    """A ``T_cam_rcm`` with the RCM 8 cm to the side of the camera and the shaft (q = 0) aimed at the
+    workspace centre 12 cm in front of the camera, as with a real port placement."""
     rng = np.random.default_rng(seed + 100)
-    # RCM frame: the shaft points along -z of the RCM frame at q = 0; look down it.
-    R = so3_exp(torch.tensor([np.pi, 0.0, 0.0]) + torch.tensor(rng.normal(0, 0.05, 3))).numpy()
+    p = np.array([0.07, -0.02, 0.04]) + rng.normal(0, 0.005, 3)
+    d = np.array([0.0, 0.0, 0.12]) - p
+    z = -d / np.linalg.norm(d)  # the RCM frame's -z is the shaft direction at q = 0
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z], 1)
+    R = so3_exp(torch.tensor(rng.normal(0, 0.03, 3))).numpy() @ R
     T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = [rng.normal(0, 0.005), rng.normal(0, 0.005), -0.03]
+    T[:3, :3], T[:3, 3] = R, p
     return T
 
 

@@ -53,7 +53,7 @@ def final_terms(problem: ArmProblem, x: torch.Tensor, p_rcm: torch.Tensor | None
 
 def run_phase1(problem: ArmProblem, x: torch.Tensor, cfg: CalibConfig, rcm: RCMEstimate,
                start_epoch: int = 0, adam_state: dict | None = None,
-               on_epoch: Callable[[int, torch.Tensor, RCMEstimate, FrameAdam], None] | None = None,
+               on_epoch: Callable[[int, torch.Tensor, RCMEstimate, FrameAdam, list], None] | None = None,
                history: list[dict] | None = None, desc: str = "phase 1") -> PhaseResult:
     """Phase 1 from ``start_epoch`` (resume) to ``cfg.phase1_epochs``; ``x`` is updated in place."""
     n = len(problem.obs)
@@ -79,7 +79,7 @@ def run_phase1(problem: ArmProblem, x: torch.Tensor, cfg: CalibConfig, rcm: RCME
                         "rcm_median_residual_mm": float(np.median(rcm.residuals) * 1e3),
                         "renders": problem.n_renders})
         if on_epoch is not None:
-            on_epoch(epoch + 1, x, rcm, adam)
+            on_epoch(epoch + 1, x, rcm, adam, history)
     return PhaseResult(x, rcm, history, np.full(n, cfg.phase1_epochs * cfg.phase1_steps))
 
 

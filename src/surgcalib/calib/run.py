@@ -1,0 +1,92 @@
+"""``calibrate`` on a data folder: load, choose sources, run the pipeline, write everything.
+
+:func:`run_calibration` is what ``surgcalib calibrate`` and ``surgcalib.demo`` call: it loads the
+recording (undistorted, at the working size), picks keypoints (the recording's labels or a detections
+file) and masks (``masks_left/`` or a folder), runs :func:`~surgcalib.calib.pipeline.calibrate`, and
+writes ``DIR/calibration.json`` (docs/calibration-format.md), ``DIR/dvrk_base_frame_<arm>.json`` and
+``DIR/diagnostics/``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.diagnostics import _atomic_text, write_diagnostics
+from surgcalib.calib.pipeline import CalibrationResult, calibrate
+from surgcalib.calib.sources import keypoints_from_file, mask_reader
+from surgcalib.data import load_recording, write_calibration
+from surgcalib.errors import ConfigError, DataError
+
+LABELS_WARNING = ("keypoints: the recording's own labels of the calibration video. The paper calibrates "
+                  "from a detector's keypoints (never from labels of the calibration video): use "
+                  "--keypoints FILE (e.g. from `surgcalib detect`) for a result comparable to it.")
+
+
+@dataclass
+class RunOutput:
+    """What :func:`run_calibration` wrote."""
+
+    result: CalibrationResult
+    calibration: Path
+    dvrk_snippets: dict[str, Path]
+    diagnostics: Path
+    keypoint_note: str
+
+
+def dvrk_snippet(arm: str, T_cam_base: np.ndarray) -> dict:
+    """A dVRK-console-style ``base_frame`` entry for ``arm``: ``diag(-1,-1,1,1) @ T_cam_base``."""
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    return {"name": arm, "base_frame": {"reference_frame": "camera (dVRK convention: x left, y up, z forward)",
+                                        "transform": (flip @ T_cam_base).tolist()},
+            "note": "base_frame = diag(-1,-1,1,1) @ T_cam_base: the OpenCV camera (x right, y down) "
+                    "turned into the dVRK camera convention (x left, y up); metres"}
+
+
+def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[str] | None = None,
+                    keypoints: str = "labels", masks: str | Path | None = None,
+                    config: CalibConfig | None = None, size: tuple[int, int] = (640, 512),
+                    frames: str | None = None, resume: bool = False, device: str = "cpu",
+                    plots: bool = True) -> RunOutput:
+    """Calibrate ``data``'s trajectory ``video`` and write the results into ``out``."""
+    cfg = config or CalibConfig()
+    if device not in ("cpu", "cuda"):
+        raise ConfigError(f"--device must be cpu or cuda, got {device!r}")
+    if device == "cuda":
+        raise ConfigError("--device cuda: this version optimises on the CPU only (the renderer's gsplat "
+                          "backend is not wired into the calibration yet); use --device cpu")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rec = load_recording(data, video, size=size, undistort=True, arms=arms)
+    if keypoints == "labels":
+        kp, kp_note, kp_src = None, LABELS_WARNING, "labels (keypoints_left.yaml of the calibration video)"
+    else:
+        kp = keypoints_from_file(keypoints, rec)
+        kp_src = f"detections file {keypoints}"
+        kp_note = f"keypoints: {kp_src}"
+    if masks is not None:
+        mask_fn, mask_src = mask_reader(masks, rec), f"folder {masks}"
+    else:
+        mask_fn, mask_src = None, "masks_left/ of the recording"
+        if cfg.method == "surgcalib" and not rec.has_masks("left"):
+            raise DataError(f"{rec.folder}: no masks_left/ folder; the surgcalib method needs instrument "
+                            "masks (--masks DIR, e.g. from `surgcalib detect` or `segment`), or use "
+                            "--method pnp-kabsch")
+    result = calibrate(rec, cfg, arms=arms, frames=frames, out=out, resume=resume, keypoint_source=kp_src,
+                       kp_left=kp, mask_source=mask_src, mask_fn=mask_fn)
+    cal = result.to_calibration()
+    cal.extra["data"] = {"root": str(data), "video": int(video), "frames": frames or "all",
+                         "lag": {a: int(rec.lag[a]) for a in result.arms}}
+    cal_path = write_calibration(out / "calibration.json", cal)
+    snippets = {}
+    for arm, r in result.arms.items():
+        p = out / f"dvrk_base_frame_{arm}.json"
+        _atomic_text(p, json.dumps(dvrk_snippet(arm, r.T_cam_base), indent=2) + "\n")
+        snippets[arm] = p
+    diag = write_diagnostics(result, out, rec, plots=plots)
+    rec.close()
+    return RunOutput(result, cal_path, snippets, diag, kp_note)

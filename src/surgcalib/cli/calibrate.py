@@ -1,0 +1,72 @@
+"""``surgcalib calibrate``: hand-eye calibration of each arm from one video (the SurgCalib method)."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from surgcalib.cli import app
+from surgcalib.errors import SurgcalibError
+
+
+class Method(str, Enum):
+    """Calibration methods."""
+
+    surgcalib = "surgcalib"
+    pnp_kabsch = "pnp-kabsch"
+
+
+class Device(str, Enum):
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WxH like 640x512, got {text!r}") from None
+    return w, h
+
+
+@app.command("calibrate")
+def calibrate_cmd(
+    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (holding 000000/, 000001/, ...).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder (calibration.json, diagnostics/).")],
+    video: Annotated[int, typer.Option("--video", help="Trajectory to calibrate on.")] = 0,
+    arms: Annotated[Optional[str], typer.Option("--arms", help="Comma-separated arms, e.g. PSM1,PSM3.")] = None,
+    keypoints: Annotated[str, typer.Option(
+        "--keypoints", help="'labels' (the recording's) or a SurgPose-format keypoint YAML of detections.")] = "labels",
+    masks: Annotated[Optional[Path], typer.Option(
+        "--masks", help="Folder of frame{N}.png masks (0 background, value = arm number).")] = None,
+    method: Annotated[Method, typer.Option("--method", help="surgcalib, or the keypoint-only baseline.")] = Method.surgcalib,
+    size: Annotated[str, typer.Option("--size", help="Working image size WxH.")] = "640x512",
+    frames: Annotated[Optional[str], typer.Option("--frames", help="start:stop:step, e.g. 0:1000:5.")] = None,
+    device: Annotated[Device, typer.Option("--device", help="cpu (cuda not wired yet).")] = Device.cpu,
+    config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig fields in JSON or YAML.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from DIR/checkpoint/.")] = False,
+) -> None:
+    """Estimate T_cam_base per arm (arm's reported frame -> left OpenCV camera) and write DIR/calibration.json."""
+    from surgcalib.calib.config import CalibConfig, load_config
+    from surgcalib.calib.run import run_calibration
+
+    try:
+        cfg = load_config(config, method=method.value) if config else CalibConfig(method=method.value)
+        res = run_calibration(data, video, out, arms=arms.split(",") if arms else None, keypoints=keypoints,
+                              masks=masks, config=cfg, size=_size(size), frames=frames, resume=resume,
+                              device=device.value)
+    except SurgcalibError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(res.keypoint_note)
+    for arm, r in res.result.arms.items():
+        t = r.T_cam_base[:3, 3] * 1e3
+        typer.echo(f"{arm}: {int(r.used.sum())}/{len(r.frames)} frames used "
+                   f"(PnP failures {r.init.failures or 'none'}), {int(r.fit.inliers.sum())} hand-eye inliers, "
+                   f"Kabsch rms {r.fit.rms * 1e3:.2f} mm, t = [{t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}] mm, "
+                   f"{r.renders} renders, {sum(r.timings.values()):.0f} s")
+    typer.echo(f"wrote {res.calibration}, {', '.join(str(p) for p in res.dvrk_snippets.values())} "
+               f"and {res.diagnostics}/")
