@@ -58,8 +58,9 @@ def build_targets(peaks: torch.Tensor, grid: tuple[int, int], stride: int, sigma
     near = ((xs - rx).abs() <= 1) & ((ys - ry).abs() <= 1) & v5
     d2 = torch.where(near, dx**2 + dy**2, torch.full_like(dx, float("inf")))
     k = d2.argmin(2, keepdim=True)
-    off = torch.stack([dx.gather(2, k).squeeze(2), dy.gather(2, k).squeeze(2)], 2)
-    return Targets(heat, pos, off, near.any(2).to(p.dtype))
+    weight = near.any(2).to(p.dtype)
+    off = torch.stack([dx.gather(2, k).squeeze(2), dy.gather(2, k).squeeze(2)], 2) * weight[:, :, None]
+    return Targets(heat, pos, off, weight)
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, alpha: float = 2.0,

@@ -62,6 +62,8 @@ class PerceptionTrainConfig:
     """Seed of initialisation, sample order and augmentation."""
     threads: int = 2
     """torch CPU threads."""
+    checkpoint_every: int = 1
+    """Write the checkpoint and the model file every this many epochs (and always after the last)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python dict (JSON-able)."""
@@ -152,6 +154,7 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
 
 def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str | Path, resume: bool = False,
                      init_from: str | Path | None = None, data_info: dict[str, Any] | None = None,
+                     stop_after: int | None = None, time_limit_s: float | None = None,
                      progress: bool = True) -> TrainResult:
     """Train (or continue training) a :class:`PerceptionNet` and write the model file.
 
@@ -162,6 +165,8 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         resume: continue from the checkpoint beside ``out`` (must exist and match ``config``).
         init_from: start from the weights of this model file (same architecture) instead of scratch.
         data_info: facts about the data (videos, frame counts) stored in ``train_info``.
+        stop_after: stop after this many epochs in this call (a later ``resume=True`` call goes on).
+        time_limit_s: stop after the epoch during which this call's training time passed the limit.
         progress: show tqdm bars.
 
     Returns:
@@ -203,10 +208,14 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         torch.set_rng_state(ck["torch_rng"])
         epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
     info_base = {"config": config.to_dict(), "data": data_info or {}, "n_frames": len(frames),
-                 "n_frames_with_mask": int(frames.has_mask.sum()), "torch": torch.__version__,
+                 "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
                  "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
                  "init_from": str(init_from) if init_from else None}
-    for epoch in range(epoch0, config.epochs):
+    t_call = 0.0
+    last_epoch = config.epochs if stop_after is None else min(config.epochs, epoch0 + int(stop_after))
+    for epoch in range(epoch0, last_epoch):
+        if time_limit_s is not None and t_call >= time_limit_s:
+            break
         t0 = time.perf_counter()
         model.train()
         order = rng.permutation(len(frames))
@@ -225,10 +234,15 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
             for k, v in zip(sums, terms):
                 sums[k] += float(v.detach())
             bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.3f}")
-        elapsed += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        elapsed += dt
+        t_call += dt
         history.append({"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
                         "lr": float(sched.get_last_lr()[0]), "wall_time_s": elapsed})
         done = epoch + 1 == config.epochs
+        stopping = epoch + 1 == last_epoch or (time_limit_s is not None and t_call >= time_limit_s)
+        if not (done or stopping or (epoch + 1) % max(1, config.checkpoint_every) == 0):
+            continue
         save_model(out, model, {**info_base, "epochs_done": epoch + 1, "complete": done,
                                 "train_wall_time_s": elapsed, "history": history,
                                 "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
@@ -237,7 +251,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
                             "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
                             "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "history": history},
                            ckpt_path)
-    return TrainResult(out, ckpt_path, config.epochs, elapsed, history)
+    return TrainResult(out, ckpt_path, len(history), elapsed, history)
 
 
 def config_json(config: PerceptionTrainConfig) -> str:

@@ -1,0 +1,178 @@
+"""``surgcalib train-perception``, ``detect`` and ``segment``: the perception commands.
+
+Thin wrappers over :mod:`surgcalib.perception` (design: ``docs/perception.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from surgcalib.cli import app
+from surgcalib.errors import SurgcalibError
+
+
+def parse_videos(text: str) -> list[int]:
+    """``"5-7,30-33"`` -> ``[5, 6, 7, 30, 31, 32, 33]``."""
+    out: list[int] = []
+    for part in text.replace(" ", "").split(","):
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                a, b = part.split("-", 1)
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise typer.BadParameter(f"expected videos like '5-7,30-33', got {text!r}") from None
+    if not out:
+        raise typer.BadParameter(f"no videos in {text!r}")
+    return sorted(set(out))
+
+
+def parse_frames(text: str | None, n: int) -> list[int]:
+    """``"start:stop[:step]"`` (Python slice over 0..n-1) or None = all frames."""
+    if not text:
+        return list(range(n))
+    try:
+        parts = [int(p) if p else None for p in text.split(":")]
+        if len(parts) == 1:
+            return [parts[0]] if parts[0] is not None else list(range(n))
+        return list(range(n))[slice(*parts)]
+    except (ValueError, TypeError):
+        raise typer.BadParameter(f"expected frames like '0:1000:5', got {text!r}") from None
+
+
+def _fail(exc: Exception) -> None:
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(1)
+
+
+@app.command("train-perception")
+def train_perception_cmd(
+    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (000000/, 000001/, ...).")],
+    videos: Annotated[str, typer.Option(help="Training videos, e.g. '5-7,30-33'.")],
+    out: Annotated[Path, typer.Option(help="Model file to write (MODEL.pt; the checkpoint goes to MODEL.ckpt).")],
+    config: Annotated[Optional[Path], typer.Option(help="YAML/JSON file with PerceptionTrainConfig fields.")] = None,
+    epochs: Annotated[Optional[int], typer.Option(help="Override the config's epochs.")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="Override the config's torch threads.")] = None,
+    max_frames: Annotated[Optional[int], typer.Option(help="At most this many frames per video.")] = None,
+    masks: Annotated[Optional[Path], typer.Option(
+        help="Folder with DIR/<video:06d>/masks_left/frame{N}.png (what segment/detect write) for recordings "
+             "without their own masks_left/.")] = None,
+    init: Annotated[Optional[Path], typer.Option(help="Start from this model file's weights (same architecture).")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue from the checkpoint beside --out.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Train the built-in mask + keypoint network on recordings (labels + masks_left/)."""
+    from surgcalib.data import load_recording
+    from surgcalib.perception.dataset import frames_from_recordings
+    from surgcalib.perception.train import PerceptionTrainConfig, train_perception
+
+    try:
+        cfg = PerceptionTrainConfig.from_file(config) if config else PerceptionTrainConfig()
+        over = {k: v for k, v in {"epochs": epochs, "seed": seed, "threads": threads,
+                                   "max_frames_per_video": max_frames}.items() if v is not None}
+        cfg = dataclasses.replace(cfg, **over)
+        vids = parse_videos(videos)
+        t0 = time.perf_counter()
+        recs = [load_recording(data, v, size=cfg.model.input_size) for v in vids]
+        mask_dirs = {v: masks / f"{v:06d}" / "masks_left" for v in vids} if masks else None
+        frames = frames_from_recordings(recs, cfg.model.input_size, mask_dirs, cfg.frame_step,
+                                        cfg.max_frames_per_video, progress)
+        for r in recs:
+            r.close()
+        t_data = time.perf_counter() - t0
+        typer.echo(f"{len(frames)} training frames from videos {vids} ({int(frames.has_mask.sum())} with masks), "
+                   f"read in {t_data:.0f} s")
+        res = train_perception(frames, cfg, out, resume=resume, init_from=init, progress=progress,
+                               data_info={"root": str(data), "videos": vids, "data_load_s": t_data,
+                                          "masks": str(masks) if masks else None})
+    except SurgcalibError as exc:
+        _fail(exc)
+    last = res.history[-1] if res.history else {}
+    typer.echo(f"wrote {res.model_path} after {res.epochs_done} epochs, training wall time {res.wall_time_s / 60:.1f} min"
+               + (f", last loss {last['loss']:.3f}" if last else ""))
+
+
+@app.command("detect")
+def detect_cmd(
+    data: Annotated[Path, typer.Argument(help="SurgPose-format data root.")],
+    video: Annotated[int, typer.Option(help="Video (trajectory) number.")],
+    model: Annotated[Path, typer.Option(help="Model file from train-perception.")],
+    out: Annotated[Optional[Path], typer.Option(help="Output folder (default detections/<video:06d>).")] = None,
+    threshold: Annotated[float, typer.Option(help="Confidence below which a point is written as null.")] = 0.3,
+    frames: Annotated[Optional[str], typer.Option(help="Frames as start:stop[:step] (default all).")] = None,
+    write_masks: Annotated[bool, typer.Option("--masks/--no-masks", help="Also write masks_left/.")] = True,
+    batch: Annotated[int, typer.Option(help="Frames per network call.")] = 4,
+    threads: Annotated[Optional[int], typer.Option(help="torch CPU threads.")] = None,
+    device: Annotated[str, typer.Option(help="torch device.")] = "cpu",
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video."""
+    from surgcalib.data import load_recording
+    from surgcalib.perception.detect import Detector, detect_recording
+    from surgcalib.perception.model import load_model
+
+    try:
+        rec = load_recording(data, video, size=None)
+        det = Detector(load_model(model, map_location=device), threads=threads, device=device)
+        out_dir = out or Path("detections") / f"{video:06d}"
+        res = detect_recording(det, rec, out_dir, parse_frames(frames, rec.n_frames), threshold, write_masks,
+                               batch, model_path=str(model), progress=progress)
+    except SurgcalibError as exc:
+        _fail(exc)
+    worst = max(res.null_fraction.items(), key=lambda kv: kv[1])
+    typer.echo(f"{res.n_frames} frames at {res.frames_per_s:.1f} frames/s; wrote {res.keypoints_path}, "
+               f"{res.confidence_path}" + (f", {res.masks_dir}/" if res.masks_dir else "")
+               + f"; most nulls: id {worst[0]} ({100 * worst[1]:.0f}%)")
+
+
+class Backend(str, Enum):
+    """Segmentation back-ends."""
+
+    sam2 = "sam2"
+
+
+@app.command("segment")
+def segment_cmd(
+    data: Annotated[Path, typer.Argument(help="SurgPose-format data root.")],
+    video: Annotated[int, typer.Option(help="Video (trajectory) number.")],
+    checkpoint: Annotated[Path, typer.Option(help="SAM 2 checkpoint file (never downloaded).")],
+    backend: Annotated[Backend, typer.Option(help="Segmentation back-end.")] = Backend.sam2,
+    model_cfg: Annotated[str, typer.Option(help="SAM 2 config name matching the checkpoint.")] =
+        "configs/sam2.1/sam2.1_hiera_l.yaml",
+    prompts: Annotated[str, typer.Option(
+        help="'labels' (the video's keypoints_left.yaml) or a SurgPose-format YAML (e.g. detect's output).")] = "labels",
+    every: Annotated[int, typer.Option(help="Re-prompt every N frames (0 = once).")] = 0,
+    min_area: Annotated[int, typer.Option(help="Drop mask components under this many pixels.")] = 50,
+    out: Annotated[Optional[Path], typer.Option(help="Output folder (default segment/<video:06d>).")] = None,
+    device: Annotated[str, typer.Option(help="torch device for SAM 2.")] = "cuda",
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Segment the instruments with SAM 2 from keypoint prompts; writes masks_left/ PNGs."""
+    from surgcalib.data import load_recording
+    from surgcalib.perception.io import read_keypoints_yaml
+    from surgcalib.perception.sam2 import build_sam2_predictor, segment_video
+
+    try:
+        rec = load_recording(data, video, size=None)
+        kp = rec.kp_left if prompts == "labels" else read_keypoints_yaml(prompts, rec.n_frames)
+        predictor = build_sam2_predictor(checkpoint, model_cfg, device)
+        out_dir = out or Path("segment") / f"{video:06d}"
+        res = segment_video(predictor, rec.iter_frames(), kp, out_dir, arms=rec.arms, every=every,
+                            min_area=min_area, progress=progress)
+    except SurgcalibError as exc:
+        _fail(exc)
+    typer.echo(f"wrote {res.n_frames} masks to {res.masks_dir}/ (prompt frames "
+               f"{sorted({p.frame for p in res.prompts})}; empty frames per arm {res.empty_frames})")

@@ -1,0 +1,70 @@
+"""Helpers of the perception tests: tiny model configs and a drawn stand-in for a Recording."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from surgcalib.perception.augment import AugmentConfig
+from surgcalib.perception.model import ModelConfig
+
+TINY = dict(input_size=(64, 64), widths=(8, 8, 12, 16, 16), blocks=(0, 0, 1, 1, 1), decoder_width=8)
+NO_AUG = AugmentConfig(scale=1.0, rotate_deg=0, translate=0, brightness=0, contrast=0, saturation=0, hue_deg=0,
+                       white_balance=0, specular_prob=0, blur_prob=0, noise_std=0)
+
+
+def draw_scene(rng: np.random.Generator, size: tuple[int, int]):
+    """A frame with two bar-shaped 'instruments': image, mask (0/1/3), keypoints [14, 2] (NaN missing)."""
+    w, h = size
+    img = np.empty((h, w, 3), np.uint8)
+    img[...] = (150, 70, 60)
+    img = np.clip(img + rng.normal(0, 8, img.shape), 0, 255).astype(np.uint8)
+    mask = np.zeros((h, w), np.uint8)
+    kp = np.full((14, 2), np.nan)
+    for arm, (x_edge, colour, base) in {1: (w - 1, (210, 210, 220), 0), 3: (0, (60, 60, 70), 7)}.items():
+        pivot = np.array([w * (0.62 if arm == 1 else 0.38) + rng.uniform(-3, 3), h * 0.5 + rng.uniform(-6, 6)])
+        start = np.array([x_edge, h * rng.uniform(0.1, 0.3)])
+        d = (pivot - start) / np.linalg.norm(pivot - start)
+        thick = max(2, w // 16)
+        cv2.line(img, tuple(start.astype(int)), tuple(pivot.astype(int)), colour, thick)
+        cv2.line(mask, tuple(start.astype(int)), tuple(pivot.astype(int)), arm, thick)
+        n = np.array([-d[1], d[0]])
+        tips = [pivot + d * w * 0.08 + n * w * 0.03, pivot + d * w * 0.08 - n * w * 0.03]
+        for t in tips:
+            cv2.line(img, tuple(pivot.astype(int)), tuple(t.astype(int)), colour, 2)
+            cv2.line(mask, tuple(pivot.astype(int)), tuple(t.astype(int)), arm, 2)
+        kp[base + 0] = pivot - d * w * 0.12
+        kp[base + 1] = pivot - d * w * 0.05
+        kp[base + 2] = pivot
+        kp[base + 3], kp[base + 4] = tips
+    return img, mask, np.round(kp)
+
+
+class DrawnRecording:
+    """The part of :class:`surgcalib.data.Recording` that perception uses, drawn in memory."""
+
+    def __init__(self, n_frames: int = 6, size: tuple[int, int] = (96, 80), seed: int = 0, video: int = 7,
+                 folder: Path | None = None, masks: bool = True):
+        rng = np.random.default_rng(seed)
+        self.video, self.n_frames, self.size, self.raw_size = video, n_frames, size, size
+        self.folder = folder or Path(f"/drawn/{video:06d}")
+        self.arms = ("PSM1", "PSM3")
+        scenes = [draw_scene(rng, size) for _ in range(n_frames)]
+        self.images = [s[0] for s in scenes]
+        self.masks = [s[1] for s in scenes] if masks else None
+        self.kp_left = np.stack([s[2] for s in scenes])
+
+    def frame(self, n: int, side: str = "left") -> np.ndarray:
+        return self.images[n]
+
+    def iter_frames(self, indices=None, side: str = "left"):
+        for n in range(self.n_frames) if indices is None else indices:
+            yield int(n), self.images[int(n)]
+
+    def mask(self, n: int, side: str = "left"):
+        return None if self.masks is None else self.masks[n]
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,83 @@
+"""PerceptionNet shapes and gradients; the model file round trip and its errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from surgcalib.errors import ConfigError
+from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
+from surgcalib.perception.model import FORMAT, ModelConfig, PerceptionNet, load_model, save_model
+
+
+def test_forward_shapes_and_backward(tiny_config):
+    torch.manual_seed(0)
+    net = PerceptionNet(tiny_config)
+    x = torch.rand(2, 3, 64, 64)
+    out = net(x)
+    assert out.mask.shape == (2, N_CLASSES, 64, 64)
+    assert out.heatmap.shape == (2, N_CHANNELS, 32, 32)
+    assert out.offset.shape == (2, N_CHANNELS, 2, 32, 32)
+    (out.mask.square().mean() + out.heatmap.mean() + out.offset.square().mean()).backward()
+    grads = [p.grad for p in net.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_stride4_and_non_square_input():
+    cfg = ModelConfig(input_size=(96, 64), widths=(8, 8, 8, 8, 8), blocks=(0, 0, 0, 0, 1), decoder_width=8,
+                      head_stride=4)
+    out = PerceptionNet(cfg).eval()(torch.rand(1, 3, 64, 96))
+    assert out.heatmap.shape[-2:] == (16, 24) and out.mask.shape[-2:] == (64, 96)
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match="multiples of 32"):
+        ModelConfig(input_size=(100, 64))
+    with pytest.raises(ConfigError, match="head_stride"):
+        ModelConfig(head_stride=8)
+    with pytest.raises(ConfigError, match="unknown model config keys"):
+        ModelConfig.from_dict({"width": 3})
+
+
+def test_save_load_round_trip(tmp_path, tiny_config):
+    torch.manual_seed(1)
+    net = PerceptionNet(tiny_config)
+    net.train()
+    net(torch.rand(2, 3, 64, 64))  # move BatchNorm running stats off their defaults
+    net.eval()
+    path = tmp_path / "m.pt"
+    save_model(path, net, {"train_wall_time_s": 12.5})
+    mf = load_model(path)
+    assert mf.config == tiny_config and mf.train_info["train_wall_time_s"] == 12.5 and not mf.model.training
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        a, b = net(x), mf.model(x)
+    for ta, tb in zip(a, b):
+        torch.testing.assert_close(ta, tb, rtol=0, atol=0)
+    assert not (tmp_path / "m.pt.tmp").exists()
+
+
+def test_malformed_model_files(tmp_path, tiny_config):
+    with pytest.raises(ConfigError, match="not found"):
+        load_model(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"definitely not a torch file")
+    with pytest.raises(ConfigError, match="junk.pt: not a readable torch file"):
+        load_model(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"state_dict": {}}, other)
+    with pytest.raises(ConfigError, match="not a surgcalib perception model"):
+        load_model(other)
+    good = PerceptionNet(tiny_config)
+    newer = tmp_path / "newer.pt"
+    torch.save({"format": FORMAT, "version": 99, "config": tiny_config.to_dict(),
+                "state_dict": good.state_dict()}, newer)
+    with pytest.raises(ConfigError, match="version 99"):
+        load_model(newer)
+    wrong = tmp_path / "wrong.pt"
+    cfg = tiny_config.to_dict()
+    cfg["decoder_width"] = 16
+    torch.save({"format": FORMAT, "version": 1, "config": cfg, "state_dict": good.state_dict()}, wrong)
+    with pytest.raises(ConfigError, match="wrong.pt: weights do not match"):
+        load_model(wrong)

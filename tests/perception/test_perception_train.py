@@ -1,0 +1,78 @@
+"""The training loop: it learns a tiny batch, resumes exactly, and reads its config from files."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from surgcalib.errors import ConfigError
+from surgcalib.perception.dataset import frames_from_recordings
+from surgcalib.perception.model import ModelConfig, load_model
+from surgcalib.perception.train import PerceptionTrainConfig, checkpoint_path, train_perception
+
+from perception_helpers import NO_AUG, TINY, DrawnRecording
+
+
+def _frames(n=4, masks=True):
+    return frames_from_recordings([DrawnRecording(n_frames=n, masks=masks)], (64, 64), progress=False)
+
+
+def test_frames_from_recordings_rescales_labels_and_masks():
+    rec = DrawnRecording(n_frames=3, size=(128, 96))
+    fs = frames_from_recordings([rec], (64, 64), progress=False)
+    assert fs.images.shape == (3, 64, 64, 3) and fs.has_mask.all()
+    assert set(np.unique(fs.masks)) <= {0, 1, 2}
+    # the PSM1 pivot (id 3, channel 2) after the anisotropic resize, pixel-centre rule
+    uv = rec.kp_left[0, 2]
+    want = ((uv[0] + 0.5) * 64 / 128 - 0.5, (uv[1] + 0.5) * 64 / 96 - 0.5)
+    np.testing.assert_allclose(fs.peaks[0, 2, 0], want, atol=1e-5)
+    assert np.isnan(fs.peaks[0, 2, 1]).all()
+    assert fs.source.tolist() == [[7, 0], [7, 1], [7, 2]]
+
+
+def test_overfits_a_tiny_batch(tmp_path):
+    fs = _frames(4)
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=40, batch_size=4, lr=3e-2,
+                                warmup_steps=3, threads=1, seed=0, checkpoint_every=1000)
+    res = train_perception(fs, cfg, tmp_path / "m.pt", progress=False)
+    first, last = res.history[0], res.history[-1]
+    assert last["loss"] < 0.3 * first["loss"], (first, last)
+    assert last["ce"] < 0.15 * first["ce"] and last["heat"] < 0.15 * first["heat"], (first, last)
+    mf = load_model(tmp_path / "m.pt")
+    assert mf.train_info["complete"] and mf.train_info["epochs_done"] == 40
+    assert mf.train_info["train_wall_time_s"] > 0 and mf.train_info["n_frames"] == 4
+
+
+def test_resume_continues_exactly(tmp_path):
+    fs = _frames(6, masks=False)  # also exercises samples without masks
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), epochs=3, batch_size=3, threads=1, seed=3,
+                                warmup_steps=2)
+    full = train_perception(fs, cfg, tmp_path / "full.pt", progress=False)
+    part = train_perception(fs, cfg, tmp_path / "part.pt", stop_after=2, progress=False)
+    assert part.epochs_done == 2 and not load_model(tmp_path / "part.pt").train_info["complete"]
+    rest = train_perception(fs, cfg, tmp_path / "part.pt", resume=True, progress=False)
+    assert rest.epochs_done == 3
+    assert [h["loss"] for h in rest.history] == [h["loss"] for h in full.history]
+    a = load_model(tmp_path / "full.pt").model.state_dict()
+    b = load_model(tmp_path / "part.pt").model.state_dict()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    with pytest.raises(ConfigError, match="another config"):
+        train_perception(fs, dataclasses.replace(cfg, lr=1e-4), tmp_path / "part.pt", resume=True, progress=False)
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        train_perception(fs, cfg, tmp_path / "none.pt", resume=True, progress=False)
+
+
+def test_config_from_file(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("epochs: 3\nmodel: {input_size: [160, 128]}\naugment: {hue_deg: 2}\nloss_weights: [1, 2, 1, 1]\n")
+    cfg = PerceptionTrainConfig.from_file(f)
+    assert cfg.epochs == 3 and cfg.model.input_size == (160, 128) and cfg.augment.hue_deg == 2
+    assert cfg.loss_weights == (1.0, 2.0, 1.0, 1.0)
+    assert PerceptionTrainConfig.from_dict(cfg.to_dict()) == cfg
+    f.write_text("epoch: 3\n")
+    with pytest.raises(ConfigError, match="c.yaml: unknown training config keys"):
+        PerceptionTrainConfig.from_file(f)
