@@ -21,3 +21,32 @@ def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.skip(f"../shared not found at {SHARED}")
     return SHARED
+
+
+# ---------------------------------------------------------------------------------------------------
+# digital twin (owned by data.synth): small SurgPose-format recordings with ground truth
+TWIN_SIZE = (320, 256)
+TWIN_FRAMES = 24
+
+
+@pytest.fixture(scope="session")
+def twin_recording(tmp_path_factory) -> Path:
+    """Root of a twin recording: videos 000000 and 000001, 24 frames at 320x256, realistic noise, seed 0.
+
+    Ground truth is in ``<root>/<video>/ground_truth.json`` (see ``surgcalib.data.synth.writer``).
+    """
+    from surgcalib.data.synth import write_twin
+
+    root = tmp_path_factory.mktemp("twin_realistic")
+    write_twin(root, videos=[0, 1], frames=TWIN_FRAMES, size=TWIN_SIZE, seed=0, noise="realistic", progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def twin_recording_clean(tmp_path_factory) -> Path:
+    """As :func:`twin_recording` but with no kinematic error (``noise="none"``): reported = true joints."""
+    from surgcalib.data.synth import write_twin
+
+    root = tmp_path_factory.mktemp("twin_clean")
+    write_twin(root, videos=[0, 1], frames=TWIN_FRAMES, size=TWIN_SIZE, seed=0, noise="none", progress=False)
+    return root

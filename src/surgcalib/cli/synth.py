@@ -1,0 +1,60 @@
+"""``surgcalib synth``: write digital-twin recordings in the SurgPose layout with ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from surgcalib.cli import app
+from surgcalib.errors import SurgcalibError
+
+
+def _range(text: str) -> list[int]:
+    """``"0-4"`` / ``"0,2,5"`` / ``"3"`` -> list of ints."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-", 1)
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WxH such as 640x512, got {text!r}") from None
+    return w, h
+
+
+@app.command("synth")
+def synth(
+    out: Path = typer.Argument(..., help="Root folder; videos are written to OUT/000000, OUT/000001, ..."),
+    videos: str = typer.Option("0", help="Video indices: '0-4', '0,3' or '2'. One session (camera, arm "
+                               "placement, hand-eye, error parameters) is shared by all of them."),
+    frames: int = typer.Option(1000, help="Frames per video (30 fps)."),
+    size: str = typer.Option("640x512", help="Image size WxH (SurgPose's native size is 1400x986)."),
+    arms: str = typer.Option("PSM1,PSM3", help="Arms: PSM1 (right-hand instrument), PSM3 (left-hand)."),
+    seed: int = typer.Option(0, help="Random seed: the same seed writes the same bytes (videos aside)."),
+    noise: str = typer.Option("realistic", help="Kinematic error: none | realistic | severe."),
+    lag: int = typer.Option(0, help="Video/kinematics lag L: image frame n pairs with kinematics sample n + L."),
+) -> None:
+    """Write digital-twin recordings: SurgPose files + masks_{left,right}/ + ground_truth.json."""
+    from surgcalib.data.synth import write_twin
+
+    try:
+        try:
+            vids = _range(videos)
+        except ValueError:
+            raise typer.BadParameter(f"--videos: expected e.g. 0-4 or 0,2, got {videos!r}") from None
+        paths = write_twin(out, videos=vids, frames=frames, size=_size(size),
+                           arms=[a.strip() for a in arms.split(",") if a.strip()], seed=seed, noise=noise, lag=lag)
+    except SurgcalibError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    for p in paths:
+        typer.echo(f"wrote {p}")

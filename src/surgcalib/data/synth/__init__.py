@@ -1,0 +1,15 @@
+"""The digital twin: SurgPose-format recordings of a simulated dVRK with known ground truth.
+
+Modules: ``camera`` (stereo rig, ini, per-pixel rays), ``lnd`` (analytic instrument solids), ``raycast``
+(ray/solid intersection), ``tissue`` (textured background surface), ``scene`` (shading, dots, blur,
+noise), ``motion`` (arm placement, hand-eye frames, trajectories), ``errors`` (kinematic error model),
+``labels`` (keypoint labels and boxes), ``writer`` (:func:`write_twin`, the files on disk).
+Image formation is a ray caster of analytic solids, independent of the Gaussian-splatting renderer
+that the calibration fits. Conventions: ``docs/conventions.md``.
+"""
+
+from surgcalib.data.synth.errors import LEVELS, ErrorModel, sample_error_model
+from surgcalib.data.synth.writer import Session, make_session, simulate_video, write_twin, write_video
+
+__all__ = ["LEVELS", "ErrorModel", "Session", "make_session", "sample_error_model", "simulate_video",
+           "write_twin", "write_video"]

@@ -1,0 +1,111 @@
+"""The twin's kinematic error model: what the dVRK reports versus where the instrument really is.
+
+``reported = true + error`` per joint q1..q6 and the jaw, with (magnitudes from
+``../shared/docs/dvrk-kinematics.md`` and the literature it cites):
+
+- constant offsets: q1, q2 1-3°, insertion q3 2-6 mm (``realistic``), small ones on q4-q6 and the jaw;
+- direction-dependent backlash on q4-q6 and the jaw: a play operator of width ``b`` (a few degrees), so
+  the error flips sign when the joint reverses;
+- pose-dependent cable stretch / compliance: a gain on the joint's own value (q3-q6, jaw), the wrist yaw
+  and jaw pulled by the grip, and a gravity-like pitch sag that grows with insertion;
+- white measurement noise.
+
+``none`` is the identity (for tests); ``severe`` doubles the magnitudes. The images always show the true
+pose; ``api_jp_data``/``api_cp_data``/``gripper_angle`` carry the reported one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+#: Noise levels accepted by ``surgcalib synth --noise``.
+LEVELS = ("none", "realistic", "severe")
+#: Names of the seven error channels.
+CHANNELS = ("q1", "q2", "q3", "q4", "q5", "q6", "jaw")
+
+_DEG = np.pi / 180.0
+
+
+@dataclass(frozen=True)
+class ErrorModel:
+    """Error parameters of one arm (radians, metres; ``[7]`` arrays over :data:`CHANNELS`).
+
+    Attributes:
+        level: "none", "realistic" or "severe".
+        offset: constant offset.
+        backlash: full width of the backlash dead band.
+        stretch: gain of the error on the joint's own value (``e = k q``).
+        grip_coupling: ``(q6, jaw)`` error per radian of jaw opening (cable tension of the grip).
+        sag: q2 error per metre of insertion beyond 0.12 m (gravity on a longer lever).
+        noise: standard deviation of white noise.
+    """
+
+    level: str
+    offset: np.ndarray
+    backlash: np.ndarray
+    stretch: np.ndarray
+    grip_coupling: np.ndarray
+    sag: float
+    noise: np.ndarray
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()} | {
+            "channels": list(CHANNELS), "units": "rad (q1, q2, q4-q6, jaw), m (q3)",
+            "model": "reported = true + offset + backlash play + stretch*true + grip coupling + sag + noise",
+        }
+
+    def apply(self, q: np.ndarray, jaw: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Reported joints ``[N, 6]`` and jaw ``[N]`` from the true ones (time order matters: backlash)."""
+        x = np.concatenate([q, jaw[:, None]], axis=1)
+        e = np.broadcast_to(self.offset, x.shape).copy()
+        e += self.stretch * x
+        e[:, 5] += self.grip_coupling[0] * np.clip(jaw, 0.0, None)
+        e[:, 6] += self.grip_coupling[1] * np.abs(q[:, 5])
+        e[:, 1] += self.sag * (q[:, 2] - 0.12)
+        e += _play(x, self.backlash, rng)
+        e += rng.standard_normal(x.shape) * self.noise
+        r = x + e
+        return r[:, :6], r[:, 6]
+
+
+def _play(x: np.ndarray, width: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Backlash error ``[N, 7]``: the encoder side leads the joint by up to ``width/2``, by direction."""
+    half = width / 2.0
+    y = x[0] + rng.uniform(-1.0, 1.0, x.shape[1]) * half
+    out = np.empty_like(x)
+    for n in range(len(x)):
+        y = np.clip(y, x[n] - half, x[n] + half)
+        out[n] = x[n] - y
+    return out
+
+
+def _signed(rng: np.random.Generator, lo: float, hi: float, n: int = 1) -> np.ndarray:
+    return rng.choice([-1.0, 1.0], n) * rng.uniform(lo, hi, n)
+
+
+def sample_error_model(level: str, rng: np.random.Generator) -> ErrorModel:
+    """Draw one arm's error parameters for ``level`` (see the module docstring for the magnitudes)."""
+    if level not in LEVELS:
+        raise ValueError(f"noise level must be one of {LEVELS}, got {level!r}")
+    z = np.zeros(7)
+    if level == "none":
+        return ErrorModel(level, z, z.copy(), z.copy(), np.zeros(2), 0.0, z.copy())
+    g = 2.0 if level == "severe" else 1.0
+    offset = np.concatenate([
+        _signed(rng, 1.0 * g, 3.0 * g, 2) * _DEG,
+        _signed(rng, 0.002 * g, 0.006 * g),
+        _signed(rng, 0.0, 1.5 * g, 3) * _DEG,
+        _signed(rng, 0.0, 3.0 * g) * _DEG,
+    ])
+    backlash = np.array([0.0, 0.0, 0.0, *rng.uniform(1.0, 3.0, 1), *rng.uniform(1.5, 4.0, 2),
+                         *rng.uniform(2.0, 5.0, 1)]) * _DEG * g
+    backlash[2] = 0.0
+    stretch = np.array([0.0, 0.0, *_signed(rng, 0.005, 0.02), *_signed(rng, 0.0, 0.01),
+                        *_signed(rng, 0.02, 0.05, 2), *_signed(rng, 0.03, 0.08)]) * g
+    grip = np.array([*_signed(rng, 0.02, 0.05), *_signed(rng, 0.02, 0.05)]) * g
+    sag = float(_signed(rng, 0.05, 0.15)[0]) * g
+    noise = np.array([0.005 * _DEG, 0.005 * _DEG, 1e-5, 0.05 * _DEG, 0.05 * _DEG, 0.05 * _DEG, 0.1 * _DEG]) * g
+    return ErrorModel(level, offset, backlash, stretch, grip, sag, noise)

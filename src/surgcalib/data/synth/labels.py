@@ -1,0 +1,79 @@
+"""The twin's annotations: SurgPose keypoint labels and bounding boxes, with a human labeller's flaws.
+
+Labels are the true projected (distorted) keypoint positions of each camera, plus labelling noise
+(``sigma_px``, four times larger on the first frame), rounded to whole pixels; ``null`` when the dot is
+occluded (a ray cast from the camera hits something more than ``tol`` in front of it) or out of the image;
+the two tips of an arm swapped on ~5 % of frames, independently per camera; the second dots (ids 6, 7,
+13, 14) labelled only on a few frames. Ids per arm: ``docs/conventions.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Keypoint id offset per arm (PSM1 ids 1-7, PSM3 ids 8-14).
+ID_OFFSET = {"PSM1": 0, "PSM3": 7}
+#: Occlusion tolerance per keypoint index (m): the tips and the pivot sit at edges, the dots on faces.
+OCCLUSION_TOL = np.array([1.0, 1.0, 1.2, 2.5, 2.5, 1.0, 1.0]) * 1e-3
+
+
+@dataclass(frozen=True)
+class LabelStyle:
+    """How a labeller behaves.
+
+    Attributes:
+        sigma_px: labelling noise (px, per coordinate).
+        first_frame_factor: noise multiplier on frame 0.
+        swap_rate: share of frames with the two tips swapped (per camera and arm).
+        extra_rate: share of frames on which ids 6/7 (13/14) are labelled when visible.
+    """
+
+    sigma_px: float = 0.7
+    first_frame_factor: float = 4.0
+    swap_rate: float = 0.05
+    extra_rate: float = 0.04
+
+
+@dataclass
+class FrameLabels:
+    """One camera's labels of one frame: keypoint id -> ``[x, y]`` or ``None``; and what was done."""
+
+    points: dict[int, list[float] | None]
+    swapped: list[str]
+
+
+def label_frame(arm_uv: dict[str, np.ndarray], arm_visible: dict[str, np.ndarray], size: tuple[int, int],
+                frame: int, style: LabelStyle, rng: np.random.Generator) -> FrameLabels:
+    """Labels of one frame from the true pixel positions ``[7, 2]`` and visibility ``[7]`` per arm."""
+    W, H = size
+    points: dict[int, list[float] | None] = {}
+    swapped = []
+    sigma = style.sigma_px * (style.first_frame_factor if frame == 0 else 1.0)
+    for arm, uv in arm_uv.items():
+        vis = arm_visible[arm].copy()
+        noisy = uv + rng.standard_normal(uv.shape) * sigma
+        r = np.round(noisy)
+        inside = (r[:, 0] >= 0) & (r[:, 0] <= W - 1) & (r[:, 1] >= 0) & (r[:, 1] <= H - 1)
+        vis &= inside & np.isfinite(uv).all(1)
+        if rng.uniform() < style.swap_rate:
+            r[[3, 4]] = r[[4, 3]]
+            vis[[3, 4]] = vis[[4, 3]]
+            swapped.append(arm)
+        extra = rng.uniform() < style.extra_rate
+        for k in range(7):
+            kid = k + 1 + ID_OFFSET[arm]
+            if k >= 5 and not (extra and vis[k]):
+                continue  # the second dots are labelled on a few frames only
+            points[kid] = [float(r[k, 0]), float(r[k, 1])] if vis[k] else None
+    return FrameLabels(points=dict(sorted(points.items())), swapped=swapped)
+
+
+def bbox(mask: np.ndarray, label: int) -> list[int] | None:
+    """``[x, y, w, h]`` (integer pixels, top-left corner) of the pixels equal to ``label``, or None."""
+    ys, xs = np.nonzero(mask == label)
+    if len(xs) == 0:
+        return None
+    x0, y0 = int(xs.min()), int(ys.min())
+    return [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]

@@ -1,0 +1,277 @@
+"""Image formation of the twin: shading, keypoint dots, compositing and the camera's imperfections.
+
+One light at the endoscope tip (between the two cameras) with inverse-square fall-off and a cone
+profile; Lambert plus Blinn-Phong specular on every surface; a dark, glossy shaft; metallic wrist and
+jaws that also reflect the tissue's colour; small painted keypoint dots at the positions of the keypoint
+table (``docs/conventions.md``). After shading: depth-dependent defocus, motion blur of each instrument
+along its image motion, vignetting, a tone curve, and signal-dependent sensor noise. Distortion is already
+in the rays (:func:`surgcalib.data.synth.camera.ray_grid`), so no image is resampled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from surgcalib.data.synth.camera import RayGrid, StereoRig, ray_grid
+from surgcalib.data.synth.lnd import instrument_solids
+from surgcalib.data.synth.raycast import Convex, cast_grid, cast_rays
+from surgcalib.data.synth.tissue import Tissue, TissueView, view_tissue
+
+
+@dataclass(frozen=True)
+class Material:
+    """Shading parameters (linear RGB)."""
+
+    albedo: tuple[float, float, float]
+    specular: float
+    shininess: float
+    reflect: float  # share of the tissue's colour mirrored by the surface (metals)
+
+
+#: Indexed by ``lnd.SHAFT, lnd.STEEL, lnd.JAW``.
+MATERIALS = (
+    Material((0.035, 0.035, 0.04), 0.35, 18.0, 0.04),
+    Material((0.22, 0.22, 0.23), 1.1, 35.0, 0.35),
+    Material((0.17, 0.17, 0.18), 0.9, 22.0, 0.30),
+)
+
+#: Dot colour (linear RGB) and radius (m) per keypoint index 0..6 (ids 1..7 / 8..14).
+DOT_COLOURS = np.array([[0.05, 0.55, 0.12], [0.06, 0.16, 0.70], [0.75, 0.62, 0.04], [0.70, 0.08, 0.55],
+                        [0.04, 0.55, 0.60], [0.06, 0.16, 0.70], [0.05, 0.55, 0.12]], np.float64)
+DOT_RADIUS = np.array([0.75, 0.7, 0.65, 0.8, 0.8, 0.7, 0.75]) * 1e-3
+#: Part index (``PARTS``) each keypoint's dot is painted on.
+DOT_PART = (0, 1, 1, 2, 3, 1, 0)
+
+
+@dataclass
+class ArmState:
+    """One instrument at one instant, in the left camera frame.
+
+    Attributes:
+        label: the arm's number (1 for PSM1, 3 for PSM3), written into masks.
+        parts: ``[4, 4, 4]`` ``T_left_part`` (shaft, wrist, jaw_left, jaw_right).
+        keypoints: ``[7, 3]`` keypoints ids 1..7 of this arm (left frame, m).
+        shaft_length: visible shaft length behind the clevis (m).
+        image_motion: ``{"left": [2], "right": [2]}`` pixel motion during the exposure (for motion blur).
+    """
+
+    label: int
+    parts: np.ndarray
+    keypoints: np.ndarray
+    shaft_length: float
+    image_motion: dict | None = None
+
+    def solids(self) -> list[tuple[Convex, np.ndarray, int]]:
+        return instrument_solids(self.parts, self.shaft_length)
+
+
+@dataclass
+class View:
+    """A rendered view before the camera's imperfections.
+
+    Attributes:
+        radiance: ``[H, W, 3]`` float32 linear RGB.
+        mask: ``[H, W]`` uint8 arm number per pixel (0 background).
+        depth: ``[H, W]`` view-frame depth of the nearest surface (m).
+    """
+
+    radiance: np.ndarray
+    mask: np.ndarray
+    depth: np.ndarray
+
+
+class Scene:
+    """A fixed endoscope, light and tissue; renders instruments in front of it for either camera.
+
+    Args:
+        rig: the stereo camera.
+        tissue: the background surface.
+        exposure: scales the light so that the tissue sits at mid-grey.
+    """
+
+    def __init__(self, rig: StereoRig, tissue: Tissue, exposure: float = 1.0) -> None:
+        self.rig = rig
+        self.tissue = tissue
+        # light between the two cameras, a little above them (left frame)
+        self.light = 0.5 * (-rig.R.T @ rig.T) + np.array([0.0, -0.003, 0.0])
+        self.grids: dict[str, RayGrid] = {s: ray_grid(rig, s) for s in ("left", "right")}
+        self.tissue_views: dict[str, TissueView] = {s: view_tissue(tissue, g) for s, g in self.grids.items()}
+        zc = float(np.median(self.tissue_views["left"].depth))
+        self.power = exposure * 0.55 * zc**2 / 0.6
+        self.background: dict[str, np.ndarray] = {}
+        for s, tv in self.tissue_views.items():
+            self.background[s] = self._shade_tissue(tv, self.grids[s])
+        self.tissue_mean = np.median(self.background["left"].reshape(-1, 3), axis=0)
+
+    # ------------------------------------------------------------------------------------------ shading
+    def _light_terms(self, p: np.ndarray, n: np.ndarray, origin: np.ndarray):
+        """``(irradiance [M], n·l [M], n·h [M], n·v [M])`` at points ``p`` with normals ``n``."""
+        to_l = self.light - p
+        d2 = np.einsum("...i,...i->...", to_l, to_l)
+        l = to_l / np.sqrt(d2)[..., None]
+        v = origin - p
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        h = l + v
+        h /= np.linalg.norm(h, axis=-1, keepdims=True)
+        cone = np.clip(-l[..., 2], 0.0, 1.0) ** 3  # light guide's beam profile about the optical axis
+        nl = np.einsum("...i,...i->...", n, l)
+        nh = np.einsum("...i,...i->...", n, h)
+        nv = np.einsum("...i,...i->...", n, v)
+        return self.power * cone / d2, nl, nh, nv
+
+    def _shade_tissue(self, tv: TissueView, grid: RayGrid) -> np.ndarray:
+        E, nl, nh, _ = self._light_terms(tv.point, tv.normal, grid.origin)
+        diffuse = tv.albedo * (E * np.clip(nl, 0.0, 1.0))[..., None]
+        spec = (E * 0.35 * tv.wet * np.clip(nh, 0.0, 1.0) ** 60)[..., None]
+        ambient = 0.03 * tv.albedo
+        return (diffuse + spec + ambient).astype(np.float32)
+
+    def render(self, arms: list[ArmState], side: str) -> View:
+        """Ray-cast the instruments for one camera and composite them over the tissue."""
+        grid = self.grids[side]
+        solids, owner = [], []
+        for a, arm in enumerate(arms):
+            for solid, T, part in arm.solids():
+                solids.append((solid, T))
+                owner.append((a, part, solid.material))
+        buf = cast_grid([(s, T) for s, T in solids], grid)
+        tv = self.tissue_views[side]
+        inst = (buf.solid >= 0) & (buf.depth < tv.depth)
+        mask = np.zeros(buf.depth.shape, np.uint8)
+        out = self.background[side].copy()
+        depth = np.where(inst, buf.depth, tv.depth)
+        idx = np.flatnonzero(inst)
+        if len(idx):
+            sid = buf.solid.reshape(-1)[idx]
+            own = np.array(owner)[sid]  # [M, 3] arm, part, material
+            t = buf.depth.reshape(-1)[idx]
+            d = grid.dirs.reshape(-1, 3)[idx]
+            p = grid.origin + t[:, None] * d
+            n = buf.normal.reshape(-1, 3)[idx]
+            v = grid.origin - p
+            n = np.where((np.einsum("ij,ij->i", n, v) < 0)[:, None], -n, n)
+            alb = np.array([m.albedo for m in MATERIALS])[own[:, 2]]
+            ks = np.array([m.specular for m in MATERIALS])[own[:, 2]]
+            sh = np.array([m.shininess for m in MATERIALS])[own[:, 2]]
+            refl = np.array([m.reflect for m in MATERIALS])[own[:, 2]]
+            self._paint_dots(arms, own, p, alb, ks)
+            E, nl, nh, nv = self._light_terms(p, n, grid.origin)
+            fres = refl * (0.6 + 0.4 * (1.0 - np.clip(nv, 0.0, 1.0)) ** 2)
+            col = (alb * (E * np.clip(nl, 0.0, 1.0))[:, None]
+                   + (E * ks * np.clip(nh, 0.0, 1.0) ** sh)[:, None]
+                   + fres[:, None] * self.tissue_mean[None] * (0.4 + 0.6 * np.clip(nv, 0, 1))[:, None]
+                   + 0.03 * alb)
+            out.reshape(-1, 3)[idx] = col.astype(np.float32)
+            labels = np.array([arm.label for arm in arms], np.uint8)
+            mask.reshape(-1)[idx] = labels[own[:, 0]]
+        return View(radiance=out, mask=mask, depth=depth)
+
+    @staticmethod
+    def _paint_dots(arms: list[ArmState], own: np.ndarray, p: np.ndarray, alb: np.ndarray, ks: np.ndarray) -> None:
+        """Colour the hit points within a dot's radius of a keypoint on the dot's own part."""
+        kp = np.stack([arm.keypoints for arm in arms])  # [A, 7, 3]
+        lo, hi = kp.reshape(-1, 3).min(0) - 1e-3, kp.reshape(-1, 3).max(0) + 1e-3
+        near = np.flatnonzero(((p >= lo) & (p <= hi)).all(1))
+        if not len(near):
+            return
+        d2 = ((p[near, None, None, :] - kp[None]) ** 2).sum(-1)  # [M, A, 7]
+        a_idx = own[near, 0]
+        mine = d2[np.arange(len(near)), a_idx]  # [M, 7]
+        ok = (own[near, 1][:, None] == np.asarray(DOT_PART)[None]) & (mine < DOT_RADIUS[None] ** 2)
+        hit = ok.any(1)
+        k = np.argmax(ok, axis=1)[hit]
+        alb[near[hit]] = DOT_COLOURS[k]
+        ks[near[hit]] = 0.15
+
+    # ------------------------------------------------------------------------------------------ visibility
+    def visible(self, arms: list[ArmState], points: np.ndarray, side: str, tol: np.ndarray) -> np.ndarray:
+        """Whether each point ``[M, 3]`` (left frame) is unoccluded from camera ``side`` (tolerance ``tol`` m)."""
+        grid = self.grids[side]
+        solids = [(s, T) for arm in arms for s, T, _ in arm.solids()]
+        d = points - grid.origin
+        z = d @ grid.R_view_left[2]  # view depth of each point
+        dirs = d / z[:, None]
+        t, _ = cast_rays(solids, grid.origin, dirs)
+        return (z > 0) & (t >= z - tol)
+
+
+# ---------------------------------------------------------------------------------------------- camera
+@dataclass(frozen=True)
+class Imperfections:
+    """The camera's imperfections (pixel sizes refer to the written image).
+
+    Attributes:
+        defocus_px: blur sigma at the far end of the depth of field.
+        focus_depth: depth in best focus (m).
+        sharp_px: blur sigma in focus (optics + demosaicing).
+        read_noise, shot_noise: sensor noise in linear units (std of read noise; shot variance per unit).
+        vignette: strength of the corner darkening.
+    """
+
+    defocus_px: float = 1.6
+    focus_depth: float = 0.11
+    sharp_px: float = 0.55
+    read_noise: float = 0.006
+    shot_noise: float = 0.0025
+    vignette: float = 0.35
+
+
+def finish(view: View, grid: RayGrid, arms: list[ArmState], side: str, imp: Imperfections,
+           rng: np.random.Generator, scale: float) -> np.ndarray:
+    """Blur, vignette, tone-map and add noise: linear radiance -> ``uint8 [H, W, 3]`` RGB.
+
+    Args:
+        scale: image width / 640, to size blur kernels.
+    """
+    img = view.radiance
+    s0, s1 = imp.sharp_px * scale, imp.defocus_px * scale
+    sharp = cv2.GaussianBlur(img, (0, 0), s0)
+    soft = cv2.GaussianBlur(img, (0, 0), s1)
+    w = np.clip(np.abs(1.0 / view.depth - 1.0 / imp.focus_depth) / (1.0 / 0.06 - 1.0 / imp.focus_depth), 0, 1)
+    w = cv2.GaussianBlur(w.astype(np.float32), (0, 0), 2.0 * scale)
+    img = sharp * (1 - w[..., None]) + soft * w[..., None]
+    for arm in arms:
+        mv = None if arm.image_motion is None else arm.image_motion.get(side)
+        if mv is None or np.hypot(*mv) < 0.75:
+            continue
+        img = _motion_blur(img, view.mask == arm.label, np.asarray(mv, float))
+    r2 = grid.xn**2 + grid.yn**2
+    img = img * (1.0 / (1.0 + imp.vignette * r2 / 0.12))[..., None].astype(np.float32)
+    img = np.maximum(img, 0.0)
+    sd = np.sqrt(imp.read_noise**2 + imp.shot_noise * img)
+    img += rng.standard_normal(img.shape, dtype=np.float32) * sd
+    idx = np.clip(img * (_LUT_SIZE / _LUT_MAX), 0, _LUT_SIZE - 1).astype(np.int32)
+    return _TONE_LUT[idx]
+
+
+#: Tone curve (soft highlight roll-off, then display gamma) as a look-up table over linear [0, _LUT_MAX].
+_LUT_SIZE, _LUT_MAX = 8192, 4.0
+_TONE_LUT = np.clip(255.0 * (1.0 - np.exp(-1.6 * np.linspace(0, _LUT_MAX, _LUT_SIZE))) ** (1 / 2.2) + 0.5,
+                    0, 255).astype(np.uint8)
+
+
+def _motion_blur(img: np.ndarray, region: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    """Blur the instrument ``region`` along ``motion`` (px), blending it softly with its surroundings."""
+    length = float(np.hypot(*motion))
+    k = int(np.ceil(length)) | 1
+    kern = np.zeros((k, k), np.float32)
+    c = k // 2
+    for s in np.linspace(-0.5, 0.5, 4 * k):
+        x, y = c + s * motion[0], c + s * motion[1]
+        kern[int(round(y)) % k, int(round(x)) % k] += 1.0
+    kern /= kern.sum()
+    ys, xs = np.nonzero(region)
+    if len(ys) == 0:
+        return img
+    pad = k + 2
+    y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, img.shape[0])
+    x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, img.shape[1])
+    sub = img[y0:y1, x0:x1]
+    a = cv2.filter2D(region[y0:y1, x0:x1].astype(np.float32), -1, kern)
+    blurred = cv2.filter2D(sub, -1, kern)
+    out = img.copy()
+    out[y0:y1, x0:x1] = sub * (1 - a[..., None]) + blurred * a[..., None]
+    return out

@@ -1,0 +1,291 @@
+"""``write_twin``: the digital twin's recordings on disk, in the SurgPose layout, with ground truth.
+
+One call writes one *session* (one seed: the same camera, tissue, arm placements, hand-eye transforms and
+error parameters for every video, as on a real dVRK set-up) as ``OUT/<video:06d>/`` folders:
+
+``keypoints_{left,right}.yaml``, ``bbox_{left,right}.json``, ``api_cp_data.yaml``, ``api_jp_data.yaml``,
+``gripper_angle.yaml`` (N-1 values), ``StereoCalibrationDVRK.ini``, ``regular/{left,right}_video.mp4``
+(the layout of ``../shared/docs/surgpose-format.md``), plus ``masks_{left,right}/frame{N}.png`` (0 =
+background, the arm's number elsewhere) and ``ground_truth.json``.
+
+Lag ``L`` (``docs/architecture.md``): image frame ``n`` pairs with kinematics sample ``n + L``; the
+kinematics files hold at index ``k`` the robot's state at image time ``k - L``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from surgcalib.data.synth.camera import INI_R_CONVENTION, StereoRig, ini_rig, ini_text, surgpose_rig
+from surgcalib.data.synth.errors import LEVELS, ErrorModel, sample_error_model
+from surgcalib.data.synth.labels import OCCLUSION_TOL, LabelStyle, bbox, label_frame
+from surgcalib.data.synth.motion import FPS, SHAFT_OFFSET, ArmSetup, forward, setup_arm, trajectory
+from surgcalib.data.synth.scene import ArmState, Imperfections, Scene, finish
+from surgcalib.data.synth.tissue import make_tissue
+from surgcalib.errors import SurgcalibError
+from surgcalib.kinematics import PSM
+
+_Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+ARMS = ("PSM1", "PSM3")
+
+
+@dataclass
+class Session:
+    """What every video of one twin session shares.
+
+    Attributes:
+        seed, noise, size: the arguments.
+        rig: the stereo camera (exactly as written to the ini).
+        scene: the tissue, light and ray grids.
+        arms: per arm its placement and true hand-eye transform.
+        errors: per arm its kinematic error model.
+        psm: the kinematic model (Classic PSM + LND 400006).
+    """
+
+    seed: int
+    noise: str
+    size: tuple[int, int]
+    rig: StereoRig
+    scene: Scene
+    arms: dict[str, ArmSetup]
+    errors: dict[str, ErrorModel]
+    psm: PSM
+    imperfections: Imperfections = field(default_factory=Imperfections)
+    labels: LabelStyle = field(default_factory=LabelStyle)
+
+
+def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequence[str] = ARMS,
+                 noise: str = "realistic") -> Session:
+    """Draw a session: camera, tissue, arm placements, error models (all from ``seed``)."""
+    if noise not in LEVELS:
+        raise SurgcalibError(f"noise must be one of {', '.join(LEVELS)}, got {noise!r}")
+    bad = [a for a in arms if a not in ARMS]
+    if bad or not arms:
+        raise SurgcalibError(f"arms must be a non-empty subset of {', '.join(ARMS)}, got {list(arms)}")
+    W, H = size
+    if W < 64 or H < 64:
+        raise SurgcalibError(f"size must be at least 64x64, got {W}x{H}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0]))
+    rig = ini_rig(surgpose_rig((W, H), rng))
+    tissue = make_tissue(rng)
+    psm = PSM.classic_lnd()
+    depth = rng.uniform(0.10, 0.14)
+    setups = {a: setup_arm(a, psm, rig, rng, depth) for a in ARMS}
+    errs = {a: sample_error_model(noise, rng) for a in ARMS}
+    scene = Scene(rig, tissue)
+    return Session(seed=seed, noise=noise, size=(W, H), rig=rig, scene=scene,
+                   arms={a: setups[a] for a in arms}, errors={a: errs[a] for a in arms}, psm=psm)
+
+
+@dataclass
+class VideoTruth:
+    """One video's motion, true and reported (per arm arrays).
+
+    Attributes:
+        q, jaw: true joints ``[N, 6]`` / jaw ``[N]`` at image frames 0..N-1.
+        keypoints: ``[N, 7, 3]`` true keypoints in the left camera (m).
+        parts: ``[N, 4, 4, 4]`` true part frames in the left camera.
+        T_cam_tip: ``[N, 4, 4]`` true end-effector frame in the left camera.
+        shaft_len: ``[N]`` visible shaft length (m).
+        q_rep, jaw_rep: reported joints / jaw at kinematics samples 0..N-1.
+        cp: ``[N, 4, 4]`` reported measured_cp at kinematics samples 0..N-1.
+    """
+
+    q: np.ndarray
+    jaw: np.ndarray
+    keypoints: np.ndarray
+    parts: np.ndarray
+    T_cam_tip: np.ndarray
+    shaft_len: np.ndarray
+    q_rep: np.ndarray
+    jaw_rep: np.ndarray
+    cp: np.ndarray
+
+
+def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> dict[str, VideoTruth]:
+    """Trajectories, errors and forward kinematics of one video (see the module docstring for the lag)."""
+    rng = np.random.default_rng(np.random.SeedSequence([session.seed, 1, video]))
+    t0, t1 = min(0, -lag), max(frames, frames - lag)
+    t_all = np.arange(t0, t1)
+    out = {}
+    for name, arm in session.arms.items():
+        q_all, jaw_all = trajectory(arm, session.psm, session.rig, session.scene.tissue, t_all, rng)
+        qr_all, jr_all = session.errors[name].apply(q_all, jaw_all, rng)
+        img = np.arange(frames) - t0
+        kin = np.arange(frames) - lag - t0
+        fk = forward(session.psm, q_all[img], jaw_all[img])
+        T = arm.T_cam_rcm
+        parts = np.einsum("ij,npjk->npik", T, fk["parts"])
+        kp = fk["keypoints"] @ T[:3, :3].T + T[:3, 3]
+        fk_rep = forward(session.psm, qr_all[kin], jr_all[kin])
+        out[name] = VideoTruth(q=q_all[img], jaw=jaw_all[img], keypoints=kp, parts=parts,
+                               T_cam_tip=np.einsum("ij,njk->nik", T, fk["T_rcm_tip"]),
+                               shaft_len=q_all[img, 2] + SHAFT_OFFSET + 0.02,
+                               q_rep=qr_all[kin], jaw_rep=jr_all[kin],
+                               cp=np.einsum("ij,njk->nik", arm.T_ref_rcm, fk_rep["T_rcm_tip"]))
+    return out
+
+
+def _image_motion(uv: np.ndarray, n: int, exposure: float = 0.5) -> np.ndarray:
+    """Pixel motion ``[2]`` of a track ``uv [N, 2]`` during the exposure of frame ``n``."""
+    a, b = max(n - 1, 0), min(n + 1, len(uv) - 1)
+    if b == a:
+        return np.zeros(2)
+    return exposure * (uv[b] - uv[a]) / (b - a)
+
+
+def _dump_yaml(path: Path, data) -> None:
+    with open(path, "w") as f:
+        yaml.dump(data, f, Dumper=_Dumper, sort_keys=False)
+
+
+def _mat_list(T: np.ndarray) -> dict[str, list[float]]:
+    return {"R": [float(x) for x in T[:3, :3].reshape(-1)], "t": [float(x) for x in T[:3, 3]]}
+
+
+def write_video(session: Session, out: Path, video: int, frames: int, lag: int = 0,
+                pbar: tqdm | None = None) -> Path:
+    """Write one ``OUT/<video:06d>/`` folder (atomically: built beside it, then moved into place)."""
+    name = f"{video:06d}"
+    final = out / name
+    tmp = out / f".{name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "regular").mkdir(parents=True)
+    for side in ("left", "right"):
+        (tmp / f"masks_{side}").mkdir()
+    truth = simulate_video(session, video, frames, lag)
+    rng = np.random.default_rng(np.random.SeedSequence([session.seed, 2, video]))
+    rig, scene = session.rig, session.scene
+    W, H = session.size
+    arms = list(session.arms)
+    # pixel tracks of every keypoint (true, distorted) for labels and motion blur
+    tracks = {side: {a: rig.project(truth[a].keypoints.reshape(-1, 3), side).reshape(frames, 7, 2) for a in arms}
+              for side in ("left", "right")}
+    fourcc = cv2.VideoWriter_fourcc(*"mp4v")
+    writers = {s: cv2.VideoWriter(str(tmp / "regular" / f"{s}_video.mp4"), fourcc, FPS, (W, H)) for s in ("left", "right")}
+    for s, w in writers.items():
+        if not w.isOpened():
+            raise SurgcalibError(f"{tmp / 'regular' / f'{s}_video.mp4'}: OpenCV cannot open an mp4v video writer")
+    kp_files = {"left": {}, "right": {}}
+    bbox_files = {"left": {}, "right": {}}
+    swapped = {"left": [], "right": []}
+    visible = {a: np.zeros((frames, 2, 7), bool) for a in arms}
+    scale = W / 640.0
+    try:
+        for n in range(frames):
+            for si, side in enumerate(("left", "right")):
+                states = [ArmState(label=session.arms[a].label, parts=truth[a].parts[n], keypoints=truth[a].keypoints[n],
+                                   shaft_length=float(truth[a].shaft_len[n]),
+                                   image_motion={side: _image_motion(tracks[side][a][:, 2], n)}) for a in arms]
+                view = scene.render(states, side)
+                img = finish(view, scene.grids[side], states, side, session.imperfections, rng, scale)
+                writers[side].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), view.mask)
+                bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(view.mask, session.arms[a].label)
+                                            for i, a in enumerate(arms)}
+                vis = {}
+                for a, st in zip(arms, states):
+                    vis[a] = scene.visible(states, st.keypoints, side, OCCLUSION_TOL)
+                    visible[a][n, si] = vis[a]
+                lab = label_frame({a: tracks[side][a][n] for a in arms}, vis, (W, H), n, session.labels, rng)
+                kp_files[side][n] = lab.points
+                if lab.swapped:
+                    swapped[side].append({"frame": n, "arms": lab.swapped})
+            if pbar is not None:
+                pbar.update(1)
+    finally:
+        for w in writers.values():
+            w.release()
+    for side in ("left", "right"):
+        _dump_yaml(tmp / f"keypoints_{side}.yaml", kp_files[side])
+        (tmp / f"bbox_{side}.json").write_text(json.dumps(bbox_files[side]))
+    _dump_yaml(tmp / "api_cp_data.yaml", {str(k): {a: _mat_list(truth[a].cp[k]) for a in arms} for k in range(frames)})
+    _dump_yaml(tmp / "api_jp_data.yaml",
+               {str(k): {a: [float(x) for x in truth[a].q_rep[k]] for a in arms} for k in range(frames)})
+    _dump_yaml(tmp / "gripper_angle.yaml", {a: [float(x) for x in truth[a].jaw_rep[1:]] for a in arms})
+    (tmp / "StereoCalibrationDVRK.ini").write_text(ini_text(rig))
+    gt = _ground_truth(session, video, frames, lag, truth, visible, swapped)
+    (tmp / "ground_truth.json").write_text(json.dumps(gt))
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: dict[str, VideoTruth],
+                  visible: dict[str, np.ndarray], swapped: dict[str, list]) -> dict:
+    import surgcalib
+
+    arms = {}
+    for a, arm in session.arms.items():
+        t = truth[a]
+        arms[a] = arm.to_dict() | {
+            "error_model": session.errors[a].to_dict(),
+            "lag": lag,
+            "frames": {
+                "joints": t.q.tolist(), "jaw": t.jaw.tolist(), "keypoints_cam": t.keypoints.tolist(),
+                "T_cam_tip": t.T_cam_tip.tolist(),
+                "visible_left": visible[a][:, 0].tolist(), "visible_right": visible[a][:, 1].tolist(),
+            },
+        }
+    return {
+        "generator": f"surgcalib {surgcalib.__version__} synth", "video": video, "seed": session.seed,
+        "noise": session.noise, "size": list(session.size), "fps": FPS, "n_frames": frames,
+        "units": "metres, radians; T_a_b maps b-coordinates into a (docs/conventions.md)",
+        "lag": lag, "lag_convention": "image frame n pairs with kinematics sample n + lag",
+        "frames_note": "per-frame arrays are indexed by image frame and give the TRUE state shown in the images",
+        "camera": session.rig.to_dict(),
+        "ini_R_convention": INI_R_CONVENTION,
+        "arms": arms,
+        "kinematic_model": "Classic PSM + LND 400006 (surgcalib.kinematics.PSM.classic_lnd)",
+        "bbox_objects": {f"obj{i + 1}": a for i, a in enumerate(session.arms)},
+        "labels": {"sigma_px": session.labels.sigma_px, "first_frame_factor": session.labels.first_frame_factor,
+                   "swap_rate": session.labels.swap_rate, "swapped_left": swapped["left"],
+                   "swapped_right": swapped["right"]},
+        "tissue_depth_range": list(session.scene.tissue.depth_range),
+    }
+
+
+def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
+               arms: Sequence[str] = ARMS, seed: int = 0, noise: str = "realistic", lag: int = 0,
+               progress: bool = True) -> list[Path]:
+    """Write twin recordings ``OUT/<video:06d>/`` (module docstring) and return their folders.
+
+    Args:
+        out: root folder (created).
+        videos: video indices (each its own trajectories; the session is shared).
+        frames: frames per video (>= 2).
+        size: ``(W, H)`` of the images.
+        arms: subset of ``("PSM1", "PSM3")``.
+        seed: the same seed writes the same bytes (videos aside: encoders may differ).
+        noise: kinematic error level, one of ``none``, ``realistic``, ``severe``.
+        lag: image frame ``n`` pairs with kinematics sample ``n + lag``.
+        progress: show a tqdm bar.
+    """
+    videos = list(videos)
+    if frames < 2:
+        raise SurgcalibError(f"frames must be >= 2, got {frames}")
+    if not videos or min(videos) < 0:
+        raise SurgcalibError(f"videos must be non-negative indices, got {videos}")
+    if abs(lag) >= frames:
+        raise SurgcalibError(f"|lag| must be smaller than the number of frames ({frames}), got {lag}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    session = make_session(seed, tuple(size), tuple(arms), noise)
+    paths = []
+    with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
+        for v in videos:
+            pbar.set_postfix_str(f"video {v:06d}")
+            paths.append(write_video(session, out, v, frames, lag, pbar))
+    return paths
