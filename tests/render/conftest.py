@@ -81,5 +81,5 @@ def random_cotangents(out, g: torch.Generator) -> torch.Tensor:
     loss = 0.0
     for x in (out.rgb, out.alpha, out.depth, out.label_alpha):
         if x is not None:
-            loss = loss + (x * torch.randn(x.shape, generator=g, dtype=x.dtype)).sum()
+            loss = loss + (x * torch.randn(x.shape, generator=g, dtype=torch.float64).to(x.dtype)).sum()
     return loss
