@@ -1,0 +1,79 @@
+"""detect: SurgPose-format output at the raw size, confidences, nulls below threshold, masks."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+from perception_helpers import TINY, DrawnRecording
+
+from surgcalib.perception.detect import Detector, detect_recording
+from surgcalib.perception.io import read_keypoints_yaml
+from surgcalib.perception.layout import DETECTED_IDS
+from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
+
+
+def _constant_model(heat_bias: list[float], mask_class: int = 1) -> ModelFile:
+    """A model whose heads ignore the image: constant heatmaps, zero offsets, one mask class."""
+    cfg = ModelConfig(**TINY)
+    net = PerceptionNet(cfg).eval()
+    with torch.no_grad():
+        for head in (net.heat_head, net.offset_head, net.mask_head):
+            head[-1].weight.zero_()
+            head[-1].bias.zero_()
+        net.heat_head[-1].bias.copy_(torch.tensor(heat_bias))
+        net.mask_head[-1].bias[mask_class] = 5.0
+    return ModelFile(net, cfg)
+
+
+def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
+    rec = DrawnRecording(n_frames=3, size=(96, 80))
+    bias = [4.0] * 8
+    bias[1] = -4.0  # PSM1 wrist dot (id 2): confidence 0.018 -> null
+    res = detect_recording(Detector(_constant_model(bias)), rec, tmp_path / "det", threshold=0.3, progress=False)
+    data = yaml.safe_load(res.keypoints_path.read_text())
+    assert sorted(data) == [0, 1, 2]
+    assert all(sorted(v) == sorted(DETECTED_IDS) for v in data.values())
+    assert data[0][2] is None and all(data[f][i] is not None for f in data for i in DETECTED_IDS if i != 2)
+    # a constant heatmap peaks at grid cell (0, 0): input pixel (0.5, 0.5) of 64x64, i.e. raw (1.0, 0.75)
+    np.testing.assert_allclose(data[1][1], [(1.0) * 96 / 64 - 0.5, (1.0) * 80 / 64 - 0.5], atol=0.01)
+    conf = yaml.safe_load(res.confidence_path.read_text())
+    assert conf[0][2] == pytest.approx(torch.sigmoid(torch.tensor(-4.0)).item(), abs=1e-3)
+    assert conf[0][1] == pytest.approx(torch.sigmoid(torch.tensor(4.0)).item(), abs=1e-3)
+    arr = read_keypoints_yaml(res.keypoints_path, 3)
+    assert arr.shape == (3, 14, 2) and np.isnan(arr[:, 1]).all() and np.isfinite(arr[:, 0]).all()
+    m = cv2.imread(str(res.masks_dir / "frame2.png"), cv2.IMREAD_UNCHANGED)
+    assert m.shape == (80, 96) and m.dtype == np.uint8 and set(np.unique(m).tolist()) == {1}
+    report = json.loads((tmp_path / "det" / "detect.json").read_text())
+    assert report["frames_per_s"] > 0 and report["null_fraction"]["2"] == 1.0
+    # everything below threshold -> every point null; mask class 2 is written as arm number 3
+    res2 = detect_recording(Detector(_constant_model([-6.0] * 8, mask_class=2)), rec, tmp_path / "d2",
+                            frames=[1], progress=False)
+    data2 = yaml.safe_load(res2.keypoints_path.read_text())
+    assert list(data2) == [1] and all(v is None for v in data2[1].values())
+    assert set(np.unique(cv2.imread(str(res2.masks_dir / "frame1.png"), cv2.IMREAD_UNCHANGED)).tolist()) == {3}
+
+
+def test_tip_ids_stay_with_their_jaw_across_frames(monkeypatch):
+    det = Detector(_constant_model([0.0] * 8))
+    k4, k5 = DETECTED_IDS.index(4), DETECTED_IDS.index(5)
+
+    def fake_predict(images):
+        out = []
+        for im in images:
+            n = int(im[0, 0, 0])
+            uv = np.zeros((len(DETECTED_IDS), 2))
+            a, b = np.array([10.0 + n, 5.0]), np.array([40.0 - n, 5.0])
+            uv[k4], uv[k5] = (a, b) if n % 2 == 0 else (b, a)  # the network's order flips every frame
+            out.append((uv, np.ones(len(DETECTED_IDS)), np.zeros(im.shape[:2], np.uint8)))
+        return out
+
+    monkeypatch.setattr(det, "predict", fake_predict)
+    frames = [(n, np.full((8, 8, 3), n, np.uint8)) for n in range(5)]
+    dets = list(det.run(frames, batch_size=2))
+    xs = [d.uv[k4, 0] for d in dets]
+    assert xs == [10.0, 11.0, 12.0, 13.0, 14.0]

@@ -1,0 +1,38 @@
+"""PCK, per-id errors (order-free tips, nulls are misses) and mask IoU."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from surgcalib.perception.metrics import MaskIoU, keypoint_errors, keypoint_report
+
+
+def test_tips_are_matched_order_free_and_nulls_are_misses():
+    gt = np.full((2, 14, 2), np.nan)
+    gt[:, 3] = [10, 10]
+    gt[:, 4] = [30, 10]
+    gt[:, 0] = [0, 0]
+    pred = gt.copy()
+    pred[0, 3], pred[0, 4] = [31, 10], [10, 12]  # swapped tips, errors 1 and 2
+    pred[1, 0] = np.nan  # detector said null
+    pred[1, 5] = [3, 3]  # a detection without a label is ignored
+    err = keypoint_errors(pred, gt)
+    np.testing.assert_allclose(err[0, [3, 4]], [2.0, 1.0])
+    assert np.isinf(err[1, 0]) and np.isnan(err[1, 5])
+    rep = keypoint_report(pred, gt, [1, 4, 5], thresholds=(1.5, 5.0))
+    assert rep.detected[1] == 0.5 and rep.pck[1] == {1.5: 0.5, 5.0: 0.5}
+    assert rep.pck[4][1.5] == 0.5 and rep.pck[4][5.0] == 1.0
+    assert rep.mean_px[5] == 0.5 and rep.n_labelled[4] == 2
+
+
+def test_mask_iou_pools_frames():
+    iou = MaskIoU()
+    g = np.zeros((4, 4), np.uint8)
+    g[:2] = 1
+    g[2:] = 3
+    p = g.copy()
+    p[0, :2] = 0  # 2 of 8 PSM1 pixels missed
+    iou.add(p, g)
+    iou.add(g, g)
+    r = iou.iou()
+    assert r[1] == 14 / 16 and r[3] == 1.0
