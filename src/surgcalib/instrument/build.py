@@ -32,14 +32,15 @@ __all__ = ["procedural", "from_meshes", "part_meshes_from_layout"]
 def procedural(n_gaussians: int = 20000, *, seed: int = 0, geometry: LNDGeometry | None = None,
                colors: Mapping[str, tuple[float, float, float]] | None = None,
                part_weights: Mapping[str, float] | None = None, opacity: float = 0.95,
-               size_factor: float = 1.0, flatness: float = 0.1, sh_degree: int = 0) -> InstrumentModel:
+               size_factor: float = 0.7, inset: float = 0.5, flatness: float = 0.1,
+               sh_degree: int = 0) -> InstrumentModel:
     """The procedural Large Needle Driver as Gaussians on its surface.
 
     Args:
         n_gaussians: total number of Gaussians.
         seed: sampling seed (same seed, same model).
         geometry: dimensions (:class:`~surgcalib.instrument.shapes.LNDGeometry`; e.g. ``shaft_length``).
-        colors, part_weights, opacity, size_factor, flatness, sh_degree: see
+        colors, part_weights, opacity, size_factor, inset, flatness, sh_degree: see
             :func:`~surgcalib.instrument.surface.gaussians_on_meshes`.
 
     Returns:
@@ -51,7 +52,7 @@ def procedural(n_gaussians: int = 20000, *, seed: int = 0, geometry: LNDGeometry
     g = geometry or LNDGeometry()
     return gaussians_on_meshes(lnd_part_meshes(g), n_gaussians, seed=seed, colors=colors,
                                part_weights=part_weights, opacity=opacity, size_factor=size_factor,
-                               flatness=flatness, sh_degree=sh_degree,
+                               inset=inset, flatness=flatness, sh_degree=sh_degree,
                                metadata={"builder": "procedural", "geometry": g.as_dict()})
 
 
@@ -102,7 +103,8 @@ def from_meshes(folder: str | Path, *, layout: Sequence[MeshPlacement] | str | P
                 n_gaussians: int = 20000, seed: int = 0, geometry: LNDGeometry | None = None,
                 jaw_length: float | None = 0.0102, colors: Mapping[str, tuple[float, float, float]] | None = None,
                 part_weights: Mapping[str, float] | None = None, opacity: float = 0.95,
-                size_factor: float = 1.0, flatness: float = 0.1, sh_degree: int = 0) -> InstrumentModel:
+                size_factor: float = 0.7, inset: float = 0.5, flatness: float = 0.1,
+               sh_degree: int = 0) -> InstrumentModel:
     """An instrument model sampled on meshes, one or more per part.
 
     Args:
@@ -110,7 +112,7 @@ def from_meshes(folder: str | Path, *, layout: Sequence[MeshPlacement] | str | P
         layout: placements (:class:`MeshPlacement` list), a layout JSON file
             (:func:`~surgcalib.instrument.mesh_layout.load_layout`), or None for ``layout.json`` in the
             folder if there is one, else the dVRK URDF layout :data:`DVRK_CAUDIER_LAYOUT`.
-        n_gaussians, seed, colors, part_weights, opacity, size_factor, flatness, sh_degree: as in
+        n_gaussians, seed, colors, part_weights, opacity, size_factor, inset, flatness, sh_degree: as in
             :func:`procedural`.
         geometry: dimensions of the parts that take the procedural shape (e.g. the dVRK shaft tube).
         jaw_length: see :func:`part_meshes_from_layout`.
@@ -126,6 +128,6 @@ def from_meshes(folder: str | Path, *, layout: Sequence[MeshPlacement] | str | P
     meshes = part_meshes_from_layout(folder, layout, geometry=geometry, jaw_length=jaw_length)
     used: dict[str, Any] = {p: [e.file for e in layout if e.part == p] or ["procedural"] for p in PARTS}
     return gaussians_on_meshes(meshes, n_gaussians, seed=seed, colors=colors, part_weights=part_weights,
-                               opacity=opacity, size_factor=size_factor, flatness=flatness, sh_degree=sh_degree,
-                               metadata={"builder": "meshes", "folder": str(folder), "meshes": used,
+                               opacity=opacity, size_factor=size_factor, inset=inset, flatness=flatness,
+                               sh_degree=sh_degree, metadata={"builder": "meshes", "folder": str(folder), "meshes": used,
                                          "jaw_length": jaw_length})

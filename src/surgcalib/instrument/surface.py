@@ -93,7 +93,7 @@ def _allocate(areas: dict[str, float], weights: Mapping[str, float], n: int) -> 
 def gaussians_on_meshes(meshes: Mapping[str, trimesh.Trimesh], n_gaussians: int = 20000, *, seed: int = 0,
                         colors: Mapping[str, tuple[float, float, float]] | None = None,
                         part_weights: Mapping[str, float] | None = None, opacity: float = 0.95,
-                        size_factor: float = 1.0, flatness: float = 0.1, sh_degree: int = 0,
+                        size_factor: float = 0.7, inset: float = 0.5, flatness: float = 0.1, sh_degree: int = 0,
                         metadata: dict | None = None) -> InstrumentModel:
     """Build an :class:`InstrumentModel` by sampling flat Gaussians on one mesh per part.
 
@@ -105,7 +105,11 @@ def gaussians_on_meshes(meshes: Mapping[str, trimesh.Trimesh], n_gaussians: int 
         part_weights: relative density per part; :data:`DEFAULT_PART_WEIGHTS` where missing.
         opacity: initial opacity of every Gaussian.
         size_factor: in-plane standard deviation in units of the part's mean sample spacing
-            ``sqrt(area / n_part)``; 1.0 closes the holes between random samples at opacity ~1.
+            ``sqrt(area / n_part)``. 0.7 leaves no holes at 20k Gaussians on the LND.
+        inset: centres sit this many in-plane standard deviations inside the surface (along the
+            inward normal). Splats composited over many layers at a silhouette edge widen it; 0.5
+            brings the mean edge offset of the alpha = 0.5 contour from ~1.1 px to ~0.5 px at
+            70-150 mm (measured against exact ray casting, tests/instrument).
         flatness: normal standard deviation relative to the in-plane one (0 < flatness <= 1).
         sh_degree: SH degree of the colour (higher bands start at zero).
         metadata: recorded in the model (and its PLY header).
@@ -132,7 +136,7 @@ def gaussians_on_meshes(meshes: Mapping[str, trimesh.Trimesh], n_gaussians: int 
         k = counts[p]
         pts, nrm = sample_surface(meshes[p], k, rng)
         s = size_factor * np.sqrt(areas[p] / k)
-        means.append(pts)
+        means.append(pts - inset * s * nrm)
         rots.append(disc_frames(nrm))
         scales.append(np.tile([s, s, s * flatness], (k, 1)))
         rgb.append(np.tile(colors[p], (k, 1)))

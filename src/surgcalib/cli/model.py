@@ -1,0 +1,198 @@
+"""``surgcalib model build`` and ``surgcalib model fit``: make an instrument model, learn its appearance."""
+
+from __future__ import annotations
+
+import json
+import os
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import torch
+import typer
+
+from surgcalib.cli import app
+from surgcalib.errors import DataError, SurgcalibError
+
+model_app = typer.Typer(help="Articulated Gaussian instrument models: build, fit appearance.", no_args_is_help=True)
+app.add_typer(model_app, name="model")
+
+ARM_NUMBERS = {"PSM1": 1, "PSM3": 3}
+
+
+class PoseSource(str, Enum):
+    """Where `model fit` takes the instrument poses from."""
+
+    truth = "truth"
+    kinematics = "kinematics"
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WIDTHxHEIGHT such as 640x512, got {text!r}") from None
+    return w, h
+
+
+def _parse_frames(text: str, n: int) -> list[int]:
+    try:
+        parts = [int(v) if v else None for v in text.split(":")]
+    except ValueError:
+        raise typer.BadParameter(f"expected START:STOP[:STEP], got {text!r}") from None
+    if len(parts) not in (2, 3):
+        raise typer.BadParameter(f"expected START:STOP[:STEP], got {text!r}")
+    return list(range(n))[slice(*parts)]
+
+
+@model_app.command("build")
+def build(
+    out: Annotated[Path, typer.Option(help="Output model file (.ply, 3DGS layout + part labels).")],
+    from_meshes: Annotated[Optional[Path], typer.Option(
+        help="Folder of instrument meshes (e.g. the dVRK ROS model's meshes/psm); placed by its layout.json "
+             "or the dVRK URDF layout. Without it the procedural LND is built.")] = None,
+    layout: Annotated[Optional[Path], typer.Option(help="Mesh layout JSON (placement of each mesh per part).")] = None,
+    n: Annotated[int, typer.Option("--n", help="Number of Gaussians.")] = 20000,
+    seed: Annotated[int, typer.Option(help="Sampling seed.")] = 0,
+    shaft_length: Annotated[float, typer.Option(help="Modelled shaft length proximal of the pitch axis (mm).")] = 100.0,
+    jaw_length: Annotated[float, typer.Option(help="Stretch mesh jaws to this length (mm); 0 keeps them.")] = 10.2,
+) -> None:
+    """Build an instrument model from the LND's geometry (default) or from meshes, and save it."""
+    from surgcalib.instrument import LNDGeometry, from_meshes as build_from_meshes, procedural
+
+    geometry = LNDGeometry(shaft_length=shaft_length / 1000.0)
+    try:
+        if from_meshes is None:
+            model = procedural(n, seed=seed, geometry=geometry)
+        else:
+            model = build_from_meshes(from_meshes, layout=layout, n_gaussians=n, seed=seed, geometry=geometry,
+                                      jaw_length=jaw_length / 1000.0 if jaw_length > 0 else None)
+        model.save_ply(out)
+    except SurgcalibError as e:
+        raise typer.BadParameter(str(e)) from None
+    counts = ", ".join(f"{k} {v}" for k, v in model.counts().items())
+    typer.echo(f"wrote {out}: {model.n} Gaussians ({counts}), builder {model.metadata.get('builder')}")
+
+
+def _true_parts(folder: Path, arm: str, frames: list[int]) -> torch.Tensor:
+    """Part poses from a twin recording's ground_truth.json (true joints, true RCM in the camera)."""
+    from surgcalib.instrument import pose_from_joints
+    from surgcalib.kinematics import PSM
+
+    path = folder / "ground_truth.json"
+    if not path.is_file():
+        raise DataError(f"{path}: not found; --poses truth needs a twin recording (use --poses kinematics "
+                        "with --calibration on real data)")
+    gt = json.loads(path.read_text())
+    try:
+        entry = gt["arms"][arm]
+        T_cam_rcm = torch.tensor(entry["T_cam_rcm"], dtype=torch.float64)
+        q = torch.tensor(entry["frames"]["joints"], dtype=torch.float64)[frames]
+        jaw = torch.tensor(entry["frames"]["jaw"], dtype=torch.float64)[frames]
+    except (KeyError, IndexError, TypeError) as e:
+        raise DataError(f"{path}: expected arms.{arm}.T_cam_rcm and frames.joints/jaw for frames "
+                        f"{frames[0]}..{frames[-1]}: {e}") from None
+    return pose_from_joints(PSM.classic_lnd(), q, jaw, T_cam_rcm).T_cam_parts
+
+
+def _reported_parts(rec, arm: str, frames: list[int], calibration: Path) -> torch.Tensor:
+    """Part poses from the reported kinematics mapped by a calibration: T_cam_rcm = T_cam_base cp FK^-1."""
+    from surgcalib.data import read_calibration
+    from surgcalib.geometry import invert
+    from surgcalib.instrument import pose_from_joints
+    from surgcalib.kinematics import PSM
+
+    cal = read_calibration(calibration)
+    if arm not in cal.arms:
+        raise DataError(f"{calibration}: no calibration for {arm} (has {sorted(cal.arms)})")
+    psm = PSM.classic_lnd()
+    q = torch.tensor(rec.joints[arm][frames], dtype=torch.float64)
+    jaw_arr = rec.jaw[arm]
+    jaw = None if jaw_arr is None else torch.tensor(jaw_arr[frames], dtype=torch.float64)
+    cp = torch.tensor(rec.cp[arm][frames], dtype=torch.float64)
+    T_cam_base = torch.tensor(cal.arms[arm].T_cam_base, dtype=torch.float64)
+    T_cam_rcm = T_cam_base @ cp @ invert(psm.forward(q, jaw).T_rcm_tip)
+    return pose_from_joints(psm, q, jaw, T_cam_rcm).T_cam_parts
+
+
+@model_app.command("fit")
+def fit(
+    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (or a twin written by `surgcalib synth`).")],
+    out: Annotated[Path, typer.Option(help="Output fitted model (.ply).")],
+    video: Annotated[int, typer.Option(help="Trajectory number.")] = 0,
+    arm: Annotated[str, typer.Option(help="Arm whose instrument to fit (PSM1 or PSM3).")] = "PSM1",
+    model: Annotated[Optional[Path], typer.Option(help="Starting model (.ply); default: the procedural LND.")] = None,
+    poses: Annotated[PoseSource, typer.Option(
+        help="truth: the twin's ground_truth.json; kinematics: reported joints mapped by --calibration.")
+    ] = PoseSource.truth,
+    calibration: Annotated[Optional[Path], typer.Option(help="calibration.json (for --poses kinematics).")] = None,
+    frames: Annotated[str, typer.Option(help="Frames START:STOP[:STEP].")] = "0:200:4",
+    holdout: Annotated[int, typer.Option(help="Every HOLDOUT-th selected frame is held out for the report.")] = 5,
+    size: Annotated[str, typer.Option(help="Working size WIDTHxHEIGHT (frames and masks are resized).")] = "320x256",
+    iters: Annotated[int, typer.Option(help="Adam steps.")] = 200,
+    batch: Annotated[int, typer.Option(help="Frames per step.")] = 4,
+    sh_degree: Annotated[int, typer.Option(help="SH degree of the fitted colour (0..3).")] = 1,
+    fit_opacity: Annotated[bool, typer.Option(help="Also fit opacities (with a silhouette term).")] = False,
+) -> None:
+    """Learn the model's colours (SH) from a recording's frames and masks, geometry fixed.
+
+    Frames are undistorted to the renderer's pinhole. Reports the masked L1 colour error of the
+    starting and the fitted model on held-out frames, and writes it beside the model (.fit.json).
+    """
+    from surgcalib.data import load_recording
+    from surgcalib.instrument import InstrumentModel, procedural
+    from surgcalib.instrument.fit import FitConfig, fit_appearance, photometric_error
+    from surgcalib.render import PinholeCamera
+
+    if arm not in ARM_NUMBERS:
+        raise typer.BadParameter(f"--arm must be one of {sorted(ARM_NUMBERS)}, got {arm!r}")
+    if poses is PoseSource.kinematics and calibration is None:
+        raise typer.BadParameter("--poses kinematics needs --calibration CAL.json")
+    try:
+        rec = load_recording(data, video, size=_parse_size(size), undistort=True, arms=[arm])
+        idx = _parse_frames(frames, rec.n_frames)
+        masks_np, imgs_np, kept = [], [], []
+        for n in idx:
+            m = rec.mask(n)
+            if m is None or (poses is PoseSource.kinematics and not rec.valid[arm][n]):
+                continue
+            sel = m == ARM_NUMBERS[arm]
+            if sel.sum() < 20:
+                continue
+            kept.append(n)
+            masks_np.append(sel)
+            imgs_np.append(rec.frame(n))
+        if len(kept) < 2:
+            raise DataError(f"{rec.folder}: fewer than 2 of the {len(idx)} selected frames have a usable "
+                            f"mask of {arm} (masks_left/, value {ARM_NUMBERS[arm]})")
+        T = _true_parts(rec.folder, arm, kept) if poses is PoseSource.truth else \
+            _reported_parts(rec, arm, kept, calibration)  # type: ignore[arg-type]
+        start = InstrumentModel.load_ply(model) if model is not None else procedural()
+        images = torch.from_numpy(np.stack(imgs_np))
+        masks_t = torch.from_numpy(np.stack(masks_np))
+        test = torch.zeros(len(kept), dtype=torch.bool)
+        test[::holdout] = True
+        W, H = rec.size
+        cam = PinholeCamera(torch.tensor(rec.camera.K_left, dtype=torch.float32), W, H)
+        T = T.to(torch.float32)
+        res = fit_appearance(start, images[~test], T[~test], masks_t[~test], cam,
+                             FitConfig(iters=iters, batch_size=batch, sh_degree=sh_degree, fit_opacity=fit_opacity))
+        before = photometric_error(start, images[test], T[test], masks_t[test], cam)
+        after = photometric_error(res.model, images[test], T[test], masks_t[test], cam)
+        res.model.save_ply(out)
+    except SurgcalibError as e:
+        raise typer.BadParameter(str(e)) from None
+    report = {"data": str(data), "video": video, "arm": arm, "poses": poses.value,
+              "calibration": None if calibration is None else str(calibration), "size": [W, H],
+              "frames_train": [n for n, t in zip(kept, test) if not t], "frames_heldout": [n for n, t in zip(kept, test) if t],
+              "iters": iters, "sh_degree": sh_degree, "heldout_l1_before": float(before.mean()),
+              "heldout_l1_after": float(after.mean()), "train_l1_before": float(res.initial_error.mean()),
+              "train_l1_after": float(res.final_error.mean()), "loss_history": res.history}
+    report_path = out.with_suffix(".fit.json")
+    tmp = report_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(report, indent=1))
+    os.replace(tmp, report_path)
+    typer.echo(f"wrote {out} and {report_path}")
+    typer.echo(f"held-out masked L1 colour error ({int(test.sum())} frames, 0..255 scale): "
+               f"{255 * report['heldout_l1_before']:.1f} before -> {255 * report['heldout_l1_after']:.1f} after")
