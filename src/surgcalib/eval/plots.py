@@ -5,6 +5,7 @@ matplotlib with the Agg backend (no screen needed). Pixels and millimetres only 
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -21,6 +22,13 @@ _LABEL_RGB = (60, 230, 60)  # labelled tips: green circles
 _PRED_RGB = (255, 60, 200)  # reprojected tips: magenta crosses
 
 
+def _tip_mean(x: np.ndarray) -> np.ndarray:
+    """``[F, 2]`` -> ``[F]`` mean over the two tips, NaN where neither is measured (no warning)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(x, axis=1) if len(x) else np.zeros(0)
+
+
 def error_vs_frame(errors: dict[int, TipErrors], arm: str, path: Path,
                    oracle: dict[int, TipErrors] | None = None) -> Path:
     """One panel per video: mean 2D error of the two tips (px) and 3D error (mm) against the frame."""
@@ -28,17 +36,14 @@ def error_vs_frame(errors: dict[int, TipErrors], arm: str, path: Path,
     fig, axes = plt.subplots(len(videos), 1, figsize=(9, 2.4 * len(videos)), squeeze=False, sharex=False)
     for ax, v in zip(axes[:, 0], videos):
         e = errors[v]
-        ax.plot(e.frames, np.nanmean(e.px, axis=1) if len(e.frames) else [], lw=0.8, color="C0", label="2D (px)")
+        ax.plot(e.frames, _tip_mean(e.px), lw=0.8, marker=".", ms=3, color="C0", label="2D (px)")
         if oracle is not None and v in oracle:
             o = oracle[v]
-            ax.plot(o.frames, np.nanmean(o.px, axis=1) if len(o.frames) else [], lw=0.6, color="0.6",
-                    label="oracle 2D (px)")
+            ax.plot(o.frames, _tip_mean(o.px), lw=0.6, color="0.6", label="oracle floor 2D (px)")
         ax.set_ylabel("px")
         ax.set_title(f"{arm}, video {v}", fontsize=9)
         ax2 = ax.twinx()
-        with np.errstate(all="ignore"):
-            ax2.plot(e.frames, np.nanmean(e.mm3d, axis=1) if len(e.frames) else [], lw=0.8, color="C3",
-                     label="3D vs triangulated (mm)")
+        ax2.plot(e.frames, _tip_mean(e.mm3d), lw=0.8, marker=".", ms=3, color="C3", label="3D vs triangulated (mm)")
         ax2.set_ylabel("mm", color="C3")
         h1, l1 = ax.get_legend_handles_labels()
         h2, l2 = ax2.get_legend_handles_labels()
