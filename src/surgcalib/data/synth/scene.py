@@ -33,15 +33,15 @@ class Material:
 
 #: Indexed by ``lnd.SHAFT, lnd.STEEL, lnd.JAW``.
 MATERIALS = (
-    Material((0.035, 0.035, 0.04), 0.35, 18.0, 0.04),
-    Material((0.22, 0.22, 0.23), 1.1, 35.0, 0.35),
-    Material((0.17, 0.17, 0.18), 0.9, 22.0, 0.30),
+    Material((0.008, 0.008, 0.009), 0.22, 28.0, 0.02),
+    Material((0.05, 0.05, 0.052), 0.9, 45.0, 0.45),
+    Material((0.045, 0.045, 0.048), 0.7, 30.0, 0.40),
 )
 
 #: Dot colour (linear RGB) and radius (m) per keypoint index 0..6 (ids 1..7 / 8..14).
 DOT_COLOURS = np.array([[0.05, 0.55, 0.12], [0.06, 0.16, 0.70], [0.75, 0.62, 0.04], [0.70, 0.08, 0.55],
                         [0.04, 0.55, 0.60], [0.06, 0.16, 0.70], [0.05, 0.55, 0.12]], np.float64)
-DOT_RADIUS = np.array([0.75, 0.7, 0.65, 0.8, 0.8, 0.7, 0.75]) * 1e-3
+DOT_RADIUS = np.array([0.6, 0.55, 0.55, 0.6, 0.6, 0.55, 0.6]) * 1e-3
 #: Part index (``PARTS``) each keypoint's dot is painted on.
 DOT_PART = (0, 1, 1, 2, 3, 1, 0)
 
@@ -125,7 +125,7 @@ class Scene:
     def _shade_tissue(self, tv: TissueView, grid: RayGrid) -> np.ndarray:
         E, nl, nh, _ = self._light_terms(tv.point, tv.normal, grid.origin)
         diffuse = tv.albedo * (E * np.clip(nl, 0.0, 1.0))[..., None]
-        spec = (E * 0.35 * tv.wet * np.clip(nh, 0.0, 1.0) ** 60)[..., None]
+        spec = (E * 0.5 * tv.wet * np.clip(nh, 0.0, 1.0) ** 70)[..., None]
         ambient = 0.03 * tv.albedo
         return (diffuse + spec + ambient).astype(np.float32)
 
@@ -183,8 +183,8 @@ class Scene:
         ok = (own[near, 1][:, None] == np.asarray(DOT_PART)[None]) & (mine < DOT_RADIUS[None] ** 2)
         hit = ok.any(1)
         k = np.argmax(ok, axis=1)[hit]
-        alb[near[hit]] = DOT_COLOURS[k]
-        ks[near[hit]] = 0.15
+        alb[near[hit]] = 0.35 * alb[near[hit]] + 0.65 * DOT_COLOURS[k]
+        ks[near[hit]] *= 0.3
 
     # ------------------------------------------------------------------------------------------ visibility
     def visible(self, arms: list[ArmState], points: np.ndarray, side: str, tol: np.ndarray) -> np.ndarray:

@@ -81,18 +81,18 @@ def make_tissue(rng: np.random.Generator, near: float = 0.19, far: float = 0.26)
     X, Y = np.meshgrid(ax, ax)
     z0 = rng.uniform(near, far)
     tilt = rng.uniform(-0.35, 0.35, 2)
-    relief = 0.012 * _fbm(rng, n, 3, 3) + 0.0025 * _fbm(rng, n, 12, 3)
+    relief = 0.012 * _fbm(rng, n, 3, 3) + 0.0025 * _fbm(rng, n, 12, 3) + 0.0006 * _fbm(rng, n, 60, 2)
     height = (z0 + tilt[0] * X + tilt[1] * Y + relief).astype(np.float32)
     height = np.maximum(height, 0.12)
     # albedo: muscle red <-> pink, pale fatty patches, darker crevices, vessels
     t = 0.5 + 0.5 * _fbm(rng, n, 6, 5, 0.55)
-    red = np.array([0.46, 0.07, 0.06], np.float32)
-    pink = np.array([0.78, 0.30, 0.27], np.float32)
-    fat = np.array([0.80, 0.62, 0.40], np.float32)
+    red = np.array([0.42, 0.05, 0.04], np.float32)
+    pink = np.array([0.72, 0.22, 0.20], np.float32)
+    fat = np.array([0.78, 0.58, 0.36], np.float32)
     alb = red[None, None] * (1 - t[..., None]) + pink[None, None] * t[..., None]
-    f = np.clip((_fbm(rng, n, 4, 4) - 0.25) * 3.0, 0.0, 1.0)
+    f = np.clip((_fbm(rng, n, 4, 4) - 0.35) * 3.0, 0.0, 1.0)
     alb = alb * (1 - 0.7 * f[..., None]) + fat[None, None] * 0.7 * f[..., None]
-    fine = 1.0 + 0.12 * _fbm(rng, n, 64, 3)
+    fine = 1.0 + 0.25 * _fbm(rng, n, 48, 3) + 0.15 * np.abs(_fbm(rng, n, 160, 2))
     alb = alb * fine[..., None]
     vessels = np.zeros((n, n), np.float32)
     for _ in range(int(rng.integers(10, 22))):
@@ -110,7 +110,7 @@ def make_tissue(rng: np.random.Generator, near: float = 0.19, far: float = 0.26)
     alb = alb * (1 - 0.6 * vessels[..., None]) + vcol * 0.6 * vessels[..., None]
     crevice = np.clip(-relief / 0.01, 0.0, 1.0)
     alb = alb * (1 - 0.35 * crevice[..., None])
-    wet = np.clip(0.5 + 0.8 * _fbm(rng, n, 10, 3), 0.0, 1.0) * (1 - 0.5 * f)
+    wet = np.clip(2.5 * _fbm(rng, n, 40, 3) - 0.2, 0.0, 1.0) * (1 - 0.5 * f)
     return Tissue(height=height, albedo=np.ascontiguousarray(alb, dtype=np.float32), wet=wet.astype(np.float32),
                   depth_range=(float(height.min()), float(height.max())))
 
@@ -136,7 +136,7 @@ def view_tissue(tissue: Tissue, grid: RayGrid, iters: int = 12) -> TissueView:
         t = (z - o[2]) / d[..., 2]
     p = o + t[..., None] * d
     s = (2 * _HALF) / (_N - 1)
-    gy, gx = np.gradient(tissue.height.astype(np.float64), s)
+    gy, gx = np.gradient(cv2.GaussianBlur(tissue.height, (0, 0), 1.5).astype(np.float64), s)
     hx = tissue.sample(gx.astype(np.float32), p[..., 0], p[..., 1]).astype(np.float64)
     hy = tissue.sample(gy.astype(np.float32), p[..., 0], p[..., 1]).astype(np.float64)
     n = np.stack([hx, hy, -np.ones_like(hx)], -1)  # outward (towards the camera) of z - h(x, y) = 0
