@@ -72,6 +72,8 @@ def train_perception_cmd(
              "without their own masks_left/.")] = None,
     init: Annotated[Optional[Path], typer.Option(help="Start from this model file's weights (same architecture).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue from the checkpoint beside --out.")] = False,
+    time_limit: Annotated[Optional[float], typer.Option(
+        help="Stop after the epoch that passes this many minutes of training (resume later with --resume).")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Train the built-in mask + keypoint network on recordings (labels + masks_left/)."""
@@ -96,13 +98,14 @@ def train_perception_cmd(
         typer.echo(f"{len(frames)} training frames from videos {vids} ({int(frames.has_mask.sum())} with masks), "
                    f"read in {t_data:.0f} s")
         res = train_perception(frames, cfg, out, resume=resume, init_from=init, progress=progress,
+                               time_limit_s=None if time_limit is None else 60.0 * time_limit,
                                data_info={"root": str(data), "videos": vids, "data_load_s": t_data,
                                           "masks": str(masks) if masks else None})
     except SurgcalibError as exc:
         _fail(exc)
     last = res.history[-1] if res.history else {}
-    typer.echo(f"wrote {res.model_path} after {res.epochs_done} epochs, training wall time {res.wall_time_s / 60:.1f} min"
-               + (f", last loss {last['loss']:.3f}" if last else ""))
+    typer.echo(f"wrote {res.model_path} after {res.epochs_done}/{cfg.epochs} epochs, training wall time "
+               f"{res.wall_time_s / 60:.1f} min" + (f", last loss {last['loss']:.3f}" if last else ""))
 
 
 @app.command("detect")
@@ -163,14 +166,15 @@ def segment_cmd(
     """Segment the instruments with SAM 2 from keypoint prompts; writes masks_left/ PNGs."""
     from surgcalib.data import load_recording
     from surgcalib.perception.io import read_keypoints_yaml
-    from surgcalib.perception.sam2 import build_sam2_predictor, segment_video
+    from surgcalib.perception.sam2 import ARM_NUMBERS, build_sam2_predictor, segment_video
 
     try:
         rec = load_recording(data, video, size=None)
         kp = rec.kp_left if prompts == "labels" else read_keypoints_yaml(prompts, rec.n_frames)
         predictor = build_sam2_predictor(checkpoint, model_cfg, device)
         out_dir = out or Path("segment") / f"{video:06d}"
-        res = segment_video(predictor, rec.iter_frames(), kp, out_dir, arms=rec.arms, every=every,
+        arms = [a for a in rec.arms if a in ARM_NUMBERS]
+        res = segment_video(predictor, rec.iter_frames(), kp, out_dir, arms=arms, every=every,
                             min_area=min_area, progress=progress)
     except SurgcalibError as exc:
         _fail(exc)

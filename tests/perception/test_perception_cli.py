@@ -1,0 +1,77 @@
+"""train-perception -> detect -> (calibrate's readers), and segment, on a twin recording through the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import yaml
+from perception_helpers import TINY
+from test_perception_sam2 import FakeVideoPredictor
+from typer.testing import CliRunner
+
+from surgcalib.calib.sources import keypoints_from_file, mask_reader
+from surgcalib.cli import load_commands
+from surgcalib.data import load_recording
+from surgcalib.perception.model import load_model
+
+runner = CliRunner()
+
+
+def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
+    app = load_commands()
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump({"model": {k: list(v) if isinstance(v, tuple) else v for k, v in TINY.items()},
+                                   "epochs": 2, "batch_size": 4, "frame_step": 3, "threads": 1}))
+    model = tmp_path / "m.pt"
+    r = runner.invoke(app, ["train-perception", str(twin_recording), "--videos", "0", "--out", str(model),
+                            "--config", str(cfg), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "2/2 epochs" in r.output
+    info = load_model(model).train_info
+    assert info["data"]["videos"] == [0] and info["n_frames"] == 8 and info["n_frames_with_mask"] == 8
+    # resuming a finished run trains nothing more and keeps the file valid
+    r = runner.invoke(app, ["train-perception", str(twin_recording), "--videos", "0", "--out", str(model),
+                            "--config", str(cfg), "--resume", "--no-progress"])
+    assert r.exit_code == 0, r.output
+
+    out = tmp_path / "det"
+    r = runner.invoke(app, ["detect", str(twin_recording), "--video", "1", "--model", str(model), "--out", str(out),
+                            "--frames", "0:24:2", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    rec = load_recording(twin_recording, 1, size=(640, 512))  # calibrate's working size, not the raw 320x256
+    kp = keypoints_from_file(out / "keypoints_left.yaml", rec)
+    assert kp.shape == (rec.n_frames, 14, 2)
+    det = yaml.safe_load((out / "keypoints_left.yaml").read_text())
+    assert sorted(det) == list(range(0, 24, 2))
+    conf = yaml.safe_load((out / "keypoints_left_confidence.yaml").read_text())
+    for f, ids in det.items():  # nulls exactly where confidence < threshold; coordinates rescaled 2x
+        for i, uv in ids.items():
+            assert (uv is None) == (conf[f][i] < 0.3)
+            if uv is not None:
+                np.testing.assert_allclose(kp[f, i - 1], [(uv[0] + 0.5) * 2 - 0.5, (uv[1] + 0.5) * 2 - 0.5])
+    m = mask_reader(out / "masks_left", rec)(4)
+    assert m.shape == (512, 640) and set(np.unique(m).tolist()) <= {0, 1, 3}
+    assert json.loads((out / "detect.json").read_text())["n_frames"] == 12
+
+
+def test_segment_command_with_a_stand_in_predictor(twin_recording, tmp_path, monkeypatch):
+    import surgcalib.perception.sam2 as sam2_mod
+
+    app = load_commands()
+    r = runner.invoke(app, ["segment", str(twin_recording), "--video", "0", "--checkpoint", str(tmp_path / "no.pt"),
+                            "--no-progress"])
+    assert r.exit_code == 1 and "checkpoint not found" in r.output
+    rec = load_recording(twin_recording, 0, size=None)
+    true = [rec.mask(n) for n in range(rec.n_frames)]
+    monkeypatch.setattr(sam2_mod, "build_sam2_predictor", lambda ckpt, cfg, device: FakeVideoPredictor(true))
+    ckpt = tmp_path / "sam2.pt"
+    ckpt.write_bytes(b"x")
+    r = runner.invoke(app, ["segment", str(twin_recording), "--video", "0", "--checkpoint", str(ckpt),
+                            "--out", str(tmp_path / "seg"), "--min-area", "0", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    read = mask_reader(tmp_path / "seg" / "masks_left", rec)
+    for n in (0, 5, rec.n_frames - 1):
+        want = true[n].copy()
+        want[0:2, 0:2] = np.where(want[0:2, 0:2] == 3, 3, 1)  # the stand-in's speck for PSM1 (kept: min-area 0)
+        np.testing.assert_array_equal(read(n), want)
