@@ -64,6 +64,7 @@ def box_planes(lo: tuple[float, float, float], hi: tuple[float, float, float]) -
 def convex(lo, hi, extra_planes=(), cylinders=(), material: int = 0) -> Convex:
     """A box ``[lo, hi]`` cut by ``extra_planes`` (rows ``(n, c)``) and ``cylinders``."""
     planes = np.array(box_planes(lo, hi) + [list(p) for p in extra_planes], dtype=np.float64)
+    planes /= np.linalg.norm(planes[:, :3], axis=1, keepdims=True)  # unit normals (same half-spaces)
     return Convex(planes=planes, cylinders=tuple(cylinders), lo=np.asarray(lo, float), hi=np.asarray(hi, float),
                   material=material)
 
