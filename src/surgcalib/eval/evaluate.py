@@ -183,13 +183,14 @@ def _evaluate_one(cal: Calibration, name: str, data: _Data, out: Path | None, pl
     metrics = _metrics(name, cal, data, errors)
     ev = Evaluation(name, metrics, errors, data.oracle_errors, out)
     if out is not None:
-        from surgcalib.eval import plots as plotting
         from surgcalib.eval.report import metrics_markdown
 
         out.mkdir(parents=True, exist_ok=True)
         _write_json(out / "metrics.json", metrics)
         figures = []
         if plots:
+            from surgcalib.eval import plots as plotting  # matplotlib only when drawing
+
             for arm in data.arms:
                 figures.append(plotting.error_vs_frame(errors[arm], arm, out / f"error_vs_frame_{arm}.png",
                                                        data.oracle_errors.get(arm)))

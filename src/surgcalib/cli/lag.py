@@ -1,0 +1,65 @@
+"""``surgcalib lag``: estimate the video/kinematics lag of each arm of one trajectory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+
+from surgcalib.cli import app
+from surgcalib.errors import SurgcalibError
+
+
+def _curve(lags: np.ndarray, score: np.ndarray, best: int, half_width: int = 10) -> str:
+    """A small text plot of the score around the winner."""
+    sel = np.flatnonzero(np.abs(lags - best) <= half_width)
+    vals = score[sel]
+    finite = vals[np.isfinite(vals)]
+    if not finite.size:
+        return ""
+    lo, hi = float(finite.min()), float(finite.max())
+    rows = []
+    for i, v in zip(sel, vals):
+        bar = "" if not np.isfinite(v) else "#" * (1 + int(round(30 * (v - lo) / max(hi - lo, 1e-9))))
+        mark = " <" if lags[i] == best else ""
+        rows.append(f"    {int(lags[i]):+4d}  {'   nan' if not np.isfinite(v) else f'{v:6.2f}'} px  {bar}{mark}")
+    return "\n".join(rows)
+
+
+@app.command("lag")
+def lag_cmd(
+    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (holds 000000/, ...).")],
+    video: Annotated[int, typer.Option(help="Trajectory number.")],
+    arms: Annotated[Optional[str], typer.Option(help="Comma-separated arms (default: all).")] = None,
+    max_lag: Annotated[int, typer.Option(help="Search lags -MAX..MAX frames.")] = 90,
+    write: Annotated[bool, typer.Option(
+        help="Write DATA/<video>/surgcalib_lag.json, which load_recording (and so calibrate/evaluate) then "
+             "applies by default.")] = False,
+    out: Annotated[Optional[Path], typer.Option(help="Write the lag file here instead.")] = None,
+) -> None:
+    """Estimate, per arm, the lag L (image frame n pairs with kinematics sample n + L) from the labels."""
+    from surgcalib.data import load_recording
+    from surgcalib.data.lag import estimate_lag
+    from surgcalib.data.lag_file import LAG_FILE_NAME, write_lag_file
+
+    arm_list = None if arms is None else [a.strip() for a in arms.split(",") if a.strip()]
+    try:
+        rec = load_recording(data, video, size=None, lag=0, arms=arm_list)
+        estimates = {arm: estimate_lag(rec, arm, max_lag=max_lag, progress=True) for arm in rec.arms}
+    except SurgcalibError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    for arm, est in estimates.items():
+        best = int(np.flatnonzero(est.lags == est.lag)[0])
+        verdict = "confident" if est.confident else "NOT confident (flat curve: check the data)"
+        typer.echo(f"{arm}: lag {est.lag:+d} frames ({est.lag / 30.0:+.2f} s at 30 fps), median residual "
+                   f"{est.score_px[best]:.2f} px, sharpness {est.sharpness:.2f}: {verdict}; "
+                   f"{est.n_frames_observed} labelled frames")
+        typer.echo(_curve(est.lags, est.score_px, est.lag))
+    if write or out is not None:
+        path = out if out is not None else rec.folder / LAG_FILE_NAME
+        write_lag_file(path, {a: e.lag for a, e in estimates.items()},
+                       {a: e.to_dict() for a, e in estimates.items()})
+        typer.echo(f"wrote {path}" + ("" if out is not None else " (load_recording applies it when lag is not given)"))
