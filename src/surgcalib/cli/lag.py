@@ -54,8 +54,8 @@ def lag_cmd(
     for arm, est in estimates.items():
         best = int(np.flatnonzero(est.lags == est.lag)[0])
         verdict = "confident" if est.confident else "NOT confident (flat curve: check the data)"
-        typer.echo(f"{arm}: lag {est.lag:+d} frames ({est.lag / 30.0:+.2f} s at 30 fps), median residual "
-                   f"{est.score_px[best]:.2f} px, sharpness {est.sharpness:.2f}: {verdict}; "
+        typer.echo(f"{arm}: lag {est.lag:+d} frames ({est.lag / 30.0:+.2f} s at 30 fps), residual "
+                   f"{est.score_px[best]:.2f} px RMS, sharpness {est.sharpness:.2f}: {verdict}; "
                    f"{est.n_frames_observed} labelled frames")
         typer.echo(_curve(est.lags, est.score_px, est.lag))
     if write or out is not None:

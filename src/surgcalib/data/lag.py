@@ -15,8 +15,10 @@ measured_cp frame is known from the kinematics alone:
 For each candidate lag one rigid ``T_cam_ref`` maps the reported points ``cp[n + L] · p_local`` of all
 frames onto the left-image labels: a PnP over every frame at once, initialised by Kabsch-Umeyama on the
 stereo-triangulated points (or SQPnP without right labels, so one camera suffices), refined by
-Levenberg-Marquardt with one trimming pass. Each fit is scored by its **median reprojection residual in
-the left image** (px), which stereo depth noise (several mm) does not enter. The lag with the smallest score wins. ``sharpness`` = best score outside ±3 frames of the
+Levenberg-Marquardt with trimming (points beyond 3x the median residual dropped). Each fit is scored by
+the **RMS reprojection residual of its inliers in the left image** (px), which stereo depth noise
+(several mm) does not enter. (The median was tried first: with whole-pixel labels it is too coarse to
+separate neighbouring lags at low resolution.) The lag with the smallest score wins. ``sharpness`` = best score outside ±3 frames of the
 winner / winner's score: near 1 means the curve is flat (no motion, no labels) and the lag is unreliable.
 """
 
@@ -51,7 +53,7 @@ class LagEstimate:
         arm: arm name.
         lag: the estimate (frames): image ``n`` ↔ kinematics ``n + lag``.
         lags: ``[K]`` candidates tried.
-        score_px: ``[K]`` median left-image residual (px) per candidate (NaN: too few frames paired).
+        score_px: ``[K]`` inlier RMS left-image residual (px) per candidate (NaN: too few frames paired).
         residual_mm: ``[K]`` median 3D residual (mm) of the fit vs the triangulated points (NaN: no stereo).
         n_pairs: ``[K]`` frames paired per candidate.
         sharpness: best score away from the winner / winner's score (≥ 1; larger = clearer minimum).
@@ -121,8 +123,8 @@ def _fit(src: np.ndarray, uv: np.ndarray, X: np.ndarray, cam) -> tuple[float, fl
 
     Initialised by Kabsch on the triangulated points ``X [P, 3]`` (NaN where the right label is
     missing) when there are enough, else by SQPnP; refined by Levenberg-Marquardt on the reprojection
-    error, once more after dropping points beyond 3x the median residual. Returns (median px, median mm
-    3D residual vs ``X``) or None when the fit fails.
+    error, once more after dropping points beyond 3x the median residual. Returns (inlier RMS px, median
+    mm 3D residual vs ``X``) or None when the fit fails.
     """
     stereo = np.isfinite(X).all(-1)
     K, dist = cam.K_left, cam.dist_left
@@ -148,7 +150,7 @@ def _fit(src: np.ndarray, uv: np.ndarray, X: np.ndarray, cam) -> tuple[float, fl
     R = cv2.Rodrigues(rvec)[0]
     pred = src @ R.T + tvec.reshape(3)
     mm = float(np.median(np.linalg.norm(pred[stereo] - X[stereo], axis=1))) * 1000.0 if stereo.any() else float("nan")
-    return float(np.median(err)), mm
+    return float(np.sqrt(np.mean(err[keep] ** 2))), mm
 
 
 def estimate_lag(recording: Recording, arm: str, max_lag: int = 90, progress: bool = False) -> LagEstimate:
