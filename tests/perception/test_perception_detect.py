@@ -23,10 +23,10 @@ def _constant_model(heat_bias: list[float], mask_class: int = 1) -> ModelFile:
     net = PerceptionNet(cfg).eval()
     with torch.no_grad():
         for head in (net.heat_head, net.offset_head, net.mask_head):
-            head[-1].weight.zero_()
-            head[-1].bias.zero_()
-        net.heat_head[-1].bias.copy_(torch.tensor(heat_bias))
-        net.mask_head[-1].bias[mask_class] = 5.0
+            head.weight.zero_()
+            head.bias.zero_()
+        net.heat_head.bias.copy_(torch.tensor(heat_bias))
+        net.mask_head.bias[mask_class] = 5.0
     return ModelFile(net, cfg)
 
 

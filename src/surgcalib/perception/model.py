@@ -164,14 +164,15 @@ class PerceptionNet(nn.Module):
             cin = cout
         self.decoder = nn.ModuleList(ups)
 
-        # one shared separable 3x3 layer per task, then a 1x1 projection
-        self.mask_head = nn.Sequential(SepConv(d, d), nn.Conv2d(d, N_CLASSES, 1))
-        self.heat_head = nn.Sequential(SepConv(d, d), nn.Conv2d(d, N_CHANNELS, 1))
-        self.offset_head = nn.Sequential(SepConv(d, d), nn.Conv2d(d, 2 * N_CHANNELS, 1))
+        # one shared separable 3x3 layer, then a 1x1 projection per task
+        self.head = SepConv(d, d)
+        self.mask_head = nn.Conv2d(d, N_CLASSES, 1)
+        self.heat_head = nn.Conv2d(d, N_CHANNELS, 1)
+        self.offset_head = nn.Conv2d(d, 2 * N_CHANNELS, 1)
         # focal-loss prior: start every heatmap near p = 0.01 so early training is stable
-        nn.init.constant_(self.heat_head[-1].bias, -math.log(99.0))
-        nn.init.zeros_(self.offset_head[-1].weight)
-        nn.init.zeros_(self.offset_head[-1].bias)
+        nn.init.constant_(self.heat_head.bias, -math.log(99.0))
+        nn.init.zeros_(self.offset_head.weight)
+        nn.init.zeros_(self.offset_head.bias)
 
     def forward(self, image: torch.Tensor) -> PerceptionOutput:
         """Args: image ``[B, 3, H, W]`` float in [0, 1]. Returns :class:`PerceptionOutput` (logits)."""
@@ -183,6 +184,7 @@ class PerceptionNet(nn.Module):
         x = feats[-1]
         for k, up in enumerate(self.decoder):
             x = up(x, feats[3 - k])
+        x = self.head(x)
         mask = self.mask_head(x)
         mask = F.interpolate(mask, size=image.shape[-2:], mode="bilinear", align_corners=False)
         heat = self.heat_head(x)

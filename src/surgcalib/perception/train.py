@@ -54,8 +54,8 @@ class PerceptionTrainConfig:
     """Std of the target Gaussians, in heatmap cells."""
     loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
-    frame_step: int = 2
-    """Use every ``frame_step``-th frame of each training video (neighbours are near-duplicates)."""
+    frame_step: int = 4
+    """Use every ``frame_step``-th frame of each training video (at 30 fps neighbours are near-duplicates)."""
     max_frames_per_video: int | None = None
     """Cap on frames per video (evenly spread); None = no cap."""
     seed: int = 0
