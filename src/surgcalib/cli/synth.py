@@ -42,6 +42,8 @@ def synth(
     seed: int = typer.Option(0, help="Random seed: the same seed writes the same bytes (videos aside)."),
     noise: str = typer.Option("realistic", help="Kinematic error: none | realistic | severe."),
     lag: int = typer.Option(0, help="Video/kinematics lag L: image frame n pairs with kinematics sample n + L."),
+    dots: str = typer.Option("exact", help="Keypoint dots: exact (at the keypoint table of docs/conventions.md) "
+                             "or jittered (shaft/wrist/pivot dots moved by sub-mm to mm, tips fixed)."),
 ) -> None:
     """Write digital-twin recordings: SurgPose files + masks_{left,right}/ + ground_truth.json."""
     from surgcalib.data.synth import write_twin
@@ -52,7 +54,7 @@ def synth(
         except ValueError:
             raise typer.BadParameter(f"--videos: expected e.g. 0-4 or 0,2, got {videos!r}") from None
         paths = write_twin(out, videos=vids, frames=frames, size=_size(size),
-                           arms=[a.strip() for a in arms.split(",") if a.strip()], seed=seed, noise=noise, lag=lag)
+                           arms=[a.strip() for a in arms.split(",") if a.strip()], seed=seed, noise=noise, lag=lag, dots=dots)
     except SurgcalibError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -177,6 +177,7 @@ class RayGrid:
         xn, yn: ``[H, W]`` undistorted normalised coordinates in the view frame.
         R_view_left, t_view_left: ``X_view = R X_left + t``.
         col_x, row_y: ``[W, 2]`` / ``[H, 2]`` min/max of xn per column and yn per row (culling).
+        r2: ``[H, W]`` float32 ``xn² + yn²`` (vignetting).
     """
 
     side: str
@@ -188,6 +189,7 @@ class RayGrid:
     t_view_left: np.ndarray
     col_x: np.ndarray
     row_y: np.ndarray
+    r2: np.ndarray
 
 
 def undistort_normalised(uv: np.ndarray, K: np.ndarray, dist: np.ndarray, iters: int = 30) -> np.ndarray:
@@ -223,4 +225,4 @@ def ray_grid(rig: StereoRig, side: str) -> RayGrid:
     col_x = np.stack([xn.min(0), xn.max(0)], -1)
     row_y = np.stack([yn.min(1), yn.max(1)], -1)
     return RayGrid(side=side, origin=origin, dirs=np.ascontiguousarray(dirs), xn=xn, yn=yn,
-                   R_view_left=R, t_view_left=t, col_x=col_x, row_y=row_y)
+                   R_view_left=R, t_view_left=t, col_x=col_x, row_y=row_y, r2=(xn**2 + yn**2).astype(np.float32))

@@ -176,7 +176,7 @@ def trajectory(arm: ArmSetup, psm: PSM, rig: StereoRig, tissue: Tissue, t_frames
     T_rcm_cam = inv_T(arm.T_cam_rcm)
     ts = _times(rng, t[0], t[-1], 0.9, 2.6)
     pts = []
-    u_lo, u_hi = (0.30, 0.90) if arm.side > 0 else (0.10, 0.70)
+    u_lo, u_hi = (0.40, 0.92) if arm.side > 0 else (0.08, 0.60)
     while len(pts) < len(ts):
         u, v = rng.uniform(u_lo, u_hi) * W, rng.uniform(0.15, 0.85) * H
         ray = np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])

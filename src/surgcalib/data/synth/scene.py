@@ -160,9 +160,13 @@ class Scene:
             self._paint_dots(arms, own, p, alb, ks)
             E, nl, nh, nv = self._light_terms(p, n, grid.origin)
             fres = refl * (0.6 + 0.4 * (1.0 - np.clip(nv, 0.0, 1.0)) ** 2)
+            # mirror direction of the view ray: metal shows the lit tissue ahead, darkness behind
+            vv = v / np.linalg.norm(v, axis=1, keepdims=True)
+            r_fwd = (2.0 * nv[:, None] * n - vv) @ grid.R_view_left[2]
+            env = 0.15 + 0.85 * np.clip(r_fwd, 0.0, 1.0) ** 0.7
             col = (alb * (E * np.clip(nl, 0.0, 1.0))[:, None]
                    + (E * ks * np.clip(nh, 0.0, 1.0) ** sh)[:, None]
-                   + fres[:, None] * self.tissue_mean[None] * (0.4 + 0.6 * np.clip(nv, 0, 1))[:, None]
+                   + (fres * env)[:, None] * self.tissue_mean[None]
                    + 0.03 * alb)
             out.reshape(-1, 3)[idx] = col.astype(np.float32)
             labels = np.array([arm.label for arm in arms], np.uint8)
@@ -230,27 +234,22 @@ def finish(view: View, grid: RayGrid, arms: list[ArmState], side: str, imp: Impe
     s0, s1 = imp.sharp_px * scale, imp.defocus_px * scale
     sharp = cv2.GaussianBlur(img, (0, 0), s0)
     soft = cv2.GaussianBlur(img, (0, 0), s1)
-    w = np.clip(np.abs(1.0 / view.depth - 1.0 / imp.focus_depth) / (1.0 / 0.06 - 1.0 / imp.focus_depth), 0, 1)
-    w = cv2.GaussianBlur(w.astype(np.float32), (0, 0), 2.0 * scale)
-    img = sharp * (1 - w[..., None]) + soft * w[..., None]
+    inv = (1.0 / view.depth).astype(np.float32)
+    w = np.clip(np.abs(inv - 1.0 / imp.focus_depth) * (1.0 / (1.0 / 0.06 - 1.0 / imp.focus_depth)), 0, 1)
+    w = cv2.GaussianBlur(w, (0, 0), 2.0 * scale)[..., None]
+    img = sharp + (soft - sharp) * w
     for arm in arms:
         mv = None if arm.image_motion is None else arm.image_motion.get(side)
         if mv is None or np.hypot(*mv) < 0.75:
             continue
         img = _motion_blur(img, view.mask == arm.label, np.asarray(mv, float))
-    r2 = grid.xn**2 + grid.yn**2
-    img = img * (1.0 / (1.0 + imp.vignette * r2 / 0.12))[..., None].astype(np.float32)
-    img = np.maximum(img, 0.0)
-    sd = np.sqrt(imp.read_noise**2 + imp.shot_noise * img)
+    img *= (1.0 / (1.0 + (imp.vignette / 0.12) * grid.r2))[..., None]
+    np.maximum(img, 0.0, out=img)
+    sd = cv2.sqrt(imp.shot_noise * img + imp.read_noise**2)
     img += rng.standard_normal(img.shape, dtype=np.float32) * sd
-    idx = np.clip(img * (_LUT_SIZE / _LUT_MAX), 0, _LUT_SIZE - 1).astype(np.int32)
-    return _TONE_LUT[idx]
-
-
-#: Tone curve (soft highlight roll-off, then display gamma) as a look-up table over linear [0, _LUT_MAX].
-_LUT_SIZE, _LUT_MAX = 8192, 4.0
-_TONE_LUT = np.clip(255.0 * (1.0 - np.exp(-1.6 * np.linspace(0, _LUT_MAX, _LUT_SIZE))) ** (1 / 2.2) + 0.5,
-                    0, 255).astype(np.uint8)
+    np.maximum(img, 0.0, out=img)
+    tone = 1.0 - cv2.exp(img * -1.6)  # soft highlight roll-off
+    return cv2.convertScaleAbs(cv2.pow(tone, 1 / 2.2), alpha=255.0)
 
 
 def _motion_blur(img: np.ndarray, region: np.ndarray, motion: np.ndarray) -> np.ndarray:

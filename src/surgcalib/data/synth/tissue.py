@@ -15,7 +15,6 @@ import numpy as np
 
 from surgcalib.data.synth.camera import RayGrid
 
-_N = 1024            # texels per side
 _HALF = 0.17         # half-extent of the texture square (m)
 
 
@@ -24,12 +23,14 @@ class Tissue:
     """A height field with texture maps on the square ``[-_HALF, _HALF]^2`` of the left camera's (x, y).
 
     Attributes:
+        n: texels per side.
         height: ``[N, N]`` float32 depth z (m) of the surface at each texel.
         albedo: ``[N, N, 3]`` float32 linear RGB albedo.
         wet: ``[N, N]`` float32 specular strength.
         depth_range: ``(min, max)`` of ``height`` over the texture (m).
     """
 
+    n: int
     height: np.ndarray
     albedo: np.ndarray
     wet: np.ndarray
@@ -37,7 +38,7 @@ class Tissue:
 
     def texel(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Texel coordinates (float32 maps for ``cv2.remap``) of metric ``(x, y)``."""
-        s = (_N - 1) / (2 * _HALF)
+        s = (self.n - 1) / (2 * _HALF)
         return ((x + _HALF) * s).astype(np.float32), ((y + _HALF) * s).astype(np.float32)
 
     def sample(self, img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -74,9 +75,11 @@ def _fbm(rng: np.random.Generator, n: int, base: int, octaves: int, gain: float 
     return out / tot
 
 
-def make_tissue(rng: np.random.Generator, near: float = 0.19, far: float = 0.26) -> Tissue:
-    """Draw a tissue surface: a tilted plane at depth ``near..far`` (m at the image centre) plus relief."""
-    n = _N
+def make_tissue(rng: np.random.Generator, near: float = 0.19, far: float = 0.26, n: int = 1024) -> Tissue:
+    """Draw a tissue surface: a tilted plane at depth ``near..far`` (m at the image centre) plus relief.
+
+    ``n`` texels per side over 0.34 m; the random draws do not depend on ``n`` (same seed, same tissue).
+    """
     ax = np.linspace(-_HALF, _HALF, n, dtype=np.float32)
     X, Y = np.meshgrid(ax, ax)
     z0 = rng.uniform(near, far)
@@ -95,23 +98,24 @@ def make_tissue(rng: np.random.Generator, near: float = 0.19, far: float = 0.26)
     fine = 1.0 + 0.25 * _fbm(rng, n, 48, 3) + 0.15 * np.abs(_fbm(rng, n, 160, 2))
     alb = alb * fine[..., None]
     vessels = np.zeros((n, n), np.float32)
+    k = n / 1024.0  # vessels are drawn in texels: keep their metric size
     for _ in range(int(rng.integers(10, 22))):
-        p = rng.uniform(0, n, 2)
+        p = rng.uniform(0, 1, 2) * n
         ang = rng.uniform(0, 2 * np.pi)
         pts = []
         for _ in range(int(rng.integers(15, 50))):
             pts.append(p.copy())
             ang += rng.normal(0, 0.25)
-            p = p + 8.0 * np.array([np.cos(ang), np.sin(ang)])
+            p = p + 8.0 * k * np.array([np.cos(ang), np.sin(ang)])
         cv2.polylines(vessels, [np.array(pts, np.int32)], False, float(rng.uniform(0.5, 1.0)),
-                      thickness=int(rng.integers(1, 4)), lineType=cv2.LINE_AA)
-    vessels = cv2.GaussianBlur(vessels, (0, 0), 1.2)
+                      thickness=max(1, int(round(int(rng.integers(1, 4)) * k))), lineType=cv2.LINE_AA)
+    vessels = cv2.GaussianBlur(vessels, (0, 0), 1.2 * k)
     vcol = np.array([0.30, 0.03, 0.06], np.float32)
     alb = alb * (1 - 0.6 * vessels[..., None]) + vcol * 0.6 * vessels[..., None]
     crevice = np.clip(-relief / 0.01, 0.0, 1.0)
     alb = alb * (1 - 0.35 * crevice[..., None])
-    wet = np.clip(2.5 * _fbm(rng, n, 40, 3) - 0.2, 0.0, 1.0) * (1 - 0.5 * f)
-    return Tissue(height=height, albedo=np.ascontiguousarray(alb, dtype=np.float32), wet=wet.astype(np.float32),
+    wet = np.clip(2.5 * _fbm(rng, n, 24, 3) - 0.2, 0.0, 1.0) * (1 - 0.5 * f)
+    return Tissue(n=n, height=height, albedo=np.ascontiguousarray(alb, dtype=np.float32), wet=wet.astype(np.float32),
                   depth_range=(float(height.min()), float(height.max())))
 
 
@@ -135,8 +139,8 @@ def view_tissue(tissue: Tissue, grid: RayGrid, iters: int = 12) -> TissueView:
         z = tissue.depth_at(p[..., 0], p[..., 1])
         t = (z - o[2]) / d[..., 2]
     p = o + t[..., None] * d
-    s = (2 * _HALF) / (_N - 1)
-    gy, gx = np.gradient(cv2.GaussianBlur(tissue.height, (0, 0), 1.5).astype(np.float64), s)
+    s = (2 * _HALF) / (tissue.n - 1)
+    gy, gx = np.gradient(cv2.GaussianBlur(tissue.height, (0, 0), 3.0 * tissue.n / 1024).astype(np.float64), s)
     hx = tissue.sample(gx.astype(np.float32), p[..., 0], p[..., 1]).astype(np.float64)
     hy = tissue.sample(gy.astype(np.float32), p[..., 0], p[..., 1]).astype(np.float64)
     n = np.stack([hx, hy, -np.ones_like(hx)], -1)  # outward (towards the camera) of z - h(x, y) = 0

@@ -50,6 +50,9 @@ class Session:
         arms: per arm its placement and true hand-eye transform.
         errors: per arm its kinematic error model.
         psm: the kinematic model (Classic PSM + LND 400006).
+        dots: "exact" (dots at the keypoint table of docs/conventions.md) or "jittered".
+        dot_offsets: per arm ``[7, 3]`` offset of each painted dot from its table position, in the
+            keypoint's own frame (zero when exact; tips never move).
     """
 
     seed: int
@@ -60,13 +63,36 @@ class Session:
     arms: dict[str, ArmSetup]
     errors: dict[str, ErrorModel]
     psm: PSM
+    dots: str = "exact"
+    dot_offsets: dict[str, np.ndarray] = field(default_factory=dict)
     imperfections: Imperfections = field(default_factory=Imperfections)
     labels: LabelStyle = field(default_factory=LabelStyle)
 
 
+DOTS = ("exact", "jittered")
+#: Frame of each keypoint (index 0..6) in the FK output: DH frame number or a jaw part.
+_KP_FRAME = (4, 5, 6, "jaw_left", "jaw_right", 5, 4)
+
+
+def _dot_offsets(rng: np.random.Generator) -> np.ndarray:
+    """Painted-dot offsets ``[7, 3]`` (m, keypoint frames): a real instrument's dots are not where a
+    model puts them. Shaft dots turn about the shaft (sigma 10 deg) and slide along it (0.5 mm); wrist dots
+    slide on their face (0.4 mm); the pivot dot 0.15 mm; the tips are fixed by the geometry."""
+    off = np.zeros((7, 3))
+    for k, x in ((0, 0.004), (6, -0.004)):
+        a = rng.normal(0.0, np.radians(10.0))
+        off[k] = [x * np.cos(a) - x, x * np.sin(a), rng.normal(0.0, 0.0005)]
+    for k in (1, 5):
+        off[k] = [rng.normal(0.0, 0.0004), 0.0, rng.normal(0.0, 0.0004)]
+    off[2] = [rng.normal(0.0, 0.00015), rng.normal(0.0, 0.00015), 0.0]
+    return off
+
+
 def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequence[str] = ARMS,
-                 noise: str = "realistic") -> Session:
-    """Draw a session: camera, tissue, arm placements, error models (all from ``seed``)."""
+                 noise: str = "realistic", dots: str = "exact") -> Session:
+    """Draw a session: camera, tissue, arm placements, error models, dot positions (all from ``seed``)."""
+    if dots not in DOTS:
+        raise SurgcalibError(f"dots must be one of {', '.join(DOTS)}, got {dots!r}")
     if noise not in LEVELS:
         raise SurgcalibError(f"noise must be one of {', '.join(LEVELS)}, got {noise!r}")
     bad = [a for a in arms if a not in ARMS]
@@ -77,14 +103,18 @@ def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequen
         raise SurgcalibError(f"size must be at least 64x64, got {W}x{H}")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0]))
     rig = ini_rig(surgpose_rig((W, H), rng))
-    tissue = make_tissue(rng)
+    tissue = make_tissue(rng, n=int(np.clip(2 ** np.ceil(np.log2(1.6 * W)), 512, 2048)))  # ~1 texel per pixel
     psm = PSM.classic_lnd()
     depth = rng.uniform(0.10, 0.14)
     setups = {a: setup_arm(a, psm, rig, rng, depth) for a in ARMS}
     errs = {a: sample_error_model(noise, rng) for a in ARMS}
+    offsets = {a: _dot_offsets(rng) for a in ARMS}
+    if dots == "exact":
+        offsets = {a: np.zeros((7, 3)) for a in ARMS}
     scene = Scene(rig, tissue)
     return Session(seed=seed, noise=noise, size=(W, H), rig=rig, scene=scene,
-                   arms={a: setups[a] for a in arms}, errors={a: errs[a] for a in arms}, psm=psm)
+                   arms={a: setups[a] for a in arms}, errors={a: errs[a] for a in arms}, psm=psm,
+                   dots=dots, dot_offsets={a: offsets[a] for a in arms})
 
 
 @dataclass
@@ -93,7 +123,7 @@ class VideoTruth:
 
     Attributes:
         q, jaw: true joints ``[N, 6]`` / jaw ``[N]`` at image frames 0..N-1.
-        keypoints: ``[N, 7, 3]`` true keypoints in the left camera (m).
+        keypoints: ``[N, 7, 3]`` true (painted-dot) keypoints in the left camera (m): what is labelled.
         parts: ``[N, 4, 4, 4]`` true part frames in the left camera.
         T_cam_tip: ``[N, 4, 4]`` true end-effector frame in the left camera.
         shaft_len: ``[N]`` visible shaft length (m).
@@ -126,7 +156,13 @@ def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> d
         fk = forward(session.psm, q_all[img], jaw_all[img])
         T = arm.T_cam_rcm
         parts = np.einsum("ij,npjk->npik", T, fk["parts"])
-        kp = fk["keypoints"] @ T[:3, :3].T + T[:3, 3]
+        kp = fk["keypoints"]
+        off = session.dot_offsets[name]
+        for k, fr in enumerate(_KP_FRAME):
+            if np.any(off[k]):
+                Rk = fk["frames"][:, fr, :3, :3] if isinstance(fr, int) else fk["parts"][:, 2 if fr == "jaw_left" else 3, :3, :3]
+                kp[:, k] += Rk @ off[k]
+        kp = kp @ T[:3, :3].T + T[:3, 3]
         fk_rep = forward(session.psm, qr_all[kin], jr_all[kin])
         out[name] = VideoTruth(q=q_all[img], jaw=jaw_all[img], keypoints=kp, parts=parts,
                                T_cam_tip=np.einsum("ij,njk->nik", T, fk["T_rcm_tip"]),
@@ -232,6 +268,7 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
         t = truth[a]
         arms[a] = arm.to_dict() | {
             "error_model": session.errors[a].to_dict(),
+            "dot_offsets": session.dot_offsets[a].tolist(),
             "lag": lag,
             "frames": {
                 "joints": t.q.tolist(), "jaw": t.jaw.tolist(), "keypoints_cam": t.keypoints.tolist(),
@@ -249,6 +286,9 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
         "ini_R_convention": INI_R_CONVENTION,
         "arms": arms,
         "kinematic_model": "Classic PSM + LND 400006 (surgcalib.kinematics.PSM.classic_lnd)",
+        "dots": session.dots,
+        "dot_offsets_note": "per arm, offset (m) of each painted dot (ids 1..7 / 8..14) from the keypoint table "
+                            "of docs/conventions.md, in that keypoint's frame; keypoints_cam include it",
         "bbox_objects": {f"obj{i + 1}": a for i, a in enumerate(session.arms)},
         "labels": {"sigma_px": session.labels.sigma_px, "first_frame_factor": session.labels.first_frame_factor,
                    "swap_rate": session.labels.swap_rate, "swapped_left": swapped["left"],
@@ -259,7 +299,7 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
 
 def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
                arms: Sequence[str] = ARMS, seed: int = 0, noise: str = "realistic", lag: int = 0,
-               progress: bool = True) -> list[Path]:
+               dots: str = "exact", progress: bool = True) -> list[Path]:
     """Write twin recordings ``OUT/<video:06d>/`` (module docstring) and return their folders.
 
     Args:
@@ -271,6 +311,9 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         seed: the same seed writes the same bytes (videos aside: encoders may differ).
         noise: kinematic error level, one of ``none``, ``realistic``, ``severe``.
         lag: image frame ``n`` pairs with kinematics sample ``n + lag``.
+        dots: "exact" paints the keypoint dots at the keypoint table of docs/conventions.md; "jittered"
+            moves the shaft/wrist/pivot dots by a real instrument's sub-millimetre to millimetre amounts
+            (the tips never move), so that a calibration cannot rely on the table being exact.
         progress: show a tqdm bar.
     """
     videos = list(videos)
@@ -282,7 +325,7 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         raise SurgcalibError(f"|lag| must be smaller than the number of frames ({frames}), got {lag}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    session = make_session(seed, tuple(size), tuple(arms), noise)
+    session = make_session(seed, tuple(size), tuple(arms), noise, dots)
     paths = []
     with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
         for v in videos:
