@@ -95,12 +95,3 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
     res[cand] = np.linalg.norm(p_base[cand] @ T[:3, :3].T + T[:3, 3] - p_cam[cand], axis=1)
     rms = float(np.sqrt(np.average(res[inl] ** 2, weights=w[inl])))
     return HandEyeFit(T, res, inl, rms, float(thr), it)
-
-
-DVRK_FROM_OPENCV = np.diag([-1.0, -1.0, 1.0, 1.0])
-"""``T_dvrkcam_cvcam``: the dVRK camera convention (x left, y up) from OpenCV's (x right, y down)."""
-
-
-def dvrk_base_frame(T_cam_base: np.ndarray) -> np.ndarray:
-    """The dVRK-style ``base_frame`` of an arm: ``diag(-1, -1, 1, 1) @ T_cam_base`` (docs/conventions.md)."""
-    return DVRK_FROM_OPENCV @ np.asarray(T_cam_base, dtype=np.float64)

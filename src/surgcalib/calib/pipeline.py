@@ -68,6 +68,7 @@ class ArmResult:
         fit: the hand-eye fit (residuals, inliers over the N frames).
         rcm: stage -> :class:`RCMEstimate` ("init", "phase1", "phase2"; residuals over the used frames).
         shaft: stage -> ``[n_used, 4, 4]`` T_cam_shaft after that stage.
+        pivots: stage -> ``[n_used, 3]`` jaw-pivot positions in the camera after that stage.
         terms: final per-frame loss terms and IoU over the used frames.
         history: phase -> per-epoch/iteration records; ``iterations``: phase-2 iterations per used frame.
         timings: stage -> seconds; ``renders``: number of frame renders.
@@ -83,6 +84,7 @@ class ArmResult:
     fit: HandEyeFit
     rcm: dict[str, RCMEstimate] = field(default_factory=dict)
     shaft: dict[str, np.ndarray] = field(default_factory=dict)
+    pivots: dict[str, np.ndarray] = field(default_factory=dict)
     terms: dict[str, np.ndarray] = field(default_factory=dict)
     history: dict[str, list] = field(default_factory=dict)
     iterations: np.ndarray | None = None
@@ -101,12 +103,16 @@ class CalibrationResult:
     mask_source: str
     camera: dict[str, Any]
     timings: dict[str, float] = field(default_factory=dict)
+    failed: dict[str, str] = field(default_factory=dict)
+    """arm -> why it could not be calibrated (it is left out of the calibration)."""
 
     def to_calibration(self) -> Calibration:
         """The ``calibration.json`` content (docs/calibration-format.md)."""
         cal = Calibration.from_transforms({a: r.T_cam_base for a, r in self.arms.items()},
                                           method=self.config.method,
                                           keypoints=self.keypoint_source, masks=self.mask_source)
+        if self.failed:
+            cal.extra["failed_arms"] = dict(self.failed)
         for name, r in self.arms.items():
             extra = cal.arms[name].extra
             extra["n_frames_tried"] = int(len(r.frames))
@@ -251,6 +257,7 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
     p_cam = np.full((len(frames), 3), np.nan)
     result_kw: dict[str, Any] = {}
     renders = int(state.get("renders", 0))
+    done_state: dict[str, Any] = {"init": init}
     if cfg.method == "pnp-kabsch":
         p_cam[sel] = pivots_init
         cand, weights = sel, None
@@ -263,6 +270,7 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
         problem.n_renders = renders
         n = len(obs)
         shaft = {"init": init.T_cam_shaft[sel]}
+        pivots = {"init": pivots_init}
         t0 = time.perf_counter()
         rcm0 = estimate_rcm(init.T_cam_shaft[sel], threshold=cfg.rcm_threshold, max_iters=cfg.rcm_max_iters)
         timings["rcm_init"] = time.perf_counter() - t0
@@ -286,18 +294,24 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
             history["phase1"] = ph1.history
             rcm1 = ph1.rcm
             shaft["phase1"] = problem.shaft_poses(x).numpy()
+            pivots["phase1"] = problem.pivots(x).numpy()
             rcms["phase1"] = rcm1
             t0 = time.perf_counter()
             ph2 = run_phase2(problem, x, cfg, rcm1, desc=f"{arm} phase 2")
             timings["phase2"] = time.perf_counter() - t0
             history["phase2"] = ph2.history
-            save("phase2", init=init, x=x.clone(), rcm=rcm1, shaft_phase1=shaft["phase1"],
-                 history=history, iterations=ph2.iterations, renders=problem.n_renders)
             iterations = ph2.iterations
+            done_state = dict(init=init, x=x.clone(), rcm=rcm1, shaft_phase1=shaft["phase1"],
+                              pivots_phase1=pivots["phase1"], history=history, iterations=iterations,
+                              renders=problem.n_renders)
+            save("phase2", **done_state)
         else:
+            done_state = {k: state[k] for k in ("init", "x", "rcm", "shaft_phase1", "pivots_phase1",
+                                                 "history", "iterations", "renders")}
             x = state["x"].clone()
             rcm1 = state["rcm"]
             shaft["phase1"] = state["shaft_phase1"]
+            pivots["phase1"] = state["pivots_phase1"]
             rcms["phase1"] = rcm1
             history = state["history"]
             iterations = state["iterations"]
@@ -315,20 +329,21 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
         with torch.no_grad():
             alpha = problem.render(torch.as_tensor(pick), x[pick]).alpha.numpy()
         overlays = {int(obs.frames[i]): a for i, a in zip(pick, alpha)}
-        p_cam[sel] = problem.pivots(x).numpy()
+        pivots["phase2"] = problem.pivots(x).numpy()
+        p_cam[sel] = pivots["phase2"]
         cand = sel.copy()
         iou = np.full(len(frames), np.nan)
         iou[sel] = terms["iou"]
         cand &= np.nan_to_num(iou) >= cfg.min_iou
         weights = np.where(np.isfinite(iou), iou, 0.0) if cfg.kabsch_weighting == "iou" else None
         renders = problem.n_renders
-        result_kw = dict(rcm=rcms, shaft=shaft, terms=terms, history=history, iterations=iterations,
+        result_kw = dict(rcm=rcms, shaft=shaft, pivots=pivots, terms=terms, history=history, iterations=iterations,
                          overlays=overlays)
     t0 = time.perf_counter()
     fit = fit_hand_eye(p_base, p_cam, candidates=cand, weights=weights, mad_k=cfg.kabsch_mad_k,
                        context=f"{arm} hand-eye")
     timings["handeye"] = time.perf_counter() - t0
-    save("done", init=init, T_cam_base=fit.T_cam_base, renders=renders)
+    save("done", **{**done_state, "T_cam_base": fit.T_cam_base, "renders": renders})
     return ArmResult(arm, fit.T_cam_base, frames, init, sel, p_cam, p_base, fit, timings=timings,
                      renders=renders, **result_kw)
 
@@ -376,16 +391,23 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
     t_all = time.perf_counter()
     if model is None and cfg.method == "surgcalib":
         model = default_model(cfg)
+    failed: dict[str, str] = {}
     for arm in tqdm(arms, desc="arms", unit="arm", leave=False):
         inputs = arm_inputs(recording, arm, kp_left)
         use = idx[inputs.valid[idx]]
-        if len(use) < 3:
-            raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
-        results[arm] = calibrate_arm(recording, inputs, use, cfg, psm, K_work, work_size, model=model,
-                                     out=Path(out) if out else None, resume=resume, mask_fn=mask_fn)
+        try:
+            if len(use) < 3:
+                raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
+            results[arm] = calibrate_arm(recording, inputs, use, cfg, psm, K_work, work_size, model=model,
+                                         out=Path(out) if out else None, resume=resume, mask_fn=mask_fn)
+        except DataError as exc:  # one arm out of view must not sink the other
+            failed[arm] = str(exc)
+    if not results:
+        raise DataError(f"{recording.folder}: no arm could be calibrated: " +
+                        "; ".join(failed.values()))
     cam_info = {"K_left_working": K_work.tolist(), "working_size": list(work_size), "undistorted": True}
     return CalibrationResult(results, cfg, keypoint_source, mask_source, cam_info,
-                             {"total": time.perf_counter() - t_all})
+                             {"total": time.perf_counter() - t_all}, failed)
 
 
 def _work_size(recording) -> tuple[int, int]:

@@ -68,5 +68,7 @@ def calibrate_cmd(
                    f"(PnP failures {r.init.failures or 'none'}), {int(r.fit.inliers.sum())} hand-eye inliers, "
                    f"Kabsch rms {r.fit.rms * 1e3:.2f} mm, t = [{t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}] mm, "
                    f"{r.renders} renders, {sum(r.timings.values()):.0f} s")
+    for arm, why in res.result.failed.items():
+        typer.echo(f"{arm}: NOT calibrated: {why}")
     typer.echo(f"wrote {res.calibration}, {', '.join(str(p) for p in res.dvrk_snippets.values())} "
                f"and {res.diagnostics}/")

@@ -1,0 +1,140 @@
+"""Calibration benchmark (issue 7): twin recordings with realistic kinematic error, calibrate on video 0,
+evaluate on the other videos, both arms, several seeds: surgcalib vs pnp-kabsch vs the oracle floor,
+plus wall time per stage and render counts. Writes ``benchmarks/results/calib.md`` (and a JSON beside).
+
+Full protocol: ``python benchmarks/calib.py --seeds 0,1,2 --videos 5 --frames 1000 --stride 5``.
+On the shared 2-core machine a reduced run is what fits; the results file records the exact command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.run import run_calibration
+from surgcalib.data.synth import write_twin
+from surgcalib.eval.evaluate import compare
+
+KEYS = ("tip_2d_px_mean", "tip_2d_px_median", "tip_2d_mm_mean", "tip_3d_mm_mean", "tip_3d_mm_median",
+        "tip_3d_true_mm_mean")
+
+
+def run_seed(seed: int, args, work: Path, cfg_over: dict) -> dict:
+    root = work / f"twin_seed{seed}"
+    if not (root / f"{args.videos - 1:06d}" / "ground_truth.json").is_file():
+        write_twin(root, videos=range(args.videos), frames=args.frames, size=(640, 512), seed=seed,
+                   noise="realistic")
+    frames = f"0:{args.frames}:{args.stride}"
+    cals, timing = {}, {}
+    for method in args.methods.split(","):
+        t0 = time.perf_counter()
+        cfg = CalibConfig(method=method, seed=seed, **cfg_over)
+        res = run_calibration(root, 0, work / f"seed{seed}_{method}", config=cfg, frames=frames, plots=False)
+        timing[method] = {"wall_s": time.perf_counter() - t0,
+                          "arms": {a: {"stages_s": r.timings, "renders": r.renders,
+                                       "frames": int(len(r.frames)), "used": int(r.used.sum()),
+                                       "inliers": int(r.fit.inliers.sum())}
+                                   for a, r in res.result.arms.items()},
+                          "failed": res.result.failed}
+        cals[method] = res.calibration
+    evs = compare(root, cals, videos=list(range(1, args.videos)), out=work / f"seed{seed}_report", plots=False,
+                  progress=False)
+    out = {"timing": timing, "methods": {}, "oracle": {}}
+    for name, ev in evs.items():
+        m = ev.metrics
+        out["methods"][name] = {arm: {**{k: m[arm]["overall"][k] for k in KEYS},
+                                      "rot_deg": m["T_error"][arm]["rotation_deg"],
+                                      "trans_mm": m["T_error"][arm]["translation_mm_at_centroid"]}
+                                for arm in m["T_error"]}
+        out["oracle"] = {arm: {k: m["oracle"][arm]["overall"][k] for k in KEYS} for arm in m["T_error"]}
+    return out
+
+
+def table(per_seed: dict[int, dict]) -> list[str]:
+    seeds = sorted(per_seed)
+    arms = sorted(next(iter(per_seed.values()))["oracle"])
+    methods = list(next(iter(per_seed.values()))["methods"])
+    lines = ["| arm | method | 2D px mean | 2D px median | 3D mm mean | 3D mm median | 3D vs truth mm | "
+             "R err deg | t err mm (centroid) |", "|---" * 9 + "|"]
+
+    def cell(vals):
+        v = np.array([x for x in vals if x is not None], dtype=float)
+        return "–" if v.size == 0 else (f"{v.mean():.2f}" if v.size == 1 else f"{v.mean():.2f} ± {v.std():.2f}")
+
+    for arm in arms:
+        for name in methods + ["oracle floor"]:
+            src = [per_seed[s]["oracle"][arm] if name == "oracle floor" else per_seed[s]["methods"][name].get(arm)
+                   for s in seeds]
+            src = [x for x in src if x is not None]
+            if not src:
+                continue
+            row = [arm, name] + [cell([x[k] for x in src]) for k in KEYS[:5]] + [cell([x[KEYS[5]] for x in src])]
+            row += ["0", "0"] if name == "oracle floor" else [cell([x["rot_deg"] for x in src]),
+                                                              cell([x["trans_mm"] for x in src])]
+            lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def timing_table(per_seed: dict[int, dict]) -> list[str]:
+    lines = ["| seed | method | arm | frames (used / inliers) | renders | stage seconds |", "|---" * 6 + "|"]
+    for s, r in sorted(per_seed.items()):
+        for method, t in r["timing"].items():
+            for arm, a in t["arms"].items():
+                st = ", ".join(f"{k} {v:.0f}" for k, v in a["stages_s"].items() if v >= 0.5) or "< 1 s"
+                lines.append(f"| {s} | {method} | {arm} | {a['frames']} ({a['used']} / {a['inliers']}) | "
+                             f"{a['renders']} | {st} |")
+            for arm, why in t["failed"].items():
+                lines.append(f"| {s} | {method} | {arm} | failed: {why} | | |")
+    return lines
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--videos", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--stride", type=int, default=5)
+    ap.add_argument("--methods", default="surgcalib,pnp-kabsch")
+    ap.add_argument("--config", default="{}", help="JSON CalibConfig overrides")
+    ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir)")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "calib.md")
+    args = ap.parse_args()
+    cfg_over = json.loads(args.config)
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_calib_"))
+    per_seed = {}
+    t0 = time.perf_counter()
+    for s in (int(v) for v in args.seeds.split(",")):
+        per_seed[s] = run_seed(s, args, work, cfg_over)
+    wall = time.perf_counter() - t0
+    cmd = "python benchmarks/calib.py " + " ".join(sys.argv[1:])
+    text = ["# Calibration benchmark (issue 7)", "",
+            f"- Command: `{cmd}`", f"- Machine: 2-core CPU, no GPU (shared with other jobs: wall times are "
+            f"upper bounds); date {dt.date.today().isoformat()}",
+            f"- Twin: {args.videos} videos x {args.frames} frames at 640x512, realistic kinematic error; "
+            f"calibrate on video 0 (every {args.stride}th frame), evaluate on videos 1-{args.videos - 1}; "
+            f"seeds {args.seeds}; config overrides {cfg_over or 'none'}",
+            "- Keypoints: the twin's labels of video 0; masks: the twin's masks_left.",
+            f"- Total wall time {wall / 60:.1f} min", "",
+            "## Accuracy (mean ± std over seeds; evaluation videos pooled per seed)", ""] + table(per_seed)
+    text += ["", "## Time per stage", ""] + timing_table(per_seed)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write("\n".join(text) + "\n")
+    os.replace(tmp, args.out)
+    args.out.with_suffix(".json").write_text(json.dumps(per_seed, indent=1, default=float))
+    print("\n".join(text))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

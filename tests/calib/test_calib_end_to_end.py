@@ -1,0 +1,83 @@
+"""End to end on the twin fixture with a shrunken config: beats the naive transform, near the truth,
+and a killed run resumes from its checkpoint to the same answer."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import surgcalib.calib.pipeline as pipeline
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.run import run_calibration
+from surgcalib.data import load_recording, read_calibration
+from surgcalib.kinematics import PSM
+
+SMALL = dict(render_size=(160, 128), n_gaussians=1000, phase1_epochs=2, phase1_steps=3,
+             phase2_max_iters=4, phase2_patience=2, batch_size=12, threads=1)
+
+
+def _true_pivots(root, arm):
+    gt = json.loads((root / "000000" / "ground_truth.json").read_text())["arms"][arm]
+    q = torch.tensor(gt["frames"]["joints"])
+    jaw = torch.tensor(gt["frames"]["jaw"])
+    T = torch.tensor(gt["T_cam_rcm"]) @ PSM.classic_lnd().forward(q, jaw).T_rcm_tip
+    return T[:, :3, 3].numpy()
+
+
+@pytest.fixture(scope="module")
+def run(twin_recording, tmp_path_factory):
+    out = tmp_path_factory.mktemp("calib_e2e")
+    res = run_calibration(twin_recording, 0, out, config=CalibConfig(**SMALL), size=(320, 256),
+                          frames="0:24:2", plots=True)
+    return out, res
+
+
+def test_end_to_end_beats_naive_and_is_near_truth(twin_recording, run):
+    out, res = run
+    cal = read_calibration(out / "calibration.json")
+    rec = load_recording(twin_recording, 0, size=(320, 256))
+    # PSM3's tips are occluded on most frames of this short fixture: it may fail, but then says why
+    assert "PSM1" in res.result.arms
+    for arm, why in res.result.failed.items():
+        assert arm == "PSM3" and "PnP" in why and arm not in cal.arms
+    for arm in res.result.arms:
+        true = _true_pivots(twin_recording, arm)
+        rep = rec.cp[arm][:, :3, 3]
+        T = cal.arms[arm].T_cam_base
+        err = np.linalg.norm(rep @ T[:3, :3].T + T[:3, 3] - true, axis=1)
+        naive = np.linalg.norm(rep - true, axis=1)
+        assert err.mean() < 0.5 * naive.mean(), (arm, err.mean(), naive.mean())
+        assert err.mean() < 0.015, (arm, err.mean())  # generous: the twin's floor is a few mm
+        np.testing.assert_allclose(cal.arms[arm].dvrk_base_frame, np.diag([-1, -1, 1, 1.0]) @ T)
+        r = res.result.arms[arm]
+        assert r.renders > 0 and set(r.rcm) >= {"init", "phase1", "phase2"}
+    diag = out / "diagnostics"
+    for name in ("summary.json", "config.json", "frames_PSM1.csv", "trajectory_PSM1.png", "rcm_PSM1.png",
+                 "overlay_PSM1.png"):
+        assert (diag / name).is_file(), name
+    assert "labels" in json.loads((diag / "summary.json").read_text())["keypoints"]
+    snippet = json.loads((out / "dvrk_base_frame_PSM1.json").read_text())
+    assert np.asarray(snippet["base_frame"]["transform"]).shape == (4, 4)
+
+
+def test_killed_run_resumes_to_the_same_result(twin_recording, run, tmp_path, monkeypatch):
+    _, full = run
+    cfg = CalibConfig(**SMALL)
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_phase2", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run_calibration(twin_recording, 0, tmp_path, arms=["PSM1"], config=cfg, size=(320, 256),
+                        frames="0:24:2", plots=False)
+    state = torch.load(tmp_path / "checkpoint" / "PSM1.pt", weights_only=False)
+    assert state["stage"] == "phase1" and state["epoch"] == cfg.phase1_epochs
+    monkeypatch.undo()
+    res = run_calibration(twin_recording, 0, tmp_path, arms=["PSM1"], config=cfg, size=(320, 256),
+                          frames="0:24:2", plots=False, resume=True)
+    np.testing.assert_allclose(res.result.arms["PSM1"].T_cam_base, full.result.arms["PSM1"].T_cam_base,
+                               atol=1e-6)
