@@ -44,8 +44,8 @@ def stage_split(size: tuple[int, int], frames: int) -> dict[str, float]:
             t1 = time.perf_counter()
             finish(v, s.scene.grids[side], st, side, s.imperfections, rng, size[0] / 640)
             t2 = time.perf_counter()
-            for a in st:
-                s.scene.visible(st, a.keypoints, side, OCCLUSION_TOL)
+            for i in range(len(st)):
+                s.scene.visible(st, i, side, OCCLUSION_TOL)
             t3 = time.perf_counter()
             t["render (ray cast + shade)"] += t1 - t0
             t["finish (blur, noise, tone)"] += t2 - t1

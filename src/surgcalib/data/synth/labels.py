@@ -15,8 +15,9 @@ import numpy as np
 
 #: Keypoint id offset per arm (PSM1 ids 1-7, PSM3 ids 8-14).
 ID_OFFSET = {"PSM1": 0, "PSM3": 7}
-#: Occlusion tolerance per keypoint index (m): the tips and the pivot sit at edges, the dots on faces.
-OCCLUSION_TOL = np.array([1.0, 1.0, 1.2, 2.5, 2.5, 1.0, 1.0]) * 1e-3
+#: Occlusion tolerance per keypoint index (m): the tips and the pivot sit at edges, the dots on faces
+#: (a tip is never hidden by its own jaw: see ``Scene.visible``).
+OCCLUSION_TOL = np.array([1.0, 1.0, 1.2, 1.5, 1.5, 1.0, 1.0]) * 1e-3
 
 
 @dataclass(frozen=True)

@@ -190,7 +190,7 @@ def trajectory(arm: ArmSetup, psm: PSM, rig: StereoRig, tissue: Tissue, t_frames
     arm_q += _tremor(rng, len(t), np.array([0.002, 0.002, 0.0004]))
     ts2 = _times(rng, t[0], t[-1], 0.6, 2.2)
     n2 = len(ts2)
-    roll = arm.roll_centre + rng.uniform(-1.2, 1.2, n2)
+    roll = arm.roll_centre + rng.uniform(-1.5, 1.5, n2)
     pitch = rng.uniform(-0.95, 0.95, n2)
     yaw = rng.uniform(-0.85, 0.85, n2)
     closed = rng.uniform(size=n2) < 0.35

@@ -191,14 +191,23 @@ class Scene:
         ks[near[hit]] *= 0.3
 
     # ------------------------------------------------------------------------------------------ visibility
-    def visible(self, arms: list[ArmState], points: np.ndarray, side: str, tol: np.ndarray) -> np.ndarray:
-        """Whether each point ``[M, 3]`` (left frame) is unoccluded from camera ``side`` (tolerance ``tol`` m)."""
+    def visible(self, arms: list[ArmState], arm: int, side: str, tol: np.ndarray) -> np.ndarray:
+        """Whether each keypoint ``[7]`` of ``arms[arm]`` is unoccluded from camera ``side``.
+
+        A keypoint is hidden when a ray from the camera meets a surface more than ``tol[k]`` (m) in front
+        of it. A jaw tip is not hidden by its own jaw (a labeller marks the apex of the jaw seen from any
+        side), but by anything else, the other jaw included.
+        """
         grid = self.grids[side]
-        solids = [(s, T) for arm in arms for s, T, _ in arm.solids()]
+        tagged = [(s, T, a, part) for a, st in enumerate(arms) for s, T, part in st.solids()]
+        points = arms[arm].keypoints
         d = points - grid.origin
         z = d @ grid.R_view_left[2]  # view depth of each point
         dirs = d / z[:, None]
-        t, _ = cast_rays(solids, grid.origin, dirs)
+        t, _ = cast_rays([(s, T) for s, T, _, _ in tagged], grid.origin, dirs)
+        for k, jaw_part in ((3, 2), (4, 3)):  # tips 4/5 (11/12) on jaw_left / jaw_right
+            others = [(s, T) for s, T, a, part in tagged if not (a == arm and part == jaw_part)]
+            t[k] = cast_rays(others, grid.origin, dirs[k:k + 1])[0][0]
         return (z > 0) & (t >= z - tol)
 
 

@@ -231,8 +231,8 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
                 bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(view.mask, session.arms[a].label)
                                             for i, a in enumerate(arms)}
                 vis = {}
-                for a, st in zip(arms, states):
-                    vis[a] = scene.visible(states, st.keypoints, side, OCCLUSION_TOL)
+                for i, a in enumerate(arms):
+                    vis[a] = scene.visible(states, i, side, OCCLUSION_TOL)
                     visible[a][n, si] = vis[a]
                 lab = label_frame({a: tracks[side][a][n] for a in arms}, vis, (W, H), n, session.labels, rng)
                 kp_files[side][n] = lab.points
