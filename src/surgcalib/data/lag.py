@@ -3,14 +3,13 @@
 Lag ``L``: image frame ``n`` pairs with kinematics sample ``n + L`` (``docs/conventions.md``). SurgPose
 has such lags of up to ~71 frames (``surgpose-format.md``), and a wrong pairing biases any calibration.
 
-Method (labels, no calibration needed): per image frame, two labelled points whose position in the
-measured_cp frame is known from the kinematics alone:
+Method (labels, no calibration needed): per image frame, the labelled points whose position in the
+measured_cp frame follows from the kinematics alone (forward kinematics of the reported joints and jaw,
+Classic PSM + LND, keypoints of ``docs/conventions.md``):
 
-- the jaw-pivot dot (id 3 / 10; fixed in DH frame 6, i.e. in the tool-tip frame),
-- the midpoint of the two jaw tips, ``(0, 0, L cos(jaw/2))`` in the tool-tip frame. Using the midpoint
-  of the labelled tips (in each image) makes it immune to swapped tip labels;
-- the shaft dot (id 1 / 8), placed by forward kinematics of the reported joints (Classic PSM + LND); it
-  depends on q1..q4 only, so wrist backlash (which looks like a delay) does not move it.
+- the shaft dots (ids 1, 7 / 8, 14), the wrist dots (2, 6 / 9, 13) and the jaw-pivot dot (3 / 10);
+- the midpoint of the two jaw tips: taking the midpoint of the labelled tips in each image makes it
+  immune to swapped tip labels.
 
 For each candidate lag one rigid ``T_cam_ref`` maps the reported points ``cp[n + L] · p_local`` of all
 frames onto the left-image labels: a PnP over every frame at once, initialised by Kabsch-Umeyama on the
@@ -35,7 +34,7 @@ from surgcalib.data.recording import ARM_KEYPOINT_IDS, TIP_IDS, Recording
 from surgcalib.errors import DataError, SurgcalibError
 from surgcalib.geometry.registration import kabsch_umeyama
 from surgcalib.geometry.triangulate import triangulate_points
-from surgcalib.kinematics import JAW_LENGTH, KEYPOINTS, PSM
+from surgcalib.kinematics import PSM
 
 #: minimum number of frames a candidate lag must pair to be scored
 MIN_FRAMES = 12
@@ -80,41 +79,39 @@ class LagEstimate:
                 "n_pairs": self.n_pairs.tolist()}
 
 
-def _pivot_in_tip_frame() -> np.ndarray:
-    """Keypoint 3 (DH frame 6) in the tool-tip (measured_cp) frame, via the LND's tooltip offset."""
-    kp = next(k for k in KEYPOINTS if k.index == 3)
-    T_dh6_tip = PSM.classic_lnd().tooltip_offset.numpy()
-    T_tip_dh6 = np.linalg.inv(T_dh6_tip)
-    return T_tip_dh6[:3, :3] @ np.asarray(kp.position) + T_tip_dh6[:3, 3]
+#: local keypoint indices (0-based, ids 1..7 of an arm) used besides the tip midpoint: shaft dots,
+#: wrist dots and the jaw-pivot dot
+_POINTS = (0, 1, 2, 5, 6)
 
 
-def _shaft_dot_in_tip_frame(joints: np.ndarray) -> np.ndarray:
-    """``[M, 3]`` keypoint 1 (shaft frame) in the tool-tip frame of each joint sample, by FK."""
-    pose = PSM.classic_lnd().forward(torch.as_tensor(joints, dtype=torch.float64))
+def _local_points(joints: np.ndarray, jaw: np.ndarray | None) -> np.ndarray:
+    """``[M, 6, 3]`` points of :data:`_POINTS` and the tip midpoint in each sample's tool-tip frame (FK)."""
+    q = torch.as_tensor(joints, dtype=torch.float64)
+    j = None if jaw is None else torch.as_tensor(np.clip(jaw, 0.0, None), dtype=torch.float64)
+    pose = PSM.classic_lnd().forward(q, j)
+    kp = pose.keypoints  # [M, 7, 3] relative to the RCM
+    pts = torch.cat([kp[:, list(_POINTS)], kp[:, 3:5].mean(dim=1, keepdim=True)], dim=1)
     T_tip_rcm = torch.linalg.inv(pose.T_rcm_tip)
-    kp = pose.keypoints[:, 0]
-    return (T_tip_rcm[:, :3, :3] @ kp[..., None])[..., 0].numpy() + T_tip_rcm[:, :3, 3].numpy()
+    return (pts @ T_tip_rcm[:, :3, :3].transpose(-1, -2) + T_tip_rcm[:, None, :3, 3]).numpy()
 
 
 def _observations(recording: Recording, arm: str) -> tuple[np.ndarray, np.ndarray]:
-    """Triangulated ``[N, 3, 3]`` (pivot, tip midpoint, shaft dot) and their left pixels ``[N, 3, 2]`` (NaN = none)."""
+    """Triangulated ``[N, 6, 3]`` points (:data:`_POINTS`, tip midpoint) and left pixels ``[N, 6, 2]`` (NaN = none)."""
     cam = recording.camera
-    shaft, pivot = ARM_KEYPOINT_IDS[arm][0] - 1, ARM_KEYPOINT_IDS[arm][2] - 1
+    ids = np.asarray(ARM_KEYPOINT_IDS[arm]) - 1
     tips = np.asarray(TIP_IDS[arm]) - 1
     uv = {}
     for side, kp in (("left", recording.kp_left), ("right", recording.kp_right)):
-        uv[side] = np.stack([kp[:, pivot], kp[:, tips].mean(axis=1), kp[:, shaft]], axis=1)  # NaN if missing
-    N = recording.n_frames
+        uv[side] = np.concatenate([kp[:, ids[list(_POINTS)]], kp[:, tips].mean(axis=1, keepdims=True)], axis=1)
+    N, P = recording.n_frames, len(_POINTS) + 1
     obs2d = uv["left"]
     ok = np.isfinite(uv["left"]).all(-1) & np.isfinite(uv["right"]).all(-1)
-    X = np.full((N, 3, 3), np.nan)
+    X = np.full((N, P, 3), np.nan)
     if ok.any():
         ul = cv2.undistortPoints(uv["left"][ok].reshape(-1, 1, 2), cam.K_left, cam.dist_left, P=cam.K_left)
         ur = cv2.undistortPoints(uv["right"][ok].reshape(-1, 1, 2), cam.K_right, cam.dist_right, P=cam.K_right)
         X[ok] = np.asarray(triangulate_points(cam.P_left, cam.P_right, ul.reshape(-1, 2), ur.reshape(-1, 2)))
-    X[~ok] = np.nan
-    in_front = X[..., 2] > 0
-    X[~in_front] = np.nan
+    X[~(X[..., 2] > 0)] = np.nan
     return X, obs2d
 
 
@@ -168,20 +165,15 @@ def estimate_lag(recording: Recording, arm: str, max_lag: int = 90, progress: bo
     if arm not in recording.arms:
         raise DataError(f"{recording.folder}: arm {arm} not loaded (have {list(recording.arms)})")
     X, obs2d = _observations(recording, arm)
-    seen = np.isfinite(obs2d).all(-1)  # [N, 3] labelled in the left image
+    seen = np.isfinite(obs2d).all(-1)  # [N, 6] labelled in the left image
     n_obs = int(seen.any(-1).sum())
     if n_obs < MIN_FRAMES:
         raise DataError(f"{recording.folder}: {arm}: only {n_obs} frames have the pivot or both tips labelled; "
                         f"the lag needs at least {MIN_FRAMES}")
     cp = recording.raw_cp[arm]
     M = len(cp)
-    jaw = recording.raw_jaw[arm]
-    j = np.zeros(M) if jaw is None else np.clip(jaw, 0.0, None)
-    local = np.zeros((M, 3, 3))
-    local[:, 0] = _pivot_in_tip_frame()
-    local[:, 1, 2] = JAW_LENGTH * np.cos(j / 2)
-    local[:, 2] = _shaft_dot_in_tip_frame(recording.raw_joints[arm])
-    P_ref = np.einsum("mij,mkj->mki", cp[:, :3, :3], local) + cp[:, None, :3, 3]  # [M, 3, 3] reported frame
+    local = _local_points(recording.raw_joints[arm], recording.raw_jaw[arm])
+    P_ref = np.einsum("mij,mkj->mki", cp[:, :3, :3], local) + cp[:, None, :3, 3]  # [M, 6, 3] reported frame
     cam = recording.camera
     lags = np.arange(-int(max_lag), int(max_lag) + 1)
     score = np.full(len(lags), np.nan)
