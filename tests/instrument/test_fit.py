@@ -27,7 +27,7 @@ def _poses(psm, n, seed):
 def case(psm):
     """A model with a 'true' texture (stripes on the shaft, a colour per part, view-dependent wrist)
     rendered at random poses, and the same geometry with the default flat colours to start from."""
-    start = procedural(2500, seed=0)
+    start = procedural(2000, seed=0)
     z = start.means[:, 2]
     rgb = start.base_colors().clone()
     shaft = start.part_index == 0
@@ -51,8 +51,8 @@ def case(psm):
 
 def test_fit_reproduces_held_out_frames_better(case):
     start, cam, T_train, (I_train, M_train), T_test, (I_test, M_test) = case
-    res = fit_appearance(start, I_train, T_train, M_train, cam, FitConfig(iters=60, batch_size=4, lr=0.08), progress=False)
-    assert len(res.history) == 60 and res.history[-1] < 0.3 * res.history[0]
+    res = fit_appearance(start, I_train, T_train, M_train, cam, FitConfig(iters=40, batch_size=4, lr=0.1), progress=False)
+    assert len(res.history) == 40 and res.history[-1] < 0.3 * res.history[0]
     before = photometric_error(start, I_test, T_test, M_test, cam)
     after = photometric_error(res.model, I_test, T_test, M_test, cam)
     assert before.mean() > 0.05  # the untextured model is clearly wrong

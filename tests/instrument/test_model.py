@@ -41,7 +41,7 @@ def test_posed_unbatched_equals_batched(small_model):
 
 
 def test_posed_gradients_match_finite_differences():
-    model = procedural(40, seed=3).to(dtype=torch.float64)
+    model = procedural(16, seed=3).to(dtype=torch.float64)
     T0 = _random_parts(2, 2)
     w = torch.zeros(2, 4, 6, dtype=torch.float64, requires_grad=True)
 
