@@ -109,6 +109,7 @@ def test_error_model_magnitudes_and_backlash_direction() -> None:
         assert (1.0 <= deg[:2]).all() and (deg[:2] <= 3.0).all()
         assert 0.002 <= abs(m.offset[2]) <= 0.006
         assert (np.degrees(m.backlash[3:]) >= 1.0).all() and (np.degrees(m.backlash[3:]) <= 5.0).all()
+        assert (np.degrees(m.field[:, 0]) >= 0.3).all() and (np.degrees(m.field[:, 0]) <= 0.7).all()
         s = sample_error_model("severe", rng)
         assert np.degrees(np.abs(s.offset[:2])).min() >= 2.0
     # backlash alone: the error has one sign while the joint rises and the other while it falls

@@ -7,7 +7,8 @@
 - direction-dependent backlash on q4-q6 and the jaw: a play operator of width ``b`` (a few degrees), so
   the error flips sign when the joint reverses;
 - pose-dependent cable stretch / compliance: a gain on the joint's own value (q3-q6, jaw), the wrist yaw
-  and jaw pulled by the grip, and a gravity-like pitch sag that grows with insertion;
+  and jaw pulled by the grip, a gravity-like pitch sag that grows with insertion, and a smooth
+  pose-dependent error field on q1, q2 (arm compliance, 0.3-0.7°: about 1 mm at the tip, not rigid);
 - white measurement noise.
 
 ``none`` is the identity (for tests); ``severe`` doubles the magnitudes. The images always show the true
@@ -39,6 +40,8 @@ class ErrorModel:
         stretch: gain of the error on the joint's own value (``e = k q``).
         grip_coupling: ``(q6, jaw)`` error per radian of jaw opening (cable tension of the grip).
         sag: q2 error per metre of insertion beyond 0.12 m (gravity on a longer lever).
+        field: ``[2, 5]`` per q1, q2: amplitude (rad), three spatial frequencies (per rad, rad, 0.1 m) and a
+            phase of ``a sin(w1 q1 + w2 q2 + w3 q3 / 0.1 + phi)``.
         noise: standard deviation of white noise.
     """
 
@@ -48,13 +51,14 @@ class ErrorModel:
     stretch: np.ndarray
     grip_coupling: np.ndarray
     sag: float
+    field: np.ndarray
     noise: np.ndarray
 
     def to_dict(self) -> dict:
         d = asdict(self)
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()} | {
             "channels": list(CHANNELS), "units": "rad (q1, q2, q4-q6, jaw), m (q3)",
-            "model": "reported = true + offset + backlash play + stretch*true + grip coupling + sag + noise",
+            "model": "reported = true + offset + backlash play + stretch*true + grip coupling + sag + pose field + noise",
         }
 
     def apply(self, q: np.ndarray, jaw: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +69,9 @@ class ErrorModel:
         e[:, 5] += self.grip_coupling[0] * np.clip(jaw, 0.0, None)
         e[:, 6] += self.grip_coupling[1] * np.abs(q[:, 5])
         e[:, 1] += self.sag * (q[:, 2] - 0.12)
+        for i in range(2):
+            a, w1, w2, w3, phi = self.field[i]
+            e[:, i] += a * np.sin(w1 * q[:, 0] + w2 * q[:, 1] + w3 * q[:, 2] / 0.1 + phi)
         e += _play(x, self.backlash, rng)
         e += rng.standard_normal(x.shape) * self.noise
         r = x + e
@@ -92,7 +99,7 @@ def sample_error_model(level: str, rng: np.random.Generator) -> ErrorModel:
         raise ValueError(f"noise level must be one of {LEVELS}, got {level!r}")
     z = np.zeros(7)
     if level == "none":
-        return ErrorModel(level, z, z.copy(), z.copy(), np.zeros(2), 0.0, z.copy())
+        return ErrorModel(level, z, z.copy(), z.copy(), np.zeros(2), 0.0, np.zeros((2, 5)), z.copy())
     g = 2.0 if level == "severe" else 1.0
     offset = np.concatenate([
         _signed(rng, 1.0 * g, 3.0 * g, 2) * _DEG,
@@ -100,12 +107,13 @@ def sample_error_model(level: str, rng: np.random.Generator) -> ErrorModel:
         _signed(rng, 0.0, 1.5 * g, 3) * _DEG,
         _signed(rng, 0.0, 3.0 * g) * _DEG,
     ])
-    backlash = np.array([0.0, 0.0, 0.0, *rng.uniform(1.0, 3.0, 1), *rng.uniform(1.5, 4.0, 2),
+    backlash = np.array([0.0, 0.0, 0.0, *rng.uniform(1.0, 3.0, 1), *rng.uniform(2.0, 5.0, 2),
                          *rng.uniform(2.0, 5.0, 1)]) * _DEG * g
-    backlash[2] = 0.0
     stretch = np.array([0.0, 0.0, *_signed(rng, 0.005, 0.02), *_signed(rng, 0.0, 0.01),
-                        *_signed(rng, 0.02, 0.05, 2), *_signed(rng, 0.03, 0.08)]) * g
+                        *_signed(rng, 0.03, 0.08, 2), *_signed(rng, 0.03, 0.08)]) * g
     grip = np.array([*_signed(rng, 0.02, 0.05), *_signed(rng, 0.02, 0.05)]) * g
     sag = float(_signed(rng, 0.05, 0.15)[0]) * g
+    field = np.stack([np.array([rng.uniform(0.3, 0.7) * _DEG * g, *rng.uniform(2.5, 6.0, 3), rng.uniform(0, 2 * np.pi)])
+                      for _ in range(2)])
     noise = np.array([0.005 * _DEG, 0.005 * _DEG, 1e-5, 0.05 * _DEG, 0.05 * _DEG, 0.05 * _DEG, 0.1 * _DEG]) * g
-    return ErrorModel(level, offset, backlash, stretch, grip, sag, noise)
+    return ErrorModel(level, offset, backlash, stretch, grip, sag, field, noise)
