@@ -214,8 +214,8 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     t_call = 0.0
     last_epoch = config.epochs if stop_after is None else min(config.epochs, epoch0 + int(stop_after))
     for epoch in range(epoch0, last_epoch):
-        if time_limit_s is not None and t_call >= time_limit_s:
-            break
+        if time_limit_s is not None and t_call >= time_limit_s and epoch > epoch0:
+            break  # at least one epoch per call
         t0 = time.perf_counter()
         model.train()
         order = rng.permutation(len(frames))
