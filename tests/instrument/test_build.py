@@ -175,6 +175,19 @@ def test_user_layout_json_and_errors(shared_dir, tmp_path):
         from_meshes(tmp_path / "nope", n_gaussians=100)
 
 
+def test_obj_mesh_in_millimetres(tmp_path):
+    """A user's OBJ in mm, scaled and placed by the layout; parts without an entry stay procedural."""
+    import trimesh
+
+    trimesh.creation.box(extents=(9.0, 5.0, 6.0)).export(tmp_path / "wrist.obj")
+    (tmp_path / "layout.json").write_text(json.dumps({"meshes": [
+        {"part": "wrist", "file": "wrist.obj", "xyz": [0.0045, 0, 0], "scale": 0.001}]}))
+    m = from_meshes(tmp_path, n_gaussians=3000, seed=0)  # layout.json found in the folder
+    w = m.means[m.part_mask("wrist")]
+    assert w[:, 0].min() > -1e-6 and w[:, 0].max() < 0.009 + 1e-6 and w[:, 1].abs().max() < 0.0025 + 1e-6
+    assert m.metadata["meshes"]["shaft"] == ["procedural"]
+
+
 def test_geometry_parameters_are_used():
     m = procedural(2000, seed=0, geometry=LNDGeometry(shaft_length=0.05))
     assert m.means[m.part_mask("shaft"), 2].min() > -0.0501
