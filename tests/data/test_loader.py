@@ -306,3 +306,14 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
     (tmp_path / "short.json").write_text(json.dumps({"arms": {"PSM1": {"T_cam_base": [[1, 0, 0]]}}}))
     with pytest.raises(DataError, match="must be 4x4"):
         read_calibration(tmp_path / "short.json")
+
+
+def test_video_cut_short_on_disk(tmp_path):
+    """A file whose header promises more frames than it holds: named, never silently shortened."""
+    scene = make_scene(n=8)
+    folder = write_folder(tmp_path, scene, frames="mp4")
+    path = folder / "regular" / "left_video.mp4"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError, match=r"left_video\.mp4: (cannot open video|cannot decode frame|\d+ frames but)"):
+        load_recording(tmp_path, 0)
