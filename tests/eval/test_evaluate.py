@@ -169,6 +169,15 @@ def test_compare_and_transform_error(twin_recording_clean, tmp_path):
     assert (tmp_path / "cmp" / "perturbed" / "metrics.json").is_file()
 
 
+def test_arms_default_to_the_calibrated_ones(twin_recording_clean):
+    truth = _truth_calibration(twin_recording_clean)
+    only3 = Calibration.from_transforms({"PSM3": truth.arms["PSM3"].T_cam_base})
+    ev = evaluate(twin_recording_clean, only3, [0], None, size=(320, 256), plots=False, progress=False)
+    assert ev.metrics["arms"] == ["PSM3"] and "PSM1" not in ev.metrics
+    table = format_comparison({"x": ev})
+    assert "PSM3 (L)" in table and "PSM1 (R)" not in table
+
+
 def test_evaluate_cli(twin_recording_clean, tmp_path):
     cal = write_calibration(tmp_path / "c" / "calibration.json", _truth_calibration(twin_recording_clean))
     load_commands()

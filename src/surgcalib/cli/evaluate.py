@@ -28,7 +28,7 @@ def evaluate_cmd(
     videos: Annotated[str, typer.Option(help="Videos to evaluate, e.g. 1-4 or 1,3,5-7.")] = "1-4",
     out: Annotated[Path, typer.Option(help="Report folder (metrics.json, metrics.md, plots).")] = Path("out/evaluate"),
     size: Annotated[str, typer.Option(help="Working size WxH the 2D errors are measured at.")] = "640x512",
-    arms: Annotated[Optional[str], typer.Option(help="Comma-separated arms (default: all in the data).")] = None,
+    arms: Annotated[Optional[str], typer.Option(help="Comma-separated arms (default: those every calibration has).")] = None,
     lag: Annotated[Optional[int], typer.Option(
         help="Lag in frames for every arm and video (default: each folder's surgcalib_lag.json, else 0).")] = None,
     plots: Annotated[bool, typer.Option(help="Write the figures.")] = True,

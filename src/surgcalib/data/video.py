@@ -99,7 +99,7 @@ class VideoSource(FrameSource):
         self.path = path
         cap = cv2.VideoCapture(str(path))
         if not cap.isOpened():
-            raise DataError(f"{path}: cannot open video (missing codec or not a video file)")
+            raise DataError(f"{path}: cannot open video (truncated, not a video, or a codec OpenCV lacks)")
         self.n_frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         self.fps = float(cap.get(cv2.CAP_PROP_FPS))

@@ -170,6 +170,16 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def _default_arms(arms: Iterable[str] | None, cals: list[Calibration]) -> list[str]:
+    """The arms asked for, else those every calibration has (the loader then checks the data has them)."""
+    if arms is not None:
+        return list(arms)
+    common = set.intersection(*(set(c.arms) for c in cals))
+    if not common:
+        raise DataError(f"the calibrations share no arm ({[sorted(c.arms) for c in cals]})")
+    return sorted(common)
+
+
 def _evaluate_one(cal: Calibration, name: str, data: _Data, out: Path | None, plots: bool) -> Evaluation:
     missing = [a for a in data.arms if a not in cal.arms]
     if missing:
@@ -211,12 +221,13 @@ def evaluate(root: str | os.PathLike, calibration: CalibrationLike, videos: str 
         videos: ``"1-4"`` or a list of video numbers.
         out: report folder (``None``: compute only).
         size: working size the 2D errors are measured at (the paper's 640x512).
-        arms: arms to evaluate (default: every arm of the recordings).
+        arms: arms to evaluate (default: every arm the calibration has).
         lag: passed to :func:`~surgcalib.data.load_recording` (or ``{video: lag}``).
         plots: write the figures.
         progress: show progress bars.
     """
     cal = _as_calibration(calibration)
+    arms = _default_arms(arms, [cal])
     data = _load_data(Path(root), parse_videos(videos), size, arms, lag, progress)
     return _evaluate_one(cal, _name(cal, "calibration"), data, None if out is None else Path(out), plots)
 
@@ -243,6 +254,7 @@ def compare(root: str | os.PathLike, calibrations: Mapping[str, CalibrationLike]
             cals[name if name not in cals else f"{name}-{i}"] = cal
     if not cals:
         raise DataError("compare: no calibration given")
+    arms = _default_arms(arms, list(cals.values()))
     data = _load_data(Path(root), parse_videos(videos), size, arms, lag, progress)
     base = None if out is None else Path(out)
     results = {name: _evaluate_one(cal, name, data, None if base is None else base / name, plots)

@@ -94,7 +94,10 @@ def metrics_markdown(metrics: Mapping[str, Any], figures: list[str] | None = Non
              "(10.2 mm) by forward kinematics; tips matched order-free; mm = px · Z / f_x with Z the "
              "triangulated tip depth. Paper numbers (SurgPose, calibrated on video 0) are for reference: "
              "they are not the same recordings unless the data is SurgPose.", ""]
-    lines += _table_2d(metrics) + [""] + _table_3d(metrics) + [""]
+    lines += _table_2d(metrics) + [""] + _table_3d(metrics)
+    lines += ["", "The triangulated labels' depth is noisy (stereo baseline ~6 mm: a pixel of disparity error is "
+              "mm in depth), so the 3D error is split into its part along the camera ray through the labelled tip "
+              "(mostly label noise) and the lateral part (mostly calibration error).", ""]
     if "T_error" in metrics:
         lines += ["### Calibration error vs the oracle transform (best rigid fit on the true end-effector positions)",
                   "", "| arm | rotation (deg) | translation at workspace centroid (mm) | oracle fit RMS (mm) |",
