@@ -67,3 +67,13 @@ def test_too_few_labels_is_an_error(twin_lagged):
     rec.kp_left[10:] = np.nan
     with pytest.raises(DataError, match="only 10 frames have the pivot or both tips labelled"):
         estimate_lag(rec, "PSM3")
+
+
+def test_monocular_labels_suffice(twin_lagged):
+    """Without right labels the per-lag fit starts from SQPnP instead of stereo Kabsch."""
+    rec = load_recording(twin_lagged, 0, size=None, lag=0)
+    rec.kp_right[:] = np.nan
+    ests = [estimate_lag(rec, arm, max_lag=12) for arm in rec.arms]
+    assert all(abs(e.lag - LAG) <= 1 for e in ests), [(e.arm, e.lag) for e in ests]
+    assert any(e.confident and e.lag == LAG for e in ests)
+    assert all(np.isnan(e.residual_mm).all() for e in ests)  # no stereo: no 3D residual
