@@ -207,8 +207,11 @@ def undistort_normalised(uv: np.ndarray, K: np.ndarray, dist: np.ndarray, iters:
         radial = (1 + ((k3 * r2 + k2) * r2 + k1) * r2) / (1 + ((k6 * r2 + k5) * r2 + k4) * r2)
         dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        x = (xd - dx) / radial
-        y = (yd - dy) / radial
+        x_new, y_new = (xd - dx) / radial, (yd - dy) / radial
+        step = max(np.abs(x_new - x).max(initial=0.0), np.abs(y_new - y).max(initial=0.0))
+        x, y = x_new, y_new
+        if step < 1e-13:
+            break
     return np.stack([x, y], axis=-1)
 
 

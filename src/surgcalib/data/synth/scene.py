@@ -157,7 +157,7 @@ class Scene:
             ks = np.array([m.specular for m in MATERIALS])[own[:, 2]]
             sh = np.array([m.shininess for m in MATERIALS])[own[:, 2]]
             refl = np.array([m.reflect for m in MATERIALS])[own[:, 2]]
-            self._paint_dots(arms, own, p, alb, ks)
+            self._paint_dots(arms, side, idx, own, p, alb, ks)
             E, nl, nh, nv = self._light_terms(p, n, grid.origin)
             fres = refl * (0.6 + 0.4 * (1.0 - np.clip(nv, 0.0, 1.0)) ** 2)
             # mirror direction of the view ray: metal shows the lit tissue ahead, darkness behind
@@ -173,22 +173,34 @@ class Scene:
             mask.reshape(-1)[idx] = labels[own[:, 0]]
         return View(radiance=out, mask=mask, depth=depth)
 
-    @staticmethod
-    def _paint_dots(arms: list[ArmState], own: np.ndarray, p: np.ndarray, alb: np.ndarray, ks: np.ndarray) -> None:
-        """Colour the hit points within a dot's radius of a keypoint on the dot's own part."""
-        kp = np.stack([arm.keypoints for arm in arms])  # [A, 7, 3]
-        lo, hi = kp.reshape(-1, 3).min(0) - 1e-3, kp.reshape(-1, 3).max(0) + 1e-3
-        near = np.flatnonzero(((p >= lo) & (p <= hi)).all(1))
-        if not len(near):
-            return
-        d2 = ((p[near, None, None, :] - kp[None]) ** 2).sum(-1)  # [M, A, 7]
-        a_idx = own[near, 0]
-        mine = d2[np.arange(len(near)), a_idx]  # [M, 7]
-        ok = (own[near, 1][:, None] == np.asarray(DOT_PART)[None]) & (mine < DOT_RADIUS[None] ** 2)
-        hit = ok.any(1)
-        k = np.argmax(ok, axis=1)[hit]
-        alb[near[hit]] = 0.35 * alb[near[hit]] + 0.65 * DOT_COLOURS[k]
-        ks[near[hit]] *= 0.3
+    def _paint_dots(self, arms: list[ArmState], side: str, idx: np.ndarray, own: np.ndarray, p: np.ndarray,
+                    alb: np.ndarray, ks: np.ndarray) -> None:
+        """Colour the hit points within a dot's radius of a keypoint, on the dot's own part.
+
+        Only the pixels of a small window around each dot's projection are tested.
+        """
+        H, W = self.grids[side].xn.shape
+        pos = np.full(H * W, -1, np.int64)
+        pos[idx] = np.arange(len(idx))
+        pos = pos.reshape(H, W)
+        f = max(self.rig.K_left[0, 0], self.rig.K_left[1, 1])
+        for a, arm in enumerate(arms):
+            uv = self.rig.project(arm.keypoints, side)
+            z = arm.keypoints[:, 2]
+            for k in range(len(arm.keypoints)):
+                if z[k] <= 0 or not np.isfinite(uv[k]).all():
+                    continue
+                r = f * DOT_RADIUS[k] / z[k] + 3.0
+                u0, u1 = int(max(uv[k, 0] - r, 0)), int(min(uv[k, 0] + r + 1, W))
+                v0, v1 = int(max(uv[k, 1] - r, 0)), int(min(uv[k, 1] + r + 1, H))
+                if u0 >= u1 or v0 >= v1:
+                    continue
+                cand = pos[v0:v1, u0:u1].ravel()
+                cand = cand[cand >= 0]
+                cand = cand[(own[cand, 0] == a) & (own[cand, 1] == DOT_PART[k])]
+                on = cand[np.sum((p[cand] - arm.keypoints[k]) ** 2, axis=1) < DOT_RADIUS[k] ** 2]
+                alb[on] = 0.35 * alb[on] + 0.65 * DOT_COLOURS[k]
+                ks[on] *= 0.3
 
     # ------------------------------------------------------------------------------------------ visibility
     def visible(self, arms: list[ArmState], arm: int, side: str, tol: np.ndarray) -> np.ndarray:
@@ -232,12 +244,24 @@ class Imperfections:
     vignette: float = 0.35
 
 
+#: Margin of a noise bank beyond the image (px): frames take random crops of it.
+NOISE_MARGIN = 64
+
+
+def noise_bank(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """Standard-normal sensor noise ``[H + m, W + m, 3]`` float32 from which :func:`finish` crops frames."""
+    W, H = size
+    return rng.standard_normal((H + NOISE_MARGIN, W + NOISE_MARGIN, 3), dtype=np.float32)
+
+
 def finish(view: View, grid: RayGrid, arms: list[ArmState], side: str, imp: Imperfections,
-           rng: np.random.Generator, scale: float) -> np.ndarray:
+           rng: np.random.Generator, scale: float, bank: np.ndarray | None = None) -> np.ndarray:
     """Blur, vignette, tone-map and add noise: linear radiance -> ``uint8 [H, W, 3]`` RGB.
 
     Args:
         scale: image width / 640, to size blur kernels.
+        bank: a :func:`noise_bank`; each call takes a random crop, flip and channel order of it (fast,
+            and no two frames alike). ``None`` draws fresh noise.
     """
     img = view.radiance
     s0, s1 = imp.sharp_px * scale, imp.defocus_px * scale
@@ -255,7 +279,14 @@ def finish(view: View, grid: RayGrid, arms: list[ArmState], side: str, imp: Impe
     img *= (1.0 / (1.0 + (imp.vignette / 0.12) * grid.r2))[..., None]
     np.maximum(img, 0.0, out=img)
     sd = cv2.sqrt(imp.shot_noise * img + imp.read_noise**2)
-    img += rng.standard_normal(img.shape, dtype=np.float32) * sd
+    H, W = img.shape[:2]
+    if bank is None:
+        noise = rng.standard_normal(img.shape, dtype=np.float32)
+    else:
+        dy, dx = rng.integers(0, NOISE_MARGIN + 1, 2)
+        sy, sx = rng.choice([-1, 1], 2)
+        noise = bank[dy:dy + H, dx:dx + W][::sy, ::sx][..., rng.permutation(3)]
+    img += noise * sd
     np.maximum(img, 0.0, out=img)
     tone = 1.0 - cv2.exp(img * -1.6)  # soft highlight roll-off
     return cv2.convertScaleAbs(cv2.pow(tone, 1 / 2.2), alpha=255.0)

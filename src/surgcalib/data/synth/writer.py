@@ -30,7 +30,7 @@ from surgcalib.data.synth.camera import INI_R_CONVENTION, StereoRig, ini_rig, in
 from surgcalib.data.synth.errors import LEVELS, ErrorModel, sample_error_model
 from surgcalib.data.synth.labels import OCCLUSION_TOL, LabelStyle, bbox, label_frame
 from surgcalib.data.synth.motion import FPS, SHAFT_OFFSET, ArmSetup, forward, setup_arm, trajectory
-from surgcalib.data.synth.scene import ArmState, Imperfections, Scene, finish
+from surgcalib.data.synth.scene import ArmState, Imperfections, Scene, finish, noise_bank
 from surgcalib.data.synth.tissue import make_tissue
 from surgcalib.errors import SurgcalibError
 from surgcalib.kinematics import PSM
@@ -218,6 +218,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     swapped = {"left": [], "right": []}
     visible = {a: np.zeros((frames, 2, 7), bool) for a in arms}
     scale = W / 640.0
+    bank = noise_bank((W, H), rng)
     try:
         for n in range(frames):
             for si, side in enumerate(("left", "right")):
@@ -225,7 +226,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
                                    shaft_length=float(truth[a].shaft_len[n]),
                                    image_motion={side: _image_motion(tracks[side][a][:, 2], n)}) for a in arms]
                 view = scene.render(states, side)
-                img = finish(view, scene.grids[side], states, side, session.imperfections, rng, scale)
+                img = finish(view, scene.grids[side], states, side, session.imperfections, rng, scale, bank)
                 writers[side].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                 cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), view.mask)
                 bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(view.mask, session.arms[a].label)
