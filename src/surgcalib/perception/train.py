@@ -47,7 +47,7 @@ class PerceptionTrainConfig:
     final_lr_fraction: float = 0.02
     """Learning rate at the end of the cosine, as a fraction of ``lr``."""
     warmup_steps: int = 100
-    """Linear warm-up steps."""
+    """Linear warm-up steps (at most a tenth of all steps, so that short runs still anneal)."""
     weight_decay: float = 1e-4
     """AdamW weight decay."""
     heatmap_sigma: float = 1.5
@@ -137,12 +137,14 @@ def _batch(frames: FrameSet, idx: np.ndarray, rng: np.random.Generator, cfg: Per
 
 
 def _lr_lambda(cfg: PerceptionTrainConfig, total_steps: int):
+    warm = max(1, min(cfg.warmup_steps, total_steps // 10))
+
     def f(step: int) -> float:
-        if step < cfg.warmup_steps:
-            return (step + 1) / cfg.warmup_steps
-        t = (step - cfg.warmup_steps) / max(1, total_steps - cfg.warmup_steps)
+        if step < warm:
+            return (step + 1) / warm
+        t = (step - warm) / max(1, total_steps - warm)
         lo = cfg.final_lr_fraction
-        return lo + (1 - lo) * 0.5 * (1 + np.cos(np.pi * min(1.0, t)))
+        return float(lo + (1 - lo) * 0.5 * (1 + np.cos(np.pi * min(1.0, t))))
     return f
 
 

@@ -1,0 +1,3 @@
+epochs: 2
+batch_size: 4
+frame_step: 2
