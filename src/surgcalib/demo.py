@@ -24,8 +24,8 @@ from surgcalib.calib.run import run_calibration
 
 DEMO_FRAMES = 150
 DEMO_STRIDE = 5
-DEMO_CONFIG = dict(phase1_epochs=2, phase1_steps=8, phase2_max_iters=15, phase2_patience=4,
-                   n_gaussians=3000, render_size=(320, 256))
+DEMO_CONFIG = dict(phase1_epochs=2, phase1_steps=8, phase2_max_iters=12, phase2_patience=4,
+                   render_size=(320, 256))
 """Overrides of :class:`CalibConfig` for the demo: fewer iterations and every 5th frame of video 0."""
 
 

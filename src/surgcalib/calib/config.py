@@ -84,9 +84,11 @@ class CalibConfig:
     kpt_huber_px: float = 3.0
     """Keypoint residuals beyond this many pixels count linearly (robust to a mislabelled point)."""
 
-    lambda_rcm: float = 2.0
+    lambda_rcm: float = 0.05
     """Weight of L_rcm (phase 2): squared orthogonal distance of the shaft line to the frozen RCM,
-    divided by ``rcm_scale`` squared."""
+    divided by ``rcm_scale`` squared. Kept weak: with the short, nearly parallel bundles of a real
+    trajectory the RCM is poorly located along the bundle, and a strong pull (λ_r = 0.5-2 was tried)
+    moved the jaw pivots away from the truth on twin data (docs/calibration.md)."""
 
     rcm_scale: float = 0.002
     """Distance (m) that normalises L_rcm: a line 2 mm from the RCM costs ``lambda_rcm``."""
@@ -150,8 +152,14 @@ class CalibConfig:
     """Weights w_n of the Kabsch-Umeyama fit: ``"iou"`` (the frame's final mask IoU), ``"uniform"``."""
 
     # --- model ---
-    n_gaussians: int = 4000
+    n_gaussians: int = 3000
     """Gaussians of the procedural instrument model (all four parts together)."""
+
+    model_size_factor: float = 0.5
+    """``size_factor`` of :func:`surgcalib.instrument.build.procedural` (Gaussian extent). At the
+    builder's default 1.0 the rendered silhouette at the true pose covers ~1.2x the twin's mask area
+    (IoU 0.82-0.88), and a too-fat model is pushed away from the camera (depth bias); 0.5 gives an area
+    ratio of 0.97-1.03 and IoU 0.93-0.94 at 3000 Gaussians (docs/calibration.md)."""
 
     # --- running ---
     seed: int = 0
@@ -195,7 +203,7 @@ class CalibConfig:
         for f in fields(self):
             if f.name.startswith(("lambda_", "lr_")) and getattr(self, f.name) < 0:
                 raise ConfigError(f"{source}: {f.name} must be >= 0, got {getattr(self, f.name)}")
-        for name in ("kpt_scale_px", "kpt_huber_px", "rcm_scale", "joint_scale", "rcm_threshold",
+        for name in ("kpt_scale_px", "kpt_huber_px", "rcm_scale", "joint_scale", "rcm_threshold", "model_size_factor",
                      "pnp_reproj_px", "pnp_max_rms_px", "kabsch_mad_k"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{source}: {name} must be > 0, got {getattr(self, name)}")

@@ -214,10 +214,12 @@ def _render_camera(K_work: np.ndarray, work_size: tuple[int, int], cfg: CalibCon
 
 
 def default_model(cfg: CalibConfig):
-    """The procedural LND Gaussian model the pipeline renders (``cfg.n_gaussians``, ``cfg.seed``)."""
+    """The procedural LND Gaussian model the pipeline renders (``cfg.n_gaussians``, ``cfg.seed``,
+    ``cfg.model_size_factor``)."""
     from surgcalib.instrument import InstrumentModel
 
-    return InstrumentModel.procedural(n_gaussians=cfg.n_gaussians, seed=cfg.seed)
+    return InstrumentModel.procedural(n_gaussians=cfg.n_gaussians, seed=cfg.seed,
+                                      size_factor=cfg.model_size_factor)
 
 
 def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibConfig, psm: PSM,
