@@ -188,3 +188,17 @@ def test_evaluate_cli(twin_recording_clean, tmp_path):
     r = CliRunner().invoke(app, ["evaluate", str(twin_recording_clean), "-c", str(tmp_path / "missing.json"),
                                  "--videos", "0", "--out", str(tmp_path / "o2")])
     assert r.exit_code == 2 and "calibration file not found" in r.output
+
+
+def test_triangulation_repairs_swapped_tips_along_the_epipolar_line():
+    """Tips side by side horizontally: the epipolar error cannot see a swap, the tips' separation can."""
+    from surgcalib.data.stereo import StereoCamera
+    from surgcalib.eval.tips import triangulate_tips
+
+    K = np.array([[F, 0, 200.0], [0, F, 150.0], [0, 0, 1]])
+    cam = StereoCamera(K, np.zeros(5), K, np.zeros(5), np.eye(3), np.array([-0.006, 0.0, 0.0]), (W, H))
+    X = np.array([[[-0.004, 0.001, 0.1], [0.004, 0.001, 0.1]]])  # same row in both images: a tie on epipolar error
+    left = np.array([[_project(p) for p in X[0]]])
+    right = np.array([[_project(p, cam.T) for p in X[0]]])
+    np.testing.assert_allclose(triangulate_tips(cam, left, right), X, atol=1e-9)
+    np.testing.assert_allclose(triangulate_tips(cam, left, right[:, ::-1]), X, atol=1e-9)

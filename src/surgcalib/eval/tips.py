@@ -8,8 +8,9 @@ Per frame (``docs/conventions.md`` for frames and units):
 2. 2D: project ``X̂`` with the left camera (distortion as in the recording), match the two labelled
    tips order-free (the assignment with the smaller summed distance), error per tip in px; in mm as
    ``px · Z / f_x`` with ``Z`` the depth of the triangulated labelled tip;
-3. 3D: triangulate the labelled tips (left/right correspondence chosen by the epipolar error, since
-   either camera's tip labels may be swapped; gold-standard triangulation), match order-free, error per
+3. 3D: triangulate the labelled tips (left/right correspondence chosen by the epipolar error and the
+   tips' plausible separation, since either camera's tip labels may be swapped; gold-standard
+   triangulation), match order-free, error per
    tip in mm, split into the part along the camera ray through the labelled tip and the lateral rest;
 4. with ground truth (twin), the 3D error against the true tips too.
 
@@ -74,22 +75,41 @@ def match_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(swap[:, None], d_swap, d_same), np.where(swap[:, None, None], b_swap, b)
 
 
+def _triangulate(camera: StereoCamera, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
+    """``[F, 2, 3]`` gold-standard triangulation of ``[F, 2, 2]`` distorted pixel pairs."""
+    F = len(uv_left)
+    ul = cv2.undistortPoints(uv_left.reshape(-1, 1, 2), camera.K_left, camera.dist_left, P=camera.K_left)
+    ur = cv2.undistortPoints(uv_right.reshape(-1, 1, 2), camera.K_right, camera.dist_right, P=camera.K_right)
+    X = triangulate_points(camera.P_left, camera.P_right, ul.reshape(-1, 2), ur.reshape(-1, 2), refine=True)
+    return np.asarray(X).reshape(F, 2, 3)
+
+
+def _pairing_cost(camera: StereoCamera, uv_left: np.ndarray, uv_right: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``[F]`` epipolar error (px, both tips) + 10 px per mm the tips are further apart than two jaws can be,
+    + a large penalty for a tip behind the camera."""
+    F = len(uv_left)
+    epi = epipolar_error_px(camera, uv_left.reshape(-1, 2), uv_right.reshape(-1, 2)).reshape(F, 2).sum(-1)
+    excess_mm = np.clip(np.linalg.norm(X[:, 0] - X[:, 1], axis=-1) - 2 * JAW_LENGTH, 0.0, None) * 1000.0
+    behind = ~(X[..., 2] > 0).all(-1)
+    return epi + 10.0 * excess_mm + 1e6 * behind
+
+
 def triangulate_tips(camera: StereoCamera, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
     """``[F, 2, 3]`` labelled tips in the left camera from ``[F, 2, 2]`` left/right labels (working size).
 
-    The right labels are re-paired to the left ones when swapping them lowers the epipolar error.
-    Gold-standard triangulation (DLT + LM on undistorted pixels, ``P_l = K_L[I|0]``, ``P_r = K_R[R|T]``).
+    Either camera's tip labels may be swapped, so both pairings are triangulated and the one with the
+    smaller :func:`_pairing_cost` is kept: the epipolar error alone cannot tell them apart when the tips
+    lie along an epipolar line (horizontal baseline, tips side by side), but the wrong pairing then puts
+    the tips centimetres apart in depth. Gold-standard triangulation (DLT + LM on undistorted pixels,
+    ``P_l = K_L[I|0]``, ``P_r = K_R[R|T]``).
     """
-    F = len(uv_left)
-    if F == 0:
+    if len(uv_left) == 0:
         return np.zeros((0, 2, 3))
-    e_same = epipolar_error_px(camera, uv_left.reshape(-1, 2), uv_right.reshape(-1, 2)).reshape(F, 2).sum(-1)
-    e_swap = epipolar_error_px(camera, uv_left.reshape(-1, 2), uv_right[:, _SWAP].reshape(-1, 2)).reshape(F, 2).sum(-1)
-    right = np.where((e_swap < e_same)[:, None, None], uv_right[:, _SWAP], uv_right)
-    ul = cv2.undistortPoints(uv_left.reshape(-1, 1, 2), camera.K_left, camera.dist_left, P=camera.K_left)
-    ur = cv2.undistortPoints(right.reshape(-1, 1, 2), camera.K_right, camera.dist_right, P=camera.K_right)
-    X = triangulate_points(camera.P_left, camera.P_right, ul.reshape(-1, 2), ur.reshape(-1, 2), refine=True)
-    return np.asarray(X).reshape(F, 2, 3)
+    swapped = uv_right[:, _SWAP]
+    X_same = _triangulate(camera, uv_left, uv_right)
+    X_swap = _triangulate(camera, uv_left, swapped)
+    use_swap = _pairing_cost(camera, uv_left, swapped, X_swap) < _pairing_cost(camera, uv_left, uv_right, X_same)
+    return np.where(use_swap[:, None, None], X_swap, X_same)
 
 
 @dataclass
