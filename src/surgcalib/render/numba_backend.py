@@ -31,7 +31,7 @@ class TilePlan:
         ids: ``[M]`` flat Gaussian ids, per tile in depth order.
         log_thr: ``[G]`` per-pixel skip threshold on ``sigma``.
         labels: ``[G]`` int64 label per Gaussian (zeros when there are no labels).
-        shape: ``(B, H, W)``; n_labels: L; ntx, nty: tile counts; alpha_min, t_min: cut-offs.
+        shape: ``(B, H, W)``; n_labels: L; tile: side; ntx, nty: tile counts; alpha_min, t_min: cut-offs.
     """
 
     starts: np.ndarray
@@ -40,6 +40,7 @@ class TilePlan:
     labels: np.ndarray
     shape: tuple[int, int, int]
     n_labels: int
+    tile: int
     ntx: int
     nty: int
     alpha_min: float
@@ -70,7 +71,7 @@ def make_plan(
     lab = np.zeros(B * N, np.int64) if labels is None else np.tile(labels.numpy().astype(np.int64), B)
     return TilePlan(
         starts, ids, np.ascontiguousarray(proj.log_thresh.reshape(-1).numpy()), lab, (B, height, width),
-        n_labels, ntx, nty, float(alpha_min), float(transmittance_min), do_depth,
+        n_labels, tile, ntx, nty, float(alpha_min), float(transmittance_min), do_depth,
     )
 
 
@@ -87,17 +88,17 @@ class _Rasterize(torch.autograd.Function):
         dt = means2d.detach().numpy().dtype
         nc = colors.shape[1]
         arrs = [_np(means2d), _np(conics), _np(opac), plan.log_thr.astype(dt, copy=False), _np(colors), _np(depths)]
+        consts = nk.make_consts(dt, plan.alpha_min, plan.t_min)
         out_color = np.zeros((B, H, W, nc), dt)
         out_depth = np.zeros((B, H, W) if plan.do_depth else (1, 1, 1), dt)
         out_alpha = np.zeros((B, H, W), dt)
         out_label = np.zeros((B, H, W, plan.n_labels), dt)
-        out_last = np.zeros((B, H, W), np.int64)
+        out_last = np.zeros((B, H, W), np.int32)
         nk.forward_kernel(
-            plan.starts, plan.ids, arrs[0], arrs[1], arrs[2], arrs[3], arrs[4], arrs[5], plan.labels,
-            TILE, plan.ntx, plan.nty, plan.alpha_min, plan.t_min, plan.do_depth,
+            plan.starts, plan.ids, *arrs, plan.labels, consts, plan.tile, plan.ntx, plan.nty, plan.do_depth,
             out_color, out_depth, out_alpha, out_label, out_last,
         )
-        ctx.plan, ctx.arrs = plan, arrs
+        ctx.plan, ctx.arrs, ctx.consts = plan, arrs, consts
         ctx.outs = (out_color, out_depth, out_alpha, out_label, out_last)
         return tuple(torch.from_numpy(a) for a in (out_color, out_depth, out_alpha, out_label))
 
@@ -108,8 +109,7 @@ class _Rasterize(torch.autograd.Function):
         M, G, nc = plan.ids.shape[0], arrs[0].shape[0], arrs[4].shape[1]
         e = [np.zeros((M, 2), dt), np.zeros((M, 3), dt), np.zeros(M, dt), np.zeros((M, nc), dt), np.zeros(M, dt)]
         nk.backward_kernel(
-            plan.starts, plan.ids, arrs[0], arrs[1], arrs[2], arrs[3], arrs[4], arrs[5], plan.labels,
-            TILE, plan.ntx, plan.nty, plan.alpha_min, plan.do_depth,
+            plan.starts, plan.ids, *arrs, plan.labels, ctx.consts, plan.tile, plan.ntx, plan.nty, plan.do_depth,
             *ctx.outs,
             _np(g_color).astype(dt, copy=False), _np(g_depth).astype(dt, copy=False),
             _np(g_alpha).astype(dt, copy=False), _np(g_label).astype(dt, copy=False),

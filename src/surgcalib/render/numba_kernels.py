@@ -20,7 +20,7 @@ import numpy as np
 
 from surgcalib.render.rules import ALPHA_MAX
 
-_FASTMATH = {"nsz", "arcp", "contract", "afn"}  # no nnan/ninf: inf thresholds must compare right
+_FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}  # reassoc: vectorised sums; IEEE nan/inf kept
 
 
 def _jit(parallel: bool):
@@ -32,10 +32,10 @@ def _jit(parallel: bool):
 
     def wrap(fn):
         try:
-            return numba.njit(parallel=parallel, cache=True, fastmath=_FASTMATH)(fn)
+            return numba.njit(parallel=parallel, cache=True, fastmath=_FASTMATH, error_model="numpy")(fn)
         except RuntimeError as err:  # no writable cache locator
             warnings.warn(f"numba cache unavailable ({err}); compiling {fn.__name__} on every start")
-            return numba.njit(parallel=parallel, cache=False, fastmath=_FASTMATH)(fn)
+            return numba.njit(parallel=parallel, cache=False, fastmath=_FASTMATH, error_model="numpy")(fn)
 
     return wrap
 
@@ -75,20 +75,163 @@ def bin_gaussians(order, bbox, n_per_item, tile, ntx, nty, n_items):  # pragma: 
     return starts, ids
 
 
+def make_consts(dtype, alpha_min: float, t_min: float) -> np.ndarray:
+    """The kernels' scalar constants in the data's dtype (a float64 literal would promote float32
+    maths and stop the pixel loops from vectorising): 0.5, 1, 0, ALPHA_MAX, alpha_min, t_min."""
+    return np.array([0.5, 1.0, 0.0, ALPHA_MAX, alpha_min, t_min], dtype)
+
+
+@numba.njit(inline="always", fastmath=_FASTMATH, cache=True, error_model="numpy")
+def _exp_coefs(one):  # pragma: no cover - compiled
+    """(1/64, clamp 40, 1/1 .. 1/12) in ``one``'s dtype, built from it (hoisted out of the loops)."""
+    two = one + one
+    four = two + two
+    sixty_four = four * four * four
+    r = [one]
+    n = one
+    for _ in range(11):
+        n = n + one
+        r.append(one / n)
+    return (one / sixty_four, four * (four + four + two), r[0], r[1], r[2], r[3], r[4], r[5],
+            r[6], r[7], r[8], r[9], r[10], r[11])
+
+
+@numba.njit(inline="always", fastmath=_FASTMATH, cache=True, error_model="numpy")
+def _exp_neg(x, one, cf):  # pragma: no cover - compiled
+    """``exp(-x)`` for ``x >= 0``, branch-free so loops over pixels vectorise (no SIMD libm here).
+
+    ``exp(-x) = exp(-x / 64) ** 64`` with a degree-12 Taylor polynomial (Horner): relative error
+    below 1e-10 on ``[0, SIGMA_MAX = 40]`` (larger ``x`` are skipped by the callers).
+    """
+    u = min(x, cf[1]) * cf[0]
+    p = one - u * cf[13]
+    p = one - u * cf[12] * p
+    p = one - u * cf[11] * p
+    p = one - u * cf[10] * p
+    p = one - u * cf[9] * p
+    p = one - u * cf[8] * p
+    p = one - u * cf[7] * p
+    p = one - u * cf[6] * p
+    p = one - u * cf[5] * p
+    p = one - u * cf[4] * p
+    p = one - u * cf[3] * p
+    p = one - u * cf[2] * p
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    return p * p
+
+
+def _leaf(fn):
+    """A small per-Gaussian pixel loop, compiled on its own (not inlined): LLVM vectorises it
+    there, while inlined into the tile loop next to other pixel loops it stays scalar (measured 7x)."""
+    return numba.njit(inline="never", fastmath=_FASTMATH, cache=True, error_model="numpy")(fn)
+
+
+@_leaf
+def _fwd_gauss(xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, consts, cf):  # pragma: no cover
+    """Composite one Gaussian over a tile's pixels; returns how many pixels stopped."""
+    half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
+    n_stop = zero
+    for p in range(xs.shape[0]):
+        dx = xs[p] - mx
+        dy = ys[p] - my
+        sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+        al = min(amax, o * _exp_neg(sig, one, cf))
+        ok = (active[p] > zero) & (sig <= thr) & (sig >= zero) & (al >= amin)
+        nT = T[p] * (one - al)
+        use = ok & (nT > tmin)
+        stop = ok & (nT <= tmin)
+        w = al * T[p] if use else zero
+        W[p] = w
+        A[p] += w
+        T[p] = nT if use else T[p]
+        last[p] = k1 if use else last[p]
+        active[p] = zero if stop else active[p]
+        n_stop += one if stop else zero
+    return n_stop
+
+
+@_leaf
+def _axpy(Y, X, a):  # pragma: no cover - compiled
+    """``Y += a X``."""
+    for p in range(Y.shape[0]):
+        Y[p] += a * X[p]
+
+
+@_leaf
+def _dot(X, Y, zero):  # pragma: no cover - compiled
+    """``sum X Y``."""
+    acc = zero
+    for p in range(X.shape[0]):
+        acc += X[p] * Y[p]
+    return acc
+
+
+@_leaf
+def _bwd_init(vc, gA, gD, z, gL):  # pragma: no cover - compiled
+    """``vc = gA + gD z + gL``: the pixels' upstream gradient dotted with the Gaussian's features."""
+    for p in range(vc.shape[0]):
+        vc[p] = gA[p] + gD[p] * z + gL[p]
+
+
+@_leaf
+def _bwd_gauss(xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k32, consts, cf):  # pragma: no cover
+    """One Gaussian's gradient summed over a tile's pixels: (mean x, y, conic a, b, c, opacity, depth)."""
+    half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
+    s_mx = zero
+    s_my = zero
+    s_a = zero
+    s_b = zero
+    s_c = zero
+    s_o = zero
+    s_z = zero
+    for p in range(xs.shape[0]):
+        dx = xs[p] - mx
+        dy = ys[p] - my
+        sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+        G = _exp_neg(sig, one, cf)
+        raw = o * G
+        al = min(amax, raw)
+        ok = (k32 < last[p]) & (sig <= thr) & (sig >= zero) & (al >= amin)
+        w = al * T[p] if ok else zero
+        W[p] = w
+        acc[p] += w * vc[p]
+        d_al = T[p] * vc[p] - (V[p] - acc[p]) / (one - al)
+        d_al = d_al if ok & (raw < amax) else zero
+        s_o += d_al * G
+        d_sig = -d_al * al
+        s_a += d_sig * half * dx * dx
+        s_b += d_sig * dx * dy
+        s_c += d_sig * half * dy * dy
+        s_mx -= d_sig * (ca * dx + cb * dy)
+        s_my -= d_sig * (cb * dx + cc * dy)
+        s_z += gD[p] * w
+        T[p] = T[p] * (one - al) if ok else T[p]
+    return s_mx, s_my, s_a, s_b, s_c, s_o, s_z
+
+
 @_jit(parallel=True)
 def forward_kernel(
-    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels,
-    tile, ntx, nty, alpha_min, t_min, do_depth,
+    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels, consts,
+    tile, ntx, nty, do_depth,
     out_color, out_depth, out_alpha, out_label, out_last,
 ):  # pragma: no cover - compiled
     """Front-to-back compositing, one tile per parallel iteration; writes the ``out_*`` images.
 
-    ``out_last[b, y, x]`` is the end (exclusive) of the pixel's walk in ``ids`` for the backward.
+    Inside a tile the loop runs over its Gaussians in depth order and, for each, over the tile's
+    pixels (vectorised); the tile stops once every pixel has stopped. ``out_last[b, y, x]`` is the
+    end (exclusive) of the pixel's walk in ``ids``, for the backward.
     """
+    one, zero = consts[1], consts[2]
+    cf = _exp_coefs(one)
     n_tiles = ntx * nty
     height, width = out_alpha.shape[1], out_alpha.shape[2]
     nc = colors.shape[1]
     n_lab = out_label.shape[3]
+    P = tile * tile
     for t in numba.prange(starts.shape[0] - 1):
         s, e = starts[t], starts[t + 1]
         if s == e:
@@ -96,54 +239,70 @@ def forward_kernel(
         b = t // n_tiles
         ty = (t % n_tiles) // ntx
         tx = (t % n_tiles) % ntx
-        for py in range(ty * tile, min((ty + 1) * tile, height)):
-            for px in range(tx * tile, min((tx + 1) * tile, width)):
-                T = 1.0
-                acc = 0.0  # sum of weights: alpha, exact also where it is tiny (1 - T is not)
-                last = s
-                for k in range(s, e):
-                    g = ids[k]
-                    dx = px - means2d[g, 0]
-                    dy = py - means2d[g, 1]
-                    sig = 0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) + conics[g, 1] * dx * dy
-                    if sig > log_thr[g] or sig < 0.0:
-                        continue
-                    al = min(ALPHA_MAX, opac[g] * math.exp(-sig))
-                    if al < alpha_min:
-                        continue
-                    nT = T * (1.0 - al)
-                    if nT <= t_min:
-                        break
-                    w = al * T
-                    for ch in range(nc):
-                        out_color[b, py, px, ch] += w * colors[g, ch]
-                    if do_depth:
-                        out_depth[b, py, px] += w * depths[g]
-                    if n_lab > 0 and labels[g] >= 0:
-                        out_label[b, py, px, labels[g]] += w
-                    acc += w
-                    T = nT
-                    last = k + 1
-                out_alpha[b, py, px] = acc
-                out_last[b, py, px] = last
+        xs = np.empty(P, consts.dtype)
+        ys = np.empty(P, consts.dtype)
+        active = np.zeros(P, consts.dtype)  # float mask: keeps the pixel loop vectorised
+        n_active = zero
+        for p in range(P):
+            x, y = tx * tile + p % tile, ty * tile + p // tile
+            xs[p], ys[p] = x, y
+            if x < width and y < height:
+                active[p] = one
+                n_active += one
+        T = np.ones(P, consts.dtype)
+        W = np.empty(P, consts.dtype)
+        A = np.zeros(P, consts.dtype)
+        D = np.zeros(P, consts.dtype)
+        C = np.zeros((nc, P), consts.dtype)
+        L = np.zeros((n_lab, P), consts.dtype)
+        last = np.full(P, np.int32(s), np.int32)
+        for k in range(s, e):
+            g = ids[k]
+            n_active -= _fwd_gauss(
+                xs, ys, T, W, A, active, last, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
+                conics[g, 2], opac[g], log_thr[g], np.int32(k + 1), consts, cf,
+            )
+            if do_depth:
+                _axpy(D, W, depths[g])
+            for ch in range(nc):
+                _axpy(C[ch], W, colors[g, ch])
+            if n_lab > 0:
+                _axpy(L[labels[g]], W, one)
+            if n_active <= zero:
+                break
+        for p in range(P):
+            x, y = tx * tile + p % tile, ty * tile + p // tile
+            if x < width and y < height:
+                out_alpha[b, y, x] = A[p]
+                out_last[b, y, x] = last[p]
+                if do_depth:
+                    out_depth[b, y, x] = D[p]
+                for ch in range(nc):
+                    out_color[b, y, x, ch] = C[ch, p]
+                for lab in range(n_lab):
+                    out_label[b, y, x, lab] = L[lab, p]
 
 
 @_jit(parallel=True)
 def backward_kernel(
-    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels,
-    tile, ntx, nty, alpha_min, do_depth,
+    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels, consts,
+    tile, ntx, nty, do_depth,
     out_color, out_depth, out_alpha, out_label, out_last,
     g_color, g_depth, g_alpha, g_label,
     e_mean, e_conic, e_opac, e_color, e_depth,
 ):  # pragma: no cover - compiled
     """Gradients per (tile, Gaussian) entry ``e_*[k]`` from the image gradients ``g_*``.
 
-    Each entry belongs to one tile, so parallel tiles never write the same memory.
+    Front to back again (vectorised over the tile's pixels, summed over them per Gaussian); each
+    entry belongs to one tile, so parallel tiles never write the same memory.
     """
+    one, zero = consts[1], consts[2]
+    cf = _exp_coefs(one)
     n_tiles = ntx * nty
     height, width = out_alpha.shape[1], out_alpha.shape[2]
     nc = colors.shape[1]
     n_lab = out_label.shape[3]
+    P = tile * tile
     for t in numba.prange(starts.shape[0] - 1):
         s, e = starts[t], starts[t + 1]
         if s == e:
@@ -151,57 +310,54 @@ def backward_kernel(
         b = t // n_tiles
         ty = (t % n_tiles) // ntx
         tx = (t % n_tiles) % ntx
-        for py in range(ty * tile, min((ty + 1) * tile, height)):
-            for px in range(tx * tile, min((tx + 1) * tile, width)):
-                last = out_last[b, py, px]
-                if last == s:
-                    continue
-                gA = g_alpha[b, py, px]
-                gD = g_depth[b, py, px] if do_depth else 0.0
-                V = gA * out_alpha[b, py, px]
-                for ch in range(nc):
-                    V += g_color[b, py, px, ch] * out_color[b, py, px, ch]
+        xs = np.empty(P, consts.dtype)
+        ys = np.empty(P, consts.dtype)
+        last = np.full(P, np.int32(s), np.int32)
+        V = np.zeros(P, consts.dtype)
+        gA = np.zeros(P, consts.dtype)
+        gD = np.zeros(P, consts.dtype)
+        gC = np.zeros((nc, P), consts.dtype)
+        gL = np.zeros((max(n_lab, 1), P), consts.dtype)
+        k_end = s
+        for p in range(P):
+            x, y = tx * tile + p % tile, ty * tile + p // tile
+            xs[p], ys[p] = x, y
+            if x < width and y < height:
+                last[p] = out_last[b, y, x]
+                k_end = max(k_end, out_last[b, y, x])
+                gA[p] = g_alpha[b, y, x]
+                V[p] = gA[p] * out_alpha[b, y, x]
                 if do_depth:
-                    V += gD * out_depth[b, py, px]
+                    gD[p] = g_depth[b, y, x]
+                    V[p] += gD[p] * out_depth[b, y, x]
+                for ch in range(nc):
+                    gC[ch, p] = g_color[b, y, x, ch]
+                    V[p] += gC[ch, p] * out_color[b, y, x, ch]
                 for lab in range(n_lab):
-                    V += g_label[b, py, px, lab] * out_label[b, py, px, lab]
-                T = 1.0
-                acc = 0.0
-                for k in range(s, last):
-                    g = ids[k]
-                    dx = px - means2d[g, 0]
-                    dy = py - means2d[g, 1]
-                    ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
-                    sig = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sig > log_thr[g] or sig < 0.0:
-                        continue
-                    G = math.exp(-sig)
-                    raw = opac[g] * G
-                    al = min(ALPHA_MAX, raw)
-                    if al < alpha_min:
-                        continue
-                    w = al * T
-                    v = gA
-                    for ch in range(nc):
-                        gc = g_color[b, py, px, ch]
-                        v += gc * colors[g, ch]
-                        e_color[k, ch] += gc * w
-                    if do_depth:
-                        v += gD * depths[g]
-                        e_depth[k] += gD * w
-                    if n_lab > 0 and labels[g] >= 0:
-                        v += g_label[b, py, px, labels[g]]
-                    acc += w * v
-                    if raw < ALPHA_MAX:
-                        d_al = T * v - (V - acc) / (1.0 - al)
-                        e_opac[k] += d_al * G
-                        d_sig = -d_al * al
-                        e_conic[k, 0] += d_sig * 0.5 * dx * dx
-                        e_conic[k, 1] += d_sig * dx * dy
-                        e_conic[k, 2] += d_sig * 0.5 * dy * dy
-                        e_mean[k, 0] -= d_sig * (ca * dx + cb * dy)
-                        e_mean[k, 1] -= d_sig * (cb * dx + cc * dy)
-                    T *= 1.0 - al
+                    gL[lab, p] = g_label[b, y, x, lab]
+                    V[p] += gL[lab, p] * out_label[b, y, x, lab]
+        T = np.ones(P, consts.dtype)
+        acc = np.zeros(P, consts.dtype)
+        W = np.empty(P, consts.dtype)
+        vc = np.empty(P, consts.dtype)
+        for k in range(s, k_end):
+            g = ids[k]
+            _bwd_init(vc, gA, gD, depths[g], gL[labels[g] if n_lab > 0 else 0])
+            for ch in range(nc):
+                _axpy(vc, gC[ch], colors[g, ch])
+            s_mx, s_my, s_a, s_b, s_c, s_o, s_z = _bwd_gauss(
+                xs, ys, T, W, acc, vc, V, gD, last, means2d[g, 0], means2d[g, 1], conics[g, 0],
+                conics[g, 1], conics[g, 2], opac[g], log_thr[g], np.int32(k), consts, cf,
+            )
+            e_mean[k, 0] = s_mx
+            e_mean[k, 1] = s_my
+            e_conic[k, 0] = s_a
+            e_conic[k, 1] = s_b
+            e_conic[k, 2] = s_c
+            e_opac[k] = s_o
+            e_depth[k] = s_z
+            for ch in range(nc):
+                e_color[k, ch] = _dot(gC[ch], W, zero)
 
 
 @_jit(parallel=False)

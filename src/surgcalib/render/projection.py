@@ -7,13 +7,12 @@ x, y, z, w). Rules: :mod:`surgcalib.render.rules`.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from surgcalib.render.rules import EPS2D, FOV_MARGIN
+from surgcalib.render.rules import EPS2D, FOV_MARGIN, SIGMA_MAX
 
 
 class Projected(NamedTuple):
@@ -23,8 +22,8 @@ class Projected(NamedTuple):
         means2d: ``[B, N, 2]`` centre (u, v) in pixels.
         conics: ``[B, N, 3]`` inverse 2D covariance as (a, b, c): ``sigma = 0.5 (a dx^2 + c dy^2) + b dx dy``.
         depths: ``[B, N]`` camera z of the centre (metres).
-        log_thresh: ``[B, N]`` ``ln(opacity / alpha_min)``: a pixel with ``sigma`` above it is skipped
-            (``inf`` when ``alpha_min`` is 0). No gradient.
+        log_thresh: ``[B, N]`` ``min(ln(opacity / alpha_min), SIGMA_MAX)``: a pixel with ``sigma``
+            above it is skipped. No gradient.
         bbox: ``[B, N, 4]`` int64 pixel box (u0, u1, v0, v1), inclusive, clipped to the frame.
         visible: ``[B, N]`` bool: not culled (depth in [near, far], opacity >= alpha_min, box in frame).
     """
@@ -81,7 +80,7 @@ def project_gaussians(
         K: ``[B, 3, 3]`` intrinsics (fx, fy, cx, cy used; skew ignored).
         width, height: image size in pixels.
         near, far: depth range (metres) of the centres kept.
-        alpha_min: per-pixel alpha cut-off, sets the extent (0: the whole frame).
+        alpha_min: per-pixel alpha cut-off, sets the extent.
 
     Returns:
         :class:`Projected`.
@@ -116,9 +115,9 @@ def project_gaussians(
 
     with torch.no_grad():
         if alpha_min > 0:
-            log_thresh = torch.log(opacities.clamp_min(1e-30) / alpha_min)
+            log_thresh = torch.log(opacities.clamp_min(1e-30) / alpha_min).clamp_max(SIGMA_MAX)
         else:
-            log_thresh = torch.full_like(opacities, math.inf)
+            log_thresh = torch.full_like(opacities, SIGMA_MAX)
         t = torch.sqrt(2.0 * log_thresh.clamp_min(0.0))
         u, v = means2d.detach().unbind(-1)
         rx, ry = t * ca.detach().sqrt(), t * cc.detach().sqrt()

@@ -5,13 +5,14 @@
   gsplat does) and a low-pass dilation
   ``EPS2D`` is added to the 2D covariance's diagonal.
 - Per Gaussian i at pixel p: ``sigma = 0.5 d^T Sigma2d^-1 d`` with ``d = p - mean2d``,
-  ``alpha_i = min(ALPHA_MAX, opacity_i * exp(-sigma))``; skipped when ``alpha_i < alpha_min``.
+  ``alpha_i = min(ALPHA_MAX, opacity_i * exp(-sigma))``; skipped when ``alpha_i < alpha_min`` or
+  ``sigma > SIGMA_MAX`` (alpha below 4e-18: only matters when alpha_min is 0).
 - Front-to-back compositing in increasing camera z of the centres, weight ``w_i = alpha_i T_i`` with
   ``T_i = prod_{j<i} (1 - alpha_j)``; the Gaussian that would bring the transmittance to
   ``transmittance_min`` or below is not composited and the pixel stops there.
 - Extent: a Gaussian is binned to the pixels of the bounding box of the ellipse on which its alpha
   equals ``alpha_min``: half-widths ``t sqrt(Sigma2d_xx)``, ``t sqrt(Sigma2d_yy)`` with
-  ``t = sqrt(2 ln(opacity / alpha_min))``. This only culls work: outside it alpha < alpha_min.
+  ``t = sqrt(2 min(ln(opacity / alpha_min), SIGMA_MAX))``. This only culls work: outside it alpha < alpha_min.
 - Culling: centre z outside [near, far], opacity below alpha_min, box fully out of the frame.
 """
 
@@ -29,6 +30,9 @@ TRANSMITTANCE_MIN = 1e-4
 ALPHA_MIN = 1e-3
 """Default per-pixel alpha cut-off. 1/255 (the usual one) leaves small pose-gradient components
 up to ~90% off; 1e-3 brings them to a few percent (measured on instrument scenes)."""
+
+SIGMA_MAX = 40.0
+"""Largest Mahalanobis half-square ``sigma`` composited (``exp(-40)`` = 4e-18)."""
 
 FOV_MARGIN = 0.3
 """The Jacobian is evaluated at the mean clamped to this many half-fields of view outside the frame."""

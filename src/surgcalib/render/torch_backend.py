@@ -92,6 +92,7 @@ def rasterize_torch(
     mean2d = proj.means2d.reshape(B * N, 2)
     conic = proj.conics.reshape(B * N, 3)
     opac = opacities.reshape(B * N)
+    log_thr = proj.log_thresh.reshape(B * N)
     feat = features.reshape(B * N, F)
     pix = torch.arange(P, device=dev)
     py_local, px_local = (pix // TILE).to(dt), (pix % TILE).to(dt)
@@ -116,7 +117,7 @@ def rasterize_torch(
         a, b, cc = (conic[idx, j][:, :, None] for j in range(3))
         sigma = 0.5 * (a * dx * dx + cc * dy * dy) + b * dx * dy
         alpha = (opac[idx][:, :, None] * torch.exp(-sigma)).clamp(max=ALPHA_MAX)
-        keep = valid[:, :, None] & (alpha >= alpha_min)
+        keep = valid[:, :, None] & (alpha >= alpha_min) & (sigma <= log_thr[idx][:, :, None])
         alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
         one_minus = 1.0 - alpha
         T = torch.cat([torch.ones_like(one_minus[:, :1]), torch.cumprod(one_minus, dim=1)[:, :-1]], dim=1)

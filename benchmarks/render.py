@@ -1,0 +1,220 @@
+"""Renderer benchmark: forward+backward time and peak memory on an instrument-like scene.
+
+The scene is an 8 mm cylinder of surface Gaussians (a shaft with a distal "wrist" and two "jaws")
+seen at ~5 cm, covering ~20% of the frame. The timed step is what the calibration does per frame:
+apply a 6-DoF pose and 3 joint-like rotations (moving the distal subsets) to the Gaussians, render,
+take an MSE loss against a fixed target and back-propagate to those 9 parameters.
+
+Every configuration (backend x mode x size x N) runs in its own subprocess so that its peak RSS
+(``resource.getrusage``, minus the RSS before the first render) is its own; the time is the median of
+``--runs`` steps after warm-up (numba's compile is excluded, it is cached on disk).
+
+    nice python benchmarks/render.py                       # full grid -> benchmarks/results/render.md
+    python benchmarks/render.py --backends numba --counts 20000 --sizes 320x256 --out -
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results" / "render.md"
+
+
+def build_scene(n: int, width: int, height: int, seed: int = 0):
+    """The instrument-like cylinder scene and its camera (see module docstring)."""
+    import roma
+    import torch
+
+    from surgcalib.render import PinholeCamera
+
+    g = torch.Generator().manual_seed(seed)
+    f = 300.0 * width / 320.0
+    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+    radius, length = 0.004, 0.06
+    s = torch.rand(n, generator=g) * length  # along the axis
+    phi = torch.rand(n, generator=g) * 2 * torch.pi
+    local = torch.stack([radius * torch.cos(phi), radius * torch.sin(phi), s - length / 2], 1)
+    # tangent frame: z' along the normal (thin), x' along phi, y' along the axis
+    normal = torch.stack([torch.cos(phi), torch.sin(phi), torch.zeros(n)], 1)
+    tangent = torch.stack([-torch.sin(phi), torch.cos(phi), torch.zeros(n)], 1)
+    axis = torch.tensor([0.0, 0.0, 1.0]).expand(n, 3)
+    R_local = torch.stack([tangent, axis, normal], dim=2)
+    spacing = (2 * torch.pi * radius * length / n) ** 0.5
+    scales = torch.stack([torch.full((n,), 0.7 * spacing), torch.full((n,), 0.7 * spacing), torch.full((n,), 2e-4)], 1)
+    # place: axis tilted in the image plane (diagonal) and towards the camera
+    R_place = roma.rotvec_to_rotmat(torch.tensor([0.35, 1.0, 0.0]) * 1.05)
+    means = local @ R_place.T + torch.tensor([0.0, 0.0, 0.055])
+    quats = roma.rotmat_to_unitquat(R_place @ R_local)
+    opac = 0.75 + 0.2 * torch.rand(n, generator=g)
+    colors = 0.3 + 0.4 * torch.rand(n, 3, generator=g)
+    parts = torch.zeros(n, dtype=torch.long)
+    parts[s > 0.8 * length] = 1  # "wrist"
+    parts[(s > 0.9 * length) & (phi < torch.pi)] = 2  # "jaw left"
+    parts[(s > 0.9 * length) & (phi >= torch.pi)] = 3  # "jaw right"
+    pivot = (torch.tensor([0.0, 0.0, 0.3 * length]) @ R_place.T) + torch.tensor([0.0, 0.0, 0.055])
+    cam = PinholeCamera(K, width, height, near=0.005, far=1.0)
+    return dict(means=means, quats=quats, scales=scales, opac=opac, colors=colors, parts=parts, pivot=pivot,
+                axis=R_place[:, 0], camera=cam)
+
+
+def posed(sc, params):
+    """Apply joint-like rotations (about ``axis`` through ``pivot``) to parts 1-3, then a 6-DoF pose."""
+    import roma
+    import torch
+
+    means, quats = sc["means"], sc["quats"]
+    new_means, new_quats = [], []
+    for part in range(4):
+        sel = sc["parts"] == part
+        m, q = means[sel], quats[sel]
+        if part > 0:
+            qj = roma.rotvec_to_unitquat(sc["axis"] * params[5 + part])
+            Rj = roma.unitquat_to_rotmat(qj)
+            m = (m - sc["pivot"]) @ Rj.T + sc["pivot"]
+            q = roma.quat_product(qj.expand_as(q), q)
+        new_means.append(m)
+        new_quats.append(q)
+    order = torch.cat([torch.nonzero(sc["parts"] == p)[:, 0] for p in range(4)])
+    inv = torch.empty_like(order)
+    inv[order] = torch.arange(order.numel())
+    means, quats = torch.cat(new_means)[inv], torch.cat(new_quats)[inv]
+    qp = roma.rotvec_to_unitquat(params[3:6])
+    c = sc["pivot"]
+    means = (means - c) @ roma.unitquat_to_rotmat(qp).T + c + params[:3]
+    quats = roma.quat_product(qp.expand_as(quats), quats)
+    return means, quats
+
+
+def child(cfg: dict) -> dict:
+    """Run one configuration in this process; return its timings and memory."""
+    import numba
+    import torch
+
+    from surgcalib.render import rasterize
+
+    torch.set_num_threads(cfg["threads"])
+    numba.set_num_threads(cfg["threads"])
+    sc = build_scene(cfg["n"], cfg["width"], cfg["height"])
+    full = cfg["mode"] == "full"
+
+    def render(params):
+        m, q = posed(sc, params)
+        return rasterize(m, q, sc["scales"], sc["opac"], sc["colors"] if full else None, sc["camera"],
+                         labels=sc["parts"], n_labels=4, backend=cfg["backend"], mode=cfg["mode"])
+
+    with torch.no_grad():
+        target = render(torch.tensor([0.001, -0.001, 0.002, 0.02, -0.01, 0.01, 0.1, 0.2, -0.2]))
+    params0 = torch.zeros(9)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    times = []
+    for i in range(cfg["warmup"] + cfg["runs"]):
+        p = params0.clone().requires_grad_(True)
+        t0 = time.perf_counter()
+        out = render(p)
+        loss = ((out.alpha - target.alpha) ** 2).mean()
+        if full:
+            loss = loss + ((out.rgb - target.rgb) ** 2).mean()
+        loss.backward()
+        dt = time.perf_counter() - t0
+        if i >= cfg["warmup"]:
+            times.append(dt * 1e3)
+    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return dict(cfg, ms_median=statistics.median(times), ms_min=min(times), coverage=float((target.alpha > 0.5).float().mean()),
+                peak_rss_mb=rss1 / 1024, render_rss_mb=(rss1 - rss0) / 1024, grad_norm=float(p.grad.norm()))
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()}-core CPU ({cpu}), no GPU, Python {platform.python_version()}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--backends", default="numba,torch", help="comma list; gsplat is added when importable with CUDA")
+    ap.add_argument("--modes", default="full,silhouette")
+    ap.add_argument("--sizes", default="320x256,640x512")
+    ap.add_argument("--counts", default="5000,20000,50000")
+    ap.add_argument("--runs", type=int, default=11)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--torch-runs", type=int, default=3, help="runs for the (slow) torch backend")
+    ap.add_argument("--out", default=str(RESULTS), help="results markdown, or - for stdout only")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(child(json.loads(args.child))))
+        return
+
+    from tqdm import tqdm
+
+    backends = args.backends.split(",")
+    try:
+        import gsplat  # noqa: F401
+        import torch
+
+        if torch.cuda.is_available() and "gsplat" not in backends:
+            backends.append("gsplat")
+    except ImportError:
+        pass
+    cfgs = [
+        dict(backend=b, mode=m, width=int(s.split("x")[0]), height=int(s.split("x")[1]), n=int(n), threads=args.threads,
+             runs=args.torch_runs if b == "torch" else args.runs, warmup=1 if b == "torch" else args.warmup)
+        for s in args.sizes.split(",") for n in args.counts.split(",") for b in backends for m in args.modes.split(",")
+    ]
+    rows = []
+    for cfg in tqdm(cfgs, desc="render benchmark"):
+        r = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True)
+        if r.returncode != 0:
+            rows.append(dict(cfg, error=r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"rc {r.returncode}"))
+        else:
+            rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
+        tqdm.write(json.dumps(rows[-1]))
+    lines = [
+        "# Renderer benchmark (forward + backward w.r.t. a 6-DoF pose + 3 joints)",
+        "",
+        f"- Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
+        f"- Machine: {machine()}; shared with other jobs, so times are medians of {args.runs} runs "
+        f"({args.torch_runs} for torch) after warm-up, {args.threads} threads (torch and numba).",
+        f"- Command: `nice python benchmarks/render.py {' '.join(sys.argv[1:])}`".rstrip() + "",
+        "- Scene: cylinder of surface Gaussians (8 mm x 60 mm at ~5 cm), 4 parts, ~20% of the frame; "
+        "loss: MSE on alpha (+ rgb in full mode) against a render at another pose.",
+        "- Peak memory: process peak RSS; 'render' = growth of the peak during the timed steps.",
+        "",
+        "| backend | mode | size | N | coverage | fwd+bwd median ms | min ms | peak RSS MB | render MB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        size = f"{r['width']}x{r['height']}"
+        if "error" in r:
+            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | failed: {r['error']} | | | | |")
+        else:
+            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | {r['coverage']:.0%} | "
+                         f"{r['ms_median']:.1f} | {r['ms_min']:.1f} | {r['peak_rss_mb']:.0f} | {r['render_rss_mb']:.0f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out != "-":
+        out = Path(args.out)
+        tmp = out.with_suffix(".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, out)
+
+
+if __name__ == "__main__":
+    main()
