@@ -99,7 +99,9 @@ def test_hand_computed_errors(hand_case, tmp_path):
     assert "oracle" not in ev.metrics
     text = (tmp_path / "out" / "metrics.md").read_text()
     assert "Table I" in text and "11.33 / 1.90" in text and "4.75" in text  # the paper's PSM1 (right) numbers
-    on_disk = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    raw = (tmp_path / "out" / "metrics.json").read_text()
+    assert "NaN" not in raw and "Infinity" not in raw  # strict JSON
+    on_disk = json.loads(raw)
     assert on_disk["PSM1"]["overall"]["n_frames"] == 2
 
 

@@ -162,10 +162,27 @@ def _metrics(name: str, cal: Calibration, data: _Data, errors: dict[str, dict[in
     return m
 
 
+def _plain(obj: Any) -> Any:
+    """JSON-safe copy: arrays to lists, numpy scalars to Python, NaN/inf to None (strict JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
 def _write_json(path: Path, obj: Any) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2, default=lambda x: x.tolist() if isinstance(x, np.ndarray) else str(x))
+        json.dump(_plain(obj), fh, indent=2, allow_nan=False)
         fh.write("\n")
     os.replace(tmp, path)
 
