@@ -115,6 +115,17 @@ def metrics_markdown(metrics: Mapping[str, Any], figures: list[str] | None = Non
             why = ", ".join(f"{k}: {c}" for k, c in metrics["skipped"][arm][v].items() if c) or "none"
             lines.append(f"| {arm} | {v} | {s['n_frames']} | {s['n_frames_3d']} | {why} |")
     lines.append("")
+    if metrics.get("loader"):
+        lines += ["### Data (what the loader decided)", "", "| video | frames | stereo R | lag (frames) | dropped |",
+                  "|---|---|---|---|---|"]
+        for v, rep in metrics["loader"].items():
+            st = rep["stereo"]
+            stereo = (f"{st['choice']} ({_f(st['epipolar_px_R'])} vs {_f(st['epipolar_px_RT'])} px)"
+                      if st["n_pairs"] else "as written (no labelled pairs)")
+            lags = ", ".join(f"{a} {r['lag']:+d}" for a, r in rep["arms"].items())
+            lines.append(f"| {v} | {rep['n_frames']} | {stereo} | {lags} ({rep['lag_source']}) | "
+                         f"{'; '.join(rep['dropped']) or 'nothing'} |")
+        lines.append("")
     if metrics.get("notes"):
         lines += ["### Notes", ""] + [f"- {n}" for n in dict.fromkeys(metrics["notes"])] + [""]
     if figures:
