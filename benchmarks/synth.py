@@ -8,6 +8,12 @@ pair, plus the per-stage split measured on the same frames. numba compile time i
     nice python benchmarks/synth.py                  # 640x512 and 1400x986 -> benchmarks/results/synth.md
     python benchmarks/synth.py --sizes 320x256 --frames 10 --out -
     python benchmarks/synth.py --demo                # also the demo's 2 videos x 150 frames at 640x512
+    python benchmarks/synth.py --difficulty          # only the "how hard is the twin" section
+
+The difficulty section measures, per noise level on 300-frame videos (seed 0, videos 0-1): the tip error
+of the reported kinematics under the twin's own T_cam_base, what remains after the best rigid transform
+fitted on the true end-effector positions (the oracle floor no rigid calibration can beat), and how
+often the labels exist (visible, not null) and are swapped.
 """
 
 from __future__ import annotations
@@ -53,6 +59,80 @@ def stage_split(size: tuple[int, int], frames: int) -> dict[str, float]:
     return {k: v / frames for k, v in t.items()}
 
 
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ms, md = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - ms).T @ (dst - md))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, md - R @ ms
+
+
+def difficulty(levels=("none", "realistic", "severe"), frames: int = 300, size=(320, 256)) -> list[str]:
+    """Markdown rows: kinematic error and label statistics of twin recordings (module docstring)."""
+    import json
+
+    import torch
+    import yaml
+
+    from surgcalib.data.synth import write_twin
+    from surgcalib.kinematics import PSM
+
+    psm = PSM.classic_lnd()
+    rows = []
+    for level in levels:
+        with tempfile.TemporaryDirectory() as tmp:
+            write_twin(tmp, videos=[0, 1], frames=frames, size=size, seed=0, noise=level, progress=False)
+            for arm in ("PSM1", "PSM3"):
+                src_all, dst_all, tips_rep, tips_true, labelled, swapped, n_lab = [], [], [], [], 0, 0, 0
+                for v in ("000000", "000001"):
+                    f = Path(tmp) / v
+                    gt = json.loads((f / "ground_truth.json").read_text())
+                    cp = yaml.safe_load(open(f / "api_cp_data.yaml"))
+                    jp = yaml.safe_load(open(f / "api_jp_data.yaml"))
+                    gr = yaml.safe_load(open(f / "gripper_angle.yaml"))
+                    a = gt["arms"][arm]
+                    q = torch.tensor([jp[str(n)][arm] for n in range(frames)], dtype=torch.float64)
+                    jaw = torch.tensor([gr[arm][0]] + gr[arm], dtype=torch.float64)
+                    T_ref_rcm = np.array(a["T_ref_rcm"])
+                    tips = psm.forward(q, jaw).tips.numpy() @ T_ref_rcm[:3, :3].T + T_ref_rcm[:3, 3]
+                    src_all.append(np.array([cp[str(n)][arm]["t"] for n in range(frames)]))
+                    dst_all.append(np.array(a["frames"]["T_cam_tip"])[:, :3, 3])
+                    tips_rep.append(tips)
+                    tips_true.append(np.array(a["frames"]["keypoints_cam"])[:, 3:5])
+                    lab = yaml.safe_load(open(f / "keypoints_left.yaml"))
+                    off = 0 if arm == "PSM1" else 7
+                    for n in range(frames):
+                        for k in range(1, 6):
+                            n_lab += 1
+                            labelled += lab[n].get(k + off) is not None
+                    swapped += sum(arm in s["arms"] for s in gt["labels"]["swapped_left"])
+                    T_cam_base = np.array(a["T_cam_base"])
+                src, dst = np.concatenate(src_all), np.concatenate(dst_all)
+                tr, tt = np.concatenate(tips_rep), np.concatenate(tips_true)
+                nominal = np.linalg.norm(tr @ T_cam_base[:3, :3].T + T_cam_base[:3, 3] - tt, axis=-1).mean()
+                R, t = _kabsch(src, dst)
+                ee = np.linalg.norm(src @ R.T + t - dst, axis=1).mean()
+                tip = np.linalg.norm(tr @ R.T + t - tt, axis=-1)
+                rows.append(f"| {level} | {arm} | {1e3 * nominal:.2f} | {1e3 * ee:.2f} | {1e3 * tip.mean():.2f} | "
+                            f"{1e3 * np.percentile(tip, 95):.2f} | {labelled / n_lab:.3f} | "
+                            f"{swapped / (2 * frames):.3f} |")
+    return rows
+
+
+def _write_section(path: Path, name: str, body: str) -> None:
+    """Replace (or add) the section between ``<!-- name -->`` markers of ``path``, atomically."""
+    start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    text = path.read_text() if path.exists() else "# Digital twin (`surgcalib synth`) benchmarks\n"
+    block = f"{start}\n{body.rstrip()}\n{end}"
+    if start in text and end in text:
+        text = text[:text.index(start)] + block + text[text.index(end) + len(end):]
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def run(size: tuple[int, int], frames: int, videos: int = 1) -> dict[str, float]:
     from surgcalib.data.synth import write_twin
     from surgcalib.data.synth.writer import make_session
@@ -74,12 +154,38 @@ def main() -> None:
     ap.add_argument("--sizes", default="640x512,1400x986")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--demo", action="store_true", help="also time 2 videos x 150 frames at 640x512")
+    ap.add_argument("--difficulty", action="store_true", help="only measure how hard the twin is")
     ap.add_argument("--out", default=str(RESULTS), help="results file, or - for stdout")
     args = ap.parse_args()
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     import torch
 
     torch.set_num_threads(1)
+    if args.difficulty:
+        load0 = os.getloadavg()[0]
+        rows = difficulty()
+        body = "\n".join([
+            "## How hard the twin is (seed 0, videos 0-1, 300 frames each, 320x256)", "",
+            "- Command: `nice python benchmarks/synth.py --difficulty`; "
+            f"date {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; 2-core CPU, no GPU.",
+            "- *nominal*: mean 3D jaw-tip error of FK(reported joints) mapped by the twin's own T_cam_base, vs the "
+            "true tips. *oracle*: after the best rigid transform fitted on the true end-effector origins of both "
+            "videos (Kabsch), the end-effector (ee) and tip errors that no rigid calibration can remove. "
+            "*labelled*: share of ids 1-5 (8-12) not null in the left labels; *swapped*: share of frames with "
+            "the left-camera tips swapped.", "",
+            "| noise | arm | nominal tip (mm) | oracle ee (mm) | oracle tip mean (mm) | oracle tip p95 (mm) | "
+            "labelled | swapped |",
+            "|---|---|---|---|---|---|---|---|",
+            *rows,
+            "",
+            f"(load average {load0:.1f} during the run; the figures do not depend on it.)",
+        ])
+        if args.out == "-":
+            print(body)
+        else:
+            _write_section(Path(args.out), "difficulty", body)
+            print(f"wrote {args.out}")
+        return
     sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     load0 = os.getloadavg()[0]
     rows, splits = [], []
@@ -94,7 +200,7 @@ def main() -> None:
         print(rows[-1], flush=True)
     load1 = os.getloadavg()[0]
     lines = [
-        "# Digital twin (`surgcalib synth`) generation speed",
+        "## Generation speed",
         "",
         f"- Command: `nice python benchmarks/synth.py --sizes {args.sizes} --frames {args.frames}"
         f"{' --demo' if args.demo else ''}`",
@@ -121,9 +227,7 @@ def main() -> None:
     else:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out)
+        _write_section(out, "speed", text)
         print(f"wrote {out}")
 
 

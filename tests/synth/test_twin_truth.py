@@ -215,3 +215,25 @@ def test_lag_shifts_kinematics_against_images(tmp_path: Path, lag: int) -> None:
         T0[:3, 3] = cp[str(max(-lag, 0) + lag)][arm]["t"]
         wrong = np.array(a["frames"]["T_cam_tip"][max(-lag, 0) + lag])
         assert np.abs(T_cam_base @ T0 - wrong).max() > 1e-6
+
+
+def test_frames_look_like_an_endoscope_image(twin_recording: Path, tmp_path: Path) -> None:
+    """A contact sheet for people to look at (written to the test's tmp dir), and what it must show:
+    reddish tissue and darker instruments (stereo geometry is checked by the triangulation test)."""
+    folder = twin_recording / "000000"
+    left, right = _frames(folder / "regular" / "left_video.mp4"), _frames(folder / "regular" / "right_video.mp4")
+    rows = []
+    for n in (0, 12, 23):
+        mask = cv2.imread(str(folder / "masks_left" / f"frame{n}.png"), cv2.IMREAD_UNCHANGED)
+        overlay = left[n].copy()
+        overlay[mask == 1] = (0.5 * overlay[mask == 1] + [0, 0, 127]).astype(np.uint8)
+        overlay[mask == 3] = (0.5 * overlay[mask == 3] + [127, 0, 0]).astype(np.uint8)
+        rows.append(np.concatenate([left[n], right[n], overlay], axis=1))
+    sheet = tmp_path / "twin_contact_sheet.png"
+    assert cv2.imwrite(str(sheet), np.concatenate(rows, axis=0))
+    img = left[12].astype(float)
+    mask = cv2.imread(str(folder / "masks_left" / "frame12.png"), cv2.IMREAD_UNCHANGED)
+    bg = img[mask == 0].mean(0)  # BGR
+    assert bg[2] > 1.4 * bg[1] and bg[2] > 1.4 * bg[0], bg
+    inst = img[mask > 0].mean()
+    assert inst < bg.mean(), (inst, bg)
