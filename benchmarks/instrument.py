@@ -119,7 +119,10 @@ def main() -> None:
         "## Appearance fit on twin frames (`surgcalib model fit`, 320x256, SH degree 1)", "",
         "Masked L1 colour error (0-255) inside the instrument mask where the model covers it, on held-out",
         "frames (every 4th). 'before' is the untextured procedural model (flat default colours).",
-        "'kinematics' poses are the reported (noisy) kinematics mapped by the twin's true T_cam_base.", "",
+        "'kinematics' poses are the reported (noisy) kinematics mapped by the twin's true T_cam_base.",
+        "The error counts only pixels inside the mask that the posed model covers, so rows with different",
+        "poses compare different pixel sets: compare before/after within a row. Render times in the first",
+        "table were taken with the machine loaded by other jobs (load average ~10 on 2 cores).", "",
         *fit, "",
     ])
     a.out.parent.mkdir(parents=True, exist_ok=True)
