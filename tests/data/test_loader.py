@@ -317,3 +317,14 @@ def test_video_cut_short_on_disk(tmp_path):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError, match=r"left_video\.mp4: (cannot open video|cannot decode frame|\d+ frames but)"):
         load_recording(tmp_path, 0)
+
+
+def test_recording_pickles_with_an_open_video(tmp_path, scene):
+    import pickle
+
+    write_folder(tmp_path, scene, frames="mp4")
+    rec = load_recording(tmp_path, 0, size=(140, 100))
+    first = rec.frame(2).copy()
+    back = pickle.loads(pickle.dumps(rec))
+    np.testing.assert_array_equal(back.frame(2), first)
+    np.testing.assert_array_equal(back.kp_left, rec.kp_left)

@@ -424,14 +424,20 @@ def _undistort_map(camera: StereoCamera, side: str) -> tuple[np.ndarray, np.ndar
     return cv2.initUndistortRectifyMap(K, dist, None, K, camera.size, cv2.CV_32FC1)
 
 
-def _frame_transform(raw_size: tuple[int, int], size: tuple[int, int], maps: tuple[np.ndarray, np.ndarray] | None):
-    def transform(img: np.ndarray) -> np.ndarray:
-        if size != raw_size:
-            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-        if maps is not None:
-            img = cv2.remap(img, maps[0], maps[1], interpolation=cv2.INTER_LINEAR)
+@dataclass(frozen=True)
+class _FrameTransform:
+    """Raw RGB frame -> working size (``INTER_AREA``), then undistorted when maps are given (picklable)."""
+
+    raw_size: tuple[int, int]
+    size: tuple[int, int]
+    maps: tuple[np.ndarray, np.ndarray] | None
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        if self.size != self.raw_size:
+            img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
+        if self.maps is not None:
+            img = cv2.remap(img, self.maps[0], self.maps[1], interpolation=cv2.INTER_LINEAR)
         return img
-    return transform
 
 
 def _to_working(uv: np.ndarray, raw_size: tuple[int, int], size: tuple[int, int],
@@ -533,7 +539,7 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
     sources: dict[str, FrameSource | None] = {}
     for side in ("left", "right"):
         try:
-            src = open_frames(folder, side, _frame_transform(raw_size, size, maps.get(side)))
+            src = open_frames(folder, side, _FrameTransform(raw_size, size, maps.get(side)))
         except DataError:
             if side == "left":
                 raise

@@ -127,6 +127,13 @@ class VideoSource(FrameSource):
         self._next = n + 1
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
+    def __getstate__(self) -> dict:
+        """Picklable (e.g. for data-loader workers): the capture handle is reopened on first use."""
+        state = dict(self.__dict__)
+        state["_cap"] = None
+        state["_next"] = 0
+        return state
+
     def check_last_frame(self) -> None:
         """Decode the last frame the header claims; :class:`DataError` if the file is cut short."""
         self.frame(self.n_frames - 1)
