@@ -169,3 +169,20 @@ def test_cli_writes_a_recording_and_rejects_bad_options(tmp_path) -> None:
     assert (tmp_path / "out" / "000001" / "regular" / "right_video.mp4").is_file()
     r = CliRunner().invoke(app, ["synth", str(tmp_path / "bad"), "--frames", "2", "--noise", "huge"])
     assert r.exit_code == 2 and "noise" in r.output
+
+
+def test_jittered_dots_move_the_painted_dots_but_not_the_tips() -> None:
+    from surgcalib.data.synth.writer import make_session, simulate_video
+
+    exact = make_session(5, (96, 80), noise="none")
+    jit = make_session(5, (96, 80), noise="none", dots="jittered")
+    a, b = simulate_video(exact, 0, 6), simulate_video(jit, 0, 6)
+    for arm in ("PSM1", "PSM3"):
+        np.testing.assert_array_equal(a[arm].q, b[arm].q)  # same motion
+        d = np.linalg.norm(a[arm].keypoints - b[arm].keypoints, axis=-1)  # [N, 7]
+        assert np.all(d[:, 3:5] == 0.0)  # tips are fixed by the jaws' geometry
+        assert np.all(d[:, [0, 1, 6]] > 1e-6) and np.all(d < 3e-3)
+        # the shaft dots stay on the 4 mm shaft surface
+        T = b[arm].parts[:, 0]
+        local = np.einsum("nji,nj->ni", T[:, :3, :3], b[arm].keypoints[:, 0] - T[:, :3, 3])
+        np.testing.assert_allclose(np.hypot(local[:, 0], local[:, 1]), 0.004, atol=1e-9)
