@@ -187,6 +187,15 @@ def test_evaluate_cli(twin_recording_clean, tmp_path):
                                  "--out", str(tmp_path / "o"), "--size", "320x256", "--no-plots"])
     assert r.exit_code == 0, r.output
     assert "oracle floor" in r.output and (tmp_path / "o" / "metrics.md").is_file()
+    other = _truth_calibration(twin_recording_clean)
+    other.method = "shifted"
+    other.arms["PSM1"].T_cam_base[:3, 3] += 0.001
+    cal2 = write_calibration(tmp_path / "d" / "calibration.json", other)
+    r = CliRunner().invoke(app, ["evaluate", str(twin_recording_clean), "-c", str(cal), "-c", f"mine={cal2}",
+                                 "--videos", "0", "--out", str(tmp_path / "two"), "--size", "320x256", "--no-plots"])
+    assert r.exit_code == 0, r.output
+    assert "| c |" in r.output and "| mine |" in r.output  # unnamed: its folder; NAME=PATH: the name
+    assert (tmp_path / "two" / "mine" / "metrics.json").is_file() and (tmp_path / "two" / "comparison.md").is_file()
     r = CliRunner().invoke(app, ["evaluate", str(twin_recording_clean), "-c", str(tmp_path / "missing.json"),
                                  "--videos", "0", "--out", str(tmp_path / "o2")])
     assert r.exit_code == 2 and "calibration file not found" in r.output

@@ -44,15 +44,15 @@ def evaluate_cmd(
             results = {ev.name: ev}
             written = out
         else:
-            named: dict[str, Path] = {}
-            for i, c in enumerate(calibration):
-                text = str(c)
-                if "=" in text:
-                    name, path = text.split("=", 1)
-                else:
-                    name, path = Path(text).parent.name or f"cal{i}", text
-                named[name if name not in named else f"{name}-{i}"] = Path(path)
-            results = compare(data, named, videos, out, size=_size(size), arms=arm_list, lag=lag, plots=plots)
+            texts = [str(c) for c in calibration]
+            if not any("=" in t for t in texts):
+                cals: dict[str, Path] | list[Path] = [Path(t) for t in texts]  # named by their "method"
+            else:
+                cals = {}
+                for i, text in enumerate(texts):
+                    name, path = text.split("=", 1) if "=" in text else (Path(text).parent.name or f"cal{i}", text)
+                    cals[name if name not in cals else f"{name}-{i}"] = Path(path)
+            results = compare(data, cals, videos, out, size=_size(size), arms=arm_list, lag=lag, plots=plots)
             written = out
     except SurgcalibError as e:
         typer.echo(f"error: {e}", err=True)
