@@ -328,3 +328,14 @@ def test_recording_pickles_with_an_open_video(tmp_path, scene):
     back = pickle.loads(pickle.dumps(rec))
     np.testing.assert_array_equal(back.frame(2), first)
     np.testing.assert_array_equal(back.kp_left, rec.kp_left)
+
+
+def test_right_labels_optional(tmp_path, scene):
+    folder = write_folder(tmp_path, scene, frames="png")
+    (folder / "keypoints_right.yaml").unlink()
+    rec = load_recording(tmp_path, 0, size=None)
+    assert np.isnan(rec.kp_right).all() and np.isfinite(rec.kp_left).any()
+    assert rec.report.stereo.n_pairs == 0 and "no keypoints_right.yaml" in " ".join(rec.report.notes)
+    (folder / "keypoints_left.yaml").unlink()
+    with pytest.raises(DataError, match=r"keypoints_left\.yaml: file not found"):
+        load_recording(tmp_path, 0)

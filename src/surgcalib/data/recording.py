@@ -5,7 +5,8 @@ What is read (format: ``../shared/docs/surgpose-format.md``; conventions: ``docs
 - ``StereoCalibrationDVRK.ini`` → :class:`~surgcalib.data.stereo.StereoCamera` (T mm → m). ``R`` vs
   ``Rᵀ`` is decided by the epipolar error of the labelled left/right keypoint pairs and recorded.
 - ``api_cp_data.yaml`` (``R`` 9 values row-major, ``t`` m) and ``api_jp_data.yaml`` (q1..q6) per arm.
-- ``keypoints_{left,right}.yaml``: ``{frame: {id: [u, v] | null}}``, str or int keys, ids 1..14.
+- ``keypoints_{left,right}.yaml``: ``{frame: {id: [u, v] | null}}``, str or int keys, ids 1..14
+  (the right file is optional: without it there are no stereo labels, and the report says so).
 - ``gripper_angle.yaml`` (optional): ``{arm: [M-1 values]}`` in the folder, or at the data root keyed
   by video (``{"000003": {arm: [...]}}``, also ``3`` or ``"3"``). ``M-1`` values get the first value
   prepended; ``M`` values are used as they are.
@@ -521,7 +522,8 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
             raise DataError(f"{folder}: arm {arm} has no SurgPose keypoint ids (expected PSM1 or PSM3)")
 
     kp_raw_left, span_left = _read_keypoints(folder / "keypoints_left.yaml")
-    kp_raw_right, span_right = _read_keypoints(folder / "keypoints_right.yaml")
+    right_labels = folder / "keypoints_right.yaml"
+    kp_raw_right, span_right = _read_keypoints(right_labels) if right_labels.is_file() else ({}, 0)
 
     # R vs Rᵀ from every labelled left/right pair
     common = sorted(set(kp_raw_left) & set(kp_raw_right))
@@ -553,6 +555,8 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
 
     dropped: list[str] = []
     notes: list[str] = []
+    if not right_labels.is_file():
+        notes.append("no keypoints_right.yaml: no stereo labels (no triangulation, stereo R as written)")
     left = sources["left"]
     assert left is not None  # open_frames raised otherwise
     n_img = left.n_frames
