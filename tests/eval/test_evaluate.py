@@ -99,6 +99,9 @@ def test_hand_computed_errors(hand_case, tmp_path):
     assert "oracle" not in ev.metrics
     text = (tmp_path / "out" / "metrics.md").read_text()
     assert "Table I" in text and "11.33 / 1.90" in text and "4.75" in text  # the paper's PSM1 (right) numbers
+    csv = (tmp_path / "out" / "errors_PSM1.csv").read_text().splitlines()
+    assert csv[0].startswith("video,frame,tip,px,mm2d,mm3d") and len(csv) == 1 + 2 * 2  # 2 frames x 2 tips
+    assert sorted(float(r.split(",")[3]) for r in csv[1:3]) == pytest.approx(sorted([px_A, px_B]), rel=1e-4)
     raw = (tmp_path / "out" / "metrics.json").read_text()
     assert "NaN" not in raw and "Infinity" not in raw  # strict JSON
     on_disk = json.loads(raw)

@@ -5,7 +5,8 @@ refitting (:mod:`surgcalib.eval.tips`). On twin recordings (``ground_truth.json`
 true tips, the oracle floor and the transform error are added (:mod:`surgcalib.eval.oracle`).
 
 Outputs in ``out`` (``metrics.json`` layout in ``docs/calibration-format.md``): ``metrics.json``,
-``metrics.md`` (paper-style tables with the paper's numbers beside them), ``error_vs_frame_<arm>.png``,
+``metrics.md`` (paper-style tables with the paper's numbers beside them), ``errors_<arm>.csv`` (one row
+per evaluated tip and frame), ``error_vs_frame_<arm>.png``,
 ``error_distribution_<arm>.png``, ``frame_strip.png``. :func:`compare` evaluates several calibrations on
 the same recordings and writes one sub-folder each plus ``comparison.md``.
 """
@@ -187,6 +188,25 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+_CSV_COLUMNS = ("video", "frame", "tip", "px", "mm2d", "mm3d", "lateral_mm", "along_ray_mm", "mm3d_true",
+                "pred_u", "pred_v", "label_u", "label_v")
+
+
+def _write_csv(path: Path, errors: dict[int, TipErrors]) -> None:
+    """One row per evaluated tip: the per-frame numbers behind every table and plot (empty = not measured)."""
+    rows = [",".join(_CSV_COLUMNS)]
+    for v, e in errors.items():
+        for i, n in enumerate(e.frames):
+            for t in range(2):
+                vals = [e.px[i, t], e.mm2d[i, t], e.mm3d[i, t], e.lateral[i, t], e.along[i, t], e.mm3d_true[i, t],
+                        *e.pred_uv[i, t], *e.label_uv[i, t]]
+                rows.append(",".join([str(v), str(int(n)), str(t)] +
+                                     ["" if not np.isfinite(x) else f"{x:.4f}" for x in vals]))
+    tmp = path.with_suffix(".csv.tmp")
+    tmp.write_text("\n".join(rows) + "\n")
+    os.replace(tmp, path)
+
+
 def _default_arms(arms: Iterable[str] | None, cals: list[Calibration]) -> list[str]:
     """The arms asked for, else those every calibration has (the loader then checks the data has them)."""
     if arms is not None:
@@ -214,6 +234,8 @@ def _evaluate_one(cal: Calibration, name: str, data: _Data, out: Path | None, pl
 
         out.mkdir(parents=True, exist_ok=True)
         _write_json(out / "metrics.json", metrics)
+        for arm in data.arms:
+            _write_csv(out / f"errors_{arm}.csv", errors[arm])
         figures = []
         if plots:
             from surgcalib.eval import plots as plotting  # matplotlib only when drawing
