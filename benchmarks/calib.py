@@ -63,8 +63,8 @@ def table(per_seed: dict[int, dict]) -> list[str]:
     seeds = sorted(per_seed)
     arms = sorted(next(iter(per_seed.values()))["oracle"])
     methods = list(next(iter(per_seed.values()))["methods"])
-    lines = ["| arm | method | 2D px mean | 2D px median | 3D mm mean | 3D mm median | 3D vs truth mm | "
-             "R err deg | t err mm (centroid) |", "|---" * 9 + "|"]
+    lines = ["| arm | method | 2D px mean | 2D px median | 2D mm mean | 3D mm mean | 3D mm median | "
+             "3D vs truth mm | R err deg | t err mm (centroid) |", "|---" * 10 + "|"]
 
     def cell(vals):
         v = np.array([x for x in vals if x is not None], dtype=float)

@@ -23,10 +23,10 @@ from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 
 DEMO_FRAMES = 150
-DEMO_STRIDE = 5
+DEMO_STRIDE = 3
 DEMO_CONFIG = dict(phase1_epochs=2, phase1_steps=8, phase2_max_iters=12, phase2_patience=4,
                    render_size=(320, 256))
-"""Overrides of :class:`CalibConfig` for the demo: fewer iterations and every 5th frame of video 0."""
+"""Overrides of :class:`CalibConfig` for the demo: fewer iterations (and every 3rd frame of video 0)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         for arm, r in res.result.arms.items():
             print(f"      {arm}: {int(r.used.sum())}/{len(r.frames)} frames used, "
                   f"{int(r.fit.inliers.sum())} hand-eye inliers, Kabsch rms {r.fit.rms * 1e3:.2f} mm, "
-                  f"{r.renders} renders")
+                  f"{r.renders} renders" + ("" if r.fit.well_posed else
+                                            f" (poorly conditioned: spread {r.fit.spread.min() * 1e3:.1f} mm)"))
         cals[method] = res.calibration
         times[method] = time.perf_counter() - t0
 

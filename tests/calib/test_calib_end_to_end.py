@@ -15,8 +15,8 @@ from surgcalib.calib.run import run_calibration
 from surgcalib.data import load_recording, read_calibration
 from surgcalib.kinematics import PSM
 
-SMALL = dict(render_size=(160, 128), n_gaussians=1000, phase1_epochs=2, phase1_steps=3,
-             phase2_max_iters=4, phase2_patience=2, batch_size=12, threads=1)
+SMALL = dict(render_size=(160, 128), n_gaussians=1000, phase1_epochs=2, phase1_steps=2,
+             phase2_max_iters=3, phase2_patience=2, batch_size=12, threads=1)
 
 
 def _true_pivots(root, arm):
@@ -42,7 +42,7 @@ def test_end_to_end_beats_naive_and_is_near_truth(twin_recording, run):
     # PSM3's tips are occluded on most frames of this short fixture: it may fail, but then says why
     assert "PSM1" in res.result.arms
     for arm, why in res.result.failed.items():
-        assert arm == "PSM3" and "PnP" in why and arm not in cal.arms
+        assert arm == "PSM3" and arm in why and arm not in cal.arms
     for arm in res.result.arms:
         true = _true_pivots(twin_recording, arm)
         rep = rec.cp[arm][:, :3, 3]

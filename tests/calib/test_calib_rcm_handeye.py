@@ -52,6 +52,7 @@ def test_kabsch_recovers_transform_and_excludes_outliers_by_mad_rule():
     assert not fit.inliers[bad].any() and fit.inliers.sum() >= 52
     np.testing.assert_allclose(fit.T_cam_base, T, atol=2e-3)
     assert fit.rms < 1e-3 and fit.residuals[bad].min() > fit.threshold
+    assert fit.well_posed and np.all(fit.spread > 0.02)
     # candidates and zero weights are honoured; too few frames is a DataError
     cand = np.ones(60, bool)
     cand[:10] = False
@@ -66,4 +67,4 @@ def test_kabsch_rule_keeps_at_least_half():
     p_base = rng.normal(0, 0.03, (10, 3))
     p_cam = p_base @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 5e-3, (10, 3))
     fit = fit_hand_eye(p_base, p_cam, mad_k=0.01)
-    assert fit.inliers.sum() >= 5
+    assert fit.inliers.sum() >= 5 and not fit.well_posed  # 5 inliers: flagged as poorly posed

@@ -82,6 +82,7 @@ def summary(result) -> dict[str, Any]:
                             "inliers": int(e.inliers.sum()), "residuals_mm": e.residuals * 1e3}
                     for stage, e in r.rcm.items()},
             "kabsch": {"rms_mm": r.fit.rms * 1e3, "threshold_mm": r.fit.threshold * 1e3,
+                       "inlier_spread_mm": r.fit.spread * 1e3, "well_posed": r.fit.well_posed,
                        "inliers": int(r.fit.inliers.sum()), "iterations": r.fit.iterations,
                        "rule": "residual > median + k*1.4826*MAD (iterated), or mask IoU < min_iou, "
                                "or PnP failed; weights = mask IoU"},

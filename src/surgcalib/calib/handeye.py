@@ -33,6 +33,8 @@ class HandEyeFit:
         rms: RMS residual (m) over the inliers.
         threshold: the final residual cut-off (m).
         iterations: outlier-rejection rounds.
+        spread: ``[3]`` standard deviations (m) of the inlier reported positions along their principal
+            axes: a small last value means the rotation about that axis is poorly determined.
     """
 
     T_cam_base: np.ndarray
@@ -41,6 +43,12 @@ class HandEyeFit:
     rms: float
     threshold: float
     iterations: int
+    spread: np.ndarray
+
+    @property
+    def well_posed(self) -> bool:
+        """At least 10 inliers spread over >= 5 mm along every principal axis."""
+        return int(self.inliers.sum()) >= 10 and float(self.spread.min()) >= 0.005
 
 
 def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -94,4 +102,6 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
     res = np.full(n, np.nan)
     res[cand] = np.linalg.norm(p_base[cand] @ T[:3, :3].T + T[:3, 3] - p_cam[cand], axis=1)
     rms = float(np.sqrt(np.average(res[inl] ** 2, weights=w[inl])))
-    return HandEyeFit(T, res, inl, rms, float(thr), it)
+    centred = p_base[inl] - p_base[inl].mean(0)
+    spread = np.linalg.svd(centred, compute_uv=False) / np.sqrt(max(int(inl.sum()) - 1, 1))
+    return HandEyeFit(T, res, inl, rms, float(thr), it, spread)

@@ -120,6 +120,8 @@ class CalibrationResult:
             extra["n_frames_inliers"] = int(r.fit.inliers.sum())
             extra["pnp_failures"] = dict(r.init.failures)
             extra["kabsch_rms_mm"] = r.fit.rms * 1e3
+            extra["inlier_spread_mm"] = (r.fit.spread * 1e3).tolist()
+            extra["well_posed"] = r.fit.well_posed
             if "phase2" in r.rcm:
                 extra["rcm_cam"] = r.rcm["phase2"].point.tolist()
         cal.camera = self.camera

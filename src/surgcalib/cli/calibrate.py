@@ -68,6 +68,10 @@ def calibrate_cmd(
                    f"(PnP failures {r.init.failures or 'none'}), {int(r.fit.inliers.sum())} hand-eye inliers, "
                    f"Kabsch rms {r.fit.rms * 1e3:.2f} mm, t = [{t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}] mm, "
                    f"{r.renders} renders, {sum(r.timings.values()):.0f} s")
+        if not r.fit.well_posed:
+            typer.echo(f"{arm}: WARNING: the fit is poorly conditioned ({int(r.fit.inliers.sum())} inliers, "
+                       f"spread {', '.join(f'{v * 1e3:.1f}' for v in r.fit.spread)} mm): use more frames "
+                       "or a video with more motion")
     for arm, why in res.result.failed.items():
         typer.echo(f"{arm}: NOT calibrated: {why}")
     typer.echo(f"wrote {res.calibration}, {', '.join(str(p) for p in res.dvrk_snippets.values())} "
