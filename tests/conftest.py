@@ -38,7 +38,8 @@ def twin_recording(tmp_path_factory) -> Path:
     from surgcalib.data.synth import write_twin
 
     root = tmp_path_factory.mktemp("twin_realistic")
-    write_twin(root, videos=[0, 1], frames=TWIN_FRAMES, size=TWIN_SIZE, seed=0, noise="realistic", progress=False)
+    write_twin(root, videos=[0, 1], frames=TWIN_FRAMES, size=TWIN_SIZE, seed=0, noise="realistic", progress=False,
+               threads=1)
     return root
 
 
@@ -48,5 +49,6 @@ def twin_recording_clean(tmp_path_factory) -> Path:
     from surgcalib.data.synth import write_twin
 
     root = tmp_path_factory.mktemp("twin_clean")
-    write_twin(root, videos=[0, 1], frames=TWIN_FRAMES, size=TWIN_SIZE, seed=0, noise="none", progress=False)
+    write_twin(root, videos=[0, 1], frames=TWIN_FRAMES, size=TWIN_SIZE, seed=0, noise="none", progress=False,
+               threads=1)
     return root

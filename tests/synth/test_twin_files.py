@@ -124,8 +124,9 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
     from surgcalib.data.synth import write_twin
 
     a, b = tmp_path / "a", tmp_path / "b"
-    for out in (a, b):
-        write_twin(out, videos=[3], frames=3, size=(160, 128), seed=7, noise="realistic", progress=False)
+    for out, threads in ((a, 1), (b, 2)):  # and the threads do not change the bytes
+        write_twin(out, videos=[3], frames=3, size=(160, 128), seed=7, noise="realistic", progress=False,
+                   threads=threads)
     fa = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     fb = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
     assert fa == fb and (Path("000003") / "ground_truth.json") in fa

@@ -315,7 +315,7 @@ def _normal1(o, d, t, which, planes, npl, cyl):
     return n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cast_grid_kernel(dirs, origin, R, p, planes, npl, cyl, ncy, win, depth, sid, normal):
     o = np.zeros(3)
     d = np.zeros(3)
@@ -335,7 +335,7 @@ def _cast_grid_kernel(dirs, origin, R, p, planes, npl, cyl, ncy, win, depth, sid
                         normal[v, u, k] = R[s, k, 0] * nl[0] + R[s, k, 1] * nl[1] + R[s, k, 2] * nl[2]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cast_rays_kernel(dirs, origin, R, p, planes, npl, cyl, ncy, best, which_solid):
     o = np.zeros(3)
     d = np.zeros(3)

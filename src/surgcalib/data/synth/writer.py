@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,8 +191,11 @@ def _mat_list(T: np.ndarray) -> dict[str, list[float]]:
 
 
 def write_video(session: Session, out: Path, video: int, frames: int, lag: int = 0,
-                pbar: tqdm | None = None) -> Path:
-    """Write one ``OUT/<video:06d>/`` folder (atomically: built beside it, then moved into place)."""
+                pbar: tqdm | None = None, threads: int = 1) -> Path:
+    """Write one ``OUT/<video:06d>/`` folder (atomically: built beside it, then moved into place).
+
+    ``threads`` > 1 renders the two cameras of a frame concurrently; the bytes do not depend on it.
+    """
     name = f"{video:06d}"
     final = out / name
     tmp = out / f".{name}.partial"
@@ -218,30 +222,43 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     swapped = {"left": [], "right": []}
     visible = {a: np.zeros((frames, 2, 7), bool) for a in arms}
     scale = W / 640.0
-    bank = noise_bank((W, H), rng)
+    banks = [noise_bank((W, H), rng) for _ in range(2)]
+
+    def render_view(n: int, si: int):
+        """Image, mask, visibility and labels of frame ``n`` in camera ``si`` (its own random stream)."""
+        side = ("left", "right")[si]
+        r = np.random.default_rng(np.random.SeedSequence([session.seed, 3, video, n, si]))
+        states = [ArmState(label=session.arms[a].label, parts=truth[a].parts[n], keypoints=truth[a].keypoints[n],
+                           shaft_length=float(truth[a].shaft_len[n]),
+                           image_motion={side: _image_motion(tracks[side][a][:, 2], n)}) for a in arms]
+        view = scene.render(states, side)
+        img = finish(view, scene.grids[side], states, side, session.imperfections, r, scale, banks[si])
+        vis = {a: scene.visible(states, i, side, OCCLUSION_TOL) for i, a in enumerate(arms)}
+        lab = label_frame({a: tracks[side][a][n] for a in arms}, vis, (W, H), n, session.labels, r)
+        return img, view.mask, vis, lab
+
+    pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
     try:
         for n in range(frames):
-            for si, side in enumerate(("left", "right")):
-                states = [ArmState(label=session.arms[a].label, parts=truth[a].parts[n], keypoints=truth[a].keypoints[n],
-                                   shaft_length=float(truth[a].shaft_len[n]),
-                                   image_motion={side: _image_motion(tracks[side][a][:, 2], n)}) for a in arms]
-                view = scene.render(states, side)
-                img = finish(view, scene.grids[side], states, side, session.imperfections, rng, scale, bank)
+            if pool is None:
+                results = [render_view(n, 0), render_view(n, 1)]
+            else:
+                results = [f.result() for f in [pool.submit(render_view, n, si) for si in (0, 1)]]
+            for si, (side, (img, mask, vis, lab)) in enumerate(zip(("left", "right"), results)):
                 writers[side].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-                cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), view.mask)
-                bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(view.mask, session.arms[a].label)
+                cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), mask)
+                bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(mask, session.arms[a].label)
                                             for i, a in enumerate(arms)}
-                vis = {}
-                for i, a in enumerate(arms):
-                    vis[a] = scene.visible(states, i, side, OCCLUSION_TOL)
+                for a in arms:
                     visible[a][n, si] = vis[a]
-                lab = label_frame({a: tracks[side][a][n] for a in arms}, vis, (W, H), n, session.labels, rng)
                 kp_files[side][n] = lab.points
                 if lab.swapped:
                     swapped[side].append({"frame": n, "arms": lab.swapped})
             if pbar is not None:
                 pbar.update(1)
     finally:
+        if pool is not None:
+            pool.shutdown()
         for w in writers.values():
             w.release()
     for side in ("left", "right"):
@@ -300,7 +317,7 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
 
 def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
                arms: Sequence[str] = ARMS, seed: int = 0, noise: str = "realistic", lag: int = 0,
-               dots: str = "exact", progress: bool = True) -> list[Path]:
+               dots: str = "exact", progress: bool = True, threads: int | None = None) -> list[Path]:
     """Write twin recordings ``OUT/<video:06d>/`` (module docstring) and return their folders.
 
     Args:
@@ -316,6 +333,8 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
             moves the shaft/wrist/pivot dots by a real instrument's sub-millimetre to millimetre amounts
             (the tips never move), so that a calibration cannot rely on the table being exact.
         progress: show a tqdm bar.
+        threads: render the two cameras in parallel when > 1; default ``min(2, cores)``. The output
+            does not depend on it.
     """
     videos = list(videos)
     if frames < 2:
@@ -324,6 +343,8 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         raise SurgcalibError(f"videos must be non-negative indices, got {videos}")
     if abs(lag) >= frames:
         raise SurgcalibError(f"|lag| must be smaller than the number of frames ({frames}), got {lag}")
+    if threads is None:
+        threads = min(2, os.cpu_count() or 1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     session = make_session(seed, tuple(size), tuple(arms), noise, dots)
@@ -331,5 +352,5 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
     with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
         for v in videos:
             pbar.set_postfix_str(f"video {v:06d}")
-            paths.append(write_video(session, out, v, frames, lag, pbar))
+            paths.append(write_video(session, out, v, frames, lag, pbar, threads))
     return paths
