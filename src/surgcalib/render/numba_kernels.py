@@ -124,13 +124,17 @@ def _exp_neg(x, one, cf):  # pragma: no cover - compiled
     return p * p
 
 
-def _leaf(fn):
-    """A small per-Gaussian pixel loop, compiled on its own (not inlined): LLVM vectorises it
-    there, while inlined into the tile loop next to other pixel loops it stays scalar (measured 7x)."""
-    return numba.njit(inline="never", fastmath=_FASTMATH, cache=True, error_model="numpy")(fn)
+def _leaf(inline: str):
+    """A small per-Gaussian pixel loop. Measured: the forward ones vectorise only when compiled on
+    their own (``"never"``), the backward ones run faster inlined into the tile loop (``"always"``)."""
+
+    def wrap(fn):
+        return numba.njit(inline=inline, fastmath=_FASTMATH, cache=True, error_model="numpy")(fn)
+
+    return wrap
 
 
-@_leaf
+@_leaf("never")
 def _fwd_gauss(xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, consts, cf):  # pragma: no cover
     """Composite one Gaussian over a tile's pixels; returns how many pixels stopped."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
@@ -154,14 +158,89 @@ def _fwd_gauss(xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, co
     return n_stop
 
 
-@_leaf
+@_leaf("never")
+def _fwd_gauss_rgb(xs, ys, T, W, A, D, C0, C1, C2, Lr, active, last, mx, my, ca, cb, cc, o, thr, k1, z, c0, c1,
+                   c2, lw, consts, cf):  # pragma: no cover - compiled
+    """:func:`_fwd_gauss` fused with the depth, 3 colour and label (weight ``lw``) accumulations."""
+    half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
+    n_stop = zero
+    for p in range(xs.shape[0]):
+        dx = xs[p] - mx
+        dy = ys[p] - my
+        sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+        al = min(amax, o * _exp_neg(sig, one, cf))
+        ok = (active[p] > zero) & (sig <= thr) & (sig >= zero) & (al >= amin)
+        nT = T[p] * (one - al)
+        use = ok & (nT > tmin)
+        stop = ok & (nT <= tmin)
+        w = al * T[p] if use else zero
+        A[p] += w
+        D[p] += w * z
+        C0[p] += w * c0
+        C1[p] += w * c1
+        C2[p] += w * c2
+        Lr[p] += w * lw
+        T[p] = nT if use else T[p]
+        last[p] = k1 if use else last[p]
+        active[p] = zero if stop else active[p]
+        n_stop += one if stop else zero
+    return n_stop
+
+
+@_leaf("always")
+def _bwd_gauss_rgb(xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, mx, my, ca, cb, cc, o, thr, k32, z, c0,
+                   c1, c2, consts, cf):  # pragma: no cover - compiled
+    """:func:`_bwd_gauss` for 3 colour channels, depth and a label row, fused in one pixel loop.
+
+    Returns the sums (mean x, y, conic a, b, c, opacity, depth, colour r, g, b).
+    """
+    half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
+    s_mx = zero
+    s_my = zero
+    s_a = zero
+    s_b = zero
+    s_c = zero
+    s_o = zero
+    s_z = zero
+    s_r = zero
+    s_g = zero
+    s_bl = zero
+    for p in range(xs.shape[0]):
+        dx = xs[p] - mx
+        dy = ys[p] - my
+        sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+        G = _exp_neg(sig, one, cf)
+        raw = o * G
+        al = min(amax, raw)
+        ok = (k32 < last[p]) & (sig <= thr) & (sig >= zero) & (al >= amin)
+        w = al * T[p] if ok else zero
+        v = gA[p] + gD[p] * z + gLr[p] + gC0[p] * c0 + gC1[p] * c1 + gC2[p] * c2
+        acc[p] += w * v
+        d_al = T[p] * v - (V[p] - acc[p]) / (one - al)
+        d_al = d_al if ok & (raw < amax) else zero
+        s_o += d_al * G
+        d_sig = -d_al * al
+        s_a += d_sig * half * dx * dx
+        s_b += d_sig * dx * dy
+        s_c += d_sig * half * dy * dy
+        s_mx -= d_sig * (ca * dx + cb * dy)
+        s_my -= d_sig * (cb * dx + cc * dy)
+        s_z += gD[p] * w
+        s_r += gC0[p] * w
+        s_g += gC1[p] * w
+        s_bl += gC2[p] * w
+        T[p] = T[p] * (one - al) if ok else T[p]
+    return s_mx, s_my, s_a, s_b, s_c, s_o, s_z, s_r, s_g, s_bl
+
+
+@_leaf("never")
 def _axpy(Y, X, a):  # pragma: no cover - compiled
     """``Y += a X``."""
     for p in range(Y.shape[0]):
         Y[p] += a * X[p]
 
 
-@_leaf
+@_leaf("always")
 def _dot(X, Y, zero):  # pragma: no cover - compiled
     """``sum X Y``."""
     acc = zero
@@ -170,14 +249,14 @@ def _dot(X, Y, zero):  # pragma: no cover - compiled
     return acc
 
 
-@_leaf
+@_leaf("always")
 def _bwd_init(vc, gA, gD, z, gL):  # pragma: no cover - compiled
     """``vc = gA + gD z + gL``: the pixels' upstream gradient dotted with the Gaussian's features."""
     for p in range(vc.shape[0]):
         vc[p] = gA[p] + gD[p] * z + gL[p]
 
 
-@_leaf
+@_leaf("always")
 def _bwd_gauss(xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k32, consts, cf):  # pragma: no cover
     """One Gaussian's gradient summed over a tile's pixels: (mean x, y, conic a, b, c, opacity, depth)."""
     half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
@@ -256,8 +335,19 @@ def forward_kernel(
         C = np.zeros((nc, P), consts.dtype)
         L = np.zeros((n_lab, P), consts.dtype)
         last = np.full(P, np.int32(s), np.int32)
+        Lz = np.zeros(P, consts.dtype)  # label row when there are no labels (weight 0)
         for k in range(s, e):
             g = ids[k]
+            if nc == 3:  # the common case, one fused pixel loop
+                n_active -= _fwd_gauss_rgb(
+                    xs, ys, T, W, A, D, C[0], C[1], C[2], L[labels[g]] if n_lab > 0 else Lz, active, last,
+                    means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
+                    np.int32(k + 1), depths[g], colors[g, 0], colors[g, 1], colors[g, 2],
+                    one if n_lab > 0 else zero, consts, cf,
+                )
+                if n_active <= zero:
+                    break
+                continue
             n_active -= _fwd_gauss(
                 xs, ys, T, W, A, active, last, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
                 conics[g, 2], opac[g], log_thr[g], np.int32(k + 1), consts, cf,
@@ -342,6 +432,17 @@ def backward_kernel(
         vc = np.empty(P, consts.dtype)
         for k in range(s, k_end):
             g = ids[k]
+            if nc == 3:
+                r = _bwd_gauss_rgb(
+                    xs, ys, T, acc, V, gA, gD, gC[0], gC[1], gC[2], gL[labels[g] if n_lab > 0 else 0], last,
+                    means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
+                    np.int32(k), depths[g], colors[g, 0], colors[g, 1], colors[g, 2], consts, cf,
+                )
+                e_mean[k, 0], e_mean[k, 1] = r[0], r[1]
+                e_conic[k, 0], e_conic[k, 1], e_conic[k, 2] = r[2], r[3], r[4]
+                e_opac[k], e_depth[k] = r[5], r[6]
+                e_color[k, 0], e_color[k, 1], e_color[k, 2] = r[7], r[8], r[9]
+                continue
             _bwd_init(vc, gA, gD, depths[g], gL[labels[g] if n_lab > 0 else 0])
             for ch in range(nc):
                 _axpy(vc, gC[ch], colors[g, ch])
