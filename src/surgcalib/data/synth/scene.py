@@ -125,7 +125,7 @@ class Scene:
     def _shade_tissue(self, tv: TissueView, grid: RayGrid) -> np.ndarray:
         E, nl, nh, _ = self._light_terms(tv.point, tv.normal, grid.origin)
         diffuse = tv.albedo * (E * np.clip(nl, 0.0, 1.0))[..., None]
-        spec = (E * 0.5 * tv.wet * np.clip(nh, 0.0, 1.0) ** 70)[..., None]
+        spec = (E * 0.35 * tv.wet * np.clip(nh, 0.0, 1.0) ** 150)[..., None]
         ambient = 0.03 * tv.albedo
         return (diffuse + spec + ambient).astype(np.float32)
 

@@ -114,7 +114,7 @@ def make_tissue(rng: np.random.Generator, near: float = 0.19, far: float = 0.26,
     alb = alb * (1 - 0.6 * vessels[..., None]) + vcol * 0.6 * vessels[..., None]
     crevice = np.clip(-relief / 0.01, 0.0, 1.0)
     alb = alb * (1 - 0.35 * crevice[..., None])
-    wet = np.clip(2.5 * _fbm(rng, n, 24, 3) - 0.2, 0.0, 1.0) * (1 - 0.5 * f)
+    wet = np.clip(3.0 * _fbm(rng, n, 24, 3) - 0.5, 0.0, 1.0) * (1 - 0.5 * f)
     return Tissue(n=n, height=height, albedo=np.ascontiguousarray(alb, dtype=np.float32), wet=wet.astype(np.float32),
                   depth_range=(float(height.min()), float(height.max())))
 
