@@ -67,7 +67,7 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, md - R @ ms
 
 
-def difficulty(levels=("none", "realistic", "severe"), frames: int = 300, size=(320, 256)) -> list[str]:
+def difficulty(levels=("none", "realistic", "severe"), frames: int = 300, size=(160, 128)) -> list[str]:
     """Markdown rows: kinematic error and label statistics of twin recordings (module docstring)."""
     import json
 
@@ -133,7 +133,7 @@ def _write_section(path: Path, name: str, body: str) -> None:
     os.replace(tmp, path)
 
 
-def run(size: tuple[int, int], frames: int, videos: int = 1) -> dict[str, float]:
+def run(size: tuple[int, int], frames: int, videos: int = 1, threads: int = 1) -> dict[str, float]:
     from surgcalib.data.synth import write_twin
     from surgcalib.data.synth.writer import make_session
 
@@ -142,11 +142,11 @@ def run(size: tuple[int, int], frames: int, videos: int = 1) -> dict[str, float]
         t0 = time.perf_counter()
         make_session(0, size)
         t_session = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        write_twin(tmp, videos=range(videos), frames=frames, size=size, progress=False)
-        t_total = time.perf_counter() - t0
+        t0, c0 = time.perf_counter(), time.process_time()
+        write_twin(tmp, videos=range(videos), frames=frames, size=size, progress=False, threads=threads)
+        t_total, c_total = time.perf_counter() - t0, time.process_time() - c0
     per = (t_total - t_session) / (frames * videos)
-    return {"session_s": t_session, "total_s": t_total, "per_pair_s": per}
+    return {"session_s": t_session, "total_s": t_total, "per_pair_s": per, "cpu_per_pair_s": c_total / (frames * videos)}
 
 
 def main() -> None:
@@ -165,7 +165,7 @@ def main() -> None:
         load0 = os.getloadavg()[0]
         rows = difficulty()
         body = "\n".join([
-            "## How hard the twin is (seed 0, videos 0-1, 300 frames each, 320x256)", "",
+            "## How hard the twin is (seed 0, videos 0-1, 300 frames each, 160x128)", "",
             "- Command: `nice python benchmarks/synth.py --difficulty`; "
             f"date {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; 2-core CPU, no GPU.",
             "- *nominal*: mean 3D jaw-tip error of FK(reported joints) mapped by the twin's own T_cam_base, vs the "
@@ -190,13 +190,14 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     rows, splits = [], []
     for size in sizes:
-        r = run(size, args.frames)
-        rows.append((f"{size[0]}x{size[1]}", f"1 x {args.frames}", r))
+        for threads in (1, 2):
+            r = run(size, args.frames, threads=threads)
+            rows.append((f"{size[0]}x{size[1]}", f"1 x {args.frames}", threads, r))
+            print(rows[-1], flush=True)
         splits.append((size, stage_split(size, min(args.frames, 10))))
-        print(rows[-1], flush=True)
     if args.demo:
-        r = run((640, 512), 150, videos=2)
-        rows.append(("640x512", "2 x 150 (demo)", r))
+        r = run((640, 512), 150, videos=2, threads=2)
+        rows.append(("640x512", "2 x 150 (demo)", 2, r))
         print(rows[-1], flush=True)
     load1 = os.getloadavg()[0]
     lines = [
@@ -204,20 +205,23 @@ def main() -> None:
         "",
         f"- Command: `nice python benchmarks/synth.py --sizes {args.sizes} --frames {args.frames}"
         f"{' --demo' if args.demo else ''}`",
-        f"- Machine: 2-core CPU, no GPU ({platform.processor() or platform.machine()}), one thread "
-        f"(torch, numba); load average {load0:.1f} at start, {load1:.1f} at end (the machine is shared: "
-        "with load above 2 the figures are pessimistic).",
+        f"- Machine: 2-core CPU, no GPU ({platform.processor() or platform.machine()}); load average "
+        f"{load0:.1f} at start, {load1:.1f} at end (the machine is shared: with load above 2 the figures "
+        "are pessimistic; the CPU column, process CPU time incl. the session, is less sensitive to it). *threads*: write_twin's `threads` (2 renders the two cameras concurrently; "
+        "the default on a 2-core machine).",
         f"- Date: {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         "- One stereo pair = both camera images rendered, finished and encoded, both masks, labels with "
         "occlusion rays, and its share of the YAML/JSON files. Session = camera rays, tissue, shading "
         "(once per run, shared by all videos).",
         "",
-        "| size | videos x frames | session set-up (s) | total (s) | per stereo pair (s) |",
-        "|---|---|---|---|---|",
+        "| size | videos x frames | threads | session set-up (s) | total (s) | per stereo pair, wall (s) | "
+        "per stereo pair, CPU (s) |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for size, vf, r in rows:
-        lines.append(f"| {size} | {vf} | {r['session_s']:.2f} | {r['total_s']:.1f} | {r['per_pair_s']:.3f} |")
-    lines += ["", "Per-stage split (s per stereo pair, mean over up to 10 frames):", "",
+    for size, vf, th, r in rows:
+        lines.append(f"| {size} | {vf} | {th} | {r['session_s']:.2f} | {r['total_s']:.1f} | {r['per_pair_s']:.3f} | "
+                     f"{r.get('cpu_per_pair_s', float('nan')):.3f} |")
+    lines += ["", "Per-stage split (s per stereo pair, one thread, mean over up to 10 frames):", "",
               "| size | " + " | ".join(splits[0][1]) + " |", "|---|" + "---|" * len(splits[0][1])]
     for size, sp in splits:
         lines.append(f"| {size[0]}x{size[1]} | " + " | ".join(f"{v:.3f}" for v in sp.values()) + " |")
