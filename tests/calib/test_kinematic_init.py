@@ -1,0 +1,103 @@
+"""Global PnP over all frames + per-frame refinement (surgcalib.calib.kinematic_init) vs known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from surgcalib.calib.init import PnPInit
+from surgcalib.calib.kinematic_init import global_pnp, init_from_global, kinematic_prior
+from surgcalib.errors import ShapeError
+from surgcalib.geometry.se3 import so3_exp
+
+
+def _rot_err_deg(A, B):
+    c = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
+
+
+def _scene(synth, n, seed, q_true_offset=None):
+    """Truth with a reported frame: ``cp = T_ref_rcm · T_rcm_tip(q_rep)``, ``T_cam_ref = T_cam_rcm · T_ref_rcm^-1``.
+
+    ``q_true_offset``: ``[n, 6]`` true joints minus reported ones (the images show the true joints).
+    """
+    g = synth(n, seed)
+    rng = np.random.default_rng(seed + 7)
+    T_ref_rcm = np.eye(4)
+    T_ref_rcm[:3, :3] = so3_exp(torch.tensor(rng.normal(0, 1.0, 3))).numpy()
+    T_ref_rcm[:3, 3] = rng.normal(0, 0.2, 3)
+    q_rep = g.q if q_true_offset is None else g.q - q_true_offset
+    cp = T_ref_rcm @ g.psm.forward(torch.as_tensor(q_rep), torch.as_tensor(g.jaw)).T_rcm_tip.numpy()
+    T_cam_ref = g.T_cam_rcm @ np.linalg.inv(T_ref_rcm)
+    return g, q_rep, cp, T_cam_ref
+
+
+def test_global_pnp_recovers_T_cam_ref_with_swaps_outliers_and_missing(synth):
+    g, q, cp, T_cam_ref = _scene(synth, 120, seed=3)
+    rng = np.random.default_rng(1)
+    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    sw = rng.random(len(uv)) < 0.05
+    uv[sw] = uv[sw][:, [0, 1, 2, 4, 3, 5, 6]]  # swapped tip labels
+    bad = rng.random(uv.shape[:2]) < 0.10
+    uv[bad] += rng.uniform(30, 150, (int(bad.sum()), 2)) * rng.choice([-1, 1], (int(bad.sum()), 2))
+    uv[rng.random(uv.shape[:2]) < 0.3] = np.nan  # hidden dots / tips
+    glob = global_pnp(g.psm, cp, q, g.jaw, uv, g.K)
+    assert _rot_err_deg(glob.T_cam_ref, T_cam_ref) < 0.1
+    assert np.linalg.norm(glob.T_cam_ref[:3, 3] - T_cam_ref[:3, 3]) < 0.5e-3
+    assert glob.rms_px < 1.5
+    # the gross outliers are rejected, and the swapped frames (with both tips labelled) are found
+    assert not (glob.inliers & bad).any()
+    both = np.isfinite(uv[:, [3, 4]]).all((1, 2)) & ~bad[:, [3, 4]].any(1)
+    assert np.array_equal(glob.swapped[both], sw[both])
+    assert glob.inliers.shape == (120, 7) and glob.per_frame_rms.shape == (120,)
+
+
+def test_init_from_global_noise_free_equals_truth(synth):
+    g, q, cp, T_cam_ref = _scene(synth, 30, seed=4)
+    uv = g.uv.copy()
+    uv[::3, :3] = np.nan  # a few frames with only tips + dots 6/7, others complete
+    glob = global_pnp(g.psm, cp, q, g.jaw, uv, g.K)
+    init = init_from_global(g.psm, glob, cp, q, g.jaw, uv, g.K)
+    assert isinstance(init, PnPInit) and init.ok.all()
+    np.testing.assert_allclose(init.T_cam_shaft, g.T_cam_shaft, atol=1e-6)
+    np.testing.assert_allclose(init.T_prior, g.T_cam_shaft, atol=1e-6)
+    assert np.nanmax(init.rms_px) < 1e-3
+    # the prior alone, from the true T_cam_ref
+    np.testing.assert_allclose(kinematic_prior(g.psm, T_cam_ref, cp, q, g.jaw), g.T_cam_shaft, atol=1e-9)
+
+
+def test_refinement_improves_over_a_perturbed_kinematic_prior(synth):
+    n = 60
+    rng = np.random.default_rng(5)
+    # the images show joints that differ from the reported ones (yaw/pitch ~0.6 deg, insertion ~1.5 mm)
+    off = np.zeros((n, 6))
+    off[:, :2] = rng.normal(0, 0.01, (n, 2))
+    off[:, 2] = rng.normal(0, 1.5e-3, n)
+    g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=6, q_true_offset=off)
+    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    uv[:, 5:] = np.nan  # only the five common keypoints
+    glob = global_pnp(g.psm, cp, q_rep, g.jaw, uv, g.K)
+    init = init_from_global(g.psm, glob, cp, q_rep, g.jaw, uv, g.K)
+    prior_t = np.linalg.norm(init.T_prior[:, :3, 3] - g.T_cam_shaft[:, :3, 3], axis=1)
+    ref_t = np.linalg.norm(init.T_cam_shaft[:, :3, 3] - g.T_cam_shaft[:, :3, 3], axis=1)
+    assert init.refined.mean() > 0.8
+    assert np.median(ref_t) < 0.6 * np.median(prior_t)
+    rot = [_rot_err_deg(a, b) for a, b in zip(init.T_cam_shaft, g.T_cam_shaft)]
+    assert np.median(rot) < 2.0  # the roll does not flip
+    # refine=False is the prior alone
+    prior_only = init_from_global(g.psm, glob, cp, q_rep, g.jaw, uv, g.K, refine=False)
+    np.testing.assert_allclose(prior_only.T_cam_shaft, init.T_prior)
+    assert not prior_only.refined.any()
+
+
+def test_bad_shapes_raise(synth):
+    g, q, cp, _ = _scene(synth, 10, seed=0)
+    with pytest.raises(ShapeError, match=r"kp2d: expected \[10, 7, 2\]"):
+        global_pnp(g.psm, cp, q, g.jaw, g.uv[:, :5], g.K)
+    with pytest.raises(ShapeError, match=r"cp: expected \[10, 4, 4\]"):
+        global_pnp(g.psm, cp[:9], q, g.jaw, g.uv, g.K)
+    with pytest.raises(ShapeError, match=r"joints: expected \[N, 6\]"):
+        init_from_global(g.psm, np.eye(4), cp, q[:, :5], g.jaw, g.uv, g.K)
+    with pytest.raises(ShapeError, match=r"T_cam_ref: expected \[4, 4\]"):
+        kinematic_prior(g.psm, np.eye(3), cp, q)
