@@ -16,7 +16,8 @@ from surgcalib.data import load_recording, read_calibration
 from surgcalib.kinematics import PSM
 
 SMALL = dict(render_size=(160, 128), n_gaussians=1000, phase1_epochs=2, phase1_steps=2,
-             phase2_max_iters=3, phase2_patience=2, batch_size=12, threads=1)
+             phase2_max_iters=3, phase2_patience=2, batch_size=12, threads=1, min_iou=0.5)
+"""Shrunken config: 160x128 renders give soft silhouettes, hence the lower IoU bar."""
 
 
 def _true_pivots(root, arm):

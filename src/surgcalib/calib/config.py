@@ -145,8 +145,10 @@ class CalibConfig:
     """A frame is an outlier of the hand-eye fit when its residual exceeds median + k · 1.4826 · MAD
     (iterated to convergence); also when its final silhouette IoU is below ``min_iou``."""
 
-    min_iou: float = 0.5
-    """Frames whose refined silhouette overlaps the mask less than this (IoU) are excluded."""
+    min_iou: float = 0.7
+    """Frames whose refined silhouette overlaps the mask less than this (IoU) are excluded. The model
+    reaches IoU 0.93 at the true pose; on the demo run 0.7 (vs 0.5) halved PSM3's error on video 1
+    (40 -> 22 mm, PnP there had 20-37 mm blunders with < 1 px RMS) and left PSM1 unchanged."""
 
     kabsch_weighting: str = "iou"
     """Weights w_n of the Kabsch-Umeyama fit: ``"iou"`` (the frame's final mask IoU), ``"uniform"``."""
