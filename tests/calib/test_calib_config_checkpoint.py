@@ -27,6 +27,7 @@ def test_config_loads_json_and_yaml(tmp_path):
     ("phase1_epoch: 2\n", "unknown CalibConfig field"),
     ("phase1_epochs: two\n", "phase1_epochs must be an integer"),
     ("optimiser: sgd\n", "optimiser must be one of"),
+    ("init: magic\n", "init must be"),
     ("render_size: [10, 10]\n", "render_size"),
     ("lambda_silh: -1\n", "lambda_silh must be >= 0"),
     ("- 1\n- 2\n", "mapping"),

@@ -82,3 +82,15 @@ def test_killed_run_resumes_to_the_same_result(twin_recording, run, tmp_path, mo
                           frames="0:24:2", plots=False, resume=True)
     np.testing.assert_allclose(res.result.arms["PSM1"].T_cam_base, full.result.arms["PSM1"].T_cam_base,
                                atol=1e-6)
+
+
+@pytest.mark.parametrize("init", ["pnp", "kinematic"])
+def test_keypoint_baseline_with_either_initialisation(twin_recording, init):
+    rec = load_recording(twin_recording, 0, size=(320, 256), undistort=True)
+    res = pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch", init=init), arms=["PSM1"])
+    r = res.arms["PSM1"]
+    true = _true_pivots(twin_recording, "PSM1")
+    rep = rec.cp["PSM1"][:, :3, 3]
+    err = np.linalg.norm(rep @ r.T_cam_base[:3, :3].T + r.T_cam_base[:3, 3] - true, axis=1)
+    assert r.renders == 0 and err.mean() < 0.5 * np.linalg.norm(rep - true, axis=1).mean()
+    assert err.mean() < 0.015

@@ -38,6 +38,11 @@ class CalibConfig:
     working depths. Keypoints are compared at the same scale."""
 
     # --- step 1: PnP initialisation ---
+    init: str = "pnp"
+    """``"pnp"``: per-frame EPnP + RANSAC (the paper's); ``"kinematic"``: one PnP over all frames with
+    the reported kinematics, then the per-frame kinematic prior refined on the frame's keypoints
+    (:mod:`surgcalib.calib.kinematic_init`; every frame with valid kinematics gets a pose)."""
+
     pnp_keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7)
     """Per-arm keypoint numbers (1..7, PSM3's ids are these + 7) used by the EPnP initialisation where
     they are labelled/detected. Tips 4/5 are tried in both orders (labels swap)."""
@@ -181,6 +186,8 @@ class CalibConfig:
         """Raise :class:`ConfigError` naming ``source`` and the field when a value cannot be used."""
         if self.method not in METHODS:
             raise ConfigError(f"{source}: method must be one of {METHODS}, got {self.method!r}")
+        if self.init not in ("pnp", "kinematic"):
+            raise ConfigError(f"{source}: init must be 'pnp' or 'kinematic', got {self.init!r}")
         if self.optimiser not in OPTIMISERS:
             raise ConfigError(f"{source}: optimiser must be one of {OPTIMISERS}, got {self.optimiser!r}")
         if self.kabsch_weighting not in ("iou", "uniform"):

@@ -242,10 +242,20 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
     # step 1: PnP
     if state is None:
         t0 = time.perf_counter()
-        init = pnp_init(psm, inputs.joints[frames], None if inputs.jaw is None else inputs.jaw[frames],
-                        inputs.kp[frames], K_work, None, keypoints=cfg.pnp_keypoints,
-                        reproj_px=cfg.pnp_reproj_px, max_rms_px=cfg.pnp_max_rms_px,
-                        min_points=cfg.pnp_min_points, depth_range=cfg.pnp_depth_range, seed=cfg.seed)
+        jaw = None if inputs.jaw is None else inputs.jaw[frames]
+        if cfg.init == "kinematic":
+            from surgcalib.calib.kinematic_init import global_pnp, init_from_global
+
+            glob = global_pnp(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames], K_work,
+                              keypoints=cfg.pnp_keypoints, reproj_px=cfg.pnp_reproj_px, seed=cfg.seed)
+            init = init_from_global(psm, glob, inputs.cp[frames], inputs.joints[frames], jaw,
+                                    inputs.kp[frames], K_work, keypoints=cfg.pnp_keypoints,
+                                    reproj_px=cfg.pnp_reproj_px)
+        else:
+            init = pnp_init(psm, inputs.joints[frames], jaw, inputs.kp[frames], K_work, None,
+                            keypoints=cfg.pnp_keypoints, reproj_px=cfg.pnp_reproj_px,
+                            max_rms_px=cfg.pnp_max_rms_px, min_points=cfg.pnp_min_points,
+                            depth_range=cfg.pnp_depth_range, seed=cfg.seed)
         timings["pnp_init"] = time.perf_counter() - t0
         save("init", init=init)
         state = {"stage": "init", "init": init}
