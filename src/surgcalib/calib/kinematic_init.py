@@ -17,6 +17,12 @@ module uses the reported kinematics of *all* frames instead:
    prior pass gates, else the frame keeps the prior. The result is a :class:`~surgcalib.calib.init.PnPInit`
    (a :class:`KinematicInit`, with the prior and the refinement flags added), so the pipeline can use it
    wherever it used :func:`~surgcalib.calib.init.pnp_init`.
+4. :func:`kinematic_init`: steps 1-3, then alternately a hand-eye fit
+   (:func:`~surgcalib.calib.handeye.fit_hand_eye`) of the refined jaw pivots and the refinement again
+   from the prior of that fit. A 2D fit of one rigid transform to kinematics whose error is not rigid
+   is poorly conditioned in rotation when the workspace is small; the 3D hand-eye fit of the refined
+   poses is not, and a few rounds bring ``T_cam_ref`` to the hand-eye fit of the true poses
+   (benchmarks/results/init_compare.md).
 
 Conventions (OpenCV camera, ``T_a_b`` maps b-coordinates into a): docs/conventions.md.
 """
@@ -30,8 +36,10 @@ import cv2
 import numpy as np
 import torch
 
+from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
 from surgcalib.calib.init import TIP_IDS, PnPInit, paper_joints, shaft_keypoints
 from surgcalib.errors import DataError, ShapeError
+from surgcalib.kinematics import PaperPose
 
 _TIPS = [TIP_IDS[0] - 1, TIP_IDS[1] - 1]  # indices 3, 4 in the 7 keypoints
 _SWAP = np.array([0, 1, 2, 4, 3, 5, 6])
@@ -444,3 +452,77 @@ def init_from_global(psm, glob: GlobalPnP | np.ndarray, cp: np.ndarray, joints: 
     return KinematicInit(T_final, alpha, th_l, th_r, ok, rms, n_pts.astype(int), cnt.astype(int), swapped,
                          {k: v for k, v in fail.items() if v}, T_prior=prior, refined=refined,
                          prior_rms_px=prior_rms)
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. alternate hand-eye fit and refinement
+@dataclass
+class KinematicInitResult:
+    """Result of :func:`kinematic_init`.
+
+    Attributes:
+        init: the final per-frame initialisation (a :class:`PnPInit`).
+        glob: the global PnP the rounds started from.
+        T_cam_ref: ``[4, 4]`` the last hand-eye fit (reported frame -> camera), the prior of ``init``.
+        fit: that hand-eye fit (residuals, inliers, spread).
+        history: per round, ``(rotation change deg, translation change mm at the centroid)`` of
+            ``T_cam_ref``.
+    """
+
+    init: KinematicInit
+    glob: GlobalPnP
+    T_cam_ref: np.ndarray
+    fit: HandEyeFit
+    history: list[tuple[float, float]]
+
+
+def jaw_pivots(psm, init: PnPInit) -> np.ndarray:
+    """``[N, 3]`` jaw-pivot (dVRK tool-tip origin) positions in the camera of ``init`` (NaN where not ok)."""
+    out = np.full((len(init.ok), 3), np.nan)
+    sel = init.ok
+    if sel.any():
+        pose = PaperPose(torch.as_tensor(init.T_cam_shaft[sel]), torch.as_tensor(init.alpha[sel]),
+                         torch.as_tensor(init.theta_l[sel]), torch.as_tensor(init.theta_r[sel]))
+        out[sel] = psm.ee_from_paper(pose)[:, :3, 3].numpy()
+    return out
+
+
+def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray,
+                   K: np.ndarray, dist: np.ndarray | None = None,
+                   keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7), rounds: int = 5, tol_deg: float = 0.05,
+                   tol_mm: float = 0.05, min_refined: int = 10, mad_k: float = 3.0, seed: int = 0,
+                   **refine_kw) -> KinematicInitResult:
+    """:func:`global_pnp`, :func:`init_from_global`, then up to ``rounds`` of (hand-eye fit, refinement).
+
+    Each round fits ``T_cam_ref`` by :func:`~surgcalib.calib.handeye.fit_hand_eye` of the jaw pivots of
+    the current poses against the reported ``cp`` origins (candidates: the refined frames when there
+    are at least ``min_refined``, else every ok frame) and refines every frame again from the prior
+    of that transform. It stops when ``T_cam_ref`` changes by less than ``tol_deg`` and ``tol_mm`` (at
+    the centroid of the reported pivots).
+
+    Args:
+        psm, cp, joints, jaw, kp2d, K, dist, keypoints: as :func:`global_pnp`.
+        refine_kw: passed to :func:`init_from_global` (``sigma_px``, ``prior_rot_deg``, ...).
+    Raises:
+        ShapeError, DataError: as :func:`global_pnp`; DataError when fewer than 3 frames are usable.
+    """
+    glob = global_pnp(psm, cp, joints, jaw, kp2d, K, dist, keypoints=keypoints, seed=seed)
+    init = init_from_global(psm, glob, cp, joints, jaw, kp2d, K, dist, keypoints=keypoints, **refine_kw)
+    p_base = np.asarray(cp, dtype=np.float64)[:, :3, 3]
+    T = glob.T_cam_ref
+    centre = np.nanmean(p_base, axis=0)
+    history: list[tuple[float, float]] = []
+    fit = None
+    for _ in range(max(rounds, 1)):
+        cand = init.refined if int(init.refined.sum()) >= min_refined else init.ok
+        fit = fit_hand_eye(p_base, jaw_pivots(psm, init), candidates=cand, mad_k=mad_k,
+                           context=f"{psm.name} kinematic init")
+        dR = float(_rot_angle_deg(T[:3, :3].T @ fit.T_cam_base[:3, :3]))
+        dt = float(np.linalg.norm((fit.T_cam_base[:3, :3] - T[:3, :3]) @ centre + fit.T_cam_base[:3, 3]
+                                  - T[:3, 3]) * 1e3)
+        history.append((dR, dt))
+        T = fit.T_cam_base
+        init = init_from_global(psm, T, cp, joints, jaw, kp2d, K, dist, keypoints=keypoints, **refine_kw)
+        if dR < tol_deg and dt < tol_mm:
+            break
+    return KinematicInitResult(init, glob, T, fit, history)
