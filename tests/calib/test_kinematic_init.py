@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
+from surgcalib.calib.handeye import fit_hand_eye
 from surgcalib.calib.init import PnPInit
-from surgcalib.calib.kinematic_init import global_pnp, init_from_global, kinematic_prior
+from surgcalib.calib.kinematic_init import (
+    global_pnp,
+    init_from_global,
+    jaw_pivots,
+    kinematic_init,
+    kinematic_prior,
+)
 from surgcalib.errors import ShapeError
 from surgcalib.geometry.se3 import so3_exp
 
@@ -101,3 +109,36 @@ def test_bad_shapes_raise(synth):
         init_from_global(g.psm, np.eye(4), cp, q[:, :5], g.jaw, g.uv, g.K)
     with pytest.raises(ShapeError, match=r"T_cam_ref: expected \[4, 4\]"):
         kinematic_prior(g.psm, np.eye(3), cp, q)
+
+
+def test_kinematic_init_rounds_reach_the_hand_eye_fit_of_the_true_poses(synth):
+    n = 60
+    rng = np.random.default_rng(8)
+    off = np.zeros((n, 6))  # non-rigid kinematic error: per-frame yaw/pitch/insertion errors
+    off[:, :2] = rng.normal(0, 0.01, (n, 2))
+    off[:, 2] = rng.normal(0, 1.5e-3, n)
+    g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=9, q_true_offset=off)
+    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    uv[rng.random(uv.shape[:2]) < 0.3] = np.nan
+    res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K)
+    true_pivots = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())
+    floor = fit_hand_eye(cp[:, :3, 3], true_pivots[:, :3, 3])
+    assert res.init.ok.all() and 1 <= len(res.history) <= 5
+    assert _rot_err_deg(res.T_cam_ref, floor.T_cam_base) < 0.5
+    assert np.linalg.norm(res.T_cam_ref[:3, 3] - floor.T_cam_base[:3, 3]) < 2e-3
+    # ... where the 2D global fit alone is further off (the error is not rigid)
+    assert _rot_err_deg(res.glob.T_cam_ref, floor.T_cam_base) > 2 * _rot_err_deg(res.T_cam_ref, floor.T_cam_base)
+    # the prior of the last round is that of the returned transform
+    np.testing.assert_allclose(res.init.T_prior, kinematic_prior(g.psm, res.T_cam_ref, cp, q_rep, g.jaw))
+    assert jaw_pivots(g.psm, res.init).shape == (n, 3)
+
+
+def test_distorted_labels_are_undistorted_first(synth):
+    g, q, cp, T_cam_ref = _scene(synth, 40, seed=10)
+    dist = np.array([-0.2, 0.05, 0.001, -0.001, 0.0])
+    P = cv2.undistortPoints(g.uv.reshape(-1, 1, 2), g.K, None)  # normalised coordinates
+    X = np.concatenate([P.reshape(-1, 2), np.ones((len(P.reshape(-1, 2)), 1))], 1)
+    uv_d = cv2.projectPoints(X, np.zeros(3), np.zeros(3), g.K, dist)[0].reshape(g.uv.shape)
+    glob = global_pnp(g.psm, cp, q, g.jaw, uv_d, g.K, dist)
+    assert _rot_err_deg(glob.T_cam_ref, T_cam_ref) < 0.01
+    assert np.linalg.norm(glob.T_cam_ref[:3, 3] - T_cam_ref[:3, 3]) < 1e-5

@@ -490,7 +490,7 @@ def jaw_pivots(psm, init: PnPInit) -> np.ndarray:
 def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray,
                    K: np.ndarray, dist: np.ndarray | None = None,
                    keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7), rounds: int = 5, tol_deg: float = 0.05,
-                   tol_mm: float = 0.05, min_refined: int = 10, mad_k: float = 3.0, seed: int = 0,
+                   tol_mm: float = 0.1, min_refined: int = 10, mad_k: float = 3.0, seed: int = 0,
                    **refine_kw) -> KinematicInitResult:
     """:func:`global_pnp`, :func:`init_from_global`, then up to ``rounds`` of (hand-eye fit, refinement).
 
