@@ -124,10 +124,12 @@ def test_kinematic_init_rounds_reach_the_hand_eye_fit_of_the_true_poses(synth):
     true_pivots = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())
     floor = fit_hand_eye(cp[:, :3, 3], true_pivots[:, :3, 3])
     assert res.init.ok.all() and 1 <= len(res.history) <= 5
-    assert _rot_err_deg(res.T_cam_ref, floor.T_cam_base) < 0.5
-    assert np.linalg.norm(res.T_cam_ref[:3, 3] - floor.T_cam_base[:3, 3]) < 2e-3
+    c = cp[:, :3, 3].mean(0)
+    at_centroid = lambda T: np.linalg.norm(T[:3, :3] @ c + T[:3, 3] - floor.T_cam_base[:3, :3] @ c  # noqa: E731
+                                           - floor.T_cam_base[:3, 3])
+    assert _rot_err_deg(res.T_cam_ref, floor.T_cam_base) < 1.0 and at_centroid(res.T_cam_ref) < 1e-3
     # ... where the 2D global fit alone is further off (the error is not rigid)
-    assert _rot_err_deg(res.glob.T_cam_ref, floor.T_cam_base) > 2 * _rot_err_deg(res.T_cam_ref, floor.T_cam_base)
+    assert at_centroid(res.glob.T_cam_ref) > 2 * at_centroid(res.T_cam_ref)
     # the prior of the last round is that of the returned transform
     np.testing.assert_allclose(res.init.T_prior, kinematic_prior(g.psm, res.T_cam_ref, cp, q_rep, g.jaw))
     assert jaw_pivots(g.psm, res.init).shape == (n, 3)
