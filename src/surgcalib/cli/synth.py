@@ -34,7 +34,7 @@ def _size(text: str) -> tuple[int, int]:
 @app.command("synth")
 def synth(
     out: Path = typer.Argument(..., help="Root folder; videos are written to OUT/000000, OUT/000001, ..."),
-    videos: str = typer.Option("0", help="Video indices: '0-4', '0,3' or '2'. One session (camera, arm "
+    videos: str = typer.Option("0-4", help="Video indices: '0-4', '0,3' or '2'. One session (camera, arm "
                                "placement, hand-eye, error parameters) is shared by all of them."),
     frames: int = typer.Option(1000, help="Frames per video (30 fps)."),
     size: str = typer.Option("640x512", help="Image size WxH (SurgPose's native size is 1400x986)."),
