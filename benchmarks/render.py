@@ -102,7 +102,7 @@ def child(cfg: dict) -> dict:
 
     from surgcalib.render import rasterize
 
-    torch.set_num_threads(cfg["threads"])
+    torch.set_num_threads(cfg.get("torch_threads", cfg["threads"]))
     numba.set_num_threads(cfg["threads"])
     sc = build_scene(cfg["n"], cfg["width"], cfg["height"])
     full = cfg["mode"] == "full"
@@ -116,9 +116,10 @@ def child(cfg: dict) -> dict:
         target = render(torch.tensor([0.001, -0.001, 0.002, 0.02, -0.01, 0.01, 0.1, 0.2, -0.2]))
     params0 = torch.zeros(9)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    times = []
+    times, cpu = [], []
     for i in range(cfg["warmup"] + cfg["runs"]):
         p = params0.clone().requires_grad_(True)
+        c0 = time.process_time()
         t0 = time.perf_counter()
         out = render(p)
         loss = ((out.alpha - target.alpha) ** 2).mean()
@@ -128,8 +129,10 @@ def child(cfg: dict) -> dict:
         dt = time.perf_counter() - t0
         if i >= cfg["warmup"]:
             times.append(dt * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return dict(cfg, ms_median=statistics.median(times), ms_min=min(times), coverage=float((target.alpha > 0.5).float().mean()),
+    return dict(cfg, ms_median=statistics.median(times), ms_min=min(times), cpu_ms=statistics.median(cpu),
+                load=os.getloadavg()[0], coverage=float((target.alpha > 0.5).float().mean()),
                 peak_rss_mb=rss1 / 1024, render_rss_mb=(rss1 - rss0) / 1024, grad_norm=float(p.grad.norm()))
 
 
@@ -153,8 +156,11 @@ def main() -> None:
     ap.add_argument("--counts", default="5000,20000,50000")
     ap.add_argument("--runs", type=int, default=11)
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--torch-runs", type=int, default=3, help="runs for the (slow) torch backend")
+    ap.add_argument("--threads", type=int, default=2, help="numba threads (and torch's for the torch backend)")
+    ap.add_argument("--torch-threads", type=int, default=1,
+                    help="torch threads with the numba backend (its tensors are small; 1 avoids two spinning pools)")
+    ap.add_argument("--torch-runs", type=int, default=1, help="runs for the (slow) torch backend (no warm-up)")
+    ap.add_argument("--timeout", type=int, default=300, help="seconds per configuration")
     ap.add_argument("--out", default=str(RESULTS), help="results markdown, or - for stdout only")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -175,12 +181,19 @@ def main() -> None:
         pass
     cfgs = [
         dict(backend=b, mode=m, width=int(s.split("x")[0]), height=int(s.split("x")[1]), n=int(n), threads=args.threads,
-             runs=args.torch_runs if b == "torch" else args.runs, warmup=1 if b == "torch" else args.warmup)
+             torch_threads=args.threads if b == "torch" else args.torch_threads,
+             runs=args.torch_runs if b == "torch" else args.runs, warmup=0 if b == "torch" else args.warmup)
         for s in args.sizes.split(",") for n in args.counts.split(",") for b in backends for m in args.modes.split(",")
     ]
     rows = []
     for cfg in tqdm(cfgs, desc="render benchmark"):
-        r = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True)
+        try:
+            r = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True,
+                               timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            rows.append(dict(cfg, error=f"over {args.timeout} s"))
+            tqdm.write(json.dumps(rows[-1]))
+            continue
         if r.returncode != 0:
             rows.append(dict(cfg, error=r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"rc {r.returncode}"))
         else:
@@ -196,17 +209,20 @@ def main() -> None:
         "- Scene: cylinder of surface Gaussians (8 mm x 60 mm at ~5 cm), 4 parts, ~20% of the frame; "
         "loss: MSE on alpha (+ rgb in full mode) against a render at another pose.",
         "- Peak memory: process peak RSS; 'render' = growth of the peak during the timed steps.",
+        "- CPU ms: process CPU time per step summed over threads (less sensitive to other jobs than wall "
+        "time); load: 1-min load average when the configuration finished.",
         "",
-        "| backend | mode | size | N | coverage | fwd+bwd median ms | min ms | peak RSS MB | render MB |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| backend | mode | size | N | coverage | fwd+bwd median ms | min ms | CPU ms (all threads) | load | peak RSS MB | render MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         size = f"{r['width']}x{r['height']}"
         if "error" in r:
-            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | failed: {r['error']} | | | | |")
+            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | failed: {r['error']} | | | | | | |")
         else:
             lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | {r['coverage']:.0%} | "
-                         f"{r['ms_median']:.1f} | {r['ms_min']:.1f} | {r['peak_rss_mb']:.0f} | {r['render_rss_mb']:.0f} |")
+                         f"{r['ms_median']:.1f} | {r['ms_min']:.1f} | {r['cpu_ms']:.1f} | {r['load']:.1f} | "
+                         f"{r['peak_rss_mb']:.0f} | {r['render_rss_mb']:.0f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out != "-":

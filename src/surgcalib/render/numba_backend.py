@@ -3,8 +3,15 @@
 The projection (3D -> 2D means, conics, depths) stays in torch autograd
 (:mod:`surgcalib.render.projection`); this module bins the 2D Gaussians into square tiles in depth
 order (one global sort, then a stable counting sort by tile) and composites them with
-:mod:`surgcalib.render.numba_kernels`. Per-pixel rules: :mod:`surgcalib.render.rules`. Threads:
-numba's own pool (``numba.set_num_threads``); tiles run in parallel.
+:mod:`surgcalib.render.numba_kernels`. Per-pixel rules: :mod:`surgcalib.render.rules`.
+
+Threads: numba's own pool (``numba.set_num_threads``, default all cores); tiles run in parallel.
+The torch ops around it (projection, poses) act on small tensors; on a busy machine one torch thread
+(``torch.set_num_threads(1)``) avoids two OpenMP pools spinning against each other (measured: 2.4 s
+instead of 0.4 s per step with 2 + 2 threads on an oversubscribed 2-core machine), and
+``NUMBA_THREADING_LAYER=workqueue`` (no spinning) used ~15% less CPU than OpenMP there.
+Compilation: the first call per dtype compiles (~25 s of CPU for float32); the result is cached on
+disk (next to the package, or in the user cache dir if that is read-only, or ``NUMBA_CACHE_DIR``).
 """
 
 from __future__ import annotations
