@@ -84,3 +84,22 @@ def test_feature_channels_and_unbatched(seed):
 def test_auto_picks_numba_on_cpu():
     sc = random_scene(0, n=10)
     assert rasterize(sc.means, sc.quats, sc.scales, sc.opacities, sc.colors, sc.camera).backend == "numba"
+
+
+def test_jit_compiles_uncached_when_no_cache_dir_is_writable(monkeypatch):
+    """numba raises at decoration when no cache locator is writable; the kernels then compile uncached."""
+    import numba
+
+    from surgcalib.render import numba_kernels as nk
+
+    real = numba.njit
+
+    def njit(*args, **kwargs):
+        if kwargs.get("cache"):
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'f.py'")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(numba, "njit", njit)
+    with pytest.warns(UserWarning, match="numba cache unavailable"):
+        f = nk._jit(parallel=False)(lambda x: x + 1)
+    assert f(1) == 2
