@@ -38,10 +38,20 @@ class CalibConfig:
     working depths. Keypoints are compared at the same scale."""
 
     # --- step 1: PnP initialisation ---
-    init: str = "pnp"
+    init: str = "auto"
     """``"pnp"``: per-frame EPnP + RANSAC (the paper's); ``"kinematic"``: one PnP over all frames with
     the reported kinematics, then the per-frame kinematic prior refined on the frame's keypoints
-    (:mod:`surgcalib.calib.kinematic_init`; every frame with valid kinematics gets a pose)."""
+    (:mod:`surgcalib.calib.kinematic_init`; every frame with valid kinematics gets a pose);
+    ``"auto"``: kinematic for ``surgcalib``, pnp for ``pnp-kabsch`` (which stays the per-frame keypoint
+    baseline). On the demo twin the kinematic init took PSM3 from 36.9 to 3.2 mm (per-frame EPnP had
+    20-37 mm blunders at < 1 px RMS) and PSM1 from 9.2 to 12.6 mm (docs/calibration.md)."""
+
+    @property
+    def init_method(self) -> str:
+        """The initialisation actually used (``init`` with ``"auto"`` resolved)."""
+        if self.init != "auto":
+            return self.init
+        return "kinematic" if self.method == "surgcalib" else "pnp"
 
     pnp_keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7)
     """Per-arm keypoint numbers (1..7, PSM3's ids are these + 7) used by the EPnP initialisation where
@@ -186,8 +196,8 @@ class CalibConfig:
         """Raise :class:`ConfigError` naming ``source`` and the field when a value cannot be used."""
         if self.method not in METHODS:
             raise ConfigError(f"{source}: method must be one of {METHODS}, got {self.method!r}")
-        if self.init not in ("pnp", "kinematic"):
-            raise ConfigError(f"{source}: init must be 'pnp' or 'kinematic', got {self.init!r}")
+        if self.init not in ("auto", "pnp", "kinematic"):
+            raise ConfigError(f"{source}: init must be 'auto', 'pnp' or 'kinematic', got {self.init!r}")
         if self.optimiser not in OPTIMISERS:
             raise ConfigError(f"{source}: optimiser must be one of {OPTIMISERS}, got {self.optimiser!r}")
         if self.kabsch_weighting not in ("iou", "uniform"):

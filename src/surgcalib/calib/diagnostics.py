@@ -88,7 +88,8 @@ def summary(result) -> dict[str, Any]:
                                "or PnP failed; weights = mask IoU"},
             "history": r.history, "timings_s": r.timings, "renders": r.renders,
         }
-    return {"method": result.config.method, "keypoints": result.keypoint_source,
+    return {"method": result.config.method, "init": result.config.init_method,
+            "keypoints": result.keypoint_source,
             "masks": result.mask_source, "config": result.config.to_dict(), "timings_s": result.timings,
             "camera": result.camera, "arms": arms}
 

@@ -111,6 +111,7 @@ class CalibrationResult:
         cal = Calibration.from_transforms({a: r.T_cam_base for a, r in self.arms.items()},
                                           method=self.config.method,
                                           keypoints=self.keypoint_source, masks=self.mask_source)
+        cal.extra["init"] = self.config.init_method
         if self.failed:
             cal.extra["failed_arms"] = dict(self.failed)
         for name, r in self.arms.items():
@@ -243,7 +244,7 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
     if state is None:
         t0 = time.perf_counter()
         jaw = None if inputs.jaw is None else inputs.jaw[frames]
-        if cfg.init == "kinematic":
+        if cfg.init_method == "kinematic":
             from surgcalib.calib.kinematic_init import global_pnp, init_from_global
 
             glob = global_pnp(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames], K_work,
