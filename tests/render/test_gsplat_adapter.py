@@ -13,7 +13,7 @@ import types
 
 import pytest
 import torch
-from conftest import random_scene
+from render_scenes import random_scene
 
 from surgcalib.errors import SurgcalibError
 from surgcalib.render import PinholeCamera, rasterize

@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 import torch
-from conftest import random_cotangents, random_scene
+from render_scenes import random_cotangents, random_scene
 
 from surgcalib.render import rasterize
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import apply_pose, make_camera, random_cotangents, random_scene
+from render_scenes import apply_pose, make_camera, random_cotangents, random_scene
 from scipy.spatial.transform import Rotation
 
 from surgcalib.errors import ShapeError, SurgcalibError
