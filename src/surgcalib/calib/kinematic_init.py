@@ -357,7 +357,7 @@ def _refine(T0, model, uv, w, K, sigma_px, sigma_rot, sigma_t, huber_px, iters):
 def init_from_global(psm, glob: GlobalPnP | np.ndarray, cp: np.ndarray, joints: np.ndarray,
                      jaw: np.ndarray | None, kp2d: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None,
                      keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7), refine: bool = True,
-                     min_points: int = 3, sigma_px: float = 2.0, prior_rot_deg: float = 5.0,
+                     min_points: int = 3, sigma_px: float = 2.0, prior_rot_deg: float = 2.0,
                      prior_trans_mm: float = 5.0, huber_px: float = 4.0, reproj_px: float = 8.0,
                      max_rms_px: float = 5.0, max_dev_deg: float = 15.0, max_dev_mm: float = 15.0,
                      max_prior_rms_px: float = 40.0, iters: int = 15) -> KinematicInit:
@@ -375,7 +375,8 @@ def init_from_global(psm, glob: GlobalPnP | np.ndarray, cp: np.ndarray, joints: 
         cp, joints, jaw, kp2d, K, dist, keypoints: as :func:`global_pnp`.
         refine: False gives the prior alone (every valid frame ok).
         sigma_px: label noise (px) of the reprojection residuals.
-        prior_rot_deg, prior_trans_mm: the prior's standard deviations (the regulariser).
+        prior_rot_deg, prior_trans_mm: the prior's standard deviations (the regulariser); 2° / 5 mm
+            measured best of {1, 2, 5}° x {5, 10} mm on the twin (benchmarks/results/init_compare.md).
         huber_px: Huber threshold of the reprojection residuals (px).
     Returns:
         :class:`KinematicInit` (a :class:`PnPInit`); ``n_inliers`` counts the labels within ``reproj_px``
