@@ -177,7 +177,12 @@ def markdown(results: dict, args, cmd: str, wall: float) -> str:
         "(`surgcalib.eval.compare`).",
         "- Methods: **pnp-kabsch** = `pnp_init` (per-frame EPnP-RANSAC) + `fit_hand_eye`; **global** = "
         "`global_pnp` alone (T_cam_ref is the hand-eye estimate; per-frame poses = `kinematic_prior`); "
-        "**global+refine+kabsch** = `init_from_global` (prior refined per frame, gated) + `fit_hand_eye`.",
+        "**global+refine+kabsch** = `init_from_global` (prior refined per frame, gated) + `fit_hand_eye`; "
+        "**kinematic_init** = `kinematic_init` (the former, then rounds of hand-eye fit and refinement from "
+        "that fit's prior; default settings); **truth+kabsch** = `fit_hand_eye` on the twin's true jaw pivots of "
+        "the same frames (what a perfect per-frame pose would give: the kinematic error is not rigid).",
+        "- Twins: `write_twin(ROOT, videos=range(2), frames=FRAMES, size=(640, 512), seed=S, noise=NOISE)` "
+        "(= `surgcalib synth ROOT --videos 0-1 --frames FRAMES --size 640x512 --seed S`), written when missing.",
         "- usable = frames with a pose / frames tried; per-frame errors of T_cam_shaft vs the twin's true shaft "
         "pose over the usable frames (median, p90); T_cam_base error vs the oracle transform (t at the workspace "
         "centroid); tip 3D = mean error of the predicted tips vs the twin's true tips on video 1 (oracle floor "
