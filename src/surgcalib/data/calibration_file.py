@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from surgcalib.errors import DataError
+from surgcalib.io import atomic_write_json
 
 FORMAT = "surgcalib-calibration"
 VERSION = 1
@@ -146,12 +146,7 @@ def write_calibration(path: str | os.PathLike[str], calibration: Calibration) ->
     """Write ``calibration`` atomically (temporary file + ``os.replace``); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(calibration.to_dict(), indent=2, default=_json_default)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(path, calibration.to_dict(), indent=2, default=_json_default)
 
 
 def _json_default(value: Any) -> Any:

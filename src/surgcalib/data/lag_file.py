@@ -11,12 +11,11 @@ passed as ``lag=``::
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from surgcalib.errors import DataError
+from surgcalib.io import atomic_write_json
 
 LAG_FILE_NAME = "surgcalib_lag.json"
 FORMAT = "surgcalib-lag"
@@ -50,9 +49,4 @@ def write_lag_file(path: Path, lags: dict[str, int], estimate: dict[str, Any] | 
     obj: dict[str, Any] = {"format": FORMAT, "version": 1, "lags": {k: int(v) for k, v in lags.items()}}
     if estimate is not None:
         obj["estimate"] = estimate
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.write("\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(path, obj, indent=2)
