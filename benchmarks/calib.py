@@ -29,10 +29,10 @@ KEYS = ("tip_2d_px_mean", "tip_2d_px_median", "tip_2d_mm_mean", "tip_3d_mm_mean"
 
 
 def run_seed(seed: int, args, work: Path, cfg_over: dict) -> dict:
-    root = work / f"twin_seed{seed}"
+    root = work / f"twin_seed{seed}_{args.frames}f_{args.fps:g}fps"
     if not (root / f"{args.videos - 1:06d}" / "ground_truth.json").is_file():
         write_twin(root, videos=range(args.videos), frames=args.frames, size=(640, 512), seed=seed,
-                   noise="realistic")
+                   noise="realistic", fps=args.fps)
     frames = f"0:{args.frames}:{args.stride}"
     cals, timing = {}, {}
     for method in args.methods.split(","):
@@ -103,6 +103,7 @@ def main() -> int:
     ap.add_argument("--videos", type=int, default=5)
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--stride", type=int, default=5)
+    ap.add_argument("--fps", type=float, default=30.0, help="twin frame rate (motion is defined in seconds)")
     ap.add_argument("--methods", default="surgcalib,pnp-kabsch")
     ap.add_argument("--config", default="{}", help="JSON CalibConfig overrides")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir)")

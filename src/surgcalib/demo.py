@@ -1,6 +1,6 @@
 """``make demo``: the whole tool on a digital twin, in one command (``python -m surgcalib.demo --out DIR``).
 
-1. Writes a twin (2 videos x 150 frames at 640x512, ``realistic`` kinematic error) with
+1. Writes a twin (2 videos x 150 frames at 640x512 and 6 fps, ``realistic`` kinematic error) with
    :func:`surgcalib.data.synth.write_twin` into ``DIR/data`` (kept and reused when already there).
 2. Calibrates on video 0 with the SurgCalib method (``DIR/surgcalib/``) and with the keypoint-only
    baseline ``pnp-kabsch`` (``DIR/pnp-kabsch/``).
@@ -23,6 +23,10 @@ from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 
 DEMO_FRAMES = 150
+DEMO_FPS = 6.0
+"""The twin's frame rate for the demo: 150 frames at 6 fps show 25 s of motion, what every 5th frame of a
+750-frame SurgPose video (30 fps) shows. At 30 fps, 150 frames are 5 s of motion: too little spread for
+any hand-eye fit (the reported positions of such a clip span ~1-2 mm along their thinnest axis)."""
 DEMO_STRIDE = 3
 DEMO_CONFIG = dict(phase1_epochs=2, phase1_steps=8, phase2_max_iters=12, phase2_patience=4,
                    render_size=(320, 256))
@@ -35,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=DEMO_FRAMES, help="frames per twin video")
     ap.add_argument("--stride", type=int, default=DEMO_STRIDE, help="calibrate on every Nth frame")
     ap.add_argument("--seed", type=int, default=0, help="twin seed")
+    ap.add_argument("--fps", type=float, default=DEMO_FPS, help="twin frame rate (motion is in seconds)")
     args = ap.parse_args(argv)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -43,14 +48,16 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     have = all((data / f"{v:06d}" / "ground_truth.json").is_file() for v in (0, 1))
-    if have and json.loads((data / "000000" / "ground_truth.json").read_text()).get("n_frames") == args.frames:
+    gt = json.loads((data / "000000" / "ground_truth.json").read_text()) if have else {}
+    if (gt.get("n_frames"), gt.get("fps"), gt.get("seed")) == (args.frames, args.fps, args.seed):
         print(f"[1/4] twin: reusing {data}")
     else:
         from surgcalib.data.synth import write_twin
 
-        print(f"[1/4] twin: writing 2 videos x {args.frames} frames at 640x512 (realistic noise) to {data}")
+        print(f"[1/4] twin: writing 2 videos x {args.frames} frames at 640x512, {args.fps:g} fps "
+              f"(realistic noise) to {data}")
         write_twin(data, videos=(0, 1), frames=args.frames, size=(640, 512), seed=args.seed,
-                   noise="realistic")
+                   noise="realistic", fps=args.fps)
     times["twin"] = time.perf_counter() - t0
 
     frames = f"0:{args.frames}:{args.stride}"

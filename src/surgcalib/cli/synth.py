@@ -36,7 +36,9 @@ def synth(
     out: Path = typer.Argument(..., help="Root folder; videos are written to OUT/000000, OUT/000001, ..."),
     videos: str = typer.Option("0-4", help="Video indices: '0-4', '0,3' or '2'. One session (camera, arm "
                                "placement, hand-eye, error parameters) is shared by all of them."),
-    frames: int = typer.Option(1000, help="Frames per video (30 fps)."),
+    frames: int = typer.Option(1000, help="Frames per video."),
+    fps: float = typer.Option(30.0, help="Frame rate (SurgPose: 30). Motion is defined in seconds, so 6 fps "
+                              "shows in N frames what every 5th frame of a 5N-frame 30 fps video shows."),
     size: str = typer.Option("640x512", help="Image size WxH (SurgPose's native size is 1400x986)."),
     arms: str = typer.Option("PSM1,PSM3", help="Arms: PSM1 (right-hand instrument), PSM3 (left-hand)."),
     seed: int = typer.Option(0, help="Random seed: the same seed writes the same bytes (videos aside)."),
@@ -54,7 +56,8 @@ def synth(
         except ValueError:
             raise typer.BadParameter(f"--videos: expected e.g. 0-4 or 0,2, got {videos!r}") from None
         paths = write_twin(out, videos=vids, frames=frames, size=_size(size),
-                           arms=[a.strip() for a in arms.split(",") if a.strip()], seed=seed, noise=noise, lag=lag, dots=dots)
+                           arms=[a.strip() for a in arms.split(",") if a.strip()], seed=seed, noise=noise, lag=lag, dots=dots,
+                           fps=fps)
     except SurgcalibError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -45,7 +45,7 @@ class Session:
     """What every video of one twin session shares.
 
     Attributes:
-        seed, noise, size: the arguments.
+        seed, noise, size, fps: the arguments.
         rig: the stereo camera (exactly as written to the ini).
         scene: the tissue, light and ray grids.
         arms: per arm its placement and true hand-eye transform.
@@ -59,6 +59,7 @@ class Session:
     seed: int
     noise: str
     size: tuple[int, int]
+    fps: float
     rig: StereoRig
     scene: Scene
     arms: dict[str, ArmSetup]
@@ -90,7 +91,7 @@ def _dot_offsets(rng: np.random.Generator) -> np.ndarray:
 
 
 def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequence[str] = ARMS,
-                 noise: str = "realistic", dots: str = "exact") -> Session:
+                 noise: str = "realistic", dots: str = "exact", fps: float = FPS) -> Session:
     """Draw a session: camera, tissue, arm placements, error models, dot positions (all from ``seed``)."""
     if dots not in DOTS:
         raise SurgcalibError(f"dots must be one of {', '.join(DOTS)}, got {dots!r}")
@@ -99,6 +100,8 @@ def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequen
     bad = [a for a in arms if a not in ARMS]
     if bad or not arms:
         raise SurgcalibError(f"arms must be a non-empty subset of {', '.join(ARMS)}, got {list(arms)}")
+    if not 1.0 <= fps <= 120.0:
+        raise SurgcalibError(f"fps must be within 1..120, got {fps}")
     W, H = size
     if W < 64 or H < 64:
         raise SurgcalibError(f"size must be at least 64x64, got {W}x{H}")
@@ -113,7 +116,7 @@ def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequen
     if dots == "exact":
         offsets = {a: np.zeros((7, 3)) for a in ARMS}
     scene = Scene(rig, tissue)
-    return Session(seed=seed, noise=noise, size=(W, H), rig=rig, scene=scene,
+    return Session(seed=seed, noise=noise, size=(W, H), fps=float(fps), rig=rig, scene=scene,
                    arms={a: setups[a] for a in arms}, errors={a: errs[a] for a in arms}, psm=psm,
                    dots=dots, dot_offsets={a: offsets[a] for a in arms})
 
@@ -150,7 +153,8 @@ def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> d
     t_all = np.arange(t0, t1)
     out = {}
     for name, arm in session.arms.items():
-        q_all, jaw_all = trajectory(arm, session.psm, session.rig, session.scene.tissue, t_all, rng)
+        q_all, jaw_all = trajectory(arm, session.psm, session.rig, session.scene.tissue, t_all, rng,
+                                     session.fps)
         qr_all, jr_all = session.errors[name].apply(q_all, jaw_all, rng)
         img = np.arange(frames) - t0
         kin = np.arange(frames) - lag - t0
@@ -174,7 +178,8 @@ def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> d
 
 
 def _image_motion(uv: np.ndarray, n: int, exposure: float = 0.5) -> np.ndarray:
-    """Pixel motion ``[2]`` of a track ``uv [N, 2]`` during the exposure of frame ``n``."""
+    """Pixel motion ``[2]`` of a track ``uv [N, 2]`` during the exposure of frame ``n`` (``exposure`` in
+    frame intervals)."""
     a, b = max(n - 1, 0), min(n + 1, len(uv) - 1)
     if b == a:
         return np.zeros(2)
@@ -213,7 +218,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     tracks = {side: {a: rig.project(truth[a].keypoints.reshape(-1, 3), side).reshape(frames, 7, 2) for a in arms}
               for side in ("left", "right")}
     fourcc = cv2.VideoWriter_fourcc(*"mp4v")
-    writers = {s: cv2.VideoWriter(str(tmp / "regular" / f"{s}_video.mp4"), fourcc, FPS, (W, H)) for s in ("left", "right")}
+    writers = {s: cv2.VideoWriter(str(tmp / "regular" / f"{s}_video.mp4"), fourcc, session.fps, (W, H)) for s in ("left", "right")}
     for s, w in writers.items():
         if not w.isOpened():
             raise SurgcalibError(f"{tmp / 'regular' / f'{s}_video.mp4'}: OpenCV cannot open an mp4v video writer")
@@ -222,6 +227,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     swapped = {"left": [], "right": []}
     visible = {a: np.zeros((frames, 2, 7), bool) for a in arms}
     scale = W / 640.0
+    exposure = 0.5 * session.fps / FPS  # a 1/60 s exposure, in frame intervals
     banks = [noise_bank((W, H), rng) for _ in range(2)]
 
     def render_view(n: int, si: int):
@@ -230,7 +236,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
         r = np.random.default_rng(np.random.SeedSequence([session.seed, 3, video, n, si]))
         states = [ArmState(label=session.arms[a].label, parts=truth[a].parts[n], keypoints=truth[a].keypoints[n],
                            shaft_length=float(truth[a].shaft_len[n]),
-                           image_motion={side: _image_motion(tracks[side][a][:, 2], n)}) for a in arms]
+                           image_motion={side: _image_motion(tracks[side][a][:, 2], n, exposure)}) for a in arms]
         view = scene.render(states, side)
         img = finish(view, scene.grids[side], states, side, session.imperfections, r, scale, banks[si])
         vis = {a: scene.visible(states, i, side, OCCLUSION_TOL) for i, a in enumerate(arms)}
@@ -296,7 +302,7 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
         }
     return {
         "generator": f"surgcalib {surgcalib.__version__} synth", "video": video, "seed": session.seed,
-        "noise": session.noise, "size": list(session.size), "fps": FPS, "n_frames": frames,
+        "noise": session.noise, "size": list(session.size), "fps": session.fps, "n_frames": frames,
         "units": "metres, radians; T_a_b maps b-coordinates into a (docs/conventions.md)",
         "lag": lag, "lag_convention": "image frame n pairs with kinematics sample n + lag",
         "frames_note": "per-frame arrays are indexed by image frame and give the TRUE state shown in the images",
@@ -317,7 +323,8 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
 
 def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
                arms: Sequence[str] = ARMS, seed: int = 0, noise: str = "realistic", lag: int = 0,
-               dots: str = "exact", progress: bool = True, threads: int | None = None) -> list[Path]:
+               dots: str = "exact", progress: bool = True, threads: int | None = None,
+               fps: float = FPS) -> list[Path]:
     """Write twin recordings ``OUT/<video:06d>/`` (module docstring) and return their folders.
 
     Args:
@@ -335,6 +342,8 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         progress: show a tqdm bar.
         threads: render the two cameras in parallel when > 1; default ``min(2, cores)``. The output
             does not depend on it.
+        fps: frame rate (SurgPose: 30). Motion is defined in seconds: at 6 fps, N frames show what every
+            5th frame of a 5N-frame 30 fps video shows (longer trajectories for the same rendering cost).
     """
     videos = list(videos)
     if frames < 2:
@@ -347,7 +356,7 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         threads = min(2, os.cpu_count() or 1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    session = make_session(seed, tuple(size), tuple(arms), noise, dots)
+    session = make_session(seed, tuple(size), tuple(arms), noise, dots, fps)
     paths = []
     with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
         for v in videos:
