@@ -16,8 +16,6 @@ previous frame, so the ids follow each jaw through a video (consumers match tips
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from surgcalib.io import atomic_write_json
 from surgcalib.perception.decode import decode_keypoints, decode_masks
 from surgcalib.perception.io import write_confidence_yaml, write_keypoints_yaml, write_mask
 from surgcalib.perception.layout import DETECTED_IDS, classes_to_mask_values, rescale_points
@@ -176,7 +175,5 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
               "frames_per_s": fps, "threads": torch.get_num_threads(), "null_fraction": null_fraction,
               "keypoints": kp_path.name, "confidence": conf_path.name,
               "masks": "masks_left" if write_masks else None}
-    tmp = out_dir / "detect.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, out_dir / "detect.json")
+    atomic_write_json(out_dir / "detect.json", report, end="", indent=2)
     return DetectResult(out_dir, kp_path, conf_path, mask_dir, len(idx), fps, null_fraction)

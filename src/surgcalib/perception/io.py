@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -16,6 +15,7 @@ import numpy as np
 import yaml
 
 from surgcalib.errors import DataError
+from surgcalib.io import atomic_path, atomic_write_text
 
 try:  # the C dumper is 10x faster for 1000-frame files
     _Dumper = yaml.CSafeDumper
@@ -25,24 +25,19 @@ except AttributeError:  # pragma: no cover - libyaml missing
     _Loader = yaml.SafeLoader
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_keypoints_yaml(path: str | Path, keypoints: dict[int, dict[int, list[float] | None]]) -> None:
     """Write SurgPose-format keypoints (block style, as PyYAML's ``yaml.dump``), atomically."""
     data = {int(f): {int(i): (None if v is None else [float(v[0]), float(v[1])]) for i, v in ids.items()}
             for f, ids in keypoints.items()}
-    _atomic_write_text(Path(path), yaml.dump(data, Dumper=_Dumper, sort_keys=True, default_flow_style=None))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, yaml.dump(data, Dumper=_Dumper, sort_keys=True, default_flow_style=None))
 
 
 def write_confidence_yaml(path: str | Path, confidence: dict[int, dict[int, float]]) -> None:
     """Write per-point confidences in the keypoint file's layout, atomically."""
     data = {int(f): {int(i): round(float(c), 4) for i, c in ids.items()} for f, ids in confidence.items()}
-    _atomic_write_text(Path(path), yaml.dump(data, Dumper=_Dumper, sort_keys=True))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, yaml.dump(data, Dumper=_Dumper, sort_keys=True))
 
 
 def read_yaml(path: str | Path):
@@ -67,10 +62,9 @@ def write_mask(mask_dir: str | Path, frame: int, values: np.ndarray) -> None:
     """
     path = mask_path(mask_dir, frame)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    if not cv2.imwrite(str(tmp), np.ascontiguousarray(values, dtype=np.uint8)):
-        raise DataError(f"{path}: could not write the mask PNG")
-    os.replace(tmp, path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(values, dtype=np.uint8)):
+            raise DataError(f"{path}: could not write the mask PNG")
 
 
 def read_mask(mask_dir: str | Path, frame: int) -> np.ndarray | None:

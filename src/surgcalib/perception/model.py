@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from surgcalib.errors import ConfigError
+from surgcalib.io import atomic_path
 from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
 
 FORMAT = "surgcalib-perception"
@@ -212,8 +213,6 @@ def save_model(path: str | Path, model: PerceptionNet, train_info: dict[str, Any
         model: the network; its :class:`ModelConfig` is stored with it.
         train_info: JSON-like facts about the training (config, wall time, data, losses).
     """
-    import os
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {
@@ -223,9 +222,8 @@ def save_model(path: str | Path, model: PerceptionNet, train_info: dict[str, Any
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "train_info": dict(train_info or {}),
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(blob, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(blob, tmp)
 
 
 def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> ModelFile:

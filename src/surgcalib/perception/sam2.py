@@ -22,8 +22,6 @@ Procedure (:func:`segment_video`):
 
 from __future__ import annotations
 
-import json
-import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from surgcalib.errors import ConfigError, SurgcalibError
+from surgcalib.io import atomic_write_json
 from surgcalib.perception.io import write_mask
 
 ARM_NUMBERS = {"PSM1": 1, "PSM3": 3}
@@ -254,7 +253,5 @@ def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keyp
                            for p in prompts],
                "area_fraction": res.area_fraction, "empty_frames": empty}
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmpf = out_dir / "segment.json.tmp"
-    tmpf.write_text(json.dumps(summary, indent=2))
-    os.replace(tmpf, out_dir / "segment.json")
+    atomic_write_json(out_dir / "segment.json", summary, end="", indent=2)
     return res

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from surgcalib.errors import ConfigError
+from surgcalib.io import atomic_path
 from surgcalib.perception.augment import AugmentConfig, augment
 from surgcalib.perception.dataset import FrameSet
 from surgcalib.perception.losses import perception_loss
@@ -148,12 +148,6 @@ def _lr_lambda(cfg: PerceptionTrainConfig, total_steps: int):
     return f
 
 
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str | Path, resume: bool = False,
                      init_from: str | Path | None = None, data_info: dict[str, Any] | None = None,
                      stop_after: int | None = None, time_limit_s: float | None = None,
@@ -248,11 +242,11 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         save_model(out, model, {**info_base, "epochs_done": epoch + 1, "complete": done,
                                 "train_wall_time_s": elapsed, "history": history,
                                 "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
-        _atomic_torch_save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
-                            "model": model.state_dict(), "optimizer": opt.state_dict(),
-                            "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
-                            "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "history": history},
-                           ckpt_path)
+        with atomic_path(ckpt_path) as tmp:
+            torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
+                        "model": model.state_dict(), "optimizer": opt.state_dict(),
+                        "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
+                        "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "history": history}, tmp)
     return TrainResult(out, ckpt_path, len(history), elapsed, history)
 
 
