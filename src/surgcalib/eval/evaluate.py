@@ -13,9 +13,7 @@ the same recordings and writes one sub-folder each plus ``comparison.md``.
 
 from __future__ import annotations
 
-import json
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +28,7 @@ from surgcalib.errors import DataError
 from surgcalib.eval.ground_truth import Truth, load_truth
 from surgcalib.eval.oracle import OracleFit, fit_oracle, transform_error
 from surgcalib.eval.tips import TipErrors, summarize, tip_errors
+from surgcalib.io import atomic_write_json, atomic_write_text
 
 CalibrationLike = str | os.PathLike | Calibration
 FORMAT = "surgcalib-metrics"
@@ -180,14 +179,6 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(_plain(obj), fh, indent=2, allow_nan=False)
-        fh.write("\n")
-    os.replace(tmp, path)
-
-
 _CSV_COLUMNS = ("video", "frame", "tip", "px", "mm2d", "mm3d", "lateral_mm", "along_ray_mm", "mm3d_true",
                 "pred_u", "pred_v", "label_u", "label_v")
 
@@ -202,9 +193,7 @@ def _write_csv(path: Path, errors: dict[int, TipErrors]) -> None:
                         *e.pred_uv[i, t], *e.label_uv[i, t]]
                 rows.append(",".join([str(v), str(int(n)), str(t)] +
                                      ["" if not np.isfinite(x) else f"{x:.4f}" for x in vals]))
-    tmp = path.with_suffix(".csv.tmp")
-    tmp.write_text("\n".join(rows) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, "\n".join(rows) + "\n")
 
 
 def _default_arms(arms: Iterable[str] | None, cals: list[Calibration]) -> list[str]:
@@ -233,7 +222,7 @@ def _evaluate_one(cal: Calibration, name: str, data: _Data, out: Path | None, pl
         from surgcalib.eval.report import metrics_markdown
 
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(out / "metrics.json", metrics)
+        atomic_write_json(out / "metrics.json", _plain(metrics), indent=2, allow_nan=False)
         for arm in data.arms:
             _write_csv(out / f"errors_{arm}.csv", errors[arm])
         figures = []
