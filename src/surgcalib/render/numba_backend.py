@@ -1,7 +1,7 @@
 """Fast CPU backend: numba tile kernels with a hand-written backward behind a torch autograd Function.
 
-The projection (3D -> 2D means, conics, depths) stays in torch autograd
-(:mod:`surgcalib.render.projection`); this module bins the 2D Gaussians into square tiles in depth
+The projection (3D -> 2D means, conics, depths) comes from :mod:`surgcalib.render.numba_projection`
+(numba, hand-written backward; the same rules as the torch one); this module bins the 2D Gaussians into square tiles in depth
 order (one global sort, then a stable counting sort by tile) and composites them with
 :mod:`surgcalib.render.numba_kernels`. Per-pixel rules: :mod:`surgcalib.render.rules`.
 

@@ -161,14 +161,17 @@ def rasterize(
             alpha_min, transmittance_min, full,
         )
     else:
-        proj = project_gaussians(means, quats, scales, opacities, K, W, H, camera.near, camera.far, alpha_min)
         if name == "numba":
             from surgcalib.render.numba_backend import rasterize_numba
+            from surgcalib.render.numba_projection import project_gaussians_numba
 
+            proj = project_gaussians_numba(means, quats, scales, opacities, K, W, H, camera.near, camera.far,
+                                           alpha_min)
             color, depth_acc, alpha, label = rasterize_numba(
                 proj, opacities, cols, labels, n_lab, W, H, alpha_min, transmittance_min, full
             )
         else:
+            proj = project_gaussians(means, quats, scales, opacities, K, W, H, camera.near, camera.far, alpha_min)
             color, depth_acc, alpha, label = _torch_composite(
                 proj, opacities, cols, labels, n_lab, W, H, alpha_min, transmittance_min, full
             )
