@@ -16,8 +16,6 @@ A float32 model round-trips bit for bit.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +24,7 @@ from plyfile import PlyData, PlyElement, PlyParseError
 
 from surgcalib.errors import DataError
 from surgcalib.instrument.model import InstrumentModel
+from surgcalib.io import atomic_path
 from surgcalib.instrument.sh import MAX_SH_DEGREE
 from surgcalib.kinematics import PARTS
 
@@ -87,14 +86,8 @@ def save_ply(model: InstrumentModel, path: str | Path) -> None:
     comments = [f"{_VERSION_KEY} {PLY_VERSION}", f"{_PARTS_KEY} {' '.join(PARTS)}", f"{_META_KEY} {meta}"]
     ply = PlyData([PlyElement.describe(data, "vertex")], text=False, byte_order="<", comments=comments)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            ply.write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "xb") as f:
+        ply.write(f)
 
 
 def _header(ply: PlyData, path: Path) -> tuple[int, dict]:
