@@ -245,13 +245,13 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
         t0 = time.perf_counter()
         jaw = None if inputs.jaw is None else inputs.jaw[frames]
         if cfg.init_method == "kinematic":
-            from surgcalib.calib.kinematic_init import global_pnp, init_from_global
+            from surgcalib.calib.kinematic_init import kinematic_init
 
-            glob = global_pnp(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames], K_work,
-                              keypoints=cfg.pnp_keypoints, reproj_px=cfg.pnp_reproj_px, seed=cfg.seed)
-            init = init_from_global(psm, glob, inputs.cp[frames], inputs.joints[frames], jaw,
-                                    inputs.kp[frames], K_work, keypoints=cfg.pnp_keypoints,
-                                    reproj_px=cfg.pnp_reproj_px)
+            # global PnP over all frames, then rounds of (hand-eye fit, per-frame refinement from its
+            # prior): benchmarks/results/init_compare.md (the rounds took PSM1 from 5.1 to 3.3 mm)
+            init = kinematic_init(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames],
+                                  K_work, keypoints=cfg.pnp_keypoints, seed=cfg.seed,
+                                  reproj_px=cfg.pnp_reproj_px).init
         else:
             init = pnp_init(psm, inputs.joints[frames], jaw, inputs.kp[frames], K_work, None,
                             keypoints=cfg.pnp_keypoints, reproj_px=cfg.pnp_reproj_px,
