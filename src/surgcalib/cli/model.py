@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -14,6 +13,7 @@ import typer
 
 from surgcalib.cli import app
 from surgcalib.errors import DataError, SurgcalibError
+from surgcalib.io import atomic_write_json
 
 model_app = typer.Typer(help="Articulated Gaussian instrument models: build, fit appearance.", no_args_is_help=True)
 app.add_typer(model_app, name="model")
@@ -190,9 +190,7 @@ def fit(
               "heldout_l1_after": float(after.mean()), "train_l1_before": float(res.initial_error.mean()),
               "train_l1_after": float(res.final_error.mean()), "loss_history": res.history}
     report_path = out.with_suffix(".fit.json")
-    tmp = report_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(report, indent=1))
-    os.replace(tmp, report_path)
+    atomic_write_json(report_path, report, end="", indent=1)
     typer.echo(f"wrote {out} and {report_path}")
     typer.echo(f"held-out masked L1 colour error ({int(test.sum())} frames, 0..255 scale): "
                f"{255 * report['heldout_l1_before']:.1f} before -> {255 * report['heldout_l1_after']:.1f} after")
