@@ -38,6 +38,7 @@ class TilePlan:
         ids: ``[M]`` flat Gaussian ids, per tile in depth order.
         log_thr: ``[G]`` per-pixel skip threshold on ``sigma``.
         labels: ``[G]`` int64 label per Gaussian (zeros when there are no labels).
+        bbox: ``[G, 4]`` int64 pixel boxes (u0, u1, v0, v1); the kernels visit only the box's rows.
         shape: ``(B, H, W)``; n_labels: L; tile: side; ntx, nty: tile counts; alpha_min, t_min: cut-offs.
     """
 
@@ -45,6 +46,7 @@ class TilePlan:
     ids: np.ndarray
     log_thr: np.ndarray
     labels: np.ndarray
+    bbox: np.ndarray
     shape: tuple[int, int, int]
     n_labels: int
     tile: int
@@ -77,7 +79,7 @@ def make_plan(
     starts, ids = nk.bin_gaussians(flat, bbox, N, tile, ntx, nty, B)
     lab = np.zeros(B * N, np.int64) if labels is None else np.tile(labels.numpy().astype(np.int64), B)
     return TilePlan(
-        starts, ids, np.ascontiguousarray(proj.log_thresh.reshape(-1).numpy()), lab, (B, height, width),
+        starts, ids, np.ascontiguousarray(proj.log_thresh.reshape(-1).numpy()), lab, bbox, (B, height, width),
         n_labels, tile, ntx, nty, float(alpha_min), float(transmittance_min), do_depth,
     )
 
@@ -102,7 +104,7 @@ class _Rasterize(torch.autograd.Function):
         out_label = np.zeros((B, H, W, plan.n_labels), dt)
         out_last = np.zeros((B, H, W), np.int32)
         nk.forward_kernel(
-            plan.starts, plan.ids, *arrs, plan.labels, consts, plan.tile, plan.ntx, plan.nty, plan.do_depth,
+            plan.starts, plan.ids, *arrs, plan.labels, plan.bbox, consts, plan.tile, plan.ntx, plan.nty, plan.do_depth,
             out_color, out_depth, out_alpha, out_label, out_last,
         )
         ctx.plan, ctx.arrs, ctx.consts = plan, arrs, consts
@@ -116,7 +118,7 @@ class _Rasterize(torch.autograd.Function):
         M, G, nc = plan.ids.shape[0], arrs[0].shape[0], arrs[4].shape[1]
         e = [np.zeros((M, 2), dt), np.zeros((M, 3), dt), np.zeros(M, dt), np.zeros((M, nc), dt), np.zeros(M, dt)]
         nk.backward_kernel(
-            plan.starts, plan.ids, *arrs, plan.labels, ctx.consts, plan.tile, plan.ntx, plan.nty, plan.do_depth,
+            plan.starts, plan.ids, *arrs, plan.labels, plan.bbox, ctx.consts, plan.tile, plan.ntx, plan.nty, plan.do_depth,
             *ctx.outs,
             _np(g_color).astype(dt, copy=False), _np(g_depth).astype(dt, copy=False),
             _np(g_alpha).astype(dt, copy=False), _np(g_label).astype(dt, copy=False),

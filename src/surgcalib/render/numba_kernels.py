@@ -135,11 +135,12 @@ def _leaf(inline: str):
 
 
 @_leaf("never")
-def _fwd_gauss(xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, consts, cf):  # pragma: no cover
+def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, consts, cf):  # pragma: no cover
     """Composite one Gaussian over a tile's pixels; returns how many pixels stopped."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
     n_stop = zero
-    for p in range(xs.shape[0]):
+    for i in range(p0, p1):
+        p = np.uint64(i)  # unsigned: no negative-index wraparound, so the loop vectorises
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
@@ -159,12 +160,13 @@ def _fwd_gauss(xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, co
 
 
 @_leaf("never")
-def _fwd_gauss_rgb(xs, ys, T, W, A, D, C0, C1, C2, Lr, active, last, mx, my, ca, cb, cc, o, thr, k1, z, c0, c1,
+def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, Lr, active, last, mx, my, ca, cb, cc, o, thr, k1, z, c0, c1,
                    c2, lw, consts, cf):  # pragma: no cover - compiled
     """:func:`_fwd_gauss` fused with the depth, 3 colour and label (weight ``lw``) accumulations."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
     n_stop = zero
-    for p in range(xs.shape[0]):
+    for i in range(p0, p1):
+        p = np.uint64(i)  # unsigned: no negative-index wraparound, so the loop vectorises
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
@@ -188,7 +190,7 @@ def _fwd_gauss_rgb(xs, ys, T, W, A, D, C0, C1, C2, Lr, active, last, mx, my, ca,
 
 
 @_leaf("always")
-def _bwd_gauss_rgb(xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, mx, my, ca, cb, cc, o, thr, k32, z, c0,
+def _bwd_gauss_rgb(p0, p1, xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, mx, my, ca, cb, cc, o, thr, k32, z, c0,
                    c1, c2, consts, cf):  # pragma: no cover - compiled
     """:func:`_bwd_gauss` for 3 colour channels, depth and a label row, fused in one pixel loop.
 
@@ -205,7 +207,8 @@ def _bwd_gauss_rgb(xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, mx, my, 
     s_r = zero
     s_g = zero
     s_bl = zero
-    for p in range(xs.shape[0]):
+    for i in range(p0, p1):
+        p = np.uint64(i)  # unsigned: no negative-index wraparound, so the loop vectorises
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
@@ -234,17 +237,19 @@ def _bwd_gauss_rgb(xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, mx, my, 
 
 
 @_leaf("never")
-def _axpy(Y, X, a):  # pragma: no cover - compiled
-    """``Y += a X``."""
-    for p in range(Y.shape[0]):
+def _axpy(p0, p1, Y, X, a):  # pragma: no cover - compiled
+    """``Y[p0:p1] += a X[p0:p1]``."""
+    for i in range(p0, p1):
+        p = np.uint64(i)
         Y[p] += a * X[p]
 
 
 @_leaf("always")
-def _dot(X, Y, zero):  # pragma: no cover - compiled
-    """``sum X Y``."""
+def _dot(p0, p1, X, Y, zero):  # pragma: no cover - compiled
+    """``sum X[p0:p1] Y[p0:p1]``."""
     acc = zero
-    for p in range(X.shape[0]):
+    for i in range(p0, p1):
+        p = np.uint64(i)
         acc += X[p] * Y[p]
     return acc
 
@@ -257,7 +262,7 @@ def _bwd_init(vc, gA, gD, z, gL):  # pragma: no cover - compiled
 
 
 @_leaf("always")
-def _bwd_gauss(xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k32, consts, cf):  # pragma: no cover
+def _bwd_gauss(p0, p1, xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k32, consts, cf):  # pragma: no cover
     """One Gaussian's gradient summed over a tile's pixels: (mean x, y, conic a, b, c, opacity, depth)."""
     half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
     s_mx = zero
@@ -267,7 +272,8 @@ def _bwd_gauss(xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k
     s_c = zero
     s_o = zero
     s_z = zero
-    for p in range(xs.shape[0]):
+    for i in range(p0, p1):
+        p = np.uint64(i)  # unsigned: no negative-index wraparound, so the loop vectorises
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
@@ -292,16 +298,25 @@ def _bwd_gauss(xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k
     return s_mx, s_my, s_a, s_b, s_c, s_o, s_z
 
 
+@numba.njit(inline="always", cache=True)
+def _row_range(bbox, g, ty, tile):  # pragma: no cover - compiled
+    """The tile's pixel range ``[p0, p1)`` of the rows Gaussian g's box covers (rows outside it have
+    ``sigma`` above the threshold, so skipping them changes nothing)."""
+    r0 = max(bbox[g, 2] - ty * tile, 0)
+    r1 = min(bbox[g, 3] - ty * tile, tile - 1)
+    return r0 * tile, (r1 + 1) * tile
+
+
 @_jit(parallel=True)
 def forward_kernel(
-    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels, consts,
+    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels, bbox, consts,
     tile, ntx, nty, do_depth,
     out_color, out_depth, out_alpha, out_label, out_last,
 ):  # pragma: no cover - compiled
     """Front-to-back compositing, one tile per parallel iteration; writes the ``out_*`` images.
 
     Inside a tile the loop runs over its Gaussians in depth order and, for each, over the tile's
-    pixels (vectorised); the tile stops once every pixel has stopped. ``out_last[b, y, x]`` is the
+    pixels in the rows of its box (vectorised); the tile stops once every pixel has stopped. ``out_last[b, y, x]`` is the
     end (exclusive) of the pixel's walk in ``ids``, for the backward.
     """
     one, zero = consts[1], consts[2]
@@ -338,9 +353,10 @@ def forward_kernel(
         Lz = np.zeros(P, consts.dtype)  # label row when there are no labels (weight 0)
         for k in range(s, e):
             g = ids[k]
+            p0, p1 = _row_range(bbox, g, ty, tile)
             if nc == 3:  # the common case, one fused pixel loop
                 n_active -= _fwd_gauss_rgb(
-                    xs, ys, T, W, A, D, C[0], C[1], C[2], L[labels[g]] if n_lab > 0 else Lz, active, last,
+                    p0, p1, xs, ys, T, W, A, D, C[0], C[1], C[2], L[labels[g]] if n_lab > 0 else Lz, active, last,
                     means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
                     np.int32(k + 1), depths[g], colors[g, 0], colors[g, 1], colors[g, 2],
                     one if n_lab > 0 else zero, consts, cf,
@@ -349,15 +365,15 @@ def forward_kernel(
                     break
                 continue
             n_active -= _fwd_gauss(
-                xs, ys, T, W, A, active, last, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
+                p0, p1, xs, ys, T, W, A, active, last, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
                 conics[g, 2], opac[g], log_thr[g], np.int32(k + 1), consts, cf,
             )
             if do_depth:
-                _axpy(D, W, depths[g])
+                _axpy(p0, p1, D, W, depths[g])
             for ch in range(nc):
-                _axpy(C[ch], W, colors[g, ch])
+                _axpy(p0, p1, C[ch], W, colors[g, ch])
             if n_lab > 0:
-                _axpy(L[labels[g]], W, one)
+                _axpy(p0, p1, L[labels[g]], W, one)
             if n_active <= zero:
                 break
         for p in range(P):
@@ -375,7 +391,7 @@ def forward_kernel(
 
 @_jit(parallel=True)
 def backward_kernel(
-    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels, consts,
+    starts, ids, means2d, conics, opac, log_thr, colors, depths, labels, bbox, consts,
     tile, ntx, nty, do_depth,
     out_color, out_depth, out_alpha, out_label, out_last,
     g_color, g_depth, g_alpha, g_label,
@@ -432,9 +448,10 @@ def backward_kernel(
         vc = np.empty(P, consts.dtype)
         for k in range(s, k_end):
             g = ids[k]
+            p0, p1 = _row_range(bbox, g, ty, tile)
             if nc == 3:
                 r = _bwd_gauss_rgb(
-                    xs, ys, T, acc, V, gA, gD, gC[0], gC[1], gC[2], gL[labels[g] if n_lab > 0 else 0], last,
+                    p0, p1, xs, ys, T, acc, V, gA, gD, gC[0], gC[1], gC[2], gL[labels[g] if n_lab > 0 else 0], last,
                     means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
                     np.int32(k), depths[g], colors[g, 0], colors[g, 1], colors[g, 2], consts, cf,
                 )
@@ -445,9 +462,9 @@ def backward_kernel(
                 continue
             _bwd_init(vc, gA, gD, depths[g], gL[labels[g] if n_lab > 0 else 0])
             for ch in range(nc):
-                _axpy(vc, gC[ch], colors[g, ch])
+                _axpy(p0, p1, vc, gC[ch], colors[g, ch])
             s_mx, s_my, s_a, s_b, s_c, s_o, s_z = _bwd_gauss(
-                xs, ys, T, W, acc, vc, V, gD, last, means2d[g, 0], means2d[g, 1], conics[g, 0],
+                p0, p1, xs, ys, T, W, acc, vc, V, gD, last, means2d[g, 0], means2d[g, 1], conics[g, 0],
                 conics[g, 1], conics[g, 2], opac[g], log_thr[g], np.int32(k), consts, cf,
             )
             e_mean[k, 0] = s_mx
@@ -458,7 +475,7 @@ def backward_kernel(
             e_opac[k] = s_o
             e_depth[k] = s_z
             for ch in range(nc):
-                e_color[k, ch] = _dot(gC[ch], W, zero)
+                e_color[k, ch] = _dot(p0, p1, gC[ch], W, zero)
 
 
 @_jit(parallel=False)
