@@ -110,7 +110,7 @@ def main() -> None:
     text = "\n".join([
         "# Instrument model benchmark", "",
         f"Command: `python benchmarks/instrument.py --frames {a.frames} --iters {a.iters}`  ",
-        f"Machine: 2-core CPU, no GPU (shared with other jobs: timings are noisy)  ",
+        "Machine: 2-core CPU, no GPU (shared with other jobs: timings are noisy)  ",
         f"Date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC", "",
         "## Silhouette vs exact ray casting (procedural LND, 320x256, f = 450 px)", "",
         "IoU of rendered alpha > 0.5 against the ray-cast geometry; edge offset = (rendered - true area) /",

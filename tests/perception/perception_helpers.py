@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 
 from surgcalib.perception.augment import AugmentConfig
-from surgcalib.perception.model import ModelConfig
 
 TINY = dict(input_size=(64, 64), widths=(8, 8, 12, 16, 16), blocks=(0, 0, 1, 1, 1), decoder_width=8)
 NO_AUG = AugmentConfig(scale=1.0, rotate_deg=0, translate=0, brightness=0, contrast=0, saturation=0, hue_deg=0,

@@ -11,7 +11,7 @@ import torch
 from surgcalib.errors import ConfigError
 from surgcalib.perception.dataset import frames_from_recordings
 from surgcalib.perception.model import ModelConfig, load_model
-from surgcalib.perception.train import PerceptionTrainConfig, checkpoint_path, train_perception
+from surgcalib.perception.train import PerceptionTrainConfig, train_perception
 
 from perception_helpers import NO_AUG, TINY, DrawnRecording
 

@@ -8,14 +8,13 @@ with; resuming with a different config is refused, since the stored state would 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from surgcalib.errors import ConfigError
+from surgcalib.io import atomic_path
 
 STAGES = ("init", "phase1", "phase2", "done")
 
@@ -29,14 +28,8 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     if state.get("stage") not in STAGES:
         raise ValueError(f"checkpoint stage must be one of {STAGES}, got {state.get('stage')!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(state, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def load_checkpoint(path: Path, config: dict[str, Any], frames: list[int]) -> dict[str, Any] | None:

@@ -14,22 +14,13 @@
 from __future__ import annotations
 
 import csv
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-
-def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+from surgcalib.io import atomic_path, atomic_write_json
 
 
 def _jsonable(v: Any) -> Any:
@@ -98,18 +89,16 @@ def write_diagnostics(result, out: str | Path, recording=None, plots: bool = Tru
     """Write ``out/diagnostics/`` for a :class:`CalibrationResult`; returns the folder."""
     d = Path(out) / "diagnostics"
     d.mkdir(parents=True, exist_ok=True)
-    _atomic_text(d / "config.json", json.dumps(result.config.to_dict(), indent=2) + "\n")
-    _atomic_text(d / "summary.json", json.dumps(_jsonable(summary(result)), indent=2) + "\n")
+    atomic_write_json(d / "config.json", result.config.to_dict(), indent=2)
+    atomic_write_json(d / "summary.json", _jsonable(summary(result)), indent=2)
     for name, r in result.arms.items():
         rows = frame_table(r)
         if rows:
-            fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-            with os.fdopen(fd, "w", newline="") as fh:
+            with atomic_path(d / f"frames_{name}.csv") as tmp, open(tmp, "w", newline="") as fh:
                 w = csv.DictWriter(fh, fieldnames=list(rows[0]))
                 w.writeheader()
                 for row in rows:
                     w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-            os.replace(tmp, d / f"frames_{name}.csv")
         if plots:
             plot_trajectories(r, d / f"trajectory_{name}.png")
             if "phase1" in r.shaft:
