@@ -103,3 +103,32 @@ def test_jit_compiles_uncached_when_no_cache_dir_is_writable(monkeypatch):
     with pytest.warns(UserWarning, match="numba cache unavailable"):
         f = nk._jit(parallel=False)(lambda x: x + 1)
     assert f(1) == 2
+
+
+def test_tile_culling_is_conservative(seed):
+    """The ellipse-vs-tile test never drops a rectangle holding a pixel centre with sigma <= thr,
+    and it does drop some that only the bounding box touches (brute force over the pixels)."""
+    import numpy as np
+
+    from surgcalib.render import numba_kernels as nk
+
+    rng = np.random.default_rng(seed)
+    n = 400
+    means2d = rng.uniform(0, 16, (n, 2))
+    L = rng.normal(size=(n, 2, 2)) * rng.uniform(0.3, 3.0, (n, 1, 1))
+    cov = L @ L.transpose(0, 2, 1) + 0.3 * np.eye(2)
+    inv = np.linalg.inv(cov)
+    conics = np.stack([inv[:, 0, 0], inv[:, 0, 1], inv[:, 1, 1]], 1)
+    log_thr = rng.uniform(0.5, 7.0, n)
+    dropped = 0
+    for g in range(n):
+        x0, y0 = rng.integers(0, 16, 2)
+        x1, y1 = x0 + rng.integers(0, 8), y0 + rng.integers(0, 8)
+        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+        dx, dy = xs - means2d[g, 0], ys - means2d[g, 1]
+        sig = 0.5 * (conics[g, 0] * dx * dx + conics[g, 2] * dy * dy) + conics[g, 1] * dx * dy
+        hit = nk._touches(means2d, conics, log_thr, g, float(x0), float(x1), float(y0), float(y1))
+        if (sig <= log_thr[g]).any():
+            assert hit, g
+        dropped += not hit
+    assert dropped > 0

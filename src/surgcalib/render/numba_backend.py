@@ -76,7 +76,10 @@ def make_plan(
     flat = (order + np.arange(B)[:, None] * N)[vis].astype(np.int64)
     ntx, nty = -(-width // tile), -(-height // tile)
     bbox = np.ascontiguousarray(proj.bbox.reshape(B * N, 4).numpy())
-    starts, ids = nk.bin_gaussians(flat, bbox, N, tile, ntx, nty, B)
+    starts, ids = nk.bin_gaussians(
+        flat, bbox, _np(proj.means2d.reshape(B * N, 2)), _np(proj.conics.reshape(B * N, 3)),
+        np.ascontiguousarray(proj.log_thresh.reshape(-1).numpy()), N, tile, ntx, nty, B,
+    )
     lab = np.zeros(B * N, np.int64) if labels is None else np.tile(labels.numpy().astype(np.int64), B)
     return TilePlan(
         starts, ids, np.ascontiguousarray(proj.log_thresh.reshape(-1).numpy()), lab, bbox, (B, height, width),

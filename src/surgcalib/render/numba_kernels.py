@@ -40,13 +40,38 @@ def _jit(parallel: bool):
     return wrap
 
 
+@numba.njit(cache=True)
+def _touches(means2d, conics, log_thr, g, x0, x1, y0, y1):  # pragma: no cover - compiled
+    """Whether Gaussian g's ``sigma <= log_thr`` ellipse meets the pixel-centre rectangle
+    ``[x0, x1] x [y0, y1]``: the minimum of ``sigma`` over the rectangle (at its inside, else on one of
+    its edges, each a 1D quadratic) against the threshold, with a margin for float32 rounding."""
+    mx, my = np.float64(means2d[g, 0]), np.float64(means2d[g, 1])
+    a, b, c = np.float64(conics[g, 0]), np.float64(conics[g, 1]), np.float64(conics[g, 2])
+    X0, X1, Y0, Y1 = x0 - mx, x1 - mx, y0 - my, y1 - my
+    if X0 <= 0.0 <= X1 and Y0 <= 0.0 <= Y1:
+        return True
+    best = np.inf
+    for Y in (Y0, Y1):
+        dx = min(max(-b * Y / a, X0), X1)
+        best = min(best, 0.5 * (a * dx * dx + c * Y * Y) + b * dx * Y)
+    for X in (X0, X1):
+        dy = min(max(-b * X / c, Y0), Y1)
+        best = min(best, 0.5 * (a * X * X + c * dy * dy) + b * X * dy)
+    thr = np.float64(log_thr[g])
+    return best <= thr + 1e-2 + 1e-4 * thr
+
+
 @_jit(parallel=False)
-def bin_gaussians(order, bbox, n_per_item, tile, ntx, nty, n_items):  # pragma: no cover - compiled
+def bin_gaussians(order, bbox, means2d, conics, log_thr, n_per_item, tile, ntx, nty, n_items):  # pragma: no cover
     """Per-tile lists of Gaussians, each in the order given (depth order).
+
+    A Gaussian goes to the tiles of its box that its ``sigma <= log_thr`` ellipse touches (the other
+    tiles would skip every pixel).
 
     Args:
         order: ``[V]`` int64 flat Gaussian ids, visible only, sorted by (item, depth).
         bbox: ``[G, 4]`` int64 inclusive pixel box (u0, u1, v0, v1), clipped to the frame.
+        means2d, conics, log_thr: ``[G, 2]``, ``[G, 3]``, ``[G]`` the projected Gaussians.
         n_per_item: N; tile, ntx, nty: tile side and counts; n_items: B.
 
     Returns:
@@ -54,24 +79,36 @@ def bin_gaussians(order, bbox, n_per_item, tile, ntx, nty, n_items):  # pragma: 
     """
     n_tiles = ntx * nty
     starts = np.zeros(n_items * n_tiles + 1, np.int64)
+    n_hits = 0
+    for i in range(order.shape[0]):
+        g = order[i]
+        for ty in range(bbox[g, 2] // tile, bbox[g, 3] // tile + 1):
+            for tx in range(bbox[g, 0] // tile, bbox[g, 1] // tile + 1):
+                n_hits += 1
+    hit_t = np.empty(n_hits, np.int64)
+    hit_g = np.empty(n_hits, np.int64)
+    m = 0
     for i in range(order.shape[0]):
         g = order[i]
         base = (g // n_per_item) * n_tiles
         for ty in range(bbox[g, 2] // tile, bbox[g, 3] // tile + 1):
+            y0, y1 = max(ty * tile, bbox[g, 2]), min(ty * tile + tile - 1, bbox[g, 3])
             for tx in range(bbox[g, 0] // tile, bbox[g, 1] // tile + 1):
-                starts[base + ty * ntx + tx + 1] += 1
+                x0, x1 = max(tx * tile, bbox[g, 0]), min(tx * tile + tile - 1, bbox[g, 1])
+                if _touches(means2d, conics, log_thr, g, x0, x1, y0, y1):
+                    t = base + ty * ntx + tx
+                    hit_t[m] = t
+                    hit_g[m] = g
+                    starts[t + 1] += 1
+                    m += 1
     for t in range(n_items * n_tiles):
         starts[t + 1] += starts[t]
     fill = starts[:-1].copy()
-    ids = np.empty(starts[-1], np.int64)
-    for i in range(order.shape[0]):
-        g = order[i]
-        base = (g // n_per_item) * n_tiles
-        for ty in range(bbox[g, 2] // tile, bbox[g, 3] // tile + 1):
-            for tx in range(bbox[g, 0] // tile, bbox[g, 1] // tile + 1):
-                t = base + ty * ntx + tx
-                ids[fill[t]] = g
-                fill[t] += 1
+    ids = np.empty(m, np.int64)
+    for j in range(m):  # in the given (depth) order: stable counting sort by tile
+        t = hit_t[j]
+        ids[fill[t]] = hit_g[j]
+        fill[t] += 1
     return starts, ids
 
 
