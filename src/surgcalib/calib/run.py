@@ -9,18 +9,18 @@ writes ``DIR/calibration.json`` (docs/calibration-format.md), ``DIR/dvrk_base_fr
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from surgcalib.calib.config import CalibConfig
-from surgcalib.calib.diagnostics import _atomic_text, write_diagnostics
+from surgcalib.calib.diagnostics import write_diagnostics
 from surgcalib.calib.pipeline import CalibrationResult, calibrate
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.data import load_recording, write_calibration
 from surgcalib.errors import ConfigError, DataError
+from surgcalib.io import atomic_write_json
 
 LABELS_WARNING = ("keypoints: the recording's own labels of the calibration video. The paper calibrates "
                   "from a detector's keypoints (never from labels of the calibration video): use "
@@ -85,7 +85,7 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
     snippets = {}
     for arm, r in result.arms.items():
         p = out / f"dvrk_base_frame_{arm}.json"
-        _atomic_text(p, json.dumps(dvrk_snippet(arm, r.T_cam_base), indent=2) + "\n")
+        atomic_write_json(p, dvrk_snippet(arm, r.T_cam_base), indent=2)
         snippets[arm] = p
     diag = write_diagnostics(result, out, rec, plots=plots)
     rec.close()
