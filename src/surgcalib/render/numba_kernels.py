@@ -197,9 +197,10 @@ def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr
 
 
 @_leaf("never")
-def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, Lr, active, last, mx, my, ca, cb, cc, o, thr, k1, z, c0, c1,
+def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, lab, active, last, mx, my, ca, cb, cc, o, thr, k1, z, c0, c1,
                    c2, lw, consts, cf):  # pragma: no cover - compiled
-    """:func:`_fwd_gauss` fused with the depth, 3 colour and label (weight ``lw``) accumulations."""
+    """:func:`_fwd_gauss` fused with the depth, 3 colour and label row ``lab`` of ``L`` (weight ``lw``)
+    accumulations."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
     n_stop = zero
     for i in range(p0, p1):
@@ -218,7 +219,7 @@ def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, Lr, active, last, mx,
         C0[p] += w * c0
         C1[p] += w * c1
         C2[p] += w * c2
-        Lr[p] += w * lw
+        L[lab, p] += w * lw
         T[p] = nT if use else T[p]
         last[p] = k1 if use else last[p]
         active[p] = zero if stop else active[p]
@@ -384,16 +385,16 @@ def forward_kernel(
         W = np.empty(P, consts.dtype)
         A = np.zeros(P, consts.dtype)
         D = np.zeros(P, consts.dtype)
-        C = np.zeros((nc, P), consts.dtype)
-        L = np.zeros((n_lab, P), consts.dtype)
+        C = np.zeros((max(nc, 1), P), consts.dtype)
+        L = np.zeros((max(n_lab, 1), P), consts.dtype)  # one zero-weight row when there are no labels
         last = np.full(P, np.int32(s), np.int32)
-        Lz = np.zeros(P, consts.dtype)  # label row when there are no labels (weight 0)
+        C0, C1, C2 = C[0 % max(nc, 1)], C[1 % max(nc, 1)], C[2 % max(nc, 1)]  # views made once per tile
         for k in range(s, e):
             g = ids[k]
             p0, p1 = _row_range(bbox, g, ty, tile)
             if nc == 3:  # the common case, one fused pixel loop
                 n_active -= _fwd_gauss_rgb(
-                    p0, p1, xs, ys, T, W, A, D, C[0], C[1], C[2], L[labels[g]] if n_lab > 0 else Lz, active, last,
+                    p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, labels[g] if n_lab > 0 else 0, active, last,
                     means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
                     np.int32(k + 1), depths[g], colors[g, 0], colors[g, 1], colors[g, 2],
                     one if n_lab > 0 else zero, consts, cf,
@@ -459,7 +460,7 @@ def backward_kernel(
         V = np.zeros(P, consts.dtype)
         gA = np.zeros(P, consts.dtype)
         gD = np.zeros(P, consts.dtype)
-        gC = np.zeros((nc, P), consts.dtype)
+        gC = np.zeros((max(nc, 1), P), consts.dtype)
         gL = np.zeros((max(n_lab, 1), P), consts.dtype)
         k_end = s
         for p in range(P):
@@ -483,12 +484,13 @@ def backward_kernel(
         acc = np.zeros(P, consts.dtype)
         W = np.empty(P, consts.dtype)
         vc = np.empty(P, consts.dtype)
+        gC0, gC1, gC2 = gC[0 % max(nc, 1)], gC[1 % max(nc, 1)], gC[2 % max(nc, 1)]  # views made once per tile
         for k in range(s, k_end):
             g = ids[k]
             p0, p1 = _row_range(bbox, g, ty, tile)
             if nc == 3:
                 r = _bwd_gauss_rgb(
-                    p0, p1, xs, ys, T, acc, V, gA, gD, gC[0], gC[1], gC[2], gL[labels[g] if n_lab > 0 else 0], last,
+                    p0, p1, xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gL[labels[g] if n_lab > 0 else 0], last,
                     means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
                     np.int32(k), depths[g], colors[g, 0], colors[g, 1], colors[g, 2], consts, cf,
                 )
