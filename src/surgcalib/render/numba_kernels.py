@@ -12,7 +12,6 @@ label's one-hot) and ``V = sum_i w_i v_i`` (read from the forward outputs),
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import numba

@@ -84,10 +84,10 @@ def project_forward(
         rx, ry = t * math.sqrt(ca), t * math.sqrt(cc)
         u0, u1 = math.ceil(u - rx), math.floor(u + rx)
         v0, v1 = math.ceil(v - ry), math.floor(v + ry)
-        u0 = width if u0 != u0 else min(max(u0, -1.0), width)
-        u1 = -1.0 if u1 != u1 else min(max(u1, -1.0), width)
-        v0 = height if v0 != v0 else min(max(v0, -1.0), height)
-        v1 = -1.0 if v1 != v1 else min(max(v1, -1.0), height)
+        u0 = width if math.isnan(u0) else min(max(u0, -1.0), width)
+        u1 = -1.0 if math.isnan(u1) else min(max(u1, -1.0), width)
+        v0 = height if math.isnan(v0) else min(max(v0, -1.0), height)
+        v1 = -1.0 if math.isnan(v1) else min(max(v1, -1.0), height)
         visible[g] = (
             in_depth & (lt >= 0) & (det > 0) & (u0 <= width - 1) & (u1 >= 0) & (v0 <= height - 1) & (v1 >= 0)
             & (u0 <= u1) & (v0 <= v1)
@@ -193,7 +193,7 @@ class _Project(torch.autograd.Function):
     Only the first three carry gradients (back to means, quats, scales)."""
 
     @staticmethod
-    def forward(ctx, means, quats, scales, opac, cam, n_per_item, width, height, near, far, alpha_min):  # noqa: D102
+    def forward(ctx, means, quats, scales, opac, cam, n_per_item, width, height, near, far, alpha_min):
         G = means.shape[0]
         m, q, s = _np(means), _np(quats), _np(scales)
         dt = m.dtype
@@ -208,7 +208,7 @@ class _Project(torch.autograd.Function):
         return (torch.from_numpy(means2d), torch.from_numpy(conics), torch.from_numpy(depths)) + extent
 
     @staticmethod
-    def backward(ctx, g_means2d, g_conics, g_depths, *_):  # noqa: D102
+    def backward(ctx, g_means2d, g_conics, g_depths, *_):
         m, q, s, cam, n_per_item, width, height, near, far = ctx.saved
         dt = m.dtype
         gm, gq, gs = np.empty_like(m), np.empty_like(q), np.empty_like(s)
