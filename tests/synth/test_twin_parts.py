@@ -51,11 +51,12 @@ def test_ini_round_trip(rig) -> None:
 def _scene_solids(seed: int):
     """A random instrument pose in front of the camera: (solid, T) list."""
     rng = np.random.default_rng(seed)
-    from surgcalib.data.synth.motion import make_T, rot
+    from surgcalib.geometry.se3 import make_T, so3_exp
 
-    T_shaft = make_T(rot(rng.normal(size=3)), np.array([0.0, 0.0, 0.09]) + rng.normal(0, 0.01, 3))
-    parts = np.stack([T_shaft, T_shaft @ make_T(rot(rng.normal(size=3) * 0.5), np.zeros(3)),
-                      T_shaft @ make_T(rot([0.3, 0, 0]), [0.009, 0, 0]), T_shaft @ make_T(rot([-0.3, 0, 0]), [0.009, 0, 0])])
+    T_shaft = make_T(so3_exp(rng.normal(size=3)), np.array([0.0, 0.0, 0.09]) + rng.normal(0, 0.01, 3))
+    parts = np.stack([T_shaft, T_shaft @ make_T(so3_exp(rng.normal(size=3) * 0.5), np.zeros(3)),
+                      T_shaft @ make_T(so3_exp(np.array([0.3, 0, 0])), np.array([0.009, 0, 0])),
+                      T_shaft @ make_T(so3_exp(np.array([-0.3, 0, 0])), np.array([0.009, 0, 0]))])
     return [(s, T) for s, T, _ in instrument_solids(parts, 0.08)]
 
 
@@ -80,9 +81,9 @@ def test_numba_caster_matches_the_numpy_reference(rig, seed: int) -> None:
 def test_shaft_silhouette_has_the_right_width(rig) -> None:
     """An 8 mm shaft across the view at 100 mm depth is 8 mm * f / z pixels wide (here near the centre)."""
     from surgcalib.data.synth.lnd import shaft_tube
-    from surgcalib.data.synth.motion import make_T, rot
+    from surgcalib.geometry.se3 import make_T, so3_exp
 
-    T = make_T(rot([0.0, np.pi / 2, 0.0]), np.array([0.04, 0.0, 0.1]))  # shaft z along camera +x
+    T = make_T(so3_exp(np.array([0.0, np.pi / 2, 0.0])), np.array([0.04, 0.0, 0.1]))  # shaft z along camera +x
     g = ray_grid(rig, "left")
     buf = cast_grid([(shaft_tube(0.1), T)], g)
     col = int(round(rig.K_left[0, 2]))

@@ -22,6 +22,7 @@ from scipy.interpolate import PchipInterpolator
 
 from surgcalib.data.synth.camera import StereoRig
 from surgcalib.data.synth.tissue import Tissue
+from surgcalib.geometry.se3 import invert, make_T, so3_exp
 from surgcalib.kinematics import PSM
 
 #: Arm numbers written into masks.
@@ -32,28 +33,6 @@ T_DVRK_CV = np.diag([-1.0, -1.0, 1.0, 1.0])
 SHAFT_OFFSET = -0.0156
 #: Frame rate of SurgPose videos (the twin's default).
 FPS = 30.0
-
-
-def rot(axis_angle: np.ndarray) -> np.ndarray:
-    """Rotation matrix of an axis-angle vector (Rodrigues)."""
-    w = np.asarray(axis_angle, float)
-    th = np.linalg.norm(w)
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
-
-
-def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
-def inv_T(T: np.ndarray) -> np.ndarray:
-    R, t = T[:3, :3], T[:3, 3]
-    return make_T(R.T, -R.T @ t)
 
 
 @dataclass(frozen=True)
@@ -113,12 +92,12 @@ def setup_arm(name: str, psm: PSM, rig: StereoRig, rng: np.random.Generator, wor
     x /= np.linalg.norm(x)
     T_cam_rcm = make_T(np.stack([x, np.cross(z, x), z], axis=1), p_rcm)
     # the reported reference: dVRK camera convention, a few degrees and millimetres off the camera
-    R_err = rot(np.deg2rad(rng.uniform(2.0, 6.0)) * _unit(rng.normal(size=3)))
+    R_err = so3_exp(np.deg2rad(rng.uniform(2.0, 6.0)) * _unit(rng.normal(size=3)))
     t_err = rng.uniform(0.004, 0.012) * _unit(rng.normal(size=3))
-    T_cam_ref = make_T(R_err, t_err) @ inv_T(T_DVRK_CV)
-    T_ref_rcm = inv_T(T_cam_ref) @ T_cam_rcm
+    T_cam_ref = make_T(R_err, t_err) @ invert(T_DVRK_CV)
+    T_ref_rcm = invert(T_cam_ref) @ T_cam_rcm
     # roll that shows the dotted (+x4) side to the camera at the workspace centre
-    q1, q2, q3 = joints_to_point(inv_T(T_cam_rcm)[:3, :3] @ centre + inv_T(T_cam_rcm)[:3, 3])
+    q1, q2, q3 = joints_to_point(invert(T_cam_rcm)[:3, :3] @ centre + invert(T_cam_rcm)[:3, 3])
     rolls = np.linspace(-np.pi, np.pi, 73)
     q = np.zeros((len(rolls), 6))
     q[:, 0], q[:, 1], q[:, 2], q[:, 3] = q1, q2, q3, rolls
@@ -178,7 +157,7 @@ def trajectory(arm: ArmSetup, psm: PSM, rig: StereoRig, tissue: Tissue, t_frames
     tremor_cutoff = 12.0 * fps / FPS  # 0.4 s, in frames
     W, H = rig.size
     K = rig.K_left
-    T_rcm_cam = inv_T(arm.T_cam_rcm)
+    T_rcm_cam = invert(arm.T_cam_rcm)
     ts = _times(rng, t[0], t[-1], 0.9, 2.6)
     pts = []
     u_lo, u_hi = (0.40, 0.92) if arm.side > 0 else (0.08, 0.60)
