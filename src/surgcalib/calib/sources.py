@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from surgcalib.data.recording import read_mask_png, to_working_pixels
 from surgcalib.data.yaml_io import frame_mapping, load_yaml
 from surgcalib.errors import DataError
 
@@ -49,19 +50,8 @@ def keypoints_from_file(path: str | Path, recording) -> np.ndarray:
             if not isinstance(uv, (list, tuple)) or len(uv) < 2:
                 raise DataError(f"{path}: frame {n}, id {kid}: expected [x, y], got {uv!r}")
             out[n, kid - 1] = [float(uv[0]), float(uv[1])]
-    W, H = recording.size
-    Wr, Hr = recording.raw_size
-    sx, sy = W / Wr, H / Hr
-    out[..., 0] = (out[..., 0] + 0.5) * sx - 0.5
-    out[..., 1] = (out[..., 1] + 0.5) * sy - 0.5
-    if recording.undistorted:
-        K, dist = _working_camera(recording)
-        flat = out.reshape(-1, 2)
-        ok = np.isfinite(flat).all(1)
-        if ok.any():
-            und = cv2.undistortPoints(flat[ok].reshape(-1, 1, 2), K, dist, P=K)
-            flat[ok] = und.reshape(-1, 2)
-        out = flat.reshape(out.shape)
+    K, dist = _working_camera(recording)
+    out = to_working_pixels(out, recording.raw_size, recording.size, K, dist, recording.undistorted)
     return out
 
 
@@ -76,14 +66,9 @@ def mask_reader(folder: str | Path, recording) -> Callable[[int], np.ndarray | N
         maps = cv2.initUndistortRectifyMap(K, dist, None, K, tuple(recording.size), cv2.CV_32FC1)
 
     def read(n: int) -> np.ndarray | None:
-        path = folder / f"frame{int(n)}.png"
-        if not path.is_file():
-            return None
-        m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        m = read_mask_png(folder / f"frame{int(n)}.png", n)
         if m is None:
-            raise DataError(f"{path}: cannot read mask (frame {n})")
-        if m.ndim == 3:
-            m = m[..., 0]
+            return None
         if tuple(m.shape[::-1]) != tuple(recording.size):
             m = cv2.resize(m, tuple(recording.size), interpolation=cv2.INTER_NEAREST)
         if maps is not None:

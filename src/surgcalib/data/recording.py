@@ -204,13 +204,9 @@ class Recording:
         """``masks_{side}/frame{n}.png`` as ``uint8 [H, W]`` at the working size (0 background, value =
         arm number), or ``None`` when the recording has no mask for that frame."""
         path = self.folder / f"masks_{side}" / f"frame{self._check_frame(n)}.png"
-        if not path.is_file():
-            return None
-        m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        m = read_mask_png(path, n)
         if m is None:
-            raise DataError(f"{path}: cannot read mask (frame {n})")
-        if m.ndim == 3:
-            m = m[..., 0]
+            return None
         if (m.shape[1], m.shape[0]) != self.raw_size:
             raise DataError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, expected the recording's image size "
                             f"{self.raw_size[0]}x{self.raw_size[1]}")
@@ -441,7 +437,17 @@ class _FrameTransform:
         return img
 
 
-def _to_working(uv: np.ndarray, raw_size: tuple[int, int], size: tuple[int, int],
+def read_mask_png(path: Path, n: int) -> np.ndarray | None:
+    """One mask PNG (first channel if it has several) as stored, or ``None`` when the file is absent."""
+    if not path.is_file():
+        return None
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise DataError(f"{path}: cannot read mask (frame {n})")
+    return m[..., 0] if m.ndim == 3 else m
+
+
+def to_working_pixels(uv: np.ndarray, raw_size: tuple[int, int], size: tuple[int, int],
                 K: np.ndarray, dist: np.ndarray, undistort: bool) -> np.ndarray:
     """``[..., 2]`` raw pixels → working-size pixels (pixel-centre rule), undistorted if asked."""
     sx, sy = size[0] / raw_size[0], size[1] / raw_size[1]
@@ -582,7 +588,7 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
         for f, value in table.items():
             if f < n_frames:
                 arr[f] = value
-        return _to_working(arr, raw_size, size, K, dist, undistort)
+        return to_working_pixels(arr, raw_size, size, K, dist, undistort)
 
     kp_left = labels(kp_raw_left, camera.K_left, camera.dist_left)
     kp_right = labels(kp_raw_right, camera.K_right, camera.dist_right)
