@@ -10,8 +10,11 @@ import torch
 from surgcalib.calib.handeye import fit_hand_eye
 from surgcalib.calib.init import PnPInit
 from surgcalib.calib.kinematic_init import (
+    corrected_kinematics,
+    fit_hand_eye_insertion,
     global_pnp,
     init_from_global,
+    insertion_directions,
     jaw_pivots,
     kinematic_init,
     kinematic_prior,
@@ -144,3 +147,67 @@ def test_distorted_labels_are_undistorted_first(synth):
     glob = global_pnp(g.psm, cp, q, g.jaw, uv_d, g.K, dist)
     assert _rot_err_deg(glob.T_cam_ref, T_cam_ref) < 0.01
     assert np.linalg.norm(glob.T_cam_ref[:3, 3] - T_cam_ref[:3, 3]) < 1e-5
+
+
+def test_insertion_directions_and_corrected_kinematics_match_the_forward_kinematics(synth):
+    g, q, cp, _ = _scene(synth, 12, seed=4)
+    T_ref_rcm = cp @ np.linalg.inv(g.psm.forward(torch.as_tensor(q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())
+    u = insertion_directions(g.psm, cp, q, g.jaw)
+    np.testing.assert_allclose(np.linalg.norm(u, axis=1), 1.0, atol=1e-6)  # q3 is a prismatic joint (m/m)
+    d = 4e-3
+    q2 = q.copy()
+    q2[:, 2] += d
+    cp2 = T_ref_rcm @ g.psm.forward(torch.as_tensor(q2), torch.as_tensor(g.jaw)).T_rcm_tip.numpy()
+    np.testing.assert_allclose(cp[:, :3, 3] + d * u, cp2[:, :3, 3], atol=1e-9)
+    cp_c, q_c = corrected_kinematics(g.psm, cp, q, g.jaw, d)
+    np.testing.assert_allclose(cp_c, cp2, atol=1e-9)
+    np.testing.assert_allclose(q_c, q2)
+    bad = cp.copy()
+    bad[3] = np.nan
+    assert np.isnan(insertion_directions(g.psm, bad, q, g.jaw)[3]).all()
+
+
+def test_fit_hand_eye_insertion_recovers_a_constant_insertion_error(synth):
+    n = 80
+    off = np.zeros((n, 6))
+    off[:, 2] = 5e-3  # the true insertion is 5 mm deeper than reported
+    g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=11, q_true_offset=off)
+    true_pivots = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())
+    rng = np.random.default_rng(2)
+    p_cam = true_pivots[:, :3, 3] + rng.normal(0, 0.2e-3, (n, 3))
+    u = insertion_directions(g.psm, cp, q_rep, g.jaw)
+    fit, d = fit_hand_eye_insertion(cp[:, :3, 3], u, p_cam, prior_mm=20.0)
+    assert abs(d - 5e-3) < 0.5e-3
+    assert _rot_err_deg(fit.T_cam_base, T_cam_ref) < 0.3
+    c = cp[:, :3, 3].mean(0)
+    err = np.linalg.norm(fit.T_cam_base[:3, :3] @ c + fit.T_cam_base[:3, 3] - T_cam_ref[:3, :3] @ c - T_cam_ref[:3, 3])
+    assert err < 0.5e-3
+    # the rigid fit alone cannot absorb it: its residuals are larger than the noise
+    rigid = fit_hand_eye(cp[:, :3, 3], p_cam)
+    assert rigid.rms > 2 * fit.rms
+    # with no insertion error the estimate stays near 0
+    rigid_cam = cp[:, :3, 3] @ T_cam_ref[:3, :3].T + T_cam_ref[:3, 3] + rng.normal(0, 0.2e-3, (n, 3))
+    _, d0 = fit_hand_eye_insertion(cp[:, :3, 3], u, rigid_cam, prior_mm=20.0)
+    assert abs(d0) < 0.5e-3
+
+
+def test_kinematic_init_with_insertion_removes_the_depth_bias_of_a_constant_q3_error(synth):
+    n = 60
+    rng = np.random.default_rng(5)
+    off = np.zeros((n, 6))
+    off[:, 2] = 6e-3
+    off[:, :2] = rng.normal(0, 0.003, (n, 2))
+    g, q_rep, cp, _ = _scene(synth, n, seed=12, q_true_offset=off)
+    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    true_piv = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())[:, :3, 3]
+    ray = true_piv / np.linalg.norm(true_piv, axis=1, keepdims=True)
+    bias = {}
+    for ins in (False, True):
+        res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=ins, prior_trans_mm=5.0)
+        bias[ins] = abs(float(((jaw_pivots(g.psm, res.init) - true_piv) * ray).sum(1).mean()))
+        if ins:
+            assert abs(res.insertion_offset - 6e-3) < 1.5e-3
+            assert res.init.insertion_offset == res.insertion_offset
+        else:
+            assert res.insertion_offset == 0.0
+    assert bias[True] < 0.5 * bias[False]

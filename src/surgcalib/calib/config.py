@@ -53,6 +53,32 @@ class CalibConfig:
             return self.init
         return "kinematic" if self.method == "surgcalib" else "pnp"
 
+    init_prior_trans_mm: float = 20.0
+    """Kinematic init: standard deviation (mm) of the kinematic prior's position in the per-frame
+    refinement on the keypoints (``prior_trans_mm`` of :func:`~surgcalib.calib.kinematic_init.init_from_global`).
+    The prior carries the reported kinematics' non-rigid error (insertion offset, sag, compliance),
+    and the part of it along the viewing ray, which one frame's keypoints barely observe, stays in
+    the refined pose as a depth bias that the hand-eye fit turns into T_cam_base error. On the demo
+    twin (3 seeds x 2 arms, init + Kabsch, T error vs the oracle): 5 mm 0.82° / 1.39 mm, 20 mm with
+    ``init_insertion`` 0.90° / 0.76 mm (docs/calibration.md)."""
+
+    init_prior_rot_deg: float = 2.0
+    """Kinematic init: standard deviation (deg) of the prior's orientation (the roll about the shaft
+    is poorly observed by 3-5 nearly collinear keypoints; 5° gave a larger depth bias on the twin)."""
+
+    init_insertion: bool = True
+    """Kinematic init: estimate a constant correction of the reported insertion q3 together with
+    each round's hand-eye fit and build the prior from the corrected kinematics
+    (:func:`~surgcalib.calib.kinematic_init.fit_hand_eye_insertion`). A constant q3 error (often
+    5-10 mm uncalibrated, ``../shared/docs/dvrk-kinematics.md``) is a spherical warp no rigid
+    transform absorbs; on the twin the estimate had the right sign on 6 of 6 arm-seeds and halved the
+    mean depth bias of the poses (1.06 -> 0.55 mm). Only the init's prior uses it: the final
+    T_cam_base is the rigid fit of the *reported* kinematics, which is what a user applies."""
+
+    insertion_prior_mm: float = 10.0
+    """Zero-mean prior (mm, standard deviation) on that insertion correction: keeps it near 0 when
+    the shaft directions barely change over the video (then it cannot be told from a translation)."""
+
     pnp_keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7)
     """Per-arm keypoint numbers (1..7, PSM3's ids are these + 7) used by the EPnP initialisation where
     they are labelled/detected. Tips 4/5 are tried in both orders (labels swap)."""
@@ -222,7 +248,8 @@ class CalibConfig:
         for f in fields(self):
             if f.name.startswith(("lambda_", "lr_")) and getattr(self, f.name) < 0:
                 raise ConfigError(f"{source}: {f.name} must be >= 0, got {getattr(self, f.name)}")
-        for name in ("kpt_scale_px", "kpt_huber_px", "rcm_scale", "joint_scale", "rcm_threshold", "model_size_factor",
+        for name in ("init_prior_trans_mm", "init_prior_rot_deg", "insertion_prior_mm",
+                     "kpt_scale_px", "kpt_huber_px", "rcm_scale", "joint_scale", "rcm_threshold", "model_size_factor",
                      "pnp_reproj_px", "pnp_max_rms_px", "kabsch_mad_k"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{source}: {name} must be > 0, got {getattr(self, name)}")

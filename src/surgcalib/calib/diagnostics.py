@@ -69,6 +69,7 @@ def summary(result) -> dict[str, Any]:
         arms[name] = {
             "T_cam_base": r.T_cam_base, "n_frames_tried": len(r.frames), "n_frames_used": int(r.used.sum()),
             "pnp_failures": r.init.failures,
+            "init_insertion_correction_mm": float(getattr(r.init, "insertion_offset", 0.0)) * 1e3,
             "rcm": {stage: {"point_cam_m": e.point, "median_residual_mm": float(np.median(e.residuals) * 1e3),
                             "inliers": int(e.inliers.sum()), "residuals_mm": e.residuals * 1e3}
                     for stage, e in r.rcm.items()},

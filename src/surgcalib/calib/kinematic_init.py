@@ -83,6 +83,8 @@ class KinematicInit(PnPInit):
     T_prior: np.ndarray | None = None
     refined: np.ndarray | None = None
     prior_rms_px: np.ndarray | None = None
+    insertion_offset: float = 0.0
+    """Correction (m) added to the reported q3 in the prior (:func:`kinematic_init` with ``insertion``)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -475,6 +477,103 @@ class KinematicInitResult:
     T_cam_ref: np.ndarray
     fit: HandEyeFit
     history: list[tuple[float, float]]
+    insertion_offset: float = 0.0
+    """The constant correction (m) added to the reported insertion q3 in the last round's prior
+    (0 when not estimated): about minus the arm's insertion offset error."""
+
+
+def insertion_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None = None,
+                         h: float = 1e-3) -> np.ndarray:
+    """``[N, 3]`` derivative of the reported jaw-pivot position (arm's reported frame) w.r.t. q3.
+
+    The reported RCM frame ``cp_n · T_tip_rcm(q_n)`` is held fixed and q3 moved by ``h``: a unit
+    vector along the shaft (the insertion axis), NaN where the kinematics are not finite.
+    """
+    cp = np.asarray(cp, dtype=np.float64)
+    joints = np.asarray(joints, dtype=np.float64)
+    out = np.full((len(joints), 3), np.nan)
+    ok = np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1)
+    if ok.any():
+        q = joints[ok]
+        j = None if jaw is None else np.asarray(jaw)[ok]
+        T_tip_rcm, _, _ = _fk(psm, q, j)
+        qh = q.copy()
+        qh[:, 2] += h
+        T_rcm_tip_h = np.linalg.inv(_fk(psm, qh, j)[0])
+        p_h = (cp[ok] @ T_tip_rcm @ T_rcm_tip_h)[:, :3, 3]
+        out[ok] = (p_h - cp[ok][:, :3, 3]) / h
+    return out
+
+
+def corrected_kinematics(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None,
+                         dq3: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(cp', joints')`` with ``dq3`` (m) added to the insertion, the reported RCM frame held fixed."""
+    cp = np.asarray(cp, dtype=np.float64)
+    joints = np.asarray(joints, dtype=np.float64).copy()
+    if dq3 == 0.0:
+        return cp, joints
+    ok = np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1)
+    out = cp.copy()
+    if ok.any():
+        j = None if jaw is None else np.asarray(jaw)[ok]
+        T_tip_rcm, _, _ = _fk(psm, joints[ok], j)
+        q2 = joints[ok].copy()
+        q2[:, 2] += dq3
+        out[ok] = cp[ok] @ T_tip_rcm @ np.linalg.inv(_fk(psm, q2, j)[0])
+        joints[ok] = q2
+    return out, joints
+
+
+def fit_hand_eye_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray,
+                           candidates: np.ndarray | None = None, mad_k: float = 3.0,
+                           prior_mm: float = 10.0, point_mm: float = 1.0, max_mm: float = 30.0,
+                           context: str = "hand-eye") -> tuple[HandEyeFit, float]:
+    """Rigid ``T`` and a constant insertion correction ``d`` with ``p_cam ≈ T · (p_base + d · u)``.
+
+    A constant insertion error is not rigid (a spherical warp about the RCM): a rigid fit alone
+    leaves it in the poses it predicts. ``d`` minimises the Kabsch cost of the corrected points over
+    the inliers of the uncorrected robust fit, ``Σ‖T(p + d u) − c‖² / point_mm² + d² / prior_mm²``
+    (bounded 1-D search within ``±max_mm``; the prior keeps ``d`` near 0 when the shaft directions
+    barely change, where ``d`` and a translation cannot be told apart); the returned fit is the robust
+    :func:`~surgcalib.calib.handeye.fit_hand_eye` of the corrected points.
+
+    Args:
+        p_base: ``[N, 3]`` reported jaw pivots; ``u``: ``[N, 3]`` their derivative w.r.t. q3
+            (:func:`insertion_directions`); ``p_cam``: ``[N, 3]`` estimated pivots in the camera (m).
+    Returns:
+        ``(fit, d)`` with ``d`` in m.
+    """
+    from scipy.optimize import minimize_scalar
+
+    p_base = np.asarray(p_base, dtype=np.float64)
+    u = np.nan_to_num(np.asarray(u, dtype=np.float64))
+    p_cam = np.asarray(p_cam, dtype=np.float64)
+    fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, mad_k=mad_k, context=context)
+    inl = fit0.inliers
+
+    def cost(d: float) -> float:
+        src = p_base[inl] + d * u[inl]
+        T = _fit_rigid(src, p_cam[inl])
+        r = src @ T[:3, :3].T + T[:3, 3] - p_cam[inl]
+        return float((r ** 2).sum() / (point_mm * 1e-3) ** 2 + d ** 2 / (prior_mm * 1e-3) ** 2)
+
+    res = minimize_scalar(cost, bounds=(-max_mm * 1e-3, max_mm * 1e-3), method="bounded",
+                          options={"xatol": 1e-6})
+    d = float(res.x)
+    fit = fit_hand_eye(p_base + d * u, p_cam, candidates=candidates, mad_k=mad_k, context=context)
+    return fit, d
+
+
+def _fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Unweighted Kabsch ``dst ≈ T · src`` (no scale), ``[4, 4]``."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T
 
 
 def jaw_pivots(psm, init: PnPInit) -> np.ndarray:
@@ -492,6 +591,7 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
                    K: np.ndarray, dist: np.ndarray | None = None,
                    keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7), rounds: int = 5, tol_deg: float = 0.05,
                    tol_mm: float = 0.1, min_refined: int = 10, mad_k: float = 3.0, seed: int = 0,
+                   insertion: bool = False, insertion_prior_mm: float = 10.0,
                    **refine_kw) -> KinematicInitResult:
     """:func:`global_pnp`, :func:`init_from_global`, then up to ``rounds`` of (hand-eye fit, refinement).
 
@@ -500,6 +600,14 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
     are at least ``min_refined``, else every ok frame) and refines every frame again from the prior
     of that transform. It stops when ``T_cam_ref`` changes by less than ``tol_deg`` and ``tol_mm`` (at
     the centroid of the reported pivots).
+
+    With ``insertion``, each round's fit also estimates a constant correction of the reported
+    insertion q3 (:func:`fit_hand_eye_insertion`, prior ``insertion_prior_mm``), and the next prior
+    is built from the corrected kinematics: a constant q3 error (often 5-10 mm on an uncalibrated
+    dVRK) moves every prior along its shaft, and the part of that along the viewing ray, which one
+    frame's keypoints barely observe, would otherwise stay in the refined poses as a depth bias.
+    ``T_cam_ref`` is then the transform of the *corrected* kinematics (the prior's), not the
+    rigid fit of the reported ones: the pipeline fits its ``T_cam_base`` afterwards.
 
     Args:
         psm, cp, joints, jaw, kp2d, K, dist, keypoints: as :func:`global_pnp`.
@@ -514,16 +622,26 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
     centre = np.nanmean(p_base, axis=0)
     history: list[tuple[float, float]] = []
     fit = None
+    dq3 = 0.0
+    u = insertion_directions(psm, cp, joints, jaw) if insertion else None
     for _ in range(max(rounds, 1)):
         cand = init.refined if int(init.refined.sum()) >= min_refined else init.ok
-        fit = fit_hand_eye(p_base, jaw_pivots(psm, init), candidates=cand, mad_k=mad_k,
-                           context=f"{psm.name} kinematic init")
+        ctx = f"{psm.name} kinematic init"
+        if insertion:
+            fit, dq3_new = fit_hand_eye_insertion(p_base, u, jaw_pivots(psm, init), candidates=cand,
+                                                  mad_k=mad_k, prior_mm=insertion_prior_mm, context=ctx)
+        else:
+            fit, dq3_new = fit_hand_eye(p_base, jaw_pivots(psm, init), candidates=cand, mad_k=mad_k,
+                                        context=ctx), 0.0
         dR = float(_rot_angle_deg(T[:3, :3].T @ fit.T_cam_base[:3, :3]))
         dt = float(np.linalg.norm((fit.T_cam_base[:3, :3] - T[:3, :3]) @ centre + fit.T_cam_base[:3, 3]
                                   - T[:3, 3]) * 1e3)
+        dd = abs(dq3_new - dq3) * 1e3
         history.append((dR, dt))
-        T = fit.T_cam_base
-        init = init_from_global(psm, T, cp, joints, jaw, kp2d, K, dist, keypoints=keypoints, **refine_kw)
-        if dR < tol_deg and dt < tol_mm:
+        T, dq3 = fit.T_cam_base, dq3_new
+        cp_c, joints_c = corrected_kinematics(psm, cp, joints, jaw, dq3)
+        init = init_from_global(psm, T, cp_c, joints_c, jaw, kp2d, K, dist, keypoints=keypoints, **refine_kw)
+        if dR < tol_deg and dt < tol_mm and dd < tol_mm:
             break
-    return KinematicInitResult(init, glob, T, fit, history)
+    init.insertion_offset = float(dq3)
+    return KinematicInitResult(init, glob, T, fit, history, float(dq3))

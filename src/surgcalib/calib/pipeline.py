@@ -34,7 +34,7 @@ from surgcalib.calib.phases import final_terms, run_phase1, run_phase2
 from surgcalib.calib.problem import N_PARAMS, ArmObservations, ArmProblem
 from surgcalib.calib.rcm import RCMEstimate, estimate_rcm
 from surgcalib.data.calibration_file import Calibration
-from surgcalib.errors import DataError
+from surgcalib.errors import ConfigError, DataError, SurgcalibError
 from surgcalib.geometry.camera import scale_intrinsics
 from surgcalib.kinematics import PSM
 
@@ -120,6 +120,8 @@ class CalibrationResult:
             extra["n_frames_used"] = int(r.used.sum())
             extra["n_frames_inliers"] = int(r.fit.inliers.sum())
             extra["pnp_failures"] = dict(r.init.failures)
+            if hasattr(r.init, "insertion_offset"):
+                extra["init_insertion_correction_mm"] = float(r.init.insertion_offset) * 1e3
             extra["kabsch_rms_mm"] = r.fit.rms * 1e3
             extra["inlier_spread_mm"] = (r.fit.spread * 1e3).tolist()
             extra["well_posed"] = r.fit.well_posed
@@ -227,7 +229,7 @@ def default_model(cfg: CalibConfig):
 
 def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibConfig, psm: PSM,
                   K_work: np.ndarray, work_size: tuple[int, int], model=None, out: Path | None = None,
-                  resume: bool = False, mask_fn=None) -> ArmResult:
+                  resume: bool = False, mask_fn=None, device: str = "cpu") -> ArmResult:
     """Steps 1-5 for one arm on ``frames`` (recording indices, already restricted to valid ones)."""
     arm = inputs.arm
     timings: dict[str, float] = {}
@@ -249,9 +251,12 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
 
             # global PnP over all frames, then rounds of (hand-eye fit, per-frame refinement from its
             # prior): benchmarks/results/init_compare.md (the rounds took PSM1 from 5.1 to 3.3 mm)
-            init = kinematic_init(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames],
-                                  K_work, keypoints=cfg.pnp_keypoints, seed=cfg.seed,
-                                  reproj_px=cfg.pnp_reproj_px).init
+            kin = kinematic_init(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames],
+                                 K_work, keypoints=cfg.pnp_keypoints, seed=cfg.seed,
+                                 reproj_px=cfg.pnp_reproj_px, insertion=cfg.init_insertion,
+                                 insertion_prior_mm=cfg.insertion_prior_mm,
+                                 prior_trans_mm=cfg.init_prior_trans_mm, prior_rot_deg=cfg.init_prior_rot_deg)
+            init = kin.init
         else:
             init = pnp_init(psm, inputs.joints[frames], jaw, inputs.kp[frames], K_work, None,
                             keypoints=cfg.pnp_keypoints, reproj_px=cfg.pnp_reproj_px,
@@ -281,7 +286,7 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
         obs = build_observations(recording, arm, frames, init, sel, inputs.kp[frames], cfg, mask_fn)
         timings["load_observations"] = time.perf_counter() - t0
         cam = _render_camera(K_work, work_size, cfg)
-        problem = ArmProblem(model if model is not None else default_model(cfg), psm, cam, obs, cfg)
+        problem = ArmProblem(model if model is not None else default_model(cfg), psm, cam, obs, cfg, device=device)
         problem.n_renders = renders
         n = len(obs)
         shaft = {"init": init.T_cam_shaft[sel]}
@@ -374,7 +379,7 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
               frames: str | np.ndarray | None = None, out: str | Path | None = None, resume: bool = False,
               keypoint_source: str = "labels", kp_left: np.ndarray | None = None,
               mask_source: str = "masks_left", mask_fn=None,
-              psm: PSM | None = None, model=None) -> CalibrationResult:
+              psm: PSM | None = None, model=None, device: str = "cpu") -> CalibrationResult:
     """Calibrate every arm of ``recording`` (loaded with ``undistort=True``).
 
     Args:
@@ -389,8 +394,11 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         kp_left: ``[N, 14, 2]`` keypoints replacing the recording's labels (see :mod:`.sources`).
         mask_fn: ``n -> uint8 [H, W]`` mask at the working size, instead of ``recording.mask``.
         psm, model: kinematics (default Classic + LND) and Gaussian model (default procedural).
+        device: ``"cpu"`` or ``"cuda"`` (render on the GPU with the gsplat backend; checked by
+            :func:`check_device`).
     """
     cfg = config or CalibConfig()
+    check_device(device)
     torch.set_num_threads(cfg.threads)
     psm = psm or PSM.classic_lnd()
     arms = list(arms or recording.arms)
@@ -414,7 +422,8 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
             if len(use) < 3:
                 raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
             results[arm] = calibrate_arm(recording, inputs, use, cfg, psm, K_work, work_size, model=model,
-                                         out=Path(out) if out else None, resume=resume, mask_fn=mask_fn)
+                                         out=Path(out) if out else None, resume=resume, mask_fn=mask_fn,
+                                         device=device)
         except DataError as exc:  # one arm out of view must not sink the other
             failed[arm] = str(exc)
     if not results:
@@ -423,6 +432,27 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
     cam_info = {"K_left_working": K_work.tolist(), "working_size": list(work_size), "undistorted": True}
     return CalibrationResult(results, cfg, keypoint_source, mask_source, cam_info,
                              {"total": time.perf_counter() - t_all}, failed)
+
+
+def check_device(device: str) -> None:
+    """Raise :class:`ConfigError` unless ``device`` can render: ``"cpu"`` always; ``"cuda"`` needs a
+    CUDA device visible to torch and the optional gsplat package (``pip install 'surgcalib[cuda]'``)."""
+    if device not in ("cpu", "cuda"):
+        raise ConfigError(f"--device must be cpu or cuda, got {device!r}")
+    if device == "cpu":
+        return
+    if not torch.cuda.is_available():
+        built = torch.version.cuda
+        raise ConfigError("--device cuda: torch sees no CUDA device (torch.cuda.is_available() is False; "
+                          + (f"this torch was built for CUDA {built}, so check the driver / "
+                             "CUDA_VISIBLE_DEVICES)" if built else "this torch is a CPU-only build)")
+                          + "; use --device cpu (the numba renderer)")
+    from surgcalib.render.gsplat_backend import import_gsplat
+
+    try:
+        import_gsplat()
+    except SurgcalibError as exc:
+        raise ConfigError(f"--device cuda: {exc}") from None
 
 
 def _work_size(recording) -> tuple[int, int]:

@@ -63,9 +63,15 @@ class ArmProblem:
         camera: the :class:`surgcalib.render.PinholeCamera` at the optimisation size.
         obs: :class:`ArmObservations`.
         cfg: the :class:`CalibConfig` (loss weights and scales).
+        device: where the model is rendered (``"cuda"``: the renderer's gsplat backend); the
+            parameters, poses and losses stay on the CPU.
     """
 
-    def __init__(self, model, psm, camera, obs: ArmObservations, cfg: CalibConfig) -> None:
+    def __init__(self, model, psm, camera, obs: ArmObservations, cfg: CalibConfig,
+                 device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        if model.device != self.device:
+            model = model.to(self.device)
         self.model, self.psm, self.camera, self.obs, self.cfg = model, psm, camera, obs, cfg
         self.K = torch.as_tensor(camera.K, dtype=torch.float64)
         self.n_renders = 0
@@ -86,9 +92,14 @@ class ArmProblem:
 
     def render(self, idx: torch.Tensor, x: torch.Tensor, colour: bool = False):
         """Render the arm for frames ``idx``; returns the renderer's ``RenderOutput``."""
-        parts = self.psm.parts_from_paper(self.paper_pose(idx, x)).to(torch.float32)
+        parts = self.psm.parts_from_paper(self.paper_pose(idx, x)).to(device=self.device, dtype=torch.float32)
         self.n_renders += int(x.shape[0])
-        return self.model.render(parts, self.camera, mode="full" if colour else "silhouette")
+        out = self.model.render(parts, self.camera, mode="full" if colour else "silhouette")
+        if self.device.type != "cpu":  # the losses run on the CPU; gradients flow back through .to()
+            out = out._replace(**{k: None if v is None else v.cpu()
+                                  for k, v in (("rgb", out.rgb), ("alpha", out.alpha), ("depth", out.depth),
+                                               ("label_alpha", out.label_alpha))})
+        return out
 
     def project_keypoints(self, idx: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Projected model keypoints 1..7 ``[B, 7, 2]`` (px, optimisation size)."""

@@ -16,10 +16,10 @@ import numpy as np
 
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.diagnostics import write_diagnostics
-from surgcalib.calib.pipeline import CalibrationResult, calibrate
+from surgcalib.calib.pipeline import CalibrationResult, calibrate, check_device
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.data import load_recording, write_calibration
-from surgcalib.errors import ConfigError, DataError
+from surgcalib.errors import DataError
 from surgcalib.io import atomic_write_json
 
 LABELS_WARNING = ("keypoints: the recording's own labels of the calibration video. The paper calibrates "
@@ -54,11 +54,7 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
                     plots: bool = True) -> RunOutput:
     """Calibrate ``data``'s trajectory ``video`` and write the results into ``out``."""
     cfg = config or CalibConfig()
-    if device not in ("cpu", "cuda"):
-        raise ConfigError(f"--device must be cpu or cuda, got {device!r}")
-    if device == "cuda":
-        raise ConfigError("--device cuda: this version optimises on the CPU only (the renderer's gsplat "
-                          "backend is not wired into the calibration yet); use --device cpu")
+    check_device(device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rec = load_recording(data, video, size=size, undistort=True, arms=arms)
@@ -77,8 +73,9 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
                             "masks (--masks DIR, e.g. from `surgcalib detect` or `segment`), or use "
                             "--method pnp-kabsch")
     result = calibrate(rec, cfg, arms=arms, frames=frames, out=out, resume=resume, keypoint_source=kp_src,
-                       kp_left=kp, mask_source=mask_src, mask_fn=mask_fn)
+                       kp_left=kp, mask_source=mask_src, mask_fn=mask_fn, device=device)
     cal = result.to_calibration()
+    cal.extra["device"] = device
     cal.extra["data"] = {"root": str(data), "video": int(video), "frames": frames or "all",
                          "lag": {a: int(rec.lag[a]) for a in result.arms}}
     cal_path = write_calibration(out / "calibration.json", cal)

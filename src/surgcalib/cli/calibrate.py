@@ -45,7 +45,8 @@ def calibrate_cmd(
     method: Annotated[Method, typer.Option("--method", help="surgcalib, or the keypoint-only baseline.")] = Method.surgcalib,
     size: Annotated[str, typer.Option("--size", help="Working image size WxH.")] = "640x512",
     frames: Annotated[Optional[str], typer.Option("--frames", help="start:stop:step, e.g. 0:1000:5.")] = None,
-    device: Annotated[Device, typer.Option("--device", help="cpu (cuda not wired yet).")] = Device.cpu,
+    device: Annotated[Device, typer.Option(
+        "--device", help="cpu (numba renderer) or cuda (gsplat renderer; needs a GPU and surgcalib[cuda]).")] = Device.cpu,
     config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig fields in JSON or YAML.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from DIR/checkpoint/.")] = False,
 ) -> None:
