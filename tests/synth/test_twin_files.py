@@ -136,3 +136,30 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
     c = tmp_path / "c"
     write_twin(c, videos=[3], frames=3, size=(160, 128), seed=8, noise="realistic", progress=False)
     assert (c / "000003" / "api_jp_data.yaml").read_bytes() != (a / "000003" / "api_jp_data.yaml").read_bytes()
+
+
+def test_evaluation_only_videos_have_the_same_labels_kinematics_and_truth(tmp_path: Path) -> None:
+    import json
+
+    from surgcalib.data import load_recording
+    from surgcalib.data.synth import write_twin
+
+    full, lite = tmp_path / "full", tmp_path / "lite"
+    write_twin(full, videos=[0, 1], frames=4, size=(160, 128), seed=5, progress=False)
+    write_twin(lite, videos=[0, 1], frames=4, size=(160, 128), seed=5, progress=False, images=[0])
+    # video 0 rendered in both: identical files (videos aside)
+    for rel in sorted(p.relative_to(full / "000000") for p in (full / "000000").rglob("*") if p.is_file()):
+        if rel.suffix != ".mp4":
+            assert (lite / "000000" / rel).read_bytes() == (full / "000000" / rel).read_bytes(), rel
+    a, b = full / "000001", lite / "000001"
+    assert not (b / "masks_left").exists() and not (b / "bbox_left.json").exists()
+    for name in ("keypoints_left.yaml", "keypoints_right.yaml", "api_cp_data.yaml", "api_jp_data.yaml",
+                 "gripper_angle.yaml", "StereoCalibrationDVRK.ini"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    ga, gb = json.loads((a / "ground_truth.json").read_text()), json.loads((b / "ground_truth.json").read_text())
+    assert ga.pop("images") is True and gb.pop("images") is False and ga == gb
+    # the loader reads it (grey frames, no masks), with the same labels as the rendered one
+    ra, rb = load_recording(full, 1, size=(160, 128)), load_recording(lite, 1, size=(160, 128))
+    assert rb.n_frames == ra.n_frames == 4 and not rb.has_masks("left")
+    np.testing.assert_array_equal(rb.kp_left, ra.kp_left)
+    assert np.ptp(rb.frame(2)) <= 8  # flat grey (up to the codec)

@@ -46,6 +46,8 @@ def synth(
     lag: int = typer.Option(0, help="Video/kinematics lag L: image frame n pairs with kinematics sample n + L."),
     dots: str = typer.Option("exact", help="Keypoint dots: exact (at the keypoint table of docs/conventions.md) "
                              "or jittered (shaft/wrist/pivot dots moved by sub-mm to mm, tips fixed)."),
+    images: str = typer.Option("all", help="Videos to render: 'all', 'none' or indices like '0'. The others "
+                               "are evaluation-only: same labels, kinematics and truth, grey frames, no masks."),
 ) -> None:
     """Write digital-twin recordings: SurgPose files + masks_{left,right}/ + ground_truth.json."""
     from surgcalib.data.synth import write_twin
@@ -55,9 +57,16 @@ def synth(
             vids = _range(videos)
         except ValueError:
             raise typer.BadParameter(f"--videos: expected e.g. 0-4 or 0,2, got {videos!r}") from None
+        if images in ("all", "none"):
+            render: bool | list[int] = images == "all"
+        else:
+            try:
+                render = _range(images)
+            except ValueError:
+                raise typer.BadParameter(f"--images: expected all, none or e.g. 0 or 0,2, got {images!r}") from None
         paths = write_twin(out, videos=vids, frames=frames, size=_size(size),
                            arms=[a.strip() for a in arms.split(",") if a.strip()], seed=seed, noise=noise, lag=lag, dots=dots,
-                           fps=fps)
+                           fps=fps, images=render)
     except SurgcalibError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -196,10 +196,14 @@ def _mat_list(T: np.ndarray) -> dict[str, list[float]]:
 
 
 def write_video(session: Session, out: Path, video: int, frames: int, lag: int = 0,
-                pbar: tqdm | None = None, threads: int = 1) -> Path:
+                pbar: tqdm | None = None, threads: int = 1, images: bool = True) -> Path:
     """Write one ``OUT/<video:06d>/`` folder (atomically: built beside it, then moved into place).
 
     ``threads`` > 1 renders the two cameras of a frame concurrently; the bytes do not depend on it.
+    ``images=False`` writes an *evaluation-only* video: labels, kinematics, ini and ground truth
+    exactly as with images (their random streams do not depend on the rendering), but no rendering:
+    the two videos hold flat grey frames (the loader needs frames to count), and there are no
+    ``masks_*/`` and ``bbox_*.json``. ``ground_truth.json`` says ``"images": false``.
     """
     name = f"{video:06d}"
     final = out / name
@@ -207,8 +211,9 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     if tmp.exists():
         shutil.rmtree(tmp)
     (tmp / "regular").mkdir(parents=True)
-    for side in ("left", "right"):
-        (tmp / f"masks_{side}").mkdir()
+    if images:
+        for side in ("left", "right"):
+            (tmp / f"masks_{side}").mkdir()
     truth = simulate_video(session, video, frames, lag)
     rng = np.random.default_rng(np.random.SeedSequence([session.seed, 2, video]))
     rig, scene = session.rig, session.scene
@@ -228,20 +233,26 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     visible = {a: np.zeros((frames, 2, 7), bool) for a in arms}
     scale = W / 640.0
     exposure = 0.5 * session.fps / FPS  # a 1/60 s exposure, in frame intervals
-    banks = [noise_bank((W, H), rng) for _ in range(2)]
+    banks = [noise_bank((W, H), rng) for _ in range(2)] if images else None
+    grey = np.full((H, W, 3), 128, np.uint8)
 
     def render_view(n: int, si: int):
-        """Image, mask, visibility and labels of frame ``n`` in camera ``si`` (its own random stream)."""
+        """Image, mask, visibility and labels of frame ``n`` in camera ``si`` (own random streams for
+        the image and for the labels, so the labels do not depend on whether images are made)."""
         side = ("left", "right")[si]
-        r = np.random.default_rng(np.random.SeedSequence([session.seed, 3, video, n, si]))
         states = [ArmState(label=session.arms[a].label, parts=truth[a].parts[n], keypoints=truth[a].keypoints[n],
                            shaft_length=float(truth[a].shaft_len[n]),
                            image_motion={side: _image_motion(tracks[side][a][:, 2], n, exposure)}) for a in arms]
-        view = scene.render(states, side)
-        img = finish(view, scene.grids[side], states, side, session.imperfections, r, scale, banks[si])
+        img = mask = None
+        if images:
+            r = np.random.default_rng(np.random.SeedSequence([session.seed, 3, video, n, si]))
+            view = scene.render(states, side)
+            img = finish(view, scene.grids[side], states, side, session.imperfections, r, scale, banks[si])
+            mask = view.mask
         vis = {a: scene.visible(states, i, side, OCCLUSION_TOL) for i, a in enumerate(arms)}
-        lab = label_frame({a: tracks[side][a][n] for a in arms}, vis, (W, H), n, session.labels, r)
-        return img, view.mask, vis, lab
+        r_lab = np.random.default_rng(np.random.SeedSequence([session.seed, 4, video, n, si]))
+        lab = label_frame({a: tracks[side][a][n] for a in arms}, vis, (W, H), n, session.labels, r_lab)
+        return img, mask, vis, lab
 
     pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
     try:
@@ -251,10 +262,13 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
             else:
                 results = [f.result() for f in [pool.submit(render_view, n, si) for si in (0, 1)]]
             for si, (side, (img, mask, vis, lab)) in enumerate(zip(("left", "right"), results)):
-                writers[side].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-                cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), mask)
-                bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(mask, session.arms[a].label)
-                                            for i, a in enumerate(arms)}
+                if images:
+                    writers[side].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                    cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), mask)
+                    bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(mask, session.arms[a].label)
+                                                for i, a in enumerate(arms)}
+                else:
+                    writers[side].write(grey)
                 for a in arms:
                     visible[a][n, si] = vis[a]
                 kp_files[side][n] = lab.points
@@ -269,13 +283,15 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
             w.release()
     for side in ("left", "right"):
         _dump_yaml(tmp / f"keypoints_{side}.yaml", kp_files[side])
-        (tmp / f"bbox_{side}.json").write_text(json.dumps(bbox_files[side]))
+        if images:
+            (tmp / f"bbox_{side}.json").write_text(json.dumps(bbox_files[side]))
     _dump_yaml(tmp / "api_cp_data.yaml", {str(k): {a: _mat_list(truth[a].cp[k]) for a in arms} for k in range(frames)})
     _dump_yaml(tmp / "api_jp_data.yaml",
                {str(k): {a: [float(x) for x in truth[a].q_rep[k]] for a in arms} for k in range(frames)})
     _dump_yaml(tmp / "gripper_angle.yaml", {a: [float(x) for x in truth[a].jaw_rep[1:]] for a in arms})
     (tmp / "StereoCalibrationDVRK.ini").write_text(ini_text(rig))
     gt = _ground_truth(session, video, frames, lag, truth, visible, swapped)
+    gt["images"] = bool(images)
     (tmp / "ground_truth.json").write_text(json.dumps(gt))
     if final.exists():
         shutil.rmtree(final)
@@ -324,7 +340,7 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
 def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
                arms: Sequence[str] = ARMS, seed: int = 0, noise: str = "realistic", lag: int = 0,
                dots: str = "exact", progress: bool = True, threads: int | None = None,
-               fps: float = FPS) -> list[Path]:
+               fps: float = FPS, images: bool | Iterable[int] = True) -> list[Path]:
     """Write twin recordings ``OUT/<video:06d>/`` (module docstring) and return their folders.
 
     Args:
@@ -344,6 +360,9 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
             does not depend on it.
         fps: frame rate (SurgPose: 30). Motion is defined in seconds: at 6 fps, N frames show what every
             5th frame of a 5N-frame 30 fps video shows (longer trajectories for the same rendering cost).
+        images: True (every video rendered), False (none), or the videos to render: the others are
+            evaluation-only (:func:`write_video` with ``images=False``: same labels, kinematics and
+            truth, grey frames, no masks), which is all the evaluation protocol reads from them.
     """
     videos = list(videos)
     if frames < 2:
@@ -361,5 +380,6 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
     with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
         for v in videos:
             pbar.set_postfix_str(f"video {v:06d}")
-            paths.append(write_video(session, out, v, frames, lag, pbar, threads))
+            render = images if isinstance(images, bool) else v in set(images)
+            paths.append(write_video(session, out, v, frames, lag, pbar, threads, images=render))
     return paths
