@@ -153,14 +153,18 @@ def segment_cmd(
     video: Annotated[int, typer.Option(help="Video (trajectory) number.")],
     checkpoint: Annotated[Path, typer.Option(help="SAM 2 checkpoint file (never downloaded).")],
     backend: Annotated[Backend, typer.Option(help="Segmentation back-end.")] = Backend.sam2,
-    model_cfg: Annotated[str, typer.Option(help="SAM 2 config name matching the checkpoint.")] =
-        "configs/sam2.1/sam2.1_hiera_l.yaml",
+    model_cfg: Annotated[Optional[str], typer.Option(
+        help="SAM 2 config matching the checkpoint, e.g. configs/sam2.1/sam2.1_hiera_l.yaml "
+             "(default: from the checkpoint's released file name).")] = None,
     prompts: Annotated[str, typer.Option(
         help="'labels' (the video's keypoints_left.yaml) or a SurgPose-format YAML (e.g. detect's output).")] = "labels",
     every: Annotated[int, typer.Option(help="Re-prompt every N frames (0 = once).")] = 0,
     min_area: Annotated[int, typer.Option(help="Drop mask components under this many pixels.")] = 50,
     out: Annotated[Optional[Path], typer.Option(help="Output folder (default segment/<video:06d>).")] = None,
-    device: Annotated[str, typer.Option(help="torch device for SAM 2.")] = "cuda",
+    device: Annotated[str, typer.Option(help="torch device for SAM 2: auto (cuda if usable, else cpu), cuda, cpu.")] =
+        "auto",
+    chunk: Annotated[int, typer.Option(
+        help="Frames per SAM 2 session (0 = whole video); SAM 2 holds 12.6 MB per frame of a session.")] = 0,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Segment the instruments with SAM 2 from keypoint prompts; writes masks_left/ PNGs."""
@@ -175,7 +179,7 @@ def segment_cmd(
         out_dir = out or Path("segment") / f"{video:06d}"
         arms = [a for a in rec.arms if a in ARM_NUMBERS]
         res = segment_video(predictor, rec.iter_frames(), kp, out_dir, arms=arms, every=every,
-                            min_area=min_area, progress=progress)
+                            min_area=min_area, progress=progress, chunk=chunk)
     except SurgcalibError as exc:
         _fail(exc)
     typer.echo(f"wrote {res.n_frames} masks to {res.masks_dir}/ (prompt frames "

@@ -2,19 +2,22 @@
 
 For users who have SAM 2 (``pip install 'surgcalib[sam2]'`` on a machine where torch and torchvision
 builds match, and a checkpoint such as ``sam2.1_hiera_large.pt``). ``sam2`` is imported only inside
-:func:`build_sam2_predictor`; everything else talks to any object with the ``SAM2VideoPredictor``
-interface (``init_state``, ``add_new_points_or_box``, ``propagate_in_video``), which is how it is tested.
+:func:`build_sam2_predictor` and its helpers; everything else talks to any object with the
+``SAM2VideoPredictor`` interface (``init_state``, ``add_new_points_or_box``, ``propagate_in_video``).
+The project's tests use a stand-in with that interface; ``benchmarks/sam2_check.py`` runs the real
+SAM 2 code (a model built from its packaged config, random weights) where ``sam2`` is installed.
 
 Procedure (:func:`segment_video`):
 
-1. Frames are written as ``{n:05d}.jpg`` into a temporary folder (SAM 2's video loader reads a JPEG
-   folder sorted by the integer stem).
+1. Frames are written as ``{k:05d}.jpg`` (k = 0.. within the session) into a temporary folder (SAM 2's
+   video loader reads a JPEG folder sorted by the integer stem). A session is the whole video, or
+   ``chunk`` frames of it: SAM 2 keeps every frame of a session in memory at 1024 x 1024.
 2. Prompts (:func:`build_prompts`): on each prompt frame, one SAM 2 object per arm (object id = arm
    number, 1 or 3) with the arm's labelled/detected keypoints as positive clicks, one extra positive
    click further up the shaft (the shaft dot -> away from the jaw pivot, kept only inside the image),
    and the other arm's keypoints as negative clicks so that crossing instruments stay apart.
-   Prompt frames: the first frame after frame 0 where an arm has at least ``min_points`` points (the
-   first frame's labels can be inaccurate in SurgPose), plus every ``every`` frames if asked.
+   Prompt frames: the first frame after the session's first where an arm has at least ``min_points``
+   points (the first frame's labels can be inaccurate in SurgPose), plus every ``every`` frames if asked.
 3. Propagation forwards from the first prompt frame, then backwards from it when it is not frame 0.
 4. Post-processing (:func:`masks_from_logits`): each pixel goes to the arm with the largest positive
    logit; components smaller than ``min_area`` pixels are removed; written as ``masks_left/frame{N}.png``.
@@ -22,10 +25,11 @@ Procedure (:func:`segment_video`):
 
 from __future__ import annotations
 
+import itertools
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -38,6 +42,7 @@ from surgcalib.perception.io import write_mask
 ARM_NUMBERS = {"PSM1": 1, "PSM3": 3}
 ARM_IDS = {"PSM1": (1, 2, 3, 4, 5, 6, 7), "PSM3": (8, 9, 10, 11, 12, 13, 14)}
 DEFAULT_MODEL_CFG = "configs/sam2.1/sam2.1_hiera_l.yaml"
+"""The config of ``sam2.1_hiera_large.pt`` (kept for callers; :func:`build_sam2_predictor` infers the config)."""
 
 
 @dataclass
@@ -145,22 +150,113 @@ def masks_from_logits(logits: np.ndarray, obj_ids: list[int], min_area: int = 50
     return out
 
 
-def build_sam2_predictor(checkpoint: str | Path, model_cfg: str = DEFAULT_MODEL_CFG, device: str = "cuda"):
-    """Build SAM 2's video predictor from its config and a local checkpoint (no downloads).
+def _import_sam2():
+    try:
+        import sam2.build_sam as build_sam
+    except Exception as exc:  # ImportError, or torchvision's operator errors at import time
+        raise SurgcalibError(f"SAM 2 is not usable here ({type(exc).__name__}: {exc}). Install it with "
+                             f"pip install 'surgcalib[sam2]' next to matching torch/torchvision builds "
+                             f"(docs/perception.md, SAM 2).") from exc
+    return build_sam
+
+
+def packaged_configs() -> list[str]:
+    """The model config names the installed ``sam2`` package ships (``configs/sam2.1/sam2.1_hiera_l.yaml``, ...).
 
     Raises:
-        SurgcalibError: sam2 is not installed / not importable, or the checkpoint is missing.
+        SurgcalibError: sam2 is not installed / not importable.
+    """
+    import importlib.resources
+
+    _import_sam2()
+    root = importlib.resources.files("sam2")
+    out: list[str] = []
+
+    def walk(node, prefix: str) -> None:
+        for child in node.iterdir():
+            name = f"{prefix}{child.name}"
+            if child.is_dir():
+                walk(child, name + "/")
+            elif name.endswith(".yaml") and name.startswith("configs/") and "_training" not in name:
+                out.append(name)
+
+    walk(root / "configs", "configs/")
+    return sorted(out)
+
+
+def resolve_model_cfg(model_cfg: str | None, checkpoint: str | Path) -> str:
+    """The SAM 2 config name for ``build_sam2_video_predictor``.
+
+    ``None`` infers it from the checkpoint's file name as released by SAM 2 (``sam2.1_hiera_tiny.pt`` ->
+    ``configs/sam2.1/sam2.1_hiera_t.yaml``, from the installed package's own table). A name is one of
+    :func:`packaged_configs` (with or without ``.yaml``) or its file name alone (``sam2.1_hiera_t.yaml``).
+
+    Raises:
+        ConfigError: the config cannot be inferred or is not shipped by the installed ``sam2``.
+        SurgcalibError: sam2 is not installed / not importable.
+    """
+    build_sam = _import_sam2()
+    known = packaged_configs()
+    if model_cfg is None:
+        table = {ckpt: cfg for cfg, ckpt in getattr(build_sam, "HF_MODEL_ID_TO_FILENAMES", {}).values()}
+        name = Path(checkpoint).name
+        if name not in table:
+            raise ConfigError(f"cannot tell the SAM 2 config from the checkpoint name {name!r} (released names: "
+                              f"{sorted(table)}); give --model-cfg, one of {known}")
+        model_cfg = table[name]
+    cfg = model_cfg if model_cfg.endswith(".yaml") else model_cfg + ".yaml"
+    if cfg in known:
+        return cfg
+    by_name = [k for k in known if k.rsplit("/", 1)[-1] == cfg]
+    if len(by_name) == 1:
+        return by_name[0]
+    raise ConfigError(f"SAM 2 config {model_cfg!r} is not one the installed sam2 package ships; "
+                      f"expected one of {known}")
+
+
+def resolve_device(device: str) -> str:
+    """``"auto"`` -> ``"cuda"`` when a CUDA device is usable, else ``"cpu"``; other names are checked.
+
+    Raises:
+        ConfigError: a CUDA device was asked for and none is usable.
+    """
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: no usable CUDA device here (torch {torch.__version__}); "
+                          f"use --device cpu (slow: see benchmarks/results/sam2_check.md)")
+    return device
+
+
+def build_sam2_predictor(checkpoint: str | Path, model_cfg: str | None = None, device: str = "auto"):
+    """Build SAM 2's video predictor from its config and a local checkpoint (no downloads).
+
+    Args:
+        checkpoint: a SAM 2 checkpoint file (a dict with the model's state under ``"model"``, as SAM 2
+            releases them, or as written by ``torch.save({"model": predictor.state_dict()}, path)``).
+        model_cfg: see :func:`resolve_model_cfg` (``None``: from the checkpoint's file name).
+        device: see :func:`resolve_device`.
+
+    Raises:
+        ConfigError: the checkpoint is missing, the config unknown, or the device unusable.
+        SurgcalibError: sam2 is not installed / not importable, or the checkpoint does not load into
+            the config's model.
     """
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise ConfigError(f"{checkpoint}: SAM 2 checkpoint not found (download one from the SAM 2 "
                           f"release page yourself; surgcalib never downloads weights)")
+    build_sam = _import_sam2()
+    cfg = resolve_model_cfg(model_cfg, checkpoint)
+    device = resolve_device(device)
     try:
-        from sam2.build_sam import build_sam2_video_predictor
-    except Exception as exc:  # ImportError, or torchvision's operator errors at import time
-        raise SurgcalibError(f"SAM 2 is not usable here ({type(exc).__name__}: {exc}). Install it with "
-                             f"pip install 'surgcalib[sam2]' next to matching torch/torchvision builds.") from exc
-    return build_sam2_video_predictor(model_cfg, str(checkpoint), device=device)
+        return build_sam.build_sam2_video_predictor(cfg, str(checkpoint), device=device)
+    except Exception as exc:  # torch.load's UnpicklingError, load_state_dict's RuntimeError, KeyError 'model'
+        msg = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else "(no message; see the log above)"
+        raise SurgcalibError(f"SAM 2 could not build {cfg} from {checkpoint} on {device}: {type(exc).__name__}: "
+                             f"{msg}. Is it a SAM 2 checkpoint, and does --model-cfg match it?") from exc
 
 
 @dataclass
@@ -176,20 +272,50 @@ class SegmentResult:
     """Frames where an arm has no mask at all."""
 
 
-def _write_jpeg_folder(frames: Iterable[tuple[int, np.ndarray]], folder: Path, progress: bool) -> tuple[int, tuple[int, int]]:
+def _write_jpeg_folder(frames: Iterable[tuple[int, np.ndarray]], folder: Path, progress: bool,
+                       first: int = 0) -> tuple[int, tuple[int, int]]:
     n, size = 0, (0, 0)
     for k, (i, img) in enumerate(tqdm(frames, desc="frames for SAM 2", disable=not progress)):
-        if i != k:
-            raise SurgcalibError(f"SAM 2 needs the frames in order from 0; got frame {i} at position {k}")
-        cv2.imwrite(str(folder / f"{i:05d}.jpg"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        if i != first + k:
+            raise SurgcalibError(f"SAM 2 needs the frames in order from 0; got frame {i} at position {first + k}")
+        cv2.imwrite(str(folder / f"{k:05d}.jpg"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
         n, size = k + 1, (img.shape[1], img.shape[0])
     return n, size
+
+
+def _logits_numpy(logits: Any) -> np.ndarray:
+    # SAM 2 yields float32 torch tensors on the model's device (made under inference_mode); a stand-in may
+    # yield numpy arrays.
+    return logits.detach().float().cpu().numpy() if hasattr(logits, "detach") else np.asarray(logits, np.float32)
+
+
+def _run_session(predictor: Any, folder: str, n: int, prompts: list[Prompt], offload_video_to_cpu: bool,
+                 ) -> Iterator[tuple[int, list[int], np.ndarray]]:
+    """One SAM 2 inference session over a JPEG folder of ``n`` frames: yields ``(local frame, obj_ids,
+    logits [n_obj, 1, H, W])`` once per frame, forwards from the first prompt frame, then backwards."""
+    state = predictor.init_state(video_path=folder, offload_video_to_cpu=offload_video_to_cpu)
+    for p in prompts:
+        predictor.add_new_points_or_box(inference_state=state, frame_idx=p.frame, obj_id=p.obj_id,
+                                        points=p.points, labels=p.labels)
+    start = min(p.frame for p in prompts)
+    seen: set[int] = set()
+    # SAM 2 yields nothing for a backward pass from frame 0, so that pass is only asked for when needed.
+    for reverse in [False] + ([True] if start > 0 else []):
+        for f, obj_ids, logits in predictor.propagate_in_video(state, start_frame_idx=start, reverse=reverse):
+            f = int(f)
+            if f in seen:
+                continue
+            seen.add(f)
+            yield f, [int(o) for o in obj_ids], _logits_numpy(logits)
+    missing = sorted(set(range(n)) - seen)
+    if missing:
+        raise SurgcalibError(f"SAM 2 returned no masks for {len(missing)} frames (first {missing[:5]})")
 
 
 def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keypoints: np.ndarray, out_dir: str | Path,
                   arms: Iterable[str] = ("PSM1", "PSM3"), every: int = 0, min_area: int = 50,
                   offload_video_to_cpu: bool = True, work_dir: str | Path | None = None,
-                  progress: bool = True) -> SegmentResult:
+                  progress: bool = True, chunk: int = 0) -> SegmentResult:
     """Segment the instruments of one video with SAM 2 and write ``out_dir/masks_left/``.
 
     Args:
@@ -199,58 +325,66 @@ def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keyp
         keypoints: ``[N, 14, 2]`` prompts' source at the frames' size (labels or detections), NaN missing.
         out_dir: output folder; masks go to ``out_dir/masks_left/frame{N}.png``, a summary to
             ``out_dir/segment.json``.
-        arms, every: see :func:`build_prompts`.
+        arms, every: see :func:`build_prompts` (applied within each chunk).
         min_area: see :func:`masks_from_logits`.
-        offload_video_to_cpu: keep SAM 2's frame tensors in CPU memory (a 1000-frame video at
-            1024x1024 is 12 GB).
+        offload_video_to_cpu: keep SAM 2's frame tensors in CPU memory rather than on the GPU.
         work_dir: where the temporary JPEG folder goes (default: the system temp folder).
+        chunk: frames per SAM 2 session (0 = the whole video in one). SAM 2 holds every frame of a
+            session as a float32 ``3 x 1024 x 1024`` tensor (12.6 MB a frame, 12.6 GB for 1000 frames),
+            so long videos are cut into sessions of ``chunk`` frames, each prompted afresh from its own
+            keypoints; a chunk where no arm has a prompt gets empty masks.
 
     Returns:
         :class:`SegmentResult`.
 
     Raises:
-        SurgcalibError: no arm has a usable prompt.
+        SurgcalibError: no arm has a usable prompt anywhere, the frames are out of order, or SAM 2
+            skipped frames.
     """
     out_dir = Path(out_dir)
     masks_dir = out_dir / "masks_left"
     arms = list(arms)
-    with tempfile.TemporaryDirectory(prefix="surgcalib_sam2_", dir=work_dir) as tmp:
-        n_frames, size = _write_jpeg_folder(frames, Path(tmp), progress)
-        if n_frames == 0:
-            raise SurgcalibError("SAM 2 segmentation: the video has no frames")
-        prompts = build_prompts(keypoints[:n_frames], size, arms, every=every)
-        if not prompts:
-            raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
-        state = predictor.init_state(video_path=tmp, offload_video_to_cpu=offload_video_to_cpu)
-        for p in prompts:
-            predictor.add_new_points_or_box(inference_state=state, frame_idx=p.frame, obj_id=p.obj_id,
-                                            points=p.points, labels=p.labels)
-        start = min(p.frame for p in prompts)
-        area = {a: 0.0 for a in arms}
-        empty = {a: 0 for a in arms}
-        seen: set[int] = set()
-        passes = [False] + ([True] if start > 0 else [])
-        for reverse in passes:
-            for f, obj_ids, logits in predictor.propagate_in_video(state, start_frame_idx=start, reverse=reverse):
-                f = int(f)
-                if f in seen:
-                    continue
-                seen.add(f)
-                lg = logits.detach().float().cpu().numpy() if hasattr(logits, "detach") else np.asarray(logits)
-                mask = masks_from_logits(lg, [int(o) for o in obj_ids], min_area)
-                write_mask(masks_dir, f, mask)
+    if chunk < 0:
+        raise ConfigError(f"SAM 2 segmentation: chunk must be >= 0 frames, got {chunk}")
+    it = iter(frames)
+    area = {a: 0.0 for a in arms}
+    empty = {a: 0 for a in arms}
+    all_prompts: list[Prompt] = []
+    n_frames, size, first = 0, (0, 0), 0
+    while True:
+        with tempfile.TemporaryDirectory(prefix="surgcalib_sam2_", dir=work_dir) as tmp:
+            n, sz = _write_jpeg_folder(itertools.islice(it, chunk) if chunk else it, Path(tmp), progress, first)
+            if n == 0:
+                break
+            size = sz
+            prompts = build_prompts(keypoints[first:first + n], size, arms, every=every)
+            if not prompts and not chunk:
+                raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
+            if prompts:
+                results = _run_session(predictor, tmp, n, prompts, offload_video_to_cpu)
+            else:
+                results = ((f, [], np.zeros((0, 1, size[1], size[0]), np.float32)) for f in range(n))
+            for f, obj_ids, lg in results:
+                mask = masks_from_logits(lg, obj_ids, min_area)
+                write_mask(masks_dir, first + f, mask)
                 for a in arms:
                     frac = float((mask == ARM_NUMBERS[a]).mean())
                     area[a] += frac
                     empty[a] += frac == 0.0
-    missing = sorted(set(range(n_frames)) - seen)
-    if missing:
-        raise SurgcalibError(f"SAM 2 returned no masks for {len(missing)} frames (first {missing[:5]})")
-    res = SegmentResult(masks_dir, n_frames, prompts, {a: area[a] / n_frames for a in arms}, empty)
-    summary = {"n_frames": n_frames, "image_size": list(size), "arms": arms, "min_area": min_area,
-               "prompt_frames": sorted({p.frame for p in prompts}),
+            all_prompts += [Prompt(p.frame + first, p.arm, p.obj_id, p.points, p.labels) for p in prompts]
+        first += n
+        n_frames = first
+        if not chunk or n < chunk:
+            break
+    if n_frames == 0:
+        raise SurgcalibError("SAM 2 segmentation: the video has no frames")
+    if not all_prompts:
+        raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
+    res = SegmentResult(masks_dir, n_frames, all_prompts, {a: area[a] / n_frames for a in arms}, empty)
+    summary = {"n_frames": n_frames, "image_size": list(size), "arms": arms, "min_area": min_area, "chunk": chunk,
+               "prompt_frames": sorted({p.frame for p in all_prompts}),
                "prompts": [{"frame": p.frame, "arm": p.arm, "points": p.points.tolist(), "labels": p.labels.tolist()}
-                           for p in prompts],
+                           for p in all_prompts],
                "area_fraction": res.area_fraction, "empty_frames": empty}
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "segment.json", summary, end="", indent=2)
