@@ -100,3 +100,43 @@ def test_mask_values_and_losses():
     ce0, dice0 = mask_loss(perfect, classes, torch.tensor([False, False]))
     assert float(ce0) == 0 and float(dice0) == 0
     assert decode_masks(perfect, (16, 16)).shape == (2, 16, 16)
+
+
+def _reference_targets(peaks: np.ndarray, grid, stride, sigma):
+    """Cell-by-cell loops: what build_targets must compute (including the nearer-tip offset rule)."""
+    wg, hg = grid
+    b_, c_, p_ = peaks.shape[:3]
+    heat = np.zeros((b_, c_, hg, wg))
+    pos = np.zeros((b_, c_, hg, wg), bool)
+    off = np.zeros((b_, c_, 2, hg, wg))
+    wgt = np.zeros((b_, c_, hg, wg))
+    g = (peaks + 0.5) / stride - 0.5
+    for b in range(b_):
+        for c in range(c_):
+            pts = [q for q in g[b, c] if np.isfinite(q).all() and -0.5 < q[0] < wg - 0.5 and -0.5 < q[1] < hg - 0.5]
+            for y in range(hg):
+                for x in range(wg):
+                    best = np.inf
+                    for q in pts:
+                        r = np.round(q)
+                        heat[b, c, y, x] = max(heat[b, c, y, x], np.exp(-((x - r[0]) ** 2 + (y - r[1]) ** 2) / (2 * sigma**2)))
+                        pos[b, c, y, x] |= (x, y) == (r[0], r[1])
+                        d2 = (q[0] - x) ** 2 + (q[1] - y) ** 2
+                        if abs(x - r[0]) <= 1 and abs(y - r[1]) <= 1 and d2 < best:
+                            best = d2
+                            off[b, c, :, y, x] = q[0] - x, q[1] - y
+                            wgt[b, c, y, x] = 1
+    return heat, pos, off, wgt
+
+
+def test_targets_match_a_cell_by_cell_reference():
+    rng = np.random.default_rng(5)
+    pk = rng.uniform(-6, 40, (3, N_CHANNELS, 2, 2)).astype(np.float32)  # some outside the 32x24 input
+    pk[rng.random((3, N_CHANNELS, 2)) < 0.25] = np.nan
+    pk[:, 3, 1] = pk[:, 3, 0] + rng.uniform(-2.5, 2.5, (3, 2))  # nearly closed jaws: overlapping windows
+    t = build_targets(torch.from_numpy(pk), (16, 12), 2, 1.5)
+    heat, pos, off, wgt = _reference_targets(pk.astype(np.float64), (16, 12), 2, 1.5)
+    np.testing.assert_allclose(t.heat.numpy(), heat, atol=1e-5)
+    np.testing.assert_array_equal(t.pos.numpy(), pos)
+    np.testing.assert_allclose(t.offset.numpy(), off, atol=1e-5)
+    np.testing.assert_array_equal(t.offset_weight.numpy(), wgt)

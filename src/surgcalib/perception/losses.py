@@ -44,22 +44,32 @@ def build_targets(peaks: torch.Tensor, grid: tuple[int, int], stride: int, sigma
         & (p[..., 1] > -0.5) & (p[..., 1] < hg - 0.5)
     p = torch.where(valid[..., None], p, torch.zeros_like(p))
     r = torch.round(p)
-    xs = torch.arange(wg, dtype=p.dtype, device=p.device).view(1, 1, 1, 1, wg)
-    ys = torch.arange(hg, dtype=p.dtype, device=p.device).view(1, 1, 1, hg, 1)
-    rx, ry = r[..., 0, None, None], r[..., 1, None, None]  # [B,C,P,1,1]
-    g = torch.exp(-((xs - rx) ** 2 + (ys - ry) ** 2) / (2 * sigma**2))
-    v5 = valid[..., None, None]
-    g = torch.where(v5, g, torch.zeros_like(g))
-    heat = g.amax(2)
-    pos = ((xs == rx) & (ys == ry) & v5).any(2)
-    full = (*p.shape[:3], hg, wg)
-    dx = (p[..., 0, None, None] - xs).expand(full)  # [B,C,P,Hg,Wg]
-    dy = (p[..., 1, None, None] - ys).expand(full)
-    near = ((xs - rx).abs() <= 1) & ((ys - ry).abs() <= 1) & v5
-    d2 = torch.where(near, dx**2 + dy**2, torch.full_like(dx, float("inf")))
-    k = d2.argmin(2, keepdim=True)
-    weight = near.any(2).to(p.dtype)
-    off = torch.stack([dx.gather(2, k).squeeze(2), dy.gather(2, k).squeeze(2)], 2) * weight[:, :, None]
+    xs = torch.arange(wg, dtype=p.dtype, device=p.device).view(1, 1, 1, wg)
+    ys = torch.arange(hg, dtype=p.dtype, device=p.device).view(1, 1, hg, 1)
+    shape = (*p.shape[:2], hg, wg)
+    heat = torch.zeros(shape, dtype=p.dtype, device=p.device)
+    pos = torch.zeros(shape, dtype=torch.bool, device=p.device)
+    best = torch.full(shape, float("inf"), dtype=p.dtype, device=p.device)
+    dx_best = torch.zeros(shape, dtype=p.dtype, device=p.device)
+    dy_best = torch.zeros(shape, dtype=p.dtype, device=p.device)
+    # one peak at a time (P <= 2): separable Gaussians and row/column masks, so no [B,C,P,Hg,Wg] tensors
+    for k in range(p.shape[2]):
+        v = valid[:, :, k, None, None]  # [B,C,1,1]
+        px, py = p[:, :, k, 0, None, None], p[:, :, k, 1, None, None]
+        rx, ry = r[:, :, k, 0, None, None], r[:, :, k, 1, None, None]
+        gx = torch.exp(-((xs - rx) ** 2) / (2 * sigma**2))  # [B,C,1,Wg]
+        gy = torch.exp(-((ys - ry) ** 2) / (2 * sigma**2))  # [B,C,Hg,1]
+        heat = torch.maximum(heat, torch.where(v, gy * gx, torch.zeros_like(heat)))
+        pos |= (xs == rx) & (ys == ry) & v
+        near = ((xs - rx).abs() <= 1) & ((ys - ry).abs() <= 1) & v
+        dx, dy = px - xs, py - ys  # [B,C,1,Wg], [B,C,Hg,1]
+        d2 = torch.where(near, dx**2 + dy**2, torch.full_like(best, float("inf")))
+        take = d2 < best  # strict: ties keep the earlier peak
+        best = torch.where(take, d2, best)
+        dx_best = torch.where(take, dx.expand(shape), dx_best)
+        dy_best = torch.where(take, dy.expand(shape), dy_best)
+    weight = torch.isfinite(best).to(p.dtype)
+    off = torch.stack([dx_best, dy_best], 2) * weight[:, :, None]
     return Targets(heat, pos, off, weight)
 
 
