@@ -4,6 +4,13 @@ plus wall time per stage and render counts. Writes ``benchmarks/results/calib.md
 
 Full protocol: ``python benchmarks/calib.py --seeds 0,1,2 --videos 5 --frames 1000 --stride 5``.
 On the shared 2-core machine a reduced run is what fits; the results file records the exact command.
+
+Only video 0 is rendered (images + masks); videos 1.. are evaluation-only twin videos
+(``write_twin(..., images=[0])``: the same labels, kinematics and truth as rendered ones, grey frames),
+since the protocol reads only labels and kinematics from them (``--render-eval-videos`` renders them).
+``--variants '{"name": {CalibConfig overrides}}'`` adds calibrations with other settings (e.g. the
+previous initialisation) beside ``--methods``. Per calibration the load average (1 min, before and
+after) and the process CPU time are recorded next to the wall time.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import argparse
 import datetime as dt
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -28,27 +36,40 @@ KEYS = ("tip_2d_px_mean", "tip_2d_px_median", "tip_2d_mm_mean", "tip_3d_mm_mean"
         "tip_3d_true_mm_mean")
 
 
-def run_seed(seed: int, args, work: Path, cfg_over: dict) -> dict:
-    root = work / f"twin_seed{seed}_{args.frames}f_{args.fps:g}fps"
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dict:
+    tag = "" if args.render_eval_videos else "_ev"
+    root = work / f"twin_seed{seed}_{args.frames}f_{args.fps:g}fps{tag}"
+    synth_s = 0.0
     if not (root / f"{args.videos - 1:06d}" / "ground_truth.json").is_file():
+        t0 = time.perf_counter()
         write_twin(root, videos=range(args.videos), frames=args.frames, size=(640, 512), seed=seed,
-                   noise="realistic", fps=args.fps)
+                   noise="realistic", fps=args.fps, images=True if args.render_eval_videos else [0])
+        synth_s = time.perf_counter() - t0
     frames = f"0:{args.frames}:{args.stride}"
     cals, timing = {}, {}
-    for method in args.methods.split(","):
-        t0 = time.perf_counter()
-        cfg = CalibConfig(method=method, seed=seed, **cfg_over)
-        res = run_calibration(root, 0, work / f"seed{seed}_{method}", config=cfg, frames=frames, plots=False)
-        timing[method] = {"wall_s": time.perf_counter() - t0,
-                          "arms": {a: {"stages_s": r.timings, "renders": r.renders,
-                                       "frames": int(len(r.frames)), "used": int(r.used.sum()),
-                                       "inliers": int(r.fit.inliers.sum())}
-                                   for a, r in res.result.arms.items()},
-                          "failed": res.result.failed}
-        cals[method] = res.calibration
+    runs = {m: {"method": m} for m in args.methods.split(",") if m} | variants
+    for name, over in runs.items():
+        t0, c0, l0 = time.perf_counter(), _cpu_s(), os.getloadavg()[0]
+        cfg = CalibConfig(**{"seed": seed, **cfg_over, **over})
+        res = run_calibration(root, 0, work / f"seed{seed}_{name}", config=cfg, frames=frames, plots=False)
+        cal = json.loads(res.calibration.read_text())
+        timing[name] = {"wall_s": time.perf_counter() - t0, "cpu_s": _cpu_s() - c0,
+                        "load_1min": [l0, os.getloadavg()[0]],
+                        "arms": {a: {"stages_s": r.timings, "renders": r.renders,
+                                     "frames": int(len(r.frames)), "used": int(r.used.sum()),
+                                     "inliers": int(r.fit.inliers.sum()),
+                                     "insertion_mm": cal["arms"][a].get("init_insertion_correction_mm")}
+                                 for a, r in res.result.arms.items()},
+                        "failed": res.result.failed}
+        cals[name] = res.calibration
     evs = compare(root, cals, videos=list(range(1, args.videos)), out=work / f"seed{seed}_report", plots=False,
                   progress=False)
-    out = {"timing": timing, "methods": {}, "oracle": {}}
+    out = {"timing": timing, "methods": {}, "oracle": {}, "synth_s": synth_s}
     for name, ev in evs.items():
         m = ev.metrics
         out["methods"][name] = {arm: {**{k: m[arm]["overall"][k] for k in KEYS},
@@ -85,15 +106,21 @@ def table(per_seed: dict[int, dict]) -> list[str]:
 
 
 def timing_table(per_seed: dict[int, dict]) -> list[str]:
-    lines = ["| seed | method | arm | frames (used / inliers) | renders | stage seconds |", "|---" * 6 + "|"]
+    lines = ["| seed | method | arm | frames (used / inliers) | renders | stage seconds | insertion corr. mm | "
+             "calibration wall / CPU s, load (1 min) before-after |", "|---" * 8 + "|"]
     for s, r in sorted(per_seed.items()):
         for method, t in r["timing"].items():
+            run = (f"{t['wall_s']:.0f} / {t.get('cpu_s', float('nan')):.0f}, "
+                   f"{t.get('load_1min', [float('nan')] * 2)[0]:.1f}-{t.get('load_1min', [float('nan')] * 2)[1]:.1f}")
             for arm, a in t["arms"].items():
                 st = ", ".join(f"{k} {v:.0f}" for k, v in a["stages_s"].items() if v >= 0.5) or "< 1 s"
+                ins = a.get("insertion_mm")
                 lines.append(f"| {s} | {method} | {arm} | {a['frames']} ({a['used']} / {a['inliers']}) | "
-                             f"{a['renders']} | {st} |")
+                             f"{a['renders']} | {st} | {'-' if ins is None else f'{ins:+.1f}'} | {run} |")
             for arm, why in t["failed"].items():
-                lines.append(f"| {s} | {method} | {arm} | failed: {why} | | |")
+                lines.append(f"| {s} | {method} | {arm} | failed: {why} | | | | |")
+        if r.get("synth_s"):
+            lines.append(f"| {s} | (twin writing) | | | | {r['synth_s']:.0f} | | |")
     return lines
 
 
@@ -105,16 +132,20 @@ def main() -> int:
     ap.add_argument("--stride", type=int, default=5)
     ap.add_argument("--fps", type=float, default=30.0, help="twin frame rate (motion is defined in seconds)")
     ap.add_argument("--methods", default="surgcalib,pnp-kabsch")
-    ap.add_argument("--config", default="{}", help="JSON CalibConfig overrides")
+    ap.add_argument("--config", default="{}", help="JSON CalibConfig overrides (every calibration)")
+    ap.add_argument("--variants", default="{}", help="JSON {name: CalibConfig overrides}: extra calibrations")
+    ap.add_argument("--render-eval-videos", action="store_true",
+                    help="render videos 1.. too (default: evaluation-only twin videos, no images)")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "calib.md")
     args = ap.parse_args()
     cfg_over = json.loads(args.config)
+    variants = json.loads(args.variants)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_calib_"))
     per_seed = {}
     t0 = time.perf_counter()
     for s in (int(v) for v in args.seeds.split(",")):
-        per_seed[s] = run_seed(s, args, work, cfg_over)
+        per_seed[s] = run_seed(s, args, work, cfg_over, variants)
     wall = time.perf_counter() - t0
     cmd = "python benchmarks/calib.py " + " ".join(sys.argv[1:])
     text = ["# Calibration benchmark (issue 7)", "",
@@ -122,9 +153,11 @@ def main() -> int:
             f"upper bounds); date {dt.date.today().isoformat()}",
             f"- Twin: {args.videos} videos x {args.frames} frames at 640x512, realistic kinematic error; "
             f"calibrate on video 0 (every {args.stride}th frame), evaluate on videos 1-{args.videos - 1}; "
-            f"seeds {args.seeds}; config overrides {cfg_over or 'none'}",
-            "- Keypoints: the twin's labels of video 0; masks: the twin's masks_left.",
-            f"- Total wall time {wall / 60:.1f} min", "",
+            f"seeds {args.seeds}; config overrides {cfg_over or 'none'}; variants {variants or 'none'}",
+            "- Keypoints: the twin's labels of video 0; masks: the twin's masks_left. Evaluation videos: "
+            + ("rendered" if args.render_eval_videos else "evaluation-only (labels, kinematics, truth; no images)"),
+            f"- Total wall time {wall / 60:.1f} min, CPU {_cpu_s() / 60:.1f} min; load (1/5/15 min) at the end "
+            f"{' / '.join(f'{v:.1f}' for v in os.getloadavg())}; {os.cpu_count()} cores", "",
             "## Accuracy (mean ± std over seeds; evaluation videos pooled per seed)", ""] + table(per_seed)
     text += ["", "## Time per stage", ""] + timing_table(per_seed)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -527,15 +527,17 @@ def corrected_kinematics(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarra
 def fit_hand_eye_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray,
                            candidates: np.ndarray | None = None, mad_k: float = 3.0,
                            prior_mm: float = 10.0, point_mm: float = 1.0, max_mm: float = 30.0,
-                           context: str = "hand-eye") -> tuple[HandEyeFit, float]:
+                           min_frames: int = 10, context: str = "hand-eye") -> tuple[HandEyeFit, float]:
     """Rigid ``T`` and a constant insertion correction ``d`` with ``p_cam ≈ T · (p_base + d · u)``.
 
     A constant insertion error is not rigid (a spherical warp about the RCM): a rigid fit alone
     leaves it in the poses it predicts. ``d`` minimises the Kabsch cost of the corrected points over
-    the inliers of the uncorrected robust fit, ``Σ‖T(p + d u) − c‖² / point_mm² + d² / prior_mm²``
-    (bounded 1-D search within ``±max_mm``; the prior keeps ``d`` near 0 when the shaft directions
-    barely change, where ``d`` and a translation cannot be told apart); the returned fit is the robust
-    :func:`~surgcalib.calib.handeye.fit_hand_eye` of the corrected points.
+    the inliers of the uncorrected robust fit, ``Σ‖T(p + d u) − c‖² / σ² + d² / prior_mm²`` with
+    ``σ = max(point_mm, RMS of the uncorrected fit)`` (bounded 1-D search within ``±max_mm``; the prior
+    keeps ``d`` near 0 when the shaft directions barely change, where ``d`` and a translation cannot be
+    told apart); the returned fit is the robust :func:`~surgcalib.calib.handeye.fit_hand_eye` of the
+    corrected points. ``d`` is 0 (the plain rigid fit) with fewer than ``min_frames`` inliers or
+    when the search ends at its bound (no well-determined minimum).
 
     Args:
         p_base: ``[N, 3]`` reported jaw pivots; ``u``: ``[N, 3]`` their derivative w.r.t. q3
@@ -550,16 +552,21 @@ def fit_hand_eye_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray,
     p_cam = np.asarray(p_cam, dtype=np.float64)
     fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, mad_k=mad_k, context=context)
     inl = fit0.inliers
+    if int(inl.sum()) < min_frames:
+        return fit0, 0.0
+    sigma = max(point_mm * 1e-3, fit0.rms)
 
     def cost(d: float) -> float:
         src = p_base[inl] + d * u[inl]
         T = _fit_rigid(src, p_cam[inl])
         r = src @ T[:3, :3].T + T[:3, 3] - p_cam[inl]
-        return float((r ** 2).sum() / (point_mm * 1e-3) ** 2 + d ** 2 / (prior_mm * 1e-3) ** 2)
+        return float((r ** 2).sum() / sigma ** 2 + d ** 2 / (prior_mm * 1e-3) ** 2)
 
     res = minimize_scalar(cost, bounds=(-max_mm * 1e-3, max_mm * 1e-3), method="bounded",
                           options={"xatol": 1e-6})
     d = float(res.x)
+    if abs(d) > 0.98 * max_mm * 1e-3:
+        return fit0, 0.0
     fit = fit_hand_eye(p_base + d * u, p_cam, candidates=candidates, mad_k=mad_k, context=context)
     return fit, d
 
