@@ -67,32 +67,35 @@ def build_scene(n: int, width: int, height: int, seed: int = 0):
                 axis=R_place[:, 0], camera=cam)
 
 
-def posed(sc, params):
-    """Apply joint-like rotations (about ``axis`` through ``pivot``) to parts 1-3, then a 6-DoF pose."""
+def part_transforms(sc, params):
+    """``T [B, 4, 4, 4]`` per part from ``params [B, 9]``: the 6-DoF pose (translation, rotation vector
+    about ``pivot``) and, for parts 1-3, a joint-like rotation about ``axis`` through ``pivot`` first."""
     import roma
     import torch
 
-    means, quats = sc["means"], sc["quats"]
-    new_means, new_quats = [], []
-    for part in range(4):
-        sel = sc["parts"] == part
-        m, q = means[sel], quats[sel]
-        if part > 0:
-            qj = roma.rotvec_to_unitquat(sc["axis"] * params[5 + part])
-            Rj = roma.unitquat_to_rotmat(qj)
-            m = (m - sc["pivot"]) @ Rj.T + sc["pivot"]
-            q = roma.quat_product(qj.expand_as(q), q)
-        new_means.append(m)
-        new_quats.append(q)
-    order = torch.cat([torch.nonzero(sc["parts"] == p)[:, 0] for p in range(4)])
-    inv = torch.empty_like(order)
-    inv[order] = torch.arange(order.numel())
-    means, quats = torch.cat(new_means)[inv], torch.cat(new_quats)[inv]
-    qp = roma.rotvec_to_unitquat(params[3:6])
-    c = sc["pivot"]
-    means = (means - c) @ roma.unitquat_to_rotmat(qp).T + c + params[:3]
-    quats = roma.quat_product(qp.expand_as(quats), quats)
-    return means, quats
+    B = params.shape[0]
+    c = sc["pivot"].to(params.dtype)
+    Rp = roma.rotvec_to_rotmat(params[:, 3:6])  # [B, 3, 3]
+    t0 = c + params[:, :3] - Rp @ c
+    Rs, ts = [Rp], [t0]
+    for part in range(1, 4):
+        Rj = roma.rotvec_to_rotmat(sc["axis"].to(params.dtype) * params[:, 5 + part, None])
+        Rs.append(Rp @ Rj)
+        ts.append((Rp @ (c - Rj @ c).unsqueeze(-1)).squeeze(-1) + t0)
+    T = torch.zeros(B, 4, 4, 4, dtype=params.dtype)
+    T[:, :, :3, :3] = torch.stack(Rs, 1)
+    T[:, :, :3, 3] = torch.stack(ts, 1)
+    T[:, :, 3, 3] = 1.0
+    return T
+
+
+def posed(sc, params, backend="numba"):
+    """Gaussians posed by :func:`part_transforms` (``params [B, 9]`` -> ``[B, N, 3]``, ``[B, N, 4]``),
+    as the calibration poses its model (one rigid transform per part)."""
+    from surgcalib.render.pose import pose_by_parts, pose_by_parts_torch
+
+    fn = pose_by_parts_torch if backend == "torch" else pose_by_parts
+    return fn(part_transforms(sc, params), sc["means"], sc["quats"], sc["parts"])
 
 
 def child(cfg: dict) -> dict:
@@ -107,14 +110,17 @@ def child(cfg: dict) -> dict:
     sc = build_scene(cfg["n"], cfg["width"], cfg["height"])
     full = cfg["mode"] == "full"
 
+    B = cfg.get("batch", 1)
+    offsets = torch.linspace(-1.0, 1.0, B)[:, None] * torch.tensor([2e-4, 1e-4, -2e-4, 2e-3, 1e-3, -1e-3, 0.01, 0.02, -0.02])
+
     def render(params):
-        m, q = posed(sc, params)
+        m, q = posed(sc, params, cfg["backend"])
         return rasterize(m, q, sc["scales"], sc["opac"], sc["colors"] if full else None, sc["camera"],
                          labels=sc["parts"], n_labels=4, backend=cfg["backend"], mode=cfg["mode"])
 
     with torch.no_grad():
-        target = render(torch.tensor([0.001, -0.001, 0.002, 0.02, -0.01, 0.01, 0.1, 0.2, -0.2]))
-    params0 = torch.zeros(9)
+        target = render(torch.tensor([0.001, -0.001, 0.002, 0.02, -0.01, 0.01, 0.1, 0.2, -0.2]) + offsets)
+    params0 = offsets.clone()
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     times, cpu = [], []
     for i in range(cfg["warmup"] + cfg["runs"]):
@@ -131,7 +137,7 @@ def child(cfg: dict) -> dict:
             times.append(dt * 1e3)
             cpu.append((time.process_time() - c0) * 1e3)
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return dict(cfg, ms_median=statistics.median(times), ms_min=min(times), cpu_ms=statistics.median(cpu),
+    return dict(cfg, batch=B, ms_median=statistics.median(times), ms_min=min(times), cpu_ms=statistics.median(cpu),
                 load=os.getloadavg()[0], coverage=float((target.alpha > 0.5).float().mean()),
                 peak_rss_mb=rss1 / 1024, render_rss_mb=(rss1 - rss0) / 1024, grad_norm=float(p.grad.norm()))
 
@@ -151,11 +157,12 @@ def machine() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backends", default="numba,torch", help="comma list; gsplat is added when importable with CUDA")
-    ap.add_argument("--modes", default="full,silhouette")
+    ap.add_argument("--modes", default="full,silhouette,alpha")
     ap.add_argument("--sizes", default="320x256,640x512")
     ap.add_argument("--counts", default="5000,20000,50000")
     ap.add_argument("--runs", type=int, default=11)
     ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=1, help="frames rendered per step (the calibration uses 8)")
     ap.add_argument("--threads", type=int, default=2, help="numba threads (and torch's for the torch backend)")
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="torch threads with the numba backend (its tensors are small; 1 avoids two spinning pools)")
@@ -180,7 +187,7 @@ def main() -> None:
     except ImportError:
         pass
     cfgs = [
-        dict(backend=b, mode=m, width=int(s.split("x")[0]), height=int(s.split("x")[1]), n=int(n), threads=args.threads,
+        dict(backend=b, mode=m, batch=args.batch, width=int(s.split("x")[0]), height=int(s.split("x")[1]), n=int(n), threads=args.threads,
              torch_threads=args.threads if b == "torch" else args.torch_threads,
              runs=args.torch_runs if b == "torch" else args.runs, warmup=0 if b == "torch" else args.warmup)
         for s in args.sizes.split(",") for n in args.counts.split(",") for b in backends for m in args.modes.split(",")

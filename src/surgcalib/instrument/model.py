@@ -17,7 +17,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
-import roma
 import torch
 from torch import Tensor
 
@@ -212,16 +211,12 @@ class InstrumentModel:
         Returns:
             :class:`PosedGaussians` with ``[B, N, ...]`` tensors (no B when the input had none).
         """
+        from surgcalib.render.pose import pose_by_parts
+
         T, unbatched = self._check_parts(T_cam_parts)
         T = T.to(dtype=self.dtype)
-        R = T[..., :3, :3]  # [B, P, 3, 3]
-        t = T[..., :3, 3]  # [B, P, 3]
-        # Per-part quaternions, then gather per Gaussian: 4 conversions instead of N.
-        q_part = roma.rotmat_to_unitquat(R)  # [B, P, 4]
-        idx = self.part_index
-        R_g = R[:, idx]  # [B, N, 3, 3]
-        means = (R_g @ self.means.unsqueeze(-1)).squeeze(-1) + t[:, idx]
-        quats = roma.quat_product(q_part[:, idx], self.quats.expand(T.shape[0], -1, -1))
+        # Per-part quaternions, then per Gaussian (numba on the CPU, torch otherwise; same maths).
+        means, quats = pose_by_parts(T, self.means, self.quats, self.part_index)
         if unbatched:
             return PosedGaussians(means[0], quats[0])
         return PosedGaussians(means, quats)

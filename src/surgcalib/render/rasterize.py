@@ -67,7 +67,7 @@ def rasterize(
     labels: Tensor | None = None,
     n_labels: int | None = None,
     backend: Literal["auto", "torch", "numba", "gsplat"] = "auto",
-    mode: Literal["full", "silhouette"] = "full",
+    mode: Literal["full", "silhouette", "alpha"] = "full",
     alpha_min: float = ALPHA_MIN,
     transmittance_min: float = TRANSMITTANCE_MIN,
 ) -> RenderOutput:
@@ -88,11 +88,15 @@ def rasterize(
         n_labels: number of label channels L (default ``labels.max() + 1``).
         backend: "auto" (gsplat on CUDA if installed, else numba on the CPU), "torch" (the
             reference), "numba" or "gsplat".
-        mode: "full" (rgb, alpha, depth, labels) or "silhouette" (alpha and labels only; cheaper).
+        mode: "full" (rgb, alpha, depth, labels), "silhouette" (alpha and labels only; cheaper) or
+            "alpha" (alpha only, order-free: no depth sort, no transmittance stop, labels and colours
+            ignored; equal to "silhouette" with ``transmittance_min=0``, see :mod:`.rules`; the
+            cheapest, for a silhouette loss). gsplat cannot drop its compiled-in stop: there "alpha"
+            renders its silhouette.
         alpha_min: per-pixel alpha cut-off and extent; 0 disables the cut-off (every Gaussian
             covers the whole frame; for exact finite-difference checks).
         transmittance_min: a pixel stops before the Gaussian that would bring its transmittance to
-            this or below; 0 disables the early stop.
+            this or below; 0 disables the early stop (mode "alpha" has none; ignored there).
 
     Returns:
         :class:`RenderOutput` with ``[B, H, W, ...]`` images, or ``[H, W, ...]`` if ``means`` had no
@@ -108,8 +112,8 @@ def rasterize(
         >>> out.alpha.shape
         torch.Size([48, 64])
     """
-    if mode not in ("full", "silhouette"):
-        raise SurgcalibError(f"rasterize: mode must be 'full' or 'silhouette', got {mode!r}")
+    if mode not in ("full", "silhouette", "alpha"):
+        raise SurgcalibError(f"rasterize: mode must be 'full', 'silhouette' or 'alpha', got {mode!r}")
     if not (0.0 <= alpha_min < 1.0) or not (0.0 <= transmittance_min < 1.0):
         raise SurgcalibError(f"rasterize: alpha_min and transmittance_min must be in [0, 1), got "
                              f"{alpha_min}, {transmittance_min}")
@@ -152,6 +156,12 @@ def rasterize(
 
     name = pick_backend(backend, dev)
     full = mode == "full"
+    if mode == "alpha":
+        labels, n_lab, colors = None, 0, None
+        if name != "gsplat":
+            alpha = _order_free_alpha(name, means, quats, scales, opacities, K, W, H, camera, alpha_min)
+            out = RenderOutput(None, alpha, None, None, name)
+            return RenderOutput(None, alpha[0], None, None, name) if unbatched else out
     cols = colors if full else None
     if name == "gsplat":
         from surgcalib.render.gsplat_backend import rasterize_gsplat
@@ -183,6 +193,23 @@ def rasterize(
     if unbatched:
         out = RenderOutput(*(None if x is None else x[0] for x in out[:4]), name)
     return out
+
+
+def _order_free_alpha(name, means, quats, scales, opacities, K, W, H, camera, alpha_min) -> Tensor:
+    """``mode="alpha"`` on the CPU backends: ``1 - prod_i (1 - alpha_i)``, no sort, no stop."""
+    if name == "numba":
+        from surgcalib.render.numba_alpha import rasterize_alpha_numba
+        from surgcalib.render.numba_projection import project_gaussians_numba
+
+        proj = project_gaussians_numba(means, quats, scales, opacities, K, W, H, camera.near, camera.far, alpha_min)
+        return rasterize_alpha_numba(proj, opacities, W, H, alpha_min)
+    from surgcalib.render.torch_backend import rasterize_torch
+
+    proj = project_gaussians(means, quats, scales, opacities, K, W, H, camera.near, camera.far, alpha_min)
+    B, N = proj.depths.shape
+    # sum_i alpha_i T_i = 1 - prod_i (1 - alpha_i) whatever the order when nothing stops
+    _, alpha = rasterize_torch(proj, opacities, proj.depths.new_zeros(B, N, 0), W, H, alpha_min, 0.0)
+    return alpha
 
 
 def _torch_composite(proj, opacities, colors, labels, n_lab, W, H, alpha_min, transmittance_min, do_depth):

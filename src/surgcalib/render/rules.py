@@ -10,6 +10,13 @@
 - Front-to-back compositing in increasing camera z of the centres, weight ``w_i = alpha_i T_i`` with
   ``T_i = prod_{j<i} (1 - alpha_j)``; the Gaussian that would bring the transmittance to
   ``transmittance_min`` or below is not composited and the pixel stops there.
+- Order-free alpha (``mode="alpha"``): ``alpha = 1 - prod_i (1 - alpha_i)`` over every Gaussian
+  passing the cut-offs above, with no transmittance stop (equal to the front-to-back alpha with
+  ``transmittance_min = 0``); the product is floored at ``TRANSMITTANCE_FLOOR``. With the stop, the
+  ordered alpha is ``1 - T_stop`` where ``T_stop (1 - alpha_next) <= transmittance_min``, so the two
+  differ only at pixels whose transmittance reaches ``transmittance_min``, by at most
+  ``T_stop <= transmittance_min / (1 - alpha_next)`` (< 0.1 with ``ALPHA_MAX`` 0.999, < 2e-3 when no
+  Gaussian exceeds alpha 0.95).
 - Extent: a Gaussian is binned to the pixels of the bounding box of the ellipse on which its alpha
   equals ``alpha_min``: half-widths ``t sqrt(Sigma2d_xx)``, ``t sqrt(Sigma2d_yy)`` with
   ``t = sqrt(2 min(ln(opacity / alpha_min), SIGMA_MAX))``. This only culls work: outside it alpha < alpha_min.
@@ -36,3 +43,7 @@ SIGMA_MAX = 40.0
 
 FOV_MARGIN = 0.3
 """The Jacobian is evaluated at the mean clamped to this many half-fields of view outside the frame."""
+
+TRANSMITTANCE_FLOOR = 1e-30
+"""Order-free alpha: the transmittance product is floored here (keeps float32 out of denormals;
+``1 - T`` is 1 at float precision either way)."""
