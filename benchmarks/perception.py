@@ -86,8 +86,9 @@ def _md(args, cfg, info, ev, cmd) -> str:
          f"- Test data (never seen in training, another twin seed): `{args.test_root}` videos "
          f"{parse_videos(args.test_videos)}, {ev['frames']} frames at the raw 640x512",
          f"- Training: {info.get('epochs_done')}/{cfg.epochs} epochs, wall time "
-         f"**{info.get('train_wall_time_s', float('nan')) / 60:.1f} min**; input {cfg.model.input_size}, "
-         f"batch {cfg.batch_size}, lr {cfg.lr}",
+         f"**{info.get('train_wall_time_s', float('nan')) / 60:.1f} min** (process CPU time "
+         f"{info.get('train_cpu_time_s', float('nan')) / 60:.1f} min); input {cfg.model.input_size}, "
+         f"batch {cfg.batch_size}, lr {cfg.lr}, {cfg.threads} torch thread(s)",
          f"- Detector speed: **{ev['frames_per_s']:.2f} frames/s** (decode + resize + network + post-processing, "
          f"batch 4, CPU, {ev['threads']} threads)",
          f"- Confidence threshold {args.threshold} (below -> null, counted as a miss)", "",

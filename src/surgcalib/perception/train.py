@@ -38,7 +38,7 @@ class PerceptionTrainConfig:
     """Network architecture and input size."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Augmentation strengths."""
-    epochs: int = 12
+    epochs: int = 6
     """Passes over the training frames."""
     batch_size: int = 8
     """Frames per optimiser step."""
@@ -54,10 +54,11 @@ class PerceptionTrainConfig:
     """Std of the target Gaussians, in heatmap cells."""
     loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
-    frame_step: int = 4
-    """Use every ``frame_step``-th frame of each training video (at 30 fps neighbours are near-duplicates)."""
-    max_frames_per_video: int | None = None
-    """Cap on frames per video (evenly spread); None = no cap."""
+    frame_step: int = 1
+    """Use every ``frame_step``-th frame of each training video (before the ``max_frames_per_video`` cap)."""
+    max_frames_per_video: int | None = 150
+    """Cap on frames per video, evenly spread over the video (at 30 fps neighbours are near-duplicates:
+    150 of a 1000-frame SurgPose video are every ~7th frame); None = no cap."""
     seed: int = 0
     """Seed of initialisation, sample order and augmentation."""
     threads: int = 2
@@ -189,7 +190,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     total = steps_per_epoch * config.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, total))
     history: list[dict[str, float]] = []
-    epoch0, elapsed = 0, 0.0
+    epoch0, elapsed, cpu = 0, 0.0, 0.0
     if resume:
         if not ckpt_path.is_file():
             raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
@@ -203,6 +204,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         rng.bit_generator.state = ck["numpy_rng"]
         torch.set_rng_state(ck["torch_rng"])
         epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
+        cpu = float(ck.get("cpu_time_s", 0.0))
     info_base = {"config": config.to_dict(), "data": data_info or {}, "n_frames": len(frames),
                  "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
                  "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
@@ -212,7 +214,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     for epoch in range(epoch0, last_epoch):
         if time_limit_s is not None and t_call >= time_limit_s and epoch > epoch0:
             break  # at least one epoch per call
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model.train()
         order = rng.permutation(len(frames))
         sums = {"loss": 0.0, "heat": 0.0, "offset": 0.0, "ce": 0.0, "dice": 0.0}
@@ -232,21 +234,25 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
             bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.3f}")
         dt = time.perf_counter() - t0
         elapsed += dt
+        cpu += time.process_time() - c0
         t_call += dt
         history.append({"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
-                        "lr": float(sched.get_last_lr()[0]), "wall_time_s": elapsed})
+                        "lr": float(sched.get_last_lr()[0]), "wall_time_s": elapsed,
+                        "cpu_time_s": cpu})
         done = epoch + 1 == config.epochs
         stopping = epoch + 1 == last_epoch or (time_limit_s is not None and t_call >= time_limit_s)
         if not (done or stopping or (epoch + 1) % max(1, config.checkpoint_every) == 0):
             continue
         save_model(out, model, {**info_base, "epochs_done": epoch + 1, "complete": done,
-                                "train_wall_time_s": elapsed, "history": history,
+                                "train_wall_time_s": elapsed, "train_cpu_time_s": cpu,
+                                "history": history,
                                 "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
         with atomic_path(ckpt_path) as tmp:
             torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
                         "model": model.state_dict(), "optimizer": opt.state_dict(),
                         "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
-                        "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "history": history}, tmp)
+                        "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "cpu_time_s": cpu,
+                        "history": history}, tmp)
     return TrainResult(out, ckpt_path, len(history), elapsed, history)
 
 
