@@ -75,16 +75,15 @@ def part_transforms(sc, params):
 
     B = params.shape[0]
     c = sc["pivot"].to(params.dtype)
-    Rp = roma.rotvec_to_rotmat(params[:, 3:6])  # [B, 3, 3]
-    t0 = c + params[:, :3] - Rp @ c
-    Rs, ts = [Rp], [t0]
-    for part in range(1, 4):
-        Rj = roma.rotvec_to_rotmat(sc["axis"].to(params.dtype) * params[:, 5 + part, None])
-        Rs.append(Rp @ Rj)
-        ts.append((Rp @ (c - Rj @ c).unsqueeze(-1)).squeeze(-1) + t0)
+    rv = torch.cat([params[:, None, 3:6], sc["axis"].to(params.dtype) * params[:, 6:9, None]], 1)  # [B, 4, 3]
+    Rv = roma.rotvec_to_rotmat(rv)  # pose, then the 3 joints (one batched call)
+    Rp, Rj = Rv[:, :1], Rv[:, 1:]
+    R = torch.cat([Rp, Rp @ Rj], 1)  # [B, 4, 3, 3]
+    t0 = c + params[:, :3] - (Rp[:, 0] @ c[:, None])[..., 0]  # [B, 3]
+    tj = (Rp @ (c - (Rj @ c[:, None])[..., 0])[..., None])[..., 0] + t0[:, None]  # [B, 3, 3]
     T = torch.zeros(B, 4, 4, 4, dtype=params.dtype)
-    T[:, :, :3, :3] = torch.stack(Rs, 1)
-    T[:, :, :3, 3] = torch.stack(ts, 1)
+    T[:, :, :3, :3] = R
+    T[:, :, :3, 3] = torch.cat([t0[:, None], tj], 1)
     T[:, :, 3, 3] = 1.0
     return T
 

@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from surgcalib.render.numba_kernels import _exp_coefs, _exp_neg, _jit
+from surgcalib.render.numba_kernels import _FASTMATH, _jit
+from surgcalib.render.numba_math import exp_neg
 from surgcalib.render.projection import Projected
 from surgcalib.render.rules import ALPHA_MAX, TRANSMITTANCE_FLOOR
 
@@ -36,115 +37,164 @@ def make_alpha_consts(dtype, alpha_min: float) -> np.ndarray:
 
 
 LANES = 16
-"""Columns per vector window: each Gaussian row is covered by windows of this many pixels (the
-images are padded by as much), a fixed trip count that compiles to a few SIMD instructions."""
+"""Columns per vector window: each Gaussian row's span is covered by windows of this many pixels
+(the images are padded by as much), a fixed trip count that compiles to one or two SIMD vectors."""
+
+
+def _leaf(fn):
+    """A serial kernel piece called from a parallel loop, compiled on its own (``inline="never"``)."""
+    return numba.njit(inline="never", fastmath=_FASTMATH, cache=True, error_model="numpy")(fn)
+
+
+@_jit(parallel=False)
+def bin_bands(bbox, visible, n_per_item, n_items, n_bands, band):  # pragma: no cover - compiled
+    """Per (item, band of rows) lists of the visible Gaussians whose box meets the band, each in
+    Gaussian index order: ``(starts [n_items * n_bands + 1], ids [M])``."""
+    starts = np.zeros(n_items * n_bands + 1, np.int64)
+    for g in range(bbox.shape[0]):
+        if visible[g]:
+            base = (g // n_per_item) * n_bands
+            for k in range(bbox[g, 2] // band, bbox[g, 3] // band + 1):
+                starts[base + k + 1] += 1
+    for k in range(n_items * n_bands):
+        starts[k + 1] += starts[k]
+    fill = starts[:-1].copy()
+    ids = np.empty(starts[-1], np.int64)
+    for g in range(bbox.shape[0]):
+        if visible[g]:
+            base = (g // n_per_item) * n_bands
+            for k in range(bbox[g, 2] // band, bbox[g, 3] // band + 1):
+                ids[fill[base + k]] = g
+                fill[base + k] += 1
+    return starts, ids
+
+
+@_leaf
+def _fwd_band(job, means2d, conics, opac, log_thr, bbox, starts, ids, consts, band, T, Tf):  # pragma: no cover
+    """One (item, band of rows) of :func:`alpha_forward` (compiled on its own: inside the parallel
+    loop's body LLVM vectorises the pixel loop ~2x worse, measured)."""
+    half, one, zero, amax, amin, floor = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
+    n_items, height, width_p = T.shape
+    n_bands = (height + band - 1) // band
+    b = job // n_bands
+    r0 = (job % n_bands) * band
+    r1 = min(r0 + band, height) - 1
+    for y in range(r0, r1 + 1):
+        for x in range(width_p):
+            T[b, y, x] = one
+    for k in range(starts[job], starts[job + 1]):
+        g = ids[k]
+        y0, y1 = max(bbox[g, 2], r0), min(bbox[g, 3], r1)
+        u0, u1 = bbox[g, 0], bbox[g, 1]
+        mx, my = means2d[g, 0], means2d[g, 1]
+        ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
+        o, thr = opac[g], log_thr[g]
+        for y in range(y0, y1 + 1):
+            dy = consts.dtype.type(y) - my
+            qy = half * cc * dy * dy
+            by = cb * dy
+            for w0 in range(u0, u1 + 1, LANES):
+                dx0 = consts.dtype.type(w0) - mx
+                n_in = consts.dtype.type(u1 - w0)  # lanes 0 .. n_in are in the box
+                base = np.uint64((b * height + y) * width_p + w0)
+                for j in range(LANES):
+                    fj = consts.dtype.type(j)
+                    dx = dx0 + fj
+                    sig = half * ca * dx * dx + by * dx + qy
+                    al = min(amax, o * exp_neg(sig))
+                    ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (fj <= n_in)
+                    p = base + np.uint64(j)
+                    # unconditional store (a masked one stalls the next Gaussian's load of it)
+                    Tf[p] = max(Tf[p] * (one - al if ok else one), floor)
 
 
 @_jit(parallel=True)
-def alpha_forward(means2d, conics, opac, log_thr, bbox, visible, consts, n_per_item, band, T):  # pragma: no cover
+def alpha_forward(means2d, conics, opac, log_thr, bbox, starts, ids, consts, band, T):  # pragma: no cover
     """Final transmittance ``T [B, H, W + pad]`` (overwritten; columns from W on are padding) of
-    ``G = B * N`` projected Gaussians: one (item, band of rows) per parallel iteration."""
-    half, one, zero, amax, amin, floor = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
-    cf = _exp_coefs(one)
-    n_items, height, width_p = T.shape
+    projected Gaussians binned by :func:`bin_bands`: one (item, band of rows) per parallel iteration."""
+    n_items, height = T.shape[0], T.shape[1]
     n_bands = (height + band - 1) // band
     Tf = T.reshape(-1)  # flat, indexed unsigned: no negative-index wraparound, so the lanes vectorise
     for job in numba.prange(n_items * n_bands):
-        b = job // n_bands
-        r0 = (job % n_bands) * band
-        r1 = min(r0 + band, height) - 1
-        for y in range(r0, r1 + 1):
-            for x in range(width_p):
-                T[b, y, x] = one
-        for n in range(n_per_item):
-            g = b * n_per_item + n
-            if not visible[g]:
-                continue
-            y0, y1 = max(bbox[g, 2], r0), min(bbox[g, 3], r1)
-            if y0 > y1:
-                continue
-            u0, u1 = bbox[g, 0], bbox[g, 1]
-            mx, my = means2d[g, 0], means2d[g, 1]
-            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
-            o, thr = opac[g], log_thr[g]
-            for y in range(y0, y1 + 1):
-                dy = consts.dtype.type(y) - my
-                qy = half * cc * dy * dy
-                by = cb * dy
-                for w0 in range(u0, u1 + 1, LANES):
-                    dx0 = consts.dtype.type(w0) - mx
-                    n_in = consts.dtype.type(u1 - w0)  # lanes 0 .. n_in are in the box
-                    base = np.uint64((b * height + y) * width_p + w0)
-                    for j in range(LANES):
-                        fj = consts.dtype.type(j)
-                        dx = dx0 + fj
-                        sig = half * ca * dx * dx + by * dx + qy
-                        al = min(amax, o * _exp_neg(sig, one, cf))
-                        ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (fj <= n_in)
-                        p = base + np.uint64(j)
-                        Tf[p] = max(Tf[p] * (one - al), floor) if ok else Tf[p]
+        _fwd_band(job, means2d, conics, opac, log_thr, bbox, starts, ids, consts, band, T, Tf)
+
+
+@_leaf
+def _bwd_gauss(g, b, means2d, conics, opac, log_thr, bbox, consts, Qf, height, width_p):  # pragma: no cover
+    """Gaussian g's gradient sums (mean x, y, conic a, b, c, opacity) over its box.
+
+    Per row (``dy`` fixed) only ``sum d_sigma``, ``sum d_sigma dx``, ``sum d_sigma dx^2`` and
+    ``sum d_alpha G`` run over the pixels; the row's terms follow from them (measured ~1.7x faster
+    than six per-pixel sums).
+    """
+    half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
+    u0, u1 = bbox[g, 0], bbox[g, 1]
+    mx, my = means2d[g, 0], means2d[g, 1]
+    ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
+    o, thr = opac[g], log_thr[g]
+    s_mx = zero
+    s_my = zero
+    s_a = zero
+    s_b = zero
+    s_c = zero
+    s_o = zero
+    for y in range(bbox[g, 2], bbox[g, 3] + 1):
+        dy = consts.dtype.type(y) - my
+        qy = half * cc * dy * dy
+        by = cb * dy
+        r0 = zero
+        r1 = zero
+        r2 = zero
+        r3 = zero
+        for w0 in range(u0, u1 + 1, LANES):
+            dx0 = consts.dtype.type(w0) - mx
+            n_in = consts.dtype.type(u1 - w0)
+            base = np.uint64((b * height + y) * width_p + w0)
+            for j in range(LANES):
+                fj = consts.dtype.type(j)
+                dx = dx0 + fj
+                sig = half * ca * dx * dx + by * dx + qy
+                G = exp_neg(sig)
+                raw = o * G
+                al = min(amax, raw)
+                ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (raw < amax) & (fj <= n_in)
+                d_al = Qf[base + np.uint64(j)] / (one - al) if ok else zero
+                d_sig = -d_al * al
+                r0 += d_sig
+                r1 += d_sig * dx
+                r2 += d_sig * dx * dx
+                r3 += d_al * G
+        # sigma = 0.5 (a dx^2 + c dy^2) + b dx dy; d sigma / d mean = -(a dx + b dy, b dx + c dy)
+        s_mx -= ca * r1 + cb * dy * r0
+        s_my -= cb * r1 + cc * dy * r0
+        s_a += half * r2
+        s_b += dy * r1
+        s_c += half * dy * dy * r0
+        s_o += r3
+    return s_mx, s_my, s_a, s_b, s_c, s_o
 
 
 @_jit(parallel=True)
 def alpha_backward(means2d, conics, opac, log_thr, bbox, visible, consts, n_per_item, Q,
                    g_mean, g_conic, g_opac):  # pragma: no cover - compiled
     """Per-Gaussian gradients (``g_*``, overwritten) from ``Q [B, H, W + pad] = dL/dalpha * T``
-    (zero in the padding): one Gaussian per parallel iteration."""
-    half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
-    cf = _exp_coefs(one)
+    (zero in the padding): chunks of Gaussians in parallel, each writing its own rows."""
+    zero = consts[2]
     height, width_p = Q.shape[1], Q.shape[2]
     Qf = Q.reshape(-1)
-    for g in numba.prange(means2d.shape[0]):
-        acc = np.zeros((6, LANES), consts.dtype)  # per-lane sums: no horizontal reduction per window
-        if visible[g]:
-            b = g // n_per_item
-            u0, u1 = bbox[g, 0], bbox[g, 1]
-            mx, my = means2d[g, 0], means2d[g, 1]
-            ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
-            o, thr = opac[g], log_thr[g]
-            for y in range(bbox[g, 2], bbox[g, 3] + 1):
-                dy = consts.dtype.type(y) - my
-                qy = half * cc * dy * dy
-                by = cb * dy
-                for w0 in range(u0, u1 + 1, LANES):
-                    dx0 = consts.dtype.type(w0) - mx
-                    n_in = consts.dtype.type(u1 - w0)
-                    base = np.uint64((b * height + y) * width_p + w0)
-                    for j in range(LANES):
-                        fj = consts.dtype.type(j)
-                        dx = dx0 + fj
-                        sig = half * ca * dx * dx + by * dx + qy
-                        G = _exp_neg(sig, one, cf)
-                        raw = o * G
-                        al = min(amax, raw)
-                        ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (raw < amax) & (fj <= n_in)
-                        d_al = Qf[base + np.uint64(j)] / (one - al) if ok else zero
-                        d_sig = -d_al * al
-                        acc[0, j] -= d_sig * (ca * dx + cb * dy)
-                        acc[1, j] -= d_sig * (cb * dx + cc * dy)
-                        acc[2, j] += d_sig * half * dx * dx
-                        acc[3, j] += d_sig * dx * dy
-                        acc[4, j] += d_sig * half * dy * dy
-                        acc[5, j] += d_al * G
-        s_mx = zero
-        s_my = zero
-        s_a = zero
-        s_b = zero
-        s_c = zero
-        s_o = zero
-        for j in range(LANES):
-            s_mx += acc[0, j]
-            s_my += acc[1, j]
-            s_a += acc[2, j]
-            s_b += acc[3, j]
-            s_c += acc[4, j]
-            s_o += acc[5, j]
-        g_mean[g, 0] = s_mx
-        g_mean[g, 1] = s_my
-        g_conic[g, 0] = s_a
-        g_conic[g, 1] = s_b
-        g_conic[g, 2] = s_c
-        g_opac[g] = s_o
+    G = means2d.shape[0]
+    n_chunks = min(G, 64)
+    for c in numba.prange(n_chunks):
+        for g in range((c * G) // n_chunks, ((c + 1) * G) // n_chunks):
+            r = (zero, zero, zero, zero, zero, zero)
+            if visible[g]:
+                r = _bwd_gauss(g, g // n_per_item, means2d, conics, opac, log_thr, bbox, consts, Qf, height, width_p)
+            g_mean[g, 0] = r[0]
+            g_mean[g, 1] = r[1]
+            g_conic[g, 0] = r[2]
+            g_conic[g, 1] = r[3]
+            g_conic[g, 2] = r[4]
+            g_opac[g] = r[5]
 
 
 def _np(t: Tensor) -> np.ndarray:
@@ -163,7 +213,9 @@ class _AlphaRaster(torch.autograd.Function):
         bb, vis = np.ascontiguousarray(bbox.numpy()), np.ascontiguousarray(visible.numpy())
         consts = make_alpha_consts(dt, alpha_min)
         T = np.empty((B, H, W + LANES), dt)
-        alpha_forward(m2, con, op, lt, bb, vis, consts, m2.shape[0] // B, BAND, T)
+        n_bands = -(-H // BAND)
+        starts, ids = bin_bands(bb, vis, m2.shape[0] // B, B, n_bands, BAND)
+        alpha_forward(m2, con, op, lt, bb, starts, ids, consts, BAND, T)
         ctx.saved = (m2, con, op, lt, bb, vis, consts, T)
         return torch.from_numpy(1.0 - T[:, :, :W])
 

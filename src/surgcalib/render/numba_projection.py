@@ -125,16 +125,12 @@ def project_backward(
         qx, qy, qz, qw, qn, qnc, R = _rotation(np.float64(quats[g, 0]), np.float64(quats[g, 1]),
                                                np.float64(quats[g, 2]), np.float64(quats[g, 3]))
         s0, s1, s2 = np.float64(scales[g, 0]), np.float64(scales[g, 1]), np.float64(scales[g, 2])
-        sc = (s0, s1, s2)
-        ca, cb, cc = eps2d, 0.0, eps2d
-        M0 = np.empty(3)
-        M1 = np.empty(3)
-        for k in range(3):
-            M0[k] = (j00 * R[k] + j02 * R[6 + k]) * sc[k]
-            M1[k] = (j11 * R[3 + k] + j12 * R[6 + k]) * sc[k]
-            ca += M0[k] * M0[k]
-            cb += M0[k] * M1[k]
-            cc += M1[k] * M1[k]
+        # M = J R S (2 x 3), scalars only: no per-Gaussian heap arrays
+        M00, M01, M02 = (j00 * R[0] + j02 * R[6]) * s0, (j00 * R[1] + j02 * R[7]) * s1, (j00 * R[2] + j02 * R[8]) * s2
+        M10, M11, M12 = (j11 * R[3] + j12 * R[6]) * s0, (j11 * R[4] + j12 * R[7]) * s1, (j11 * R[5] + j12 * R[8]) * s2
+        ca = eps2d + M00 * M00 + M01 * M01 + M02 * M02
+        cb = M00 * M10 + M01 * M11 + M02 * M12
+        cc = eps2d + M10 * M10 + M11 * M11 + M12 * M12
         det = ca * cc - cb * cb
         d2 = det * det
         gA, gB, gC = np.float64(g_conics[g, 0]), np.float64(g_conics[g, 1]), np.float64(g_conics[g, 2])
@@ -142,20 +138,22 @@ def project_backward(
         g_ca = gA * (-cc * cc / d2) + gB * (cb * cc / d2) + gC * (1.0 / det - ca * cc / d2)
         g_cc = gA * (1.0 / det - cc * ca / d2) + gB * (cb * ca / d2) + gC * (-ca * ca / d2)
         g_cb = gA * (2.0 * cb * cc / d2) + gB * (-1.0 / det - 2.0 * cb * cb / d2) + gC * (2.0 * cb * ca / d2)
-        g00, g02, g11, g12 = 0.0, 0.0, 0.0, 0.0
-        gR = np.zeros(9)
-        for k in range(3):
-            gm0 = 2.0 * g_ca * M0[k] + g_cb * M1[k]
-            gm1 = 2.0 * g_cc * M1[k] + g_cb * M0[k]
-            # M0k = (j00 R0k + j02 R2k) s_k ; M1k = (j11 R1k + j12 R2k) s_k
-            g00 += gm0 * R[k] * sc[k]
-            g02 += gm0 * R[6 + k] * sc[k]
-            g11 += gm1 * R[3 + k] * sc[k]
-            g12 += gm1 * R[6 + k] * sc[k]
-            gR[k] += gm0 * j00 * sc[k]
-            gR[6 + k] += (gm0 * j02 + gm1 * j12) * sc[k]
-            gR[3 + k] += gm1 * j11 * sc[k]
-            g_scales[g, k] = gm0 * (j00 * R[k] + j02 * R[6 + k]) + gm1 * (j11 * R[3 + k] + j12 * R[6 + k])
+        # M0k = (j00 R0k + j02 R2k) s_k ; M1k = (j11 R1k + j12 R2k) s_k
+        gm00, gm10 = 2.0 * g_ca * M00 + g_cb * M10, 2.0 * g_cc * M10 + g_cb * M00
+        gm01, gm11 = 2.0 * g_ca * M01 + g_cb * M11, 2.0 * g_cc * M11 + g_cb * M01
+        gm02, gm12 = 2.0 * g_ca * M02 + g_cb * M12, 2.0 * g_cc * M12 + g_cb * M02
+        g00 = (gm00 * R[0] * s0 + gm01 * R[1] * s1 + gm02 * R[2] * s2)
+        g02 = (gm00 * R[6] * s0 + gm01 * R[7] * s1 + gm02 * R[8] * s2)
+        g11 = (gm10 * R[3] * s0 + gm11 * R[4] * s1 + gm12 * R[5] * s2)
+        g12 = (gm10 * R[6] * s0 + gm11 * R[7] * s1 + gm12 * R[8] * s2)
+        gR0, gR1, gR2 = gm00 * j00 * s0, gm01 * j00 * s1, gm02 * j00 * s2
+        gR3, gR4, gR5 = gm10 * j11 * s0, gm11 * j11 * s1, gm12 * j11 * s2
+        gR6 = (gm00 * j02 + gm10 * j12) * s0
+        gR7 = (gm01 * j02 + gm11 * j12) * s1
+        gR8 = (gm02 * j02 + gm12 * j12) * s2
+        g_scales[g, 0] = gm00 * (j00 * R[0] + j02 * R[6]) + gm10 * (j11 * R[3] + j12 * R[6])
+        g_scales[g, 1] = gm01 * (j00 * R[1] + j02 * R[7]) + gm11 * (j11 * R[4] + j12 * R[7])
+        g_scales[g, 2] = gm02 * (j00 * R[2] + j02 * R[8]) + gm12 * (j11 * R[5] + j12 * R[8])
         # J entries -> zs, txn, tyn
         g_zs = (-g00 * fx + g02 * fx * txn - g11 * fy + g12 * fy * tyn) / (zs * zs)
         g_xn = g_means2d[g, 0] * fx + ((-g02 * fx / zs) if (xn > lo_x) & (xn < hi_x) else 0.0)
@@ -166,13 +164,10 @@ def project_backward(
         g_means[g, 2] = g_zs if in_depth else 0.0
         # rotation entries -> normalised quaternion -> quaternion
         x, y, z, w = qx, qy, qz, qw
-        dx = 2.0 * (gR[1] * y + gR[2] * z + gR[3] * y - 2.0 * gR[4] * x - gR[5] * w + gR[6] * z + gR[7] * w
-                    - 2.0 * gR[8] * x)
-        dy = 2.0 * (-2.0 * gR[0] * y + gR[1] * x + gR[2] * w + gR[3] * x + gR[5] * z - gR[6] * w + gR[7] * z
-                    - 2.0 * gR[8] * y)
-        dz = 2.0 * (-2.0 * gR[0] * z - gR[1] * w + gR[2] * x + gR[3] * w - 2.0 * gR[4] * z + gR[5] * y
-                    + gR[6] * x + gR[7] * y)
-        dw = 2.0 * (-gR[1] * z + gR[2] * y + gR[3] * z - gR[5] * x - gR[6] * y + gR[7] * x)
+        dx = 2.0 * (gR1 * y + gR2 * z + gR3 * y - 2.0 * gR4 * x - gR5 * w + gR6 * z + gR7 * w - 2.0 * gR8 * x)
+        dy = 2.0 * (-2.0 * gR0 * y + gR1 * x + gR2 * w + gR3 * x + gR5 * z - gR6 * w + gR7 * z - 2.0 * gR8 * y)
+        dz = 2.0 * (-2.0 * gR0 * z - gR1 * w + gR2 * x + gR3 * w - 2.0 * gR4 * z + gR5 * y + gR6 * x + gR7 * y)
+        dw = 2.0 * (-gR1 * z + gR2 * y + gR3 * z - gR5 * x - gR6 * y + gR7 * x)
         if qn > 1e-12:
             dot = dx * x + dy * y + dz * z + dw * w
             g_quats[g, 0] = (dx - x * dot) / qn
