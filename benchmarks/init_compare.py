@@ -122,7 +122,7 @@ def run_arm(rec, root: Path, arm: str, frames: np.ndarray, cfg: CalibConfig, psm
     d = kinematic_init(psm, cp, J, jaw, kp, K, seed=cfg.seed)
     Ts["kinematic_init"] = d.T_cam_ref
     res["kinematic_init"] = {**_stats(d.init.ok, d.init.T_cam_shaft, T_true), "refined": int(d.init.refined.sum()),
-                             "rounds": len(d.history), "well_posed": d.fit.well_posed,
+                             "rounds": len(d.history), "well_posed": d.fit is not None and d.fit.well_posed,
                              "seconds": time.perf_counter() - t0}
     fit = fit_hand_eye(p_base, piv_true, mad_k=cfg.kabsch_mad_k)
     Ts["truth+kabsch"] = fit.T_cam_base

@@ -43,7 +43,7 @@ def test_cpu_run_renders_on_the_cpu(twin_recording, tmp_path):
     cfg = CalibConfig(render_size=(96, 80), n_gaussians=300, phase1_epochs=1, phase1_steps=1,
                       phase2_max_iters=1, phase2_patience=1, threads=1, min_iou=0.0)
     res = run_calibration(twin_recording, 0, tmp_path, arms=["PSM1"], config=cfg, size=(320, 256),
-                          frames="0:12:3", device="cpu", plots=False)
+                          frames="0:24:2", device="cpu", plots=False)
     r = res.result.arms["PSM1"]
     assert r.renders > 0
     assert res.calibration.is_file() and '"device": "cpu"' in res.calibration.read_text()

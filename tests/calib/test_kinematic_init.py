@@ -211,3 +211,19 @@ def test_kinematic_init_with_insertion_removes_the_depth_bias_of_a_constant_q3_e
         else:
             assert res.insertion_offset == 0.0
     assert bias[True] < 0.5 * bias[False]
+
+
+def test_kinematic_init_keeps_the_global_fit_when_the_motion_is_a_line(synth):
+    g, _, _, _ = _scene(synth, 20, seed=13)
+    q = np.repeat(g.q[:1], 20, axis=0)
+    q[:, 2] = np.linspace(0.10, 0.13, 20)  # insertion only: the tip moves along one line
+    q[:, 3:] += np.random.default_rng(0).normal(0, 0.3, (20, 3))  # the wrist still turns
+    pose = g.psm.forward(torch.as_tensor(q), torch.as_tensor(g.jaw))
+    Tcr = torch.as_tensor(g.T_cam_rcm)
+    kp = (pose.keypoints @ Tcr[:3, :3].T + Tcr[:3, 3]).numpy()
+    uv = kp[..., :2] / kp[..., 2:3] * g.K[[0, 1], [0, 1]] + g.K[:2, 2]
+    cp = pose.T_rcm_tip.numpy()  # reported frame = RCM frame
+    res = kinematic_init(g.psm, cp, q, g.jaw, uv, g.K, insertion=True)
+    assert res.history == [] and res.fit is None and res.insertion_offset == 0.0
+    np.testing.assert_allclose(res.T_cam_ref, res.glob.T_cam_ref)
+    assert _rot_err_deg(res.T_cam_ref, g.T_cam_rcm) < 0.5  # the 2D fit sees every keypoint's direction

@@ -467,7 +467,7 @@ class KinematicInitResult:
         init: the final per-frame initialisation (a :class:`PnPInit`).
         glob: the global PnP the rounds started from.
         T_cam_ref: ``[4, 4]`` the last hand-eye fit (reported frame -> camera), the prior of ``init``.
-        fit: that hand-eye fit (residuals, inliers, spread).
+        fit: that hand-eye fit (residuals, inliers, spread); None when no round ran (too little spread).
         history: per round, ``(rotation change deg, translation change mm at the centroid)`` of
             ``T_cam_ref``.
     """
@@ -475,7 +475,7 @@ class KinematicInitResult:
     init: KinematicInit
     glob: GlobalPnP
     T_cam_ref: np.ndarray
-    fit: HandEyeFit
+    fit: HandEyeFit | None
     history: list[tuple[float, float]]
     insertion_offset: float = 0.0
     """The constant correction (m) added to the reported insertion q3 in the last round's prior
@@ -598,7 +598,7 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
                    K: np.ndarray, dist: np.ndarray | None = None,
                    keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7), rounds: int = 5, tol_deg: float = 0.05,
                    tol_mm: float = 0.1, min_refined: int = 10, mad_k: float = 3.0, seed: int = 0,
-                   insertion: bool = False, insertion_prior_mm: float = 10.0,
+                   insertion: bool = False, insertion_prior_mm: float = 10.0, min_spread_mm: float = 2.0,
                    **refine_kw) -> KinematicInitResult:
     """:func:`global_pnp`, :func:`init_from_global`, then up to ``rounds`` of (hand-eye fit, refinement).
 
@@ -616,6 +616,11 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
     ``T_cam_ref`` is then the transform of the *corrected* kinematics (the prior's), not the
     rigid fit of the reported ones: the pipeline fits its ``T_cam_base`` afterwards.
 
+    The rounds need 3D spread: when the reported positions span less than ``min_spread_mm`` along
+    their thinnest principal axis (a motion along a line), a rigid 3D fit cannot fix the rotation
+    about that line, and the global 2D fit (which sees every keypoint's direction) is kept, with no
+    rounds.
+
     Args:
         psm, cp, joints, jaw, kp2d, K, dist, keypoints: as :func:`global_pnp`.
         refine_kw: passed to :func:`init_from_global` (``sigma_px``, ``prior_rot_deg``, ...).
@@ -631,7 +636,10 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
     fit = None
     dq3 = 0.0
     u = insertion_directions(psm, cp, joints, jaw) if insertion else None
-    for _ in range(max(rounds, 1)):
+    ok_pb = p_base[np.isfinite(p_base).all(1)]
+    spread = np.linalg.svd(ok_pb - ok_pb.mean(0), compute_uv=False) / np.sqrt(max(len(ok_pb) - 1, 1))
+    n_rounds = max(rounds, 1) if len(spread) == 3 and spread.min() >= min_spread_mm * 1e-3 else 0
+    for _ in range(n_rounds):
         cand = init.refined if int(init.refined.sum()) >= min_refined else init.ok
         ctx = f"{psm.name} kinematic init"
         if insertion:

@@ -60,7 +60,7 @@ def adam_step(problem: ArmProblem, adam: FrameAdam, x: torch.Tensor, idx: torch.
               p_rcm: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """One Adam step on frames ``idx``; returns the loss terms ``[B]`` *before* the step."""
     xb = x[idx].clone().requires_grad_(True)
-    terms = problem.losses(idx, xb, p_rcm, with_iou=True)
+    terms = problem.losses(idx, xb, p_rcm)
     terms["total"].sum().backward()
     adam.step(x, idx, xb.grad)
     return {k: v.detach() for k, v in terms.items()}

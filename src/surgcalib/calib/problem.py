@@ -113,12 +113,13 @@ class ArmProblem:
         cfg, o = self.cfg, self.obs
         colour = cfg.lambda_px > 0 and o.image is not None
         out = self.render(idx, x, colour=colour)
-        alpha = out.alpha.to(torch.float64)
-        mask, valid = o.mask[idx].to(torch.float64), o.valid[idx].to(torch.float64)
-        terms = {"silh": cfg.lambda_silh * silhouette_l1(alpha, mask, valid)}
+        # image terms in float32 (the renderer's precision; sums over <= 1e6 pixels), the rest in float64
+        alpha = out.alpha.to(torch.float32)
+        mask, valid = o.mask[idx].to(torch.float32), o.valid[idx].to(torch.float32)
+        terms = {"silh": cfg.lambda_silh * silhouette_l1(alpha, mask, valid).to(x.dtype)}
         if colour:
-            terms["px"] = cfg.lambda_px * photometric_l1(out.rgb.to(torch.float64),
-                                                         o.image[idx].to(torch.float64), mask * valid)
+            terms["px"] = cfg.lambda_px * photometric_l1(out.rgb.to(torch.float32), o.image[idx].to(torch.float32),
+                                                         mask * valid).to(x.dtype)
         if cfg.lambda_kpt > 0:
             terms["kpt"] = cfg.lambda_kpt * keypoint_chamfer(
                 self.project_keypoints(idx, x), o.kp[idx], ids=LOSS_KEYPOINTS,
@@ -130,7 +131,7 @@ class ArmProblem:
             terms["rcm"] = cfg.lambda_rcm * rcm_loss(T, p_rcm, cfg.rcm_scale)
         terms["total"] = sum(terms.values())
         if with_iou:
-            terms["iou"] = mask_iou(alpha.detach(), mask, valid)
+            terms["iou"] = mask_iou(alpha.detach(), mask, valid).to(x.dtype)
         return terms
 
     # --- LM: residual vectors whose squared norm is the (L2 form of the) same loss ---
