@@ -115,3 +115,36 @@ def test_alpha_mode_empty_behind_and_out_of_frame():
         assert out.alpha.shape == (48, 64) and out.alpha.abs().max() == 0
         out.alpha.sum().backward()
         assert m.grad is not None and m.grad.abs().sum() == 0
+
+
+def test_instrument_model_alpha_mode():
+    """InstrumentModel.render(mode="alpha"): the model's ordered silhouette without the stop, and
+    within the stated bound of the default silhouette (opacity 0.95: 1e-4 / 0.05); gradients w.r.t.
+    the part transforms (numba posing + projection + alpha) match the torch backend."""
+    from surgcalib.geometry import make_T, so3_exp
+    from surgcalib.instrument import pose_from_paper, procedural
+    from surgcalib.kinematics import PSM, PaperPose
+    from surgcalib.render.rasterize import rasterize as raster
+
+    model = procedural(3000, seed=2).to(dtype=torch.float64)
+    d = torch.float64
+    pose = PaperPose(make_T(so3_exp(torch.tensor([0.3, 1.2, 0.2], dtype=d)), torch.tensor([0.0, 0.0, 0.1], dtype=d)),
+                     torch.tensor(0.5, dtype=d), torch.tensor(0.4, dtype=d), torch.tensor(-0.3, dtype=d))
+    T = pose_from_paper(PSM.classic_lnd(), pose).T_cam_parts
+    cam = PinholeCamera(torch.tensor([[300.0, 0, 79.5], [0, 300, 63.5], [0, 0, 1]], dtype=d), 160, 128)
+    posed = model.posed(T)
+    unstopped = raster(posed.means, posed.quats, model.scales, model.opacities, None, cam, mode="silhouette",
+                       transmittance_min=0.0).alpha
+    stopped = model.render(T, cam, mode="silhouette").alpha
+    grads = {}
+    for backend in ("numba", "torch"):
+        Tg = T.clone().requires_grad_(True)
+        out = model.render(Tg, cam, mode="alpha", backend=backend)
+        assert out.rgb is None and out.label_alpha is None
+        if backend == "numba":
+            torch.testing.assert_close(out.alpha, unstopped.detach(), rtol=1e-9, atol=1e-12)
+            assert (out.alpha - stopped).abs().max() <= 1e-4 / (1 - 0.95) and (out.alpha > 0.5).float().mean() > 0.05
+        w = torch.randn(out.alpha.shape, generator=torch.Generator().manual_seed(0), dtype=d)
+        (out.alpha * w).sum().backward()
+        grads[backend] = Tg.grad
+    torch.testing.assert_close(grads["numba"], grads["torch"], rtol=1e-7, atol=1e-9 * grads["torch"].abs().max().item())

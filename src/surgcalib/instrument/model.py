@@ -255,7 +255,8 @@ class InstrumentModel:
             T_cam_parts: part transforms.  # [B, 4, 4, 4] or [4, 4, 4]
             camera: :class:`surgcalib.render.PinholeCamera`.
             backend: renderer backend ("auto", "torch", "numba", "gsplat").
-            mode: "full" (colour, depth, labels) or "silhouette" (alpha and labels only).
+            mode: "full" (colour, depth, labels), "silhouette" (alpha and labels only) or "alpha"
+                (order-free alpha only, the cheapest; see :func:`surgcalib.render.rasterize`).
             alpha_min: per-pixel alpha cut-off (renderer default when None).
             view_dependent: evaluate the SH per view; False uses the DC colour only.
             label: when given, every Gaussian gets this label (e.g. the arm number) instead of its part.
@@ -292,7 +293,7 @@ def render_scene(instruments: Sequence[tuple[InstrumentModel, Tensor, int | None
         raise ShapeError("render_scene: expected at least one (model, T_cam_parts, label) entry, got none")
     means, quats, scales, opac, cols, labels = [], [], [], [], [], []
     batch: tuple[int, bool] | None = None
-    want_color = mode != "silhouette"
+    want_color = mode == "full"  # "silhouette" and "alpha" composite no colour
     for k, (model, T, label) in enumerate(instruments):
         T, unbatched = model._check_parts(T)
         if batch is None:
