@@ -102,6 +102,17 @@ def test_prompts_per_arm_from_keypoints():
         assert all(own[int(round(y)), int(round(x))] for x, y in pos), "positive clicks must be on the arm"
     every = build_prompts(rec.kp_left, rec.size, arms=["PSM3"], every=2)
     assert [p.frame for p in every] == [1, 3]
+    # an arm with fewer than min_points everywhere is prompted where it has the most points
+    kp = rec.kp_left.copy()
+    kp[:, 2:5] = np.nan  # PSM1: only the shaft and wrist dots left (ids 1, 2)...
+    kp[2, 1] = np.nan  # ...and only the shaft dot on frame 2
+    few = build_prompts(kp, rec.size, arms=["PSM1", "PSM3"], negatives=False)
+    assert [(p.frame, p.obj_id, len(p.points)) for p in few] == [(1, 1, 2), (1, 3, 6)]
+    kp[1] = np.nan  # frame 1 has nothing: frame 3 (two PSM1 points), not frame 2 (one)
+    few = build_prompts(kp, rec.size, arms=["PSM1"])
+    assert [(p.frame, len(p.points)) for p in few] == [(3, 2)]
+    kp[:, :7] = np.nan
+    assert build_prompts(kp, rec.size, arms=["PSM1"]) == []
     with pytest.raises(ConfigError, match="unknown arm"):
         build_prompts(rec.kp_left, rec.size, arms=["PSM2"])
 

@@ -17,7 +17,8 @@ Procedure (:func:`segment_video`):
    click further up the shaft (the shaft dot -> away from the jaw pivot, kept only inside the image),
    and the other arm's keypoints as negative clicks so that crossing instruments stay apart.
    Prompt frames: the first frame after the session's first where an arm has at least ``min_points``
-   points (the first frame's labels can be inaccurate in SurgPose), plus every ``every`` frames if asked.
+   points (the first frame's labels can be inaccurate in SurgPose), plus every ``every`` frames if asked;
+   an arm that never has ``min_points`` is prompted where it has the most (at least one).
 3. Propagation forwards from the first prompt frame, then backwards from it when it is not frame 0.
 4. Post-processing (:func:`masks_from_logits`): each pixel goes to the arm with the largest positive
    logit; components smaller than ``min_area`` pixels are removed; written as ``masks_left/frame{N}.png``.
@@ -70,9 +71,11 @@ def build_prompts(keypoints: np.ndarray, size: tuple[int, int], arms: Iterable[s
         size: those frames' (W, H).
         arms: arms to segment.
         frames: explicit prompt frames; default: the first frame >= 1 where the arm has ``min_points``
-            points (frame 0 only if no other qualifies), plus every ``every``-th frame after it.
+            points (frame 0 only if no other qualifies), plus every ``every``-th frame after it. An arm
+            with ``min_points`` on no frame is prompted on the frames where it has the most points (if
+            any): an instrument whose tips are hidden or out of view still gets a mask.
         every: re-prompt period in frames (0 = once).
-        min_points: fewest keypoints of an arm on a prompt frame.
+        min_points: keypoints of an arm that make a frame a good prompt frame.
         negatives: add the other arms' keypoints as negative clicks.
         shaft_point: add a positive click up the shaft (shaft dot + 1.5 x (shaft dot - jaw pivot)).
 
@@ -96,7 +99,7 @@ def build_prompts(keypoints: np.ndarray, size: tuple[int, int], arms: Iterable[s
         if frames is not None:
             chosen = [int(f) for f in frames if 0 <= int(f) < n and count[int(f)] > 0]
         else:
-            good = np.flatnonzero(count >= min_points)
+            good = np.flatnonzero(count >= min(min_points, max(int(count.max(initial=0)), 1)))
             later = good[good >= 1]
             first = int(later[0]) if len(later) else (int(good[0]) if len(good) else None)
             chosen = [] if first is None else [first]
