@@ -17,6 +17,7 @@ import warnings
 import numba
 import numpy as np
 
+from surgcalib.render.numba_math import exp_neg
 from surgcalib.render.rules import ALPHA_MAX
 
 _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}  # reassoc: vectorised sums; IEEE nan/inf kept
@@ -119,7 +120,9 @@ def make_consts(dtype, alpha_min: float, t_min: float) -> np.ndarray:
 
 @numba.njit(inline="always", fastmath=_FASTMATH, cache=True, error_model="numpy")
 def _exp_coefs(one):  # pragma: no cover - compiled
-    """(1/64, clamp 40, 1/1 .. 1/12) in ``one``'s dtype, built from it (hoisted out of the loops)."""
+    """(1/64, clamp 40, 1/1 .. 1/12) in ``one``'s dtype (the coefficients of an earlier exp; the
+    leaves still take them as their ``cf`` argument, unused since ``exp`` is
+    :func:`surgcalib.render.numba_math.exp_neg`)."""
     two = one + one
     four = two + two
     sixty_four = four * four * four
@@ -130,34 +133,6 @@ def _exp_coefs(one):  # pragma: no cover - compiled
         r.append(one / n)
     return (one / sixty_four, four * (four + four + two), r[0], r[1], r[2], r[3], r[4], r[5],
             r[6], r[7], r[8], r[9], r[10], r[11])
-
-
-@numba.njit(inline="always", fastmath=_FASTMATH, cache=True, error_model="numpy")
-def _exp_neg(x, one, cf):  # pragma: no cover - compiled
-    """``exp(-x)`` for ``x >= 0``, branch-free so loops over pixels vectorise (no SIMD libm here).
-
-    ``exp(-x) = exp(-x / 64) ** 64`` with a degree-12 Taylor polynomial (Horner): relative error
-    below 1e-10 on ``[0, SIGMA_MAX = 40]`` (larger ``x`` are skipped by the callers).
-    """
-    u = min(x, cf[1]) * cf[0]
-    p = one - u * cf[13]
-    p = one - u * cf[12] * p
-    p = one - u * cf[11] * p
-    p = one - u * cf[10] * p
-    p = one - u * cf[9] * p
-    p = one - u * cf[8] * p
-    p = one - u * cf[7] * p
-    p = one - u * cf[6] * p
-    p = one - u * cf[5] * p
-    p = one - u * cf[4] * p
-    p = one - u * cf[3] * p
-    p = one - u * cf[2] * p
-    p = p * p
-    p = p * p
-    p = p * p
-    p = p * p
-    p = p * p
-    return p * p
 
 
 def _leaf(inline: str):
@@ -180,7 +155,7 @@ def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-        al = min(amax, o * _exp_neg(sig, one, cf))
+        al = min(amax, o * exp_neg(sig))
         ok = (active[p] > zero) & (sig <= thr) & (sig >= zero) & (al >= amin)
         nT = T[p] * (one - al)
         use = ok & (nT > tmin)
@@ -207,7 +182,7 @@ def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, lab, active, last,
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-        al = min(amax, o * _exp_neg(sig, one, cf))
+        al = min(amax, o * exp_neg(sig))
         ok = (active[p] > zero) & (sig <= thr) & (sig >= zero) & (al >= amin)
         nT = T[p] * (one - al)
         use = ok & (nT > tmin)
@@ -249,7 +224,7 @@ def _bwd_gauss_rgb(p0, p1, xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, 
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-        G = _exp_neg(sig, one, cf)
+        G = exp_neg(sig)
         raw = o * G
         al = min(amax, raw)
         ok = (k32 < last[p]) & (sig <= thr) & (sig >= zero) & (al >= amin)
@@ -314,7 +289,7 @@ def _bwd_gauss(p0, p1, xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o
         dx = xs[p] - mx
         dy = ys[p] - my
         sig = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-        G = _exp_neg(sig, one, cf)
+        G = exp_neg(sig)
         raw = o * G
         al = min(amax, raw)
         ok = (k32 < last[p]) & (sig <= thr) & (sig >= zero) & (al >= amin)
