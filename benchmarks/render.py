@@ -210,7 +210,10 @@ def main() -> None:
         "",
         f"- Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
         f"- Machine: {machine()}; shared with other jobs, so times are medians of {args.runs} runs "
-        f"({args.torch_runs} for torch) after warm-up, {args.threads} threads (torch and numba).",
+        f"({args.torch_runs} for torch) after warm-up; numba {args.threads} threads, torch {args.torch_threads} "
+        f"around it ({args.threads} for the torch backend); NUMBA_THREADING_LAYER="
+        f"{os.environ.get('NUMBA_THREADING_LAYER', 'default')}.",
+        "- Times are per step (all frames of the step; divide by frames/step for a frame).",
         f"- Command: `nice python benchmarks/render.py {' '.join(sys.argv[1:])}`".rstrip() + "",
         "- Scene: cylinder of surface Gaussians (8 mm x 60 mm at ~5 cm), 4 parts, ~20% of the frame; "
         "loss: MSE on alpha (+ rgb in full mode) against a render at another pose.",
@@ -218,15 +221,17 @@ def main() -> None:
         "- CPU ms: process CPU time per step summed over threads (less sensitive to other jobs than wall "
         "time); load: 1-min load average when the configuration finished.",
         "",
-        "| backend | mode | size | N | coverage | fwd+bwd median ms | min ms | CPU ms (all threads) | load | peak RSS MB | render MB |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| backend | mode | size | N | frames/step | coverage | fwd+bwd median ms | min ms | CPU ms (all threads) "
+        "| load | peak RSS MB | render MB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         size = f"{r['width']}x{r['height']}"
         if "error" in r:
-            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | failed: {r['error']} | | | | | | |")
+            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | {r.get('batch', 1)} | "
+                         f"failed: {r['error']} | | | | | | |")
         else:
-            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | {r['coverage']:.0%} | "
+            lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | {r['batch']} | {r['coverage']:.0%} | "
                          f"{r['ms_median']:.1f} | {r['ms_min']:.1f} | {r['cpu_ms']:.1f} | {r['load']:.1f} | "
                          f"{r['peak_rss_mb']:.0f} | {r['render_rss_mb']:.0f} |")
     text = "\n".join(lines) + "\n"

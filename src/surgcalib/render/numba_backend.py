@@ -9,7 +9,10 @@ Threads: numba's own pool (``numba.set_num_threads``, default all cores); tiles 
 The torch ops around it (projection, poses) act on small tensors; on a busy machine one torch thread
 (``torch.set_num_threads(1)``) avoids two OpenMP pools spinning against each other (measured: 2.4 s
 instead of 0.4 s per step with 2 + 2 threads on an oversubscribed 2-core machine), and
-``NUMBA_THREADING_LAYER=workqueue`` (no spinning) used ~15% less CPU than OpenMP there.
+``NUMBA_THREADING_LAYER=workqueue`` (no spinning) used ~15% less CPU than OpenMP there (and 2.5x
+less in the alpha mode at load ~14): :mod:`.numba_kernels` makes workqueue the default unless
+``NUMBA_THREADING_LAYER`` is set. ``mode="alpha"`` (order-free, no sort, no tiles) runs in
+:mod:`.numba_alpha` instead of here.
 Compilation: the first call per dtype compiles (~25 s of CPU for float32); the result is cached on
 disk (next to the package, or in the user cache dir if that is read-only, or ``NUMBA_CACHE_DIR``).
 """

@@ -12,6 +12,7 @@ label's one-hot) and ``V = sum_i w_i v_i`` (read from the forward outputs),
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import numba
@@ -19,6 +20,13 @@ import numpy as np
 
 from surgcalib.render.numba_math import exp_neg
 from surgcalib.render.rules import ALPHA_MAX
+
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    # numba's default picks OpenMP, whose threads spin while waiting: on the shared 2-core machine the
+    # alpha-mode step took 56-58 CPU-ms (140-148 ms wall) with it against 20-23 CPU-ms (51-59 ms wall)
+    # with workqueue (2026-12-13, load ~14). Only applies if no numba parallel pool started yet;
+    # NUMBA_THREADING_LAYER overrides it.
+    numba.config.THREADING_LAYER = "workqueue"
 
 _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}  # reassoc: vectorised sums; IEEE nan/inf kept
 

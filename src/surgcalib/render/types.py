@@ -36,14 +36,14 @@ class RenderOutput(NamedTuple):
 
     Attributes:
         rgb: ``[B, H, W, 3]`` colour composited over black (premultiplied: add
-            ``(1 - alpha) * background`` for another background); ``None`` in silhouette mode or
-            when no colours were given.
+            ``(1 - alpha) * background`` for another background); ``None`` in silhouette and alpha
+            modes or when no colours were given.
         alpha: ``[B, H, W]`` silhouette ``1 - prod_i (1 - alpha_i)``.
         depth: ``[B, H, W]`` alpha-weighted mean camera z (metres) of the Gaussians composited at
-            the pixel, 0 where ``alpha`` is 0; ``None`` in silhouette mode.
+            the pixel, 0 where ``alpha`` is 0; ``None`` in silhouette and alpha modes.
         label_alpha: ``[B, H, W, L]`` visible coverage of each label: the compositing weights of
             the Gaussians of label ``l`` summed (occlusion-aware, so the channels sum to
-            ``alpha``); ``None`` when no labels were given.
+            ``alpha``); ``None`` when no labels were given, and in alpha mode.
         backend: the backend that rendered ("torch", "numba" or "gsplat").
     """
 
