@@ -170,7 +170,7 @@ def main() -> None:
     args = ap.parse_args()
 
     try:
-        import sam2.build_sam  # noqa: F401
+        import sam2.build_sam
         import sam2.sam2_video_predictor  # noqa: F401
     except Exception as exc:
         print(f"sam2 is not importable here ({type(exc).__name__}: {exc}).\n\n{SETUP}", file=sys.stderr)
@@ -185,7 +185,12 @@ def main() -> None:
     from surgcalib.data import load_recording
     from surgcalib.data.synth import write_twin
     from surgcalib.errors import ConfigError, SurgcalibError
-    from surgcalib.perception.sam2 import build_sam2_predictor, packaged_configs, resolve_model_cfg, segment_video
+    from surgcalib.perception.sam2 import (
+        build_sam2_predictor,
+        packaged_configs,
+        resolve_model_cfg,
+        segment_video,
+    )
 
     torch.set_num_threads(args.threads)
     size = tuple(int(v) for v in args.size.lower().split("x"))

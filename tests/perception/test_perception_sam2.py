@@ -12,7 +12,12 @@ import torch
 from perception_helpers import DrawnRecording
 
 from surgcalib.errors import ConfigError, SurgcalibError
-from surgcalib.perception.sam2 import build_prompts, build_sam2_predictor, masks_from_logits, segment_video
+from surgcalib.perception.sam2 import (
+    build_prompts,
+    build_sam2_predictor,
+    masks_from_logits,
+    segment_video,
+)
 
 
 class FakeVideoPredictor:

@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import itertools
 import tempfile
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -155,7 +156,7 @@ def masks_from_logits(logits: np.ndarray, obj_ids: list[int], min_area: int = 50
 
 def _import_sam2():
     try:
-        import sam2.build_sam as build_sam
+        from sam2 import build_sam
     except Exception as exc:  # ImportError, or torchvision's operator errors at import time
         raise SurgcalibError(f"SAM 2 is not usable here ({type(exc).__name__}: {exc}). Install it with "
                              f"pip install 'surgcalib[sam2]' next to matching torch/torchvision builds "
