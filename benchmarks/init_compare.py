@@ -221,8 +221,95 @@ def markdown(results: dict, args, cmd: str, wall: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+GRID = {
+    "prior 5 mm": {"prior_trans_mm": 5.0},
+    "prior 5 mm + insertion": {"prior_trans_mm": 5.0, "insertion": True},
+    "prior 10 mm": {"prior_trans_mm": 10.0},
+    "prior 10 mm + insertion": {"prior_trans_mm": 10.0, "insertion": True},
+    "prior 20 mm": {"prior_trans_mm": 20.0},
+    "prior 20 mm + insertion": {"prior_trans_mm": 20.0, "insertion": True},
+}
+"""Settings of :func:`kinematic_init` compared by ``--grid`` (``prior_trans_mm`` and the insertion
+correction, CalibConfig ``init_prior_trans_mm`` / ``init_insertion``)."""
+
+
+def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
+    """``--grid``: kinematic init + Kabsch of every GRID setting on many evaluation-only twins.
+
+    Per seed: ``write_twin(work/twin_seed{s}, videos=range(5), frames=FRAMES, fps=FPS, images=False)``
+    (labels + kinematics + truth are all the init reads); calibrate on every ``--stride``-th frame of
+    video 0; T_cam_base error against the oracle of videos 1-4 (rotation, translation at the
+    centroid); the depth error (along the viewing ray) of the per-frame jaw pivots against the truth:
+    mean (bias) and standard deviation. No rendering: the render-and-compare phases move these by
+    little (benchmarks/results/calib.md), so this ranks the settings on many more seeds than the
+    pipeline benchmark can afford.
+    """
+    from surgcalib.eval.ground_truth import load_truth
+    from surgcalib.eval.oracle import fit_oracle, transform_error
+
+    seeds = _seeds(args.seeds)
+    rows: dict[str, list] = {k: [] for k in GRID}
+    for s in tqdm(seeds, desc="seeds"):
+        root = work / f"twin_seed{s}_{args.frames}f_{args.fps:g}fps_ev"
+        if not (root / "000004" / "ground_truth.json").is_file():
+            write_twin(root, videos=range(5), frames=args.frames, size=(640, 512), seed=s, noise=args.noise,
+                       fps=args.fps, images=False, progress=False)
+        rec0 = load_recording(root, 0, size=(640, 512), undistort=True)
+        t0 = load_truth(rec0)
+        recs = [load_recording(root, v, size=(640, 512)) for v in range(1, 5)]
+        truths = [load_truth(r) for r in recs]
+        fr = np.arange(0, rec0.n_frames, args.stride)
+        for arm in rec0.arms:
+            orc = fit_oracle(np.concatenate([r.cp[arm][r.valid[arm], :3, 3] for r in recs]),
+                             np.concatenate([t.ee[arm][r.valid[arm]] for r, t in zip(recs, truths)]))
+            inp = arm_inputs(rec0, arm)
+            use = fr[inp.valid[fr]]
+            true_piv = t0.ee[arm][use]
+            ray = true_piv / np.linalg.norm(true_piv, axis=1, keepdims=True)
+            for name, kw in GRID.items():
+                try:
+                    d = kinematic_init(psm, inp.cp[use], inp.joints[use], None if inp.jaw is None else inp.jaw[use],
+                                       inp.kp[use], rec0.camera.K_left, seed=s, **kw)
+                except DataError as exc:
+                    rows[name].append({"seed": s, "arm": arm, "failed": str(exc)})
+                    continue
+                piv = jaw_pivots(psm, d.init)
+                ok = np.isfinite(piv).all(1)
+                depth = ((piv - true_piv) * ray).sum(1)[ok] * 1e3
+                te = transform_error(fit_hand_eye(inp.cp[use][:, :3, 3], piv).T_cam_base, orc)
+                rows[name].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg, "trans_mm": te.translation_mm,
+                                   "depth_bias_mm": float(depth.mean()), "depth_sd_mm": float(depth.std()),
+                                   "insertion_mm": d.insertion_offset * 1e3})
+    lines = ["| setting | arm-seeds | R err deg mean / median / max | t err mm mean / median / max | "
+             "share with t <= 1 mm | mean abs depth bias mm | depth sd mm |", "|---" * 7 + "|"]
+    for name, rs in rows.items():
+        good = [r for r in rs if "failed" not in r]
+        R = np.array([r["rot_deg"] for r in good])
+        t = np.array([r["trans_mm"] for r in good])
+        b = np.array([abs(r["depth_bias_mm"]) for r in good])
+        sd = np.array([r["depth_sd_mm"] for r in good])
+        lines.append(f"| {name} | {len(good)}{'' if len(good) == len(rs) else f' ({len(rs) - len(good)} failed)'} | "
+                     f"{R.mean():.2f} / {np.median(R):.2f} / {R.max():.2f} | {t.mean():.2f} / {np.median(t):.2f} / "
+                     f"{t.max():.2f} | {np.mean(t <= 1.0):.2f} | {b.mean():.2f} | {sd.mean():.2f} |")
+    return lines, rows
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out.extend(range(int(a), int(b) + 1))
+        elif part.strip():
+            out.append(int(part))
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--grid", action="store_true", help="compare kinematic-init settings (GRID) on many "
+                   "evaluation-only twins; writes results/init_compare_grid.md")
+    p.add_argument("--fps", type=float, default=6.0, help="twin frame rate for --grid")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--stride", type=int, default=5)
@@ -235,8 +322,28 @@ def main(argv: list[str] | None = None) -> None:
     work.mkdir(parents=True, exist_ok=True)
     psm = PSM.classic_lnd()
     t0 = time.perf_counter()
+    if args.grid:
+        lines, rows = run_grid(args, work, psm)
+        cmd = "python benchmarks/init_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        la = os.getloadavg()
+        text = "\n".join(["# Kinematic-init settings on many twin seeds (issue 7)", "",
+                          f"- Command: `{cmd.strip()}`",
+                          f"- Date {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; 2-core CPU shared "
+                          f"with other jobs (load 1/5/15 min at the end {la[0]:.1f} / {la[1]:.1f} / {la[2]:.1f}); "
+                          f"wall {(time.perf_counter() - t0) / 60:.1f} min",
+                          f"- Twins: seeds {args.seeds}, 5 evaluation-only videos x {args.frames} frames at "
+                          f"{args.fps:g} fps, noise `{args.noise}`; init on every {args.stride}th frame of video 0 "
+                          "with the labels; kinematic_init + fit_hand_eye (no rendering); T error vs the oracle "
+                          "of videos 1-4; depth = error of the per-frame jaw pivots along the viewing ray "
+                          "(bias = mean per arm-seed, sd = spread per arm-seed).", ""] + lines) + "\n"
+        out = Path(args.out).with_name("init_compare_grid.md")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+        print(text)
+        return
     results = {}
-    for s in tqdm([int(v) for v in args.seeds.split(",")], desc="seeds"):
+    for s in tqdm(_seeds(args.seeds), desc="seeds"):
         results[s] = run_seed(s, args, work, psm)
     wall = time.perf_counter() - t0
     cmd = "python benchmarks/init_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)

@@ -53,14 +53,14 @@ class CalibConfig:
             return self.init
         return "kinematic" if self.method == "surgcalib" else "pnp"
 
-    init_prior_trans_mm: float = 20.0
+    init_prior_trans_mm: float = 5.0
     """Kinematic init: standard deviation (mm) of the kinematic prior's position in the per-frame
     refinement on the keypoints (``prior_trans_mm`` of :func:`~surgcalib.calib.kinematic_init.init_from_global`).
-    The prior carries the reported kinematics' non-rigid error (insertion offset, sag, compliance),
-    and the part of it along the viewing ray, which one frame's keypoints barely observe, stays in
-    the refined pose as a depth bias that the hand-eye fit turns into T_cam_base error. On the demo
-    twin (3 seeds x 2 arms, init + Kabsch, T error vs the oracle): 5 mm 0.82° / 1.39 mm, 20 mm with
-    ``init_insertion`` 0.90° / 0.76 mm (docs/calibration.md)."""
+    The prior carries the reported kinematics' non-rigid error (insertion offset, sag, compliance);
+    the keypoints of one frame observe depth weakly. On 16 held-out twin arm-seeds
+    (``benchmarks/results/init_compare_grid.md``) 5 mm gave the smallest T_cam_base error and depth
+    spread of {5, 10, 20} mm, with and without ``init_insertion`` (20 mm looked best on the 3 seeds it
+    was first tried on, and was worst on the 16)."""
 
     init_prior_rot_deg: float = 2.0
     """Kinematic init: standard deviation (deg) of the prior's orientation (the roll about the shaft
@@ -71,9 +71,10 @@ class CalibConfig:
     each round's hand-eye fit and build the prior from the corrected kinematics
     (:func:`~surgcalib.calib.kinematic_init.fit_hand_eye_insertion`). A constant q3 error (often
     5-10 mm uncalibrated, ``../shared/docs/dvrk-kinematics.md``) is a spherical warp no rigid
-    transform absorbs; on the twin the estimate had the right sign on 6 of 6 arm-seeds and halved the
-    mean depth bias of the poses (1.06 -> 0.55 mm). Only the init's prior uses it: the final
-    T_cam_base is the rigid fit of the *reported* kinematics, which is what a user applies."""
+    transform absorbs. On 16 held-out twin arm-seeds with the 5 mm prior: T_cam_base translation
+    error 0.95 -> 0.88 mm (mean), mean |depth bias| of the poses 0.80 -> 0.66 mm, depth spread
+    1.33 -> 1.18 mm (``init_compare_grid.md``). Only the init's prior uses it: the final T_cam_base
+    is the rigid fit of the *reported* kinematics, which is what a user applies."""
 
     insertion_prior_mm: float = 10.0
     """Zero-mean prior (mm, standard deviation) on that insertion correction: keeps it near 0 when
