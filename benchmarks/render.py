@@ -102,7 +102,8 @@ def child(cfg: dict) -> dict:
     import numba
     import torch
 
-    from surgcalib.render import rasterize
+    # numba_kernels picks the threading layer (workqueue) before set_num_threads starts the pool
+    from surgcalib.render import numba_kernels, rasterize  # noqa: F401
 
     torch.set_num_threads(cfg.get("torch_threads", cfg["threads"]))
     numba.set_num_threads(cfg["threads"])
@@ -211,10 +212,10 @@ def main() -> None:
         f"- Date: {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC",
         f"- Machine: {machine()}; shared with other jobs, so times are medians of {args.runs} runs "
         f"({args.torch_runs} for torch) after warm-up; numba {args.threads} threads, torch {args.torch_threads} "
-        f"around it ({args.threads} for the torch backend); NUMBA_THREADING_LAYER="
-        f"{os.environ.get('NUMBA_THREADING_LAYER', 'default')}.",
+        f"around it ({args.threads} for the torch backend); numba threading layer "
+        f"{os.environ.get('NUMBA_THREADING_LAYER', 'workqueue (the renderer default)')}.",
         "- Times are per step (all frames of the step; divide by frames/step for a frame).",
-        f"- Command: `nice python benchmarks/render.py {' '.join(sys.argv[1:])}`".rstrip() + "",
+        f"- Command: `python benchmarks/render.py {' '.join(sys.argv[1:])}`".rstrip() + "",
         "- Scene: cylinder of surface Gaussians (8 mm x 60 mm at ~5 cm), 4 parts, ~20% of the frame; "
         "loss: MSE on alpha (+ rgb in full mode) against a render at another pose.",
         "- Peak memory: process peak RSS; 'render' = growth of the peak during the timed steps.",
