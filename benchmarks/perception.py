@@ -138,6 +138,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("out/perception_bench/model.pt"))
     ap.add_argument("--skip-train", action="store_true", help="evaluate an existing --out model")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights (same architecture)")
     ap.add_argument("--time-limit", type=float, default=None, help="minutes of training (stops after that epoch)")
     ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception.md"))
     args = ap.parse_args()
@@ -157,7 +158,7 @@ def main() -> None:
     if not args.skip_train:
         recs = [load_recording(args.train_root, v, size=cfg.model.input_size) for v in parse_videos(args.train_videos)]
         frames = frames_from_recordings(recs, cfg.model.input_size, None, cfg.frame_step, cfg.max_frames_per_video)
-        train_perception(frames, cfg, args.out, resume=args.resume,
+        train_perception(frames, cfg, args.out, resume=args.resume, init_from=args.init,
                          time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
                          data_info={"root": str(args.train_root), "videos": parse_videos(args.train_videos)})
     mf = load_model(args.out)
