@@ -1,0 +1,99 @@
+"""Where the jaw-tip errors of a perception model come from (diagnostic, prints only).
+
+On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
+puts both tips on one peak when the second is weak), the mean signed error of tips and of the other
+points (a coordinate-mapping bug would show as a bias), the error along the pivot->tip direction, and
+the labelled tip separation. Usage::
+
+    python benchmarks/perception_tips.py MODEL.pt ROOT [--video 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import cv2
+import numpy as np
+import torch
+
+from surgcalib.data import load_recording
+from surgcalib.perception.decode import decode_keypoints
+from surgcalib.perception.layout import DETECTED_IDS, rescale_points
+from surgcalib.perception.metrics import keypoint_errors
+from surgcalib.perception.model import load_model
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("model")
+    ap.add_argument("root")
+    ap.add_argument("--video", type=int, default=0)
+    ap.add_argument("--threshold", type=float, default=0.3)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    mf = load_model(args.model)
+    w, h = mf.config.input_size
+    rec = load_recording(args.root, args.video, size=None)
+    imgs, gts = [], []
+    for n, im in rec.iter_frames():
+        imgs.append(cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA))
+        gts.append(rec.kp_left[n])
+    raw = (rec.size[0], rec.size[1])
+    gt = np.stack(gts)
+    heats, offs = [], []
+    with torch.no_grad():
+        for i in range(0, len(imgs), 8):
+            x = torch.from_numpy(np.stack(imgs[i:i + 8])).permute(0, 3, 1, 2).float() / 255
+            o = mf.model(x)
+            heats.append(o.heatmap)
+            offs.append(o.offset)
+    H, O = torch.cat(heats), torch.cat(offs)
+    tips, others = [3, 4, 10, 11], [0, 1, 2, 7, 8, 9]
+    for sp in (0.3, 0.2, 0.1, 0.05):
+        kp = decode_keypoints(H, O, mf.config.head_stride, second_peak=sp)
+        uv = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
+        conf = kp.confidence.numpy()
+        pred = np.full((len(gt), 14, 2), np.nan)
+        for k, i in enumerate(DETECTED_IDS):
+            ok = conf[:, k] >= args.threshold
+            pred[ok, i - 1] = uv[ok, k]
+        e = keypoint_errors(pred, gt)
+        t = e[:, tips].ravel()
+        t = t[~np.isnan(t)]
+        nt = e[:, others].ravel()
+        nt = nt[~np.isnan(nt)]
+        print(f"second_peak {sp}: tips PCK@3 {(t <= 3).mean():.3f} @5 {(t <= 5).mean():.3f} @10 {(t <= 10).mean():.3f}"
+              f" median {np.median(t[np.isfinite(t)]):.2f} px; other points PCK@5 {(nt <= 5).mean():.3f}")
+    kp = decode_keypoints(H, O, mf.config.head_stride)
+    pred = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
+    full = np.full((len(gt), 14, 2), np.nan)
+    for k, i in enumerate(DETECTED_IDS):
+        full[:, i - 1] = pred[:, k]
+    for a, b in ((3, 4), (10, 11)):  # order-free tips
+        keep = np.linalg.norm(full[:, a] - gt[:, a], axis=-1) + np.linalg.norm(full[:, b] - gt[:, b], axis=-1)
+        swap = np.linalg.norm(full[:, b] - gt[:, a], axis=-1) + np.linalg.norm(full[:, a] - gt[:, b], axis=-1)
+        sw = swap < keep
+        fa = full[:, a].copy()
+        full[sw, a] = full[sw, b]
+        full[sw, b] = fa[sw]
+    d = full - gt
+    err = np.linalg.norm(d, axis=-1)
+    for name, idx in (("tips", tips), ("other points", others)):
+        dd, ee = d[:, idx].reshape(-1, 2), err[:, idx].ravel()
+        m = np.isfinite(ee) & (ee < 15)
+        print(f"{name}: mean signed error of matches < 15 px {dd[m].mean(0).round(2)} px (n {m.sum()}), "
+              f"median |error| {np.median(ee[m]):.2f} px")
+    for arm, piv, ids in (("PSM1", 2, (3, 4)), ("PSM3", 9, (10, 11))):
+        for t in ids:
+            v = gt[:, t] - gt[:, piv]
+            u = v / np.linalg.norm(v, axis=-1, keepdims=True)
+            along = (d[:, t] * u).sum(-1)
+            m = np.isfinite(along) & (err[:, t] < 15)
+            print(f"{arm} id {t + 1}: error along pivot->tip mean {along[m].mean():.2f} px, median {np.median(along[m]):.2f} px")
+    sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
+    sep = sep[np.isfinite(sep)]
+    print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
+
+
+if __name__ == "__main__":
+    main()
