@@ -96,7 +96,7 @@ def main() -> None:
         res = run_calibration(args.data, args.video, out / sub, keypoints=kp, masks=masks, config=cfg,
                               frames=args.frames, plots=False)
         cals[name] = res.calibration
-        notes[name] = {arm: {"frames_used": int(r.used.sum()), "frames": int(len(r.frames)),
+        notes[name] = {arm: {"frames_used": int(r.used.sum()), "frames": len(r.frames),
                              "inliers": int(r.fit.inliers.sum()), "kabsch_rms_mm": float(r.fit.rms * 1e3)}
                        for arm, r in res.result.arms.items()}
         times[name] = time.perf_counter() - t0

@@ -105,7 +105,7 @@ def test_mask_values_and_losses():
 def _reference_targets(peaks: np.ndarray, grid, stride, sigma):
     """Cell-by-cell loops: what build_targets must compute (including the nearer-tip offset rule)."""
     wg, hg = grid
-    b_, c_, p_ = peaks.shape[:3]
+    b_, c_ = peaks.shape[:2]
     heat = np.zeros((b_, c_, hg, wg))
     pos = np.zeros((b_, c_, hg, wg), bool)
     off = np.zeros((b_, c_, 2, hg, wg))
