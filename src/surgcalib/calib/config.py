@@ -66,15 +66,18 @@ class CalibConfig:
     """Kinematic init: standard deviation (deg) of the prior's orientation (the roll about the shaft
     is poorly observed by 3-5 nearly collinear keypoints; 5° gave a larger depth bias on the twin)."""
 
-    init_insertion: bool = True
+    init_insertion: bool = False
     """Kinematic init: estimate a constant correction of the reported insertion q3 together with
     each round's hand-eye fit and build the prior from the corrected kinematics
     (:func:`~surgcalib.calib.kinematic_init.fit_hand_eye_insertion`). A constant q3 error (often
     5-10 mm uncalibrated, ``../shared/docs/dvrk-kinematics.md``) is a spherical warp no rigid
     transform absorbs. On 16 held-out twin arm-seeds with the 5 mm prior: T_cam_base translation
     error 0.95 -> 0.88 mm (mean), mean |depth bias| of the poses 0.80 -> 0.66 mm, depth spread
-    1.33 -> 1.18 mm (``init_compare_grid.md``). Only the init's prior uses it: the final T_cam_base
-    is the rigid fit of the *reported* kinematics, which is what a user applies."""
+    1.33 -> 1.18 mm (``init_compare_grid.md``); but in the full pipeline on 4 held-out arm-seeds
+    (``benchmarks/results/calib_insertion.md`` vs the same seeds without it, docs/calibration.md)
+    0.79° / 0.97 mm against 0.57° / 0.67 mm without. Not a demonstrated gain, so **off by default**.
+    Only the init's prior uses it: the final T_cam_base is the rigid fit of the *reported*
+    kinematics, which is what a user applies."""
 
     insertion_prior_mm: float = 10.0
     """Zero-mean prior (mm, standard deviation) on that insertion correction: keeps it near 0 when
