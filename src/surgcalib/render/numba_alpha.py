@@ -37,8 +37,9 @@ def make_alpha_consts(dtype, alpha_min: float) -> np.ndarray:
 
 
 LANES = 16
-"""Columns per vector window: each Gaussian row's span is covered by windows of this many pixels
-(the images are padded by as much), a fixed trip count that compiles to one or two SIMD vectors."""
+"""Columns per vector window: each Gaussian row is covered by windows of this many pixels, or by one
+of half as many when its box is that narrow (the images are padded by as much); fixed trip counts
+that compile to one or two SIMD vectors."""
 
 
 def _leaf(fn):
@@ -69,11 +70,30 @@ def bin_bands(bbox, visible, n_per_item, n_items, n_bands, band):  # pragma: no 
     return starts, ids
 
 
+@numba.njit(inline="always", fastmath=_FASTMATH, cache=True, error_model="numpy")
+def _fwd_window(nl, w0, u1, b, y, height, width_p, mx, ca, by, qy, o, thr, consts, Tf):  # pragma: no cover
+    """``T *= 1 - alpha_i`` over the ``nl`` pixels from column ``w0`` of row ``y`` (those up to ``u1``
+    and passing the cut-offs); ``nl`` is a constant at each call, so the loop compiles to fixed SIMD."""
+    half, one, zero, amax, amin, floor = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
+    dx0 = consts.dtype.type(w0) - mx
+    n_in = consts.dtype.type(u1 - w0)  # lanes 0 .. n_in are in the box
+    base = np.uint64((b * height + y) * width_p + w0)
+    for j in range(nl):
+        fj = consts.dtype.type(j)
+        dx = dx0 + fj
+        sig = half * ca * dx * dx + by * dx + qy
+        al = min(amax, o * exp_neg(sig))
+        ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (fj <= n_in)
+        p = base + np.uint64(j)
+        # unconditional store (a masked one stalls the next Gaussian's load of it)
+        Tf[p] = max(Tf[p] * (one - al if ok else one), floor)
+
+
 @_leaf
 def _fwd_band(job, means2d, conics, opac, log_thr, bbox, starts, ids, consts, band, T, Tf):  # pragma: no cover
     """One (item, band of rows) of :func:`alpha_forward` (compiled on its own: inside the parallel
     loop's body LLVM vectorises the pixel loop ~2x worse, measured)."""
-    half, one, zero, amax, amin, floor = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
+    half, one = consts[0], consts[1]
     n_items, height, width_p = T.shape
     n_bands = (height + band - 1) // band
     b = job // n_bands
@@ -93,19 +113,11 @@ def _fwd_band(job, means2d, conics, opac, log_thr, bbox, starts, ids, consts, ba
             dy = consts.dtype.type(y) - my
             qy = half * cc * dy * dy
             by = cb * dy
-            for w0 in range(u0, u1 + 1, LANES):
-                dx0 = consts.dtype.type(w0) - mx
-                n_in = consts.dtype.type(u1 - w0)  # lanes 0 .. n_in are in the box
-                base = np.uint64((b * height + y) * width_p + w0)
-                for j in range(LANES):
-                    fj = consts.dtype.type(j)
-                    dx = dx0 + fj
-                    sig = half * ca * dx * dx + by * dx + qy
-                    al = min(amax, o * exp_neg(sig))
-                    ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (fj <= n_in)
-                    p = base + np.uint64(j)
-                    # unconditional store (a masked one stalls the next Gaussian's load of it)
-                    Tf[p] = max(Tf[p] * (one - al if ok else one), floor)
+            if u1 - u0 < LANES // 2:  # a narrow box: one half-width window (fewer lanes)
+                _fwd_window(LANES // 2, u0, u1, b, y, height, width_p, mx, ca, by, qy, o, thr, consts, Tf)
+            else:
+                for w0 in range(u0, u1 + 1, LANES):
+                    _fwd_window(LANES, w0, u1, b, y, height, width_p, mx, ca, by, qy, o, thr, consts, Tf)
 
 
 @_jit(parallel=True)
@@ -119,6 +131,35 @@ def alpha_forward(means2d, conics, opac, log_thr, bbox, starts, ids, consts, ban
         _fwd_band(job, means2d, conics, opac, log_thr, bbox, starts, ids, consts, band, T, Tf)
 
 
+@numba.njit(inline="always", fastmath=_FASTMATH, cache=True, error_model="numpy")
+def _bwd_window(nl, w0, u1, b, y, height, width_p, mx, ca, by, qy, o, thr, consts, Qf):  # pragma: no cover
+    """Sums over one window (see :func:`_fwd_window`): ``d_sigma``, ``d_sigma dx``, ``d_sigma dx^2``,
+    ``d_alpha G``."""
+    half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
+    dx0 = consts.dtype.type(w0) - mx
+    n_in = consts.dtype.type(u1 - w0)
+    base = np.uint64((b * height + y) * width_p + w0)
+    r0 = zero
+    r1 = zero
+    r2 = zero
+    r3 = zero
+    for j in range(nl):
+        fj = consts.dtype.type(j)
+        dx = dx0 + fj
+        sig = half * ca * dx * dx + by * dx + qy
+        G = exp_neg(sig)
+        raw = o * G
+        al = min(amax, raw)
+        ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (raw < amax) & (fj <= n_in)
+        d_al = Qf[base + np.uint64(j)] / (one - al) if ok else zero
+        d_sig = -d_al * al
+        r0 += d_sig
+        r1 += d_sig * dx
+        r2 += d_sig * dx * dx
+        r3 += d_al * G
+    return r0, r1, r2, r3
+
+
 @_leaf
 def _bwd_gauss(g, b, means2d, conics, opac, log_thr, bbox, consts, Qf, height, width_p):  # pragma: no cover
     """Gaussian g's gradient sums (mean x, y, conic a, b, c, opacity) over its box.
@@ -127,7 +168,7 @@ def _bwd_gauss(g, b, means2d, conics, opac, log_thr, bbox, consts, Qf, height, w
     ``sum d_alpha G`` run over the pixels; the row's terms follow from them (measured ~1.7x faster
     than six per-pixel sums).
     """
-    half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
+    half, zero = consts[0], consts[2]
     u0, u1 = bbox[g, 0], bbox[g, 1]
     mx, my = means2d[g, 0], means2d[g, 1]
     ca, cb, cc = conics[g, 0], conics[g, 1], conics[g, 2]
@@ -146,24 +187,15 @@ def _bwd_gauss(g, b, means2d, conics, opac, log_thr, bbox, consts, Qf, height, w
         r1 = zero
         r2 = zero
         r3 = zero
-        for w0 in range(u0, u1 + 1, LANES):
-            dx0 = consts.dtype.type(w0) - mx
-            n_in = consts.dtype.type(u1 - w0)
-            base = np.uint64((b * height + y) * width_p + w0)
-            for j in range(LANES):
-                fj = consts.dtype.type(j)
-                dx = dx0 + fj
-                sig = half * ca * dx * dx + by * dx + qy
-                G = exp_neg(sig)
-                raw = o * G
-                al = min(amax, raw)
-                ok = (sig <= thr) & (sig >= zero) & (al >= amin) & (raw < amax) & (fj <= n_in)
-                d_al = Qf[base + np.uint64(j)] / (one - al) if ok else zero
-                d_sig = -d_al * al
-                r0 += d_sig
-                r1 += d_sig * dx
-                r2 += d_sig * dx * dx
-                r3 += d_al * G
+        if u1 - u0 < LANES // 2:  # a narrow box: one half-width window
+            r0, r1, r2, r3 = _bwd_window(LANES // 2, u0, u1, b, y, height, width_p, mx, ca, by, qy, o, thr, consts, Qf)
+        else:
+            for w0 in range(u0, u1 + 1, LANES):
+                q = _bwd_window(LANES, w0, u1, b, y, height, width_p, mx, ca, by, qy, o, thr, consts, Qf)
+                r0 += q[0]
+                r1 += q[1]
+                r2 += q[2]
+                r3 += q[3]
         # sigma = 0.5 (a dx^2 + c dy^2) + b dx dy; d sigma / d mean = -(a dx + b dy, b dx + c dy)
         s_mx -= ca * r1 + cb * dy * r0
         s_my -= cb * r1 + cc * dy * r0
