@@ -1,7 +1,7 @@
 """Where the jaw-tip errors of a perception model come from (diagnostic, prints only).
 
 On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
-puts both tips on one peak when the second is weak), the mean signed error of tips and of the other
+puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of tips and of the other
 points (a coordinate-mapping bug would show as a bias), the error along the pivot->tip direction, and
 the labelled tip separation. Usage::
 
@@ -49,8 +49,10 @@ def main() -> None:
             offs.append(o.offset)
     H, O = torch.cat(heats), torch.cat(offs)
     tips, others = [3, 4, 10, 11], [0, 1, 2, 7, 8, 9]
-    for sp in (0.3, 0.2, 0.1, 0.05):
-        kp = decode_keypoints(H, O, mf.config.head_stride, second_peak=sp)
+    variants = [(f"second_peak {sp}", sp, O) for sp in (0.3, 0.2, 0.1, 0.05)]
+    variants.append(("no offsets (cell centres), second_peak 0.3", 0.3, torch.zeros_like(O)))
+    for name, sp, off in variants:
+        kp = decode_keypoints(H, off, mf.config.head_stride, second_peak=sp)
         uv = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
         conf = kp.confidence.numpy()
         pred = np.full((len(gt), 14, 2), np.nan)
@@ -62,7 +64,7 @@ def main() -> None:
         t = t[~np.isnan(t)]
         nt = e[:, others].ravel()
         nt = nt[~np.isnan(nt)]
-        print(f"second_peak {sp}: tips PCK@3 {(t <= 3).mean():.3f} @5 {(t <= 5).mean():.3f} @10 {(t <= 10).mean():.3f}"
+        print(f"{name}: tips PCK@3 {(t <= 3).mean():.3f} @5 {(t <= 5).mean():.3f} @10 {(t <= 10).mean():.3f}"
               f" median {np.median(t[np.isfinite(t)]):.2f} px; other points PCK@5 {(nt <= 5).mean():.3f}")
     kp = decode_keypoints(H, O, mf.config.head_stride)
     pred = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
