@@ -73,9 +73,11 @@ class CalibConfig:
     5-10 mm uncalibrated, ``../shared/docs/dvrk-kinematics.md``) is a spherical warp no rigid
     transform absorbs. On 16 held-out twin arm-seeds with the 5 mm prior: T_cam_base translation
     error 0.95 -> 0.88 mm (mean), mean |depth bias| of the poses 0.80 -> 0.66 mm, depth spread
-    1.33 -> 1.18 mm (``init_compare_grid.md``); but in the full pipeline on 4 held-out arm-seeds
-    (``benchmarks/results/calib_insertion.md`` vs the same seeds without it, docs/calibration.md)
-    0.79° / 0.97 mm against 0.57° / 0.67 mm without. Not a demonstrated gain, so **off by default**.
+    1.33 -> 1.18 mm (``init_compare_grid.md``); in the full pipeline on the 6 held-out arm-seeds of
+    the protocol (``calib_insertion.md`` vs ``calib.md``) T translation 0.90 vs 1.13 mm (mean of the
+    arm means), but rotation 0.71° vs 0.62° and the 3D tip error 4.67 / 3.64 vs 4.55 / 3.56 mm
+    (PSM1 / PSM3) slightly worse. Within the seed-to-seed spread, so **off by default** (the paper's
+    method, one assumption fewer).
     Only the init's prior uses it: the final T_cam_base is the rigid fit of the *reported*
     kinematics, which is what a user applies."""
 
