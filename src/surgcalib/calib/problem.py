@@ -94,7 +94,9 @@ class ArmProblem:
         """Render the arm for frames ``idx``; returns the renderer's ``RenderOutput``."""
         parts = self.psm.parts_from_paper(self.paper_pose(idx, x)).to(device=self.device, dtype=torch.float32)
         self.n_renders += int(x.shape[0])
-        out = self.model.render(parts, self.camera, mode="full" if colour else "silhouette")
+        # The silhouette loss needs alpha only: the renderer's order-free "alpha" mode (no depth sort, no
+        # transmittance stop; docs of surgcalib.render.rules) is ~3x cheaper than the ordered silhouette.
+        out = self.model.render(parts, self.camera, mode="full" if colour else "alpha")
         if self.device.type != "cpu":  # the losses run on the CPU; gradients flow back through .to()
             out = out._replace(**{k: None if v is None else v.cpu()
                                   for k, v in (("rgb", out.rgb), ("alpha", out.alpha), ("depth", out.depth),
