@@ -126,23 +126,6 @@ def make_consts(dtype, alpha_min: float, t_min: float) -> np.ndarray:
     return np.array([0.5, 1.0, 0.0, ALPHA_MAX, alpha_min, t_min], dtype)
 
 
-@numba.njit(inline="always", fastmath=_FASTMATH, cache=True, error_model="numpy")
-def _exp_coefs(one):  # pragma: no cover - compiled
-    """(1/64, clamp 40, 1/1 .. 1/12) in ``one``'s dtype (the coefficients of an earlier exp; the
-    leaves still take them as their ``cf`` argument, unused since ``exp`` is
-    :func:`surgcalib.render.numba_math.exp_neg`)."""
-    two = one + one
-    four = two + two
-    sixty_four = four * four * four
-    r = [one]
-    n = one
-    for _ in range(11):
-        n = n + one
-        r.append(one / n)
-    return (one / sixty_four, four * (four + four + two), r[0], r[1], r[2], r[3], r[4], r[5],
-            r[6], r[7], r[8], r[9], r[10], r[11])
-
-
 def _leaf(inline: str):
     """A small per-Gaussian pixel loop. Measured: the forward ones vectorise only when compiled on
     their own (``"never"``), the backward ones run faster inlined into the tile loop (``"always"``)."""
@@ -154,7 +137,7 @@ def _leaf(inline: str):
 
 
 @_leaf("never")
-def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, consts, cf):  # pragma: no cover
+def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, consts):  # pragma: no cover
     """Composite one Gaussian over a tile's pixels; returns how many pixels stopped."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
     n_stop = zero
@@ -180,7 +163,7 @@ def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr
 
 @_leaf("never")
 def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, lab, active, last, mx, my, ca, cb, cc, o, thr, k1, z, c0, c1,
-                   c2, lw, consts, cf):  # pragma: no cover - compiled
+                   c2, lw, consts):  # pragma: no cover - compiled
     """:func:`_fwd_gauss` fused with the depth, 3 colour and label row ``lab`` of ``L`` (weight ``lw``)
     accumulations."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
@@ -211,7 +194,7 @@ def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, lab, active, last,
 
 @_leaf("always")
 def _bwd_gauss_rgb(p0, p1, xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, mx, my, ca, cb, cc, o, thr, k32, z, c0,
-                   c1, c2, consts, cf):  # pragma: no cover - compiled
+                   c1, c2, consts):  # pragma: no cover - compiled
     """:func:`_bwd_gauss` for 3 colour channels, depth and a label row, fused in one pixel loop.
 
     Returns the sums (mean x, y, conic a, b, c, opacity, depth, colour r, g, b).
@@ -282,7 +265,7 @@ def _bwd_init(vc, gA, gD, z, gL):  # pragma: no cover - compiled
 
 
 @_leaf("always")
-def _bwd_gauss(p0, p1, xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k32, consts, cf):  # pragma: no cover
+def _bwd_gauss(p0, p1, xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k32, consts):  # pragma: no cover
     """One Gaussian's gradient summed over a tile's pixels: (mean x, y, conic a, b, c, opacity, depth)."""
     half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
     s_mx = zero
@@ -340,7 +323,6 @@ def forward_kernel(
     end (exclusive) of the pixel's walk in ``ids``, for the backward.
     """
     one, zero = consts[1], consts[2]
-    cf = _exp_coefs(one)
     n_tiles = ntx * nty
     height, width = out_alpha.shape[1], out_alpha.shape[2]
     nc = colors.shape[1]
@@ -379,14 +361,14 @@ def forward_kernel(
                     p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, labels[g] if n_lab > 0 else 0, active, last,
                     means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
                     np.int32(k + 1), depths[g], colors[g, 0], colors[g, 1], colors[g, 2],
-                    one if n_lab > 0 else zero, consts, cf,
+                    one if n_lab > 0 else zero, consts,
                 )
                 if n_active <= zero:
                     break
                 continue
             n_active -= _fwd_gauss(
                 p0, p1, xs, ys, T, W, A, active, last, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1],
-                conics[g, 2], opac[g], log_thr[g], np.int32(k + 1), consts, cf,
+                conics[g, 2], opac[g], log_thr[g], np.int32(k + 1), consts,
             )
             if do_depth:
                 _axpy(p0, p1, D, W, depths[g])
@@ -423,7 +405,6 @@ def backward_kernel(
     entry belongs to one tile, so parallel tiles never write the same memory.
     """
     one, zero = consts[1], consts[2]
-    cf = _exp_coefs(one)
     n_tiles = ntx * nty
     height, width = out_alpha.shape[1], out_alpha.shape[2]
     nc = colors.shape[1]
@@ -474,7 +455,7 @@ def backward_kernel(
                 r = _bwd_gauss_rgb(
                     p0, p1, xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gL[labels[g] if n_lab > 0 else 0], last,
                     means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opac[g], log_thr[g],
-                    np.int32(k), depths[g], colors[g, 0], colors[g, 1], colors[g, 2], consts, cf,
+                    np.int32(k), depths[g], colors[g, 0], colors[g, 1], colors[g, 2], consts,
                 )
                 e_mean[k, 0], e_mean[k, 1] = r[0], r[1]
                 e_conic[k, 0], e_conic[k, 1], e_conic[k, 2] = r[2], r[3], r[4]
@@ -486,7 +467,7 @@ def backward_kernel(
                 _axpy(p0, p1, vc, gC[ch], colors[g, ch])
             s_mx, s_my, s_a, s_b, s_c, s_o, s_z = _bwd_gauss(
                 p0, p1, xs, ys, T, W, acc, vc, V, gD, last, means2d[g, 0], means2d[g, 1], conics[g, 0],
-                conics[g, 1], conics[g, 2], opac[g], log_thr[g], np.int32(k), consts, cf,
+                conics[g, 1], conics[g, 2], opac[g], log_thr[g], np.int32(k), consts,
             )
             e_mean[k, 0] = s_mx
             e_mean[k, 1] = s_my
