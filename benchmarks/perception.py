@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -30,6 +29,7 @@ import torch
 
 from surgcalib.cli.perception import parse_videos
 from surgcalib.data import load_recording
+from surgcalib.io import atomic_write_json, atomic_write_text
 from surgcalib.perception.dataset import frames_from_recordings
 from surgcalib.perception.detect import Detector
 from surgcalib.perception.layout import DETECTED_IDS
@@ -167,17 +167,13 @@ def main() -> None:
     ev = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads)
     args.results.parent.mkdir(parents=True, exist_ok=True)
     md = _md(args, cfg, info, ev, cmd)
-    tmp = args.results.with_suffix(".md.tmp")
-    tmp.write_text(md)
-    os.replace(tmp, args.results)
+    atomic_write_text(args.results, md)
     rep = ev["ids"]
     js = {"command": cmd, "train_wall_time_s": info.get("train_wall_time_s"), "epochs_done": info.get("epochs_done"),
           "config": info["config"], "frames_per_s": ev["frames_per_s"], "mask_iou": {str(k): v for k, v in ev["iou"].items()},
           "tips": ev["tips"], "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
                                                   "median_px": rep.median_px[i], "n": rep.n_labelled[i]} for i in rep.ids}}
-    tmp = args.results.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(js, indent=2, default=str))
-    os.replace(tmp, args.results.with_suffix(".json"))
+    atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
     print(md)
 
 

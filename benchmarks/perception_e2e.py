@@ -40,6 +40,7 @@ from surgcalib.data import load_recording
 from surgcalib.demo import DEMO_CONFIG
 from surgcalib.eval.evaluate import compare
 from surgcalib.eval.report import format_comparison
+from surgcalib.io import atomic_write_json, atomic_write_text
 from surgcalib.perception.detect import Detector, detect_recording
 from surgcalib.perception.model import load_model
 
@@ -100,8 +101,8 @@ def main() -> None:
                              "inliers": int(r.fit.inliers.sum()), "kabsch_rms_mm": float(r.fit.rms * 1e3)}
                        for arm, r in res.result.arms.items()}
         times[name] = time.perf_counter() - t0
-        done.write_text(json.dumps({"frames": args.frames, "data": str(args.data), "video": args.video,
-                                    "notes": notes[name], "wall_s": times[name]}))
+        atomic_write_json(done, {"frames": args.frames, "data": str(args.data), "video": args.video,
+                                 "notes": notes[name], "wall_s": times[name]})
     if args.labels_only:
         print(json.dumps({"notes": notes, "times_s": times}, indent=2))
         return
@@ -130,15 +131,11 @@ def main() -> None:
             L.append(f"| {name} | {arm} | {n['frames_used']}/{n['frames']} | {n['inliers']} | {n['kabsch_rms_mm']:.2f} |")
     md = "\n".join(L) + "\n"
     args.results.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.results.with_suffix(".md.tmp")
-    tmp.write_text(md)
-    os.replace(tmp, args.results)
+    atomic_write_text(args.results, md)
     js = {"command": cmd, "times_s": times, "load": load, "detector_frames_per_s": det.frames_per_s,
           "null_fraction": det.null_fraction, "frames_used": notes,
           "metrics": {name: ev.metrics for name, ev in results.items()}}
-    tmp = args.results.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(js, indent=2, default=str))
-    os.replace(tmp, args.results.with_suffix(".json"))
+    atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
     print(md)
 
 
