@@ -66,7 +66,7 @@ class CalibConfig:
     """Kinematic init: standard deviation (deg) of the prior's orientation (the roll about the shaft
     is poorly observed by 3-5 nearly collinear keypoints; 5° gave a larger depth bias on the twin)."""
 
-    init_insertion: bool = False
+    init_insertion: bool = True
     """Kinematic init: estimate a constant correction of the reported insertion q3 together with
     each round's hand-eye fit and build the prior from the corrected kinematics
     (:func:`~surgcalib.calib.kinematic_init.fit_hand_eye_insertion`). A constant q3 error (often
@@ -76,8 +76,12 @@ class CalibConfig:
     1.33 -> 1.18 mm (``init_compare_grid.md``); in the full pipeline on the 6 held-out arm-seeds of
     the protocol (``calib_insertion.md`` vs ``calib.md``) T translation 0.90 vs 1.13 mm (mean of the
     arm means), but rotation 0.71° vs 0.62° and the 3D tip error 4.67 / 3.64 vs 4.55 / 3.56 mm
-    (PSM1 / PSM3) slightly worse. Within the seed-to-seed spread, so **off by default** (the paper's
-    method, one assumption fewer).
+    (PSM1 / PSM3) slightly worse, within the seed-to-seed spread. With 200 calibration frames (the
+    1000-frame / every-5th setting, ``calib_200frames.md``, same 6 held-out arm-seeds): T error
+    PSM1 0.66° / 1.75 mm -> 0.43° / 0.52 mm, PSM3 0.48° / 1.49 mm -> 0.43° / 1.09 mm, 3D tip error vs
+    the true tips 2.69 -> 2.37 and 2.15 -> 2.05 mm (translation better on 5/6 arm-seeds, rotation on
+    6/6). **On by default**: a real recording has hundreds of frames, where the estimate is reliable;
+    it falls back to 0 with few inliers or at its bound.
     Only the init's prior uses it: the final T_cam_base is the rigid fit of the *reported*
     kinematics, which is what a user applies."""
 
