@@ -58,3 +58,12 @@ def test_checkpoint_roundtrip_and_refusals(tmp_path):
         load_checkpoint(p, cfg, [0, 6])
     with pytest.raises(ValueError, match="stage"):
         save_checkpoint(p, {"stage": "bogus"})
+
+
+def test_insertion_correction_needs_enough_frames(tmp_path):
+    cfg = CalibConfig()
+    n = cfg.init_insertion_min_frames
+    assert cfg.init_insertion and cfg.use_insertion(n) and not cfg.use_insertion(n - 1)
+    assert not CalibConfig(init_insertion=False).use_insertion(10 * n)
+    (tmp_path / "c.yaml").write_text("init_insertion_min_frames: 20\n")
+    assert load_config(tmp_path / "c.yaml").use_insertion(20)

@@ -80,10 +80,21 @@ class CalibConfig:
     1000-frame / every-5th setting, ``calib_200frames.md``, same 6 held-out arm-seeds): T error
     PSM1 0.66° / 1.75 mm -> 0.43° / 0.52 mm, PSM3 0.48° / 1.49 mm -> 0.43° / 1.09 mm, 3D tip error vs
     the true tips 2.69 -> 2.37 and 2.15 -> 2.05 mm (translation better on 5/6 arm-seeds, rotation on
-    6/6). **On by default**: a real recording has hundreds of frames, where the estimate is reliable;
-    it falls back to 0 with few inliers or at its bound.
+    6/6). **On by default** for calibrations of at least ``init_insertion_min_frames`` frames (a
+    real recording has hundreds); it falls back to 0 with few inliers or at its bound.
     Only the init's prior uses it: the final T_cam_base is the rigid fit of the *reported*
     kinematics, which is what a user applies."""
+
+    init_insertion_min_frames: int = 100
+    """``init_insertion`` applies only when at least this many frames are calibrated. With 50 frames of a
+    25-s clip it traded rotation for translation (protocol, ``calib_insertion.md`` vs ``calib.md``:
+    translation better, rotation and tip error slightly worse; the demo twin, seed 0: t 3.45 -> 2.43 mm
+    and 0.63 -> 0.47 mm, R 0.27 -> 0.58° and 1.22 -> 2.14°); with 200 frames it was better on all
+    three (``calib_200frames_insertion.md``). Between the two the threshold is not measured."""
+
+    def use_insertion(self, n_frames: int) -> bool:
+        """Whether the kinematic init estimates the insertion correction for ``n_frames`` frames."""
+        return bool(self.init_insertion) and int(n_frames) >= self.init_insertion_min_frames
 
     insertion_prior_mm: float = 10.0
     """Zero-mean prior (mm, standard deviation) on that insertion correction: keeps it near 0 when

@@ -253,7 +253,7 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
             # prior): benchmarks/results/init_compare.md (the rounds took PSM1 from 5.1 to 3.3 mm)
             kin = kinematic_init(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames],
                                  K_work, keypoints=cfg.pnp_keypoints, seed=cfg.seed,
-                                 reproj_px=cfg.pnp_reproj_px, insertion=cfg.init_insertion,
+                                 reproj_px=cfg.pnp_reproj_px, insertion=cfg.use_insertion(len(frames)),
                                  insertion_prior_mm=cfg.insertion_prior_mm,
                                  prior_trans_mm=cfg.init_prior_trans_mm, prior_rot_deg=cfg.init_prior_rot_deg)
             init = kin.init
