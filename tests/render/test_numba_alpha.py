@@ -100,7 +100,9 @@ def test_alpha_mode_pose_gradient_matches_finite_differences(seed):
     xi0 = (torch.rand(6, generator=torch.Generator().manual_seed(seed + 1), dtype=torch.float64) - 0.5) * 1e-3
     xi = xi0.clone().requires_grad_(True)
     loss_of(xi).backward()
-    h = 1e-7
+    # A Gaussian's pixel box moves by whole pixels: a step that moves a box edge is a jump, not a
+    # derivative. With h = 1e-7 that happened on ~5% of random scenes (7 of 150), with 1e-9 on none of 158.
+    h = 1e-9
     fd = torch.stack([(loss_of(xi0 + h * e) - loss_of(xi0 - h * e)) / (2 * h) for e in torch.eye(6, dtype=torch.float64)])
     torch.testing.assert_close(xi.grad, fd, rtol=1e-5, atol=1e-6 * fd.abs().max().item())
 
