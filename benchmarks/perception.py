@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from surgcalib.cli.perception import parse_videos
+from surgcalib.cli._options import parse_ids as parse_videos
 from surgcalib.data import load_recording
 from surgcalib.io import atomic_write_json, atomic_write_text
 from surgcalib.perception.dataset import frames_from_recordings

@@ -85,14 +85,3 @@ def test_time_limit_stops_after_one_epoch_and_resumes(tmp_path):
     assert res.epochs_done == 1 and load_model(tmp_path / "t.pt").train_info["epochs_done"] == 1
     res = train_perception(fs, cfg, tmp_path / "t.pt", resume=True, progress=False)
     assert res.epochs_done == 3
-
-
-def test_parse_videos():
-    from surgcalib.cli.perception import parse_videos
-
-    assert parse_videos("5-7,30-33") == [5, 6, 7, 30, 31, 32, 33]
-    assert parse_videos("3, 1") == [1, 3]
-    import typer
-
-    with pytest.raises(typer.BadParameter):
-        parse_videos("7-5")

@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from surgcalib.cli import app
+from surgcalib.cli._options import parse_size
 from surgcalib.errors import SurgcalibError
 
 
@@ -23,13 +24,6 @@ class Device(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
 
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"expected WxH like 640x512, got {text!r}") from None
-    return w, h
 
 
 @app.command("calibrate")
@@ -57,7 +51,7 @@ def calibrate_cmd(
     try:
         cfg = load_config(config, method=method.value) if config else CalibConfig(method=method.value)
         res = run_calibration(data, video, out, arms=arms.split(",") if arms else None, keypoints=keypoints,
-                              masks=masks, config=cfg, size=_size(size), frames=frames, resume=resume,
+                              masks=masks, config=cfg, size=parse_size(size), frames=frames, resume=resume,
                               device=device.value)
     except SurgcalibError as exc:
         typer.echo(f"error: {exc}", err=True)

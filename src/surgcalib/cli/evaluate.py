@@ -8,15 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from surgcalib.cli import app
+from surgcalib.cli._options import parse_size
 from surgcalib.errors import SurgcalibError
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"expected WxH such as 640x512, got {text!r}") from None
-    return w, h
 
 
 @app.command("evaluate")
@@ -40,7 +33,7 @@ def evaluate_cmd(
     arm_list = None if arms is None else [a.strip() for a in arms.split(",") if a.strip()]
     try:
         if len(calibration) == 1 and "=" not in str(calibration[0]):
-            ev = evaluate(data, calibration[0], videos, out, size=_size(size), arms=arm_list, lag=lag, plots=plots)
+            ev = evaluate(data, calibration[0], videos, out, size=parse_size(size), arms=arm_list, lag=lag, plots=plots)
             results = {ev.name: ev}
             written = out
         else:
@@ -52,7 +45,7 @@ def evaluate_cmd(
                 for i, text in enumerate(texts):
                     name, path = text.split("=", 1) if "=" in text else (Path(text).parent.name or f"cal{i}", text)
                     cals[name if name not in cals else f"{name}-{i}"] = Path(path)
-            results = compare(data, cals, videos, out, size=_size(size), arms=arm_list, lag=lag, plots=plots)
+            results = compare(data, cals, videos, out, size=parse_size(size), arms=arm_list, lag=lag, plots=plots)
             written = out
     except SurgcalibError as e:
         typer.echo(f"error: {e}", err=True)

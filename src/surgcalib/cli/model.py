@@ -12,6 +12,7 @@ import torch
 import typer
 
 from surgcalib.cli import app
+from surgcalib.cli._options import parse_frames, parse_size
 from surgcalib.errors import DataError, SurgcalibError
 from surgcalib.io import atomic_write_json
 
@@ -28,22 +29,6 @@ class PoseSource(str, Enum):
     kinematics = "kinematics"
 
 
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"expected WIDTHxHEIGHT such as 640x512, got {text!r}") from None
-    return w, h
-
-
-def _parse_frames(text: str, n: int) -> list[int]:
-    try:
-        parts = [int(v) if v else None for v in text.split(":")]
-    except ValueError:
-        raise typer.BadParameter(f"expected START:STOP[:STEP], got {text!r}") from None
-    if len(parts) not in (2, 3):
-        raise typer.BadParameter(f"expected START:STOP[:STEP], got {text!r}")
-    return list(range(n))[slice(*parts)]
 
 
 @model_app.command("build")
@@ -59,7 +44,8 @@ def build(
     jaw_length: Annotated[float, typer.Option(help="Stretch mesh jaws to this length (mm); 0 keeps them.")] = 10.2,
 ) -> None:
     """Build an instrument model from the LND's geometry (default) or from meshes, and save it."""
-    from surgcalib.instrument import LNDGeometry, from_meshes as build_from_meshes, procedural
+    from surgcalib.instrument import LNDGeometry, procedural
+    from surgcalib.instrument import from_meshes as build_from_meshes
 
     geometry = LNDGeometry(shaft_length=shaft_length / 1000.0)
     try:
@@ -150,8 +136,8 @@ def fit(
     if poses is PoseSource.kinematics and calibration is None:
         raise typer.BadParameter("--poses kinematics needs --calibration CAL.json")
     try:
-        rec = load_recording(data, video, size=_parse_size(size), undistort=True, arms=[arm])
-        idx = _parse_frames(frames, rec.n_frames)
+        rec = load_recording(data, video, size=parse_size(size), undistort=True, arms=[arm])
+        idx = parse_frames(frames, rec.n_frames)
         masks_np, imgs_np, kept = [], [], []
         for n in idx:
             m = rec.mask(n)

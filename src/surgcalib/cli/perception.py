@@ -14,42 +14,8 @@ from typing import Annotated, Optional
 import typer
 
 from surgcalib.cli import app
+from surgcalib.cli._options import parse_frames, parse_ids
 from surgcalib.errors import SurgcalibError
-
-
-def parse_videos(text: str) -> list[int]:
-    """``"5-7,30-33"`` -> ``[5, 6, 7, 30, 31, 32, 33]``."""
-    out: list[int] = []
-    for part in text.replace(" ", "").split(","):
-        if not part:
-            continue
-        try:
-            if "-" in part:
-                a, b = part.split("-", 1)
-                lo, hi = int(a), int(b)
-                if hi < lo:
-                    raise ValueError
-                out.extend(range(lo, hi + 1))
-            else:
-                out.append(int(part))
-        except ValueError:
-            raise typer.BadParameter(f"expected videos like '5-7,30-33', got {text!r}") from None
-    if not out:
-        raise typer.BadParameter(f"no videos in {text!r}")
-    return sorted(set(out))
-
-
-def parse_frames(text: str | None, n: int) -> list[int]:
-    """``"start:stop[:step]"`` (Python slice over 0..n-1) or None = all frames."""
-    if not text:
-        return list(range(n))
-    try:
-        parts = [int(p) if p else None for p in text.split(":")]
-        if len(parts) == 1:
-            return [parts[0]] if parts[0] is not None else list(range(n))
-        return list(range(n))[slice(*parts)]
-    except (ValueError, TypeError):
-        raise typer.BadParameter(f"expected frames like '0:1000:5', got {text!r}") from None
 
 
 def _fail(exc: Exception) -> None:
@@ -86,7 +52,7 @@ def train_perception_cmd(
         over = {k: v for k, v in {"epochs": epochs, "seed": seed, "threads": threads,
                                    "max_frames_per_video": max_frames}.items() if v is not None}
         cfg = dataclasses.replace(cfg, **over)
-        vids = parse_videos(videos)
+        vids = parse_ids(videos)
         t0 = time.perf_counter()
         recs = [load_recording(data, v, size=cfg.model.input_size) for v in vids]
         mask_dirs = {v: masks / f"{v:06d}" / "masks_left" for v in vids} if masks else None
@@ -170,7 +136,11 @@ def segment_cmd(
     """Segment the instruments with SAM 2 from keypoint prompts; writes masks_left/ PNGs."""
     from surgcalib.data import load_recording
     from surgcalib.perception.io import read_keypoints_yaml
-    from surgcalib.perception.sam2 import ARM_NUMBERS, build_sam2_predictor, segment_video
+    from surgcalib.perception.sam2 import (
+        ARM_NUMBERS,
+        build_sam2_predictor,
+        segment_video,
+    )
 
     try:
         rec = load_recording(data, video, size=None)

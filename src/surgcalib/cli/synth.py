@@ -7,28 +7,8 @@ from pathlib import Path
 import typer
 
 from surgcalib.cli import app
+from surgcalib.cli._options import parse_ids, parse_size
 from surgcalib.errors import SurgcalibError
-
-
-def _range(text: str) -> list[int]:
-    """``"0-4"`` / ``"0,2,5"`` / ``"3"`` -> list of ints."""
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            a, b = part.split("-", 1)
-            out.extend(range(int(a), int(b) + 1))
-        elif part:
-            out.append(int(part))
-    return out
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise typer.BadParameter(f"expected WxH such as 640x512, got {text!r}") from None
-    return w, h
 
 
 @app.command("synth")
@@ -53,18 +33,12 @@ def synth(
     from surgcalib.data.synth import write_twin
 
     try:
-        try:
-            vids = _range(videos)
-        except ValueError:
-            raise typer.BadParameter(f"--videos: expected e.g. 0-4 or 0,2, got {videos!r}") from None
+        vids = parse_ids(videos, "--videos")
         if images in ("all", "none"):
             render: bool | list[int] = images == "all"
         else:
-            try:
-                render = _range(images)
-            except ValueError:
-                raise typer.BadParameter(f"--images: expected all, none or e.g. 0 or 0,2, got {images!r}") from None
-        paths = write_twin(out, videos=vids, frames=frames, size=_size(size),
+            render = parse_ids(images, "--images")
+        paths = write_twin(out, videos=vids, frames=frames, size=parse_size(size),
                            arms=[a.strip() for a in arms.split(",") if a.strip()], seed=seed, noise=noise, lag=lag, dots=dots,
                            fps=fps, images=render)
     except SurgcalibError as e:

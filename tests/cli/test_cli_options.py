@@ -1,0 +1,47 @@
+"""The option parsers the commands share (surgcalib.cli._options), and one command using each."""
+
+from __future__ import annotations
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from surgcalib.cli import load_commands
+from surgcalib.cli._options import parse_frames, parse_ids, parse_size
+
+
+def test_parse_size():
+    assert parse_size("640x512") == (640, 512)
+    assert parse_size("1400X986") == (1400, 986)
+    for bad in ("640", "640x", "axb", "640x512x3", "0x512", "-1x5"):
+        with pytest.raises(typer.BadParameter, match="--size"):
+            parse_size(bad)
+
+
+def test_parse_ids():
+    assert parse_ids("5-7,30-33") == [5, 6, 7, 30, 31, 32, 33]
+    assert parse_ids("3, 1,3") == [1, 3]
+    assert parse_ids("0") == [0]
+    for bad in ("7-5", "a", "1-b", "", ","):
+        with pytest.raises(typer.BadParameter, match="--images"):
+            parse_ids(bad, "--images")
+
+
+def test_parse_frames():
+    assert parse_frames(None, 4) == [0, 1, 2, 3]
+    assert parse_frames("", 3) == [0, 1, 2]
+    assert parse_frames("0:1000:5", 12) == [0, 5, 10]
+    assert parse_frames("2:", 4) == [2, 3]
+    assert parse_frames("7", 10) == [7]
+    for bad in ("a:b", "1:2:3:4", "0:10:0"):
+        with pytest.raises(typer.BadParameter, match="--frames"):
+            parse_frames(bad, 10)
+
+
+def test_commands_report_bad_values_by_option(tmp_path):
+    app = load_commands()
+    runner = CliRunner()
+    res = runner.invoke(app, ["synth", str(tmp_path / "t"), "--videos", "3-1"])
+    assert res.exit_code == 2 and "--videos" in res.output
+    res = runner.invoke(app, ["synth", str(tmp_path / "t"), "--size", "64x"])
+    assert res.exit_code == 2 and "WxH" in res.output
