@@ -36,6 +36,27 @@ def _rotation(qx, qy, qz, qw):  # pragma: no cover - compiled
     return x, y, z, w, n, nc, R
 
 
+@numba.njit(inline="always", cache=True)
+def _affine_jacobian(g, means, cam, n_per_item, width, height, near, far):  # pragma: no cover - compiled
+    """The per-Gaussian quantities the forward and the backward share: camera intrinsics, the mean,
+    its depth culling (``zs`` = 1 when culled), normalised coordinates, the clamp bounds of the
+    Jacobian's evaluation point (``FOV_MARGIN``, as gsplat) and the Jacobian entries."""
+    b = g // n_per_item
+    fx, fy, cx, cy = cam[b, 0], cam[b, 1], cam[b, 2], cam[b, 3]
+    mx, my, mz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
+    in_depth = (mz >= near) & (mz <= far)
+    zs = mz if in_depth else 1.0
+    xn, yn = mx / zs, my / zs
+    hx, hy = 0.5 * width / fx, 0.5 * height / fy
+    lo_x, hi_x = -(cx / fx + FOV_MARGIN * hx), (width - cx) / fx + FOV_MARGIN * hx
+    lo_y, hi_y = -(cy / fy + FOV_MARGIN * hy), (height - cy) / fy + FOV_MARGIN * hy
+    txn, tyn = min(max(xn, lo_x), hi_x), min(max(yn, lo_y), hi_y)
+    j00, j02 = fx / zs, -fx * txn / zs
+    j11, j12 = fy / zs, -fy * tyn / zs
+    return (fx, fy, cx, cy, mx, my, in_depth, zs, xn, yn, lo_x, hi_x, lo_y, hi_y, txn, tyn,
+            j00, j02, j11, j12)
+
+
 @_jit(parallel=True)
 def project_forward(
     means, quats, scales, opac, cam, n_per_item, width, height, near, far, alpha_min,
@@ -47,19 +68,10 @@ def project_forward(
         means: ``[G, 3]``; quats: ``[G, 4]`` (x, y, z, w); scales: ``[G, 3]``; opac: ``[G]``.
         cam: ``[B, 4]`` float64 (fx, fy, cx, cy) per item; n_per_item: N.
     """
-    eps2d, margin, smax = EPS2D, FOV_MARGIN, SIGMA_MAX
+    eps2d, smax = EPS2D, SIGMA_MAX
     for g in numba.prange(means.shape[0]):
-        b = g // n_per_item
-        fx, fy, cx, cy = cam[b, 0], cam[b, 1], cam[b, 2], cam[b, 3]
-        mx, my, mz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
-        in_depth = (mz >= near) & (mz <= far)
-        zs = mz if in_depth else 1.0
-        xn, yn = mx / zs, my / zs
-        hx, hy = 0.5 * width / fx, 0.5 * height / fy
-        txn = min(max(xn, -(cx / fx + margin * hx)), (width - cx) / fx + margin * hx)
-        tyn = min(max(yn, -(cy / fy + margin * hy)), (height - cy) / fy + margin * hy)
-        j00, j02 = fx / zs, -fx * txn / zs
-        j11, j12 = fy / zs, -fy * tyn / zs
+        (fx, fy, cx, cy, _, _, in_depth, zs, xn, yn, _, _, _, _, _, _,
+         j00, j02, j11, j12) = _affine_jacobian(g, means, cam, n_per_item, width, height, near, far)
         _, _, _, _, _, _, R = _rotation(np.float64(quats[g, 0]), np.float64(quats[g, 1]),
                                         np.float64(quats[g, 2]), np.float64(quats[g, 3]))
         ca, cb, cc = eps2d, 0.0, eps2d
@@ -108,20 +120,10 @@ def project_backward(
     Matches torch autograd of :func:`surgcalib.render.projection.project_gaussians`: culled depths
     pass no gradient to z, the clamped Jacobian none to the clamped coordinate.
     """
-    eps2d, margin = EPS2D, FOV_MARGIN
+    eps2d = EPS2D
     for g in numba.prange(means.shape[0]):
-        b = g // n_per_item
-        fx, fy, cx, cy = cam[b, 0], cam[b, 1], cam[b, 2], cam[b, 3]
-        mx, my, mz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
-        in_depth = (mz >= near) & (mz <= far)
-        zs = mz if in_depth else 1.0
-        xn, yn = mx / zs, my / zs
-        hx, hy = 0.5 * width / fx, 0.5 * height / fy
-        lo_x, hi_x = -(cx / fx + margin * hx), (width - cx) / fx + margin * hx
-        lo_y, hi_y = -(cy / fy + margin * hy), (height - cy) / fy + margin * hy
-        txn, tyn = min(max(xn, lo_x), hi_x), min(max(yn, lo_y), hi_y)
-        j00, j02 = fx / zs, -fx * txn / zs
-        j11, j12 = fy / zs, -fy * tyn / zs
+        (fx, fy, _, _, mx, my, in_depth, zs, xn, yn, lo_x, hi_x, lo_y, hi_y, txn, tyn,
+         j00, j02, j11, j12) = _affine_jacobian(g, means, cam, n_per_item, width, height, near, far)
         qx, qy, qz, qw, qn, qnc, R = _rotation(np.float64(quats[g, 0]), np.float64(quats[g, 1]),
                                                np.float64(quats[g, 2]), np.float64(quats[g, 3]))
         s0, s1, s2 = np.float64(scales[g, 0]), np.float64(scales[g, 1]), np.float64(scales[g, 2])
