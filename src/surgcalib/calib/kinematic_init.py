@@ -39,6 +39,7 @@ import torch
 from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
 from surgcalib.calib.init import TIP_IDS, PnPInit, paper_joints, shaft_keypoints
 from surgcalib.errors import DataError, ShapeError
+from surgcalib.geometry.registration import kabsch_umeyama
 from surgcalib.kinematics import PaperPose
 
 _TIPS = [TIP_IDS[0] - 1, TIP_IDS[1] - 1]  # indices 3, 4 in the 7 keypoints
@@ -557,9 +558,7 @@ def fit_hand_eye_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray,
     sigma = max(point_mm * 1e-3, fit0.rms)
 
     def cost(d: float) -> float:
-        src = p_base[inl] + d * u[inl]
-        T = _fit_rigid(src, p_cam[inl])
-        r = src @ T[:3, :3].T + T[:3, 3] - p_cam[inl]
+        r = np.asarray(kabsch_umeyama(p_base[inl] + d * u[inl], p_cam[inl]).residuals)
         return float((r ** 2).sum() / sigma ** 2 + d ** 2 / (prior_mm * 1e-3) ** 2)
 
     res = minimize_scalar(cost, bounds=(-max_mm * 1e-3, max_mm * 1e-3), method="bounded",
@@ -569,18 +568,6 @@ def fit_hand_eye_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray,
         return fit0, 0.0
     fit = fit_hand_eye(p_base + d * u, p_cam, candidates=candidates, mad_k=mad_k, context=context)
     return fit, d
-
-
-def _fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Unweighted Kabsch ``dst ≈ T · src`` (no scale), ``[4, 4]``."""
-    cs, cd = src.mean(0), dst.mean(0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cd - R @ cs
-    return T
 
 
 def jaw_pivots(psm, init: PnPInit) -> np.ndarray:
