@@ -492,17 +492,9 @@ def insertion_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarra
     """
     cp = np.asarray(cp, dtype=np.float64)
     joints = np.asarray(joints, dtype=np.float64)
-    out = np.full((len(joints), 3), np.nan)
-    ok = np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1)
-    if ok.any():
-        q = joints[ok]
-        j = None if jaw is None else np.asarray(jaw)[ok]
-        T_tip_rcm, _, _ = _fk(psm, q, j)
-        qh = q.copy()
-        qh[:, 2] += h
-        T_rcm_tip_h = np.linalg.inv(_fk(psm, qh, j)[0])
-        p_h = (cp[ok] @ T_tip_rcm @ T_rcm_tip_h)[:, :3, 3]
-        out[ok] = (p_h - cp[ok][:, :3, 3]) / h
+    cp_h, _ = corrected_kinematics(psm, cp, joints, jaw, h)
+    out = (cp_h[:, :3, 3] - cp[:, :3, 3]) / h
+    out[~(np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1))] = np.nan
     return out
 
 
