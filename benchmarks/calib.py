@@ -29,8 +29,12 @@ import numpy as np
 
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
+from surgcalib.data.recording import load_recording
 from surgcalib.data.synth import write_twin
 from surgcalib.eval.evaluate import compare
+from surgcalib.eval.ground_truth import load_truth
+from surgcalib.eval.oracle import OracleFit, transform_error
+from surgcalib.geometry.registration import kabsch_umeyama
 
 KEYS = ("tip_2d_px_mean", "tip_2d_px_median", "tip_2d_mm_mean", "tip_3d_mm_mean", "tip_3d_mm_median",
         "tip_3d_true_mm_mean")
@@ -39,6 +43,48 @@ KEYS = ("tip_2d_px_mean", "tip_2d_px_median", "tip_2d_mm_mean", "tip_3d_mm_mean"
 def _cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
+
+
+def _commit() -> str:
+    """``git describe``-like tag of the working tree the benchmark runs from (``+dirty`` with local edits)."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "src", "benchmarks"],
+                               capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def own_floor(root: Path, arm: str, frames: np.ndarray, p_base: np.ndarray, oracle: dict) -> dict:
+    """T error (vs the oracle of the evaluation videos) of the rigid fit of the **true** jaw-pivot
+    positions of the calibration frames onto their reported ones: what a calibration that recovered every
+    calibration-frame pose exactly would score, i.e. how far from achievable a row is (the kinematic error
+    is not rigid and differs between trajectories, so this is not 0)."""
+    truth = load_truth(load_recording(root, 0, size=None, arms=[arm]))
+    ok = np.isfinite(p_base).all(axis=1)
+    fit = kabsch_umeyama(p_base[ok], truth.ee[arm][frames[ok]])
+    orc = OracleFit(np.asarray(oracle["T_cam_base"]), float(oracle["fit_rms_mm"]),
+                    np.asarray(oracle["centroid_base_m"]), int(oracle["n_points"]))
+    e = transform_error(np.asarray(fit.T, dtype=np.float64), orc)
+    return {"rot_deg": e.rotation_deg, "trans_mm": e.translation_mm, "n": int(ok.sum())}
+
+
+def pivot_errors(root: Path, r) -> dict:
+    """Refined jaw pivots of the fit's inlier frames vs the truth (mm): the mean signed error along the
+    viewing ray (depth bias; + = too far) and the RMS of the lateral part."""
+    truth = load_truth(load_recording(root, 0, size=None, arms=[r.arm]))
+    sel = r.fit.inliers & np.isfinite(r.p_cam).all(axis=1)
+    p, t = r.p_cam[sel], truth.ee[r.arm][r.frames[sel]]
+    ray = t / np.linalg.norm(t, axis=1, keepdims=True)
+    d = p - t
+    along = (d * ray).sum(axis=1)
+    lat = d - along[:, None] * ray
+    return {"depth_bias_mm": float(along.mean() * 1e3), "depth_sd_mm": float(along.std() * 1e3),
+            "lateral_rms_mm": float(np.sqrt((lat ** 2).sum(axis=1).mean()) * 1e3)}
 
 
 def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dict:
@@ -51,7 +97,7 @@ def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dic
                    noise="realistic", fps=args.fps, images=True if args.render_eval_videos else [0])
         synth_s = time.perf_counter() - t0
     frames = f"0:{args.frames}:{args.stride}"
-    cals, timing = {}, {}
+    cals, timing, calib_frames = {}, {}, {}
     runs = {m: {"method": m} for m in args.methods.split(",") if m} | variants
     for name, over in runs.items():
         t0, c0, l0 = time.perf_counter(), _cpu_s(), os.getloadavg()[0]
@@ -63,10 +109,12 @@ def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dic
                         "arms": {a: {"stages_s": r.timings, "renders": r.renders,
                                      "frames": int(len(r.frames)), "used": int(r.used.sum()),
                                      "inliers": int(r.fit.inliers.sum()),
-                                     "insertion_mm": cal["arms"][a].get("init_insertion_correction_mm")}
+                                     "insertion_mm": cal["arms"][a].get("init_insertion_correction_mm"),
+                                 "pivots": pivot_errors(root, r)}
                                  for a, r in res.result.arms.items()},
                         "failed": res.result.failed}
         cals[name] = res.calibration
+        calib_frames.setdefault(name, {a: (r.frames, r.p_base) for a, r in res.result.arms.items()})
     evs = compare(root, cals, videos=list(range(1, args.videos)), out=work / f"seed{seed}_report", plots=False,
                   progress=False)
     out = {"timing": timing, "methods": {}, "oracle": {}, "synth_s": synth_s}
@@ -77,6 +125,8 @@ def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dic
                                       "trans_mm": m["T_error"][arm]["translation_mm_at_centroid"]}
                                 for arm in m["T_error"]}
         out["oracle"] = {arm: {k: m["oracle"][arm]["overall"][k] for k in KEYS} for arm in m["T_error"]}
+        out["own_floor"] = {arm: own_floor(root, arm, *calib_frames[name][arm], m["oracle"][arm])
+                            for arm in m["T_error"] if arm in calib_frames[name]}
     return out
 
 
@@ -102,6 +152,30 @@ def table(per_seed: dict[int, dict]) -> list[str]:
             row += ["0", "0"] if name == "oracle floor" else [cell([x["rot_deg"] for x in src]),
                                                               cell([x["trans_mm"] for x in src])]
             lines.append("| " + " | ".join(row) + " |")
+        own = [per_seed[s]["own_floor"][arm] for s in seeds if arm in per_seed[s].get("own_floor", {})]
+        if own:
+            lines.append("| " + " | ".join([arm, "own floor (true poses of the calibration frames)"] + ["–"] * 6
+                                          + [cell([x["rot_deg"] for x in own]), cell([x["trans_mm"] for x in own])])
+                         + " |")
+    return lines
+
+
+def per_seed_table(per_seed: dict[int, dict]) -> list[str]:
+    """T error per arm-seed beside that calibration's own floor, and the depth bias of its refined pivots."""
+    lines = ["| seed | arm | method | R err deg | t err mm | own floor R deg / t mm | pivot depth bias mm "
+             "(sd) | pivot lateral RMS mm |", "|---" * 8 + "|"]
+    for s, r in sorted(per_seed.items()):
+        for arm in sorted(r["oracle"]):
+            own = r.get("own_floor", {}).get(arm)
+            fl = "–" if own is None else f"{own['rot_deg']:.2f} / {own['trans_mm']:.2f}"
+            for name, m in r["methods"].items():
+                if arm not in m:
+                    continue
+                pv = r["timing"][name]["arms"].get(arm, {}).get("pivots")
+                pvs = ("–", "–") if pv is None else (f"{pv['depth_bias_mm']:+.2f} ({pv['depth_sd_mm']:.2f})",
+                                                     f"{pv['lateral_rms_mm']:.2f}")
+                lines.append(f"| {s} | {arm} | {name} | {m[arm]['rot_deg']:.2f} | {m[arm]['trans_mm']:.2f} | {fl} | "
+                             f"{pvs[0]} | {pvs[1]} |")
     return lines
 
 
@@ -143,6 +217,7 @@ def main() -> int:
     variants = json.loads(args.variants)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_calib_"))
     per_seed = {}
+    commit = _commit()
     t0 = time.perf_counter()
     for s in (int(v) for v in args.seeds.split(",")):
         per_seed[s] = run_seed(s, args, work, cfg_over, variants)
@@ -150,7 +225,8 @@ def main() -> int:
     cmd = "python benchmarks/calib.py " + " ".join(sys.argv[1:])
     text = ["# Calibration benchmark (issue 7)", "",
             f"- Command: `{cmd}`", f"- Machine: 2-core CPU, no GPU (shared with other jobs: wall times are "
-            f"upper bounds); date {dt.date.today().isoformat()}",
+            f"upper bounds); started {dt.datetime.now(dt.timezone.utc) - dt.timedelta(seconds=wall):%Y-%m-%d %H:%M} UTC; "
+            f"commit {commit}",
             f"- Twin: {args.videos} videos x {args.frames} frames at 640x512, realistic kinematic error; "
             f"calibrate on video 0 (every {args.stride}th frame), evaluate on videos 1-{args.videos - 1}; "
             f"seeds {args.seeds}; config overrides {cfg_over or 'none'}; variants {variants or 'none'}",
@@ -159,6 +235,11 @@ def main() -> int:
             f"- Total wall time {wall / 60:.1f} min, CPU {_cpu_s() / 60:.1f} min; load (1/5/15 min) at the end "
             f"{' / '.join(f'{v:.1f}' for v in os.getloadavg())}; {os.cpu_count()} cores", "",
             "## Accuracy (mean ± std over seeds; evaluation videos pooled per seed)", ""] + table(per_seed)
+    text += ["", "## Per arm-seed: T error, its own floor, the refined pivots vs the truth", "",
+             "Own floor: the T error of the rigid fit of the twin's *true* jaw-pivot positions of the calibration "
+             "frames onto the reported ones (vs the oracle of the evaluation videos). Pivots: the fit's inlier "
+             "frames, error along the viewing ray (mean, + = too far; sd) and the RMS of the lateral part.", ""]
+    text += per_seed_table(per_seed)
     text += ["", "## Time per stage", ""] + timing_table(per_seed)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
