@@ -110,6 +110,7 @@ def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dic
                                      "frames": int(len(r.frames)), "used": int(r.used.sum()),
                                      "inliers": int(r.fit.inliers.sum()),
                                      "insertion_mm": cal["arms"][a].get("init_insertion_correction_mm"),
+                                 "init_rounds": cal["arms"][a].get("init_rounds"),
                                  "pivots": pivot_errors(root, r)}
                                  for a, r in res.result.arms.items()},
                         "failed": res.result.failed}
@@ -180,17 +181,18 @@ def per_seed_table(per_seed: dict[int, dict]) -> list[str]:
 
 
 def timing_table(per_seed: dict[int, dict]) -> list[str]:
-    lines = ["| seed | method | arm | frames (used / inliers) | renders | stage seconds | insertion corr. mm | "
-             "calibration wall / CPU s, load (1 min) before-after |", "|---" * 8 + "|"]
+    lines = ["| seed | method | arm | frames (used / inliers) | renders | stage seconds | insertion corr. mm "
+             "(init rounds) | calibration wall / CPU s, load (1 min) before-after |", "|---" * 8 + "|"]
     for s, r in sorted(per_seed.items()):
         for method, t in r["timing"].items():
             run = (f"{t['wall_s']:.0f} / {t.get('cpu_s', float('nan')):.0f}, "
                    f"{t.get('load_1min', [float('nan')] * 2)[0]:.1f}-{t.get('load_1min', [float('nan')] * 2)[1]:.1f}")
             for arm, a in t["arms"].items():
                 st = ", ".join(f"{k} {v:.0f}" for k, v in a["stages_s"].items() if v >= 0.5) or "< 1 s"
-                ins = a.get("insertion_mm")
+                ins, nr = a.get("insertion_mm"), a.get("init_rounds")
+                ins_s = ("-" if ins is None else f"{ins:+.1f}") + ("" if nr is None else f" ({nr})")
                 lines.append(f"| {s} | {method} | {arm} | {a['frames']} ({a['used']} / {a['inliers']}) | "
-                             f"{a['renders']} | {st} | {'-' if ins is None else f'{ins:+.1f}'} | {run} |")
+                             f"{a['renders']} | {st} | {ins_s} | {run} |")
             for arm, why in t["failed"].items():
                 lines.append(f"| {s} | {method} | {arm} | failed: {why} | | | | |")
         if r.get("synth_s"):

@@ -228,6 +228,16 @@ GRID = {
     "prior 10 mm + insertion": {"prior_trans_mm": 10.0, "insertion": True},
     "prior 20 mm": {"prior_trans_mm": 20.0},
     "prior 20 mm + insertion": {"prior_trans_mm": 20.0, "insertion": True},
+    "prior 5 mm + insertion + bundle q3": {"prior_trans_mm": 5.0, "insertion": True, "bundle": (3,)},
+    "prior 5 mm + insertion + bundle q2,q3": {"prior_trans_mm": 5.0, "insertion": True, "bundle": (2, 3)},
+    "prior 5 mm + insertion + bundle q1-q3": {"prior_trans_mm": 5.0, "insertion": True, "bundle": (1, 2, 3)},
+    "prior 5 mm + bundle q3": {"prior_trans_mm": 5.0, "bundle": (3,)},
+    "prior 5 mm + insertion, rounds to 0.02 mm": {"prior_trans_mm": 5.0, "insertion": True, "rounds": 40,
+                                                  "tol_mm": 0.02, "tol_deg": 0.01},
+    "prior 5 mm + insertion, rounds to 0.02 mm + bundle q3": {"prior_trans_mm": 5.0, "insertion": True,
+                                                              "rounds": 40, "tol_mm": 0.02, "tol_deg": 0.01,
+                                                              "bundle": (3,)},
+    "prior 5 mm, rounds to 0.02 mm": {"prior_trans_mm": 5.0, "rounds": 40, "tol_mm": 0.02, "tol_deg": 0.01},
 }
 """Settings of :func:`kinematic_init` compared by ``--grid`` (``prior_trans_mm`` and the insertion
 correction, CalibConfig ``init_prior_trans_mm`` / ``init_insertion``)."""
@@ -246,9 +256,12 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
     """
     from surgcalib.eval.ground_truth import load_truth
     from surgcalib.eval.oracle import fit_oracle, transform_error
+    from surgcalib.geometry.registration import kabsch_umeyama
 
     seeds = _seeds(args.seeds)
-    rows: dict[str, list] = {k: [] for k in GRID}
+    grid = {k: v for k, v in GRID.items() if not args.settings or k in args.settings.split(";")}
+    rows: dict[str, list] = {k: [] for k in grid}
+    rows["own floor (true pivots)"] = []
     for s in tqdm(seeds, desc="seeds"):
         root = work / f"twin_seed{s}_{args.frames}f_{args.fps:g}fps_ev"
         if not (root / "000004" / "ground_truth.json").is_file():
@@ -266,7 +279,11 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
             use = fr[inp.valid[fr]]
             true_piv = t0.ee[arm][use]
             ray = true_piv / np.linalg.norm(true_piv, axis=1, keepdims=True)
-            for name, kw in GRID.items():
+            te = transform_error(kabsch_umeyama(inp.cp[use][:, :3, 3], true_piv).T, orc)
+            rows["own floor (true pivots)"].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg,
+                                                     "trans_mm": te.translation_mm, "depth_bias_mm": 0.0,
+                                                     "depth_sd_mm": 0.0})
+            for name, kw in grid.items():
                 try:
                     d = kinematic_init(psm, inp.cp[use], inp.joints[use], None if inp.jaw is None else inp.jaw[use],
                                        inp.kp[use], rec0.camera.K_left, seed=s, **kw)
@@ -279,7 +296,8 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
                 te = transform_error(fit_hand_eye(inp.cp[use][:, :3, 3], piv).T_cam_base, orc)
                 rows[name].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg, "trans_mm": te.translation_mm,
                                    "depth_bias_mm": float(depth.mean()), "depth_sd_mm": float(depth.std()),
-                                   "insertion_mm": d.insertion_offset * 1e3})
+                                   "insertion_mm": d.insertion_offset * 1e3,
+                                   "joint_offsets": None if d.joint_offsets is None else d.joint_offsets.tolist()})
     lines = ["| setting | arm-seeds | R err deg mean / median / max | t err mm mean / median / max | "
              "share with t <= 1 mm | mean abs depth bias mm | depth sd mm |", "|---" * 7 + "|"]
     for name, rs in rows.items():
@@ -291,6 +309,18 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
         lines.append(f"| {name} | {len(good)}{'' if len(good) == len(rs) else f' ({len(rs) - len(good)} failed)'} | "
                      f"{R.mean():.2f} / {np.median(R):.2f} / {R.max():.2f} | {t.mean():.2f} / {np.median(t):.2f} / "
                      f"{t.max():.2f} | {np.mean(t <= 1.0):.2f} | {b.mean():.2f} | {sd.mean():.2f} |")
+    if args.per_seed:
+        lines += ["", "| setting | seed | arm | R err deg | t err mm | depth bias mm | depth sd mm | joint correction "
+                  "(q1 mrad, q2 mrad, q3 mm) |", "|---" * 8 + "|"]
+        for name, rs in rows.items():
+            for r in rs:
+                if "failed" in r:
+                    lines.append(f"| {name} | {r['seed']} | {r['arm']} | failed: {r['failed']} | | | | |")
+                    continue
+                jo = r.get("joint_offsets")
+                jo = "-" if jo is None else f"{jo[0] * 1e3:+.1f}, {jo[1] * 1e3:+.1f}, {jo[2] * 1e3:+.1f}"
+                lines.append(f"| {name} | {r['seed']} | {r['arm']} | {r['rot_deg']:.2f} | {r['trans_mm']:.2f} | "
+                             f"{r['depth_bias_mm']:+.2f} | {r['depth_sd_mm']:.2f} | {jo} |")
     return lines, rows
 
 
@@ -310,6 +340,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--grid", action="store_true", help="compare kinematic-init settings (GRID) on many "
                    "evaluation-only twins; writes results/init_compare_grid.md")
     p.add_argument("--fps", type=float, default=6.0, help="twin frame rate for --grid")
+    p.add_argument("--settings", default="", help="--grid: ';'-separated GRID names to run (default all)")
+    p.add_argument("--per-seed", action="store_true", help="--grid: also list every arm-seed")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--stride", type=int, default=5)
@@ -336,7 +368,9 @@ def main(argv: list[str] | None = None) -> None:
                           "with the labels; kinematic_init + fit_hand_eye (no rendering); T error vs the oracle "
                           "of videos 1-4; depth = error of the per-frame jaw pivots along the viewing ray "
                           "(bias = mean per arm-seed, sd = spread per arm-seed).", ""] + lines) + "\n"
-        out = Path(args.out).with_name("init_compare_grid.md")
+        out = Path(args.out)
+        if out.name == "init_compare.md":
+            out = out.with_name("init_compare_grid.md")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         out.with_suffix(".json").write_text(json.dumps(rows, indent=1))

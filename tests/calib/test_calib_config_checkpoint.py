@@ -30,6 +30,8 @@ def test_config_loads_json_and_yaml(tmp_path):
     ("init: magic\n", "init must be"),
     ("render_size: [10, 10]\n", "render_size"),
     ("lambda_silh: -1\n", "lambda_silh must be >= 0"),
+    ("init_bundle: [4]\n", "init_bundle must be"),
+    ("init_rounds: 0\n", "init_rounds must be >= 1"),
     ("- 1\n- 2\n", "mapping"),
     ("a: [1, 2\n", "not valid YAML"),
 ])
@@ -67,3 +69,12 @@ def test_insertion_correction_needs_enough_frames(tmp_path):
     assert not CalibConfig(init_insertion=False).use_insertion(10 * n)
     (tmp_path / "c.yaml").write_text("init_insertion_min_frames: 20\n")
     assert load_config(tmp_path / "c.yaml").use_insertion(20)
+
+
+def test_bundle_adjustment_follows_the_insertion_threshold(tmp_path):
+    (tmp_path / "c.yaml").write_text("init_bundle: [3]\ninit_insertion_min_frames: 20\n")
+    cfg = load_config(tmp_path / "c.yaml")
+    assert cfg.init_bundle == (3,) and cfg.use_bundle(20) == (3,) and cfg.use_bundle(19) == ()
+    assert CalibConfig(init_bundle=[2, 3]).init_bundle == (2, 3)
+    assert CalibConfig(**cfg.to_dict()) == cfg
+

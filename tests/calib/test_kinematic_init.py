@@ -10,6 +10,7 @@ import torch
 from surgcalib.calib.handeye import fit_hand_eye
 from surgcalib.calib.init import PnPInit
 from surgcalib.calib.kinematic_init import (
+    bundle_adjust,
     corrected_kinematics,
     fit_hand_eye_insertion,
     global_pnp,
@@ -227,3 +228,52 @@ def test_kinematic_init_keeps_the_global_fit_when_the_motion_is_a_line(synth):
     assert res.history == [] and res.fit is None and res.insertion_offset == 0.0
     np.testing.assert_allclose(res.T_cam_ref, res.glob.T_cam_ref)
     assert _rot_err_deg(res.T_cam_ref, g.T_cam_rcm) < 0.5  # the 2D fit sees every keypoint's direction
+
+
+def test_corrected_kinematics_takes_a_joint_vector(synth):
+    g, q, cp, _ = _scene(synth, 6, seed=4)
+    a = corrected_kinematics(g.psm, cp, q, g.jaw, 3e-3)
+    b = corrected_kinematics(g.psm, cp, q, g.jaw, np.array([0.0, 0.0, 3e-3]))
+    np.testing.assert_allclose(a[0], b[0])
+    np.testing.assert_allclose(a[1], b[1])
+    c_cp, c_q = corrected_kinematics(g.psm, cp, q, g.jaw, np.array([0.01, -0.02]))
+    np.testing.assert_allclose(c_q[:, :2], q[:, :2] + [0.01, -0.02])
+    assert not np.allclose(c_cp, cp)
+
+
+def test_bundle_adjust_recovers_T_and_a_constant_insertion_error_from_the_labels(synth):
+    n = 60
+    rng = np.random.default_rng(8)
+    off = np.zeros((n, 6))
+    off[:, 2] = -5e-3  # the true insertion is 5 mm shallower than reported
+    g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=13, q_true_offset=off)
+    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    T0 = T_cam_ref.copy()
+    T0[:3, :3] = so3_exp(torch.tensor([0.01, -0.01, 0.005])).numpy() @ T0[:3, :3]
+    T0[:3, 3] += [1e-3, -1e-3, 3e-3]
+    res = bundle_adjust(g.psm, T0, cp, q_rep, g.jaw, uv, g.K, joints_fit=(3,), reproj_px=50.0)
+    assert abs(res.dq[2] + 5e-3) < 0.5e-3
+    assert np.allclose(res.dq[[0, 1, 3, 4, 5]], 0.0)
+    assert _rot_err_deg(res.T_cam_ref, T_cam_ref) < 0.2
+    assert np.linalg.norm(res.T_cam_ref[:3, 3] - T_cam_ref[:3, 3]) < 1e-3
+    assert res.rms_history[1] < 1.0 < res.rms_history[0]
+    # without the offset in the model, the same labels leave a larger residual
+    rigid = bundle_adjust(g.psm, T0, cp, q_rep, g.jaw, uv, g.K, joints_fit=(), reproj_px=50.0)
+    assert rigid.rms_px > 1.5 * res.rms_px
+
+
+def test_kinematic_init_rounds_run_until_the_change_is_below_the_tolerance(synth):
+    n = 60
+    rng = np.random.default_rng(5)
+    off = np.zeros((n, 6))
+    off[:, 2] = 6e-3
+    off[:, :2] = rng.normal(0, 0.003, (n, 2))
+    g, q_rep, cp, _ = _scene(synth, n, seed=12, q_true_offset=off)
+    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    one = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=True, rounds=1)
+    assert len(one.history) == 1 and one.init.rounds == 1
+    res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=True, rounds=40, tol_mm=0.02, tol_deg=0.01)
+    assert res.init.rounds == len(res.history) < 40
+    dR, dt = res.history[-1]
+    assert dR < 0.01 and dt < 0.02
+

@@ -232,7 +232,33 @@ class CalibConfig:
     threads: int = 2
     """torch CPU threads."""
 
+    init_rounds: int = 5
+    """Kinematic init: at most this many rounds of (hand-eye fit, per-frame refinement from its prior)."""
+
+    init_round_tol_mm: float = 0.1
+    """Kinematic init: the rounds stop when ``T_cam_ref`` (at the centroid) and the insertion correction
+    change by less than this (mm) and the rotation by less than ``init_round_tol_deg``."""
+
+    init_round_tol_deg: float = 0.05
+    """Kinematic init: rotation part of the rounds' stopping rule (deg)."""
+
+    init_bundle: tuple[int, ...] = ()
+    """Kinematic init: after the hand-eye rounds, a bundle adjustment of ``T_cam_ref`` and a constant
+    correction of these joints (1-based; ``(3,)`` = the insertion) on every label of every frame
+    together (:func:`~surgcalib.calib.kinematic_init.bundle_adjust`); the final prior is built from
+    its corrected kinematics. Empty: off. Applies with the insertion correction (from
+    ``init_insertion_min_frames`` frames)."""
+
+    init_bundle_prior: tuple[float, float, float] = (0.035, 0.035, 0.010)
+    """Zero-mean prior (standard deviation; rad, rad, m) on the bundle adjustment's q1, q2, q3 corrections."""
+
+    def use_bundle(self, n_frames: int) -> tuple[int, ...]:
+        """The joints the kinematic init's bundle adjustment corrects for ``n_frames`` frames."""
+        return tuple(self.init_bundle) if self.use_insertion(n_frames) else ()
+
     def __post_init__(self) -> None:
+        self.init_bundle = tuple(int(v) for v in self.init_bundle)
+        self.init_bundle_prior = tuple(float(v) for v in self.init_bundle_prior)  # type: ignore[assignment]
         self.render_size = tuple(int(v) for v in self.render_size)  # type: ignore[assignment]
         self.pnp_keypoints = tuple(int(v) for v in self.pnp_keypoints)
         self.pnp_depth_range = tuple(float(v) for v in self.pnp_depth_range)  # type: ignore[assignment]
@@ -256,6 +282,10 @@ class CalibConfig:
             raise ConfigError(f"{source}: pnp_keypoints must be >= 4 of 1..7, got {self.pnp_keypoints}")
         if len(self.lm_fd_step) != 3:
             raise ConfigError(f"{source}: lm_fd_step must have 3 values, got {self.lm_fd_step}")
+        if not set(self.init_bundle) <= {1, 2, 3} or len(set(self.init_bundle)) != len(self.init_bundle):
+            raise ConfigError(f"{source}: init_bundle must be distinct joints of 1, 2, 3, got {self.init_bundle}")
+        if len(self.init_bundle_prior) != 3 or min(self.init_bundle_prior) <= 0:
+            raise ConfigError(f"{source}: init_bundle_prior must be 3 values > 0, got {self.init_bundle_prior}")
         lo, hi = self.pnp_depth_range
         if not 0 < lo < hi:
             raise ConfigError(f"{source}: pnp_depth_range must be 0 < lo < hi, got {self.pnp_depth_range}")
@@ -263,13 +293,14 @@ class CalibConfig:
             if getattr(self, name) < 0:
                 raise ConfigError(f"{source}: {name} must be >= 0, got {getattr(self, name)}")
         for name in ("batch_size", "phase2_patience", "n_gaussians", "threads", "pnp_min_points",
-                     "rcm_max_iters"):
+                     "rcm_max_iters", "init_rounds"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{source}: {name} must be >= 1, got {getattr(self, name)}")
         for f in fields(self):
             if f.name.startswith(("lambda_", "lr_")) and getattr(self, f.name) < 0:
                 raise ConfigError(f"{source}: {f.name} must be >= 0, got {getattr(self, f.name)}")
-        for name in ("init_prior_trans_mm", "init_prior_rot_deg", "insertion_prior_mm",
+        for name in ("init_prior_trans_mm", "init_prior_rot_deg", "insertion_prior_mm", "init_round_tol_mm",
+                     "init_round_tol_deg",
                      "kpt_scale_px", "kpt_huber_px", "rcm_scale", "joint_scale", "rcm_threshold", "model_size_factor",
                      "pnp_reproj_px", "pnp_max_rms_px", "kabsch_mad_k"):
             if getattr(self, name) <= 0:
@@ -297,7 +328,7 @@ def config_from_dict(data: dict[str, Any], source: str = "config") -> CalibConfi
     for key, value in data.items():
         ref = getattr(defaults, key)
         if isinstance(ref, tuple):
-            if not isinstance(value, (list, tuple)) or len(value) != len(ref) and key != "pnp_keypoints":
+            if not isinstance(value, (list, tuple)) or len(value) != len(ref) and key not in ("pnp_keypoints", "init_bundle"):
                 raise ConfigError(f"{source}: {key} must be a list like {list(ref)}, got {value!r}")
             value = tuple(value)
         elif isinstance(ref, bool) or isinstance(ref, str):

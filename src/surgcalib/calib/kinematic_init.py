@@ -86,6 +86,10 @@ class KinematicInit(PnPInit):
     prior_rms_px: np.ndarray | None = None
     insertion_offset: float = 0.0
     """Correction (m) added to the reported q3 in the prior (:func:`kinematic_init` with ``insertion``)."""
+    joint_offsets: np.ndarray | None = None
+    """``[6]`` correction (rad, m) added to the reported q1..q6 in the prior (None: only ``insertion_offset``)."""
+    rounds: int = 0
+    """Hand-eye rounds :func:`kinematic_init` ran (0: the global fit was kept)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -481,6 +485,8 @@ class KinematicInitResult:
     insertion_offset: float = 0.0
     """The constant correction (m) added to the reported insertion q3 in the last round's prior
     (0 when not estimated): about minus the arm's insertion offset error."""
+    joint_offsets: np.ndarray | None = None
+    """``[6]`` the constant correction added to the reported q1..q6 in the final prior (rad, m)."""
 
 
 def insertion_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None = None,
@@ -499,19 +505,26 @@ def insertion_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarra
 
 
 def corrected_kinematics(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None,
-                         dq3: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(cp', joints')`` with ``dq3`` (m) added to the insertion, the reported RCM frame held fixed."""
+                         dq3: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(cp', joints')`` with a constant joint correction added, the reported RCM frame held fixed.
+
+    ``dq3``: a float, added to the insertion q3 (m), or ``[k <= 6]`` added to q1..qk (rad, m).
+    """
     cp = np.asarray(cp, dtype=np.float64)
     joints = np.asarray(joints, dtype=np.float64).copy()
-    if dq3 == 0.0:
+    dq = np.zeros(6)
+    if np.ndim(dq3) == 0:
+        dq[2] = float(dq3)
+    else:
+        dq[:len(np.ravel(dq3))] = np.ravel(dq3)
+    if not dq.any():
         return cp, joints
     ok = np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1)
     out = cp.copy()
     if ok.any():
         j = None if jaw is None else np.asarray(jaw)[ok]
         T_tip_rcm, _, _ = _fk(psm, joints[ok], j)
-        q2 = joints[ok].copy()
-        q2[:, 2] += dq3
+        q2 = joints[ok] + dq
         out[ok] = cp[ok] @ T_tip_rcm @ np.linalg.inv(_fk(psm, q2, j)[0])
         joints[ok] = q2
     return out, joints
@@ -562,6 +575,107 @@ def fit_hand_eye_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray,
     return fit, d
 
 
+@dataclass
+class BundleResult:
+    """Result of :func:`bundle_adjust`.
+
+    Attributes:
+        T_cam_ref: ``[4, 4]`` reported frame -> camera, for the *corrected* kinematics.
+        dq: ``[6]`` the constant joint correction added to the reported q1..q6 (rad, m).
+        rms_px: reprojection RMS (px) over the inlier labels at the result; ``n_inliers``: their count.
+        rms_history: that RMS at (the start, the result).
+    """
+
+    T_cam_ref: np.ndarray
+    dq: np.ndarray
+    rms_px: float
+    n_inliers: int
+    rms_history: tuple[float, float]
+
+
+def bundle_adjust(psm, T0: np.ndarray, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None,
+                  kp2d: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None,
+                  keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7), joints_fit: tuple[int, ...] = (3,),
+                  dq0: np.ndarray | float | None = None, prior: tuple[float, ...] = (0.035, 0.035, 0.010),
+                  reproj_px: float = 8.0, huber_px: float = 3.0, max_nfev: int = 60) -> BundleResult:
+    """One ``T_cam_ref`` and a constant correction of joints ``joints_fit`` from every frame's labels.
+
+    The model keypoints of frame n are ``T · cp_n · T_tip_rcm(q_n) · p_rcm(q_n + dq)`` (the reported
+    RCM frame held fixed): the 2D counterpart of :func:`fit_hand_eye_insertion` over *all* labels of
+    all frames at once (a bundle adjustment over the hand-eye transform and the joint offsets). A
+    constant joint offset is not a rigid motion of the keypoints, so a rigid ``T`` alone fits it with a
+    pose error, mostly along the viewing ray where one image says least; with ``dq`` free, the change of
+    the shaft direction across frames tells an insertion offset from a translation. Robust
+    (``scipy.optimize.least_squares``, Huber at ``huber_px``) on the labels within ``reproj_px`` of the
+    start, each tip order resolved at the start; zero-mean Gaussian prior ``prior[j-1]`` (rad, rad, m
+    for q1, q2, q3, ...) on each fitted offset (q1 alone is a rotation about the RCM that ``T``
+    absorbs: it needs its prior).
+
+    Args:
+        T0: ``[4, 4]`` start (e.g. the last hand-eye round), for the kinematics corrected by ``dq0``.
+        joints_fit: 1-based joint numbers whose offsets are fitted (default the insertion only).
+        dq0: start of the correction (float = q3, or ``[k]`` for q1..qk).
+        cp, joints, jaw, kp2d, K, dist, keypoints: as :func:`global_pnp`.
+    Returns:
+        :class:`BundleResult`.
+    Raises:
+        DataError: fewer than 6 inlier labels at the start.
+    """
+    from scipy.optimize import least_squares
+
+    cp, joints, jaw, kp2d, K = _check_inputs(cp, joints, jaw, kp2d, K, dist)
+    ok = np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1)
+    cp, joints, kp2d = cp[ok], joints[ok], kp2d[ok]
+    jaw_t = None if jaw is None else torch.as_tensor(np.nan_to_num(np.asarray(jaw)[ok]), dtype=torch.float64)
+    start = np.zeros(6)
+    if dq0 is not None:
+        if np.ndim(dq0) == 0:
+            start[2] = float(dq0)
+        else:
+            start[:len(np.ravel(dq0))] = np.ravel(dq0)
+    fit_idx = np.array([j - 1 for j in joints_fit], dtype=int)
+    sig = np.array([prior[j] for j in fit_idx], dtype=np.float64)
+    T_tip_rcm, _, _ = _fk(psm, joints, None if jaw is None else np.asarray(jaw)[ok])
+    T_ref_rcm = cp @ T_tip_rcm  # the reported RCM frame, held fixed
+    q_rep = torch.as_tensor(joints, dtype=torch.float64)
+
+    def points(dq: np.ndarray) -> np.ndarray:  # [N, 7, 3] keypoints in the reported frame
+        kp = psm.forward(q_rep + torch.as_tensor(dq), jaw_t).keypoints.numpy()
+        return np.einsum("nij,nkj->nki", T_ref_rcm[:, :3, :3], kp) + T_ref_rcm[:, None, :3, 3]
+
+    use = np.zeros(7, bool)
+    use[[k - 1 for k in keypoints]] = True
+    have = use & np.isfinite(kp2d).all(-1)
+    P0 = points(start)
+    swapped, err = _resolve_tips(P0, kp2d, have, T0, K)
+    uv = np.nan_to_num(_ordered(kp2d, swapped))  # model order
+    inl = err < reproj_px
+    if int(inl.sum()) < 6:
+        raise DataError(f"bundle adjustment: {int(inl.sum())} labels within {reproj_px} px of the start, need 6")
+    c = (T0[:3, :3] @ np.nanmean(P0[inl], axis=0)) + T0[:3, 3]  # rotate about the labelled centroid
+
+    def unpack(x):
+        R = _exp_so3(x[:3])
+        T = np.eye(4)
+        T[:3, :3] = R @ T0[:3, :3]
+        T[:3, 3] = R @ (T0[:3, 3] - c) + c + x[3:6] * 1e-3
+        dq = start.copy()
+        dq[fit_idx] += x[6:] * sig
+        return T, dq
+
+    def resid(x):
+        T, dq = unpack(x)
+        r = (_project(T, points(dq), K) - uv)[inl].ravel()
+        return np.concatenate([r, (dq[fit_idx] / sig) * huber_px])
+
+    x0 = np.zeros(6 + len(fit_idx))
+    sol = least_squares(resid, x0, loss="huber", f_scale=huber_px, x_scale=np.r_[[1e-2] * 3, [1.0] * 3,
+                        [1.0] * len(fit_idx)], diff_step=1e-6, max_nfev=max_nfev)
+    T, dq = unpack(sol.x)
+    rms = lambda T_, dq_: float(np.sqrt(np.mean(np.sum((_project(T_, points(dq_), K) - uv)[inl] ** 2, -1))))  # noqa: E731
+    return BundleResult(T, dq, rms(T, dq), int(inl.sum()), (rms(T0, start), rms(T, dq)))
+
+
 def jaw_pivots(psm, init: PnPInit) -> np.ndarray:
     """``[N, 3]`` jaw-pivot (dVRK tool-tip origin) positions in the camera of ``init`` (NaN where not ok)."""
     out = np.full((len(init.ok), 3), np.nan)
@@ -578,6 +692,7 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
                    keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7), rounds: int = 5, tol_deg: float = 0.05,
                    tol_mm: float = 0.1, min_refined: int = 10, mad_k: float = 3.0, seed: int = 0,
                    insertion: bool = False, insertion_prior_mm: float = 10.0, min_spread_mm: float = 2.0,
+                   bundle: tuple[int, ...] = (), bundle_prior: tuple[float, ...] = (0.035, 0.035, 0.010),
                    **refine_kw) -> KinematicInitResult:
     """:func:`global_pnp`, :func:`init_from_global`, then up to ``rounds`` of (hand-eye fit, refinement).
 
@@ -599,6 +714,11 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
     their thinnest principal axis (a motion along a line), a rigid 3D fit cannot fix the rotation
     about that line, and the global 2D fit (which sees every keypoint's direction) is kept, with no
     rounds.
+
+    With ``bundle`` (1-based joint numbers, e.g. ``(3,)``), the rounds are followed by
+    :func:`bundle_adjust` of ``T_cam_ref`` and a constant correction of those joints on every label of
+    every frame (started from the last round, prior ``bundle_prior``), and the final refinement starts
+    from the prior of its corrected kinematics.
 
     Args:
         psm, cp, joints, jaw, kp2d, K, dist, keypoints: as :func:`global_pnp`.
@@ -637,5 +757,16 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
         init = init_from_global(psm, T, cp_c, joints_c, jaw, kp2d, K, dist, keypoints=keypoints, **refine_kw)
         if dR < tol_deg and dt < tol_mm and dd < tol_mm:
             break
+    dq = np.zeros(6)
+    dq[2] = dq3
+    if bundle:
+        ba = bundle_adjust(psm, T, cp, joints, jaw, kp2d, K, dist, keypoints=keypoints, joints_fit=tuple(bundle),
+                           dq0=dq3, prior=bundle_prior, reproj_px=refine_kw.get("reproj_px", 8.0))
+        T, dq = ba.T_cam_ref, ba.dq
+        dq3 = float(dq[2])
+        cp_c, joints_c = corrected_kinematics(psm, cp, joints, jaw, dq)
+        init = init_from_global(psm, T, cp_c, joints_c, jaw, kp2d, K, dist, keypoints=keypoints, **refine_kw)
     init.insertion_offset = float(dq3)
-    return KinematicInitResult(init, glob, T, fit, history, float(dq3))
+    init.joint_offsets = dq
+    init.rounds = len(history)
+    return KinematicInitResult(init, glob, T, fit, history, float(dq3), dq)

@@ -122,6 +122,11 @@ class CalibrationResult:
             extra["pnp_failures"] = dict(r.init.failures)
             if hasattr(r.init, "insertion_offset"):
                 extra["init_insertion_correction_mm"] = float(r.init.insertion_offset) * 1e3
+            if hasattr(r.init, "rounds"):
+                extra["init_rounds"] = int(r.init.rounds)
+            dq = getattr(r.init, "joint_offsets", None)
+            if dq is not None and np.any(np.asarray(dq)[:2] != 0):
+                extra["init_joint_correction_deg_q1_q2"] = np.degrees(np.asarray(dq)[:2]).tolist()
             extra["kabsch_rms_mm"] = r.fit.rms * 1e3
             extra["inlier_spread_mm"] = (r.fit.spread * 1e3).tolist()
             extra["well_posed"] = r.fit.well_posed
@@ -254,7 +259,9 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
             kin = kinematic_init(psm, inputs.cp[frames], inputs.joints[frames], jaw, inputs.kp[frames],
                                  K_work, keypoints=cfg.pnp_keypoints, seed=cfg.seed,
                                  reproj_px=cfg.pnp_reproj_px, insertion=cfg.use_insertion(len(frames)),
-                                 insertion_prior_mm=cfg.insertion_prior_mm,
+                                 insertion_prior_mm=cfg.insertion_prior_mm, bundle=cfg.use_bundle(len(frames)),
+                                 bundle_prior=cfg.init_bundle_prior, rounds=cfg.init_rounds,
+                                 tol_mm=cfg.init_round_tol_mm, tol_deg=cfg.init_round_tol_deg,
                                  prior_trans_mm=cfg.init_prior_trans_mm, prior_rot_deg=cfg.init_prior_rot_deg)
             init = kin.init
         else:
