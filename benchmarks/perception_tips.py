@@ -1,11 +1,9 @@
 """Where the jaw-tip errors of a perception model come from (diagnostic, prints only).
 
-On one recording: tip PCK at 3/5/10 px with and without the offset head, the mean signed error of tips
-and of the other points (a coordinate-mapping bug would show as a bias), the tip error along the
-pivot->tip direction and towards the other tip (a tip sits on its jaw's inner face, so a detector that
-cannot tell the two jaws apart errs away from the other tip), and the labelled tip separation. Run it
-on a training video as well as an unseen one: equal errors mean the model underfits the tips rather
-than overfitting. Usage::
+On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
+puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of tips and of the other
+points (a coordinate-mapping bug would show as a bias), the error along the pivot->tip direction, and
+the labelled tip separation. Usage::
 
     python benchmarks/perception_tips.py MODEL.pt ROOT [--video 0]
 """
@@ -51,8 +49,10 @@ def main() -> None:
             offs.append(o.offset)
     H, O = torch.cat(heats), torch.cat(offs)
     tips, others = [3, 4, 10, 11], [0, 1, 2, 7, 8, 9]
-    for name, off in (("with offsets", O), ("no offsets (cell centres)", torch.zeros_like(O))):
-        kp = decode_keypoints(H, off, mf.config.head_stride)
+    variants = [(f"second_peak {sp}", sp, O) for sp in (0.3, 0.2, 0.1, 0.05)]
+    variants.append(("no offsets (cell centres), second_peak 0.3", 0.3, torch.zeros_like(O)))
+    for name, sp, off in variants:
+        kp = decode_keypoints(H, off, mf.config.head_stride, second_peak=sp)
         uv = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
         conf = kp.confidence.numpy()
         pred = np.full((len(gt), 14, 2), np.nan)
@@ -92,12 +92,6 @@ def main() -> None:
             along = (d[:, t] * u).sum(-1)
             m = np.isfinite(along) & (err[:, t] < 15)
             print(f"{arm} id {t + 1}: error along pivot->tip mean {along[m].mean():.2f} px, median {np.median(along[m]):.2f} px")
-        a, b = ids
-        w = gt[:, [b, a]] - gt[:, [a, b]]
-        w /= np.linalg.norm(w, axis=-1, keepdims=True)
-        towards = (d[:, [a, b]] * w).sum(-1).ravel()
-        m = np.isfinite(towards) & (err[:, [a, b]].ravel() < 15)
-        print(f"{arm} tips: error towards the other tip mean {towards[m].mean():.2f} px (n {m.sum()})")
     sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
     sep = sep[np.isfinite(sep)]
     print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))

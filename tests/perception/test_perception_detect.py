@@ -32,7 +32,7 @@ def _constant_model(heat_bias: list[float], mask_class: int = 1) -> ModelFile:
 
 def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
     rec = DrawnRecording(n_frames=3, size=(96, 80))
-    bias = [4.0] * len(DETECTED_IDS)
+    bias = [4.0] * 8
     bias[1] = -4.0  # PSM1 wrist dot (id 2): confidence 0.018 -> null
     res = detect_recording(Detector(_constant_model(bias)), rec, tmp_path / "det", threshold=0.3, progress=False)
     data = yaml.safe_load(res.keypoints_path.read_text())
@@ -51,7 +51,7 @@ def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
     report = json.loads((tmp_path / "det" / "detect.json").read_text())
     assert report["frames_per_s"] > 0 and report["null_fraction"]["2"] == 1.0
     # everything below threshold -> every point null; mask class 2 is written as arm number 3
-    res2 = detect_recording(Detector(_constant_model([-6.0] * len(DETECTED_IDS), mask_class=2)), rec, tmp_path / "d2",
+    res2 = detect_recording(Detector(_constant_model([-6.0] * 8, mask_class=2)), rec, tmp_path / "d2",
                             frames=[1], progress=False)
     data2 = yaml.safe_load(res2.keypoints_path.read_text())
     assert list(data2) == [1] and all(v is None for v in data2[1].values())
@@ -59,7 +59,7 @@ def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
 
 
 def test_tip_ids_stay_with_their_jaw_across_frames(monkeypatch):
-    det = Detector(_constant_model([0.0] * len(DETECTED_IDS)))
+    det = Detector(_constant_model([0.0] * 8))
     k4, k5 = DETECTED_IDS.index(4), DETECTED_IDS.index(5)
 
     def fake_predict(images):

@@ -6,9 +6,8 @@ import numpy as np
 import torch
 
 from surgcalib.perception.decode import decode_keypoints, decode_masks
-from surgcalib.perception.layout import (DETECTED_IDS, MAX_PEAKS, N_CHANNELS, channel_peaks,
-                                         classes_to_mask_values, grid_to_image, image_to_grid,
-                                         mask_values_to_classes, order_tips, rescale_points)
+from surgcalib.perception.layout import (DETECTED_IDS, N_CHANNELS, channel_peaks, classes_to_mask_values,
+                                         grid_to_image, image_to_grid, mask_values_to_classes, rescale_points)
 from surgcalib.perception.losses import build_targets, focal_loss, mask_loss
 
 
@@ -33,57 +32,34 @@ def test_targets_decode_back_to_the_keypoints():
     peaks, kp = _peaks(rng)
     t = build_targets(peaks, (32, 24), stride=2, sigma=1.5)
     assert t.heat.shape == (2, N_CHANNELS, 24, 32) and float(t.heat.max()) == 1.0
-    # one positive cell per keypoint, where the heat is exactly 1
+    # one positive cell per keypoint (tips: two), where the heat is exactly 1
     assert int(t.pos.sum()) == 2 * len(DETECTED_IDS)
     assert bool((t.heat[t.pos] == 1).all())
-    # logits from the targets + the offset targets decode to the (side-ordered) points
+    # logits from the targets + the offset targets decode to the original points
     logits = torch.logit(t.heat.clamp(1e-4, 1 - 1e-4))
     dec = decode_keypoints(logits, t.offset, stride=2)
-    want = order_tips(kp)[:, np.asarray(DETECTED_IDS) - 1]
-    np.testing.assert_allclose(dec.uv.numpy(), want, atol=1e-3)
+    got = dec.uv.numpy()
+    want = kp[:, np.asarray(DETECTED_IDS) - 1]
+    for b in range(2):
+        for k, i in enumerate(DETECTED_IDS):
+            if i in (4, 5, 11, 12):  # tips come back in either order
+                pair = [DETECTED_IDS.index(j) for j in ((4, 5) if i < 8 else (11, 12))]
+                d = min(np.linalg.norm(got[b, k] - want[b, j]) for j in pair)
+            else:
+                d = np.linalg.norm(got[b, k] - want[b, k])
+            assert d < 1e-3, (b, i, d)
     assert bool((dec.confidence > 0.99).all())
 
 
-def test_tip_channels_do_not_depend_on_label_order():
+def test_tip_targets_do_not_depend_on_label_order():
     rng = np.random.default_rng(1)
-    _, kp = _peaks(rng, n=20)
-    swapped = kp.copy()
-    swapped[:, [3, 4, 10, 11]] = kp[:, [4, 3, 11, 10]]
-    np.testing.assert_array_equal(channel_peaks(kp), channel_peaks(swapped))
-
-
-def test_tip_order_is_the_side_of_the_jaw_axis():
-    kp = np.full((14, 2), np.nan)
-    kp[2] = [0.0, 0.0]  # PSM1 jaw pivot; axis towards +x (image y points down)
-    kp[3], kp[4] = [10.0, -3.0], [10.0, 3.0]
-    got = order_tips(kp)
-    np.testing.assert_array_equal(got[3], [10.0, 3.0])  # cross((10, 0), (10, 3)) = 30 > 0: the "+" channel
-    np.testing.assert_array_equal(got[4], [10.0, -3.0])
-    # the same under a rotation, zoom and shift of the whole frame (what the augmentation does)
-    a = 2.0
-    R = 1.7 * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-    moved = np.where(np.isfinite(kp), kp @ R.T + [40.0, -7.0], np.nan)
-    np.testing.assert_allclose(order_tips(moved)[3:5], got[3:5] @ R.T + [40.0, -7.0])
-    # no pivot: the wrist dot is the reference; no proximal point at all: image x decides
-    wrist = kp.copy()
-    wrist[2], wrist[1] = np.nan, [-5.0, 0.0]
-    np.testing.assert_array_equal(order_tips(wrist)[3:5], got[3:5])
-    bare = kp.copy()
-    bare[2] = np.nan
-    bare[3], bare[4] = [12.0, 0.0], [10.0, 5.0]
-    np.testing.assert_array_equal(order_tips(bare)[3:5], [[12.0, 0.0], [10.0, 5.0]])  # larger x: "+"
-
-
-def test_one_labelled_tip_goes_to_both_channels():
-    kp = np.full((2, 14, 2), np.nan)
-    kp[:, 9] = [0.0, 0.0]  # PSM3 pivot
-    kp[0, 10] = [8.0, 1.0]
-    kp[1, 11] = [8.0, 1.0]
-    got = order_tips(kp)
-    for b in range(2):
-        np.testing.assert_array_equal(got[b, 10], [8.0, 1.0])
-        np.testing.assert_array_equal(got[b, 11], [8.0, 1.0])
-    assert np.isnan(got[:, [3, 4]]).all()  # the other arm's missing tips stay missing
+    peaks, _ = _peaks(rng)
+    swapped = peaks.clone()
+    swapped[:, [3, 7]] = peaks[:, [3, 7]].flip(2)
+    a = build_targets(peaks, (32, 24), 2, 1.5)
+    b = build_targets(swapped, (32, 24), 2, 1.5)
+    for ta, tb in zip(a, b):
+        torch.testing.assert_close(ta, tb)
 
 
 def test_focal_loss_prefers_the_right_heatmap():
@@ -96,24 +72,20 @@ def test_focal_loss_prefers_the_right_heatmap():
 
 
 def test_missing_and_out_of_grid_points_make_no_target():
-    peaks = torch.full((1, N_CHANNELS, MAX_PEAKS, 2), float("nan"))
+    peaks = torch.full((1, N_CHANNELS, 2, 2), float("nan"))
     peaks[0, 0, 0] = torch.tensor([200.0, 10.0])  # outside a 64-px-wide input
     t = build_targets(peaks, (32, 24), 2, 1.5)
     assert float(t.heat.abs().sum()) == 0 and not bool(t.pos.any()) and float(t.offset_weight.sum()) == 0
 
 
-def test_decode_takes_each_channels_highest_cell_plus_its_offset():
+def test_closed_jaw_single_peak_gives_both_tips():
     heat = torch.full((1, N_CHANNELS, 16, 16), -8.0)
+    heat[0, :, 5, 7] = 6.0  # one peak per channel
     off = torch.zeros(1, N_CHANNELS, 2, 16, 16)
-    for k in range(N_CHANNELS):
-        heat[0, k, (k + 8) % 16, 3] = 2.0  # a lower peak elsewhere is ignored
-        heat[0, k, 5, k] = 6.0
-        off[0, k, :, 5, k] = torch.tensor([0.25, -0.4])
     dec = decode_keypoints(heat, off, stride=4)
-    for k in range(N_CHANNELS):
-        want = torch.tensor([4 * (k + 0.25 + 0.5) - 0.5, 4 * (5 - 0.4 + 0.5) - 0.5])
-        torch.testing.assert_close(dec.uv[0, k], want)
-    torch.testing.assert_close(dec.confidence, torch.full((1, N_CHANNELS), float(torch.sigmoid(torch.tensor(6.0)))))
+    t4, t5 = DETECTED_IDS.index(4), DETECTED_IDS.index(5)
+    torch.testing.assert_close(dec.uv[0, t4], dec.uv[0, t5])
+    torch.testing.assert_close(dec.uv[0, t4], torch.tensor([4 * 7.5 - 0.5, 4 * 5.5 - 0.5]))
 
 
 def test_mask_values_and_losses():
@@ -131,7 +103,7 @@ def test_mask_values_and_losses():
 
 
 def _reference_targets(peaks: np.ndarray, grid, stride, sigma):
-    """Cell-by-cell loops: what build_targets must compute (including the nearest-peak offset rule)."""
+    """Cell-by-cell loops: what build_targets must compute (including the nearer-tip offset rule)."""
     wg, hg = grid
     b_, c_ = peaks.shape[:2]
     heat = np.zeros((b_, c_, hg, wg))
@@ -161,7 +133,7 @@ def test_targets_match_a_cell_by_cell_reference():
     rng = np.random.default_rng(5)
     pk = rng.uniform(-6, 40, (3, N_CHANNELS, 2, 2)).astype(np.float32)  # some outside the 32x24 input
     pk[rng.random((3, N_CHANNELS, 2)) < 0.25] = np.nan
-    pk[:, 3, 1] = pk[:, 3, 0] + rng.uniform(-2.5, 2.5, (3, 2))  # two close peaks: overlapping windows
+    pk[:, 3, 1] = pk[:, 3, 0] + rng.uniform(-2.5, 2.5, (3, 2))  # nearly closed jaws: overlapping windows
     t = build_targets(torch.from_numpy(pk), (16, 12), 2, 1.5)
     heat, pos, off, wgt = _reference_targets(pk.astype(np.float64), (16, 12), 2, 1.5)
     np.testing.assert_allclose(t.heat.numpy(), heat, atol=1e-5)

@@ -78,6 +78,6 @@ def test_malformed_model_files(tmp_path, tiny_config):
     wrong = tmp_path / "wrong.pt"
     cfg = tiny_config.to_dict()
     cfg["decoder_width"] = 16
-    torch.save({"format": FORMAT, "version": 2, "config": cfg, "state_dict": good.state_dict()}, wrong)
+    torch.save({"format": FORMAT, "version": 1, "config": cfg, "state_dict": good.state_dict()}, wrong)
     with pytest.raises(ConfigError, match="wrong.pt: weights do not match"):
         load_model(wrong)

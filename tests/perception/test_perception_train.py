@@ -10,7 +10,6 @@ import torch
 
 from surgcalib.errors import ConfigError
 from surgcalib.perception.dataset import frames_from_recordings
-from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.model import ModelConfig, load_model
 from surgcalib.perception.train import PerceptionTrainConfig, train_perception
 
@@ -30,7 +29,7 @@ def test_frames_from_recordings_rescales_labels_and_masks():
     uv = rec.kp_left[0, 2]
     want = ((uv[0] + 0.5) * 64 / 128 - 0.5, (uv[1] + 0.5) * 64 / 96 - 0.5)
     np.testing.assert_allclose(fs.peaks[0, 2, 0], want, atol=1e-5)
-    assert fs.peaks.shape == (3, len(DETECTED_IDS), 1, 2)
+    assert np.isnan(fs.peaks[0, 2, 1]).all()
     assert fs.source.tolist() == [[7, 0], [7, 1], [7, 2]]
 
 

@@ -1,9 +1,9 @@
 """Network outputs -> keypoints with confidences, and mask logits -> class maps.
 
-Each channel gives its highest cell (one peak per channel: the two tips of an arm have channels of
-their own, ``layout.order_tips``). The position is that cell plus the predicted sub-cell offset,
-mapped to input pixels (pixel-centre rule, ``docs/conventions.md``); the confidence is the heatmap
-probability there.
+Each single-keypoint channel gives its highest local maximum; a tip channel gives its two highest
+local maxima (3x3 non-maximum suppression). A tip channel with one strong peak is a closed jaw: both
+tips take that peak. The position is the peak cell plus the predicted sub-cell offset, mapped to input
+pixels (pixel-centre rule, ``docs/conventions.md``); the confidence is the heatmap probability there.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from surgcalib.perception.layout import grid_to_image
+from surgcalib.perception.layout import KEYPOINT_CHANNELS, MAX_PEAKS, grid_to_image
 
 
 class Keypoints(NamedTuple):
@@ -23,23 +23,39 @@ class Keypoints(NamedTuple):
     confidence: torch.Tensor  # [B, K] heatmap probability at the peak, in [0, 1]
 
 
-def decode_keypoints(heat_logits: torch.Tensor, offset: torch.Tensor, stride: int) -> Keypoints:
+def decode_keypoints(heat_logits: torch.Tensor, offset: torch.Tensor, stride: int,
+                     second_peak: float = 0.3) -> Keypoints:
     """Decode keypoints from the heatmap and offset heads.
 
     Args:
-        heat_logits: ``[B, K, Hg, Wg]``.
-        offset: ``[B, K, 2, Hg, Wg]`` (dx, dy) in grid cells.
+        heat_logits: ``[B, C, Hg, Wg]``.
+        offset: ``[B, C, 2, Hg, Wg]`` (dx, dy) in grid cells.
         stride: grid stride in input pixels.
+        second_peak: a tip channel's second local maximum counts as the other tip only above this
+            probability; below it, both tips are the first peak (closed jaws).
 
     Returns:
-        :class:`Keypoints`, one per channel (``K = len(DETECTED_IDS)``).
+        :class:`Keypoints` with ``K = len(DETECTED_IDS)``; tips of an arm ordered by confidence.
     """
-    b, k, hg, wg = heat_logits.shape
-    top, idx = heat_logits.flatten(2).max(2)  # [B,K]
-    o = offset.flatten(3).gather(3, idx[:, :, None, None].expand(b, k, 2, 1))[..., 0].clamp(-1.5, 1.5)
-    gx = (idx % wg).to(heat_logits.dtype) + o[:, :, 0]
-    gy = torch.div(idx, wg, rounding_mode="floor").to(heat_logits.dtype) + o[:, :, 1]
-    return Keypoints(grid_to_image(torch.stack([gx, gy], -1), stride), top.sigmoid())
+    b, c, hg, wg = heat_logits.shape
+    prob = heat_logits.sigmoid()
+    peak = prob == F.max_pool2d(prob, 3, 1, 1)
+    score = torch.where(peak, prob, torch.zeros_like(prob)).flatten(2)  # [B,C,Hg*Wg]
+    top, idx = score.topk(MAX_PEAKS, dim=2)  # [B,C,P]
+    off = offset.flatten(3)  # [B,C,2,Hg*Wg]
+    o = off.gather(3, idx[:, :, None, :].expand(b, c, 2, MAX_PEAKS)).clamp(-1.5, 1.5)  # [B,C,2,P]
+    gx = (idx % wg).to(prob.dtype) + o[:, :, 0]
+    gy = torch.div(idx, wg, rounding_mode="floor").to(prob.dtype) + o[:, :, 1]
+    uv = grid_to_image(torch.stack([gx, gy], -1), stride)  # [B,C,P,2]
+    out_uv, out_conf = [], []
+    for ch, ids in enumerate(KEYPOINT_CHANNELS):
+        out_uv.append(uv[:, ch, 0])
+        out_conf.append(top[:, ch, 0])
+        if len(ids) == 2:
+            strong = top[:, ch, 1] >= second_peak
+            out_uv.append(torch.where(strong[:, None], uv[:, ch, 1], uv[:, ch, 0]))
+            out_conf.append(torch.where(strong, top[:, ch, 1], top[:, ch, 0]))
+    return Keypoints(torch.stack(out_uv, 1), torch.stack(out_conf, 1))
 
 
 def decode_masks(mask_logits: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:

@@ -3,12 +3,10 @@
 Mask classes: 0 = background, 1 = PSM1, 2 = PSM3 (on disk the ``masks_left/`` values are the arm
 numbers 0/1/3; :data:`MASK_VALUES` maps class -> value).
 
-Keypoint heatmap channels: one per detected id (PSM1 1-5, PSM3 8-12, ``docs/conventions.md``). The two
-jaw-tip channels of an arm are not "left jaw" and "right jaw" (the jaws look alike and SurgPose swaps
-their labels on ~5% of frames) but **sides in the image**: the tip channel of id 4 (11) holds the tip
-on the positive side of the jaw axis, id 5 (12) the other (:func:`order_tips`). Each channel is then a
-class a network can see, with one peak, and the tip's place on its jaw (the inner face, towards the
-other tip) is the same for every sample of a channel.
+Keypoint heatmap channels: per arm the shaft dot, the wrist dot, the jaw-pivot dot and the two jaw tips
+as **one** channel with two peaks (SurgPose swaps the left/right tip labels on ~5% of frames, and the
+two jaws look alike; a single "tip" class cannot learn a wrong order). Ids follow SurgPose
+(``docs/conventions.md``): PSM1 1-5, PSM3 8-12.
 
 Coordinates: pixel centres at integer coordinates (``docs/conventions.md``). A grid of stride ``s``
 over an image has its cell ``j`` centred at image coordinate ``s * (j + 0.5) - 0.5``.
@@ -21,68 +19,34 @@ import numpy as np
 ARMS: tuple[str, ...] = ("PSM1", "PSM3")
 #: mask class index -> value written in masks_left/ PNGs (the arm number)
 MASK_VALUES: tuple[int, ...] = (0, 1, 3)
-#: every id the network predicts, in heatmap-channel order
-DETECTED_IDS: tuple[int, ...] = (1, 2, 3, 4, 5, 8, 9, 10, 11, 12)
-#: per arm: (shaft dot, wrist dot, jaw pivot, tip channel "+", tip channel "-") ids
-ARM_IDS: tuple[tuple[int, int, int, int, int], ...] = ((1, 2, 3, 4, 5), (8, 9, 10, 11, 12))
+#: heatmap channel -> the SurgPose ids it holds (the tip channel holds two peaks)
+KEYPOINT_CHANNELS: tuple[tuple[int, ...], ...] = (
+    (1,), (2,), (3,), (4, 5),
+    (8,), (9,), (10,), (11, 12),
+)
+#: the channel of each arm's tips
+TIP_CHANNELS: tuple[int, ...] = (3, 7)
+#: every id the network predicts, in order
+DETECTED_IDS: tuple[int, ...] = tuple(i for ids in KEYPOINT_CHANNELS for i in ids)
 N_CLASSES = len(MASK_VALUES)
-N_CHANNELS = len(DETECTED_IDS)
-#: peaks per heatmap channel (the targets' P axis)
-MAX_PEAKS = 1
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def order_tips(kp: np.ndarray) -> np.ndarray:
-    """Put each arm's labelled tips into the tip channels by their side of the jaw axis in the image.
-
-    The axis runs from the arm's nearest labelled proximal point (jaw pivot, else wrist dot, else shaft
-    dot) to the midpoint of the two tips; the tip with the larger 2D cross product ``axis x (tip - ref)``
-    goes to the "+" channel (id 4 / 11). The sign of a cross product survives rotation, zoom and shift
-    (the augmentation has no flips), so the order may be taken before augmenting. One labelled tip
-    (the other hidden) goes to both channels, as closed jaws put both tips on one place; two tips with
-    no proximal point are ordered by image x (the larger x in "+").
-
-    Args:
-        kp: ``[..., 14, 2]`` keypoints indexed by id - 1, NaN where missing.
-
-    Returns:
-        A copy with ids 4/5 and 11/12 re-assigned.
-    """
-    out = np.array(kp, dtype=np.float64, copy=True)
-    for ids in ARM_IDS:
-        prox = [out[..., i - 1, :] for i in ids[2::-1]]  # pivot, wrist, shaft
-        ref = prox[0].copy()
-        for cand in prox[1:]:
-            miss = ~np.isfinite(ref).all(-1)
-            ref[miss] = cand[miss]
-        a, b = out[..., ids[3] - 1, :].copy(), out[..., ids[4] - 1, :].copy()
-        fa, fb = np.isfinite(a).all(-1), np.isfinite(b).all(-1)
-        axis = 0.5 * (a + b) - ref
-        ca, cb = _cross(axis, a - ref), _cross(axis, b - ref)
-        no_ref = ~np.isfinite(ref).all(-1)
-        swap = np.where(no_ref, a[..., 0] < b[..., 0], ca < cb) & fa & fb
-        plus = np.where(swap[..., None], b, a)
-        minus = np.where(swap[..., None], a, b)
-        plus = np.where((~fa & fb)[..., None], b, plus)
-        minus = np.where((fa & ~fb)[..., None], a, minus)
-        out[..., ids[3] - 1, :], out[..., ids[4] - 1, :] = plus, minus
-    return out
+N_CHANNELS = len(KEYPOINT_CHANNELS)
+MAX_PEAKS = 2
 
 
 def channel_peaks(kp: np.ndarray) -> np.ndarray:
-    """Heatmap-channel targets from SurgPose keypoints (tips ordered by :func:`order_tips`).
+    """Group SurgPose keypoints into heatmap channels.
 
     Args:
         kp: ``[..., 14, 2]`` keypoints indexed by id - 1, NaN where missing.
 
     Returns:
-        ``float32 [..., N_CHANNELS, MAX_PEAKS, 2]``.
+        ``[..., N_CHANNELS, MAX_PEAKS, 2]``; single-id channels have NaN in their second peak.
     """
-    ordered = order_tips(kp)
-    return ordered[..., np.asarray(DETECTED_IDS) - 1, None, :].astype(np.float32)
+    out = np.full(kp.shape[:-2] + (N_CHANNELS, MAX_PEAKS, 2), np.nan, dtype=np.float32)
+    for c, ids in enumerate(KEYPOINT_CHANNELS):
+        for p, i in enumerate(ids):
+            out[..., c, p, :] = kp[..., i - 1, :]
+    return out
 
 
 def mask_values_to_classes(mask: np.ndarray) -> np.ndarray:

@@ -2,9 +2,9 @@
 
 Keypoints: a penalty-reduced focal loss on Gaussian heatmaps (as in CenterNet/CornerNet) centred on the
 keypoint's nearest grid cell, plus an L1 loss on the sub-cell offsets in the 3x3 cells around each
-keypoint (so a peak found one cell off still gets the right offset). The targets take any number of
-peaks per channel (the max of their Gaussians; each offset cell points to its nearest peak); the
-layout has one (``layout.MAX_PEAKS``), the tips being ordered by image side (``layout.order_tips``).
+keypoint (so a peak found one cell off still gets the right offset). A channel with two peaks (the jaw
+tips) takes the max of its Gaussians, and each offset cell points to its nearer tip: the loss does not
+depend on which tip is labelled "left" (the labels swap on ~5% of SurgPose frames).
 
 Masks: cross-entropy + soft Dice on the instrument classes, skipped for samples without a mask.
 """

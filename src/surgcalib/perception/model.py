@@ -5,18 +5,17 @@ ReLU) in pure PyTorch. From an RGB image ``[B, 3, H, W]`` (``H, W`` = :attr:`Mod
 it predicts, on a grid of stride :attr:`ModelConfig.head_stride`:
 
 - ``mask``: per-class instrument logits (background / PSM1 / PSM3), upsampled to the input size;
-- ``heatmap``: keypoint logits, one channel per id of :data:`~surgcalib.perception.layout.DETECTED_IDS`;
+- ``heatmap``: keypoint logits, one channel per entry of :data:`~surgcalib.perception.layout.KEYPOINT_CHANNELS`;
 - ``offset``: per-channel sub-cell offsets ``(dx, dy)`` in grid cells, trained on the 3x3 cells around
   each keypoint so that a peak found one cell off still lands on the point.
 
 The model file is ``torch.save`` of a plain dict (no pickled classes)::
 
-    {"format": "surgcalib-perception", "version": 2, "config": {...ModelConfig...},
+    {"format": "surgcalib-perception", "version": 1, "config": {...ModelConfig...},
      "state_dict": {...}, "train_info": {...}}
 
 :func:`load_model` checks every part and raises :class:`~surgcalib.errors.ConfigError` naming the file
-and what was wrong. Version 2 (tip channels by image side, ``layout.order_tips``) replaced version 1
-(both tips of an arm in one two-peak channel); a version-1 file is refused with a request to retrain.
+and what was wrong.
 """
 
 from __future__ import annotations
@@ -36,7 +35,7 @@ from surgcalib.io import atomic_path
 from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
 
 FORMAT = "surgcalib-perception"
-VERSION = 2
+VERSION = 1
 
 
 @dataclass
@@ -245,11 +244,8 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Mo
         got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
         raise ConfigError(f"{path}: not a surgcalib perception model (format {got!r}, expected {FORMAT!r})")
     version = blob.get("version")
-    if version == 1:
-        raise ConfigError(f"{path}: model file version 1 (both jaw tips in one heatmap channel); this surgcalib "
-                          f"reads version {VERSION} (one channel per tip): retrain it with train-perception")
-    if not isinstance(version, int) or version != VERSION:
-        raise ConfigError(f"{path}: model file version {version!r}; this surgcalib reads version {VERSION}")
+    if not isinstance(version, int) or version > VERSION or version < 1:
+        raise ConfigError(f"{path}: model file version {version!r}; this surgcalib reads versions 1..{VERSION}")
     for key in ("config", "state_dict"):
         if not isinstance(blob.get(key), dict):
             raise ConfigError(f"{path}: model file lacks a '{key}' dict")
