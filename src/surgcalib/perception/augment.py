@@ -19,8 +19,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from surgcalib.errors import ConfigError
-
 
 @dataclass
 class AugmentConfig:
@@ -52,19 +50,6 @@ class AugmentConfig:
     """Blur sigma, uniform in [0.3, blur_sigma] px."""
     noise_std: float = 5.0
     """Sensor noise std, uniform in [0, noise_std] grey levels (0-255)."""
-    crop: tuple[int, int] | None = (320, 256)
-    """Train on a random (W, H) window of the warped frame instead of all of it: the fully convolutional
-    network then learns at the full input resolution for the cost of the window. None, or a window not
-    smaller than the frame in both axes, = the whole frame."""
-    crop_keypoint_prob: float = 0.5
-    """Probability that the window is centred (+- a quarter window) on a random labelled keypoint rather
-    than placed uniformly; the jaw tips are small and need the views that show them."""
-
-    def __post_init__(self) -> None:
-        if self.crop is not None:
-            self.crop = tuple(int(v) for v in self.crop)  # type: ignore[assignment]
-            if len(self.crop) != 2 or min(self.crop) <= 0 or any(v % 32 for v in self.crop):
-                raise ConfigError(f"AugmentConfig.crop must be (W, H), positive multiples of 32; got {self.crop}")
 
 
 def random_affine(rng: np.random.Generator, size: tuple[int, int], cfg: AugmentConfig) -> np.ndarray:
@@ -83,42 +68,19 @@ def random_affine(rng: np.random.Generator, size: tuple[int, int], cfg: AugmentC
     return np.concatenate([R, t[:, None]], 1)
 
 
-def crop_window(rng: np.random.Generator, size: tuple[int, int], crop: tuple[int, int], points: np.ndarray,
-                keypoint_prob: float) -> np.ndarray:
-    """A random crop as a 2x3 translation ``[I | -origin]`` (the window's top-left corner at a whole pixel)."""
-    (w, h), (cw, ch) = size, crop
-    pts = points.reshape(-1, 2)
-    pts = pts[np.isfinite(pts).all(1)]
-    if len(pts) and rng.random() < keypoint_prob:
-        cx, cy = pts[rng.integers(len(pts))] + rng.uniform(-0.25, 0.25, 2) * (cw, ch)
-        x0, y0 = cx - cw / 2, cy - ch / 2
-    else:
-        x0, y0 = rng.uniform(0, w - cw), rng.uniform(0, h - ch)
-    x0 = float(np.clip(np.round(x0), 0, w - cw))
-    y0 = float(np.clip(np.round(y0), 0, h - ch))
-    return np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]])
-
-
-def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """The 2x3 affine ``outer o inner`` (apply ``inner`` first)."""
-    return outer @ np.concatenate([inner, [[0.0, 0.0, 1.0]]])
-
-
-def warp_sample(image: np.ndarray, mask: np.ndarray | None, points: np.ndarray, A: np.ndarray,
-                out_size: tuple[int, int] | None = None):
+def warp_sample(image: np.ndarray, mask: np.ndarray | None, points: np.ndarray, A: np.ndarray):
     """Apply the affine ``A`` to an image, its class mask and its keypoints.
 
     Args:
         image: ``uint8 [H, W, 3]``.
         mask: ``uint8 [H, W]`` classes or None.
         points: ``[..., 2]`` pixels, NaN = missing.
-        out_size: output (W, H); default the input's size.
 
     Returns:
         (image, mask, points) warped; points outside the image become NaN. Borders are black (the
         endoscope's vignette), never reflected (a reflection would copy instruments without labels).
     """
-    w, h = out_size if out_size is not None else (image.shape[1], image.shape[0])
+    h, w = image.shape[:2]
     img = cv2.warpAffine(image, A, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     m = None
     if mask is not None:
@@ -197,14 +159,7 @@ def augment(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray | None
         (image ``uint8 [H, W, 3]``, mask or None, points) after augmentation.
     """
     h, w = image.shape[:2]
-    points = points.astype(np.float64)
-    A = random_affine(rng, (w, h), cfg)
-    out_size = None
-    if cfg.crop is not None and cfg.crop[0] < w and cfg.crop[1] < h:
-        warped = points @ A[:, :2].T + A[:, 2]
-        A = compose_affine(crop_window(rng, (w, h), cfg.crop, warped, cfg.crop_keypoint_prob), A)
-        out_size = cfg.crop
-    image, mask, points = warp_sample(image, mask, points, A, out_size)
+    image, mask, points = warp_sample(image, mask, points.astype(np.float64), random_affine(rng, (w, h), cfg))
     img = colour_jitter(rng, image, cfg)
     if cfg.specular_prob > 0 and rng.random() < cfg.specular_prob:
         img = add_specular(rng, img, mask, cfg)

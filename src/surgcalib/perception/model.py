@@ -42,7 +42,7 @@ VERSION = 1
 class ModelConfig:
     """Architecture of :class:`PerceptionNet` (stored in the model file)."""
 
-    input_size: tuple[int, int] = (640, 512)
+    input_size: tuple[int, int] = (320, 256)
     """Network input (W, H) in pixels; frames are resized to it. Both must be multiples of 32."""
     widths: tuple[int, ...] = (16, 32, 48, 72, 96)
     """Channels of the encoder stages at strides 2, 4, 8, 16, 32."""

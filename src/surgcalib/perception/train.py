@@ -90,7 +90,7 @@ class PerceptionTrainConfig:
             d["loss_weights"] = tuple(float(v) for v in d["loss_weights"])
         try:
             return cls(model=model, augment=AugmentConfig(**aug_d), **d)
-        except (TypeError, ConfigError) as exc:
+        except TypeError as exc:
             raise ConfigError(f"{source}: {exc}") from exc
 
     @classmethod
