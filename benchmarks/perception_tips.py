@@ -2,8 +2,10 @@
 
 On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
 puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of tips and of the other
-points (a coordinate-mapping bug would show as a bias), the error along the pivot->tip direction, and
-the labelled tip separation. Usage::
+points (a coordinate-mapping bug would show as a bias), the tip error along the pivot->tip direction and
+towards the other tip (a tip sits on its jaw's inner face), and the labelled tip separation. Run it on a
+training video as well as an unseen one: equal errors mean the model underfits the tips rather than
+overfitting them. Usage::
 
     python benchmarks/perception_tips.py MODEL.pt ROOT [--video 0]
 """
@@ -92,6 +94,13 @@ def main() -> None:
             along = (d[:, t] * u).sum(-1)
             m = np.isfinite(along) & (err[:, t] < 15)
             print(f"{arm} id {t + 1}: error along pivot->tip mean {along[m].mean():.2f} px, median {np.median(along[m]):.2f} px")
+        a, b = ids
+        w = gt[:, [b, a]] - gt[:, [a, b]]
+        n = np.linalg.norm(w, axis=-1, keepdims=True)
+        w = np.where(n > 0, w / np.where(n > 0, n, 1.0), np.nan)  # coincident tips: no direction
+        towards = (d[:, [a, b]] * w).sum(-1).ravel()
+        m = np.isfinite(towards) & (err[:, [a, b]].ravel() < 15)
+        print(f"{arm} tips: error towards the other tip mean {towards[m].mean():.2f} px (n {m.sum()})")
     sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
     sep = sep[np.isfinite(sep)]
     print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
