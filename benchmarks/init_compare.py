@@ -297,7 +297,9 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
                 rows[name].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg, "trans_mm": te.translation_mm,
                                    "depth_bias_mm": float(depth.mean()), "depth_sd_mm": float(depth.std()),
                                    "insertion_mm": d.insertion_offset * 1e3,
-                                   "joint_offsets": None if d.joint_offsets is None else d.joint_offsets.tolist()})
+                                   "joint_offsets": None if d.joint_offsets is None else d.joint_offsets.tolist(),
+                                   "rounds": len(d.history),
+                                   "last_round_mm": d.history[-1][1] if d.history else None})
     lines = ["| setting | arm-seeds | R err deg mean / median / max | t err mm mean / median / max | "
              "share with t <= 1 mm | mean abs depth bias mm | depth sd mm |", "|---" * 7 + "|"]
     for name, rs in rows.items():
@@ -311,16 +313,19 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
                      f"{t.max():.2f} | {np.mean(t <= 1.0):.2f} | {b.mean():.2f} | {sd.mean():.2f} |")
     if args.per_seed:
         lines += ["", "| setting | seed | arm | R err deg | t err mm | depth bias mm | depth sd mm | joint correction "
-                  "(q1 mrad, q2 mrad, q3 mm) |", "|---" * 8 + "|"]
+                  "(q1 mrad, q2 mrad, q3 mm) | rounds (last change mm) |", "|---" * 9 + "|"]
         for name, rs in rows.items():
             for r in rs:
                 if "failed" in r:
-                    lines.append(f"| {name} | {r['seed']} | {r['arm']} | failed: {r['failed']} | | | | |")
+                    lines.append(f"| {name} | {r['seed']} | {r['arm']} | failed: {r['failed']} | | | | | |")
                     continue
                 jo = r.get("joint_offsets")
                 jo = "-" if jo is None else f"{jo[0] * 1e3:+.1f}, {jo[1] * 1e3:+.1f}, {jo[2] * 1e3:+.1f}"
+                nr = r.get("rounds")
+                rd = "-" if nr is None else f"{nr}" + ("" if r.get("last_round_mm") is None
+                                                       else f" ({r['last_round_mm']:.2f})")
                 lines.append(f"| {name} | {r['seed']} | {r['arm']} | {r['rot_deg']:.2f} | {r['trans_mm']:.2f} | "
-                             f"{r['depth_bias_mm']:+.2f} | {r['depth_sd_mm']:.2f} | {jo} |")
+                             f"{r['depth_bias_mm']:+.2f} | {r['depth_sd_mm']:.2f} | {jo} | {rd} |")
     return lines, rows
 
 
