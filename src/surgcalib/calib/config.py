@@ -233,7 +233,10 @@ class CalibConfig:
     """torch CPU threads."""
 
     init_rounds: int = 5
-    """Kinematic init: at most this many rounds of (hand-eye fit, per-frame refinement from its prior)."""
+    """Kinematic init: at most this many rounds of (hand-eye fit, per-frame refinement from its prior).
+    Five do not converge (the last still moves ``T_cam_ref`` 0.16-0.60 mm at 200 frames), but run to
+    convergence alone the rounds were worse on held-out twins (t 0.79 -> 0.92 mm on 32 arm-seeds,
+    ``init_compare_rounds_200f.md``): the 3D alternation drifts along the insertion/depth trade-off."""
 
     init_round_tol_mm: float = 0.1
     """Kinematic init: the rounds stop when ``T_cam_ref`` (at the centroid) and the insertion correction
@@ -247,7 +250,11 @@ class CalibConfig:
     correction of these joints (1-based; ``(3,)`` = the insertion) on every label of every frame
     together (:func:`~surgcalib.calib.kinematic_init.bundle_adjust`); the final prior is built from
     its corrected kinematics. Empty: off. Applies with the insertion correction (from
-    ``init_insertion_min_frames`` frames)."""
+    ``init_insertion_min_frames`` frames). **Off by default**: with ``init_rounds`` 40 /
+    ``init_round_tol_mm`` 0.02 it lowered the init-only T translation error on 64 held-out twin
+    arm-seeds (0.78 -> 0.63 mm, ``init_compare_rounds_200f.md``, ``init_compare_bundle_200f_confirm.md``)
+    but not in the full pipeline (200 frames, seeds 6-8; 50 frames, seeds 3-8 and 60-67: PSM1 better,
+    PSM3 worse; docs/calibration.md "The depth bias")."""
 
     init_bundle_prior: tuple[float, float, float] = (0.035, 0.035, 0.010)
     """Zero-mean prior (standard deviation; rad, rad, m) on the bundle adjustment's q1, q2, q3 corrections."""
