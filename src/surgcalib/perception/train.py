@@ -38,8 +38,9 @@ class PerceptionTrainConfig:
     """Network architecture and input size."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Augmentation strengths."""
-    epochs: int = 6
-    """Passes over the training frames."""
+    epochs: int = 12
+    """Passes over the training frames (12: tips PCK@5px 0.727 vs 0.652 with 6, masks 0.930 / 0.941 vs 0.916 / 0.926,
+    ~38 CPU-minutes on 1050 frames: `benchmarks/results/perception.md`)."""
     batch_size: int = 8
     """Frames per optimiser step."""
     lr: float = 3e-3
