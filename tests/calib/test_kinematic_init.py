@@ -192,14 +192,18 @@ def test_fit_hand_eye_insertion_recovers_a_constant_insertion_error(synth):
     assert abs(d0) < 0.5e-3
 
 
-def test_kinematic_init_with_insertion_removes_the_depth_bias_of_a_constant_q3_error(synth):
-    n = 60
+def _q3_error_scene(synth, n=60):
+    """60 frames whose reported insertion is 6 mm off (plus 3 mrad noise on q1/q2), labels with 0.5 px noise."""
     rng = np.random.default_rng(5)
     off = np.zeros((n, 6))
     off[:, 2] = 6e-3
     off[:, :2] = rng.normal(0, 0.003, (n, 2))
     g, q_rep, cp, _ = _scene(synth, n, seed=12, q_true_offset=off)
-    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    return g, q_rep, cp, g.uv + rng.normal(0, 0.5, g.uv.shape)
+
+
+def test_kinematic_init_with_insertion_removes_the_depth_bias_of_a_constant_q3_error(synth):
+    g, q_rep, cp, uv = _q3_error_scene(synth)
     true_piv = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())[:, :3, 3]
     ray = true_piv / np.linalg.norm(true_piv, axis=1, keepdims=True)
     bias = {}
@@ -263,13 +267,7 @@ def test_bundle_adjust_recovers_T_and_a_constant_insertion_error_from_the_labels
 
 
 def test_kinematic_init_rounds_run_until_the_change_is_below_the_tolerance(synth):
-    n = 60
-    rng = np.random.default_rng(5)
-    off = np.zeros((n, 6))
-    off[:, 2] = 6e-3
-    off[:, :2] = rng.normal(0, 0.003, (n, 2))
-    g, q_rep, cp, _ = _scene(synth, n, seed=12, q_true_offset=off)
-    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    g, q_rep, cp, uv = _q3_error_scene(synth)
     one = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=True, rounds=1)
     assert len(one.history) == 1 and one.init.rounds == 1
     res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=True, rounds=40, tol_mm=0.02, tol_deg=0.01)
