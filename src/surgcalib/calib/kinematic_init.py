@@ -504,6 +504,18 @@ def insertion_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarra
     return out
 
 
+def _joint_correction(dq: float | np.ndarray | None) -> np.ndarray:
+    """``[6]`` joint correction from a float (the insertion q3, m), ``[k <= 6]`` (q1..qk) or None (zero)."""
+    out = np.zeros(6)
+    if dq is None:
+        return out
+    if np.ndim(dq) == 0:
+        out[2] = float(dq)
+    else:
+        out[:len(np.ravel(dq))] = np.ravel(dq)
+    return out
+
+
 def corrected_kinematics(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None,
                          dq3: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(cp', joints')`` with a constant joint correction added, the reported RCM frame held fixed.
@@ -512,11 +524,7 @@ def corrected_kinematics(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarra
     """
     cp = np.asarray(cp, dtype=np.float64)
     joints = np.asarray(joints, dtype=np.float64).copy()
-    dq = np.zeros(6)
-    if np.ndim(dq3) == 0:
-        dq[2] = float(dq3)
-    else:
-        dq[:len(np.ravel(dq3))] = np.ravel(dq3)
+    dq = _joint_correction(dq3)
     if not dq.any():
         return cp, joints
     ok = np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1)
@@ -627,12 +635,7 @@ def bundle_adjust(psm, T0: np.ndarray, cp: np.ndarray, joints: np.ndarray, jaw: 
     ok = np.isfinite(cp).all((1, 2)) & np.isfinite(joints).all(1)
     cp, joints, kp2d = cp[ok], joints[ok], kp2d[ok]
     jaw_t = None if jaw is None else torch.as_tensor(np.nan_to_num(np.asarray(jaw)[ok]), dtype=torch.float64)
-    start = np.zeros(6)
-    if dq0 is not None:
-        if np.ndim(dq0) == 0:
-            start[2] = float(dq0)
-        else:
-            start[:len(np.ravel(dq0))] = np.ravel(dq0)
+    start = _joint_correction(dq0)
     fit_idx = np.array([j - 1 for j in joints_fit], dtype=int)
     sig = np.array([prior[j] for j in fit_idx], dtype=np.float64)
     T_tip_rcm, _, _ = _fk(psm, joints, None if jaw is None else np.asarray(jaw)[ok])
@@ -672,7 +675,10 @@ def bundle_adjust(psm, T0: np.ndarray, cp: np.ndarray, joints: np.ndarray, jaw: 
     sol = least_squares(resid, x0, loss="huber", f_scale=huber_px, x_scale=np.r_[[1e-2] * 3, [1.0] * 3,
                         [1.0] * len(fit_idx)], diff_step=1e-6, max_nfev=max_nfev)
     T, dq = unpack(sol.x)
-    rms = lambda T_, dq_: float(np.sqrt(np.mean(np.sum((_project(T_, points(dq_), K) - uv)[inl] ** 2, -1))))  # noqa: E731
+
+    def rms(T_: np.ndarray, dq_: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum((_project(T_, points(dq_), K) - uv)[inl] ** 2, -1))))
+
     return BundleResult(T, dq, rms(T, dq), int(inl.sum()), (rms(T0, start), rms(T, dq)))
 
 
