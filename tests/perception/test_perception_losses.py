@@ -140,24 +140,3 @@ def test_targets_match_a_cell_by_cell_reference():
     np.testing.assert_array_equal(t.pos.numpy(), pos)
     np.testing.assert_allclose(t.offset.numpy(), off, atol=1e-5)
     np.testing.assert_array_equal(t.offset_weight.numpy(), wgt)
-
-
-def test_channel_weights_scale_each_channels_share_of_the_keypoint_losses():
-    from surgcalib.perception.layout import TIP_CHANNELS
-    from surgcalib.perception.losses import offset_loss
-
-    rng = np.random.default_rng(7)
-    peaks, _ = _peaks(rng)
-    t = build_targets(peaks, (32, 24), 2, 1.5)
-    logits = torch.from_numpy(rng.normal(0, 2, t.heat.shape))
-    pred_off = torch.from_numpy(rng.normal(0, 0.5, t.offset.shape))
-    ones = torch.ones(N_CHANNELS, dtype=torch.float64)
-    torch.testing.assert_close(focal_loss(logits, t.heat, t.pos, channel_weight=2 * ones),
-                               2 * focal_loss(logits, t.heat, t.pos))
-    torch.testing.assert_close(offset_loss(pred_off, t, channel_weight=2 * ones), 2 * offset_loss(pred_off, t))
-    # only the tip channels: the weighted loss minus the plain one is (w - 1) x the tips' share
-    tips = torch.zeros(N_CHANNELS, dtype=torch.float64)
-    tips[list(TIP_CHANNELS)] = 1.0
-    share = focal_loss(logits, t.heat, t.pos, channel_weight=tips)
-    torch.testing.assert_close(focal_loss(logits, t.heat, t.pos, channel_weight=ones + 2 * tips),
-                               focal_loss(logits, t.heat, t.pos) + 2 * share)

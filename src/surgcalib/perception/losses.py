@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from surgcalib.perception.layout import TIP_CHANNELS, image_to_grid
+from surgcalib.perception.layout import image_to_grid
 from surgcalib.perception.model import PerceptionOutput
 
 
@@ -74,12 +74,11 @@ def build_targets(peaks: torch.Tensor, grid: tuple[int, int], stride: int, sigma
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, alpha: float = 2.0,
-               beta: float = 4.0, channel_weight: torch.Tensor | None = None) -> torch.Tensor:
+               beta: float = 4.0) -> torch.Tensor:
     """Penalty-reduced pixel-wise focal loss, normalised by the number of keypoints.
 
     Args:
         logits, target, pos: ``[B, C, Hg, Wg]``.
-        channel_weight: ``[C]`` weight of each channel's terms (None: all 1).
     """
     logp = F.logsigmoid(logits)
     log1mp = F.logsigmoid(-logits)
@@ -87,18 +86,13 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, al
     pos_f = pos.to(logits.dtype)
     l_pos = -((1 - prob) ** alpha) * logp * pos_f
     l_neg = -(prob**alpha) * log1mp * (1 - target) ** beta * (1 - pos_f)
-    total = l_pos + l_neg
-    if channel_weight is not None:
-        total = total * channel_weight.view(1, -1, 1, 1)
-    return total.sum() / pos_f.sum().clamp(min=1.0)
+    return (l_pos.sum() + l_neg.sum()) / pos_f.sum().clamp(min=1.0)
 
 
-def offset_loss(pred: torch.Tensor, t: Targets, channel_weight: torch.Tensor | None = None) -> torch.Tensor:
-    """L1 on offsets in the cells around keypoints. ``pred`` ``[B, C, 2, Hg, Wg]``; ``channel_weight``
-    ``[C]`` as :func:`focal_loss` (the normaliser counts the cells unweighted)."""
+def offset_loss(pred: torch.Tensor, t: Targets) -> torch.Tensor:
+    """L1 on offsets in the cells around keypoints. ``pred`` ``[B, C, 2, Hg, Wg]``."""
     w = t.offset_weight[:, :, None]
-    cw = w if channel_weight is None else w * channel_weight.view(1, -1, 1, 1, 1)
-    return ((pred - t.offset).abs() * cw).sum() / w.sum().clamp(min=1.0)
+    return ((pred - t.offset).abs() * w).sum() / w.sum().clamp(min=1.0)
 
 
 def mask_loss(logits: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -136,8 +130,7 @@ class LossTerms(NamedTuple):
 
 
 def perception_loss(out: PerceptionOutput, peaks: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tensor,
-                    stride: int, sigma: float, weights: tuple[float, float, float, float] = (1, 1, 1, 1),
-                    tip_weight: float = 1.0) -> LossTerms:
+                    stride: int, sigma: float, weights: tuple[float, float, float, float] = (1, 1, 1, 1)) -> LossTerms:
     """All training losses of one batch.
 
     Args:
@@ -145,17 +138,11 @@ def perception_loss(out: PerceptionOutput, peaks: torch.Tensor, classes: torch.T
         peaks: ``[B, C, P, 2]`` keypoints in input pixels (NaN = missing).
         classes: ``[B, H, W]`` mask classes. has_mask: ``[B]`` bool.
         weights: (heatmap, offset, cross-entropy, dice).
-        tip_weight: weight of the jaw-tip channels (``layout.TIP_CHANNELS``) in the heatmap and offset
-            losses, the other channels 1.
     """
     hg, wg = out.heatmap.shape[-2:]
     t = build_targets(peaks, (wg, hg), stride, sigma)
-    cw = None
-    if tip_weight != 1.0:
-        cw = torch.ones(out.heatmap.shape[1], dtype=out.heatmap.dtype, device=out.heatmap.device)
-        cw[list(TIP_CHANNELS)] = float(tip_weight)
-    lh = focal_loss(out.heatmap, t.heat, t.pos, channel_weight=cw)
-    lo = offset_loss(out.offset, t, channel_weight=cw)
+    lh = focal_loss(out.heatmap, t.heat, t.pos)
+    lo = offset_loss(out.offset, t)
     ce, dice = mask_loss(out.mask, classes, has_mask)
     total = weights[0] * lh + weights[1] * lo + weights[2] * ce + weights[3] * dice
     return LossTerms(total, lh, lo, ce, dice)

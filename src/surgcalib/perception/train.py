@@ -53,8 +53,6 @@ class PerceptionTrainConfig:
     """AdamW weight decay."""
     heatmap_sigma: float = 1.5
     """Std of the target Gaussians, in heatmap cells."""
-    tip_weight: float = 1.0
-    """Weight of the jaw-tip channels in the heatmap and offset losses (the other channels 1)."""
     loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
     frame_step: int = 1
@@ -227,7 +225,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
             x, peaks, classes, has = _batch(frames, idx, rng, config)
             outp = model(x)
             terms = perception_loss(outp, peaks, classes, has, config.model.head_stride, config.heatmap_sigma,
-                                    config.loss_weights, config.tip_weight)
+                                    config.loss_weights)
             opt.zero_grad(set_to_none=True)
             terms.total.backward()
             opt.step()
