@@ -21,7 +21,7 @@ import torch
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import decode_keypoints
 from surgcalib.perception.layout import DETECTED_IDS, rescale_points
-from surgcalib.perception.metrics import keypoint_errors
+from surgcalib.perception.metrics import keypoint_errors, match_tips
 from surgcalib.perception.model import load_model
 
 
@@ -73,14 +73,7 @@ def main() -> None:
     full = np.full((len(gt), 14, 2), np.nan)
     for k, i in enumerate(DETECTED_IDS):
         full[:, i - 1] = pred[:, k]
-    for a, b in ((3, 4), (10, 11)):  # order-free tips
-        keep = np.linalg.norm(full[:, a] - gt[:, a], axis=-1) + np.linalg.norm(full[:, b] - gt[:, b], axis=-1)
-        swap = np.linalg.norm(full[:, b] - gt[:, a], axis=-1) + np.linalg.norm(full[:, a] - gt[:, b], axis=-1)
-        sw = swap < keep
-        fa = full[:, a].copy()
-        full[sw, a] = full[sw, b]
-        full[sw, b] = fa[sw]
-    d = full - gt
+    d = match_tips(full, gt) - gt
     err = np.linalg.norm(d, axis=-1)
     for name, idx in (("tips", tips), ("other points", others)):
         dd, ee = d[:, idx].reshape(-1, 2), err[:, idx].ravel()

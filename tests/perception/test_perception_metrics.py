@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from surgcalib.perception.metrics import MaskIoU, keypoint_errors, keypoint_report
+from surgcalib.perception.metrics import MaskIoU, keypoint_errors, keypoint_report, match_tips
 
 
 def test_tips_are_matched_order_free_and_nulls_are_misses():
@@ -36,3 +36,15 @@ def test_mask_iou_pools_frames():
     iou.add(g, g)
     r = iou.iou()
     assert r[1] == 14 / 16 and r[3] == 1.0
+
+
+def test_match_tips_swaps_only_a_pair_that_fits_better_swapped():
+    gt = np.full((2, 14, 2), np.nan)
+    gt[:, 3], gt[:, 4] = [10.0, 0.0], [20.0, 0.0]
+    pred = gt.copy()
+    pred[0, 3], pred[0, 4] = [20.5, 0.0], [9.5, 0.0]  # frame 0: the detector's order is the other one
+    pred[1, 3], pred[1, 4] = [11.0, 0.0], [19.0, 0.0]
+    out = match_tips(pred, gt)
+    np.testing.assert_array_equal(out[0, [3, 4]], [[9.5, 0.0], [20.5, 0.0]])
+    np.testing.assert_array_equal(out[1, [3, 4]], pred[1, [3, 4]])
+    assert np.isnan(out[:, 10:12]).all() and out is not pred

@@ -16,8 +16,29 @@ import numpy as np
 TIP_PAIRS: tuple[tuple[int, int], ...] = ((4, 5), (11, 12))
 
 
+def match_tips(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``pred`` with each arm's two tips swapped where that lowers their summed error to ``gt``.
+
+    Args:
+        pred, gt: ``[N, 14, 2]`` indexed by id - 1, NaN = missing (a NaN summed error counts as infinite).
+
+    Returns:
+        A float64 copy of ``pred``.
+    """
+    pred = np.array(pred, dtype=np.float64, copy=True)
+    gt = np.asarray(gt, dtype=np.float64)
+    for a, b in TIP_PAIRS:
+        i, j = a - 1, b - 1
+        straight = np.linalg.norm(pred[:, i] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, j] - gt[:, j], axis=-1)
+        swapped = np.linalg.norm(pred[:, j] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, i] - gt[:, j], axis=-1)
+        swap = np.nan_to_num(swapped, nan=np.inf) < np.nan_to_num(straight, nan=np.inf)
+        pi, pj = pred[:, i].copy(), pred[:, j].copy()
+        pred[swap, i], pred[swap, j] = pj[swap], pi[swap]
+    return pred
+
+
 def keypoint_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Per-point pixel errors with order-free tips.
+    """Per-point pixel errors with order-free tips (:func:`match_tips`).
 
     Args:
         pred: ``[N, 14, 2]`` detections indexed by id - 1, NaN = not detected.
@@ -26,16 +47,8 @@ def keypoint_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     Returns:
         ``[N, 14]`` error in px; NaN where there is no label, +inf where labelled but not detected.
     """
-    pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
-    pred = pred.copy()
-    for a, b in TIP_PAIRS:
-        i, j = a - 1, b - 1
-        straight = np.linalg.norm(pred[:, i] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, j] - gt[:, j], axis=-1)
-        swapped = np.linalg.norm(pred[:, j] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, i] - gt[:, j], axis=-1)
-        swap = np.nan_to_num(swapped, nan=np.inf) < np.nan_to_num(straight, nan=np.inf)
-        pi, pj = pred[:, i].copy(), pred[:, j].copy()
-        pred[swap, i], pred[swap, j] = pj[swap], pi[swap]
+    pred = match_tips(pred, gt)
     err = np.linalg.norm(pred - gt, axis=-1)
     labelled = np.isfinite(gt).all(-1)
     missed = labelled & ~np.isfinite(pred).all(-1)
