@@ -22,16 +22,26 @@ def _alpha_and_grads(sc, backend, mode="alpha", **kw):
     return out, [x.grad for x in leaves]
 
 
+def _with_opaque_stack(sc, k: int = 6):
+    """The first ``k`` Gaussians moved onto the principal point at distinct depths, at the scene's highest
+    opacity: every seed then has pixels where the coverage saturates (alpha > 0.99)."""
+    means, opac = sc.means.clone(), sc.opacities.clone()
+    means[:k, :2] = 0.0  # on the optical axis: the principal point
+    means[:k, 2] = 0.08 + 1e-3 * torch.arange(k, dtype=means.dtype)
+    opac[:k] = opac.max()
+    return dataclasses.replace(sc, means=means, opacities=opac)
+
+
 @pytest.mark.parametrize("n, max_opacity", [(80, 0.95), (400, 0.999)])
 def test_alpha_mode_matches_torch_and_unstopped_silhouette(seed, n, max_opacity):
     """float64: numba "alpha" == torch "alpha" == numba "silhouette" with transmittance_min=0 (images
     and gradients w.r.t. means, quats, opacities, scales); no rgb, depth or labels."""
-    sc = random_scene(seed, n=n, dtype=torch.float64, max_opacity=max_opacity)
+    sc = _with_opaque_stack(random_scene(seed, n=n, dtype=torch.float64, max_opacity=max_opacity))
     fast, g_fast = _alpha_and_grads(sc, "numba")
     ref, g_ref = _alpha_and_grads(sc, "torch")
     sil, g_sil = _alpha_and_grads(sc, "numba", mode="silhouette", transmittance_min=0.0)
     assert fast.rgb is None and fast.depth is None and fast.label_alpha is None and fast.backend == "numba"
-    assert n < 400 or (fast.alpha > 0.99).any()  # opaque overlaps present
+    assert (fast.alpha > 0.99).any()  # saturated pixels present (the stack), whatever the seed
     for other, g_other in ((ref, g_ref), (sil, g_sil)):
         torch.testing.assert_close(fast.alpha, other.alpha, rtol=1e-9, atol=1e-12)
         for name, a, b in zip(("means", "quats", "opacities", "scales"), g_fast, g_other):
