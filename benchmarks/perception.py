@@ -35,14 +35,15 @@ from surgcalib.perception.detect import Detector
 from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.metrics import MaskIoU, keypoint_errors, keypoint_report
 from surgcalib.perception.model import load_model
-from surgcalib.perception.train import PerceptionTrainConfig, train_perception
+from surgcalib.perception.train import PerceptionTrainConfig, tip_size, train_perception
 
 TIPS = (4, 5, 11, 12)
 
 
-def evaluate(model_path: Path, root: Path, videos: list[int], threshold: float, threads: int) -> dict:
+def evaluate(model_path: Path, root: Path, videos: list[int], threshold: float, threads: int,
+             refine: bool = True) -> dict:
     """Detect on every frame of ``videos`` (raw size) and score against labels and masks."""
-    det = Detector(load_model(model_path), threads=threads)
+    det = Detector(load_model(model_path), threads=threads, refine=refine)
     preds, gts = [], []
     iou = MaskIoU()
     n_frames, t_det = 0, 0.0
@@ -74,8 +75,14 @@ def evaluate(model_path: Path, root: Path, videos: list[int], threshold: float, 
             "frames_per_s": n_frames / t_det, "threads": torch.get_num_threads()}
 
 
-def _md(args, cfg, info, ev, cmd) -> str:
+def _tips_row(name: str, t: dict) -> str:
+    return (f"| {name} | {t['n']} | {t['detected']:.3f} | {t['pck'][3.0]:.3f} | {t['pck'][5.0]:.3f} | "
+            f"{t['pck'][10.0]:.3f} | {t['mean_px']:.2f} | |")
+
+
+def _md(args, cfg, info, ev, cmd, ev_main=None) -> str:
     rep = ev["ids"]
+    refiner = info.get("tip_refiner_history")
     L = ["# Perception benchmark (built-in network on the digital twin)", "",
          f"- Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
          f"- Machine: 2-core CPU, no GPU ({platform.machine()}), shared with other jobs "
@@ -88,7 +95,9 @@ def _md(args, cfg, info, ev, cmd) -> str:
          f"- Training: {info.get('epochs_done')}/{cfg.epochs} epochs, wall time "
          f"**{info.get('train_wall_time_s', float('nan')) / 60:.1f} min** (process CPU time "
          f"{info.get('train_cpu_time_s', float('nan')) / 60:.1f} min); input {cfg.model.input_size}, "
-         f"batch {cfg.batch_size}, lr {cfg.lr}, {cfg.threads} torch thread(s)",
+         f"batch {cfg.batch_size}, lr {cfg.lr}, {cfg.threads} torch thread(s)" + (
+             f"; of which the tip refiner {len(refiner)} epochs, {refiner[-1]['wall_time_s'] / 60:.1f} min wall"
+             if refiner else "; no tip refiner"),
          f"- Detector speed: **{ev['frames_per_s']:.2f} frames/s** (decode + resize + network + post-processing, "
          f"batch 4, CPU, {ev['threads']} threads)",
          f"- Confidence threshold {args.threshold} (below -> null, counted as a miss)", "",
@@ -108,9 +117,9 @@ def _md(args, cfg, info, ev, cmd) -> str:
         p = rep.pck[i]
         L.append(f"| {i} | {rep.n_labelled[i]} | {rep.detected[i]:.3f} | {p[3.0]:.3f} | {p[5.0]:.3f} | "
                  f"{p[10.0]:.3f} | {rep.mean_px[i]:.2f} | {rep.median_px[i]:.2f} |")
-    t = ev["tips"]
-    L.append(f"| tips (4,5,11,12) | {t['n']} | {t['detected']:.3f} | {t['pck'][3.0]:.3f} | {t['pck'][5.0]:.3f} | "
-             f"{t['pck'][10.0]:.3f} | {t['mean_px']:.2f} | |")
+    L.append(_tips_row("tips (4,5,11,12)", ev["tips"]))
+    if ev_main is not None:
+        L.append(_tips_row("tips, main network alone (no refiner)", ev_main["tips"]))
     L += ["", "## Masks", "", "| arm | IoU (pooled over frames) |", "|---|---|",
           f"| PSM1 | {ious[1]:.3f} |", f"| PSM3 | {ious[3]:.3f} |", ""]
     if info.get("history"):
@@ -119,6 +128,9 @@ def _md(args, cfg, info, ev, cmd) -> str:
         for h in info["history"]:
             L.append(f"| {h['epoch']} | {h['loss']:.3f} | {h['heat']:.3f} | {h['offset']:.3f} | {h['ce']:.3f} | "
                      f"{h['dice']:.3f} | {h['wall_time_s'] / 60:.1f} |")
+    if refiner:
+        L += ["", "## Tip refiner loss per epoch", "", "| epoch | heatmap | offset | wall (min) |", "|---|---|---|---|"]
+        L += [f"| {h['epoch']} | {h['heat']:.3f} | {h['offset']:.3f} | {h['wall_time_s'] / 60:.1f} |" for h in refiner]
     return "\n".join(L) + "\n"
 
 
@@ -156,8 +168,9 @@ def main() -> None:
             if v is not None}
     cfg = dataclasses.replace(cfg, **over)
     if not args.skip_train:
-        recs = [load_recording(args.train_root, v, size=cfg.model.input_size) for v in parse_videos(args.train_videos)]
-        frames = frames_from_recordings(recs, cfg.model.input_size, None, cfg.frame_step, cfg.max_frames_per_video)
+        recs = [load_recording(args.train_root, v, size=None) for v in parse_videos(args.train_videos)]
+        frames = frames_from_recordings(recs, cfg.model.input_size, None, cfg.frame_step, cfg.max_frames_per_video,
+                                        tip_size=tip_size(cfg))
         train_perception(frames, cfg, args.out, resume=args.resume, init_from=args.init,
                          time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
                          data_info={"root": str(args.train_root), "videos": parse_videos(args.train_videos)})
@@ -165,13 +178,18 @@ def main() -> None:
     info = mf.train_info
     cfg = PerceptionTrainConfig.from_dict(info["config"])
     ev = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads)
+    ev_main = None
+    if mf.refiner is not None:
+        ev_main = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads,
+                           refine=False)
     args.results.parent.mkdir(parents=True, exist_ok=True)
-    md = _md(args, cfg, info, ev, cmd)
+    md = _md(args, cfg, info, ev, cmd, ev_main)
     atomic_write_text(args.results, md)
     rep = ev["ids"]
     js = {"command": cmd, "train_wall_time_s": info.get("train_wall_time_s"), "epochs_done": info.get("epochs_done"),
           "config": info["config"], "frames_per_s": ev["frames_per_s"], "mask_iou": {str(k): v for k, v in ev["iou"].items()},
-          "tips": ev["tips"], "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
+          "tips": ev["tips"], "tips_main_network": ev_main["tips"] if ev_main else None,
+          "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
                                                   "median_px": rep.median_px[i], "n": rep.n_labelled[i]} for i in rep.ids}}
     atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
     print(md)

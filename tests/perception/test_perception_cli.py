@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import yaml
-from perception_helpers import TINY
+from perception_helpers import TINY, TINY_REFINER
 from test_perception_sam2 import FakeVideoPredictor
 from typer.testing import CliRunner
 
@@ -22,14 +22,17 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
     app = load_commands()
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump({"model": {k: list(v) if isinstance(v, tuple) else v for k, v in TINY.items()},
-                                   "epochs": 2, "batch_size": 4, "frame_step": 3, "threads": 1}))
+                                   "epochs": 2, "batch_size": 4, "frame_step": 3, "threads": 1,
+                                   "tip_refiner": {"epochs": 1, "refiner": TINY_REFINER.to_dict()}}))
     model = tmp_path / "m.pt"
     r = runner.invoke(app, ["train-perception", str(twin_recording), "--videos", "0", "--out", str(model),
                             "--config", str(cfg), "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "2/2 epochs" in r.output
-    info = load_model(model).train_info
+    mf = load_model(model)
+    info = mf.train_info
     assert info["data"]["videos"] == [0] and info["n_frames"] == 8 and info["n_frames_with_mask"] == 8
+    assert mf.refiner is not None and len(info["tip_refiner_history"]) == 1
     # resuming a finished run trains nothing more and keeps the file valid
     r = runner.invoke(app, ["train-perception", str(twin_recording), "--videos", "0", "--out", str(model),
                             "--config", str(cfg), "--resume", "--no-progress"])

@@ -11,9 +11,10 @@ import torch
 from surgcalib.errors import ConfigError
 from surgcalib.perception.dataset import frames_from_recordings
 from surgcalib.perception.model import ModelConfig, load_model
-from surgcalib.perception.train import PerceptionTrainConfig, train_perception
+from surgcalib.perception.refine import RefineTrainConfig
+from surgcalib.perception.train import PerceptionTrainConfig, tip_checkpoint_path, tip_size, train_perception
 
-from perception_helpers import NO_AUG, TINY, DrawnRecording
+from perception_helpers import NO_AUG, NO_REFINER, TINY, TINY_REFINER, DrawnRecording
 
 
 def _frames(n=4, masks=True):
@@ -36,7 +37,8 @@ def test_frames_from_recordings_rescales_labels_and_masks():
 def test_overfits_a_tiny_batch(tmp_path):
     fs = _frames(4)
     cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=40, batch_size=4, lr=3e-2,
-                                warmup_steps=3, threads=1, seed=0, checkpoint_every=1000)
+                                warmup_steps=3, threads=1, seed=0, checkpoint_every=1000,
+                                tip_refiner=NO_REFINER)
     res = train_perception(fs, cfg, tmp_path / "m.pt", progress=False)
     first, last = res.history[0], res.history[-1]
     assert last["loss"] < 0.3 * first["loss"], (first, last)
@@ -49,7 +51,7 @@ def test_overfits_a_tiny_batch(tmp_path):
 def test_resume_continues_exactly(tmp_path):
     fs = _frames(6, masks=False)  # also exercises samples without masks
     cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), epochs=3, batch_size=3, threads=1, seed=3,
-                                warmup_steps=2)
+                                warmup_steps=2, tip_refiner=NO_REFINER)
     full = train_perception(fs, cfg, tmp_path / "full.pt", progress=False)
     part = train_perception(fs, cfg, tmp_path / "part.pt", stop_after=2, progress=False)
     assert part.epochs_done == 2 and not load_model(tmp_path / "part.pt").train_info["complete"]
@@ -68,20 +70,59 @@ def test_resume_continues_exactly(tmp_path):
 
 def test_config_from_file(tmp_path):
     f = tmp_path / "c.yaml"
-    f.write_text("epochs: 3\nmodel: {input_size: [160, 128]}\naugment: {hue_deg: 2}\nloss_weights: [1, 2, 1, 1]\n")
+    f.write_text("epochs: 3\nmodel: {input_size: [160, 128]}\naugment: {hue_deg: 2}\nloss_weights: [1, 2, 1, 1]\n"
+                 "tip_refiner: {epochs: 2, refiner: {crop_size: 64}, augment: {blur_prob: 0}}\n")
     cfg = PerceptionTrainConfig.from_file(f)
     assert cfg.epochs == 3 and cfg.model.input_size == (160, 128) and cfg.augment.hue_deg == 2
     assert cfg.loss_weights == (1.0, 2.0, 1.0, 1.0)
+    assert cfg.tip_refiner.epochs == 2 and cfg.tip_refiner.refiner.crop_size == 64
+    assert cfg.tip_refiner.augment.blur_prob == 0 and tip_size(cfg) == (320, 256)
     assert PerceptionTrainConfig.from_dict(cfg.to_dict()) == cfg
     f.write_text("epoch: 3\n")
     with pytest.raises(ConfigError, match="c.yaml: unknown training config keys"):
+        PerceptionTrainConfig.from_file(f)
+    f.write_text("tip_refiner: {epoch: 3}\n")
+    with pytest.raises(ConfigError, match="unknown tip_refiner keys"):
         PerceptionTrainConfig.from_file(f)
 
 
 def test_time_limit_stops_after_one_epoch_and_resumes(tmp_path):
     fs = _frames(3, masks=False)
-    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=3, batch_size=3, threads=1)
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=3, batch_size=3, threads=1,
+                                tip_refiner=NO_REFINER)
     res = train_perception(fs, cfg, tmp_path / "t.pt", time_limit_s=0.0, progress=False)
     assert res.epochs_done == 1 and load_model(tmp_path / "t.pt").train_info["epochs_done"] == 1
     res = train_perception(fs, cfg, tmp_path / "t.pt", resume=True, progress=False)
     assert res.epochs_done == 3
+
+
+def test_frames_keep_the_tips_at_the_refiners_size():
+    rec = DrawnRecording(n_frames=2, size=(128, 96))
+    fs = frames_from_recordings([rec], (64, 64), progress=False, tip_size=(96, 80))
+    assert fs.tip_images.shape == (2, 80, 96, 3) and fs.tip_points.shape == (2, 2, 2, 2)
+    uv = rec.kp_left[1, 10]  # PSM3's first tip (id 11)
+    want = ((uv[0] + 0.5) * 96 / 128 - 0.5, (uv[1] + 0.5) * 80 / 96 - 0.5)
+    np.testing.assert_allclose(fs.tip_points[1, 1, 0], want, atol=1e-4)
+    assert frames_from_recordings([rec], (64, 64), progress=False).tip_images is None
+
+
+def test_tip_refiner_stage_trains_saves_and_resumes(tmp_path):
+    """Main network, then the refiner, saved in one model file; resuming a finished run keeps it."""
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=1, batch_size=3, threads=1,
+                                tip_refiner=RefineTrainConfig(refiner=TINY_REFINER, augment=NO_AUG, epochs=2,
+                                                              batch_size=4))
+    fs = frames_from_recordings([DrawnRecording(n_frames=6)], (64, 64), progress=False, tip_size=tip_size(cfg))
+    res = train_perception(fs, cfg, tmp_path / "m.pt", progress=False)
+    mf = load_model(tmp_path / "m.pt")
+    assert mf.refiner is not None and mf.refiner.config == TINY_REFINER and mf.train_info["complete"]
+    hist = mf.train_info["tip_refiner_history"]
+    assert len(hist) == 2 and res.wall_time_s > hist[-1]["wall_time_s"] > 0
+    assert tip_checkpoint_path(tmp_path / "m.pt").is_file()
+    again = train_perception(fs, cfg, tmp_path / "m.pt", resume=True, progress=False)
+    assert again.epochs_done == 1
+    b = load_model(tmp_path / "m.pt").refiner.state_dict()
+    for k, v in mf.refiner.state_dict().items():
+        torch.testing.assert_close(v, b[k], rtol=0, atol=0)
+    with pytest.raises(ConfigError, match="tip refiner trains on frames at 128x128"):
+        train_perception(frames_from_recordings([DrawnRecording(n_frames=2)], (64, 64), progress=False), cfg,
+                         tmp_path / "x.pt", progress=False)

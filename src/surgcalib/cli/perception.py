@@ -45,7 +45,7 @@ def train_perception_cmd(
     """Train the built-in mask + keypoint network on recordings (labels + masks_left/)."""
     from surgcalib.data import load_recording
     from surgcalib.perception.dataset import frames_from_recordings
-    from surgcalib.perception.train import PerceptionTrainConfig, train_perception
+    from surgcalib.perception.train import PerceptionTrainConfig, tip_size, train_perception
 
     try:
         cfg = PerceptionTrainConfig.from_file(config) if config else PerceptionTrainConfig()
@@ -54,10 +54,10 @@ def train_perception_cmd(
         cfg = dataclasses.replace(cfg, **over)
         vids = parse_ids(videos)
         t0 = time.perf_counter()
-        recs = [load_recording(data, v, size=cfg.model.input_size) for v in vids]
+        recs = [load_recording(data, v, size=None) for v in vids]  # raw: the tip refiner trains on its zoom
         mask_dirs = {v: masks / f"{v:06d}" / "masks_left" for v in vids} if masks else None
         frames = frames_from_recordings(recs, cfg.model.input_size, mask_dirs, cfg.frame_step,
-                                        cfg.max_frames_per_video, progress)
+                                        cfg.max_frames_per_video, progress, tip_size=tip_size(cfg))
         for r in recs:
             r.close()
         t_data = time.perf_counter() - t0

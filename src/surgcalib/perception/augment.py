@@ -124,7 +124,7 @@ def add_specular(rng: np.random.Generator, img: np.ndarray, mask: np.ndarray | N
             cy, cx = fg[rng.integers(len(fg))]
         else:
             cy, cx = rng.uniform(0, h), rng.uniform(0, w)
-        sa, sb = rng.uniform(1.0, 0.02 * w, 2)
+        sa, sb = rng.uniform(1.0, max(0.02 * w, 1.5), 2)  # small windows: blobs of at least 1-1.5 px
         ang = rng.uniform(0, np.pi)
         dx, dy = xx - cx, yy - cy
         u = dx * np.cos(ang) + dy * np.sin(ang)

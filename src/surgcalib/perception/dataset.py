@@ -4,7 +4,8 @@ Keypoint labels come from the recording (its ``keypoints_left.yaml``, via the lo
 recording's ``masks_left/`` where present (the twin writes them) or else from a user's mask folder
 (what ``surgcalib segment`` or ``detect`` wrote: ``masks_left/frame{N}.png`` at the raw size).
 Frames are decoded once, resized to the input size (``INTER_AREA``) and kept as ``uint8``: 320x256
-costs 0.25 MB a frame.
+costs 0.25 MB a frame. For the jaw-tip refiner (:mod:`~surgcalib.perception.refine`) a second copy is
+kept at ``tip_size`` (its zoom times the input size: 640x512 costs 1 MB a frame) with the tips there.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from surgcalib.perception.io import read_mask
-from surgcalib.perception.layout import DETECTED_IDS, channel_peaks, mask_values_to_classes, rescale_points
+from surgcalib.perception.layout import DETECTED_IDS, TIP_IDS, channel_peaks, mask_values_to_classes, rescale_points
 
 
 @dataclass
@@ -30,6 +31,9 @@ class FrameSet:
         has_mask: ``[N]`` bool.
         peaks: ``float32 [N, C, 2, 2]`` keypoints by heatmap channel, input pixels, NaN = missing.
         source: ``[N, 2]`` int (video, frame) of each sample.
+        tip_images: ``uint8 [N, H2, W2, 3]`` at ``tip_size``, or None when not collected.
+        tip_points: ``float32 [N, 2, 2, 2]`` per frame, arm (PSM1, PSM3) and tip the labelled jaw tips at
+            ``tip_size`` (NaN = missing), or None.
     """
 
     images: np.ndarray
@@ -37,6 +41,8 @@ class FrameSet:
     has_mask: np.ndarray
     peaks: np.ndarray
     source: np.ndarray
+    tip_images: np.ndarray | None = None
+    tip_points: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.images)
@@ -49,7 +55,8 @@ def _resize_mask(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: dict[int, Path] | None = None,
-                           frame_step: int = 1, max_frames: int | None = None, progress: bool = True) -> FrameSet:
+                           frame_step: int = 1, max_frames: int | None = None, progress: bool = True,
+                           tip_size: tuple[int, int] | None = None) -> FrameSet:
     """Collect labelled frames of several recordings.
 
     Args:
@@ -59,12 +66,14 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
             recording itself has no mask for.
         frame_step: keep every ``frame_step``-th frame.
         max_frames: at most this many frames per recording (evenly spread), None = all.
+        tip_size: also keep each frame and its jaw tips at this (W, H) for the tip refiner. Load the
+            recordings at their raw size (or larger than this) so that nothing is upsampled.
 
     Returns:
         :class:`FrameSet` of the frames that have at least one labelled keypoint or a mask.
     """
     mask_dirs = mask_dirs or {}
-    images, masks, has, peaks, src = [], [], [], [], []
+    images, masks, has, peaks, src, tip_images, tip_points = [], [], [], [], [], [], []
     ids0 = np.asarray(DETECTED_IDS) - 1
     w, h = input_size
     for rec in recordings:
@@ -85,6 +94,11 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
             if not labelled and m is None:
                 continue
             fh, fw = img.shape[:2]
+            if tip_size is not None:
+                big = img if (fw, fh) == tuple(tip_size) else cv2.resize(img, tuple(tip_size), interpolation=cv2.INTER_AREA)
+                tip_images.append(np.ascontiguousarray(big))
+                t = rescale_points(kp[n].astype(np.float32), (fw, fh), tuple(tip_size))
+                tip_points.append(np.stack([t[[a - 1, b - 1]] for a, b in TIP_IDS]))
             if (fw, fh) != (w, h):
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
             images.append(np.ascontiguousarray(img))
@@ -100,4 +114,5 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
     if not images:
         return FrameSet(np.zeros((0, h, w, 3), np.uint8), np.zeros((0, h, w), np.uint8), np.zeros(0, bool),
                         np.zeros((0, 8, 2, 2), np.float32), np.zeros((0, 2), int))
-    return FrameSet(np.stack(images), np.stack(masks), np.asarray(has), np.stack(peaks), np.asarray(src))
+    tips = (np.stack(tip_images), np.stack(tip_points)) if tip_size is not None else (None, None)
+    return FrameSet(np.stack(images), np.stack(masks), np.asarray(has), np.stack(peaks), np.asarray(src), *tips)

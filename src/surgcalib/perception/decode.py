@@ -24,7 +24,8 @@ class Keypoints(NamedTuple):
 
 
 def decode_keypoints(heat_logits: torch.Tensor, offset: torch.Tensor, stride: int,
-                     second_peak: float = 0.3) -> Keypoints:
+                     second_peak: float = 0.3,
+                     channels: tuple[tuple[int, ...], ...] = KEYPOINT_CHANNELS) -> Keypoints:
     """Decode keypoints from the heatmap and offset heads.
 
     Args:
@@ -33,9 +34,11 @@ def decode_keypoints(heat_logits: torch.Tensor, offset: torch.Tensor, stride: in
         stride: grid stride in input pixels.
         second_peak: a tip channel's second local maximum counts as the other tip only above this
             probability; below it, both tips are the first peak (closed jaws).
+        channels: the ids each heatmap channel holds (two ids: a two-peak channel).
 
     Returns:
-        :class:`Keypoints` with ``K = len(DETECTED_IDS)``; tips of an arm ordered by confidence.
+        :class:`Keypoints` with one point per id of ``channels`` (``layout.DETECTED_IDS`` by
+        default), in that order; the two points of a channel ordered by confidence.
     """
     b, c, hg, wg = heat_logits.shape
     prob = heat_logits.sigmoid()
@@ -48,7 +51,7 @@ def decode_keypoints(heat_logits: torch.Tensor, offset: torch.Tensor, stride: in
     gy = torch.div(idx, wg, rounding_mode="floor").to(prob.dtype) + o[:, :, 1]
     uv = grid_to_image(torch.stack([gx, gy], -1), stride)  # [B,C,P,2]
     out_uv, out_conf = [], []
-    for ch, ids in enumerate(KEYPOINT_CHANNELS):
+    for ch, ids in enumerate(channels):
         out_uv.append(uv[:, ch, 0])
         out_conf.append(top[:, ch, 0])
         if len(ids) == 2:

@@ -9,6 +9,9 @@ Output folder (``DIR``)::
 
 ``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
 
+With a tip refiner in the model file (:mod:`~surgcalib.perception.refine`), each arm's two tips are
+looked for again in a window around the main network's, at the refiner's zoom, and those replace them.
+
 The two tips of an arm come from one two-peak heatmap, so which is "left" (id 4/11) and which "right"
 (5/12) is not known from one frame; the detector keeps the order that moves the tips least from the
 previous frame, so the ids follow each jaw through a video (consumers match tips order-free anyway).
@@ -29,10 +32,11 @@ from tqdm import tqdm
 from surgcalib.io import atomic_write_json
 from surgcalib.perception.decode import decode_keypoints, decode_masks
 from surgcalib.perception.io import write_confidence_yaml, write_keypoints_yaml, write_mask
-from surgcalib.perception.layout import DETECTED_IDS, classes_to_mask_values, rescale_points
+from surgcalib.perception.layout import DETECTED_IDS, TIP_IDS, classes_to_mask_values, rescale_points
 from surgcalib.perception.model import ModelFile
+from surgcalib.perception.refine import frame_scale, refine_tips
 
-_TIP_SLOTS = tuple((DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in ((4, 5), (11, 12)))
+_TIP_SLOTS = tuple((DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS)
 
 
 @dataclass
@@ -52,12 +56,15 @@ class Detector:
         model_file: from :func:`~surgcalib.perception.model.load_model`.
         threads: torch CPU threads.
         device: torch device (``"cpu"`` or a CUDA device where there is one).
+        refine: use the model file's tip refiner, where it has one.
     """
 
-    def __init__(self, model_file: ModelFile, threads: int | None = None, device: str | torch.device = "cpu"):
+    def __init__(self, model_file: ModelFile, threads: int | None = None, device: str | torch.device = "cpu",
+                 refine: bool = True):
         self.model = model_file.model.to(device).eval()
         self.config = model_file.config
         self.device = torch.device(device)
+        self.refiner = model_file.refiner.to(device).eval() if (refine and model_file.refiner is not None) else None
         if threads:
             torch.set_num_threads(int(threads))
 
@@ -80,8 +87,24 @@ class Detector:
         kp = decode_keypoints(out.heatmap, out.offset, self.config.head_stride)
         uv = rescale_points(kp.uv.cpu().numpy().astype(np.float64), (w_in, h_in), (w, h))
         conf = kp.confidence.cpu().numpy()
+        if self.refiner is not None:
+            for i, im in enumerate(images):
+                self._refine(im, uv[i], conf[i])
         classes = decode_masks(out.mask, (w, h)).cpu().numpy()
         return [(uv[i], conf[i], classes_to_mask_values(classes[i])) for i in range(len(images))]
+
+    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray) -> None:
+        """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's."""
+        rc = self.refiner.config
+        size = (int(round(self.config.input_size[0] * rc.zoom)), int(round(self.config.input_size[1] * rc.zoom)))
+        h, w = image.shape[:2]
+        big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        slots = np.array(_TIP_SLOTS)
+        tips = rescale_points(uv[slots].astype(np.float64), (w, h), size)  # [A, 2, 2]
+        new_uv, new_conf = refine_tips(self.refiner, big, tips, frame_scale(rc, self.config.input_size[0], size[0]),
+                                       device=self.device)
+        uv[slots] = rescale_points(new_uv, size, (w, h))
+        conf[slots] = new_conf
 
     def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept

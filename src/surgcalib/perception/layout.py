@@ -26,6 +26,8 @@ KEYPOINT_CHANNELS: tuple[tuple[int, ...], ...] = (
 )
 #: the channel of each arm's tips
 TIP_CHANNELS: tuple[int, ...] = (3, 7)
+#: each arm's two tip ids, in the order of :data:`ARMS`
+TIP_IDS: tuple[tuple[int, int], ...] = ((4, 5), (11, 12))
 #: every id the network predicts, in order
 DETECTED_IDS: tuple[int, ...] = tuple(i for ids in KEYPOINT_CHANNELS for i in ids)
 N_CLASSES = len(MASK_VALUES)

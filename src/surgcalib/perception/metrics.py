@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-TIP_PAIRS: tuple[tuple[int, int], ...] = ((4, 5), (11, 12))
+from surgcalib.perception.layout import TIP_IDS
 
 
 def match_tips(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -27,7 +27,7 @@ def match_tips(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """
     pred = np.array(pred, dtype=np.float64, copy=True)
     gt = np.asarray(gt, dtype=np.float64)
-    for a, b in TIP_PAIRS:
+    for a, b in TIP_IDS:
         i, j = a - 1, b - 1
         straight = np.linalg.norm(pred[:, i] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, j] - gt[:, j], axis=-1)
         swapped = np.linalg.norm(pred[:, j] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, i] - gt[:, j], axis=-1)

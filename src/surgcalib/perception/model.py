@@ -11,8 +11,11 @@ it predicts, on a grid of stride :attr:`ModelConfig.head_stride`:
 
 The model file is ``torch.save`` of a plain dict (no pickled classes)::
 
-    {"format": "surgcalib-perception", "version": 1, "config": {...ModelConfig...},
-     "state_dict": {...}, "train_info": {...}}
+    {"format": "surgcalib-perception", "version": 2, "config": {...ModelConfig...},
+     "state_dict": {...}, "train_info": {...},
+     "tip_refiner": {"config": {...TipRefinerConfig...}, "state_dict": {...}}}   # optional
+
+Version 1 files (before the tip refiner) have no ``tip_refiner`` and still load.
 
 :func:`load_model` checks every part and raises :class:`~surgcalib.errors.ConfigError` naming the file
 and what was wrong.
@@ -32,10 +35,12 @@ from torch import nn
 
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
+from surgcalib.perception.blocks import ResSep, SepConv, UpBlock, bn_act
 from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
+from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 FORMAT = "surgcalib-perception"
-VERSION = 1
+VERSION = 2
 
 
 @dataclass
@@ -86,53 +91,6 @@ class PerceptionOutput(NamedTuple):
     offset: torch.Tensor  # [B, N_CHANNELS, 2, H/s, W/s]  (dx, dy) in grid cells
 
 
-def _bn_act(c: int) -> list[nn.Module]:
-    return [nn.BatchNorm2d(c), nn.ReLU(inplace=True)]
-
-
-class SepConv(nn.Module):
-    """Depthwise 3x3 (optionally strided) + pointwise 1x1, each with BatchNorm + ReLU."""
-
-    def __init__(self, cin: int, cout: int, stride: int = 1):
-        super().__init__()
-        self.body = nn.Sequential(
-            nn.Conv2d(cin, cin, 3, stride, 1, groups=cin, bias=False), *_bn_act(cin),
-            nn.Conv2d(cin, cout, 1, bias=False), *_bn_act(cout),
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.body(x)
-
-
-class ResSep(nn.Module):
-    """Residual block: two depthwise-separable convolutions, identity skip."""
-
-    def __init__(self, c: int, dilation: int = 1):
-        super().__init__()
-        self.body = nn.Sequential(
-            nn.Conv2d(c, c, 3, 1, dilation, dilation=dilation, groups=c, bias=False), nn.BatchNorm2d(c),
-            nn.Conv2d(c, c, 1, bias=False), *_bn_act(c),
-            nn.Conv2d(c, c, 3, 1, 1, groups=c, bias=False), nn.BatchNorm2d(c),
-            nn.Conv2d(c, c, 1, bias=False), nn.BatchNorm2d(c),
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(x + self.body(x))
-
-
-class UpBlock(nn.Module):
-    """Bilinear x2 upsampling, concatenation with the skip, 1x1 fuse, one residual block."""
-
-    def __init__(self, cin: int, cskip: int, cout: int):
-        super().__init__()
-        self.fuse = nn.Sequential(nn.Conv2d(cin + cskip, cout, 1, bias=False), *_bn_act(cout))
-        self.block = ResSep(cout)
-
-    def forward(self, x: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
-        return self.block(self.fuse(torch.cat([x, skip], 1)))
-
-
 class PerceptionNet(nn.Module):
     """Multi-task encoder-decoder: instrument masks + keypoint heatmaps/offsets.
 
@@ -149,7 +107,7 @@ class PerceptionNet(nn.Module):
         w, nb = self.config.widths, self.config.blocks
         self.register_buffer("mean", torch.tensor([0.45, 0.35, 0.35]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
-        stages = [nn.Sequential(nn.Conv2d(3, w[0], 3, 2, 1, bias=False), *_bn_act(w[0]),
+        stages = [nn.Sequential(nn.Conv2d(3, w[0], 3, 2, 1, bias=False), *bn_act(w[0]),
                                 *[ResSep(w[0]) for _ in range(nb[0])])]
         for i in range(1, 5):
             dil = [1 if (i < 4 or k % 2 == 0) else 2 for k in range(nb[i])]
@@ -203,15 +161,19 @@ class ModelFile:
     train_info: dict[str, Any] = field(default_factory=dict)
     version: int = VERSION
     path: str = ""
+    refiner: TipRefiner | None = None
+    """The jaw-tip second stage (eval mode), where the file has one."""
 
 
-def save_model(path: str | Path, model: PerceptionNet, train_info: dict[str, Any] | None = None) -> None:
+def save_model(path: str | Path, model: PerceptionNet, train_info: dict[str, Any] | None = None,
+               refiner: TipRefiner | None = None) -> None:
     """Write a model file atomically (temporary file + ``os.replace``).
 
     Args:
         path: destination (``.pt``).
         model: the network; its :class:`ModelConfig` is stored with it.
         train_info: JSON-like facts about the training (config, wall time, data, losses).
+        refiner: the jaw-tip second stage, if trained.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -222,6 +184,9 @@ def save_model(path: str | Path, model: PerceptionNet, train_info: dict[str, Any
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "train_info": dict(train_info or {}),
     }
+    if refiner is not None:
+        blob["tip_refiner"] = {"config": refiner.config.to_dict(),
+                               "state_dict": {k: v.detach().cpu() for k, v in refiner.state_dict().items()}}
     with atomic_path(path) as tmp:
         torch.save(blob, tmp)
 
@@ -256,4 +221,16 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Mo
     except RuntimeError as exc:
         raise ConfigError(f"{path}: weights do not match the stored architecture: {exc}") from exc
     model.eval()
-    return ModelFile(model, config, dict(blob.get("train_info") or {}), version, str(path))
+    refiner = None
+    if blob.get("tip_refiner") is not None:
+        part = blob["tip_refiner"]
+        if not isinstance(part, dict) or not isinstance(part.get("config"), dict) \
+                or not isinstance(part.get("state_dict"), dict):
+            raise ConfigError(f"{path}: 'tip_refiner' must hold a 'config' and a 'state_dict' dict")
+        refiner = TipRefiner(TipRefinerConfig.from_dict(part["config"], source=f"{path} [tip_refiner]"))
+        try:
+            refiner.load_state_dict(part["state_dict"], strict=True)
+        except RuntimeError as exc:
+            raise ConfigError(f"{path}: tip-refiner weights do not match its stored architecture: {exc}") from exc
+        refiner.eval()
+    return ModelFile(model, config, dict(blob.get("train_info") or {}), version, str(path), refiner)

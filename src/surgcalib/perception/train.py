@@ -1,11 +1,15 @@
 """Training the perception network from recordings.
 
+Two stages: the main network (:class:`~surgcalib.perception.model.PerceptionNet`), then the jaw-tip
+refiner (:mod:`~surgcalib.perception.refine`) on the tips' windows, when ``tip_refiner.epochs > 0``.
+
 One epoch is one pass over the training frames in a seeded random order. Each sample is augmented
 (:mod:`~surgcalib.perception.augment`), the batch loss is :func:`~surgcalib.perception.losses.perception_loss`,
 the optimiser AdamW with a linear warm-up and a cosine decay over all steps. After every epoch the
 trainer writes, atomically, a checkpoint ``MODEL.ckpt`` (weights, optimiser, scheduler, random states,
 history, wall time so far) and the model file itself, so a killed run leaves a usable model and
-``resume=True`` continues where it stopped with the same result as an uninterrupted run.
+``resume=True`` continues where it stopped with the same result as an uninterrupted run. The refiner
+stage checkpoints after each of its epochs to ``MODEL.tips.ckpt`` in the same way.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from surgcalib.perception.augment import AugmentConfig, augment
 from surgcalib.perception.dataset import FrameSet
 from surgcalib.perception.losses import perception_loss
 from surgcalib.perception.model import ModelConfig, PerceptionNet, load_model, save_model
+from surgcalib.perception.refine import RefineTrainConfig, frame_scale, train_refiner
 
 
 @dataclass
@@ -66,12 +71,15 @@ class PerceptionTrainConfig:
     """torch CPU threads."""
     checkpoint_every: int = 1
     """Write the checkpoint and the model file every this many epochs (and always after the last)."""
+    tip_refiner: RefineTrainConfig = field(default_factory=RefineTrainConfig)
+    """The jaw-tip second stage, trained after the main network (``epochs: 0`` for none)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python dict (JSON-able)."""
         d = dataclasses.asdict(self)
         d["model"] = self.model.to_dict()
         d["loss_weights"] = list(self.loss_weights)
+        d["tip_refiner"] = self.tip_refiner.to_dict()
         return d
 
     @classmethod
@@ -89,6 +97,7 @@ class PerceptionTrainConfig:
             raise ConfigError(f"{source}: unknown augment keys {sorted(set(aug_d) - aug_names)}")
         if "loss_weights" in d:
             d["loss_weights"] = tuple(float(v) for v in d["loss_weights"])
+        d["tip_refiner"] = RefineTrainConfig.from_dict(d.get("tip_refiner") or {}, source=f"{source} [tip_refiner]")
         try:
             return cls(model=model, augment=AugmentConfig(**aug_d), **d)
         except TypeError as exc:
@@ -123,6 +132,19 @@ class TrainResult:
 def checkpoint_path(model_path: str | Path) -> Path:
     """The checkpoint beside a model file: ``MODEL.pt`` -> ``MODEL.ckpt``."""
     return Path(model_path).with_suffix(".ckpt")
+
+
+def tip_checkpoint_path(model_path: str | Path) -> Path:
+    """The tip refiner's checkpoint beside a model file: ``MODEL.pt`` -> ``MODEL.tips.ckpt``."""
+    return Path(model_path).with_suffix(".tips.ckpt")
+
+
+def tip_size(config: PerceptionTrainConfig) -> tuple[int, int] | None:
+    """The frame size (W, H) the tip refiner trains on (its zoom times the input), or None without one."""
+    if config.tip_refiner.epochs <= 0:
+        return None
+    z = config.tip_refiner.refiner.zoom
+    return int(round(config.model.input_size[0] * z)), int(round(config.model.input_size[1] * z))
 
 
 def _batch(frames: FrameSet, idx: np.ndarray, rng: np.random.Generator, cfg: PerceptionTrainConfig):
@@ -196,7 +218,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         if not ckpt_path.is_file():
             raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ck.get("config") != config.to_dict() or ck.get("n_frames") != len(frames):
+        if _main_stage(ck.get("config")) != _main_stage(config.to_dict()) or ck.get("n_frames") != len(frames):
             raise ConfigError(f"{ckpt_path}: the checkpoint was made with another config or data "
                               f"({ck.get('n_frames')} frames); resume with the same settings")
         model.load_state_dict(ck["model"])
@@ -244,17 +266,50 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         stopping = epoch + 1 == last_epoch or (time_limit_s is not None and t_call >= time_limit_s)
         if not (done or stopping or (epoch + 1) % max(1, config.checkpoint_every) == 0):
             continue
-        save_model(out, model, {**info_base, "epochs_done": epoch + 1, "complete": done,
+        save_model(out, model, {**info_base, "epochs_done": epoch + 1,
+                                "complete": done and config.tip_refiner.epochs <= 0,
                                 "train_wall_time_s": elapsed, "train_cpu_time_s": cpu,
-                                "history": history,
-                                "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+                                "history": history, "date": _now()})
         with atomic_path(ckpt_path) as tmp:
             torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
                         "model": model.state_dict(), "optimizer": opt.state_dict(),
                         "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
                         "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "cpu_time_s": cpu,
                         "history": history}, tmp)
+    out_of_time = time_limit_s is not None and t_call >= time_limit_s
+    if len(history) == config.epochs and config.tip_refiner.epochs > 0 and not out_of_time:
+        elapsed, cpu = _train_tip_stage(frames, config, model, out, resume, progress,
+                                        {**info_base, "epochs_done": len(history), "history": history}, elapsed, cpu)
     return TrainResult(out, ckpt_path, len(history), elapsed, history)
+
+
+def _main_stage(config: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The fields of a config dict that decide the main network's training (all but the tip refiner's,
+    which its own checkpoint checks): a finished main stage can be resumed to add or retrain a refiner."""
+    return None if config is None else {k: v for k, v in config.items() if k != "tip_refiner"}
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: PerceptionNet, out: Path, resume: bool,
+                     progress: bool, info: dict[str, Any], wall: float, cpu: float) -> tuple[float, float]:
+    """Train the tip refiner after the main network and write the model file with both; returns the
+    total (wall, CPU) training seconds."""
+    size = tip_size(config)
+    if frames.tip_images is None or frames.tip_points is None or frames.tip_images.shape[1:3] != (size[1], size[0]):
+        got = None if frames.tip_images is None else f"{frames.tip_images.shape[2]}x{frames.tip_images.shape[1]}"
+        raise ConfigError(f"the tip refiner trains on frames at {size[0]}x{size[1]} (got {got}): collect them with "
+                          f"frames_from_recordings(..., tip_size={size}), or set tip_refiner.epochs: 0")
+    base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], size[0])
+    refiner, hist = train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
+                                  checkpoint=tip_checkpoint_path(out), resume=resume, progress=progress)
+    wall += hist[-1]["wall_time_s"]
+    cpu += hist[-1]["cpu_time_s"]
+    save_model(out, model, {**info, "complete": True, "tip_refiner_history": hist, "train_wall_time_s": wall,
+                            "train_cpu_time_s": cpu, "date": _now()}, refiner)
+    return wall, cpu
 
 
 def config_json(config: PerceptionTrainConfig) -> str:

@@ -1,0 +1,250 @@
+"""Second stage for the jaw tips: a small network on a zoomed window around each arm's jaws.
+
+The main network finds the tips on a stride-2 grid of a 320x256 view of the frame, where a jaw is a
+few pixels wide and its apex is blurred into the tissue. :class:`TipRefiner` looks again, per arm, at
+a ``crop_size`` x ``crop_size`` window sampled at ``zoom`` times the main network's resolution (for a
+640x512 SurgPose frame and the default 320x256 input: the raw pixels), centred on the midpoint of the
+main network's two tips, and predicts that arm's two tips there (one two-peak heatmap on a stride-1
+grid plus sub-pixel offsets, the same targets and losses as the main network). Its tips replace the
+main network's when its peak is confident.
+
+Windows are affine maps of the frame (``cv2.warpAffine``): ``crop = A @ [u, v, 1]`` in pixel-centre
+coordinates. Training draws the centre around the labelled tips' midpoint with the main network's
+typical error, and a random rotation and scale, so that the refiner does not depend on where inside the
+window the tips are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from surgcalib.errors import ConfigError
+from surgcalib.io import atomic_path
+from surgcalib.perception.augment import AugmentConfig, add_noise, add_specular, blur, colour_jitter
+from surgcalib.perception.decode import decode_keypoints
+from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
+from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
+
+#: the refiner's one heatmap channel holds an arm's two tips
+REFINE_CHANNELS: tuple[tuple[int, ...], ...] = ((1, 2),)
+
+
+def window_affine(centre: np.ndarray, scale: float, angle: float, size: int) -> np.ndarray:
+    """The 2x3 map frame pixels -> window pixels: ``scale`` window px per frame px, rotated by
+    ``angle`` (rad) about ``centre`` (frame px), which lands on the window's centre."""
+    c = (size - 1) / 2.0
+    R = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    t = np.array([c, c]) - R @ np.asarray(centre, dtype=np.float64)
+    return np.concatenate([R, t[:, None]], 1)
+
+
+def apply_affine(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Points ``[..., 2]`` through a 2x3 affine."""
+    return uv @ A[:, :2].T + A[:, 2]
+
+
+def invert_affine(A: np.ndarray) -> np.ndarray:
+    """The inverse of a 2x3 affine."""
+    Ri = np.linalg.inv(A[:, :2])
+    return np.concatenate([Ri, (-Ri @ A[:, 2])[:, None]], 1)
+
+
+def crop(image: np.ndarray, A: np.ndarray, size: int) -> np.ndarray:
+    """The window of ``image`` under ``A`` (bilinear, black outside the frame)."""
+    return cv2.warpAffine(image, A, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def frame_scale(config: TipRefinerConfig, input_width: int, frame_width: int) -> float:
+    """Window pixels per frame pixel for a frame ``frame_width`` wide behind a main input ``input_width`` wide."""
+    return config.zoom * input_width / frame_width
+
+
+@dataclass
+class RefineTrainConfig:
+    """Training of the tip refiner (part of :class:`~surgcalib.perception.train.PerceptionTrainConfig`)."""
+
+    refiner: TipRefinerConfig = field(default_factory=TipRefinerConfig)
+    """Architecture and window."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Colour, highlight, blur and noise strengths, in window pixels (the geometric fields are unused:
+    the window's own centre, rotation and scale below replace them)."""
+    epochs: int = 12
+    """Passes over the labelled (frame, arm) pairs; 0 trains no refiner."""
+    batch_size: int = 16
+    """Windows per optimiser step."""
+    lr: float = 5e-3
+    """Peak AdamW learning rate (one-cycle schedule: 5% warm-up, cosine decay)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    heatmap_sigma: float = 3.0
+    """Std of the target Gaussians, in window pixels (3: tips PCK@5px 0.815, 2: 0.583;
+    ``benchmarks/results/perception.md``)."""
+    centre_sigma: float = 4.0
+    """Std of the window centre around the labelled tips' midpoint, in main-input pixels (the main
+    network's tips are 1-2 px off there, and further when it merges them)."""
+    rotate_deg: float = 30.0
+    """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
+    scale: float = 1.2
+    """Window zoom factor, log-uniform in [1/scale, scale]."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-python dict (JSON-able)."""
+        d = dataclasses.asdict(self)
+        d["refiner"] = self.refiner.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> RefineTrainConfig:
+        """Build from a (possibly partial) dict; unknown keys raise :class:`ConfigError`."""
+        d = dict(d)
+        names = {f.name for f in dataclasses.fields(cls)}
+        if set(d) - names:
+            raise ConfigError(f"{source}: unknown tip_refiner keys {sorted(set(d) - names)}; expected some of {sorted(names)}")
+        refiner = TipRefinerConfig.from_dict(d.pop("refiner", {}) or {}, source=f"{source} [refiner]")
+        aug_d = d.pop("augment", {}) or {}
+        aug_names = {f.name for f in dataclasses.fields(AugmentConfig)}
+        if set(aug_d) - aug_names:
+            raise ConfigError(f"{source}: unknown tip_refiner augment keys {sorted(set(aug_d) - aug_names)}")
+        try:
+            return cls(refiner=refiner, augment=AugmentConfig(**aug_d), **d)
+        except TypeError as exc:
+            raise ConfigError(f"{source}: {exc}") from exc
+
+
+def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
+                  base_scale: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
+
+    Returns (window uint8 ``[S, S, 3]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
+    is labelled.
+    """
+    ok = np.isfinite(tips).all(1)
+    if not ok.any():
+        return None
+    S = cfg.refiner.crop_size
+    centre = tips[ok].mean(0) + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
+    s = base_scale * float(np.exp(rng.uniform(-np.log(cfg.scale), np.log(cfg.scale))))
+    A = window_affine(centre, s, np.deg2rad(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg)), S)
+    win = crop(image, A, S)
+    p = apply_affine(A, tips)
+    p[~((p > -0.5) & (p < S - 0.5)).all(1)] = np.nan
+    img = colour_jitter(rng, win, cfg.augment)
+    if cfg.augment.specular_prob > 0 and rng.random() < cfg.augment.specular_prob:
+        img = add_specular(rng, img, None, cfg.augment)
+    if cfg.augment.blur_prob > 0 and rng.random() < cfg.augment.blur_prob:
+        img = blur(rng, img, cfg.augment)
+    if cfg.augment.noise_std > 0:
+        img = add_noise(rng, img, cfg.augment)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8), p.astype(np.float32)
+
+
+def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
+                  checkpoint: str | Path | None = None, resume: bool = False, stop_after: int | None = None,
+                  progress: bool = True) -> tuple[TipRefiner, list[dict[str, float]]]:
+    """Train a :class:`TipRefiner`; with ``checkpoint``, write it atomically after every epoch.
+
+    Args:
+        images: ``uint8 [N, H, W, 3]`` frames.
+        tips: ``[N, A, 2, 2]`` per frame and arm the two tips (frame px, NaN = missing).
+        base_scale: window px per frame px (:func:`frame_scale`).
+        seed: seed of initialisation, sample order and augmentation.
+        checkpoint: file for the per-epoch state (weights, optimiser, schedule, random states, history).
+        resume: continue from ``checkpoint`` (made with the same config and data) where it exists.
+        stop_after: stop after this many epochs in this call (a later ``resume=True`` call goes on).
+
+    Returns:
+        (the network in eval mode, the per-epoch history).
+    """
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    pairs = [(i, a) for i in range(len(images)) for a in range(tips.shape[1]) if np.isfinite(tips[i, a]).all(-1).any()]
+    if not pairs:
+        raise ConfigError("no labelled jaw tips to train the tip refiner on")
+    net = TipRefiner(cfg.refiner)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps = int(np.ceil(len(pairs) / cfg.batch_size))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps * cfg.epochs, pct_start=0.05)
+    history: list[dict[str, float]] = []
+    elapsed, cpu = 0.0, 0.0
+    if resume and checkpoint is not None and Path(checkpoint).is_file():
+        ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        if ck.get("config") != cfg.to_dict() or ck.get("n_pairs") != len(pairs):
+            raise ConfigError(f"{checkpoint}: the tip-refiner checkpoint was made with another config or data; "
+                              "resume with the same settings")
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        rng.bit_generator.state = ck["numpy_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        history, elapsed, cpu = ck["history"], ck["wall_time_s"], ck["cpu_time_s"]
+    S = cfg.refiner.crop_size
+    last = cfg.epochs if stop_after is None else min(cfg.epochs, len(history) + int(stop_after))
+    for epoch in range(len(history), last):
+        t0, c0 = time.perf_counter(), time.process_time()
+        net.train()
+        order = rng.permutation(len(pairs))
+        sums = [0.0, 0.0]
+        bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
+        for s in bar:
+            wins, pts = [], []
+            for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
+                i, a = pairs[k]
+                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale)
+                wins.append(w)
+                pts.append(p)
+            x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
+            heat, off = net(x)
+            t = build_targets(torch.from_numpy(np.stack(pts))[:, None], (S, S), 1, cfg.heatmap_sigma)
+            lh, lo = focal_loss(heat, t.heat, t.pos), offset_loss(off, t)
+            opt.zero_grad(set_to_none=True)
+            (lh + lo).backward()
+            opt.step()
+            sched.step()
+            sums[0] += float(lh.detach())
+            sums[1] += float(lo.detach())
+            bar.set_postfix(heat=f"{sums[0] / (s + 1):.3f}", off=f"{sums[1] / (s + 1):.3f}")
+        elapsed += time.perf_counter() - t0
+        cpu += time.process_time() - c0
+        history.append({"epoch": epoch + 1, "heat": sums[0] / steps, "offset": sums[1] / steps,
+                        "wall_time_s": elapsed, "cpu_time_s": cpu})
+        if checkpoint is not None:
+            with atomic_path(Path(checkpoint)) as tmp:
+                torch.save({"config": cfg.to_dict(), "n_pairs": len(pairs), "model": net.state_dict(),
+                            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                            "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                            "history": history, "wall_time_s": elapsed, "cpu_time_s": cpu}, tmp)
+    return net.eval(), history
+
+
+@torch.no_grad()
+def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
+                second_peak: float = 0.3, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
+
+    Args:
+        net: the refiner (eval mode).
+        image: ``uint8 [H, W, 3]`` RGB frame at the refiner's frame size.
+        tips: ``[A, 2, 2]`` per arm the two tips (frame px) from the main network.
+        base_scale: window px per frame px (:func:`frame_scale`).
+        second_peak: as in :func:`~surgcalib.perception.decode.decode_keypoints`.
+
+    Returns:
+        (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence.
+    """
+    S = net.config.crop_size
+    As = [window_affine(t.mean(0), base_scale, 0.0, S) for t in tips]
+    x = torch.from_numpy(np.stack([crop(image, A, S) for A in As])).to(device)
+    heat, off = net(x.permute(0, 3, 1, 2).float().div_(255.0))
+    kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
+    uv = kp.uv.cpu().numpy().astype(np.float64)
+    out = np.stack([apply_affine(invert_affine(A), uv[a]) for a, A in enumerate(As)])
+    return out, kp.confidence.cpu().numpy()

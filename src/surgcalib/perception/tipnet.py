@@ -1,0 +1,100 @@
+"""The tip refiner's network and its architecture config (the second stage of :mod:`surgcalib.perception.refine`).
+
+:class:`TipRefiner` is a small encoder-decoder like :class:`~surgcalib.perception.model.PerceptionNet`
+with a stride-1 stem, so that its heads see the window at full resolution: a window
+``[B, 3, S, S]`` (float in [0, 1]) gives one heatmap channel holding an arm's two jaw tips
+``[B, 1, S, S]`` (logits) and their sub-pixel offsets ``[B, 1, 2, S, S]`` (window pixels).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from surgcalib.errors import ConfigError
+from surgcalib.perception.blocks import ResSep, SepConv, UpBlock, bn_act
+
+
+@dataclass
+class TipRefinerConfig:
+    """Architecture and window of :class:`TipRefiner` (stored in the model file)."""
+
+    crop_size: int = 128
+    """Window side in window pixels (a multiple of 16)."""
+    zoom: float = 2.0
+    """Window pixels per pixel of the main network's input (2: the raw pixels of a 640x512 frame
+    behind a 320x256 input)."""
+    widths: tuple[int, ...] = (16, 24, 32, 48, 64)
+    """Channels at strides 1 (stem), 2, 4, 8, 16 of the window."""
+    decoder_width: int = 24
+    """Channels of the stride-1 decoder output that feeds the heads."""
+
+    def __post_init__(self) -> None:
+        self.widths = tuple(int(v) for v in self.widths)
+        self.crop_size = int(self.crop_size)
+        if self.crop_size % 16 or self.crop_size <= 0:
+            raise ConfigError(f"TipRefinerConfig.crop_size must be a positive multiple of 16; got {self.crop_size}")
+        if len(self.widths) != 5:
+            raise ConfigError(f"TipRefinerConfig.widths needs 5 entries; got {self.widths}")
+        if not self.zoom > 0:
+            raise ConfigError(f"TipRefinerConfig.zoom must be > 0; got {self.zoom}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-python dict (lists, ints) for saving."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> TipRefinerConfig:
+        """Build from a dict; unknown keys raise :class:`ConfigError` naming ``source``."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ConfigError(f"{source}: unknown tip-refiner keys {sorted(unknown)}; expected some of {sorted(names)}")
+        return cls(**d)
+
+
+class TipRefiner(nn.Module):
+    """Window ``[B, 3, S, S]`` float in [0, 1] -> (heatmap logits ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``)."""
+
+    def __init__(self, config: TipRefinerConfig | None = None):
+        super().__init__()
+        self.config = config or TipRefinerConfig()
+        w = self.config.widths
+        self.register_buffer("mean", torch.tensor([0.45, 0.35, 0.35]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
+        self.stem = nn.Sequential(nn.Conv2d(3, w[0], 3, 1, 1, bias=False), *bn_act(w[0]))
+        blocks = (1, 1, 2, 2)
+        self.encoder = nn.ModuleList(
+            nn.Sequential(SepConv(w[i], w[i + 1], 2), *[ResSep(w[i + 1], 2 if (i == 3 and k) else 1)
+                                                         for k in range(blocks[i])])
+            for i in range(4))
+        d = self.config.decoder_width
+        ups, cin = [], w[4]
+        for k in range(4):
+            skip = w[3 - k]
+            cout = d if k == 3 else max(d, skip)
+            ups.append(UpBlock(cin, skip, cout))
+            cin = cout
+        self.decoder = nn.ModuleList(ups)
+        self.head = SepConv(d, d)
+        self.heat_head = nn.Conv2d(d, 1, 1)
+        self.offset_head = nn.Conv2d(d, 2, 1)
+        nn.init.constant_(self.heat_head.bias, -4.6)  # p ~ 0.01 at the start (focal-loss prior)
+        nn.init.zeros_(self.offset_head.weight)
+        nn.init.zeros_(self.offset_head.bias)
+
+    def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.stem((window - self.mean) / self.std)
+        feats = [x]
+        for stage in self.encoder:
+            x = stage(x)
+            feats.append(x)
+        for k, up in enumerate(self.decoder):
+            x = up(x, feats[3 - k])
+        x = self.head(x)
+        off = self.offset_head(x)
+        return self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:])
