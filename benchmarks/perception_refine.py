@@ -73,7 +73,7 @@ def main() -> None:
         imgs, kps = frames(args.train_root, parse_ids(args.train_videos), size, args.max_frames)
         tips = np.stack([kps[:, [a - 1, b - 1]] for a, b in TIPS], 1)  # [N, 2 arms, 2, 2]
         print(f"training frames {len(imgs)} at {size}, loaded in {time.perf_counter() - t0:.0f} s")
-        cfg = RefineTrainConfig(epochs=args.epochs, threads=args.threads, **json.loads(args.set))
+        cfg = RefineTrainConfig(epochs=args.epochs, **json.loads(args.set))
         net, hist = train_refiner(imgs, tips, cfg, base)
         for h in hist:
             print(h)
