@@ -160,6 +160,11 @@ def augment(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray | None
     """
     h, w = image.shape[:2]
     image, mask, points = warp_sample(image, mask, points.astype(np.float64), random_affine(rng, (w, h), cfg))
+    return photometric(rng, image, mask, cfg), mask, points
+
+
+def photometric(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray | None, cfg: AugmentConfig) -> np.ndarray:
+    """Colour, highlights (on ``mask``'s instruments where given), blur and noise: ``uint8`` in and out."""
     img = colour_jitter(rng, image, cfg)
     if cfg.specular_prob > 0 and rng.random() < cfg.specular_prob:
         img = add_specular(rng, img, mask, cfg)
@@ -167,4 +172,4 @@ def augment(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray | None
         img = blur(rng, img, cfg)
     if cfg.noise_std > 0:
         img = add_noise(rng, img, cfg)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8), mask, points
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
-from surgcalib.perception.augment import AugmentConfig, add_noise, add_specular, blur, colour_jitter
+from surgcalib.perception.augment import AugmentConfig, photometric
 from surgcalib.perception.decode import decode_keypoints
 from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
@@ -137,14 +137,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     win = crop(image, A, S)
     p = apply_affine(A, tips)
     p[~((p > -0.5) & (p < S - 0.5)).all(1)] = np.nan
-    img = colour_jitter(rng, win, cfg.augment)
-    if cfg.augment.specular_prob > 0 and rng.random() < cfg.augment.specular_prob:
-        img = add_specular(rng, img, None, cfg.augment)
-    if cfg.augment.blur_prob > 0 and rng.random() < cfg.augment.blur_prob:
-        img = blur(rng, img, cfg.augment)
-    if cfg.augment.noise_std > 0:
-        img = add_noise(rng, img, cfg.augment)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8), p.astype(np.float32)
+    return photometric(rng, win, None, cfg.augment), p.astype(np.float32)
 
 
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
