@@ -7,14 +7,18 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from perception_helpers import NO_AUG, NO_REFINER, TINY, TINY_REFINER, DrawnRecording
 
 from surgcalib.errors import ConfigError
 from surgcalib.perception.dataset import frames_from_recordings
 from surgcalib.perception.model import ModelConfig, load_model
 from surgcalib.perception.refine import RefineTrainConfig
-from surgcalib.perception.train import PerceptionTrainConfig, tip_checkpoint_path, tip_size, train_perception
-
-from perception_helpers import NO_AUG, NO_REFINER, TINY, TINY_REFINER, DrawnRecording
+from surgcalib.perception.train import (
+    PerceptionTrainConfig,
+    tip_checkpoint_path,
+    tip_size,
+    train_perception,
+)
 
 
 def _frames(n=4, masks=True):

@@ -18,7 +18,13 @@ import numpy as np
 from tqdm import tqdm
 
 from surgcalib.perception.io import read_mask
-from surgcalib.perception.layout import DETECTED_IDS, TIP_IDS, channel_peaks, mask_values_to_classes, rescale_points
+from surgcalib.perception.layout import (
+    DETECTED_IDS,
+    TIP_IDS,
+    channel_peaks,
+    mask_values_to_classes,
+    rescale_points,
+)
 
 
 @dataclass

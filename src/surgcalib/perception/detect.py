@@ -31,10 +31,19 @@ from tqdm import tqdm
 
 from surgcalib.io import atomic_write_json
 from surgcalib.perception.decode import decode_keypoints, decode_masks
-from surgcalib.perception.io import write_confidence_yaml, write_keypoints_yaml, write_mask
-from surgcalib.perception.layout import DETECTED_IDS, TIP_IDS, classes_to_mask_values, rescale_points
+from surgcalib.perception.io import (
+    write_confidence_yaml,
+    write_keypoints_yaml,
+    write_mask,
+)
+from surgcalib.perception.layout import (
+    DETECTED_IDS,
+    TIP_IDS,
+    classes_to_mask_values,
+    rescale_points,
+)
 from surgcalib.perception.model import ModelFile
-from surgcalib.perception.refine import frame_scale, refine_tips
+from surgcalib.perception.refine import frame_scale, frame_size, refine_tips
 
 _TIP_SLOTS = tuple((DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS)
 
@@ -96,7 +105,7 @@ class Detector:
     def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray) -> None:
         """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's."""
         rc = self.refiner.config
-        size = (int(round(self.config.input_size[0] * rc.zoom)), int(round(self.config.input_size[1] * rc.zoom)))
+        size = frame_size(rc, self.config.input_size)
         h, w = image.shape[:2]
         big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         slots = np.array(_TIP_SLOTS)

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
 from surgcalib.perception.augment import AugmentConfig, photometric
+from surgcalib.perception.checkpoint import restore_training_state, training_state
 from surgcalib.perception.decode import decode_keypoints
 from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
@@ -61,6 +62,11 @@ def invert_affine(A: np.ndarray) -> np.ndarray:
 def crop(image: np.ndarray, A: np.ndarray, size: int) -> np.ndarray:
     """The window of ``image`` under ``A`` (bilinear, black outside the frame)."""
     return cv2.warpAffine(image, A, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def frame_size(config: TipRefinerConfig, input_size: tuple[int, int]) -> tuple[int, int]:
+    """The frame size (W, H) the refiner works on: its zoom times the main network's input size."""
+    return round(input_size[0] * config.zoom), round(input_size[1] * config.zoom)
 
 
 def frame_scale(config: TipRefinerConfig, input_width: int, frame_width: int) -> float:
@@ -113,12 +119,9 @@ class RefineTrainConfig:
         if set(d) - names:
             raise ConfigError(f"{source}: unknown tip_refiner keys {sorted(set(d) - names)}; expected some of {sorted(names)}")
         refiner = TipRefinerConfig.from_dict(d.pop("refiner", {}) or {}, source=f"{source} [refiner]")
-        aug_d = d.pop("augment", {}) or {}
-        aug_names = {f.name for f in dataclasses.fields(AugmentConfig)}
-        if set(aug_d) - aug_names:
-            raise ConfigError(f"{source}: unknown tip_refiner augment keys {sorted(set(aug_d) - aug_names)}")
+        augment = AugmentConfig.from_dict(d.pop("augment", None), source=f"{source} [augment]")
         try:
-            return cls(refiner=refiner, augment=AugmentConfig(**aug_d), **d)
+            return cls(refiner=refiner, augment=augment, **d)
         except TypeError as exc:
             raise ConfigError(f"{source}: {exc}") from exc
 
@@ -179,11 +182,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         if ck.get("config") != cfg.to_dict() or ck.get("n_pairs") != len(pairs):
             raise ConfigError(f"{checkpoint}: the tip-refiner checkpoint was made with another config or data; "
                               "resume with the same settings")
-        net.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        rng.bit_generator.state = ck["numpy_rng"]
-        torch.set_rng_state(ck["torch_rng"])
+        restore_training_state(ck, net, opt, sched, rng)
         history, elapsed, cpu = ck["history"], ck["wall_time_s"], ck["cpu_time_s"]
     S = cfg.refiner.crop_size
     last = cfg.epochs if stop_after is None else min(cfg.epochs, len(history) + int(stop_after))
@@ -217,9 +216,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
                         "wall_time_s": elapsed, "cpu_time_s": cpu})
         if checkpoint is not None:
             with atomic_path(Path(checkpoint)) as tmp:
-                torch.save({"config": cfg.to_dict(), "n_pairs": len(pairs), "model": net.state_dict(),
-                            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                            "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                torch.save({"config": cfg.to_dict(), "n_pairs": len(pairs), **training_state(net, opt, sched, rng),
                             "history": history, "wall_time_s": elapsed, "cpu_time_s": cpu}, tmp)
     return net.eval(), history
 

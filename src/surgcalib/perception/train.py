@@ -29,10 +29,21 @@ from tqdm import tqdm
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
 from surgcalib.perception.augment import AugmentConfig, augment
+from surgcalib.perception.checkpoint import restore_training_state, training_state
 from surgcalib.perception.dataset import FrameSet
 from surgcalib.perception.losses import perception_loss
-from surgcalib.perception.model import ModelConfig, PerceptionNet, load_model, save_model
-from surgcalib.perception.refine import RefineTrainConfig, frame_scale, train_refiner
+from surgcalib.perception.model import (
+    ModelConfig,
+    PerceptionNet,
+    load_model,
+    save_model,
+)
+from surgcalib.perception.refine import (
+    RefineTrainConfig,
+    frame_scale,
+    frame_size,
+    train_refiner,
+)
 
 
 @dataclass
@@ -91,15 +102,12 @@ class PerceptionTrainConfig:
         if unknown:
             raise ConfigError(f"{source}: unknown training config keys {sorted(unknown)}; expected some of {sorted(names)}")
         model = ModelConfig.from_dict(d.pop("model", {}) or {}, source=f"{source} [model]")
-        aug_d = d.pop("augment", {}) or {}
-        aug_names = {f.name for f in dataclasses.fields(AugmentConfig)}
-        if set(aug_d) - aug_names:
-            raise ConfigError(f"{source}: unknown augment keys {sorted(set(aug_d) - aug_names)}")
+        augment = AugmentConfig.from_dict(d.pop("augment", None), source=source)
         if "loss_weights" in d:
             d["loss_weights"] = tuple(float(v) for v in d["loss_weights"])
         d["tip_refiner"] = RefineTrainConfig.from_dict(d.get("tip_refiner") or {}, source=f"{source} [tip_refiner]")
         try:
-            return cls(model=model, augment=AugmentConfig(**aug_d), **d)
+            return cls(model=model, augment=augment, **d)
         except TypeError as exc:
             raise ConfigError(f"{source}: {exc}") from exc
 
@@ -143,8 +151,7 @@ def tip_size(config: PerceptionTrainConfig) -> tuple[int, int] | None:
     """The frame size (W, H) the tip refiner trains on (its zoom times the input), or None without one."""
     if config.tip_refiner.epochs <= 0:
         return None
-    z = config.tip_refiner.refiner.zoom
-    return int(round(config.model.input_size[0] * z)), int(round(config.model.input_size[1] * z))
+    return frame_size(config.tip_refiner.refiner, config.model.input_size)
 
 
 def _batch(frames: FrameSet, idx: np.ndarray, rng: np.random.Generator, cfg: PerceptionTrainConfig):
@@ -221,11 +228,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         if _main_stage(ck.get("config")) != _main_stage(config.to_dict()) or ck.get("n_frames") != len(frames):
             raise ConfigError(f"{ckpt_path}: the checkpoint was made with another config or data "
                               f"({ck.get('n_frames')} frames); resume with the same settings")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        rng.bit_generator.state = ck["numpy_rng"]
-        torch.set_rng_state(ck["torch_rng"])
+        restore_training_state(ck, model, opt, sched, rng)
         epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
         cpu = float(ck.get("cpu_time_s", 0.0))
     info_base = {"config": config.to_dict(), "data": data_info or {}, "n_frames": len(frames),
@@ -272,9 +275,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
                                 "history": history, "date": _now()})
         with atomic_path(ckpt_path) as tmp:
             torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
-                        "model": model.state_dict(), "optimizer": opt.state_dict(),
-                        "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
-                        "torch_rng": torch.get_rng_state(), "wall_time_s": elapsed, "cpu_time_s": cpu,
+                        **training_state(model, opt, sched, rng), "wall_time_s": elapsed, "cpu_time_s": cpu,
                         "history": history}, tmp)
     out_of_time = time_limit_s is not None and t_call >= time_limit_s
     if len(history) == config.epochs and config.tip_refiner.epochs > 0 and not out_of_time:
