@@ -3,7 +3,10 @@
 On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
 puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of tips and of the other
 points (a coordinate-mapping bug would show as a bias), the tip error along the pivot->tip direction and
-towards the other tip (a tip sits on its jaw's inner face), and the labelled tip separation. Run it on a
+towards the other tip (a tip sits on its jaw's inner face), and the labelled tip separation. With a tip
+refiner in the model file: its tips for several second-peak thresholds and after a second pass (the
+window re-centred on its own tips), and per band of labelled tip separation the share of tips within
+5 px and of arms whose two tips were put on one peak. Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
 
@@ -20,9 +23,10 @@ import torch
 
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import decode_keypoints
-from surgcalib.perception.layout import DETECTED_IDS, rescale_points
+from surgcalib.perception.layout import DETECTED_IDS, TIP_IDS, rescale_points
 from surgcalib.perception.metrics import keypoint_errors, match_tips
 from surgcalib.perception.model import load_model
+from surgcalib.perception.refine import frame_scale, frame_size, refine_tips
 
 
 def main() -> None:
@@ -36,9 +40,10 @@ def main() -> None:
     mf = load_model(args.model)
     w, h = mf.config.input_size
     rec = load_recording(args.root, args.video, size=None)
-    imgs, gts = [], []
+    imgs, raws, gts = [], [], []
     for n, im in rec.iter_frames():
         imgs.append(cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA))
+        raws.append(im)
         gts.append(rec.kp_left[n])
     raw = (rec.size[0], rec.size[1])
     gt = np.stack(gts)
@@ -97,6 +102,48 @@ def main() -> None:
     sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
     sep = sep[np.isfinite(sep)]
     print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
+    if mf.refiner is not None:
+        refined(mf, raws, full, kp.confidence.numpy(), gt, args.threshold)
+
+
+def refined(mf, raws, main_uv, main_conf, gt, threshold) -> None:
+    """The tip refiner's tips: second-peak thresholds, a second pass, and errors by tip separation."""
+    rc = mf.refiner.config
+    size = frame_size(rc, mf.config.input_size)
+    base = frame_scale(rc, mf.config.input_size[0], size[0])
+    pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
+
+    def run(second_peak, passes=1):
+        pred = np.full((len(gt), 14, 2), np.nan)
+        for f, im in enumerate(raws):
+            big = cv2.resize(im, size, interpolation=cv2.INTER_AREA) if (im.shape[1], im.shape[0]) != size else im
+            t = rescale_points(main_uv[f][pairs], (im.shape[1], im.shape[0]), size)
+            for _ in range(passes):
+                t, c = refine_tips(mf.refiner, big, t, base, second_peak=second_peak)
+            uv = rescale_points(t, size, (im.shape[1], im.shape[0]))
+            for a, ids in enumerate(pairs):
+                for j, i in enumerate(ids):
+                    if c[a, j] >= threshold:
+                        pred[f, i] = uv[a, j]
+        return pred
+
+    for name, sp, passes in (("refined, second_peak 0.3", 0.3, 1), ("refined, second_peak 0.2", 0.2, 1),
+                             ("refined, second_peak 0.1", 0.1, 1), ("refined twice, second_peak 0.3", 0.3, 2)):
+        pred = run(sp, passes)
+        e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()
+        e = e[~np.isnan(e)]
+        print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "
+              f"median {np.median(e):.2f} px")
+        if passes == 1 and sp == 0.3:
+            best = pred
+    e = keypoint_errors(best, gt)[:, pairs.ravel()]  # [N, 4]
+    merged = np.repeat(np.stack([np.linalg.norm(best[:, a] - best[:, b], axis=-1) < 1e-6 for a, b in pairs], 1), 2, 1)
+    sep = np.repeat(np.stack([np.linalg.norm(gt[:, a] - gt[:, b], axis=-1) for a, b in pairs], 1), 2, 1)
+    for lo, hi in ((0, 8), (8, 16), (16, 30), (30, 60), (60, np.inf)):
+        m = (sep >= lo) & (sep < hi) & ~np.isnan(e)
+        if m.any():
+            print(f"refined, labelled tips {lo}-{hi} px apart: n {m.sum()}, PCK@5 {(e[m] <= 5).mean():.3f}, "
+                  f"on one peak {merged[m].mean():.2f}")
 
 
 if __name__ == "__main__":
