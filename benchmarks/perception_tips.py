@@ -102,11 +102,16 @@ def main() -> None:
     sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
     sep = sep[np.isfinite(sep)]
     print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
+    conf = kp.confidence.numpy()
+    thresholded = full.copy()
+    for k, i in enumerate(DETECTED_IDS):
+        thresholded[conf[:, k] < args.threshold, i - 1] = np.nan
+    by_separation("main network", thresholded, gt)
     if mf.refiner is not None:
-        refined(mf, raws, full, kp.confidence.numpy(), gt, args.threshold)
+        refined(mf, raws, full, gt, args.threshold)
 
 
-def refined(mf, raws, main_uv, main_conf, gt, threshold) -> None:
+def refined(mf, raws, main_uv, gt, threshold) -> None:
     """The tip refiner's tips: second-peak thresholds, a second pass, and errors by tip separation."""
     rc = mf.refiner.config
     size = frame_size(rc, mf.config.input_size)
@@ -135,14 +140,19 @@ def refined(mf, raws, main_uv, main_conf, gt, threshold) -> None:
         print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "
               f"median {np.median(e):.2f} px")
         if passes == 1 and sp == 0.3:
-            best = pred
-    e = keypoint_errors(best, gt)[:, pairs.ravel()]  # [N, 4]
-    merged = np.repeat(np.stack([np.linalg.norm(best[:, a] - best[:, b], axis=-1) < 1e-6 for a, b in pairs], 1), 2, 1)
+            by_separation("refined", pred, gt)
+
+
+def by_separation(name: str, pred: np.ndarray, gt: np.ndarray) -> None:
+    """Tips PCK@5px and the share of arms with both tips on one peak, by labelled tip separation."""
+    pairs = np.array(TIP_IDS) - 1
+    e = keypoint_errors(pred, gt)[:, pairs.ravel()]  # [N, 4]
+    merged = np.repeat(np.stack([np.linalg.norm(pred[:, a] - pred[:, b], axis=-1) < 1e-6 for a, b in pairs], 1), 2, 1)
     sep = np.repeat(np.stack([np.linalg.norm(gt[:, a] - gt[:, b], axis=-1) for a, b in pairs], 1), 2, 1)
     for lo, hi in ((0, 8), (8, 16), (16, 30), (30, 60), (60, np.inf)):
         m = (sep >= lo) & (sep < hi) & ~np.isnan(e)
         if m.any():
-            print(f"refined, labelled tips {lo}-{hi} px apart: n {m.sum()}, PCK@5 {(e[m] <= 5).mean():.3f}, "
+            print(f"{name}, labelled tips {lo}-{hi} px apart: n {m.sum()}, PCK@5 {(e[m] <= 5).mean():.3f}, "
                   f"on one peak {merged[m].mean():.2f}")
 
 
