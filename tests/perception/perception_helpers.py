@@ -7,15 +7,33 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+import torch
+
 from surgcalib.perception.augment import AugmentConfig
 from surgcalib.perception.refine import RefineTrainConfig
-from surgcalib.perception.tipnet import TipRefinerConfig
+from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 TINY = dict(input_size=(64, 64), widths=(8, 8, 12, 16, 16), blocks=(0, 0, 1, 1, 1), decoder_width=8)
 NO_AUG = AugmentConfig(scale=1.0, rotate_deg=0, translate=0, brightness=0, contrast=0, saturation=0, hue_deg=0,
                        white_balance=0, specular_prob=0, blur_prob=0, noise_std=0)
 TINY_REFINER = TipRefinerConfig(crop_size=32, widths=(8, 8, 8, 12, 12), decoder_width=8)
 NO_REFINER = RefineTrainConfig(epochs=0)
+
+
+class PeakRefiner(TipRefiner):
+    """A tip refiner whose heatmap ignores the window: two peaks at fixed window pixels ``(x, y)``, with
+    logits 3 and 1, zero offsets."""
+
+    def __init__(self, peaks, config: TipRefinerConfig = TINY_REFINER):
+        super().__init__(config)
+        self.peaks = peaks
+
+    def forward(self, window):
+        s = self.config.crop_size
+        heat = torch.full((window.shape[0], 1, s, s), -10.0)
+        for (x, y), v in zip(self.peaks, (3.0, 1.0)):
+            heat[:, 0, y, x] = v
+        return heat, torch.zeros(window.shape[0], 1, 2, s, s)
 
 
 def draw_scene(rng: np.random.Generator, size: tuple[int, int]):

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from perception_helpers import TINY, DrawnRecording
+from perception_helpers import TINY, TINY_REFINER, DrawnRecording, PeakRefiner
 
 from surgcalib.perception.detect import Detector, detect_recording
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
+from surgcalib.perception.refine import apply_affine, invert_affine, window_affine
 
 
 def _constant_model(heat_bias: list[float], mask_class: int = 1) -> ModelFile:
@@ -77,3 +78,24 @@ def test_tip_ids_stay_with_their_jaw_across_frames(monkeypatch):
     dets = list(det.run(frames, batch_size=2))
     xs = [d.uv[k4, 0] for d in dets]
     assert xs == [10.0, 11.0, 12.0, 13.0, 14.0]
+
+
+def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
+    """PSM1's tips (confident) move to the refiner's peaks mapped back to the frame; PSM3's (confidence
+    below REFINE_MIN_CONFIDENCE: out of view) keep the main network's."""
+    bias = [0.0] * 8
+    bias[3], bias[7] = 2.0, -6.0  # tip channels: PSM1 p = 0.88, PSM3 p = 0.0025
+    main = _constant_model(bias)
+    img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)  # = the refiner's frame size
+    (uv0, conf0, _), = Detector(main).predict([img])
+    with_ref = ModelFile(main.model, main.config, refiner=PeakRefiner([(20, 9), (5, 27)]).eval())
+    (uv, conf, _), = Detector(with_ref).predict([img])
+    k = [DETECTED_IDS.index(i) for i in (4, 5, 11, 12)]
+    A = window_affine(uv0[k[:2]].mean(0), 1.0, 0.0, TINY_REFINER.crop_size)  # zoom 2 x 64 px input = 128 px
+    np.testing.assert_allclose(uv[k[:2]], apply_affine(invert_affine(A), np.array([[20.0, 9.0], [5.0, 27.0]])),
+                               atol=1e-4)
+    np.testing.assert_allclose(conf[k[:2]], torch.sigmoid(torch.tensor([3.0, 1.0])).numpy(), atol=1e-6)
+    np.testing.assert_array_equal(uv[k[2:]], uv0[k[2:]])
+    np.testing.assert_array_equal(conf[k[2:]], conf0[k[2:]])
+    others = [j for j in range(len(DETECTED_IDS)) if j not in k]
+    np.testing.assert_array_equal(uv[others], uv0[others])

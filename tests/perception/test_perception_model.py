@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from perception_helpers import TINY_REFINER
 
 from surgcalib.errors import ConfigError
 from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
 from surgcalib.perception.model import FORMAT, ModelConfig, PerceptionNet, load_model, save_model
+from surgcalib.perception.tipnet import TipRefiner
 
 
 def test_forward_shapes_and_backward(tiny_config):
@@ -81,3 +83,29 @@ def test_malformed_model_files(tmp_path, tiny_config):
     torch.save({"format": FORMAT, "version": 1, "config": cfg, "state_dict": good.state_dict()}, wrong)
     with pytest.raises(ConfigError, match="wrong.pt: weights do not match"):
         load_model(wrong)
+
+
+def test_model_file_with_a_tip_refiner_and_version_1_files(tmp_path, tiny_config):
+    net = PerceptionNet(tiny_config).eval()
+    torch.manual_seed(2)
+    ref = TipRefiner(TINY_REFINER).eval()
+    save_model(tmp_path / "m.pt", net, {}, refiner=ref)
+    mf = load_model(tmp_path / "m.pt")
+    assert mf.version == 2 and mf.refiner is not None and not mf.refiner.training
+    x = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        for a, b in zip(ref(x), mf.refiner(x)):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    v1 = tmp_path / "v1.pt"  # as written before the tip refiner existed
+    torch.save({"format": FORMAT, "version": 1, "config": tiny_config.to_dict(), "state_dict": net.state_dict(),
+                "train_info": {}}, v1)
+    assert load_model(v1).refiner is None
+    blob = torch.load(tmp_path / "m.pt", weights_only=True)
+    blob["tip_refiner"]["config"]["decoder_width"] = 16
+    torch.save(blob, tmp_path / "bad.pt")
+    with pytest.raises(ConfigError, match="bad.pt: tip-refiner weights do not match"):
+        load_model(tmp_path / "bad.pt")
+    blob["tip_refiner"] = {"config": 3}
+    torch.save(blob, tmp_path / "bad2.pt")
+    with pytest.raises(ConfigError, match="bad2.pt: 'tip_refiner' must hold"):
+        load_model(tmp_path / "bad2.pt")

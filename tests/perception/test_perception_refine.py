@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from perception_helpers import NO_AUG, DrawnRecording
+from perception_helpers import NO_AUG, DrawnRecording, PeakRefiner
 
 from surgcalib.errors import ConfigError
 from surgcalib.perception.refine import (
@@ -61,22 +61,8 @@ def test_refiner_shapes_gradients_and_config():
         TipRefinerConfig.from_dict({"size": 3})
 
 
-class _PeakNet(TipRefiner):
-    """A refiner whose heatmap has two peaks at fixed window pixels (zero offsets)."""
-
-    def __init__(self, peaks):
-        super().__init__(SMALL)
-        self.peaks = peaks
-
-    def forward(self, window):
-        heat = torch.full((window.shape[0], 1, 32, 32), -10.0)
-        for (x, y), v in zip(self.peaks, (3.0, 1.0)):
-            heat[:, 0, y, x] = v
-        return heat, torch.zeros(window.shape[0], 1, 2, 32, 32)
-
-
 def test_refine_tips_maps_window_peaks_back_to_the_frame():
-    net = _PeakNet([(20, 9), (5, 27)])
+    net = PeakRefiner([(20, 9), (5, 27)], SMALL)
     img = np.zeros((70, 90, 3), np.uint8)
     tips = np.array([[[30.0, 20.0], [40.0, 24.0]], [[60.0, 50.0], [60.0, 50.0]]])  # two arms
     base = 1.5

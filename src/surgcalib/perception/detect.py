@@ -45,6 +45,9 @@ from surgcalib.perception.layout import (
 from surgcalib.perception.model import ModelFile
 from surgcalib.perception.refine import frame_scale, frame_size, refine_tips
 
+#: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
+#: tips are not refined (the refiner would look for them in a window placed at random)
+REFINE_MIN_CONFIDENCE = 0.1
 _TIP_SLOTS = tuple((DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS)
 
 
@@ -108,7 +111,9 @@ class Detector:
         size = frame_size(rc, self.config.input_size)
         h, w = image.shape[:2]
         big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        slots = np.array(_TIP_SLOTS)
+        slots = np.array(_TIP_SLOTS)[conf[np.array(_TIP_SLOTS)].max(1) >= REFINE_MIN_CONFIDENCE]  # arms in view
+        if not len(slots):
+            return
         tips = rescale_points(uv[slots].astype(np.float64), (w, h), size)  # [A, 2, 2]
         new_uv, new_conf = refine_tips(self.refiner, big, tips, frame_scale(rc, self.config.input_size[0], size[0]),
                                        device=self.device)

@@ -5,8 +5,9 @@ few pixels wide and its apex is blurred into the tissue. :class:`TipRefiner` loo
 a ``crop_size`` x ``crop_size`` window sampled at ``zoom`` times the main network's resolution (for a
 640x512 SurgPose frame and the default 320x256 input: the raw pixels), centred on the midpoint of the
 main network's two tips, and predicts that arm's two tips there (one two-peak heatmap on a stride-1
-grid plus sub-pixel offsets, the same targets and losses as the main network). Its tips replace the
-main network's when its peak is confident.
+grid plus sub-pixel offsets, the same targets and losses as the main network). Its tips and their
+confidences replace the main network's (``surgcalib.perception.detect``), and the detection threshold
+then applies to them.
 
 Windows are affine maps of the frame (``cv2.warpAffine``): ``crop = A @ [u, v, 1]`` in pixel-centre
 coordinates. Training draws the centre around the labelled tips' midpoint with the main network's
