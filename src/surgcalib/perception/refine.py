@@ -98,9 +98,6 @@ class RefineTrainConfig:
     centre_sigma: float = 4.0
     """Std of the window centre around the labelled tips' midpoint, in main-input pixels (the main
     network's tips are 1-2 px off there, and further when it merges them)."""
-    one_tip_share: float = 0.0
-    """Share of windows centred on one labelled tip instead of the midpoint (as at test time when the
-    main network puts both tips on one peak)."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
     scale: float = 1.2
@@ -138,10 +135,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     if not ok.any():
         return None
     S = cfg.refiner.crop_size
-    centre = tips[ok].mean(0)
-    if cfg.one_tip_share > 0 and rng.random() < cfg.one_tip_share:
-        centre = tips[ok][rng.integers(ok.sum())]
-    centre = centre + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
+    centre = tips[ok].mean(0) + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
     s = base_scale * float(np.exp(rng.uniform(-np.log(cfg.scale), np.log(cfg.scale))))
     A = window_affine(centre, s, np.deg2rad(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg)), S)
     win = crop(image, A, S)
