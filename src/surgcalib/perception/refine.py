@@ -85,7 +85,8 @@ class RefineTrainConfig:
     """Colour, highlight, blur and noise strengths, in window pixels (the geometric fields are unused:
     the window's own centre, rotation and scale below replace them)."""
     epochs: int = 12
-    """Passes over the labelled (frame, arm) pairs; 0 trains no refiner."""
+    """Passes over the labelled (frame, arm) pairs; 0 trains no refiner (12: tips PCK@5px 0.830 in ~18 min
+    at 1 thread; 20: 0.858, but the whole training then passes 60 min; ``benchmarks/results/perception.md``)."""
     batch_size: int = 16
     """Windows per optimiser step."""
     lr: float = 5e-3
