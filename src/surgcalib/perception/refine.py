@@ -177,7 +177,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
         if ck.get("config") != cfg.to_dict() or ck.get("n_pairs") != len(pairs):
             raise ConfigError(f"{checkpoint}: the tip-refiner checkpoint was made with another config or data; "
-                              "resume with the same settings")
+                              "resume with the same settings, or delete it to train the refiner afresh")
         restore_training_state(ck, net, opt, sched, rng)
         history, elapsed, cpu = ck["history"], ck["wall_time_s"], ck["cpu_time_s"]
     S = cfg.refiner.crop_size
