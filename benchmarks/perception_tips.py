@@ -26,7 +26,7 @@ from surgcalib.perception.decode import decode_keypoints
 from surgcalib.perception.layout import DETECTED_IDS, TIP_IDS, rescale_points
 from surgcalib.perception.metrics import keypoint_errors, match_tips
 from surgcalib.perception.model import load_model
-from surgcalib.perception.refine import frame_scale, frame_size, refine_tips
+from surgcalib.perception.refine import refine_frame_tips
 
 
 def main() -> None:
@@ -113,19 +113,14 @@ def main() -> None:
 
 def refined(mf, raws, main_uv, gt, threshold) -> None:
     """The tip refiner's tips: second-peak thresholds, a second pass, and errors by tip separation."""
-    rc = mf.refiner.config
-    size = frame_size(rc, mf.config.input_size)
-    base = frame_scale(rc, mf.config.input_size[0], size[0])
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
     def run(second_peak, passes=1):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
-            big = cv2.resize(im, size, interpolation=cv2.INTER_AREA) if (im.shape[1], im.shape[0]) != size else im
-            t = rescale_points(main_uv[f][pairs], (im.shape[1], im.shape[0]), size)
+            uv = main_uv[f][pairs]
             for _ in range(passes):
-                t, c = refine_tips(mf.refiner, big, t, base, second_peak=second_peak)
-            uv = rescale_points(t, size, (im.shape[1], im.shape[0]))
+                uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, second_peak=second_peak)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:

@@ -43,12 +43,12 @@ from surgcalib.perception.layout import (
     rescale_points,
 )
 from surgcalib.perception.model import ModelFile
-from surgcalib.perception.refine import frame_scale, frame_size, refine_tips
+from surgcalib.perception.refine import refine_frame_tips
 
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
 #: tips are not refined (the refiner would look for them in a window placed at random)
 REFINE_MIN_CONFIDENCE = 0.1
-_TIP_SLOTS = tuple((DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS)
+_TIP_SLOTS = np.array([(DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS])  # [arm, 2]
 
 
 @dataclass
@@ -107,18 +107,10 @@ class Detector:
 
     def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray) -> None:
         """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's."""
-        rc = self.refiner.config
-        size = frame_size(rc, self.config.input_size)
-        h, w = image.shape[:2]
-        big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        slots = np.array(_TIP_SLOTS)[conf[np.array(_TIP_SLOTS)].max(1) >= REFINE_MIN_CONFIDENCE]  # arms in view
-        if not len(slots):
-            return
-        tips = rescale_points(uv[slots].astype(np.float64), (w, h), size)  # [A, 2, 2]
-        new_uv, new_conf = refine_tips(self.refiner, big, tips, frame_scale(rc, self.config.input_size[0], size[0]),
-                                       device=self.device)
-        uv[slots] = rescale_points(new_uv, size, (w, h))
-        conf[slots] = new_conf
+        slots = _TIP_SLOTS[conf[_TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE]  # the arms in view
+        if len(slots):
+            uv[slots], conf[slots] = refine_frame_tips(self.refiner, image, uv[slots], self.config.input_size,
+                                                       device=self.device)
 
     def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept

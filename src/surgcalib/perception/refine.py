@@ -33,6 +33,7 @@ from surgcalib.io import atomic_path
 from surgcalib.perception.augment import AugmentConfig, photometric
 from surgcalib.perception.checkpoint import restore_training_state, training_state
 from surgcalib.perception.decode import decode_keypoints
+from surgcalib.perception.layout import rescale_points
 from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
@@ -240,3 +241,24 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     uv = kp.uv.cpu().numpy().astype(np.float64)
     out = np.stack([apply_affine(invert_affine(A), uv[a]) for a, A in enumerate(As)])
     return out, kp.confidence.cpu().numpy()
+
+
+def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
+                      second_peak: float = 0.3, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
+    differs) and the tips are mapped there and back.
+
+    Args:
+        image: ``uint8 [H, W, 3]`` RGB frame.
+        tips: ``[A, 2, 2]`` per arm the two tips, in ``image``'s pixels.
+        input_size: the main network's input (W, H).
+
+    Returns:
+        (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
+    """
+    size = frame_size(net.config, input_size)
+    h, w = image.shape[:2]
+    big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
+                           frame_scale(net.config, input_size[0], size[0]), second_peak=second_peak, device=device)
+    return rescale_points(uv, size, (w, h)), conf
