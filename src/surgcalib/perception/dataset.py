@@ -79,6 +79,7 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
         :class:`FrameSet` of the frames that have at least one labelled keypoint or a mask.
     """
     mask_dirs = mask_dirs or {}
+    tip_size = None if tip_size is None else (int(tip_size[0]), int(tip_size[1]))
     images, masks, has, peaks, src, tip_images, tip_points = [], [], [], [], [], [], []
     ids0 = np.asarray(DETECTED_IDS) - 1
     w, h = input_size
@@ -101,9 +102,9 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
                 continue
             fh, fw = img.shape[:2]
             if tip_size is not None:
-                big = img if (fw, fh) == tuple(tip_size) else cv2.resize(img, tuple(tip_size), interpolation=cv2.INTER_AREA)
+                big = img if (fw, fh) == tip_size else cv2.resize(img, tip_size, interpolation=cv2.INTER_AREA)
                 tip_images.append(np.ascontiguousarray(big))
-                t = rescale_points(kp[n].astype(np.float32), (fw, fh), tuple(tip_size))
+                t = rescale_points(kp[n].astype(np.float32), (fw, fh), tip_size)
                 tip_points.append(np.stack([t[[a - 1, b - 1]] for a, b in TIP_IDS]))
             if (fw, fh) != (w, h):
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
