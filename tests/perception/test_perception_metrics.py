@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from surgcalib.perception.metrics import MaskIoU, keypoint_errors, keypoint_report, match_tips
 
@@ -48,3 +49,19 @@ def test_match_tips_swaps_only_a_pair_that_fits_better_swapped():
     np.testing.assert_array_equal(out[0, [3, 4]], [[9.5, 0.0], [20.5, 0.0]])
     np.testing.assert_array_equal(out[1, [3, 4]], pred[1, [3, 4]])
     assert np.isnan(out[:, 10:12]).all() and out is not pred
+
+
+def test_match_tips_with_one_tip_unlabelled_or_undetected():
+    """An arm with one labelled tip gets its nearer detection; a lone detection goes to the nearer label."""
+    gt = np.full((3, 14, 2), np.nan)
+    gt[:, 3], gt[:, 4] = [10.0, 0.0], [40.0, 0.0]
+    gt[0, 4] = np.nan  # frame 0: only id 4 labelled
+    pred = np.full((3, 14, 2), np.nan)
+    pred[0, 3], pred[0, 4] = [39.0, 0.0], [11.0, 0.0]  # the nearer detection is in the other slot
+    pred[1, 3] = [41.0, 0.0]  # frame 1: one detection, nearer to id 5's label
+    pred[2, 3], pred[2, 4] = [11.0, 0.0], [39.0, 0.0]  # frame 2: already in order
+    e = keypoint_errors(pred, gt)
+    np.testing.assert_allclose(e[0, 3], 1.0)
+    assert np.isnan(e[0, 4])
+    assert e[1, 3] == np.inf and e[1, 4] == pytest.approx(1.0)
+    np.testing.assert_allclose(e[2, [3, 4]], [1.0, 1.0])

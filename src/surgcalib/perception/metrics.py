@@ -16,11 +16,27 @@ import numpy as np
 from surgcalib.perception.layout import TIP_IDS
 
 
+#: cost of leaving a labelled tip without a detection, when matching tips (more than any distance)
+_MISS_COST = 1e9
+
+
+def _match_cost(p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Per frame the cost of pairing detection ``p [N, 2]`` with label ``g [N, 2]``: the distance; 0 where
+    there is no label (nothing to match); ``_MISS_COST`` where a labelled tip has no detection."""
+    d = np.linalg.norm(p - g, axis=-1)
+    labelled = np.isfinite(g).all(-1)
+    return np.where(~labelled, 0.0, np.where(np.isfinite(p).all(-1), d, _MISS_COST))
+
+
 def match_tips(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """``pred`` with each arm's two tips swapped where that lowers their summed error to ``gt``.
 
+    A tip without a label adds nothing to the sum and a labelled tip without a detection adds a miss,
+    so an arm with one labelled tip gets its nearer detection, and a detected tip goes to the nearer
+    label when the other is not detected.
+
     Args:
-        pred, gt: ``[N, 14, 2]`` indexed by id - 1, NaN = missing (a NaN summed error counts as infinite).
+        pred, gt: ``[N, 14, 2]`` indexed by id - 1, NaN = missing.
 
     Returns:
         A float64 copy of ``pred``.
@@ -29,9 +45,9 @@ def match_tips(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     gt = np.asarray(gt, dtype=np.float64)
     for a, b in TIP_IDS:
         i, j = a - 1, b - 1
-        straight = np.linalg.norm(pred[:, i] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, j] - gt[:, j], axis=-1)
-        swapped = np.linalg.norm(pred[:, j] - gt[:, i], axis=-1) + np.linalg.norm(pred[:, i] - gt[:, j], axis=-1)
-        swap = np.nan_to_num(swapped, nan=np.inf) < np.nan_to_num(straight, nan=np.inf)
+        straight = _match_cost(pred[:, i], gt[:, i]) + _match_cost(pred[:, j], gt[:, j])
+        swapped = _match_cost(pred[:, j], gt[:, i]) + _match_cost(pred[:, i], gt[:, j])
+        swap = swapped < straight
         pi, pj = pred[:, i].copy(), pred[:, j].copy()
         pred[swap, i], pred[swap, j] = pj[swap], pi[swap]
     return pred
