@@ -4,8 +4,9 @@ On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the
 puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of tips and of the other
 points (a coordinate-mapping bug would show as a bias), the tip error along the pivot->tip direction and
 towards the other tip (a tip sits on its jaw's inner face), and the labelled tip separation. With a tip
-refiner in the model file: its tips for several second-peak thresholds and after a second pass (the
-window re-centred on its own tips), and per band of labelled tip separation the share of tips within
+refiner in the model file: its tips for several second-peak thresholds, without the main network's far
+tip as a guide for a missed second tip, and after a second pass (the window re-centred on its own
+tips), and per band of labelled tip separation the share of tips within
 5 px and of arms whose two tips were put on one peak. Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
@@ -47,14 +48,15 @@ def main() -> None:
         gts.append(rec.kp_left[n])
     raw = (rec.size[0], rec.size[1])
     gt = np.stack(gts)
-    heats, offs = [], []
+    heats, offs, arm_probs = [], [], []
     with torch.no_grad():
         for i in range(0, len(imgs), 8):
             x = torch.from_numpy(np.stack(imgs[i:i + 8])).permute(0, 3, 1, 2).float() / 255
             o = mf.model(x)
             heats.append(o.heatmap)
             offs.append(o.offset)
-    H, O = torch.cat(heats), torch.cat(offs)
+            arm_probs.append(o.mask.softmax(1)[:, 1:].numpy())
+    H, O, P = torch.cat(heats), torch.cat(offs), np.concatenate(arm_probs)
     tips, others = [3, 4, 10, 11], [0, 1, 2, 7, 8, 9]
     variants = [(f"second_peak {sp}", sp, O) for sp in (0.3, 0.2, 0.1, 0.05)]
     variants.append(("no offsets (cell centres), second_peak 0.3", 0.3, torch.zeros_like(O)))
@@ -108,33 +110,41 @@ def main() -> None:
         thresholded[conf[:, k] < args.threshold, i - 1] = np.nan
     by_separation("main network", thresholded, gt)
     if mf.refiner is not None:
-        refined(mf, raws, full, gt, args.threshold)
+        full_conf = np.full((len(gt), 14), np.nan)
+        for k, i in enumerate(DETECTED_IDS):
+            full_conf[:, i - 1] = conf[:, k]
+        refined(mf, raws, full, full_conf, P, gt, args.threshold)
 
 
-def refined(mf, raws, main_uv, gt, threshold) -> None:
-    """The tip refiner's tips: second-peak thresholds, a second pass, and errors by tip separation."""
+def refined(mf, raws, main_uv, main_conf, arm_probs, gt, threshold) -> None:
+    """The tip refiner's tips: second-peak thresholds, a second pass, without the main network's far tip
+    as a guide, and errors by tip separation."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
-    def run(second_peak, passes=1):
+    def run(second_peak, passes=1, guide=True):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
-            uv = main_uv[f][pairs]
+            uv, c = main_uv[f][pairs], main_conf[f][pairs]
             for _ in range(passes):
-                uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, second_peak=second_peak)
+                uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=arm_probs[f],
+                                          confidence=c if guide else None, second_peak=second_peak)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:
                         pred[f, i] = uv[a, j]
         return pred
 
-    for name, sp, passes in (("refined, second_peak 0.3", 0.3, 1), ("refined, second_peak 0.2", 0.2, 1),
-                             ("refined, second_peak 0.1", 0.1, 1), ("refined twice, second_peak 0.3", 0.3, 2)):
-        pred = run(sp, passes)
+    for name, sp, passes, guide in (("refined, second_peak 0.3", 0.3, 1, True),
+                                    ("refined, second_peak 0.3, no guide", 0.3, 1, False),
+                                    ("refined, second_peak 0.2", 0.2, 1, True),
+                                    ("refined, second_peak 0.1", 0.1, 1, True),
+                                    ("refined twice, second_peak 0.3", 0.3, 2, True)):
+        pred = run(sp, passes, guide)
         e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()
         e = e[~np.isnan(e)]
         print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "
               f"median {np.median(e):.2f} px")
-        if passes == 1 and sp == 0.3:
+        if passes == 1 and sp == 0.3 and guide:
             by_separation("refined", pred, gt)
 
 

@@ -21,17 +21,18 @@ NO_REFINER = RefineTrainConfig(epochs=0)
 
 
 class PeakRefiner(TipRefiner):
-    """A tip refiner whose heatmap ignores the window: two peaks at fixed window pixels ``(x, y)``, with
-    logits 3 and 1, zero offsets."""
+    """A tip refiner whose heatmap ignores the window: peaks at fixed window pixels ``(x, y)``, with
+    the given logits (default 3 and 1), zero offsets; it checks the window's channel count."""
 
-    def __init__(self, peaks, config: TipRefinerConfig = TINY_REFINER):
+    def __init__(self, peaks, config: TipRefinerConfig = TINY_REFINER, logits=(3.0, 1.0)):
         super().__init__(config)
-        self.peaks = peaks
+        self.peaks, self.logits = peaks, logits
 
     def forward(self, window):
         s = self.config.crop_size
+        assert window.shape[1:] == (self.in_channels, s, s)
         heat = torch.full((window.shape[0], 1, s, s), -10.0)
-        for (x, y), v in zip(self.peaks, (3.0, 1.0)):
+        for (x, y), v in zip(self.peaks, self.logits):
             heat[:, 0, y, x] = v
         return heat, torch.zeros(window.shape[0], 1, 2, s, s)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -99,3 +100,23 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
     np.testing.assert_array_equal(conf[k[2:]], conf0[k[2:]])
     others = [j for j in range(len(DETECTED_IDS)) if j not in k]
     np.testing.assert_array_equal(uv[others], uv0[others])
+
+
+def test_the_tip_refiner_sees_each_arms_own_mask():
+    """The window's fourth channel is the main network's mask probability of the arm it refines: with
+    PSM3's class everywhere, PSM1's window shows no mask and PSM3's a full one (inside the frame)."""
+
+    class Recorder(PeakRefiner):
+        def forward(self, window):
+            self.seen = window.clone()
+            return super().forward(window)
+
+    bias = [0.0] * 8
+    bias[3], bias[7] = 2.0, 2.0  # both arms in view
+    main = _constant_model(bias, mask_class=2)
+    ref = Recorder([(20, 9), (5, 27)], dataclasses.replace(TINY_REFINER, mask_blur=0.0)).eval()
+    img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
+    Detector(ModelFile(main.model, main.config, refiner=ref)).predict([img])
+    assert ref.seen.shape == (2, 4, 32, 32)  # (PSM1, PSM3) windows
+    inside = ref.seen[:, 3, 16:24, 16:24]  # the tips are at the frame's corner: this part is on the frame
+    assert inside[0].max() < 0.01 and inside[1].min() > 0.95  # softmax(5, 0, 0) = 0.987

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from perception_helpers import TINY_REFINER
@@ -92,7 +94,7 @@ def test_model_file_with_a_tip_refiner_and_version_1_files(tmp_path, tiny_config
     save_model(tmp_path / "m.pt", net, {}, refiner=ref)
     mf = load_model(tmp_path / "m.pt")
     assert mf.version == 2 and mf.refiner is not None and not mf.refiner.training
-    x = torch.rand(1, 3, 32, 32)
+    x = torch.rand(1, 4, 32, 32)
     with torch.no_grad():
         for a, b in zip(ref(x), mf.refiner(x)):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
@@ -109,3 +111,9 @@ def test_model_file_with_a_tip_refiner_and_version_1_files(tmp_path, tiny_config
     torch.save(blob, tmp_path / "bad2.pt")
     with pytest.raises(ConfigError, match="bad2.pt: 'tip_refiner' must hold"):
         load_model(tmp_path / "bad2.pt")
+    rgb = TipRefiner(dataclasses.replace(TINY_REFINER, arm_mask=False))  # as saved before the arm-mask input
+    cfg = rgb.config.to_dict()
+    del cfg["arm_mask"]
+    blob["tip_refiner"] = {"config": cfg, "state_dict": rgb.state_dict()}
+    torch.save(blob, tmp_path / "rgb.pt")
+    assert load_model(tmp_path / "rgb.pt").refiner.in_channels == 3

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import cv2
 import numpy as np
 import pytest
 import torch
 from perception_helpers import NO_AUG, DrawnRecording, PeakRefiner
 
 from surgcalib.errors import ConfigError
+from surgcalib.perception.layout import mask_values_to_classes
 from surgcalib.perception.refine import (
     RefineTrainConfig,
     TipRefiner,
@@ -15,6 +19,7 @@ from surgcalib.perception.refine import (
     apply_affine,
     crop,
     invert_affine,
+    mask_window,
     refine_tips,
     sample_window,
     train_refiner,
@@ -22,6 +27,13 @@ from surgcalib.perception.refine import (
 )
 
 SMALL = TipRefinerConfig(crop_size=32, widths=(8, 8, 8, 12, 12), decoder_width=8)
+
+
+def _input_classes(rec: DrawnRecording) -> np.ndarray:
+    """The recording's class masks at the main input size behind a zoom-2 refiner (half the frame)."""
+    w, h = rec.size
+    return np.stack([cv2.resize(mask_values_to_classes(m), (w // 2, h // 2), interpolation=cv2.INTER_NEAREST)
+                     for m in rec.masks])
 
 
 def test_window_affine_centre_scale_and_inverse():
@@ -48,15 +60,34 @@ def test_crop_puts_a_frame_point_where_the_affine_says(scale, angle):
     np.testing.assert_allclose(centroid, apply_affine(A, dot), atol=0.25)
 
 
+def test_mask_window_puts_an_input_point_where_the_frame_point_is():
+    """A blob in the input-size mask lands in the window where A puts its frame-size position
+    (frame px = zoom * input px + (zoom - 1) / 2 under the pixel-centre rule)."""
+    yy, xx = np.mgrid[0:30, 0:40]
+    c_in = np.array([23.4, 11.7])
+    mask = np.exp(-((xx - c_in[0]) ** 2 + (yy - c_in[1]) ** 2) / (2 * 1.5**2))
+    zoom = 2.0
+    A = window_affine(np.array([45.0, 25.0]), 1.3, 0.4, 32)
+    win = mask_window(mask, A, zoom, 32, blur=1.0).astype(np.float64)  # a symmetric blur keeps the centroid
+    assert win.max() > 150  # the blurred blob: 1.5^2 / (1.5^2 + 1) = 0.69 of the peak
+    w = np.clip(win - 0.5 * win.max(), 0, None)
+    wy, wx = np.mgrid[0:32, 0:32]
+    centroid = np.array([(w * wx).sum(), (w * wy).sum()]) / w.sum()
+    np.testing.assert_allclose(centroid, apply_affine(A, zoom * c_in + (zoom - 1) / 2), atol=0.3)
+
+
 def test_refiner_shapes_gradients_and_config():
     net = TipRefiner(SMALL)
-    heat, off = net(torch.rand(2, 3, 32, 32))
+    assert net.in_channels == 4 and TipRefiner(dataclasses.replace(SMALL, arm_mask=False)).in_channels == 3
+    heat, off = net(torch.rand(2, 4, 32, 32))
     assert heat.shape == (2, 1, 32, 32) and off.shape == (2, 1, 2, 32, 32)
     (heat.mean() + off.square().mean()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
     assert TipRefinerConfig.from_dict(SMALL.to_dict()) == SMALL
     with pytest.raises(ConfigError, match="multiple of 16"):
         TipRefinerConfig(crop_size=40)
+    with pytest.raises(ConfigError, match="mask_blur"):
+        TipRefinerConfig(mask_blur=-1.0)
     with pytest.raises(ConfigError, match="unknown tip-refiner keys"):
         TipRefinerConfig.from_dict({"size": 3})
 
@@ -66,7 +97,7 @@ def test_refine_tips_maps_window_peaks_back_to_the_frame():
     img = np.zeros((70, 90, 3), np.uint8)
     tips = np.array([[[30.0, 20.0], [40.0, 24.0]], [[60.0, 50.0], [60.0, 50.0]]])  # two arms
     base = 1.5
-    uv, conf = refine_tips(net, img, tips, base)
+    uv, conf = refine_tips(net, img, tips, base, arm_masks=np.zeros((2, 35, 45)))
     for a in range(2):
         A = window_affine(tips[a].mean(0), base, 0.0, 32)
         expect = apply_affine(invert_affine(A), np.array([[20.0, 9.0], [5.0, 27.0]]))
@@ -75,45 +106,90 @@ def test_refine_tips_maps_window_peaks_back_to_the_frame():
                                atol=1e-6)
 
 
-def test_sample_window_keeps_labels_on_the_image():
+def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
+    """One strong refiner peak at the window centre: a weak local maximum near the main network's far tip
+    becomes the second tip; without one, that tip itself; not for close or unconfident main tips."""
+    img = np.zeros((70, 90, 3), np.uint8)
+    masks = np.zeros((1, 35, 45))
+    base = 1.0
+    main = np.array([[[30.0, 20.0], [46.0, 20.0]]])  # window centre (15.5, 15.5) = frame (38, 20)
+    A = window_affine(main[0].mean(0), base, 0.0, 32)
+    strong = (8, 16)  # window px, near the first main tip (window x 7.5)
+    weak = (22, 18)  # 2.5 px from the far main tip (window (23.5, 15.5)); p = sigmoid(-2) = 0.12
+    back = lambda q: apply_affine(invert_affine(A), np.array([q], float))[0]  # noqa: E731
+    conf = np.array([[0.8, 0.6]])
+    uv, c = refine_tips(PeakRefiner([strong, weak], SMALL, logits=(3.0, -2.0)), img, main, base, masks, conf)
+    np.testing.assert_allclose(uv[0], [back(strong), back(weak)], atol=1e-6)
+    np.testing.assert_allclose(c[0], [torch.sigmoid(torch.tensor(3.0)), 0.6], atol=1e-6)
+    uv, c = refine_tips(PeakRefiner([strong], SMALL, logits=(3.0,)), img, main, base, masks, conf)
+    np.testing.assert_allclose(uv[0], [back(strong), main[0, 1]], atol=1e-6)
+    for m, cf in ((np.array([[[36.0, 20.0], [40.0, 20.0]]]), conf), (main, np.array([[0.8, 0.2]])), (main, None)):
+        uv, c = refine_tips(PeakRefiner([strong, weak], SMALL, logits=(3.0, -2.0)), img, m, base, masks, cf)
+        A2 = window_affine(m[0].mean(0), base, 0.0, 32)
+        np.testing.assert_allclose(uv[0], [apply_affine(invert_affine(A2), np.array(strong, float))] * 2, atol=1e-6)
+    with pytest.raises(ConfigError, match="arm_masks"):
+        refine_tips(PeakRefiner([strong], SMALL), img, main, base)
+
+
+def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
     rec = DrawnRecording(n_frames=1, size=(96, 80))
     img, kp = rec.images[0], rec.kp_left[0]
-    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0)
-    win, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, base_scale=1.0)
-    assert win.shape == (32, 32, 3)
+    arm = _input_classes(rec)[0] == 1
+    sharp = dataclasses.replace(SMALL, mask_blur=0.0)
+    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0)
+    win, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, base_scale=1.0, arm_mask=arm)
+    assert win.shape == (32, 32, 4)
+    A = window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32)
+    near = cv2.dilate(mask_window(arm, A, 2.0, 32), np.ones((5, 5), np.uint8))  # one input px of erosion/dilation
+    assert win[..., 3].max() > 0 and not win[..., 3][near == 0].any()
     for q in p:
         x, y = np.round(q).astype(int)
-        assert win[y, x].mean() > 100  # the drawn (light) PSM1 jaw is under each label
-    assert sample_window(np.random.default_rng(0), img, np.full((2, 2), np.nan), cfg, 1.0) is None
+        assert win[y, x, :3].mean() > 100  # the drawn (light) PSM1 jaw is under each label
+    assert sample_window(np.random.default_rng(0), img, np.full((2, 2), np.nan), cfg, 1.0, arm) is None
+    with pytest.raises(ConfigError, match="needs masks"):
+        sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0)
+    blurred = dataclasses.replace(cfg, refiner=SMALL)
+    assert (sample_window(np.random.default_rng(0), img, kp[[3, 4]], blurred, 1.0, arm)[0][..., 3] > 0).sum() > \
+        (win[..., 3] > 0).sum()
+    rgb = dataclasses.replace(cfg, refiner=dataclasses.replace(SMALL, arm_mask=False))
+    assert sample_window(np.random.default_rng(0), img, kp[[3, 4]], rgb, 1.0)[0].shape == (32, 32, 3)
 
 
 def test_train_refiner_lowers_its_loss():
     rec = DrawnRecording(n_frames=6, size=(96, 80))
     imgs = np.stack(rec.images)
     tips = np.stack([rec.kp_left[:, [3, 4]], rec.kp_left[:, [10, 11]]], 1)
-    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, epochs=6, batch_size=4, lr=1e-2)
-    net, hist = train_refiner(imgs, tips, cfg, base_scale=1.0, progress=False)
+    masks = _input_classes(rec)
+    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, epochs=12, batch_size=4, lr=1e-2)
+    net, hist = train_refiner(imgs, tips, cfg, base_scale=1.0, progress=False, masks=masks)
     assert RefineTrainConfig.from_dict(cfg.to_dict()) == cfg
-    assert len(hist) == 6 and not net.training
+    assert len(hist) == 12 and not net.training
     assert hist[-1]["heat"] < 0.7 * hist[0]["heat"]
     with pytest.raises(ConfigError, match="no labelled jaw tips"):
-        train_refiner(imgs, np.full_like(tips, np.nan), cfg, 1.0, progress=False)
+        train_refiner(imgs, np.full_like(tips, np.nan), cfg, 1.0, progress=False, masks=masks)
+    with pytest.raises(ConfigError, match="no labelled jaw tips on frames with masks"):
+        train_refiner(imgs, tips, cfg, 1.0, progress=False, masks=masks, has_mask=np.zeros(len(imgs), bool))
+    with pytest.raises(ConfigError, match="arm-mask input"):
+        train_refiner(imgs, tips, cfg, 1.0, progress=False)
 
 
 def test_train_refiner_resumes_exactly(tmp_path):
     rec = DrawnRecording(n_frames=4, size=(96, 80))
     imgs = np.stack(rec.images)
     tips = np.stack([rec.kp_left[:, [3, 4]], rec.kp_left[:, [10, 11]]], 1)
+    m = _input_classes(rec)
     cfg = RefineTrainConfig(refiner=SMALL, epochs=3, batch_size=3)  # default augmentation: its rng is resumed too
-    full, h_full = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "a.ckpt", progress=False)
+    full, h_full = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "a.ckpt", progress=False,
+                                 masks=m)
     _, h_part = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "b.ckpt", stop_after=1,
-                              progress=False)
+                              progress=False, masks=m)
     assert len(h_part) == 1
-    rest, h_rest = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "b.ckpt", resume=True,
-                                 progress=False)
+    serial = dataclasses.replace(cfg, parallel=False)  # where it trains does not decide the result
+    rest, h_rest = train_refiner(imgs, tips, serial, 1.0, seed=2, checkpoint=tmp_path / "b.ckpt", resume=True,
+                                 progress=False, masks=m)
     assert [h["heat"] for h in h_rest] == [h["heat"] for h in h_full]
     for k, v in full.state_dict().items():
         torch.testing.assert_close(v, rest.state_dict()[k], rtol=0, atol=0)
     with pytest.raises(ConfigError, match="another config or data"):
         train_refiner(imgs, tips, RefineTrainConfig(refiner=SMALL, epochs=3, lr=1e-4), 1.0,
-                      checkpoint=tmp_path / "b.ckpt", resume=True, progress=False)
+                      checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)

@@ -120,8 +120,17 @@ def test_tip_refiner_stage_trains_saves_and_resumes(tmp_path):
     mf = load_model(tmp_path / "m.pt")
     assert mf.refiner is not None and mf.refiner.config == TINY_REFINER and mf.train_info["complete"]
     hist = mf.train_info["tip_refiner_history"]
-    assert len(hist) == 2 and res.wall_time_s > hist[-1]["wall_time_s"] > 0
+    assert len(hist) == 2 and res.wall_time_s > 0 and hist[-1]["wall_time_s"] > 0
+    assert mf.train_info["tip_refiner_alongside"]  # trained in a second process (forked)
     assert tip_checkpoint_path(tmp_path / "m.pt").is_file()
+    serial = dataclasses.replace(cfg, tip_refiner=dataclasses.replace(cfg.tip_refiner, parallel=False))
+    train_perception(fs, serial, tmp_path / "s.pt", progress=False)
+    ms = load_model(tmp_path / "s.pt")
+    assert not ms.train_info["tip_refiner_alongside"]
+    for k, v in mf.refiner.state_dict().items():  # the same refiner either way
+        torch.testing.assert_close(v, ms.refiner.state_dict()[k], rtol=0, atol=0)
+    for k, v in mf.model.state_dict().items():
+        torch.testing.assert_close(v, ms.model.state_dict()[k], rtol=0, atol=0)
     again = train_perception(fs, cfg, tmp_path / "m.pt", resume=True, progress=False)
     assert again.epochs_done == 1
     b = load_model(tmp_path / "m.pt").refiner.state_dict()

@@ -100,17 +100,21 @@ class Detector:
         uv = rescale_points(kp.uv.cpu().numpy().astype(np.float64), (w_in, h_in), (w, h))
         conf = kp.confidence.cpu().numpy()
         if self.refiner is not None:
+            arm_prob = out.mask.softmax(1)[:, 1:].cpu().numpy() if self.refiner.config.arm_mask else None
             for i, im in enumerate(images):
-                self._refine(im, uv[i], conf[i])
+                self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i])
         classes = decode_masks(out.mask, (w, h)).cpu().numpy()
         return [(uv[i], conf[i], classes_to_mask_values(classes[i])) for i in range(len(images))]
 
-    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray) -> None:
-        """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's."""
-        slots = _TIP_SLOTS[conf[_TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE]  # the arms in view
-        if len(slots):
-            uv[slots], conf[slots] = refine_frame_tips(self.refiner, image, uv[slots], self.config.input_size,
-                                                       device=self.device)
+    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None) -> None:
+        """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's
+        (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it)."""
+        arms = np.flatnonzero(conf[_TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
+        if len(arms):
+            slots = _TIP_SLOTS[arms]
+            uv[slots], conf[slots] = refine_frame_tips(
+                self.refiner, image, uv[slots], self.config.input_size,
+                arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots], device=self.device)
 
     def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept

@@ -227,7 +227,8 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Mo
         if not isinstance(part, dict) or not isinstance(part.get("config"), dict) \
                 or not isinstance(part.get("state_dict"), dict):
             raise ConfigError(f"{path}: 'tip_refiner' must hold a 'config' and a 'state_dict' dict")
-        refiner = TipRefiner(TipRefinerConfig.from_dict(part["config"], source=f"{path} [tip_refiner]"))
+        rc = {"arm_mask": False, **part["config"]}  # refiners saved before the arm-mask input had none
+        refiner = TipRefiner(TipRefinerConfig.from_dict(rc, source=f"{path} [tip_refiner]"))
         try:
             refiner.load_state_dict(part["state_dict"], strict=True)
         except RuntimeError as exc:

@@ -5,9 +5,15 @@ few pixels wide and its apex is blurred into the tissue. :class:`TipRefiner` loo
 a ``crop_size`` x ``crop_size`` window sampled at ``zoom`` times the main network's resolution (for a
 640x512 SurgPose frame and the default 320x256 input: the raw pixels), centred on the midpoint of the
 main network's two tips, and predicts that arm's two tips there (one two-peak heatmap on a stride-1
-grid plus sub-pixel offsets, the same targets and losses as the main network). Its tips and their
-confidences replace the main network's (``surgcalib.perception.detect``), and the detection threshold
-then applies to them.
+grid plus sub-pixel offsets, the same targets and losses as the main network). With
+``TipRefinerConfig.arm_mask`` the window has a fourth channel, the arm's mask (the main network's mask
+probability for that arm at detection, the labelled mask in training), which tells it which instrument's
+tips to find when both are in the window. Its tips and their confidences replace the main network's
+(``surgcalib.perception.detect``), and the detection threshold then applies to them.
+
+Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
+in the window), the second tip is the refiner's strongest local maximum near the main network's far
+tip, or that tip itself when the refiner has none there (:func:`refine_tips`).
 
 Windows are affine maps of the frame (``cv2.warpAffine``): ``crop = A @ [u, v, 1]`` in pixel-centre
 coordinates. Training draws the centre around the labelled tips' midpoint with the main network's
@@ -26,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from surgcalib.errors import ConfigError
@@ -39,6 +46,12 @@ from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 #: the refiner's one heatmap channel holds an arm's two tips
 REFINE_CHANNELS: tuple[tuple[int, ...], ...] = ((1, 2),)
+#: a second tip is looked for near the main network's when its two tips are this far apart (window px) ...
+GUIDE_MIN_SEPARATION = 10.0
+#: ... within this distance of the main network's tip (window px) ...
+GUIDE_RADIUS = 8.0
+#: ... at a local maximum of at least this probability
+GUIDE_MIN_PROBABILITY = 0.05
 
 
 def window_affine(centre: np.ndarray, scale: float, angle: float, size: int) -> np.ndarray:
@@ -64,6 +77,19 @@ def invert_affine(A: np.ndarray) -> np.ndarray:
 def crop(image: np.ndarray, A: np.ndarray, size: int) -> np.ndarray:
     """The window of ``image`` under ``A`` (bilinear, black outside the frame)."""
     return cv2.warpAffine(image, A, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def mask_window(arm_mask: np.ndarray, A: np.ndarray, zoom: float, size: int, blur: float = 0.0) -> np.ndarray:
+    """The window under ``A`` (a map of the refiner's frame) of an arm's mask ``[h, w]`` in [0, 1] given
+    at the main network's input size, i.e. ``zoom`` times smaller than that frame, after a Gaussian blur
+    of std ``blur`` input px; ``uint8 [S, S]``."""
+    # input px -> frame px under the pixel-centre rule: u_f = zoom * u + (zoom - 1) / 2
+    up = np.array([[zoom, 0.0, (zoom - 1) / 2], [0.0, zoom, (zoom - 1) / 2], [0.0, 0.0, 1.0]])
+    m = np.asarray(arm_mask, dtype=np.float32)
+    if blur > 0:
+        m = cv2.GaussianBlur(m, (0, 0), blur, borderType=cv2.BORDER_CONSTANT)
+    m = crop(m, A @ up, size)
+    return np.clip(np.rint(m * 255.0), 0, 255).astype(np.uint8)
 
 
 def frame_size(config: TipRefinerConfig, input_size: tuple[int, int]) -> tuple[int, int]:
@@ -104,6 +130,9 @@ class RefineTrainConfig:
     """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
     scale: float = 1.2
     """Window zoom factor, log-uniform in [1/scale, scale]."""
+    parallel: bool = True
+    """Train in a second process (one torch thread) while the main network trains, where the platform
+    can fork; the result is the same as training after it."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python dict (JSON-able)."""
@@ -127,10 +156,13 @@ class RefineTrainConfig:
 
 
 def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
-                  base_scale: float) -> tuple[np.ndarray, np.ndarray] | None:
+                  base_scale: float, arm_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
 
-    Returns (window uint8 ``[S, S, 3]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
+    ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
+    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge.
+
+    Returns (window uint8 ``[S, S, C]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
     is labelled.
     """
     ok = np.isfinite(tips).all(1)
@@ -143,18 +175,32 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     win = crop(image, A, S)
     p = apply_affine(A, tips)
     p[~((p > -0.5) & (p < S - 0.5)).all(1)] = np.nan
-    return photometric(rng, win, None, cfg.augment), p.astype(np.float32)
+    win = photometric(rng, win, None, cfg.augment)
+    if cfg.refiner.arm_mask:
+        if arm_mask is None:
+            raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): it needs masks")
+        m = np.asarray(arm_mask, dtype=np.uint8)
+        edge = rng.integers(3)  # 0 as is, 1 eroded, 2 dilated by one input pixel
+        if edge:
+            m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
+        win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
+    return win, p.astype(np.float32)
 
 
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
                   checkpoint: str | Path | None = None, resume: bool = False, stop_after: int | None = None,
-                  progress: bool = True) -> tuple[TipRefiner, list[dict[str, float]]]:
+                  progress: bool = True, masks: np.ndarray | None = None,
+                  has_mask: np.ndarray | None = None, position: int = 0) -> tuple[TipRefiner, list[dict[str, float]]]:
     """Train a :class:`TipRefiner`; with ``checkpoint``, write it atomically after every epoch.
 
     Args:
         images: ``uint8 [N, H, W, 3]`` frames.
         tips: ``[N, A, 2, 2]`` per frame and arm the two tips (frame px, NaN = missing).
         base_scale: window px per frame px (:func:`frame_scale`).
+        masks: ``uint8 [N, h, w]`` class masks (0 background, arm ``a`` = class ``a + 1``) at the main
+            network's input size; needed with ``cfg.refiner.arm_mask``, which trains on the frames
+            ``has_mask`` (``[N]`` bool, default all) marks.
+        position: line of the progress bar (1 below another bar).
         seed: seed of initialisation, sample order and augmentation.
         checkpoint: file for the per-epoch state (weights, optimiser, schedule, random states, history).
         resume: continue from ``checkpoint`` (made with the same config and data) where it exists.
@@ -165,9 +211,17 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    pairs = [(i, a) for i in range(len(images)) for a in range(tips.shape[1]) if np.isfinite(tips[i, a]).all(-1).any()]
+    use = np.ones(len(images), bool)
+    if cfg.refiner.arm_mask:
+        if masks is None:
+            raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): train it with "
+                              "the frames' masks, or set arm_mask: false")
+        use = np.ones(len(images), bool) if has_mask is None else np.asarray(has_mask, bool)
+    pairs = [(i, a) for i in np.flatnonzero(use) for a in range(tips.shape[1])
+             if np.isfinite(tips[i, a]).all(-1).any()]
     if not pairs:
-        raise ConfigError("no labelled jaw tips to train the tip refiner on")
+        raise ConfigError("no labelled jaw tips" + (" on frames with masks" if cfg.refiner.arm_mask else "")
+                          + " to train the tip refiner on")
     net = TipRefiner(cfg.refiner)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = int(np.ceil(len(pairs) / cfg.batch_size))
@@ -176,7 +230,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     elapsed, cpu = 0.0, 0.0
     if resume and checkpoint is not None and Path(checkpoint).is_file():
         ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        if ck.get("config") != cfg.to_dict() or ck.get("n_pairs") != len(pairs):
+        if _outcome(ck.get("config")) != _outcome(cfg.to_dict()) or ck.get("n_pairs") != len(pairs):
             raise ConfigError(f"{checkpoint}: the tip-refiner checkpoint was made with another config or data; "
                               "resume with the same settings, or delete it to train the refiner afresh")
         restore_training_state(ck, net, opt, sched, rng)
@@ -188,12 +242,14 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         net.train()
         order = rng.permutation(len(pairs))
         sums = [0.0, 0.0]
-        bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress)
+        bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
+                   position=position, leave=position == 0)
         for s in bar:
             wins, pts = [], []
             for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
                 i, a = pairs[k]
-                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale)
+                m = (masks[i] == a + 1) if cfg.refiner.arm_mask else None
+                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m)
                 wins.append(w)
                 pts.append(p)
             x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
@@ -218,8 +274,14 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     return net.eval(), history
 
 
+def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The fields of a refiner training config that decide its result (all but where it runs)."""
+    return None if config is None else {k: v for k, v in config.items() if k != "parallel"}
+
+
 @torch.no_grad()
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
+                arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                 second_peak: float = 0.3, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
 
@@ -228,22 +290,63 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         image: ``uint8 [H, W, 3]`` RGB frame at the refiner's frame size.
         tips: ``[A, 2, 2]`` per arm the two tips (frame px) from the main network.
         base_scale: window px per frame px (:func:`frame_scale`).
+        arm_masks: ``[A, h, w]`` per arm its mask probability at the main network's input size (needed
+            when the refiner has an arm-mask input).
+        confidence: ``[A, 2]`` the main network's confidences of ``tips``; with them, an arm the refiner
+            sees one tip of while the main network has both above ``second_peak`` and
+            ``GUIDE_MIN_SEPARATION`` apart gets its second tip near the main network's far tip.
         second_peak: as in :func:`~surgcalib.perception.decode.decode_keypoints`.
 
     Returns:
-        (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence.
+        (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
+        (a second tip taken from the main network last).
     """
     S = net.config.crop_size
     As = [window_affine(t.mean(0), base_scale, 0.0, S) for t in tips]
-    x = torch.from_numpy(np.stack([crop(image, A, S) for A in As])).to(device)
+    wins = np.stack([crop(image, A, S) for A in As])
+    if net.config.arm_mask:
+        if arm_masks is None:
+            raise ConfigError("this tip refiner takes the arm's mask as an input: pass arm_masks")
+        masks = np.stack([mask_window(m, A, net.config.zoom, S, net.config.mask_blur) for m, A in zip(arm_masks, As)])
+        wins = np.concatenate([wins, masks[..., None]], -1)
+    x = torch.from_numpy(wins).to(device)
     heat, off = net(x.permute(0, 3, 1, 2).float().div_(255.0))
     kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
     uv = kp.uv.cpu().numpy().astype(np.float64)
+    conf = kp.confidence.cpu().numpy().astype(np.float64)
     out = np.stack([apply_affine(invert_affine(A), uv[a]) for a, A in enumerate(As)])
-    return out, kp.confidence.cpu().numpy()
+    if confidence is not None:
+        prob = heat[:, 0].sigmoid()
+        peaks = (prob == F.max_pool2d(prob[:, None], 3, 1, 1)[:, 0]).cpu().numpy()
+        prob, off = prob.cpu().numpy(), off[:, 0].clamp(-1.5, 1.5).cpu().numpy()
+        for a, A in enumerate(As):
+            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
+                continue
+            main = apply_affine(A, np.asarray(tips[a], dtype=np.float64))
+            far = int(np.argmax(np.linalg.norm(main - uv[a, 0], axis=1)))
+            if np.linalg.norm(main[0] - main[1]) < GUIDE_MIN_SEPARATION \
+                    or np.linalg.norm(main[far] - uv[a, 0]) < GUIDE_MIN_SEPARATION:
+                continue
+            near = _local_max_near(prob[a], peaks[a], off[a], main[far])
+            out[a, 1] = tips[a][far] if near is None else apply_affine(invert_affine(A), near)
+            conf[a, 1] = confidence[a][far]
+    return out, conf
+
+
+def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
+    """The strongest local maximum of a stride-1 heatmap ``prob [S, S]`` within ``GUIDE_RADIUS`` of ``uv``
+    and of at least ``GUIDE_MIN_PROBABILITY``, with its offset ``off [2, S, S]`` (window px), or None."""
+    ys, xs = np.nonzero(peaks & (prob >= GUIDE_MIN_PROBABILITY))
+    near = np.hypot(xs - uv[0], ys - uv[1]) < GUIDE_RADIUS
+    if not near.any():
+        return None
+    k = np.argmax(np.where(near, prob[ys, xs], -1.0))
+    y, x = ys[k], xs[k]
+    return np.array([x + off[0, y, x], y + off[1, y, x]], dtype=np.float64)
 
 
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
+                      arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                       second_peak: float = 0.3, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
@@ -252,6 +355,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         image: ``uint8 [H, W, 3]`` RGB frame.
         tips: ``[A, 2, 2]`` per arm the two tips, in ``image``'s pixels.
         input_size: the main network's input (W, H).
+        arm_masks, confidence: as in :func:`refine_tips` (masks at ``input_size``).
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -260,5 +364,6 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     h, w = image.shape[:2]
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
-                           frame_scale(net.config, input_size[0], size[0]), second_peak=second_peak, device=device)
+                           frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
+                           confidence=confidence, second_peak=second_peak, device=device)
     return rescale_points(uv, size, (w, h)), conf

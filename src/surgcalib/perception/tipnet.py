@@ -2,7 +2,8 @@
 
 :class:`TipRefiner` is a small encoder-decoder like :class:`~surgcalib.perception.model.PerceptionNet`
 with a stride-1 stem, so that its heads see the window at full resolution: a window
-``[B, 3, S, S]`` (float in [0, 1]) gives one heatmap channel holding an arm's two jaw tips
+``[B, C, S, S]`` (float in [0, 1]: RGB, and with ``arm_mask`` a fourth channel, the probability that a
+pixel belongs to the arm whose tips are sought) gives one heatmap channel holding that arm's two jaw tips
 ``[B, 1, S, S]`` (logits) and their sub-pixel offsets ``[B, 1, 2, S, S]`` (window pixels).
 """
 
@@ -32,6 +33,15 @@ class TipRefinerConfig:
     """Channels at strides 1 (stem), 2, 4, 8, 16 of the window."""
     decoder_width: int = 24
     """Channels of the stride-1 decoder output that feeds the heads."""
+    arm_mask: bool = True
+    """Take the arm's mask as a fourth input channel (the main network's mask probability at detection,
+    the labelled mask in training), so that in a window holding both instruments the refiner finds the
+    tips of the arm it is asked for (``benchmarks/results/perception.md``). Model files made before
+    this field have refiners without it."""
+    mask_blur: float = 3.0
+    """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
+    training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
+    mask's outline, which a predicted mask does not draw as well (``benchmarks/results/perception.md``)."""
 
     def __post_init__(self) -> None:
         self.widths = tuple(int(v) for v in self.widths)
@@ -40,6 +50,8 @@ class TipRefinerConfig:
             raise ConfigError(f"TipRefinerConfig.crop_size must be a positive multiple of 16; got {self.crop_size}")
         if len(self.widths) != 5:
             raise ConfigError(f"TipRefinerConfig.widths needs 5 entries; got {self.widths}")
+        if self.mask_blur < 0:
+            raise ConfigError(f"TipRefinerConfig.mask_blur must be >= 0; got {self.mask_blur}")
         if not self.zoom > 0:
             raise ConfigError(f"TipRefinerConfig.zoom must be > 0; got {self.zoom}")
 
@@ -58,15 +70,18 @@ class TipRefinerConfig:
 
 
 class TipRefiner(nn.Module):
-    """Window ``[B, 3, S, S]`` float in [0, 1] -> (heatmap logits ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``)."""
+    """Window ``[B, C, S, S]`` float in [0, 1] (C = 3, or 4 with ``arm_mask``) -> (heatmap logits
+    ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``)."""
 
     def __init__(self, config: TipRefinerConfig | None = None):
         super().__init__()
         self.config = config or TipRefinerConfig()
         w = self.config.widths
-        self.register_buffer("mean", torch.tensor([0.45, 0.35, 0.35]).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
-        self.stem = nn.Sequential(nn.Conv2d(3, w[0], 3, 1, 1, bias=False), *bn_act(w[0]))
+        c = self.in_channels  # normalisation of RGB and, as a fourth channel, of the mask (0/1 -> -1/1)
+        mean, std = [0.45, 0.35, 0.35, 0.5], [0.25, 0.25, 0.25, 0.5]
+        self.register_buffer("mean", torch.tensor(mean[:c]).view(1, c, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std[:c]).view(1, c, 1, 1), persistent=False)
+        self.stem = nn.Sequential(nn.Conv2d(c, w[0], 3, 1, 1, bias=False), *bn_act(w[0]))
         blocks = (1, 1, 2, 2)
         self.encoder = nn.ModuleList(
             nn.Sequential(SepConv(w[i], w[i + 1], 2), *[ResSep(w[i + 1], 2 if (i == 3 and k) else 1)
@@ -86,6 +101,11 @@ class TipRefiner(nn.Module):
         nn.init.constant_(self.heat_head.bias, -4.6)  # p ~ 0.01 at the start (focal-loss prior)
         nn.init.zeros_(self.offset_head.weight)
         nn.init.zeros_(self.offset_head.bias)
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels: RGB, plus the arm mask with ``config.arm_mask``."""
+        return 4 if self.config.arm_mask else 3
 
     def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.stem((window - self.mean) / self.std)

@@ -1,7 +1,11 @@
 """Training the perception network from recordings.
 
-Two stages: the main network (:class:`~surgcalib.perception.model.PerceptionNet`), then the jaw-tip
-refiner (:mod:`~surgcalib.perception.refine`) on the tips' windows, when ``tip_refiner.epochs > 0``.
+Two stages: the main network (:class:`~surgcalib.perception.model.PerceptionNet`) and the jaw-tip
+refiner (:mod:`~surgcalib.perception.refine`) on the tips' windows, when ``tip_refiner.epochs > 0``. The
+refiner trains on labelled windows, not on the main network's output, so with ``tip_refiner.parallel``
+it trains in a second process (one torch thread) while the main network trains, and a run takes about
+as long as the longer of the two; otherwise, and in a call that stops before the main stage ends
+(``stop_after``, ``time_limit_s``), it trains after the main network.
 
 One epoch is one pass over the training frames in a seeded random order. Each sample is augmented
 (:mod:`~surgcalib.perception.augment`), the batch loss is :func:`~surgcalib.perception.losses.perception_loss`,
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import platform
 import time
 from dataclasses import dataclass, field
@@ -206,7 +211,13 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     if frames.images.shape[1:3] != (config.model.input_size[1], config.model.input_size[0]):
         raise ConfigError(f"frames are {frames.images.shape[2]}x{frames.images.shape[1]}, the model input is "
                           f"{config.model.input_size[0]}x{config.model.input_size[1]}")
-    torch.set_num_threads(max(1, int(config.threads)))
+    worker = None
+    if _refiner_alongside(config, stop_after, time_limit_s):
+        _check_tip_frames(frames, config)
+        worker = multiprocessing.get_context("fork").Process(
+            target=_refiner_process, args=(frames, config, out, resume, progress), name="surgcalib-tip-refiner")
+        worker.start()
+    torch.set_num_threads(max(1, int(config.threads) - (worker is not None)))
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     model = PerceptionNet(config.model)
@@ -277,11 +288,33 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
             torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
                         **training_state(model, opt, sched, rng), "wall_time_s": elapsed, "cpu_time_s": cpu,
                         "history": history}, tmp)
+    waited = None
+    if worker is not None:
+        t0 = time.perf_counter()
+        worker.join()
+        waited = time.perf_counter() - t0
+        if worker.exitcode != 0:
+            raise RuntimeError(f"the tip-refiner process failed (exit code {worker.exitcode}; its error is above); "
+                               f"the main network is saved in {out} and {tip_checkpoint_path(out)} holds the "
+                               "refiner's finished epochs: run again with resume to go on")
     out_of_time = time_limit_s is not None and t_call >= time_limit_s
     if len(history) == config.epochs and config.tip_refiner.epochs > 0 and not out_of_time:
-        elapsed, cpu = _train_tip_stage(frames, config, model, out, resume, progress,
-                                        {**info_base, "epochs_done": len(history), "history": history}, elapsed, cpu)
+        elapsed, cpu = _train_tip_stage(frames, config, model, out, resume or worker is not None, progress,
+                                        {**info_base, "epochs_done": len(history), "history": history}, elapsed, cpu,
+                                        waited)
     return TrainResult(out, ckpt_path, len(history), elapsed, history)
+
+
+def _refiner_alongside(config: PerceptionTrainConfig, stop_after: int | None, time_limit_s: float | None) -> bool:
+    """Whether this call trains the tip refiner in a second process while the main network trains."""
+    return (config.tip_refiner.epochs > 0 and config.tip_refiner.parallel and stop_after is None
+            and time_limit_s is None and "fork" in multiprocessing.get_all_start_methods())
+
+
+def _refiner_process(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool) -> None:
+    """The second process's work: train the refiner, leaving it in its checkpoint beside ``out``."""
+    torch.set_num_threads(1)
+    _fit_refiner(frames, config, out, resume, progress, position=1)
 
 
 def _main_stage(config: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -294,22 +327,36 @@ def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
-def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: PerceptionNet, out: Path, resume: bool,
-                     progress: bool, info: dict[str, Any], wall: float, cpu: float) -> tuple[float, float]:
-    """Train the tip refiner after the main network and write the model file with both; returns the
-    total (wall, CPU) training seconds."""
+def _check_tip_frames(frames: FrameSet, config: PerceptionTrainConfig) -> None:
     size = tip_size(config)
     if frames.tip_images is None or frames.tip_points is None or frames.tip_images.shape[1:3] != (size[1], size[0]):
         got = None if frames.tip_images is None else f"{frames.tip_images.shape[2]}x{frames.tip_images.shape[1]}"
         raise ConfigError(f"the tip refiner trains on frames at {size[0]}x{size[1]} (got {got}): collect them with "
                           f"frames_from_recordings(..., tip_size={size}), or set tip_refiner.epochs: 0")
-    base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], size[0])
-    refiner, hist = train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
-                                  checkpoint=tip_checkpoint_path(out), resume=resume, progress=progress)
-    wall += hist[-1]["wall_time_s"]
+
+
+def _fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool,
+                 position: int = 0):
+    """:func:`~surgcalib.perception.refine.train_refiner` on ``frames`` with the checkpoint beside ``out``."""
+    _check_tip_frames(frames, config)
+    base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], tip_size(config)[0])
+    return train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
+                         checkpoint=tip_checkpoint_path(out), resume=resume, progress=progress,
+                         masks=frames.masks, has_mask=frames.has_mask, position=position)
+
+
+def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: PerceptionNet, out: Path, resume: bool,
+                     progress: bool, info: dict[str, Any], wall: float, cpu: float,
+                     waited: float | None = None) -> tuple[float, float]:
+    """Train the tip refiner after the main network (or, ``waited`` seconds after the main network
+    finished, collect the one a second process trained alongside it) and write the model file with both;
+    returns the total (wall, CPU) training seconds."""
+    refiner, hist = _fit_refiner(frames, config, out, resume, progress)
+    wall += hist[-1]["wall_time_s"] if waited is None else waited
     cpu += hist[-1]["cpu_time_s"]
     save_model(out, model, {**info, "complete": True, "tip_refiner_history": hist, "train_wall_time_s": wall,
-                            "train_cpu_time_s": cpu, "date": _now()}, refiner)
+                            "train_cpu_time_s": cpu, "tip_refiner_alongside": waited is not None,
+                            "date": _now()}, refiner)
     return wall, cpu
 
 
