@@ -96,7 +96,9 @@ def _md(args, cfg, info, ev, cmd, ev_main=None) -> str:
          f"**{info.get('train_wall_time_s', float('nan')) / 60:.1f} min** (process CPU time "
          f"{info.get('train_cpu_time_s', float('nan')) / 60:.1f} min); input {cfg.model.input_size}, "
          f"batch {cfg.batch_size}, lr {cfg.lr}, {cfg.threads} torch thread(s)" + (
-             f"; of which the tip refiner {len(refiner)} epochs, {refiner[-1]['wall_time_s'] / 60:.1f} min wall"
+             f"; the tip refiner {len(refiner)} epochs, {refiner[-1]['wall_time_s'] / 60:.1f} min wall "
+             + ("in a second process alongside the main network" if info.get("tip_refiner_alongside")
+                else "after the main network")
              if refiner else "; no tip refiner"),
          f"- Detector speed: **{ev['frames_per_s']:.2f} frames/s** (decode + resize + network + post-processing, "
          f"batch 4, CPU, {ev['threads']} threads)",

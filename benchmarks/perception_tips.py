@@ -5,8 +5,9 @@ puts both tips on one peak when the second is weak) and without the offset head,
 points (a coordinate-mapping bug would show as a bias), the tip error along the pivot->tip direction and
 towards the other tip (a tip sits on its jaw's inner face), and the labelled tip separation. With a tip
 refiner in the model file: its tips for several second-peak thresholds, without the main network's far
-tip as a guide for a missed second tip, and after a second pass (the window re-centred on its own
-tips), and per band of labelled tip separation the share of tips within
+tip as a guide for a missed second tip, after a second pass (the window re-centred on its own tips)
+and, for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones
+(what the mask errors cost), and per band of labelled tip separation the share of tips within
 5 px and of arms whose two tips were put on one peak. Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
@@ -24,7 +25,12 @@ import torch
 
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import decode_keypoints
-from surgcalib.perception.layout import DETECTED_IDS, TIP_IDS, rescale_points
+from surgcalib.perception.layout import (
+    DETECTED_IDS,
+    TIP_IDS,
+    mask_values_to_classes,
+    rescale_points,
+)
 from surgcalib.perception.metrics import keypoint_errors, match_tips
 from surgcalib.perception.model import load_model
 from surgcalib.perception.refine import refine_frame_tips
@@ -41,11 +47,15 @@ def main() -> None:
     mf = load_model(args.model)
     w, h = mf.config.input_size
     rec = load_recording(args.root, args.video, size=None)
-    imgs, raws, gts = [], [], []
+    imgs, raws, gts, true_masks = [], [], [], []
     for n, im in rec.iter_frames():
         imgs.append(cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA))
         raws.append(im)
         gts.append(rec.kp_left[n])
+        m = rec.mask(n)
+        if m is not None:
+            c = cv2.resize(mask_values_to_classes(m), (w, h), interpolation=cv2.INTER_NEAREST)
+            true_masks.append(np.stack([c == 1, c == 2]).astype(np.float32))
     raw = (rec.size[0], rec.size[1])
     gt = np.stack(gts)
     heats, offs, arm_probs = [], [], []
@@ -113,20 +123,22 @@ def main() -> None:
         full_conf = np.full((len(gt), 14), np.nan)
         for k, i in enumerate(DETECTED_IDS):
             full_conf[:, i - 1] = conf[:, k]
-        refined(mf, raws, full, full_conf, P, gt, args.threshold)
+        labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None
+        refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold)
 
 
-def refined(mf, raws, main_uv, main_conf, arm_probs, gt, threshold) -> None:
+def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold) -> None:
     """The tip refiner's tips: second-peak thresholds, a second pass, without the main network's far tip
-    as a guide, and errors by tip separation."""
+    as a guide, with the labelled masks instead of the predicted ones (a refiner with the arm-mask input,
+    on a recording with masks), and errors by tip separation."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
-    def run(second_peak, passes=1, guide=True):
+    def run(second_peak, passes=1, guide=True, masks=arm_probs):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
             for _ in range(passes):
-                uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=arm_probs[f],
+                uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
                                           confidence=c if guide else None, second_peak=second_peak)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
@@ -134,12 +146,15 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, gt, threshold) -> None:
                         pred[f, i] = uv[a, j]
         return pred
 
-    for name, sp, passes, guide in (("refined, second_peak 0.3", 0.3, 1, True),
-                                    ("refined, second_peak 0.3, no guide", 0.3, 1, False),
-                                    ("refined, second_peak 0.2", 0.2, 1, True),
-                                    ("refined, second_peak 0.1", 0.1, 1, True),
-                                    ("refined twice, second_peak 0.3", 0.3, 2, True)):
-        pred = run(sp, passes, guide)
+    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs),
+                ("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs),
+                ("refined, second_peak 0.2", 0.2, 1, True, arm_probs),
+                ("refined, second_peak 0.1", 0.1, 1, True, arm_probs),
+                ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs)]
+    if mf.refiner.config.arm_mask and true_masks is not None:
+        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks))
+    for name, sp, passes, guide, masks in variants:
+        pred = run(sp, passes, guide, masks)
         e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()
         e = e[~np.isnan(e)]
         print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "

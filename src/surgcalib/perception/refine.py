@@ -111,9 +111,9 @@ class RefineTrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Colour, highlight, blur and noise strengths, in window pixels (the geometric fields are unused:
     the window's own centre, rotation and scale below replace them)."""
-    epochs: int = 12
-    """Passes over the labelled (frame, arm) pairs; 0 trains no refiner (12: tips PCK@5px 0.830 in ~18 min
-    at 1 thread; 20: 0.858, but the whole training then passes 60 min; ``benchmarks/results/perception.md``)."""
+    epochs: int = 20
+    """Passes over the labelled (frame, arm) pairs; 0 trains no refiner (20 with the arm mask, alongside the
+    main network: tips PCK@5px 0.858 and 54 min for the whole training; ``benchmarks/results/perception.md``)."""
     batch_size: int = 16
     """Windows per optimiser step."""
     lr: float = 5e-3
@@ -197,26 +197,25 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         images: ``uint8 [N, H, W, 3]`` frames.
         tips: ``[N, A, 2, 2]`` per frame and arm the two tips (frame px, NaN = missing).
         base_scale: window px per frame px (:func:`frame_scale`).
-        masks: ``uint8 [N, h, w]`` class masks (0 background, arm ``a`` = class ``a + 1``) at the main
-            network's input size; needed with ``cfg.refiner.arm_mask``, which trains on the frames
-            ``has_mask`` (``[N]`` bool, default all) marks.
-        position: line of the progress bar (1 below another bar).
         seed: seed of initialisation, sample order and augmentation.
         checkpoint: file for the per-epoch state (weights, optimiser, schedule, random states, history).
         resume: continue from ``checkpoint`` (made with the same config and data) where it exists.
         stop_after: stop after this many epochs in this call (a later ``resume=True`` call goes on).
+        progress: show a tqdm bar.
+        masks: ``uint8 [N, h, w]`` class masks (0 background, arm ``a`` = class ``a + 1``) at the main
+            network's input size; needed with ``cfg.refiner.arm_mask``, which trains on the frames
+            ``has_mask`` (``[N]`` bool, default all) marks.
+        position: line of the progress bar (1 below another bar).
 
     Returns:
         (the network in eval mode, the per-epoch history).
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    use = np.ones(len(images), bool)
-    if cfg.refiner.arm_mask:
-        if masks is None:
-            raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): train it with "
-                              "the frames' masks, or set arm_mask: false")
-        use = np.ones(len(images), bool) if has_mask is None else np.asarray(has_mask, bool)
+    if cfg.refiner.arm_mask and masks is None:
+        raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): train it with "
+                          "the frames' masks, or set arm_mask: false")
+    use = np.asarray(has_mask, bool) if (cfg.refiner.arm_mask and has_mask is not None) else np.ones(len(images), bool)
     pairs = [(i, a) for i in np.flatnonzero(use) for a in range(tips.shape[1])
              if np.isfinite(tips[i, a]).all(-1).any()]
     if not pairs:

@@ -38,7 +38,7 @@ class TipRefinerConfig:
     the labelled mask in training), so that in a window holding both instruments the refiner finds the
     tips of the arm it is asked for (``benchmarks/results/perception.md``). Model files made before
     this field have refiners without it."""
-    mask_blur: float = 3.0
+    mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
     mask's outline, which a predicted mask does not draw as well (``benchmarks/results/perception.md``)."""
