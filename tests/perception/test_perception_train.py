@@ -139,3 +139,22 @@ def test_tip_refiner_stage_trains_saves_and_resumes(tmp_path):
     with pytest.raises(ConfigError, match="tip refiner trains on frames at 128x128"):
         train_perception(frames_from_recordings([DrawnRecording(n_frames=2)], (64, 64), progress=False), cfg,
                          tmp_path / "x.pt", progress=False)
+
+
+def test_a_failing_main_stage_stops_the_refiner_process(tmp_path, monkeypatch):
+    import multiprocessing
+
+    import surgcalib.perception.train as train_mod
+
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=1, batch_size=3, threads=1,
+                                tip_refiner=RefineTrainConfig(refiner=TINY_REFINER, augment=NO_AUG, epochs=50,
+                                                              batch_size=4))
+    fs = frames_from_recordings([DrawnRecording(n_frames=6)], (64, 64), progress=False, tip_size=tip_size(cfg))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("main stage broke")
+
+    monkeypatch.setattr(train_mod, "perception_loss", broken)
+    with pytest.raises(RuntimeError, match="main stage broke"):
+        train_perception(fs, cfg, tmp_path / "m.pt", progress=False)
+    assert not multiprocessing.active_children()

@@ -246,48 +246,54 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
                  "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
                  "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
                  "init_from": str(init_from) if init_from else None}
-    t_call = 0.0
-    last_epoch = config.epochs if stop_after is None else min(config.epochs, epoch0 + int(stop_after))
-    for epoch in range(epoch0, last_epoch):
-        if time_limit_s is not None and t_call >= time_limit_s and epoch > epoch0:
-            break  # at least one epoch per call
-        t0, c0 = time.perf_counter(), time.process_time()
-        model.train()
-        order = rng.permutation(len(frames))
-        sums = {"loss": 0.0, "heat": 0.0, "offset": 0.0, "ce": 0.0, "dice": 0.0}
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress)
-        for s in bar:
-            idx = order[s * config.batch_size:(s + 1) * config.batch_size]
-            x, peaks, classes, has = _batch(frames, idx, rng, config)
-            outp = model(x)
-            terms = perception_loss(outp, peaks, classes, has, config.model.head_stride, config.heatmap_sigma,
-                                    config.loss_weights)
-            opt.zero_grad(set_to_none=True)
-            terms.total.backward()
-            opt.step()
-            sched.step()
-            for k, v in zip(sums, terms):
-                sums[k] += float(v.detach())
-            bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.3f}")
-        dt = time.perf_counter() - t0
-        elapsed += dt
-        cpu += time.process_time() - c0
-        t_call += dt
-        history.append({"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
-                        "lr": float(sched.get_last_lr()[0]), "wall_time_s": elapsed,
-                        "cpu_time_s": cpu})
-        done = epoch + 1 == config.epochs
-        stopping = epoch + 1 == last_epoch or (time_limit_s is not None and t_call >= time_limit_s)
-        if not (done or stopping or (epoch + 1) % max(1, config.checkpoint_every) == 0):
-            continue
-        save_model(out, model, {**info_base, "epochs_done": epoch + 1,
-                                "complete": done and config.tip_refiner.epochs <= 0,
-                                "train_wall_time_s": elapsed, "train_cpu_time_s": cpu,
-                                "history": history, "date": _now()})
-        with atomic_path(ckpt_path) as tmp:
-            torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
-                        **training_state(model, opt, sched, rng), "wall_time_s": elapsed, "cpu_time_s": cpu,
-                        "history": history}, tmp)
+    try:
+        t_call = 0.0
+        last_epoch = config.epochs if stop_after is None else min(config.epochs, epoch0 + int(stop_after))
+        for epoch in range(epoch0, last_epoch):
+            if time_limit_s is not None and t_call >= time_limit_s and epoch > epoch0:
+                break  # at least one epoch per call
+            t0, c0 = time.perf_counter(), time.process_time()
+            model.train()
+            order = rng.permutation(len(frames))
+            sums = {"loss": 0.0, "heat": 0.0, "offset": 0.0, "ce": 0.0, "dice": 0.0}
+            bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress)
+            for s in bar:
+                idx = order[s * config.batch_size:(s + 1) * config.batch_size]
+                x, peaks, classes, has = _batch(frames, idx, rng, config)
+                outp = model(x)
+                terms = perception_loss(outp, peaks, classes, has, config.model.head_stride, config.heatmap_sigma,
+                                        config.loss_weights)
+                opt.zero_grad(set_to_none=True)
+                terms.total.backward()
+                opt.step()
+                sched.step()
+                for k, v in zip(sums, terms):
+                    sums[k] += float(v.detach())
+                bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.3f}")
+            dt = time.perf_counter() - t0
+            elapsed += dt
+            cpu += time.process_time() - c0
+            t_call += dt
+            history.append({"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
+                            "lr": float(sched.get_last_lr()[0]), "wall_time_s": elapsed,
+                            "cpu_time_s": cpu})
+            done = epoch + 1 == config.epochs
+            stopping = epoch + 1 == last_epoch or (time_limit_s is not None and t_call >= time_limit_s)
+            if not (done or stopping or (epoch + 1) % max(1, config.checkpoint_every) == 0):
+                continue
+            save_model(out, model, {**info_base, "epochs_done": epoch + 1,
+                                    "complete": done and config.tip_refiner.epochs <= 0,
+                                    "train_wall_time_s": elapsed, "train_cpu_time_s": cpu,
+                                    "history": history, "date": _now()})
+            with atomic_path(ckpt_path) as tmp:
+                torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
+                            **training_state(model, opt, sched, rng), "wall_time_s": elapsed, "cpu_time_s": cpu,
+                            "history": history}, tmp)
+    except BaseException:
+        if worker is not None:  # do not leave the refiner training on its own
+            worker.terminate()
+            worker.join()
+        raise
     waited = None
     if worker is not None:
         t0 = time.perf_counter()
