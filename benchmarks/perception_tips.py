@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from surgcalib.data import load_recording
-from surgcalib.perception.decode import decode_keypoints
+from surgcalib.perception.decode import arm_probabilities, decode_keypoints
 from surgcalib.perception.layout import (
     DETECTED_IDS,
     TIP_IDS,
@@ -65,7 +65,7 @@ def main() -> None:
             o = mf.model(x)
             heats.append(o.heatmap)
             offs.append(o.offset)
-            arm_probs.append(o.mask.softmax(1)[:, 1:].numpy())
+            arm_probs.append(arm_probabilities(o.mask).numpy())
     H, O, P = torch.cat(heats), torch.cat(offs), np.concatenate(arm_probs)
     tips, others = [3, 4, 10, 11], [0, 1, 2, 7, 8, 9]
     variants = [(f"second_peak {sp}", sp, O) for sp in (0.3, 0.2, 0.1, 0.05)]

@@ -23,6 +23,21 @@ class Keypoints(NamedTuple):
     confidence: torch.Tensor  # [B, K] heatmap probability at the peak, in [0, 1]
 
 
+#: a predicted sub-cell offset is clamped to this many cells either way
+OFFSET_LIMIT = 1.5
+
+
+def local_maxima(prob: torch.Tensor) -> torch.Tensor:
+    """Where a heatmap ``[B, C, H, W]`` is a local maximum (3x3 non-maximum suppression); bool, same shape."""
+    return prob == F.max_pool2d(prob, 3, 1, 1)
+
+
+def arm_probabilities(mask_logits: torch.Tensor) -> torch.Tensor:
+    """Per arm (PSM1, PSM3) the probability that a pixel belongs to it: ``[B, 2, H, W]`` from the mask
+    logits ``[B, K, H, W]`` (class ``a + 1`` is arm ``a``)."""
+    return mask_logits.softmax(1)[:, 1:]
+
+
 def decode_keypoints(heat_logits: torch.Tensor, offset: torch.Tensor, stride: int,
                      second_peak: float = 0.3,
                      channels: tuple[tuple[int, ...], ...] = KEYPOINT_CHANNELS) -> Keypoints:
@@ -42,11 +57,11 @@ def decode_keypoints(heat_logits: torch.Tensor, offset: torch.Tensor, stride: in
     """
     b, c, hg, wg = heat_logits.shape
     prob = heat_logits.sigmoid()
-    peak = prob == F.max_pool2d(prob, 3, 1, 1)
+    peak = local_maxima(prob)
     score = torch.where(peak, prob, torch.zeros_like(prob)).flatten(2)  # [B,C,Hg*Wg]
     top, idx = score.topk(MAX_PEAKS, dim=2)  # [B,C,P]
     off = offset.flatten(3)  # [B,C,2,Hg*Wg]
-    o = off.gather(3, idx[:, :, None, :].expand(b, c, 2, MAX_PEAKS)).clamp(-1.5, 1.5)  # [B,C,2,P]
+    o = off.gather(3, idx[:, :, None, :].expand(b, c, 2, MAX_PEAKS)).clamp(-OFFSET_LIMIT, OFFSET_LIMIT)  # [B,C,2,P]
     gx = (idx % wg).to(prob.dtype) + o[:, :, 0]
     gy = torch.div(idx, wg, rounding_mode="floor").to(prob.dtype) + o[:, :, 1]
     uv = grid_to_image(torch.stack([gx, gy], -1), stride)  # [B,C,P,2]

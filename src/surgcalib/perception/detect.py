@@ -30,7 +30,11 @@ import torch
 from tqdm import tqdm
 
 from surgcalib.io import atomic_write_json
-from surgcalib.perception.decode import decode_keypoints, decode_masks
+from surgcalib.perception.decode import (
+    arm_probabilities,
+    decode_keypoints,
+    decode_masks,
+)
 from surgcalib.perception.io import (
     write_confidence_yaml,
     write_keypoints_yaml,
@@ -100,7 +104,7 @@ class Detector:
         uv = rescale_points(kp.uv.cpu().numpy().astype(np.float64), (w_in, h_in), (w, h))
         conf = kp.confidence.cpu().numpy()
         if self.refiner is not None:
-            arm_prob = out.mask.softmax(1)[:, 1:].cpu().numpy() if self.refiner.config.arm_mask else None
+            arm_prob = arm_probabilities(out.mask).cpu().numpy() if self.refiner.config.arm_mask else None
             for i, im in enumerate(images):
                 self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i])
         classes = decode_masks(out.mask, (w, h)).cpu().numpy()

@@ -15,7 +15,6 @@ import numpy as np
 
 from surgcalib.perception.layout import TIP_IDS
 
-
 #: cost of leaving a labelled tip without a detection, when matching tips (more than any distance)
 _MISS_COST = 1e9
 

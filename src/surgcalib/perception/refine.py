@@ -32,14 +32,13 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
 from surgcalib.perception.augment import AugmentConfig, photometric
 from surgcalib.perception.checkpoint import restore_training_state, training_state
-from surgcalib.perception.decode import decode_keypoints
+from surgcalib.perception.decode import OFFSET_LIMIT, decode_keypoints, local_maxima
 from surgcalib.perception.layout import rescale_points
 from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
@@ -313,11 +312,12 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
     uv = kp.uv.cpu().numpy().astype(np.float64)
     conf = kp.confidence.cpu().numpy().astype(np.float64)
-    out = np.stack([apply_affine(invert_affine(A), uv[a]) for a, A in enumerate(As)])
+    back = [invert_affine(A) for A in As]
+    out = np.stack([apply_affine(B, uv[a]) for a, B in enumerate(back)])
     if confidence is not None:
         prob = heat[:, 0].sigmoid()
-        peaks = (prob == F.max_pool2d(prob[:, None], 3, 1, 1)[:, 0]).cpu().numpy()
-        prob, off = prob.cpu().numpy(), off[:, 0].clamp(-1.5, 1.5).cpu().numpy()
+        peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
+        prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
         for a, A in enumerate(As):
             if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
                 continue
@@ -327,7 +327,7 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
                     or np.linalg.norm(main[far] - uv[a, 0]) < GUIDE_MIN_SEPARATION:
                 continue
             near = _local_max_near(prob[a], peaks[a], off[a], main[far])
-            out[a, 1] = tips[a][far] if near is None else apply_affine(invert_affine(A), near)
+            out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
             conf[a, 1] = confidence[a][far]
     return out, conf
 
