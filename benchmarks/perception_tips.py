@@ -4,8 +4,8 @@ On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the
 puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of tips and of the other
 points (a coordinate-mapping bug would show as a bias), the tip error along the pivot->tip direction and
 towards the other tip (a tip sits on its jaw's inner face), and the labelled tip separation. With a tip
-refiner in the model file: its tips for several second-peak thresholds, without the main network's far
-tip as a guide for a missed second tip, after a second pass (the window re-centred on its own tips)
+refiner in the model file: its tips for several second-peak thresholds, without looking at the mirrored
+windows too, without the main network's far tip as a guide for a missed second tip, after a second pass (the window re-centred on its own tips)
 and, for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones
 (what the mask errors cost), and per band of labelled tip separation the share of tips within
 5 px and of arms whose two tips were put on one peak. Run it on a
@@ -128,38 +128,39 @@ def main() -> None:
 
 
 def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold) -> None:
-    """The tip refiner's tips: second-peak thresholds, a second pass, without the main network's far tip
-    as a guide, with the labelled masks instead of the predicted ones (a refiner with the arm-mask input,
+    """The tip refiner's tips (each window also seen mirrored, as the detector does): second-peak
+    thresholds, without mirroring, a second pass, without the main network's far tip as a guide, with the labelled masks instead of the predicted ones (a refiner with the arm-mask input,
     on a recording with masks), and errors by tip separation."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
-    def run(second_peak, passes=1, guide=True, masks=arm_probs):
+    def run(second_peak, passes=1, guide=True, masks=arm_probs, mirror=True):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
             for _ in range(passes):
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
-                                          confidence=c if guide else None, second_peak=second_peak)
+                                          confidence=c if guide else None, second_peak=second_peak, mirror=mirror)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:
                         pred[f, i] = uv[a, j]
         return pred
 
-    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs),
-                ("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs),
-                ("refined, second_peak 0.2", 0.2, 1, True, arm_probs),
-                ("refined, second_peak 0.1", 0.1, 1, True, arm_probs),
-                ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs)]
+    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs, True),
+                ("refined, second_peak 0.3, not mirrored", 0.3, 1, True, arm_probs, False),
+                ("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs, True),
+                ("refined, second_peak 0.2", 0.2, 1, True, arm_probs, True),
+                ("refined, second_peak 0.1", 0.1, 1, True, arm_probs, True),
+                ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs, True)]
     if mf.refiner.config.arm_mask and true_masks is not None:
-        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks))
-    for name, sp, passes, guide, masks in variants:
-        pred = run(sp, passes, guide, masks)
+        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True))
+    for name, sp, passes, guide, masks, mirror in variants:
+        pred = run(sp, passes, guide, masks, mirror)
         e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()
         e = e[~np.isnan(e)]
         print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "
               f"median {np.median(e):.2f} px")
-        if passes == 1 and sp == 0.3 and guide:
+        if passes == 1 and sp == 0.3 and guide and mirror:
             by_separation("refined", pred, gt)
 
 

@@ -90,7 +90,7 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)  # = the refiner's frame size
     (uv0, conf0, _), = Detector(main).predict([img])
     with_ref = ModelFile(main.model, main.config, refiner=PeakRefiner([(20, 9), (5, 27)]).eval())
-    (uv, conf, _), = Detector(with_ref).predict([img])
+    (uv, conf, _), = Detector(with_ref, mirror_tips=False).predict([img])
     k = [DETECTED_IDS.index(i) for i in (4, 5, 11, 12)]
     A = window_affine(uv0[k[:2]].mean(0), 1.0, 0.0, TINY_REFINER.crop_size)  # zoom 2 x 64 px input = 128 px
     np.testing.assert_allclose(uv[k[:2]], apply_affine(invert_affine(A), np.array([[20.0, 9.0], [5.0, 27.0]])),
@@ -104,7 +104,8 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
 
 def test_the_tip_refiner_sees_each_arms_own_mask():
     """The window's fourth channel is the main network's mask probability of the arm it refines: with
-    PSM3's class everywhere, PSM1's window shows no mask and PSM3's a full one (inside the frame)."""
+    PSM3's class everywhere, PSM1's window shows no mask and PSM3's a full one (inside the frame); with
+    ``mirror_tips`` the refiner also sees both windows mirrored."""
 
     class Recorder(PeakRefiner):
         def forward(self, window):
@@ -117,6 +118,9 @@ def test_the_tip_refiner_sees_each_arms_own_mask():
     ref = Recorder([(20, 9), (5, 27)], dataclasses.replace(TINY_REFINER, mask_blur=0.0)).eval()
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
     Detector(ModelFile(main.model, main.config, refiner=ref)).predict([img])
-    assert ref.seen.shape == (2, 4, 32, 32)  # (PSM1, PSM3) windows
+    assert ref.seen.shape == (4, 4, 32, 32)  # (PSM1, PSM3) windows, then mirrored
+    torch.testing.assert_close(ref.seen[2:], ref.seen[:2].flip(-1))
+    Detector(ModelFile(main.model, main.config, refiner=ref), mirror_tips=False).predict([img])
+    assert ref.seen.shape == (2, 4, 32, 32)
     inside = ref.seen[:, 3, 16:24, 16:24]  # the tips are at the frame's corner: this part is on the frame
     assert inside[0].max() < 0.01 and inside[1].min() > 0.95  # softmax(5, 0, 0) = 0.987

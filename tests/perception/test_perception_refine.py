@@ -21,6 +21,7 @@ from surgcalib.perception.refine import (
     invert_affine,
     mask_window,
     refine_tips,
+    refiner_outputs,
     sample_window,
     train_refiner,
     window_affine,
@@ -92,6 +93,21 @@ def test_refiner_shapes_gradients_and_config():
         TipRefinerConfig.from_dict({"size": 3})
 
 
+def test_refiner_outputs_with_mirror_are_mirror_equivariant():
+    torch.manual_seed(0)
+    net = TipRefiner(SMALL).eval()
+    with torch.no_grad():
+        net.offset_head.weight.normal_()  # non-zero offsets
+        x = torch.rand(2, 4, 32, 32)
+        np.testing.assert_array_equal(refiner_outputs(net, x)[0].numpy(), net(x)[0].numpy())
+        heat, off = refiner_outputs(net, x, mirror=True)
+        heat_m, off_m = refiner_outputs(net, x.flip(-1), mirror=True)
+    np.testing.assert_allclose(heat_m.flip(-1).numpy(), heat.numpy(), atol=1e-5)
+    np.testing.assert_allclose(-off_m[:, :, 0].flip(-1).numpy(), off[:, :, 0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(off_m[:, :, 1].flip(-1).numpy(), off[:, :, 1].numpy(), atol=1e-5)
+    assert not np.allclose(heat.numpy(), net(x)[0].detach().numpy(), atol=1e-3)  # the untrained net is not symmetric
+
+
 def test_refine_tips_maps_window_peaks_back_to_the_frame():
     net = PeakRefiner([(20, 9), (5, 27)], SMALL)
     img = np.zeros((70, 90, 3), np.uint8)
@@ -153,6 +169,19 @@ def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
         (win[..., 3] > 0).sum()
     rgb = dataclasses.replace(cfg, refiner=dataclasses.replace(SMALL, arm_mask=False))
     assert sample_window(np.random.default_rng(0), img, kp[[3, 4]], rgb, 1.0)[0].shape == (32, 32, 3)
+
+
+def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
+    rec = DrawnRecording(n_frames=1, size=(96, 80))
+    img, kp = rec.images[0], rec.kp_left[0]
+    arm = _input_classes(rec)[0] == 1
+    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0)
+    plain, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
+    mirrored, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, mirror=1.0), 1.0, arm)
+    np.testing.assert_array_equal(mirrored, plain[:, ::-1])
+    np.testing.assert_allclose(q, np.stack([31.0 - p[:, 0], p[:, 1]], 1), atol=1e-5)
+    np.testing.assert_array_equal(sample_window(np.random.default_rng(0), img, kp[[3, 4]],
+                                                dataclasses.replace(cfg, mirror=1e-9), 1.0, arm)[0], plain)
 
 
 def test_train_refiner_lowers_its_loss():

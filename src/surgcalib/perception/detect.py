@@ -73,14 +73,17 @@ class Detector:
         threads: torch CPU threads.
         device: torch device (``"cpu"`` or a CUDA device where there is one).
         refine: use the model file's tip refiner, where it has one.
+        mirror_tips: the refiner also looks at each window mirrored left-right and averages the two
+            (:func:`~surgcalib.perception.refine.refiner_outputs`; twice its cost).
     """
 
     def __init__(self, model_file: ModelFile, threads: int | None = None, device: str | torch.device = "cpu",
-                 refine: bool = True):
+                 refine: bool = True, mirror_tips: bool = True):
         self.model = model_file.model.to(device).eval()
         self.config = model_file.config
         self.device = torch.device(device)
         self.refiner = model_file.refiner.to(device).eval() if (refine and model_file.refiner is not None) else None
+        self.mirror_tips = bool(mirror_tips)
         if threads:
             torch.set_num_threads(int(threads))
 
@@ -118,7 +121,8 @@ class Detector:
             slots = _TIP_SLOTS[arms]
             uv[slots], conf[slots] = refine_frame_tips(
                 self.refiner, image, uv[slots], self.config.input_size,
-                arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots], device=self.device)
+                arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
+                mirror=self.mirror_tips, device=self.device)
 
     def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept

@@ -129,6 +129,8 @@ class RefineTrainConfig:
     """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
     scale: float = 1.2
     """Window zoom factor, log-uniform in [1/scale, scale]."""
+    mirror: float = 0.0
+    """Probability of mirroring a window left-right (its one tip channel has no handedness)."""
     parallel: bool = True
     """Train in a second process (one torch thread) while the main network trains, where the platform
     can fork; the result is the same as training after it."""
@@ -160,6 +162,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
     becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge.
+    With probability ``cfg.mirror`` the window (mask included) and its tips are mirrored left-right.
 
     Returns (window uint8 ``[S, S, C]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
     is labelled.
@@ -183,6 +186,8 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
         if edge:
             m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
+    if cfg.mirror > 0 and rng.random() < cfg.mirror:
+        win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
     return win, p.astype(np.float32)
 
 
@@ -280,7 +285,8 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 @torch.no_grad()
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                second_peak: float = 0.3, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                second_peak: float = 0.3, mirror: bool = False,
+                device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
 
     Args:
@@ -294,6 +300,7 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             sees one tip of while the main network has both above ``second_peak`` and
             ``GUIDE_MIN_SEPARATION`` apart gets its second tip near the main network's far tip.
         second_peak: as in :func:`~surgcalib.perception.decode.decode_keypoints`.
+        mirror: also look at each window mirrored left-right and average (:func:`refiner_outputs`).
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
@@ -308,7 +315,7 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         masks = np.stack([mask_window(m, A, net.config.zoom, S, net.config.mask_blur) for m, A in zip(arm_masks, As)])
         wins = np.concatenate([wins, masks[..., None]], -1)
     x = torch.from_numpy(wins).to(device)
-    heat, off = net(x.permute(0, 3, 1, 2).float().div_(255.0))
+    heat, off = refiner_outputs(net, x.permute(0, 3, 1, 2).float().div_(255.0), mirror)
     kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
     uv = kp.uv.cpu().numpy().astype(np.float64)
     conf = kp.confidence.cpu().numpy().astype(np.float64)
@@ -332,6 +339,19 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     return out, conf
 
 
+def refiner_outputs(net: TipRefiner, windows: torch.Tensor, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The refiner's (heatmap logits ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``) for ``windows``
+    ``[B, C, S, S]``; with ``mirror``, the mean of those and of the left-right mirrored windows' outputs
+    mirrored back (x offsets negated), which is exactly mirror-equivariant."""
+    if not mirror:
+        return net(windows)
+    n = windows.shape[0]
+    heat, off = net(torch.cat([windows, windows.flip(-1)]))
+    back = off[n:].flip(-1)
+    back = torch.stack([-back[:, :, 0], back[:, :, 1]], 2)
+    return (heat[:n] + heat[n:].flip(-1)) / 2, (off[:n] + back) / 2
+
+
 def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
     """The strongest local maximum of a stride-1 heatmap ``prob [S, S]`` within ``GUIDE_RADIUS`` of ``uv``
     and of at least ``GUIDE_MIN_PROBABILITY``, with its offset ``off [2, S, S]`` (window px), or None."""
@@ -346,7 +366,8 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                      second_peak: float = 0.3, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                      second_peak: float = 0.3, mirror: bool = False,
+                      device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
 
@@ -354,7 +375,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         image: ``uint8 [H, W, 3]`` RGB frame.
         tips: ``[A, 2, 2]`` per arm the two tips, in ``image``'s pixels.
         input_size: the main network's input (W, H).
-        arm_masks, confidence: as in :func:`refine_tips` (masks at ``input_size``).
+        arm_masks, confidence, second_peak, mirror: as in :func:`refine_tips` (masks at ``input_size``).
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -364,5 +385,5 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
-                           confidence=confidence, second_peak=second_peak, device=device)
+                           confidence=confidence, second_peak=second_peak, mirror=mirror, device=device)
     return rescale_points(uv, size, (w, h)), conf
