@@ -55,7 +55,12 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
                 np.testing.assert_allclose(kp[f, i - 1], [(uv[0] + 0.5) * 2 - 0.5, (uv[1] + 0.5) * 2 - 0.5])
     m = mask_reader(out / "masks_left", rec)(4)
     assert m.shape == (512, 640) and set(np.unique(m).tolist()) <= {0, 1, 3}
-    assert json.loads((out / "detect.json").read_text())["n_frames"] == 12
+    report = json.loads((out / "detect.json").read_text())
+    assert report["n_frames"] == 12 and report["tip_refiner"] and report["mirror_tips"]
+    r = runner.invoke(app, ["detect", str(twin_recording), "--video", "1", "--model", str(model), "--out",
+                            str(tmp_path / "det2"), "--frames", "0:4", "--no-mirror-tips", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert not json.loads((tmp_path / "det2" / "detect.json").read_text())["mirror_tips"]
 
 
 def test_segment_command_with_a_stand_in_predictor(twin_recording, tmp_path, monkeypatch):

@@ -84,6 +84,9 @@ def detect_cmd(
     frames: Annotated[Optional[str], typer.Option(help="Frames as start:stop[:step] (default all).")] = None,
     write_masks: Annotated[bool, typer.Option("--masks/--no-masks", help="Also write masks_left/.")] = True,
     batch: Annotated[int, typer.Option(help="Frames per network call.")] = 4,
+    mirror_tips: Annotated[bool, typer.Option(
+        "--mirror-tips/--no-mirror-tips",
+        help="The tip refiner also looks at each window mirrored and averages (twice its cost).")] = True,
     threads: Annotated[Optional[int], typer.Option(help="torch CPU threads.")] = None,
     device: Annotated[str, typer.Option(help="torch device.")] = "cpu",
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -95,7 +98,7 @@ def detect_cmd(
 
     try:
         rec = load_recording(data, video, size=None)
-        det = Detector(load_model(model, map_location=device), threads=threads, device=device)
+        det = Detector(load_model(model, map_location=device), threads=threads, device=device, mirror_tips=mirror_tips)
         out_dir = out or Path("detections") / f"{video:06d}"
         res = detect_recording(det, rec, out_dir, parse_frames(frames, rec.n_frames), threshold, write_masks,
                                batch, model_path=str(model), progress=progress)

@@ -5,7 +5,7 @@ Output folder (``DIR``)::
     DIR/keypoints_left.yaml             SurgPose format at the raw image size; low confidence -> null
     DIR/keypoints_left_confidence.yaml  the same layout, one confidence in [0, 1] per point
     DIR/masks_left/frame{N}.png         uint8, 0 background, 1 = PSM1, 3 = PSM3, raw size
-    DIR/detect.json                     model, threshold, frames, speed, nulls per id
+    DIR/detect.json                     model, threshold, frames, speed, refiner use, nulls per id
 
 ``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
 
@@ -213,7 +213,8 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     null_fraction = {i: float(nulls[k] / max(1, len(idx))) for k, i in enumerate(DETECTED_IDS)}
     report = {"model": model_path, "recording": str(recording.folder), "video": int(recording.video),
               "image_size": list(recording.size), "threshold": threshold, "n_frames": len(idx),
-              "frames_per_s": fps, "threads": torch.get_num_threads(), "null_fraction": null_fraction,
+              "frames_per_s": fps, "threads": torch.get_num_threads(), "tip_refiner": detector.refiner is not None,
+              "mirror_tips": detector.refiner is not None and detector.mirror_tips, "null_fraction": null_fraction,
               "keypoints": kp_path.name, "confidence": conf_path.name,
               "masks": "masks_left" if write_masks else None}
     atomic_write_json(out_dir / "detect.json", report, end="", indent=2)
