@@ -101,7 +101,9 @@ def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None) -> str:
                 else "after the main network")
              if refiner else "; no tip refiner"),
          f"- Detector speed: **{ev['frames_per_s']:.2f} frames/s** (decode + resize + network + post-processing, "
-         f"batch 4, CPU, {ev['threads']} threads)",
+         f"batch 4, CPU, {ev['threads']} threads)" + (
+             f"; {ev_plain['frames_per_s']:.2f} without the refiner's mirrored windows, "
+             f"{ev_main['frames_per_s']:.2f} without the refiner" if ev_plain else ""),
          f"- Confidence threshold {args.threshold} (below -> null, counted as a miss)", "",
          "## Goals", "", "| goal | target | measured | met |", "|---|---|---|---|"]
     tip5 = ev["tips"]["pck"][5.0]
@@ -195,6 +197,8 @@ def main() -> None:
           "config": info["config"], "frames_per_s": ev["frames_per_s"], "mask_iou": {str(k): v for k, v in ev["iou"].items()},
           "tips": ev["tips"], "tips_main_network": ev_main["tips"] if ev_main else None,
           "tips_not_mirrored": ev_plain["tips"] if ev_plain else None,
+          "frames_per_s_not_mirrored": ev_plain["frames_per_s"] if ev_plain else None,
+          "frames_per_s_main_network": ev_main["frames_per_s"] if ev_main else None,
           "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
                                                   "median_px": rep.median_px[i], "n": rep.n_labelled[i]} for i in rep.ids}}
     atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
