@@ -68,6 +68,9 @@ def test_resume_continues_exactly(tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     with pytest.raises(ConfigError, match="another config"):
         train_perception(fs, dataclasses.replace(cfg, lr=1e-4), tmp_path / "part.pt", resume=True, progress=False)
+    more_threads = train_perception(fs, dataclasses.replace(cfg, threads=2), tmp_path / "part.pt", resume=True,
+                                    progress=False)  # the thread count is not part of the run's outcome
+    assert more_threads.epochs_done == 3
     with pytest.raises(ConfigError, match="no checkpoint"):
         train_perception(fs, cfg, tmp_path / "none.pt", resume=True, progress=False)
 
@@ -157,4 +160,7 @@ def test_a_failing_main_stage_stops_the_refiner_process(tmp_path, monkeypatch):
     monkeypatch.setattr(train_mod, "perception_loss", broken)
     with pytest.raises(RuntimeError, match="main stage broke"):
         train_perception(fs, cfg, tmp_path / "m.pt", progress=False)
+    assert not multiprocessing.active_children()
+    with pytest.raises(ConfigError, match="no checkpoint"):  # checked before the refiner process is forked
+        train_perception(fs, cfg, tmp_path / "none.pt", resume=True, progress=False)
     assert not multiprocessing.active_children()

@@ -211,6 +211,19 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     if frames.images.shape[1:3] != (config.model.input_size[1], config.model.input_size[0]):
         raise ConfigError(f"frames are {frames.images.shape[2]}x{frames.images.shape[1]}, the model input is "
                           f"{config.model.input_size[0]}x{config.model.input_size[1]}")
+    ck = None  # what can fail is checked before the refiner process is forked
+    if resume:
+        if not ckpt_path.is_file():
+            raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if _main_stage(ck.get("config")) != _main_stage(config.to_dict()) or ck.get("n_frames") != len(frames):
+            raise ConfigError(f"{ckpt_path}: the checkpoint was made with another config or data "
+                              f"({ck.get('n_frames')} frames); resume with the same settings")
+    start = None
+    if init_from is not None:
+        start = load_model(init_from)
+        if start.config != config.model:
+            raise ConfigError(f"{init_from}: its architecture {start.config} differs from the config's {config.model}")
     worker = None
     if _refiner_alongside(config, stop_after, time_limit_s):
         _check_tip_frames(frames, config)
@@ -221,10 +234,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     model = PerceptionNet(config.model)
-    if init_from is not None:
-        start = load_model(init_from)
-        if start.config != config.model:
-            raise ConfigError(f"{init_from}: its architecture {start.config} differs from the config's {config.model}")
+    if start is not None:
         model.load_state_dict(start.model.state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = int(np.ceil(len(frames) / config.batch_size))
@@ -232,13 +242,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, total))
     history: list[dict[str, float]] = []
     epoch0, elapsed, cpu = 0, 0.0, 0.0
-    if resume:
-        if not ckpt_path.is_file():
-            raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if _main_stage(ck.get("config")) != _main_stage(config.to_dict()) or ck.get("n_frames") != len(frames):
-            raise ConfigError(f"{ckpt_path}: the checkpoint was made with another config or data "
-                              f"({ck.get('n_frames')} frames); resume with the same settings")
+    if ck is not None:
         restore_training_state(ck, model, opt, sched, rng)
         epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
         cpu = float(ck.get("cpu_time_s", 0.0))
@@ -325,8 +329,9 @@ def _refiner_process(frames: FrameSet, config: PerceptionTrainConfig, out: Path,
 
 def _main_stage(config: dict[str, Any] | None) -> dict[str, Any] | None:
     """The fields of a config dict that decide the main network's training (all but the tip refiner's,
-    which its own checkpoint checks): a finished main stage can be resumed to add or retrain a refiner."""
-    return None if config is None else {k: v for k, v in config.items() if k != "tip_refiner"}
+    which its own checkpoint checks, and the thread count): a finished main stage can be resumed to add
+    or retrain a refiner, and a run can go on with another number of threads."""
+    return None if config is None else {k: v for k, v in config.items() if k not in ("tip_refiner", "threads")}
 
 
 def _now() -> str:
