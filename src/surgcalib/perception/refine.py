@@ -11,6 +11,9 @@ probability for that arm at detection, the labelled mask in training), which tel
 tips to find when both are in the window. Its tips and their confidences replace the main network's
 (``surgcalib.perception.detect``), and the detection threshold then applies to them.
 
+At detection the refiner can also look at each window mirrored left-right (its one tip channel has no
+handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector's default).
+
 Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
 tip, or that tip itself when the refiner has none there (:func:`refine_tips`).
