@@ -211,7 +211,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     if frames.images.shape[1:3] != (config.model.input_size[1], config.model.input_size[0]):
         raise ConfigError(f"frames are {frames.images.shape[2]}x{frames.images.shape[1]}, the model input is "
                           f"{config.model.input_size[0]}x{config.model.input_size[1]}")
-    ck = None  # what can fail is checked before the refiner process is forked
+    ck = None  # the checkpoint and the --init file are checked before the refiner process is forked
     if resume:
         if not ckpt_path.is_file():
             raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
@@ -230,27 +230,27 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         worker = multiprocessing.get_context("fork").Process(
             target=_refiner_process, args=(frames, config, out, resume, progress), name="surgcalib-tip-refiner")
         worker.start()
-    torch.set_num_threads(max(1, int(config.threads) - (worker is not None)))
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
-    model = PerceptionNet(config.model)
-    if start is not None:
-        model.load_state_dict(start.model.state_dict())
-    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    steps_per_epoch = int(np.ceil(len(frames) / config.batch_size))
-    total = steps_per_epoch * config.epochs
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, total))
-    history: list[dict[str, float]] = []
-    epoch0, elapsed, cpu = 0, 0.0, 0.0
-    if ck is not None:
-        restore_training_state(ck, model, opt, sched, rng)
-        epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
-        cpu = float(ck.get("cpu_time_s", 0.0))
-    info_base = {"config": config.to_dict(), "data": data_info or {}, "n_frames": len(frames),
-                 "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
-                 "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
-                 "init_from": str(init_from) if init_from else None}
-    try:
+    try:  # from here on, a failure stops the refiner process too
+        torch.set_num_threads(max(1, int(config.threads) - (worker is not None)))
+        torch.manual_seed(config.seed)
+        rng = np.random.default_rng(config.seed)
+        model = PerceptionNet(config.model)
+        if start is not None:
+            model.load_state_dict(start.model.state_dict())
+        opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        steps_per_epoch = int(np.ceil(len(frames) / config.batch_size))
+        total = steps_per_epoch * config.epochs
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, total))
+        history: list[dict[str, float]] = []
+        epoch0, elapsed, cpu = 0, 0.0, 0.0
+        if ck is not None:
+            restore_training_state(ck, model, opt, sched, rng)
+            epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
+            cpu = float(ck.get("cpu_time_s", 0.0))
+        info_base = {"config": config.to_dict(), "data": data_info or {}, "n_frames": len(frames),
+                     "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
+                     "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
+                     "init_from": str(init_from) if init_from else None}
         t_call = 0.0
         last_epoch = config.epochs if stop_after is None else min(config.epochs, epoch0 + int(stop_after))
         for epoch in range(epoch0, last_epoch):
