@@ -184,6 +184,22 @@ def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
                                                 dataclasses.replace(cfg, mirror=1e-9), 1.0, arm)[0], plain)
 
 
+def test_sample_window_moves_a_far_window_within_its_radius():
+    rec = DrawnRecording(n_frames=1, size=(96, 80))
+    img, kp = rec.images[0], rec.kp_left[0]
+    arm = _input_classes(rec)[0] == 1
+    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
+                            far_share=1.0, far_radius=3.0)
+    centred = apply_affine(window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32), kp[[3, 4]])
+    shifts = []
+    for seed in range(20):
+        _, p = sample_window(np.random.default_rng(seed), img, kp[[3, 4]], cfg, 1.0, arm)
+        d = p - centred
+        np.testing.assert_allclose(d[0], d[1], atol=1e-4)  # one translation of the whole window
+        shifts.append(np.linalg.norm(d[0]))
+    assert 0 < min(shifts) and max(shifts) <= 3.0 * SMALL.zoom + 1e-4 and max(shifts) > 0.5 * 3.0 * SMALL.zoom
+
+
 def test_train_refiner_lowers_its_loss():
     rec = DrawnRecording(n_frames=6, size=(96, 80))
     imgs = np.stack(rec.images)

@@ -128,6 +128,11 @@ class RefineTrainConfig:
     centre_sigma: float = 4.0
     """Std of the window centre around the labelled tips' midpoint, in main-input pixels (the main
     network's tips are 1-2 px off there, and further when it merges them)."""
+    far_share: float = 0.0
+    """Share of windows whose centre is moreover moved uniformly within a disc of ``far_radius``, so that
+    the refiner also finds the tips where the main network placed the window badly (merged or wrong tips)."""
+    far_radius: float = 24.0
+    """Radius of that disc, in main-input pixels."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
     scale: float = 1.2
@@ -176,6 +181,9 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
         return None
     S = cfg.refiner.crop_size
     centre = tips[ok].mean(0) + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
+    if cfg.far_share > 0 and rng.random() < cfg.far_share:
+        r, phi = cfg.far_radius * cfg.refiner.zoom / base_scale * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+        centre = centre + r * np.array([np.cos(phi), np.sin(phi)])
     s = base_scale * float(np.exp(rng.uniform(-np.log(cfg.scale), np.log(cfg.scale))))
     A = window_affine(centre, s, np.deg2rad(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg)), S)
     win = crop(image, A, S)
