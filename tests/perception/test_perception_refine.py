@@ -200,6 +200,25 @@ def test_sample_window_moves_a_far_window_within_its_radius():
     assert 0 < min(shifts) and max(shifts) <= 3.0 * SMALL.zoom + 1e-4 and max(shifts) > 0.5 * 3.0 * SMALL.zoom
 
 
+def test_sample_window_can_erase_the_arm_mask_about_the_tips():
+    rec = DrawnRecording(n_frames=1, size=(96, 80))
+    img, kp = rec.images[0], rec.kp_left[0]
+    arm = _input_classes(rec)[0] == 1
+    sharp = dataclasses.replace(SMALL, mask_blur=0.0)
+    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0)
+    kept, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
+    dropped, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]],
+                               dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=40.0), 1.0, arm)
+    np.testing.assert_allclose(q, p)
+    np.testing.assert_array_equal(dropped[..., :3], kept[..., :3])
+    assert kept[..., 3].any() and not dropped[..., 3].any()  # a disc of >= 10 input px covers the 16-px window
+    for seed in range(10):
+        small = sample_window(np.random.default_rng(seed), img, kp[[3, 4]],
+                              dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=4.0), 1.0, arm)[0][..., 3]
+        x, y = np.round(p.mean(0)).astype(int)
+        assert not small[y, x] and small.any()  # erased at the tips' midpoint, not everywhere
+
+
 def test_train_refiner_lowers_its_loss():
     rec = DrawnRecording(n_frames=6, size=(96, 80))
     imgs = np.stack(rec.images)

@@ -133,6 +133,12 @@ class RefineTrainConfig:
     the refiner also finds the tips where the main network placed the window badly (merged or wrong tips)."""
     far_radius: float = 24.0
     """Radius of that disc, in main-input pixels."""
+    mask_drop: float = 0.0
+    """Share of windows whose arm mask is erased in a disc about the labelled tips' midpoint, as where the
+    main network gives the jaws to the other arm or to the background (most of the tips the refiner
+    misses; ``benchmarks/results/perception.md``), so that the refiner also finds them from the image."""
+    mask_drop_radius: float = 16.0
+    """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
     scale: float = 1.2
@@ -197,6 +203,11 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
         edge = rng.integers(3)  # 0 as is, 1 eroded, 2 dilated by one input pixel
         if edge:
             m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
+        if cfg.mask_drop > 0 and rng.random() < cfg.mask_drop:
+            zoom = cfg.refiner.zoom  # frame px -> input px under the pixel-centre rule
+            mid = (tips[ok].mean(0) - (zoom - 1) / 2) / zoom
+            r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
+            m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(mid)), int(round(r)), 0, -1)
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
     if cfg.mirror > 0 and rng.random() < cfg.mirror:
         win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
