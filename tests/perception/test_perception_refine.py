@@ -152,7 +152,8 @@ def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
     img, kp = rec.images[0], rec.kp_left[0]
     arm = _input_classes(rec)[0] == 1
     sharp = dataclasses.replace(SMALL, mask_blur=0.0)
-    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0)
+    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
+                            far_share=0.0, mask_drop=0.0)
     win, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, base_scale=1.0, arm_mask=arm)
     assert win.shape == (32, 32, 4)
     A = window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32)
@@ -175,7 +176,8 @@ def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
     rec = DrawnRecording(n_frames=1, size=(96, 80))
     img, kp = rec.images[0], rec.kp_left[0]
     arm = _input_classes(rec)[0] == 1
-    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0)
+    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
+                            far_share=0.0, mask_drop=0.0)
     plain, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
     mirrored, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, mirror=1.0), 1.0, arm)
     np.testing.assert_array_equal(mirrored, plain[:, ::-1])
@@ -205,7 +207,8 @@ def test_sample_window_can_erase_the_arm_mask_about_the_tips():
     img, kp = rec.images[0], rec.kp_left[0]
     arm = _input_classes(rec)[0] == 1
     sharp = dataclasses.replace(SMALL, mask_blur=0.0)
-    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0)
+    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
+                            far_share=0.0, mask_drop=0.0)
     kept, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
     dropped, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]],
                                dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=40.0), 1.0, arm)

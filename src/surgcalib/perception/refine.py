@@ -128,15 +128,18 @@ class RefineTrainConfig:
     centre_sigma: float = 4.0
     """Std of the window centre around the labelled tips' midpoint, in main-input pixels (the main
     network's tips are 1-2 px off there, and further when it merges them)."""
-    far_share: float = 0.0
+    far_share: float = 0.25
     """Share of windows whose centre is moreover moved uniformly within a disc of ``far_radius``, so that
-    the refiner also finds the tips where the main network placed the window badly (merged or wrong tips)."""
+    the refiner also finds the tips where the main network placed the window badly (merged or wrong
+    tips). Alone it did not help (tips PCK@5px 0.863 against 0.867); with ``mask_drop`` it is the default
+    (0.885; ``benchmarks/results/perception.md``)."""
     far_radius: float = 24.0
     """Radius of that disc, in main-input pixels."""
-    mask_drop: float = 0.0
+    mask_drop: float = 0.3
     """Share of windows whose arm mask is erased in a disc about the labelled tips' midpoint, as where the
     main network gives the jaws to the other arm or to the background (most of the tips the refiner
-    misses; ``benchmarks/results/perception.md``), so that the refiner also finds them from the image."""
+    missed), so that the refiner also finds them from the image (with ``far_share``: tips PCK@5px 0.885
+    against 0.867 without either; ``benchmarks/results/perception.md``)."""
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
     rotate_deg: float = 30.0
