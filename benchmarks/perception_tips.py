@@ -7,12 +7,14 @@ towards the other tip (a tip sits on its jaw's inner face), and the labelled tip
 refiner in the model file: its tips for several second-peak thresholds, without looking at the mirrored
 windows too, without the main network's far tip as a guide for a missed second tip, after a second pass (the window re-centred on its own tips)
 and, for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones
-(what the mask errors cost), and per band of labelled tip separation the share of tips within
-5 px and of arms whose two tips were put on one peak. Run it on a
+(what the mask errors cost), per band of labelled tip separation the share of tips within
+5 px and of arms whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px,
+beyond 10 px, null) how often the arm's predicted mask misses that tip or gives it to the other arm
+(``--quick``: only the detector's own variant and the one with the labelled masks). Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
 
-    python benchmarks/perception_tips.py MODEL.pt ROOT [--video 0]
+    python benchmarks/perception_tips.py MODEL.pt ROOT [--video 0] [--quick]
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ def main() -> None:
     ap.add_argument("root")
     ap.add_argument("--video", type=int, default=0)
     ap.add_argument("--threshold", type=float, default=0.3)
+    ap.add_argument("--quick", action="store_true",
+                    help="of the refiner's variants only the detector's own and the one with the labelled masks")
     args = ap.parse_args()
     torch.set_num_threads(1)
     mf = load_model(args.model)
@@ -124,13 +128,13 @@ def main() -> None:
         for k, i in enumerate(DETECTED_IDS):
             full_conf[:, i - 1] = conf[:, k]
         labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None
-        refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold)
+        refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick)
 
 
-def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold) -> None:
+def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, quick=False) -> None:
     """The tip refiner's tips (each window also seen mirrored, as the detector does): second-peak
     thresholds, without mirroring, a second pass, without the main network's far tip as a guide, with the labelled masks instead of the predicted ones (a refiner with the arm-mask input,
-    on a recording with masks), and errors by tip separation."""
+    on a recording with masks), errors by tip separation and by the predicted mask at the tip."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
     def run(second_peak, passes=1, guide=True, masks=arm_probs, mirror=True):
@@ -147,21 +151,51 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold) 
         return pred
 
     variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs, True),
+                ("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True),
                 ("refined, second_peak 0.3, not mirrored", 0.3, 1, True, arm_probs, False),
                 ("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs, True),
                 ("refined, second_peak 0.2", 0.2, 1, True, arm_probs, True),
                 ("refined, second_peak 0.1", 0.1, 1, True, arm_probs, True),
                 ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs, True)]
-    if mf.refiner.config.arm_mask and true_masks is not None:
-        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True))
+    if not (mf.refiner.config.arm_mask and true_masks is not None):
+        variants.pop(1)
+    if quick:
+        variants = variants[:2]
     for name, sp, passes, guide, masks, mirror in variants:
         pred = run(sp, passes, guide, masks, mirror)
         e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()
         e = e[~np.isnan(e)]
         print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "
               f"median {np.median(e):.2f} px")
-        if passes == 1 and sp == 0.3 and guide and mirror:
+        if passes == 1 and sp == 0.3 and guide and mirror and masks is arm_probs:
             by_separation("refined", pred, gt)
+            by_mask("refined", pred, gt, arm_probs, mf.config.input_size, raws[0].shape[1::-1])
+
+
+def by_mask(name: str, pred: np.ndarray, gt: np.ndarray, arm_probs: np.ndarray, input_size: tuple[int, int],
+            raw_size: tuple[int, int]) -> None:
+    """Per outcome of the labelled tips (within 5 px, 5-10 px, beyond 10 px, null) the share where the
+    arm's predicted mask is below 0.5 everywhere within 2 input px of the tip, and the share where the
+    other arm's mask is above 0.5 there (the main network gave the jaws to the other instrument)."""
+    pairs = np.array(TIP_IDS) - 1
+    e = keypoint_errors(pred, gt)
+    at = rescale_points(gt, raw_size, input_size)
+    w, h = input_size
+    rows = []
+    for f in range(len(gt)):
+        for a, ids in enumerate(pairs):
+            for i in ids:
+                if np.isnan(e[f, i]):
+                    continue
+                x, y = np.clip(np.round(at[f, i]).astype(int), 0, [w - 1, h - 1])
+                near = (slice(max(y - 2, 0), y + 3), slice(max(x - 2, 0), x + 3))
+                rows.append((e[f, i], arm_probs[f, a][near].max() < 0.5, arm_probs[f, 1 - a][near].max() > 0.5))
+    err, own_missing, other = (np.array(c) for c in zip(*rows))
+    for label, sel in (("within 5 px", err <= 5), ("5-10 px", (err > 5) & (err <= 10)),
+                       ("beyond 10 px", np.isfinite(err) & (err > 10)), ("null", np.isinf(err))):
+        if sel.any():
+            print(f"{name}, tips {label}: n {sel.sum()}, own mask missing at the tip {own_missing[sel].mean():.2f}, "
+                  f"other arm's mask there {other[sel].mean():.2f}")
 
 
 def by_separation(name: str, pred: np.ndarray, gt: np.ndarray) -> None:

@@ -210,7 +210,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
             zoom = cfg.refiner.zoom  # frame px -> input px under the pixel-centre rule
             mid = (tips[ok].mean(0) - (zoom - 1) / 2) / zoom
             r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
-            m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(mid)), int(round(r)), 0, -1)
+            m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(mid)), round(r), 0, -1)
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
     if cfg.mirror > 0 and rng.random() < cfg.mirror:
         win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
