@@ -147,10 +147,14 @@ def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
         refine_tips(PeakRefiner([strong], SMALL), img, main, base)
 
 
-def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
+def _one_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A drawn frame, its keypoints and PSM1's mask at the input size."""
     rec = DrawnRecording(n_frames=1, size=(96, 80))
-    img, kp = rec.images[0], rec.kp_left[0]
-    arm = _input_classes(rec)[0] == 1
+    return rec.images[0], rec.kp_left[0], _input_classes(rec)[0] == 1
+
+
+def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
+    img, kp, arm = _one_frame()
     sharp = dataclasses.replace(SMALL, mask_blur=0.0)
     cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
                             far_share=0.0, mask_drop=0.0)
@@ -173,9 +177,7 @@ def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
 
 
 def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
-    rec = DrawnRecording(n_frames=1, size=(96, 80))
-    img, kp = rec.images[0], rec.kp_left[0]
-    arm = _input_classes(rec)[0] == 1
+    img, kp, arm = _one_frame()
     cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
                             far_share=0.0, mask_drop=0.0)
     plain, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
@@ -187,9 +189,7 @@ def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
 
 
 def test_sample_window_moves_a_far_window_within_its_radius():
-    rec = DrawnRecording(n_frames=1, size=(96, 80))
-    img, kp = rec.images[0], rec.kp_left[0]
-    arm = _input_classes(rec)[0] == 1
+    img, kp, arm = _one_frame()
     cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
                             far_share=1.0, far_radius=3.0)
     centred = apply_affine(window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32), kp[[3, 4]])
@@ -203,9 +203,7 @@ def test_sample_window_moves_a_far_window_within_its_radius():
 
 
 def test_sample_window_can_erase_the_arm_mask_about_the_tips():
-    rec = DrawnRecording(n_frames=1, size=(96, 80))
-    img, kp = rec.images[0], rec.kp_left[0]
-    arm = _input_classes(rec)[0] == 1
+    img, kp, arm = _one_frame()
     sharp = dataclasses.replace(SMALL, mask_blur=0.0)
     cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
                             far_share=0.0, mask_drop=0.0)
@@ -214,7 +212,7 @@ def test_sample_window_can_erase_the_arm_mask_about_the_tips():
                                dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=40.0), 1.0, arm)
     np.testing.assert_allclose(q, p)
     np.testing.assert_array_equal(dropped[..., :3], kept[..., :3])
-    assert kept[..., 3].any() and not dropped[..., 3].any()  # a disc of >= 10 input px covers the 16-px window
+    assert kept[..., 3].any() and not dropped[..., 3].any()  # radius >= 10 input px: no arm left in the window
     for seed in range(10):
         small = sample_window(np.random.default_rng(seed), img, kp[[3, 4]],
                               dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=4.0), 1.0, arm)[0][..., 3]

@@ -179,8 +179,10 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
-    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge.
-    With probability ``cfg.mirror`` the window (mask included) and its tips are mirrored left-right.
+    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
+    with probability ``cfg.mask_drop`` erased in a disc about the tips. With probability ``cfg.far_share``
+    the window's centre is moved within ``cfg.far_radius``; with probability ``cfg.mirror`` the window
+    (mask included) and its tips are mirrored left-right.
 
     Returns (window uint8 ``[S, S, C]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
     is labelled.
