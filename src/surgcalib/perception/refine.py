@@ -139,7 +139,7 @@ class RefineTrainConfig:
     """Share of windows whose arm mask is erased in a disc about the labelled tips' midpoint, as where the
     main network gives the jaws to the other arm or to the background (most of the tips the refiner
     missed), so that the refiner also finds them from the image (with ``far_share``: tips PCK@5px 0.885
-    against 0.867 without either; ``benchmarks/results/perception.md``)."""
+    against 0.867 without either, 0.861 with 0.5; ``benchmarks/results/perception.md``)."""
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
     rotate_deg: float = 30.0
