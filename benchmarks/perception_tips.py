@@ -150,17 +150,15 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
                         pred[f, i] = uv[a, j]
         return pred
 
-    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs, True),
-                ("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True),
-                ("refined, second_peak 0.3, not mirrored", 0.3, 1, True, arm_probs, False),
-                ("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs, True),
-                ("refined, second_peak 0.2", 0.2, 1, True, arm_probs, True),
-                ("refined, second_peak 0.1", 0.1, 1, True, arm_probs, True),
-                ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs, True)]
-    if not (mf.refiner.config.arm_mask and true_masks is not None):
-        variants.pop(1)
-    if quick:
-        variants = variants[:2]
+    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs, True)]
+    if mf.refiner.config.arm_mask and true_masks is not None:
+        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True))
+    if not quick:
+        variants += [("refined, second_peak 0.3, not mirrored", 0.3, 1, True, arm_probs, False),
+                     ("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs, True),
+                     ("refined, second_peak 0.2", 0.2, 1, True, arm_probs, True),
+                     ("refined, second_peak 0.1", 0.1, 1, True, arm_probs, True),
+                     ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs, True)]
     for name, sp, passes, guide, masks, mirror in variants:
         pred = run(sp, passes, guide, masks, mirror)
         e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()

@@ -209,8 +209,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
         if edge:
             m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
         if cfg.mask_drop > 0 and rng.random() < cfg.mask_drop:
-            zoom = cfg.refiner.zoom  # frame px -> input px under the pixel-centre rule
-            mid = (tips[ok].mean(0) - (zoom - 1) / 2) / zoom
+            mid = rescale_points(tips[ok].mean(0), image.shape[1::-1], m.shape[::-1])  # frame px -> input px
             r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
             m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(mid)), round(r), 0, -1)
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
