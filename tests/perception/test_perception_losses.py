@@ -7,8 +7,9 @@ import torch
 
 from surgcalib.perception.decode import decode_keypoints, decode_masks
 from surgcalib.perception.layout import (DETECTED_IDS, N_CHANNELS, channel_peaks, classes_to_mask_values,
-                                         grid_to_image, image_to_grid, mask_values_to_classes, rescale_points)
-from surgcalib.perception.losses import build_targets, focal_loss, mask_loss
+                                         TIP_CHANNELS, grid_to_image, image_to_grid, mask_values_to_classes,
+                                         rescale_points)
+from surgcalib.perception.losses import build_targets, focal_loss, mask_loss, tip_pixel_weights
 
 
 def _peaks(rng, n=2, size=(64, 48)):
@@ -101,6 +102,27 @@ def test_mask_values_and_losses():
     assert float(ce0) == 0 and float(dice0) == 0
     assert decode_masks(perfect, (16, 16)).shape == (2, 16, 16)
 
+
+
+def test_tip_pixel_weights_and_the_weighted_cross_entropy():
+    peaks = torch.full((2, N_CHANNELS, 2, 2), float("nan"))
+    peaks[0, TIP_CHANNELS[0], 0] = torch.tensor([3.0, 2.0])
+    peaks[0, TIP_CHANNELS[1], 1] = torch.tensor([9.4, 6.0])
+    peaks[1, 0, 0] = torch.tensor([5.0, 5.0])  # not a tip: no weight
+    w = tip_pixel_weights(peaks, (12, 8), radius=1.5, weight=4.0)
+    ref = np.ones((2, 8, 12))
+    for y in range(8):
+        for x in range(12):
+            if min(np.hypot(x - 3.0, y - 2.0), np.hypot(x - 9.4, y - 6.0)) <= 1.5:
+                ref[0, y, x] = 4.0
+    np.testing.assert_allclose(w.numpy(), ref)
+    logits, classes = torch.randn(2, 3, 8, 12), torch.randint(0, 3, (2, 8, 12))
+    has = torch.tensor([True, False])
+    ce, dice = mask_loss(logits, classes, has, w)
+    per_pixel = torch.nn.functional.cross_entropy(logits[:1], classes[:1], reduction="none")
+    torch.testing.assert_close(ce, (per_pixel * w[:1]).mean())
+    torch.testing.assert_close(dice, mask_loss(logits, classes, has)[1])  # Dice is unweighted
+    torch.testing.assert_close(mask_loss(logits, classes, has, torch.ones_like(w))[0], mask_loss(logits, classes, has)[0])
 
 def _reference_targets(peaks: np.ndarray, grid, stride, sigma):
     """Cell-by-cell loops: what build_targets must compute (including the nearer-tip offset rule)."""

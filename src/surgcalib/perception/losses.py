@@ -6,7 +6,10 @@ keypoint (so a peak found one cell off still gets the right offset). A channel w
 tips) takes the max of its Gaussians, and each offset cell points to its nearer tip: the loss does not
 depend on which tip is labelled "left" (the labels swap on ~5% of SurgPose frames).
 
-Masks: cross-entropy + soft Dice on the instrument classes, skipped for samples without a mask.
+Masks: cross-entropy + soft Dice on the instrument classes, skipped for samples without a mask. The
+cross-entropy can weigh the pixels about the labelled jaw tips more (:func:`tip_pixel_weights`): the jaws
+are a small share of an arm's pixels, and where the two instruments cross it is there that a mask gives a
+jaw to the wrong arm.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from surgcalib.perception.layout import image_to_grid
+from surgcalib.perception.layout import TIP_CHANNELS, image_to_grid
 from surgcalib.perception.model import PerceptionOutput
 
 
@@ -95,13 +98,34 @@ def offset_loss(pred: torch.Tensor, t: Targets) -> torch.Tensor:
     return ((pred - t.offset).abs() * w).sum() / w.sum().clamp(min=1.0)
 
 
-def mask_loss(logits: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def tip_pixel_weights(peaks: torch.Tensor, size: tuple[int, int], radius: float, weight: float) -> torch.Tensor:
+    """Per-pixel weights ``[B, H, W]``: ``weight`` within ``radius`` input px of a labelled jaw tip of either
+    arm, 1 elsewhere.
+
+    Args:
+        peaks: ``[B, C, P, 2]`` keypoints in input pixels, NaN where missing (the tip channels are
+            ``layout.TIP_CHANNELS``).
+        size: the mask's (W, H).
+    """
+    w, h = size
+    tips = peaks[:, list(TIP_CHANNELS)].flatten(1, 2)  # [B, T, 2]
+    xs = torch.arange(w, dtype=peaks.dtype, device=peaks.device)
+    ys = torch.arange(h, dtype=peaks.dtype, device=peaks.device)
+    d2 = (xs.view(1, 1, 1, w) - tips[..., 0, None, None]) ** 2 + (ys.view(1, 1, h, 1) - tips[..., 1, None, None]) ** 2
+    near = (torch.nan_to_num(d2, nan=float("inf")) <= radius**2).any(1)  # [B, H, W]
+    return torch.where(near, torch.full_like(near, weight, dtype=peaks.dtype), torch.ones_like(near, dtype=peaks.dtype))
+
+
+def mask_loss(logits: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tensor,
+              weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Cross-entropy and soft Dice (instrument classes) over the samples that have a mask.
 
     Args:
         logits: ``[B, K, H, W]``.
         classes: ``[B, H, W]`` int64 class per pixel.
         has_mask: ``[B]`` bool.
+        weight: ``[B, H, W]`` per-pixel factors of the cross-entropy (default 1; the mean is over pixels,
+            so pixels of weight 1 count as without it).
 
     Returns:
         (ce, dice_loss), each 0 when no sample has a mask.
@@ -110,7 +134,10 @@ def mask_loss(logits: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tenso
         z = logits.sum() * 0.0
         return z, z
     lg, cl = logits[has_mask], classes[has_mask]
-    ce = F.cross_entropy(lg, cl)
+    if weight is None:
+        ce = F.cross_entropy(lg, cl)
+    else:
+        ce = (F.cross_entropy(lg, cl, reduction="none") * weight[has_mask]).mean()
     prob = lg.softmax(1)[:, 1:]
     onehot = F.one_hot(cl, lg.shape[1]).permute(0, 3, 1, 2)[:, 1:].to(prob.dtype)
     inter = (prob * onehot).sum((0, 2, 3))
@@ -130,7 +157,8 @@ class LossTerms(NamedTuple):
 
 
 def perception_loss(out: PerceptionOutput, peaks: torch.Tensor, classes: torch.Tensor, has_mask: torch.Tensor,
-                    stride: int, sigma: float, weights: tuple[float, float, float, float] = (1, 1, 1, 1)) -> LossTerms:
+                    stride: int, sigma: float, weights: tuple[float, float, float, float] = (1, 1, 1, 1),
+                    tip_weight: float = 1.0, tip_radius: float = 0.0) -> LossTerms:
     """All training losses of one batch.
 
     Args:
@@ -138,11 +166,16 @@ def perception_loss(out: PerceptionOutput, peaks: torch.Tensor, classes: torch.T
         peaks: ``[B, C, P, 2]`` keypoints in input pixels (NaN = missing).
         classes: ``[B, H, W]`` mask classes. has_mask: ``[B]`` bool.
         weights: (heatmap, offset, cross-entropy, dice).
+        tip_weight, tip_radius: the cross-entropy's weight of the pixels within ``tip_radius`` input px of
+            a labelled jaw tip (:func:`tip_pixel_weights`); 1 is none.
     """
     hg, wg = out.heatmap.shape[-2:]
     t = build_targets(peaks, (wg, hg), stride, sigma)
     lh = focal_loss(out.heatmap, t.heat, t.pos)
     lo = offset_loss(out.offset, t)
-    ce, dice = mask_loss(out.mask, classes, has_mask)
+    pixel_w = None
+    if tip_weight != 1.0 and tip_radius > 0:
+        pixel_w = tip_pixel_weights(peaks, (classes.shape[-1], classes.shape[-2]), tip_radius, tip_weight)
+    ce, dice = mask_loss(out.mask, classes, has_mask, pixel_w)
     total = weights[0] * lh + weights[1] * lo + weights[2] * ce + weights[3] * dice
     return LossTerms(total, lh, lo, ce, dice)

@@ -76,6 +76,10 @@ class PerceptionTrainConfig:
     """Std of the target Gaussians, in heatmap cells."""
     loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
+    mask_tip_weight: float = 1.0
+    """Cross-entropy weight of the mask pixels within ``mask_tip_radius`` of a labelled jaw tip (1: none)."""
+    mask_tip_radius: float = 6.0
+    """That radius, in input pixels."""
     frame_step: int = 1
     """Use every ``frame_step``-th frame of each training video (before the ``max_frames_per_video`` cap)."""
     max_frames_per_video: int | None = 150
@@ -266,7 +270,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
                 x, peaks, classes, has = _batch(frames, idx, rng, config)
                 outp = model(x)
                 terms = perception_loss(outp, peaks, classes, has, config.model.head_stride, config.heatmap_sigma,
-                                        config.loss_weights)
+                                        config.loss_weights, config.mask_tip_weight, config.mask_tip_radius)
                 opt.zero_grad(set_to_none=True)
                 terms.total.backward()
                 opt.step()
