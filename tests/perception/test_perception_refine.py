@@ -279,3 +279,10 @@ def test_train_refiner_resumes_exactly(tmp_path):
     with pytest.raises(ConfigError, match="another config or data"):
         train_refiner(imgs, tips, RefineTrainConfig(refiner=SMALL, epochs=3, lr=1e-4), 1.0,
                       checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)
+    ck = torch.load(tmp_path / "b.ckpt", weights_only=False)
+    del ck["config"]["mask_drop_tip"]  # a checkpoint from before the option existed resumes with its default
+    torch.save(ck, tmp_path / "b.ckpt")
+    train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)
+    with pytest.raises(ConfigError, match="another config or data"):
+        train_refiner(imgs, tips, dataclasses.replace(cfg, mask_drop_tip=0.5), 1.0, seed=2,
+                      checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)

@@ -75,6 +75,21 @@ def test_resume_continues_exactly(tmp_path):
         train_perception(fs, cfg, tmp_path / "none.pt", resume=True, progress=False)
 
 
+def test_resume_takes_a_checkpoint_from_before_an_option_existed(tmp_path):
+    fs = _frames(6, masks=False)
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), epochs=2, batch_size=3, threads=1, warmup_steps=2,
+                                tip_refiner=NO_REFINER)
+    train_perception(fs, cfg, tmp_path / "old.pt", stop_after=1, progress=False)
+    ck_path = tmp_path / "old.ckpt"
+    ck = torch.load(ck_path, weights_only=False)
+    del ck["config"]["mask_tip_weight"]  # as written before the option existed (it has its default here)
+    torch.save(ck, ck_path)
+    assert train_perception(fs, cfg, tmp_path / "old.pt", resume=True, progress=False).epochs_done == 2
+    with pytest.raises(ConfigError, match="another config"):  # the default is not what this run asks for
+        train_perception(fs, dataclasses.replace(cfg, mask_tip_weight=5.0), tmp_path / "old.pt", resume=True,
+                         progress=False)
+
+
 def test_config_from_file(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("epochs: 3\nmodel: {input_size: [160, 128]}\naugment: {hue_deg: 2}\nloss_weights: [1, 2, 1, 1]\n"

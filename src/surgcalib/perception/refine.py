@@ -312,8 +312,11 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
 
 
 def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
-    """The fields of a refiner training config that decide its result (all but where it runs)."""
-    return None if config is None else {k: v for k, v in config.items() if k != "parallel"}
+    """The fields of a refiner training config that decide its result (all but where it runs), with the
+    defaults of fields it lacks (a checkpoint from before an option existed)."""
+    if config is None:
+        return None
+    return {k: v for k, v in RefineTrainConfig.from_dict(config).to_dict().items() if k != "parallel"}
 
 
 @torch.no_grad()

@@ -333,9 +333,13 @@ def _refiner_process(frames: FrameSet, config: PerceptionTrainConfig, out: Path,
 
 def _main_stage(config: dict[str, Any] | None) -> dict[str, Any] | None:
     """The fields of a config dict that decide the main network's training (all but the tip refiner's,
-    which its own checkpoint checks, and the thread count): a finished main stage can be resumed to add
-    or retrain a refiner, and a run can go on with another number of threads."""
-    return None if config is None else {k: v for k, v in config.items() if k not in ("tip_refiner", "threads")}
+    which its own checkpoint checks, and the thread count), with the defaults of fields it lacks (a
+    checkpoint from before an option existed): a finished main stage can be resumed to add or retrain a
+    refiner, and a run can go on with another number of threads."""
+    if config is None:
+        return None
+    full = PerceptionTrainConfig.from_dict({k: v for k, v in config.items() if k != "tip_refiner"}).to_dict()
+    return {k: v for k, v in full.items() if k not in ("tip_refiner", "threads")}
 
 
 def _now() -> str:
