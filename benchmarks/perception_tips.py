@@ -1,16 +1,18 @@
 """Where the jaw-tip errors of a perception model come from (diagnostic, prints only).
 
 On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
-puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of tips and of the other
-points (a coordinate-mapping bug would show as a bias), the tip error along the pivot->tip direction and
-towards the other tip (a tip sits on its jaw's inner face), and the labelled tip separation. With a tip
-refiner in the model file: its tips for several second-peak thresholds, without looking at the mirrored
-windows too, without the main network's far tip as a guide for a missed second tip, after a second pass (the window re-centred on its own tips)
-and, for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones
-(what the mask errors cost), per band of labelled tip separation the share of tips within
-5 px and of arms whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px,
-beyond 10 px, null) how often the arm's predicted mask misses that tip or gives it to the other arm
-(``--quick``: only the detector's own variant and the one with the labelled masks). Run it on a
+puts both tips on one peak when the second is weak) and without the offset head, the mean signed error
+of tips and of the other points (a coordinate-mapping bug would show as a bias), the tip error along the
+pivot->tip direction and towards the other tip (a tip sits on its jaw's inner face), and the labelled tip
+separation. With a tip refiner in the model file, its tips: for several second-peak thresholds; without
+looking at the mirrored windows too; without the main network's far tip as a guide for a missed second
+tip, both with the detector's windows and with each window centred on the labelled tips (what the main
+network's placement of the windows costs); after a second pass (the window re-centred on its own tips);
+for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
+mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
+whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
+how often the arm's predicted mask misses that tip or gives it to the other arm. ``--quick`` runs only
+the detector's own variant, the one with the labelled masks and the two without the guide. Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
 
@@ -45,7 +47,8 @@ def main() -> None:
     ap.add_argument("--video", type=int, default=0)
     ap.add_argument("--threshold", type=float, default=0.3)
     ap.add_argument("--quick", action="store_true",
-                    help="of the refiner's variants only the detector's own and the one with the labelled masks")
+                    help="of the refiner's variants only the detector's own, the one with the labelled masks and the "
+                         "two without the guide")
     args = ap.parse_args()
     torch.set_num_threads(1)
     mf = load_model(args.model)
@@ -133,14 +136,22 @@ def main() -> None:
 
 def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, quick=False) -> None:
     """The tip refiner's tips (each window also seen mirrored, as the detector does): second-peak
-    thresholds, without mirroring, a second pass, without the main network's far tip as a guide, with the labelled masks instead of the predicted ones (a refiner with the arm-mask input,
-    on a recording with masks), errors by tip separation and by the predicted mask at the tip."""
+    thresholds, without mirroring, a second pass, without the main network's far tip as a guide (also with
+    the windows centred on the labelled tips), with the labelled masks instead of the predicted ones (a
+    refiner with the arm-mask input, on a recording with masks), errors by tip separation and by the
+    predicted mask at the tip."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
-    def run(second_peak, passes=1, guide=True, masks=arm_probs, mirror=True):
+    def run(second_peak, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
+            if labelled_centre:  # each arm's window on its labelled tips (the main network's where unlabelled)
+                uv = uv.copy()
+                for a, ids in enumerate(pairs):
+                    ok = np.isfinite(gt[f, ids]).all(1)
+                    if ok.any():
+                        uv[a] = gt[f, ids][ok].mean(0)
             for _ in range(passes):
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
                                           confidence=c if guide else None, second_peak=second_peak, mirror=mirror)
@@ -150,22 +161,23 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
                         pred[f, i] = uv[a, j]
         return pred
 
-    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs, True)]
+    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs, True, False)]
     if mf.refiner.config.arm_mask and true_masks is not None:
-        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True))
+        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True, False))
+    variants += [("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs, True, False),
+                 ("refined, windows on the labelled tips' midpoint, no guide", 0.3, 1, False, arm_probs, True, True)]
     if not quick:
-        variants += [("refined, second_peak 0.3, not mirrored", 0.3, 1, True, arm_probs, False),
-                     ("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs, True),
-                     ("refined, second_peak 0.2", 0.2, 1, True, arm_probs, True),
-                     ("refined, second_peak 0.1", 0.1, 1, True, arm_probs, True),
-                     ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs, True)]
-    for name, sp, passes, guide, masks, mirror in variants:
-        pred = run(sp, passes, guide, masks, mirror)
+        variants += [("refined, second_peak 0.3, not mirrored", 0.3, 1, True, arm_probs, False, False),
+                     ("refined, second_peak 0.2", 0.2, 1, True, arm_probs, True, False),
+                     ("refined, second_peak 0.1", 0.1, 1, True, arm_probs, True, False),
+                     ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs, True, False)]
+    for name, sp, passes, guide, masks, mirror, labelled_centre in variants:
+        pred = run(sp, passes, guide, masks, mirror, labelled_centre)
         e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()
         e = e[~np.isnan(e)]
         print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "
               f"median {np.median(e):.2f} px")
-        if passes == 1 and sp == 0.3 and guide and mirror and masks is arm_probs:
+        if passes == 1 and sp == 0.3 and guide and mirror and masks is arm_probs and not labelled_centre:
             by_separation("refined", pred, gt)
             by_mask("refined", pred, gt, arm_probs, mf.config.input_size, raws[0].shape[1::-1])
 
