@@ -220,27 +220,6 @@ def test_sample_window_can_erase_the_arm_mask_about_the_tips():
         assert not small[y, x] and small.any()  # erased at the tips' midpoint, not everywhere
 
 
-def test_sample_window_can_erase_the_arm_mask_about_one_tip():
-    img, kp, arm = _one_frame()
-    pts = kp[[0, 2]]  # two points inside the arm 6 input px apart (the drawn jaw's tips are closer, at its edge)
-    sharp = dataclasses.replace(SMALL, mask_blur=0.0)
-    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
-                            far_share=0.0, mask_drop=1.0, mask_drop_radius=2.5, mask_drop_tip=1.0)
-    erased = set()
-    for seed in range(12):
-        kept, p = sample_window(np.random.default_rng(seed), img, pts, dataclasses.replace(cfg, mask_drop=0.0), 1.0, arm)
-        win, q = sample_window(np.random.default_rng(seed), img, pts, cfg, 1.0, arm)
-        np.testing.assert_allclose(q, p)
-        np.testing.assert_array_equal(win[..., :3], kept[..., :3])
-        ys, xs = np.nonzero(win[..., 3] < kept[..., 3])
-        assert len(xs)
-        reach = [np.hypot(xs - u, ys - v).max() for u, v in p]  # the erased pixels' furthest distance from each point
-        k = int(np.argmin(reach))
-        assert reach[k] <= (2.5 + 1.0) * SMALL.zoom < reach[1 - k]  # one disc of <= 2.5 input px, about one point
-        erased.add(k)
-    assert erased == {0, 1}  # either point, at random
-
-
 def test_train_refiner_lowers_its_loss():
     rec = DrawnRecording(n_frames=6, size=(96, 80))
     imgs = np.stack(rec.images)
@@ -280,9 +259,9 @@ def test_train_refiner_resumes_exactly(tmp_path):
         train_refiner(imgs, tips, RefineTrainConfig(refiner=SMALL, epochs=3, lr=1e-4), 1.0,
                       checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)
     ck = torch.load(tmp_path / "b.ckpt", weights_only=False)
-    del ck["config"]["mask_drop_tip"]  # a checkpoint from before the option existed resumes with its default
+    del ck["config"]["far_radius"]  # as from before the option existed: it resumes with the option's default
     torch.save(ck, tmp_path / "b.ckpt")
     train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)
     with pytest.raises(ConfigError, match="another config or data"):
-        train_refiner(imgs, tips, dataclasses.replace(cfg, mask_drop_tip=0.5), 1.0, seed=2,
+        train_refiner(imgs, tips, dataclasses.replace(cfg, far_radius=12.0), 1.0, seed=2,
                       checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)

@@ -142,10 +142,6 @@ class RefineTrainConfig:
     against 0.867 without either, 0.861 with 0.5; ``benchmarks/results/perception.md``)."""
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
-    mask_drop_tip: float = 0.0
-    """Share of those discs centred on one labelled tip (drawn at random) instead of the tips' midpoint:
-    where the jaws are open and one of them lies over the other instrument, the main network often gives
-    that jaw alone to the other arm."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
     scale: float = 1.2
@@ -184,8 +180,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
     becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
-    with probability ``cfg.mask_drop`` erased in a disc about the tips (or about one of them, for a share
-    ``cfg.mask_drop_tip`` of those discs). With probability ``cfg.far_share``
+    with probability ``cfg.mask_drop`` erased in a disc about the tips. With probability ``cfg.far_share``
     the window's centre is moved within ``cfg.far_radius``; with probability ``cfg.mirror`` the window
     (mask included) and its tips are mirrored left-right.
 
@@ -214,9 +209,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
         if edge:
             m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
         if cfg.mask_drop > 0 and rng.random() < cfg.mask_drop:
-            one = cfg.mask_drop_tip > 0 and rng.random() < cfg.mask_drop_tip
-            at = tips[ok][rng.integers(ok.sum())] if one else tips[ok].mean(0)
-            mid = rescale_points(at, image.shape[1::-1], m.shape[::-1])  # frame px -> input px
+            mid = rescale_points(tips[ok].mean(0), image.shape[1::-1], m.shape[::-1])  # frame px -> input px
             r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
             m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(mid)), round(r), 0, -1)
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
