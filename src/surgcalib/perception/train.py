@@ -77,7 +77,9 @@ class PerceptionTrainConfig:
     loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
     mask_tip_weight: float = 1.0
-    """Cross-entropy weight of the mask pixels within ``mask_tip_radius`` of a labelled jaw tip (1: none)."""
+    """Cross-entropy weight of the mask pixels within ``mask_tip_radius`` of a labelled jaw tip (1: none;
+    10 gave better masks on both test sessions but tips PCK@5px 0.891 / 0.874 against 0.885 / 0.880,
+    ``benchmarks/results/perception.md``)."""
     mask_tip_radius: float = 6.0
     """That radius, in input pixels."""
     frame_step: int = 1
