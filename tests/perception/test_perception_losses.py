@@ -103,7 +103,6 @@ def test_mask_values_and_losses():
     assert decode_masks(perfect, (16, 16)).shape == (2, 16, 16)
 
 
-
 def test_tip_pixel_weights_and_the_weighted_cross_entropy():
     peaks = torch.full((2, N_CHANNELS, 2, 2), float("nan"))
     peaks[0, TIP_CHANNELS[0], 0] = torch.tensor([3.0, 2.0])
