@@ -142,7 +142,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     predicted mask at the tip."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
-    def run(second_peak, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
+    def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
@@ -161,23 +161,24 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
                         pred[f, i] = uv[a, j]
         return pred
 
-    variants = [("refined, second_peak 0.3", 0.3, 1, True, arm_probs, True, False)]
+    # (name, arguments of run); no arguments is what the detector does
+    variants = [("refined, second_peak 0.3", {})]
     if mf.refiner.config.arm_mask and true_masks is not None:
-        variants.append(("refined with the labelled masks, second_peak 0.3", 0.3, 1, True, true_masks, True, False))
-    variants += [("refined, second_peak 0.3, no guide", 0.3, 1, False, arm_probs, True, False),
-                 ("refined, windows on the labelled tips' midpoint, no guide", 0.3, 1, False, arm_probs, True, True)]
+        variants.append(("refined with the labelled masks, second_peak 0.3", {"masks": true_masks}))
+    variants += [("refined, second_peak 0.3, no guide", {"guide": False}),
+                 ("refined, windows on the labelled tips' midpoint, no guide", {"guide": False, "labelled_centre": True})]
     if not quick:
-        variants += [("refined, second_peak 0.3, not mirrored", 0.3, 1, True, arm_probs, False, False),
-                     ("refined, second_peak 0.2", 0.2, 1, True, arm_probs, True, False),
-                     ("refined, second_peak 0.1", 0.1, 1, True, arm_probs, True, False),
-                     ("refined twice, second_peak 0.3", 0.3, 2, True, arm_probs, True, False)]
-    for name, sp, passes, guide, masks, mirror, labelled_centre in variants:
-        pred = run(sp, passes, guide, masks, mirror, labelled_centre)
+        variants += [("refined, second_peak 0.3, not mirrored", {"mirror": False}),
+                     ("refined, second_peak 0.2", {"second_peak": 0.2}),
+                     ("refined, second_peak 0.1", {"second_peak": 0.1}),
+                     ("refined twice, second_peak 0.3", {"passes": 2})]
+    for name, kwargs in variants:
+        pred = run(**kwargs)
         e = keypoint_errors(pred, gt)[:, pairs.ravel()].ravel()
         e = e[~np.isnan(e)]
         print(f"{name}: tips PCK@3 {(e <= 3).mean():.3f} @5 {(e <= 5).mean():.3f} @10 {(e <= 10).mean():.3f} "
               f"median {np.median(e):.2f} px")
-        if passes == 1 and sp == 0.3 and guide and mirror and masks is arm_probs and not labelled_centre:
+        if not kwargs:
             by_separation("refined", pred, gt)
             by_mask("refined", pred, gt, arm_probs, mf.config.input_size, raws[0].shape[1::-1])
 
