@@ -20,7 +20,6 @@ from surgcalib.perception.refine import (
     crop,
     invert_affine,
     mask_window,
-    paste_behind,
     refine_tips,
     refiner_outputs,
     sample_window,
@@ -168,7 +167,7 @@ def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
         x, y = np.round(q).astype(int)
         assert win[y, x, :3].mean() > 100  # the drawn (light) PSM1 jaw is under each label
     assert sample_window(np.random.default_rng(0), img, np.full((2, 2), np.nan), cfg, 1.0, arm) is None
-    with pytest.raises(ConfigError, match="need the frames' masks"):
+    with pytest.raises(ConfigError, match="needs masks"):
         sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0)
     blurred = dataclasses.replace(cfg, refiner=SMALL)
     assert (sample_window(np.random.default_rng(0), img, kp[[3, 4]], blurred, 1.0, arm)[0][..., 3] > 0).sum() > \
@@ -221,52 +220,6 @@ def test_sample_window_can_erase_the_arm_mask_about_the_tips():
         assert not small[y, x] and small.any()  # erased at the tips' midpoint, not everywhere
 
 
-def test_paste_behind_puts_the_drawn_instrument_pixel_at_the_point_and_keeps_the_arm_in_front():
-    """A one-colour instrument square of another frame: its drawn pixel lands on ``at`` (any angle), it
-    replaces the window there, and nothing changes under the arm or where the frame has no instrument."""
-    win = np.full((32, 32, 3), 50, np.uint8)
-    arm = np.zeros((32, 32), np.uint8)
-    arm[:, :8] = 255  # the arm in front: the window's left quarter
-    other = np.zeros((80, 96, 3), np.uint8)
-    other[30:50, 40:60] = 200  # frame px; zoom 2 -> input px [15, 25) x [20, 30)
-    inst = np.zeros((40, 48), np.uint8)
-    inst[15:25, 20:30] = 1
-    for seed in range(5):
-        out = paste_behind(np.random.default_rng(seed), win, arm, other, inst, np.array([20.0, 16.0]), 1.0, 2.0)
-        assert out.dtype == np.uint8 and (out[16, 20] == 200).all()  # the square is 20 px: it covers `at`
-        assert (out[:, :8] == 50).all()  # behind the arm
-        assert (out == 200).all(-1).sum() > 200  # the 20x20-px square, less its blended edge and the arm
-        assert (out == 50).all(-1).sum() > 500  # the rest of the window keeps its pixels
-    np.testing.assert_array_equal(paste_behind(np.random.default_rng(0), win, arm, other, np.zeros_like(inst),
-                                               np.array([20.0, 16.0]), 1.0, 2.0), win)
-
-
-def test_sample_window_pastes_an_occluder_behind_the_arm_only_where_asked():
-    img, kp, arm = _one_frame()
-    sharp = dataclasses.replace(SMALL, mask_blur=0.0)
-    cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
-                            far_share=0.0, mask_drop=0.0)
-    other = np.full_like(img, 255)
-    occluder = (other, np.ones(arm.shape, bool))
-    plain, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
-    np.testing.assert_array_equal(sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm,
-                                                occluder)[0], plain)  # occlude 0: the occluder is unused
-    pasted, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, occlude=1.0),
-                              1.0, arm, occluder)
-    np.testing.assert_allclose(q, p)
-    A = window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32)
-    near = cv2.dilate(mask_window(arm, A, 2.0, 32), np.ones((5, 5), np.uint8))
-    assert pasted[..., 3].any() and not pasted[..., 3][near == 0].any()  # the mask channel is still the arm's
-    inside = mask_window(arm, A, SMALL.zoom, 32) == 255
-    np.testing.assert_array_equal(pasted[inside, :3], plain[inside, :3])  # the arm stays in front
-    out = ~inside  # the white "instrument" (the whole other frame) only brightens the rest, up to its frame edge
-    assert (pasted[out, :3] >= plain[out, :3]).all() and (pasted[out, :3] == 255).mean() > 0.25
-    rgb = dataclasses.replace(cfg, occlude=1.0, refiner=dataclasses.replace(sharp, arm_mask=False))
-    assert sample_window(np.random.default_rng(0), img, kp[[3, 4]], rgb, 1.0, arm, occluder)[0].shape == (32, 32, 3)
-    with pytest.raises(ConfigError, match="need the frames' masks"):
-        sample_window(np.random.default_rng(0), img, kp[[3, 4]], rgb, 1.0, None, occluder)
-
-
 def test_train_refiner_lowers_its_loss():
     rec = DrawnRecording(n_frames=6, size=(96, 80))
     imgs = np.stack(rec.images)
@@ -283,10 +236,6 @@ def test_train_refiner_lowers_its_loss():
         train_refiner(imgs, tips, cfg, 1.0, progress=False, masks=masks, has_mask=np.zeros(len(imgs), bool))
     with pytest.raises(ConfigError, match="arm-mask input"):
         train_refiner(imgs, tips, cfg, 1.0, progress=False)
-    rgb = dataclasses.replace(cfg, occlude=0.5, epochs=2, refiner=dataclasses.replace(SMALL, arm_mask=False))
-    with pytest.raises(ConfigError, match="occluding instruments"):
-        train_refiner(imgs, tips, rgb, 1.0, progress=False)
-    assert len(train_refiner(imgs, tips, rgb, 1.0, progress=False, masks=masks)[1]) == 2
 
 
 def test_train_refiner_resumes_exactly(tmp_path):

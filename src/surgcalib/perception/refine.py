@@ -142,10 +142,6 @@ class RefineTrainConfig:
     against 0.867 without either, 0.861 with 0.5; ``benchmarks/results/perception.md``)."""
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
-    occlude: float = 0.0
-    """Share of windows in which an instrument cut from another training frame (its labelled mask, any
-    arm, at a random angle) is pasted behind the arm, through the tips' midpoint: the jaws then lie over
-    other metal, as in most of the tips the refiner still misses, which the training frames seldom show."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
     scale: float = 1.2
@@ -179,17 +175,14 @@ class RefineTrainConfig:
 
 
 def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
-                  base_scale: float, arm_mask: np.ndarray | None = None,
-                  occluder: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+                  base_scale: float, arm_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
 
-    ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``
-    or an ``occluder``) becomes the fourth channel, eroded or dilated by a pixel at random like a
-    predicted mask's edge, and with probability ``cfg.mask_drop`` erased in a disc about the tips. With
-    probability ``cfg.far_share`` the window's centre is moved within ``cfg.far_radius``; with
-    probability ``cfg.occlude`` the instrument of ``occluder`` (another frame at this frame's size, and
-    its 0/1 instrument mask at the input size) is pasted behind the arm (:func:`paste_behind`); with
-    probability ``cfg.mirror`` the window (mask included) and its tips are mirrored left-right.
+    ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
+    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
+    with probability ``cfg.mask_drop`` erased in a disc about the tips. With probability ``cfg.far_share``
+    the window's centre is moved within ``cfg.far_radius``; with probability ``cfg.mirror`` the window
+    (mask included) and its tips are mirrored left-right.
 
     Returns (window uint8 ``[S, S, C]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
     is labelled.
@@ -207,13 +200,10 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     win = crop(image, A, S)
     p = apply_affine(A, tips)
     p[~((p > -0.5) & (p < S - 0.5)).all(1)] = np.nan
-    if (cfg.refiner.arm_mask or occluder is not None) and arm_mask is None:
-        raise ConfigError("the tip refiner's arm-mask input and its occluding instruments need the frames' masks")
-    if occluder is not None and cfg.occlude > 0 and rng.random() < cfg.occlude:
-        win = paste_behind(rng, win, mask_window(arm_mask, A, cfg.refiner.zoom, S), *occluder,
-                           apply_affine(A, tips[ok].mean(0)), s, cfg.refiner.zoom)
     win = photometric(rng, win, None, cfg.augment)
     if cfg.refiner.arm_mask:
+        if arm_mask is None:
+            raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): it needs masks")
         m = np.asarray(arm_mask, dtype=np.uint8)
         edge = rng.integers(3)  # 0 as is, 1 eroded, 2 dilated by one input pixel
         if edge:
@@ -226,31 +216,6 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     if cfg.mirror > 0 and rng.random() < cfg.mirror:
         win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
     return win, p.astype(np.float32)
-
-
-def paste_behind(rng: np.random.Generator, window: np.ndarray, arm_alpha: np.ndarray, image: np.ndarray,
-                 instruments: np.ndarray, at: np.ndarray, scale: float, zoom: float) -> np.ndarray:
-    """``window`` (``uint8 [S, S, 3]``) with an instrument of another frame pasted behind its arm.
-
-    A pixel of ``instruments`` (``[h, w]`` 0/1 at the main network's input size, ``zoom`` times smaller
-    than ``image``) is drawn and mapped onto window point ``at`` at ``scale`` window px per ``image`` px
-    and a uniform random angle; the instrument pixels there replace the window's, except under the arm
-    (``arm_alpha``, ``uint8 [S, S]`` 0-255, the arm's mask in the window), which stays in front. A frame
-    without instruments leaves the window as it is.
-    """
-    ys, xs = np.nonzero(instruments)
-    if not len(xs):
-        return window
-    k = rng.integers(len(xs))
-    src = rescale_points(np.array([xs[k], ys[k]], np.float64), instruments.shape[::-1], image.shape[1::-1])
-    S = window.shape[0]
-    A = window_affine(src, scale, rng.uniform(0, 2 * np.pi), S)
-    A[:, 2] += np.asarray(at, np.float64) - (S - 1) / 2.0
-    # edge pixels repeated beyond the frame: where the instrument leaves the other frame it ends, without a seam
-    other = cv2.warpAffine(image, A, (S, S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-    alpha = mask_window(instruments.astype(np.uint8), A, zoom, S).astype(np.float32)[..., None] / 255.0
-    alpha *= 1.0 - arm_alpha.astype(np.float32)[..., None] / 255.0
-    return np.clip(window * (1.0 - alpha) + other * alpha + 0.5, 0, 255).astype(np.uint8)
 
 
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
@@ -278,13 +243,10 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    need_masks = cfg.refiner.arm_mask or cfg.occlude > 0
-    if need_masks and masks is None:
-        raise ConfigError("the tip refiner's arm-mask input (tip_refiner.refiner.arm_mask) and its occluding "
-                          "instruments (tip_refiner.occlude) need the frames' masks: train it with them, or turn "
-                          "both off")
-    use = np.asarray(has_mask, bool) if (need_masks and has_mask is not None) else np.ones(len(images), bool)
-    with_mask = np.flatnonzero(use)
+    if cfg.refiner.arm_mask and masks is None:
+        raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): train it with "
+                          "the frames' masks, or set arm_mask: false")
+    use = np.asarray(has_mask, bool) if (cfg.refiner.arm_mask and has_mask is not None) else np.ones(len(images), bool)
     pairs = [(i, a) for i in np.flatnonzero(use) for a in range(tips.shape[1])
              if np.isfinite(tips[i, a]).all(-1).any()]
     if not pairs:
@@ -316,12 +278,8 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
             wins, pts = [], []
             for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
                 i, a = pairs[k]
-                m = (masks[i] == a + 1) if need_masks else None
-                occluder = None
-                if cfg.occlude > 0:
-                    j = with_mask[rng.integers(len(with_mask))]
-                    occluder = (images[j], masks[j] > 0)
-                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m, occluder)
+                m = (masks[i] == a + 1) if cfg.refiner.arm_mask else None
+                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m)
                 wins.append(w)
                 pts.append(p)
             x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
