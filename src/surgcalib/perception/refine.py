@@ -114,8 +114,8 @@ class RefineTrainConfig:
     """Colour, highlight, blur and noise strengths, in window pixels (the geometric fields are unused:
     the window's own centre, rotation and scale below replace them)."""
     epochs: int = 20
-    """Passes over the labelled (frame, arm) pairs; 0 trains no refiner (20 with the arm mask, alongside the
-    main network: tips PCK@5px 0.858 and 54 min for the whole training; ``benchmarks/results/perception.md``)."""
+    """Passes over the labelled (frame, arm) pairs; 0 trains no refiner (20, alongside the main network: the
+    longer stage, 48 min for the whole training; 25 was within noise; ``benchmarks/results/perception.md``)."""
     batch_size: int = 16
     """Windows per optimiser step."""
     lr: float = 5e-3
