@@ -147,7 +147,6 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
             if labelled_centre:  # each arm's window on its labelled tips (the main network's where unlabelled)
-                uv = uv.copy()
                 for a, ids in enumerate(pairs):
                     ok = np.isfinite(gt[f, ids]).all(1)
                     if ok.any():
