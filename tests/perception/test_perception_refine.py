@@ -122,6 +122,19 @@ def test_refine_tips_maps_window_peaks_back_to_the_frame():
                                atol=1e-6)
 
 
+def test_refine_tips_centres_a_window_on_a_given_jaw_centre():
+    """A finite centre replaces the tips' midpoint as the window's centre; NaN keeps the midpoint."""
+    net = PeakRefiner([(20, 9), (5, 27)], SMALL)
+    img = np.zeros((70, 90, 3), np.uint8)
+    tips = np.array([[[30.0, 20.0], [30.0, 20.0]], [[60.0, 50.0], [64.0, 46.0]]])
+    centres = np.array([[36.0, 25.0], [np.nan, np.nan]])
+    uv, _ = refine_tips(net, img, tips, 1.5, arm_masks=np.zeros((2, 35, 45)), centres=centres)
+    for a, c in enumerate((centres[0], tips[1].mean(0))):
+        A = window_affine(c, 1.5, 0.0, 32)
+        np.testing.assert_allclose(uv[a], apply_affine(invert_affine(A), np.array([[20.0, 9.0], [5.0, 27.0]])),
+                                   atol=1e-5)
+
+
 def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
     """One strong refiner peak at the window centre: a weak local maximum near the main network's far tip
     becomes the second tip; without one, that tip itself; not for close or unconfident main tips."""

@@ -4,7 +4,8 @@ The main network finds the tips on a stride-2 grid of a 320x256 view of the fram
 few pixels wide and its apex is blurred into the tissue. :class:`TipRefiner` looks again, per arm, at
 a ``crop_size`` x ``crop_size`` window sampled at ``zoom`` times the main network's resolution (for a
 640x512 SurgPose frame and the default 320x256 input: the raw pixels), centred on the midpoint of the
-main network's two tips, and predicts that arm's two tips there (one two-peak heatmap on a stride-1
+main network's two tips (or on the main network's jaw centre, where it predicts one:
+``ModelConfig.tip_centre``), and predicts that arm's two tips there (one two-peak heatmap on a stride-1
 grid plus sub-pixel offsets, the same targets and losses as the main network). With
 ``TipRefinerConfig.arm_mask`` the window has a fourth channel, the arm's mask (the main network's mask
 probability for that arm at detection, the labelled mask in training), which tells it which instrument's
@@ -315,9 +316,10 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 @torch.no_grad()
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                second_peak: float = 0.3, mirror: bool = False,
+                second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
                 device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
+    """Look for each arm's tips again in a window centred on the midpoint of its first estimates (or on
+    the given jaw centre).
 
     Args:
         net: the refiner (eval mode).
@@ -331,13 +333,19 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             ``GUIDE_MIN_SEPARATION`` apart gets its second tip near the main network's far tip.
         second_peak: as in :func:`~surgcalib.perception.decode.decode_keypoints`.
         mirror: also look at each window mirrored left-right and average (:func:`refiner_outputs`).
+        centres: ``[A, 2]`` per arm the window's centre (frame px; the main network's jaw centre), NaN or
+            None: the midpoint of ``tips``.
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
         (a second tip taken from the main network last).
     """
     S = net.config.crop_size
-    As = [window_affine(t.mean(0), base_scale, 0.0, S) for t in tips]
+    mid = np.asarray(tips, dtype=np.float64).mean(1)
+    if centres is not None:
+        c = np.asarray(centres, dtype=np.float64)
+        mid = np.where(np.isfinite(c).all(1, keepdims=True), c, mid)
+    As = [window_affine(m, base_scale, 0.0, S) for m in mid]
     wins = np.stack([crop(image, A, S) for A in As])
     if net.config.arm_mask:
         if arm_masks is None:
@@ -396,7 +404,7 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                      second_peak: float = 0.3, mirror: bool = False,
+                      second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
                       device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
@@ -406,6 +414,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         tips: ``[A, 2, 2]`` per arm the two tips, in ``image``'s pixels.
         input_size: the main network's input (W, H).
         arm_masks, confidence, second_peak, mirror: as in :func:`refine_tips` (masks at ``input_size``).
+        centres: ``[A, 2]`` window centres in ``image``'s pixels (NaN: the tips' midpoint), as in :func:`refine_tips`.
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -413,7 +422,10 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     size = frame_size(net.config, input_size)
     h, w = image.shape[:2]
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    if centres is not None:
+        centres = rescale_points(np.asarray(centres, dtype=np.float64), (w, h), size)
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
-                           confidence=confidence, second_peak=second_peak, mirror=mirror, device=device)
+                           confidence=confidence, second_peak=second_peak, mirror=mirror, centres=centres,
+                           device=device)
     return rescale_points(uv, size, (w, h)), conf
