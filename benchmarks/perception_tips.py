@@ -8,13 +8,14 @@ separation. With a tip refiner in the model file, its tips: for several second-p
 looking at the mirrored windows too; without the main network's far tip as a guide for a missed second
 tip, both with the detector's windows and with each window centred on the labelled tips (what the main
 network's placement of the windows costs); for a model with a jaw-centre head, with the windows on
-the main network's tips' midpoint instead; after a second pass (the window re-centred on its own tips);
+the main network's tips' midpoint instead and without a second tip mirrored through the centre; after
+a second pass (the window re-centred on its own tips);
 for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
 whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
 how often the arm's predicted mask misses that tip or gives it to the other arm. ``--quick`` runs only
-the detector's own variant, the one with the labelled masks, the two without the guide and the one
-without the jaw-centre head. Run it on a
+the detector's own variant, the one with the labelled masks, the two without the guides and the two
+without the jaw-centre head's window centre and guide. Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
 
@@ -154,7 +155,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
     def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False,
-            centre_head=True):
+            centre_head=True, centre_guide=True):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
@@ -167,7 +168,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
             for p in range(passes):  # a second pass re-centres each window on its own tips
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
                                           confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
-                                          centres=at if p == 0 else None)
+                                          centres=at if p == 0 else None, centre_guide=centre_guide and guide)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:
@@ -181,7 +182,8 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     variants += [("refined, second_peak 0.3, no guide", {"guide": False}),
                  ("refined, windows on the labelled tips' midpoint, no guide", {"guide": False, "labelled_centre": True})]
     if centres is not None:
-        variants.append(("refined, windows on the main tips' midpoint (not the jaw-centre head)", {"centre_head": False}))
+        variants += [("refined, windows on the main tips' midpoint (not the jaw-centre head)", {"centre_head": False}),
+                     ("refined, no second tip mirrored through the jaw centre", {"centre_guide": False})]
     if not quick:
         variants += [("refined, second_peak 0.3, not mirrored", {"mirror": False}),
                      ("refined, second_peak 0.2", {"second_peak": 0.2}),

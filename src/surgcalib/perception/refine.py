@@ -17,7 +17,8 @@ handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector'
 
 Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
-tip, or that tip itself when the refiner has none there (:func:`refine_tips`).
+tip, or that tip itself when the refiner has none there; failing that, with a jaw centre well away from
+the one tip, the same near that tip's mirror image through the centre (:func:`refine_tips`).
 
 Windows are affine maps of the frame (``cv2.warpAffine``): ``crop = A @ [u, v, 1]`` in pixel-centre
 coordinates. Training draws the centre around the labelled tips' midpoint with the main network's
@@ -317,7 +318,7 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                 second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
-                device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                centre_guide: bool = True, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates (or on
     the given jaw centre).
 
@@ -335,6 +336,10 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         mirror: also look at each window mirrored left-right and average (:func:`refiner_outputs`).
         centres: ``[A, 2]`` per arm the window's centre (frame px; the main network's jaw centre), NaN or
             None: the midpoint of ``tips``.
+        centre_guide: where the refiner sees one tip, the main network's far tip gives no second one (see
+            ``confidence``) and the arm has a centre at least ``GUIDE_MIN_SEPARATION / 2`` from that tip,
+            the second tip is the refiner's strongest local maximum near the tip's mirror image through the
+            centre, or that mirror image itself; it keeps the first tip's confidence.
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
@@ -359,22 +364,41 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     conf = kp.confidence.cpu().numpy().astype(np.float64)
     back = [invert_affine(A) for A in As]
     out = np.stack([apply_affine(B, uv[a]) for a, B in enumerate(back)])
-    if confidence is not None:
+    has_centre = np.zeros(len(As), bool) if centres is None else np.isfinite(np.asarray(centres)).all(1)
+    if confidence is not None or (centre_guide and has_centre.any()):
         prob = heat[:, 0].sigmoid()
         peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
         prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
         for a, A in enumerate(As):
-            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
-                continue
-            main = apply_affine(A, np.asarray(tips[a], dtype=np.float64))
-            far = int(np.argmax(np.linalg.norm(main - uv[a, 0], axis=1)))
-            if np.linalg.norm(main[0] - main[1]) < GUIDE_MIN_SEPARATION \
-                    or np.linalg.norm(main[far] - uv[a, 0]) < GUIDE_MIN_SEPARATION:
-                continue
-            near = _local_max_near(prob[a], peaks[a], off[a], main[far])
-            out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
-            conf[a, 1] = confidence[a][far]
+            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9:
+                continue  # the refiner found both tips
+            guess = _main_far_tip(A, tips[a], uv[a, 0], None if confidence is None else confidence[a], second_peak)
+            if guess is not None:
+                far, where = guess
+                near = _local_max_near(prob[a], peaks[a], off[a], where)
+                out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
+                conf[a, 1] = confidence[a][far]
+            elif centre_guide and has_centre[a]:
+                mirror_tip = 2 * apply_affine(A, np.asarray(centres[a], dtype=np.float64)) - uv[a, 0]
+                if np.linalg.norm(mirror_tip - uv[a, 0]) >= GUIDE_MIN_SEPARATION:
+                    near = _local_max_near(prob[a], peaks[a], off[a], mirror_tip)
+                    out[a, 1] = apply_affine(back[a], mirror_tip if near is None else near)
     return out, conf
+
+
+def _main_far_tip(A: np.ndarray, tips: np.ndarray, found: np.ndarray, confidence: np.ndarray | None,
+                  second_peak: float) -> tuple[int, np.ndarray] | None:
+    """Where the main network saw a second tip that the refiner, which found one tip at ``found`` (window
+    px), did not: (index of the main network's far tip, its window px), or None when the main network's
+    two tips ``[2, 2]`` (frame px, under window map ``A``) are not both confident, are close together or
+    its far tip is close to ``found``."""
+    if confidence is None or not (np.asarray(confidence) >= second_peak).all():
+        return None
+    main = apply_affine(A, np.asarray(tips, dtype=np.float64))
+    far = int(np.argmax(np.linalg.norm(main - found, axis=1)))
+    if min(np.linalg.norm(main[0] - main[1]), np.linalg.norm(main[far] - found)) < GUIDE_MIN_SEPARATION:
+        return None
+    return far, main[far]
 
 
 def refiner_outputs(net: TipRefiner, windows: torch.Tensor, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
@@ -405,7 +429,7 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                       second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
-                      device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                      centre_guide: bool = True, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
 
@@ -415,6 +439,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         input_size: the main network's input (W, H).
         arm_masks, confidence, second_peak, mirror: as in :func:`refine_tips` (masks at ``input_size``).
         centres: ``[A, 2]`` window centres in ``image``'s pixels (NaN: the tips' midpoint), as in :func:`refine_tips`.
+        centre_guide: as in :func:`refine_tips`.
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -427,5 +452,5 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
                            confidence=confidence, second_peak=second_peak, mirror=mirror, centres=centres,
-                           device=device)
+                           centre_guide=centre_guide, device=device)
     return rescale_points(uv, size, (w, h)), conf
