@@ -140,7 +140,7 @@ def main() -> None:
         centres = None
         if mf.config.tip_centre:  # the jaw-centre head's window centres, as the detector takes them
             c = decode_keypoints(H[:, N_CHANNELS:], O[:, N_CHANNELS:], mf.config.head_stride, channels=CENTRE_CHANNELS)
-            centres = rescale_points(c.uv.numpy().astype(np.float64), (w, h), raw)
+            centres = rescale_points(c.uv.numpy().astype(np.float64), mf.config.input_size, raw)
             centres[c.confidence.numpy() < REFINE_MIN_CONFIDENCE] = np.nan
         refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick, centres)
 
@@ -155,7 +155,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
     def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False,
-            centre_head=True, centre_guide=True):
+            centre_head=True, centre_guide=True, shift=0):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
@@ -168,7 +168,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
             for p in range(passes):  # a second pass re-centres each window on its own tips
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
                                           confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
-                                          centres=at if p == 0 else None, centre_guide=centre_guide and guide)
+                                          centres=at if p == 0 else None, centre_guide=centre_guide and guide, shift=shift)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:
@@ -184,6 +184,10 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     if centres is not None:
         variants += [("refined, windows on the main tips' midpoint (not the jaw-centre head)", {"centre_head": False}),
                      ("refined, no second tip mirrored through the jaw centre", {"centre_guide": False})]
+    variants += [(f"refined, also windows moved by {d} px", {"shift": d}) for d in (8, 16)]
+    if centres is not None:
+        variants += [(f"refined, windows on the main tips' midpoint, also moved by {d} px", {"shift": d, "centre_head": False})
+                     for d in (8, 16)]
     if not quick:
         variants += [("refined, second_peak 0.3, not mirrored", {"mirror": False}),
                      ("refined, second_peak 0.2", {"second_peak": 0.2}),

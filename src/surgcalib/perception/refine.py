@@ -318,7 +318,8 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                 second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
-                centre_guide: bool = True, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                centre_guide: bool = True, shift: int = 0,
+                device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates (or on
     the given jaw centre).
 
@@ -340,6 +341,10 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             ``confidence``) and the arm has a centre at least ``GUIDE_MIN_SEPARATION / 2`` from that tip,
             the second tip is the refiner's strongest local maximum near the tip's mirror image through the
             centre, or that mirror image itself; it keeps the first tip's confidence.
+        shift: with ``shift`` > 0 the refiner also looks at four windows moved diagonally by ``shift`` window
+            px, and each window pixel takes the mean probability and offset of the windows that cover it
+            (:func:`_merge_moved`; five times the cost), so that no tip is found only because it is near a
+            window's centre.
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
@@ -351,14 +356,19 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         c = np.asarray(centres, dtype=np.float64)
         mid = np.where(np.isfinite(c).all(1, keepdims=True), c, mid)
     As = [window_affine(m, base_scale, 0.0, S) for m in mid]
-    wins = np.stack([crop(image, A, S) for A in As])
+    moves = [(0, 0)] + [(sx * shift, sy * shift) for sx in (-1, 1) for sy in (-1, 1)] if shift > 0 else [(0, 0)]
+    Ak = [A - np.array([[0.0, 0.0, dx], [0.0, 0.0, dy]]) for A in As for dx, dy in moves]  # arm-major
+    wins = np.stack([crop(image, A, S) for A in Ak])
     if net.config.arm_mask:
         if arm_masks is None:
             raise ConfigError("this tip refiner takes the arm's mask as an input: pass arm_masks")
-        masks = np.stack([mask_window(m, A, net.config.zoom, S, net.config.mask_blur) for m, A in zip(arm_masks, As)])
+        masks = np.stack([mask_window(arm_masks[k // len(moves)], A, net.config.zoom, S, net.config.mask_blur)
+                          for k, A in enumerate(Ak)])
         wins = np.concatenate([wins, masks[..., None]], -1)
     x = torch.from_numpy(wins).to(device)
     heat, off = refiner_outputs(net, x.permute(0, 3, 1, 2).float().div_(255.0), mirror)
+    if len(moves) > 1:
+        heat, off = _merge_moved(heat, off, moves)
     kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
     uv = kp.uv.cpu().numpy().astype(np.float64)
     conf = kp.confidence.cpu().numpy().astype(np.float64)
@@ -384,6 +394,26 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
                     near = _local_max_near(prob[a], peaks[a], off[a], mirror_tip)
                     out[a, 1] = apply_affine(back[a], mirror_tip if near is None else near)
     return out, conf
+
+
+def _merge_moved(heat: torch.Tensor, off: torch.Tensor, moves: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per arm the mean over its ``len(moves)`` windows (``heat [A * M, 1, S, S]`` logits, ``off [A * M, 1, 2, S,
+    S]``, arm-major; window ``k`` moved by ``moves[k]`` = (dx, dy) window px, so that its pixel ``p`` is
+    the first window's ``p + move``) of the probabilities and offsets at each pixel of the first window,
+    over the windows that cover it; returned as logits and offsets of the first window's shape."""
+    m, S = len(moves), heat.shape[-1]
+    prob = heat.sigmoid().view(-1, m, S, S)
+    off = off.view(-1, m, 2, S, S)
+    p_sum, o_sum = torch.zeros_like(prob[:, 0]), torch.zeros_like(off[:, 0])
+    n = torch.zeros(S, S, dtype=prob.dtype, device=prob.device)
+    for k, (dx, dy) in enumerate(moves):
+        dst = (slice(max(dy, 0), S + min(dy, 0)), slice(max(dx, 0), S + min(dx, 0)))  # first-window pixels
+        src = (slice(max(-dy, 0), S + min(-dy, 0)), slice(max(-dx, 0), S + min(-dx, 0)))  # window k's pixels
+        p_sum[(slice(None),) + dst] += prob[(slice(None), k) + src]
+        o_sum[(slice(None), slice(None)) + dst] += off[(slice(None), k, slice(None)) + src]
+        n[dst] += 1
+    p = (p_sum / n).clamp(1e-6, 1 - 1e-6)
+    return torch.logit(p)[:, None], (o_sum / n)[:, None]
 
 
 def _main_far_tip(A: np.ndarray, tips: np.ndarray, found: np.ndarray, confidence: np.ndarray | None,
@@ -429,7 +459,8 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                       second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
-                      centre_guide: bool = True, device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                      centre_guide: bool = True, shift: int = 0,
+                      device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
 
@@ -439,7 +470,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         input_size: the main network's input (W, H).
         arm_masks, confidence, second_peak, mirror: as in :func:`refine_tips` (masks at ``input_size``).
         centres: ``[A, 2]`` window centres in ``image``'s pixels (NaN: the tips' midpoint), as in :func:`refine_tips`.
-        centre_guide: as in :func:`refine_tips`.
+        centre_guide, shift: as in :func:`refine_tips`.
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -452,5 +483,5 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
                            confidence=confidence, second_peak=second_peak, mirror=mirror, centres=centres,
-                           centre_guide=centre_guide, device=device)
+                           centre_guide=centre_guide, shift=shift, device=device)
     return rescale_points(uv, size, (w, h)), conf
