@@ -41,10 +41,9 @@ TIPS = (4, 5, 11, 12)
 
 
 def evaluate(model_path: Path, root: Path, videos: list[int], threshold: float, threads: int,
-             refine: bool = True, mirror_tips: bool = True, centre_windows: bool = True) -> dict:
+             refine: bool = True, mirror_tips: bool = True) -> dict:
     """Detect on every frame of ``videos`` (raw size) and score against labels and masks."""
-    det = Detector(load_model(model_path), threads=threads, refine=refine, mirror_tips=mirror_tips,
-                   centre_windows=centre_windows)
+    det = Detector(load_model(model_path), threads=threads, refine=refine, mirror_tips=mirror_tips)
     preds, gts = [], []
     iou = MaskIoU()
     n_frames, t_det = 0, 0.0
@@ -81,7 +80,7 @@ def _tips_row(name: str, t: dict) -> str:
             f"{t['pck'][10.0]:.3f} | {t['mean_px']:.2f} | |")
 
 
-def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None, ev_mid=None) -> str:
+def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None) -> str:
     rep = ev["ids"]
     refiner = info.get("tip_refiner_history")
     L = ["# Perception benchmark (built-in network on the digital twin)", "",
@@ -126,8 +125,6 @@ def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None, ev_mid=None) -> s
     if ev_main is not None:
         L.append(_tips_row("tips, refiner without the mirrored windows", ev_plain["tips"]))
         L.append(_tips_row("tips, main network alone (no refiner)", ev_main["tips"]))
-    if ev_mid is not None:
-        L.append(_tips_row("tips, refiner windows on the main tips' midpoint, not the jaw-centre head", ev_mid["tips"]))
     L += ["", "## Masks", "", "| arm | IoU (pooled over frames) |", "|---|---|",
           f"| PSM1 | {ious[1]:.3f} |", f"| PSM3 | {ious[3]:.3f} |", ""]
     if info.get("history"):
@@ -186,24 +183,20 @@ def main() -> None:
     info = mf.train_info
     cfg = PerceptionTrainConfig.from_dict(info["config"])
     ev = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads)
-    ev_main = ev_plain = ev_mid = None
+    ev_main = ev_plain = None
     if mf.refiner is not None:
         ev_main = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads,
                            refine=False)
         ev_plain = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads,
                             mirror_tips=False)
-        if mf.config.tip_centre:
-            ev_mid = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads,
-                              centre_windows=False)
     args.results.parent.mkdir(parents=True, exist_ok=True)
-    md = _md(args, cfg, info, ev, cmd, ev_main, ev_plain, ev_mid)
+    md = _md(args, cfg, info, ev, cmd, ev_main, ev_plain)
     atomic_write_text(args.results, md)
     rep = ev["ids"]
     js = {"command": cmd, "train_wall_time_s": info.get("train_wall_time_s"), "epochs_done": info.get("epochs_done"),
           "config": info["config"], "frames_per_s": ev["frames_per_s"], "mask_iou": {str(k): v for k, v in ev["iou"].items()},
           "tips": ev["tips"], "tips_main_network": ev_main["tips"] if ev_main else None,
           "tips_not_mirrored": ev_plain["tips"] if ev_plain else None,
-          "tips_windows_on_tips_midpoint": ev_mid["tips"] if ev_mid else None,
           "frames_per_s_not_mirrored": ev_plain["frames_per_s"] if ev_plain else None,
           "frames_per_s_main_network": ev_main["frames_per_s"] if ev_main else None,
           "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],

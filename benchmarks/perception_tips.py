@@ -7,15 +7,12 @@ pivot->tip direction and towards the other tip (a tip sits on its jaw's inner fa
 separation. With a tip refiner in the model file, its tips: for several second-peak thresholds; without
 looking at the mirrored windows too; without the main network's far tip as a guide for a missed second
 tip, both with the detector's windows and with each window centred on the labelled tips (what the main
-network's placement of the windows costs); for a model with a jaw-centre head, with the windows on
-the main network's tips' midpoint instead and without a second tip mirrored through the centre; after
-a second pass (the window re-centred on its own tips);
+network's placement of the windows costs); after a second pass (the window re-centred on its own tips);
 for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
 whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
 how often the arm's predicted mask misses that tip or gives it to the other arm. ``--quick`` runs only
-the detector's own variant, the one with the labelled masks, the two without the guides and the two
-without the jaw-centre head's window centre and guide. Run it on a
+the detector's own variant, the one with the labelled masks and the two without the guide. Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
 
@@ -32,11 +29,8 @@ import torch
 
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import arm_probabilities, decode_keypoints
-from surgcalib.perception.detect import REFINE_MIN_CONFIDENCE
 from surgcalib.perception.layout import (
-    CENTRE_CHANNELS,
     DETECTED_IDS,
-    N_CHANNELS,
     TIP_IDS,
     mask_values_to_classes,
     rescale_points,
@@ -137,25 +131,18 @@ def main() -> None:
         for k, i in enumerate(DETECTED_IDS):
             full_conf[:, i - 1] = conf[:, k]
         labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None
-        centres = None
-        if mf.config.tip_centre:  # the jaw-centre head's window centres, as the detector takes them
-            c = decode_keypoints(H[:, N_CHANNELS:], O[:, N_CHANNELS:], mf.config.head_stride, channels=CENTRE_CHANNELS)
-            centres = rescale_points(c.uv.numpy().astype(np.float64), mf.config.input_size, raw)
-            centres[c.confidence.numpy() < REFINE_MIN_CONFIDENCE] = np.nan
-        refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick, centres)
+        refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick)
 
 
-def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, quick=False, centres=None) -> None:
+def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, quick=False) -> None:
     """The tip refiner's tips (each window also seen mirrored, as the detector does): second-peak
     thresholds, without mirroring, a second pass, without the main network's far tip as a guide (also with
     the windows centred on the labelled tips), with the labelled masks instead of the predicted ones (a
     refiner with the arm-mask input, on a recording with masks), errors by tip separation and by the
-    predicted mask at the tip. ``centres`` ``[N, A, 2]`` (frame px, NaN: none) are the jaw-centre head's
-    window centres, for a model that has one (also run without them)."""
+    predicted mask at the tip."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
-    def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False,
-            centre_head=True, centre_guide=True, shift=0):
+    def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
@@ -164,11 +151,9 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
                     ok = np.isfinite(gt[f, ids]).all(1)
                     if ok.any():
                         uv[a] = gt[f, ids][ok].mean(0)
-            at = centres[f] if (centres is not None and centre_head and not labelled_centre) else None
-            for p in range(passes):  # a second pass re-centres each window on its own tips
+            for _ in range(passes):
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
-                                          confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
-                                          centres=at if p == 0 else None, centre_guide=centre_guide and guide, shift=shift)
+                                          confidence=c if guide else None, second_peak=second_peak, mirror=mirror)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:
@@ -181,13 +166,6 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
         variants.append(("refined with the labelled masks, second_peak 0.3", {"masks": true_masks}))
     variants += [("refined, second_peak 0.3, no guide", {"guide": False}),
                  ("refined, windows on the labelled tips' midpoint, no guide", {"guide": False, "labelled_centre": True})]
-    if centres is not None:
-        variants += [("refined, windows on the main tips' midpoint (not the jaw-centre head)", {"centre_head": False}),
-                     ("refined, no second tip mirrored through the jaw centre", {"centre_guide": False})]
-    variants += [(f"refined, also windows moved by {d} px", {"shift": d}) for d in (8, 16)]
-    if centres is not None:
-        variants += [(f"refined, windows on the main tips' midpoint, also moved by {d} px", {"shift": d, "centre_head": False})
-                     for d in (8, 16)]
     if not quick:
         variants += [("refined, second_peak 0.3, not mirrored", {"mirror": False}),
                      ("refined, second_peak 0.2", {"second_peak": 0.2}),

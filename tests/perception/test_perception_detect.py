@@ -19,9 +19,9 @@ from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
 from surgcalib.perception.refine import apply_affine, invert_affine, window_affine
 
 
-def _constant_model(heat_bias: list[float], mask_class: int = 1, tip_centre: bool = False) -> ModelFile:
+def _constant_model(heat_bias: list[float], mask_class: int = 1) -> ModelFile:
     """A model whose heads ignore the image: constant heatmaps, zero offsets, one mask class."""
-    cfg = ModelConfig(**TINY, tip_centre=tip_centre)
+    cfg = ModelConfig(**TINY)
     net = PerceptionNet(cfg).eval()
     with torch.no_grad():
         for head in (net.heat_head, net.offset_head, net.mask_head):
@@ -100,38 +100,6 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
     np.testing.assert_array_equal(conf[k[2:]], conf0[k[2:]])
     others = [j for j in range(len(DETECTED_IDS)) if j not in k]
     np.testing.assert_array_equal(uv[others], uv0[others])
-
-
-def test_the_refiner_window_sits_on_the_jaw_centre_head():
-    """With a jaw-centre head, an arm whose centre is confident gets its window there (the head's one
-    peak, from a bump in its bias map); one whose centre is not (PSM3) keeps the tips' midpoint, and so
-    does every arm with ``centre_windows=False``."""
-    bias = [0.0] * 8 + [0.0, -9.0]
-    bias[3], bias[7] = 2.0, 2.0
-    main = _constant_model(bias, tip_centre=True)
-    with torch.no_grad():  # PSM1's centre channel peaks at grid cell (x 5, y 9) = input px (10.5, 18.5)
-        main.model.heat_head.bias[8] = -9.0
-    img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
-
-    def fake_heads(x):
-        out = PerceptionNet.forward(main.model, x)
-        out.heatmap[:, 8, 9, 5] = 3.0
-        return out
-
-    main.model.forward = fake_heads
-    ref = PeakRefiner([(20, 9), (5, 27)]).eval()
-    k = [DETECTED_IDS.index(i) for i in (4, 5, 11, 12)]
-    (uv0, _, _), = Detector(main, refine=False).predict([img])
-    (uv, _, _), = Detector(ModelFile(main.model, main.config, refiner=ref), mirror_tips=False).predict([img])
-    (uv_mid, _, _), = Detector(ModelFile(main.model, main.config, refiner=ref), mirror_tips=False,
-                               centre_windows=False).predict([img])
-    back = np.array([[20.0, 9.0], [5.0, 27.0]])
-    centre = np.array([10.5, 18.5]) * 2 + 0.5  # input px -> frame px at zoom 2 (pixel-centre rule)
-    np.testing.assert_allclose(uv[k[:2]], apply_affine(invert_affine(window_affine(centre, 1.0, 0.0, 32)), back),
-                               atol=1e-4)
-    for got, a in ((uv[k[2:]], 1), (uv_mid[k[:2]], 0), (uv_mid[k[2:]], 1)):
-        A = window_affine(uv0[k[2 * a:2 * a + 2]].mean(0), 1.0, 0.0, 32)
-        np.testing.assert_allclose(got, apply_affine(invert_affine(A), back), atol=1e-4)
 
 
 def test_the_tip_refiner_sees_each_arms_own_mask():

@@ -6,11 +6,10 @@ import numpy as np
 import torch
 
 from surgcalib.perception.decode import decode_keypoints, decode_masks
-from surgcalib.perception.layout import (DETECTED_IDS, N_CHANNELS, channel_peaks, centre_peaks,
-                                         classes_to_mask_values, TIP_CHANNELS, grid_to_image, image_to_grid,
-                                         mask_values_to_classes, rescale_points)
-from surgcalib.perception.losses import build_targets, focal_loss, mask_loss, perception_loss, tip_pixel_weights
-from surgcalib.perception.model import PerceptionOutput
+from surgcalib.perception.layout import (DETECTED_IDS, N_CHANNELS, channel_peaks, classes_to_mask_values,
+                                         TIP_CHANNELS, grid_to_image, image_to_grid, mask_values_to_classes,
+                                         rescale_points)
+from surgcalib.perception.losses import build_targets, focal_loss, mask_loss, tip_pixel_weights
 
 
 def _peaks(rng, n=2, size=(64, 48)):
@@ -162,35 +161,3 @@ def test_targets_match_a_cell_by_cell_reference():
     np.testing.assert_array_equal(t.pos.numpy(), pos)
     np.testing.assert_allclose(t.offset.numpy(), off, atol=1e-5)
     np.testing.assert_array_equal(t.offset_weight.numpy(), wgt)
-
-
-def test_jaw_centre_targets_and_the_arms_with_one_tip():
-    """The centre channel's target is the midpoint of the arm's two tips; an arm with both tips missing
-    trains the channel as absent, one with a single labelled tip does not train it at all."""
-    rng = np.random.default_rng(4)
-    peaks, _ = _peaks(rng, n=3)
-    peaks[1, TIP_CHANNELS[0], 1] = float("nan")  # PSM1 of sample 1: one tip
-    peaks[2, TIP_CHANNELS[1]] = float("nan")  # PSM3 of sample 2: no tip
-    centres, known = centre_peaks(peaks)
-    torch.testing.assert_close(centres[0, 1, 0], peaks[0, TIP_CHANNELS[1]].mean(0))
-    assert torch.isnan(centres[:, :, 1]).all() and torch.isnan(centres[1, 0, 0]).all()
-    assert torch.isnan(centres[2, 1, 0]).all()
-    assert known.tolist() == [[True, True], [False, True], [True, True]]
-
-    # the loss of a heatmap without centre channels, plus the centre channels' own focal loss with the
-    # one-tip arm left out
-    hg, wg = 24, 32
-    heat = torch.randn(3, N_CHANNELS + 2, hg, wg)
-    off = torch.randn(3, N_CHANNELS + 2, 2, hg, wg)
-    classes = torch.zeros(3, 48, 64, dtype=torch.long)
-    has = torch.zeros(3, dtype=torch.bool)
-    with_c = perception_loss(PerceptionOutput(torch.zeros(3, 3, 48, 64), heat, off), peaks, classes, has, 2, 1.5)
-    t = build_targets(torch.cat([peaks, centres], 1), (wg, hg), 2, 1.5)
-    w = torch.cat([torch.ones(3, N_CHANNELS), known.float()], 1)
-    lp = -(1 - heat.sigmoid()) ** 2 * torch.nn.functional.logsigmoid(heat) * t.pos
-    ln = -heat.sigmoid() ** 2 * torch.nn.functional.logsigmoid(-heat) * (1 - t.heat) ** 4 * ~t.pos
-    want = ((lp + ln) * w[..., None, None]).sum() / (t.pos * w[..., None, None]).sum()
-    torch.testing.assert_close(with_c.heat, want)
-    # all-ones channel weights are the unweighted loss
-    torch.testing.assert_close(focal_loss(heat, t.heat, t.pos, weight=torch.ones(3, N_CHANNELS + 2)),
-                               focal_loss(heat, t.heat, t.pos))

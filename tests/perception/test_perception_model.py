@@ -28,23 +28,6 @@ def test_forward_shapes_and_backward(tiny_config):
     assert sum(float(g.abs().sum()) for g in grads) > 0
 
 
-def test_jaw_centre_head_and_files_from_before_it(tmp_path, tiny_config):
-    """``tip_centre`` adds one heatmap/offset channel per arm after the keypoint channels; a model file
-    whose config predates the option loads without the head."""
-    cfg = dataclasses.replace(tiny_config, tip_centre=True)
-    out = PerceptionNet(cfg)(torch.rand(1, 3, 64, 64))
-    assert out.heatmap.shape[1] == out.offset.shape[1] == N_CHANNELS + 2 == cfg.n_heatmaps
-    save_model(tmp_path / "c.pt", PerceptionNet(cfg))
-    assert load_model(tmp_path / "c.pt").config.tip_centre
-    path = tmp_path / "old.pt"
-    save_model(path, PerceptionNet(tiny_config))
-    blob = torch.load(path, weights_only=True)
-    del blob["config"]["tip_centre"]
-    torch.save(blob, path)
-    mf = load_model(path)
-    assert not mf.config.tip_centre and mf.model(torch.rand(1, 3, 64, 64)).heatmap.shape[1] == N_CHANNELS
-
-
 def test_stride4_and_non_square_input():
     cfg = ModelConfig(input_size=(96, 64), widths=(8, 8, 8, 8, 8), blocks=(0, 0, 0, 0, 1), decoder_width=8,
                       head_stride=4)

@@ -122,46 +122,6 @@ def test_refine_tips_maps_window_peaks_back_to_the_frame():
                                atol=1e-6)
 
 
-def test_refine_tips_centres_a_window_on_a_given_jaw_centre():
-    """A finite centre replaces the tips' midpoint as the window's centre; NaN keeps the midpoint."""
-    net = PeakRefiner([(20, 9), (5, 27)], SMALL)
-    img = np.zeros((70, 90, 3), np.uint8)
-    tips = np.array([[[30.0, 20.0], [30.0, 20.0]], [[60.0, 50.0], [64.0, 46.0]]])
-    centres = np.array([[36.0, 25.0], [np.nan, np.nan]])
-    uv, _ = refine_tips(net, img, tips, 1.5, arm_masks=np.zeros((2, 35, 45)), centres=centres)
-    for a, c in enumerate((centres[0], tips[1].mean(0))):
-        A = window_affine(c, 1.5, 0.0, 32)
-        np.testing.assert_allclose(uv[a], apply_affine(invert_affine(A), np.array([[20.0, 9.0], [5.0, 27.0]])),
-                                   atol=1e-5)
-
-
-def test_refine_tips_mirrors_a_lone_tip_through_the_jaw_centre():
-    """The refiner sees one tip and the main network gives no second one (its tips merged): a local
-    maximum near the tip's mirror image through the jaw centre becomes the second tip, or that image
-    itself; not with ``centre_guide=False`` or a centre close to the tip."""
-    img = np.zeros((70, 90, 3), np.uint8)
-    masks = np.zeros((1, 35, 45))
-    main = np.array([[[30.0, 20.0], [30.0, 20.0]]])
-    centre = np.array([[38.0, 20.0]])  # the window's centre, window px (15.5, 15.5)
-    A = window_affine(centre[0], 1.0, 0.0, 32)
-    back = lambda q: apply_affine(invert_affine(A), np.array([q], float))[0]  # noqa: E731
-    strong, weak = (8, 16), (22, 18)  # the mirror image of (8, 16) is (23, 15), 3.2 px from the weak peak
-    conf = np.array([[0.8, 0.8]])
-    kw = dict(arm_masks=masks, confidence=conf, centres=centre)
-    uv, c = refine_tips(PeakRefiner([strong, weak], SMALL, logits=(3.0, -2.0)), img, main, 1.0, **kw)
-    np.testing.assert_allclose(uv[0], [back(strong), back(weak)], atol=1e-6)
-    np.testing.assert_allclose(c[0], [torch.sigmoid(torch.tensor(3.0))] * 2, atol=1e-6)
-    uv, _ = refine_tips(PeakRefiner([strong], SMALL, logits=(3.0,)), img, main, 1.0, **kw)
-    np.testing.assert_allclose(uv[0], [back(strong), back((23.0, 15.0))], atol=1e-6)
-    uv, _ = refine_tips(PeakRefiner([strong], SMALL, logits=(3.0,)), img, main, 1.0, **kw, centre_guide=False)
-    np.testing.assert_allclose(uv[0], [back(strong)] * 2, atol=1e-6)
-    near = np.array([[30.0, 20.0]])  # the window's centre 4.5 px from the tip: its image would be 9.1 px away
-    A2 = window_affine(near[0], 1.0, 0.0, 32)
-    uv, _ = refine_tips(PeakRefiner([(11, 16)], SMALL, logits=(3.0,)), img, main, 1.0,
-                        arm_masks=masks, confidence=conf, centres=near)
-    np.testing.assert_allclose(uv[0], [apply_affine(invert_affine(A2), np.array((11.0, 16.0)))] * 2, atol=1e-6)
-
-
 def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
     """One strong refiner peak at the window centre: a weak local maximum near the main network's far tip
     becomes the second tip; without one, that tip itself; not for close or unconfident main tips."""

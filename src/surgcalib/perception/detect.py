@@ -10,8 +10,7 @@ Output folder (``DIR``)::
 ``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
 
 With a tip refiner in the model file (:mod:`~surgcalib.perception.refine`), each arm's two tips are
-looked for again in a window around the main network's (centred on the main network's jaw centre where
-the model predicts one), at the refiner's zoom, and those replace them.
+looked for again in a window around the main network's, at the refiner's zoom, and those replace them.
 
 The two tips of an arm come from one two-peak heatmap, so which is "left" (id 4/11) and which "right"
 (5/12) is not known from one frame; the detector keeps the order that moves the tips least from the
@@ -42,9 +41,7 @@ from surgcalib.perception.io import (
     write_mask,
 )
 from surgcalib.perception.layout import (
-    CENTRE_CHANNELS,
     DETECTED_IDS,
-    N_CHANNELS,
     TIP_IDS,
     classes_to_mask_values,
     rescale_points,
@@ -78,19 +75,15 @@ class Detector:
         refine: use the model file's tip refiner, where it has one.
         mirror_tips: the refiner also looks at each window mirrored left-right and averages the two
             (:func:`~surgcalib.perception.refine.refiner_outputs`; twice its cost).
-        centre_windows: centre each arm's refiner window on the main network's jaw centre, where the
-            model predicts one (``ModelConfig.tip_centre``) with confidence at least
-            ``REFINE_MIN_CONFIDENCE``; otherwise (and with False) on the midpoint of its two tips.
     """
 
     def __init__(self, model_file: ModelFile, threads: int | None = None, device: str | torch.device = "cpu",
-                 refine: bool = True, mirror_tips: bool = True, centre_windows: bool = True):
+                 refine: bool = True, mirror_tips: bool = True):
         self.model = model_file.model.to(device).eval()
         self.config = model_file.config
         self.device = torch.device(device)
         self.refiner = model_file.refiner.to(device).eval() if (refine and model_file.refiner is not None) else None
         self.mirror_tips = bool(mirror_tips)
-        self.centre_windows = bool(centre_windows) and self.config.tip_centre
         if threads:
             torch.set_num_threads(int(threads))
 
@@ -110,34 +103,26 @@ class Detector:
                       (w_in, h_in) else im for im in images])
         xt = torch.from_numpy(x).to(self.device).permute(0, 3, 1, 2).float().div_(255.0)
         out = self.model(xt)
-        kp = decode_keypoints(out.heatmap[:, :N_CHANNELS], out.offset[:, :N_CHANNELS], self.config.head_stride)
+        kp = decode_keypoints(out.heatmap, out.offset, self.config.head_stride)
         uv = rescale_points(kp.uv.cpu().numpy().astype(np.float64), (w_in, h_in), (w, h))
         conf = kp.confidence.cpu().numpy()
         if self.refiner is not None:
             arm_prob = arm_probabilities(out.mask).cpu().numpy() if self.refiner.config.arm_mask else None
-            centres = np.full((len(images), len(TIP_IDS), 2), np.nan)
-            if self.centre_windows:
-                c = decode_keypoints(out.heatmap[:, N_CHANNELS:], out.offset[:, N_CHANNELS:], self.config.head_stride,
-                                     channels=CENTRE_CHANNELS)
-                seen = c.confidence.cpu().numpy() >= REFINE_MIN_CONFIDENCE
-                centres[seen] = rescale_points(c.uv.cpu().numpy().astype(np.float64), (w_in, h_in), (w, h))[seen]
             for i, im in enumerate(images):
-                self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i], centres[i])
+                self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i])
         classes = decode_masks(out.mask, (w, h)).cpu().numpy()
         return [(uv[i], conf[i], classes_to_mask_values(classes[i])) for i in range(len(images))]
 
-    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None,
-                centres: np.ndarray) -> None:
+    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None) -> None:
         """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's
-        (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it;
-        ``centres [A, 2]``: per arm its window's centre in frame px, NaN for the tips' midpoint)."""
+        (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it)."""
         arms = np.flatnonzero(conf[_TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
         if len(arms):
             slots = _TIP_SLOTS[arms]
             uv[slots], conf[slots] = refine_frame_tips(
                 self.refiner, image, uv[slots], self.config.input_size,
                 arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
-                mirror=self.mirror_tips, centres=centres[arms], device=self.device)
+                mirror=self.mirror_tips, device=self.device)
 
     def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept
@@ -229,8 +214,7 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     report = {"model": model_path, "recording": str(recording.folder), "video": int(recording.video),
               "image_size": list(recording.size), "threshold": threshold, "n_frames": len(idx),
               "frames_per_s": fps, "threads": torch.get_num_threads(), "tip_refiner": detector.refiner is not None,
-              "mirror_tips": detector.refiner is not None and detector.mirror_tips,
-              "centre_windows": detector.refiner is not None and detector.centre_windows, "null_fraction": null_fraction,
+              "mirror_tips": detector.refiner is not None and detector.mirror_tips, "null_fraction": null_fraction,
               "keypoints": kp_path.name, "confidence": conf_path.name,
               "masks": "masks_left" if write_masks else None}
     atomic_write_json(out_dir / "detect.json", report, end="", indent=2)

@@ -15,7 +15,6 @@ over an image has its cell ``j`` centred at image coordinate ``s * (j + 0.5) - 0
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 ARMS: tuple[str, ...] = ("PSM1", "PSM3")
 #: mask class index -> value written in masks_left/ PNGs (the arm number)
@@ -29,9 +28,6 @@ KEYPOINT_CHANNELS: tuple[tuple[int, ...], ...] = (
 TIP_CHANNELS: tuple[int, ...] = (3, 7)
 #: each arm's two tip ids, in the order of :data:`ARMS`
 TIP_IDS: tuple[tuple[int, int], ...] = ((4, 5), (11, 12))
-#: the optional jaw-centre channels (one single-peak channel per arm, after the keypoint channels; the
-#: midpoint of the arm's two tips has no SurgPose id, hence 0), for ``decode_keypoints(channels=...)``
-CENTRE_CHANNELS: tuple[tuple[int, ...], ...] = tuple((0,) for _ in ARMS)
 #: every id the network predicts, in order
 DETECTED_IDS: tuple[int, ...] = tuple(i for ids in KEYPOINT_CHANNELS for i in ids)
 N_CLASSES = len(MASK_VALUES)
@@ -53,24 +49,6 @@ def channel_peaks(kp: np.ndarray) -> np.ndarray:
         for p, i in enumerate(ids):
             out[..., c, p, :] = kp[..., i - 1, :]
     return out
-
-
-def centre_peaks(peaks):
-    """Each arm's jaw centre (the midpoint of its two tips) from keypoints grouped by channel.
-
-    Args:
-        peaks: ``[B, N_CHANNELS, MAX_PEAKS, 2]`` tensor (:func:`channel_peaks`, NaN = missing).
-
-    Returns:
-        (``[B, A, MAX_PEAKS, 2]`` one peak per arm, NaN in the second and where a tip is missing;
-        ``[B, A]`` bool: whether the centre is known, i.e. both tips are labelled or neither is (an arm
-        with one labelled tip has a centre somewhere unknown, which must not be trained as absent).
-    """
-    tips = peaks[:, list(TIP_CHANNELS)]  # [B, A, 2, 2]
-    out = torch.full_like(tips, float("nan"))
-    out[:, :, 0] = tips.mean(2)
-    n = torch.isfinite(tips).all(-1).sum(-1)  # labelled tips per arm
-    return out, n != 1
 
 
 def mask_values_to_classes(mask: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from surgcalib.perception.layout import TIP_CHANNELS, centre_peaks, image_to_grid
+from surgcalib.perception.layout import TIP_CHANNELS, image_to_grid
 from surgcalib.perception.model import PerceptionOutput
 
 
@@ -77,12 +77,11 @@ def build_targets(peaks: torch.Tensor, grid: tuple[int, int], stride: int, sigma
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, alpha: float = 2.0,
-               beta: float = 4.0, weight: torch.Tensor | None = None) -> torch.Tensor:
+               beta: float = 4.0) -> torch.Tensor:
     """Penalty-reduced pixel-wise focal loss, normalised by the number of keypoints.
 
     Args:
         logits, target, pos: ``[B, C, Hg, Wg]``.
-        weight: ``[B, C]`` factor per sample and channel (0: not trained), default 1.
     """
     logp = F.logsigmoid(logits)
     log1mp = F.logsigmoid(-logits)
@@ -90,10 +89,7 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, al
     pos_f = pos.to(logits.dtype)
     l_pos = -((1 - prob) ** alpha) * logp * pos_f
     l_neg = -(prob**alpha) * log1mp * (1 - target) ** beta * (1 - pos_f)
-    if weight is None:
-        return (l_pos.sum() + l_neg.sum()) / pos_f.sum().clamp(min=1.0)
-    w = weight[:, :, None, None].to(logits.dtype)
-    return ((l_pos + l_neg) * w).sum() / (pos_f * w).sum().clamp(min=1.0)
+    return (l_pos.sum() + l_neg.sum()) / pos_f.sum().clamp(min=1.0)
 
 
 def offset_loss(pred: torch.Tensor, t: Targets) -> torch.Tensor:
@@ -167,22 +163,15 @@ def perception_loss(out: PerceptionOutput, peaks: torch.Tensor, classes: torch.T
 
     Args:
         out: network outputs.
-        peaks: ``[B, C, P, 2]`` keypoints in input pixels (NaN = missing), one channel per keypoint
-            channel; where ``out`` has jaw-centre channels too, their targets are the tips' midpoints
-            (:func:`~surgcalib.perception.layout.centre_peaks`), not trained for an arm with one tip.
+        peaks: ``[B, C, P, 2]`` keypoints in input pixels (NaN = missing).
         classes: ``[B, H, W]`` mask classes. has_mask: ``[B]`` bool.
         weights: (heatmap, offset, cross-entropy, dice).
         tip_weight, tip_radius: the cross-entropy's weight of the pixels within ``tip_radius`` input px of
             a labelled jaw tip (:func:`tip_pixel_weights`); 1 is none.
     """
     hg, wg = out.heatmap.shape[-2:]
-    channel_w = None
-    if out.heatmap.shape[1] > peaks.shape[1]:  # the jaw-centre channels follow the keypoint channels
-        centres, known = centre_peaks(peaks)
-        channel_w = torch.cat([torch.ones(peaks.shape[:2], dtype=torch.bool), known], 1)
-        peaks = torch.cat([peaks, centres], 1)
     t = build_targets(peaks, (wg, hg), stride, sigma)
-    lh = focal_loss(out.heatmap, t.heat, t.pos, weight=channel_w)
+    lh = focal_loss(out.heatmap, t.heat, t.pos)
     lo = offset_loss(out.offset, t)
     pixel_w = None
     if tip_weight != 1.0 and tip_radius > 0:

@@ -5,8 +5,7 @@ ReLU) in pure PyTorch. From an RGB image ``[B, 3, H, W]`` (``H, W`` = :attr:`Mod
 it predicts, on a grid of stride :attr:`ModelConfig.head_stride`:
 
 - ``mask``: per-class instrument logits (background / PSM1 / PSM3), upsampled to the input size;
-- ``heatmap``: keypoint logits, one channel per entry of :data:`~surgcalib.perception.layout.KEYPOINT_CHANNELS`,
-  then, with :attr:`ModelConfig.tip_centre`, one per arm for its jaw centre (the midpoint of its two tips);
+- ``heatmap``: keypoint logits, one channel per entry of :data:`~surgcalib.perception.layout.KEYPOINT_CHANNELS`;
 - ``offset``: per-channel sub-cell offsets ``(dx, dy)`` in grid cells, trained on the 3x3 cells around
   each keypoint so that a peak found one cell off still lands on the point.
 
@@ -37,7 +36,7 @@ from torch import nn
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
 from surgcalib.perception.blocks import ResSep, SepConv, UpBlock, bn_act
-from surgcalib.perception.layout import ARMS, N_CHANNELS, N_CLASSES
+from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 FORMAT = "surgcalib-perception"
@@ -58,15 +57,6 @@ class ModelConfig:
     """Channels of the decoder output that feeds the heads."""
     head_stride: int = 2
     """Stride of the heatmap/offset grid w.r.t. the input (2 or 4)."""
-    tip_centre: bool = False
-    """Also predict each arm's jaw centre (the midpoint of its two tips; one heatmap channel per arm after
-    the keypoint channels), where the detector centres the tip refiner's window. Unlike the midpoint of
-    the two decoded tips, it does not collapse onto the visible jaw when the other one is hard to see."""
-
-    @property
-    def n_heatmaps(self) -> int:
-        """Heatmap (and offset) channels: the keypoint channels, then the jaw centres if any."""
-        return N_CHANNELS + (len(ARMS) if self.tip_centre else 0)
 
     def __post_init__(self) -> None:
         self.input_size = tuple(int(v) for v in self.input_size)  # type: ignore[assignment]
@@ -97,8 +87,8 @@ class PerceptionOutput(NamedTuple):
     """Raw network outputs (logits), see the module docstring."""
 
     mask: torch.Tensor  # [B, N_CLASSES, H, W]  (input size)
-    heatmap: torch.Tensor  # [B, n_heatmaps, H/s, W/s]: N_CHANNELS keypoint channels, then the jaw centres
-    offset: torch.Tensor  # [B, n_heatmaps, 2, H/s, W/s]  (dx, dy) in grid cells
+    heatmap: torch.Tensor  # [B, N_CHANNELS, H/s, W/s]
+    offset: torch.Tensor  # [B, N_CHANNELS, 2, H/s, W/s]  (dx, dy) in grid cells
 
 
 class PerceptionNet(nn.Module):
@@ -136,9 +126,8 @@ class PerceptionNet(nn.Module):
         # one shared separable 3x3 layer, then a 1x1 projection per task
         self.head = SepConv(d, d)
         self.mask_head = nn.Conv2d(d, N_CLASSES, 1)
-        n = self.config.n_heatmaps
-        self.heat_head = nn.Conv2d(d, n, 1)
-        self.offset_head = nn.Conv2d(d, 2 * n, 1)
+        self.heat_head = nn.Conv2d(d, N_CHANNELS, 1)
+        self.offset_head = nn.Conv2d(d, 2 * N_CHANNELS, 1)
         # focal-loss prior: start every heatmap near p = 0.01 so early training is stable
         nn.init.constant_(self.heat_head.bias, -math.log(99.0))
         nn.init.zeros_(self.offset_head.weight)
@@ -159,7 +148,7 @@ class PerceptionNet(nn.Module):
         mask = F.interpolate(mask, size=image.shape[-2:], mode="bilinear", align_corners=False)
         heat = self.heat_head(x)
         off = self.offset_head(x)
-        off = off.view(off.shape[0], -1, 2, *off.shape[-2:])
+        off = off.view(off.shape[0], N_CHANNELS, 2, *off.shape[-2:])
         return PerceptionOutput(mask, heat, off)
 
 

@@ -4,8 +4,7 @@ The main network finds the tips on a stride-2 grid of a 320x256 view of the fram
 few pixels wide and its apex is blurred into the tissue. :class:`TipRefiner` looks again, per arm, at
 a ``crop_size`` x ``crop_size`` window sampled at ``zoom`` times the main network's resolution (for a
 640x512 SurgPose frame and the default 320x256 input: the raw pixels), centred on the midpoint of the
-main network's two tips (or on the main network's jaw centre, where it predicts one:
-``ModelConfig.tip_centre``), and predicts that arm's two tips there (one two-peak heatmap on a stride-1
+main network's two tips, and predicts that arm's two tips there (one two-peak heatmap on a stride-1
 grid plus sub-pixel offsets, the same targets and losses as the main network). With
 ``TipRefinerConfig.arm_mask`` the window has a fourth channel, the arm's mask (the main network's mask
 probability for that arm at detection, the labelled mask in training), which tells it which instrument's
@@ -17,8 +16,7 @@ handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector'
 
 Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
-tip, or that tip itself when the refiner has none there; failing that, with a jaw centre well away from
-the one tip, the same near that tip's mirror image through the centre (:func:`refine_tips`).
+tip, or that tip itself when the refiner has none there (:func:`refine_tips`).
 
 Windows are affine maps of the frame (``cv2.warpAffine``): ``crop = A @ [u, v, 1]`` in pixel-centre
 coordinates. Training draws the centre around the labelled tips' midpoint with the main network's
@@ -317,11 +315,9 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 @torch.no_grad()
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
-                centre_guide: bool = True, shift: int = 0,
+                second_peak: float = 0.3, mirror: bool = False,
                 device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Look for each arm's tips again in a window centred on the midpoint of its first estimates (or on
-    the given jaw centre).
+    """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
 
     Args:
         net: the refiner (eval mode).
@@ -335,100 +331,42 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             ``GUIDE_MIN_SEPARATION`` apart gets its second tip near the main network's far tip.
         second_peak: as in :func:`~surgcalib.perception.decode.decode_keypoints`.
         mirror: also look at each window mirrored left-right and average (:func:`refiner_outputs`).
-        centres: ``[A, 2]`` per arm the window's centre (frame px; the main network's jaw centre), NaN or
-            None: the midpoint of ``tips``.
-        centre_guide: where the refiner sees one tip, the main network's far tip gives no second one (see
-            ``confidence``) and the arm has a centre at least ``GUIDE_MIN_SEPARATION / 2`` from that tip,
-            the second tip is the refiner's strongest local maximum near the tip's mirror image through the
-            centre, or that mirror image itself; it keeps the first tip's confidence.
-        shift: with ``shift`` > 0 the refiner also looks at four windows moved diagonally by ``shift`` window
-            px, and each window pixel takes the mean probability and offset of the windows that cover it
-            (:func:`_merge_moved`; five times the cost), so that no tip is found only because it is near a
-            window's centre.
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
         (a second tip taken from the main network last).
     """
     S = net.config.crop_size
-    mid = np.asarray(tips, dtype=np.float64).mean(1)
-    if centres is not None:
-        c = np.asarray(centres, dtype=np.float64)
-        mid = np.where(np.isfinite(c).all(1, keepdims=True), c, mid)
-    As = [window_affine(m, base_scale, 0.0, S) for m in mid]
-    moves = [(0, 0)] + [(sx * shift, sy * shift) for sx in (-1, 1) for sy in (-1, 1)] if shift > 0 else [(0, 0)]
-    Ak = [A - np.array([[0.0, 0.0, dx], [0.0, 0.0, dy]]) for A in As for dx, dy in moves]  # arm-major
-    wins = np.stack([crop(image, A, S) for A in Ak])
+    As = [window_affine(t.mean(0), base_scale, 0.0, S) for t in tips]
+    wins = np.stack([crop(image, A, S) for A in As])
     if net.config.arm_mask:
         if arm_masks is None:
             raise ConfigError("this tip refiner takes the arm's mask as an input: pass arm_masks")
-        masks = np.stack([mask_window(arm_masks[k // len(moves)], A, net.config.zoom, S, net.config.mask_blur)
-                          for k, A in enumerate(Ak)])
+        masks = np.stack([mask_window(m, A, net.config.zoom, S, net.config.mask_blur) for m, A in zip(arm_masks, As)])
         wins = np.concatenate([wins, masks[..., None]], -1)
     x = torch.from_numpy(wins).to(device)
     heat, off = refiner_outputs(net, x.permute(0, 3, 1, 2).float().div_(255.0), mirror)
-    if len(moves) > 1:
-        heat, off = _merge_moved(heat, off, moves)
     kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
     uv = kp.uv.cpu().numpy().astype(np.float64)
     conf = kp.confidence.cpu().numpy().astype(np.float64)
     back = [invert_affine(A) for A in As]
     out = np.stack([apply_affine(B, uv[a]) for a, B in enumerate(back)])
-    has_centre = np.zeros(len(As), bool) if centres is None else np.isfinite(np.asarray(centres)).all(1)
-    if confidence is not None or (centre_guide and has_centre.any()):
+    if confidence is not None:
         prob = heat[:, 0].sigmoid()
         peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
         prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
         for a, A in enumerate(As):
-            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9:
-                continue  # the refiner found both tips
-            guess = _main_far_tip(A, tips[a], uv[a, 0], None if confidence is None else confidence[a], second_peak)
-            if guess is not None:
-                far, where = guess
-                near = _local_max_near(prob[a], peaks[a], off[a], where)
-                out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
-                conf[a, 1] = confidence[a][far]
-            elif centre_guide and has_centre[a]:
-                mirror_tip = 2 * apply_affine(A, np.asarray(centres[a], dtype=np.float64)) - uv[a, 0]
-                if np.linalg.norm(mirror_tip - uv[a, 0]) >= GUIDE_MIN_SEPARATION:
-                    near = _local_max_near(prob[a], peaks[a], off[a], mirror_tip)
-                    out[a, 1] = apply_affine(back[a], mirror_tip if near is None else near)
+            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
+                continue
+            main = apply_affine(A, np.asarray(tips[a], dtype=np.float64))
+            far = int(np.argmax(np.linalg.norm(main - uv[a, 0], axis=1)))
+            if np.linalg.norm(main[0] - main[1]) < GUIDE_MIN_SEPARATION \
+                    or np.linalg.norm(main[far] - uv[a, 0]) < GUIDE_MIN_SEPARATION:
+                continue
+            near = _local_max_near(prob[a], peaks[a], off[a], main[far])
+            out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
+            conf[a, 1] = confidence[a][far]
     return out, conf
-
-
-def _merge_moved(heat: torch.Tensor, off: torch.Tensor, moves: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per arm the mean over its ``len(moves)`` windows (``heat [A * M, 1, S, S]`` logits, ``off [A * M, 1, 2, S,
-    S]``, arm-major; window ``k`` moved by ``moves[k]`` = (dx, dy) window px, so that its pixel ``p`` is
-    the first window's ``p + move``) of the probabilities and offsets at each pixel of the first window,
-    over the windows that cover it; returned as logits and offsets of the first window's shape."""
-    m, S = len(moves), heat.shape[-1]
-    prob = heat.sigmoid().view(-1, m, S, S)
-    off = off.view(-1, m, 2, S, S)
-    p_sum, o_sum = torch.zeros_like(prob[:, 0]), torch.zeros_like(off[:, 0])
-    n = torch.zeros(S, S, dtype=prob.dtype, device=prob.device)
-    for k, (dx, dy) in enumerate(moves):
-        dst = (slice(max(dy, 0), S + min(dy, 0)), slice(max(dx, 0), S + min(dx, 0)))  # first-window pixels
-        src = (slice(max(-dy, 0), S + min(-dy, 0)), slice(max(-dx, 0), S + min(-dx, 0)))  # window k's pixels
-        p_sum[(slice(None),) + dst] += prob[(slice(None), k) + src]
-        o_sum[(slice(None), slice(None)) + dst] += off[(slice(None), k, slice(None)) + src]
-        n[dst] += 1
-    p = (p_sum / n).clamp(1e-6, 1 - 1e-6)
-    return torch.logit(p)[:, None], (o_sum / n)[:, None]
-
-
-def _main_far_tip(A: np.ndarray, tips: np.ndarray, found: np.ndarray, confidence: np.ndarray | None,
-                  second_peak: float) -> tuple[int, np.ndarray] | None:
-    """Where the main network saw a second tip that the refiner, which found one tip at ``found`` (window
-    px), did not: (index of the main network's far tip, its window px), or None when the main network's
-    two tips ``[2, 2]`` (frame px, under window map ``A``) are not both confident, are close together or
-    its far tip is close to ``found``."""
-    if confidence is None or not (np.asarray(confidence) >= second_peak).all():
-        return None
-    main = apply_affine(A, np.asarray(tips, dtype=np.float64))
-    far = int(np.argmax(np.linalg.norm(main - found, axis=1)))
-    if min(np.linalg.norm(main[0] - main[1]), np.linalg.norm(main[far] - found)) < GUIDE_MIN_SEPARATION:
-        return None
-    return far, main[far]
 
 
 def refiner_outputs(net: TipRefiner, windows: torch.Tensor, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
@@ -458,8 +396,7 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                      second_peak: float = 0.3, mirror: bool = False, centres: np.ndarray | None = None,
-                      centre_guide: bool = True, shift: int = 0,
+                      second_peak: float = 0.3, mirror: bool = False,
                       device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
@@ -469,8 +406,6 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         tips: ``[A, 2, 2]`` per arm the two tips, in ``image``'s pixels.
         input_size: the main network's input (W, H).
         arm_masks, confidence, second_peak, mirror: as in :func:`refine_tips` (masks at ``input_size``).
-        centres: ``[A, 2]`` window centres in ``image``'s pixels (NaN: the tips' midpoint), as in :func:`refine_tips`.
-        centre_guide, shift: as in :func:`refine_tips`.
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -478,10 +413,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     size = frame_size(net.config, input_size)
     h, w = image.shape[:2]
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    if centres is not None:
-        centres = rescale_points(np.asarray(centres, dtype=np.float64), (w, h), size)
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
-                           confidence=confidence, second_peak=second_peak, mirror=mirror, centres=centres,
-                           centre_guide=centre_guide, shift=shift, device=device)
+                           confidence=confidence, second_peak=second_peak, mirror=mirror, device=device)
     return rescale_points(uv, size, (w, h)), conf
