@@ -216,3 +216,24 @@ def test_triangulation_repairs_swapped_tips_along_the_epipolar_line():
     right = np.array([[_project(p, cam.T) for p in X[0]]])
     np.testing.assert_allclose(triangulate_tips(cam, left, right), X, atol=1e-9)
     np.testing.assert_allclose(triangulate_tips(cam, left, right[:, ::-1]), X, atol=1e-9)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 0.3, 3.0])
+def test_transform_error_angle_matches_scipy_down_to_zero(angle):
+    """The rotation error is the geodesic angle (scipy's), accurate near 0 where arccos of the trace
+    loses about 1e-6 degrees to rounding."""
+    from scipy.spatial.transform import Rotation
+
+    from surgcalib.eval.oracle import OracleFit, transform_error
+
+    R_o = Rotation.random(random_state=3).as_matrix()
+    axis = np.array([0.48, -0.6, 0.64])
+    D = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis))
+    T, T_o = np.eye(4), np.eye(4)
+    T_o[:3, :3] = R_o
+    T[:3, :3] = (D * Rotation.from_matrix(R_o)).as_matrix()
+    T[:3, 3] = [0.001, 0.0, 0.0]
+    te = transform_error(T, OracleFit(T_o, 0.0, np.zeros(3), 3))
+    want = np.degrees(Rotation.from_matrix(T[:3, :3] @ R_o.T).magnitude())
+    assert te.rotation_deg == pytest.approx(want, abs=1e-12) and te.rotation_deg == pytest.approx(np.degrees(angle), abs=1e-10)
+    assert te.translation_mm == pytest.approx(1.0, abs=1e-9)  # the centroid is the base origin here

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from surgcalib.geometry.registration import kabsch_umeyama
+from surgcalib.geometry.se3 import rotation_angle
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,9 @@ class TransformError:
 
 def transform_error(T: np.ndarray, oracle: OracleFit) -> TransformError:
     """Rotation (deg) and translation at the workspace centroid (mm) of ``T`` vs ``oracle``."""
-    R_rel = T[:3, :3] @ oracle.T_cam_base[:3, :3].T
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1.0) / 2.0, -1.0, 1.0))))
+    # geodesic angle from the quaternion: arccos of the trace loses ~1e-6 deg to rounding at 0
+    angle = float(np.degrees(rotation_angle(np.asarray(T[:3, :3], dtype=np.float64),
+                                            np.asarray(oracle.T_cam_base[:3, :3], dtype=np.float64))))
     c = oracle.centroid_base
     p = T[:3, :3] @ c + T[:3, 3]
     q = oracle.T_cam_base[:3, :3] @ c + oracle.T_cam_base[:3, 3]
