@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
@@ -17,6 +18,7 @@ from tiny_surgpose import TinyScene, ini_text, make_T, rot  # noqa: E402
 from surgcalib.cli import app, load_commands  # noqa: E402
 from surgcalib.data import Calibration, load_recording, write_calibration  # noqa: E402
 from surgcalib.eval import compare, evaluate, format_comparison, parse_videos  # noqa: E402
+from surgcalib.eval.oracle import OracleFit, transform_error  # noqa: E402
 
 F, W, H = 500.0, 400, 300
 L = 0.0102
@@ -222,10 +224,6 @@ def test_triangulation_repairs_swapped_tips_along_the_epipolar_line():
 def test_transform_error_angle_matches_scipy_down_to_zero(angle):
     """The rotation error is the geodesic angle (scipy's), accurate near 0 where arccos of the trace
     loses about 1e-6 degrees to rounding."""
-    from scipy.spatial.transform import Rotation
-
-    from surgcalib.eval.oracle import OracleFit, transform_error
-
     R_o = Rotation.random(random_state=3).as_matrix()
     axis = np.array([0.48, -0.6, 0.64])
     D = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis))
@@ -235,5 +233,6 @@ def test_transform_error_angle_matches_scipy_down_to_zero(angle):
     T[:3, 3] = [0.001, 0.0, 0.0]
     te = transform_error(T, OracleFit(T_o, 0.0, np.zeros(3), 3))
     want = np.degrees(Rotation.from_matrix(T[:3, :3] @ R_o.T).magnitude())
-    assert te.rotation_deg == pytest.approx(want, abs=1e-12) and te.rotation_deg == pytest.approx(np.degrees(angle), abs=1e-10)
+    assert te.rotation_deg == pytest.approx(want, abs=1e-12)
+    assert te.rotation_deg == pytest.approx(np.degrees(angle), abs=1e-10)
     assert te.translation_mm == pytest.approx(1.0, abs=1e-9)  # the centroid is the base origin here
