@@ -46,6 +46,7 @@ from surgcalib.data.calibration_file import Calibration
 from surgcalib.data.synth import write_twin
 from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import compare
+from surgcalib.geometry.se3 import rotation_angle
 from surgcalib.kinematics import PSM
 
 METHODS = ("pnp-kabsch", "global", "global+refine+kabsch", "kinematic_init", "truth+kabsch")
@@ -63,9 +64,8 @@ def true_shaft_poses(root: Path, video: int, arm: str, psm: PSM) -> tuple[np.nda
 
 def pose_errors(T: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation (deg) and translation (mm) errors ``[N]`` (NaN where ``T`` is NaN)."""
-    R = np.swapaxes(T[:, :3, :3], 1, 2) @ T_true[:, :3, :3]
-    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)
-    return np.degrees(np.arccos(c)), np.linalg.norm(T[:, :3, 3] - T_true[:, :3, 3], axis=1) * 1e3
+    angle = np.degrees(rotation_angle(T_true[:, :3, :3], T[:, :3, :3]))
+    return angle, np.linalg.norm(T[:, :3, 3] - T_true[:, :3, 3], axis=1) * 1e3
 
 
 def _stats(ok: np.ndarray, T: np.ndarray, T_true: np.ndarray) -> dict:

@@ -40,6 +40,7 @@ from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
 from surgcalib.calib.init import TIP_IDS, PnPInit, paper_joints, shaft_keypoints
 from surgcalib.errors import DataError, ShapeError
 from surgcalib.geometry.registration import kabsch_umeyama
+from surgcalib.geometry.se3 import rotation_angle
 from surgcalib.kinematics import PaperPose
 
 _TIPS = [TIP_IDS[0] - 1, TIP_IDS[1] - 1]  # indices 3, 4 in the 7 keypoints
@@ -301,11 +302,6 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + a * W + b * (W @ W)
 
 
-def _rot_angle_deg(R: np.ndarray) -> np.ndarray:
-    c = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
-
-
 def _refine(T0, model, uv, w, K, sigma_px, sigma_rot, sigma_t, huber_px, iters):
     """Damped Gauss-Newton of ``[B]`` poses, each ``T = [R(ω) R0, t0 + v]`` (rotation about the shaft
     origin), on Huber-weighted reprojection residuals plus the prior ``(ω/σ_r, v/σ_t)``.
@@ -438,7 +434,7 @@ def init_from_global(psm, glob: GlobalPnP | np.ndarray, cp: np.ndarray, joints: 
         inl = e < reproj_px
         cnt = inl.sum(1)
         rms_c = np.sqrt((np.where(inl, e, 0.0) ** 2).sum(1) / np.maximum(cnt, 1))
-        dev_r = _rot_angle_deg(np.swapaxes(prior[cand][:, :3, :3], 1, 2) @ T_c[:, :3, :3])
+        dev_r = np.degrees(rotation_angle(T_c[:, :3, :3], prior[cand][:, :3, :3]))
         dev_t = np.linalg.norm(T_c[:, :3, 3] - prior[cand][:, :3, 3], axis=1) * 1e3
         accept = (cnt >= min_points) & (rms_c <= max_rms_px) & (dev_r <= max_dev_deg) & (dev_t <= max_dev_mm)
         acc = cand[accept]
@@ -753,7 +749,7 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
         else:
             fit, dq3_new = fit_hand_eye(p_base, jaw_pivots(psm, init), candidates=cand, mad_k=mad_k,
                                         context=ctx), 0.0
-        dR = float(_rot_angle_deg(T[:3, :3].T @ fit.T_cam_base[:3, :3]))
+        dR = float(np.degrees(rotation_angle(fit.T_cam_base[:3, :3], T[:3, :3])))
         dt = float(np.linalg.norm((fit.T_cam_base[:3, :3] - T[:3, :3]) @ centre + fit.T_cam_base[:3, 3]
                                   - T[:3, 3]) * 1e3)
         dd = abs(dq3_new - dq3) * 1e3

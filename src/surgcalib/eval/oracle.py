@@ -61,8 +61,7 @@ class TransformError:
 def transform_error(T: np.ndarray, oracle: OracleFit) -> TransformError:
     """Rotation (deg) and translation at the workspace centroid (mm) of ``T`` vs ``oracle``."""
     # geodesic angle from the quaternion: arccos of the trace loses ~1e-6 deg to rounding at 0
-    angle = float(np.degrees(rotation_angle(np.asarray(T[:3, :3], dtype=np.float64),
-                                            np.asarray(oracle.T_cam_base[:3, :3], dtype=np.float64))))
+    angle = float(np.degrees(rotation_angle(T[:3, :3], oracle.T_cam_base[:3, :3])))
     c = oracle.centroid_base
     p = T[:3, :3] @ c + T[:3, 3]
     q = oracle.T_cam_base[:3, :3] @ c + oracle.T_cam_base[:3, 3]
