@@ -6,8 +6,9 @@ of tips and of the other points (a coordinate-mapping bug would show as a bias),
 pivot->tip direction and towards the other tip (a tip sits on its jaw's inner face), and the labelled tip
 separation. With a tip refiner in the model file, its tips: for several second-peak thresholds; without
 looking at the mirrored windows too; without the main network's far tip as a guide for a missed second
-tip, both with the detector's windows and with each window centred on the labelled tips (what the main
-network's placement of the windows costs); after a second pass (the window re-centred on its own tips);
+tip, both with the detector's windows and with each window centred on the labelled tips (and turned along
+the labelled jaw axis for a refiner with ``orient``: what the main network's placement of the windows
+costs); after a second pass (the window re-centred on its own tips);
 for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
 whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
@@ -29,8 +30,10 @@ import torch
 
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import arm_probabilities, decode_keypoints
+from surgcalib.perception.detect import seen_pivots
 from surgcalib.perception.layout import (
     DETECTED_IDS,
+    PIVOT_IDS,
     TIP_IDS,
     mask_values_to_classes,
     rescale_points,
@@ -141,19 +144,23 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     refiner with the arm-mask input, on a recording with masks), errors by tip separation and by the
     predicted mask at the tip."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
+    pivot_ids = np.array(PIVOT_IDS) - 1
 
     def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
+            pivots = seen_pivots(main_uv[f][pivot_ids], main_conf[f][pivot_ids])
             if labelled_centre:  # each arm's window on its labelled tips (the main network's where unlabelled)
                 for a, ids in enumerate(pairs):
                     ok = np.isfinite(gt[f, ids]).all(1)
                     if ok.any():
                         uv[a] = gt[f, ids][ok].mean(0)
+                pivots = np.where(np.isfinite(gt[f, pivot_ids]), gt[f, pivot_ids], pivots)
             for _ in range(passes):
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
-                                          confidence=c if guide else None, second_peak=second_peak, mirror=mirror)
+                                          confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
+                                          pivots=pivots)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:

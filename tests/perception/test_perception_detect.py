@@ -12,7 +12,8 @@ import torch
 import yaml
 from perception_helpers import TINY, TINY_REFINER, DrawnRecording, PeakRefiner
 
-from surgcalib.perception.detect import Detector, detect_recording
+from surgcalib.perception import detect as detect_module
+from surgcalib.perception.detect import PIVOT_MIN_CONFIDENCE, Detector, detect_recording
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
@@ -100,6 +101,28 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
     np.testing.assert_array_equal(conf[k[2:]], conf0[k[2:]])
     others = [j for j in range(len(DETECTED_IDS)) if j not in k]
     np.testing.assert_array_equal(uv[others], uv0[others])
+
+
+def test_the_tip_refiner_gets_the_confident_jaw_pivots(monkeypatch):
+    """The detector hands the refiner each refined arm's jaw pivot (id 3 / 10), NaN where the main network
+    is less sure of it than PIVOT_MIN_CONFIDENCE (the window then stays upright)."""
+    seen = {}
+
+    def record(net, image, tips, input_size, **kw):
+        seen.update(kw)
+        return tips, kw["confidence"]
+
+    monkeypatch.setattr(detect_module, "refine_frame_tips", record)
+    bias = [0.0] * 8
+    bias[3], bias[7] = 2.0, 2.0  # both arms in view
+    bias[2], bias[6] = 2.0, -6.0  # PSM1's pivot confident, PSM3's not
+    main = _constant_model(bias)
+    img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
+    (uv0, conf0, _), = Detector(main).predict([img])
+    assert conf0[DETECTED_IDS.index(3)] >= PIVOT_MIN_CONFIDENCE > conf0[DETECTED_IDS.index(10)]
+    Detector(ModelFile(main.model, main.config, refiner=PeakRefiner([(20, 9)]).eval())).predict([img])
+    np.testing.assert_array_equal(seen["pivots"][0], uv0[DETECTED_IDS.index(3)])
+    assert np.isnan(seen["pivots"][1]).all()
 
 
 def test_the_tip_refiner_sees_each_arms_own_mask():

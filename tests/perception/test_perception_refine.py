@@ -19,7 +19,9 @@ from surgcalib.perception.refine import (
     apply_affine,
     crop,
     invert_affine,
+    jaw_angle,
     mask_window,
+    refine_frame_tips,
     refine_tips,
     refiner_outputs,
     sample_window,
@@ -147,6 +149,54 @@ def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
         refine_tips(PeakRefiner([strong], SMALL), img, main, base)
 
 
+def test_jaw_angle_turns_the_pivot_to_centre_direction_up_the_window():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        pivot, centre = rng.uniform(0, 100, 2), rng.uniform(0, 100, 2)
+        A = window_affine(centre, 1.7, jaw_angle(pivot, centre), 64)
+        d = apply_affine(A, centre) - apply_affine(A, pivot)
+        np.testing.assert_allclose(d, [0.0, -1.7 * np.linalg.norm(centre - pivot)], atol=1e-9)
+    assert jaw_angle(None, np.zeros(2)) is None
+    assert jaw_angle(np.array([np.nan, 3.0]), np.zeros(2)) is None
+    assert jaw_angle(np.ones(2), np.ones(2)) is None
+
+
+def test_refine_tips_turns_an_oriented_refiners_windows_along_the_jaw_axis():
+    """With ``orient``, the window peaks map back through the window turned by :func:`jaw_angle`; an
+    unseen pivot leaves the window upright, and a refiner without ``orient`` ignores the pivots."""
+    img = np.zeros((70, 90, 3), np.uint8)
+    tips = np.array([[[30.0, 20.0], [40.0, 24.0]], [[60.0, 50.0], [64.0, 44.0]]])
+    pivots = np.array([[20.0, 40.0], [np.nan, np.nan]])
+    peaks, base = [(20, 9), (5, 27)], 1.5
+    oriented = dataclasses.replace(SMALL, orient=True)
+    uv, _ = refine_tips(PeakRefiner(peaks, oriented), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
+    angles = [jaw_angle(pivots[0], tips[0].mean(0)), 0.0]
+    for a in range(2):
+        A = window_affine(tips[a].mean(0), base, angles[a], 32)
+        np.testing.assert_allclose(uv[a], apply_affine(invert_affine(A), np.array(peaks, float)), atol=1e-5)
+    upright, _ = refine_tips(PeakRefiner(peaks, SMALL), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
+    np.testing.assert_allclose(upright, refine_tips(PeakRefiner(peaks, SMALL), img, tips, base,
+                                                    np.zeros((2, 35, 45)))[0])
+    assert not np.allclose(upright[0], uv[0]) and np.allclose(upright[1], uv[1])
+
+
+def test_refine_frame_tips_maps_tips_and_pivots_to_the_refiners_frame_and_back():
+    """A frame twice the refiner's size: the tips and the pivot are taken to the refiner's frame (pixel-centre
+    rule), the window is turned there and the peaks come back at the frame's size."""
+    oriented = dataclasses.replace(SMALL, orient=True)  # zoom 2 behind a 45x35 input: a 90x70 frame
+    peaks = [(20, 9), (5, 27)]
+    big = np.zeros((140, 180, 3), np.uint8)
+    tips = np.array([[[60.0, 40.0], [80.0, 48.0]]])
+    pivot = np.array([[40.0, 80.0]])
+    uv, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)), pivots=pivot)
+    small = (tips + 0.5) / 2 - 0.5
+    want, _ = refine_tips(PeakRefiner(peaks, oriented), np.zeros((70, 90, 3), np.uint8), small, 1.0,
+                          np.zeros((1, 35, 45)), pivots=(pivot + 0.5) / 2 - 0.5)
+    np.testing.assert_allclose(uv, (want + 0.5) * 2 - 0.5, atol=1e-5)
+    upright, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)))
+    assert not np.allclose(upright, uv)
+
+
 def _one_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A drawn frame, its keypoints and PSM1's mask at the input size."""
     rec = DrawnRecording(n_frames=1, size=(96, 80))
@@ -186,6 +236,25 @@ def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
     np.testing.assert_allclose(q, np.stack([31.0 - p[:, 0], p[:, 1]], 1), atol=1e-5)
     np.testing.assert_array_equal(sample_window(np.random.default_rng(0), img, kp[[3, 4]],
                                                 dataclasses.replace(cfg, mirror=1e-9), 1.0, arm)[0], plain)
+
+
+def test_sample_window_turns_an_oriented_window_along_the_labelled_jaw_axis():
+    img, kp, arm = _one_frame()
+    cfg = RefineTrainConfig(refiner=dataclasses.replace(SMALL, orient=True), augment=NO_AUG, centre_sigma=0.0,
+                            rotate_deg=0.0, scale=1.0, far_share=0.0, mask_drop=0.0)
+    tips, pivot = kp[[3, 4]], kp[2]
+    _, p = sample_window(np.random.default_rng(0), img, tips, cfg, 1.0, arm, pivot)
+    A = window_affine(tips.mean(0), 1.0, jaw_angle(pivot, tips.mean(0)), 32)
+    np.testing.assert_allclose(p, apply_affine(A, tips), atol=1e-4)
+    axis = p.mean(0) - apply_affine(A, pivot)
+    assert abs(axis[0]) < 1e-4 and axis[1] < 0  # the jaws point up the window
+    angles = set()  # an unlabelled pivot: a random turn about the tips' midpoint
+    for seed in range(5):
+        _, q = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm, np.full(2, np.nan))
+        np.testing.assert_allclose(q.mean(0), [15.5, 15.5], atol=1e-4)
+        d = q[1] - q[0]
+        angles.add(round(float(np.arctan2(d[1], d[0])), 3))
+    assert len(angles) == 5
 
 
 def test_sample_window_moves_a_far_window_within_its_radius():
@@ -236,6 +305,9 @@ def test_train_refiner_lowers_its_loss():
         train_refiner(imgs, tips, cfg, 1.0, progress=False, masks=masks, has_mask=np.zeros(len(imgs), bool))
     with pytest.raises(ConfigError, match="arm-mask input"):
         train_refiner(imgs, tips, cfg, 1.0, progress=False)
+    with pytest.raises(ConfigError, match="jaw pivots"):
+        train_refiner(imgs, tips, dataclasses.replace(cfg, refiner=dataclasses.replace(SMALL, orient=True)), 1.0,
+                      progress=False, masks=masks)
 
 
 def test_train_refiner_resumes_exactly(tmp_path):

@@ -125,6 +125,10 @@ def test_frames_keep_the_tips_at_the_refiners_size():
     uv = rec.kp_left[1, 10]  # PSM3's first tip (id 11)
     want = ((uv[0] + 0.5) * 96 / 128 - 0.5, (uv[1] + 0.5) * 80 / 96 - 0.5)
     np.testing.assert_allclose(fs.tip_points[1, 1, 0], want, atol=1e-4)
+    uv = rec.kp_left[1, 9]  # PSM3's jaw pivot (id 10)
+    want = ((uv[0] + 0.5) * 96 / 128 - 0.5, (uv[1] + 0.5) * 80 / 96 - 0.5)
+    assert fs.tip_pivots.shape == (2, 2, 2)
+    np.testing.assert_allclose(fs.tip_pivots[1, 1], want, atol=1e-4)
     assert frames_from_recordings([rec], (64, 64), progress=False).tip_images is None
 
 

@@ -42,6 +42,7 @@ from surgcalib.perception.io import (
 )
 from surgcalib.perception.layout import (
     DETECTED_IDS,
+    PIVOT_IDS,
     TIP_IDS,
     classes_to_mask_values,
     rescale_points,
@@ -52,7 +53,15 @@ from surgcalib.perception.refine import refine_frame_tips
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
 #: tips are not refined (the refiner would look for them in a window placed at random)
 REFINE_MIN_CONFIDENCE = 0.1
+#: a jaw pivot less confident than this does not turn the arm's refiner window (``TipRefinerConfig.orient``)
+PIVOT_MIN_CONFIDENCE = 0.3
 _TIP_SLOTS = np.array([(DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS])  # [arm, 2]
+_PIVOT_SLOTS = np.array([DETECTED_IDS.index(i) for i in PIVOT_IDS])  # [arm]
+
+
+def seen_pivots(uv: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """Jaw pivots ``uv [A, 2]`` with NaN where their ``confidence [A]`` is below :data:`PIVOT_MIN_CONFIDENCE`."""
+    return np.where((np.asarray(confidence) >= PIVOT_MIN_CONFIDENCE)[:, None], uv, np.nan)
 
 
 @dataclass
@@ -118,11 +127,11 @@ class Detector:
         (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it)."""
         arms = np.flatnonzero(conf[_TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
         if len(arms):
-            slots = _TIP_SLOTS[arms]
+            slots, pivots = _TIP_SLOTS[arms], _PIVOT_SLOTS[arms]
             uv[slots], conf[slots] = refine_frame_tips(
                 self.refiner, image, uv[slots], self.config.input_size,
                 arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
-                mirror=self.mirror_tips, device=self.device)
+                mirror=self.mirror_tips, pivots=seen_pivots(uv[pivots], conf[pivots]), device=self.device)
 
     def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept

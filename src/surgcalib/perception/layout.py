@@ -28,6 +28,8 @@ KEYPOINT_CHANNELS: tuple[tuple[int, ...], ...] = (
 TIP_CHANNELS: tuple[int, ...] = (3, 7)
 #: each arm's two tip ids, in the order of :data:`ARMS`
 TIP_IDS: tuple[tuple[int, int], ...] = ((4, 5), (11, 12))
+#: each arm's jaw-pivot id, in the order of :data:`ARMS`
+PIVOT_IDS: tuple[int, ...] = (3, 10)
 #: every id the network predicts, in order
 DETECTED_IDS: tuple[int, ...] = tuple(i for ids in KEYPOINT_CHANNELS for i in ids)
 N_CLASSES = len(MASK_VALUES)

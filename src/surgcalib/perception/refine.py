@@ -65,6 +65,18 @@ def window_affine(centre: np.ndarray, scale: float, angle: float, size: int) -> 
     return np.concatenate([R, t[:, None]], 1)
 
 
+def jaw_angle(pivot: np.ndarray | None, centre: np.ndarray) -> float | None:
+    """The window rotation (rad, as :func:`window_affine` takes it) that turns the direction from an arm's
+    jaw pivot to its tips' centre (frame px) up the window (towards -v), or None where the pivot is
+    missing (None or NaN) or on the centre."""
+    if pivot is None:
+        return None
+    d = np.asarray(centre, dtype=np.float64) - np.asarray(pivot, dtype=np.float64)
+    if not np.isfinite(d).all() or np.hypot(d[0], d[1]) < 1e-6:
+        return None
+    return float(-np.pi / 2 - np.arctan2(d[1], d[0]))
+
+
 def apply_affine(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Points ``[..., 2]`` through a 2x3 affine."""
     return uv @ A[:, :2].T + A[:, 2]
@@ -143,7 +155,7 @@ class RefineTrainConfig:
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
     rotate_deg: float = 30.0
-    """Window rotation, uniform in [-rotate_deg, rotate_deg]."""
+    """Window rotation, uniform in [-rotate_deg, rotate_deg] (about the jaw axis with ``refiner.orient``)."""
     scale: float = 1.2
     """Window zoom factor, log-uniform in [1/scale, scale]."""
     mirror: float = 0.0
@@ -175,8 +187,12 @@ class RefineTrainConfig:
 
 
 def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
-                  base_scale: float, arm_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+                  base_scale: float, arm_mask: np.ndarray | None = None,
+                  pivot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
+
+    With ``cfg.refiner.orient`` the window's rotation is about the jaw axis from the labelled ``pivot``
+    ``[2]`` (frame px) to the tips' midpoint (:func:`jaw_angle`), and uniform where the pivot is missing.
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
     becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
@@ -196,7 +212,11 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
         r, phi = cfg.far_radius * cfg.refiner.zoom / base_scale * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
         centre = centre + r * np.array([np.cos(phi), np.sin(phi)])
     s = base_scale * float(np.exp(rng.uniform(-np.log(cfg.scale), np.log(cfg.scale))))
-    A = window_affine(centre, s, np.deg2rad(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg)), S)
+    angle = np.deg2rad(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg))
+    if cfg.refiner.orient:
+        up = jaw_angle(pivot, tips[ok].mean(0))
+        angle += rng.uniform(-np.pi, np.pi) if up is None else up
+    A = window_affine(centre, s, angle, S)
     win = crop(image, A, S)
     p = apply_affine(A, tips)
     p[~((p > -0.5) & (p < S - 0.5)).all(1)] = np.nan
@@ -221,7 +241,8 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
                   checkpoint: str | Path | None = None, resume: bool = False, stop_after: int | None = None,
                   progress: bool = True, masks: np.ndarray | None = None,
-                  has_mask: np.ndarray | None = None, position: int = 0) -> tuple[TipRefiner, list[dict[str, float]]]:
+                  has_mask: np.ndarray | None = None, pivots: np.ndarray | None = None,
+                  position: int = 0) -> tuple[TipRefiner, list[dict[str, float]]]:
     """Train a :class:`TipRefiner`; with ``checkpoint``, write it atomically after every epoch.
 
     Args:
@@ -236,6 +257,8 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         masks: ``uint8 [N, h, w]`` class masks (0 background, arm ``a`` = class ``a + 1``) at the main
             network's input size; needed with ``cfg.refiner.arm_mask``, which trains on the frames
             ``has_mask`` (``[N]`` bool, default all) marks.
+        pivots: ``[N, A, 2]`` per frame and arm the labelled jaw pivot (frame px, NaN = missing); needed
+            with ``cfg.refiner.orient``.
         position: line of the progress bar (1 below another bar).
 
     Returns:
@@ -246,6 +269,9 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     if cfg.refiner.arm_mask and masks is None:
         raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): train it with "
                           "the frames' masks, or set arm_mask: false")
+    if cfg.refiner.orient and pivots is None:
+        raise ConfigError("the tip refiner turns its windows along the jaw axis (tip_refiner.refiner.orient): "
+                          "train it with the frames' jaw pivots, or set orient: false")
     use = np.asarray(has_mask, bool) if (cfg.refiner.arm_mask and has_mask is not None) else np.ones(len(images), bool)
     pairs = [(i, a) for i in np.flatnonzero(use) for a in range(tips.shape[1])
              if np.isfinite(tips[i, a]).all(-1).any()]
@@ -279,7 +305,8 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
             for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
                 i, a = pairs[k]
                 m = (masks[i] == a + 1) if cfg.refiner.arm_mask else None
-                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m)
+                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
+                                     None if pivots is None else pivots[i, a])
                 wins.append(w)
                 pts.append(p)
             x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
@@ -315,7 +342,7 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 @torch.no_grad()
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                second_peak: float = 0.3, mirror: bool = False,
+                second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
                 device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
 
@@ -331,13 +358,18 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             ``GUIDE_MIN_SEPARATION`` apart gets its second tip near the main network's far tip.
         second_peak: as in :func:`~surgcalib.perception.decode.decode_keypoints`.
         mirror: also look at each window mirrored left-right and average (:func:`refiner_outputs`).
+        pivots: ``[A, 2]`` per arm its jaw pivot (frame px, NaN = not seen): a refiner with
+            ``config.orient`` turns each window along the jaw axis (:func:`jaw_angle`), or leaves it
+            upright where the pivot is missing.
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
         (a second tip taken from the main network last).
     """
     S = net.config.crop_size
-    As = [window_affine(t.mean(0), base_scale, 0.0, S) for t in tips]
+    angles = [jaw_angle(None if pivots is None or not net.config.orient else pivots[a], t.mean(0))
+              for a, t in enumerate(tips)]
+    As = [window_affine(t.mean(0), base_scale, a or 0.0, S) for t, a in zip(tips, angles)]
     wins = np.stack([crop(image, A, S) for A in As])
     if net.config.arm_mask:
         if arm_masks is None:
@@ -396,7 +428,7 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
-                      second_peak: float = 0.3, mirror: bool = False,
+                      second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
                       device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
@@ -406,6 +438,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         tips: ``[A, 2, 2]`` per arm the two tips, in ``image``'s pixels.
         input_size: the main network's input (W, H).
         arm_masks, confidence, second_peak, mirror: as in :func:`refine_tips` (masks at ``input_size``).
+        pivots: ``[A, 2]`` per arm its jaw pivot in ``image``'s pixels (NaN = not seen), as in :func:`refine_tips`.
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -415,5 +448,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
-                           confidence=confidence, second_peak=second_peak, mirror=mirror, device=device)
+                           confidence=confidence, second_peak=second_peak, mirror=mirror, device=device,
+                           pivots=None if pivots is None else rescale_points(np.asarray(pivots, dtype=np.float64),
+                                                                             (w, h), size))
     return rescale_points(uv, size, (w, h)), conf

@@ -363,7 +363,7 @@ def _fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, res
     base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], tip_size(config)[0])
     return train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
                          checkpoint=tip_checkpoint_path(out), resume=resume, progress=progress,
-                         masks=frames.masks, has_mask=frames.has_mask, position=position)
+                         masks=frames.masks, has_mask=frames.has_mask, pivots=frames.tip_pivots, position=position)
 
 
 def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: PerceptionNet, out: Path, resume: bool,
