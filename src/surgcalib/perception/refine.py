@@ -369,7 +369,7 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     S = net.config.crop_size
     angles = [jaw_angle(None if pivots is None or not net.config.orient else pivots[a], t.mean(0))
               for a, t in enumerate(tips)]
-    As = [window_affine(t.mean(0), base_scale, a or 0.0, S) for t, a in zip(tips, angles)]
+    As = [window_affine(t.mean(0), base_scale, 0.0 if g is None else g, S) for t, g in zip(tips, angles)]
     wins = np.stack([crop(image, A, S) for A in As])
     if net.config.arm_mask:
         if arm_masks is None:
