@@ -19,13 +19,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from machine import machine  # benchmarks/machine.py, beside this script
 
 from surgcalib.cli._options import parse_ids as parse_videos
 from surgcalib.data import load_recording
@@ -85,7 +86,7 @@ def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None) -> str:
     refiner = info.get("tip_refiner_history")
     L = ["# Perception benchmark (built-in network on the digital twin)", "",
          f"- Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
-         f"- Machine: 2-core CPU, no GPU ({platform.machine()}), shared with other jobs "
+         f"- Machine: {machine()}, shared with other jobs "
          f"(load average at the end {os.getloadavg()[0]:.1f}); torch {torch.__version__}, {ev['threads']} threads",
          f"- Command: `{cmd}`",
          f"- Training data: `{args.train_root}` videos {parse_videos(args.train_videos)} "

@@ -1,14 +1,15 @@
 """Where the jaw-tip errors of a perception model come from (diagnostic, prints only).
 
 On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
-puts both tips on one peak when the second is weak) and without the offset head, the mean signed error
-of tips and of the other points (a coordinate-mapping bug would show as a bias), the tip error along the
-pivot->tip direction and towards the other tip (a tip sits on its jaw's inner face), and the labelled tip
-separation. With a tip refiner in the model file, its tips: for several second-peak thresholds; without
-looking at the mirrored windows too; without the main network's far tip as a guide for a missed second
-tip, both with the detector's windows and with each window centred on the labelled tips (and turned along
-the labelled jaw axis for a refiner with ``orient``: what the main network's placement of the windows
-costs); after a second pass (the window re-centred on its own tips);
+puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of
+tips and of the other points (a coordinate-mapping bug would show as a bias), the tip error along the
+pivot->tip direction and towards the other tip (a tip sits on its jaw's inner face), the labelled tip
+separation, and how often the main network's jaw axis (pivot -> tips' midpoint, what a refiner with
+``orient`` turns its window along) is missing or off. With a tip refiner in the model file, its tips: for
+several second-peak thresholds; without looking at the mirrored windows too; without the main network's
+far tip as a guide for a missed second tip, both with the detector's windows and with each window centred
+on the labelled tips (and turned along the labelled jaw axis for a refiner with ``orient``: what the main
+network's placement of the windows costs); after a second pass (the window re-centred on its own tips);
 for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
 whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
@@ -30,7 +31,7 @@ import torch
 
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import arm_probabilities, decode_keypoints
-from surgcalib.perception.detect import seen_pivots
+from surgcalib.perception.detect import PIVOT_MIN_CONFIDENCE, seen_pivots
 from surgcalib.perception.layout import (
     DETECTED_IDS,
     PIVOT_IDS,
@@ -129,10 +130,11 @@ def main() -> None:
     for k, i in enumerate(DETECTED_IDS):
         thresholded[conf[:, k] < args.threshold, i - 1] = np.nan
     by_separation("main network", thresholded, gt)
+    full_conf = np.full((len(gt), 14), np.nan)
+    for k, i in enumerate(DETECTED_IDS):
+        full_conf[:, i - 1] = conf[:, k]
+    jaw_axes(full, full_conf, gt)
     if mf.refiner is not None:
-        full_conf = np.full((len(gt), 14), np.nan)
-        for k, i in enumerate(DETECTED_IDS):
-            full_conf[:, i - 1] = conf[:, k]
         labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None
         refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick)
 
@@ -187,6 +189,27 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
         if not kwargs:
             by_separation("refined", pred, gt)
             by_mask("refined", pred, gt, arm_probs, mf.config.input_size, raws[0].shape[1::-1])
+
+
+def jaw_axes(pred: np.ndarray, conf: np.ndarray, gt: np.ndarray) -> None:
+    """How well the main network gives the jaw axis an oriented refiner turns its window along: of the arms
+    with a labelled tip, the share whose pivot is below ``PIVOT_MIN_CONFIDENCE`` (upright window), and
+    where both the predicted and the labelled pivot exist, the angle between the pivot->tips-midpoint
+    directions of the prediction and of the labels."""
+    low, n, angles = 0, 0, []
+    for piv, ids in zip(np.array(PIVOT_IDS) - 1, np.array(TIP_IDS) - 1):
+        labelled = np.isfinite(gt[:, ids]).all(-1)
+        arms = labelled.any(1)
+        n += arms.sum()
+        seen = conf[:, piv] >= PIVOT_MIN_CONFIDENCE
+        low += (arms & ~seen).sum()
+        for f in np.flatnonzero(arms & seen & np.isfinite(gt[:, piv]).all(-1)):
+            d_gt = gt[f, ids][labelled[f]].mean(0) - gt[f, piv]
+            d = pred[f, ids].mean(0) - pred[f, piv]
+            angles.append(np.degrees(np.angle(complex(*d) / complex(*d_gt))))
+    a = np.abs(angles)
+    print(f"main network jaw axis: pivot below {PIVOT_MIN_CONFIDENCE} on {low / max(n, 1):.2f} of {n} arms; axis error "
+          f"median {np.median(a):.1f} deg, 90th percentile {np.percentile(a, 90):.1f}, > 30 deg {(a > 30).mean():.2f}")
 
 
 def by_mask(name: str, pred: np.ndarray, gt: np.ndarray, arm_probs: np.ndarray, input_size: tuple[int, int],

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -26,6 +25,8 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+
+from machine import machine  # benchmarks/machine.py, beside this script
 
 RESULTS = Path(__file__).resolve().parent / "results" / "render.md"
 
@@ -140,18 +141,6 @@ def child(cfg: dict) -> dict:
     return dict(cfg, batch=B, ms_median=statistics.median(times), ms_min=min(times), cpu_ms=statistics.median(cpu),
                 load=os.getloadavg()[0], coverage=float((target.alpha > 0.5).float().mean()),
                 peak_rss_mb=rss1 / 1024, render_rss_mb=(rss1 - rss0) / 1024, grad_norm=float(p.grad.norm()))
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()}-core CPU ({cpu}), no GPU, Python {platform.python_version()}"
 
 
 def main() -> None:
