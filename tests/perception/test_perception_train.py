@@ -11,6 +11,7 @@ from perception_helpers import NO_AUG, NO_REFINER, TINY, TINY_REFINER, DrawnReco
 
 from surgcalib.errors import ConfigError
 from surgcalib.perception.dataset import frames_from_recordings
+from surgcalib.perception.detect import Detector
 from surgcalib.perception.model import ModelConfig, load_model
 from surgcalib.perception.refine import RefineTrainConfig
 from surgcalib.perception.train import (
@@ -161,6 +162,22 @@ def test_tip_refiner_stage_trains_saves_and_resumes(tmp_path):
     with pytest.raises(ConfigError, match="tip refiner trains on frames at 128x128"):
         train_perception(frames_from_recordings([DrawnRecording(n_frames=2)], (64, 64), progress=False), cfg,
                          tmp_path / "x.pt", progress=False)
+
+
+def test_a_refiner_along_the_jaw_axis_trains_saves_and_detects(tmp_path):
+    """``orient``: the training frames' pivots reach the refiner, the model file keeps the option, and the
+    detector runs it with the main network's pivots."""
+    oriented = dataclasses.replace(TINY_REFINER, orient=True)
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=1, batch_size=3, threads=1,
+                                tip_refiner=RefineTrainConfig(refiner=oriented, augment=NO_AUG, epochs=1,
+                                                              batch_size=4, parallel=False))
+    rec = DrawnRecording(n_frames=4)
+    fs = frames_from_recordings([rec], (64, 64), progress=False, tip_size=tip_size(cfg))
+    train_perception(fs, cfg, tmp_path / "o.pt", progress=False)
+    mf = load_model(tmp_path / "o.pt")
+    assert mf.refiner.config.orient
+    (uv, conf, _), = Detector(mf).predict([rec.images[0]])
+    assert np.isfinite(uv).all() and np.isfinite(conf).all()
 
 
 def test_a_failing_main_stage_stops_the_refiner_process(tmp_path, monkeypatch):
