@@ -1,8 +1,9 @@
 """What the benchmark pages say about the machine they ran on (imported by the scripts beside it).
 
-The CPU model matters for comparing figures across sessions: trained weights and even synthesized twin
-frames differ in their last bits between CPU families (other float kernels), and a perception model
-trained on one differs measurably from one trained on the other (``results/perception.md``).
+The CPU model matters for comparing figures across sessions: the default perception config, trained
+with the same commands on an AMD EPYC and on an earlier session's machine, gave jaw-tip figures 0.02
+apart, with training losses that differed from the first epoch (``results/perception.md``, eleventh
+session).
 """
 
 from __future__ import annotations

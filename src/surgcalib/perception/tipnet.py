@@ -42,8 +42,10 @@ class TipRefinerConfig:
     """Turn each window so that the jaw axis (from the arm's jaw pivot, id 3 / 10, to the midpoint of its
     tips) points up: the main network's pivot at detection (where it is confident; otherwise the window
     stays upright), the labelled one in training (where it is unlabelled, a random angle). The refiner then
-    sees the two jaws either side of the window's vertical axis. Model files made before this field have
-    upright windows."""
+    sees the two jaws either side of the window's vertical axis. Off by default: it placed tips more closely
+    but missed more where the main network's axis was missing or off (tips PCK@5px 0.845 / 0.872 against
+    0.866 / 0.871; ``benchmarks/results/perception.md``). Model files made before this field have upright
+    windows."""
     mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
