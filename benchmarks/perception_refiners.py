@@ -28,13 +28,11 @@ import torch
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import arm_probabilities, decode_keypoints
 from surgcalib.perception.detect import REFINE_MIN_CONFIDENCE, seen_pivots
-from surgcalib.perception.layout import DETECTED_IDS, PIVOT_IDS, TIP_IDS, rescale_points
+from surgcalib.perception.layout import PIVOT_SLOTS, TIP_IDS, TIP_SLOTS, rescale_points
 from surgcalib.perception.metrics import keypoint_errors
 from surgcalib.perception.model import load_model
 from surgcalib.perception.refine import refine_frame_tips
 
-TIP_SLOTS = np.array([(DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS])
-PIVOT_SLOTS = np.array([DETECTED_IDS.index(i) for i in PIVOT_IDS])
 RULES = ("A", "B", "more confident", "B where the pivot is seen", "more confident where the pivot is seen")
 
 

@@ -125,14 +125,9 @@ def main() -> None:
     sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
     sep = sep[np.isfinite(sep)]
     print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
-    conf = kp.confidence.numpy()
-    thresholded = full.copy()
-    for k, i in enumerate(DETECTED_IDS):
-        thresholded[conf[:, k] < args.threshold, i - 1] = np.nan
-    by_separation("main network", thresholded, gt)
     full_conf = np.full((len(gt), 14), np.nan)
-    for k, i in enumerate(DETECTED_IDS):
-        full_conf[:, i - 1] = conf[:, k]
+    full_conf[:, np.array(DETECTED_IDS) - 1] = kp.confidence.numpy()
+    by_separation("main network", np.where((full_conf >= args.threshold)[..., None], full, np.nan), gt)
     jaw_axes(full, full_conf, gt)
     if mf.refiner is not None:
         labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None

@@ -42,8 +42,8 @@ from surgcalib.perception.io import (
 )
 from surgcalib.perception.layout import (
     DETECTED_IDS,
-    PIVOT_IDS,
-    TIP_IDS,
+    PIVOT_SLOTS,
+    TIP_SLOTS,
     classes_to_mask_values,
     rescale_points,
 )
@@ -55,8 +55,6 @@ from surgcalib.perception.refine import refine_frame_tips
 REFINE_MIN_CONFIDENCE = 0.1
 #: a jaw pivot less confident than this does not turn the arm's refiner window (``TipRefinerConfig.orient``)
 PIVOT_MIN_CONFIDENCE = 0.3
-_TIP_SLOTS = np.array([(DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS])  # [arm, 2]
-_PIVOT_SLOTS = np.array([DETECTED_IDS.index(i) for i in PIVOT_IDS])  # [arm]
 
 
 def seen_pivots(uv: np.ndarray, confidence: np.ndarray) -> np.ndarray:
@@ -125,9 +123,9 @@ class Detector:
     def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None) -> None:
         """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's
         (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it)."""
-        arms = np.flatnonzero(conf[_TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
+        arms = np.flatnonzero(conf[TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
         if len(arms):
-            slots, pivots = _TIP_SLOTS[arms], _PIVOT_SLOTS[arms]
+            slots, pivots = TIP_SLOTS[arms], PIVOT_SLOTS[arms]
             uv[slots], conf[slots] = refine_frame_tips(
                 self.refiner, image, uv[slots], self.config.input_size,
                 arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
@@ -143,7 +141,7 @@ class Detector:
             nonlocal prev
             for (n, _), (uv, conf, mask) in zip(buf, self.predict([f for _, f in buf])):
                 if prev is not None:
-                    for i, j in _TIP_SLOTS:
+                    for i, j in TIP_SLOTS:
                         keep = np.linalg.norm(uv[i] - prev[i]) + np.linalg.norm(uv[j] - prev[j])
                         swap = np.linalg.norm(uv[j] - prev[i]) + np.linalg.norm(uv[i] - prev[j])
                         if swap < keep:

@@ -367,9 +367,10 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         (a second tip taken from the main network last).
     """
     S = net.config.crop_size
-    angles = [jaw_angle(None if pivots is None or not net.config.orient else pivots[a], t.mean(0))
-              for a, t in enumerate(tips)]
-    As = [window_affine(t.mean(0), base_scale, 0.0 if g is None else g, S) for t, g in zip(tips, angles)]
+    As = []
+    for a, mid in enumerate(np.asarray(tips, dtype=np.float64).mean(1)):
+        angle = jaw_angle(pivots[a], mid) if net.config.orient and pivots is not None else None
+        As.append(window_affine(mid, base_scale, 0.0 if angle is None else angle, S))
     wins = np.stack([crop(image, A, S) for A in As])
     if net.config.arm_mask:
         if arm_masks is None:
