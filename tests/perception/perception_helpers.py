@@ -16,7 +16,7 @@ from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 TINY = dict(input_size=(64, 64), widths=(8, 8, 12, 16, 16), blocks=(0, 0, 1, 1, 1), decoder_width=8)
 NO_AUG = AugmentConfig(scale=1.0, rotate_deg=0, translate=0, brightness=0, contrast=0, saturation=0, hue_deg=0,
                        white_balance=0, specular_prob=0, blur_prob=0, noise_std=0)
-TINY_REFINER = TipRefinerConfig(crop_size=32, widths=(8, 8, 8, 12, 12), decoder_width=8)
+TINY_REFINER = TipRefinerConfig(crop_size=32, zoom=2.0, widths=(8, 8, 8, 12, 12), decoder_width=8)
 NO_REFINER = RefineTrainConfig(epochs=0)
 
 

@@ -18,6 +18,9 @@ from surgcalib.perception.refine import (
     TipRefinerConfig,
     apply_affine,
     crop,
+    cut_beyond,
+    frame_scale,
+    frame_size,
     invert_affine,
     jaw_angle,
     mask_window,
@@ -29,7 +32,7 @@ from surgcalib.perception.refine import (
     window_affine,
 )
 
-SMALL = TipRefinerConfig(crop_size=32, widths=(8, 8, 8, 12, 12), decoder_width=8)
+SMALL = TipRefinerConfig(crop_size=32, zoom=2.0, widths=(8, 8, 8, 12, 12), decoder_width=8)
 
 
 def _input_classes(rec: DrawnRecording) -> np.ndarray:
@@ -63,13 +66,13 @@ def test_crop_puts_a_frame_point_where_the_affine_says(scale, angle):
     np.testing.assert_allclose(centroid, apply_affine(A, dot), atol=0.25)
 
 
-def test_mask_window_puts_an_input_point_where_the_frame_point_is():
+@pytest.mark.parametrize("zoom", [2.0, 1.5])
+def test_mask_window_puts_an_input_point_where_the_frame_point_is(zoom):
     """A blob in the input-size mask lands in the window where A puts its frame-size position
     (frame px = zoom * input px + (zoom - 1) / 2 under the pixel-centre rule)."""
     yy, xx = np.mgrid[0:30, 0:40]
     c_in = np.array([23.4, 11.7])
     mask = np.exp(-((xx - c_in[0]) ** 2 + (yy - c_in[1]) ** 2) / (2 * 1.5**2))
-    zoom = 2.0
     A = window_affine(np.array([45.0, 25.0]), 1.3, 0.4, 32)
     win = mask_window(mask, A, zoom, 32, blur=1.0).astype(np.float64)  # a symmetric blur keeps the centroid
     assert win.max() > 150  # the blurred blob: 1.5^2 / (1.5^2 + 1) = 0.69 of the peak
@@ -197,6 +200,19 @@ def test_refine_frame_tips_maps_tips_and_pivots_to_the_refiners_frame_and_back()
     assert not np.allclose(upright, uv)
 
 
+def test_refine_frame_tips_at_a_zoom_below_two():
+    """Zoom 1.5 behind a 40x32 input: the refiner's frame is 60x48, so a 120x96 frame is halved, and the
+    peaks come back at the frame's size (pixel-centre rule both ways)."""
+    cfg = dataclasses.replace(SMALL, zoom=1.5)
+    assert frame_size(cfg, (40, 32)) == (60, 48) and frame_scale(cfg, 40, 60) == 1.0
+    peaks = [(20, 9), (5, 27)]
+    tips = np.array([[[50.0, 40.0], [70.0, 48.0]]])
+    masks = np.zeros((1, 32, 40))
+    uv, _ = refine_frame_tips(PeakRefiner(peaks, cfg), np.zeros((96, 120, 3), np.uint8), tips, (40, 32), masks)
+    want, _ = refine_tips(PeakRefiner(peaks, cfg), np.zeros((48, 60, 3), np.uint8), (tips + 0.5) / 2 - 0.5, 1.0, masks)
+    np.testing.assert_allclose(uv, (want + 0.5) * 2 - 0.5, atol=1e-5)
+
+
 def _one_frame() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A drawn frame, its keypoints and PSM1's mask at the input size."""
     rec = DrawnRecording(n_frames=1, size=(96, 80))
@@ -287,6 +303,63 @@ def test_sample_window_can_erase_the_arm_mask_about_the_tips():
                               dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=4.0), 1.0, arm)[0][..., 3]
         x, y = np.round(p.mean(0)).astype(int)
         assert not small[y, x] and small.any()  # erased at the tips' midpoint, not everywhere
+
+
+def test_sample_window_can_centre_on_one_tip():
+    img, kp, arm = _one_frame()
+    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
+                            far_share=0.0, mask_drop=0.0, one_tip_share=1.0)
+    tips = kp[[3, 4]]
+    centres = set()
+    for seed in range(8):
+        _, p = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm)
+        on = [k for k in range(2) if np.isfinite(p[k]).all() and np.allclose(p[k], [15.5, 15.5], atol=1e-4)]
+        assert len(on) == 1  # one tip on the window's centre, the other where it is relative to it
+        k = on[0]
+        if np.isfinite(p[1 - k]).all():
+            np.testing.assert_allclose(p[1 - k] - p[k], tips[1 - k] - tips[k], atol=1e-4)
+        centres.add(k)
+    assert centres == {0, 1}
+    one = np.array([tips[0], [np.nan, np.nan]])  # one labelled tip: the window is on it either way
+    np.testing.assert_allclose(sample_window(np.random.default_rng(0), img, one, cfg, 1.0, arm)[1][0], [15.5, 15.5],
+                               atol=1e-4)
+
+
+def test_cut_beyond_erases_the_mask_past_a_line_across_the_jaw_axis():
+    m = np.ones((40, 50), np.uint8)
+    pivot, tip = np.array([10.0, 20.0]), np.array([30.0, 20.0])
+    cut = cut_beyond(m, pivot, tip, 0.5)
+    assert cut.dtype == m.dtype and cut[:, :21].all() and not cut[:, 21:].any()  # the line u = 20
+    diag = cut_beyond(m, np.array([0.0, 0.0]), np.array([10.0, 10.0]), 1.0)  # across (1, 1) through (10, 10)
+    ys, xs = np.mgrid[:40, :50]
+    np.testing.assert_array_equal(diag, (xs + ys <= 20).astype(np.uint8))
+    np.testing.assert_array_equal(cut_beyond(m, pivot, pivot, 0.5), m)  # no axis: nothing to cut
+
+
+def test_sample_window_can_cut_the_arm_mask_off_at_the_wrist():
+    img, kp, arm = _one_frame()
+    cfg = RefineTrainConfig(refiner=dataclasses.replace(SMALL, mask_blur=0.0), augment=NO_AUG, centre_sigma=0.0,
+                            rotate_deg=0.0, scale=1.0, far_share=0.0, mask_drop=0.0)
+    tips, pivot = kp[[3, 4]], kp[2]
+    cut_cfg = dataclasses.replace(cfg, jaw_cut=1.0)
+    A = window_affine(tips.mean(0), 1.0, 0.0, 32)
+    axis = apply_affine(A, tips.mean(0)) - apply_affine(A, pivot)
+    shrunk = 0
+    for seed in range(10):
+        kept, p = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm, pivot)
+        cut, q = sample_window(np.random.default_rng(seed), img, tips, cut_cfg, 1.0, arm, pivot)
+        np.testing.assert_allclose(q, p)
+        np.testing.assert_array_equal(cut[..., :3], kept[..., :3])
+        ys, xs = np.nonzero(cut[..., 3])
+        assert not (cut[..., 3] > kept[..., 3]).any()
+        shrunk += len(xs) < np.count_nonzero(kept[..., 3])
+        # what is left lies on the pivot's side, at most 0.8 of the way to the tips (one input px of edge)
+        w = apply_affine(A, pivot)
+        along = ((xs - w[0]) * axis[0] + (ys - w[1]) * axis[1]) / (axis @ axis)
+        assert along.max(initial=0.0) <= 0.8 + 2 * SMALL.zoom / np.linalg.norm(axis)
+    assert shrunk >= 5
+    np.testing.assert_array_equal(sample_window(np.random.default_rng(seed), img, tips, cut_cfg, 1.0, arm,
+                                                np.full(2, np.nan))[0], kept)  # no pivot: no cut
 
 
 def test_train_refiner_lowers_its_loss():

@@ -35,6 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from surgcalib.errors import ConfigError
@@ -147,6 +148,10 @@ class RefineTrainConfig:
     (0.885; ``benchmarks/results/perception.md``)."""
     far_radius: float = 24.0
     """Radius of that disc, in main-input pixels."""
+    one_tip_share: float = 0.0
+    """Share of windows (of arms with both tips labelled) centred on one of the two tips instead of their
+    midpoint, as where the main network puts both tips of open jaws on one jaw (most of its tips beyond
+    10 px on unseen sessions)."""
     mask_drop: float = 0.3
     """Share of windows whose arm mask is erased in a disc about the labelled tips' midpoint, as where the
     main network gives the jaws to the other arm or to the background (most of the tips the refiner
@@ -154,6 +159,10 @@ class RefineTrainConfig:
     against 0.867 without either, 0.861 with 0.5; ``benchmarks/results/perception.md``)."""
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
+    jaw_cut: float = 0.0
+    """Share of windows (of arms with a labelled jaw pivot) whose arm mask is erased beyond a line across
+    the jaw axis, between a fifth of the way back from the pivot and 0.8 of the way to the tips' midpoint,
+    as where the main network's mask stops at the wrist and leaves the jaws out."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg] (about the jaw axis with ``refiner.orient``)."""
     scale: float = 1.2
@@ -188,17 +197,19 @@ class RefineTrainConfig:
 
 def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
                   base_scale: float, arm_mask: np.ndarray | None = None,
-                  pivot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+                  pivot: np.ndarray | None = None, mask_target: bool = False):
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
 
     With ``cfg.refiner.orient`` the window's rotation is about the jaw axis from the labelled ``pivot``
     ``[2]`` (frame px) to the tips' midpoint (:func:`jaw_angle`), and uniform where the pivot is missing.
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
-    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
-    with probability ``cfg.mask_drop`` erased in a disc about the tips. With probability ``cfg.far_share``
-    the window's centre is moved within ``cfg.far_radius``; with probability ``cfg.mirror`` the window
-    (mask included) and its tips are mirrored left-right.
+    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge,
+    with probability ``cfg.mask_drop`` erased in a disc about the tips, and with probability
+    ``cfg.jaw_cut`` erased beyond a line across the jaw axis (:func:`cut_beyond`; needs ``pivot``). The
+    window is centred on the tips' midpoint, or with probability ``cfg.one_tip_share`` on one of them;
+    with probability ``cfg.far_share`` its centre is moreover moved within ``cfg.far_radius``; with
+    probability ``cfg.mirror`` the window (mask included) and its tips are mirrored left-right.
 
     Returns (window uint8 ``[S, S, C]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
     is labelled.
@@ -207,35 +218,57 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     if not ok.any():
         return None
     S = cfg.refiner.crop_size
-    centre = tips[ok].mean(0) + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
+    mid = tips[ok].mean(0)
+    centre = tips[rng.integers(2)] if (ok.all() and cfg.one_tip_share > 0 and rng.random() < cfg.one_tip_share) else mid
+    centre = centre + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
     if cfg.far_share > 0 and rng.random() < cfg.far_share:
         r, phi = cfg.far_radius * cfg.refiner.zoom / base_scale * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
         centre = centre + r * np.array([np.cos(phi), np.sin(phi)])
     s = base_scale * float(np.exp(rng.uniform(-np.log(cfg.scale), np.log(cfg.scale))))
     angle = np.deg2rad(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg))
     if cfg.refiner.orient:
-        up = jaw_angle(pivot, tips[ok].mean(0))
+        up = jaw_angle(pivot, mid)
         angle += rng.uniform(-np.pi, np.pi) if up is None else up
     A = window_affine(centre, s, angle, S)
     win = crop(image, A, S)
     p = apply_affine(A, tips)
     p[~((p > -0.5) & (p < S - 0.5)).all(1)] = np.nan
     win = photometric(rng, win, None, cfg.augment)
+    target = None
     if cfg.refiner.arm_mask:
         if arm_mask is None:
             raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): it needs masks")
         m = np.asarray(arm_mask, dtype=np.uint8)
+        target = mask_window(m, A, cfg.refiner.zoom, S) if mask_target else None
         edge = rng.integers(3)  # 0 as is, 1 eroded, 2 dilated by one input pixel
         if edge:
             m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
+        to_mask = (image.shape[1::-1], m.shape[::-1])  # frame px -> input px
         if cfg.mask_drop > 0 and rng.random() < cfg.mask_drop:
-            mid = rescale_points(tips[ok].mean(0), image.shape[1::-1], m.shape[::-1])  # frame px -> input px
+            c = rescale_points(mid, *to_mask)
             r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
-            m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(mid)), round(r), 0, -1)
+            m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(c)), round(r), 0, -1)
+        if cfg.jaw_cut > 0 and pivot is not None and np.isfinite(pivot).all() and rng.random() < cfg.jaw_cut:
+            m = cut_beyond(m, rescale_points(np.asarray(pivot, dtype=np.float64), *to_mask),
+                           rescale_points(mid, *to_mask), rng.uniform(-0.2, 0.8))
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
     if cfg.mirror > 0 and rng.random() < cfg.mirror:
         win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
+        target = None if target is None else np.ascontiguousarray(target[:, ::-1])
+    if mask_target:
+        return win, p.astype(np.float32), target
     return win, p.astype(np.float32)
+
+
+def cut_beyond(mask: np.ndarray, pivot: np.ndarray, tip: np.ndarray, f: float) -> np.ndarray:
+    """``mask [h, w]`` with its pixels zeroed on the ``tip`` side of the line across ``pivot -> tip``
+    through ``pivot + f (tip - pivot)`` (mask px, pixel centres at integers)."""
+    d = np.asarray(tip, dtype=np.float64) - pivot
+    if np.hypot(d[0], d[1]) < 1e-6:
+        return mask
+    ys, xs = np.mgrid[:mask.shape[0], :mask.shape[1]]
+    beyond = (xs - pivot[0]) * d[0] + (ys - pivot[1]) * d[1] > f * (d @ d)
+    return np.where(beyond, 0, mask).astype(mask.dtype)
 
 
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
@@ -301,20 +334,26 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
                    position=position, leave=position == 0)
         for s in bar:
-            wins, pts = [], []
+            wins, pts, targets = [], [], []
             for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
                 i, a = pairs[k]
                 m = (masks[i] == a + 1) if cfg.refiner.arm_mask else None
-                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
-                                     None if pivots is None else pivots[i, a])
-                wins.append(w)
-                pts.append(p)
+                w = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
+                                  None if pivots is None else pivots[i, a], mask_target=cfg.refiner.mask_head)
+                wins.append(w[0])
+                pts.append(w[1])
+                if cfg.refiner.mask_head:
+                    targets.append(w[2])
             x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
-            heat, off = net(x)
+            heat, off, mlog = net.forward_all(x)
             t = build_targets(torch.from_numpy(np.stack(pts))[:, None], (S, S), 1, cfg.heatmap_sigma)
             lh, lo = focal_loss(heat, t.heat, t.pos), offset_loss(off, t)
+            loss = lh + lo
+            if mlog is not None:
+                tm = torch.from_numpy(np.stack(targets)).float().div_(255.0)[:, None]
+                loss = loss + F.binary_cross_entropy_with_logits(mlog, tm)
             opt.zero_grad(set_to_none=True)
-            (lh + lo).backward()
+            loss.backward()
             opt.step()
             sched.step()
             sums[0] += float(lh.detach())

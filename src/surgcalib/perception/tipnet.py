@@ -46,6 +46,9 @@ class TipRefinerConfig:
     but missed more where the main network's axis was missing or off (tips PCK@5px 0.845 / 0.872 against
     0.866 / 0.871; ``benchmarks/results/perception.md``). Model files made before this field have upright
     windows."""
+    mask_head: bool = False
+    """Train with a third head that draws the arm's whole mask in the window (from the labelled mask, which
+    the input mask channel is a blurred, eroded and partly erased copy of); used only in training."""
     mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
@@ -109,6 +112,7 @@ class TipRefiner(nn.Module):
         nn.init.constant_(self.heat_head.bias, -4.6)  # p ~ 0.01 at the start (focal-loss prior)
         nn.init.zeros_(self.offset_head.weight)
         nn.init.zeros_(self.offset_head.bias)
+        self.mask_head = nn.Conv2d(d, 1, 1) if self.config.mask_head else None
 
     @property
     def in_channels(self) -> int:
@@ -116,6 +120,11 @@ class TipRefiner(nn.Module):
         return 4 if self.config.arm_mask else 3
 
     def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        heat, off, _ = self.forward_all(window)
+        return heat, off
+
+    def forward_all(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(heatmap logits, offsets, mask logits ``[B, 1, S, S]`` or None without ``config.mask_head``)."""
         x = self.stem((window - self.mean) / self.std)
         feats = [x]
         for stage in self.encoder:
@@ -125,4 +134,5 @@ class TipRefiner(nn.Module):
             x = up(x, feats[3 - k])
         x = self.head(x)
         off = self.offset_head(x)
-        return self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:])
+        mask = self.mask_head(x) if self.mask_head is not None else None
+        return self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:]), mask

@@ -330,7 +330,7 @@ def _refiner_alongside(config: PerceptionTrainConfig, stop_after: int | None, ti
 def _refiner_process(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool) -> None:
     """The second process's work: train the refiner, leaving it in its checkpoint beside ``out``."""
     torch.set_num_threads(1)
-    _fit_refiner(frames, config, out, resume, progress, position=1)
+    fit_refiner(frames, config, out, resume, progress, position=1)
 
 
 def _main_stage(config: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -356,9 +356,11 @@ def _check_tip_frames(frames: FrameSet, config: PerceptionTrainConfig) -> None:
                           f"frames_from_recordings(..., tip_size={size}), or set tip_refiner.epochs: 0")
 
 
-def _fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool,
+def fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool,
                  position: int = 0):
-    """:func:`~surgcalib.perception.refine.train_refiner` on ``frames`` with the checkpoint beside ``out``."""
+    """:func:`~surgcalib.perception.refine.train_refiner` on ``frames`` (collected with
+    ``tip_size=tip_size(config)``) by ``config.tip_refiner``, seeded by ``config.seed``, with its checkpoint
+    beside ``out`` (:func:`tip_checkpoint_path`); returns (the refiner, its per-epoch history)."""
     _check_tip_frames(frames, config)
     base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], tip_size(config)[0])
     return train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
@@ -372,7 +374,7 @@ def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: Per
     """Train the tip refiner after the main network (or, ``waited`` seconds after the main network
     finished, collect the one a second process trained alongside it) and write the model file with both;
     returns the total (wall, CPU) training seconds."""
-    refiner, hist = _fit_refiner(frames, config, out, resume, progress)
+    refiner, hist = fit_refiner(frames, config, out, resume, progress)
     wall += hist[-1]["wall_time_s"] if waited is None else waited
     cpu += hist[-1]["cpu_time_s"]
     save_model(out, model, {**info, "complete": True, "tip_refiner_history": hist, "train_wall_time_s": wall,
