@@ -12,8 +12,9 @@ on the labelled tips (and turned along the labelled jaw axis for a refiner with 
 network's placement of the windows costs); after a second pass (the window re-centred on its own tips);
 for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
-whose two tips were put on one peak, and per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
-how often the arm's predicted mask misses that tip or gives it to the other arm. ``--quick`` runs only
+whose two tips were put on one peak, per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
+how often the arm's predicted mask misses that tip or gives it to the other arm, and per band of the
+main network's error of the tip (where it put the window) how many the refiner brings within 5 px. ``--quick`` runs only
 the detector's own variant, the one with the labelled masks and the two without the guide. Run it on a
 training video as well as an unseen one: equal errors mean the model underfits the tips rather than
 overfitting them. Usage::
@@ -184,6 +185,19 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
         if not kwargs:
             by_separation("refined", pred, gt)
             by_mask("refined", pred, gt, arm_probs, mf.config.input_size, raws[0].shape[1::-1])
+            by_main_error("refined", pred, np.where((main_conf >= threshold)[..., None], main_uv, np.nan), gt)
+
+
+def by_main_error(name: str, pred: np.ndarray, main: np.ndarray, gt: np.ndarray) -> None:
+    """Per band of the main network's error of the same tip (its window placement), the share of tips in
+    the band and of them the share within 5 px after refinement (``pred``, ``main``: ``[N, 14, 2]``)."""
+    idx = (np.array(TIP_IDS) - 1).ravel()
+    e, em = keypoint_errors(pred, gt)[:, idx].ravel(), keypoint_errors(main, gt)[:, idx].ravel()
+    ok = ~np.isnan(e)
+    e, em = e[ok], em[ok]
+    for lo, hi, band in ((-1, 5, "0-5 px"), (5, 10, "5-10 px"), (10, np.inf, "beyond 10 px or null")):
+        s = (em > lo) & (em <= hi)
+        print(f"{name}, main network's tip {band}: share {s.mean():.3f}, within 5 px {(e[s] <= 5).mean():.3f}")
 
 
 def jaw_axes(pred: np.ndarray, conf: np.ndarray, gt: np.ndarray) -> None:

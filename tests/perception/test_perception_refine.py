@@ -18,7 +18,6 @@ from surgcalib.perception.refine import (
     TipRefinerConfig,
     apply_affine,
     crop,
-    cut_beyond,
     frame_scale,
     frame_size,
     invert_affine,
@@ -303,63 +302,6 @@ def test_sample_window_can_erase_the_arm_mask_about_the_tips():
                               dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=4.0), 1.0, arm)[0][..., 3]
         x, y = np.round(p.mean(0)).astype(int)
         assert not small[y, x] and small.any()  # erased at the tips' midpoint, not everywhere
-
-
-def test_sample_window_can_centre_on_one_tip():
-    img, kp, arm = _one_frame()
-    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
-                            far_share=0.0, mask_drop=0.0, one_tip_share=1.0)
-    tips = kp[[3, 4]]
-    centres = set()
-    for seed in range(8):
-        _, p = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm)
-        on = [k for k in range(2) if np.isfinite(p[k]).all() and np.allclose(p[k], [15.5, 15.5], atol=1e-4)]
-        assert len(on) == 1  # one tip on the window's centre, the other where it is relative to it
-        k = on[0]
-        if np.isfinite(p[1 - k]).all():
-            np.testing.assert_allclose(p[1 - k] - p[k], tips[1 - k] - tips[k], atol=1e-4)
-        centres.add(k)
-    assert centres == {0, 1}
-    one = np.array([tips[0], [np.nan, np.nan]])  # one labelled tip: the window is on it either way
-    np.testing.assert_allclose(sample_window(np.random.default_rng(0), img, one, cfg, 1.0, arm)[1][0], [15.5, 15.5],
-                               atol=1e-4)
-
-
-def test_cut_beyond_erases_the_mask_past_a_line_across_the_jaw_axis():
-    m = np.ones((40, 50), np.uint8)
-    pivot, tip = np.array([10.0, 20.0]), np.array([30.0, 20.0])
-    cut = cut_beyond(m, pivot, tip, 0.5)
-    assert cut.dtype == m.dtype and cut[:, :21].all() and not cut[:, 21:].any()  # the line u = 20
-    diag = cut_beyond(m, np.array([0.0, 0.0]), np.array([10.0, 10.0]), 1.0)  # across (1, 1) through (10, 10)
-    ys, xs = np.mgrid[:40, :50]
-    np.testing.assert_array_equal(diag, (xs + ys <= 20).astype(np.uint8))
-    np.testing.assert_array_equal(cut_beyond(m, pivot, pivot, 0.5), m)  # no axis: nothing to cut
-
-
-def test_sample_window_can_cut_the_arm_mask_off_at_the_wrist():
-    img, kp, arm = _one_frame()
-    cfg = RefineTrainConfig(refiner=dataclasses.replace(SMALL, mask_blur=0.0), augment=NO_AUG, centre_sigma=0.0,
-                            rotate_deg=0.0, scale=1.0, far_share=0.0, mask_drop=0.0)
-    tips, pivot = kp[[3, 4]], kp[2]
-    cut_cfg = dataclasses.replace(cfg, jaw_cut=1.0)
-    A = window_affine(tips.mean(0), 1.0, 0.0, 32)
-    axis = apply_affine(A, tips.mean(0)) - apply_affine(A, pivot)
-    shrunk = 0
-    for seed in range(10):
-        kept, p = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm, pivot)
-        cut, q = sample_window(np.random.default_rng(seed), img, tips, cut_cfg, 1.0, arm, pivot)
-        np.testing.assert_allclose(q, p)
-        np.testing.assert_array_equal(cut[..., :3], kept[..., :3])
-        ys, xs = np.nonzero(cut[..., 3])
-        assert not (cut[..., 3] > kept[..., 3]).any()
-        shrunk += len(xs) < np.count_nonzero(kept[..., 3])
-        # what is left lies on the pivot's side, at most 0.8 of the way to the tips (one input px of edge)
-        w = apply_affine(A, pivot)
-        along = ((xs - w[0]) * axis[0] + (ys - w[1]) * axis[1]) / (axis @ axis)
-        assert along.max(initial=0.0) <= 0.8 + 2 * SMALL.zoom / np.linalg.norm(axis)
-    assert shrunk >= 5
-    np.testing.assert_array_equal(sample_window(np.random.default_rng(seed), img, tips, cut_cfg, 1.0, arm,
-                                                np.full(2, np.nan))[0], kept)  # no pivot: no cut
 
 
 def test_train_refiner_lowers_its_loss():

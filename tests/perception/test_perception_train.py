@@ -99,7 +99,7 @@ def test_config_from_file(tmp_path):
     assert cfg.epochs == 3 and cfg.model.input_size == (160, 128) and cfg.augment.hue_deg == 2
     assert cfg.loss_weights == (1.0, 2.0, 1.0, 1.0)
     assert cfg.tip_refiner.epochs == 2 and cfg.tip_refiner.refiner.crop_size == 64
-    assert cfg.tip_refiner.augment.blur_prob == 0 and tip_size(cfg) == (320, 256)
+    assert cfg.tip_refiner.augment.blur_prob == 0 and tip_size(cfg) == (200, 160)  # the default zoom 1.25
     assert PerceptionTrainConfig.from_dict(cfg.to_dict()) == cfg
     f.write_text("epoch: 3\n")
     with pytest.raises(ConfigError, match="c.yaml: unknown training config keys"):

@@ -5,7 +5,8 @@ recording's ``masks_left/`` where present (the twin writes them) or else from a 
 (what ``surgcalib segment`` or ``detect`` wrote: ``masks_left/frame{N}.png`` at the raw size).
 Frames are decoded once, resized to the input size (``INTER_AREA``) and kept as ``uint8``: 320x256
 costs 0.25 MB a frame. For the jaw-tip refiner (:mod:`~surgcalib.perception.refine`) a second copy is
-kept at ``tip_size`` (its zoom times the input size: 640x512 costs 1 MB a frame) with the tips there.
+kept at ``tip_size`` (its zoom times the input size: 400x320 at the default zoom costs 0.4 MB a frame)
+with the tips there.
 """
 
 from __future__ import annotations

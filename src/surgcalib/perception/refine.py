@@ -3,7 +3,8 @@
 The main network finds the tips on a stride-2 grid of a 320x256 view of the frame, where a jaw is a
 few pixels wide and its apex is blurred into the tissue. :class:`TipRefiner` looks again, per arm, at
 a ``crop_size`` x ``crop_size`` window sampled at ``zoom`` times the main network's resolution (for a
-640x512 SurgPose frame and the default 320x256 input: the raw pixels), centred on the midpoint of the
+640x512 SurgPose frame and the default 320x256 input at the default zoom 1.25: the frame resized to
+400x320, a window 205 raw pixels wide), centred on the midpoint of the
 main network's two tips, and predicts that arm's two tips there (one two-peak heatmap on a stride-1
 grid plus sub-pixel offsets, the same targets and losses as the main network). With
 ``TipRefinerConfig.arm_mask`` the window has a fourth channel, the arm's mask (the main network's mask
@@ -35,7 +36,6 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from surgcalib.errors import ConfigError
@@ -148,10 +148,6 @@ class RefineTrainConfig:
     (0.885; ``benchmarks/results/perception.md``)."""
     far_radius: float = 24.0
     """Radius of that disc, in main-input pixels."""
-    one_tip_share: float = 0.0
-    """Share of windows (of arms with both tips labelled) centred on one of the two tips instead of their
-    midpoint, as where the main network puts both tips of open jaws on one jaw (most of its tips beyond
-    10 px on unseen sessions)."""
     mask_drop: float = 0.3
     """Share of windows whose arm mask is erased in a disc about the labelled tips' midpoint, as where the
     main network gives the jaws to the other arm or to the background (most of the tips the refiner
@@ -159,10 +155,6 @@ class RefineTrainConfig:
     against 0.867 without either, 0.861 with 0.5; ``benchmarks/results/perception.md``)."""
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
-    jaw_cut: float = 0.0
-    """Share of windows (of arms with a labelled jaw pivot) whose arm mask is erased beyond a line across
-    the jaw axis, between a fifth of the way back from the pivot and 0.8 of the way to the tips' midpoint,
-    as where the main network's mask stops at the wrist and leaves the jaws out."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg] (about the jaw axis with ``refiner.orient``)."""
     scale: float = 1.2
@@ -197,19 +189,17 @@ class RefineTrainConfig:
 
 def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
                   base_scale: float, arm_mask: np.ndarray | None = None,
-                  pivot: np.ndarray | None = None, mask_target: bool = False):
+                  pivot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
 
     With ``cfg.refiner.orient`` the window's rotation is about the jaw axis from the labelled ``pivot``
     ``[2]`` (frame px) to the tips' midpoint (:func:`jaw_angle`), and uniform where the pivot is missing.
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
-    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge,
-    with probability ``cfg.mask_drop`` erased in a disc about the tips, and with probability
-    ``cfg.jaw_cut`` erased beyond a line across the jaw axis (:func:`cut_beyond`; needs ``pivot``). The
-    window is centred on the tips' midpoint, or with probability ``cfg.one_tip_share`` on one of them;
-    with probability ``cfg.far_share`` its centre is moreover moved within ``cfg.far_radius``; with
-    probability ``cfg.mirror`` the window (mask included) and its tips are mirrored left-right.
+    becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
+    with probability ``cfg.mask_drop`` erased in a disc about the tips. With probability ``cfg.far_share``
+    the window's centre is moved within ``cfg.far_radius``; with probability ``cfg.mirror`` the window
+    (mask included) and its tips are mirrored left-right.
 
     Returns (window uint8 ``[S, S, C]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
     is labelled.
@@ -219,8 +209,7 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
         return None
     S = cfg.refiner.crop_size
     mid = tips[ok].mean(0)
-    centre = tips[rng.integers(2)] if (ok.all() and cfg.one_tip_share > 0 and rng.random() < cfg.one_tip_share) else mid
-    centre = centre + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
+    centre = mid + rng.normal(0, cfg.centre_sigma * cfg.refiner.zoom / base_scale, 2)
     if cfg.far_share > 0 and rng.random() < cfg.far_share:
         r, phi = cfg.far_radius * cfg.refiner.zoom / base_scale * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
         centre = centre + r * np.array([np.cos(phi), np.sin(phi)])
@@ -234,41 +223,21 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     p = apply_affine(A, tips)
     p[~((p > -0.5) & (p < S - 0.5)).all(1)] = np.nan
     win = photometric(rng, win, None, cfg.augment)
-    target = None
     if cfg.refiner.arm_mask:
         if arm_mask is None:
             raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): it needs masks")
         m = np.asarray(arm_mask, dtype=np.uint8)
-        target = mask_window(m, A, cfg.refiner.zoom, S) if mask_target else None
         edge = rng.integers(3)  # 0 as is, 1 eroded, 2 dilated by one input pixel
         if edge:
             m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
-        to_mask = (image.shape[1::-1], m.shape[::-1])  # frame px -> input px
         if cfg.mask_drop > 0 and rng.random() < cfg.mask_drop:
-            c = rescale_points(mid, *to_mask)
+            c = rescale_points(mid, image.shape[1::-1], m.shape[::-1])  # frame px -> input px
             r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
             m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(c)), round(r), 0, -1)
-        if cfg.jaw_cut > 0 and pivot is not None and np.isfinite(pivot).all() and rng.random() < cfg.jaw_cut:
-            m = cut_beyond(m, rescale_points(np.asarray(pivot, dtype=np.float64), *to_mask),
-                           rescale_points(mid, *to_mask), rng.uniform(-0.2, 0.8))
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
     if cfg.mirror > 0 and rng.random() < cfg.mirror:
         win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
-        target = None if target is None else np.ascontiguousarray(target[:, ::-1])
-    if mask_target:
-        return win, p.astype(np.float32), target
     return win, p.astype(np.float32)
-
-
-def cut_beyond(mask: np.ndarray, pivot: np.ndarray, tip: np.ndarray, f: float) -> np.ndarray:
-    """``mask [h, w]`` with its pixels zeroed on the ``tip`` side of the line across ``pivot -> tip``
-    through ``pivot + f (tip - pivot)`` (mask px, pixel centres at integers)."""
-    d = np.asarray(tip, dtype=np.float64) - pivot
-    if np.hypot(d[0], d[1]) < 1e-6:
-        return mask
-    ys, xs = np.mgrid[:mask.shape[0], :mask.shape[1]]
-    beyond = (xs - pivot[0]) * d[0] + (ys - pivot[1]) * d[1] > f * (d @ d)
-    return np.where(beyond, 0, mask).astype(mask.dtype)
 
 
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
@@ -334,26 +303,20 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
                    position=position, leave=position == 0)
         for s in bar:
-            wins, pts, targets = [], [], []
+            wins, pts = [], []
             for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
                 i, a = pairs[k]
                 m = (masks[i] == a + 1) if cfg.refiner.arm_mask else None
-                w = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
-                                  None if pivots is None else pivots[i, a], mask_target=cfg.refiner.mask_head)
-                wins.append(w[0])
-                pts.append(w[1])
-                if cfg.refiner.mask_head:
-                    targets.append(w[2])
+                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
+                                     None if pivots is None else pivots[i, a])
+                wins.append(w)
+                pts.append(p)
             x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
-            heat, off, mlog = net.forward_all(x)
+            heat, off = net(x)
             t = build_targets(torch.from_numpy(np.stack(pts))[:, None], (S, S), 1, cfg.heatmap_sigma)
             lh, lo = focal_loss(heat, t.heat, t.pos), offset_loss(off, t)
-            loss = lh + lo
-            if mlog is not None:
-                tm = torch.from_numpy(np.stack(targets)).float().div_(255.0)[:, None]
-                loss = loss + F.binary_cross_entropy_with_logits(mlog, tm)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            (lh + lo).backward()
             opt.step()
             sched.step()
             sums[0] += float(lh.detach())

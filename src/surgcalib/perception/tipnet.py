@@ -26,9 +26,12 @@ class TipRefinerConfig:
 
     crop_size: int = 128
     """Window side in window pixels (a multiple of 16)."""
-    zoom: float = 2.0
-    """Window pixels per pixel of the main network's input (2: the raw pixels of a 640x512 frame
-    behind a 320x256 input)."""
+    zoom: float = 1.25
+    """Window pixels per pixel of the main network's input: 1.25 (a 640x512 frame behind a 320x256 input
+    is resized to 400x320, so that the window spans 205 raw pixels). Windows of the raw pixels (2, the
+    default before 2026-12-18) see less of the instrument around the jaws: tips PCK@5px 0.866 / 0.871 on
+    two unseen test sets, against 0.879 / 0.882 at 1.5 and 0.880 / 0.886 at 1.25, behind the same main
+    network (``benchmarks/results/perception.md``, twelfth session)."""
     widths: tuple[int, ...] = (16, 24, 32, 48, 64)
     """Channels at strides 1 (stem), 2, 4, 8, 16 of the window."""
     decoder_width: int = 24
@@ -46,9 +49,6 @@ class TipRefinerConfig:
     but missed more where the main network's axis was missing or off (tips PCK@5px 0.845 / 0.872 against
     0.866 / 0.871; ``benchmarks/results/perception.md``). Model files made before this field have upright
     windows."""
-    mask_head: bool = False
-    """Train with a third head that draws the arm's whole mask in the window (from the labelled mask, which
-    the input mask channel is a blurred, eroded and partly erased copy of); used only in training."""
     mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
@@ -112,7 +112,6 @@ class TipRefiner(nn.Module):
         nn.init.constant_(self.heat_head.bias, -4.6)  # p ~ 0.01 at the start (focal-loss prior)
         nn.init.zeros_(self.offset_head.weight)
         nn.init.zeros_(self.offset_head.bias)
-        self.mask_head = nn.Conv2d(d, 1, 1) if self.config.mask_head else None
 
     @property
     def in_channels(self) -> int:
@@ -120,11 +119,6 @@ class TipRefiner(nn.Module):
         return 4 if self.config.arm_mask else 3
 
     def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        heat, off, _ = self.forward_all(window)
-        return heat, off
-
-    def forward_all(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(heatmap logits, offsets, mask logits ``[B, 1, S, S]`` or None without ``config.mask_head``)."""
         x = self.stem((window - self.mean) / self.std)
         feats = [x]
         for stage in self.encoder:
@@ -134,5 +128,4 @@ class TipRefiner(nn.Module):
             x = up(x, feats[3 - k])
         x = self.head(x)
         off = self.offset_head(x)
-        mask = self.mask_head(x) if self.mask_head is not None else None
-        return self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:]), mask
+        return self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:])
