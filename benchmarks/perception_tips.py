@@ -14,10 +14,10 @@ for a refiner with the arm-mask input, with the labelled masks in place of the p
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
 whose two tips were put on one peak, per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
 how often the arm's predicted mask misses that tip or gives it to the other arm, and per band of the
-main network's error of the tip (where it put the window) how many the refiner brings within 5 px. ``--quick`` runs only
-the detector's own variant, the one with the labelled masks and the two without the guide. Run it on a
-training video as well as an unseen one: equal errors mean the model underfits the tips rather than
-overfitting them. Usage::
+main network's error of the tip (where it put the window) how many the refiner brings within 5 px.
+``--quick`` runs only the detector's own variant, the one with the labelled masks and the two without
+the guide. Run it on a training video as well as an unseen one: equal errors mean the model underfits
+the tips rather than overfitting them. Usage::
 
     python benchmarks/perception_tips.py MODEL.pt ROOT [--video 0] [--quick]
 """

@@ -357,7 +357,7 @@ def _check_tip_frames(frames: FrameSet, config: PerceptionTrainConfig) -> None:
 
 
 def fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool,
-                 position: int = 0):
+                position: int = 0):
     """:func:`~surgcalib.perception.refine.train_refiner` on ``frames`` (collected with
     ``tip_size=tip_size(config)``) by ``config.tip_refiner``, seeded by ``config.seed``, with its checkpoint
     beside ``out`` (:func:`tip_checkpoint_path`); returns (the refiner, its per-epoch history)."""
