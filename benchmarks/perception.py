@@ -42,9 +42,10 @@ TIPS = (4, 5, 11, 12)
 
 
 def evaluate(model_path: Path, root: Path, videos: list[int], threshold: float, threads: int,
-             refine: bool = True, mirror_tips: bool = True) -> dict:
-    """Detect on every frame of ``videos`` (raw size) and score against labels and masks."""
-    det = Detector(load_model(model_path), threads=threads, refine=refine, mirror_tips=mirror_tips)
+             **detector: bool) -> dict:
+    """Detect on every frame of ``videos`` (raw size) with ``Detector(**detector)`` and score against labels
+    and masks."""
+    det = Detector(load_model(model_path), threads=threads, **detector)
     preds, gts = [], []
     iou = MaskIoU()
     n_frames, t_det = 0, 0.0
@@ -81,7 +82,12 @@ def _tips_row(name: str, t: dict) -> str:
             f"{t['pck'][10.0]:.3f} | {t['mean_px']:.2f} | |")
 
 
-def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None) -> str:
+#: the detector's variants scored beside it where the model file has a refiner: (key, Detector options, what)
+VARIANTS = (("not_mirrored", {"mirror_tips": False}, "the refiner without the mirrored windows"),
+            ("main_network", {"refine": False}, "the main network alone (no refiner)"))
+
+
+def _md(args, cfg, info, ev, cmd, variants: dict) -> str:
     rep = ev["ids"]
     refiner = info.get("tip_refiner_history")
     L = ["# Perception benchmark (built-in network on the digital twin)", "",
@@ -103,8 +109,8 @@ def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None) -> str:
              if refiner else "; no tip refiner"),
          f"- Detector speed: **{ev['frames_per_s']:.2f} frames/s** (decode + resize + network + post-processing, "
          f"batch 4, CPU, {ev['threads']} threads)" + (
-             f"; {ev_plain['frames_per_s']:.2f} without the refiner's mirrored windows, "
-             f"{ev_main['frames_per_s']:.2f} without the refiner" if ev_plain else ""),
+             "; " + ", ".join(f"{variants[key]['frames_per_s']:.2f} with {what}" for key, _, what in VARIANTS)
+             if variants else ""),
          f"- Confidence threshold {args.threshold} (below -> null, counted as a miss)", "",
          "## Goals", "", "| goal | target | measured | met |", "|---|---|---|---|"]
     tip5 = ev["tips"]["pck"][5.0]
@@ -123,9 +129,8 @@ def _md(args, cfg, info, ev, cmd, ev_main=None, ev_plain=None) -> str:
         L.append(f"| {i} | {rep.n_labelled[i]} | {rep.detected[i]:.3f} | {p[3.0]:.3f} | {p[5.0]:.3f} | "
                  f"{p[10.0]:.3f} | {rep.mean_px[i]:.2f} | {rep.median_px[i]:.2f} |")
     L.append(_tips_row("tips (4,5,11,12)", ev["tips"]))
-    if ev_main is not None:
-        L.append(_tips_row("tips, refiner without the mirrored windows", ev_plain["tips"]))
-        L.append(_tips_row("tips, main network alone (no refiner)", ev_main["tips"]))
+    for key, _, what in VARIANTS if variants else ():
+        L.append(_tips_row(f"tips, {what}", variants[key]["tips"]))
     L += ["", "## Masks", "", "| arm | IoU (pooled over frames) |", "|---|---|",
           f"| PSM1 | {ious[1]:.3f} |", f"| PSM3 | {ious[3]:.3f} |", ""]
     if info.get("history"):
@@ -155,6 +160,7 @@ def main() -> None:
     ap.add_argument("--threshold", type=float, default=0.3)
     ap.add_argument("--out", type=Path, default=Path("out/perception_bench/model.pt"))
     ap.add_argument("--skip-train", action="store_true", help="evaluate an existing --out model")
+    ap.add_argument("--no-variants", action="store_true", help="score only the default detector, not its variants")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights (same architecture)")
     ap.add_argument("--time-limit", type=float, default=None, help="minutes of training (stops after that epoch)")
@@ -184,22 +190,18 @@ def main() -> None:
     info = mf.train_info
     cfg = PerceptionTrainConfig.from_dict(info["config"])
     ev = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads)
-    ev_main = ev_plain = None
-    if mf.refiner is not None:
-        ev_main = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads,
-                           refine=False)
-        ev_plain = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads,
-                            mirror_tips=False)
+    variants = {}
+    if mf.refiner is not None and not args.no_variants:
+        variants = {key: evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold,
+                                  args.threads, **options) for key, options, _ in VARIANTS}
     args.results.parent.mkdir(parents=True, exist_ok=True)
-    md = _md(args, cfg, info, ev, cmd, ev_main, ev_plain)
+    md = _md(args, cfg, info, ev, cmd, variants)
     atomic_write_text(args.results, md)
     rep = ev["ids"]
     js = {"command": cmd, "train_wall_time_s": info.get("train_wall_time_s"), "epochs_done": info.get("epochs_done"),
           "config": info["config"], "frames_per_s": ev["frames_per_s"], "mask_iou": {str(k): v for k, v in ev["iou"].items()},
-          "tips": ev["tips"], "tips_main_network": ev_main["tips"] if ev_main else None,
-          "tips_not_mirrored": ev_plain["tips"] if ev_plain else None,
-          "frames_per_s_not_mirrored": ev_plain["frames_per_s"] if ev_plain else None,
-          "frames_per_s_main_network": ev_main["frames_per_s"] if ev_main else None,
+          "tips": ev["tips"], **{f"tips_{key}": v["tips"] for key, v in variants.items()},
+          **{f"frames_per_s_{key}": v["frames_per_s"] for key, v in variants.items()},
           "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
                                                   "median_px": rep.median_px[i], "n": rep.n_labelled[i]} for i in rep.ids}}
     atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
