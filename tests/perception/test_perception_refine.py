@@ -13,8 +13,6 @@ from perception_helpers import NO_AUG, DrawnRecording, PeakRefiner
 from surgcalib.errors import ConfigError
 from surgcalib.perception.layout import mask_values_to_classes
 from surgcalib.perception.refine import (
-    PARTNER_MIN_LENGTH,
-    PARTNER_SCALE,
     RefineTrainConfig,
     TipRefiner,
     TipRefinerConfig,
@@ -25,7 +23,6 @@ from surgcalib.perception.refine import (
     invert_affine,
     jaw_angle,
     mask_window,
-    partner_targets,
     refine_frame_tips,
     refine_tips,
     refiner_outputs,
@@ -91,8 +88,6 @@ def test_refiner_shapes_gradients_and_config():
     assert heat.shape == (2, 1, 32, 32) and off.shape == (2, 1, 2, 32, 32)
     (heat.mean() + off.square().mean()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
-    heat, off, partner = TipRefiner(dataclasses.replace(SMALL, partner=True))(torch.rand(2, 4, 32, 32))
-    assert partner.shape == (2, 2, 32, 32) and not partner.any()  # zero at the start
     assert TipRefinerConfig.from_dict(SMALL.to_dict()) == SMALL
     with pytest.raises(ConfigError, match="multiple of 16"):
         TipRefinerConfig(crop_size=40)
@@ -104,68 +99,17 @@ def test_refiner_shapes_gradients_and_config():
 
 def test_refiner_outputs_with_mirror_are_mirror_equivariant():
     torch.manual_seed(0)
-    net = TipRefiner(dataclasses.replace(SMALL, partner=True)).eval()
+    net = TipRefiner(SMALL).eval()
     with torch.no_grad():
-        net.offset_head.weight.normal_()  # non-zero offsets and partner vectors
-        net.partner_head.weight.normal_()
+        net.offset_head.weight.normal_()  # non-zero offsets
         x = torch.rand(2, 4, 32, 32)
-        for a, b in zip(refiner_outputs(net, x), net(x)):
-            np.testing.assert_array_equal(a.numpy(), b.numpy())
-        assert refiner_outputs(TipRefiner(SMALL), x)[2] is None
-        heat, off, partner = refiner_outputs(net, x, mirror=True)
-        heat_m, off_m, partner_m = refiner_outputs(net, x.flip(-1), mirror=True)
+        np.testing.assert_array_equal(refiner_outputs(net, x)[0].numpy(), net(x)[0].numpy())
+        heat, off = refiner_outputs(net, x, mirror=True)
+        heat_m, off_m = refiner_outputs(net, x.flip(-1), mirror=True)
     np.testing.assert_allclose(heat_m.flip(-1).numpy(), heat.numpy(), atol=1e-5)
-    for v, v_m in ((off[:, 0], off_m[:, 0]), (partner, partner_m)):
-        np.testing.assert_allclose(-v_m[:, 0].flip(-1).numpy(), v[:, 0].numpy(), atol=1e-5)
-        np.testing.assert_allclose(v_m[:, 1].flip(-1).numpy(), v[:, 1].numpy(), atol=1e-5)
+    np.testing.assert_allclose(-off_m[:, :, 0].flip(-1).numpy(), off[:, :, 0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(off_m[:, :, 1].flip(-1).numpy(), off[:, :, 1].numpy(), atol=1e-5)
     assert not np.allclose(heat.numpy(), net(x)[0].detach().numpy(), atol=1e-3)  # the untrained net is not symmetric
-
-
-def test_partner_targets_point_from_each_tip_to_the_other():
-    tips = torch.tensor([[[5.2, 6.0], [20.0, 11.4]],  # both tips: vectors either way about each
-                         [[5.0, 6.0], [float("nan")] * 2]])  # one tip: no target
-    target, w = partner_targets(tips, 32)
-    assert target.shape == (2, 2, 32, 32) and w.shape == (2, 32, 32)
-    assert w[0].sum() == 18 and w[1].sum() == 0
-    for k, (x, y) in ((0, (5, 6)), (1, (20, 11))):
-        other = tips[0, 1 - k]
-        for dx, dy in ((0, 0), (1, -1)):
-            np.testing.assert_allclose(target[0, :, y + dy, x + dx].numpy() * PARTNER_SCALE,
-                                       (other - torch.tensor([x + dx, y + dy])).numpy(), atol=1e-5)
-
-
-class PartnerRefiner(PeakRefiner):
-    """A :class:`PeakRefiner` whose partner head gives the same vector ``(dx, dy)`` (window px) everywhere."""
-
-    def __init__(self, peaks, vector, logits=(3.0, -2.0)):
-        super().__init__(peaks, dataclasses.replace(SMALL, partner=True), logits)
-        self.vector = torch.tensor(vector, dtype=torch.float32) / PARTNER_SCALE
-
-    def forward(self, window):
-        heat, off = super().forward(window)
-        return heat, off, self.vector.view(1, 2, 1, 1).expand(window.shape[0], 2, *window.shape[-2:])
-
-
-def test_refine_tips_finds_the_second_tip_along_the_partner_vector():
-    """One strong peak: a long partner vector there makes its end (or a weak local maximum near it) the
-    second tip, ahead of the main network's far tip; a short one leaves the tips on the one peak."""
-    img = np.zeros((70, 90, 3), np.uint8)
-    masks = np.zeros((1, 35, 45))
-    main = np.array([[[30.0, 20.0], [46.0, 20.0]]])
-    A = window_affine(main[0].mean(0), 1.0, 0.0, 32)
-    back = lambda q: apply_affine(invert_affine(A), np.array([q], float))[0]  # noqa: E731
-    conf = np.array([[0.8, 0.6]])
-    strong, weak = (8, 16), (12, 26)
-    uv, c = refine_tips(PartnerRefiner([strong, weak], (5.0, 9.0)), img, main, 1.0, masks, conf)
-    np.testing.assert_allclose(uv[0], [back(strong), back(weak)], atol=1e-6)  # (13, 25) is 1.4 px from weak
-    np.testing.assert_allclose(c[0], [torch.sigmoid(torch.tensor(3.0))] * 2, atol=1e-6)
-    uv, _ = refine_tips(PartnerRefiner([strong], (5.0, 9.0), logits=(3.0,)), img, main, 1.0, masks, conf)
-    np.testing.assert_allclose(uv[0], [back(strong), back((13.0, 25.0))], atol=1e-6)
-    short = (PARTNER_MIN_LENGTH - 0.5, 0.0)
-    uv, _ = refine_tips(PartnerRefiner([strong], short, logits=(3.0,)), img, main, 1.0, masks)
-    np.testing.assert_allclose(uv[0], [back(strong)] * 2, atol=1e-6)
-    uv, _ = refine_tips(PartnerRefiner([strong], short, logits=(3.0,)), img, main, 1.0, masks, conf)
-    np.testing.assert_allclose(uv[0], [back(strong), main[0, 1]], atol=1e-6)  # the main network's far tip
 
 
 def test_refine_tips_maps_window_peaks_back_to_the_frame():
@@ -369,10 +313,7 @@ def test_train_refiner_lowers_its_loss():
     net, hist = train_refiner(imgs, tips, cfg, base_scale=1.0, progress=False, masks=masks)
     assert RefineTrainConfig.from_dict(cfg.to_dict()) == cfg
     assert len(hist) == 12 and not net.training
-    assert hist[-1]["heat"] < 0.7 * hist[0]["heat"] and "partner" not in hist[0]
-    _, hist = train_refiner(imgs, tips, dataclasses.replace(cfg, refiner=dataclasses.replace(SMALL, partner=True)),
-                            base_scale=1.0, progress=False, masks=masks)
-    assert hist[-1]["partner"] < 0.9 * hist[0]["partner"]
+    assert hist[-1]["heat"] < 0.7 * hist[0]["heat"]
     with pytest.raises(ConfigError, match="no labelled jaw tips"):
         train_refiner(imgs, np.full_like(tips, np.nan), cfg, 1.0, progress=False, masks=masks)
     with pytest.raises(ConfigError, match="no labelled jaw tips on frames with masks"):

@@ -15,10 +15,7 @@ tips to find when both are in the window. Its tips and their confidences replace
 At detection the refiner can also look at each window mirrored left-right (its one tip channel has no
 handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector's default).
 
-With ``TipRefinerConfig.partner`` the refiner also predicts at each tip the vector to the other one;
-where it sees one tip and that vector is long (:data:`PARTNER_MIN_LENGTH`), the second tip is its
-strongest local maximum near the vector's end, or that end itself. Otherwise, where the refiner sees one
-tip but the main network saw two well apart (one jaw faint or half hidden
+Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
 tip, or that tip itself when the refiner has none there (:func:`refine_tips`).
 
@@ -58,10 +55,6 @@ GUIDE_MIN_SEPARATION = 10.0
 GUIDE_RADIUS = 8.0
 #: ... at a local maximum of at least this probability
 GUIDE_MIN_PROBABILITY = 0.05
-#: the partner head's vectors are in units of this many window px
-PARTNER_SCALE = 16.0
-#: a partner vector at least this long (window px) at the one tip the refiner sees places the second tip
-PARTNER_MIN_LENGTH = 6.0
 
 
 def window_affine(centre: np.ndarray, scale: float, angle: float, size: int) -> np.ndarray:
@@ -247,28 +240,6 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     return win, p.astype(np.float32)
 
 
-def partner_targets(tips: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Targets of the partner head for windows' tips ``[B, 2, 2]`` (window px, NaN = missing): in the 3x3
-    pixels about each tip of a window with both tips, the vector from the pixel to the other tip (units of
-    :data:`PARTNER_SCALE`); returns (target ``[B, 2, S, S]``, weight ``[B, S, S]``)."""
-    both = torch.isfinite(tips).all(-1).all(-1)  # [B]
-    target = torch.zeros(tips.shape[0], 2, size, size)
-    weight = torch.zeros(tips.shape[0], size, size)
-    for k in (1, 0):  # tip 0 last: it keeps the pixels where the two neighbourhoods overlap
-        t = build_targets(tips[:, None, k:k + 1], (size, size), 1, 1.0)
-        w = t.offset_weight[:, 0] * both[:, None, None]
-        d = torch.nan_to_num(tips[:, 1 - k] - tips[:, k])[:, :, None, None]  # [B, 2, 1, 1]
-        target = torch.where(w[:, None] > 0, t.offset[:, 0] + d, target)
-        weight = torch.maximum(weight, w)
-    return target / PARTNER_SCALE, weight
-
-
-def partner_loss(pred: torch.Tensor, tips: torch.Tensor) -> torch.Tensor:
-    """L1 of the partner head ``[B, 2, S, S]`` against :func:`partner_targets` of ``tips``."""
-    target, w = partner_targets(tips, pred.shape[-1])
-    return ((pred - target).abs() * w[:, None]).sum() / w.sum().clamp(min=1.0)
-
-
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
                   checkpoint: str | Path | None = None, resume: bool = False, stop_after: int | None = None,
                   progress: bool = True, masks: np.ndarray | None = None,
@@ -328,7 +299,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         t0, c0 = time.perf_counter(), time.process_time()
         net.train()
         order = rng.permutation(len(pairs))
-        sums = [0.0, 0.0, 0.0]
+        sums = [0.0, 0.0]
         bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
                    position=position, leave=position == 0)
         for s in bar:
@@ -341,24 +312,19 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
                 wins.append(w)
                 pts.append(p)
             x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
-            out = net(x)
-            p = torch.from_numpy(np.stack(pts))
-            t = build_targets(p[:, None], (S, S), 1, cfg.heatmap_sigma)
-            lh, lo = focal_loss(out[0], t.heat, t.pos), offset_loss(out[1], t)
-            lp = partner_loss(out[2], p) if cfg.refiner.partner else torch.zeros(())
+            heat, off = net(x)
+            t = build_targets(torch.from_numpy(np.stack(pts))[:, None], (S, S), 1, cfg.heatmap_sigma)
+            lh, lo = focal_loss(heat, t.heat, t.pos), offset_loss(off, t)
             opt.zero_grad(set_to_none=True)
-            (lh + lo + lp).backward()
+            (lh + lo).backward()
             opt.step()
             sched.step()
             sums[0] += float(lh.detach())
             sums[1] += float(lo.detach())
-            sums[2] += float(lp.detach())
-            bar.set_postfix(heat=f"{sums[0] / (s + 1):.3f}", off=f"{sums[1] / (s + 1):.3f}",
-                            **({"partner": f"{sums[2] / (s + 1):.3f}"} if cfg.refiner.partner else {}))
+            bar.set_postfix(heat=f"{sums[0] / (s + 1):.3f}", off=f"{sums[1] / (s + 1):.3f}")
         elapsed += time.perf_counter() - t0
         cpu += time.process_time() - c0
         history.append({"epoch": epoch + 1, "heat": sums[0] / steps, "offset": sums[1] / steps,
-                        **({"partner": sums[2] / steps} if cfg.refiner.partner else {}),
                         "wall_time_s": elapsed, "cpu_time_s": cpu})
         if checkpoint is not None:
             with atomic_path(Path(checkpoint)) as tmp:
@@ -414,29 +380,18 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         masks = np.stack([mask_window(m, A, net.config.zoom, S, net.config.mask_blur) for m, A in zip(arm_masks, As)])
         wins = np.concatenate([wins, masks[..., None]], -1)
     x = torch.from_numpy(wins).to(device)
-    heat, off, partner = refiner_outputs(net, x.permute(0, 3, 1, 2).float().div_(255.0), mirror)
+    heat, off = refiner_outputs(net, x.permute(0, 3, 1, 2).float().div_(255.0), mirror)
     kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
     uv = kp.uv.cpu().numpy().astype(np.float64)
     conf = kp.confidence.cpu().numpy().astype(np.float64)
     back = [invert_affine(A) for A in As]
     out = np.stack([apply_affine(B, uv[a]) for a, B in enumerate(back)])
-    prob = heat[:, 0].sigmoid()
-    peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
-    prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
-    merged = [np.linalg.norm(uv[a, 0] - uv[a, 1]) <= 1e-9 for a in range(len(As))]
-    if partner is not None:
-        vec = partner.cpu().numpy() * PARTNER_SCALE
-        for a in np.flatnonzero(merged):
-            x0, y0 = np.clip(np.rint(uv[a, 0]).astype(int), 0, S - 1)
-            v = vec[a, :, y0, x0]
-            if np.hypot(v[0], v[1]) < PARTNER_MIN_LENGTH:
-                continue
-            near = _local_max_near(prob[a], peaks[a], off[a], uv[a, 0] + v)
-            out[a, 1] = apply_affine(back[a], uv[a, 0] + v if near is None else near)
-            merged[a] = False
     if confidence is not None:
+        prob = heat[:, 0].sigmoid()
+        peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
+        prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
         for a, A in enumerate(As):
-            if not merged[a] or not (np.asarray(confidence[a]) >= second_peak).all():
+            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
                 continue
             main = apply_affine(A, np.asarray(tips[a], dtype=np.float64))
             far = int(np.argmax(np.linalg.norm(main - uv[a, 0], axis=1)))
@@ -449,25 +404,17 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     return out, conf
 
 
-def refiner_outputs(net: TipRefiner, windows: torch.Tensor,
-                    mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """The refiner's (heatmap logits ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``, partner vectors
-    ``[B, 2, S, S]`` or None without that head) for ``windows`` ``[B, C, S, S]``; with ``mirror``, the mean
-    of those and of the left-right mirrored windows' outputs mirrored back (x components negated), which
-    is exactly mirror-equivariant."""
+def refiner_outputs(net: TipRefiner, windows: torch.Tensor, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """The refiner's (heatmap logits ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``) for ``windows``
+    ``[B, C, S, S]``; with ``mirror``, the mean of those and of the left-right mirrored windows' outputs
+    mirrored back (x offsets negated), which is exactly mirror-equivariant."""
     if not mirror:
-        out = net(windows)
-        return out[0], out[1], (out[2] if len(out) > 2 else None)
+        return net(windows)
     n = windows.shape[0]
-    out = net(torch.cat([windows, windows.flip(-1)]))
-    heat, off = out[0], out[1]
+    heat, off = net(torch.cat([windows, windows.flip(-1)]))
     back = off[n:].flip(-1)
     back = torch.stack([-back[:, :, 0], back[:, :, 1]], 2)
-    partner = None
-    if len(out) > 2:
-        pb = out[2][n:].flip(-1)
-        partner = (out[2][:n] + torch.stack([-pb[:, 0], pb[:, 1]], 1)) / 2
-    return (heat[:n] + heat[n:].flip(-1)) / 2, (off[:n] + back) / 2, partner
+    return (heat[:n] + heat[n:].flip(-1)) / 2, (off[:n] + back) / 2
 
 
 def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np.ndarray) -> np.ndarray | None:

@@ -4,8 +4,7 @@
 with a stride-1 stem, so that its heads see the window at full resolution: a window
 ``[B, C, S, S]`` (float in [0, 1]: RGB, and with ``arm_mask`` a fourth channel, the probability that a
 pixel belongs to the arm whose tips are sought) gives one heatmap channel holding that arm's two jaw tips
-``[B, 1, S, S]`` (logits) and their sub-pixel offsets ``[B, 1, 2, S, S]`` (window pixels); with
-``partner``, also at each tip the vector to the arm's other tip ``[B, 2, S, S]`` (window pixels / 16).
+``[B, 1, S, S]`` (logits) and their sub-pixel offsets ``[B, 1, 2, S, S]`` (window pixels).
 """
 
 from __future__ import annotations
@@ -50,10 +49,6 @@ class TipRefinerConfig:
     but missed more where the main network's axis was missing or off (tips PCK@5px 0.845 / 0.872 against
     0.866 / 0.871; ``benchmarks/results/perception.md``). Model files made before this field have upright
     windows."""
-    partner: bool = False
-    """A third head: at each tip the vector to the arm's other tip, so that where the heatmap shows one tip
-    strongly and the other weakly (an open jaw over metal or in shadow, below the second-peak threshold),
-    the detector finds the second tip from the first. Model files made before this field have none."""
     mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
@@ -87,7 +82,7 @@ class TipRefinerConfig:
 
 class TipRefiner(nn.Module):
     """Window ``[B, C, S, S]`` float in [0, 1] (C = 3, or 4 with ``arm_mask``) -> (heatmap logits
-    ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``[, partner vectors ``[B, 2, S, S]``])."""
+    ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``)."""
 
     def __init__(self, config: TipRefinerConfig | None = None):
         super().__init__()
@@ -117,18 +112,13 @@ class TipRefiner(nn.Module):
         nn.init.constant_(self.heat_head.bias, -4.6)  # p ~ 0.01 at the start (focal-loss prior)
         nn.init.zeros_(self.offset_head.weight)
         nn.init.zeros_(self.offset_head.bias)
-        if self.config.partner:
-            self.partner_head = nn.Conv2d(d, 2, 1)
-            nn.init.zeros_(self.partner_head.weight)
-            nn.init.zeros_(self.partner_head.bias)
 
     @property
     def in_channels(self) -> int:
         """Input channels: RGB, plus the arm mask with ``config.arm_mask``."""
         return 4 if self.config.arm_mask else 3
 
-    def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(heat logits, offsets), and with ``config.partner`` the partner vectors ``[B, 2, S, S]`` third."""
+    def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.stem((window - self.mean) / self.std)
         feats = [x]
         for stage in self.encoder:
@@ -138,5 +128,4 @@ class TipRefiner(nn.Module):
             x = up(x, feats[3 - k])
         x = self.head(x)
         off = self.offset_head(x)
-        out = (self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:]))
-        return out + (self.partner_head(x),) if self.config.partner else out
+        return self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:])
