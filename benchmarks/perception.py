@@ -200,8 +200,9 @@ def main() -> None:
     rep = ev["ids"]
     js = {"command": cmd, "train_wall_time_s": info.get("train_wall_time_s"), "epochs_done": info.get("epochs_done"),
           "config": info["config"], "frames_per_s": ev["frames_per_s"], "mask_iou": {str(k): v for k, v in ev["iou"].items()},
-          "tips": ev["tips"], **{f"tips_{key}": v["tips"] for key, v in variants.items()},
-          **{f"frames_per_s_{key}": v["frames_per_s"] for key, v in variants.items()},
+          "tips": ev["tips"],
+          **{f"{field}_{key}": variants[key][field] if key in variants else None
+             for field in ("tips", "frames_per_s") for key, _, _ in VARIANTS},
           "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
                                                   "median_px": rep.median_px[i], "n": rep.n_labelled[i]} for i in rep.ids}}
     atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
