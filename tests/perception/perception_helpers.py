@@ -21,9 +21,8 @@ NO_REFINER = RefineTrainConfig(epochs=0)
 
 
 class PeakRefiner(TipRefiner):
-    """A tip refiner whose heatmap ignores the window: peaks at fixed window pixels ``(x, y)`` (one per jaw
-    channel with ``sides``), with the given logits (default 3 and 1), zero offsets; it checks the window's
-    channel count."""
+    """A tip refiner whose heatmap ignores the window: peaks at fixed window pixels ``(x, y)``, with
+    the given logits (default 3 and 1), zero offsets; it checks the window's channel count."""
 
     def __init__(self, peaks, config: TipRefinerConfig = TINY_REFINER, logits=(3.0, 1.0)):
         super().__init__(config)
@@ -32,11 +31,10 @@ class PeakRefiner(TipRefiner):
     def forward(self, window):
         s = self.config.crop_size
         assert window.shape[1:] == (self.in_channels, s, s)
-        n = self.tip_channels
-        heat = torch.full((window.shape[0], n, s, s), -10.0)
-        for k, ((x, y), v) in enumerate(zip(self.peaks, self.logits)):
-            heat[:, k % n, y, x] = v  # with ``sides``, peak k in jaw channel k
-        return heat, torch.zeros(window.shape[0], n, 2, s, s)
+        heat = torch.full((window.shape[0], 1, s, s), -10.0)
+        for (x, y), v in zip(self.peaks, self.logits):
+            heat[:, 0, y, x] = v
+        return heat, torch.zeros(window.shape[0], 1, 2, s, s)
 
 
 def draw_scene(rng: np.random.Generator, size: tuple[int, int]):

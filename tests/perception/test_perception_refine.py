@@ -12,7 +12,6 @@ from perception_helpers import NO_AUG, DrawnRecording, PeakRefiner
 
 from surgcalib.errors import ConfigError
 from surgcalib.perception.layout import mask_values_to_classes
-from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
 from surgcalib.perception.refine import (
     RefineTrainConfig,
     TipRefiner,
@@ -23,11 +22,9 @@ from surgcalib.perception.refine import (
     frame_size,
     invert_affine,
     jaw_angle,
-    jaw_sides,
     mask_window,
     refine_frame_tips,
     refine_tips,
-    refiner_loss,
     refiner_outputs,
     sample_window,
     train_refiner,
@@ -35,7 +32,6 @@ from surgcalib.perception.refine import (
 )
 
 SMALL = TipRefinerConfig(crop_size=32, zoom=2.0, widths=(8, 8, 8, 12, 12), decoder_width=8)
-SIDES = dataclasses.replace(SMALL, sides=True)
 
 
 def _input_classes(rec: DrawnRecording) -> np.ndarray:
@@ -90,8 +86,6 @@ def test_refiner_shapes_gradients_and_config():
     assert net.in_channels == 4 and TipRefiner(dataclasses.replace(SMALL, arm_mask=False)).in_channels == 3
     heat, off = net(torch.rand(2, 4, 32, 32))
     assert heat.shape == (2, 1, 32, 32) and off.shape == (2, 1, 2, 32, 32)
-    sided_heat, sided_off = TipRefiner(SIDES)(torch.rand(2, 4, 32, 32))
-    assert sided_heat.shape == (2, 2, 32, 32) and sided_off.shape == (2, 2, 2, 32, 32)
     (heat.mean() + off.square().mean()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
     assert TipRefinerConfig.from_dict(SMALL.to_dict()) == SMALL
@@ -103,21 +97,18 @@ def test_refiner_shapes_gradients_and_config():
         TipRefinerConfig.from_dict({"size": 3})
 
 
-@pytest.mark.parametrize("config", [SMALL, SIDES], ids=["one-channel", "sides"])
-def test_refiner_outputs_with_mirror_are_mirror_equivariant(config):
-    """Mirroring the window mirrors the outputs; a ``sides`` refiner's jaw channels swap as well."""
+def test_refiner_outputs_with_mirror_are_mirror_equivariant():
     torch.manual_seed(0)
-    net = TipRefiner(config).eval()
-    swap = (lambda t: t.flip(1)) if config.sides else (lambda t: t)  # noqa: E731
+    net = TipRefiner(SMALL).eval()
     with torch.no_grad():
         net.offset_head.weight.normal_()  # non-zero offsets
         x = torch.rand(2, 4, 32, 32)
         np.testing.assert_array_equal(refiner_outputs(net, x)[0].numpy(), net(x)[0].numpy())
         heat, off = refiner_outputs(net, x, mirror=True)
         heat_m, off_m = refiner_outputs(net, x.flip(-1), mirror=True)
-    np.testing.assert_allclose(swap(heat_m.flip(-1)).numpy(), heat.numpy(), atol=1e-5)
-    np.testing.assert_allclose(-swap(off_m[:, :, 0].flip(-1)).numpy(), off[:, :, 0].numpy(), atol=1e-5)
-    np.testing.assert_allclose(swap(off_m[:, :, 1].flip(-1)).numpy(), off[:, :, 1].numpy(), atol=1e-5)
+    np.testing.assert_allclose(heat_m.flip(-1).numpy(), heat.numpy(), atol=1e-5)
+    np.testing.assert_allclose(-off_m[:, :, 0].flip(-1).numpy(), off[:, :, 0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(off_m[:, :, 1].flip(-1).numpy(), off[:, :, 1].numpy(), atol=1e-5)
     assert not np.allclose(heat.numpy(), net(x)[0].detach().numpy(), atol=1e-3)  # the untrained net is not symmetric
 
 
@@ -133,67 +124,6 @@ def test_refine_tips_maps_window_peaks_back_to_the_frame():
         np.testing.assert_allclose(uv[a], expect, atol=1e-5)
     np.testing.assert_allclose(conf, [[torch.sigmoid(torch.tensor(3.0)), torch.sigmoid(torch.tensor(1.0))]] * 2,
                                atol=1e-6)
-
-
-def test_refine_tips_decodes_a_sides_refiners_jaw_channels():
-    """One tip per jaw channel, the more confident first; a jaw channel below the second-peak threshold
-    closes onto the other jaw, as a weak second peak of the two-peak channel does."""
-    img = np.zeros((70, 90, 3), np.uint8)
-    tips = np.array([[[30.0, 20.0], [40.0, 24.0]]])
-    A = window_affine(tips[0].mean(0), 1.0, 0.0, 32)
-    back = lambda q: apply_affine(invert_affine(A), np.array(q, float))  # noqa: E731
-    masks = np.zeros((1, 35, 45))
-    uv, conf = refine_tips(PeakRefiner([(20, 9), (5, 27)], SIDES, logits=(1.0, 3.0)), img, tips, 1.0, masks)
-    np.testing.assert_allclose(uv[0], back([(5, 27), (20, 9)]), atol=1e-6)
-    np.testing.assert_allclose(conf[0], torch.sigmoid(torch.tensor([3.0, 1.0])).numpy(), atol=1e-6)
-    uv, conf = refine_tips(PeakRefiner([(20, 9), (5, 27)], SIDES, logits=(3.0, -2.0)), img, tips, 1.0, masks)
-    np.testing.assert_allclose(uv[0], back([(20, 9), (20, 9)]), atol=1e-6)
-    np.testing.assert_allclose(conf[0], [torch.sigmoid(torch.tensor(3.0))] * 2, atol=1e-6)
-
-
-def test_jaw_sides_orders_the_tips_left_then_right_of_the_jaw_axis():
-    tips, pivot = np.array([[14.0, 10.0], [6.0, 10.0]]), np.array([10.0, 30.0])  # the axis points up
-    np.testing.assert_array_equal(jaw_sides(tips, pivot), [[6.0, 10.0], [14.0, 10.0]])
-    np.testing.assert_array_equal(jaw_sides(tips[::-1], pivot), [[6.0, 10.0], [14.0, 10.0]])
-    # an axis pointing right (image y down): its left is up the image
-    np.testing.assert_array_equal(jaw_sides(np.array([[30.0, 14.0], [30.0, 6.0]]), np.array([0.0, 10.0])),
-                                  [[30.0, 6.0], [30.0, 14.0]])
-    rng = np.random.default_rng(0)
-    mirror = lambda q: np.stack([31.0 - q[..., 0], q[..., 1]], -1)  # noqa: E731
-    for _ in range(20):  # a mirror swaps the sides; a turn of the whole window does not
-        t, q = rng.uniform(0, 32, (2, 2)), rng.uniform(0, 32, 2)
-        if jaw_sides(t, q) is None:
-            continue
-        np.testing.assert_allclose(jaw_sides(mirror(t), mirror(q)), mirror(jaw_sides(t, q))[::-1])
-        A = window_affine(np.array([16.0, 16.0]), 1.3, rng.uniform(-np.pi, np.pi), 32)
-        np.testing.assert_allclose(jaw_sides(apply_affine(A, t), apply_affine(A, q)),
-                                   apply_affine(A, jaw_sides(t, q)), atol=1e-9)
-    for t, q in ((tips, None), (tips, np.array([np.nan, 3.0])), (np.array([[14.0, 10.0], [np.nan, np.nan]]), pivot),
-                 (tips, tips.mean(0)), (np.array([[10.5, 10.0], [9.5, 10.0]]), pivot),  # closed jaws
-                 (np.array([[10.0, 4.0], [10.0, 16.0]]), pivot)):  # jaws seen edge-on, along the axis
-        assert jaw_sides(t, q) is None
-
-
-def test_refiner_loss_imposes_the_jaw_order_only_on_sided_windows():
-    torch.manual_seed(0)
-    heat, off = torch.randn(3, 2, 16, 16), torch.randn(3, 2, 2, 16, 16)
-    tips = torch.tensor([[[3.2, 4.7], [11.1, 9.4]], [[6.0, 2.5], [9.6, 12.2]], [[12.4, 3.3], [2.1, 8.8]]])
-    free, sided = torch.zeros(3, dtype=torch.bool), torch.ones(3, dtype=torch.bool)
-    total = lambda *a: float(sum(refiner_loss(*a, 2.0)))  # noqa: E731
-    assert total(heat, off, tips, free) == pytest.approx(total(heat, off, tips.flip(1), free))
-    assert total(heat, off, tips, sided) != pytest.approx(total(heat, off, tips.flip(1), sided))
-    # order-free: each window the better order (every window here has 2 tips and 18 offset cells, so the
-    # batch's normalisers are three times one window's)
-    best = sum(min(total(heat[i:i + 1], off[i:i + 1], t[i:i + 1], sided[:1]) for t in (tips, tips.flip(1)))
-               for i in range(3))
-    assert total(heat, off, tips, free) == pytest.approx(best / 3)
-    lh, lo = refiner_loss(heat, off, tips, sided, 2.0)  # the sided order: tip k in channel k
-    t = build_targets(tips[:, :, None], (16, 16), 1, 2.0)
-    assert float(lh) == pytest.approx(float(focal_loss(heat, t.heat, t.pos)))
-    assert float(lo) == pytest.approx(float(offset_loss(off, t)))
-    one = build_targets(tips[:, None], (16, 16), 1, 2.0)  # one channel: both tips in it
-    np.testing.assert_allclose([float(v) for v in refiner_loss(heat[:, :1], off[:, :1], tips, free, 2.0)],
-                               [float(focal_loss(heat[:, :1], one.heat, one.pos)), float(offset_loss(off[:, :1], one))])
 
 
 def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
@@ -293,7 +223,7 @@ def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
     sharp = dataclasses.replace(SMALL, mask_blur=0.0)
     cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
                             far_share=0.0, mask_drop=0.0)
-    win, p, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, base_scale=1.0, arm_mask=arm)
+    win, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, base_scale=1.0, arm_mask=arm)
     assert win.shape == (32, 32, 4)
     A = window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32)
     near = cv2.dilate(mask_window(arm, A, 2.0, 32), np.ones((5, 5), np.uint8))  # one input px of erosion/dilation
@@ -315,8 +245,8 @@ def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
     img, kp, arm = _one_frame()
     cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
                             far_share=0.0, mask_drop=0.0)
-    plain, p, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
-    mirrored, q, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, mirror=1.0), 1.0, arm)
+    plain, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
+    mirrored, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, mirror=1.0), 1.0, arm)
     np.testing.assert_array_equal(mirrored, plain[:, ::-1])
     np.testing.assert_allclose(q, np.stack([31.0 - p[:, 0], p[:, 1]], 1), atol=1e-5)
     np.testing.assert_array_equal(sample_window(np.random.default_rng(0), img, kp[[3, 4]],
@@ -328,38 +258,18 @@ def test_sample_window_turns_an_oriented_window_along_the_labelled_jaw_axis():
     cfg = RefineTrainConfig(refiner=dataclasses.replace(SMALL, orient=True), augment=NO_AUG, centre_sigma=0.0,
                             rotate_deg=0.0, scale=1.0, far_share=0.0, mask_drop=0.0)
     tips, pivot = kp[[3, 4]], kp[2]
-    _, p, _ = sample_window(np.random.default_rng(0), img, tips, cfg, 1.0, arm, pivot)
+    _, p = sample_window(np.random.default_rng(0), img, tips, cfg, 1.0, arm, pivot)
     A = window_affine(tips.mean(0), 1.0, jaw_angle(pivot, tips.mean(0)), 32)
     np.testing.assert_allclose(p, apply_affine(A, tips), atol=1e-4)
     axis = p.mean(0) - apply_affine(A, pivot)
     assert abs(axis[0]) < 1e-4 and axis[1] < 0  # the jaws point up the window
     angles = set()  # an unlabelled pivot: a random turn about the tips' midpoint
     for seed in range(5):
-        _, q, _ = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm, np.full(2, np.nan))
+        _, q = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm, np.full(2, np.nan))
         np.testing.assert_allclose(q.mean(0), [15.5, 15.5], atol=1e-4)
         d = q[1] - q[0]
         angles.add(round(float(np.arctan2(d[1], d[0])), 3))
     assert len(angles) == 5
-
-
-def test_sample_window_puts_the_tips_in_jaw_side_order_for_a_sides_refiner():
-    img, kp, arm = _one_frame()
-    cfg = RefineTrainConfig(refiner=SIDES, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
-                            far_share=0.0, mask_drop=0.0)
-    tips, pivot = kp[[3, 4]], kp[2]
-    A = window_affine(tips.mean(0), 1.0, 0.0, 32)
-    want = jaw_sides(apply_affine(A, tips), apply_affine(A, pivot))
-    assert want is not None
-    w = sample_window(np.random.default_rng(0), img, tips[::-1], cfg, 1.0, arm, pivot)
-    assert w.sided
-    np.testing.assert_allclose(w.tips, want, atol=1e-4)
-    m = sample_window(np.random.default_rng(0), img, tips, dataclasses.replace(cfg, mirror=1.0), 1.0, arm, pivot)
-    assert m.sided  # mirrored, the left jaw is the one that was on the right
-    np.testing.assert_allclose(m.tips, np.stack([31.0 - want[::-1, 0], want[::-1, 1]], 1), atol=1e-4)
-    for c, q in ((cfg, np.full(2, np.nan)), (dataclasses.replace(cfg, refiner=SMALL), pivot)):
-        w = sample_window(np.random.default_rng(0), img, tips, c, 1.0, arm, q)
-        assert not w.sided
-        np.testing.assert_allclose(w.tips, apply_affine(A, tips), atol=1e-4)  # in label order
 
 
 def test_sample_window_moves_a_far_window_within_its_radius():
@@ -369,7 +279,7 @@ def test_sample_window_moves_a_far_window_within_its_radius():
     centred = apply_affine(window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32), kp[[3, 4]])
     shifts = []
     for seed in range(20):
-        _, p, _ = sample_window(np.random.default_rng(seed), img, kp[[3, 4]], cfg, 1.0, arm)
+        _, p = sample_window(np.random.default_rng(seed), img, kp[[3, 4]], cfg, 1.0, arm)
         d = p - centred
         np.testing.assert_allclose(d[0], d[1], atol=1e-4)  # one translation of the whole window
         shifts.append(np.linalg.norm(d[0]))
@@ -381,8 +291,8 @@ def test_sample_window_can_erase_the_arm_mask_about_the_tips():
     sharp = dataclasses.replace(SMALL, mask_blur=0.0)
     cfg = RefineTrainConfig(refiner=sharp, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
                             far_share=0.0, mask_drop=0.0)
-    kept, p, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
-    dropped, q, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]],
+    kept, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
+    dropped, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]],
                                dataclasses.replace(cfg, mask_drop=1.0, mask_drop_radius=40.0), 1.0, arm)
     np.testing.assert_allclose(q, p)
     np.testing.assert_array_equal(dropped[..., :3], kept[..., :3])
@@ -404,10 +314,6 @@ def test_train_refiner_lowers_its_loss():
     assert RefineTrainConfig.from_dict(cfg.to_dict()) == cfg
     assert len(hist) == 12 and not net.training
     assert hist[-1]["heat"] < 0.7 * hist[0]["heat"]
-    pivots = rec.kp_left[:, [2, 9]]  # [N, arm, 2]
-    sided, hist = train_refiner(imgs, tips, dataclasses.replace(cfg, refiner=SIDES), 1.0, progress=False,
-                                masks=masks, pivots=pivots)
-    assert sided.tip_channels == 2 and hist[-1]["heat"] < 0.7 * hist[0]["heat"]
     with pytest.raises(ConfigError, match="no labelled jaw tips"):
         train_refiner(imgs, np.full_like(tips, np.nan), cfg, 1.0, progress=False, masks=masks)
     with pytest.raises(ConfigError, match="no labelled jaw tips on frames with masks"):

@@ -76,19 +76,6 @@ def build_targets(peaks: torch.Tensor, grid: tuple[int, int], stride: int, sigma
     return Targets(heat, pos, off, weight)
 
 
-def focal_terms(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, alpha: float = 2.0,
-                beta: float = 4.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """The penalty-reduced focal loss of each heatmap cell, its positive and its negative part
-    (``[B, C, Hg, Wg]`` each; see :func:`focal_loss`)."""
-    logp = F.logsigmoid(logits)
-    log1mp = F.logsigmoid(-logits)
-    prob = logp.exp()
-    pos_f = pos.to(logits.dtype)
-    l_pos = -((1 - prob) ** alpha) * logp * pos_f
-    l_neg = -(prob**alpha) * log1mp * (1 - target) ** beta * (1 - pos_f)
-    return l_pos, l_neg
-
-
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, alpha: float = 2.0,
                beta: float = 4.0) -> torch.Tensor:
     """Penalty-reduced pixel-wise focal loss, normalised by the number of keypoints.
@@ -96,18 +83,19 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, al
     Args:
         logits, target, pos: ``[B, C, Hg, Wg]``.
     """
-    l_pos, l_neg = focal_terms(logits, target, pos, alpha, beta)
-    return (l_pos.sum() + l_neg.sum()) / pos.to(logits.dtype).sum().clamp(min=1.0)
-
-
-def offset_terms(pred: torch.Tensor, t: Targets) -> torch.Tensor:
-    """The weighted L1 offset error of each cell, ``[B, C, 2, Hg, Wg]`` (see :func:`offset_loss`)."""
-    return (pred - t.offset).abs() * t.offset_weight[:, :, None]
+    logp = F.logsigmoid(logits)
+    log1mp = F.logsigmoid(-logits)
+    prob = logp.exp()
+    pos_f = pos.to(logits.dtype)
+    l_pos = -((1 - prob) ** alpha) * logp * pos_f
+    l_neg = -(prob**alpha) * log1mp * (1 - target) ** beta * (1 - pos_f)
+    return (l_pos.sum() + l_neg.sum()) / pos_f.sum().clamp(min=1.0)
 
 
 def offset_loss(pred: torch.Tensor, t: Targets) -> torch.Tensor:
     """L1 on offsets in the cells around keypoints. ``pred`` ``[B, C, 2, Hg, Wg]``."""
-    return offset_terms(pred, t).sum() / t.offset_weight.sum().clamp(min=1.0)
+    w = t.offset_weight[:, :, None]
+    return ((pred - t.offset).abs() * w).sum() / w.sum().clamp(min=1.0)
 
 
 def tip_pixel_weights(peaks: torch.Tensor, size: tuple[int, int], radius: float, weight: float) -> torch.Tensor:

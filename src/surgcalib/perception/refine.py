@@ -6,16 +6,14 @@ a ``crop_size`` x ``crop_size`` window sampled at ``zoom`` times the main networ
 640x512 SurgPose frame and the default 320x256 input at the default zoom 1.25: the frame resized to
 400x320, a window 205 raw pixels wide), centred on the midpoint of the
 main network's two tips, and predicts that arm's two tips there (one two-peak heatmap on a stride-1
-grid plus sub-pixel offsets, the same targets and losses as the main network; or with
-``TipRefinerConfig.sides`` one single-peak heatmap per jaw, :func:`jaw_sides`). With
+grid plus sub-pixel offsets, the same targets and losses as the main network). With
 ``TipRefinerConfig.arm_mask`` the window has a fourth channel, the arm's mask (the main network's mask
 probability for that arm at detection, the labelled mask in training), which tells it which instrument's
 tips to find when both are in the window. Its tips and their confidences replace the main network's
 (``surgcalib.perception.detect``), and the detection threshold then applies to them.
 
 At detection the refiner can also look at each window mirrored left-right (its one tip channel has no
-handedness; a mirror swaps the two jaw channels of ``sides``) and average the two heatmaps
-(:func:`refiner_outputs`; the detector's default).
+handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector's default).
 
 Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
@@ -33,7 +31,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import cv2
 import numpy as np
@@ -46,15 +44,11 @@ from surgcalib.perception.augment import AugmentConfig, photometric
 from surgcalib.perception.checkpoint import restore_training_state, training_state
 from surgcalib.perception.decode import OFFSET_LIMIT, decode_keypoints, local_maxima
 from surgcalib.perception.layout import rescale_points
-from surgcalib.perception.losses import build_targets, focal_loss, focal_terms, offset_loss, offset_terms
+from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 #: the refiner's one heatmap channel holds an arm's two tips
 REFINE_CHANNELS: tuple[tuple[int, ...], ...] = ((1, 2),)
-#: with ``TipRefinerConfig.sides``, one channel per jaw (:func:`jaw_sides`)
-SIDE_CHANNELS: tuple[tuple[int, ...], ...] = ((1,), (2,))
-#: two tips are in jaw-side order only where they lie at least this far apart across the jaw axis (window px)
-SIDE_MIN_SEPARATION = 2.0
 #: a second tip is looked for near the main network's when its two tips are this far apart (window px) ...
 GUIDE_MIN_SEPARATION = 10.0
 #: ... within this distance of the main network's tip (window px) ...
@@ -82,27 +76,6 @@ def jaw_angle(pivot: np.ndarray | None, centre: np.ndarray) -> float | None:
     if not np.isfinite(d).all() or np.hypot(d[0], d[1]) < 1e-6:
         return None
     return float(-np.pi / 2 - np.arctan2(d[1], d[0]))
-
-
-def jaw_sides(tips: np.ndarray, pivot: np.ndarray | None) -> np.ndarray | None:
-    """An arm's two tips ``[2, 2]`` (window px) in jaw-side order, or None where that order is not defined.
-
-    The jaw axis runs from the ``pivot`` to the tips' midpoint; seen with that axis pointing up (image y
-    down), the first tip is on its left and the second on its right. Mirroring the window swaps the two.
-    None where a tip or the pivot is missing (None or NaN), the pivot is on the midpoint, or the tips are
-    less than ``SIDE_MIN_SEPARATION`` apart across the axis (closed jaws, or jaws seen edge-on)."""
-    tips = np.asarray(tips, dtype=np.float64)
-    if pivot is None or not (np.isfinite(tips).all() and np.isfinite(pivot).all()):
-        return None
-    mid = tips.mean(0)
-    d = mid - np.asarray(pivot, dtype=np.float64)
-    n = np.hypot(d[0], d[1])
-    if n < 1e-6:
-        return None
-    across = (d[0] * (tips[:, 1] - mid[1]) - d[1] * (tips[:, 0] - mid[0])) / n
-    if abs(across[1] - across[0]) < SIDE_MIN_SEPARATION:
-        return None
-    return tips[np.argsort(across)]
 
 
 def apply_affine(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -214,23 +187,13 @@ class RefineTrainConfig:
             raise ConfigError(f"{source}: {exc}") from exc
 
 
-class TrainWindow(NamedTuple):
-    """One training window of the refiner (:func:`sample_window`)."""
-
-    image: np.ndarray  # uint8 [S, S, C]
-    tips: np.ndarray  # [2, 2] window px, NaN outside the window
-    sided: bool  # the tips are in jaw-side order (:func:`jaw_sides`; only with TipRefinerConfig.sides)
-
-
 def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
                   base_scale: float, arm_mask: np.ndarray | None = None,
-                  pivot: np.ndarray | None = None) -> TrainWindow | None:
+                  pivot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
 
     With ``cfg.refiner.orient`` the window's rotation is about the jaw axis from the labelled ``pivot``
     ``[2]`` (frame px) to the tips' midpoint (:func:`jaw_angle`), and uniform where the pivot is missing.
-    With ``cfg.refiner.sides`` the tips come in jaw-side order about that pivot where it is defined
-    (after any mirroring).
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
     becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
@@ -238,7 +201,8 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     the window's centre is moved within ``cfg.far_radius``; with probability ``cfg.mirror`` the window
     (mask included) and its tips are mirrored left-right.
 
-    Returns the :class:`TrainWindow`, or None if no tip is labelled.
+    Returns (window uint8 ``[S, S, C]``, tips in window px ``[2, 2]`` NaN outside) or None if no tip
+    is labelled.
     """
     ok = np.isfinite(tips).all(1)
     if not ok.any():
@@ -271,12 +235,9 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
             r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
             m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(c)), round(r), 0, -1)
         win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
-    q = None if pivot is None else apply_affine(A, np.asarray(pivot, dtype=np.float64))
     if cfg.mirror > 0 and rng.random() < cfg.mirror:
         win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
-        q = None if q is None else np.array([S - 1 - q[0], q[1]])
-    sided = jaw_sides(p, q) if cfg.refiner.sides else None
-    return TrainWindow(win, (p if sided is None else sided).astype(np.float32), sided is not None)
+    return win, p.astype(np.float32)
 
 
 def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, base_scale: float, seed: int = 0,
@@ -332,6 +293,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
                               "resume with the same settings, or delete it to train the refiner afresh")
         restore_training_state(ck, net, opt, sched, rng)
         history, elapsed, cpu = ck["history"], ck["wall_time_s"], ck["cpu_time_s"]
+    S = cfg.refiner.crop_size
     last = cfg.epochs if stop_after is None else min(cfg.epochs, len(history) + int(stop_after))
     for epoch in range(len(history), last):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -341,16 +303,18 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
                    position=position, leave=position == 0)
         for s in bar:
-            batch = []
+            wins, pts = [], []
             for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
                 i, a = pairs[k]
                 m = (masks[i] == a + 1) if cfg.refiner.arm_mask else None
-                batch.append(sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
-                                           None if pivots is None else pivots[i, a]))
-            x = torch.from_numpy(np.stack([w.image for w in batch])).permute(0, 3, 1, 2).float().div_(255.0)
+                w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
+                                     None if pivots is None else pivots[i, a])
+                wins.append(w)
+                pts.append(p)
+            x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
             heat, off = net(x)
-            lh, lo = refiner_loss(heat, off, torch.from_numpy(np.stack([w.tips for w in batch])),
-                                  torch.tensor([w.sided for w in batch]), cfg.heatmap_sigma)
+            t = build_targets(torch.from_numpy(np.stack(pts))[:, None], (S, S), 1, cfg.heatmap_sigma)
+            lh, lo = focal_loss(heat, t.heat, t.pos), offset_loss(off, t)
             opt.zero_grad(set_to_none=True)
             (lh + lo).backward()
             opt.step()
@@ -367,29 +331,6 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
                 torch.save({"config": cfg.to_dict(), "n_pairs": len(pairs), **training_state(net, opt, sched, rng),
                             "history": history, "wall_time_s": elapsed, "cpu_time_s": cpu}, tmp)
     return net.eval(), history
-
-
-def refiner_loss(heat: torch.Tensor, off: torch.Tensor, tips: torch.Tensor, sided: torch.Tensor,
-                 sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """The refiner's (focal heatmap loss, offset loss) for windows' tips ``[B, 2, 2]`` (window px, NaN =
-    missing).
-
-    One tip channel (``heat [B, 1, S, S]``) holds both tips. With two (``sides``), the tips of windows
-    ``sided`` (``[B]`` bool) go to the channels in their order; in the others each window takes the order
-    in which its loss is lower, so that no order is imposed where the side is not defined.
-    """
-    S = heat.shape[-1]
-    if heat.shape[1] == 1:
-        t = build_targets(tips[:, None], (S, S), 1, sigma)
-        return focal_loss(heat, t.heat, t.pos), offset_loss(off, t)
-    ts = [build_targets(order[:, :, None], (S, S), 1, sigma) for order in (tips, tips.flip(1))]
-    n_pos = ts[0].pos.sum().clamp(min=1).to(heat.dtype)  # the same for either order
-    n_off = ts[0].offset_weight.sum().clamp(min=1.0)
-    lh = torch.stack([torch.add(*focal_terms(heat, t.heat, t.pos)).flatten(1).sum(1) for t in ts]) / n_pos  # [2, B]
-    lo = torch.stack([offset_terms(off, t).flatten(1).sum(1) for t in ts]) / n_off
-    pick = torch.where(sided, 0, (lh + lo).detach().argmin(0))
-    rows = torch.arange(heat.shape[0])
-    return lh[pick, rows].sum(), lo[pick, rows].sum()
 
 
 def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -440,15 +381,15 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         wins = np.concatenate([wins, masks[..., None]], -1)
     x = torch.from_numpy(wins).to(device)
     heat, off = refiner_outputs(net, x.permute(0, 3, 1, 2).float().div_(255.0), mirror)
-    uv, conf = _decode_tips(heat, off, second_peak)
+    kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
+    uv = kp.uv.cpu().numpy().astype(np.float64)
+    conf = kp.confidence.cpu().numpy().astype(np.float64)
     back = [invert_affine(A) for A in As]
     out = np.stack([apply_affine(B, uv[a]) for a, B in enumerate(back)])
     if confidence is not None:
-        strongest = heat.argmax(1)  # per window cell, the channel that shows a tip most: [B, S, S]
-        prob = heat.amax(1).sigmoid()
+        prob = heat[:, 0].sigmoid()
         peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
-        off = off.gather(1, strongest[:, None, None].expand(-1, 1, 2, -1, -1))[:, 0]
-        prob, off = prob.cpu().numpy(), off.clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
+        prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
         for a, A in enumerate(As):
             if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
                 continue
@@ -464,36 +405,16 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
 
 
 def refiner_outputs(net: TipRefiner, windows: torch.Tensor, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-    """The refiner's (heatmap logits ``[B, T, S, S]``, offsets ``[B, T, 2, S, S]``) for ``windows``
+    """The refiner's (heatmap logits ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``) for ``windows``
     ``[B, C, S, S]``; with ``mirror``, the mean of those and of the left-right mirrored windows' outputs
-    mirrored back (x offsets negated, and the two jaw channels of a ``sides`` refiner swapped), which is
-    exactly mirror-equivariant."""
+    mirrored back (x offsets negated), which is exactly mirror-equivariant."""
     if not mirror:
         return net(windows)
     n = windows.shape[0]
     heat, off = net(torch.cat([windows, windows.flip(-1)]))
-    heat_back, back = heat[n:].flip(-1), off[n:].flip(-1)
+    back = off[n:].flip(-1)
     back = torch.stack([-back[:, :, 0], back[:, :, 1]], 2)
-    if net.tip_channels == 2:  # a mirror turns the jaw on the axis' left into the one on its right
-        heat_back, back = heat_back.flip(1), back.flip(1)
-    return (heat[:n] + heat_back) / 2, (off[:n] + back) / 2
-
-
-def _decode_tips(heat: torch.Tensor, off: torch.Tensor, second_peak: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per window its two tips ``[B, 2, 2]`` (window px) and their confidences ``[B, 2]``, the more
-    confident first, from the refiner's outputs. A jaw channel (``sides``) whose peak is below
-    ``second_peak`` is taken, like a weak second peak of the two-peak channel, to be closed onto the other."""
-    if heat.shape[1] == 1:
-        kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
-        return kp.uv.cpu().numpy().astype(np.float64), kp.confidence.cpu().numpy().astype(np.float64)
-    kp = decode_keypoints(heat, off, 1, channels=SIDE_CHANNELS)
-    uv, conf = kp.uv.cpu().numpy().astype(np.float64), kp.confidence.cpu().numpy().astype(np.float64)
-    first = conf.argmax(1)
-    order = np.stack([first, 1 - first], 1)
-    uv, conf = np.take_along_axis(uv, order[:, :, None], 1), np.take_along_axis(conf, order, 1)
-    weak = conf[:, 1] < second_peak
-    uv[weak, 1], conf[weak, 1] = uv[weak, 0], conf[weak, 0]
-    return uv, conf
+    return (heat[:n] + heat[n:].flip(-1)) / 2, (off[:n] + back) / 2
 
 
 def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np.ndarray) -> np.ndarray | None:

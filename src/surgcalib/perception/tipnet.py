@@ -3,9 +3,8 @@
 :class:`TipRefiner` is a small encoder-decoder like :class:`~surgcalib.perception.model.PerceptionNet`
 with a stride-1 stem, so that its heads see the window at full resolution: a window
 ``[B, C, S, S]`` (float in [0, 1]: RGB, and with ``arm_mask`` a fourth channel, the probability that a
-pixel belongs to the arm whose tips are sought) gives the heatmap logits of that arm's two jaw tips
-``[B, T, S, S]`` and their sub-pixel offsets ``[B, T, 2, S, S]`` (window pixels): one channel holding both
-tips (T = 1), or with ``sides`` one channel per jaw (T = 2, :data:`~surgcalib.perception.refine.SIDE_CHANNELS`).
+pixel belongs to the arm whose tips are sought) gives one heatmap channel holding that arm's two jaw tips
+``[B, 1, S, S]`` (logits) and their sub-pixel offsets ``[B, 1, 2, S, S]`` (window pixels).
 """
 
 from __future__ import annotations
@@ -50,13 +49,6 @@ class TipRefinerConfig:
     but missed more where the main network's axis was missing or off (tips PCK@5px 0.845 / 0.872 against
     0.866 / 0.871; ``benchmarks/results/perception.md``). Model files made before this field have upright
     windows."""
-    sides: bool = False
-    """Two tip channels, one per jaw, instead of one channel with two peaks: channel 0 holds the tip on the
-    left of the jaw axis (from the jaw pivot to the tips' midpoint) when that axis points up the window,
-    channel 1 the tip on its right (``refine.jaw_sides``). Each channel then has a single peak, so an open
-    jaw's fainter tip is not lost under a second-peak threshold. Training takes the order-free loss where
-    the side is not defined (a missing pivot or tip, closed or foreshortened jaws). Model files made
-    before this field have one tip channel."""
     mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
@@ -90,7 +82,7 @@ class TipRefinerConfig:
 
 class TipRefiner(nn.Module):
     """Window ``[B, C, S, S]`` float in [0, 1] (C = 3, or 4 with ``arm_mask``) -> (heatmap logits
-    ``[B, T, S, S]``, offsets ``[B, T, 2, S, S]``; T = :attr:`tip_channels`)."""
+    ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``)."""
 
     def __init__(self, config: TipRefinerConfig | None = None):
         super().__init__()
@@ -115,8 +107,8 @@ class TipRefiner(nn.Module):
             cin = cout
         self.decoder = nn.ModuleList(ups)
         self.head = SepConv(d, d)
-        self.heat_head = nn.Conv2d(d, self.tip_channels, 1)
-        self.offset_head = nn.Conv2d(d, 2 * self.tip_channels, 1)
+        self.heat_head = nn.Conv2d(d, 1, 1)
+        self.offset_head = nn.Conv2d(d, 2, 1)
         nn.init.constant_(self.heat_head.bias, -4.6)  # p ~ 0.01 at the start (focal-loss prior)
         nn.init.zeros_(self.offset_head.weight)
         nn.init.zeros_(self.offset_head.bias)
@@ -125,11 +117,6 @@ class TipRefiner(nn.Module):
     def in_channels(self) -> int:
         """Input channels: RGB, plus the arm mask with ``config.arm_mask``."""
         return 4 if self.config.arm_mask else 3
-
-    @property
-    def tip_channels(self) -> int:
-        """Heatmap channels: one for both tips, or one per jaw with ``config.sides``."""
-        return 2 if self.config.sides else 1
 
     def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.stem((window - self.mean) / self.std)
@@ -141,4 +128,4 @@ class TipRefiner(nn.Module):
             x = up(x, feats[3 - k])
         x = self.head(x)
         off = self.offset_head(x)
-        return self.heat_head(x), off.view(off.shape[0], self.tip_channels, 2, *off.shape[-2:])
+        return self.heat_head(x), off.view(off.shape[0], 1, 2, *off.shape[-2:])
