@@ -32,8 +32,10 @@ class TipRefinerConfig:
     default before 2026-12-18) see less of the instrument around the jaws: tips PCK@5px 0.866 / 0.871 on
     two unseen test sets, against 0.879 / 0.882 at 1.5 and 0.880 / 0.886 at 1.25, behind the same main
     network (``benchmarks/results/perception.md``, twelfth session)."""
-    widths: tuple[int, ...] = (16, 24, 32, 48, 64)
-    """Channels at strides 1 (stem), 2, 4, 8, 16 of the window."""
+    widths: tuple[int, ...] = (16, 24, 48, 96, 128)
+    """Channels at strides 1 (stem), 2, 4, 8, 16 of the window: wide where the grid is small, which costs
+    little (the default before 2026-12-19 was (16, 24, 32, 48, 64); ``benchmarks/results/perception.md``,
+    fourteenth session)."""
     decoder_width: int = 24
     """Channels of the stride-1 decoder output that feeds the heads."""
     arm_mask: bool = True
