@@ -50,11 +50,11 @@ class ModelConfig:
     input_size: tuple[int, int] = (320, 256)
     """Network input (W, H) in pixels; frames are resized to it. Both must be multiples of 32."""
     widths: tuple[int, ...] = (16, 32, 64, 128, 192)
-    """Channels of the encoder stages at strides 2, 4, 8, 16, 32. The deep stages are wide because they are
-    cheap: their grids are small, so (16, 32, 64, 128, 192) costs a training step what (16, 32, 48, 72, 96),
-    the default before 2026-12-19, cost, and placed the tips better (main network alone: tips PCK@5px 0.768
-    against 0.748 on an unseen session; ``benchmarks/results/perception.md``, fourteenth session). Model
-    files keep the widths they were trained with."""
+    """Channels of the encoder stages at strides 2, 4, 8, 16, 32. The deep stages are wide because their
+    grids are small, so that they cost little: (16, 32, 64, 128, 192) against (16, 32, 48, 72, 96), the
+    default before 2026-12-19, places the tips better (main network alone: tips PCK@5px 0.768 against
+    0.748 on an unseen session) for about a fifth more training time (``benchmarks/results/perception.md``,
+    fourteenth session). Model files keep the widths they were trained with."""
     blocks: tuple[int, ...] = (1, 1, 2, 2, 2)
     """Residual blocks per encoder stage (after the strided one)."""
     decoder_width: int = 32

@@ -34,8 +34,8 @@ class TipRefinerConfig:
     network (``benchmarks/results/perception.md``, twelfth session)."""
     widths: tuple[int, ...] = (16, 24, 48, 96, 128)
     """Channels at strides 1 (stem), 2, 4, 8, 16 of the window: wide where the grid is small, which costs
-    little (the default before 2026-12-19 was (16, 24, 32, 48, 64); ``benchmarks/results/perception.md``,
-    fourteenth session)."""
+    little (the default before 2026-12-19 was (16, 24, 32, 48, 64), for about a fifth less training time;
+    ``benchmarks/results/perception.md``, fourteenth session)."""
     decoder_width: int = 24
     """Channels of the stride-1 decoder output that feeds the heads."""
     arm_mask: bool = True
