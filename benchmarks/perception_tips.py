@@ -13,8 +13,9 @@ network's placement of the windows costs); after a second pass (the window re-ce
 for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
 whose two tips were put on one peak, per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
-how often the arm's predicted mask misses that tip or gives it to the other arm, and per band of the
-main network's error of the tip (where it put the window) how many the refiner brings within 5 px.
+how often the arm's predicted mask misses that tip or gives it to the other arm, per band of the
+main network's error of the tip (where it put the window) how many the refiner brings within 5 px, and
+per band of the tip's distance to the other instrument's labelled mask how many are within 5 px.
 ``--quick`` runs only the detector's own variant, the one with the labelled masks and the two without
 the guide. Run it on a training video as well as an unseen one: equal errors mean the model underfits
 the tips rather than overfitting them. Usage::
@@ -186,6 +187,8 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
             by_separation("refined", pred, gt)
             by_mask("refined", pred, gt, arm_probs, mf.config.input_size, raws[0].shape[1::-1])
             by_main_error("refined", pred, np.where((main_conf >= threshold)[..., None], main_uv, np.nan), gt)
+            if true_masks is not None:
+                by_other_instrument("refined", pred, gt, true_masks, mf.config.input_size, raws[0].shape[1::-1])
 
 
 def by_main_error(name: str, pred: np.ndarray, main: np.ndarray, gt: np.ndarray) -> None:
@@ -198,6 +201,32 @@ def by_main_error(name: str, pred: np.ndarray, main: np.ndarray, gt: np.ndarray)
     for lo, hi, band in ((-1, 5, "0-5 px"), (5, 10, "5-10 px"), (10, np.inf, "beyond 10 px or null")):
         s = (em > lo) & (em <= hi)
         print(f"{name}, main network's tip {band}: share {s.mean():.3f}, within 5 px {(e[s] <= 5).mean():.3f}")
+
+
+def by_other_instrument(name: str, pred: np.ndarray, gt: np.ndarray, true_masks: np.ndarray,
+                        input_size: tuple[int, int], raw_size: tuple[int, int]) -> None:
+    """Per band of a labelled tip's distance to the other arm's labelled mask (``true_masks [N, 2, h, w]``
+    at the input size; distances in input px), the number of tips, their PCK@5px and their misses (jaws
+    over or beside the other instrument against jaws in the clear)."""
+    pairs = np.array(TIP_IDS) - 1
+    e = keypoint_errors(pred, gt)
+    at = rescale_points(gt, raw_size, input_size)
+    w, h = input_size
+    rows = []
+    for f in range(len(gt)):
+        for a, ids in enumerate(pairs):
+            other = true_masks[f, 1 - a] > 0.5
+            dist = cv2.distanceTransform((~other).astype(np.uint8), cv2.DIST_L2, 3) if other.any() else None
+            for i in ids:
+                if not np.isnan(e[f, i]):
+                    x, y = np.clip(np.round(at[f, i]).astype(int), 0, [w - 1, h - 1])
+                    rows.append((e[f, i], np.inf if dist is None else dist[y, x]))
+    err, d = (np.array(c) for c in zip(*rows))
+    for lo, hi in ((0, 5), (5, 10), (10, 20), (20, 40), (40, np.inf)):
+        m = (d >= lo) & (d < hi)
+        if m.any():
+            print(f"{name}, tips {lo}-{hi} input px from the other instrument's labelled mask: n {m.sum()}, "
+                  f"PCK@5 {(err[m] <= 5).mean():.3f}, misses {(err[m] > 5).sum()}")
 
 
 def jaw_axes(pred: np.ndarray, conf: np.ndarray, gt: np.ndarray) -> None:
