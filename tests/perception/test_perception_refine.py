@@ -18,7 +18,6 @@ from surgcalib.perception.refine import (
     TipRefinerConfig,
     apply_affine,
     crop,
-    crossing_weights,
     frame_scale,
     frame_size,
     invert_affine,
@@ -324,41 +323,6 @@ def test_train_refiner_lowers_its_loss():
     with pytest.raises(ConfigError, match="jaw pivots"):
         train_refiner(imgs, tips, dataclasses.replace(cfg, refiner=dataclasses.replace(SMALL, orient=True)), 1.0,
                       progress=False, masks=masks)
-
-
-def test_crossing_weights_favour_jaws_beside_the_other_instrument():
-    # input 20x16, frames twice that (40x32); arm 0 = class 1, arm 1 = class 2
-    masks = np.zeros((3, 16, 20), np.uint8)
-    masks[:, 2:6, 2:6] = 1
-    masks[:, 8:12, 9:13] = 2
-    tips = np.full((3, 2, 2, 2), np.nan)
-    tips[:, 0] = [[16.0, 16.0], [9.0, 9.0]]  # arm 0: a tip at input (8, 8), next to class 2
-    tips[:, 1] = [[23.0, 23.0], [np.nan, np.nan]]  # arm 1: one tip, at input (11, 11): 8.5 px from class 1
-    has = np.array([True, True, False])
-    pairs = [(i, a) for i in range(3) for a in range(2)]
-    cfg = RefineTrainConfig(cross_weight=4.0, cross_radius=2.0)
-    w = crossing_weights(pairs, tips, (40, 32), masks, has, cfg)
-    np.testing.assert_allclose(w.sum(), 1.0)
-    np.testing.assert_allclose(w / w.min(), [4, 1, 4, 1, 1, 1])  # the frame without a mask: weight 1
-    wide = crossing_weights(pairs, tips, (40, 32), masks, has, dataclasses.replace(cfg, cross_radius=10.0))
-    np.testing.assert_allclose(wide / wide.min(), [4, 4, 4, 4, 1, 1])
-    with pytest.raises(ConfigError, match="cross_weight needs the frames' masks"):
-        crossing_weights(pairs, tips, (40, 32), None, None, cfg)
-
-
-def test_train_refiner_draws_crossing_pairs_more_often():
-    rec = DrawnRecording(n_frames=4, size=(96, 80))
-    imgs = np.stack(rec.images)
-    tips = np.stack([rec.kp_left[:, [3, 4]], rec.kp_left[:, [10, 11]]], 1)
-    masks = _input_classes(rec)
-    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, epochs=1, batch_size=4)
-    plain, _ = train_refiner(imgs, tips, cfg, 1.0, progress=False, masks=masks)
-    again, _ = train_refiner(imgs, tips, dataclasses.replace(cfg, cross_weight=1.0), 1.0, progress=False, masks=masks)
-    weighted, _ = train_refiner(imgs, tips, dataclasses.replace(cfg, cross_weight=5.0, cross_radius=100.0), 1.0,
-                                progress=False, masks=masks)
-    same = [torch.equal(p, q) for p, q in zip(plain.state_dict().values(), again.state_dict().values())]
-    moved = [torch.equal(p, q) for p, q in zip(plain.state_dict().values(), weighted.state_dict().values())]
-    assert all(same) and not all(moved)  # weight 1 is the plain order; another weight draws other windows
 
 
 def test_train_refiner_resumes_exactly(tmp_path):

@@ -148,13 +148,6 @@ class RefineTrainConfig:
     (0.885; ``benchmarks/results/perception.md``)."""
     far_radius: float = 24.0
     """Radius of that disc, in main-input pixels."""
-    cross_weight: float = 1.0
-    """Sampling weight of the (frame, arm) pairs whose arm has a labelled tip within ``cross_radius`` of the
-    other instrument's labelled mask (jaws over or beside the other instrument: about half of the
-    remaining misses), against 1 for the others; each epoch then draws as many windows as there are
-    pairs, by weight with replacement (1: every pair once, in random order)."""
-    cross_radius: float = 5.0
-    """That distance, in main-input pixels."""
     mask_drop: float = 0.3
     """Share of windows whose arm mask is erased in a disc about the labelled tips' midpoint, as where the
     main network gives the jaws to the other arm or to the background (most of the tips the refiner
@@ -287,8 +280,6 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     if not pairs:
         raise ConfigError("no labelled jaw tips" + (" on frames with masks" if cfg.refiner.arm_mask else "")
                           + " to train the tip refiner on")
-    weights = None if cfg.cross_weight == 1.0 else crossing_weights(pairs, tips, (images.shape[2], images.shape[1]),
-                                                                        masks, has_mask, cfg)
     net = TipRefiner(cfg.refiner)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = int(np.ceil(len(pairs) / cfg.batch_size))
@@ -307,7 +298,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     for epoch in range(len(history), last):
         t0, c0 = time.perf_counter(), time.process_time()
         net.train()
-        order = rng.permutation(len(pairs)) if weights is None else rng.choice(len(pairs), len(pairs), p=weights)
+        order = rng.permutation(len(pairs))
         sums = [0.0, 0.0]
         bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
                    position=position, leave=position == 0)
@@ -340,28 +331,6 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
                 torch.save({"config": cfg.to_dict(), "n_pairs": len(pairs), **training_state(net, opt, sched, rng),
                             "history": history, "wall_time_s": elapsed, "cpu_time_s": cpu}, tmp)
     return net.eval(), history
-
-
-def crossing_weights(pairs: list[tuple[int, int]], tips: np.ndarray, frame_wh: tuple[int, int],
-                     masks: np.ndarray | None, has_mask: np.ndarray | None, cfg: RefineTrainConfig) -> np.ndarray:
-    """Sampling probabilities of the (frame, arm) ``pairs``: ``cfg.cross_weight`` for those whose arm has
-    a labelled tip (``tips [N, A, 2, 2]``, px of frames ``frame_wh`` (W, H)) within ``cfg.cross_radius``
-    input px of the other arms' labelled mask (``masks [N, h, w]`` classes at the input size, on the frames
-    ``has_mask``), 1 for the rest."""
-    if masks is None:
-        raise ConfigError("tip_refiner.cross_weight needs the frames' masks to find the jaws beside the other instrument")
-    w = np.ones(len(pairs))
-    for k, (i, a) in enumerate(pairs):
-        other = (masks[i] > 0) & (masks[i] != a + 1)
-        if (has_mask is not None and not has_mask[i]) or not other.any():
-            continue
-        t = tips[i, a][np.isfinite(tips[i, a]).all(1)]
-        uv = np.round(rescale_points(t, frame_wh, (masks.shape[2], masks.shape[1]))).astype(int)
-        uv = np.clip(uv, 0, [masks.shape[2] - 1, masks.shape[1] - 1])
-        dist = cv2.distanceTransform((~other).astype(np.uint8), cv2.DIST_L2, 3)
-        if dist[uv[:, 1], uv[:, 0]].min() < cfg.cross_radius:
-            w[k] = cfg.cross_weight
-    return w / w.sum()
 
 
 def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
