@@ -223,7 +223,7 @@ def by_other_instrument(name: str, pred: np.ndarray, gt: np.ndarray, true_masks:
                     rows.append((e[f, i], np.inf if dist is None else dist[y, x]))
     err, d = (np.array(c) for c in zip(*rows))
     for lo, hi in ((0, 5), (5, 10), (10, 20), (20, 40), (40, np.inf)):
-        m = (d >= lo) & (d < hi)
+        m = (d >= lo) & ((d < hi) | (hi == np.inf))  # the last band also holds frames without the other arm
         if m.any():
             print(f"{name}, tips {lo}-{hi} input px from the other instrument's labelled mask: n {m.sum()}, "
                   f"PCK@5 {(err[m] <= 5).mean():.3f}, misses {(err[m] > 5).sum()}")
