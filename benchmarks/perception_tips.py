@@ -203,24 +203,31 @@ def by_main_error(name: str, pred: np.ndarray, main: np.ndarray, gt: np.ndarray)
         print(f"{name}, main network's tip {band}: share {s.mean():.3f}, within 5 px {(e[s] <= 5).mean():.3f}")
 
 
+def labelled_tips(pred: np.ndarray, gt: np.ndarray, input_size: tuple[int, int], raw_size: tuple[int, int]):
+    """Per labelled tip (frame, arm, error of ``pred`` in raw px (inf = null), its input pixel x, y)."""
+    e = keypoint_errors(pred, gt)
+    at = rescale_points(gt, raw_size, input_size)
+    w, h = input_size
+    for f in range(len(gt)):
+        for a, ids in enumerate(np.array(TIP_IDS) - 1):
+            for i in ids:
+                if not np.isnan(e[f, i]):
+                    x, y = np.clip(np.round(at[f, i]).astype(int), 0, [w - 1, h - 1])
+                    yield f, a, e[f, i], x, y
+
+
 def by_other_instrument(name: str, pred: np.ndarray, gt: np.ndarray, true_masks: np.ndarray,
                         input_size: tuple[int, int], raw_size: tuple[int, int]) -> None:
     """Per band of a labelled tip's distance to the other arm's labelled mask (``true_masks [N, 2, h, w]``
     at the input size; distances in input px), the number of tips, their PCK@5px and their misses (jaws
     over or beside the other instrument against jaws in the clear)."""
-    pairs = np.array(TIP_IDS) - 1
-    e = keypoint_errors(pred, gt)
-    at = rescale_points(gt, raw_size, input_size)
-    w, h = input_size
-    rows = []
-    for f in range(len(gt)):
-        for a, ids in enumerate(pairs):
+    rows, dist, key = [], None, None
+    for f, a, err, x, y in labelled_tips(pred, gt, input_size, raw_size):
+        if key != (f, a):
             other = true_masks[f, 1 - a] > 0.5
             dist = cv2.distanceTransform((~other).astype(np.uint8), cv2.DIST_L2, 3) if other.any() else None
-            for i in ids:
-                if not np.isnan(e[f, i]):
-                    x, y = np.clip(np.round(at[f, i]).astype(int), 0, [w - 1, h - 1])
-                    rows.append((e[f, i], np.inf if dist is None else dist[y, x]))
+            key = (f, a)
+        rows.append((err, np.inf if dist is None else dist[y, x]))
     err, d = (np.array(c) for c in zip(*rows))
     for lo, hi in ((0, 5), (5, 10), (10, 20), (20, 40), (40, np.inf)):
         m = (d >= lo) & ((d < hi) | (hi == np.inf))  # the last band also holds frames without the other arm
@@ -255,19 +262,10 @@ def by_mask(name: str, pred: np.ndarray, gt: np.ndarray, arm_probs: np.ndarray, 
     """Per outcome of the labelled tips (within 5 px, 5-10 px, beyond 10 px, null) the share where the
     arm's predicted mask is below 0.5 everywhere within 2 input px of the tip, and the share where the
     other arm's mask is above 0.5 there (the main network gave the jaws to the other instrument)."""
-    pairs = np.array(TIP_IDS) - 1
-    e = keypoint_errors(pred, gt)
-    at = rescale_points(gt, raw_size, input_size)
-    w, h = input_size
     rows = []
-    for f in range(len(gt)):
-        for a, ids in enumerate(pairs):
-            for i in ids:
-                if np.isnan(e[f, i]):
-                    continue
-                x, y = np.clip(np.round(at[f, i]).astype(int), 0, [w - 1, h - 1])
-                near = (slice(max(y - 2, 0), y + 3), slice(max(x - 2, 0), x + 3))
-                rows.append((e[f, i], arm_probs[f, a][near].max() < 0.5, arm_probs[f, 1 - a][near].max() > 0.5))
+    for f, a, err, x, y in labelled_tips(pred, gt, input_size, raw_size):
+        near = (slice(max(y - 2, 0), y + 3), slice(max(x - 2, 0), x + 3))
+        rows.append((err, arm_probs[f, a][near].max() < 0.5, arm_probs[f, 1 - a][near].max() > 0.5))
     err, own_missing, other = (np.array(c) for c in zip(*rows))
     for label, sel in (("within 5 px", err <= 5), ("5-10 px", (err > 5) & (err <= 10)),
                        ("beyond 10 px", np.isfinite(err) & (err > 10)), ("null", np.isinf(err))):
