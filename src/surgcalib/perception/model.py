@@ -50,8 +50,8 @@ class ModelConfig:
     input_size: tuple[int, int] = (320, 256)
     """Network input (W, H) in pixels; frames are resized to it. Both must be multiples of 32."""
     widths: tuple[int, ...] = (16, 32, 64, 128, 192)
-    """Channels of the encoder stages at strides 2, 4, 8, 16, 32. The deep stages are wide because their
-    grids are small, so that they cost little: (16, 32, 64, 128, 192) against (16, 32, 48, 72, 96), the
+    """Channels of the encoder stages at strides 2, 4, 8, 16, 32. The deep stages are the wide ones because
+    their grids are small, where channels cost least: (16, 32, 64, 128, 192) against (16, 32, 48, 72, 96), the
     default before 2026-12-19, places the tips better (main network alone: tips PCK@5px 0.768 against
     0.748 on an unseen session) for about a fifth more training time (``benchmarks/results/perception.md``,
     fourteenth session). Model files keep the widths they were trained with."""
