@@ -144,7 +144,7 @@ def test_tip_refiner_stage_trains_saves_and_resumes(tmp_path):
     assert mf.refiner is not None and mf.refiner.config == TINY_REFINER and mf.train_info["complete"]
     hist = mf.train_info["tip_refiner_history"]
     assert len(hist) == 2 and res.wall_time_s > 0 and hist[-1]["wall_time_s"] > 0
-    assert mf.train_info["tip_refiner_alongside"]  # trained in a second process (forked)
+    assert mf.train_info["tip_refiner_alongside"]  # trained in a second process
     assert tip_checkpoint_path(tmp_path / "m.pt").is_file()
     serial = dataclasses.replace(cfg, tip_refiner=dataclasses.replace(cfg.tip_refiner, parallel=False))
     train_perception(fs, serial, tmp_path / "s.pt", progress=False)
@@ -197,6 +197,35 @@ def test_a_failing_main_stage_stops_the_refiner_process(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="main stage broke"):
         train_perception(fs, cfg, tmp_path / "m.pt", progress=False)
     assert not multiprocessing.active_children()
-    with pytest.raises(ConfigError, match="no checkpoint"):  # checked before the refiner process is forked
+    with pytest.raises(ConfigError, match="no checkpoint"):  # checked before the refiner process starts
         train_perception(fs, cfg, tmp_path / "none.pt", resume=True, progress=False)
     assert not multiprocessing.active_children()
+
+
+@pytest.mark.timeout(120)
+def test_a_lock_held_by_another_thread_does_not_hang_the_refiner_process(tmp_path):
+    """The refiner process starts while another thread of the caller holds a lock that the process needs
+    too (tqdm's, which a progress bar takes even when disabled): a forked child would inherit it held
+    and wait for ever; a fresh interpreter has its own."""
+    import threading
+
+    from tqdm import tqdm
+
+    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=1, batch_size=3, threads=1,
+                                tip_refiner=RefineTrainConfig(refiner=TINY_REFINER, augment=NO_AUG, epochs=1,
+                                                              batch_size=4))
+    fs = frames_from_recordings([DrawnRecording(n_frames=4)], (64, 64), progress=False, tip_size=tip_size(cfg))
+    held, release = threading.Event(), threading.Event()
+
+    def hold():
+        with tqdm.get_lock():
+            held.set()
+            release.wait()
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    held.wait()
+    threading.Timer(2.0, release.set).start()  # the main stage's own bar waits for it until then
+    train_perception(fs, cfg, tmp_path / "m.pt", progress=False)
+    holder.join()
+    assert load_model(tmp_path / "m.pt").train_info["tip_refiner_alongside"]

@@ -163,8 +163,8 @@ class RefineTrainConfig:
     """Probability of mirroring a window left-right (its one tip channel has no handedness); 0.5 was not
     better than 0 (tips PCK@5px 0.857 vs 0.867 with the default detector; ``benchmarks/results/perception.md``)."""
     parallel: bool = True
-    """Train in a second process (one torch thread) while the main network trains, where the platform
-    can fork; the result is the same as training after it."""
+    """Train in a second process (one torch thread) while the main network trains; the result is the
+    same as training after it."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python dict (JSON-able)."""

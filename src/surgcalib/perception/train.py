@@ -4,8 +4,10 @@ Two stages: the main network (:class:`~surgcalib.perception.model.PerceptionNet`
 refiner (:mod:`~surgcalib.perception.refine`) on the tips' windows, when ``tip_refiner.epochs > 0``. The
 refiner trains on labelled windows, not on the main network's output, so with ``tip_refiner.parallel``
 it trains in a second process (one torch thread) while the main network trains, and a run takes about
-as long as the longer of the two; otherwise, and in a call that stops before the main stage ends
-(``stop_after``, ``time_limit_s``), it trains after the main network.
+as long as the longer of the two. That process is a fresh interpreter (``spawn``) that gets a copy of the
+frames through a pipe, not a fork: a forked child of a process that runs other threads (tqdm's monitor, a
+test runner's) inherits every lock they held at that instant, held for ever. Otherwise, and in a call that
+stops before the main stage ends (``stop_after``, ``time_limit_s``), it trains after the main network.
 
 One epoch is one pass over the training frames in a seeded random order. Each sample is augmented
 (:mod:`~surgcalib.perception.augment`), the batch loss is :func:`~surgcalib.perception.losses.perception_loss`,
@@ -196,6 +198,10 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
                      progress: bool = True) -> TrainResult:
     """Train (or continue training) a :class:`PerceptionNet` and write the model file.
 
+    Where the refiner trains alongside (``config.tip_refiner.parallel``), its process imports the
+    caller's main module afresh, as every ``spawn`` start does: a script that calls this must keep its
+    work under ``if __name__ == "__main__":``.
+
     Args:
         frames: training frames at ``config.model.input_size``.
         config: the run's configuration.
@@ -217,7 +223,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     if frames.images.shape[1:3] != (config.model.input_size[1], config.model.input_size[0]):
         raise ConfigError(f"frames are {frames.images.shape[2]}x{frames.images.shape[1]}, the model input is "
                           f"{config.model.input_size[0]}x{config.model.input_size[1]}")
-    ck = None  # the checkpoint and the --init file are checked before the refiner process is forked
+    ck = None  # the checkpoint and the --init file are checked before the refiner process starts
     if resume:
         if not ckpt_path.is_file():
             raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
@@ -233,7 +239,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     worker = None
     if _refiner_alongside(config, stop_after, time_limit_s):
         _check_tip_frames(frames, config)
-        worker = multiprocessing.get_context("fork").Process(
+        worker = multiprocessing.get_context("spawn").Process(
             target=_refiner_process, args=(frames, config, out, resume, progress), name="surgcalib-tip-refiner")
         worker.start()
     try:  # from here on, a failure stops the refiner process too
@@ -323,8 +329,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
 
 def _refiner_alongside(config: PerceptionTrainConfig, stop_after: int | None, time_limit_s: float | None) -> bool:
     """Whether this call trains the tip refiner in a second process while the main network trains."""
-    return (config.tip_refiner.epochs > 0 and config.tip_refiner.parallel and stop_after is None
-            and time_limit_s is None and "fork" in multiprocessing.get_all_start_methods())
+    return config.tip_refiner.epochs > 0 and config.tip_refiner.parallel and stop_after is None and time_limit_s is None
 
 
 def _refiner_process(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool) -> None:
