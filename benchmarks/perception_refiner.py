@@ -6,10 +6,12 @@ be tried without retraining the main network: this trains the refiner of ``--con
 exactly as ``train-perception`` does (one torch thread, the same data and calls; with the main network's
 seed it gives the refiner that ``train-perception`` would train beside it), and writes a model file
 holding MAIN's network and the new refiner. Checkpoints after every epoch beside ``--out``
-(``OUT.tips.ckpt``); ``--resume`` continues. Two such runs fit on two cores at once (about 30 min each
-for the default 20 epochs on a 2-core AMD EPYC). Usage::
+(``OUT.tips.ckpt``); ``--resume`` continues. Two such runs fit on two cores at once (45-48 min each
+for the default 20 epochs on a 2-core AMD EPYC, fifteenth session), or one with ``--threads 2`` (then not
+bitwise the refiner that ``train-perception`` trains, which runs it on one thread). Usage::
 
-    python benchmarks/perception_refiner.py MAIN.pt ROOT --videos 0-6 --config C.yaml --out D/model.pt [--resume]
+    python benchmarks/perception_refiner.py MAIN.pt ROOT --videos 0-6 --config C.yaml --out D/model.pt
+        [--resume] [--threads N]
 """
 
 from __future__ import annotations
@@ -36,8 +38,9 @@ def main() -> None:
     ap.add_argument("--config", type=Path, help="train-perception config (YAML/JSON); default: the defaults")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: as train-perception trains it)")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     cfg = PerceptionTrainConfig.from_file(args.config) if args.config else PerceptionTrainConfig()
     if cfg.tip_refiner.epochs <= 0:
         raise ConfigError(f"{args.config}: tip_refiner.epochs is 0: there is no refiner to train")
