@@ -55,7 +55,7 @@ def main() -> None:
     ap.add_argument("--eval-videos", default="1")
     ap.add_argument("--frames", default="0:150:3", help="calibration frames start:stop:step")
     ap.add_argument("--threshold", type=float, default=0.3)
-    ap.add_argument("--ids", default="all", help="ids the detector writes: all, tips, or a list like 3-5,10-12")
+    ap.add_argument("--ids", default="tips", help="ids the detector writes: tips (as detect), all, or a list like 3-5,10-12")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("out/perception_e2e"))
     ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception_e2e.md"))

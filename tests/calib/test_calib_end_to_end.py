@@ -13,6 +13,7 @@ import surgcalib.calib.pipeline as pipeline
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 from surgcalib.data import load_recording, read_calibration
+from surgcalib.errors import DataError
 from surgcalib.kinematics import PSM
 
 SMALL = dict(render_size=(160, 128), n_gaussians=1000, phase1_epochs=2, phase1_steps=2,
@@ -94,3 +95,13 @@ def test_keypoint_baseline_with_either_initialisation(twin_recording, init):
     err = np.linalg.norm(rep @ r.T_cam_base[:3, :3].T + r.T_cam_base[:3, 3] - true, axis=1)
     assert r.renders == 0 and err.mean() < 0.5 * np.linalg.norm(rep - true, axis=1).mean()
     assert err.mean() < 0.015
+
+
+def test_per_frame_pnp_from_the_jaw_tips_alone_says_what_it_needs(twin_recording):
+    """Detections written with ``detect``'s default (the tips only) cannot seed per-frame PnP: the error
+    says how many points it needs and how to get them."""
+    rec = load_recording(twin_recording, 0, size=(320, 256), undistort=True)
+    tips_only = np.full_like(rec.kp_left, np.nan)
+    tips_only[:, [3, 4, 10, 11]] = rec.kp_left[:, [3, 4, 10, 11]]
+    with pytest.raises(DataError, match=r"too few keypoints.*needs 4 of the arm's keypoints.*--ids all"):
+        pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch", init="pnp"), arms=["PSM1"], kp_left=tips_only)

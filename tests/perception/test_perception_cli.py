@@ -40,7 +40,7 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
 
     out = tmp_path / "det"
     r = runner.invoke(app, ["detect", str(twin_recording), "--video", "1", "--model", str(model), "--out", str(out),
-                            "--frames", "0:24:2", "--no-progress"])
+                            "--frames", "0:24:2", "--ids", "all", "--no-progress"])
     assert r.exit_code == 0, r.output
     rec = load_recording(twin_recording, 1, size=(640, 512))  # calibrate's working size, not the raw 320x256
     kp = keypoints_from_file(out / "keypoints_left.yaml", rec)
@@ -57,13 +57,13 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
     assert m.shape == (512, 640) and set(np.unique(m).tolist()) <= {0, 1, 3}
     report = json.loads((out / "detect.json").read_text())
     assert report["n_frames"] == 12 and report["tip_refiner"] and report["mirror_tips"]
-    # without mirrored windows; every point written (threshold 0), then the tips alone
+    # without mirrored windows; every point written (threshold 0), then the tips alone (the default)
     base = ["detect", str(twin_recording), "--video", "1", "--model", str(model), "--frames", "0:4", "--no-mirror-tips",
             "--threshold", "0", "--no-progress"]
-    r = runner.invoke(app, base + ["--out", str(tmp_path / "det2")])
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "det2"), "--ids", "all"])
     assert r.exit_code == 0, r.output
     assert not json.loads((tmp_path / "det2" / "detect.json").read_text())["mirror_tips"]
-    r = runner.invoke(app, base + ["--out", str(tmp_path / "det3"), "--ids", "tips"])
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "det3")])
     assert r.exit_code == 0, r.output
     every = yaml.safe_load((tmp_path / "det2" / "keypoints_left.yaml").read_text())
     tips = yaml.safe_load((tmp_path / "det3" / "keypoints_left.yaml").read_text())

@@ -277,8 +277,11 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
         init = state["init"]
     sel = init.ok.copy()
     if sel.sum() < 3:
+        few = ("" if "too few keypoints" not in init.failures else
+               f"; per-frame PnP needs {cfg.pnp_min_points} of the arm's keypoints {list(cfg.pnp_keypoints)} in a "
+               "frame, and `surgcalib detect` writes only the jaw tips unless run with --ids all")
         raise DataError(f"{arm}: PnP succeeded on {int(sel.sum())} of {len(frames)} frames "
-                        f"({init.failures}); need at least 3")
+                        f"({init.failures}); need at least 3{few}")
     p_base = inputs.cp[frames][:, :3, 3]
     pivots_init = psm.ee_from_paper(_paper(init, sel))[:, :3, 3].numpy()
     p_cam = np.full((len(frames), 3), np.nan)

@@ -82,9 +82,9 @@ def detect_cmd(
     out: Annotated[Optional[Path], typer.Option(help="Output folder (default detections/<video:06d>).")] = None,
     threshold: Annotated[float, typer.Option(help="Confidence below which a point is written as null.")] = 0.3,
     ids: Annotated[str, typer.Option(
-        help="Ids whose points are written: 'all' (1-5, 8-12), 'tips' (4, 5, 11, 12) or a list like "
-             "'3-5,10-12'; the others are written as null. On unmarked instruments 'tips' calibrated "
-             "better (docs/perception.md).")] = "all",
+        help="Ids whose points are written: 'tips' (4, 5, 11, 12), 'all' (1-5, 8-12) or a list like "
+             "'3-5,10-12'; the others are written as null. 'tips' calibrated better on unmarked "
+             "instruments and as well on marked ones (docs/perception.md).")] = "tips",
     frames: Annotated[Optional[str], typer.Option(help="Frames as start:stop[:step] (default all).")] = None,
     write_masks: Annotated[bool, typer.Option("--masks/--no-masks", help="Also write masks_left/.")] = True,
     batch: Annotated[int, typer.Option(help="Frames per network call.")] = 4,
