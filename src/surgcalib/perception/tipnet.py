@@ -31,7 +31,8 @@ class TipRefinerConfig:
     is resized to 400x320, so that the window spans 205 raw pixels). Windows of the raw pixels (2, the
     default before 2026-12-18) see less of the instrument around the jaws: tips PCK@5px 0.866 / 0.871 on
     two unseen test sets, against 0.879 / 0.882 at 1.5 and 0.880 / 0.886 at 1.25, behind the same main
-    network (``benchmarks/results/perception.md``, twelfth session)."""
+    network (``benchmarks/results/perception.md``, twelfth session). Finer over the same field, 1.6 with a
+    160 px window, was worse on unmarked frames too (0.875 / 0.875 against 0.887 / 0.880; seventeenth)."""
     widths: tuple[int, ...] = (16, 24, 48, 96, 128)
     """Channels at strides 1 (stem), 2, 4, 8, 16 of the window: wide where the grid is small, which costs
     little (the default before 2026-12-19 was (16, 24, 32, 48, 64), for about a fifth less training time;
