@@ -101,16 +101,14 @@ def detect_cmd(
     from surgcalib.perception.model import load_model
 
     try:
-        write_ids = parse_keypoint_ids(ids)
         rec = load_recording(data, video, size=None)
         det = Detector(load_model(model, map_location=device), threads=threads, device=device, mirror_tips=mirror_tips)
         out_dir = out or Path("detections") / f"{video:06d}"
         res = detect_recording(det, rec, out_dir, parse_frames(frames, rec.n_frames), threshold, write_masks,
-                               batch, model_path=str(model), progress=progress, ids=write_ids)
+                               batch, model_path=str(model), progress=progress, ids=parse_keypoint_ids(ids))
     except SurgcalibError as exc:
         _fail(exc)
-    shown = {i: f for i, f in res.null_fraction.items() if write_ids is None or i in write_ids}
-    worst = max(shown.items(), key=lambda kv: kv[1])
+    worst = max(((i, res.null_fraction[i]) for i in res.ids), key=lambda kv: kv[1])
     typer.echo(f"{res.n_frames} frames at {res.frames_per_s:.1f} frames/s; wrote {res.keypoints_path}, "
                f"{res.confidence_path}" + (f", {res.masks_dir}/" if res.masks_dir else "")
                + f"; most nulls: id {worst[0]} ({100 * worst[1]:.0f}%)")

@@ -171,6 +171,8 @@ class DetectResult:
     frames_per_s: float
     """Frames per second of the whole loop (decode + resize + network + post-processing), not writing."""
     null_fraction: dict[int, float] = field(default_factory=dict)
+    ids: list[int] = field(default_factory=lambda: list(DETECTED_IDS))
+    """The ids whose points were written (the others are all null)."""
 
 
 def detect_recording(detector: Detector, recording, out_dir: str | Path, frames: Iterable[int] | None = None,
@@ -233,4 +235,4 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
               "keypoints": kp_path.name, "confidence": conf_path.name,
               "masks": "masks_left" if write_masks else None}
     atomic_write_json(out_dir / "detect.json", report, end="", indent=2)
-    return DetectResult(out_dir, kp_path, conf_path, mask_dir, len(idx), fps, null_fraction)
+    return DetectResult(out_dir, kp_path, conf_path, mask_dir, len(idx), fps, null_fraction, report["ids"])
