@@ -43,7 +43,7 @@ from surgcalib.perception.layout import (
 )
 from surgcalib.perception.metrics import keypoint_errors, match_tips
 from surgcalib.perception.model import load_model
-from surgcalib.perception.refine import refine_frame_tips
+from surgcalib.perception.refine import other_instruments, refine_frame_tips
 
 
 def main() -> None:
@@ -159,7 +159,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
             for _ in range(passes):
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
                                           confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
-                                          pivots=pivots)
+                                          pivots=pivots, other_masks=other_instruments(masks[f]))
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:

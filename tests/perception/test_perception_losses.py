@@ -161,3 +161,13 @@ def test_targets_match_a_cell_by_cell_reference():
     np.testing.assert_array_equal(t.pos.numpy(), pos)
     np.testing.assert_allclose(t.offset.numpy(), off, atol=1e-5)
     np.testing.assert_array_equal(t.offset_weight.numpy(), wgt)
+
+
+def test_per_sample_focal_loss_adds_up_to_the_batch_loss():
+    torch.manual_seed(0)
+    pts = torch.tensor([[[[5.0, 6.0], [20.0, 9.0]]], [[[11.0, 3.0], [float("nan")] * 2]]])  # 2 peaks, 1 peak
+    t = build_targets(pts, (24, 16), 1, 2.0)
+    logits = torch.randn(2, 1, 16, 24)
+    each = focal_loss(logits, t.heat, t.pos, per_sample=True)
+    n = t.pos.flatten(1).sum(1).float()
+    torch.testing.assert_close((each * n).sum() / n.sum(), focal_loss(logits, t.heat, t.pos))

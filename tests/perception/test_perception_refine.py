@@ -18,11 +18,13 @@ from surgcalib.perception.refine import (
     TipRefinerConfig,
     apply_affine,
     crop,
+    epoch_order,
     frame_scale,
     frame_size,
     invert_affine,
     jaw_angle,
     mask_window,
+    other_instruments,
     refine_frame_tips,
     refine_tips,
     refiner_outputs,
@@ -325,12 +327,14 @@ def test_train_refiner_lowers_its_loss():
                       progress=False, masks=masks)
 
 
-def test_train_refiner_resumes_exactly(tmp_path):
+@pytest.mark.parametrize("options", [{}, {"hard_share": 0.5, "refiner": dataclasses.replace(SMALL, other_mask=True)}])
+def test_train_refiner_resumes_exactly(tmp_path, options):
     rec = DrawnRecording(n_frames=4, size=(96, 80))
     imgs = np.stack(rec.images)
     tips = np.stack([rec.kp_left[:, [3, 4]], rec.kp_left[:, [10, 11]]], 1)
     m = _input_classes(rec)
-    cfg = RefineTrainConfig(refiner=SMALL, epochs=3, batch_size=3)  # default augmentation: its rng is resumed too
+    # default augmentation: its rng is resumed too; with hard_share, the pairs' losses as well
+    cfg = RefineTrainConfig(**{"refiner": SMALL, "epochs": 3, "batch_size": 3, **options})
     full, h_full = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "a.ckpt", progress=False,
                                  masks=m)
     _, h_part = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "b.ckpt", stop_after=1,
@@ -343,7 +347,7 @@ def test_train_refiner_resumes_exactly(tmp_path):
     for k, v in full.state_dict().items():
         torch.testing.assert_close(v, rest.state_dict()[k], rtol=0, atol=0)
     with pytest.raises(ConfigError, match="another config or data"):
-        train_refiner(imgs, tips, RefineTrainConfig(refiner=SMALL, epochs=3, lr=1e-4), 1.0,
+        train_refiner(imgs, tips, dataclasses.replace(cfg, lr=1e-4), 1.0,
                       checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)
     ck = torch.load(tmp_path / "b.ckpt", weights_only=False)
     del ck["config"]["far_radius"]  # as from before the option existed: it resumes with the option's default
@@ -352,3 +356,75 @@ def test_train_refiner_resumes_exactly(tmp_path):
     with pytest.raises(ConfigError, match="another config or data"):
         train_refiner(imgs, tips, dataclasses.replace(cfg, far_radius=12.0), 1.0, seed=2,
                       checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)
+
+
+def test_epoch_order_draws_the_hard_share_by_loss():
+    rng = np.random.default_rng(0)
+    n = 40
+    assert sorted(epoch_order(rng, np.full(n, np.nan), 0.5)) == list(range(n))  # nothing seen: a permutation
+    hard = np.full(n, 1e-6)
+    hard[7] = 1.0
+    assert sorted(epoch_order(rng, hard, 0.0)) == list(range(n))
+    order = epoch_order(rng, hard, 0.5)
+    assert len(order) == n and set(range(n)) - set(order)  # the same length; some pairs left out
+    assert (order == 7).sum() >= 15  # most of the 20 drawn windows are the hard pair's
+    unseen = np.full(n, np.nan)
+    unseen[:20] = 1.0  # the others get the mean of the seen ones
+    order = epoch_order(rng, unseen, 1.0)
+    assert 10 <= (order >= 20).sum() <= 30
+
+
+def test_sample_window_gives_the_other_instruments_a_fifth_channel_and_swaps_erased_jaws_into_it():
+    rec = DrawnRecording(n_frames=1, size=(96, 80))
+    img, kp, classes = rec.images[0], rec.kp_left[0], _input_classes(rec)[0]
+    own, other = classes == 1, (classes > 0) & (classes != 1)
+    cfg = RefineTrainConfig(refiner=dataclasses.replace(SMALL, mask_blur=0.0, other_mask=True), augment=NO_AUG,
+                            centre_sigma=0.0, rotate_deg=0.0, scale=1.0, far_share=0.0, mask_drop=0.0)
+    win, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, own, other_mask=other)
+    assert win.shape == (32, 32, 5)
+    A = window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32)
+    near = cv2.dilate(mask_window(other, A, 2.0, 32), np.ones((5, 5), np.uint8))
+    assert not win[..., 4][near == 0].any()
+    with pytest.raises(ConfigError, match="other-instruments input"):
+        sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, own)
+    drop = dict(mask_drop=1.0, mask_drop_radius=40.0)  # the disc covers the whole arm in the window
+    kept, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, **drop, mask_swap=0.0),
+                            1.0, own, other_mask=other)
+    swapped, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, **drop, mask_swap=1.0),
+                               1.0, own, other_mask=other)
+    assert not kept[..., 3].any() and not swapped[..., 3].any()
+    np.testing.assert_array_equal(kept[..., :3], swapped[..., :3])
+    gained = (swapped[..., 4] > 0) & (kept[..., 4] == 0)
+    assert gained.sum() > 20  # the erased arm now counts as the other instrument
+
+
+def test_refine_tips_windows_the_other_instruments_mask_as_the_fifth_channel():
+    class Recorder(PeakRefiner):
+        def forward(self, window):
+            self.seen = window.clone()
+            return super().forward(window)
+
+    cfg = dataclasses.replace(SMALL, mask_blur=0.0, other_mask=True)
+    net = Recorder([(20, 9)], cfg).eval()
+    img = np.zeros((70, 90, 3), np.uint8)
+    tips = np.array([[[30.0, 20.0], [40.0, 24.0]], [[60.0, 50.0], [60.0, 50.0]]])
+    arm = np.zeros((2, 35, 45))
+    arm[0, :, :20], arm[1, :, 25:] = 1.0, 1.0
+    other = other_instruments(arm)
+    np.testing.assert_array_equal(other, arm[::-1])
+    refine_tips(net, img, tips, 1.5, arm_masks=arm, other_masks=other)
+    for a in range(2):
+        A = window_affine(tips[a].mean(0), 1.5, 0.0, 32)
+        for c, m in ((3, arm[a]), (4, other[a])):
+            np.testing.assert_allclose(net.seen[a, c].numpy(), mask_window(m, A, 2.0, 32) / 255.0, atol=1e-6)
+    with pytest.raises(ConfigError, match="other instruments' mask"):
+        refine_tips(net, img, tips, 1.5, arm_masks=arm)
+
+
+def test_refiner_config_checks_its_shares_and_the_fifth_channel():
+    assert TipRefiner(dataclasses.replace(SMALL, other_mask=True)).in_channels == 5
+    with pytest.raises(ConfigError, match="other_mask needs arm_mask"):
+        TipRefinerConfig(arm_mask=False, other_mask=True)
+    for name in ("hard_share", "mask_drop", "mask_swap", "far_share", "mirror"):
+        with pytest.raises(ConfigError, match=f"tip_refiner.{name}"):
+            RefineTrainConfig(**{name: 1.5})

@@ -49,7 +49,7 @@ from surgcalib.perception.layout import (
     rescale_points,
 )
 from surgcalib.perception.model import ModelFile
-from surgcalib.perception.refine import refine_frame_tips
+from surgcalib.perception.refine import other_instruments, refine_frame_tips
 
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
 #: tips are not refined (the refiner would look for them in a window placed at random)
@@ -127,10 +127,12 @@ class Detector:
         arms = np.flatnonzero(conf[TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
         if len(arms):
             slots, pivots = TIP_SLOTS[arms], PIVOT_SLOTS[arms]
+            other = other_instruments(arm_prob)[arms] if self.refiner.config.other_mask else None
             uv[slots], conf[slots] = refine_frame_tips(
                 self.refiner, image, uv[slots], self.config.input_size,
                 arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
-                mirror=self.mirror_tips, pivots=seen_pivots(uv[pivots], conf[pivots]), device=self.device)
+                mirror=self.mirror_tips, pivots=seen_pivots(uv[pivots], conf[pivots]), other_masks=other,
+                device=self.device)
 
     def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept

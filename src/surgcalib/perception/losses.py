@@ -77,11 +77,13 @@ def build_targets(peaks: torch.Tensor, grid: tuple[int, int], stride: int, sigma
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, alpha: float = 2.0,
-               beta: float = 4.0) -> torch.Tensor:
+               beta: float = 4.0, per_sample: bool = False) -> torch.Tensor:
     """Penalty-reduced pixel-wise focal loss, normalised by the number of keypoints.
 
     Args:
         logits, target, pos: ``[B, C, Hg, Wg]``.
+        per_sample: return ``[B]``, each sample's loss normalised by its own keypoints, instead of the
+            batch's (a scalar).
     """
     logp = F.logsigmoid(logits)
     log1mp = F.logsigmoid(-logits)
@@ -89,6 +91,8 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, pos: torch.Tensor, al
     pos_f = pos.to(logits.dtype)
     l_pos = -((1 - prob) ** alpha) * logp * pos_f
     l_neg = -(prob**alpha) * log1mp * (1 - target) ** beta * (1 - pos_f)
+    if per_sample:
+        return (l_pos + l_neg).flatten(1).sum(1) / pos_f.flatten(1).sum(1).clamp(min=1.0)
     return (l_pos.sum() + l_neg.sum()) / pos_f.sum().clamp(min=1.0)
 
 

@@ -155,6 +155,10 @@ class RefineTrainConfig:
     against 0.867 without either, 0.861 with 0.5; ``benchmarks/results/perception.md``)."""
     mask_drop_radius: float = 16.0
     """Largest radius of that disc, in main-input pixels (uniform in [1/4, 1] of it)."""
+    mask_swap: float = 0.5
+    """With the other instruments' mask as an input (``refiner.other_mask``), the share of those erased
+    discs whose part of the arm goes to the other instruments' mask instead, as where the main network
+    gives the jaws to the other arm."""
     rotate_deg: float = 30.0
     """Window rotation, uniform in [-rotate_deg, rotate_deg] (about the jaw axis with ``refiner.orient``)."""
     scale: float = 1.2
@@ -162,9 +166,19 @@ class RefineTrainConfig:
     mirror: float = 0.0
     """Probability of mirroring a window left-right (its one tip channel has no handedness); 0.5 was not
     better than 0 (tips PCK@5px 0.857 vs 0.867 with the default detector; ``benchmarks/results/perception.md``)."""
+    hard_share: float = 0.0
+    """Share of each epoch's windows drawn (with replacement) from the (frame, arm) pairs in proportion to
+    their heatmap loss when last seen (a running mean over epochs); the others go through the pairs in
+    random order as without it, so that an epoch keeps its length and cost. The first epoch measures
+    every pair."""
     parallel: bool = True
     """Train in a second process (one torch thread) while the main network trains; the result is the
     same as training after it."""
+
+    def __post_init__(self) -> None:
+        for name in ("far_share", "mask_drop", "mask_swap", "mirror", "hard_share"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"tip_refiner.{name} is a share: it must be in [0, 1]; got {getattr(self, name)}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python dict (JSON-able)."""
@@ -189,7 +203,8 @@ class RefineTrainConfig:
 
 def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig,
                   base_scale: float, arm_mask: np.ndarray | None = None,
-                  pivot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+                  pivot: np.ndarray | None = None,
+                  other_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """One training window around an arm's labelled tips ``[2, 2]`` (NaN = missing), augmented.
 
     With ``cfg.refiner.orient`` the window's rotation is about the jaw axis from the labelled ``pivot``
@@ -197,7 +212,9 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
 
     ``arm_mask`` (``[h, w]`` 0/1 at the main network's input size; needed with ``cfg.refiner.arm_mask``)
     becomes the fourth channel, eroded or dilated by a pixel at random like a predicted mask's edge, and
-    with probability ``cfg.mask_drop`` erased in a disc about the tips. With probability ``cfg.far_share``
+    with probability ``cfg.mask_drop`` erased in a disc about the tips. ``other_mask`` (the same, of the
+    other instruments; needed with ``cfg.refiner.other_mask``) becomes the fifth, its edge moved alike, and
+    takes the erased part of the arm with probability ``cfg.mask_swap``. With probability ``cfg.far_share``
     the window's centre is moved within ``cfg.far_radius``; with probability ``cfg.mirror`` the window
     (mask included) and its tips are mirrored left-right.
 
@@ -226,15 +243,24 @@ def sample_window(rng: np.random.Generator, image: np.ndarray, tips: np.ndarray,
     if cfg.refiner.arm_mask:
         if arm_mask is None:
             raise ConfigError("the tip refiner has an arm-mask input (tip_refiner.refiner.arm_mask): it needs masks")
-        m = np.asarray(arm_mask, dtype=np.uint8)
+        if cfg.refiner.other_mask and other_mask is None:
+            raise ConfigError("the tip refiner has an other-instruments input (tip_refiner.refiner.other_mask): "
+                              "it needs masks")
+        chans = [np.asarray(arm_mask, dtype=np.uint8)]
+        if cfg.refiner.other_mask:
+            chans.append(np.asarray(other_mask, dtype=np.uint8))
         edge = rng.integers(3)  # 0 as is, 1 eroded, 2 dilated by one input pixel
         if edge:
-            m = (cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8))
+            chans = [(cv2.erode if edge == 1 else cv2.dilate)(m, np.ones((3, 3), np.uint8)) for m in chans]
         if cfg.mask_drop > 0 and rng.random() < cfg.mask_drop:
-            c = rescale_points(mid, image.shape[1::-1], m.shape[::-1])  # frame px -> input px
+            c = rescale_points(mid, image.shape[1::-1], chans[0].shape[::-1])  # frame px -> input px
             r = cfg.mask_drop_radius * rng.uniform(0.25, 1.0)
-            m = cv2.circle(m.copy(), tuple(int(v) for v in np.round(c)), round(r), 0, -1)
-        win = np.concatenate([win, mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]], -1)
+            disc = cv2.circle(np.zeros_like(chans[0]), tuple(int(v) for v in np.round(c)), round(r), 1, -1)
+            if cfg.refiner.other_mask and rng.random() < cfg.mask_swap:
+                chans[1] = chans[1] | (chans[0] & disc)
+            chans[0] = chans[0] & (1 - disc)
+        win = np.concatenate([win] + [mask_window(m, A, cfg.refiner.zoom, S, cfg.refiner.mask_blur)[..., None]
+                                      for m in chans], -1)
     if cfg.mirror > 0 and rng.random() < cfg.mirror:
         win, p = np.ascontiguousarray(win[:, ::-1]), np.stack([S - 1 - p[:, 0], p[:, 1]], 1)
     return win, p.astype(np.float32)
@@ -286,6 +312,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps * cfg.epochs, pct_start=0.05)
     history: list[dict[str, float]] = []
     elapsed, cpu = 0.0, 0.0
+    hardness = np.full(len(pairs), np.nan)  # per pair its heatmap loss, running mean over epochs (NaN: not seen)
     if resume and checkpoint is not None and Path(checkpoint).is_file():
         ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
         if _outcome(ck.get("config")) != _outcome(cfg.to_dict()) or ck.get("n_pairs") != len(pairs):
@@ -293,28 +320,35 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
                               "resume with the same settings, or delete it to train the refiner afresh")
         restore_training_state(ck, net, opt, sched, rng)
         history, elapsed, cpu = ck["history"], ck["wall_time_s"], ck["cpu_time_s"]
+        hardness = ck.get("hardness", hardness)
     S = cfg.refiner.crop_size
     last = cfg.epochs if stop_after is None else min(cfg.epochs, len(history) + int(stop_after))
     for epoch in range(len(history), last):
         t0, c0 = time.perf_counter(), time.process_time()
         net.train()
-        order = rng.permutation(len(pairs))
+        order = epoch_order(rng, hardness, cfg.hard_share)
         sums = [0.0, 0.0]
         bar = tqdm(range(steps), desc=f"tip refiner epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
                    position=position, leave=position == 0)
         for s in bar:
             wins, pts = [], []
-            for k in order[s * cfg.batch_size:(s + 1) * cfg.batch_size]:
+            batch = order[s * cfg.batch_size:(s + 1) * cfg.batch_size]
+            for k in batch:
                 i, a = pairs[k]
                 m = (masks[i] == a + 1) if cfg.refiner.arm_mask else None
+                other = ((masks[i] > 0) & (masks[i] != a + 1)) if cfg.refiner.other_mask else None
                 w, p = sample_window(rng, images[i], tips[i, a], cfg, base_scale, m,
-                                     None if pivots is None else pivots[i, a])
+                                     None if pivots is None else pivots[i, a], other)
                 wins.append(w)
                 pts.append(p)
             x = torch.from_numpy(np.stack(wins)).permute(0, 3, 1, 2).float().div_(255.0)
             heat, off = net(x)
             t = build_targets(torch.from_numpy(np.stack(pts))[:, None], (S, S), 1, cfg.heatmap_sigma)
             lh, lo = focal_loss(heat, t.heat, t.pos), offset_loss(off, t)
+            if cfg.hard_share > 0:
+                seen = focal_loss(heat.detach(), t.heat, t.pos, per_sample=True).numpy()
+                for k, v in zip(batch, seen):  # a pair drawn twice in a batch keeps its last value
+                    hardness[k] = v if np.isnan(hardness[k]) else 0.5 * (hardness[k] + v)
             opt.zero_grad(set_to_none=True)
             (lh + lo).backward()
             opt.step()
@@ -329,8 +363,25 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
         if checkpoint is not None:
             with atomic_path(Path(checkpoint)) as tmp:
                 torch.save({"config": cfg.to_dict(), "n_pairs": len(pairs), **training_state(net, opt, sched, rng),
-                            "history": history, "wall_time_s": elapsed, "cpu_time_s": cpu}, tmp)
+                            "history": history, "wall_time_s": elapsed, "cpu_time_s": cpu, "hardness": hardness}, tmp)
     return net.eval(), history
+
+
+def epoch_order(rng: np.random.Generator, hardness: np.ndarray, hard_share: float) -> np.ndarray:
+    """The pair indices of one epoch, ``len(hardness)`` of them: a random permutation, of which the last
+    ``hard_share`` are replaced by draws in proportion to ``hardness`` (per pair, NaN = not yet seen: the
+    mean of the seen ones), and the whole shuffled; the permutation alone before any pair was seen."""
+    n = len(hardness)
+    order = rng.permutation(n)
+    k = int(round(hard_share * n))
+    seen = np.isfinite(hardness)
+    if k == 0 or not seen.any():
+        return order
+    w = np.clip(np.where(seen, hardness, hardness[seen].mean()), 0.0, None)
+    if w.sum() <= 0:
+        return order
+    drawn = rng.choice(n, size=k, p=w / w.sum())
+    return rng.permutation(np.concatenate([order[:n - k], drawn]))
 
 
 def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -345,6 +396,7 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                 second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
+                other_masks: np.ndarray | None = None,
                 device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
 
@@ -363,6 +415,8 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         pivots: ``[A, 2]`` per arm its jaw pivot (frame px, NaN = not seen): a refiner with
             ``config.orient`` turns each window along the jaw axis (:func:`jaw_angle`), or leaves it
             upright where the pivot is missing.
+        other_masks: ``[A, h, w]`` per arm the mask of the other instruments (:func:`other_instruments`),
+            needed when the refiner takes it.
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
@@ -377,8 +431,14 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     if net.config.arm_mask:
         if arm_masks is None:
             raise ConfigError("this tip refiner takes the arm's mask as an input: pass arm_masks")
-        masks = np.stack([mask_window(m, A, net.config.zoom, S, net.config.mask_blur) for m, A in zip(arm_masks, As)])
-        wins = np.concatenate([wins, masks[..., None]], -1)
+        chans = [arm_masks]
+        if net.config.other_mask:
+            if other_masks is None:
+                raise ConfigError("this tip refiner takes the other instruments' mask as an input: pass other_masks")
+            chans.append(other_masks)
+        masks = np.stack([np.stack([mask_window(m[a], A, net.config.zoom, S, net.config.mask_blur) for m in chans], -1)
+                          for a, A in enumerate(As)])  # [A, S, S, channels]
+        wins = np.concatenate([wins, masks], -1)
     x = torch.from_numpy(wins).to(device)
     heat, off = refiner_outputs(net, x.permute(0, 3, 1, 2).float().div_(255.0), mirror)
     kp = decode_keypoints(heat, off, 1, second_peak=second_peak, channels=REFINE_CHANNELS)
@@ -402,6 +462,13 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
             conf[a, 1] = confidence[a][far]
     return out, conf
+
+
+def other_instruments(arm_masks: np.ndarray) -> np.ndarray:
+    """Per arm the mask of the other arms' instruments: ``[A, h, w]`` from the arms' mask probabilities
+    ``[A, h, w]`` (their sum without the arm's own, at most 1)."""
+    m = np.asarray(arm_masks, dtype=np.float32)
+    return np.clip(m.sum(0, keepdims=True) - m, 0.0, 1.0)
 
 
 def refiner_outputs(net: TipRefiner, windows: torch.Tensor, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
@@ -432,6 +499,7 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                       second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
+                      other_masks: np.ndarray | None = None,
                       device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
@@ -440,7 +508,8 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         image: ``uint8 [H, W, 3]`` RGB frame.
         tips: ``[A, 2, 2]`` per arm the two tips, in ``image``'s pixels.
         input_size: the main network's input (W, H).
-        arm_masks, confidence, second_peak, mirror: as in :func:`refine_tips` (masks at ``input_size``).
+        arm_masks, confidence, second_peak, mirror, other_masks: as in :func:`refine_tips` (masks at
+            ``input_size``).
         pivots: ``[A, 2]`` per arm its jaw pivot in ``image``'s pixels (NaN = not seen), as in :func:`refine_tips`.
 
     Returns:
@@ -451,7 +520,8 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
-                           confidence=confidence, second_peak=second_peak, mirror=mirror, device=device,
+                           confidence=confidence, second_peak=second_peak, mirror=mirror,
+                           other_masks=other_masks, device=device,
                            pivots=None if pivots is None else rescale_points(np.asarray(pivots, dtype=np.float64),
                                                                              (w, h), size))
     return rescale_points(uv, size, (w, h)), conf

@@ -2,8 +2,9 @@
 
 :class:`TipRefiner` is a small encoder-decoder like :class:`~surgcalib.perception.model.PerceptionNet`
 with a stride-1 stem, so that its heads see the window at full resolution: a window
-``[B, C, S, S]`` (float in [0, 1]: RGB, and with ``arm_mask`` a fourth channel, the probability that a
-pixel belongs to the arm whose tips are sought) gives one heatmap channel holding that arm's two jaw tips
+``[B, C, S, S]`` (float in [0, 1]: RGB, with ``arm_mask`` a fourth channel, the probability that a
+pixel belongs to the arm whose tips are sought, and with ``other_mask`` a fifth, that it belongs to
+another arm) gives one heatmap channel holding that arm's two jaw tips
 ``[B, 1, S, S]`` (logits) and their sub-pixel offsets ``[B, 1, 2, S, S]`` (window pixels).
 """
 
@@ -52,6 +53,10 @@ class TipRefinerConfig:
     but missed more where the main network's axis was missing or off (tips PCK@5px 0.845 / 0.872 against
     0.866 / 0.871; ``benchmarks/results/perception.md``). Model files made before this field have upright
     windows."""
+    other_mask: bool = False
+    """With ``arm_mask``, take as a fifth channel the mask of the other instruments (the sum of the other
+    arms' mask probabilities at detection, their labelled masks in training), so that the refiner sees
+    which metal in the window belongs to another arm."""
     mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
@@ -66,6 +71,8 @@ class TipRefinerConfig:
             raise ConfigError(f"TipRefinerConfig.widths needs 5 entries; got {self.widths}")
         if self.mask_blur < 0:
             raise ConfigError(f"TipRefinerConfig.mask_blur must be >= 0; got {self.mask_blur}")
+        if self.other_mask and not self.arm_mask:
+            raise ConfigError("TipRefinerConfig.other_mask needs arm_mask: the other instruments' mask is a fifth channel")
         if not self.zoom > 0:
             raise ConfigError(f"TipRefinerConfig.zoom must be > 0; got {self.zoom}")
 
@@ -84,15 +91,15 @@ class TipRefinerConfig:
 
 
 class TipRefiner(nn.Module):
-    """Window ``[B, C, S, S]`` float in [0, 1] (C = 3, or 4 with ``arm_mask``) -> (heatmap logits
+    """Window ``[B, C, S, S]`` float in [0, 1] (C = 3, 4 with ``arm_mask``, 5 with ``other_mask``) -> (heatmap logits
     ``[B, 1, S, S]``, offsets ``[B, 1, 2, S, S]``)."""
 
     def __init__(self, config: TipRefinerConfig | None = None):
         super().__init__()
         self.config = config or TipRefinerConfig()
         w = self.config.widths
-        c = self.in_channels  # normalisation of RGB and, as a fourth channel, of the mask (0/1 -> -1/1)
-        mean, std = [0.45, 0.35, 0.35, 0.5], [0.25, 0.25, 0.25, 0.5]
+        c = self.in_channels  # normalisation of RGB and of the masks (0/1 -> -1/1)
+        mean, std = [0.45, 0.35, 0.35, 0.5, 0.5], [0.25, 0.25, 0.25, 0.5, 0.5]
         self.register_buffer("mean", torch.tensor(mean[:c]).view(1, c, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std[:c]).view(1, c, 1, 1), persistent=False)
         self.stem = nn.Sequential(nn.Conv2d(c, w[0], 3, 1, 1, bias=False), *bn_act(w[0]))
@@ -118,8 +125,9 @@ class TipRefiner(nn.Module):
 
     @property
     def in_channels(self) -> int:
-        """Input channels: RGB, plus the arm mask with ``config.arm_mask``."""
-        return 4 if self.config.arm_mask else 3
+        """Input channels: RGB, plus the arm mask with ``config.arm_mask`` and the other instruments' with
+        ``config.other_mask``."""
+        return 3 + int(self.config.arm_mask) + int(self.config.other_mask)
 
     def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.stem((window - self.mean) / self.std)
