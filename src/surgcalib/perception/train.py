@@ -51,6 +51,7 @@ from surgcalib.perception.refine import (
     frame_size,
     train_refiner,
 )
+from surgcalib.runtime import retain_freed_memory
 
 
 @dataclass
@@ -367,6 +368,7 @@ def fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resu
     ``tip_size=tip_size(config)``) by ``config.tip_refiner``, seeded by ``config.seed``, with its checkpoint
     beside ``out`` (:func:`tip_checkpoint_path`); returns (the refiner, its per-epoch history)."""
     _check_tip_frames(frames, config)
+    retain_freed_memory()
     base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], tip_size(config)[0])
     return train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
                          checkpoint=tip_checkpoint_path(out), resume=resume, progress=progress,

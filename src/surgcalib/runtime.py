@@ -1,0 +1,38 @@
+"""Process-wide settings for torch on a CPU.
+
+:func:`retain_freed_memory`: glibc's ``malloc`` serves every block above a threshold (128 kB, rising to
+at most 32 MB as large blocks are freed) with its own ``mmap``, returns it to the kernel with ``munmap``
+when it is freed, and gives back the top of its heap beyond another threshold. A training step
+allocates and frees activations of several MB, so each step can map fresh pages, which the kernel
+zero-fills on first touch. The tip refiner's training (``perception.train.fit_refiner``) calls it.
+Measured on the shared 2-core AMD EPYC (``python benchmarks/refiner_epoch.py ROOT --videos 2,3 [--crop
+160] [--plain]``, one tip-refiner epoch over two twin videos at one torch thread, beside two trainings;
+``benchmarks/results/perception.md``, eighteenth session): the default 128 px window 68.1 -> 64.3 s
+(system time 4.3 -> 1.0 s), a 160 px window 173.9 -> 95.6 s (48.2 -> 2.3 s). The main network's epoch
+and the detector showed no change (throw-away scripts), so they do not call it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import platform
+
+#: glibc's ``mallopt`` parameters (``malloc.h``)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+#: blocks below this come from the heap, and the heap keeps this much freed memory at its top
+_RETAIN_BYTES = 1 << 30
+
+
+def retain_freed_memory() -> bool:
+    """Have glibc's allocator keep freed memory for reuse (blocks up to 1 GiB from the heap, no trimming)
+    instead of mapping and unmapping large blocks on every allocation. Process-wide and idempotent; the
+    peak memory is the same, but the process holds on to it until it exits. Does nothing (returns
+    False) where the C library is not glibc."""
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, _RETAIN_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, _RETAIN_BYTES))
