@@ -15,7 +15,8 @@ mask errors cost). Then per band of labelled tip separation the share of tips wi
 whose two tips were put on one peak, per outcome of a tip (within 5 px, 5-10 px, beyond 10 px, null)
 how often the arm's predicted mask misses that tip or gives it to the other arm, per band of the
 main network's error of the tip (where it put the window) how many the refiner brings within 5 px, and
-per band of the tip's distance to the other instrument's labelled mask how many are within 5 px.
+per band of the tip's distance to the other instrument's labelled mask how many are within 5 px, and
+where the tips more than 5 px off land (own arm, other arm, background; near the other arm's tips).
 ``--quick`` runs only the detector's own variant, the one with the labelled masks and the two without
 the guide. Run it on a training video as well as an unseen one: equal errors mean the model underfits
 the tips rather than overfitting them. Usage::
@@ -189,6 +190,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
             by_main_error("refined", pred, np.where((main_conf >= threshold)[..., None], main_uv, np.nan), gt)
             if true_masks is not None:
                 by_other_instrument("refined", pred, gt, true_masks, mf.config.input_size, raws[0].shape[1::-1])
+                by_landing("refined", pred, gt, true_masks, mf.config.input_size, raws[0].shape[1::-1])
 
 
 def by_main_error(name: str, pred: np.ndarray, main: np.ndarray, gt: np.ndarray) -> None:
@@ -234,6 +236,36 @@ def by_other_instrument(name: str, pred: np.ndarray, gt: np.ndarray, true_masks:
         if m.any():
             print(f"{name}, tips {lo}-{hi} input px from the other instrument's labelled mask: n {m.sum()}, "
                   f"PCK@5 {(err[m] <= 5).mean():.3f}, misses {(err[m] > 5).sum()}")
+
+
+def by_landing(name: str, pred: np.ndarray, gt: np.ndarray, true_masks: np.ndarray, input_size: tuple[int, int],
+               raw_size: tuple[int, int]) -> None:
+    """Where the tips more than 5 px off land (``pred``/``gt`` ``[N, 14, 2]``, tips matched order-free): on
+    the arm's own labelled mask, the other arm's or the background (``true_masks [N, 2, h, w]`` at the input
+    size), and how many within 8 px of one of the other arm's labelled tips; per band of error."""
+    pairs = np.array(TIP_IDS) - 1
+    m = match_tips(pred, gt)
+    err = keypoint_errors(pred, gt)
+    at = rescale_points(m, raw_size, input_size)
+    w, h = input_size
+    rows = []
+    for f in range(len(gt)):
+        for a, ids in enumerate(pairs):
+            for i in ids:
+                if not (err[f, i] > 5) or not np.isfinite(err[f, i]):
+                    continue
+                x, y = np.clip(np.round(at[f, i]).astype(int), 0, [w - 1, h - 1])
+                where = "own" if true_masks[f, a, y, x] > 0.5 else "other" if true_masks[f, 1 - a, y, x] > 0.5 else "bg"
+                d = np.linalg.norm(gt[f, pairs[1 - a]] - m[f, i], axis=-1)
+                rows.append((err[f, i], where, bool(np.nanmin(d, initial=np.inf) < 8)))
+    if not rows:
+        return
+    for lo, hi in ((5, 10), (10, 20), (20, 50), (50, np.inf)):
+        sel = [r for r in rows if lo < r[0] <= hi]
+        if sel:
+            print(f"{name}, tips {lo}-{hi} px off: n {len(sel)}, on the own arm's labelled mask "
+                  f"{sum(r[1] == 'own' for r in sel)}, the other arm's {sum(r[1] == 'other' for r in sel)}, background "
+                  f"{sum(r[1] == 'bg' for r in sel)}; within 8 px of the other arm's tip {sum(r[2] for r in sel)}")
 
 
 def jaw_axes(pred: np.ndarray, conf: np.ndarray, gt: np.ndarray) -> None:
