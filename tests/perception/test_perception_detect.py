@@ -125,10 +125,11 @@ def test_the_tip_refiner_gets_the_confident_jaw_pivots(monkeypatch):
     assert np.isnan(seen["pivots"][1]).all()
 
 
-def test_the_tip_refiner_sees_each_arms_own_mask():
+def test_the_tip_refiner_sees_each_arms_own_mask_and_the_other_arms():
     """The window's fourth channel is the main network's mask probability of the arm it refines: with
     PSM3's class everywhere, PSM1's window shows no mask and PSM3's a full one (inside the frame); with
-    ``mirror_tips`` the refiner also sees both windows mirrored."""
+    ``mirror_tips`` the refiner also sees both windows mirrored. With ``other_mask`` the fifth channel is
+    the other arms' mask probability: PSM3's in PSM1's window, none in PSM3's."""
 
     class Recorder(PeakRefiner):
         def forward(self, window):
@@ -147,24 +148,10 @@ def test_the_tip_refiner_sees_each_arms_own_mask():
     assert ref.seen.shape == (2, 4, 32, 32)
     inside = ref.seen[:, 3, 16:24, 16:24]  # the tips are at the frame's corner: this part is on the frame
     assert inside[0].max() < 0.01 and inside[1].min() > 0.95  # softmax(5, 0, 0) = 0.987
-
-
-def test_a_refiner_with_the_other_instruments_input_sees_the_other_arm_there():
-    """With ``other_mask`` the window's fifth channel is the other arms' mask probability: with PSM3's class
-    everywhere, PSM1's window shows it and PSM3's shows none."""
-
-    class Recorder(PeakRefiner):
-        def forward(self, window):
-            self.seen = window.clone()
-            return super().forward(window)
-
-    bias = [0.0] * 8
-    bias[3], bias[7] = 2.0, 2.0  # both arms in view
-    main = _constant_model(bias, mask_class=2)
-    ref = Recorder([(20, 9), (5, 27)], dataclasses.replace(TINY_REFINER, mask_blur=0.0, other_mask=True)).eval()
-    img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
+    ref.config = dataclasses.replace(ref.config, other_mask=True)  # PeakRefiner ignores its (4-channel) stem
     Detector(ModelFile(main.model, main.config, refiner=ref), mirror_tips=False).predict([img])
     assert ref.seen.shape == (2, 5, 32, 32)
-    own, other = ref.seen[:, 3, 16:24, 16:24], ref.seen[:, 4, 16:24, 16:24]
-    assert own[0].max() < 0.01 and own[1].min() > 0.95
+    torch.testing.assert_close(ref.seen[:, 3, 16:24, 16:24], inside)
+    other = ref.seen[:, 4, 16:24, 16:24]
     assert other[0].min() > 0.95 and other[1].max() < 0.01
+

@@ -170,7 +170,9 @@ class RefineTrainConfig:
     """Share of each epoch's windows drawn (with replacement) from the (frame, arm) pairs in proportion to
     their heatmap loss when last seen (a running mean over epochs); the others go through the pairs in
     random order as without it, so that an epoch keeps its length and cost. The first epoch measures
-    every pair."""
+    every pair. 0.5 was not better: tips PCK@5px 0.879 / 0.881 on two unseen test sets against the
+    default's 0.887 / 0.880, and 0.878 / 0.869 for the default with another seed
+    (``benchmarks/results/perception.md``, eighteenth session)."""
     parallel: bool = True
     """Train in a second process (one torch thread) while the main network trains; the result is the
     same as training after it."""

@@ -56,7 +56,10 @@ class TipRefinerConfig:
     other_mask: bool = False
     """With ``arm_mask``, take as a fifth channel the mask of the other instruments (the sum of the other
     arms' mask probabilities at detection, their labelled masks in training), so that the refiner sees
-    which metal in the window belongs to another arm."""
+    which metal in the window belongs to another arm. Off: tips PCK@5px 0.885 / 0.874 on two unseen
+    test sets against the default's 0.887 / 0.880 (another seed of the default: 0.878 / 0.869;
+    ``benchmarks/results/perception.md``, eighteenth session). Model files made before this field have
+    refiners without it."""
     mask_blur: float = 4.0
     """Std (main-input pixels) of the Gaussian blur applied to the arm mask before it is windowed, in
     training and detection alike: trained on sharp labelled masks, the refiner reads the tips off the
