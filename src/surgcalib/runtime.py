@@ -26,7 +26,8 @@ _RETAIN_BYTES = 1 << 30
 def retain_freed_memory() -> bool:
     """Have glibc's allocator keep freed memory for reuse (blocks up to 1 GiB from the heap, no trimming)
     instead of mapping and unmapping large blocks on every allocation. Process-wide and idempotent; the
-    peak memory is the same, but the process holds on to it until it exits. Does nothing (returns
+    process holds on to its peak memory until it exits, and that peak can grow somewhat (1.81 -> 1.82 GB
+    for the default refiner's training, 2.19 -> 2.62 GB with 160 px windows). Does nothing (returns
     False) where the C library is not glibc."""
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
