@@ -22,6 +22,8 @@ from surgcalib.kinematics import PaperPose
 
 TIP_IDS = (4, 5)
 """Per-arm keypoint numbers of the jaw tips (left, right), whose labels may be swapped."""
+TOO_FEW_POINTS = "too few keypoints"
+"""The failure counted for a frame with fewer than ``min_points`` usable keypoints (``PnPInit.failures``)."""
 
 
 @dataclass
@@ -131,7 +133,7 @@ def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, 
         have = use & np.isfinite(kp2d[i]).all(axis=1)
         n_pts[i] = have.sum()
         if n_pts[i] < min_points:
-            fail["too few keypoints"] += 1
+            fail[TOO_FEW_POINTS] += 1
             continue
         obj = np.ascontiguousarray(model[i][have])
         best = None

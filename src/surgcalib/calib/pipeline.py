@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from surgcalib.calib.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
-from surgcalib.calib.init import PnPInit, pnp_init
+from surgcalib.calib.init import TOO_FEW_POINTS, PnPInit, pnp_init
 from surgcalib.calib.phases import final_terms, run_phase1, run_phase2
 from surgcalib.calib.problem import N_PARAMS, ArmObservations, ArmProblem
 from surgcalib.calib.rcm import RCMEstimate, estimate_rcm
@@ -277,7 +277,7 @@ def calibrate_arm(recording, inputs: ArmInputs, frames: np.ndarray, cfg: CalibCo
         init = state["init"]
     sel = init.ok.copy()
     if sel.sum() < 3:
-        few = ("" if "too few keypoints" not in init.failures else
+        few = ("" if TOO_FEW_POINTS not in init.failures else
                f"; per-frame PnP needs {cfg.pnp_min_points} of the arm's keypoints {list(cfg.pnp_keypoints)} in a "
                "frame, and `surgcalib detect` writes only the jaw tips unless run with --ids all")
         raise DataError(f"{arm}: PnP succeeded on {int(sel.sum())} of {len(frames)} frames "
