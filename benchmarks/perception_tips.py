@@ -145,6 +145,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     predicted mask at the tip."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
     pivot_ids = np.array(PIVOT_IDS) - 1
+    takes_other = mf.refiner.config.other_mask
 
     def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
         pred = np.full((len(gt), 14, 2), np.nan)
@@ -160,7 +161,8 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
             for _ in range(passes):
                 uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
                                           confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
-                                          pivots=pivots, other_masks=other_instruments(masks[f]))
+                                          pivots=pivots,
+                                          other_masks=other_instruments(masks[f]) if takes_other else None)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:
