@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from surgcalib.perception.augment import AugmentConfig
+from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
 from surgcalib.perception.refine import RefineTrainConfig
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
@@ -35,6 +36,20 @@ class PeakRefiner(TipRefiner):
         for (x, y), v in zip(self.peaks, self.logits):
             heat[:, 0, y, x] = v
         return heat, torch.zeros(window.shape[0], 1, 2, s, s)
+
+
+def constant_model(heat_bias: list[float], mask_class: int = 1) -> ModelFile:
+    """A model whose heads ignore the image: constant heatmaps ``heat_bias`` (one logit per channel), zero
+    offsets, one mask class."""
+    cfg = ModelConfig(**TINY)
+    net = PerceptionNet(cfg).eval()
+    with torch.no_grad():
+        for head in (net.heat_head, net.offset_head, net.mask_head):
+            head.weight.zero_()
+            head.bias.zero_()
+        net.heat_head.bias.copy_(torch.tensor(heat_bias))
+        net.mask_head.bias[mask_class] = 5.0
+    return ModelFile(net, cfg)
 
 
 def draw_scene(rng: np.random.Generator, size: tuple[int, int]):

@@ -12,8 +12,10 @@ from typer.testing import CliRunner
 
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.cli import load_commands
-from surgcalib.data import load_recording
+from surgcalib.data import Calibration, load_recording, write_calibration
+from surgcalib.eval.ground_truth import load_truth
 from surgcalib.perception.model import load_model
+from surgcalib.perception.prior import PriorConfig
 
 runner = CliRunner()
 
@@ -73,6 +75,22 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
         assert tips[f] == {i: (uv if i in (4, 5, 11, 12) else None) for i, uv in every[f].items()}
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det4"), "--ids", "3,6"])
     assert r.exit_code != 0 and "ids to write" in r.output
+    # a second pass with a calibration (here the twin's own hand-eye) guiding the tip refiner
+    cal = write_calibration(tmp_path / "cal.json", Calibration.from_transforms(load_truth(rec).T_cam_base))
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "det5"), "--calibration", str(cal), "--prior-sigma", "12",
+                                   "--prior-sigma-rel", "6"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "det5" / "detect.json").read_text())["tip_prior"] == {
+        "calibration": str(cal), "arms": ["PSM1", "PSM3"], "sigma": 12.0, "sigma_rel": 6.0, "place": True}
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "det6"), "--calibration", str(cal), "--prior-sigma", "0"])
+    assert r.exit_code != 0 and "sigmas must be > 0" in r.output
+
+
+def test_detect_help_gives_the_tip_priors_defaults():
+    """The help's defaults are written out (the CLI does not import the perception code to read them)."""
+    r = runner.invoke(load_commands(), ["detect", "--help"], env={"COLUMNS": "300"})
+    assert r.exit_code == 0
+    assert f"(default {PriorConfig.sigma:g})" in r.output and f"(default {PriorConfig.sigma_rel:g})" in r.output
 
 
 def test_segment_command_with_a_stand_in_predictor(twin_recording, tmp_path, monkeypatch):

@@ -10,34 +10,21 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from perception_helpers import TINY, TINY_REFINER, DrawnRecording, PeakRefiner
+from perception_helpers import TINY_REFINER, DrawnRecording, PeakRefiner, constant_model
 
 from surgcalib.perception import detect as detect_module
 from surgcalib.perception.detect import PIVOT_MIN_CONFIDENCE, Detector, detect_recording
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import DETECTED_IDS
-from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
+from surgcalib.perception.model import ModelFile
 from surgcalib.perception.refine import apply_affine, invert_affine, window_affine
-
-
-def _constant_model(heat_bias: list[float], mask_class: int = 1) -> ModelFile:
-    """A model whose heads ignore the image: constant heatmaps, zero offsets, one mask class."""
-    cfg = ModelConfig(**TINY)
-    net = PerceptionNet(cfg).eval()
-    with torch.no_grad():
-        for head in (net.heat_head, net.offset_head, net.mask_head):
-            head.weight.zero_()
-            head.bias.zero_()
-        net.heat_head.bias.copy_(torch.tensor(heat_bias))
-        net.mask_head.bias[mask_class] = 5.0
-    return ModelFile(net, cfg)
 
 
 def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
     rec = DrawnRecording(n_frames=3, size=(96, 80))
     bias = [4.0] * 8
     bias[1] = -4.0  # PSM1 wrist dot (id 2): confidence 0.018 -> null
-    res = detect_recording(Detector(_constant_model(bias)), rec, tmp_path / "det", threshold=0.3, progress=False)
+    res = detect_recording(Detector(constant_model(bias)), rec, tmp_path / "det", threshold=0.3, progress=False)
     data = yaml.safe_load(res.keypoints_path.read_text())
     assert sorted(data) == [0, 1, 2]
     assert all(sorted(v) == sorted(DETECTED_IDS) for v in data.values())
@@ -54,7 +41,7 @@ def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
     report = json.loads((tmp_path / "det" / "detect.json").read_text())
     assert report["frames_per_s"] > 0 and report["null_fraction"]["2"] == 1.0
     # everything below threshold -> every point null; mask class 2 is written as arm number 3
-    res2 = detect_recording(Detector(_constant_model([-6.0] * 8, mask_class=2)), rec, tmp_path / "d2",
+    res2 = detect_recording(Detector(constant_model([-6.0] * 8, mask_class=2)), rec, tmp_path / "d2",
                             frames=[1], progress=False)
     data2 = yaml.safe_load(res2.keypoints_path.read_text())
     assert list(data2) == [1] and all(v is None for v in data2[1].values())
@@ -62,10 +49,10 @@ def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
 
 
 def test_tip_ids_stay_with_their_jaw_across_frames(monkeypatch):
-    det = Detector(_constant_model([0.0] * 8))
+    det = Detector(constant_model([0.0] * 8))
     k4, k5 = DETECTED_IDS.index(4), DETECTED_IDS.index(5)
 
-    def fake_predict(images):
+    def fake_predict(images, priors=None):
         out = []
         for im in images:
             n = int(im[0, 0, 0])
@@ -87,7 +74,7 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
     below REFINE_MIN_CONFIDENCE: out of view) keep the main network's."""
     bias = [0.0] * 8
     bias[3], bias[7] = 2.0, -6.0  # tip channels: PSM1 p = 0.88, PSM3 p = 0.0025
-    main = _constant_model(bias)
+    main = constant_model(bias)
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)  # = the refiner's frame size
     (uv0, conf0, _), = Detector(main).predict([img])
     with_ref = ModelFile(main.model, main.config, refiner=PeakRefiner([(20, 9), (5, 27)]).eval())
@@ -116,7 +103,7 @@ def test_the_tip_refiner_gets_the_confident_jaw_pivots(monkeypatch):
     bias = [0.0] * 8
     bias[3], bias[7] = 2.0, 2.0  # both arms in view
     bias[2], bias[6] = 2.0, -6.0  # PSM1's pivot confident, PSM3's not
-    main = _constant_model(bias)
+    main = constant_model(bias)
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
     (uv0, conf0, _), = Detector(main).predict([img])
     assert conf0[DETECTED_IDS.index(3)] >= PIVOT_MIN_CONFIDENCE > conf0[DETECTED_IDS.index(10)]
@@ -138,7 +125,7 @@ def test_the_tip_refiner_sees_each_arms_own_mask_and_the_other_arms():
 
     bias = [0.0] * 8
     bias[3], bias[7] = 2.0, 2.0  # both arms in view
-    main = _constant_model(bias, mask_class=2)
+    main = constant_model(bias, mask_class=2)
     ref = Recorder([(20, 9), (5, 27)], dataclasses.replace(TINY_REFINER, mask_blur=0.0)).eval()
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
     Detector(ModelFile(main.model, main.config, refiner=ref)).predict([img])

@@ -91,21 +91,35 @@ def detect_cmd(
     mirror_tips: Annotated[bool, typer.Option(
         "--mirror-tips/--no-mirror-tips",
         help="The tip refiner also looks at each window mirrored and averages (twice its cost).")] = True,
+    calibration: Annotated[Optional[Path], typer.Option(
+        help="calibration.json of this camera (e.g. from a first pass of detections): the tip refiner "
+             "chooses each calibrated arm's tips with the tips it and the kinematics predict.")] = None,
+    prior_sigma: Annotated[Optional[float], typer.Option(
+        help="Expected error of those predicted tips' midpoint, px of the images (default 15).")] = None,
+    prior_sigma_rel: Annotated[Optional[float], typer.Option(
+        help="Expected error of the vector between them, px (default 8).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="torch CPU threads.")] = None,
     device: Annotated[str, typer.Option(help="torch device.")] = "cpu",
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video."""
     from surgcalib.data import load_recording
+    from surgcalib.data.calibration_file import read_calibration
     from surgcalib.perception.detect import Detector, detect_recording
     from surgcalib.perception.model import load_model
+    from surgcalib.perception.prior import PriorConfig
 
     try:
+        trust = {k: v for k, v in (("sigma", prior_sigma), ("sigma_rel", prior_sigma_rel)) if v is not None}
+        prior = PriorConfig(**trust)
         rec = load_recording(data, video, size=None)
-        det = Detector(load_model(model, map_location=device), threads=threads, device=device, mirror_tips=mirror_tips)
+        cal = None if calibration is None else read_calibration(calibration)
+        det = Detector(load_model(model, map_location=device), threads=threads, device=device, mirror_tips=mirror_tips,
+                       prior=prior)
         out_dir = out or Path("detections") / f"{video:06d}"
         res = detect_recording(det, rec, out_dir, parse_frames(frames, rec.n_frames), threshold, write_masks,
-                               batch, model_path=str(model), progress=progress, ids=parse_keypoint_ids(ids))
+                               batch, model_path=str(model), progress=progress, ids=parse_keypoint_ids(ids),
+                               calibration=cal)
     except SurgcalibError as exc:
         _fail(exc)
     worst = max(((i, res.null_fraction[i]) for i in res.ids), key=lambda kv: kv[1])

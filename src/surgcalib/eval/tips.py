@@ -4,7 +4,7 @@ Per frame (``docs/conventions.md`` for frames and units):
 
 1. predicted tips ``X̂ = T_cam_base · cp_n · tip_local(jaw_n)`` in the left camera, where
    ``tip_local(j) = (0, ±L sin(j/2), L cos(j/2))`` (L = 10.2 mm, jaw clamped at 0) is the LND's jaw-tip
-   position in the measured_cp frame; no refitting of any kind;
+   position in the measured_cp frame (:mod:`surgcalib.kinematics.tips`); no refitting of any kind;
 2. 2D: project ``X̂`` with the left camera (distortion as in the recording), match the two labelled
    tips order-free (the assignment with the smaller summed distance), error per tip in px; in mm as
    ``px · Z / f_x`` with ``Z`` the depth of the triangulated labelled tip;
@@ -29,26 +29,10 @@ from surgcalib.data.recording import TIP_IDS, Recording
 from surgcalib.data.stereo import StereoCamera, epipolar_error_px
 from surgcalib.geometry.triangulate import triangulate_points
 from surgcalib.kinematics import JAW_LENGTH
+from surgcalib.kinematics.tips import predict_tips
 
 #: the two assignments of two predictions to two labels
 _SWAP = np.array([1, 0])
-
-
-def tips_local(jaw: np.ndarray | None, n: int) -> np.ndarray:
-    """``[n, 2, 3]`` jaw tips (left, right) in the measured_cp frame (m); ``jaw`` ``[n]`` or None (closed)."""
-    j = np.zeros(n) if jaw is None else np.clip(np.nan_to_num(np.asarray(jaw, dtype=np.float64)), 0.0, None)
-    s, c = JAW_LENGTH * np.sin(j / 2), JAW_LENGTH * np.cos(j / 2)
-    out = np.zeros((n, 2, 3))
-    out[:, 0, 1], out[:, 1, 1] = s, -s
-    out[:, :, 2] = c[:, None]
-    return out
-
-
-def predict_tips(T_cam_base: np.ndarray, cp: np.ndarray, jaw: np.ndarray | None) -> np.ndarray:
-    """``[n, 2, 3]`` predicted tips in the camera from reported ``cp [n, 4, 4]`` and jaw ``[n]`` (m)."""
-    T = T_cam_base[None] @ cp
-    local = tips_local(jaw, len(cp))
-    return np.einsum("nij,nkj->nki", T[:, :3, :3], local) + T[:, None, :3, 3]
 
 
 def project(X: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ Output folder (``DIR``)::
     DIR/keypoints_left.yaml             SurgPose format at the raw image size; low confidence -> null
     DIR/keypoints_left_confidence.yaml  the same layout, one confidence in [0, 1] per point
     DIR/masks_left/frame{N}.png         uint8, 0 background, 1 = PSM1, 3 = PSM3, raw size
-    DIR/detect.json                     model, threshold, ids written, frames, speed, refiner use, nulls per id
+    DIR/detect.json                     model, threshold, ids written, frames, speed, refiner use, tip prior,
+                                        nulls per id
 
 ``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
 
@@ -15,10 +16,15 @@ looked for again in a window around the main network's, at the refiner's zoom, a
 The two tips of an arm come from one two-peak heatmap, so which is "left" (id 4/11) and which "right"
 (5/12) is not known from one frame; the detector keeps the order that moves the tips least from the
 previous frame, so the ids follow each jaw through a video (consumers match tips order-free anyway).
+
+Given a calibration of the recording (``calibration``, e.g. from a first pass of these detections), the
+refiner chooses each arm's tips with the tips that calibration and the kinematics predict
+(:mod:`~surgcalib.perception.prior`), and they keep the prior's order (id 4/11 the left jaw's).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +35,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from surgcalib.data.calibration_file import Calibration
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_write_json
 from surgcalib.perception.decode import (
@@ -42,6 +49,7 @@ from surgcalib.perception.io import (
     write_mask,
 )
 from surgcalib.perception.layout import (
+    ARMS,
     DETECTED_IDS,
     PIVOT_SLOTS,
     TIP_SLOTS,
@@ -49,6 +57,7 @@ from surgcalib.perception.layout import (
     rescale_points,
 )
 from surgcalib.perception.model import ModelFile
+from surgcalib.perception.prior import PriorConfig, kinematic_tips
 from surgcalib.perception.refine import other_instruments, refine_frame_tips
 
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
@@ -83,24 +92,30 @@ class Detector:
         refine: use the model file's tip refiner, where it has one.
         mirror_tips: the refiner also looks at each window mirrored left-right and averages the two
             (:func:`~surgcalib.perception.refine.refiner_outputs`; twice its cost).
+        prior: how far the tips a calibration predicts are trusted (px of the frames), where :meth:`run`
+            is given them (:mod:`~surgcalib.perception.prior`).
     """
 
     def __init__(self, model_file: ModelFile, threads: int | None = None, device: str | torch.device = "cpu",
-                 refine: bool = True, mirror_tips: bool = True):
+                 refine: bool = True, mirror_tips: bool = True, prior: PriorConfig = PriorConfig()):
         self.model = model_file.model.to(device).eval()
         self.config = model_file.config
         self.device = torch.device(device)
         self.refiner = model_file.refiner.to(device).eval() if (refine and model_file.refiner is not None) else None
         self.mirror_tips = bool(mirror_tips)
+        self.prior = prior
         if threads:
             torch.set_num_threads(int(threads))
 
     @torch.no_grad()
-    def predict(self, images: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def predict(self, images: list[np.ndarray], priors: list[np.ndarray | None] | None = None
+                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Run on a batch of frames.
 
         Args:
             images: ``uint8 [H, W, 3]`` RGB frames (all of one size).
+            priors: per frame ``[A, 2, 2]`` the arms' tips a calibration predicts (frame px, NaN = none;
+                :func:`~surgcalib.perception.prior.kinematic_tips`) or None; used by the refiner.
 
         Returns:
             Per frame ``(uv [K, 2], confidence [K], mask values uint8 [H, W])`` at the frames' size.
@@ -117,13 +132,16 @@ class Detector:
         if self.refiner is not None:
             arm_prob = arm_probabilities(out.mask).cpu().numpy() if self.refiner.config.arm_mask else None
             for i, im in enumerate(images):
-                self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i])
+                self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i],
+                             None if priors is None else priors[i])
         classes = decode_masks(out.mask, (w, h)).cpu().numpy()
         return [(uv[i], conf[i], classes_to_mask_values(classes[i])) for i in range(len(images))]
 
-    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None) -> None:
+    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None,
+                prior: np.ndarray | None = None) -> None:
         """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's
-        (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it)."""
+        (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it;
+        ``prior [A, 2, 2]``: the tips a calibration predicts, or None)."""
         arms = np.flatnonzero(conf[TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
         if len(arms):
             slots, pivots = TIP_SLOTS[arms], PIVOT_SLOTS[arms]
@@ -132,19 +150,30 @@ class Detector:
                 self.refiner, image, uv[slots], self.config.input_size,
                 arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
                 mirror=self.mirror_tips, pivots=seen_pivots(uv[pivots], conf[pivots]), other_masks=other,
+                prior=None if prior is None else np.asarray(prior)[arms], prior_config=self.prior,
                 device=self.device)
 
-    def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
+    def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4,
+            priors: np.ndarray | None = None) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept
-        consistent from frame to frame."""
+        consistent from frame to frame.
+
+        Args:
+            priors: ``[N, A, 2, 2]`` indexed by frame ``n``, the tips a calibration predicts
+                (:func:`~surgcalib.perception.prior.kinematic_tips`), or None. An arm's tips chosen with
+                the prior keep its order (left jaw, right jaw) instead of following the previous frame.
+        """
         prev: np.ndarray | None = None
         buf: list[tuple[int, np.ndarray]] = []
 
         def flush() -> Iterator[FrameDetection]:
             nonlocal prev
-            for (n, _), (uv, conf, mask) in zip(buf, self.predict([f for _, f in buf])):
+            pri = None if priors is None else [priors[n] for n, _ in buf]
+            for k, ((n, _), (uv, conf, mask)) in enumerate(zip(buf, self.predict([f for _, f in buf], pri))):
                 if prev is not None:
-                    for i, j in TIP_SLOTS:
+                    for a, (i, j) in enumerate(TIP_SLOTS):
+                        if pri is not None and np.isfinite(pri[k][a]).all():
+                            continue
                         keep = np.linalg.norm(uv[i] - prev[i]) + np.linalg.norm(uv[j] - prev[j])
                         swap = np.linalg.norm(uv[j] - prev[i]) + np.linalg.norm(uv[i] - prev[j])
                         if swap < keep:
@@ -179,7 +208,8 @@ class DetectResult:
 
 def detect_recording(detector: Detector, recording, out_dir: str | Path, frames: Iterable[int] | None = None,
                      threshold: float = 0.3, write_masks: bool = True, batch_size: int = 4,
-                     model_path: str = "", progress: bool = True, ids: Iterable[int] | None = None) -> DetectResult:
+                     model_path: str = "", progress: bool = True, ids: Iterable[int] | None = None,
+                     calibration: Calibration | None = None) -> DetectResult:
     """Detect keypoints and masks on every (or the given) frame of a recording and write them.
 
     Args:
@@ -195,6 +225,10 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
             as ``null`` (their confidences are kept). On unmarked instruments nothing shows where the
             shaft, wrist and pivot points are, they are found far less well than the tips, and a
             calibration from the tips alone did better (``docs/perception.md``).
+        calibration: a calibration of this recording's camera (e.g. from a first pass of detections):
+            the refiner then chooses each calibrated arm's tips with the tips it and the kinematics
+            predict (:mod:`~surgcalib.perception.prior`, ``detector.prior``). Needs a model with a
+            tip refiner.
 
     Returns:
         :class:`DetectResult`.
@@ -203,6 +237,17 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     written = set(DETECTED_IDS if ids is None else (int(i) for i in ids))
     if not written or not written <= set(DETECTED_IDS):
         raise ConfigError(f"ids to write must be a non-empty subset of {list(DETECTED_IDS)}, got {sorted(written)}")
+    priors, prior_report = None, None
+    if calibration is not None:
+        if detector.refiner is None:
+            raise ConfigError(f"{model_path or 'the model'}: a calibration guides the tip refiner, and this "
+                              "model has none (or it was turned off)")
+        arms = [a for a in ARMS if a in calibration.arms and a in recording.cp]
+        if not arms:
+            raise ConfigError(f"{calibration.path or 'the calibration'} calibrates none of this recording's arms "
+                              f"({sorted(recording.cp)}; it has {sorted(calibration.arms)})")
+        priors = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})
+        prior_report = {"calibration": str(calibration.path or ""), "arms": arms} | dataclasses.asdict(detector.prior)
     idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
     kp_out: dict[int, dict[int, list[float] | None]] = {}
     conf_out: dict[int, dict[int, float]] = {}
@@ -210,7 +255,7 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     mask_dir = out_dir / "masks_left" if write_masks else None
     t_run = 0.0
     t0 = time.perf_counter()
-    it = detector.run(recording.iter_frames(idx), batch_size=batch_size)
+    it = detector.run(recording.iter_frames(idx), batch_size=batch_size, priors=priors)
     for det in tqdm(it, total=len(idx), desc=f"detect video {recording.video}", disable=not progress):
         t_run += time.perf_counter() - t0
         kp_out[det.frame] = {}
@@ -233,7 +278,8 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     report = {"model": model_path, "recording": str(recording.folder), "video": int(recording.video),
               "image_size": list(recording.size), "threshold": threshold, "ids": sorted(written), "n_frames": len(idx),
               "frames_per_s": fps, "threads": torch.get_num_threads(), "tip_refiner": detector.refiner is not None,
-              "mirror_tips": detector.refiner is not None and detector.mirror_tips, "null_fraction": null_fraction,
+              "mirror_tips": detector.refiner is not None and detector.mirror_tips, "tip_prior": prior_report,
+              "null_fraction": null_fraction,
               "keypoints": kp_path.name, "confidence": conf_path.name,
               "masks": "masks_left" if write_masks else None}
     atomic_write_json(out_dir / "detect.json", report, end="", indent=2)

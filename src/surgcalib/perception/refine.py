@@ -45,6 +45,7 @@ from surgcalib.perception.checkpoint import restore_training_state, training_sta
 from surgcalib.perception.decode import OFFSET_LIMIT, decode_keypoints, local_maxima
 from surgcalib.perception.layout import rescale_points
 from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
+from surgcalib.perception.prior import PriorConfig, choose_tips
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 #: the refiner's one heatmap channel holds an arm's two tips
@@ -398,7 +399,8 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                 second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
-                other_masks: np.ndarray | None = None,
+                other_masks: np.ndarray | None = None, prior: np.ndarray | None = None,
+                prior_config: PriorConfig = PriorConfig(),
                 device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
 
@@ -419,10 +421,14 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             upright where the pivot is missing.
         other_masks: ``[A, h, w]`` per arm the mask of the other instruments (:func:`other_instruments`),
             needed when the refiner takes it.
+        prior: ``[A, 2, 2]`` per arm its two tips as a calibration and the kinematics predict them (frame
+            px, NaN = none; :mod:`~surgcalib.perception.prior`): an arm with both takes the pair of the
+            refiner's peaks that :func:`~surgcalib.perception.prior.choose_tips` prefers, in their order.
+        prior_config: how far ``prior`` is trusted, in frame px.
 
     Returns:
         (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
-        (a second tip taken from the main network last).
+        (a second tip taken from the main network last), or as ``prior`` orders them.
     """
     S = net.config.crop_size
     As = []
@@ -448,12 +454,20 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     conf = kp.confidence.cpu().numpy().astype(np.float64)
     back = [invert_affine(A) for A in As]
     out = np.stack([apply_affine(B, uv[a]) for a, B in enumerate(back)])
-    if confidence is not None:
+    with_prior = np.zeros(len(As), bool) if prior is None else np.isfinite(np.asarray(prior)).all(axis=(1, 2))
+    if confidence is not None or with_prior.any():
         prob = heat[:, 0].sigmoid()
         peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
         prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
         for a, A in enumerate(As):
-            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
+            if with_prior[a]:
+                got = choose_tips(prob[a], peaks[a], off[a], apply_affine(A, np.asarray(prior[a], np.float64)),
+                                  prior_config.scaled(base_scale))
+                if got is not None:
+                    out[a], conf[a] = apply_affine(back[a], got[0]), got[1]
+                    continue
+            if confidence is None or np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 \
+                    or not (np.asarray(confidence[a]) >= second_peak).all():
                 continue
             main = apply_affine(A, np.asarray(tips[a], dtype=np.float64))
             far = int(np.argmax(np.linalg.norm(main - uv[a, 0], axis=1)))
@@ -501,7 +515,8 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                       second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
-                      other_masks: np.ndarray | None = None,
+                      other_masks: np.ndarray | None = None, prior: np.ndarray | None = None,
+                      prior_config: PriorConfig = PriorConfig(),
                       device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
@@ -513,6 +528,7 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         arm_masks, confidence, second_peak, mirror, other_masks: as in :func:`refine_tips` (masks at
             ``input_size``).
         pivots: ``[A, 2]`` per arm its jaw pivot in ``image``'s pixels (NaN = not seen), as in :func:`refine_tips`.
+        prior, prior_config: as in :func:`refine_tips`, in ``image``'s pixels.
 
     Returns:
         (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
@@ -525,5 +541,8 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
                            confidence=confidence, second_peak=second_peak, mirror=mirror,
                            other_masks=other_masks, device=device,
                            pivots=None if pivots is None else rescale_points(np.asarray(pivots, dtype=np.float64),
-                                                                             (w, h), size))
+                                                                             (w, h), size),
+                           prior=None if prior is None else rescale_points(np.asarray(prior, dtype=np.float64),
+                                                                           (w, h), size),
+                           prior_config=prior_config.scaled(size[0] / w))
     return rescale_points(uv, size, (w, h)), conf

@@ -1,0 +1,166 @@
+"""Two-pass detection: detect, calibrate from the detections, detect again with that calibration.
+
+Per video of a twin root the model never saw, with the video's own data only (no labels, no truth):
+
+1. ``detect`` every frame (pass 1, the plain detector);
+2. ``calibrate`` from those keypoints and masks (frames ``--frames``, the demo's settings);
+3. ``detect`` again with that calibration (pass 2): the refiner chooses each arm's tips with the tips
+   the calibration and the kinematics predict (``surgcalib.perception.prior``);
+4. score both passes against the labels: tips PCK at 3/5/10 px (matched order-free, a null counts as a
+   miss), and the predicted tips alone (``kinematic_tips``) for reference.
+
+With ``--calibrate-again``, step 2 is repeated from the pass-2 detections and both calibrations are
+evaluated on ``--eval-videos`` (tool-tip errors, paper protocol); that only makes sense on a root whose
+videos are one session (same hand-eye). Equivalent commands::
+
+    surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass1
+    surgcalib calibrate DATA --video V --frames 0:150:3 --config DEMO.json --out OUT/V/cal1 \\
+        --keypoints OUT/V/pass1/keypoints_left.yaml --masks OUT/V/pass1/masks_left
+    surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass2_sigmaS_relR \\
+        --prior-sigma S --prior-sigma-rel R --calibration OUT/V/cal1/calibration.json
+
+Finished steps are kept and skipped on a rerun with the same ``--out`` (a pass 2 per prior setting), so
+that several settings cost one pass 2 each. Usage (writes ``--results`` .md and .json)::
+
+    nice python benchmarks/perception_prior.py --data TWIN --videos 0-1 --model MODEL.pt --out out/prior
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from machine import machine  # benchmarks/machine.py, beside this script
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.run import run_calibration
+from surgcalib.cli._options import parse_ids as parse_videos
+from surgcalib.data import load_recording, read_calibration
+from surgcalib.demo import DEMO_CONFIG
+from surgcalib.eval.evaluate import compare
+from surgcalib.eval.report import format_comparison
+from surgcalib.io import atomic_write_json, atomic_write_text
+from surgcalib.perception.detect import Detector, detect_recording
+from surgcalib.perception.io import read_keypoints_yaml
+from surgcalib.perception.layout import ARMS, TIP_IDS
+from surgcalib.perception.metrics import keypoint_errors
+from surgcalib.perception.model import load_model
+from surgcalib.perception.prior import PriorConfig, kinematic_tips
+
+TIPS = np.array(TIP_IDS).ravel() - 1
+THRESHOLDS = (3.0, 5.0, 10.0)
+
+
+def tip_errors_px(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """The labelled tips' errors (px, +inf for a null detection), matched order-free."""
+    e = keypoint_errors(pred, gt)[:, TIPS].ravel()
+    return e[~np.isnan(e)]
+
+
+def pck(e: np.ndarray) -> dict[str, float]:
+    return {f"@{t:g}": float((e <= t).mean()) for t in THRESHOLDS} | {"n": int(e.size)}
+
+
+def detect_once(detector: Detector, data: Path, video: int, out: Path, model: Path, calibration=None) -> Path:
+    """Detect (or reuse a finished detection in ``out``) and return its keypoint file."""
+    if not (out / "detect.json").is_file():
+        rec = load_recording(data, video, size=None)
+        detect_recording(detector, rec, out, model_path=str(model), calibration=calibration)
+        rec.close()
+    return out / "keypoints_left.yaml"
+
+
+def calibrate_once(data: Path, video: int, det_dir: Path, out: Path, frames: str) -> Path:
+    """Calibrate from a detection folder (or reuse a finished calibration in ``out``)."""
+    path = out / "calibration.json"
+    if not path.is_file():
+        run_calibration(data, video, out, keypoints=str(det_dir / "keypoints_left.yaml"), masks=det_dir / "masks_left",
+                        config=CalibConfig(method="surgcalib", **DEMO_CONFIG), frames=frames, plots=False)
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="twin root the model never saw")
+    ap.add_argument("--videos", default="0-1")
+    ap.add_argument("--model", type=Path, required=True)
+    ap.add_argument("--frames", default="0:150:3", help="calibration frames start:stop:step")
+    ap.add_argument("--sigma", type=float, default=PriorConfig.sigma, help="the prior's midpoint error (px)")
+    ap.add_argument("--sigma-rel", type=float, default=PriorConfig.sigma_rel, help="its tip-to-tip vector error (px)")
+    ap.add_argument("--no-place", action="store_true", help="never place a tip from the kinematics")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--calibrate-again", action="store_true", help="also calibrate from pass 2 and evaluate both")
+    ap.add_argument("--eval-videos", default="1")
+    ap.add_argument("--out", type=Path, default=Path("out/perception_prior"))
+    ap.add_argument("--results", type=Path, default=Path("out/perception_prior/perception_prior.md"))
+    args = ap.parse_args()
+    cmd = "python " + " ".join(sys.argv)
+    torch.set_num_threads(args.threads)
+    t_start, load0 = time.perf_counter(), os.getloadavg()[0]
+    trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place)
+    detector = Detector(load_model(args.model), threads=args.threads, prior=trust)
+    tag = f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}" + ("" if trust.place else "_noplace")
+    rows, errs = {}, {"pass 1": [], "pass 2": [], "predicted tips alone": []}
+    cals = {}
+    for v in parse_videos(args.videos):
+        base = args.out / f"{v:06d}"
+        kp1 = detect_once(detector, args.data, v, base / "pass1", args.model)
+        cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
+        pass2 = base / f"pass2_{tag}"
+        kp2 = detect_once(detector, args.data, v, pass2, args.model, read_calibration(cal1))
+        rec = load_recording(args.data, v, size=None)
+        gt = rec.kp_left
+        pred_prior = np.full_like(gt, np.nan)
+        prior = kinematic_tips(rec, {a: c.T_cam_base for a, c in read_calibration(cal1).arms.items()})
+        for a, ids in enumerate(TIP_IDS):
+            pred_prior[:, np.array(ids) - 1] = prior[:, a]
+        rec.close()
+        per = {"pass 1": tip_errors_px(read_keypoints_yaml(kp1, len(gt)), gt),
+               "pass 2": tip_errors_px(read_keypoints_yaml(kp2, len(gt)), gt),
+               "predicted tips alone": tip_errors_px(pred_prior, gt)}
+        rows[v] = {k: pck(e) for k, e in per.items()}
+        for k, e in per.items():
+            errs[k].append(e)
+        if args.calibrate_again:
+            cals[f"video {v}, from pass 1"] = cal1
+            cals[f"video {v}, from pass 2"] = calibrate_once(args.data, v, pass2, pass2.with_name(f"cal2_{tag}"),
+                                                             args.frames)
+        print(f"video {v}: " + "; ".join(f"{k} PCK@5 {r['@5']:.3f}" for k, r in rows[v].items()), flush=True)
+    total = {k: pck(np.concatenate(e)) for k, e in errs.items()}
+    wall = time.perf_counter() - t_start
+
+    L = ["# Two-pass detection: the tips with a calibration's kinematic prior (digital twin)", "",
+         f"- Command: `{cmd}`",
+         f"- Machine: {machine()}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; load average "
+         f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end; {wall / 60:.1f} min",
+         f"- Model: `{args.model}`; prior {trust}; calibration per video from its own pass-1 "
+         f"detections, frames {args.frames}, `CalibConfig(**DEMO_CONFIG)` = {DEMO_CONFIG}", "",
+         "| video | tips | pass 1 PCK@3 / @5 / @10 | pass 2 (with the prior) PCK@3 / @5 / @10 "
+         "| predicted tips alone PCK@3 / @5 / @10 |", "|---|---|---|---|---|"]
+
+    def cells(r):
+        return " / ".join(f"{r[f'@{t:g}']:.3f}" for t in THRESHOLDS)
+
+    for v, r in list(rows.items()) + [("all", total)]:
+        L.append(f"| {v} | {r['pass 1']['n']} | {cells(r['pass 1'])} | {cells(r['pass 2'])} | "
+                 f"{cells(r['predicted tips alone'])} |")
+    if cals:
+        results = compare(args.data, cals, videos=args.eval_videos, out=args.out / "report", plots=False)
+        L += ["", f"## Calibrations from each pass, evaluated on video(s) {args.eval_videos}", "",
+              format_comparison(results)]
+    atomic_write_text(args.results, "\n".join(L) + "\n")
+    atomic_write_json(args.results.with_suffix(".json"),
+                      {"command": cmd, "machine": machine(), "prior": dataclasses.asdict(trust), "arms": list(ARMS),
+                       "per_video": {str(k): r for k, r in rows.items()}, "all": total, "wall_s": wall})
+    print("\n".join(L))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,200 @@
+"""The kinematic tip prior: predicted tips from a calibration, and the refiner's choice of peaks with them."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from perception_helpers import TINY_REFINER, DrawnRecording, PeakRefiner, constant_model
+from scipy.ndimage import maximum_filter
+
+from surgcalib.data import load_recording
+from surgcalib.data.calibration_file import Calibration
+from surgcalib.errors import ConfigError
+from surgcalib.perception import detect as detect_module
+from surgcalib.perception.detect import Detector, detect_recording
+from surgcalib.perception.layout import TIP_SLOTS
+from surgcalib.perception.model import ModelFile
+from surgcalib.perception.prior import (
+    PLACED_PROBABILITY,
+    PRIOR_MIN_PROBABILITY,
+    PriorConfig,
+    choose_tips,
+    kinematic_tips,
+)
+from surgcalib.perception.refine import apply_affine, invert_affine, refine_tips, window_affine
+from surgcalib.perception.tipnet import TipRefinerConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
+from tiny_surgpose import labels, make_scene, write_folder  # noqa: E402
+
+SMALL = TipRefinerConfig(crop_size=32, zoom=2.0, widths=(8, 8, 8, 12, 12), decoder_width=8)
+
+
+def test_kinematic_tips_are_the_calibrated_tips_projected_with_the_recordings_camera(tmp_path):
+    """Against the tiny folder's labels (its own OpenCV projection of T_cam_base · cp · tips(jaw)), with
+    a lag (the last frames have no kinematics) and an arm the calibration lacks."""
+    scene = make_scene(n=8)
+    write_folder(tmp_path, scene, lag=2)
+    rec = load_recording(tmp_path, 0, size=None, lag=2)
+    lab = labels(scene, "left", 8, lag=2)
+    got = kinematic_tips(rec, {"PSM1": scene.T_cam_base["PSM1"]})
+    assert got.shape == (8, 2, 2, 2)
+    for n in range(8):
+        if n + 2 < scene.n:
+            np.testing.assert_allclose(got[n, 0], [lab[n][4], lab[n][5]], atol=1e-6)
+        else:
+            assert np.isnan(got[n]).all()
+    assert np.isnan(got[:, 1]).all()
+
+
+def _brute_force(prob, off, prior, cfg):
+    """The best pair by explicit loops: both tips from the 3x3 local maxima (scipy's filter) of at least
+    the minimum probability, the strongest eight, or one of them placed from the other."""
+    peak = (prob == maximum_filter(prob, size=3, mode="constant", cval=-np.inf)) & (prob >= PRIOR_MIN_PROBABILITY)
+    cands = sorted(((prob[y, x], np.array([x + off[0, y, x], y + off[1, y, x]])) for y, x in zip(*np.nonzero(peak))),
+                   key=lambda c: -c[0])[:8]
+    q = np.asarray(prior)
+    dq = q[1] - q[0]
+    options = [(a[1], b[1], np.log(a[0]) + np.log(b[0]), a[0], b[0]) for a, b in itertools.product(cands, repeat=2)]
+    if cfg.place:
+        options += [(c, c + dq, np.log(p) + np.log(PLACED_PROBABILITY), p, p) for p, c in cands]
+        options += [(c - dq, c, np.log(p) + np.log(PLACED_PROBABILITY), p, p) for p, c in cands]
+    best, arg = -np.inf, None
+    for t1, t2, lp, p1, p2 in options:
+        fit = np.sum((t2 - t1 - dq) ** 2) / (2 * cfg.sigma_rel ** 2)
+        s = lp - np.sum(((t1 + t2) / 2 - q.mean(0)) ** 2) / (2 * cfg.sigma ** 2) - fit
+        if s > best:
+            g = np.exp(-fit)
+            best, arg = s, (np.stack([t1, t2]), np.array([max(p1, p2 * g), max(p2, p1 * g)]))
+    return arg
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_choose_tips_is_the_best_pair_of_peaks(seed):
+    rng = np.random.default_rng(seed)
+    prob = rng.uniform(0, 0.3, (24, 24)) ** 2
+    for _ in range(4):
+        prob[rng.integers(2, 22), rng.integers(2, 22)] = rng.uniform(0.05, 1.0)
+    off = rng.uniform(-1, 1, (2, 24, 24))
+    peaks = torch.nn.functional.max_pool2d(torch.from_numpy(prob)[None, None], 3, 1, 1)[0, 0].numpy() == prob
+    prior = rng.uniform(0, 24, (2, 2))
+    cfg = PriorConfig(sigma=4.0, sigma_rel=2.0, place=bool(seed % 2))
+    uv, p = choose_tips(prob, peaks, off, prior, cfg)
+    euv, ep = _brute_force(prob, off, prior, cfg)
+    np.testing.assert_allclose(uv, euv, atol=1e-12)
+    np.testing.assert_allclose(p, ep, atol=1e-12)
+
+
+def test_choose_tips_takes_a_weak_peak_at_a_predicted_tip_one_peak_for_closed_jaws_or_places_a_tip():
+    prob = np.zeros((32, 32))
+    prob[10, 8], prob[10, 24] = 0.9, 0.08  # strong peak (8, 10), weak (24, 10)
+    peaks, off = prob > 0, np.zeros((2, 32, 32))
+    cfg = PriorConfig(sigma=4.0, sigma_rel=2.0)
+    uv, p = choose_tips(prob, peaks, off, np.array([[9.0, 11.0], [25.0, 11.0]]), cfg)  # both 1.4 px off
+    np.testing.assert_allclose(uv, [[8, 10], [24, 10]])
+    np.testing.assert_allclose(p, [0.9, 0.9])  # the weak peak is just where the strong one and the vector say
+    uv, p = choose_tips(prob, peaks, off, np.array([[9.0, 11.0], [26.0, 11.0]]), cfg)  # the vector 1 px off
+    np.testing.assert_allclose(uv, [[8, 10], [24, 10]])
+    np.testing.assert_allclose(p, [0.9, 0.9 * np.exp(-1 / 8)])
+    uv, _ = choose_tips(prob, peaks, off, np.array([[25.0, 11.0], [9.0, 11.0]]), cfg)  # the prior's order
+    np.testing.assert_allclose(uv, [[24, 10], [8, 10]])
+    uv, _ = choose_tips(prob, peaks, off, np.array([[9.0, 10.0], [10.0, 10.0]]), cfg)  # closed jaws
+    np.testing.assert_allclose(uv, [[8, 10], [8, 10]])
+    # the second jaw has no peak: its tip is placed at the first plus the predicted tip-to-tip vector,
+    # with the first one's confidence; without placing, the nearest peak is taken
+    prior = np.array([[10.0, 12.0], [10.0, 24.0]])  # both predicted tips 2 px off, as one
+    uv, p = choose_tips(prob, peaks, off, prior, cfg)
+    np.testing.assert_allclose(uv, [[8, 10], [8, 22]])
+    np.testing.assert_allclose(p, [0.9, 0.9])
+    uv, _ = choose_tips(prob, peaks, off, prior, dataclasses.replace(cfg, place=False))
+    np.testing.assert_allclose(uv, [[8, 10], [8, 10]])
+    assert choose_tips(prob * 0.01, peaks, off, np.zeros((2, 2)), cfg) is None  # nothing above the minimum
+
+
+def test_prior_config_checks_and_scales_its_sigmas():
+    assert PriorConfig(10.0, 4.0).scaled(0.5) == PriorConfig(5.0, 2.0)
+    for bad in ({"sigma": 0.0}, {"sigma_rel": -1.0}):
+        with pytest.raises(ConfigError, match="sigmas must be > 0"):
+            PriorConfig(**bad)
+
+
+def test_refine_tips_with_a_prior_picks_the_peak_at_the_predicted_tip():
+    """One strong and one weak refiner peak (below second_peak): alone both tips are the strong one;
+    with a prior at the weak one, it is the second tip; an arm whose prior is NaN is decoded as before."""
+    img = np.zeros((70, 90, 3), np.uint8)
+    masks = np.zeros((2, 35, 45))
+    main = np.array([[[30.0, 20.0], [46.0, 20.0]], [[30.0, 20.0], [46.0, 20.0]]])
+    A = window_affine(main[0].mean(0), 1.0, 0.0, 32)
+    back = lambda q: apply_affine(invert_affine(A), np.array(q, float))  # noqa: E731
+    net = PeakRefiner([(8, 16), (22, 18)], SMALL, logits=(3.0, -2.0))
+    uv, _ = refine_tips(net, img, main, 1.0, masks)
+    np.testing.assert_allclose(uv, [[back((8, 16))] * 2] * 2, atol=1e-6)
+    prior = np.stack([back([[21.0, 17.0], [9.0, 15.0]]), np.full((2, 2), np.nan)])
+    uv, conf = refine_tips(net, img, main, 1.0, masks, prior=prior, prior_config=PriorConfig(3.0, 3.0, place=False))
+    np.testing.assert_allclose(uv[0], back([(22, 18), (8, 16)]), atol=1e-6)
+    weak, strong = torch.sigmoid(torch.tensor([-2.0, 3.0])).numpy()
+    np.testing.assert_allclose(conf[0], [max(weak, strong * np.exp(-4 / 18)), strong], atol=1e-6)  # vector 2 px off
+    np.testing.assert_allclose(uv[1], [back((8, 16))] * 2, atol=1e-6)
+
+
+def _tips_model() -> ModelFile:
+    bias = [0.0] * 8
+    bias[3], bias[7] = 2.0, 2.0  # both arms in view
+    main = constant_model(bias)
+    return ModelFile(main.model, main.config, refiner=PeakRefiner([(5, 5)], TINY_REFINER).eval())
+
+
+def test_detect_with_a_calibration_hands_each_frame_its_predicted_tips_and_keeps_their_order(tmp_path, monkeypatch):
+    rec = DrawnRecording(n_frames=3, size=(96, 80))
+    rec.cp = {"PSM1": None, "PSM3": None}
+    prior = np.full((3, 2, 2, 2), np.nan)  # PSM3 not calibrated
+    prior[:, 0] = [[[10.0, 10.0], [50.0, 50.0]], [[11.0, 11.0], [51.0, 51.0]], [[12.0, 12.0], [52.0, 52.0]]]
+    asked = []
+    monkeypatch.setattr(detect_module, "kinematic_tips", lambda r, T: asked.append(sorted(T)) or prior)
+    seen = []
+
+    def record(net, image, tips, input_size, **kw):
+        seen.append((None if kw["prior"] is None else kw["prior"].copy(), kw["prior_config"]))
+        out = tips.copy()
+        if kw["prior"] is None:
+            return out, kw["confidence"]
+        out[0] = kw["prior"][0][::-1] if len(seen) == 1 else kw["prior"][0]  # frame 0 reversed
+        return out, kw["confidence"]
+
+    monkeypatch.setattr(detect_module, "refine_frame_tips", record)
+    cal = Calibration.from_transforms({"PSM1": np.eye(4)})
+    trust = PriorConfig(sigma=7.0, sigma_rel=2.0)
+    det = Detector(_tips_model(), prior=trust)
+    dets = list(det.run(rec.iter_frames(), batch_size=2, priors=prior))
+    assert len(seen) == 3
+    for n, (p, s) in enumerate(seen):
+        np.testing.assert_array_equal(p, prior[n])
+        assert s == trust
+    k = TIP_SLOTS[0]
+    np.testing.assert_allclose(dets[1].uv[k], prior[1, 0])  # in the prior's order, not following frame 0's
+    res = detect_recording(det, rec, tmp_path / "d", calibration=cal, progress=False)
+    assert asked == [["PSM1"]]
+    info = json.loads((res.out_dir / "detect.json").read_text())
+    assert info["tip_prior"] == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True}
+    assert len(seen) == 6
+    assert json.loads((detect_recording(det, rec, tmp_path / "e", progress=False).out_dir
+                       / "detect.json").read_text())["tip_prior"] is None
+    assert seen[-1][0] is None
+
+
+def test_detect_with_a_calibration_says_what_is_missing(tmp_path):
+    rec = DrawnRecording(n_frames=1)
+    rec.cp = {"PSM1": None, "PSM3": None}
+    with pytest.raises(ConfigError, match="has none"):
+        detect_recording(Detector(_tips_model(), refine=False), rec, tmp_path / "d",
+                         calibration=Calibration.from_transforms({"PSM1": np.eye(4)}), model_path="m.pt")
+    with pytest.raises(ConfigError, match="calibrates none of this recording's arms"):
+        detect_recording(Detector(_tips_model()), rec, tmp_path / "d",
+                         calibration=Calibration.from_transforms({"PSM2": np.eye(4)}))
