@@ -2,7 +2,7 @@
 
 Per video of a twin root the model never saw, with the video's own data only (no labels, no truth):
 
-1. ``detect`` every frame (pass 1, the plain detector);
+1. ``detect`` every frame (pass 1, the plain detector, writing the tips as ``detect`` does by default);
 2. ``calibrate`` from those keypoints and masks (frames ``--frames``, the demo's settings);
 3. ``detect`` again with that calibration (pass 2): the refiner chooses each arm's tips with the tips
    the calibration and the kinematics predict (``surgcalib.perception.prior``);
@@ -42,6 +42,7 @@ from machine import machine  # benchmarks/machine.py, beside this script
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 from surgcalib.cli._options import parse_ids as parse_videos
+from surgcalib.cli._options import parse_keypoint_ids
 from surgcalib.data import load_recording, read_calibration
 from surgcalib.demo import DEMO_CONFIG
 from surgcalib.eval.evaluate import compare
@@ -69,10 +70,12 @@ def pck(e: np.ndarray) -> dict[str, float]:
 
 
 def detect_once(detector: Detector, data: Path, video: int, out: Path, model: Path, calibration=None) -> Path:
-    """Detect (or reuse a finished detection in ``out``) and return its keypoint file."""
+    """Detect as ``surgcalib detect`` does by default (the tips), or reuse a finished detection in
+    ``out``, and return its keypoint file."""
     if not (out / "detect.json").is_file():
         rec = load_recording(data, video, size=None)
-        detect_recording(detector, rec, out, model_path=str(model), calibration=calibration)
+        detect_recording(detector, rec, out, model_path=str(model), calibration=calibration,
+                         ids=parse_keypoint_ids("tips"))
         rec.close()
     return out / "keypoints_left.yaml"
 
