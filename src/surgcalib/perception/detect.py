@@ -160,8 +160,9 @@ class Detector:
 
         Args:
             priors: ``[N, A, 2, 2]`` indexed by frame ``n``, the tips a calibration predicts
-                (:func:`~surgcalib.perception.prior.kinematic_tips`), or None. An arm's tips chosen with
-                the prior keep its order (left jaw, right jaw) instead of following the previous frame.
+                (:func:`~surgcalib.perception.prior.kinematic_tips`), or None. An arm with a prior in a
+                frame keeps the refiner's order there (the prior's, left jaw first, where it chose the
+                tips with it) instead of following the previous frame.
         """
         prev: np.ndarray | None = None
         buf: list[tuple[int, np.ndarray]] = []

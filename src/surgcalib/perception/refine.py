@@ -17,7 +17,9 @@ handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector'
 
 Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
-tip, or that tip itself when the refiner has none there (:func:`refine_tips`).
+tip, or that tip itself when the refiner has none there (:func:`refine_tips`). Given the tips a
+calibration and the kinematics predict (:mod:`~surgcalib.perception.prior`), the refiner's peaks are
+chosen with them instead.
 
 Windows are affine maps of the frame (``cv2.warpAffine``): ``crop = A @ [u, v, 1]`` in pixel-centre
 coordinates. Training draws the centre around the labelled tips' midpoint with the main network's
