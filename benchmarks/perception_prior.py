@@ -16,7 +16,7 @@ videos are one session (same hand-eye). Equivalent commands::
     surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass1
     surgcalib calibrate DATA --video V --frames 0:150:3 --config DEMO.json --out OUT/V/cal1 \\
         --keypoints OUT/V/pass1/keypoints_left.yaml --masks OUT/V/pass1/masks_left
-    surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass2_sigmaS_relR \\
+    surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass2_sigmaS_relR_gateG \\
         --prior-sigma S --prior-sigma-rel R --calibration OUT/V/cal1/calibration.json
 
 Finished steps are kept and skipped on a rerun with the same ``--out`` (a pass 2 per prior setting), so
@@ -97,6 +97,7 @@ def main() -> None:
     ap.add_argument("--frames", default="0:150:3", help="calibration frames start:stop:step")
     ap.add_argument("--sigma", type=float, default=PriorConfig.sigma, help="the prior's midpoint error (px)")
     ap.add_argument("--sigma-rel", type=float, default=PriorConfig.sigma_rel, help="its tip-to-tip vector error (px)")
+    ap.add_argument("--gate", type=float, default=PriorConfig.gate, help="use the prior only within this of a tip (px)")
     ap.add_argument("--no-place", action="store_true", help="never place a tip from the kinematics")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--calibrate-again", action="store_true", help="also calibrate from pass 2 and evaluate both")
@@ -107,9 +108,9 @@ def main() -> None:
     cmd = "python " + " ".join(sys.argv)
     torch.set_num_threads(args.threads)
     t_start, load0 = time.perf_counter(), os.getloadavg()[0]
-    trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place)
+    trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place, args.gate)
     detector = Detector(load_model(args.model), threads=args.threads, prior=trust)
-    tag = f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}" + ("" if trust.place else "_noplace")
+    tag = f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}_gate{trust.gate:g}" + ("" if trust.place else "_noplace")
     rows, errs = {}, {"pass 1": [], "pass 2": [], "predicted tips alone": []}
     cals = {}
     for v in parse_videos(args.videos):

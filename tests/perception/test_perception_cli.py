@@ -81,9 +81,10 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
                                    "--prior-sigma-rel", "6"])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "det5" / "detect.json").read_text())["tip_prior"] == {
-        "calibration": str(cal), "arms": ["PSM1", "PSM3"], "sigma": 12.0, "sigma_rel": 6.0, "place": True}
+        "calibration": str(cal), "arms": ["PSM1", "PSM3"], "sigma": 12.0, "sigma_rel": 6.0, "place": True,
+        "gate": PriorConfig.gate}
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det6"), "--calibration", str(cal), "--prior-sigma", "0"])
-    assert r.exit_code != 0 and "sigmas must be > 0" in r.output
+    assert r.exit_code != 0 and "sigmas and gate must be > 0" in r.output
 
 
 def test_detect_help_gives_the_tip_priors_defaults():

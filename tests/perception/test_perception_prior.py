@@ -27,6 +27,7 @@ from surgcalib.perception.prior import (
     PriorConfig,
     choose_tips,
     kinematic_tips,
+    prior_agrees,
 )
 from surgcalib.perception.refine import apply_affine, invert_affine, refine_tips, window_affine
 from surgcalib.perception.tipnet import TipRefinerConfig
@@ -118,11 +119,19 @@ def test_choose_tips_takes_a_weak_peak_at_a_predicted_tip_one_peak_for_closed_ja
     assert choose_tips(prob * 0.01, peaks, off, np.zeros((2, 2)), cfg) is None  # nothing above the minimum
 
 
-def test_prior_config_checks_and_scales_its_sigmas():
-    assert PriorConfig(10.0, 4.0).scaled(0.5) == PriorConfig(5.0, 2.0)
-    for bad in ({"sigma": 0.0}, {"sigma_rel": -1.0}):
-        with pytest.raises(ConfigError, match="sigmas must be > 0"):
+def test_prior_config_checks_and_scales_its_sigmas_and_gate():
+    assert PriorConfig(10.0, 4.0, gate=30.0).scaled(0.5) == PriorConfig(5.0, 2.0, gate=15.0)
+    for bad in ({"sigma": 0.0}, {"sigma_rel": -1.0}, {"gate": 0.0}):
+        with pytest.raises(ConfigError, match="sigmas and gate must be > 0"):
             PriorConfig(**bad)
+
+
+def test_prior_agrees_where_one_own_tip_is_near_a_predicted_one():
+    cfg = PriorConfig(gate=5.0)
+    prior = np.array([[10.0, 10.0], [30.0, 10.0]])
+    assert prior_agrees(np.array([[12.0, 13.0], [12.0, 13.0]]), prior, cfg)  # both on the first jaw
+    assert prior_agrees(np.array([[50.0, 50.0], [33.0, 14.0]]), prior, cfg)
+    assert not prior_agrees(np.array([[16.0, 10.0], [24.0, 10.0]]), prior, cfg)  # 6 px from both
 
 
 def test_refine_tips_with_a_prior_picks_the_peak_at_the_predicted_tip():
@@ -142,6 +151,9 @@ def test_refine_tips_with_a_prior_picks_the_peak_at_the_predicted_tip():
     weak, strong = torch.sigmoid(torch.tensor([-2.0, 3.0])).numpy()
     np.testing.assert_allclose(conf[0], [max(weak, strong * np.exp(-4 / 18)), strong], atol=1e-6)  # vector 2 px off
     np.testing.assert_allclose(uv[1], [back((8, 16))] * 2, atol=1e-6)
+    far = prior + np.array([[[40.0, 0.0]], [[0.0, 0.0]]])  # the refiner's tips are 28+ px from both
+    uv, _ = refine_tips(net, img, main, 1.0, masks, prior=far, prior_config=PriorConfig(3.0, 3.0, False, gate=20.0))
+    np.testing.assert_allclose(uv, [[back((8, 16))] * 2] * 2, atol=1e-6)
 
 
 def _tips_model() -> ModelFile:
@@ -182,7 +194,8 @@ def test_detect_with_a_calibration_hands_each_frame_its_predicted_tips_and_keeps
     res = detect_recording(det, rec, tmp_path / "d", calibration=cal, progress=False)
     assert asked == [["PSM1"]]
     info = json.loads((res.out_dir / "detect.json").read_text())
-    assert info["tip_prior"] == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True}
+    assert info["tip_prior"] == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True,
+                                 "gate": PriorConfig.gate}
     assert len(seen) == 6
     assert json.loads((detect_recording(det, rec, tmp_path / "e", progress=False).out_dir
                        / "detect.json").read_text())["tip_prior"] is None

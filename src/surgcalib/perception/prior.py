@@ -17,6 +17,10 @@ the kinematics, at the other tip plus or minus ``d_q``, as if a peak of :data:`P
 there. A tip's confidence is its peak's probability or, where higher, the other tip's times
 ``exp(-|d - d_q|² / (2 σ_rel²))``: a weak peak just where the other tip and the kinematics put it is
 believed, and a placed tip takes the other's confidence.
+
+The prior is only as good as the calibration: moved by 6 mm, it would pull tips to the wrong peaks. So
+a window uses it only where one of the refiner's own tips lies within :attr:`PriorConfig.gate` of a
+predicted tip (:func:`prior_agrees`); elsewhere it is decoded as without a calibration.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ PRIOR_MIN_PROBABILITY = 0.02
 PRIOR_MAX_CANDIDATES = 8
 #: the probability a tip placed from the kinematics counts with
 PLACED_PROBABILITY = 0.05
+#: the default of :attr:`PriorConfig.gate` (px)
+GATE = 20.0
 
 
 @dataclass(frozen=True)
@@ -48,19 +54,24 @@ class PriorConfig:
         sigma: expected error (std) of the predicted tips' midpoint.
         sigma_rel: expected error (std) of the vector from one predicted tip to the other.
         place: a tip may be placed from the kinematics where the refiner has no peak for it.
+        gate: the prior is used in a window only where one of the refiner's own two tips lies within
+            this distance of a predicted tip (:func:`prior_agrees`).
     """
 
     sigma: float = 15.0
     sigma_rel: float = 8.0
     place: bool = True
+    gate: float = GATE
 
     def __post_init__(self):
-        if not (self.sigma > 0 and self.sigma_rel > 0):
-            raise ConfigError(f"the tip prior's sigmas must be > 0 px, got {self.sigma} and {self.sigma_rel}")
+        if not (self.sigma > 0 and self.sigma_rel > 0 and self.gate > 0):
+            raise ConfigError(f"the tip prior's sigmas and gate must be > 0 px, got {self.sigma}, {self.sigma_rel} "
+                              f"and {self.gate}")
 
     def scaled(self, factor: float) -> PriorConfig:
         """The same in pixels ``factor`` times smaller (e.g. window px per image px)."""
-        return dataclasses.replace(self, sigma=self.sigma * factor, sigma_rel=self.sigma_rel * factor)
+        return dataclasses.replace(self, sigma=self.sigma * factor, sigma_rel=self.sigma_rel * factor,
+                                   gate=self.gate * factor)
 
 
 def kinematic_tips(recording, transforms: dict[str, np.ndarray], arms: Iterable[str] = ARMS) -> np.ndarray:
@@ -132,3 +143,13 @@ def choose_tips(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, prior: np.
     vouch = np.exp(-fit[k])
     conf = np.array([max(conf_first[k], conf_second[k] * vouch), max(conf_second[k], conf_first[k] * vouch)])
     return np.stack([first[k], second[k]]), conf
+
+
+def prior_agrees(tips: np.ndarray, prior: np.ndarray, config: PriorConfig) -> bool:
+    """Whether a window's own tips ``[2, 2]`` (the refiner's, without the prior) and the predicted ones
+    ``[2, 2]`` agree enough to use the prior: one of the tips within ``config.gate`` of one of the
+    predicted tips. Where one jaw is mistaken for the other, the other tip is still found; where the
+    calibration is off by several millimetres, no tip is near its prediction and the prior would
+    mislead."""
+    d = np.linalg.norm(np.asarray(tips, np.float64)[:, None] - np.asarray(prior, np.float64)[None], axis=-1)
+    return bool(d.min() <= config.gate)

@@ -47,7 +47,7 @@ from surgcalib.perception.checkpoint import restore_training_state, training_sta
 from surgcalib.perception.decode import OFFSET_LIMIT, decode_keypoints, local_maxima
 from surgcalib.perception.layout import rescale_points
 from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
-from surgcalib.perception.prior import PriorConfig, choose_tips
+from surgcalib.perception.prior import PriorConfig, choose_tips, prior_agrees
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 #: the refiner's one heatmap channel holds an arm's two tips
@@ -462,7 +462,7 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
         peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
         prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
         for a, A in enumerate(As):
-            if with_prior[a]:
+            if with_prior[a] and prior_agrees(out[a], np.asarray(prior[a], np.float64), prior_config):
                 got = choose_tips(prob[a], peaks[a], off[a], apply_affine(A, np.asarray(prior[a], np.float64)),
                                   prior_config.scaled(base_scale))
                 if got is not None:
