@@ -27,12 +27,12 @@ def step():
     (heat.mean() + off.mean()).backward()
     opt.step()
     opt.zero_grad(set_to_none=True)
-for _ in range(2):
+for _ in range(4):  # the heap settles over the first steps
     step()
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(4):
+for _ in range(8):
     step()
-print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 4)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 8)
 """
 
 
@@ -43,7 +43,9 @@ def _faults_per_step(mode: str) -> float:
 
 def test_a_training_step_reuses_freed_memory_instead_of_faulting_in_fresh_pages():
     """Without it, glibc maps and unmaps the step's large activations every time, and the kernel faults
-    in (zero-fills) their pages anew; with it, the steps after the first reuse them."""
+    in (zero-fills) their pages anew; with it, the steps after the first few reuse them. (After two
+    steps the heap had not settled: beside other tests a CI run saw 960 faults a step kept against
+    4952 plain; after four, 0-96 against 6200-11000 in eight runs two at a time.)"""
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         pytest.skip("not glibc: nothing to change (the next test checks that it then does nothing)")
     plain, kept = _faults_per_step("plain"), _faults_per_step("retain")
