@@ -42,8 +42,6 @@ PRIOR_MIN_PROBABILITY = 0.02
 PRIOR_MAX_CANDIDATES = 8
 #: the probability a tip placed from the kinematics counts with
 PLACED_PROBABILITY = 0.05
-#: the default of :attr:`PriorConfig.gate` (px)
-GATE = 20.0
 
 
 @dataclass(frozen=True)
@@ -61,7 +59,7 @@ class PriorConfig:
     sigma: float = 15.0
     sigma_rel: float = 8.0
     place: bool = True
-    gate: float = GATE
+    gate: float = 20.0
 
     def __post_init__(self):
         if not (self.sigma > 0 and self.sigma_rel > 0 and self.gate > 0):
