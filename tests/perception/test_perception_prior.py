@@ -22,9 +22,11 @@ from surgcalib.perception.detect import Detector, detect_recording
 from surgcalib.perception.layout import TIP_SLOTS
 from surgcalib.perception.model import ModelFile
 from surgcalib.perception.prior import (
+    ALIGN_MIN_FRAMES,
     PLACED_PROBABILITY,
     PRIOR_MIN_PROBABILITY,
     PriorConfig,
+    align_prior,
     choose_tips,
     kinematic_tips,
     prior_agrees,
@@ -191,15 +193,36 @@ def test_detect_with_a_calibration_hands_each_frame_its_predicted_tips_and_keeps
         assert s == trust
     k = TIP_SLOTS[0]
     np.testing.assert_allclose(dets[1].uv[k], prior[1, 0])  # in the prior's order, not following frame 0's
+    # detect_recording: a first run without the prior (its shift: none from 3 frames), then one with it
     res = detect_recording(det, rec, tmp_path / "d", calibration=cal, progress=False)
     assert asked == [["PSM1"]]
-    info = json.loads((res.out_dir / "detect.json").read_text())
-    assert info["tip_prior"] == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True,
-                                 "gate": PriorConfig.gate}
-    assert len(seen) == 6
+    assert len(seen) == 9 and all(p is None for p, _ in seen[3:6])
+    for n, (p, _) in enumerate(seen[6:]):
+        np.testing.assert_array_equal(p, prior[n])
+    info = json.loads((res.out_dir / "detect.json").read_text())["tip_prior"]
+    assert info.pop("shift_s") >= 0
+    assert info == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True,
+                    "gate": PriorConfig.gate, "shift_px": {"PSM1": [0.0, 0.0]}}
     assert json.loads((detect_recording(det, rec, tmp_path / "e", progress=False).out_dir
                        / "detect.json").read_text())["tip_prior"] is None
     assert seen[-1][0] is None
+
+
+def test_align_prior_is_the_median_shift_of_the_nearest_tips():
+    rng = np.random.default_rng(0)
+    n = 30
+    tips = rng.uniform(50, 400, (n, 2, 2, 2))
+    conf = np.full((n, 2, 2), 0.9)
+    prior = tips[:, :, ::-1] - np.array([7.0, -4.0]) + rng.normal(0, 0.5, tips.shape)  # swapped order, shifted
+    prior[:, 1] = tips[:, 1]  # arm 2: no shift
+    prior[:5, 0] += 80.0  # a few frames far off do not move a median
+    conf[5:9, 0, 1] = 0.1  # nor do frames with a tip below the threshold count
+    shift = align_prior(prior, tips, conf, 0.3)
+    np.testing.assert_allclose(shift[0], [7.0, -4.0], atol=0.5)
+    np.testing.assert_allclose(shift[1], [0.0, 0.0], atol=1e-12)
+    few = conf.copy()
+    few[ALIGN_MIN_FRAMES - 1:, 0] = 0.0
+    assert (align_prior(prior, tips, few, 0.3)[0] == 0).all()  # too few frames: no shift
 
 
 def test_detect_with_a_calibration_says_what_is_missing(tmp_path):

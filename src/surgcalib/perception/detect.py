@@ -19,7 +19,9 @@ previous frame, so the ids follow each jaw through a video (consumers match tips
 
 Given a calibration of the recording (``calibration``, e.g. from a first pass of these detections), the
 refiner chooses each arm's tips with the tips that calibration and the kinematics predict
-(:mod:`~surgcalib.perception.prior`), and they keep the prior's order (id 4/11 the left jaw's).
+(:mod:`~surgcalib.perception.prior`), and they keep the prior's order (id 4/11 the left jaw's). A first
+run without them measures how far each arm's predictions sit from its detected tips in the median
+(:func:`~surgcalib.perception.prior.align_prior`), and they are shifted by that before they are used.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ from surgcalib.perception.layout import (
     rescale_points,
 )
 from surgcalib.perception.model import ModelFile
-from surgcalib.perception.prior import PriorConfig, kinematic_tips
+from surgcalib.perception.prior import PriorConfig, align_prior, kinematic_tips
 from surgcalib.perception.refine import other_instruments, refine_frame_tips
 
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
@@ -191,6 +193,18 @@ class Detector:
             yield from flush()
 
 
+def _prior_shift(detector: Detector, recording, idx: list[int], priors: np.ndarray, threshold: float,
+                 batch_size: int, progress: bool) -> np.ndarray:
+    """``[A, 2]`` the shift of each arm's predicted tips onto the detector's own (a first pass over
+    ``idx`` without them; :func:`~surgcalib.perception.prior.align_prior`)."""
+    tips = np.full(priors.shape, np.nan)
+    conf = np.zeros(priors.shape[:3])
+    it = detector.run(recording.iter_frames(idx), batch_size=batch_size)
+    for det in tqdm(it, total=len(idx), desc=f"align video {recording.video}", disable=not progress):
+        tips[det.frame], conf[det.frame] = det.uv[TIP_SLOTS], det.confidence[TIP_SLOTS]
+    return align_prior(priors, tips, conf, threshold)
+
+
 @dataclass
 class DetectResult:
     """What :func:`detect_recording` wrote and measured."""
@@ -247,9 +261,15 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         if not arms:
             raise ConfigError(f"{calibration.path or 'the calibration'} calibrates none of this recording's arms "
                               f"({sorted(recording.cp)}; it has {sorted(calibration.arms)})")
-        priors = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})
-        prior_report = {"calibration": str(calibration.path or ""), "arms": arms} | dataclasses.asdict(detector.prior)
     idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
+    if calibration is not None:
+        t0 = time.perf_counter()
+        priors = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})
+        shift = _prior_shift(detector, recording, idx, priors, threshold, batch_size, progress)
+        priors = priors + shift[None, :, None, :]
+        prior_report = ({"calibration": str(calibration.path or ""), "arms": arms} | dataclasses.asdict(detector.prior)
+                        | {"shift_px": {a: shift[k].round(2).tolist() for k, a in enumerate(ARMS) if a in arms},
+                           "shift_s": time.perf_counter() - t0})
     kp_out: dict[int, dict[int, list[float] | None]] = {}
     conf_out: dict[int, dict[int, float]] = {}
     nulls = np.zeros(len(DETECTED_IDS))

@@ -18,9 +18,11 @@ there. A tip's confidence is its peak's probability or, where higher, the other 
 ``exp(-|d - d_q|² / (2 σ_rel²))``: a weak peak just where the other tip and the kinematics put it is
 believed, and a placed tip takes the other's confidence.
 
-The prior is only as good as the calibration: moved by 6 mm, it would pull tips to the wrong peaks. So
-a window uses it only where one of the refiner's own tips lies within :attr:`PriorConfig.gate` of a
-predicted tip (:func:`prior_agrees`); elsewhere it is decoded as without a calibration.
+The prior is only as good as the calibration: moved by 6 mm, it would pull tips to the wrong peaks.
+:func:`align_prior` shifts each arm's predictions onto the detector's own tips in the median (the
+detector runs once without them first), and a window uses the prior only where one of the refiner's own
+tips lies within :attr:`PriorConfig.gate` of a predicted tip (:func:`prior_agrees`); elsewhere it is
+decoded as without a calibration.
 """
 
 from __future__ import annotations
@@ -151,3 +153,37 @@ def prior_agrees(tips: np.ndarray, prior: np.ndarray, config: PriorConfig) -> bo
     mislead."""
     d = np.linalg.norm(np.asarray(tips, np.float64)[:, None] - np.asarray(prior, np.float64)[None], axis=-1)
     return bool(d.min() <= config.gate)
+
+
+#: an arm's prior is shifted only when this many frames have both of its tips detected
+ALIGN_MIN_FRAMES = 10
+
+
+def align_prior(prior: np.ndarray, tips: np.ndarray, confidence: np.ndarray, threshold: float) -> np.ndarray:
+    """Per arm the 2D shift that brings the predicted tips onto the detected ones, in the median.
+
+    A calibration a few millimetres off moves the predicted tips of a video by a near-constant offset
+    in the image. Per arm and frame with both tips detected (``confidence >= threshold``) and predicted,
+    the detected tip nearest to a predicted tip gives one displacement; the shift is their median
+    (zero where fewer than :data:`ALIGN_MIN_FRAMES` frames have one).
+
+    Args:
+        prior: ``[N, A, 2, 2]`` predicted tips (px, NaN = none).
+        tips: ``[N, A, 2, 2]`` the detector's own tips, without the prior.
+        confidence: ``[N, A, 2]`` their confidences.
+        threshold: the detection threshold.
+
+    Returns:
+        ``[A, 2]`` the shift (px) to add to each arm's predicted tips.
+    """
+    out = np.zeros((prior.shape[1], 2))
+    for a in range(prior.shape[1]):
+        q, t = prior[:, a], tips[:, a]
+        ok = np.isfinite(q).all((1, 2)) & np.isfinite(t).all((1, 2)) & (confidence[:, a] >= threshold).all(1)
+        if ok.sum() < ALIGN_MIN_FRAMES:
+            continue
+        d = t[ok][:, :, None] - q[ok][:, None]  # [n, own tip, predicted tip, 2]
+        flat = d.reshape(len(d), 4, 2)
+        nearest = np.linalg.norm(flat, axis=-1).argmin(1)
+        out[a] = np.median(flat[np.arange(len(flat)), nearest], 0)
+    return out
