@@ -44,6 +44,8 @@ PRIOR_MIN_PROBABILITY = 0.02
 PRIOR_MAX_CANDIDATES = 8
 #: the probability a tip placed from the kinematics counts with
 PLACED_PROBABILITY = 0.05
+#: an arm's prior is shifted only when this many frames have both of its tips detected
+ALIGN_MIN_FRAMES = 10
 
 
 @dataclass(frozen=True)
@@ -154,9 +156,6 @@ def prior_agrees(tips: np.ndarray, prior: np.ndarray, config: PriorConfig) -> bo
     d = np.linalg.norm(np.asarray(tips, np.float64)[:, None] - np.asarray(prior, np.float64)[None], axis=-1)
     return bool(d.min() <= config.gate)
 
-
-#: an arm's prior is shifted only when this many frames have both of its tips detected
-ALIGN_MIN_FRAMES = 10
 
 
 def align_prior(prior: np.ndarray, tips: np.ndarray, confidence: np.ndarray, threshold: float) -> np.ndarray:
