@@ -117,12 +117,13 @@ def main() -> None:
         base = args.out / f"{v:06d}"
         kp1 = detect_once(detector, args.data, v, base / "pass1", args.model)
         cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
+        calibration = read_calibration(cal1)
         pass2 = base / f"pass2_{tag}"
-        kp2 = detect_once(detector, args.data, v, pass2, args.model, read_calibration(cal1))
+        kp2 = detect_once(detector, args.data, v, pass2, args.model, calibration)
         rec = load_recording(args.data, v, size=None)
         gt = rec.kp_left
         pred_prior = np.full_like(gt, np.nan)
-        prior = kinematic_tips(rec, {a: c.T_cam_base for a, c in read_calibration(cal1).arms.items()})
+        prior = kinematic_tips(rec, {a: c.T_cam_base for a, c in calibration.arms.items()})
         for a, ids in enumerate(TIP_IDS):
             pred_prior[:, np.array(ids) - 1] = prior[:, a]
         rec.close()

@@ -252,6 +252,7 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     written = set(DETECTED_IDS if ids is None else (int(i) for i in ids))
     if not written or not written <= set(DETECTED_IDS):
         raise ConfigError(f"ids to write must be a non-empty subset of {list(DETECTED_IDS)}, got {sorted(written)}")
+    idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
     priors, prior_report = None, None
     if calibration is not None:
         if detector.refiner is None:
@@ -261,8 +262,6 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         if not arms:
             raise ConfigError(f"{calibration.path or 'the calibration'} calibrates none of this recording's arms "
                               f"({sorted(recording.cp)}; it has {sorted(calibration.arms)})")
-    idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
-    if calibration is not None:
         t0 = time.perf_counter()
         priors = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})
         shift = _prior_shift(detector, recording, idx, priors, threshold, batch_size, progress)

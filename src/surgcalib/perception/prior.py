@@ -157,7 +157,6 @@ def prior_agrees(tips: np.ndarray, prior: np.ndarray, config: PriorConfig) -> bo
     return bool(d.min() <= config.gate)
 
 
-
 def align_prior(prior: np.ndarray, tips: np.ndarray, confidence: np.ndarray, threshold: float) -> np.ndarray:
     """Per arm the 2D shift that brings the predicted tips onto the detected ones, in the median.
 
