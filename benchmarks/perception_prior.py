@@ -69,12 +69,13 @@ def pck(e: np.ndarray) -> dict[str, float]:
     return {f"@{t:g}": float((e <= t).mean()) for t in THRESHOLDS} | {"n": int(e.size)}
 
 
-def detect_once(detector: Detector, data: Path, video: int, out: Path, model: Path, calibration=None) -> Path:
+def detect_once(detector: Detector, data: Path, video: int, out: Path, model: Path, calibration=None,
+                prior: PriorConfig = PriorConfig()) -> Path:
     """Detect as ``surgcalib detect`` does by default (the tips), or reuse a finished detection in
     ``out``, and return its keypoint file."""
     if not (out / "detect.json").is_file():
         rec = load_recording(data, video, size=None)
-        detect_recording(detector, rec, out, model_path=str(model), calibration=calibration,
+        detect_recording(detector, rec, out, model_path=str(model), calibration=calibration, prior=prior,
                          ids=parse_keypoint_ids("tips"))
         rec.close()
     return out / "keypoints_left.yaml"
@@ -109,7 +110,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     t_start, load0 = time.perf_counter(), os.getloadavg()[0]
     trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place, args.gate)
-    detector = Detector(load_model(args.model), threads=args.threads, prior=trust)
+    detector = Detector(load_model(args.model), threads=args.threads)
     tag = f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}_gate{trust.gate:g}" + ("" if trust.place else "_noplace")
     rows, errs = {}, {"pass 1": [], "pass 2": [], "predicted tips alone": []}
     cals = {}
@@ -119,7 +120,7 @@ def main() -> None:
         cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
         calibration = read_calibration(cal1)
         pass2 = base / f"pass2_{tag}"
-        kp2 = detect_once(detector, args.data, v, pass2, args.model, calibration)
+        kp2 = detect_once(detector, args.data, v, pass2, args.model, calibration, trust)
         rec = load_recording(args.data, v, size=None)
         gt = rec.kp_left
         pred_prior = np.full_like(gt, np.nan)

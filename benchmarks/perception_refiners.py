@@ -71,8 +71,8 @@ def main() -> None:
 
 def frame_tips(a: Detector, b: Detector, image: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per rule (tips ``[A, 2, 2]`` raw px, confidences ``[A, 2]``, per arm) on one frame."""
-    (uv_a, conf_a, _), = a.predict([image])
-    (uv_b, conf_b, _), = b.predict([image])
+    (uv_a, conf_a, _, _), = a.predict([image])
+    (uv_b, conf_b, _, _), = b.predict([image])
     ua, ca, ub, cb = uv_a[TIP_SLOTS], conf_a[TIP_SLOTS], uv_b[TIP_SLOTS], conf_b[TIP_SLOTS]
 
     def pick(use_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -159,10 +159,10 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
                         uv[a] = gt[f, ids][ok].mean(0)
                 pivots = np.where(np.isfinite(gt[f, pivot_ids]), gt[f, pivot_ids], pivots)
             for _ in range(passes):
-                uv, c = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
-                                          confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
-                                          pivots=pivots,
-                                          other_masks=other_instruments(masks[f]) if takes_other else None)
+                uv, c, _ = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
+                                             confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
+                                             pivots=pivots,
+                                             other_masks=other_instruments(masks[f]) if takes_other else None)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:

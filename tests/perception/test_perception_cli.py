@@ -81,7 +81,8 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
                                    "--prior-sigma-rel", "6"])
     assert r.exit_code == 0, r.output
     info = json.loads((tmp_path / "det5" / "detect.json").read_text())["tip_prior"]
-    assert sorted(info.pop("shift_px")) == ["PSM1", "PSM3"] and info.pop("shift_s") >= 0
+    assert sorted(info.pop("shift_px")) == ["PSM1", "PSM3"] and info.pop("prior_s") >= 0
+    assert sorted(info.pop("chosen")) == ["PSM1", "PSM3"]
     assert info == {"calibration": str(cal), "arms": ["PSM1", "PSM3"], "sigma": 12.0, "sigma_rel": 6.0, "place": True,
                     "gate": PriorConfig.gate}
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det6"), "--calibration", str(cal), "--prior-sigma", "0"])

@@ -17,6 +17,7 @@ from surgcalib.perception.detect import PIVOT_MIN_CONFIDENCE, Detector, detect_r
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.model import ModelFile
+from surgcalib.perception.prior import TipPeaks
 from surgcalib.perception.refine import apply_affine, invert_affine, window_affine
 
 
@@ -52,14 +53,14 @@ def test_tip_ids_stay_with_their_jaw_across_frames(monkeypatch):
     det = Detector(constant_model([0.0] * 8))
     k4, k5 = DETECTED_IDS.index(4), DETECTED_IDS.index(5)
 
-    def fake_predict(images, priors=None):
+    def fake_predict(images):
         out = []
         for im in images:
             n = int(im[0, 0, 0])
             uv = np.zeros((len(DETECTED_IDS), 2))
             a, b = np.array([10.0 + n, 5.0]), np.array([40.0 - n, 5.0])
             uv[k4], uv[k5] = (a, b) if n % 2 == 0 else (b, a)  # the network's order flips every frame
-            out.append((uv, np.ones(len(DETECTED_IDS)), np.zeros(im.shape[:2], np.uint8)))
+            out.append((uv, np.ones(len(DETECTED_IDS)), np.zeros(im.shape[:2], np.uint8), None))
         return out
 
     monkeypatch.setattr(det, "predict", fake_predict)
@@ -76,9 +77,9 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
     bias[3], bias[7] = 2.0, -6.0  # tip channels: PSM1 p = 0.88, PSM3 p = 0.0025
     main = constant_model(bias)
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)  # = the refiner's frame size
-    (uv0, conf0, _), = Detector(main).predict([img])
+    (uv0, conf0, _, _), = Detector(main).predict([img])
     with_ref = ModelFile(main.model, main.config, refiner=PeakRefiner([(20, 9), (5, 27)]).eval())
-    (uv, conf, _), = Detector(with_ref, mirror_tips=False).predict([img])
+    (uv, conf, _, _), = Detector(with_ref, mirror_tips=False).predict([img])
     k = [DETECTED_IDS.index(i) for i in (4, 5, 11, 12)]
     A = window_affine(uv0[k[:2]].mean(0), 1.0, 0.0, TINY_REFINER.crop_size)  # zoom 2 x 64 px input = 128 px
     np.testing.assert_allclose(uv[k[:2]], apply_affine(invert_affine(A), np.array([[20.0, 9.0], [5.0, 27.0]])),
@@ -97,7 +98,7 @@ def test_the_tip_refiner_gets_the_confident_jaw_pivots(monkeypatch):
 
     def record(net, image, tips, input_size, **kw):
         seen.update(kw)
-        return tips, kw["confidence"]
+        return tips, kw["confidence"], TipPeaks.empty(len(tips))
 
     monkeypatch.setattr(detect_module, "refine_frame_tips", record)
     bias = [0.0] * 8
@@ -105,7 +106,7 @@ def test_the_tip_refiner_gets_the_confident_jaw_pivots(monkeypatch):
     bias[2], bias[6] = 2.0, -6.0  # PSM1's pivot confident, PSM3's not
     main = constant_model(bias)
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
-    (uv0, conf0, _), = Detector(main).predict([img])
+    (uv0, conf0, _, _), = Detector(main).predict([img])
     assert conf0[DETECTED_IDS.index(3)] >= PIVOT_MIN_CONFIDENCE > conf0[DETECTED_IDS.index(10)]
     Detector(ModelFile(main.model, main.config, refiner=PeakRefiner([(20, 9)]).eval())).predict([img])
     np.testing.assert_array_equal(seen["pivots"][0], uv0[DETECTED_IDS.index(3)])

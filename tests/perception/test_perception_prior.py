@@ -19,19 +19,24 @@ from surgcalib.data.calibration_file import Calibration
 from surgcalib.errors import ConfigError
 from surgcalib.perception import detect as detect_module
 from surgcalib.perception.detect import Detector, detect_recording
+from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import TIP_SLOTS
 from surgcalib.perception.model import ModelFile
 from surgcalib.perception.prior import (
     ALIGN_MIN_FRAMES,
     PLACED_PROBABILITY,
+    PRIOR_MAX_CANDIDATES,
     PRIOR_MIN_PROBABILITY,
     PriorConfig,
+    TipPeaks,
     align_prior,
+    apply_prior,
     choose_tips,
     kinematic_tips,
+    peak_candidates,
     prior_agrees,
 )
-from surgcalib.perception.refine import apply_affine, invert_affine, refine_tips, window_affine
+from surgcalib.perception.refine import apply_affine, invert_affine, refine_frame_tips, refine_tips, window_affine
 from surgcalib.perception.tipnet import TipRefinerConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))
@@ -89,10 +94,29 @@ def test_choose_tips_is_the_best_pair_of_peaks(seed):
     peaks = torch.nn.functional.max_pool2d(torch.from_numpy(prob)[None, None], 3, 1, 1)[0, 0].numpy() == prob
     prior = rng.uniform(0, 24, (2, 2))
     cfg = PriorConfig(sigma=4.0, sigma_rel=2.0, place=bool(seed % 2))
-    uv, p = choose_tips(prob, peaks, off, prior, cfg)
+    uv, p = choose_tips(peak_candidates(prob, peaks, off), prior, cfg)
     euv, ep = _brute_force(prob, off, prior, cfg)
     np.testing.assert_allclose(uv, euv, atol=1e-12)
     np.testing.assert_allclose(p, ep, atol=1e-12)
+
+
+def _choose(prob, peaks, off, prior, cfg):
+    return choose_tips(peak_candidates(prob, peaks, off), prior, cfg)
+
+
+def test_peak_candidates_are_the_strongest_peaks_with_their_offsets_then_nan():
+    prob = np.zeros((16, 16))
+    prob[3, 4], prob[10, 12], prob[8, 2], prob[1, 1] = 0.5, 0.9, PRIOR_MIN_PROBABILITY, PRIOR_MIN_PROBABILITY / 2
+    off = np.zeros((2, 16, 16))
+    off[:, 10, 12] = 0.25, -0.5
+    got = peak_candidates(prob, prob > 0, off)
+    assert got.shape == (PRIOR_MAX_CANDIDATES, 3)
+    np.testing.assert_allclose(got[:3], [[12.25, 9.5, 0.9], [4, 3, 0.5], [2, 8, PRIOR_MIN_PROBABILITY]])
+    assert np.isnan(got[3:]).all()
+    many = np.linspace(0.1, 0.9, 64).reshape(8, 8)
+    got = peak_candidates(many, np.ones((8, 8), bool), np.zeros((2, 8, 8)))
+    np.testing.assert_allclose(got[:, 2], many.ravel()[::-1][:PRIOR_MAX_CANDIDATES])
+    assert choose_tips(np.full((PRIOR_MAX_CANDIDATES, 3), np.nan), np.zeros((2, 2)), PriorConfig()) is None
 
 
 def test_choose_tips_takes_a_weak_peak_at_a_predicted_tip_one_peak_for_closed_jaws_or_places_a_tip():
@@ -100,25 +124,25 @@ def test_choose_tips_takes_a_weak_peak_at_a_predicted_tip_one_peak_for_closed_ja
     prob[10, 8], prob[10, 24] = 0.9, 0.08  # strong peak (8, 10), weak (24, 10)
     peaks, off = prob > 0, np.zeros((2, 32, 32))
     cfg = PriorConfig(sigma=4.0, sigma_rel=2.0)
-    uv, p = choose_tips(prob, peaks, off, np.array([[9.0, 11.0], [25.0, 11.0]]), cfg)  # both 1.4 px off
+    uv, p = _choose(prob, peaks, off, np.array([[9.0, 11.0], [25.0, 11.0]]), cfg)  # both 1.4 px off
     np.testing.assert_allclose(uv, [[8, 10], [24, 10]])
     np.testing.assert_allclose(p, [0.9, 0.9])  # the weak peak is just where the strong one and the vector say
-    uv, p = choose_tips(prob, peaks, off, np.array([[9.0, 11.0], [26.0, 11.0]]), cfg)  # the vector 1 px off
+    uv, p = _choose(prob, peaks, off, np.array([[9.0, 11.0], [26.0, 11.0]]), cfg)  # the vector 1 px off
     np.testing.assert_allclose(uv, [[8, 10], [24, 10]])
     np.testing.assert_allclose(p, [0.9, 0.9 * np.exp(-1 / 8)])
-    uv, _ = choose_tips(prob, peaks, off, np.array([[25.0, 11.0], [9.0, 11.0]]), cfg)  # the prior's order
+    uv, _ = _choose(prob, peaks, off, np.array([[25.0, 11.0], [9.0, 11.0]]), cfg)  # the prior's order
     np.testing.assert_allclose(uv, [[24, 10], [8, 10]])
-    uv, _ = choose_tips(prob, peaks, off, np.array([[9.0, 10.0], [10.0, 10.0]]), cfg)  # closed jaws
+    uv, _ = _choose(prob, peaks, off, np.array([[9.0, 10.0], [10.0, 10.0]]), cfg)  # closed jaws
     np.testing.assert_allclose(uv, [[8, 10], [8, 10]])
     # the second jaw has no peak: its tip is placed at the first plus the predicted tip-to-tip vector,
     # with the first one's confidence; without placing, the nearest peak is taken
     prior = np.array([[10.0, 12.0], [10.0, 24.0]])  # both predicted tips 2 px off, as one
-    uv, p = choose_tips(prob, peaks, off, prior, cfg)
+    uv, p = _choose(prob, peaks, off, prior, cfg)
     np.testing.assert_allclose(uv, [[8, 10], [8, 22]])
     np.testing.assert_allclose(p, [0.9, 0.9])
-    uv, _ = choose_tips(prob, peaks, off, prior, dataclasses.replace(cfg, place=False))
+    uv, _ = _choose(prob, peaks, off, prior, dataclasses.replace(cfg, place=False))
     np.testing.assert_allclose(uv, [[8, 10], [8, 10]])
-    assert choose_tips(prob * 0.01, peaks, off, np.zeros((2, 2)), cfg) is None  # nothing above the minimum
+    assert _choose(prob * 0.01, peaks, off, np.zeros((2, 2)), cfg) is None  # nothing above the minimum
 
 
 def test_prior_config_checks_and_scales_its_sigmas_and_gate():
@@ -136,76 +160,77 @@ def test_prior_agrees_where_one_own_tip_is_near_a_predicted_one():
     assert not prior_agrees(np.array([[16.0, 10.0], [24.0, 10.0]]), prior, cfg)  # 6 px from both
 
 
-def test_refine_tips_with_a_prior_picks_the_peak_at_the_predicted_tip():
-    """One strong and one weak refiner peak (below second_peak): alone both tips are the strong one;
-    with a prior at the weak one, it is the second tip; an arm whose prior is NaN is decoded as before."""
+def test_the_refiner_keeps_its_peaks_and_a_prior_chooses_among_them():
+    """One strong and one weak refiner peak (below second_peak): alone both tips are the strong one, and
+    both peaks are kept (frame px); with a prior at the weak one, it is the second tip; an arm whose
+    prior is NaN, or whose own tips are far from it (the gate), keeps the refiner's tips."""
     img = np.zeros((70, 90, 3), np.uint8)
     masks = np.zeros((2, 35, 45))
     main = np.array([[[30.0, 20.0], [46.0, 20.0]], [[30.0, 20.0], [46.0, 20.0]]])
     A = window_affine(main[0].mean(0), 1.0, 0.0, 32)
     back = lambda q: apply_affine(invert_affine(A), np.array(q, float))  # noqa: E731
     net = PeakRefiner([(8, 16), (22, 18)], SMALL, logits=(3.0, -2.0))
-    uv, _ = refine_tips(net, img, main, 1.0, masks)
+    uv, conf, seen = refine_tips(net, img, main, 1.0, masks)
     np.testing.assert_allclose(uv, [[back((8, 16))] * 2] * 2, atol=1e-6)
-    prior = np.stack([back([[21.0, 17.0], [9.0, 15.0]]), np.full((2, 2), np.nan)])
-    uv, conf = refine_tips(net, img, main, 1.0, masks, prior=prior, prior_config=PriorConfig(3.0, 3.0, place=False))
-    np.testing.assert_allclose(uv[0], back([(22, 18), (8, 16)]), atol=1e-6)
     weak, strong = torch.sigmoid(torch.tensor([-2.0, 3.0])).numpy()
-    np.testing.assert_allclose(conf[0], [max(weak, strong * np.exp(-4 / 18)), strong], atol=1e-6)  # vector 2 px off
-    np.testing.assert_allclose(uv[1], [back((8, 16))] * 2, atol=1e-6)
+    np.testing.assert_allclose(seen.own, uv)
+    for a in range(2):
+        np.testing.assert_allclose(seen.candidates[a, :2], [[*back((8, 16)), strong], [*back((22, 18)), weak]], atol=1e-6)
+        assert np.isnan(seen.candidates[a, 2:]).all()
+    prior = np.stack([back([[21.0, 17.0], [9.0, 15.0]]), np.full((2, 2), np.nan)])
+    peaks = TipPeaks(seen.own[None], seen.candidates[None])
+    got, got_conf, used = apply_prior(uv[None], conf[None], peaks, prior[None], PriorConfig(3.0, 3.0, place=False))
+    np.testing.assert_allclose(got[0, 0], back([(22, 18), (8, 16)]), atol=1e-6)
+    np.testing.assert_allclose(got_conf[0, 0], [max(weak, strong * np.exp(-4 / 18)), strong], atol=1e-6)  # vector 2 px off
+    np.testing.assert_array_equal(got[0, 1], uv[1])
+    np.testing.assert_array_equal(used, [[True, False]])
     far = prior + np.array([[[40.0, 0.0]], [[0.0, 0.0]]])  # the refiner's tips are 28+ px from both
-    uv, _ = refine_tips(net, img, main, 1.0, masks, prior=far, prior_config=PriorConfig(3.0, 3.0, False, gate=20.0))
-    np.testing.assert_allclose(uv, [[back((8, 16))] * 2] * 2, atol=1e-6)
+    got, _, used = apply_prior(uv[None], conf[None], peaks, far[None], PriorConfig(3.0, 3.0, False, gate=20.0))
+    np.testing.assert_array_equal(got[0], uv)
+    assert not used.any()
+    # on a frame twice the refiner's frame size, the peaks come back in that frame's pixels
+    _, _, big = refine_frame_tips(net, np.zeros((140, 180, 3), np.uint8), 2 * main + 0.5, (45, 35), masks)
+    np.testing.assert_allclose(big.candidates[..., :2], 2 * seen.candidates[..., :2] + 0.5, atol=1e-6)
+    np.testing.assert_allclose(big.own, 2 * seen.own + 0.5, atol=1e-6)
 
 
 def _tips_model() -> ModelFile:
     bias = [0.0] * 8
     bias[3], bias[7] = 2.0, 2.0  # both arms in view
     main = constant_model(bias)
-    return ModelFile(main.model, main.config, refiner=PeakRefiner([(5, 5)], TINY_REFINER).eval())
+    return ModelFile(main.model, main.config,
+                     refiner=PeakRefiner([(5, 5), (20, 9)], TINY_REFINER, logits=(3.0, -2.0)).eval())
 
 
-def test_detect_with_a_calibration_hands_each_frame_its_predicted_tips_and_keeps_their_order(tmp_path, monkeypatch):
+def test_detect_with_a_calibration_chooses_the_tips_from_the_kept_peaks_in_one_run(tmp_path, monkeypatch):
+    """The refiner runs once per frame; PSM1's tips (calibrated) become the weak and the strong peak in
+    the prior's order, PSM3's (not calibrated) stay as without the calibration."""
     rec = DrawnRecording(n_frames=3, size=(96, 80))
     rec.cp = {"PSM1": None, "PSM3": None}
+    det = Detector(_tips_model(), mirror_tips=False)
+    plain = list(det.run(rec.iter_frames(), batch_size=2))
+    (strong, weak), p = plain[0].peaks.candidates[0, :2, :2], plain[0].peaks.candidates[0, :2, 2]
+    np.testing.assert_allclose(p, torch.sigmoid(torch.tensor([3.0, -2.0])).numpy(), rtol=1e-6)
     prior = np.full((3, 2, 2, 2), np.nan)  # PSM3 not calibrated
-    prior[:, 0] = [[[10.0, 10.0], [50.0, 50.0]], [[11.0, 11.0], [51.0, 51.0]], [[12.0, 12.0], [52.0, 52.0]]]
-    asked = []
+    prior[:, 0] = [weak + 1.0, strong + 1.0]  # the midpoint 1.4 px off, the vector exact
+    asked, calls = [], []
     monkeypatch.setattr(detect_module, "kinematic_tips", lambda r, T: asked.append(sorted(T)) or prior)
-    seen = []
-
-    def record(net, image, tips, input_size, **kw):
-        seen.append((None if kw["prior"] is None else kw["prior"].copy(), kw["prior_config"]))
-        out = tips.copy()
-        if kw["prior"] is None:
-            return out, kw["confidence"]
-        out[0] = kw["prior"][0][::-1] if len(seen) == 1 else kw["prior"][0]  # frame 0 reversed
-        return out, kw["confidence"]
-
-    monkeypatch.setattr(detect_module, "refine_frame_tips", record)
+    real = detect_module.refine_frame_tips
+    monkeypatch.setattr(detect_module, "refine_frame_tips", lambda *a, **k: calls.append(1) or real(*a, **k))
     cal = Calibration.from_transforms({"PSM1": np.eye(4)})
     trust = PriorConfig(sigma=7.0, sigma_rel=2.0)
-    det = Detector(_tips_model(), prior=trust)
-    dets = list(det.run(rec.iter_frames(), batch_size=2, priors=prior))
-    assert len(seen) == 3
-    for n, (p, s) in enumerate(seen):
-        np.testing.assert_array_equal(p, prior[n])
-        assert s == trust
-    k = TIP_SLOTS[0]
-    np.testing.assert_allclose(dets[1].uv[k], prior[1, 0])  # in the prior's order, not following frame 0's
-    # detect_recording: a first run without the prior (its shift: none from 3 frames), then one with it
-    res = detect_recording(det, rec, tmp_path / "d", calibration=cal, progress=False)
-    assert asked == [["PSM1"]]
-    assert len(seen) == 9 and all(p is None for p, _ in seen[3:6])
-    for n, (p, _) in enumerate(seen[6:]):
-        np.testing.assert_array_equal(p, prior[n])
+    res = detect_recording(det, rec, tmp_path / "d", calibration=cal, prior=trust, progress=False, threshold=0.01)
+    assert asked == [["PSM1"]] and len(calls) == 3
+    kp = read_keypoints_yaml(res.keypoints_path, 3)
+    for n in range(3):
+        np.testing.assert_allclose(kp[n, [3, 4]], [weak, strong], atol=0.01)  # ids 4, 5
+        np.testing.assert_allclose(kp[n, [10, 11]], plain[n].uv[TIP_SLOTS[1]], atol=0.01)  # ids 11, 12
     info = json.loads((res.out_dir / "detect.json").read_text())["tip_prior"]
-    assert info.pop("shift_s") >= 0
+    assert info.pop("prior_s") >= 0
     assert info == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True,
-                    "gate": PriorConfig.gate, "shift_px": {"PSM1": [0.0, 0.0]}}
+                    "gate": PriorConfig.gate, "shift_px": {"PSM1": [0.0, 0.0]}, "chosen": {"PSM1": 1.0}}
     assert json.loads((detect_recording(det, rec, tmp_path / "e", progress=False).out_dir
                        / "detect.json").read_text())["tip_prior"] is None
-    assert seen[-1][0] is None
 
 
 def test_align_prior_is_the_median_shift_of_the_nearest_tips():

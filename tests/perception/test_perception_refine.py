@@ -119,7 +119,7 @@ def test_refine_tips_maps_window_peaks_back_to_the_frame():
     img = np.zeros((70, 90, 3), np.uint8)
     tips = np.array([[[30.0, 20.0], [40.0, 24.0]], [[60.0, 50.0], [60.0, 50.0]]])  # two arms
     base = 1.5
-    uv, conf = refine_tips(net, img, tips, base, arm_masks=np.zeros((2, 35, 45)))
+    uv, conf, _ = refine_tips(net, img, tips, base, arm_masks=np.zeros((2, 35, 45)))
     for a in range(2):
         A = window_affine(tips[a].mean(0), base, 0.0, 32)
         expect = apply_affine(invert_affine(A), np.array([[20.0, 9.0], [5.0, 27.0]]))
@@ -140,13 +140,13 @@ def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
     weak = (22, 18)  # 2.5 px from the far main tip (window (23.5, 15.5)); p = sigmoid(-2) = 0.12
     back = lambda q: apply_affine(invert_affine(A), np.array([q], float))[0]  # noqa: E731
     conf = np.array([[0.8, 0.6]])
-    uv, c = refine_tips(PeakRefiner([strong, weak], SMALL, logits=(3.0, -2.0)), img, main, base, masks, conf)
+    uv, c, _ = refine_tips(PeakRefiner([strong, weak], SMALL, logits=(3.0, -2.0)), img, main, base, masks, conf)
     np.testing.assert_allclose(uv[0], [back(strong), back(weak)], atol=1e-6)
     np.testing.assert_allclose(c[0], [torch.sigmoid(torch.tensor(3.0)), 0.6], atol=1e-6)
-    uv, c = refine_tips(PeakRefiner([strong], SMALL, logits=(3.0,)), img, main, base, masks, conf)
+    uv, c, _ = refine_tips(PeakRefiner([strong], SMALL, logits=(3.0,)), img, main, base, masks, conf)
     np.testing.assert_allclose(uv[0], [back(strong), main[0, 1]], atol=1e-6)
     for m, cf in ((np.array([[[36.0, 20.0], [40.0, 20.0]]]), conf), (main, np.array([[0.8, 0.2]])), (main, None)):
-        uv, c = refine_tips(PeakRefiner([strong, weak], SMALL, logits=(3.0, -2.0)), img, m, base, masks, cf)
+        uv, c, _ = refine_tips(PeakRefiner([strong, weak], SMALL, logits=(3.0, -2.0)), img, m, base, masks, cf)
         A2 = window_affine(m[0].mean(0), base, 0.0, 32)
         np.testing.assert_allclose(uv[0], [apply_affine(invert_affine(A2), np.array(strong, float))] * 2, atol=1e-6)
     with pytest.raises(ConfigError, match="arm_masks"):
@@ -173,12 +173,12 @@ def test_refine_tips_turns_an_oriented_refiners_windows_along_the_jaw_axis():
     pivots = np.array([[20.0, 40.0], [np.nan, np.nan]])
     peaks, base = [(20, 9), (5, 27)], 1.5
     oriented = dataclasses.replace(SMALL, orient=True)
-    uv, _ = refine_tips(PeakRefiner(peaks, oriented), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
+    uv, _, _ = refine_tips(PeakRefiner(peaks, oriented), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
     angles = [jaw_angle(pivots[0], tips[0].mean(0)), 0.0]
     for a in range(2):
         A = window_affine(tips[a].mean(0), base, angles[a], 32)
         np.testing.assert_allclose(uv[a], apply_affine(invert_affine(A), np.array(peaks, float)), atol=1e-5)
-    upright, _ = refine_tips(PeakRefiner(peaks, SMALL), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
+    upright, _, _ = refine_tips(PeakRefiner(peaks, SMALL), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
     np.testing.assert_allclose(upright, refine_tips(PeakRefiner(peaks, SMALL), img, tips, base,
                                                     np.zeros((2, 35, 45)))[0])
     assert not np.allclose(upright[0], uv[0]) and np.allclose(upright[1], uv[1])
@@ -192,12 +192,12 @@ def test_refine_frame_tips_maps_tips_and_pivots_to_the_refiners_frame_and_back()
     big = np.zeros((140, 180, 3), np.uint8)
     tips = np.array([[[60.0, 40.0], [80.0, 48.0]]])
     pivot = np.array([[40.0, 80.0]])
-    uv, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)), pivots=pivot)
+    uv, _, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)), pivots=pivot)
     small = (tips + 0.5) / 2 - 0.5
-    want, _ = refine_tips(PeakRefiner(peaks, oriented), np.zeros((70, 90, 3), np.uint8), small, 1.0,
+    want, _, _ = refine_tips(PeakRefiner(peaks, oriented), np.zeros((70, 90, 3), np.uint8), small, 1.0,
                           np.zeros((1, 35, 45)), pivots=(pivot + 0.5) / 2 - 0.5)
     np.testing.assert_allclose(uv, (want + 0.5) * 2 - 0.5, atol=1e-5)
-    upright, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)))
+    upright, _, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)))
     assert not np.allclose(upright, uv)
 
 
@@ -209,8 +209,8 @@ def test_refine_frame_tips_at_a_zoom_below_two():
     peaks = [(20, 9), (5, 27)]
     tips = np.array([[[50.0, 40.0], [70.0, 48.0]]])
     masks = np.zeros((1, 32, 40))
-    uv, _ = refine_frame_tips(PeakRefiner(peaks, cfg), np.zeros((96, 120, 3), np.uint8), tips, (40, 32), masks)
-    want, _ = refine_tips(PeakRefiner(peaks, cfg), np.zeros((48, 60, 3), np.uint8), (tips + 0.5) / 2 - 0.5, 1.0, masks)
+    uv, _, _ = refine_frame_tips(PeakRefiner(peaks, cfg), np.zeros((96, 120, 3), np.uint8), tips, (40, 32), masks)
+    want, _, _ = refine_tips(PeakRefiner(peaks, cfg), np.zeros((48, 60, 3), np.uint8), (tips + 0.5) / 2 - 0.5, 1.0, masks)
     np.testing.assert_allclose(uv, (want + 0.5) * 2 - 0.5, atol=1e-5)
 
 

@@ -176,7 +176,7 @@ def test_a_refiner_along_the_jaw_axis_trains_saves_and_detects(tmp_path):
     train_perception(fs, cfg, tmp_path / "o.pt", progress=False)
     mf = load_model(tmp_path / "o.pt")
     assert mf.refiner.config.orient
-    (uv, conf, _), = Detector(mf).predict([rec.images[0]])
+    (uv, conf, _, _), = Detector(mf).predict([rec.images[0]])
     assert np.isfinite(uv).all() and np.isfinite(conf).all()
 
 

@@ -114,12 +114,11 @@ def detect_cmd(
         prior = PriorConfig(**trust)
         rec = load_recording(data, video, size=None)
         cal = None if calibration is None else read_calibration(calibration)
-        det = Detector(load_model(model, map_location=device), threads=threads, device=device, mirror_tips=mirror_tips,
-                       prior=prior)
+        det = Detector(load_model(model, map_location=device), threads=threads, device=device, mirror_tips=mirror_tips)
         out_dir = out or Path("detections") / f"{video:06d}"
         res = detect_recording(det, rec, out_dir, parse_frames(frames, rec.n_frames), threshold, write_masks,
                                batch, model_path=str(model), progress=progress, ids=parse_keypoint_ids(ids),
-                               calibration=cal)
+                               calibration=cal, prior=prior)
     except SurgcalibError as exc:
         _fail(exc)
     worst = max(((i, res.null_fraction[i]) for i in res.ids), key=lambda kv: kv[1])

@@ -17,11 +17,12 @@ The two tips of an arm come from one two-peak heatmap, so which is "left" (id 4/
 (5/12) is not known from one frame; the detector keeps the order that moves the tips least from the
 previous frame, so the ids follow each jaw through a video (consumers match tips order-free anyway).
 
-Given a calibration of the recording (``calibration``, e.g. from a first pass of these detections), the
-refiner chooses each arm's tips with the tips that calibration and the kinematics predict
-(:mod:`~surgcalib.perception.prior`), and they keep the prior's order (id 4/11 the left jaw's). A first
-run without them measures how far each arm's predictions sit from its detected tips in the median
-(:func:`~surgcalib.perception.prior.align_prior`), and they are shifted by that before they are used.
+Given a calibration of the recording (``calibration``, e.g. from a first pass of these detections), each
+arm's tips are chosen again from the refiner's peaks with the tips that calibration and the kinematics
+predict (:mod:`~surgcalib.perception.prior`), and they take the prior's order (id 4/11 the left jaw's).
+The predictions are first shifted by how far they sit from the detected tips in the median
+(:func:`~surgcalib.perception.prior.align_prior`). The detector runs once either way: the choice is made
+afterwards, from the peaks it kept.
 """
 
 from __future__ import annotations
@@ -59,7 +60,13 @@ from surgcalib.perception.layout import (
     rescale_points,
 )
 from surgcalib.perception.model import ModelFile
-from surgcalib.perception.prior import PriorConfig, align_prior, kinematic_tips
+from surgcalib.perception.prior import (
+    PriorConfig,
+    TipPeaks,
+    align_prior,
+    apply_prior,
+    kinematic_tips,
+)
 from surgcalib.perception.refine import other_instruments, refine_frame_tips
 
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
@@ -82,6 +89,7 @@ class FrameDetection:
     uv: np.ndarray  # [K, 2] pixels, K = len(DETECTED_IDS) (never NaN: see confidence)
     confidence: np.ndarray  # [K]
     mask: np.ndarray  # uint8 [H, W] values 0/1/3
+    peaks: TipPeaks | None = None  # the tip refiner's peaks per arm (frame px), None without a refiner
 
 
 class Detector:
@@ -94,33 +102,28 @@ class Detector:
         refine: use the model file's tip refiner, where it has one.
         mirror_tips: the refiner also looks at each window mirrored left-right and averages the two
             (:func:`~surgcalib.perception.refine.refiner_outputs`; twice its cost).
-        prior: how far the tips a calibration predicts are trusted (px of the frames), where :meth:`run`
-            is given them (:mod:`~surgcalib.perception.prior`).
     """
 
     def __init__(self, model_file: ModelFile, threads: int | None = None, device: str | torch.device = "cpu",
-                 refine: bool = True, mirror_tips: bool = True, prior: PriorConfig = PriorConfig()):
+                 refine: bool = True, mirror_tips: bool = True):
         self.model = model_file.model.to(device).eval()
         self.config = model_file.config
         self.device = torch.device(device)
         self.refiner = model_file.refiner.to(device).eval() if (refine and model_file.refiner is not None) else None
         self.mirror_tips = bool(mirror_tips)
-        self.prior = prior
         if threads:
             torch.set_num_threads(int(threads))
 
     @torch.no_grad()
-    def predict(self, images: list[np.ndarray], priors: list[np.ndarray | None] | None = None
-                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def predict(self, images: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, TipPeaks | None]]:
         """Run on a batch of frames.
 
         Args:
             images: ``uint8 [H, W, 3]`` RGB frames (all of one size).
-            priors: per frame ``[A, 2, 2]`` the arms' tips a calibration predicts (frame px, NaN = none;
-                :func:`~surgcalib.perception.prior.kinematic_tips`) or None; used by the refiner.
 
         Returns:
-            Per frame ``(uv [K, 2], confidence [K], mask values uint8 [H, W])`` at the frames' size.
+            Per frame ``(uv [K, 2], confidence [K], mask values uint8 [H, W], the tip refiner's peaks per arm
+            or None without a refiner)`` at the frames' size.
         """
         w_in, h_in = self.config.input_size
         h, w = images[0].shape[:2]
@@ -131,58 +134,48 @@ class Detector:
         kp = decode_keypoints(out.heatmap, out.offset, self.config.head_stride)
         uv = rescale_points(kp.uv.cpu().numpy().astype(np.float64), (w_in, h_in), (w, h))
         conf = kp.confidence.cpu().numpy()
+        peaks: list[TipPeaks | None] = [None] * len(images)
         if self.refiner is not None:
             arm_prob = arm_probabilities(out.mask).cpu().numpy() if self.refiner.config.arm_mask else None
             for i, im in enumerate(images):
-                self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i],
-                             None if priors is None else priors[i])
+                peaks[i] = self._refine(im, uv[i], conf[i], None if arm_prob is None else arm_prob[i])
         classes = decode_masks(out.mask, (w, h)).cpu().numpy()
-        return [(uv[i], conf[i], classes_to_mask_values(classes[i])) for i in range(len(images))]
+        return [(uv[i], conf[i], classes_to_mask_values(classes[i]), peaks[i]) for i in range(len(images))]
 
-    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None,
-                prior: np.ndarray | None = None) -> None:
+    def _refine(self, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, arm_prob: np.ndarray | None) -> TipPeaks:
         """Replace, in place, the tips ``uv [K, 2]`` / ``conf [K]`` of one frame by the refiner's
-        (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it;
-        ``prior [A, 2, 2]``: the tips a calibration predicts, or None)."""
+        (``arm_prob [A, h, w]``: per arm its mask probability at the input size, for a refiner that takes it)
+        and return its peaks (NaN for the arms out of view)."""
+        seen = TipPeaks.empty(len(TIP_SLOTS))
         arms = np.flatnonzero(conf[TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
         if len(arms):
             slots, pivots = TIP_SLOTS[arms], PIVOT_SLOTS[arms]
             other = other_instruments(arm_prob)[arms] if self.refiner.config.other_mask else None
-            uv[slots], conf[slots] = refine_frame_tips(
+            uv[slots], conf[slots], got = refine_frame_tips(
                 self.refiner, image, uv[slots], self.config.input_size,
                 arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
                 mirror=self.mirror_tips, pivots=seen_pivots(uv[pivots], conf[pivots]), other_masks=other,
-                prior=None if prior is None else np.asarray(prior)[arms], prior_config=self.prior,
                 device=self.device)
+            seen.own[arms], seen.candidates[arms] = got.own, got.candidates
+        return seen
 
-    def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4,
-            priors: np.ndarray | None = None) -> Iterator[FrameDetection]:
+    def run(self, frames: Iterable[tuple[int, np.ndarray]], batch_size: int = 4) -> Iterator[FrameDetection]:
         """Detect on ``(n, frame)`` pairs (e.g. ``Recording.iter_frames``), in order, with tip ids kept
-        consistent from frame to frame.
-
-        Args:
-            priors: ``[N, A, 2, 2]`` indexed by frame ``n``, the tips a calibration predicts
-                (:func:`~surgcalib.perception.prior.kinematic_tips`), or None. An arm with a prior in a
-                frame keeps the refiner's order there (the prior's, left jaw first, where it chose the
-                tips with it) instead of following the previous frame.
-        """
+        consistent from frame to frame."""
         prev: np.ndarray | None = None
         buf: list[tuple[int, np.ndarray]] = []
 
         def flush() -> Iterator[FrameDetection]:
             nonlocal prev
-            pri = None if priors is None else [priors[n] for n, _ in buf]
-            for k, ((n, _), (uv, conf, mask)) in enumerate(zip(buf, self.predict([f for _, f in buf], pri))):
+            for (n, _), (uv, conf, mask, peaks) in zip(buf, self.predict([f for _, f in buf])):
                 if prev is not None:
-                    for a, (i, j) in enumerate(TIP_SLOTS):
-                        if pri is not None and np.isfinite(pri[k][a]).all():
-                            continue
+                    for i, j in TIP_SLOTS:
                         keep = np.linalg.norm(uv[i] - prev[i]) + np.linalg.norm(uv[j] - prev[j])
                         swap = np.linalg.norm(uv[j] - prev[i]) + np.linalg.norm(uv[i] - prev[j])
                         if swap < keep:
                             uv[[i, j]], conf[[i, j]] = uv[[j, i]], conf[[j, i]]
                 prev = uv.copy()
-                yield FrameDetection(n, uv, conf, mask)
+                yield FrameDetection(n, uv, conf, mask, peaks)
             buf.clear()
 
         for item in frames:
@@ -193,16 +186,46 @@ class Detector:
             yield from flush()
 
 
-def _prior_shift(detector: Detector, recording, idx: list[int], priors: np.ndarray, threshold: float,
-                 batch_size: int, progress: bool) -> np.ndarray:
-    """``[A, 2]`` the shift of each arm's predicted tips onto the detector's own (a first pass over
-    ``idx`` without them; :func:`~surgcalib.perception.prior.align_prior`)."""
-    tips = np.full(priors.shape, np.nan)
-    conf = np.zeros(priors.shape[:3])
-    it = detector.run(recording.iter_frames(idx), batch_size=batch_size)
-    for det in tqdm(it, total=len(idx), desc=f"align video {recording.video}", disable=not progress):
-        tips[det.frame], conf[det.frame] = det.uv[TIP_SLOTS], det.confidence[TIP_SLOTS]
-    return align_prior(priors, tips, conf, threshold)
+def calibrated_arms(recording, calibration: Calibration) -> list[str]:
+    """The arms of ``recording`` that ``calibration`` calibrates (in the detector's order), or a
+    :class:`~surgcalib.errors.ConfigError` that names both where there is none."""
+    arms = [a for a in ARMS if a in calibration.arms and a in recording.cp]
+    if not arms:
+        raise ConfigError(f"{calibration.path or 'the calibration'} calibrates none of this recording's arms "
+                          f"({sorted(recording.cp)}; it has {sorted(calibration.arms)})")
+    return arms
+
+
+def choose_with_calibration(recording, calibration: Calibration, idx: list[int], uv: np.ndarray, conf: np.ndarray,
+                            peaks: TipPeaks, config: PriorConfig, threshold: float
+                            ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The tips of frames ``idx`` chosen again from the refiner's peaks with those a calibration predicts.
+
+    Args:
+        recording: the recording the detections are of (its kinematics and camera).
+        calibration: a calibration of its camera; its arms that the recording has are used.
+        idx: the frames detected.
+        uv, conf: ``[n, K, 2]``, ``[n, K]`` per frame of ``idx`` the detected points (frame px).
+        peaks: per frame of ``idx`` the refiner's peaks (``own [n, A, 2, 2]``, ``candidates [n, A, C, 3]``).
+        config: how far the predicted tips are trusted (px of the frames).
+        threshold: the detection threshold (tips below it do not count for the shift).
+
+    Returns:
+        (uv, conf with the tips chosen again, the ``tip_prior`` entry of ``detect.json``).
+    """
+    arms = calibrated_arms(recording, calibration)
+    t0 = time.perf_counter()
+    prior = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})[idx]
+    shift = align_prior(prior, uv[:, TIP_SLOTS], conf[:, TIP_SLOTS], threshold)
+    prior = prior + shift[None, :, None, :]
+    tips, tip_conf, used = apply_prior(uv[:, TIP_SLOTS], conf[:, TIP_SLOTS], peaks, prior, config)
+    uv, conf = uv.copy(), conf.copy()
+    uv[:, TIP_SLOTS], conf[:, TIP_SLOTS] = tips, tip_conf
+    report = ({"calibration": str(calibration.path or ""), "arms": arms} | dataclasses.asdict(config)
+              | {"shift_px": {a: shift[k].round(2).tolist() for k, a in enumerate(ARMS) if a in arms},
+                 "chosen": {a: float(used[:, k].mean()) for k, a in enumerate(ARMS) if a in arms},
+                 "prior_s": time.perf_counter() - t0})
+    return uv, conf, report
 
 
 @dataclass
@@ -224,7 +247,7 @@ class DetectResult:
 def detect_recording(detector: Detector, recording, out_dir: str | Path, frames: Iterable[int] | None = None,
                      threshold: float = 0.3, write_masks: bool = True, batch_size: int = 4,
                      model_path: str = "", progress: bool = True, ids: Iterable[int] | None = None,
-                     calibration: Calibration | None = None) -> DetectResult:
+                     calibration: Calibration | None = None, prior: PriorConfig = PriorConfig()) -> DetectResult:
     """Detect keypoints and masks on every (or the given) frame of a recording and write them.
 
     Args:
@@ -241,9 +264,9 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
             shaft, wrist and pivot points are, they are found far less well than the tips, and a
             calibration from the tips alone did better (``docs/perception.md``).
         calibration: a calibration of this recording's camera (e.g. from a first pass of detections):
-            the refiner then chooses each calibrated arm's tips with the tips it and the kinematics
-            predict (:mod:`~surgcalib.perception.prior`, ``detector.prior``). Needs a model with a
-            tip refiner.
+            each calibrated arm's tips are then chosen from the refiner's peaks with the tips it and the
+            kinematics predict (:func:`choose_with_calibration`). Needs a model with a tip refiner.
+        prior: how far those predicted tips are trusted (px of the raw images).
 
     Returns:
         :class:`DetectResult`.
@@ -252,43 +275,41 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     written = set(DETECTED_IDS if ids is None else (int(i) for i in ids))
     if not written or not written <= set(DETECTED_IDS):
         raise ConfigError(f"ids to write must be a non-empty subset of {list(DETECTED_IDS)}, got {sorted(written)}")
-    idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
-    priors, prior_report = None, None
     if calibration is not None:
         if detector.refiner is None:
             raise ConfigError(f"{model_path or 'the model'}: a calibration guides the tip refiner, and this "
                               "model has none (or it was turned off)")
-        arms = [a for a in ARMS if a in calibration.arms and a in recording.cp]
-        if not arms:
-            raise ConfigError(f"{calibration.path or 'the calibration'} calibrates none of this recording's arms "
-                              f"({sorted(recording.cp)}; it has {sorted(calibration.arms)})")
-        t0 = time.perf_counter()
-        priors = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})
-        shift = _prior_shift(detector, recording, idx, priors, threshold, batch_size, progress)
-        priors = priors + shift[None, :, None, :]
-        prior_report = ({"calibration": str(calibration.path or ""), "arms": arms} | dataclasses.asdict(detector.prior)
-                        | {"shift_px": {a: shift[k].round(2).tolist() for k, a in enumerate(ARMS) if a in arms},
-                           "shift_s": time.perf_counter() - t0})
-    kp_out: dict[int, dict[int, list[float] | None]] = {}
-    conf_out: dict[int, dict[int, float]] = {}
-    nulls = np.zeros(len(DETECTED_IDS))
+        calibrated_arms(recording, calibration)
+    idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
+    uv = np.zeros((len(idx), len(DETECTED_IDS), 2))
+    conf = np.zeros((len(idx), len(DETECTED_IDS)))
+    peaks = TipPeaks.empty(len(idx), len(TIP_SLOTS))
     mask_dir = out_dir / "masks_left" if write_masks else None
     t_run = 0.0
     t0 = time.perf_counter()
-    it = detector.run(recording.iter_frames(idx), batch_size=batch_size, priors=priors)
-    for det in tqdm(it, total=len(idx), desc=f"detect video {recording.video}", disable=not progress):
+    it = detector.run(recording.iter_frames(idx), batch_size=batch_size)
+    for k, det in enumerate(tqdm(it, total=len(idx), desc=f"detect video {recording.video}", disable=not progress)):
         t_run += time.perf_counter() - t0
-        kp_out[det.frame] = {}
-        conf_out[det.frame] = {}
-        for k, i in enumerate(DETECTED_IDS):
-            c = float(det.confidence[k])
-            conf_out[det.frame][i] = c
-            ok = c >= threshold and i in written
-            nulls[k] += not ok
-            kp_out[det.frame][i] = [round(float(det.uv[k, 0]), 2), round(float(det.uv[k, 1]), 2)] if ok else None
+        uv[k], conf[k] = det.uv, det.confidence
+        if det.peaks is not None:
+            peaks.own[k], peaks.candidates[k] = det.peaks.own, det.peaks.candidates
         if mask_dir is not None:
             write_mask(mask_dir, det.frame, det.mask)
         t0 = time.perf_counter()
+    prior_report = None
+    if calibration is not None:
+        uv, conf, prior_report = choose_with_calibration(recording, calibration, idx, uv, conf, peaks, prior, threshold)
+    kp_out: dict[int, dict[int, list[float] | None]] = {}
+    conf_out: dict[int, dict[int, float]] = {}
+    nulls = np.zeros(len(DETECTED_IDS))
+    for k, n in enumerate(idx):
+        kp_out[n], conf_out[n] = {}, {}
+        for j, i in enumerate(DETECTED_IDS):
+            c = float(conf[k, j])
+            conf_out[n][i] = c
+            ok = c >= threshold and i in written
+            nulls[j] += not ok
+            kp_out[n][i] = [round(float(uv[k, j, 0]), 2), round(float(uv[k, j, 1]), 2)] if ok else None
     fps = len(idx) / t_run if t_run > 0 else float("nan")
     kp_path = out_dir / "keypoints_left.yaml"
     conf_path = out_dir / "keypoints_left_confidence.yaml"

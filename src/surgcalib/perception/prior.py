@@ -18,11 +18,14 @@ there. A tip's confidence is its peak's probability or, where higher, the other 
 ``exp(-|d - d_q|² / (2 σ_rel²))``: a weak peak just where the other tip and the kinematics put it is
 believed, and a placed tip takes the other's confidence.
 
+The choice needs no second look at the images: the refiner keeps each arm's strongest peaks
+(:class:`TipPeaks`, :func:`peak_candidates`) while it detects, and :func:`apply_prior` chooses from them
+afterwards.
+
 The prior is only as good as the calibration: moved by 6 mm, it would pull tips to the wrong peaks.
-:func:`align_prior` shifts each arm's predictions onto the detector's own tips in the median (the
-detector runs once without them first), and a window uses the prior only where one of the refiner's own
-tips lies within :attr:`PriorConfig.gate` of a predicted tip (:func:`prior_agrees`); elsewhere it is
-decoded as without a calibration.
+:func:`align_prior` shifts each arm's predictions onto the detector's own tips in the median, and an arm
+uses the prior in a frame only where one of the refiner's own tips lies within :attr:`PriorConfig.gate`
+of a predicted tip (:func:`prior_agrees`); elsewhere it keeps the detector's tips.
 """
 
 from __future__ import annotations
@@ -102,28 +105,66 @@ def kinematic_tips(recording, transforms: dict[str, np.ndarray], arms: Iterable[
     return out
 
 
-def choose_tips(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, prior: np.ndarray,
-                config: PriorConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    """The two tips of one refiner window given their predicted positions (module docstring).
+@dataclass
+class TipPeaks:
+    """What the tip refiner saw of each arm in one frame: what a prior chooses the tips from.
 
-    Args:
-        prob: ``[S, S]`` the refiner's tip probability (stride 1).
-        peaks: ``[S, S]`` bool, its local maxima.
-        off: ``[2, S, S]`` its sub-pixel offsets (window px, clamped).
-        prior: ``[2, 2]`` the predicted tips (window px).
-        config: the prior's trust, in window px (:meth:`PriorConfig.scaled`).
+    Attributes:
+        own: ``[A, 2, 2]`` per arm the refiner's own two tips (its decode, before a second tip is taken
+            near the main network's), NaN for an arm it did not look at.
+        candidates: ``[A, C, 3]`` per arm its strongest local maxima of at least
+            :data:`PRIOR_MIN_PROBABILITY` as ``(x, y, probability)``, strongest first, sub-pixel
+            (:func:`peak_candidates`); rows of NaN where it has fewer than ``C``.
 
-    Returns:
-        (tips ``[2, 2]`` window px in the order of ``prior``, their confidences ``[2]``), or None where
-        the window has no candidate peak.
+    Positions are in one image's pixels (the refiner's window, or a frame once mapped back).
     """
+
+    own: np.ndarray
+    candidates: np.ndarray
+
+    @classmethod
+    def empty(cls, *shape: int) -> TipPeaks:
+        """All NaN, for ``shape`` = e.g. ``(A,)`` arms or ``(N, A)`` frames and arms."""
+        return cls(np.full((*shape, 2, 2), np.nan), np.full((*shape, PRIOR_MAX_CANDIDATES, 3), np.nan))
+
+    def mapped(self, fn) -> TipPeaks:
+        """The same with every position ``[..., 2]`` mapped by ``fn`` (e.g. window -> frame px)."""
+        cand = self.candidates.copy()
+        cand[..., :2] = fn(cand[..., :2])
+        return TipPeaks(fn(self.own), cand)
+
+
+def peak_candidates(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """``[PRIOR_MAX_CANDIDATES, 3]`` the strongest local maxima ``(x, y, p)`` of one stride-1 heatmap
+    ``prob [S, S]`` (``peaks``: its local maxima; ``off [2, S, S]``: sub-pixel offsets) of at least
+    :data:`PRIOR_MIN_PROBABILITY`, strongest first, NaN rows for the missing ones."""
+    out = np.full((PRIOR_MAX_CANDIDATES, 3), np.nan)
     ys, xs = np.nonzero(peaks & (prob >= PRIOR_MIN_PROBABILITY))
-    if len(ys) == 0:
-        return None
     p = prob[ys, xs].astype(np.float64)
     keep = np.argsort(-p, kind="stable")[:PRIOR_MAX_CANDIDATES]
-    ys, xs, p = ys[keep], xs[keep], p[keep]
-    cand = np.stack([xs + off[0, ys, xs], ys + off[1, ys, xs]], 1).astype(np.float64)  # [C, 2]
+    ys, xs = ys[keep], xs[keep]
+    out[:len(keep)] = np.stack([xs + off[0, ys, xs], ys + off[1, ys, xs], p[keep]], 1)
+    return out
+
+
+def choose_tips(candidates: np.ndarray, prior: np.ndarray, config: PriorConfig
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The two tips of one arm given their predicted positions (module docstring).
+
+    Args:
+        candidates: ``[C, 3]`` the refiner's peaks ``(x, y, p)`` (:func:`peak_candidates`; NaN rows skipped).
+        prior: ``[2, 2]`` the predicted tips, in the same pixels.
+        config: the prior's trust, in those pixels (:meth:`PriorConfig.scaled`).
+
+    Returns:
+        (tips ``[2, 2]`` in the order of ``prior``, their confidences ``[2]``), or None where there is
+        no candidate.
+    """
+    c = np.asarray(candidates, np.float64)
+    c = c[np.isfinite(c).all(1)]
+    if len(c) == 0:
+        return None
+    cand, p = c[:, :2], c[:, 2]
     q = np.asarray(prior, np.float64)
     dq = q[1] - q[0]
     # every pair (first tip from candidate i, second from j), then each candidate with a placed partner
@@ -185,3 +226,36 @@ def align_prior(prior: np.ndarray, tips: np.ndarray, confidence: np.ndarray, thr
         nearest = np.linalg.norm(flat, axis=-1).argmin(1)
         out[a] = np.median(flat[np.arange(len(flat)), nearest], 0)
     return out
+
+
+def apply_prior(tips: np.ndarray, confidence: np.ndarray, peaks: TipPeaks, prior: np.ndarray,
+                config: PriorConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tips of a run of frames chosen again with their predicted positions.
+
+    Per frame and arm with a prior (both predicted tips finite) and with refiner peaks whose own tips
+    agree with it (:func:`prior_agrees`), the tips become :func:`choose_tips`'s, in the prior's order;
+    elsewhere they stay the detector's.
+
+    Args:
+        tips: ``[N, A, 2, 2]`` the detector's tips (px).
+        confidence: ``[N, A, 2]`` their confidences.
+        peaks: the refiner's peaks of those frames (``own [N, A, 2, 2]``, ``candidates [N, A, C, 3]``), in
+            the same pixels.
+        prior: ``[N, A, 2, 2]`` the predicted tips (NaN = none), e.g. :func:`kinematic_tips` shifted by
+            :func:`align_prior`.
+        config: the prior's trust, in those pixels.
+
+    Returns:
+        (tips, confidence, ``used [N, A]``: where the prior chose them), new arrays.
+    """
+    tips, confidence = np.array(tips, np.float64), np.array(confidence, np.float64)
+    used = np.zeros(tips.shape[:2], bool)
+    has = np.isfinite(prior).all((2, 3)) & np.isfinite(peaks.own).all((2, 3))
+    for n, a in zip(*np.nonzero(has)):
+        if not prior_agrees(peaks.own[n, a], prior[n, a], config):
+            continue
+        got = choose_tips(peaks.candidates[n, a], prior[n, a], config)
+        if got is not None:
+            tips[n, a], confidence[n, a] = got
+            used[n, a] = True
+    return tips, confidence, used

@@ -17,9 +17,9 @@ handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector'
 
 Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
-tip, or that tip itself when the refiner has none there (:func:`refine_tips`). Given the tips a
-calibration and the kinematics predict (:mod:`~surgcalib.perception.prior`), the refiner's peaks are
-chosen with them instead.
+tip, or that tip itself when the refiner has none there (:func:`refine_tips`). :func:`refine_tips` also
+returns the refiner's strongest peaks, from which the tips a calibration and the kinematics predict can
+choose again (:mod:`~surgcalib.perception.prior`).
 
 Windows are affine maps of the frame (``cv2.warpAffine``): ``crop = A @ [u, v, 1]`` in pixel-centre
 coordinates. Training draws the centre around the labelled tips' midpoint with the main network's
@@ -47,7 +47,7 @@ from surgcalib.perception.checkpoint import restore_training_state, training_sta
 from surgcalib.perception.decode import OFFSET_LIMIT, decode_keypoints, local_maxima
 from surgcalib.perception.layout import rescale_points
 from surgcalib.perception.losses import build_targets, focal_loss, offset_loss
-from surgcalib.perception.prior import PriorConfig, choose_tips, prior_agrees
+from surgcalib.perception.prior import TipPeaks, peak_candidates
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 #: the refiner's one heatmap channel holds an arm's two tips
@@ -401,9 +401,8 @@ def _outcome(config: dict[str, Any] | None) -> dict[str, Any] | None:
 def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale: float,
                 arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                 second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
-                other_masks: np.ndarray | None = None, prior: np.ndarray | None = None,
-                prior_config: PriorConfig = PriorConfig(),
-                device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                other_masks: np.ndarray | None = None,
+                device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray, TipPeaks]:
     """Look for each arm's tips again in a window centred on the midpoint of its first estimates.
 
     Args:
@@ -423,14 +422,11 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             upright where the pivot is missing.
         other_masks: ``[A, h, w]`` per arm the mask of the other instruments (:func:`other_instruments`),
             needed when the refiner takes it.
-        prior: ``[A, 2, 2]`` per arm its two tips as a calibration and the kinematics predict them (frame
-            px, NaN = none; :mod:`~surgcalib.perception.prior`): an arm with both takes the pair of the
-            refiner's peaks that :func:`~surgcalib.perception.prior.choose_tips` prefers, in their order.
-        prior_config: how far ``prior`` is trusted, in frame px.
 
     Returns:
-        (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``), the two tips of an arm ordered by confidence
-        (a second tip taken from the main network last), or as ``prior`` orders them.
+        (tips ``[A, 2, 2]`` frame px, confidence ``[A, 2]``, the refiner's peaks in frame px for a kinematic
+        prior to choose from, :mod:`~surgcalib.perception.prior`), the two tips of an arm ordered by
+        confidence (a second tip taken from the main network last).
     """
     S = net.config.crop_size
     As = []
@@ -456,20 +452,15 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
     conf = kp.confidence.cpu().numpy().astype(np.float64)
     back = [invert_affine(A) for A in As]
     out = np.stack([apply_affine(B, uv[a]) for a, B in enumerate(back)])
-    with_prior = np.zeros(len(As), bool) if prior is None else np.isfinite(np.asarray(prior)).all(axis=(1, 2))
-    if confidence is not None or with_prior.any():
-        prob = heat[:, 0].sigmoid()
-        peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
-        prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
+    prob = heat[:, 0].sigmoid()
+    peaks = local_maxima(prob[:, None])[:, 0].cpu().numpy()
+    prob, off = prob.cpu().numpy(), off[:, 0].clamp(-OFFSET_LIMIT, OFFSET_LIMIT).cpu().numpy()
+    cand = np.stack([peak_candidates(prob[a], peaks[a], off[a]) for a in range(len(As))])
+    cand[..., :2] = np.stack([apply_affine(B, cand[a, :, :2]) for a, B in enumerate(back)])
+    seen = TipPeaks(out.copy(), cand)
+    if confidence is not None:
         for a, A in enumerate(As):
-            if with_prior[a] and prior_agrees(out[a], np.asarray(prior[a], np.float64), prior_config):
-                got = choose_tips(prob[a], peaks[a], off[a], apply_affine(A, np.asarray(prior[a], np.float64)),
-                                  prior_config.scaled(base_scale))
-                if got is not None:
-                    out[a], conf[a] = apply_affine(back[a], got[0]), got[1]
-                    continue
-            if confidence is None or np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 \
-                    or not (np.asarray(confidence[a]) >= second_peak).all():
+            if np.linalg.norm(uv[a, 0] - uv[a, 1]) > 1e-9 or not (np.asarray(confidence[a]) >= second_peak).all():
                 continue
             main = apply_affine(A, np.asarray(tips[a], dtype=np.float64))
             far = int(np.argmax(np.linalg.norm(main - uv[a, 0], axis=1)))
@@ -479,7 +470,7 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             near = _local_max_near(prob[a], peaks[a], off[a], main[far])
             out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
             conf[a, 1] = confidence[a][far]
-    return out, conf
+    return out, conf, seen
 
 
 def other_instruments(arm_masks: np.ndarray) -> np.ndarray:
@@ -517,9 +508,8 @@ def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np
 def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, input_size: tuple[int, int],
                       arm_masks: np.ndarray | None = None, confidence: np.ndarray | None = None,
                       second_peak: float = 0.3, mirror: bool = False, pivots: np.ndarray | None = None,
-                      other_masks: np.ndarray | None = None, prior: np.ndarray | None = None,
-                      prior_config: PriorConfig = PriorConfig(),
-                      device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+                      other_masks: np.ndarray | None = None,
+                      device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray, TipPeaks]:
     """:func:`refine_tips` on a frame of any size: the frame is resized to :func:`frame_size` (when it
     differs) and the tips are mapped there and back.
 
@@ -530,21 +520,21 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
         arm_masks, confidence, second_peak, mirror, other_masks: as in :func:`refine_tips` (masks at
             ``input_size``).
         pivots: ``[A, 2]`` per arm its jaw pivot in ``image``'s pixels (NaN = not seen), as in :func:`refine_tips`.
-        prior, prior_config: as in :func:`refine_tips`, in ``image``'s pixels.
 
     Returns:
-        (tips ``[A, 2, 2]`` in ``image``'s pixels, confidence ``[A, 2]``).
+        (tips ``[A, 2, 2]``, confidence ``[A, 2]``, the refiner's peaks), in ``image``'s pixels.
     """
     size = frame_size(net.config, input_size)
     h, w = image.shape[:2]
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    uv, conf = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
+    uv, conf, seen = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
                            frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
                            confidence=confidence, second_peak=second_peak, mirror=mirror,
                            other_masks=other_masks, device=device,
                            pivots=None if pivots is None else rescale_points(np.asarray(pivots, dtype=np.float64),
-                                                                             (w, h), size),
-                           prior=None if prior is None else rescale_points(np.asarray(prior, dtype=np.float64),
-                                                                           (w, h), size),
-                           prior_config=prior_config.scaled(size[0] / w))
-    return rescale_points(uv, size, (w, h)), conf
+                                                                             (w, h), size))
+
+    def to_image(q: np.ndarray) -> np.ndarray:
+        return rescale_points(q, size, (w, h))
+
+    return to_image(uv), conf, seen.mapped(to_image)
