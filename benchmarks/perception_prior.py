@@ -4,8 +4,9 @@ Per video of a twin root the model never saw, with the video's own data only (no
 
 1. ``detect`` every frame (pass 1, the plain detector, writing the tips as ``detect`` does by default);
 2. ``calibrate`` from those keypoints and masks (frames ``--frames``, the demo's settings);
-3. ``detect`` again with that calibration (pass 2): the refiner chooses each arm's tips with the tips
-   the calibration and the kinematics predict (``surgcalib.perception.prior``);
+3. ``detect --from`` pass 1 with that calibration (pass 2, without the network): each arm's tips are
+   chosen from the refiner's peaks that pass 1 kept, with the tips the calibration and the kinematics
+   predict (``surgcalib.perception.prior``);
 4. score both passes against the labels: tips PCK at 3/5/10 px (matched order-free, a null counts as a
    miss), and the predicted tips alone (``kinematic_tips``) for reference.
 
@@ -16,11 +17,11 @@ videos are one session (same hand-eye). Equivalent commands::
     surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass1
     surgcalib calibrate DATA --video V --frames 0:150:3 --config DEMO.json --out OUT/V/cal1 \\
         --keypoints OUT/V/pass1/keypoints_left.yaml --masks OUT/V/pass1/masks_left
-    surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass2_sigmaS_relR_gateG \\
+    surgcalib detect DATA --video V --from OUT/V/pass1 --out OUT/V/pass2_sigmaS_relR_gateG \\
         --prior-sigma S --prior-sigma-rel R --calibration OUT/V/cal1/calibration.json
 
-Finished steps are kept and skipped on a rerun with the same ``--out`` (a pass 2 per prior setting), so
-that several settings cost one pass 2 each. Usage (writes ``--results`` .md and .json)::
+Finished steps are kept and skipped on a rerun with the same ``--out`` (a pass 2 per prior setting, a
+fraction of a second each). Usage (writes ``--results`` .md and .json)::
 
     nice python benchmarks/perception_prior.py --data TWIN --videos 0-1 --model MODEL.pt --out out/prior
 """
@@ -48,7 +49,7 @@ from surgcalib.demo import DEMO_CONFIG
 from surgcalib.eval.evaluate import compare
 from surgcalib.eval.report import format_comparison
 from surgcalib.io import atomic_write_json, atomic_write_text
-from surgcalib.perception.detect import Detector, detect_recording
+from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import ARMS, TIP_IDS
 from surgcalib.perception.metrics import keypoint_errors
@@ -69,14 +70,21 @@ def pck(e: np.ndarray) -> dict[str, float]:
     return {f"@{t:g}": float((e <= t).mean()) for t in THRESHOLDS} | {"n": int(e.size)}
 
 
-def detect_once(detector: Detector, data: Path, video: int, out: Path, model: Path, calibration=None,
-                prior: PriorConfig = PriorConfig()) -> Path:
+def detect_once(detector: Detector, data: Path, video: int, out: Path, model: Path) -> Path:
     """Detect as ``surgcalib detect`` does by default (the tips), or reuse a finished detection in
     ``out``, and return its keypoint file."""
     if not (out / "detect.json").is_file():
         rec = load_recording(data, video, size=None)
-        detect_recording(detector, rec, out, model_path=str(model), calibration=calibration, prior=prior,
-                         ids=parse_keypoint_ids("tips"))
+        detect_recording(detector, rec, out, model_path=str(model), ids=parse_keypoint_ids("tips"))
+        rec.close()
+    return out / "keypoints_left.yaml"
+
+
+def redetect_once(data: Path, video: int, pass1: Path, out: Path, calibration, prior: PriorConfig) -> Path:
+    """Pass 2 from pass 1's detections (``surgcalib detect --from``), or reuse it in ``out``."""
+    if not (out / "detect.json").is_file():
+        rec = load_recording(data, video, size=None)
+        redetect_recording(rec, pass1, out, calibration=calibration, prior=prior, ids=parse_keypoint_ids("tips"))
         rec.close()
     return out / "keypoints_left.yaml"
 
@@ -120,7 +128,7 @@ def main() -> None:
         cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
         calibration = read_calibration(cal1)
         pass2 = base / f"pass2_{tag}"
-        kp2 = detect_once(detector, args.data, v, pass2, args.model, calibration, trust)
+        kp2 = redetect_once(args.data, v, base / "pass1", pass2, calibration, trust)
         rec = load_recording(args.data, v, size=None)
         gt = rec.kp_left
         pred_prior = np.full_like(gt, np.nan)

@@ -87,6 +87,17 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
                     "gate": PriorConfig.gate}
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det6"), "--calibration", str(cal), "--prior-sigma", "0"])
     assert r.exit_code != 0 and "sigmas and gate must be > 0" in r.output
+    # the same second pass from the plain run's detections.npz, without the model
+    again = ["detect", str(twin_recording), "--video", "1", "--from", str(tmp_path / "det3"), "--threshold", "0",
+             "--no-progress", "--out", str(tmp_path / "det7"), "--calibration", str(cal), "--prior-sigma", "12",
+             "--prior-sigma-rel", "6"]
+    r = runner.invoke(app, again)
+    assert r.exit_code == 0 and "(detected at" in r.output, r.output
+    kp5, kp7 = (tmp_path / d / "keypoints_left.yaml" for d in ("det5", "det7"))
+    assert kp7.read_text() == kp5.read_text()
+    assert sorted(p.name for p in (tmp_path / "det7" / "masks_left").iterdir()) == [f"frame{n}.png" for n in range(4)]
+    r = runner.invoke(app, again + ["--model", str(model)])
+    assert r.exit_code != 0 and "give --model (detect) or --from" in r.output
 
 
 def test_detect_help_gives_the_tip_priors_defaults():

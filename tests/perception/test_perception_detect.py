@@ -13,7 +13,15 @@ import yaml
 from perception_helpers import TINY_REFINER, DrawnRecording, PeakRefiner, constant_model
 
 from surgcalib.perception import detect as detect_module
-from surgcalib.perception.detect import PIVOT_MIN_CONFIDENCE, Detector, detect_recording
+from surgcalib.errors import DataError
+from surgcalib.perception.detect import (
+    PIVOT_MIN_CONFIDENCE,
+    RAW_FILE,
+    Detector,
+    RawDetections,
+    detect_recording,
+    redetect_recording,
+)
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.model import ModelFile
@@ -143,3 +151,47 @@ def test_the_tip_refiner_sees_each_arms_own_mask_and_the_other_arms():
     other = ref.seen[:, 4, 16:24, 16:24]
     assert other[0].min() > 0.95 and other[1].max() < 0.01
 
+
+
+def test_a_detection_is_written_again_from_its_own_output_without_the_network(tmp_path):
+    """``detections.npz`` holds the detector's output before the threshold: ``redetect_recording`` writes
+    the same files from it as a new run with that threshold, ids and frames would (masks copied)."""
+    rec = DrawnRecording(n_frames=4, size=(96, 80))
+    bias = [0.0] * 8
+    bias[1], bias[3] = -1.0, 2.0  # id 2 at p = 0.27: null at 0.3, written at 0.2
+    det = Detector(constant_model(bias))
+    first = detect_recording(det, rec, tmp_path / "a", progress=False)
+    raw = RawDetections.load(tmp_path / "a" / RAW_FILE, rec)
+    assert raw.frames.tolist() == [0, 1, 2, 3] and raw.uv.shape == (4, len(DETECTED_IDS), 2) and raw.peaks is None
+    again = redetect_recording(rec, tmp_path / "a", tmp_path / "b", frames=[1, 3], threshold=0.2, ids=[2, 4, 5])
+    fresh = detect_recording(det, rec, tmp_path / "c", frames=[1, 3], threshold=0.2, ids=[2, 4, 5], progress=False)
+    assert again.keypoints_path.read_text() == fresh.keypoints_path.read_text()
+    assert again.confidence_path.read_text() == fresh.confidence_path.read_text()
+    assert sorted(p.name for p in again.masks_dir.iterdir()) == ["frame1.png", "frame3.png"]
+    assert (again.masks_dir / "frame3.png").read_bytes() == (first.masks_dir / "frame3.png").read_bytes()
+    report = json.loads((tmp_path / "b" / "detect.json").read_text())
+    assert report["from"] == str(tmp_path / "a") and report["frames_per_s"] == first.frames_per_s
+    assert report["null_fraction"]["2"] == 0.0 and RawDetections.load(tmp_path / "b" / RAW_FILE, rec).frames.tolist() \
+        == [1, 3]
+    # in place, without masks: the raw file stays whole
+    redetect_recording(rec, tmp_path / "a", tmp_path / "a", threshold=0.5, write_masks=False)
+    assert RawDetections.load(tmp_path / "a" / RAW_FILE, rec).frames.tolist() == [0, 1, 2, 3]
+
+
+def test_writing_a_detection_again_says_what_is_wrong_with_its_source(tmp_path):
+    rec = DrawnRecording(n_frames=3, size=(96, 80))
+    detect_recording(Detector(constant_model([0.0] * 8)), rec, tmp_path / "a", frames=[0, 1], progress=False)
+    with pytest.raises(DataError, match=r"nowhere.*detections.npz: no such file"):
+        redetect_recording(rec, tmp_path / "nowhere", tmp_path / "b")
+    with pytest.raises(DataError, match="frame 2 was not detected"):
+        redetect_recording(rec, tmp_path / "a", tmp_path / "b", frames=[1, 2])
+    with pytest.raises(DataError, match="is of video 7 at 96x80, not of video 8 at 96x80"):
+        redetect_recording(DrawnRecording(n_frames=3, size=(96, 80), video=8), tmp_path / "a", tmp_path / "b")
+    with pytest.raises(DataError, match="frame 1 is not in video 7"):
+        redetect_recording(DrawnRecording(n_frames=1, size=(96, 80)), tmp_path / "a", tmp_path / "b")
+    (tmp_path / "a" / "masks_left" / "frame1.png").unlink()
+    with pytest.raises(DataError, match=r"frame1.png: missing"):
+        redetect_recording(rec, tmp_path / "a", tmp_path / "b")
+    (tmp_path / "a" / RAW_FILE).write_bytes(b"not an npz")
+    with pytest.raises(DataError, match="not a detections file"):
+        redetect_recording(rec, tmp_path / "a", tmp_path / "b")

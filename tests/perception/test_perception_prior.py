@@ -18,7 +18,7 @@ from surgcalib.data import load_recording
 from surgcalib.data.calibration_file import Calibration
 from surgcalib.errors import ConfigError
 from surgcalib.perception import detect as detect_module
-from surgcalib.perception.detect import Detector, detect_recording
+from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import TIP_SLOTS
 from surgcalib.perception.model import ModelFile
@@ -229,8 +229,11 @@ def test_detect_with_a_calibration_chooses_the_tips_from_the_kept_peaks_in_one_r
     assert info.pop("prior_s") >= 0
     assert info == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True,
                     "gate": PriorConfig.gate, "shift_px": {"PSM1": [0.0, 0.0]}, "chosen": {"PSM1": 1.0}}
-    assert json.loads((detect_recording(det, rec, tmp_path / "e", progress=False).out_dir
-                       / "detect.json").read_text())["tip_prior"] is None
+    plain_dir = detect_recording(det, rec, tmp_path / "e", progress=False).out_dir
+    assert json.loads((plain_dir / "detect.json").read_text())["tip_prior"] is None
+    # the same choice from the plain run's own output, without the network
+    again = redetect_recording(rec, plain_dir, tmp_path / "f", calibration=cal, prior=trust, threshold=0.01)
+    assert len(calls) == 6 and again.keypoints_path.read_text() == res.keypoints_path.read_text()
 
 
 def test_align_prior_is_the_median_shift_of_the_nearest_tips():
@@ -259,3 +262,7 @@ def test_detect_with_a_calibration_says_what_is_missing(tmp_path):
     with pytest.raises(ConfigError, match="calibrates none of this recording's arms"):
         detect_recording(Detector(_tips_model()), rec, tmp_path / "d",
                          calibration=Calibration.from_transforms({"PSM2": np.eye(4)}))
+    detect_recording(Detector(_tips_model(), refine=False), rec, tmp_path / "plain", progress=False)
+    with pytest.raises(ConfigError, match="plain/detections.npz: detected by a model without a tip refiner"):
+        redetect_recording(rec, tmp_path / "plain", tmp_path / "d",
+                           calibration=Calibration.from_transforms({"PSM1": np.eye(4)}))

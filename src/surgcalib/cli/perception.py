@@ -15,7 +15,7 @@ import typer
 
 from surgcalib.cli import app
 from surgcalib.cli._options import parse_frames, parse_ids, parse_keypoint_ids
-from surgcalib.errors import SurgcalibError
+from surgcalib.errors import ConfigError, SurgcalibError
 
 
 def _fail(exc: Exception) -> None:
@@ -78,7 +78,10 @@ def train_perception_cmd(
 def detect_cmd(
     data: Annotated[Path, typer.Argument(help="SurgPose-format data root.")],
     video: Annotated[int, typer.Option(help="Video (trajectory) number.")],
-    model: Annotated[Path, typer.Option(help="Model file from train-perception.")],
+    model: Annotated[Optional[Path], typer.Option(help="Model file from train-perception.")] = None,
+    from_dir: Annotated[Optional[Path], typer.Option(
+        "--from", help="Instead of --model: an earlier detect folder of this video, written again without "
+                       "the network (its detections.npz) with --calibration, another threshold or ids.")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Output folder (default detections/<video:06d>).")] = None,
     threshold: Annotated[float, typer.Option(help="Confidence below which a point is written as null.")] = 0.3,
     ids: Annotated[str, typer.Option(
@@ -105,24 +108,33 @@ def detect_cmd(
     """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video."""
     from surgcalib.data import load_recording
     from surgcalib.data.calibration_file import read_calibration
-    from surgcalib.perception.detect import Detector, detect_recording
+    from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
     from surgcalib.perception.model import load_model
     from surgcalib.perception.prior import PriorConfig
 
     try:
+        if (model is None) == (from_dir is None):
+            raise ConfigError("give --model (detect) or --from (write an earlier detection again), one of them")
         trust = {k: v for k, v in (("sigma", prior_sigma), ("sigma_rel", prior_sigma_rel)) if v is not None}
         prior = PriorConfig(**trust)
         rec = load_recording(data, video, size=None)
         cal = None if calibration is None else read_calibration(calibration)
-        det = Detector(load_model(model, map_location=device), threads=threads, device=device, mirror_tips=mirror_tips)
         out_dir = out or Path("detections") / f"{video:06d}"
-        res = detect_recording(det, rec, out_dir, parse_frames(frames, rec.n_frames), threshold, write_masks,
-                               batch, model_path=str(model), progress=progress, ids=parse_keypoint_ids(ids),
-                               calibration=cal, prior=prior)
+        common = dict(frames=None if frames is None else parse_frames(frames, rec.n_frames), threshold=threshold,
+                      write_masks=write_masks, ids=parse_keypoint_ids(ids), calibration=cal, prior=prior)
+        if from_dir is not None:
+            res = redetect_recording(rec, from_dir, out_dir, **common)
+        else:
+            det = Detector(load_model(model, map_location=device), threads=threads, device=device,
+                           mirror_tips=mirror_tips)
+            res = detect_recording(det, rec, out_dir, batch_size=batch, model_path=str(model), progress=progress,
+                                   **common)
     except SurgcalibError as exc:
         _fail(exc)
     worst = max(((i, res.null_fraction[i]) for i in res.ids), key=lambda kv: kv[1])
-    typer.echo(f"{res.n_frames} frames at {res.frames_per_s:.1f} frames/s; wrote {res.keypoints_path}, "
+    speed = f" (detected at {res.frames_per_s:.1f} frames/s)" if from_dir is not None else \
+        f" at {res.frames_per_s:.1f} frames/s"
+    typer.echo(f"{res.n_frames} frames{speed}; wrote {res.keypoints_path}, "
                f"{res.confidence_path}" + (f", {res.masks_dir}/" if res.masks_dir else "")
                + f"; most nulls: id {worst[0]} ({100 * worst[1]:.0f}%)")
 

@@ -7,6 +7,8 @@ Output folder (``DIR``)::
     DIR/masks_left/frame{N}.png         uint8, 0 background, 1 = PSM1, 3 = PSM3, raw size
     DIR/detect.json                     model, threshold, ids written, frames, speed, refiner use, tip prior,
                                         nulls per id
+    DIR/detections.npz                  the detector's own output (:class:`RawDetections`): every point and
+                                        confidence before the threshold, and the tip refiner's peaks
 
 ``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
 
@@ -22,12 +24,16 @@ arm's tips are chosen again from the refiner's peaks with the tips that calibrat
 predict (:mod:`~surgcalib.perception.prior`), and they take the prior's order (id 4/11 the left jaw's).
 The predictions are first shifted by how far they sit from the detected tips in the median
 (:func:`~surgcalib.perception.prior.align_prior`). The detector runs once either way: the choice is made
-afterwards, from the peaks it kept.
+afterwards, from the peaks it kept. So it need not run again at all: :func:`redetect_recording` writes
+a folder anew from an earlier one's ``detections.npz``, with a calibration, another threshold or other ids
+(``surgcalib detect --from DIR``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,14 +45,15 @@ import torch
 from tqdm import tqdm
 
 from surgcalib.data.calibration_file import Calibration
-from surgcalib.errors import ConfigError
-from surgcalib.io import atomic_write_json
+from surgcalib.errors import ConfigError, DataError
+from surgcalib.io import atomic_path, atomic_write_json
 from surgcalib.perception.decode import (
     arm_probabilities,
     decode_keypoints,
     decode_masks,
 )
 from surgcalib.perception.io import (
+    mask_path,
     write_confidence_yaml,
     write_keypoints_yaml,
     write_mask,
@@ -69,6 +76,8 @@ from surgcalib.perception.prior import (
 )
 from surgcalib.perception.refine import other_instruments, refine_frame_tips
 
+#: the detector's own output in a detection folder (:class:`RawDetections`)
+RAW_FILE = "detections.npz"
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
 #: tips are not refined (the refiner would look for them in a window placed at random)
 REFINE_MIN_CONFIDENCE = 0.1
@@ -229,6 +238,89 @@ def choose_with_calibration(recording, calibration: Calibration, idx: list[int],
 
 
 @dataclass
+class RawDetections:
+    """The detector's own output on a run of frames: before a calibration's prior, a threshold or ids.
+
+    Kept in a detection folder as :data:`RAW_FILE`, so that the tips can be chosen again with a
+    calibration, or written with another threshold, without running the network again
+    (:func:`redetect_recording`).
+    """
+
+    frames: np.ndarray
+    """``[n]`` the frames detected."""
+    uv: np.ndarray
+    """``[n, K, 2]`` points (px of the raw images), K = ``len(DETECTED_IDS)``."""
+    confidence: np.ndarray
+    """``[n, K]``."""
+    peaks: TipPeaks | None
+    """``own [n, A, 2, 2]``, ``candidates [n, A, C, 3]``: the tip refiner's peaks; None without a refiner."""
+    video: int
+    image_size: tuple[int, int]
+    """(W, H) of the images detected."""
+
+    def save(self, path: str | Path) -> None:
+        """Write to ``path`` (``.npz``), atomically."""
+        arrays = {"frames": self.frames, "uv": self.uv, "confidence": self.confidence,
+                  "video": np.array(self.video), "image_size": np.array(self.image_size),
+                  "detected_ids": np.array(DETECTED_IDS)}
+        if self.peaks is not None:
+            arrays |= {"tip_own": self.peaks.own, "tip_candidates": self.peaks.candidates}
+        with atomic_path(path) as tmp, open(tmp, "xb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path, recording) -> RawDetections:
+        """Read ``path`` and check that it is of ``recording`` (its video, image size and frames), with a
+        :class:`~surgcalib.errors.DataError` that names the file where it is not."""
+        path = Path(path)
+        if not path.is_file():
+            raise DataError(f"{path}: no such file; it is written by `surgcalib detect` (detect that video "
+                            "again to make one)")
+        try:
+            with np.load(path) as z:
+                a = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:
+            raise DataError(f"{path}: not a detections file ({exc})") from exc
+        need = {"frames", "uv", "confidence", "video", "image_size", "detected_ids"}
+        if not need <= set(a):
+            raise DataError(f"{path}: lacks {sorted(need - set(a))}; expected what `surgcalib detect` writes")
+        n, k = len(a["frames"]), len(DETECTED_IDS)
+        if a["detected_ids"].tolist() != list(DETECTED_IDS):
+            raise DataError(f"{path}: its ids are {a['detected_ids'].tolist()}, expected {list(DETECTED_IDS)}")
+        shapes = {"uv": (n, k, 2), "confidence": (n, k)}
+        if "tip_own" in a:
+            c = a["tip_candidates"].shape[-2] if a["tip_candidates"].ndim == 4 else -1
+            shapes |= {"tip_own": (n, len(TIP_SLOTS), 2, 2), "tip_candidates": (n, len(TIP_SLOTS), c, 3)}
+        for key, shape in shapes.items():
+            if a[key].shape != shape:
+                raise DataError(f"{path}: {key} has shape {a[key].shape}, expected {shape} ({n} frames)")
+        size = tuple(int(x) for x in a["image_size"])
+        if int(a["video"]) != int(recording.video) or size != tuple(recording.size):
+            raise DataError(f"{path}: is of video {int(a['video'])} at {size[0]}x{size[1]}, not of video "
+                            f"{recording.video} at {recording.size[0]}x{recording.size[1]}")
+        frames = a["frames"].astype(int)
+        bad = frames[(frames < 0) | (frames >= recording.n_frames)]
+        if len(bad):
+            raise DataError(f"{path}: frame {int(bad[0])} is not in video {recording.video} "
+                            f"({recording.n_frames} frames)")
+        peaks = TipPeaks(a["tip_own"], a["tip_candidates"]) if "tip_own" in a else None
+        return cls(frames, a["uv"], a["confidence"], peaks, int(a["video"]), size)
+
+    def select(self, frames: Iterable[int], path: str | Path) -> RawDetections:
+        """The same for ``frames`` only, each of which must have been detected (``path`` names the file
+        in the error where one was not)."""
+        where = {int(n): k for k, n in enumerate(self.frames)}
+        missing = [int(n) for n in frames if int(n) not in where]
+        if missing:
+            raise DataError(f"{path}: frame {missing[0]} was not detected ({len(missing)} of the frames asked for "
+                            f"were not)")
+        k = np.array([where[int(n)] for n in frames], int)
+        peaks = None if self.peaks is None else TipPeaks(self.peaks.own[k], self.peaks.candidates[k])
+        return dataclasses.replace(self, frames=self.frames[k], uv=self.uv[k], confidence=self.confidence[k],
+                                   peaks=peaks)
+
+
+@dataclass
 class DetectResult:
     """What :func:`detect_recording` wrote and measured."""
 
@@ -238,10 +330,18 @@ class DetectResult:
     masks_dir: Path | None
     n_frames: int
     frames_per_s: float
-    """Frames per second of the whole loop (decode + resize + network + post-processing), not writing."""
+    """Frames per second of the whole loop (decode + resize + network + post-processing), not writing;
+    that of the run reused by :func:`redetect_recording`."""
     null_fraction: dict[int, float] = field(default_factory=dict)
     ids: list[int] = field(default_factory=lambda: list(DETECTED_IDS))
     """The ids whose points were written (the others are all null)."""
+
+
+def _written_ids(ids: Iterable[int] | None) -> set[int]:
+    written = set(DETECTED_IDS if ids is None else (int(i) for i in ids))
+    if not written or not written <= set(DETECTED_IDS):
+        raise ConfigError(f"ids to write must be a non-empty subset of {list(DETECTED_IDS)}, got {sorted(written)}")
+    return written
 
 
 def detect_recording(detector: Detector, recording, out_dir: str | Path, frames: Iterable[int] | None = None,
@@ -272,9 +372,7 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         :class:`DetectResult`.
     """
     out_dir = Path(out_dir)
-    written = set(DETECTED_IDS if ids is None else (int(i) for i in ids))
-    if not written or not written <= set(DETECTED_IDS):
-        raise ConfigError(f"ids to write must be a non-empty subset of {list(DETECTED_IDS)}, got {sorted(written)}")
+    written = _written_ids(ids)
     if calibration is not None:
         if detector.refiner is None:
             raise ConfigError(f"{model_path or 'the model'}: a calibration guides the tip refiner, and this "
@@ -296,9 +394,66 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         if mask_dir is not None:
             write_mask(mask_dir, det.frame, det.mask)
         t0 = time.perf_counter()
-    prior_report = None
+    raw = RawDetections(np.array(idx, int), uv, conf, peaks if detector.refiner is not None else None,
+                        int(recording.video), tuple(recording.size))
+    raw.save(out_dir / RAW_FILE)
+    fps = len(idx) / t_run if t_run > 0 else float("nan")
+    source = {"model": model_path, "frames_per_s": fps, "threads": torch.get_num_threads(),
+              "tip_refiner": detector.refiner is not None,
+              "mirror_tips": detector.refiner is not None and detector.mirror_tips}
+    return _write(recording, raw, out_dir, threshold, written, calibration, prior, mask_dir, source)
+
+
+def redetect_recording(recording, from_dir: str | Path, out_dir: str | Path, frames: Iterable[int] | None = None,
+                       threshold: float = 0.3, write_masks: bool = True, ids: Iterable[int] | None = None,
+                       calibration: Calibration | None = None, prior: PriorConfig = PriorConfig()) -> DetectResult:
+    """Write a detection folder again from an earlier one's :data:`RAW_FILE`, without the network: with
+    a calibration's prior on the tips (a second pass for the cost of choosing), another threshold or
+    other ids. The arguments are :func:`detect_recording`'s; ``from_dir`` is the earlier folder, whose
+    masks are copied where ``write_masks`` (and ``out_dir`` is another folder)."""
+    from_dir, out_dir = Path(from_dir), Path(out_dir)
+    written = _written_ids(ids)
+    raw = RawDetections.load(from_dir / RAW_FILE, recording)
+    if frames is not None:
+        raw = raw.select(frames, from_dir / RAW_FILE)
     if calibration is not None:
-        uv, conf, prior_report = choose_with_calibration(recording, calibration, idx, uv, conf, peaks, prior, threshold)
+        if raw.peaks is None:
+            raise ConfigError(f"{from_dir / RAW_FILE}: detected by a model without a tip refiner, which a "
+                              "calibration guides")
+        calibrated_arms(recording, calibration)
+    mask_dir = None
+    if write_masks:
+        src = from_dir / "masks_left"
+        mask_dir = out_dir / "masks_left"
+        if src.resolve() != mask_dir.resolve():
+            mask_dir.mkdir(parents=True, exist_ok=True)
+            for n in raw.frames:
+                path = mask_path(src, int(n))
+                if not path.is_file():
+                    raise DataError(f"{path}: missing; {from_dir} was detected without masks (pass --no-masks)")
+                with atomic_path(mask_path(mask_dir, int(n))) as tmp:
+                    shutil.copyfile(path, tmp)
+    if from_dir.resolve() != out_dir.resolve():
+        out_dir.mkdir(parents=True, exist_ok=True)
+        raw.save(out_dir / RAW_FILE)
+    try:
+        before = json.loads((from_dir / "detect.json").read_text())
+    except (OSError, ValueError):
+        before = {}
+    source = {k: before.get(k) for k in ("model", "frames_per_s", "threads", "tip_refiner", "mirror_tips")}
+    source |= {"from": str(from_dir)}
+    return _write(recording, raw, out_dir, threshold, written, calibration, prior, mask_dir, source)
+
+
+def _write(recording, raw: RawDetections, out_dir: Path, threshold: float, written: set[int],
+           calibration: Calibration | None, prior: PriorConfig, mask_dir: Path | None, source: dict) -> DetectResult:
+    """Choose the tips with a calibration where there is one, then write the keypoint and confidence
+    YAMLs and ``detect.json`` (``source``: how ``raw`` was detected)."""
+    idx = [int(n) for n in raw.frames]
+    uv, conf, prior_report = raw.uv, raw.confidence, None
+    if calibration is not None:
+        uv, conf, prior_report = choose_with_calibration(recording, calibration, idx, uv, conf, raw.peaks, prior,
+                                                         threshold)
     kp_out: dict[int, dict[int, list[float] | None]] = {}
     conf_out: dict[int, dict[int, float]] = {}
     nulls = np.zeros(len(DETECTED_IDS))
@@ -310,18 +465,16 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
             ok = c >= threshold and i in written
             nulls[j] += not ok
             kp_out[n][i] = [round(float(uv[k, j, 0]), 2), round(float(uv[k, j, 1]), 2)] if ok else None
-    fps = len(idx) / t_run if t_run > 0 else float("nan")
     kp_path = out_dir / "keypoints_left.yaml"
     conf_path = out_dir / "keypoints_left_confidence.yaml"
     write_keypoints_yaml(kp_path, kp_out)
     write_confidence_yaml(conf_path, conf_out)
     null_fraction = {i: float(nulls[k] / max(1, len(idx))) for k, i in enumerate(DETECTED_IDS)}
-    report = {"model": model_path, "recording": str(recording.folder), "video": int(recording.video),
-              "image_size": list(recording.size), "threshold": threshold, "ids": sorted(written), "n_frames": len(idx),
-              "frames_per_s": fps, "threads": torch.get_num_threads(), "tip_refiner": detector.refiner is not None,
-              "mirror_tips": detector.refiner is not None and detector.mirror_tips, "tip_prior": prior_report,
-              "null_fraction": null_fraction,
-              "keypoints": kp_path.name, "confidence": conf_path.name,
-              "masks": "masks_left" if write_masks else None}
+    report = ({"model": source.get("model"), "recording": str(recording.folder), "video": int(recording.video),
+               "image_size": list(recording.size), "threshold": threshold, "ids": sorted(written),
+               "n_frames": len(idx)} | source
+              | {"tip_prior": prior_report, "null_fraction": null_fraction, "keypoints": kp_path.name,
+                 "confidence": conf_path.name, "detections": RAW_FILE, "masks": "masks_left" if mask_dir else None})
     atomic_write_json(out_dir / "detect.json", report, end="", indent=2)
-    return DetectResult(out_dir, kp_path, conf_path, mask_dir, len(idx), fps, null_fraction, report["ids"])
+    return DetectResult(out_dir, kp_path, conf_path, mask_dir, len(idx), source.get("frames_per_s") or float("nan"),
+                        null_fraction, report["ids"])
