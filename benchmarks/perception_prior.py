@@ -10,14 +10,16 @@ Per video of a twin root the model never saw, with the video's own data only (no
 4. score both passes against the labels: tips PCK at 3/5/10 px (matched order-free, a null counts as a
    miss), and the predicted tips alone (``kinematic_tips``) for reference.
 
-With ``--calibrate-again``, step 2 is repeated from the pass-2 detections and both calibrations are
+With ``--move-mm D`` / ``--turn-deg A``, every first calibration is moved before pass 2, in the camera
+frame: ``D`` mm along the camera's x axis (sideways in the image) and ``A`` degrees about its y axis (a
+turn about the camera centre), to see how wrong a calibration the prior stands. With ``--calibrate-again``, step 2 is repeated from the pass-2 detections and both calibrations are
 evaluated on ``--eval-videos`` (tool-tip errors, paper protocol); that only makes sense on a root whose
 videos are one session (same hand-eye). Equivalent commands::
 
     surgcalib detect DATA --video V --model MODEL.pt --out OUT/V/pass1
     surgcalib calibrate DATA --video V --frames 0:150:3 --config DEMO.json --out OUT/V/cal1 \\
         --keypoints OUT/V/pass1/keypoints_left.yaml --masks OUT/V/pass1/masks_left
-    surgcalib detect DATA --video V --from OUT/V/pass1 --out OUT/V/pass2_sigmaS_relR_gateG \\
+    surgcalib detect DATA --video V --from OUT/V/pass1 --out OUT/V/pass2_sigmaS_relR_gateG_mergeM \\
         --prior-sigma S --prior-sigma-rel R --calibration OUT/V/cal1/calibration.json
 
 Finished steps are kept and skipped on a rerun with the same ``--out`` (a pass 2 per prior setting, a
@@ -44,7 +46,7 @@ from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 from surgcalib.cli._options import parse_ids as parse_videos
 from surgcalib.cli._options import parse_keypoint_ids
-from surgcalib.data import load_recording, read_calibration
+from surgcalib.data import Calibration, load_recording, read_calibration
 from surgcalib.demo import DEMO_CONFIG
 from surgcalib.eval.evaluate import compare
 from surgcalib.eval.report import format_comparison
@@ -89,6 +91,16 @@ def redetect_once(data: Path, video: int, pass1: Path, out: Path, calibration, p
     return out / "keypoints_left.yaml"
 
 
+def moved(calibration: Calibration, move_mm: float, turn_deg: float) -> Calibration:
+    """``calibration`` with every arm's ``T_cam_base`` moved in the camera frame (module docstring)."""
+    delta = np.eye(4)
+    a = np.radians(turn_deg)
+    delta[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    delta[0, 3] = move_mm / 1000
+    return Calibration.from_transforms({arm: delta @ c.T_cam_base for arm, c in calibration.arms.items()},
+                                       method="moved")
+
+
 def calibrate_once(data: Path, video: int, det_dir: Path, out: Path, frames: str) -> Path:
     """Calibrate from a detection folder (or reuse a finished calibration in ``out``)."""
     path = out / "calibration.json"
@@ -107,7 +119,11 @@ def main() -> None:
     ap.add_argument("--sigma", type=float, default=PriorConfig.sigma, help="the prior's midpoint error (px)")
     ap.add_argument("--sigma-rel", type=float, default=PriorConfig.sigma_rel, help="its tip-to-tip vector error (px)")
     ap.add_argument("--gate", type=float, default=PriorConfig.gate, help="use the prior only within this of a tip (px)")
+    ap.add_argument("--merge", type=float, default=PriorConfig.merge,
+                    help="split one peak chosen for both tips predicted within this (px); 0: never")
     ap.add_argument("--no-place", action="store_true", help="never place a tip from the kinematics")
+    ap.add_argument("--move-mm", type=float, default=0.0, help="move the first calibrations by this (mm)")
+    ap.add_argument("--turn-deg", type=float, default=0.0, help="turn the first calibrations by this (degrees)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--calibrate-again", action="store_true", help="also calibrate from pass 2 and evaluate both")
     ap.add_argument("--eval-videos", default="1")
@@ -117,9 +133,11 @@ def main() -> None:
     cmd = "python " + " ".join(sys.argv)
     torch.set_num_threads(args.threads)
     t_start, load0 = time.perf_counter(), os.getloadavg()[0]
-    trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place, args.gate)
+    trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place, args.gate, args.merge)
     detector = Detector(load_model(args.model), threads=args.threads)
-    tag = f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}_gate{trust.gate:g}" + ("" if trust.place else "_noplace")
+    tag = (f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}_gate{trust.gate:g}_merge{trust.merge:g}"
+           + ("" if trust.place else "_noplace") + (f"_moved{args.move_mm:g}mm{args.turn_deg:g}deg"
+                                                    if args.move_mm or args.turn_deg else ""))
     rows, errs = {}, {"pass 1": [], "pass 2": [], "predicted tips alone": []}
     cals = {}
     for v in parse_videos(args.videos):
@@ -127,6 +145,8 @@ def main() -> None:
         kp1 = detect_once(detector, args.data, v, base / "pass1", args.model)
         cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
         calibration = read_calibration(cal1)
+        if args.move_mm or args.turn_deg:
+            calibration = moved(calibration, args.move_mm, args.turn_deg)
         pass2 = base / f"pass2_{tag}"
         kp2 = redetect_once(args.data, v, base / "pass1", pass2, calibration, trust)
         rec = load_recording(args.data, v, size=None)
@@ -155,7 +175,9 @@ def main() -> None:
          f"- Machine: {machine()}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; load average "
          f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end; {wall / 60:.1f} min",
          f"- Model: `{args.model}`; prior {trust}; calibration per video from its own pass-1 "
-         f"detections, frames {args.frames}, `CalibConfig(**DEMO_CONFIG)` = {DEMO_CONFIG}", "",
+         f"detections, frames {args.frames}, `CalibConfig(**DEMO_CONFIG)` = {DEMO_CONFIG}"
+         + (f"; moved {args.move_mm:g} mm and turned {args.turn_deg:g} degrees before pass 2"
+            if args.move_mm or args.turn_deg else ""), "",
          "| video | tips | pass 1 PCK@3 / @5 / @10 | pass 2 (with the prior) PCK@3 / @5 / @10 "
          "| predicted tips alone PCK@3 / @5 / @10 |", "|---|---|---|---|---|"]
 

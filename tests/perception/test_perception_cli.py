@@ -84,7 +84,7 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
     assert sorted(info.pop("shift_px")) == ["PSM1", "PSM3"] and info.pop("prior_s") >= 0
     assert sorted(info.pop("chosen")) == ["PSM1", "PSM3"]
     assert info == {"calibration": str(cal), "arms": ["PSM1", "PSM3"], "sigma": 12.0, "sigma_rel": 6.0, "place": True,
-                    "gate": PriorConfig.gate}
+                    "gate": PriorConfig.gate, "merge": PriorConfig.merge, "px_scale": 0.5}
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det6"), "--calibration", str(cal), "--prior-sigma", "0"])
     assert r.exit_code != 0 and "sigmas and gate must be > 0" in r.output
     # the same second pass from the plain run's detections.npz, without the model

@@ -64,21 +64,25 @@ def test_kinematic_tips_are_the_calibrated_tips_projected_with_the_recordings_ca
 
 def _brute_force(prob, off, prior, cfg):
     """The best pair by explicit loops: both tips from the 3x3 local maxima (scipy's filter) of at least
-    the minimum probability, the strongest eight, or one of them placed from the other."""
+    the minimum probability, the strongest eight, or one of them placed from the other; one peak for both
+    split either side of it where the predicted tips are within the merge distance."""
     peak = (prob == maximum_filter(prob, size=3, mode="constant", cval=-np.inf)) & (prob >= PRIOR_MIN_PROBABILITY)
     cands = sorted(((prob[y, x], np.array([x + off[0, y, x], y + off[1, y, x]])) for y, x in zip(*np.nonzero(peak))),
                    key=lambda c: -c[0])[:8]
     q = np.asarray(prior)
     dq = q[1] - q[0]
-    options = [(a[1], b[1], np.log(a[0]) + np.log(b[0]), a[0], b[0]) for a, b in itertools.product(cands, repeat=2)]
+    options = [(a[1], b[1], np.log(a[0]) + np.log(b[0]), a[0], b[0], i == j)
+               for (i, a), (j, b) in itertools.product(enumerate(cands), repeat=2)]
     if cfg.place:
-        options += [(c, c + dq, np.log(p) + np.log(PLACED_PROBABILITY), p, p) for p, c in cands]
-        options += [(c - dq, c, np.log(p) + np.log(PLACED_PROBABILITY), p, p) for p, c in cands]
+        options += [(c, c + dq, np.log(p) + np.log(PLACED_PROBABILITY), p, p, False) for p, c in cands]
+        options += [(c - dq, c, np.log(p) + np.log(PLACED_PROBABILITY), p, p, False) for p, c in cands]
     best, arg = -np.inf, None
-    for t1, t2, lp, p1, p2 in options:
+    for t1, t2, lp, p1, p2, same in options:
         fit = np.sum((t2 - t1 - dq) ** 2) / (2 * cfg.sigma_rel ** 2)
         s = lp - np.sum(((t1 + t2) / 2 - q.mean(0)) ** 2) / (2 * cfg.sigma ** 2) - fit
-        if s > best:
+        if s > best and same and np.hypot(*dq) <= cfg.merge:
+            best, arg = s, (np.stack([t1 - dq / 2, t2 + dq / 2]), np.array([p1, p2]))
+        elif s > best:
             g = np.exp(-fit)
             best, arg = s, (np.stack([t1, t2]), np.array([max(p1, p2 * g), max(p2, p1 * g)]))
     return arg
@@ -93,7 +97,7 @@ def test_choose_tips_is_the_best_pair_of_peaks(seed):
     off = rng.uniform(-1, 1, (2, 24, 24))
     peaks = torch.nn.functional.max_pool2d(torch.from_numpy(prob)[None, None], 3, 1, 1)[0, 0].numpy() == prob
     prior = rng.uniform(0, 24, (2, 2))
-    cfg = PriorConfig(sigma=4.0, sigma_rel=2.0, place=bool(seed % 2))
+    cfg = PriorConfig(sigma=4.0, sigma_rel=2.0, place=bool(seed % 2), merge=(0.0, 6.0, 40.0)[seed % 3])
     uv, p = choose_tips(peak_candidates(prob, peaks, off), prior, cfg)
     euv, ep = _brute_force(prob, off, prior, cfg)
     np.testing.assert_allclose(uv, euv, atol=1e-12)
@@ -132,24 +136,30 @@ def test_choose_tips_takes_a_weak_peak_at_a_predicted_tip_one_peak_for_closed_ja
     np.testing.assert_allclose(p, [0.9, 0.9 * np.exp(-1 / 8)])
     uv, _ = _choose(prob, peaks, off, np.array([[25.0, 11.0], [9.0, 11.0]]), cfg)  # the prior's order
     np.testing.assert_allclose(uv, [[24, 10], [8, 10]])
-    uv, _ = _choose(prob, peaks, off, np.array([[9.0, 10.0], [10.0, 10.0]]), cfg)  # closed jaws
-    np.testing.assert_allclose(uv, [[8, 10], [8, 10]])
+    # closed jaws, one peak for both: the tips merged into it, so they are put either side of it
+    uv, p = _choose(prob, peaks, off, np.array([[9.0, 10.0], [11.0, 10.0]]), cfg)
+    np.testing.assert_allclose(uv, [[7, 10], [9, 10]])
+    np.testing.assert_allclose(p, [0.9, 0.9])
+    uv, _ = _choose(prob, peaks, off, np.array([[9.0, 10.0], [11.0, 10.0]]), dataclasses.replace(cfg, merge=1.9))
+    np.testing.assert_allclose(uv, [[8, 10], [8, 10]])  # predicted farther apart than merge: both at the peak
     # the second jaw has no peak: its tip is placed at the first plus the predicted tip-to-tip vector,
     # with the first one's confidence; without placing, the nearest peak is taken
     prior = np.array([[10.0, 12.0], [10.0, 24.0]])  # both predicted tips 2 px off, as one
     uv, p = _choose(prob, peaks, off, prior, cfg)
     np.testing.assert_allclose(uv, [[8, 10], [8, 22]])
     np.testing.assert_allclose(p, [0.9, 0.9])
-    uv, _ = _choose(prob, peaks, off, prior, dataclasses.replace(cfg, place=False))
+    uv, _ = _choose(prob, peaks, off, prior, dataclasses.replace(cfg, place=False, merge=0.0))
     np.testing.assert_allclose(uv, [[8, 10], [8, 10]])
     assert _choose(prob * 0.01, peaks, off, np.zeros((2, 2)), cfg) is None  # nothing above the minimum
 
 
-def test_prior_config_checks_and_scales_its_sigmas_and_gate():
-    assert PriorConfig(10.0, 4.0, gate=30.0).scaled(0.5) == PriorConfig(5.0, 2.0, gate=15.0)
+def test_prior_config_checks_and_scales_its_distances():
+    assert PriorConfig(10.0, 4.0, gate=30.0, merge=8.0).for_width(320) == PriorConfig(5.0, 2.0, gate=15.0, merge=4.0)
     for bad in ({"sigma": 0.0}, {"sigma_rel": -1.0}, {"gate": 0.0}):
         with pytest.raises(ConfigError, match="sigmas and gate must be > 0"):
             PriorConfig(**bad)
+    with pytest.raises(ConfigError, match="merge distance must be >= 0 px, got -1"):
+        PriorConfig(merge=-1.0)
 
 
 def test_prior_agrees_where_one_own_tip_is_near_a_predicted_one():
@@ -217,10 +227,13 @@ def test_detect_with_a_calibration_chooses_the_tips_from_the_kept_peaks_in_one_r
     monkeypatch.setattr(detect_module, "kinematic_tips", lambda r, T: asked.append(sorted(T)) or prior)
     real = detect_module.refine_frame_tips
     monkeypatch.setattr(detect_module, "refine_frame_tips", lambda *a, **k: calls.append(1) or real(*a, **k))
+    trusted, real_apply = [], detect_module.apply_prior
+    monkeypatch.setattr(detect_module, "apply_prior", lambda *a: trusted.append(a[-1]) or real_apply(*a))
     cal = Calibration.from_transforms({"PSM1": np.eye(4)})
     trust = PriorConfig(sigma=7.0, sigma_rel=2.0)
     res = detect_recording(det, rec, tmp_path / "d", calibration=cal, prior=trust, progress=False, threshold=0.01)
     assert asked == [["PSM1"]] and len(calls) == 3
+    assert trusted == [trust.for_width(96)]  # the distances are of a 640-px-wide image: scaled to the frames
     kp = read_keypoints_yaml(res.keypoints_path, 3)
     for n in range(3):
         np.testing.assert_allclose(kp[n, [3, 4]], [weak, strong], atol=0.01)  # ids 4, 5
@@ -228,7 +241,8 @@ def test_detect_with_a_calibration_chooses_the_tips_from_the_kept_peaks_in_one_r
     info = json.loads((res.out_dir / "detect.json").read_text())["tip_prior"]
     assert info.pop("prior_s") >= 0
     assert info == {"calibration": "", "arms": ["PSM1"], "sigma": 7.0, "sigma_rel": 2.0, "place": True,
-                    "gate": PriorConfig.gate, "shift_px": {"PSM1": [0.0, 0.0]}, "chosen": {"PSM1": 1.0}}
+                    "gate": PriorConfig.gate, "merge": PriorConfig.merge, "px_scale": 96 / 640,
+                    "shift_px": {"PSM1": [0.0, 0.0]}, "chosen": {"PSM1": 1.0}}
     plain_dir = detect_recording(det, rec, tmp_path / "e", progress=False).out_dir
     assert json.loads((plain_dir / "detect.json").read_text())["tip_prior"] is None
     # the same choice from the plain run's own output, without the network

@@ -98,7 +98,8 @@ def detect_cmd(
         help="calibration.json of this camera (e.g. from a first pass of detections): the tip refiner "
              "chooses each calibrated arm's tips with the tips it and the kinematics predict.")] = None,
     prior_sigma: Annotated[Optional[float], typer.Option(
-        help="Expected error of those predicted tips' midpoint, px of the images (default 15).")] = None,
+        help="Expected error of those predicted tips' midpoint, px of a 640-px-wide image, scaled with "
+             "the recording's width (default 15).")] = None,
     prior_sigma_rel: Annotated[Optional[float], typer.Option(
         help="Expected error of the vector between them, px (default 8).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="torch CPU threads.")] = None,

@@ -68,6 +68,7 @@ from surgcalib.perception.layout import (
 )
 from surgcalib.perception.model import ModelFile
 from surgcalib.perception.prior import (
+    PRIOR_REFERENCE_WIDTH,
     PriorConfig,
     TipPeaks,
     align_prior,
@@ -216,7 +217,8 @@ def choose_with_calibration(recording, calibration: Calibration, idx: list[int],
         idx: the frames detected.
         uv, conf: ``[n, K, 2]``, ``[n, K]`` per frame of ``idx`` the detected points (frame px).
         peaks: per frame of ``idx`` the refiner's peaks (``own [n, A, 2, 2]``, ``candidates [n, A, C, 3]``).
-        config: how far the predicted tips are trusted (px of the frames).
+        config: how far the predicted tips are trusted (px of a 640-px-wide frame, scaled to the recording's
+            width: :meth:`~surgcalib.perception.prior.PriorConfig.for_width`).
         threshold: the detection threshold (tips below it do not count for the shift).
 
     Returns:
@@ -227,11 +229,13 @@ def choose_with_calibration(recording, calibration: Calibration, idx: list[int],
     prior = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})[idx]
     shift = align_prior(prior, uv[:, TIP_SLOTS], conf[:, TIP_SLOTS], threshold)
     prior = prior + shift[None, :, None, :]
-    tips, tip_conf, used = apply_prior(uv[:, TIP_SLOTS], conf[:, TIP_SLOTS], peaks, prior, config)
+    tips, tip_conf, used = apply_prior(uv[:, TIP_SLOTS], conf[:, TIP_SLOTS], peaks, prior,
+                                       config.for_width(recording.size[0]))
     uv, conf = uv.copy(), conf.copy()
     uv[:, TIP_SLOTS], conf[:, TIP_SLOTS] = tips, tip_conf
     report = ({"calibration": str(calibration.path or ""), "arms": arms} | dataclasses.asdict(config)
-              | {"shift_px": {a: shift[k].round(2).tolist() for k, a in enumerate(ARMS) if a in arms},
+              | {"px_scale": recording.size[0] / PRIOR_REFERENCE_WIDTH,
+                 "shift_px": {a: shift[k].round(2).tolist() for k, a in enumerate(ARMS) if a in arms},
                  "chosen": {a: float(used[:, k].mean()) for k, a in enumerate(ARMS) if a in arms},
                  "prior_s": time.perf_counter() - t0})
     return uv, conf, report
@@ -366,7 +370,8 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         calibration: a calibration of this recording's camera (e.g. from a first pass of detections):
             each calibrated arm's tips are then chosen from the refiner's peaks with the tips it and the
             kinematics predict (:func:`choose_with_calibration`). Needs a model with a tip refiner.
-        prior: how far those predicted tips are trusted (px of the raw images).
+        prior: how far those predicted tips are trusted (px of a 640-px-wide image, scaled to the
+            recording's width).
 
     Returns:
         :class:`DetectResult`.

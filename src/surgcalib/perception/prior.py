@@ -16,7 +16,9 @@ midpoint and ``d`` the vector between them (``m_q``, ``d_q`` the prior's). A tip
 the kinematics, at the other tip plus or minus ``d_q``, as if a peak of :data:`PLACED_PROBABILITY` were
 there. A tip's confidence is its peak's probability or, where higher, the other tip's times
 ``exp(-|d - d_q|² / (2 σ_rel²))``: a weak peak just where the other tip and the kinematics put it is
-believed, and a placed tip takes the other's confidence.
+believed, and a placed tip takes the other's confidence. Where one peak wins for both tips and the
+predicted tips are within :attr:`PriorConfig.merge` of each other, the two jaw ends have merged into one
+blob of the refiner's heatmap, and the tips are put at that peak minus and plus ``d_q / 2``.
 
 The choice needs no second look at the images: the refiner keeps each arm's strongest peaks
 (:class:`TipPeaks`, :func:`peak_candidates`) while it detects, and :func:`apply_prior` chooses from them
@@ -49,11 +51,15 @@ PRIOR_MAX_CANDIDATES = 8
 PLACED_PROBABILITY = 0.05
 #: an arm's prior is shifted only when this many frames have both of its tips detected
 ALIGN_MIN_FRAMES = 10
+#: the image width that :class:`PriorConfig`'s distances are given for (the twin's, where they were chosen)
+PRIOR_REFERENCE_WIDTH = 640
 
 
 @dataclass(frozen=True)
 class PriorConfig:
-    """How much the predicted tips are trusted (px of the images they are given in).
+    """How much the predicted tips are trusted, in px of a :data:`PRIOR_REFERENCE_WIDTH`-wide image
+    (:meth:`for_width` gives them for other frames: errors in mm project to pixels in proportion to the
+    image size, and so do the refiner's blobs, whose windows span a fixed share of the frame).
 
     Attributes:
         sigma: expected error (std) of the predicted tips' midpoint.
@@ -61,22 +67,31 @@ class PriorConfig:
         place: a tip may be placed from the kinematics where the refiner has no peak for it.
         gate: the prior is used in a window only where one of the refiner's own two tips lies within
             this distance of a predicted tip (:func:`prior_agrees`).
+        merge: where one peak is chosen for both tips and the predicted tips are at most this far apart,
+            the two tips are taken to have merged into that peak, and are put either side of it, half
+            the predicted vector each way (0: never). The refiner's heatmap blobs have a std of 3 window
+            px, 4.8 px of a 640x512 frame, and two such blobs show one peak when closer than about two
+            and a half stds.
     """
 
     sigma: float = 15.0
     sigma_rel: float = 8.0
     place: bool = True
     gate: float = 20.0
+    merge: float = 12.0
 
     def __post_init__(self):
         if not (self.sigma > 0 and self.sigma_rel > 0 and self.gate > 0):
             raise ConfigError(f"the tip prior's sigmas and gate must be > 0 px, got {self.sigma}, {self.sigma_rel} "
                               f"and {self.gate}")
+        if not self.merge >= 0:
+            raise ConfigError(f"the tip prior's merge distance must be >= 0 px, got {self.merge}")
 
-    def scaled(self, factor: float) -> PriorConfig:
-        """The same in pixels ``factor`` times smaller (e.g. window px per image px)."""
-        return dataclasses.replace(self, sigma=self.sigma * factor, sigma_rel=self.sigma_rel * factor,
-                                   gate=self.gate * factor)
+    def for_width(self, width: int) -> PriorConfig:
+        """The same distances in px of an image ``width`` px wide."""
+        f = width / PRIOR_REFERENCE_WIDTH
+        return dataclasses.replace(self, sigma=self.sigma * f, sigma_rel=self.sigma_rel * f, gate=self.gate * f,
+                                   merge=self.merge * f)
 
 
 def kinematic_tips(recording, transforms: dict[str, np.ndarray], arms: Iterable[str] = ARMS) -> np.ndarray:
@@ -154,7 +169,7 @@ def choose_tips(candidates: np.ndarray, prior: np.ndarray, config: PriorConfig
     Args:
         candidates: ``[C, 3]`` the refiner's peaks ``(x, y, p)`` (:func:`peak_candidates`; NaN rows skipped).
         prior: ``[2, 2]`` the predicted tips, in the same pixels.
-        config: the prior's trust, in those pixels (:meth:`PriorConfig.scaled`).
+        config: the prior's trust, in those pixels (:meth:`PriorConfig.for_width`).
 
     Returns:
         (tips ``[2, 2]`` in the order of ``prior``, their confidences ``[2]``), or None where there is
@@ -181,6 +196,9 @@ def choose_tips(candidates: np.ndarray, prior: np.ndarray, config: PriorConfig
     fit = (rel ** 2).sum(1) / (2 * config.sigma_rel ** 2)
     score = log_p - (mid ** 2).sum(1) / (2 * config.sigma ** 2) - fit
     k = int(np.argmax(score))
+    if k < len(p) ** 2 and k // len(p) == k % len(p) and np.linalg.norm(dq) <= config.merge:
+        # one peak for both tips a few px apart: they merged into it, either side of it
+        return np.stack([first[k] - dq / 2, second[k] + dq / 2]), np.array([conf_first[k], conf_second[k]])
     # a tip where the other tip and the predicted vector say it is counts with the other's confidence, less
     # the vector's misfit (a placed tip, with none, takes the other's)
     vouch = np.exp(-fit[k])
