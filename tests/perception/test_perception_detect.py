@@ -176,6 +176,11 @@ def test_a_detection_is_written_again_from_its_own_output_without_the_network(tm
     # in place, without masks: the raw file stays whole
     redetect_recording(rec, tmp_path / "a", tmp_path / "a", threshold=0.5, write_masks=False)
     assert RawDetections.load(tmp_path / "a" / RAW_FILE, rec).frames.tolist() == [0, 1, 2, 3]
+    # without masks, into new folders
+    for out in (detect_recording(det, rec, tmp_path / "new" / "d", write_masks=False, progress=False).out_dir,
+                redetect_recording(rec, tmp_path / "a", tmp_path / "new" / "r", write_masks=False).out_dir):
+        assert sorted(p.name for p in out.iterdir()) == ["detect.json", RAW_FILE, "keypoints_left.yaml",
+                                                          "keypoints_left_confidence.yaml"]
 
 
 def test_writing_a_detection_again_says_what_is_wrong_with_its_source(tmp_path):
@@ -192,6 +197,16 @@ def test_writing_a_detection_again_says_what_is_wrong_with_its_source(tmp_path):
     (tmp_path / "a" / "masks_left" / "frame1.png").unlink()
     with pytest.raises(DataError, match=r"frame1.png: missing"):
         redetect_recording(rec, tmp_path / "a", tmp_path / "b")
-    (tmp_path / "a" / RAW_FILE).write_bytes(b"not an npz")
-    with pytest.raises(DataError, match="not a detections file"):
-        redetect_recording(rec, tmp_path / "a", tmp_path / "b")
+    raw = RawDetections.load(tmp_path / "a" / RAW_FILE, rec)
+    np.savez(tmp_path / "a" / RAW_FILE, frames=raw.frames, uv=raw.uv, confidence=raw.confidence, video=7,
+             image_size=[96, 80], detected_ids=DETECTED_IDS, tip_own=np.zeros((2, 2, 2, 2)))
+    with pytest.raises(DataError, match=r"lacks \['tip_candidates'\]"):
+        redetect_recording(rec, tmp_path / "a", tmp_path / "b", write_masks=False)
+    np.savez(tmp_path / "a" / RAW_FILE, frames=raw.frames, uv=raw.uv[:, :3], confidence=raw.confidence, video=7,
+             image_size=[96, 80], detected_ids=DETECTED_IDS)
+    with pytest.raises(DataError, match=r"uv has shape \(2, 3, 2\), expected \(2, 10, 2\)"):
+        redetect_recording(rec, tmp_path / "a", tmp_path / "b", write_masks=False)
+    for junk in (b"not an npz", b"PK\x03\x04 a truncated zip"):
+        (tmp_path / "a" / RAW_FILE).write_bytes(junk)
+        with pytest.raises(DataError, match="not a detections file"):
+            redetect_recording(rec, tmp_path / "a", tmp_path / "b")

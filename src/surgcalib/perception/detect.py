@@ -35,6 +35,7 @@ import dataclasses
 import json
 import shutil
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -269,6 +270,7 @@ class RawDetections:
                   "detected_ids": np.array(DETECTED_IDS)}
         if self.peaks is not None:
             arrays |= {"tip_own": self.peaks.own, "tip_candidates": self.peaks.candidates}
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp, open(tmp, "xb") as fh:
             np.savez_compressed(fh, **arrays)
 
@@ -283,16 +285,18 @@ class RawDetections:
         try:
             with np.load(path) as z:
                 a = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise DataError(f"{path}: not a detections file ({exc})") from exc
         need = {"frames", "uv", "confidence", "video", "image_size", "detected_ids"}
+        if "tip_own" in a or "tip_candidates" in a:
+            need |= {"tip_own", "tip_candidates"}
         if not need <= set(a):
             raise DataError(f"{path}: lacks {sorted(need - set(a))}; expected what `surgcalib detect` writes")
         n, k = len(a["frames"]), len(DETECTED_IDS)
         if a["detected_ids"].tolist() != list(DETECTED_IDS):
             raise DataError(f"{path}: its ids are {a['detected_ids'].tolist()}, expected {list(DETECTED_IDS)}")
         shapes = {"uv": (n, k, 2), "confidence": (n, k)}
-        if "tip_own" in a:
+        if "tip_own" in need:
             c = a["tip_candidates"].shape[-2] if a["tip_candidates"].ndim == 4 else -1
             shapes |= {"tip_own": (n, len(TIP_SLOTS), 2, 2), "tip_candidates": (n, len(TIP_SLOTS), c, 3)}
         for key, shape in shapes.items():
@@ -307,7 +311,7 @@ class RawDetections:
         if len(bad):
             raise DataError(f"{path}: frame {int(bad[0])} is not in video {recording.video} "
                             f"({recording.n_frames} frames)")
-        peaks = TipPeaks(a["tip_own"], a["tip_candidates"]) if "tip_own" in a else None
+        peaks = TipPeaks(a["tip_own"], a["tip_candidates"]) if "tip_own" in need else None
         return cls(frames, a["uv"], a["confidence"], peaks, int(a["video"]), size)
 
     def select(self, frames: Iterable[int], path: str | Path) -> RawDetections:
@@ -439,7 +443,6 @@ def redetect_recording(recording, from_dir: str | Path, out_dir: str | Path, fra
                 with atomic_path(mask_path(mask_dir, int(n))) as tmp:
                     shutil.copyfile(path, tmp)
     if from_dir.resolve() != out_dir.resolve():
-        out_dir.mkdir(parents=True, exist_ok=True)
         raw.save(out_dir / RAW_FILE)
     try:
         before = json.loads((from_dir / "detect.json").read_text())

@@ -527,12 +527,11 @@ def refine_frame_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, inpu
     size = frame_size(net.config, input_size)
     h, w = image.shape[:2]
     big = image if (w, h) == size else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    pivots = None if pivots is None else rescale_points(np.asarray(pivots, dtype=np.float64), (w, h), size)
     uv, conf, seen = refine_tips(net, big, rescale_points(np.asarray(tips, dtype=np.float64), (w, h), size),
-                           frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
-                           confidence=confidence, second_peak=second_peak, mirror=mirror,
-                           other_masks=other_masks, device=device,
-                           pivots=None if pivots is None else rescale_points(np.asarray(pivots, dtype=np.float64),
-                                                                             (w, h), size))
+                                 frame_scale(net.config, input_size[0], size[0]), arm_masks=arm_masks,
+                                 confidence=confidence, second_peak=second_peak, mirror=mirror,
+                                 other_masks=other_masks, device=device, pivots=pivots)
 
     def to_image(q: np.ndarray) -> np.ndarray:
         return rescale_points(q, size, (w, h))
