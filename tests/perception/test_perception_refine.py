@@ -29,6 +29,7 @@ from surgcalib.perception.refine import (
     refine_tips,
     refiner_outputs,
     sample_window,
+    split_merged,
     train_refiner,
     window_affine,
 )
@@ -428,3 +429,24 @@ def test_refiner_config_checks_its_shares_and_the_fifth_channel():
     for name in ("hard_share", "mask_drop", "mask_swap", "far_share", "mirror"):
         with pytest.raises(ConfigError, match=f"tip_refiner.{name}"):
             RefineTrainConfig(**{name: 1.5})
+
+
+@pytest.mark.parametrize("d, angle", [(0.0, 0.0), (3.0, 0.3), (5.0, 1.2), (6.0, -0.7), (8.0, 2.0)])
+def test_split_merged_finds_two_tips_in_one_blob_from_its_elongation(d, angle):
+    """Two blobs of std 3 px (the refiner's targets) closer than about two and a half stds show one
+    peak; its second moments give them back along the right axis, a little too close together (only
+    the pixels above half the peak count), centred on the peak. A round blob (closed jaws) keeps both
+    tips within half a pixel of its peak."""
+    ys, xs = np.mgrid[0:40, 0:40].astype(np.float64)
+    e = np.array([np.cos(angle), np.sin(angle)])
+    true = np.array([20.3, 19.6]) + np.outer([-0.5, 0.5], d * e)
+    prob = sum(0.8 * np.exp(-((xs - x) ** 2 + (ys - y) ** 2) / (2 * 3.0 ** 2)) for x, y in true)
+    got = split_merged(prob, true.mean(0))
+    np.testing.assert_allclose(got.mean(0), true.mean(0), atol=1e-12)
+    sep = got[1] - got[0]
+    if d == 0:
+        assert np.linalg.norm(sep) < 1.0
+    else:
+        assert 0.65 * d <= np.linalg.norm(sep) <= 1.05 * d
+        assert abs(np.dot(sep, e)) / np.linalg.norm(sep) > 0.999  # along the two blobs' axis
+    assert (split_merged(np.zeros((40, 40)), [3.0, 4.0]) == [[3.0, 4.0], [3.0, 4.0]]).all()

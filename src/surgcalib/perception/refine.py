@@ -17,7 +17,9 @@ handedness) and average the two heatmaps (:func:`refiner_outputs`; the detector'
 
 Where the refiner sees one tip but the main network saw two well apart (one jaw faint or half hidden
 in the window), the second tip is the refiner's strongest local maximum near the main network's far
-tip, or that tip itself when the refiner has none there (:func:`refine_tips`). :func:`refine_tips` also
+tip, or that tip itself when the refiner has none there (:func:`refine_tips`). Where both tips are still
+on one peak, the jaws are closed or their ends have merged into one blob of the heatmap, and the blob's
+elongation says how far apart they are (:func:`split_merged`). :func:`refine_tips` also
 returns the refiner's strongest peaks, from which the tips a calibration and the kinematics predict can
 choose again (:mod:`~surgcalib.perception.prior`).
 
@@ -52,6 +54,11 @@ from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 #: the refiner's one heatmap channel holds an arm's two tips
 REFINE_CHANNELS: tuple[tuple[int, ...], ...] = ((1, 2),)
+#: a blob of the refiner's heatmap that holds both tips is measured within this radius (window px: two
+#: stds of its training targets, ``RefineTrainConfig.heatmap_sigma``) and above this share of its peak
+#: (:func:`split_merged`)
+MERGED_RADIUS = 6
+MERGED_LEVEL = 0.5
 #: a second tip is looked for near the main network's when its two tips are this far apart (window px) ...
 GUIDE_MIN_SEPARATION = 10.0
 #: ... within this distance of the main network's tip (window px) ...
@@ -470,6 +477,9 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             near = _local_max_near(prob[a], peaks[a], off[a], main[far])
             out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
             conf[a, 1] = confidence[a][far]
+    for a, A in enumerate(As):  # both tips still on one peak: split it by its shape
+        if np.linalg.norm(out[a, 0] - out[a, 1]) < 1e-9:
+            out[a] = apply_affine(back[a], split_merged(prob[a], uv[a, 0]))
     return out, conf, seen
 
 
@@ -491,6 +501,31 @@ def refiner_outputs(net: TipRefiner, windows: torch.Tensor, mirror: bool = False
     back = off[n:].flip(-1)
     back = torch.stack([-back[:, :, 0], back[:, :, 1]], 2)
     return (heat[:n] + heat[n:].flip(-1)) / 2, (off[:n] + back) / 2
+
+
+def split_merged(prob: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The two tips ``[2, 2]`` (window px) of one blob of a stride-1 heatmap ``prob [S, S]`` that holds both,
+    either side of its peak ``centre [2]``.
+
+    Two blobs of one std at ``±d/2`` make one whose variance along their axis exceeds the variance
+    across it by ``d²/4``. So the tips are put at ``centre ∓ sqrt(λ1 - λ2) e1``, where ``λ1 >= λ2``
+    and ``e1`` are the eigenvalues and major axis of the blob's second moments (its pixels within
+    :data:`MERGED_RADIUS` of the peak and above :data:`MERGED_LEVEL` of its value). A round blob
+    (closed jaws) leaves both at the peak.
+    """
+    centre = np.asarray(centre, np.float64)
+    S = prob.shape[0]
+    x0, y0 = np.clip(np.round(centre).astype(int), 0, S - 1)
+    ys, xs = np.mgrid[max(0, y0 - MERGED_RADIUS):min(S, y0 + MERGED_RADIUS + 1),
+                      max(0, x0 - MERGED_RADIUS):min(S, x0 + MERGED_RADIUS + 1)]
+    w = prob[ys, xs].astype(np.float64)
+    w = np.where(w >= MERGED_LEVEL * prob[y0, x0], w, 0.0)
+    if not w.sum() > 0:
+        return np.stack([centre, centre])
+    d = np.stack([xs - (w * xs).sum() / w.sum(), ys - (w * ys).sum() / w.sum()])  # [2, h, w]
+    lam, vec = np.linalg.eigh(np.einsum("ihw,jhw,hw->ij", d, d, w) / w.sum())
+    half = np.sqrt(max(lam[1] - lam[0], 0.0)) * vec[:, 1]
+    return np.stack([centre - half, centre + half])
 
 
 def _local_max_near(prob: np.ndarray, peaks: np.ndarray, off: np.ndarray, uv: np.ndarray) -> np.ndarray | None:
