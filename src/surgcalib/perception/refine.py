@@ -477,7 +477,7 @@ def refine_tips(net: TipRefiner, image: np.ndarray, tips: np.ndarray, base_scale
             near = _local_max_near(prob[a], peaks[a], off[a], main[far])
             out[a, 1] = tips[a][far] if near is None else apply_affine(back[a], near)
             conf[a, 1] = confidence[a][far]
-    for a, A in enumerate(As):  # both tips still on one peak: split it by its shape
+    for a in range(len(As)):  # both tips still on one peak: split it by its shape
         if np.linalg.norm(out[a, 0] - out[a, 1]) < 1e-9:
             out[a] = apply_affine(back[a], split_merged(prob[a], uv[a, 0]))
     return out, conf, seen
