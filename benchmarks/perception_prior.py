@@ -135,9 +135,10 @@ def main() -> None:
     t_start, load0 = time.perf_counter(), os.getloadavg()[0]
     trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place, args.gate, args.merge)
     detector = Detector(load_model(args.model), threads=args.threads)
+    move = bool(args.move_mm or args.turn_deg)
     tag = (f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}_gate{trust.gate:g}_merge{trust.merge:g}"
            + ("" if trust.place else "_noplace") + (f"_moved{args.move_mm:g}mm{args.turn_deg:g}deg"
-                                                    if args.move_mm or args.turn_deg else ""))
+                                                    if move else ""))
     rows, errs = {}, {"pass 1": [], "pass 2": [], "predicted tips alone": []}
     cals = {}
     for v in parse_videos(args.videos):
@@ -145,7 +146,7 @@ def main() -> None:
         kp1 = detect_once(detector, args.data, v, base / "pass1", args.model)
         cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
         calibration = read_calibration(cal1)
-        if args.move_mm or args.turn_deg:
+        if move:
             calibration = moved(calibration, args.move_mm, args.turn_deg)
         pass2 = base / f"pass2_{tag}"
         kp2 = redetect_once(args.data, v, base / "pass1", pass2, calibration, trust)
@@ -177,7 +178,7 @@ def main() -> None:
          f"- Model: `{args.model}`; prior {trust}; calibration per video from its own pass-1 "
          f"detections, frames {args.frames}, `CalibConfig(**DEMO_CONFIG)` = {DEMO_CONFIG}"
          + (f"; moved {args.move_mm:g} mm and turned {args.turn_deg:g} degrees before pass 2"
-            if args.move_mm or args.turn_deg else ""), "",
+            if move else ""), "",
          "| video | tips | pass 1 PCK@3 / @5 / @10 | pass 2 (with the prior) PCK@3 / @5 / @10 "
          "| predicted tips alone PCK@3 / @5 / @10 |", "|---|---|---|---|---|"]
 

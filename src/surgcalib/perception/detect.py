@@ -352,6 +352,17 @@ def _written_ids(ids: Iterable[int] | None) -> set[int]:
     return written
 
 
+def _check_calibration(recording, calibration: Calibration | None, has_refiner: bool, no_refiner: str) -> None:
+    """Fail before any work where a calibration is given that cannot guide the tips: with ``no_refiner``
+    where the detections have no refiner peaks, or (:func:`calibrated_arms`) where it calibrates none of
+    the recording's arms."""
+    if calibration is None:
+        return
+    if not has_refiner:
+        raise ConfigError(no_refiner)
+    calibrated_arms(recording, calibration)
+
+
 def detect_recording(detector: Detector, recording, out_dir: str | Path, frames: Iterable[int] | None = None,
                      threshold: float = 0.3, write_masks: bool = True, batch_size: int = 4,
                      model_path: str = "", progress: bool = True, ids: Iterable[int] | None = None,
@@ -382,11 +393,9 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     """
     out_dir = Path(out_dir)
     written = _written_ids(ids)
-    if calibration is not None:
-        if detector.refiner is None:
-            raise ConfigError(f"{model_path or 'the model'}: a calibration guides the tip refiner, and this "
-                              "model has none (or it was turned off)")
-        calibrated_arms(recording, calibration)
+    _check_calibration(recording, calibration, detector.refiner is not None,
+                       f"{model_path or 'the model'}: a calibration guides the tip refiner, and this model has "
+                       "none (or it was turned off)")
     idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
     uv = np.zeros((len(idx), len(DETECTED_IDS), 2))
     conf = np.zeros((len(idx), len(DETECTED_IDS)))
@@ -425,11 +434,9 @@ def redetect_recording(recording, from_dir: str | Path, out_dir: str | Path, fra
     raw = RawDetections.load(from_dir / RAW_FILE, recording)
     if frames is not None:
         raw = raw.select(frames, from_dir / RAW_FILE)
-    if calibration is not None:
-        if raw.peaks is None:
-            raise ConfigError(f"{from_dir / RAW_FILE}: detected by a model without a tip refiner, which a "
-                              "calibration guides")
-        calibrated_arms(recording, calibration)
+    _check_calibration(recording, calibration, raw.peaks is not None,
+                       f"{from_dir / RAW_FILE}: detected by a model without a tip refiner, which a calibration "
+                       "guides")
     mask_dir = None
     if write_masks:
         src = from_dir / "masks_left"
