@@ -11,7 +11,7 @@
   pose-dependent error field on q1, q2 (arm compliance, 0.3-0.7°: about 1 mm at the tip, not rigid);
 - white measurement noise.
 
-``none`` is the identity (for tests); ``severe`` doubles the magnitudes. The images always show the true
+``none`` is the identity (for tests); ``low`` halves the magnitudes, ``severe`` doubles them. The images always show the true
 pose; ``api_jp_data``/``api_cp_data``/``gripper_angle`` carry the reported one.
 """
 
@@ -22,7 +22,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 #: Noise levels accepted by ``surgcalib synth --noise``.
-LEVELS = ("none", "realistic", "severe")
+LEVELS = ("none", "low", "realistic", "severe")
+#: Magnitude factor of each level (the module docstring's magnitudes are ``realistic``).
+GAIN = {"low": 0.5, "realistic": 1.0, "severe": 2.0}
 #: Names of the seven error channels.
 CHANNELS = ("q1", "q2", "q3", "q4", "q5", "q6", "jaw")
 
@@ -34,7 +36,7 @@ class ErrorModel:
     """Error parameters of one arm (radians, metres; ``[7]`` arrays over :data:`CHANNELS`).
 
     Attributes:
-        level: "none", "realistic" or "severe".
+        level: one of :data:`LEVELS`.
         offset: constant offset.
         backlash: full width of the backlash dead band.
         stretch: gain of the error on the joint's own value (``e = k q``).
@@ -100,7 +102,7 @@ def sample_error_model(level: str, rng: np.random.Generator) -> ErrorModel:
     z = np.zeros(7)
     if level == "none":
         return ErrorModel(level, z, z.copy(), z.copy(), np.zeros(2), 0.0, np.zeros((2, 5)), z.copy())
-    g = 2.0 if level == "severe" else 1.0
+    g = GAIN[level]
     offset = np.concatenate([
         _signed(rng, 1.0 * g, 3.0 * g, 2) * _DEG,
         _signed(rng, 0.002 * g, 0.006 * g),

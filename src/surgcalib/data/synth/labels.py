@@ -4,7 +4,8 @@ Labels are the true projected (distorted) keypoint positions of each camera, plu
 (``sigma_px``, four times larger on the first frame), rounded to whole pixels; ``null`` when the dot is
 occluded (a ray cast from the camera hits something more than ``tol`` in front of it) or out of the image;
 the two tips of an arm swapped on ~5 % of frames, independently per camera; the second dots (ids 6, 7,
-13, 14) labelled only on a few frames. Ids per arm: ``docs/conventions.md``.
+13, 14) labelled only on a few frames. Ids per arm: ``docs/conventions.md``; which dot of a pair gets
+the lower id may follow another convention (:func:`dot_order`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ ID_OFFSET = {"PSM1": 0, "PSM3": 7}
 #: Occlusion tolerance per keypoint index (m): the tips and the pivot sit at edges, the dots on faces
 #: (a tip is never hidden by its own jaw: see ``Scene.visible``).
 OCCLUSION_TOL = np.array([1.0, 1.0, 1.2, 1.5, 1.5, 1.0, 1.0]) * 1e-3
+#: The painted dot pairs by keypoint index and name: shaft ids 1/7, wrist ids 2/6 (+7 for PSM3).
+DOT_PAIRS = {"shaft": (0, 6), "wrist": (1, 5)}
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,24 @@ def label_frame(arm_uv: dict[str, np.ndarray], arm_visible: dict[str, np.ndarray
                 continue  # the second dots are labelled on a few frames only
             points[kid] = [float(r[k, 0]), float(r[k, 1])] if vis[k] else None
     return FrameLabels(points=dict(sorted(points.items())), swapped=swapped)
+
+
+def dot_order(keypoints: np.ndarray, origin: np.ndarray, facing: bool, swap: bool) -> np.ndarray:
+    """The keypoint index ``[7]`` a labeller gives each id of one arm: id ``k + 1`` (``+7``) goes to
+    keypoint ``order[k]``.
+
+    Args:
+        keypoints: ``[7, 3]`` the arm's keypoints (m, any frame shared with ``origin``).
+        origin: ``[3]`` the camera's centre.
+        facing: the lower id of each pair goes to the dot nearer the camera (else the table's azimuth).
+        swap: the labeller then swaps the ids of both pairs.
+    """
+    order = np.arange(len(keypoints))
+    dist = np.linalg.norm(keypoints - origin, axis=1)
+    for i, j in DOT_PAIRS.values():
+        if (facing and dist[j] < dist[i]) != swap:
+            order[i], order[j] = j, i
+    return order
 
 
 def bbox(mask: np.ndarray, label: int) -> list[int] | None:

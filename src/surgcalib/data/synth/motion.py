@@ -143,17 +143,28 @@ def _tremor(rng: np.random.Generator, n: int, std: np.ndarray, cutoff_frames: fl
     return out * std
 
 
+def _shrink(x: np.ndarray, factor: float) -> np.ndarray:
+    """``x [N, D]`` drawn towards its mean by ``factor`` (1: unchanged)."""
+    if factor == 1.0:
+        return x
+    c = x.mean(axis=0)
+    return c + factor * (x - c)
+
+
 def trajectory(arm: ArmSetup, psm: PSM, rig: StereoRig, tissue: Tissue, t_frames: np.ndarray,
-               rng: np.random.Generator, fps: float = FPS) -> tuple[np.ndarray, np.ndarray]:
+               rng: np.random.Generator, fps: float = FPS, amplitude: float = 1.0, articulation: float = 1.0,
+               speed: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """True joints ``[N, 6]`` and jaw ``[N]`` at frame times ``t_frames`` (frames at ``fps``, may start below 0).
 
     The motion is defined in seconds, so a lower ``fps`` shows a longer stretch of the same kind of motion
     in the same number of frames (e.g. 6 fps: what every 5th frame of a 30 fps video shows).
 
     The wrist-pitch point visits random points of the view (the arm's own side favoured) 60-200 mm deep
-    and at least 25 mm in front of the tissue; insertion stays within 0.07-0.21 m.
+    and at least 25 mm in front of the tissue; insertion stays within 0.07-0.21 m. ``amplitude`` and
+    ``articulation`` draw the wrist point's joints (q1-q3) and the roll/pitch/yaw towards their means
+    over the frames (little motion); ``speed`` plays the motion faster.
     """
-    t = np.asarray(t_frames, float) / fps
+    t = np.asarray(t_frames, float) / fps * speed
     tremor_cutoff = 12.0 * fps / FPS  # 0.4 s, in frames
     W, H = rig.size
     K = rig.K_left
@@ -170,7 +181,7 @@ def trajectory(arm: ArmSetup, psm: PSM, rig: StereoRig, tissue: Tissue, t_frames
         q1, q2, q3 = joints_to_point(p)
         if 0.07 <= q3 <= 0.21 and abs(q1) < 1.3 and abs(q2) < 0.85:
             pts.append((q1, q2, q3))
-    arm_q = _pchip(ts, np.array(pts), t, rng, 0.3)
+    arm_q = _shrink(_pchip(ts, np.array(pts), t, rng, 0.3), amplitude)
     arm_q += _tremor(rng, len(t), np.array([0.002, 0.002, 0.0004]), tremor_cutoff)
     ts2 = _times(rng, t[0], t[-1], 0.6, 2.2)
     n2 = len(ts2)
@@ -180,6 +191,7 @@ def trajectory(arm: ArmSetup, psm: PSM, rig: StereoRig, tissue: Tissue, t_frames
     closed = rng.uniform(size=n2) < 0.35
     jaw = np.where(closed, rng.uniform(0.0, 0.04, n2), rng.uniform(0.12, 1.05, n2))
     art = _pchip(ts2, np.stack([roll, pitch, yaw, jaw], 1), t, rng, 0.3)
+    art[:, :3] = _shrink(art[:, :3], articulation)
     art += _tremor(rng, len(t), np.array([0.01, 0.01, 0.01, 0.005]), tremor_cutoff)
     q = np.concatenate([arm_q, art[:, :3]], axis=1)
     q[:, 4] = np.clip(q[:, 4], -1.3, 1.3)

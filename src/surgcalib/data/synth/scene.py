@@ -10,13 +10,13 @@ in the rays (:func:`surgcalib.data.synth.camera.ray_grid`), so no image is resam
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from surgcalib.data.synth.camera import RayGrid, StereoRig, ray_grid
-from surgcalib.data.synth.lnd import instrument_solids
+from surgcalib.data.synth.lnd import DEFAULT_GEOMETRY, LNDGeometry, instrument_solids
 from surgcalib.data.synth.raycast import Convex, cast_grid, cast_rays
 from surgcalib.data.synth.tissue import Tissue, TissueView, view_tissue
 
@@ -56,6 +56,7 @@ class ArmState:
         keypoints: ``[7, 3]`` keypoints ids 1..7 of this arm (left frame, m).
         shaft_length: visible shaft length behind the clevis (m).
         image_motion: ``{"left": [2], "right": [2]}`` pixel motion during the exposure (for motion blur).
+        geometry: the instrument's dimensions.
     """
 
     label: int
@@ -63,9 +64,10 @@ class ArmState:
     keypoints: np.ndarray
     shaft_length: float
     image_motion: dict | None = None
+    geometry: LNDGeometry = field(default=DEFAULT_GEOMETRY)
 
     def solids(self) -> list[tuple[Convex, np.ndarray, int]]:
-        return instrument_solids(self.parts, self.shaft_length)
+        return instrument_solids(self.parts, self.shaft_length, self.geometry)
 
 
 @dataclass
@@ -93,18 +95,23 @@ class Scene:
         paint_dots: colour the keypoint dots into the images. Without them the keypoints are still
             labelled, but nothing marks them in the images: SurgPose's markers are UV-reactive paint that
             white light does not show.
+        materials: shading of ``lnd.SHAFT, lnd.STEEL, lnd.JAW`` (default :data:`MATERIALS`).
+        falloff: exponent of the light's fall-off with distance (2: inverse square).
     """
 
-    def __init__(self, rig: StereoRig, tissue: Tissue, exposure: float = 1.0, paint_dots: bool = False) -> None:
+    def __init__(self, rig: StereoRig, tissue: Tissue, exposure: float = 1.0, paint_dots: bool = False,
+                 materials: tuple[Material, ...] = MATERIALS, falloff: float = 2.0) -> None:
         self.rig = rig
         self.tissue = tissue
         self.paint_dots = paint_dots
+        self.materials = materials
+        self.falloff = falloff
         # light between the two cameras, a little above them (left frame)
         self.light = 0.5 * (-rig.R.T @ rig.T) + np.array([0.0, -0.003, 0.0])
         self.grids: dict[str, RayGrid] = {s: ray_grid(rig, s) for s in ("left", "right")}
         self.tissue_views: dict[str, TissueView] = {s: view_tissue(tissue, g) for s, g in self.grids.items()}
         zc = float(np.median(self.tissue_views["left"].depth))
-        self.power = exposure * 0.55 * zc**2 / 0.6
+        self.power = exposure * 0.55 * zc**falloff / 0.6
         self.background: dict[str, np.ndarray] = {}
         for s, tv in self.tissue_views.items():
             self.background[s] = self._shade_tissue(tv, self.grids[s])
@@ -124,7 +131,8 @@ class Scene:
         nl = np.einsum("...i,...i->...", n, l)
         nh = np.einsum("...i,...i->...", n, h)
         nv = np.einsum("...i,...i->...", n, v)
-        return self.power * cone / d2, nl, nh, nv
+        fall = d2 if self.falloff == 2.0 else d2 ** (0.5 * self.falloff)
+        return self.power * cone / fall, nl, nh, nv
 
     def _shade_tissue(self, tv: TissueView, grid: RayGrid) -> np.ndarray:
         E, nl, nh, _ = self._light_terms(tv.point, tv.normal, grid.origin)
@@ -157,10 +165,10 @@ class Scene:
             n = buf.normal.reshape(-1, 3)[idx]
             v = grid.origin - p
             n = np.where((np.einsum("ij,ij->i", n, v) < 0)[:, None], -n, n)
-            alb = np.array([m.albedo for m in MATERIALS])[own[:, 2]]
-            ks = np.array([m.specular for m in MATERIALS])[own[:, 2]]
-            sh = np.array([m.shininess for m in MATERIALS])[own[:, 2]]
-            refl = np.array([m.reflect for m in MATERIALS])[own[:, 2]]
+            alb = np.array([m.albedo for m in self.materials])[own[:, 2]]
+            ks = np.array([m.specular for m in self.materials])[own[:, 2]]
+            sh = np.array([m.shininess for m in self.materials])[own[:, 2]]
+            refl = np.array([m.reflect for m in self.materials])[own[:, 2]]
             if self.paint_dots:
                 self._paint_dots(arms, side, idx, own, p, alb, ks)
             E, nl, nh, nv = self._light_terms(p, n, grid.origin)
@@ -239,6 +247,8 @@ class Imperfections:
         sharp_px: blur sigma in focus (optics + demosaicing).
         read_noise, shot_noise: sensor noise in linear units (std of read noise; shot variance per unit).
         vignette: strength of the corner darkening.
+        jpeg_quality: 1..100 passes each finished frame through JPEG at that quality (a recorder's
+            compression, before the video's own encoding); 0 leaves it.
     """
 
     defocus_px: float = 1.6
@@ -247,6 +257,7 @@ class Imperfections:
     read_noise: float = 0.006
     shot_noise: float = 0.0025
     vignette: float = 0.35
+    jpeg_quality: int = 0
 
 
 #: Margin of a noise bank beyond the image (px): frames take random crops of it.
@@ -294,7 +305,11 @@ def finish(view: View, grid: RayGrid, arms: list[ArmState], side: str, imp: Impe
     img += noise * sd
     np.maximum(img, 0.0, out=img)
     tone = 1.0 - cv2.exp(img * -1.6)  # soft highlight roll-off
-    return cv2.convertScaleAbs(cv2.pow(tone, 1 / 2.2), alpha=255.0)
+    out = cv2.convertScaleAbs(cv2.pow(tone, 1 / 2.2), alpha=255.0)
+    if imp.jpeg_quality > 0:
+        _, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(imp.jpeg_quality)])
+        out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return out
 
 
 def _motion_blur(img: np.ndarray, region: np.ndarray, motion: np.ndarray) -> np.ndarray:

@@ -29,10 +29,13 @@ from tqdm import tqdm
 
 from surgcalib.data.synth.camera import INI_R_CONVENTION, StereoRig, ini_rig, ini_text, surgpose_rig
 from surgcalib.data.synth.errors import LEVELS, ErrorModel, sample_error_model
-from surgcalib.data.synth.labels import OCCLUSION_TOL, LabelStyle, bbox, label_frame
+from surgcalib.data.synth.labels import DOT_PAIRS, OCCLUSION_TOL, LabelStyle, bbox, dot_order, label_frame
+from surgcalib.data.synth.lnd import keypoint_shift
 from surgcalib.data.synth.motion import FPS, SHAFT_OFFSET, ArmSetup, forward, setup_arm, trajectory
 from surgcalib.data.synth.scene import ArmState, Imperfections, Scene, finish, noise_bank
 from surgcalib.data.synth.tissue import make_tissue
+from surgcalib.data.synth.world import (ConventionsAxis, World, apply_camera, apply_kinematics, apply_tissue,
+                                        imperfections, materials, sample_world)
 from surgcalib.errors import SurgcalibError
 from surgcalib.kinematics import PSM
 
@@ -56,6 +59,8 @@ class Session:
             white-light videos do not show) or "visible" (coloured dots are painted into the images).
         dot_offsets: per arm ``[7, 3]`` offset of each painted dot from its table position, in the
             keypoint's own frame (zero when exact; tips never move).
+        world: the variation of instrument, look, camera, motion, errors and labeller
+            (:mod:`surgcalib.data.synth.world`; ``World()`` is the twin's own world).
     """
 
     seed: int
@@ -72,6 +77,7 @@ class Session:
     dot_offsets: dict[str, np.ndarray] = field(default_factory=dict)
     imperfections: Imperfections = field(default_factory=Imperfections)
     labels: LabelStyle = field(default_factory=LabelStyle)
+    world: World = field(default_factory=World)
 
 
 DOTS = ("exact", "jittered")
@@ -96,9 +102,12 @@ def _dot_offsets(rng: np.random.Generator) -> np.ndarray:
 
 def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequence[str] = ARMS,
                  noise: str = "realistic", dots: str = "exact", fps: float = FPS,
-                 markers: str = "uv") -> Session:
+                 markers: str = "uv", world: World | None = None) -> Session:
     """Draw a session: camera, tissue, arm placements, error models, dot positions (all from ``seed``;
-    ``markers`` draws nothing, so both settings of one seed show the same motion and labels)."""
+    ``markers`` draws nothing, so both settings of one seed show the same motion and labels) in
+    ``world`` (default ``World()``; its kinematics level, when set, replaces ``noise``)."""
+    world = World() if world is None else world
+    noise = world.kinematics.level or noise
     if dots not in DOTS:
         raise SurgcalibError(f"dots must be one of {', '.join(DOTS)}, got {dots!r}")
     if markers not in MARKERS:
@@ -114,19 +123,22 @@ def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequen
     if W < 64 or H < 64:
         raise SurgcalibError(f"size must be at least 64x64, got {W}x{H}")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0]))
-    rig = ini_rig(surgpose_rig((W, H), rng))
+    rig = ini_rig(apply_camera(surgpose_rig((W, H), rng), world.camera))
     tissue = make_tissue(rng, n=int(np.clip(2 ** np.ceil(np.log2(1.6 * W)), 512, 2048)))  # ~1 texel per pixel
+    tissue = apply_tissue(tissue, world.appearance)
     psm = PSM.classic_lnd()
     depth = rng.uniform(0.10, 0.14)
     setups = {a: setup_arm(a, psm, rig, rng, depth) for a in ARMS}
-    errs = {a: sample_error_model(noise, rng) for a in ARMS}
+    errs = {a: apply_kinematics(sample_error_model(noise, rng), world.kinematics) for a in ARMS}
     offsets = {a: _dot_offsets(rng) for a in ARMS}
     if dots == "exact":
         offsets = {a: np.zeros((7, 3)) for a in ARMS}
-    scene = Scene(rig, tissue, paint_dots=markers == "visible")
+    scene = Scene(rig, tissue, paint_dots=markers == "visible", materials=materials(world.appearance),
+                  falloff=world.appearance.falloff)
     return Session(seed=seed, noise=noise, size=(W, H), fps=float(fps), rig=rig, scene=scene,
                    arms={a: setups[a] for a in arms}, errors={a: errs[a] for a in arms}, psm=psm,
-                   dots=dots, markers=markers, dot_offsets={a: offsets[a] for a in arms})
+                   dots=dots, markers=markers, dot_offsets={a: offsets[a] for a in arms},
+                   imperfections=imperfections(world.appearance), labels=world.labels, world=world)
 
 
 @dataclass
@@ -155,14 +167,19 @@ class VideoTruth:
 
 
 def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> dict[str, VideoTruth]:
-    """Trajectories, errors and forward kinematics of one video (see the module docstring for the lag)."""
+    """Trajectories, errors and forward kinematics of one video (see the module docstring for the lag).
+
+    The keypoints are those of the world's instrument: on its surfaces, which differ from the kinematic
+    model's table when the world's geometry does (``lnd.keypoint_shift``)."""
     rng = np.random.default_rng(np.random.SeedSequence([session.seed, 1, video]))
+    motion = session.world.motion
+    shift = keypoint_shift(session.world.geometry)
     t0, t1 = min(0, -lag), max(frames, frames - lag)
     t_all = np.arange(t0, t1)
     out = {}
     for name, arm in session.arms.items():
         q_all, jaw_all = trajectory(arm, session.psm, session.rig, session.scene.tissue, t_all, rng,
-                                     session.fps)
+                                     session.fps, motion.amplitude, motion.articulation, motion.speed)
         qr_all, jr_all = session.errors[name].apply(q_all, jaw_all, rng)
         img = np.arange(frames) - t0
         kin = np.arange(frames) - lag - t0
@@ -170,7 +187,7 @@ def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> d
         T = arm.T_cam_rcm
         parts = np.einsum("ij,npjk->npik", T, fk["parts"])
         kp = fk["keypoints"]
-        off = session.dot_offsets[name]
+        off = session.dot_offsets[name] + shift
         for k, fr in enumerate(_KP_FRAME):
             if np.any(off[k]):
                 Rk = fk["frames"][:, fr, :3, :3] if isinstance(fr, int) else fk["parts"][:, 2 if fr == "jaw_left" else 3, :3, :3]
@@ -243,6 +260,19 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     exposure = 0.5 * session.fps / FPS  # a 1/60 s exposure, in frame intervals
     banks = [noise_bank((W, H), rng) for _ in range(2)] if images else None
     grey = np.full((H, W, 3), 128, np.uint8)
+    conv = session.world.conventions
+    video_swap = np.random.default_rng(np.random.SeedSequence([session.seed, 7, 1, video])).uniform(size=len(ARMS))
+    dot_ids = {"left": [], "right": []}
+
+    def label_order(n: int, si: int) -> dict[str, np.ndarray]:
+        """Per arm, the keypoint each id is given on frame ``n`` of camera ``si`` (the conventions axis)."""
+        if conv == ConventionsAxis():
+            return {a: np.arange(7) for a in arms}
+        r = np.random.default_rng(np.random.SeedSequence([session.seed, 7, 2, video, n, si])).uniform(size=len(ARMS))
+        draw = {"none": np.ones(len(ARMS)), "video": video_swap, "frame": r}[conv.pair_swap]
+        origin = scene.grids[("left", "right")[si]].origin
+        return {a: dot_order(truth[a].keypoints[n], origin, conv.dots == "facing", bool(draw[ARMS.index(a)] < conv.swap_rate))
+                for a in arms}
 
     def render_view(n: int, si: int):
         """Image, mask, visibility and labels of frame ``n`` in camera ``si`` (own random streams for
@@ -250,7 +280,8 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
         side = ("left", "right")[si]
         states = [ArmState(label=session.arms[a].label, parts=truth[a].parts[n], keypoints=truth[a].keypoints[n],
                            shaft_length=float(truth[a].shaft_len[n]),
-                           image_motion={side: _image_motion(tracks[side][a][:, 2], n, exposure)}) for a in arms]
+                           image_motion={side: _image_motion(tracks[side][a][:, 2], n, exposure)},
+                           geometry=session.world.geometry) for a in arms]
         img = mask = None
         if images:
             r = np.random.default_rng(np.random.SeedSequence([session.seed, 3, video, n, si]))
@@ -259,8 +290,10 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
             mask = view.mask
         vis = {a: scene.visible(states, i, side, OCCLUSION_TOL) for i, a in enumerate(arms)}
         r_lab = np.random.default_rng(np.random.SeedSequence([session.seed, 4, video, n, si]))
-        lab = label_frame({a: tracks[side][a][n] for a in arms}, vis, (W, H), n, session.labels, r_lab)
-        return img, mask, vis, lab
+        order = label_order(n, si)
+        lab = label_frame({a: tracks[side][a][n][order[a]] for a in arms}, {a: vis[a][order[a]] for a in arms},
+                          (W, H), n, session.labels, r_lab)
+        return img, mask, vis, lab, order
 
     pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
     try:
@@ -269,7 +302,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
                 results = [render_view(n, 0), render_view(n, 1)]
             else:
                 results = [f.result() for f in [pool.submit(render_view, n, si) for si in (0, 1)]]
-            for si, (side, (img, mask, vis, lab)) in enumerate(zip(("left", "right"), results)):
+            for si, (side, (img, mask, vis, lab, order)) in enumerate(zip(("left", "right"), results)):
                 if images:
                     writers[side].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                     cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), mask)
@@ -282,6 +315,10 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
                 kp_files[side][n] = lab.points
                 if lab.swapped:
                     swapped[side].append({"frame": n, "arms": lab.swapped})
+                for a in arms:
+                    pairs = [p for p, (i, _) in DOT_PAIRS.items() if order[a][i] != i]
+                    if pairs:
+                        dot_ids[side].append({"frame": n, "arm": a, "pairs": pairs})
             if pbar is not None:
                 pbar.update(1)
     finally:
@@ -300,6 +337,11 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     (tmp / "StereoCalibrationDVRK.ini").write_text(ini_text(rig))
     gt = _ground_truth(session, video, frames, lag, truth, visible, swapped)
     gt["images"] = bool(images)
+    if session.world != World():
+        gt["world"] = session.world.to_dict()
+        gt["labels"] |= {"dot_ids_left": dot_ids["left"], "dot_ids_right": dot_ids["right"],
+                         "dot_ids_note": "frames and arms whose dot pairs (shaft ids 1/7, wrist 2/6; +7 for PSM3) "
+                                         "are labelled the other way round from docs/conventions.md's azimuths"}
     (tmp / "ground_truth.json").write_text(json.dumps(gt))
     if final.exists():
         shutil.rmtree(final)
@@ -347,9 +389,10 @@ def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: di
 
 
 def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
-               arms: Sequence[str] = ARMS, seed: int = 0, noise: str = "realistic", lag: int = 0,
+               arms: Sequence[str] = ARMS, seed: int = 0, noise: str = "realistic", lag: int | None = None,
                dots: str = "exact", progress: bool = True, threads: int | None = None,
-               fps: float = FPS, images: bool | Iterable[int] = True, markers: str = "uv") -> list[Path]:
+               fps: float = FPS, images: bool | Iterable[int] = True, markers: str = "uv",
+               vary: str = "none", vary_axes: str | Sequence[str] = "all", world: World | None = None) -> list[Path]:
     """Write twin recordings ``OUT/<video:06d>/`` (module docstring) and return their folders.
 
     Args:
@@ -360,7 +403,8 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         arms: subset of ``("PSM1", "PSM3")``.
         seed: the same seed writes the same bytes (videos aside: encoders may differ).
         noise: kinematic error level, one of ``none``, ``realistic``, ``severe``.
-        lag: image frame ``n`` pairs with kinematics sample ``n + lag``.
+        lag: image frame ``n`` pairs with kinematics sample ``n + lag``; None: the world's lag (0 unless
+            the lag axis is varied; clipped to ``frames - 1`` frames).
         dots: "exact" paints the keypoint dots at the keypoint table of docs/conventions.md; "jittered"
             moves the shaft/wrist/pivot dots by a real instrument's sub-millimetre to millimetre amounts
             (the tips never move), so that a calibration cannot rely on the table being exact.
@@ -375,19 +419,31 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         images: True (every video rendered), False (none), or the videos to render: the others are
             evaluation-only (:func:`write_video` with ``images=False``: same labels, kinematics and
             truth, grey frames, no masks), which is all the evaluation protocol reads from them.
+        vary: variation level of the world (``world.VARY_LEVELS``): ``none`` is the twin's own world;
+            the others draw a world from ``seed`` on its own random stream, so every other draw of the
+            seed stays as it is.
+        vary_axes: "all" or the axes to vary (``world.AXES``, a list or comma-separated).
+        world: an explicit world instead of drawing one (``vary`` must then be "none").
+            ``ground_truth.json`` holds the world under ``"world"`` unless it is ``World()``.
     """
     videos = list(videos)
     if frames < 2:
         raise SurgcalibError(f"frames must be >= 2, got {frames}")
     if not videos or min(videos) < 0:
         raise SurgcalibError(f"videos must be non-negative indices, got {videos}")
+    if world is not None and vary != "none":
+        raise SurgcalibError(f"give either a world or a variation level, not both (vary={vary!r})")
+    if world is None:
+        world = sample_world(vary, vary_axes, np.random.default_rng(np.random.SeedSequence([seed, 7])))
+    if lag is None:  # the world's lag, within what the clip can hold
+        lag = int(np.clip(world.lag.frames, 1 - frames, frames - 1))
     if abs(lag) >= frames:
         raise SurgcalibError(f"|lag| must be smaller than the number of frames ({frames}), got {lag}")
     if threads is None:
         threads = min(2, os.cpu_count() or 1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    session = make_session(seed, tuple(size), tuple(arms), noise, dots, fps, markers)
+    session = make_session(seed, tuple(size), tuple(arms), noise, dots, fps, markers, world)
     paths = []
     with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
         for v in videos:
