@@ -28,8 +28,8 @@ DEMO_FPS = 6.0
 750-frame SurgPose video (30 fps) shows. At 30 fps, 150 frames are 5 s of motion: too little spread for
 any hand-eye fit (the reported positions of such a clip span ~1-2 mm along their thinnest axis)."""
 DEMO_STRIDE = 3
-DEMO_CONFIG = dict(phase1_epochs=2, phase1_steps=8, phase2_max_iters=12, phase2_patience=4,
-                   render_size=(320, 256))
+DEMO_CONFIG = {"phase1": {"epochs": 2, "steps": 8}, "phase2": {"max_iters": 12, "patience": 4},
+               "render_size": [320, 256]}
 """Overrides of :class:`CalibConfig` for the demo: fewer iterations (and every 3rd frame of video 0)."""
 
 
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     for i, method in enumerate(("surgcalib", "pnp-kabsch")):
         t0 = time.perf_counter()
         print(f"[{2 + i}/4] calibrate video 0 ({method}, frames {frames})")
-        cfg = CalibConfig(method=method, **DEMO_CONFIG)
+        cfg = CalibConfig(method=method).updated(DEMO_CONFIG, "DEMO_CONFIG")
         res = run_calibration(data, 0, out / method, config=cfg, frames=frames)
         if i == 0:
             print("      " + res.keypoint_note)

@@ -40,8 +40,8 @@ def test_cli_device_cuda_exits_with_the_message(tmp_path):
 def test_cpu_run_renders_on_the_cpu(twin_recording, tmp_path):
     from surgcalib.calib.config import CalibConfig
 
-    cfg = CalibConfig(render_size=(96, 80), n_gaussians=300, phase1_epochs=1, phase1_steps=1,
-                      phase2_max_iters=1, phase2_patience=1, threads=1, min_iou=0.0)
+    cfg = CalibConfig(render_size=(96, 80), threads=1).updated(
+        {"model": {"n_gaussians": 300}, "phase1": {"epochs": 1, "steps": 1}, "phase2": {"max_iters": 1, "patience": 1}})
     res = run_calibration(twin_recording, 0, tmp_path, arms=["PSM1"], config=cfg, size=(320, 256),
                           frames="0:24:2", device="cpu", plots=False)
     r = res.result.arms["PSM1"]

@@ -10,15 +10,21 @@ import pytest
 import torch
 
 import surgcalib.calib.pipeline as pipeline
+import surgcalib.calib.stages as stages
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 from surgcalib.data import load_recording, read_calibration
 from surgcalib.errors import DataError
 from surgcalib.kinematics import PSM
 
-SMALL = dict(render_size=(160, 128), n_gaussians=1000, phase1_epochs=2, phase1_steps=2,
-             phase2_max_iters=3, phase2_patience=2, batch_size=12, threads=1, min_iou=0.5)
-"""Shrunken config: 160x128 renders give soft silhouettes, hence the lower IoU bar."""
+SMALL = {"render_size": [160, 128], "threads": 1, "model": {"n_gaussians": 1000},
+         "phase1": {"epochs": 2, "steps": 2}, "phase2": {"max_iters": 3, "patience": 2},
+         "optim": {"batch_size": 12}, "handeye": {"select": True}}
+"""Shrunken config: small renders, few iterations."""
+
+
+def small(**top) -> CalibConfig:
+    return CalibConfig(**top).updated(SMALL, "SMALL")
 
 
 def _true_pivots(root, arm):
@@ -32,7 +38,7 @@ def _true_pivots(root, arm):
 @pytest.fixture(scope="module")
 def run(twin_recording, tmp_path_factory):
     out = tmp_path_factory.mktemp("calib_e2e")
-    res = run_calibration(twin_recording, 0, out, config=CalibConfig(**SMALL), size=(320, 256),
+    res = run_calibration(twin_recording, 0, out, config=small(), size=(320, 256),
                           frames="0:24:2", plots=True)
     return out, res
 
@@ -67,17 +73,17 @@ def test_end_to_end_beats_naive_and_is_near_truth(twin_recording, run):
 
 def test_killed_run_resumes_to_the_same_result(twin_recording, run, tmp_path, monkeypatch):
     _, full = run
-    cfg = CalibConfig(**SMALL)
+    cfg = small()
 
     def killed(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline, "run_phase2", killed)
+    monkeypatch.setattr(stages, "run_phase2", killed)
     with pytest.raises(KeyboardInterrupt):
         run_calibration(twin_recording, 0, tmp_path, arms=["PSM1"], config=cfg, size=(320, 256),
                         frames="0:24:2", plots=False)
-    state = torch.load(tmp_path / "checkpoint" / "PSM1.pt", weights_only=False)
-    assert state["stage"] == "phase1" and state["epoch"] == cfg.phase1_epochs
+    state = torch.load(tmp_path / "checkpoint" / "PSM1.pt", weights_only=False)["state"]
+    assert state.done == ["init", "phase1"] and state.epoch == cfg.phase1.epochs
     monkeypatch.undo()
     res = run_calibration(twin_recording, 0, tmp_path, arms=["PSM1"], config=cfg, size=(320, 256),
                           frames="0:24:2", plots=False, resume=True)
@@ -88,7 +94,7 @@ def test_killed_run_resumes_to_the_same_result(twin_recording, run, tmp_path, mo
 @pytest.mark.parametrize("init", ["pnp", "kinematic"])
 def test_keypoint_baseline_with_either_initialisation(twin_recording, init):
     rec = load_recording(twin_recording, 0, size=(320, 256), undistort=True)
-    res = pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch", init=init), arms=["PSM1"])
+    res = pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch").updated({"init": {"method": init}}), arms=["PSM1"])
     r = res.arms["PSM1"]
     true = _true_pivots(twin_recording, "PSM1")
     rep = rec.cp["PSM1"][:, :3, 3]
@@ -104,4 +110,4 @@ def test_per_frame_pnp_from_the_jaw_tips_alone_says_what_it_needs(twin_recording
     tips_only = np.full_like(rec.kp_left, np.nan)
     tips_only[:, [3, 4, 10, 11]] = rec.kp_left[:, [3, 4, 10, 11]]
     with pytest.raises(DataError, match=r"too few keypoints.*needs 4 of the arm's keypoints.*--ids all"):
-        pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch", init="pnp"), arms=["PSM1"], kp_left=tips_only)
+        pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch").updated({"init": {"method": "pnp"}}), arms=["PSM1"], kp_left=tips_only)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from surgcalib.calib.pipeline import parse_frames
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.data import load_recording
-from surgcalib.errors import DataError
+from surgcalib.data.frames import parse_frames
+from surgcalib.errors import ConfigError, DataError
 
 
 @pytest.mark.parametrize("size", [(320, 256), (160, 128)])
@@ -30,5 +30,7 @@ def test_parse_frames():
     assert parse_frames("0:10:3", 8).tolist() == [0, 3, 6]
     assert parse_frames(None, 3).tolist() == [0, 1, 2]
     assert parse_frames("::4", 9).tolist() == [0, 4, 8]
-    with pytest.raises(DataError, match="integers"):
-        parse_frames("a:b", 5)
+    assert parse_frames("7", 10).tolist() == [7] and parse_frames("12", 10).tolist() == []
+    for bad in ("a:b", "1:2:3:4"):
+        with pytest.raises(ConfigError, match="integers"):
+            parse_frames(bad, 5)

@@ -10,6 +10,7 @@ Conventions: ``docs/conventions.md``.
 """
 
 from surgcalib.calib.config import CalibConfig, load_config
-from surgcalib.calib.pipeline import ArmResult, CalibrationResult, calibrate
+from surgcalib.calib.pipeline import calibrate
+from surgcalib.calib.result import ArmResult, CalibrationResult
 
 __all__ = ["ArmResult", "CalibConfig", "CalibrationResult", "calibrate", "load_config"]

@@ -69,15 +69,17 @@ def summary(result) -> dict[str, Any]:
         arms[name] = {
             "T_cam_base": r.T_cam_base, "n_frames_tried": len(r.frames), "n_frames_used": int(r.used.sum()),
             "pnp_failures": r.init.failures,
-            "init_insertion_correction_mm": float(getattr(r.init, "insertion_offset", 0.0)) * 1e3,
+            "init": r.init_summary,
             "rcm": {stage: {"point_cam_m": e.point, "median_residual_mm": float(np.median(e.residuals) * 1e3),
                             "inliers": int(e.inliers.sum()), "residuals_mm": e.residuals * 1e3}
                     for stage, e in r.rcm.items()},
             "kabsch": {"rms_mm": r.fit.rms * 1e3, "threshold_mm": r.fit.threshold * 1e3,
                        "inlier_spread_mm": r.fit.spread * 1e3, "well_posed": r.fit.well_posed,
                        "inliers": int(r.fit.inliers.sum()), "iterations": r.fit.iterations,
-                       "rule": "residual > median + k*1.4826*MAD (iterated), or mask IoU < min_iou, "
-                               "or PnP failed; weights = mask IoU"},
+                       "rule": "out: residual > median + k*1.4826*MAD (iterated), or mask IoU < median - "
+                               "iou_mad_k*1.4826*MAD of the arm's IoUs, or the initialisation failed; "
+                               "weights = mask IoU"},
+            "selection": r.selection,
             "history": r.history, "timings_s": r.timings, "renders": r.renders,
         }
     return {"method": result.config.method, "init": result.config.init_method,

@@ -34,6 +34,7 @@ class FrameAdam:
 
     @classmethod
     def for_config(cls, n: int, cfg) -> FrameAdam:
+        """Adam for ``n`` frames with the learning rates of an :class:`~surgcalib.calib.config.OptimConfig`."""
         lr = torch.tensor([cfg.lr_trans] * 3 + [cfg.lr_rot] * 3 + [cfg.lr_joint] * 3)
         return cls(n, lr)
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.config import LossConfig
 from surgcalib.calib.losses import keypoint_chamfer, mask_iou, photometric_l1, rcm_loss, silhouette_l1
 from surgcalib.calib.rcm import line_distance_sq
 from surgcalib.geometry.camera import project_points
@@ -62,17 +62,17 @@ class ArmProblem:
         psm: the :class:`surgcalib.kinematics.PSM`.
         camera: the :class:`surgcalib.render.PinholeCamera` at the optimisation size.
         obs: :class:`ArmObservations`.
-        cfg: the :class:`CalibConfig` (loss weights and scales).
+        loss: the :class:`~surgcalib.calib.config.LossConfig` (weights and scales).
         device: where the model is rendered (``"cuda"``: the renderer's gsplat backend); the
             parameters, poses and losses stay on the CPU.
     """
 
-    def __init__(self, model, psm, camera, obs: ArmObservations, cfg: CalibConfig,
+    def __init__(self, model, psm, camera, obs: ArmObservations, loss: LossConfig,
                  device: str | torch.device = "cpu") -> None:
         self.device = torch.device(device)
         if model.device != self.device:
             model = model.to(self.device)
-        self.model, self.psm, self.camera, self.obs, self.cfg = model, psm, camera, obs, cfg
+        self.model, self.psm, self.camera, self.obs, self.loss = model, psm, camera, obs, loss
         self.K = torch.as_tensor(camera.K, dtype=torch.float64)
         self.n_renders = 0
 
@@ -112,25 +112,25 @@ class ArmProblem:
     def losses(self, idx: torch.Tensor, x: torch.Tensor, p_rcm: torch.Tensor | None = None,
                with_iou: bool = False) -> dict[str, torch.Tensor]:
         """Weighted loss terms ``[B]`` and their sum ``"total"``; RCM term only when ``p_rcm`` is given."""
-        cfg, o = self.cfg, self.obs
-        colour = cfg.lambda_px > 0 and o.image is not None
+        cfg, o = self.loss, self.obs
+        colour = cfg.px > 0 and o.image is not None
         out = self.render(idx, x, colour=colour)
         # image terms in float32 (the renderer's precision; sums over <= 1e6 pixels), the rest in float64
         alpha = out.alpha.to(torch.float32)
         mask, valid = o.mask[idx].to(torch.float32), o.valid[idx].to(torch.float32)
-        terms = {"silh": cfg.lambda_silh * silhouette_l1(alpha, mask, valid).to(x.dtype)}
+        terms = {"silh": cfg.silh * silhouette_l1(alpha, mask, valid).to(x.dtype)}
         if colour:
-            terms["px"] = cfg.lambda_px * photometric_l1(out.rgb.to(torch.float32), o.image[idx].to(torch.float32),
+            terms["px"] = cfg.px * photometric_l1(out.rgb.to(torch.float32), o.image[idx].to(torch.float32),
                                                          mask * valid).to(x.dtype)
-        if cfg.lambda_kpt > 0:
-            terms["kpt"] = cfg.lambda_kpt * keypoint_chamfer(
+        if cfg.kpt > 0:
+            terms["kpt"] = cfg.kpt * keypoint_chamfer(
                 self.project_keypoints(idx, x), o.kp[idx], ids=LOSS_KEYPOINTS,
                 scale_px=cfg.kpt_scale_px, huber_px=cfg.kpt_huber_px)
-        if cfg.lambda_joint > 0:
-            terms["joint"] = cfg.lambda_joint * (x[:, 6:9] / cfg.joint_scale).square().sum(1)
-        if p_rcm is not None and cfg.lambda_rcm > 0:
+        if cfg.joint > 0:
+            terms["joint"] = cfg.joint * (x[:, 6:9] / cfg.joint_scale).square().sum(1)
+        if p_rcm is not None and cfg.rcm > 0:
             T, _ = self.pose(idx, x)
-            terms["rcm"] = cfg.lambda_rcm * rcm_loss(T, p_rcm, cfg.rcm_scale)
+            terms["rcm"] = cfg.rcm * rcm_loss(T, p_rcm, cfg.rcm_scale)
         terms["total"] = sum(terms.values())
         if with_iou:
             terms["iou"] = mask_iou(alpha.detach(), mask, valid).to(x.dtype)
@@ -146,14 +146,14 @@ class ArmProblem:
         the 3-vector from the line to p_rcm / scale; the joint prior the δ's / scale. ``tip_order``
         fixes the tip assignment (so that a finite-difference Jacobian does not jump between them).
         """
-        cfg, o = self.cfg, self.obs
+        cfg, o = self.loss, self.obs
         with torch.no_grad():
             out = self.render(idx, x)
         alpha = out.alpha.to(torch.float64)
         mask, valid = o.mask[idx].to(torch.float64), o.valid[idx].to(torch.float64)
         area = (mask * valid).flatten(1).sum(1).clamp_min(25.0)
-        res = [((alpha - mask) * valid).flatten(1) * (cfg.lambda_silh / area).sqrt()[:, None]]
-        if cfg.lambda_kpt > 0:
+        res = [((alpha - mask) * valid).flatten(1) * (cfg.silh / area).sqrt()[:, None]]
+        if cfg.kpt > 0:
             pred = self.project_keypoints(idx, x)  # [B,7,2]
             obs = o.kp[idx]
             swapped = obs[:, [4, 3]]
@@ -168,17 +168,17 @@ class ArmProblem:
             have = torch.isfinite(diff).all(-1, keepdim=True)
             count = have.squeeze(-1).sum(1).clamp_min(1).to(x.dtype)
             diff = torch.where(have, diff, torch.zeros_like(diff)).flatten(1)
-            res.append(diff * (cfg.lambda_kpt / count).sqrt()[:, None] / cfg.kpt_scale_px)
+            res.append(diff * (cfg.kpt / count).sqrt()[:, None] / cfg.kpt_scale_px)
         else:
             tip_order = torch.zeros(x.shape[0], dtype=torch.bool)
-        if cfg.lambda_joint > 0:
-            res.append(x[:, 6:9] * (cfg.lambda_joint ** 0.5) / cfg.joint_scale)
-        if p_rcm is not None and cfg.lambda_rcm > 0:
+        if cfg.joint > 0:
+            res.append(x[:, 6:9] * (cfg.joint ** 0.5) / cfg.joint_scale)
+        if p_rcm is not None and cfg.rcm > 0:
             T, _ = self.pose(idx, x)
             o_, d = T[:, :3, 3], T[:, :3, 2]
             v = p_rcm - o_
             perp = v - (v * d).sum(-1, keepdim=True) * d
-            res.append(perp * (cfg.lambda_rcm ** 0.5) / cfg.rcm_scale)
+            res.append(perp * (cfg.rcm ** 0.5) / cfg.rcm_scale)
         return torch.cat(res, dim=1), tip_order
 
     # --- read-outs ---

@@ -43,19 +43,14 @@ def parse_ids(text: str, option: str = "--videos") -> list[int]:
 
 
 def parse_frames(text: str | None, n: int, option: str = "--frames") -> list[int]:
-    """``"start:stop[:step]"`` (a Python slice of ``0..n-1``), a single frame ``"7"``, or None / ``""``
-    for all ``n`` frames."""
-    if not text:
-        return list(range(n))
+    """:func:`surgcalib.data.frames.parse_frames` as a list, a bad spec as a usage error."""
+    from surgcalib.data.frames import parse_frames as parse
+    from surgcalib.errors import ConfigError
+
     try:
-        parts = [int(p) if p else None for p in text.split(":")]
-        if len(parts) > 3:
-            raise ValueError
-        if len(parts) == 1:
-            return [parts[0]] if parts[0] is not None else list(range(n))
-        return list(range(n))[slice(*parts)]
-    except (ValueError, TypeError):
-        raise typer.BadParameter(f"{option}: expected frames like 0:1000:5, got {text!r}") from None
+        return parse(text, n, option).tolist()
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc)) from None
 
 
 def parse_keypoint_ids(text: str, option: str = "--ids") -> list[int] | None:

@@ -36,12 +36,13 @@ def calibrate_cmd(
         "--keypoints", help="'labels' (the recording's) or a SurgPose-format keypoint YAML of detections.")] = "labels",
     masks: Annotated[Optional[Path], typer.Option(
         "--masks", help="Folder of frame{N}.png masks (0 background, value = arm number).")] = None,
-    method: Annotated[Method, typer.Option("--method", help="surgcalib, or the keypoint-only baseline.")] = Method.surgcalib,
+    method: Annotated[Optional[Method], typer.Option(
+        "--method", help="surgcalib (default), or the keypoint-only baseline pnp-kabsch; overrides the config file's.")] = None,
     size: Annotated[str, typer.Option("--size", help="Working image size WxH.")] = "640x512",
     frames: Annotated[Optional[str], typer.Option("--frames", help="start:stop:step, e.g. 0:1000:5.")] = None,
     device: Annotated[Device, typer.Option(
         "--device", help="cpu (numba renderer) or cuda (gsplat renderer; needs a GPU and surgcalib[cuda]).")] = Device.cpu,
-    config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig fields in JSON or YAML.")] = None,
+    config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig sections in JSON or YAML (docs/calibration.md).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from DIR/checkpoint/.")] = False,
 ) -> None:
     """Estimate T_cam_base per arm (arm's reported frame -> left OpenCV camera) and write DIR/calibration.json."""
@@ -49,7 +50,8 @@ def calibrate_cmd(
     from surgcalib.calib.run import run_calibration
 
     try:
-        cfg = load_config(config, method=method.value) if config else CalibConfig(method=method.value)
+        flags = {} if method is None else {"method": method.value}
+        cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method")
         res = run_calibration(data, video, out, arms=arms.split(",") if arms else None, keypoints=keypoints,
                               masks=masks, config=cfg, size=parse_size(size), frames=frames, resume=resume,
                               device=device.value)

@@ -1,0 +1,109 @@
+"""Which estimate to return: the method's own, or a simpler one that explains held-out frames better.
+
+Render-and-compare can only help where the instrument model, the masks and the keypoints agree with the
+images; on a recording where they do not, its poses can be worse than the keypoints alone. So the
+pipeline scores every candidate estimate of ``T_cam_base`` (the refined poses, the initialisation's
+poses, and the keypoint-only per-frame EPnP baseline) the same way, on frames it did not fit:
+
+- K-fold cross-validation over the calibration frames: each candidate's hand-eye fit on the other folds
+  predicts the held-out frames' keypoints from the reported kinematics alone (``T · FK(q)``);
+- the score of a frame is its reprojection error against the labels or detections of the points that
+  follow no labelling convention: the jaw pivot (id 3) and the two tips taken order-free (ids 4, 5);
+- the method's own estimate is kept unless another is better on the same frames by more than
+  ``z`` standard errors of the paired difference (a decision rule without a tuned threshold).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from surgcalib.calib.handeye import fit_hand_eye
+
+#: Keypoint indices (0-based within an arm's 1..7) scored on held-out frames: the pivot, then the tips.
+PIVOT, TIPS = 2, (3, 4)
+
+
+@dataclass
+class Candidate:
+    """One estimate: per-frame pivots in the camera and how the hand-eye fit treats them."""
+
+    name: str
+    p_cam: np.ndarray
+    candidates: np.ndarray
+    weights: np.ndarray | None = None
+
+
+def keypoint_error(proj: np.ndarray, kp: np.ndarray) -> np.ndarray:
+    """``[N]`` mean pixel error of the pivot and the order-free tips (NaN where none is labelled).
+
+    Args:
+        proj: ``[N, 7, 2]`` predicted keypoints; kp: ``[N, 7, 2]`` labels or detections (NaN = missing).
+    """
+    piv = np.linalg.norm(proj[:, PIVOT] - kp[:, PIVOT], axis=-1)
+    a, b = TIPS
+    keep = np.linalg.norm(proj[:, [a, b]] - kp[:, [a, b]], axis=-1)
+    swap = np.linalg.norm(proj[:, [a, b]] - kp[:, [b, a]], axis=-1)
+    # each labelled tip to the nearer predicted tip when only one is labelled; the better order when both
+    both = np.isfinite(keep).all(1)
+    tips = np.where(both[:, None], np.where((keep.sum(1) <= swap.sum(1))[:, None], keep, swap),
+                    np.fmin(keep, swap))
+    err = np.concatenate([piv[:, None], tips], axis=1)
+    n = np.isfinite(err).sum(1)
+    return np.where(n > 0, np.nansum(err, axis=1) / np.maximum(n, 1), np.nan)
+
+
+def cross_validated_errors(cand: Candidate, p_base: np.ndarray, predict: Callable[[np.ndarray], np.ndarray],
+                           folds: np.ndarray, mad_k: float) -> np.ndarray:
+    """``[N]`` held-out keypoint error of every frame under the fit of the other folds (NaN: not scored).
+
+    ``predict(T_cam_base) -> [N]`` is the per-frame error of a transform; ``folds`` ``[N]`` the fold of
+    each frame.
+    """
+    out = np.full(len(p_base), np.nan)
+    for f in np.unique(folds):
+        train = cand.candidates & (folds != f)
+        if int((train & np.isfinite(cand.p_cam).all(1)).sum()) < 3:
+            continue
+        fit = fit_hand_eye(p_base, cand.p_cam, candidates=train, weights=cand.weights, mad_k=mad_k,
+                           context=f"{cand.name} cross-validation")
+        held = folds == f
+        out[held] = predict(fit.T_cam_base)[held]
+    return out
+
+
+def choose(errors: dict[str, np.ndarray], preferred: str, z: float = 2.0) -> tuple[str, dict]:
+    """The candidate to return and the evidence, from per-frame held-out errors of each candidate.
+
+    The preferred candidate is kept unless another's mean error is lower on the frames both scored by
+    more than ``z`` standard errors of the paired differences; among several such, the lowest mean wins.
+    """
+    ref = errors[preferred]
+    scores, best, best_mean = {}, preferred, None
+    for name, e in errors.items():
+        both = np.isfinite(e) & np.isfinite(ref)
+        d = ref[both] - e[both]
+        n = int(both.sum())
+        se = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else float("inf")
+        mean = float(np.nanmean(e)) if np.isfinite(e).any() else float("nan")
+        scores[name] = {"mean_px": mean, "median_px": float(np.nanmedian(e)) if np.isfinite(e).any() else None,
+                        "frames": int(np.isfinite(e).sum()),
+                        "gain_vs_preferred_px": float(d.mean()) if n else None,
+                        "gain_se_px": se if np.isfinite(se) else None}
+        if name != preferred and n > 1 and d.mean() > z * se and (best_mean is None or mean < best_mean):
+            best, best_mean = name, mean
+    if best == preferred:
+        reason = (f"{preferred}: no other estimate predicts the held-out frames' keypoints better by more than "
+                  f"{z:g} standard errors")
+    else:
+        g = scores[best]
+        reason = (f"{best}: predicts the held-out frames' keypoints {g['gain_vs_preferred_px']:.2f} px better "
+                  f"than {preferred} (standard error {g['gain_se_px']:.2f} px over {g['frames']} frames)")
+    return best, {"returned": best, "reason": reason, "scores": scores, "rule": f"paired, z = {z:g}"}
+
+
+def fold_ids(n: int, k: int) -> np.ndarray:
+    """``[n]`` contiguous fold ids ``0..k-1`` (contiguous blocks: neighbouring frames are correlated)."""
+    return np.minimum((np.arange(n) * k) // max(n, 1), k - 1)
