@@ -43,13 +43,15 @@ def keypoint_error(proj: np.ndarray, kp: np.ndarray) -> np.ndarray:
         proj: ``[N, 7, 2]`` predicted keypoints; kp: ``[N, 7, 2]`` labels or detections (NaN = missing).
     """
     piv = np.linalg.norm(proj[:, PIVOT] - kp[:, PIVOT], axis=-1)
-    a, b = TIPS
-    keep = np.linalg.norm(proj[:, [a, b]] - kp[:, [a, b]], axis=-1)
-    swap = np.linalg.norm(proj[:, [a, b]] - kp[:, [b, a]], axis=-1)
-    # each labelled tip to the nearer predicted tip when only one is labelled; the better order when both
-    both = np.isfinite(keep).all(1)
-    tips = np.where(both[:, None], np.where((keep.sum(1) <= swap.sum(1))[:, None], keep, swap),
-                    np.fmin(keep, swap))
+    t = list(TIPS)
+    d = np.linalg.norm(proj[:, t, None] - kp[:, None, t], axis=-1)  # [N, predicted tip, labelled tip]
+    keep = d[:, [0, 1], [0, 1]].sum(1)
+    swap = d[:, [0, 1], [1, 0]].sum(1)
+    both = np.isfinite(kp[:, t]).all(-1).all(-1)
+    # both tips labelled: the better of the two orders; one labelled: its distance to the nearer tip
+    paired = np.where((keep <= swap)[:, None], d[:, [0, 1], [0, 1]], d[:, [0, 1], [1, 0]])
+    single = np.fmin(d[:, 0], d[:, 1])
+    tips = np.where(both[:, None], paired, single)
     err = np.concatenate([piv[:, None], tips], axis=1)
     n = np.isfinite(err).sum(1)
     return np.where(n > 0, np.nansum(err, axis=1) / np.maximum(n, 1), np.nan)
