@@ -19,7 +19,6 @@ import argparse
 import datetime as dt
 import json
 import os
-import resource
 import sys
 import tempfile
 import time
@@ -28,35 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from surgcalib.calib.config import CalibConfig
+from surgcalib.dataclass_io import merge
 from surgcalib.calib.run import run_calibration
 from surgcalib.data.recording import load_recording
-from surgcalib.data.synth import write_twin
 from surgcalib.eval.evaluate import compare
 from surgcalib.eval.ground_truth import load_truth
 from surgcalib.eval.oracle import OracleFit, transform_error
 from surgcalib.geometry.registration import kabsch_umeyama
 
-KEYS = ("tip_2d_px_mean", "tip_2d_px_median", "tip_2d_mm_mean", "tip_3d_mm_mean", "tip_3d_mm_median",
-        "tip_3d_true_mm_mean")
-
-
-def _cpu_s() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def _commit() -> str:
-    """``git describe``-like tag of the working tree the benchmark runs from (``+dirty`` with local edits)."""
-    import subprocess
-
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "src", "benchmarks"],
-                               capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
-        return head + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+from _twin import KEYS, commit, cpu_s, ensure_twin, method_metrics, oracle_metrics, write_page  # beside this script
 
 
 def own_floor(root: Path, arm: str, frames: np.ndarray, p_base: np.ndarray, oracle: dict) -> dict:
@@ -90,22 +69,18 @@ def pivot_errors(root: Path, r) -> dict:
 def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dict:
     tag = ("" if args.render_eval_videos else "_ev") + f"_{args.markers}"
     root = work / f"twin_seed{seed}_{args.frames}f_{args.fps:g}fps{tag}"
-    synth_s = 0.0
-    if not (root / f"{args.videos - 1:06d}" / "ground_truth.json").is_file():
-        t0 = time.perf_counter()
-        write_twin(root, videos=range(args.videos), frames=args.frames, size=(640, 512), seed=seed,
-                   noise="realistic", fps=args.fps, images=True if args.render_eval_videos else [0],
-                   markers=args.markers)
-        synth_s = time.perf_counter() - t0
+    synth_s = ensure_twin(root, list(range(args.videos)), frames=args.frames, size=(640, 512), seed=seed,
+                          noise="realistic", fps=args.fps, images=True if args.render_eval_videos else [0],
+                          markers=args.markers)
     frames = f"0:{args.frames}:{args.stride}"
     cals, timing, calib_frames = {}, {}, {}
     runs = {m: {"method": m} for m in args.methods.split(",") if m} | variants
     for name, over in runs.items():
-        t0, c0, l0 = time.perf_counter(), _cpu_s(), os.getloadavg()[0]
-        cfg = CalibConfig(**{"seed": seed, **cfg_over, **over})
+        t0, c0, l0 = time.perf_counter(), cpu_s(), os.getloadavg()[0]
+        cfg = CalibConfig(seed=seed).updated(merge(cfg_over, over), "--config/--variants")
         res = run_calibration(root, 0, work / f"seed{seed}_{name}", config=cfg, frames=frames, plots=False)
         cal = json.loads(res.calibration.read_text())
-        timing[name] = {"wall_s": time.perf_counter() - t0, "cpu_s": _cpu_s() - c0,
+        timing[name] = {"wall_s": time.perf_counter() - t0, "cpu_s": cpu_s() - c0,
                         "load_1min": [l0, os.getloadavg()[0]],
                         "arms": {a: {"stages_s": r.timings, "renders": r.renders,
                                      "frames": int(len(r.frames)), "used": int(r.used.sum()),
@@ -122,11 +97,8 @@ def run_seed(seed: int, args, work: Path, cfg_over: dict, variants: dict) -> dic
     out = {"timing": timing, "methods": {}, "oracle": {}, "synth_s": synth_s}
     for name, ev in evs.items():
         m = ev.metrics
-        out["methods"][name] = {arm: {**{k: m[arm]["overall"][k] for k in KEYS},
-                                      "rot_deg": m["T_error"][arm]["rotation_deg"],
-                                      "trans_mm": m["T_error"][arm]["translation_mm_at_centroid"]}
-                                for arm in m["T_error"]}
-        out["oracle"] = {arm: {k: m["oracle"][arm]["overall"][k] for k in KEYS} for arm in m["T_error"]}
+        out["methods"][name] = method_metrics(m)
+        out["oracle"] = oracle_metrics(m)
         out["own_floor"] = {arm: own_floor(root, arm, *calib_frames[name][arm], m["oracle"][arm])
                             for arm in m["T_error"] if arm in calib_frames[name]}
     return out
@@ -222,7 +194,7 @@ def main() -> int:
     variants = json.loads(args.variants)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_calib_"))
     per_seed = {}
-    commit = _commit()
+    tag = commit()
     t0 = time.perf_counter()
     for s in (int(v) for v in args.seeds.split(",")):
         per_seed[s] = run_seed(s, args, work, cfg_over, variants)
@@ -231,14 +203,14 @@ def main() -> int:
     text = ["# Calibration benchmark (issue 7)", "",
             f"- Command: `{cmd}`", f"- Machine: 2-core CPU, no GPU (shared with other jobs: wall times are "
             f"upper bounds); started {dt.datetime.now(dt.timezone.utc) - dt.timedelta(seconds=wall):%Y-%m-%d %H:%M} UTC; "
-            f"commit {commit}",
+            f"commit {tag}",
             f"- Twin: {args.videos} videos x {args.frames} frames at 640x512, realistic kinematic error, "
             f"{args.markers} keypoint markers; "
             f"calibrate on video 0 (every {args.stride}th frame), evaluate on videos 1-{args.videos - 1}; "
             f"seeds {args.seeds}; config overrides {cfg_over or 'none'}; variants {variants or 'none'}",
             "- Keypoints: the twin's labels of video 0; masks: the twin's masks_left. Evaluation videos: "
             + ("rendered" if args.render_eval_videos else "evaluation-only (labels, kinematics, truth; no images)"),
-            f"- Total wall time {wall / 60:.1f} min, CPU {_cpu_s() / 60:.1f} min; load (1/5/15 min) at the end "
+            f"- Total wall time {wall / 60:.1f} min, CPU {cpu_s() / 60:.1f} min; load (1/5/15 min) at the end "
             f"{' / '.join(f'{v:.1f}' for v in os.getloadavg())}; {os.cpu_count()} cores", "",
             "## Accuracy (mean ± std over seeds; evaluation videos pooled per seed)", ""] + table(per_seed)
     text += ["", "## Per arm-seed: T error, its own floor, the refined pivots vs the truth", "",
@@ -247,12 +219,7 @@ def main() -> int:
              "frames, error along the viewing ray (mean, + = too far; sd) and the RMS of the lateral part.", ""]
     text += per_seed_table(per_seed)
     text += ["", "## Time per stage", ""] + timing_table(per_seed)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write("\n".join(text) + "\n")
-    os.replace(tmp, args.out)
-    args.out.with_suffix(".json").write_text(json.dumps(per_seed, indent=1, default=float))
+    write_page(args.out, text, per_seed)
     print("\n".join(text))
     return 0
 

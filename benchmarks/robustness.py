@@ -1,0 +1,394 @@
+"""Robustness benchmark (issue 28): calibrate twins of varied worlds, each variation axis alone at several
+levels and all axes at once, with surgcalib, the keypoint-only pnp-kabsch and the classical AX=XB methods,
+on 60- and 200-frame calibration videos. Writes a markdown page (``--out``) and a JSON beside it.
+
+    nice python benchmarks/robustness.py --seeds 20-22 --role report --work /tmp/robust \\
+        --out benchmarks/results/robustness.md
+
+A *case* is one twin, ``(seed, axis, level, frames)``: video 0 is the rendered calibration video of
+``frames`` frames, videos 1.. are evaluation-only (labels, kinematics and truth, no images) of
+``--eval-frames`` frames, the same for every calibration length. A *cell* is a case and a method. The lag
+of video 0 is estimated as a user would (``surgcalib lag``; applied when confident, else 0) unless
+``--lag truth``; the evaluation pairs its videos with their true lag. The AX=XB methods
+(``surgcalib.calib.axxb.classical_hand_eye``) run on the pnp-kabsch run's per-frame PnP poses:
+``T_cam_tool = T_cam_shaft · T_shaft_tip`` (reported wrist joints) against the reported ``T_base_tip``.
+``--work`` is resumable: a cell whose ``cell.json`` exists is read, not recomputed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.run import run_calibration
+from surgcalib.data.calibration_file import Calibration, write_calibration
+from surgcalib.data.lag import estimate_lag
+from surgcalib.data.lag_file import LAG_FILE_NAME, read_lag_file, write_lag_file
+from surgcalib.data.recording import load_recording
+from surgcalib.data.synth.world import AXES, VARY_LEVELS
+from surgcalib.dataclass_io import merge
+from surgcalib.errors import DataError, SurgcalibError
+from surgcalib.eval.evaluate import compare, parse_videos
+from surgcalib.io import atomic_path, atomic_write_json
+from surgcalib.kinematics import PSM
+
+from _twin import commit, ensure_twin, method_metrics, oracle_metrics, write_page  # beside this script
+from machine import machine  # beside this script
+
+ARMS = ("PSM1", "PSM3")
+METHODS = ("surgcalib", "pnp-kabsch")
+AXXB = ("tsai", "park", "horaud", "andreff", "daniilidis")
+POSES = "hand_eye_poses.npz"
+#: goals of issue 28: mean 3D tip error / oracle floor, T error at the longest calibration (deg, mm)
+GOAL_RATIO, GOAL_DEG, GOAL_MM = 1.2, 1.0, 1.0
+
+
+@dataclass(frozen=True)
+class Case:
+    """One twin: a seed, a variation axis ("all": every axis at once), a level and a calibration length."""
+
+    seed: int
+    axis: str
+    level: str
+    frames: int
+
+    @property
+    def name(self) -> str:
+        return f"s{self.seed}_{self.axis}_{self.level}_{self.frames}f"
+
+
+def write_case_twin(case: Case, args, root: Path) -> float:
+    """The case's twin (module docstring); returns the seconds spent writing it."""
+    common = dict(size=args.size, seed=case.seed, noise="realistic", fps=args.fps, progress=False,
+                  vary=case.level, vary_axes="all" if case.axis == "all" else [case.axis])
+    s = ensure_twin(root, [0], frames=case.frames, images=True, **common)
+    return s + ensure_twin(root, list(range(1, args.videos)), frames=args.eval_frames, images=False, **common)
+
+
+def true_lag(root: Path, video: int) -> int:
+    return int(json.loads((root / f"{video:06d}" / "ground_truth.json").read_text())["lag"])
+
+
+def set_lag(root: Path, mode: str) -> dict:
+    """Write video 0's lag file (the estimate, or the truth with ``mode="truth"``) unless it is there."""
+    path = root / "000000" / LAG_FILE_NAME
+    truth = true_lag(root, 0)
+    if not path.is_file():
+        if mode == "truth":
+            write_lag_file(path, {a: truth for a in ARMS})
+        else:
+            rec = load_recording(root, 0, size=None, lag=0)
+            lags, notes = {}, {}
+            for a in rec.arms:
+                try:
+                    e = estimate_lag(rec, a)
+                except DataError as exc:  # too few labelled frames: calibrate without a lag, as a user would
+                    lags[a], notes[a] = 0, {"error": str(exc)}
+                    continue
+                lags[a] = e.lag if e.confident else 0
+                notes[a] = {"lag": e.lag, "confident": e.confident, "reason": e.reason}
+            rec.close()
+            write_lag_file(path, lags, notes)
+    return {"true": truth, "applied": read_lag_file(path)}
+
+
+def hand_eye_poses(result, root: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Per arm, the AX=XB inputs of the frames with a PnP pose: ``T_cam_tool`` (the PnP shaft pose carried
+    to the tool tip by the reported wrist joints), ``T_base_tip`` (reported measured_cp), the frames."""
+    psm = PSM.classic_lnd()
+    rec = load_recording(root, 0, size=None, arms=list(result.arms))  # the lag file, as the calibration
+    out = {}
+    for arm, r in result.arms.items():
+        ok = np.asarray(r.init.ok, bool) & np.isfinite(r.init.T_cam_shaft).all(axis=(1, 2))
+        f = psm.instrument_frames(*(torch.as_tensor(np.asarray(a)[ok], dtype=torch.float64)
+                                    for a in (r.init.T_cam_shaft, r.init.alpha, r.init.theta_l, r.init.theta_r)))
+        out[arm] = {"T_cam_tool": f.tip.numpy(), "T_base_tip": np.asarray(rec.cp[arm])[r.frames[ok]],
+                    "frames": np.asarray(r.frames)[ok], "tried": np.array(len(r.frames))}
+    rec.close()
+    return out
+
+
+def save_poses(path: Path, poses: dict[str, dict[str, np.ndarray]]) -> None:
+    with atomic_path(path, keep_suffix=True) as tmp:
+        np.savez(tmp, **{f"{arm}/{k}": v for arm, p in poses.items() for k, v in p.items()})
+
+
+def load_poses(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    out: dict[str, dict[str, np.ndarray]] = {}
+    with np.load(path) as z:
+        for key in z.files:
+            arm, k = key.split("/")
+            out.setdefault(arm, {})[k] = z[key]
+    return out
+
+
+def calibrate(case: Case, method: str, root: Path, d: Path, args) -> dict:
+    """One surgcalib / pnp-kabsch calibration of the case (its ``calibration.json`` in ``d``)."""
+    cfg = CalibConfig(seed=case.seed).updated(merge(args.config, {"method": method}), "--config")
+    t0 = time.perf_counter()
+    try:
+        res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.size, resume=True,
+                              plots=False)
+    except DataError as exc:
+        return {"wall_s": time.perf_counter() - t0, "failed": {a: str(exc) for a in ARMS}, "arms": {}}
+    arms = {a: {"tried": int(len(r.frames)), "used": int(r.used.sum()), "kept": int(r.fit.inliers.sum()),
+                "returned": r.selection.get("returned"), "reason": r.selection.get("reason")}
+            for a, r in res.result.arms.items()}
+    if method == "pnp-kabsch":
+        save_poses(d / POSES, hand_eye_poses(res.result, root))
+    return {"wall_s": time.perf_counter() - t0, "failed": dict(res.result.failed), "arms": arms,
+            "calibration": str(res.calibration)}
+
+
+def axxb(method: str, poses_path: Path, d: Path) -> dict:
+    """A classical AX=XB calibration (``method``) on the pnp-kabsch run's poses, written to ``d``."""
+    from surgcalib.calib.axxb import classical_hand_eye
+
+    if not poses_path.is_file():
+        why = f"no PnP poses: the pnp-kabsch calibration failed ({poses_path} missing)"
+        return {"failed": {a: why for a in ARMS}, "arms": {}, "wall_s": 0.0}
+    t0 = time.perf_counter()
+    poses, Ts, failed = load_poses(poses_path), {}, {}
+    for arm, p in poses.items():
+        try:
+            Ts[arm] = np.asarray(classical_hand_eye(p["T_base_tip"], p["T_cam_tool"], method).T_cam_base)
+        except SurgcalibError as exc:
+            failed[arm] = str(exc)
+    out = {"failed": failed, "arms": {a: {"tried": int(p["tried"]), "used": int(len(p["frames"])),
+                                          "kept": int(len(p["frames"]))} for a, p in poses.items() if a in Ts}}
+    if Ts:
+        d.mkdir(parents=True, exist_ok=True)
+        out["calibration"] = str(write_calibration(d / "calibration.json",
+                                                   Calibration.from_transforms(Ts, method=f"axxb-{method}")))
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def score(root: Path, runs: dict[str, dict], args) -> None:
+    """Add each run's per-arm figures (3D tip error, floor, ratio, T error) from the evaluation videos."""
+    videos = list(range(1, args.videos))
+    lags = {v: true_lag(root, v) for v in videos}
+    for arm in ARMS:
+        cals = {m: r["calibration"] for m, r in runs.items() if arm in r["arms"] and "calibration" in r}
+        if not cals:
+            continue
+        evs = compare(root, cals, videos=videos, out=None, size=args.size, arms=[arm], lag=lags, plots=False,
+                      progress=False)
+        for m, ev in evs.items():
+            got, floor = method_metrics(ev.metrics)[arm], oracle_metrics(ev.metrics)[arm]["tip_3d_mm_mean"]
+            runs[m]["arms"][arm].update(tip_3d_mm=got["tip_3d_mm_mean"], floor_mm=floor,
+                                        ratio=got["tip_3d_mm_mean"] / floor, rot_deg=got["rot_deg"],
+                                        trans_mm=got["trans_mm"])
+
+
+def run_case(case: Case, args, pbar) -> dict[str, dict]:
+    """Every cell of ``case`` (read where done, else computed and written atomically)."""
+    root, cells = args.work / "twins" / case.name, args.work / "cells" / case.name
+    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb]
+    done = {m: json.loads((cells / m / "cell.json").read_text()) for m in names
+            if (cells / m / "cell.json").is_file()}
+    todo = [m for m in names if m not in done]
+    pbar.update(len(done))
+    if not todo:
+        return done
+    pbar.set_postfix_str(case.name)
+    synth_s = write_case_twin(case, args, root)
+    lag = set_lag(root, args.lag)
+    runs = {}
+    for m in todo:
+        if m.startswith("axxb-"):
+            runs[m] = axxb(m[5:], cells / "pnp-kabsch" / POSES, cells / m)
+        else:
+            runs[m] = calibrate(case, m, root, cells / m, args)
+    score(root, runs, args)
+    for m, r in runs.items():
+        cell = {**vars(case), "method": m, "synth_s": synth_s, "lag": lag, **r}
+        atomic_write_json(cells / m / "cell.json", cell, indent=1)
+        done[m] = cell
+        pbar.update(1)
+    return done
+
+
+def check_work(work: Path, settings: dict) -> None:
+    """Refuse a work folder made with other twin or calibration settings (its cells would not match)."""
+    path = work / "settings.json"
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old != settings:
+            raise SurgcalibError(f"{path}: this work folder was made with {old}, not {settings}; use another --work")
+    else:
+        work.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, settings, indent=1)
+
+
+# ------------------------------------------------------------------------------------------------- the page
+def samples(cells: list[dict], method: str, key: str) -> list[float]:
+    """``key`` of every arm of ``method``'s cells; a failed arm counts as +inf."""
+    out = []
+    for c in (c for c in cells if c["method"] == method):
+        out += [float(c["arms"][a][key]) if a in c["arms"] and key in c["arms"][a] else float("inf") for a in ARMS]
+    return out
+
+
+def mean_worst(v: list[float], fmt: str = "{:.2f}") -> str:
+    if not v:
+        return "–"
+    a = np.asarray(v)
+    bad = int((~np.isfinite(a)).sum())
+    ok = a[np.isfinite(a)]
+    s = "–" if not ok.size else f"{fmt.format(ok.mean())} ({fmt.format(ok.max())})"
+    return s + (f", {bad} failed" if bad else "")
+
+
+def accuracy_table(cells: list[dict], names: list[str], rows: list[tuple[str, str]]) -> list[str]:
+    head = "| axis | level | " + " | ".join(f"{m} ratio | {m} T deg / mm" for m in names) + " |"
+    lines = [head, "|---" * (2 + 2 * len(names)) + "|"]
+    for axis, level in rows:
+        sel = [c for c in cells if (c["axis"], c["level"]) == (axis, level)]
+        vals = []
+        for m in names:
+            vals += [mean_worst(samples(sel, m, "ratio")),
+                     f"{mean_worst(samples(sel, m, 'rot_deg'))} / {mean_worst(samples(sel, m, 'trans_mm'))}"]
+        lines.append(f"| {axis} | {level} | " + " | ".join(vals) + " |")
+    return lines
+
+
+def detail_table(cells: list[dict], names: list[str], rows: list[tuple[str, str]]) -> list[str]:
+    """Frames kept (hand-eye inliers / tried), the estimate surgcalib returned, wall time per cell."""
+    lines = ["| axis | level | " + " | ".join(f"{m} kept / tried" for m in names)
+             + " | surgcalib returned | lag true → applied | wall s (" + ", ".join(names) + ") |",
+             "|---" * (5 + len(names)) + "|"]
+    for axis, level in rows:
+        sel = [c for c in cells if (c["axis"], c["level"]) == (axis, level)]
+        kept = []
+        for m in names:
+            arms = [a for c in sel if c["method"] == m for a in c["arms"].values()]
+            kept.append(f"{np.mean([a['kept'] for a in arms]):.0f} / {np.mean([a['tried'] for a in arms]):.0f}"
+                        if arms else "–")
+        ret: dict[str, int] = {}
+        for c in (c for c in sel if c["method"] == "surgcalib"):
+            for a in c["arms"].values():
+                ret[str(a.get("returned"))] = ret.get(str(a.get("returned")), 0) + 1
+        lags = sorted({f"{c['lag']['true']}→{'/'.join(str(v) for v in c['lag']['applied'].values())}" for c in sel})
+        wall = ", ".join(f"{np.mean([c['wall_s'] for c in sel if c['method'] == m] or [np.nan]):.0f}" for m in names)
+        lines.append(f"| {axis} | {level} | " + " | ".join(kept) + " | "
+                     + (", ".join(f"{k} {v}" for k, v in sorted(ret.items())) or "–")
+                     + f" | {', '.join(lags)} | {wall} |")
+    return lines
+
+
+def goals(cells: list[dict], names: list[str], longest: int) -> list[str]:
+    """Per method: share of arm-cells within the floor ratio, not above pnp-kabsch, within the T goal."""
+    base = {(c["seed"], c["axis"], c["level"], c["frames"], a): v.get("tip_3d_mm", np.inf)
+            for c in cells if c["method"] == "pnp-kabsch" for a, v in c["arms"].items()}
+    lines = []
+    for m in names:
+        mine = [(c, a) for c in cells if c["method"] == m for a in ARMS]
+        err = [(c["arms"].get(a, {}), (c["seed"], c["axis"], c["level"], c["frames"], a)) for c, a in mine]
+        ratio = [v.get("ratio", np.inf) <= GOAL_RATIO for v, _ in err]
+        below = [v.get("tip_3d_mm", np.inf) <= base.get(k, np.inf) for v, k in err if k in base]
+        tgoal = [v.get("rot_deg", np.inf) <= GOAL_DEG and v.get("trans_mm", np.inf) <= GOAL_MM
+                 for (v, k) in err if k[3] == longest]
+        part = [f"ratio <= {GOAL_RATIO}: {sum(ratio)}/{len(ratio)}"]
+        if m != "pnp-kabsch":
+            part.append(f"not above pnp-kabsch: {sum(below)}/{len(below)}")
+        part.append(f"T within {GOAL_DEG:g} deg / {GOAL_MM:g} mm at {longest} frames: {sum(tgoal)}/{len(tgoal)}")
+        lines.append(f"- **{m}**: " + "; ".join(part))
+    return lines
+
+
+def page(cells: list[dict], args, wall: float) -> list[str]:
+    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb]
+    rows = [(a, lv) for a in args.axes for lv in args.levels]
+    role = (f"**choose**: seeds {args.seeds_text} were used to choose settings; nothing on this page is a "
+            "held-out figure" if args.role == "choose" else
+            f"**report**: seeds {args.seeds_text} were never used to choose settings"
+            + (f" (settings chosen on seeds {args.chosen_on})" if args.chosen_on else ""))
+    text = ["# Robustness benchmark (issue 28)", "",
+            f"- Command: `python benchmarks/robustness.py {' '.join(args.argv)}`",
+            f"- Machine: {machine()}; {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; commit {commit()}; "
+            f"wall time of this run {wall / 60:.1f} min (cells already in --work are read, not recomputed)",
+            f"- Role: {role}",
+            f"- Twin: {args.size[0]}x{args.size[1]} at {args.fps:g} fps, realistic kinematic error plus the world's "
+            f"variation; calibration on video 0 ({', '.join(map(str, args.frames))} frames, labels + true masks), "
+            f"evaluation on videos 1-{args.videos - 1} ({args.eval_frames} frames each, with their true lag); "
+            f"lag of video 0: {args.lag}; config overrides {args.config or 'none'}",
+            "- Per cell: ratio = mean 3D tip error / the rigid oracle's (the floor); T error vs the oracle transform "
+            "(deg, mm at the workspace centroid). Each entry: mean over seeds and arms (worst arm-seed in "
+            "brackets); a failed arm counts as failed, not in the mean. AX=XB: OpenCV's calibrateHandEye on "
+            "the pnp-kabsch run's PnP poses.", "", "## Goals", ""]
+    longest = max(args.frames)
+    text += goals(cells, names, longest)
+    for f in args.frames:
+        sel = [c for c in cells if c["frames"] == f]
+        text += ["", f"## {f}-frame calibration", ""] + accuracy_table(sel, names, rows)
+        text += ["", "Frames kept (hand-eye inliers / tried, mean over seeds and arms), the estimate surgcalib "
+                 "returned (arm-seeds), lag (true → applied per arm), mean wall time of a calibration:", ""]
+        text += detail_table(sel, names, rows)
+    return text
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", required=True, help="e.g. 20-22 or 1,4,7")
+    ap.add_argument("--axes", default=",".join(AXES + ("all",)), help="variation axes; 'all' = every axis at once")
+    ap.add_argument("--levels", default="low,realistic,severe")
+    ap.add_argument("--frames", default="60,200", help="calibration video lengths")
+    ap.add_argument("--eval-frames", type=int, default=200, help="frames of each evaluation video")
+    ap.add_argument("--videos", type=int, default=3, help="videos per twin: the calibration video and V-1 evaluation")
+    ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--size", default="640x512", help="WxH of the twin's images (also the working size)")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--axxb", default=",".join(AXXB), help="classical AX=XB methods ('' for none)")
+    ap.add_argument("--config", default="{}", help="JSON nested CalibConfig overrides (every calibration)")
+    ap.add_argument("--lag", default="estimate", choices=("estimate", "truth"), help="video 0's lag")
+    ap.add_argument("--role", default="choose", choices=("choose", "report"))
+    ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
+    ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "robustness.md")
+    args = ap.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    split = lambda s: [v.strip() for v in s.split(",") if v.strip()]  # noqa: E731
+    args.seeds_text, args.seeds = args.seeds, parse_videos(args.seeds)
+    args.axes, args.levels, args.methods, args.axxb = (split(args.axes), split(args.levels), split(args.methods),
+                                                       split(args.axxb))
+    args.frames = [int(v) for v in split(args.frames)]
+    args.size = tuple(int(v) for v in args.size.lower().split("x"))
+    args.config = json.loads(args.config)
+    bad = ([a for a in args.axes if a not in AXES + ("all",)] + [lv for lv in args.levels if lv not in VARY_LEVELS]
+           + [m for m in args.methods if m not in METHODS] + [m for m in args.axxb if m not in AXXB])
+    if bad or len(args.size) != 2 or args.videos < 2:
+        ap.error(f"unknown names {bad}, or --size not WxH, or --videos < 2")
+    if args.axxb and "pnp-kabsch" not in args.methods:
+        ap.error("--axxb runs on the pnp-kabsch run's PnP poses: add pnp-kabsch to --methods")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    check_work(args.work, {"size": list(args.size), "fps": args.fps, "videos": args.videos,
+                           "eval_frames": args.eval_frames, "config": args.config, "lag": args.lag})
+    cases = [Case(s, a, lv, f) for f in args.frames for s in args.seeds for a in args.axes for lv in args.levels]
+    per_case = len(args.methods) + len(args.axxb)
+    cells, t0 = [], time.perf_counter()
+    with tqdm(total=len(cases) * per_case, desc="cells", unit="cell") as pbar:
+        for case in cases:
+            cells += list(run_case(case, args, pbar).values())
+    text = page(cells, args, time.perf_counter() - t0)
+    write_page(args.out, text, cells)
+    print("\n".join(text))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
