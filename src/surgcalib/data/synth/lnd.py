@@ -13,7 +13,7 @@ towards +y).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -63,9 +63,6 @@ class LNDGeometry:
     jaw_width: float = 3.6 * _MM
     shaft_dot_z: tuple[float, float] = (-9.0 * _MM, -9.0 * _MM)
     wrist_dot_x: tuple[float, float] = (4.5 * _MM, 4.5 * _MM)
-
-    def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
 DEFAULT_GEOMETRY = LNDGeometry()

@@ -220,13 +220,13 @@ def _geometry(rng: np.random.Generator, level: str) -> LNDGeometry:
 
 
 def _conventions(rng: np.random.Generator, level: str) -> ConventionsAxis:
-    """low: fixed or facing; realistic: plus a per-video swap; severe: facing, per-frame swaps."""
+    """low: the facing dot gets the lower id; realistic: fixed or facing, and whole videos swapped with
+    probability 0.5; severe: facing, and single frames swapped."""
+    if level == "low":
+        return ConventionsAxis("facing")
     if level == "severe":
         return ConventionsAxis("facing", "frame", float(rng.uniform(0.1, 0.4)))
-    dots = str(rng.choice(DOT_CONVENTIONS))
-    if level == "low":
-        return ConventionsAxis(dots)
-    return ConventionsAxis(dots, "video", 0.5)
+    return ConventionsAxis(str(rng.choice(DOT_CONVENTIONS)), "video", 0.5)
 
 
 def _appearance(rng: np.random.Generator, level: str) -> AppearanceAxis:

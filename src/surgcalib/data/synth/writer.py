@@ -10,11 +10,14 @@ background, the arm's number elsewhere) and ``ground_truth.json``.
 
 Lag ``L`` (``docs/architecture.md``): image frame ``n`` pairs with kinematics sample ``n + L``; the
 kinematics files hold at index ``k`` the robot's state at image time ``k - L``.
+
+A session lives in a *world* (:mod:`surgcalib.data.synth.world`, ``docs/twin.md``): the instrument's
+dimensions, the labeller's conventions, the look, the camera, the motion, the kinematic errors, the
+labels and the lag, drawn from the seed on their own random stream (``--vary``) or given (``--world``).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from collections.abc import Iterable, Sequence
@@ -24,11 +27,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 from tqdm import tqdm
 
-from surgcalib.data.synth.camera import INI_R_CONVENTION, StereoRig, ini_rig, ini_text, surgpose_rig
+from surgcalib.data.synth.camera import StereoRig, ini_rig, surgpose_rig
 from surgcalib.data.synth.errors import LEVELS, ErrorModel, sample_error_model
+from surgcalib.data.synth.files import VideoLabels, write_files
 from surgcalib.data.synth.labels import DOT_PAIRS, OCCLUSION_TOL, LabelStyle, bbox, dot_order, label_frame
 from surgcalib.data.synth.lnd import keypoint_shift
 from surgcalib.data.synth.motion import FPS, SHAFT_OFFSET, ArmSetup, forward, setup_arm, trajectory
@@ -39,7 +42,6 @@ from surgcalib.data.synth.world import (ConventionsAxis, World, apply_camera, ap
 from surgcalib.errors import SurgcalibError
 from surgcalib.kinematics import PSM
 
-_Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 ARMS = ("PSM1", "PSM3")
 
 
@@ -211,13 +213,21 @@ def _image_motion(uv: np.ndarray, n: int, exposure: float = 0.5) -> np.ndarray:
     return exposure * (uv[b] - uv[a]) / (b - a)
 
 
-def _dump_yaml(path: Path, data) -> None:
-    with open(path, "w") as f:
-        yaml.dump(data, f, Dumper=_Dumper, sort_keys=False)
-
-
-def _mat_list(T: np.ndarray) -> dict[str, list[float]]:
-    return {"R": [float(x) for x in T[:3, :3].reshape(-1)], "t": [float(x) for x in T[:3, 3]]}
+def _label_order(session: Session, truth: dict[str, VideoTruth], video: int, n: int, si: int) -> dict[str, np.ndarray]:
+    """Per arm, the keypoint each id is given on frame ``n`` of camera ``si`` (the world's conventions:
+    the dots' azimuth or the one facing the camera; the labeller's swaps per video or per frame, each
+    from its own stream)."""
+    conv = session.world.conventions
+    if conv == ConventionsAxis():
+        return {a: np.arange(7) for a in session.arms}
+    if conv.pair_swap == "none":
+        draw = np.ones(len(ARMS))
+    else:
+        key = [session.seed, 7, 1, video] if conv.pair_swap == "video" else [session.seed, 7, 2, video, n, si]
+        draw = np.random.default_rng(np.random.SeedSequence(key)).uniform(size=len(ARMS))
+    origin = session.scene.grids[("left", "right")[si]].origin
+    return {a: dot_order(truth[a].keypoints[n], origin, conv.dots == "facing", bool(draw[ARMS.index(a)] < conv.swap_rate))
+            for a in session.arms}
 
 
 def write_video(session: Session, out: Path, video: int, frames: int, lag: int = 0,
@@ -260,19 +270,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     exposure = 0.5 * session.fps / FPS  # a 1/60 s exposure, in frame intervals
     banks = [noise_bank((W, H), rng) for _ in range(2)] if images else None
     grey = np.full((H, W, 3), 128, np.uint8)
-    conv = session.world.conventions
-    video_swap = np.random.default_rng(np.random.SeedSequence([session.seed, 7, 1, video])).uniform(size=len(ARMS))
     dot_ids = {"left": [], "right": []}
-
-    def label_order(n: int, si: int) -> dict[str, np.ndarray]:
-        """Per arm, the keypoint each id is given on frame ``n`` of camera ``si`` (the conventions axis)."""
-        if conv == ConventionsAxis():
-            return {a: np.arange(7) for a in arms}
-        r = np.random.default_rng(np.random.SeedSequence([session.seed, 7, 2, video, n, si])).uniform(size=len(ARMS))
-        draw = {"none": np.ones(len(ARMS)), "video": video_swap, "frame": r}[conv.pair_swap]
-        origin = scene.grids[("left", "right")[si]].origin
-        return {a: dot_order(truth[a].keypoints[n], origin, conv.dots == "facing", bool(draw[ARMS.index(a)] < conv.swap_rate))
-                for a in arms}
 
     def render_view(n: int, si: int):
         """Image, mask, visibility and labels of frame ``n`` in camera ``si`` (own random streams for
@@ -290,7 +288,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
             mask = view.mask
         vis = {a: scene.visible(states, i, side, OCCLUSION_TOL) for i, a in enumerate(arms)}
         r_lab = np.random.default_rng(np.random.SeedSequence([session.seed, 4, video, n, si]))
-        order = label_order(n, si)
+        order = _label_order(session, truth, video, n, si)
         lab = label_frame({a: tracks[side][a][n][order[a]] for a in arms}, {a: vis[a][order[a]] for a in arms},
                           (W, H), n, session.labels, r_lab)
         return img, mask, vis, lab, order
@@ -326,66 +324,12 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
             pool.shutdown()
         for w in writers.values():
             w.release()
-    for side in ("left", "right"):
-        _dump_yaml(tmp / f"keypoints_{side}.yaml", kp_files[side])
-        if images:
-            (tmp / f"bbox_{side}.json").write_text(json.dumps(bbox_files[side]))
-    _dump_yaml(tmp / "api_cp_data.yaml", {str(k): {a: _mat_list(truth[a].cp[k]) for a in arms} for k in range(frames)})
-    _dump_yaml(tmp / "api_jp_data.yaml",
-               {str(k): {a: [float(x) for x in truth[a].q_rep[k]] for a in arms} for k in range(frames)})
-    _dump_yaml(tmp / "gripper_angle.yaml", {a: [float(x) for x in truth[a].jaw_rep[1:]] for a in arms})
-    (tmp / "StereoCalibrationDVRK.ini").write_text(ini_text(rig))
-    gt = _ground_truth(session, video, frames, lag, truth, visible, swapped)
-    gt["images"] = bool(images)
-    if session.world != World():
-        gt["world"] = session.world.to_dict()
-        gt["labels"] |= {"dot_ids_left": dot_ids["left"], "dot_ids_right": dot_ids["right"],
-                         "dot_ids_note": "frames and arms whose dot pairs (shaft ids 1/7, wrist 2/6; +7 for PSM3) "
-                                         "are labelled the other way round from docs/conventions.md's azimuths"}
-    (tmp / "ground_truth.json").write_text(json.dumps(gt))
+    labels = VideoLabels(kp_files, bbox_files if images else None, visible, swapped, dot_ids)
+    write_files(tmp, session, video, frames, lag, truth, labels)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
     return final
-
-
-def _ground_truth(session: Session, video: int, frames: int, lag: int, truth: dict[str, VideoTruth],
-                  visible: dict[str, np.ndarray], swapped: dict[str, list]) -> dict:
-    import surgcalib
-
-    arms = {}
-    for a, arm in session.arms.items():
-        t = truth[a]
-        arms[a] = arm.to_dict() | {
-            "error_model": session.errors[a].to_dict(),
-            "dot_offsets": session.dot_offsets[a].tolist(),
-            "lag": lag,
-            "frames": {
-                "joints": t.q.tolist(), "jaw": t.jaw.tolist(), "keypoints_cam": t.keypoints.tolist(),
-                "T_cam_tip": t.T_cam_tip.tolist(),
-                "visible_left": visible[a][:, 0].tolist(), "visible_right": visible[a][:, 1].tolist(),
-            },
-        }
-    return {
-        "generator": f"surgcalib {surgcalib.__version__} synth", "video": video, "seed": session.seed,
-        "noise": session.noise, "size": list(session.size), "fps": session.fps, "n_frames": frames,
-        "units": "metres, radians; T_a_b maps b-coordinates into a (docs/conventions.md)",
-        "lag": lag, "lag_convention": "image frame n pairs with kinematics sample n + lag",
-        "frames_note": "per-frame arrays are indexed by image frame and give the TRUE state shown in the images",
-        "camera": session.rig.to_dict(),
-        "ini_R_convention": INI_R_CONVENTION,
-        "arms": arms,
-        "kinematic_model": "Classic PSM + LND 400006 (surgcalib.kinematics.PSM.classic_lnd)",
-        "dots": session.dots,
-        "markers": session.markers,
-        "dot_offsets_note": "per arm, offset (m) of each painted dot (ids 1..7 / 8..14) from the keypoint table "
-                            "of docs/conventions.md, in that keypoint's frame; keypoints_cam include it",
-        "bbox_objects": {f"obj{i + 1}": a for i, a in enumerate(session.arms)},
-        "labels": {"sigma_px": session.labels.sigma_px, "first_frame_factor": session.labels.first_frame_factor,
-                   "swap_rate": session.labels.swap_rate, "swapped_left": swapped["left"],
-                   "swapped_right": swapped["right"]},
-        "tissue_depth_range": list(session.scene.tissue.depth_range),
-    }
 
 
 def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
