@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import shlex
 import sys
 import time
 from dataclasses import dataclass
@@ -315,7 +316,7 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             f"**report**: seeds {args.seeds_text} were never used to choose settings"
             + (f" (settings chosen on seeds {args.chosen_on})" if args.chosen_on else ""))
     text = ["# Robustness benchmark (issue 28)", "",
-            f"- Command: `python benchmarks/robustness.py {' '.join(args.argv)}`",
+            f"- Command: `python benchmarks/robustness.py {shlex.join(args.argv)}`",
             f"- Machine: {machine()}; {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; commit {commit()}; "
             f"wall time of this run {wall / 60:.1f} min (cells already in --work are read, not recomputed)",
             f"- Role: {role}",
