@@ -3,11 +3,11 @@ fit's kinematic prior refined per frame, on twin recordings with realistic kinem
 
 For each seed and arm, on every ``--stride``-th frame of video 0 (the calibration video):
 
-- (a) ``pnp-kabsch``: :func:`surgcalib.calib.init.pnp_init` per frame, then
+- (a) ``pnp-kabsch``: :func:`surgcalib.calib.pnp.pnp_init` per frame, then
   :func:`surgcalib.calib.handeye.fit_hand_eye` on its jaw pivots (the pipeline's keypoint baseline);
-- (b) ``global``: :func:`surgcalib.calib.kinematic_init.global_pnp` alone (its ``T_cam_ref`` is the
+- (b) ``global``: :func:`surgcalib.calib.global_pnp.global_pnp` alone (its ``T_cam_ref`` is the
   hand-eye estimate; its per-frame poses are the kinematic prior);
-- (c) ``global+refine+kabsch``: :func:`~surgcalib.calib.kinematic_init.init_from_global` then the same
+- (c) ``global+refine+kabsch``: :func:`~surgcalib.calib.prior.init_from_prior` then the same
   hand-eye fit;
 - (d) ``kinematic_init``: :func:`~surgcalib.calib.kinematic_init.kinematic_init` (c, then rounds of
   hand-eye fit and refinement from that fit's prior);
@@ -36,10 +36,12 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.config import CalibConfig, InitConfig
+from surgcalib.calib.global_pnp import global_pnp
 from surgcalib.calib.handeye import fit_hand_eye
-from surgcalib.calib.init import pnp_init
-from surgcalib.calib.kinematic_init import global_pnp, init_from_global, jaw_pivots, kinematic_init
+from surgcalib.calib.kinematic_init import jaw_pivots, kinematic_init
+from surgcalib.calib.pnp import pnp_init
+from surgcalib.calib.prior import init_from_prior
 from surgcalib.calib.pipeline import arm_inputs
 from surgcalib.data import load_recording
 from surgcalib.data.calibration_file import Calibration
@@ -92,39 +94,38 @@ def run_arm(rec, root: Path, arm: str, frames: np.ndarray, cfg: CalibConfig, psm
     info = {"frames": int(len(frames)), "frames_ge4_labels": int((n_labels >= 4).sum()),
             "frames_ge3_labels": int((n_labels >= 3).sum())}
     t0 = time.perf_counter()
-    a = pnp_init(psm, J, jaw, kp, K, None, keypoints=cfg.pnp_keypoints, reproj_px=cfg.pnp_reproj_px,
-                 max_rms_px=cfg.pnp_max_rms_px, min_points=cfg.pnp_min_points, depth_range=cfg.pnp_depth_range,
-                 seed=cfg.seed)
+    a = pnp_init(psm, J, jaw, kp, K, cfg.init, seed=cfg.seed)
     res["pnp-kabsch"] = _stats(a.ok, a.T_cam_shaft, T_true)
     try:
-        fit = fit_hand_eye(p_base, jaw_pivots(psm, a), candidates=a.ok, mad_k=cfg.kabsch_mad_k)
+        fit = fit_hand_eye(p_base, jaw_pivots(psm, a), candidates=a.ok, mad_k=cfg.handeye.mad_k)
         Ts["pnp-kabsch"] = fit.T_cam_base
         res["pnp-kabsch"]["well_posed"] = fit.well_posed
     except DataError as exc:
         res["pnp-kabsch"]["failed"] = str(exc)
     res["pnp-kabsch"]["seconds"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    glob = global_pnp(psm, cp, J, jaw, kp, K, seed=cfg.seed)
+    glob = global_pnp(psm, cp, J, jaw, kp, K, cfg.init, seed=cfg.seed)
     Ts["global"] = glob.T_cam_ref
     t_glob = time.perf_counter() - t0
     t0 = time.perf_counter()
-    c = init_from_global(psm, glob, cp, J, jaw, kp, K)
+    cr = init_from_prior(psm, glob.T_cam_ref, cp, J, jaw, kp, K, cfg.init)
+    c = cr.init
     t_ref = time.perf_counter() - t0
-    prior_ok = np.isfinite(c.T_prior).all((1, 2))
-    res["global"] = {**_stats(prior_ok, c.T_prior, T_true), "seconds": t_glob, "rms_px": glob.rms_px,
+    prior_ok = np.isfinite(cr.T_prior).all((1, 2))
+    res["global"] = {**_stats(prior_ok, cr.T_prior, T_true), "seconds": t_glob, "rms_px": glob.rms_px,
                      "inliers": f"{glob.n_inliers}/{glob.n_points}"}
-    res["global+refine+kabsch"] = {**_stats(c.ok, c.T_cam_shaft, T_true), "refined": int(c.refined.sum())}
-    fit = fit_hand_eye(p_base, jaw_pivots(psm, c), candidates=c.ok, mad_k=cfg.kabsch_mad_k)
+    res["global+refine+kabsch"] = {**_stats(c.ok, c.T_cam_shaft, T_true), "refined": int(cr.refined.sum())}
+    fit = fit_hand_eye(p_base, jaw_pivots(psm, c), candidates=c.ok, mad_k=cfg.handeye.mad_k)
     Ts["global+refine+kabsch"] = fit.T_cam_base
     res["global+refine+kabsch"]["well_posed"] = fit.well_posed
     res["global+refine+kabsch"]["seconds"] = t_glob + t_ref
     t0 = time.perf_counter()
-    d = kinematic_init(psm, cp, J, jaw, kp, K, seed=cfg.seed)
+    d = kinematic_init(psm, cp, J, jaw, kp, K, cfg.init, seed=cfg.seed)
     Ts["kinematic_init"] = d.T_cam_ref
-    res["kinematic_init"] = {**_stats(d.init.ok, d.init.T_cam_shaft, T_true), "refined": int(d.init.refined.sum()),
-                             "rounds": len(d.history), "well_posed": d.fit is not None and d.fit.well_posed,
+    res["kinematic_init"] = {**_stats(d.init.ok, d.init.T_cam_shaft, T_true), "refined": int(d.refined.sum()),
+                             "rounds": d.rounds, "well_posed": d.fit is not None and d.fit.well_posed,
                              "seconds": time.perf_counter() - t0}
-    fit = fit_hand_eye(p_base, piv_true, mad_k=cfg.kabsch_mad_k)
+    fit = fit_hand_eye(p_base, piv_true, mad_k=cfg.handeye.mad_k)
     Ts["truth+kabsch"] = fit.T_cam_base
     res["truth+kabsch"] = {**_stats(np.ones(len(frames), bool), T_true, T_true)}
     return {"info": info, "methods": res}, Ts
@@ -177,7 +178,7 @@ def markdown(results: dict, args, cmd: str, wall: float) -> str:
         "(`surgcalib.eval.compare`).",
         "- Methods: **pnp-kabsch** = `pnp_init` (per-frame EPnP-RANSAC) + `fit_hand_eye`; **global** = "
         "`global_pnp` alone (T_cam_ref is the hand-eye estimate; per-frame poses = `kinematic_prior`); "
-        "**global+refine+kabsch** = `init_from_global` (prior refined per frame, gated) + `fit_hand_eye`; "
+        "**global+refine+kabsch** = `init_from_prior` (prior refined per frame, gated) + `fit_hand_eye`; "
         "**kinematic_init** = `kinematic_init` (the former, then rounds of hand-eye fit and refinement from "
         "that fit's prior; default settings); **truth+kabsch** = `fit_hand_eye` on the twin's true jaw pivots of "
         "the same frames (what a perfect per-frame pose would give: the kinematic error is not rigid).",
@@ -221,26 +222,21 @@ def markdown(results: dict, args, cmd: str, wall: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+_INS = {"insertion": True, "insertion_min_frames": 1}
 GRID = {
     "prior 5 mm": {"prior_trans_mm": 5.0},
-    "prior 5 mm + insertion": {"prior_trans_mm": 5.0, "insertion": True},
+    "prior 5 mm + insertion": {"prior_trans_mm": 5.0, **_INS},
     "prior 10 mm": {"prior_trans_mm": 10.0},
-    "prior 10 mm + insertion": {"prior_trans_mm": 10.0, "insertion": True},
+    "prior 10 mm + insertion": {"prior_trans_mm": 10.0, **_INS},
     "prior 20 mm": {"prior_trans_mm": 20.0},
-    "prior 20 mm + insertion": {"prior_trans_mm": 20.0, "insertion": True},
-    "prior 5 mm + insertion + bundle q3": {"prior_trans_mm": 5.0, "insertion": True, "bundle": (3,)},
-    "prior 5 mm + insertion + bundle q2,q3": {"prior_trans_mm": 5.0, "insertion": True, "bundle": (2, 3)},
-    "prior 5 mm + insertion + bundle q1-q3": {"prior_trans_mm": 5.0, "insertion": True, "bundle": (1, 2, 3)},
-    "prior 5 mm + bundle q3": {"prior_trans_mm": 5.0, "bundle": (3,)},
-    "prior 5 mm + insertion, rounds to 0.02 mm": {"prior_trans_mm": 5.0, "insertion": True, "rounds": 40,
-                                                  "tol_mm": 0.02, "tol_deg": 0.01},
-    "prior 5 mm + insertion, rounds to 0.02 mm + bundle q3": {"prior_trans_mm": 5.0, "insertion": True,
-                                                              "rounds": 40, "tol_mm": 0.02, "tol_deg": 0.01,
-                                                              "bundle": (3,)},
-    "prior 5 mm, rounds to 0.02 mm": {"prior_trans_mm": 5.0, "rounds": 40, "tol_mm": 0.02, "tol_deg": 0.01},
+    "prior 20 mm + insertion": {"prior_trans_mm": 20.0, **_INS},
+    "prior 5 mm + insertion, rounds to 0.02 mm": {"prior_trans_mm": 5.0, **_INS, "rounds": 40,
+                                                  "round_tol_mm": 0.02, "round_tol_deg": 0.01},
+    "prior 5 mm, rounds to 0.02 mm": {"prior_trans_mm": 5.0, "insertion": False, "rounds": 40,
+                                      "round_tol_mm": 0.02, "round_tol_deg": 0.01},
 }
-"""Settings of :func:`kinematic_init` compared by ``--grid`` (``prior_trans_mm`` and the insertion
-correction, CalibConfig ``init_prior_trans_mm`` / ``init_insertion``)."""
+"""Settings of :func:`kinematic_init` compared by ``--grid`` (fields of :class:`InitConfig`; the rest default,
+except the insertion correction, off unless named)."""
 
 
 def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
@@ -286,7 +282,8 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
             for name, kw in grid.items():
                 try:
                     d = kinematic_init(psm, inp.cp[use], inp.joints[use], None if inp.jaw is None else inp.jaw[use],
-                                       inp.kp[use], rec0.camera.K_left, seed=s, **kw)
+                                       inp.kp[use], rec0.camera.K_left, InitConfig(**{"insertion": False, **kw}),
+                                       seed=s)
                 except DataError as exc:
                     rows[name].append({"seed": s, "arm": arm, "failed": str(exc)})
                     continue
@@ -296,9 +293,8 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
                 te = transform_error(fit_hand_eye(inp.cp[use][:, :3, 3], piv).T_cam_base, orc)
                 rows[name].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg, "trans_mm": te.translation_mm,
                                    "depth_bias_mm": float(depth.mean()), "depth_sd_mm": float(depth.std()),
-                                   "insertion_mm": d.insertion_offset * 1e3,
-                                   "joint_offsets": None if d.joint_offsets is None else d.joint_offsets.tolist(),
-                                   "rounds": len(d.history),
+                                   "insertion_mm": d.insertion.offset_m * 1e3,
+                                   "insertion_reason": d.insertion.reason, "rounds": d.rounds,
                                    "last_round_mm": d.history[-1][1] if d.history else None})
     lines = ["| setting | arm-seeds | R err deg mean / median / max | t err mm mean / median / max | "
              "share with t <= 1 mm | mean abs depth bias mm | depth sd mm |", "|---" * 7 + "|"]
@@ -312,15 +308,14 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
                      f"{R.mean():.2f} / {np.median(R):.2f} / {R.max():.2f} | {t.mean():.2f} / {np.median(t):.2f} / "
                      f"{t.max():.2f} | {np.mean(t <= 1.0):.2f} | {b.mean():.2f} | {sd.mean():.2f} |")
     if args.per_seed:
-        lines += ["", "| setting | seed | arm | R err deg | t err mm | depth bias mm | depth sd mm | joint correction "
-                  "(q1 mrad, q2 mrad, q3 mm) | rounds (last change mm) |", "|---" * 9 + "|"]
+        lines += ["", "| setting | seed | arm | R err deg | t err mm | depth bias mm | depth sd mm | insertion "
+                  "correction mm | rounds (last change mm) |", "|---" * 9 + "|"]
         for name, rs in rows.items():
             for r in rs:
                 if "failed" in r:
                     lines.append(f"| {name} | {r['seed']} | {r['arm']} | failed: {r['failed']} | | | | | |")
                     continue
-                jo = r.get("joint_offsets")
-                jo = "-" if jo is None else f"{jo[0] * 1e3:+.1f}, {jo[1] * 1e3:+.1f}, {jo[2] * 1e3:+.1f}"
+                jo = f"{r['insertion_mm']:+.1f}"
                 nr = r.get("rounds")
                 rd = "-" if nr is None else f"{nr}" + ("" if r.get("last_round_mm") is None
                                                        else f" ({r['last_round_mm']:.2f})")

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from surgcalib.calib.init import paper_joints, pnp_init
+from surgcalib.calib.config import InitConfig
+from surgcalib.calib.pnp import paper_joints, pnp_init
 from surgcalib.errors import ShapeError
 
 
@@ -22,7 +23,7 @@ def test_pnp_recovers_known_pose_with_noise_swaps_and_missing(synth):
     uv[5:10, [3, 4]] = uv[5:10, [4, 3]]  # swapped tip labels
     uv[::7, 5:] = np.nan  # second dots missing on some frames
     uv[3, :4] = np.nan  # too few points: must fail, counted
-    init = pnp_init(psm, q, jaw, uv, K_TEST)
+    init = pnp_init(psm, q, jaw, uv, K_TEST, InitConfig())
     assert not init.ok[3] and init.failures.get("too few keypoints") == 1
     ok = np.flatnonzero(init.ok)
     assert len(ok) >= 36
@@ -35,7 +36,7 @@ def test_pnp_recovers_known_pose_with_noise_swaps_and_missing(synth):
 def test_pnp_exact_keypoints_are_recovered_exactly(synth):
     g = synth(10, seed=2)
     psm, q, jaw, T_true, uv, K_TEST = g.psm, g.q, g.jaw, g.T_cam_shaft, g.uv, g.K
-    init = pnp_init(psm, q, jaw, uv, K_TEST)
+    init = pnp_init(psm, q, jaw, uv, K_TEST, InitConfig())
     assert init.ok.all()
     np.testing.assert_allclose(init.T_cam_shaft, T_true, atol=1e-5)
     assert np.nanmax(init.rms_px) < 1e-3

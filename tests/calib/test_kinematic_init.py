@@ -1,4 +1,4 @@
-"""Global PnP over all frames + per-frame refinement (surgcalib.calib.kinematic_init) vs known truth."""
+"""Global PnP over all frames, per-frame refinement from its prior, the rounds and the insertion fit vs known truth."""
 
 from __future__ import annotations
 
@@ -7,21 +7,17 @@ import numpy as np
 import pytest
 import torch
 
+from surgcalib.calib.config import InitConfig
+from surgcalib.calib.global_pnp import global_pnp
 from surgcalib.calib.handeye import fit_hand_eye
-from surgcalib.calib.init import PnPInit
-from surgcalib.calib.kinematic_init import (
-    bundle_adjust,
-    corrected_kinematics,
-    fit_hand_eye_insertion,
-    global_pnp,
-    init_from_global,
-    insertion_directions,
-    jaw_pivots,
-    kinematic_init,
-    kinematic_prior,
-)
+from surgcalib.calib.insertion import corrected_kinematics, fit_insertion, insertion_directions
+from surgcalib.calib.kinematic_init import jaw_pivots, kinematic_init
+from surgcalib.calib.pnp import PnPInit
+from surgcalib.calib.prior import init_from_prior, kinematic_prior
 from surgcalib.errors import ShapeError
 from surgcalib.geometry.se3 import so3_exp
+
+CFG = InitConfig()
 
 
 def _rot_err_deg(A, B):
@@ -54,7 +50,7 @@ def test_global_pnp_recovers_T_cam_ref_with_swaps_outliers_and_missing(synth):
     bad = rng.random(uv.shape[:2]) < 0.10
     uv[bad] += rng.uniform(30, 150, (int(bad.sum()), 2)) * rng.choice([-1, 1], (int(bad.sum()), 2))
     uv[rng.random(uv.shape[:2]) < 0.3] = np.nan  # hidden dots / tips
-    glob = global_pnp(g.psm, cp, q, g.jaw, uv, g.K)
+    glob = global_pnp(g.psm, cp, q, g.jaw, uv, g.K, CFG)
     assert _rot_err_deg(glob.T_cam_ref, T_cam_ref) < 0.1
     assert np.linalg.norm(glob.T_cam_ref[:3, 3] - T_cam_ref[:3, 3]) < 0.5e-3
     assert glob.rms_px < 1.5
@@ -65,15 +61,16 @@ def test_global_pnp_recovers_T_cam_ref_with_swaps_outliers_and_missing(synth):
     assert glob.inliers.shape == (120, 7) and glob.per_frame_rms.shape == (120,)
 
 
-def test_init_from_global_noise_free_equals_truth(synth):
+def test_init_from_prior_noise_free_equals_truth(synth):
     g, q, cp, T_cam_ref = _scene(synth, 30, seed=4)
     uv = g.uv.copy()
     uv[::3, :3] = np.nan  # a few frames with only tips + dots 6/7, others complete
-    glob = global_pnp(g.psm, cp, q, g.jaw, uv, g.K)
-    init = init_from_global(g.psm, glob, cp, q, g.jaw, uv, g.K)
+    glob = global_pnp(g.psm, cp, q, g.jaw, uv, g.K, CFG)
+    res = init_from_prior(g.psm, glob.T_cam_ref, cp, q, g.jaw, uv, g.K, CFG)
+    init = res.init
     assert isinstance(init, PnPInit) and init.ok.all()
     np.testing.assert_allclose(init.T_cam_shaft, g.T_cam_shaft, atol=1e-6)
-    np.testing.assert_allclose(init.T_prior, g.T_cam_shaft, atol=1e-6)
+    np.testing.assert_allclose(res.T_prior, g.T_cam_shaft, atol=1e-6)
     assert np.nanmax(init.rms_px) < 1e-3
     # the prior alone, from the true T_cam_ref
     np.testing.assert_allclose(kinematic_prior(g.psm, T_cam_ref, cp, q, g.jaw), g.T_cam_shaft, atol=1e-9)
@@ -89,28 +86,28 @@ def test_refinement_improves_over_a_perturbed_kinematic_prior(synth):
     g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=6, q_true_offset=off)
     uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
     uv[:, 5:] = np.nan  # only the five common keypoints
-    glob = global_pnp(g.psm, cp, q_rep, g.jaw, uv, g.K)
-    init = init_from_global(g.psm, glob, cp, q_rep, g.jaw, uv, g.K)
+    glob = global_pnp(g.psm, cp, q_rep, g.jaw, uv, g.K, CFG)
+    init = init_from_prior(g.psm, glob.T_cam_ref, cp, q_rep, g.jaw, uv, g.K, CFG)
     prior_t = np.linalg.norm(init.T_prior[:, :3, 3] - g.T_cam_shaft[:, :3, 3], axis=1)
-    ref_t = np.linalg.norm(init.T_cam_shaft[:, :3, 3] - g.T_cam_shaft[:, :3, 3], axis=1)
+    ref_t = np.linalg.norm(init.init.T_cam_shaft[:, :3, 3] - g.T_cam_shaft[:, :3, 3], axis=1)
     assert init.refined.mean() > 0.8
     assert np.median(ref_t) < 0.6 * np.median(prior_t)
-    rot = [_rot_err_deg(a, b) for a, b in zip(init.T_cam_shaft, g.T_cam_shaft)]
+    rot = [_rot_err_deg(a, b) for a, b in zip(init.init.T_cam_shaft, g.T_cam_shaft)]
     assert np.median(rot) < 2.0  # the roll does not flip
     # refine=False is the prior alone
-    prior_only = init_from_global(g.psm, glob, cp, q_rep, g.jaw, uv, g.K, refine=False)
-    np.testing.assert_allclose(prior_only.T_cam_shaft, init.T_prior)
+    prior_only = init_from_prior(g.psm, glob.T_cam_ref, cp, q_rep, g.jaw, uv, g.K, CFG, refine=False)
+    np.testing.assert_allclose(prior_only.init.T_cam_shaft, init.T_prior)
     assert not prior_only.refined.any()
 
 
 def test_bad_shapes_raise(synth):
     g, q, cp, _ = _scene(synth, 10, seed=0)
     with pytest.raises(ShapeError, match=r"kp2d: expected \[10, 7, 2\]"):
-        global_pnp(g.psm, cp, q, g.jaw, g.uv[:, :5], g.K)
+        global_pnp(g.psm, cp, q, g.jaw, g.uv[:, :5], g.K, CFG)
     with pytest.raises(ShapeError, match=r"cp: expected \[10, 4, 4\]"):
-        global_pnp(g.psm, cp[:9], q, g.jaw, g.uv, g.K)
+        global_pnp(g.psm, cp[:9], q, g.jaw, g.uv, g.K, CFG)
     with pytest.raises(ShapeError, match=r"joints: expected \[N, 6\]"):
-        init_from_global(g.psm, np.eye(4), cp, q[:, :5], g.jaw, g.uv, g.K)
+        init_from_prior(g.psm, np.eye(4), cp, q[:, :5], g.jaw, g.uv, g.K, CFG)
     with pytest.raises(ShapeError, match=r"T_cam_ref: expected \[4, 4\]"):
         kinematic_prior(g.psm, np.eye(3), cp, q)
 
@@ -124,10 +121,11 @@ def test_kinematic_init_rounds_reach_the_hand_eye_fit_of_the_true_poses(synth):
     g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=9, q_true_offset=off)
     uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
     uv[rng.random(uv.shape[:2]) < 0.3] = np.nan
-    res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K)
+    res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, CFG)
     true_pivots = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())
     floor = fit_hand_eye(cp[:, :3, 3], true_pivots[:, :3, 3])
-    assert res.init.ok.all() and 1 <= len(res.history) <= 5
+    assert res.init.ok.all() and 1 <= res.rounds == len(res.history) <= 5
+    assert not res.insertion.accepted and res.insertion.reason == "not estimated"  # 60 frames < 100
     c = cp[:, :3, 3].mean(0)
     at_centroid = lambda T: np.linalg.norm(T[:3, :3] @ c + T[:3, 3] - floor.T_cam_base[:3, :3] @ c  # noqa: E731
                                            - floor.T_cam_base[:3, 3])
@@ -135,7 +133,7 @@ def test_kinematic_init_rounds_reach_the_hand_eye_fit_of_the_true_poses(synth):
     # ... where the 2D global fit alone is further off (the error is not rigid)
     assert at_centroid(res.glob.T_cam_ref) > 2 * at_centroid(res.T_cam_ref)
     # the prior of the last round is that of the returned transform
-    np.testing.assert_allclose(res.init.T_prior, kinematic_prior(g.psm, res.T_cam_ref, cp, q_rep, g.jaw))
+    np.testing.assert_allclose(res.T_prior, kinematic_prior(g.psm, res.T_cam_ref, cp, q_rep, g.jaw))
     assert jaw_pivots(g.psm, res.init).shape == (n, 3)
 
 
@@ -145,7 +143,7 @@ def test_distorted_labels_are_undistorted_first(synth):
     P = cv2.undistortPoints(g.uv.reshape(-1, 1, 2), g.K, None)  # normalised coordinates
     X = np.concatenate([P.reshape(-1, 2), np.ones((len(P.reshape(-1, 2)), 1))], 1)
     uv_d = cv2.projectPoints(X, np.zeros(3), np.zeros(3), g.K, dist)[0].reshape(g.uv.shape)
-    glob = global_pnp(g.psm, cp, q, g.jaw, uv_d, g.K, dist)
+    glob = global_pnp(g.psm, cp, q, g.jaw, uv_d, g.K, CFG, dist)
     assert _rot_err_deg(glob.T_cam_ref, T_cam_ref) < 0.01
     assert np.linalg.norm(glob.T_cam_ref[:3, 3] - T_cam_ref[:3, 3]) < 1e-5
 
@@ -168,54 +166,68 @@ def test_insertion_directions_and_corrected_kinematics_match_the_forward_kinemat
     assert np.isnan(insertion_directions(g.psm, bad, q, g.jaw)[3]).all()
 
 
-def test_fit_hand_eye_insertion_recovers_a_constant_insertion_error(synth):
+INS = InitConfig(insertion_min_frames=1)  # the insertion correction estimated on any number of frames
+
+
+def _pivots(g):
+    return (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())[:, :3, 3]
+
+
+def test_fit_insertion_recovers_and_accepts_a_constant_insertion_error(synth):
     n = 80
     off = np.zeros((n, 6))
     off[:, 2] = 5e-3  # the true insertion is 5 mm deeper than reported
     g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=11, q_true_offset=off)
-    true_pivots = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())
     rng = np.random.default_rng(2)
-    p_cam = true_pivots[:, :3, 3] + rng.normal(0, 0.2e-3, (n, 3))
+    p_cam = _pivots(g) + rng.normal(0, 0.2e-3, (n, 3))
     u = insertion_directions(g.psm, cp, q_rep, g.jaw)
-    fit, d = fit_hand_eye_insertion(cp[:, :3, 3], u, p_cam, prior_mm=20.0)
-    assert abs(d - 5e-3) < 0.5e-3
+    fit, est = fit_insertion(cp[:, :3, 3], u, p_cam, prior_mm=20.0)
+    assert est.accepted and est.offset_m == est.estimate_m and abs(est.offset_m - 5e-3) < 0.5e-3
+    assert est.ci_m[0] < 5e-3 < est.ci_m[1] and est.cv_gain_m2 > 2 * est.cv_se_m2 and len(est.fold_m) == 5
+    assert est.reason.startswith("identified")
     assert _rot_err_deg(fit.T_cam_base, T_cam_ref) < 0.3
     c = cp[:, :3, 3].mean(0)
     err = np.linalg.norm(fit.T_cam_base[:3, :3] @ c + fit.T_cam_base[:3, 3] - T_cam_ref[:3, :3] @ c - T_cam_ref[:3, 3])
     assert err < 0.5e-3
-    # the rigid fit alone cannot absorb it: its residuals are larger than the noise
-    rigid = fit_hand_eye(cp[:, :3, 3], p_cam)
+    rigid = fit_hand_eye(cp[:, :3, 3], p_cam)  # the rigid fit alone cannot absorb it
     assert rigid.rms > 2 * fit.rms
-    # with no insertion error the estimate stays near 0
+    # with no insertion error there is nothing to identify: no correction, the rigid fit
     rigid_cam = cp[:, :3, 3] @ T_cam_ref[:3, :3].T + T_cam_ref[:3, 3] + rng.normal(0, 0.2e-3, (n, 3))
-    _, d0 = fit_hand_eye_insertion(cp[:, :3, 3], u, rigid_cam, prior_mm=20.0)
-    assert abs(d0) < 0.5e-3
+    fit0, est0 = fit_insertion(cp[:, :3, 3], u, rigid_cam, prior_mm=20.0)
+    assert not est0.accepted and est0.offset_m == 0.0 and est0.reason.startswith("not identified")
+    np.testing.assert_allclose(fit0.T_cam_base, fit_hand_eye(cp[:, :3, 3], rigid_cam).T_cam_base)
 
 
-def _q3_error_scene(synth, n=60):
-    """60 frames whose reported insertion is 6 mm off (plus 3 mrad noise on q1/q2), labels with 0.5 px noise."""
+def _joint_error_scene(synth, offset, n=60, seed=12):
+    """``n`` frames whose reported joints are off by the constant ``offset [3]`` (q1, q2 rad; q3 m) plus
+    3 mrad noise on q1/q2; labels with 0.5 px noise."""
     rng = np.random.default_rng(5)
     off = np.zeros((n, 6))
-    off[:, 2] = 6e-3
-    off[:, :2] = rng.normal(0, 0.003, (n, 2))
-    g, q_rep, cp, _ = _scene(synth, n, seed=12, q_true_offset=off)
+    off[:, :3] = offset
+    off[:, :2] += rng.normal(0, 0.003, (n, 2))
+    g, q_rep, cp, _ = _scene(synth, n, seed=seed, q_true_offset=off)
     return g, q_rep, cp, g.uv + rng.normal(0, 0.5, g.uv.shape)
 
 
 def test_kinematic_init_with_insertion_removes_the_depth_bias_of_a_constant_q3_error(synth):
-    g, q_rep, cp, uv = _q3_error_scene(synth)
-    true_piv = (g.T_cam_rcm @ g.psm.forward(torch.as_tensor(g.q), torch.as_tensor(g.jaw)).T_rcm_tip.numpy())[:, :3, 3]
+    g, q_rep, cp, uv = _joint_error_scene(synth, [0.0, 0.0, 6e-3])
+    true_piv = _pivots(g)
     ray = true_piv / np.linalg.norm(true_piv, axis=1, keepdims=True)
     bias = {}
-    for ins in (False, True):
-        res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=ins, prior_trans_mm=5.0)
-        bias[ins] = abs(float(((jaw_pivots(g.psm, res.init) - true_piv) * ray).sum(1).mean()))
-        if ins:
-            assert abs(res.insertion_offset - 6e-3) < 1.5e-3
-            assert res.init.insertion_offset == res.insertion_offset
-        else:
-            assert res.insertion_offset == 0.0
+    for cfg in (CFG, INS):
+        res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, cfg)
+        bias[cfg is INS] = abs(float(((jaw_pivots(g.psm, res.init) - true_piv) * ray).sum(1).mean()))
+        assert res.insertion.accepted == (cfg is INS)
+    assert abs(res.insertion.offset_m - 6e-3) < 1.5e-3
     assert bias[True] < 0.5 * bias[False]
+
+
+@pytest.mark.parametrize("offset", [[0.035, -0.035, 0.0], [0.0, 0.05, 0.0], [0.02, 0.05, 0.0]])
+def test_a_q1_q2_offset_with_exact_insertion_gives_no_insertion_correction(synth, offset):
+    g, q_rep, cp, uv = _joint_error_scene(synth, offset)
+    res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, INS)
+    assert not res.insertion.accepted and res.insertion.offset_m == 0.0, res.insertion
+    np.testing.assert_allclose(res.T_prior, kinematic_prior(g.psm, res.T_cam_ref, cp, q_rep, g.jaw))
 
 
 def test_kinematic_init_keeps_the_global_fit_when_the_motion_is_a_line(synth):
@@ -228,50 +240,18 @@ def test_kinematic_init_keeps_the_global_fit_when_the_motion_is_a_line(synth):
     kp = (pose.keypoints @ Tcr[:3, :3].T + Tcr[:3, 3]).numpy()
     uv = kp[..., :2] / kp[..., 2:3] * g.K[[0, 1], [0, 1]] + g.K[:2, 2]
     cp = pose.T_rcm_tip.numpy()  # reported frame = RCM frame
-    res = kinematic_init(g.psm, cp, q, g.jaw, uv, g.K, insertion=True)
-    assert res.history == [] and res.fit is None and res.insertion_offset == 0.0
+    res = kinematic_init(g.psm, cp, q, g.jaw, uv, g.K, INS)
+    assert res.history == [] and res.rounds == 0 and res.fit is None and res.insertion.offset_m == 0.0
     np.testing.assert_allclose(res.T_cam_ref, res.glob.T_cam_ref)
     assert _rot_err_deg(res.T_cam_ref, g.T_cam_rcm) < 0.5  # the 2D fit sees every keypoint's direction
 
 
-def test_corrected_kinematics_takes_a_joint_vector(synth):
-    g, q, cp, _ = _scene(synth, 6, seed=4)
-    a = corrected_kinematics(g.psm, cp, q, g.jaw, 3e-3)
-    b = corrected_kinematics(g.psm, cp, q, g.jaw, np.array([0.0, 0.0, 3e-3]))
-    np.testing.assert_allclose(a[0], b[0])
-    np.testing.assert_allclose(a[1], b[1])
-    c_cp, c_q = corrected_kinematics(g.psm, cp, q, g.jaw, np.array([0.01, -0.02]))
-    np.testing.assert_allclose(c_q[:, :2], q[:, :2] + [0.01, -0.02])
-    assert not np.allclose(c_cp, cp)
-
-
-def test_bundle_adjust_recovers_T_and_a_constant_insertion_error_from_the_labels(synth):
-    n = 60
-    rng = np.random.default_rng(8)
-    off = np.zeros((n, 6))
-    off[:, 2] = -5e-3  # the true insertion is 5 mm shallower than reported
-    g, q_rep, cp, T_cam_ref = _scene(synth, n, seed=13, q_true_offset=off)
-    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
-    T0 = T_cam_ref.copy()
-    T0[:3, :3] = so3_exp(torch.tensor([0.01, -0.01, 0.005])).numpy() @ T0[:3, :3]
-    T0[:3, 3] += [1e-3, -1e-3, 3e-3]
-    res = bundle_adjust(g.psm, T0, cp, q_rep, g.jaw, uv, g.K, joints_fit=(3,), reproj_px=50.0)
-    assert abs(res.dq[2] + 5e-3) < 0.5e-3
-    assert np.allclose(res.dq[[0, 1, 3, 4, 5]], 0.0)
-    assert _rot_err_deg(res.T_cam_ref, T_cam_ref) < 0.2
-    assert np.linalg.norm(res.T_cam_ref[:3, 3] - T_cam_ref[:3, 3]) < 1e-3
-    assert res.rms_history[1] < 1.0 < res.rms_history[0]
-    # without the offset in the model, the same labels leave a larger residual
-    rigid = bundle_adjust(g.psm, T0, cp, q_rep, g.jaw, uv, g.K, joints_fit=(), reproj_px=50.0)
-    assert rigid.rms_px > 1.5 * res.rms_px
-
-
 def test_kinematic_init_rounds_run_until_the_change_is_below_the_tolerance(synth):
-    g, q_rep, cp, uv = _q3_error_scene(synth)
-    one = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=True, rounds=1)
-    assert len(one.history) == 1 and one.init.rounds == 1
-    res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, insertion=True, rounds=40, tol_mm=0.02, tol_deg=0.01)
-    assert res.init.rounds == len(res.history) < 40
+    g, q_rep, cp, uv = _joint_error_scene(synth, [0.0, 0.0, 6e-3])
+    one = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, InitConfig(insertion_min_frames=1, rounds=1))
+    assert len(one.history) == 1 == one.rounds
+    res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K,
+                         InitConfig(insertion_min_frames=1, rounds=40, round_tol_mm=0.02, round_tol_deg=0.01))
+    assert res.rounds == len(res.history) < 40
     dR, dt = res.history[-1]
     assert dR < 0.01 and dt < 0.02
-

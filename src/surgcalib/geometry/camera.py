@@ -17,6 +17,7 @@ Everything is torch, batched over leading dims and differentiable; numpy arrays 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from surgcalib.errors import ShapeError
@@ -31,6 +32,7 @@ __all__ = [
     "pixel_to_ray",
     "scale_intrinsics",
     "projection_matrix",
+    "project_rigid_np",
 ]
 
 #: Supported lengths of the distortion vector (OpenCV's 4, 5, 8 and 12-coefficient models).
@@ -278,3 +280,15 @@ def projection_matrix(K: torch.Tensor, T_cam_world: torch.Tensor | None = None) 
         return torch.cat([K, torch.zeros_like(K[..., :1])], dim=-1)
     check_shape(T_cam_world, "T_cam_world", (4, 4))
     return K @ T_cam_world[..., :3, :]
+
+
+def project_rigid_np(T: np.ndarray, P: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole pixels ``[..., 2]`` of points ``P [..., 3]`` under ``T [..., 4, 4]`` (broadcast), float64 numpy.
+
+    For the many small least-squares evaluations of the initialisation, where torch's per-call cost
+    dominates: depths within 1e-9 of 0 are clamped to 1e-9, so every residual stays finite.
+    """
+    X = np.einsum("...ij,...j->...i", T[..., :3, :3], P) + T[..., :3, 3]
+    z = np.where(np.abs(X[..., 2]) < 1e-9, 1e-9, X[..., 2])
+    x = X[..., :2] / z[..., None]
+    return x @ K[:2, :2].T + K[:2, 2]

@@ -3,8 +3,9 @@
 The 3D model keypoints come from the forward kinematics of the *raw* joints, expressed in the shaft
 frame (they depend only on the wrist and jaw joints, α = q5, θ_l/θ_r = q6 ± jaw/2); OpenCV's
 ``solvePnPRansac`` (EPnP minimal solver) then ``solvePnPRefineLM`` on the inliers gives
-``T_cam_shaft``. Tip labels swap on some frames, so both tip orders are tried and the one with the
-lower reprojection error is kept. Frames where this fails are excluded and counted by reason.
+``T_cam_shaft``. The labels of the jaw tips and of the two dot pairs are interchangeable
+(:mod:`surgcalib.calib.pairs`), so every assignment of each labelled pair is tried and the one with the
+most inliers (then the lowest RMS) kept. Frames where this fails are excluded and counted by reason.
 Conventions: docs/conventions.md (OpenCV camera, ``T_cam_shaft`` maps shaft into camera coordinates).
 """
 
@@ -17,6 +18,8 @@ import cv2
 import numpy as np
 import torch
 
+from surgcalib.calib.config import InitConfig
+from surgcalib.calib.pairs import pair_orders, swapped
 from surgcalib.errors import ShapeError
 from surgcalib.kinematics import PaperPose
 
@@ -28,15 +31,16 @@ TOO_FEW_POINTS = "too few keypoints"
 
 @dataclass
 class PnPInit:
-    """Per-frame PnP initialisation of one arm.
+    """Per-frame initialisation of one arm (from :func:`pnp_init` or the kinematic initialisation).
 
     Attributes:
         T_cam_shaft: ``[N, 4, 4]`` float64, NaN where ``ok`` is False.
         alpha, theta_l, theta_r: ``[N]`` the paper's joint parameters from the reported joints.
-        ok: ``[N]`` bool, PnP succeeded and passed the checks.
+        ok: ``[N]`` bool, the frame has a pose that passed the checks.
         rms_px: ``[N]`` reprojection RMS over the inliers (NaN where no solution).
-        n_points: ``[N]`` keypoints available; ``n_inliers``: ``[N]`` RANSAC inliers.
+        n_points: ``[N]`` keypoints available; ``n_inliers``: ``[N]`` inliers of the pose.
         swapped: ``[N]`` bool, the tip labels were used in swapped order.
+        order: ``[N, 7]`` int, model keypoint k was matched with label ``order[n, k]`` (all pairs).
         failures: reason -> count of the frames that failed.
     """
 
@@ -49,6 +53,7 @@ class PnPInit:
     n_points: np.ndarray
     n_inliers: np.ndarray
     swapped: np.ndarray
+    order: np.ndarray
     failures: dict[str, int] = field(default_factory=dict)
 
 
@@ -69,6 +74,13 @@ def shaft_keypoints(psm, alpha: np.ndarray, theta_l: np.ndarray, theta_r: np.nda
                      torch.as_tensor(theta_l, dtype=torch.float64),
                      torch.as_tensor(theta_r, dtype=torch.float64))
     return psm.keypoints_from_paper(pose).detach().cpu().numpy()
+
+
+def keypoint_mask(keypoints: tuple[int, ...]) -> np.ndarray:
+    """``[7]`` bool: which of the per-arm keypoints 1..7 may be used."""
+    use = np.zeros(7, bool)
+    use[[k - 1 for k in keypoints]] = True
+    return use
 
 
 def _solve(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray | None, thr: float,
@@ -94,10 +106,23 @@ def _solve(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray | N
     return rvec, tvec, inl, float(np.sqrt(np.mean(err[inl] ** 2)))
 
 
+def _best_assignment(model: np.ndarray, kp: np.ndarray, have: np.ndarray, K: np.ndarray,
+                     dist: np.ndarray | None, thr: float, seed: int):
+    """One frame: EPnP of every pair assignment (:func:`~surgcalib.calib.pairs.pair_orders`); the
+    solution with the most inliers, then the lowest RMS: ``((rvec, tvec, inl, rms), order)`` or None."""
+    best = None
+    for order in pair_orders(have):
+        h = have[order]
+        obj = np.ascontiguousarray(model[h])
+        img = np.ascontiguousarray(kp[order][h])
+        sol = _solve(obj, img, K, dist, thr, seed)
+        if sol is not None and (best is None or (len(sol[2]), -sol[3]) > (len(best[0][2]), -best[0][3])):
+            best = (sol, order)
+    return best
+
+
 def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, K: np.ndarray,
-             dist: np.ndarray | None = None, keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7),
-             reproj_px: float = 8.0, max_rms_px: float = 6.0, min_points: int = 4,
-             depth_range: tuple[float, float] = (0.02, 0.4), seed: int = 0) -> PnPInit:
+             cfg: InitConfig, dist: np.ndarray | None = None, seed: int = 0) -> PnPInit:
     """EPnP + RANSAC initialisation of ``T_cam_shaft`` for every frame of one arm.
 
     Args:
@@ -106,7 +131,8 @@ def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, 
         kp2d: ``[N, 7, 2]`` this arm's keypoints 1..7 in pixels (NaN = missing), undistorted when
             ``dist`` is None.
         K: ``[3, 3]`` intrinsics of the image the keypoints are in.
-        keypoints: which of 1..7 may be used.
+        cfg: ``keypoints``, ``reproj_px`` (RANSAC threshold), ``max_rms_px``, ``min_points``, ``depth_range``.
+        seed: RANSAC seed (frame i uses ``seed + i``).
     Returns:
         :class:`PnPInit`; frames that fail are flagged, never dropped silently.
     """
@@ -118,46 +144,33 @@ def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, 
     dist = None if dist is None else np.asarray(dist, dtype=np.float64)
     alpha, th_l, th_r = paper_joints(joints, jaw)
     model = shaft_keypoints(psm, alpha, th_l, th_r)
-    use = np.zeros(7, bool)
-    use[[k - 1 for k in keypoints]] = True
+    use = keypoint_mask(cfg.keypoints)
     T = np.full((n, 4, 4), np.nan)
     ok = np.zeros(n, bool)
     rms = np.full(n, np.nan)
     n_pts = np.zeros(n, int)
     n_inl = np.zeros(n, int)
-    swapped = np.zeros(n, bool)
+    order = np.tile(np.arange(7), (n, 1))
     fail: Counter[str] = Counter()
-    swap_idx = np.arange(7)
-    swap_idx[[3, 4]] = [4, 3]
     for i in range(n):
         have = use & np.isfinite(kp2d[i]).all(axis=1)
         n_pts[i] = have.sum()
-        if n_pts[i] < min_points:
+        if n_pts[i] < cfg.min_points:
             fail[TOO_FEW_POINTS] += 1
             continue
-        obj = np.ascontiguousarray(model[i][have])
-        best = None
-        for sw in (False, True):
-            if sw and not (have[3] and have[4]):
-                continue
-            img = np.ascontiguousarray((kp2d[i][swap_idx] if sw else kp2d[i])[have])
-            sol = _solve(obj, img, K, dist, reproj_px, seed + i)
-            if sol is not None and (best is None or (len(sol[2]), -sol[3]) > (len(best[0][2]), -best[0][3])):
-                best = (sol, sw)
+        best = _best_assignment(model[i], kp2d[i], have, K, dist, cfg.reproj_px, seed + i)
         if best is None:
             fail["PnP found no solution"] += 1
             continue
-        (rvec, tvec, inl, err), sw = best
-        R, _ = cv2.Rodrigues(rvec)
+        (rvec, tvec, inl, err), order[i] = best
         Ti = np.eye(4)
-        Ti[:3, :3], Ti[:3, 3] = R, tvec.ravel()
-        z = Ti[2, 3]
-        rms[i], n_inl[i], swapped[i] = err, len(inl), sw
-        if not depth_range[0] <= z <= depth_range[1]:
+        Ti[:3, :3], Ti[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        rms[i], n_inl[i] = err, len(inl)
+        if not cfg.depth_range[0] <= Ti[2, 3] <= cfg.depth_range[1]:
             fail["depth out of range"] += 1
             continue
-        if err > max_rms_px:
+        if err > cfg.max_rms_px:
             fail["reprojection RMS too high"] += 1
             continue
         T[i], ok[i] = Ti, True
-    return PnPInit(T, alpha, th_l, th_r, ok, rms, n_pts, n_inl, swapped, dict(fail))
+    return PnPInit(T, alpha, th_l, th_r, ok, rms, n_pts, n_inl, swapped(order), order, dict(fail))

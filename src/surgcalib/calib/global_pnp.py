@@ -1,0 +1,142 @@
+"""One PnP over the whole video: ``T_cam_ref`` from every frame's labels through the reported kinematics.
+
+Every labelled keypoint of every frame is placed by the forward kinematics of the reported joints in
+the arm's reported frame (``p_ref = cp_n · T_tip_rcm(q_n) · p_rcm(q_n)``), which spans the whole
+workspace, and a single ``T_cam_ref`` is solved for by EPnP + RANSAC (OpenCV) and Levenberg-Marquardt
+on the inliers. RANSAC sees only what no labelling convention changes: the jaw-pivot dot and the
+midpoint of each interchangeable pair labelled in full (:mod:`surgcalib.calib.pairs`); the refinement
+then resolves every frame's pair assignment under the current pose and uses every label.
+``T_cam_ref`` is itself a hand-eye estimate (the reported frame is the arm's ``base_frame``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from surgcalib.calib.config import InitConfig
+from surgcalib.calib.pairs import PAIRS, apply_order, resolve_pairs, swapped
+from surgcalib.calib.pnp import keypoint_mask
+from surgcalib.calib.reported import check_inputs, reference_keypoints, valid_frames
+from surgcalib.errors import DataError
+from surgcalib.geometry.camera import project_rigid_np
+from surgcalib.geometry.se3 import so3_exp
+
+RANSAC_ITERS = 500
+"""RANSAC iterations of the global PnP (thousands of correspondences, a small outlier share)."""
+REFINE_ROUNDS = 3
+"""Rounds of (pair assignment, inlier set, LM) after RANSAC."""
+_PIVOT = 2  # 0-based index of the jaw-pivot dot (id 3), the one dot no convention moves
+
+
+@dataclass
+class GlobalPnP:
+    """Result of :func:`global_pnp`.
+
+    Attributes:
+        T_cam_ref: ``[4, 4]`` the arm's reported frame -> left camera (m).
+        inliers: ``[N, 7]`` bool, label k of frame n was an inlier of the final fit.
+        swapped: ``[N]`` bool, the tip labels of the frame were used in swapped order.
+        order: ``[N, 7]`` int, model keypoint k was matched with label ``order[n, k]``.
+        rms_px: reprojection RMS (px) over all inliers.
+        n_points: correspondences available (labelled keypoints on frames with valid kinematics).
+        n_inliers: inlier correspondences.
+        per_frame_rms: ``[N]`` reprojection RMS (px) over each frame's inliers (NaN: none).
+        points_ref: ``[N, 7, 3]`` the FK keypoints in the reported frame (m), model order.
+    """
+
+    T_cam_ref: np.ndarray
+    inliers: np.ndarray
+    swapped: np.ndarray
+    order: np.ndarray
+    rms_px: float
+    n_points: int
+    n_inliers: int
+    per_frame_rms: np.ndarray
+    points_ref: np.ndarray
+
+
+def _to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(np.ravel(rvec).astype(np.float64))
+    T[:3, 3] = np.ravel(tvec)
+    return T
+
+
+def _ransac_set(P: np.ndarray, kp2d: np.ndarray, have: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Convention-free correspondences: the pivot dot, and each fully labelled pair's midpoint."""
+    obj, img = [P[have[:, _PIVOT], _PIVOT]], [kp2d[have[:, _PIVOT], _PIVOT]]
+    for a, b in PAIRS:
+        both = have[:, a] & have[:, b]
+        obj.append(P[both][:, [a, b]].mean(1))
+        img.append(kp2d[both][:, [a, b]].mean(1))
+    return np.concatenate(obj), np.concatenate(img)
+
+
+def _ransac(obj: np.ndarray, img: np.ndarray, K: np.ndarray, reproj_px: float, seed: int):
+    if len(obj) < 6:
+        raise DataError(f"global PnP: {len(obj)} usable correspondences (labelled pivot dots and midpoints of "
+                        f"fully labelled tip and dot pairs on frames with valid kinematics), need at least 6")
+    cv2.setRNGSeed(seed)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            np.ascontiguousarray(obj), np.ascontiguousarray(img), K, None, iterationsCount=RANSAC_ITERS,
+            reprojectionError=reproj_px, confidence=0.9999, flags=cv2.SOLVEPNP_EPNP)
+    except cv2.error as exc:
+        raise DataError(f"global PnP: OpenCV failed on {len(obj)} correspondences: {exc}") from exc
+    if not ok or inl is None or len(inl) < 6:
+        raise DataError(f"global PnP: RANSAC found no pose with >= 6 inliers among {len(obj)} correspondences")
+    inl = inl.ravel()
+    return cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+
+
+def _resolve(P, kp2d, have, rvec, tvec, K):
+    return resolve_pairs(project_rigid_np(_to_T(rvec, tvec), np.nan_to_num(P), K), kp2d, have)
+
+
+def global_pnp(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray,
+               K: np.ndarray, cfg: InitConfig, dist: np.ndarray | None = None, seed: int = 0) -> GlobalPnP:
+    """One rigid ``T_cam_ref`` for the whole video from every frame's labels and reported kinematics.
+
+    Args:
+        psm: a :class:`surgcalib.kinematics.PSM`.
+        cp: ``[N, 4, 4]`` reported ``measured_cp`` (tool tip in the arm's reported frame).
+        joints: ``[N, 6]`` reported joints; ``jaw``: ``[N]`` or None (closed).
+        kp2d: ``[N, 7, 2]`` this arm's keypoints 1..7 in pixels (NaN = missing); undistorted when
+            ``dist`` is None, else they are undistorted here.
+        K: ``[3, 3]`` intrinsics of the image the keypoints are in.
+        cfg: ``keypoints`` (which of 1..7 may be used), ``reproj_px`` (inlier threshold of RANSAC and
+            of the final inlier set).
+    Raises:
+        ShapeError: inputs of the wrong shape. DataError: fewer than 6 usable correspondences or no
+            RANSAC solution.
+    """
+    cp, joints, jaw, kp2d, K = check_inputs(cp, joints, jaw, kp2d, K, dist)
+    frame_ok = valid_frames(cp, joints)
+    P = np.full((len(joints), 7, 3), np.nan)
+    if frame_ok.any():
+        P[frame_ok] = reference_keypoints(psm, cp[frame_ok], joints[frame_ok],
+                                          None if jaw is None else jaw[frame_ok])
+    have = keypoint_mask(cfg.keypoints) & np.isfinite(kp2d).all(-1) & frame_ok[:, None]
+    rvec, tvec = _ransac(*_ransac_set(P, kp2d, have), K, cfg.reproj_px, seed)
+    for _ in range(REFINE_ROUNDS):
+        res = _resolve(P, kp2d, have, rvec, tvec, K)
+        inl_m = res.err < cfg.reproj_px  # model order
+        if inl_m.sum() < 6:
+            raise DataError(f"global PnP: only {int(inl_m.sum())} inliers after refinement (threshold "
+                            f"{cfg.reproj_px} px); the labels and the kinematics disagree")
+        uv = apply_order(kp2d, res.order)
+        rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(P[inl_m]), np.ascontiguousarray(uv[inl_m]), K,
+                                          None, rvec, tvec)
+    res = _resolve(P, kp2d, have, rvec, tvec, K)
+    inl_m = res.err < cfg.reproj_px
+    e2 = np.where(inl_m, res.err, 0.0) ** 2
+    cnt = inl_m.sum(1)
+    per_frame = np.where(cnt > 0, np.sqrt(e2.sum(1) / np.maximum(cnt, 1)), np.nan)
+    rms = float(np.sqrt(e2.sum() / max(int(inl_m.sum()), 1)))
+    inliers = np.zeros_like(inl_m)
+    np.put_along_axis(inliers, res.order, inl_m, axis=1)  # label order
+    return GlobalPnP(_to_T(rvec, tvec), inliers, swapped(res.order), res.order, rms, int(have.sum()),
+                     int(inl_m.sum()), per_frame, P)
