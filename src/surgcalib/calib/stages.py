@@ -136,12 +136,14 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
     from surgcalib.calib.kinematic_init import kinematic_init
 
     cfg, inp, fr = ctx.cfg, ctx.inputs, ctx.frames
+    t0 = time.perf_counter()
     if cfg.init_method == "kinematic":
         kin = kinematic_init(ctx.psm, inp.cp[fr], inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init,
                              seed=cfg.seed)
         st.init, st.init_summary = kin.init, kinematic_summary(kin)
     else:
         st.init = pnp_init(ctx.psm, inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init, seed=cfg.seed)
+    st.timings["init"] = time.perf_counter() - t0
     n_ok = int(st.init.ok.sum())
     if n_ok < 3:
         few = ("" if TOO_FEW_POINTS not in st.init.failures else
