@@ -19,6 +19,7 @@ import torch
 from tqdm.auto import tqdm
 
 from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.depth_scale import fit_with_depth_scale
 from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
 from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.phases import final_terms, run_phase1, run_phase2
@@ -94,6 +95,7 @@ class ArmState:
     overlays: dict[int, np.ndarray] = field(default_factory=dict)
     renders: int = 0
     fit: HandEyeFit | None = None
+    depth_scale: dict[str, Any] = field(default_factory=dict)
     selection: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -308,12 +310,23 @@ def own_candidate(ctx: ArmContext, st: ArmState) -> Candidate:
     return Candidate("surgcalib", st.p_cam(), st.used & relative_iou_frames(iou, cfg.iou_mad_k), weights)
 
 
+def fit_candidate(ctx: ArmContext, st: ArmState, c: Candidate) -> None:
+    """The hand-eye fit of candidate ``c`` into ``st.fit`` (with the depth scale where configured)."""
+    cfg = ctx.cfg.handeye
+    context = f"{ctx.inputs.arm} hand-eye" + ("" if c.name == ctx.cfg.method else f" ({c.name})")
+    if cfg.depth_scale and ctx.cfg.method == "surgcalib":
+        st.fit, scale = fit_with_depth_scale(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights,
+                                             mad_k=cfg.mad_k, seed=ctx.cfg.seed, context=context)
+        st.depth_scale = scale.to_dict()
+    else:
+        st.fit = fit_hand_eye(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights, mad_k=cfg.mad_k,
+                              context=context)
+
+
 def stage_handeye(ctx: ArmContext, st: ArmState) -> None:
     """Step 5: the robust weighted Kabsch-Umeyama fit of T_cam_base."""
-    own = own_candidate(ctx, st)
     t0 = time.perf_counter()
-    st.fit = fit_hand_eye(ctx.p_base, own.p_cam, candidates=own.candidates, weights=own.weights,
-                          mad_k=ctx.cfg.handeye.mad_k, context=f"{ctx.inputs.arm} hand-eye")
+    fit_candidate(ctx, st, own_candidate(ctx, st))
     st.timings["handeye"] = time.perf_counter() - t0
 
 
@@ -350,9 +363,7 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
     errors = {c.name: cross_validated_errors(c, ctx.p_base, predict, folds, cfg.mad_k) for c in cands}
     best, st.selection = choose(errors, own.name, cfg.select_z)
     if best != own.name:
-        c = next(c for c in cands if c.name == best)
-        st.fit = fit_hand_eye(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights, mad_k=cfg.mad_k,
-                              context=f"{inp.arm} hand-eye ({best})")
+        fit_candidate(ctx, st, next(c for c in cands if c.name == best))
     st.timings["select"] = time.perf_counter() - t0
 
 

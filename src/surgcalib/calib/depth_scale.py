@@ -1,0 +1,140 @@
+"""A depth scale common to all frames, measured against the metric kinematics, applied where identified.
+
+An instrument imaged at depth ``z`` looks exactly like the same instrument scaled by ``s`` at depth
+``s z``: perspective cannot tell size from distance. So where the instrument model's dimensions differ
+from the real instrument's (a slimmer wrist, longer jaws, other masks), the poses fitted to the images
+are pushed along their viewing rays by a factor common to all frames, ``p_cam ≈ λ · p_true``. The reported
+kinematics are metric, so the hand-eye similarity fit ``p_cam ≈ λ (R p_base + t)`` measures ``λ``.
+
+``λ`` is used only where the data identify it, by the same three kinds of test as the insertion correction
+(:mod:`surgcalib.calib.insertion`): its block-bootstrap 95 % interval excludes 1 and is narrow against
+``|λ − 1|``, and it lowers the held-out residuals of a K-fold cross-validation by more than two standard
+errors. Then ``T_cam_base`` is the robust rigid fit of the reported pivots onto ``p_cam / λ``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
+
+#: Cross-validation folds and bootstrap blocks (contiguous: neighbouring frames are correlated).
+FOLDS = 5
+BLOCKS = 10
+#: Bootstrap resamples of the interval.
+RESAMPLES = 200
+#: Fewest inlier frames on which a scale is estimated.
+MIN_FRAMES = 15
+
+
+@dataclass
+class DepthScale:
+    """The depth scale and the evidence for it.
+
+    Attributes:
+        scale: ``λ`` applied (1 unless ``accepted``): the estimated pivots are ``λ`` times too far.
+        accepted: the tests identified it; ``reason``: why or why not, in words.
+        estimate: ``λ`` of the similarity fit on the rigid fit's inliers (before the tests).
+        ci: 95 % block-bootstrap interval of ``λ``.
+        cv_gain_mm2, cv_se_mm2: mean held-out decrease of the squared residual with ``λ`` and its standard error.
+        n_frames: inlier frames of the rigid fit the tests used.
+    """
+
+    scale: float = 1.0
+    accepted: bool = False
+    reason: str = "not estimated"
+    estimate: float = 1.0
+    ci: tuple[float, float] = (np.nan, np.nan)
+    cv_gain_mm2: float = np.nan
+    cv_se_mm2: float = np.nan
+    n_frames: int = 0
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {"scale": self.scale, "accepted": self.accepted, "reason": self.reason, "estimate": self.estimate,
+                "ci": list(self.ci), "cv_gain_mm2": self.cv_gain_mm2, "cv_se_mm2": self.cv_se_mm2,
+                "frames": self.n_frames}
+
+
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(λ, R, t)`` minimising ``Σ‖dst − λ (R src + t)‖²`` (Umeyama's similarity with the scale outside)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    lam = float(np.trace(np.diag(S) @ D) / (a ** 2).sum())
+    return lam, R, md / lam - R @ ms
+
+
+def similarity_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(1, R, t)``: the rigid (Kabsch) fit in the form of :func:`similarity`."""
+    ms, md = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((dst - md).T @ (src - ms))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return 1.0, R, md - R @ ms
+
+
+def _held_out_gain(p: np.ndarray, c: np.ndarray) -> tuple[float, float]:
+    """Held-out decrease (mm²) of ``‖c − prediction‖²`` with the scale against the rigid prediction."""
+    gain = []
+    for test in np.array_split(np.arange(len(p)), FOLDS):
+        train = np.setdiff1d(np.arange(len(p)), test)
+        _, R0, t0 = similarity_rigid(p[train], c[train])
+        lam, R, t = similarity(p[train], c[train])
+        e0 = ((p[test] @ R0.T + t0 - c[test]) ** 2).sum(1)
+        e1 = ((lam * (p[test] @ R.T + t) - c[test]) ** 2).sum(1)
+        gain.append((e0 - e1) * 1e6)
+    g = np.concatenate(gain)
+    return float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g)))
+
+
+def _bootstrap(p: np.ndarray, c: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
+    blocks = [b for b in np.array_split(np.arange(len(p)), BLOCKS) if len(b)]
+    lams = []
+    for _ in range(RESAMPLES):
+        idx = np.concatenate([blocks[i] for i in rng.integers(0, len(blocks), len(blocks))])
+        lams.append(similarity(p[idx], c[idx])[0])
+    lo, hi = np.percentile(lams, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def identify_scale(p: np.ndarray, c: np.ndarray, seed: int = 0) -> DepthScale:
+    """The tests of the module docstring on inlier pivots ``p`` (reported, m) and ``c`` (camera, m), time order."""
+    n = len(p)
+    if n < MIN_FRAMES:
+        return DepthScale(reason=f"{n} inlier frames, need {MIN_FRAMES}", n_frames=n)
+    lam = similarity(p, c)[0]
+    lo, hi = _bootstrap(p, c, np.random.default_rng(seed))
+    gain, se = _held_out_gain(p, c)
+    ev = dict(estimate=lam, ci=(lo, hi), cv_gain_mm2=gain, cv_se_mm2=se, n_frames=n)
+    fails = []
+    if lo <= 1.0 <= hi:
+        fails.append(f"its 95 % interval [{lo:.4f}, {hi:.4f}] contains 1")
+    elif not (hi - lo) / 2 <= 0.5 * abs(lam - 1.0):
+        fails.append(f"its 95 % interval [{lo:.4f}, {hi:.4f}] is wide against |λ - 1| = {abs(lam - 1):.4f}")
+    if not gain > 2 * se:
+        fails.append("it does not lower the held-out residuals by more than 2 standard errors")
+    if fails:
+        return DepthScale(reason="not identified: " + "; ".join(fails), **ev)
+    return DepthScale(scale=lam, accepted=True, reason=f"identified: λ = {lam:.4f} (95 % [{lo:.4f}, {hi:.4f}]), "
+                      f"held-out gain {gain / se:.1f} standard errors", **ev)
+
+
+def fit_with_depth_scale(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
+                         weights: np.ndarray | None = None, mad_k: float = 3.0, seed: int = 0,
+                         context: str = "hand-eye") -> tuple[HandEyeFit, DepthScale]:
+    """The robust rigid fit, and where a common depth scale is identified, the fit of ``p_cam / λ``.
+
+    The tests run on the inliers of the rigid fit (``p_cam`` rows NaN where a frame has no estimate).
+    """
+    fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, weights=weights, mad_k=mad_k, context=context)
+    inl = fit0.inliers
+    est = identify_scale(p_base[inl], p_cam[inl], seed)
+    if not est.accepted:
+        return fit0, est
+    fit = fit_hand_eye(p_base, p_cam / est.scale, candidates=candidates, weights=weights, mad_k=mad_k,
+                       context=context)
+    return fit, est

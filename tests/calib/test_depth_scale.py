@@ -1,0 +1,48 @@
+"""The common depth scale: recovered where the estimated pivots are too far by a factor, refused where not."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from surgcalib.calib.depth_scale import fit_with_depth_scale, identify_scale, similarity
+from surgcalib.calib.handeye import fit_hand_eye
+from surgcalib.geometry.se3 import so3_exp
+
+
+def _pivots(n=120, seed=0, spread=0.02):
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(torch.tensor([0.4, -0.3, 0.2], dtype=torch.float64)).numpy()
+    T[:3, 3] = [0.01, -0.01, 0.12]
+    t = np.linspace(0, 6 * np.pi, n)
+    p_base = spread * np.stack([np.sin(t), np.cos(0.7 * t), np.sin(0.3 * t + 1)], 1)
+    return T, p_base, p_base @ T[:3, :3].T + T[:3, 3], rng
+
+
+def test_similarity_recovers_scale_rotation_translation():
+    T, p, c, _ = _pivots()
+    lam, R, t = similarity(p, 1.07 * c)
+    assert abs(lam - 1.07) < 1e-9
+    np.testing.assert_allclose(R, T[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(t, T[:3, 3], atol=1e-9)
+
+
+def test_a_common_depth_factor_is_identified_and_removed():
+    T, p, c, rng = _pivots()
+    p_cam = 1.05 * c + rng.normal(0, 0.0004, c.shape)  # 5 % too far, 0.4 mm noise
+    fit, est = fit_with_depth_scale(p, p_cam)
+    assert est.accepted and abs(est.scale - 1.05) < 0.01, est.reason
+    err_t = np.linalg.norm(fit.T_cam_base[:3, 3] - T[:3, 3])
+    err_rigid = np.linalg.norm(fit_hand_eye(p, p_cam).T_cam_base[:3, 3] - T[:3, 3])
+    assert err_t < 0.2 * err_rigid and err_t < 0.001
+
+
+def test_no_scale_without_evidence():
+    _, p, c, rng = _pivots(seed=1)
+    est = identify_scale(p, c + rng.normal(0, 0.0005, c.shape))
+    assert not est.accepted and est.scale == 1.0 and "contains 1" in est.reason
+    _, p, c, rng = _pivots(seed=2, spread=0.001)  # a still clip: 1 mm of motion says nothing about scale
+    est = identify_scale(p, 1.03 * c + rng.normal(0, 0.0005, c.shape))
+    assert not est.accepted and est.scale == 1.0
+    assert not identify_scale(p[:10], c[:10]).accepted
