@@ -202,7 +202,8 @@ class RotationDecision:
                 f"{self.epipolar_px_RT:.2f} px transposed; {self.n_pairs} labelled pairs)")
 
 
-def decide_rotation(camera: StereoCamera, uv_left: np.ndarray, uv_right: np.ndarray) -> tuple[StereoCamera, RotationDecision]:
+def decide_rotation(camera: StereoCamera, uv_left: np.ndarray, uv_right: np.ndarray
+                    ) -> tuple[StereoCamera, RotationDecision]:
     """Pick ``R`` or ``Rᵀ`` by the median epipolar error of labelled pairs ``[M, 2]`` (raw pixels)."""
     ok = np.all(np.isfinite(uv_left), axis=1) & np.all(np.isfinite(uv_right), axis=1)
     uv_left, uv_right = uv_left[ok], uv_right[ok]

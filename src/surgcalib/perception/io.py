@@ -4,6 +4,9 @@
   (int) -> id (int) -> ``[x, y]`` float pixels of the raw image, or ``null``.
 - Confidences: the same layout with one float in [0, 1] per point (``keypoints_left_confidence.yaml``).
 - Masks: ``masks_left/frame{N}.png``, uint8, 0 background, value = arm number (``docs/conventions.md``).
+
+Reading goes through the SurgPose readers (:mod:`surgcalib.data.surgpose`), so a file is held to the
+same rules here as in the loader and ``calibrate``.
 """
 
 from __future__ import annotations
@@ -14,15 +17,17 @@ import cv2
 import numpy as np
 import yaml
 
+from surgcalib.data.surgpose import mask_path, read_keypoints, read_mask_png
 from surgcalib.errors import DataError
 from surgcalib.io import atomic_path, atomic_write_text
 
+__all__ = ["mask_path", "read_keypoints_yaml", "read_mask", "write_confidence_yaml", "write_keypoints_yaml",
+           "write_mask"]
+
 try:  # the C dumper is 10x faster for 1000-frame files
     _Dumper = yaml.CSafeDumper
-    _Loader = yaml.CSafeLoader
 except AttributeError:  # pragma: no cover - libyaml missing
     _Dumper = yaml.SafeDumper
-    _Loader = yaml.SafeLoader
 
 
 def write_keypoints_yaml(path: str | Path, keypoints: dict[int, dict[int, list[float] | None]]) -> None:
@@ -40,20 +45,6 @@ def write_confidence_yaml(path: str | Path, confidence: dict[int, dict[int, floa
     atomic_write_text(path, yaml.dump(data, Dumper=_Dumper, sort_keys=True))
 
 
-def read_yaml(path: str | Path):
-    """Load a YAML file (fast loader), with a :class:`DataError` naming the file on failure."""
-    try:
-        with open(path) as f:
-            return yaml.load(f, Loader=_Loader)
-    except (OSError, yaml.YAMLError) as exc:
-        raise DataError(f"{path}: cannot read YAML ({exc})") from exc
-
-
-def mask_path(mask_dir: str | Path, frame: int) -> Path:
-    """``mask_dir/frame{N}.png`` (the SurgPose frame-naming rule, no zero padding)."""
-    return Path(mask_dir) / f"frame{int(frame)}.png"
-
-
 def write_mask(mask_dir: str | Path, frame: int, values: np.ndarray) -> None:
     """Write one ``masks_left/`` PNG (values 0/1/3), atomically.
 
@@ -68,14 +59,8 @@ def write_mask(mask_dir: str | Path, frame: int, values: np.ndarray) -> None:
 
 
 def read_mask(mask_dir: str | Path, frame: int) -> np.ndarray | None:
-    """Read ``mask_dir/frame{N}.png`` as ``uint8 [H, W]``; None when the file does not exist."""
-    path = mask_path(mask_dir, frame)
-    if not path.is_file():
-        return None
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if m is None or m.ndim != 2:
-        raise DataError(f"{path}: expected a one-channel uint8 PNG mask (0 = background, value = arm number)")
-    return m
+    """``mask_dir/frame{N}.png`` as stored (``uint8 [H, W]``, native size); None when it does not exist."""
+    return read_mask_png(mask_path(mask_dir, frame), frame)
 
 
 def read_keypoints_yaml(path: str | Path, n_frames: int) -> np.ndarray:
@@ -83,30 +68,9 @@ def read_keypoints_yaml(path: str | Path, n_frames: int) -> np.ndarray:
 
     Args:
         path: ``keypoints_left.yaml``-style file.
-        n_frames: rows of the result; frames beyond it are an error.
+        n_frames: frames of the video it belongs to (rows of the result); a frame past them is an error.
 
     Returns:
         ``[n_frames, 14, 2]`` pixels as in the file, NaN where missing or null.
     """
-    from surgcalib.data.yaml_io import frame_mapping, int_key, load_yaml
-
-    path = Path(path)
-    out = np.full((n_frames, 14, 2), np.nan)
-    for frame, entry in frame_mapping(load_yaml(path), path).items():
-        if frame >= n_frames:
-            raise DataError(f"{path}: frame {frame} beyond the recording's {n_frames} frames")
-        if entry is None:
-            continue
-        if not isinstance(entry, dict):
-            raise DataError(f"{path}: frame {frame}: expected a mapping id -> [x, y], got {type(entry).__name__}")
-        for key, value in entry.items():
-            kid = int_key(key, path, f"frame {frame} keypoint id")
-            if not 1 <= kid <= 14:
-                raise DataError(f"{path}: frame {frame}: keypoint id {kid} outside 1..14")
-            if value is None:
-                continue
-            try:
-                out[frame, kid - 1] = np.asarray(value, dtype=np.float64).reshape(2)
-            except (TypeError, ValueError) as exc:
-                raise DataError(f"{path}: frame {frame}, id {kid}: expected [x, y], got {value!r}") from exc
-    return out
+    return read_keypoints(Path(path), n_frames)[0]

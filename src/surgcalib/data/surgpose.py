@@ -1,0 +1,239 @@
+"""Readers of the SurgPose files, with one set of validation rules (``../shared/docs/surgpose-format.md``).
+
+Every reader returns native (raw, ini-size) values; :mod:`surgcalib.data.working` maps pixels to the
+working geometry. Errors are :class:`~surgcalib.errors.DataError` naming the file, the frame and what
+was expected. The rules, the same for the loader, ``calibrate``'s detections and perception:
+
+- keypoints (``keypoints_{left,right}.yaml``, ``surgcalib detect`` output): ``{frame: {id: [x, y] | null} | null}``,
+  str or int keys; an id outside :data:`ARM_KEYPOINT_IDS` and a frame past the video are errors.
+- kinematics: ``api_cp_data.yaml`` (``R`` 9 values row-major, a rotation; ``t`` 3 values, m) and
+  ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``, finite, the same ``M`` in both.
+- ``gripper_angle.yaml`` (optional): ``{arm: [M-1 or M values]}`` in the folder, or at the data root
+  keyed by video (``"000003"``, ``3`` or ``"3"``); ``M-1`` values get the first value prepended.
+- masks: ``masks_{side}/frame{N}.png``, first channel, 0 background, value = arm number.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from surgcalib.data.yaml_io import contiguous_frames, frame_mapping, int_key, load_yaml
+from surgcalib.errors import DataError
+
+#: SurgPose keypoint ids of each arm (index into a ``[..., N_KEYPOINT_IDS, 2]`` array is ``id - 1``).
+ARM_KEYPOINT_IDS: dict[str, tuple[int, ...]] = {"PSM1": tuple(range(1, 8)), "PSM3": tuple(range(8, 15))}
+#: The two jaw-tip ids of each arm (left jaw, right jaw; labels swap on some frames).
+TIP_IDS: dict[str, tuple[int, int]] = {"PSM1": (4, 5), "PSM3": (11, 12)}
+#: Rows of a keypoint array: every id of :data:`ARM_KEYPOINT_IDS` at index ``id - 1``.
+N_KEYPOINT_IDS = max(max(ids) for ids in ARM_KEYPOINT_IDS.values())
+_IDS = frozenset(i for ids in ARM_KEYPOINT_IDS.values() for i in ids)
+_IDS_TEXT = ", ".join(f"{arm} {ids[0]}..{ids[-1]}" for arm, ids in ARM_KEYPOINT_IDS.items())
+_NO_JAW = "assumed closed where needed"
+
+
+def video_folder_name(video: int | str) -> str:
+    """SurgPose's six-digit folder name of trajectory ``video`` (``3`` -> ``"000003"``)."""
+    return f"{int(video):06d}"
+
+
+def read_keypoints(path: Path, n_video: int) -> tuple[np.ndarray, int]:
+    """A keypoint file of one camera as ``[n_video, N_KEYPOINT_IDS, 2]`` native pixels (NaN = missing).
+
+    Args:
+        path: the ``keypoints_*.yaml`` file (labels or detections).
+        n_video: frames of the video the file belongs to; a frame at or past it is an error.
+
+    Returns:
+        The points and the frames the file spans (its last frame + 1; 0 when empty).
+    """
+    frames = frame_mapping(load_yaml(path), path)
+    out = np.full((n_video, N_KEYPOINT_IDS, 2), np.nan)
+    for frame, entry in frames.items():
+        if frame >= n_video:
+            raise DataError(f"{path}: frame {frame} is past the video (expected frames 0..{n_video - 1}: "
+                            f"the video has {n_video})")
+        if entry is not None:
+            _keypoint_entry(entry, path, frame, out[frame])
+    return out, (max(frames) + 1 if frames else 0)
+
+
+def _keypoint_entry(entry: Any, path: Path, frame: int, row: np.ndarray) -> None:
+    """Fill ``row [N_KEYPOINT_IDS, 2]`` from one frame's ``{id: [x, y] | null}``."""
+    if not isinstance(entry, dict):
+        raise DataError(f"{path}: frame {frame}: expected a mapping from keypoint id to [x, y], "
+                        f"got {type(entry).__name__}")
+    for key, value in entry.items():
+        kid = int_key(key, path, f"frame {frame} keypoint id")
+        if kid not in _IDS:
+            raise DataError(f"{path}: frame {frame}: keypoint id {kid} is not a SurgPose id (expected {_IDS_TEXT})")
+        if value is None:
+            continue
+        try:
+            uv = np.asarray(value, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{path}: frame {frame}, id {kid}: expected [x, y] numbers, got {value!r}") from exc
+        if uv.shape != (2,):
+            raise DataError(f"{path}: frame {frame}, id {kid}: expected [x, y], got {value!r}")
+        row[kid - 1] = uv  # NaN stays missing
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """``api_cp_data.yaml`` and ``api_jp_data.yaml`` of one trajectory, as recorded.
+
+    Attributes:
+        cp: arm -> ``[M, 4, 4]`` measured_cp (m).
+        jp: arm -> ``[M, 6]`` measured_jp q1..q6 (rad, q3 in m).
+        n_samples: ``M``.
+    """
+
+    cp: dict[str, np.ndarray]
+    jp: dict[str, np.ndarray]
+    n_samples: int
+
+    @property
+    def arms(self) -> list[str]:
+        """Arms present in both files."""
+        return [a for a in self.cp if a in self.jp]
+
+
+def read_kinematics(folder: Path) -> Kinematics:
+    """Both kinematics files of ``folder``; their sample counts must agree."""
+    cp, n_cp = read_measured_cp(folder / "api_cp_data.yaml")
+    jp, n_jp = read_measured_jp(folder / "api_jp_data.yaml")
+    if n_cp != n_jp:
+        raise DataError(f"{folder}: api_cp_data.yaml has {n_cp} frames but api_jp_data.yaml has {n_jp} "
+                        f"(mismatched lengths: expected the same count)")
+    return Kinematics(cp, jp, n_cp)
+
+
+def read_measured_cp(path: Path) -> tuple[dict[str, np.ndarray], int]:
+    """``api_cp_data.yaml`` as arm -> ``[M, 4, 4]`` and ``M``."""
+    frames, count, arms = _arm_frames(path)
+    out = {arm: np.tile(np.eye(4), (count, 1, 1)) for arm in arms}
+    for f in range(count):
+        entry = frames[f]
+        for arm in arms:
+            pose = entry.get(arm) if isinstance(entry, dict) else None
+            if not isinstance(pose, dict) or "R" not in pose or "t" not in pose:
+                raise DataError(f"{path}: frame {f}: expected {arm}: {{R: [9 floats], t: [3 floats]}}")
+            out[arm][f, :3, :3] = _rotation(pose["R"], path, f, arm)
+            t = _floats(pose["t"], path, f, arm, "t")
+            if t.size != 3:
+                raise DataError(f"{path}: frame {f}, {arm}: t has {t.size} values, expected 3 (metres)")
+            out[arm][f, :3, 3] = t
+    return out, count
+
+
+def _rotation(value: Any, path: Path, frame: int, arm: str) -> np.ndarray:
+    R = _floats(value, path, frame, arm, "R")
+    if R.size != 9:
+        raise DataError(f"{path}: frame {frame}, {arm}: R has {R.size} values, expected 9 (row-major 3x3)")
+    R = R.reshape(3, 3)
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        raise DataError(f"{path}: frame {frame}, {arm}: R is not a rotation matrix (RᵀR ≠ I)")
+    return R
+
+
+def read_measured_jp(path: Path) -> tuple[dict[str, np.ndarray], int]:
+    """``api_jp_data.yaml`` as arm -> ``[M, 6]`` and ``M``."""
+    frames, count, arms = _arm_frames(path)
+    out = {arm: np.zeros((count, 6)) for arm in arms}
+    for f in range(count):
+        entry = frames[f]
+        for arm in arms:
+            if not isinstance(entry, dict) or arm not in entry:
+                raise DataError(f"{path}: frame {f}: {arm} missing (expected 6 joint values)")
+            q = _floats(entry[arm], path, f, arm, "joints")
+            if q.size != 6:
+                raise DataError(f"{path}: frame {f}, {arm}: {q.size} joint values, expected 6 (q1..q6)")
+            out[arm][f] = q
+    return out, count
+
+
+def _arm_frames(path: Path) -> tuple[dict[int, Any], int, list[str]]:
+    """A per-arm kinematics file's frames (every one of ``0..M-1``), ``M`` and the arms of frame 0."""
+    frames = frame_mapping(load_yaml(path), path)
+    count = contiguous_frames(frames, path)
+    if not isinstance(frames[0], dict) or not frames[0]:
+        raise DataError(f"{path}: frame 0: expected a mapping from arm name (PSM1, PSM3) to values")
+    return frames, count, sorted(str(k) for k in frames[0])
+
+
+def _floats(value: Any, path: Path, frame: int, arm: str, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{path}: frame {frame}, {arm}: {what} is not a list of numbers: {value!r}") from exc
+    if not np.all(np.isfinite(arr)):
+        raise DataError(f"{path}: frame {frame}, {arm}: {what} holds NaN or inf")
+    return arr
+
+
+def read_gripper_angles(root: Path, folder: Path, video: int, arms: Iterable[str], n_samples: int
+                        ) -> tuple[dict[str, np.ndarray | None], dict[str, str]]:
+    """Jaw angle per arm (``[n_samples]`` or ``None``) and, per arm, where it came from."""
+    arms = list(arms)
+    table, source, path = _gripper_table(root, folder, video)
+    if table is None:
+        return {a: None for a in arms}, {a: f"none ({source}); {_NO_JAW}" for a in arms}
+    if not isinstance(table, dict):
+        raise DataError(f"{path}: expected {{arm: [jaw angles]}}, got {type(table).__name__}")
+    jaws: dict[str, np.ndarray | None] = {}
+    sources: dict[str, str] = {}
+    for arm in arms:
+        if arm not in table:
+            jaws[arm], sources[arm] = None, f"none ({arm} not in {source}); {_NO_JAW}"
+            continue
+        values = _floats(table[arm], path, -1, arm, "gripper angles")
+        if values.size == n_samples - 1:
+            jaws[arm] = np.concatenate([values[:1], values])
+            sources[arm] = f"{source} ({values.size} values, first value prepended)"
+        elif values.size == n_samples:
+            jaws[arm], sources[arm] = values, f"{source} ({values.size} values)"
+        else:
+            raise DataError(f"{path}: {arm} has {values.size} gripper angles, expected {n_samples - 1} "
+                            f"(kinematics samples minus one) or {n_samples}")
+    return jaws, sources
+
+
+def _gripper_table(root: Path, folder: Path, video: int) -> tuple[Any, str, Path | None]:
+    """``(table, source, path)``: the folder's file, else the root file's entry of ``video``; ``table``
+    is ``None`` when there is neither (``source`` then says why)."""
+    local = folder / "gripper_angle.yaml"
+    if local.is_file():
+        table = load_yaml(local)
+        return table, (str(local) if table is not None else f"{local} is empty"), local
+    path = root / "gripper_angle.yaml"
+    if not path.is_file():
+        return None, "no gripper_angle.yaml", None
+    data = load_yaml(path)
+    for key, value in (data.items() if isinstance(data, dict) else ()):
+        try:
+            if int(str(key)) == video:
+                return value, f"{path} [{key}]", path
+        except ValueError:
+            continue
+    return None, f"no entry for video {video} in {path}", path
+
+
+def mask_path(mask_dir: str | Path, frame: int) -> Path:
+    """``mask_dir/frame{N}.png`` (the SurgPose frame-naming rule, no zero padding)."""
+    return Path(mask_dir) / f"frame{int(frame)}.png"
+
+
+def read_mask_png(path: Path, frame: int) -> np.ndarray | None:
+    """One mask PNG (first channel if it has several) as stored, or ``None`` when the file is absent."""
+    if not path.is_file():
+        return None
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise DataError(f"{path}: cannot read mask (frame {frame}; expected a PNG, 0 = background, "
+                        f"value = arm number)")
+    return m[..., 0] if m.ndim == 3 else m
