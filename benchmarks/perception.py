@@ -36,7 +36,7 @@ from surgcalib.perception.detect import Detector
 from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.metrics import MaskIoU, keypoint_errors, keypoint_report
 from surgcalib.perception.model import load_model
-from surgcalib.perception.train import PerceptionTrainConfig, tip_size, train_perception
+from surgcalib.perception.train import PerceptionTrainConfig, saved_train_config, tip_size, train_perception
 
 TIPS = (4, 5, 11, 12)
 
@@ -188,7 +188,7 @@ def main() -> None:
                          data_info={"root": str(args.train_root), "videos": parse_videos(args.train_videos)})
     mf = load_model(args.out)
     info = mf.train_info
-    cfg = PerceptionTrainConfig.from_dict(info["config"])
+    cfg = saved_train_config(info["config"], str(args.out))
     ev = evaluate(args.out, args.test_root, parse_videos(args.test_videos), args.threshold, args.threads)
     variants = {}
     if mf.refiner is not None and not args.no_variants:

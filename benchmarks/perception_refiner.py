@@ -24,6 +24,7 @@ import torch
 
 from surgcalib.cli._options import parse_ids
 from surgcalib.data import load_recording
+from surgcalib.dataclass_io import to_dict
 from surgcalib.errors import ConfigError
 from surgcalib.perception.dataset import frames_from_recordings
 from surgcalib.perception.model import load_model, save_model
@@ -54,7 +55,7 @@ def main() -> None:
     t0 = time.perf_counter()
     refiner, hist = fit_refiner(frames, cfg, args.out, args.resume, True)
     save_model(args.out, mf.model, {**mf.train_info, "tip_refiner_history": hist,
-                                    "tip_refiner_config": cfg.tip_refiner.to_dict(), "tip_refiner_seed": cfg.seed,
+                                    "tip_refiner_config": to_dict(cfg.tip_refiner), "tip_refiner_seed": cfg.seed,
                                     "tip_refiner_data": {"root": str(args.root), "videos": videos},
                                     "main_network_from": str(args.main)}, refiner)
     print(f"wrote {args.out}: refiner {len(hist)} epochs, {hist[-1]['wall_time_s'] / 60:.1f} min of training "

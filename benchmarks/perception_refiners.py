@@ -1,16 +1,13 @@
 """Two tip refiners behind one main network, alone and combined per arm (diagnostic, prints only).
 
-MODEL_A and MODEL_B must hold the same main network (e.g. one trained with the default upright refiner
-windows, the other resumed from its main stage with ``tip_refiner: {refiner: {orient: true}}``). On
+MODEL_A and MODEL_B must hold the same main network (e.g. one trained with the default refiner, the
+other resumed from its main stage with another ``tip_refiner`` config). On
 each recording it runs both model files' detectors (``Detector.predict``: mirrored windows, the main
 network's far tip as a guide; the main network thus runs twice a frame) and scores the jaw tips at the
 confidence threshold (PCK at 3/5/10 px, tips matched order-free, a null counted as a miss) for:
 
 - A alone and B alone;
-- per arm, the refiner whose two tips are more confident on average;
-- per arm, B where the main network's jaw pivot is confident (``PIVOT_MIN_CONFIDENCE``; an oriented
-  refiner turns its window along the jaw axis only there), A elsewhere;
-- per arm, the more confident of the two where the pivot is confident, A elsewhere.
+- per arm, the refiner whose two tips are more confident on average.
 
 Usage::
 
@@ -25,12 +22,12 @@ import numpy as np
 import torch
 
 from surgcalib.data import load_recording
-from surgcalib.perception.detect import Detector, seen_pivots
-from surgcalib.perception.layout import PIVOT_SLOTS, TIP_IDS, TIP_SLOTS
+from surgcalib.perception.detect import Detector
+from surgcalib.perception.layout import TIP_IDS, TIP_SLOTS
 from surgcalib.perception.metrics import keypoint_errors
 from surgcalib.perception.model import load_model
 
-RULES = ("A", "B", "more confident", "B where the pivot is seen", "more confident where the pivot is seen")
+RULES = ("A", "B", "more confident")
 
 
 def main() -> None:
@@ -78,11 +75,7 @@ def frame_tips(a: Detector, b: Detector, image: np.ndarray) -> dict[str, tuple[n
     def pick(use_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.where(use_b[:, None, None], ub, ua), np.where(use_b[:, None], cb, ca)
 
-    # the refiners replace only the tips: the pivots are the shared main network's
-    seen = np.isfinite(seen_pivots(uv_a[PIVOT_SLOTS], conf_a[PIVOT_SLOTS])).all(1)
-    surer = cb.mean(1) > ca.mean(1)
-    return {"A": (ua, ca), "B": (ub, cb), "more confident": pick(surer),
-            "B where the pivot is seen": pick(seen), "more confident where the pivot is seen": pick(surer & seen)}
+    return {"A": (ua, ca), "B": (ub, cb), "more confident": pick(cb.mean(1) > ca.mean(1))}
 
 
 if __name__ == "__main__":

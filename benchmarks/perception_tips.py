@@ -3,12 +3,10 @@
 On one recording: tip PCK at 3/5/10 px for several second-peak thresholds of the decoder (the rule that
 puts both tips on one peak when the second is weak) and without the offset head, the mean signed error of
 tips and of the other points (a coordinate-mapping bug would show as a bias), the tip error along the
-pivot->tip direction and towards the other tip (a tip sits on its jaw's inner face), the labelled tip
-separation, and how often the main network's jaw axis (pivot -> tips' midpoint, what a refiner with
-``orient`` turns its window along) is missing or off. With a tip refiner in the model file, its tips: for
-several second-peak thresholds; without looking at the mirrored windows too; without the main network's
-far tip as a guide for a missed second tip, both with the detector's windows and with each window centred
-on the labelled tips (and turned along the labelled jaw axis for a refiner with ``orient``: what the main
+pivot->tip direction and towards the other tip (a tip sits on its jaw's inner face) and the labelled tip
+separation. With a tip refiner in the model file, its tips: for several second-peak thresholds; without
+looking at the mirrored windows too; without the main network's far tip as a guide for a missed second
+tip, both with the detector's windows and with each window centred on the labelled tips (what the main
 network's placement of the windows costs); after a second pass (the window re-centred on its own tips);
 for a refiner with the arm-mask input, with the labelled masks in place of the predicted ones (what the
 mask errors cost). Then per band of labelled tip separation the share of tips within 5 px and of arms
@@ -34,17 +32,15 @@ import torch
 
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import arm_probabilities, decode_keypoints
-from surgcalib.perception.detect import PIVOT_MIN_CONFIDENCE, seen_pivots
 from surgcalib.perception.layout import (
     DETECTED_IDS,
-    PIVOT_IDS,
     TIP_IDS,
     mask_values_to_classes,
     rescale_points,
 )
 from surgcalib.perception.metrics import keypoint_errors, match_tips
 from surgcalib.perception.model import load_model
-from surgcalib.perception.refine import other_instruments, refine_frame_tips
+from surgcalib.perception.refine import refine_frame_tips
 
 
 def main() -> None:
@@ -131,7 +127,6 @@ def main() -> None:
     full_conf = np.full((len(gt), 14), np.nan)
     full_conf[:, np.array(DETECTED_IDS) - 1] = kp.confidence.numpy()
     by_separation("main network", np.where((full_conf >= args.threshold)[..., None], full, np.nan), gt)
-    jaw_axes(full, full_conf, gt)
     if mf.refiner is not None:
         labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None
         refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick)
@@ -144,25 +139,19 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     refiner with the arm-mask input, on a recording with masks), errors by tip separation and by the
     predicted mask at the tip."""
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
-    pivot_ids = np.array(PIVOT_IDS) - 1
-    takes_other = mf.refiner.config.other_mask
 
     def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
         pred = np.full((len(gt), 14, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
-            pivots = seen_pivots(main_uv[f][pivot_ids], main_conf[f][pivot_ids])
             if labelled_centre:  # each arm's window on its labelled tips (the main network's where unlabelled)
                 for a, ids in enumerate(pairs):
                     ok = np.isfinite(gt[f, ids]).all(1)
                     if ok.any():
                         uv[a] = gt[f, ids][ok].mean(0)
-                pivots = np.where(np.isfinite(gt[f, pivot_ids]), gt[f, pivot_ids], pivots)
             for _ in range(passes):
                 uv, c, _ = refine_frame_tips(mf.refiner, im, uv, mf.config.input_size, arm_masks=masks[f],
-                                             confidence=c if guide else None, second_peak=second_peak, mirror=mirror,
-                                             pivots=pivots,
-                                             other_masks=other_instruments(masks[f]) if takes_other else None)
+                                             confidence=c if guide else None, second_peak=second_peak, mirror=mirror)
             for a, ids in enumerate(pairs):
                 for j, i in enumerate(ids):
                     if c[a, j] >= threshold:
@@ -268,27 +257,6 @@ def by_landing(name: str, pred: np.ndarray, gt: np.ndarray, true_masks: np.ndarr
             print(f"{name}, tips {lo}-{hi} px off: n {len(sel)}, on the own arm's labelled mask "
                   f"{sum(r[1] == 'own' for r in sel)}, the other arm's {sum(r[1] == 'other' for r in sel)}, background "
                   f"{sum(r[1] == 'bg' for r in sel)}; within 8 px of the other arm's tip {sum(r[2] for r in sel)}")
-
-
-def jaw_axes(pred: np.ndarray, conf: np.ndarray, gt: np.ndarray) -> None:
-    """How well the main network gives the jaw axis an oriented refiner turns its window along: of the arms
-    with a labelled tip, the share whose pivot is below ``PIVOT_MIN_CONFIDENCE`` (upright window), and
-    where both the predicted and the labelled pivot exist, the angle between the pivot->tips-midpoint
-    directions of the prediction and of the labels."""
-    low, n, angles = 0, 0, []
-    for piv, ids in zip(np.array(PIVOT_IDS) - 1, np.array(TIP_IDS) - 1):
-        labelled = np.isfinite(gt[:, ids]).all(-1)
-        arms = labelled.any(1)
-        n += arms.sum()
-        seen = conf[:, piv] >= PIVOT_MIN_CONFIDENCE
-        low += (arms & ~seen).sum()
-        for f in np.flatnonzero(arms & seen & np.isfinite(gt[:, piv]).all(-1)):
-            d_gt = gt[f, ids][labelled[f]].mean(0) - gt[f, piv]
-            d = pred[f, ids].mean(0) - pred[f, piv]
-            angles.append(np.degrees(np.angle(complex(*d) / complex(*d_gt))))
-    a = np.abs(angles)
-    print(f"main network jaw axis: pivot below {PIVOT_MIN_CONFIDENCE} on {low / max(n, 1):.2f} of {n} arms; axis error "
-          f"median {np.median(a):.1f} deg, 90th percentile {np.percentile(a, 90):.1f}, > 30 deg {(a > 30).mean():.2f}")
 
 
 def by_mask(name: str, pred: np.ndarray, gt: np.ndarray, arm_probs: np.ndarray, input_size: tuple[int, int],

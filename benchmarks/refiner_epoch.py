@@ -19,8 +19,9 @@ import torch
 from surgcalib.cli._options import parse_ids
 from surgcalib.data import load_recording
 from surgcalib.perception.dataset import frames_from_recordings
-from surgcalib.perception.refine import frame_scale, train_refiner
+from surgcalib.perception.refine_train import train_refiner
 from surgcalib.perception.train import PerceptionTrainConfig, tip_size
+from surgcalib.perception.window import frame_scale
 from surgcalib.runtime import retain_freed_memory
 
 
@@ -43,7 +44,7 @@ def main() -> None:
     base = frame_scale(refiner, cfg.model.input_size[0], tip_size(cfg)[0])
     r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     train_refiner(frames.tip_images, frames.tip_points, cfg.tip_refiner, base, masks=frames.masks,
-                  has_mask=frames.has_mask, pivots=frames.tip_pivots, progress=False)
+                  has_mask=frames.has_mask, progress=False)
     wall, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF)
     print(f"{refiner.crop_size} px windows, freed memory {'retained' if retained else 'as glibc does'}: one epoch "
           f"{wall:.1f} s wall, user {r1.ru_utime - r0.ru_utime:.1f} s, system {r1.ru_stime - r0.ru_stime:.1f} s, "

@@ -11,7 +11,7 @@ import torch
 
 from surgcalib.perception.augment import AugmentConfig
 from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
-from surgcalib.perception.refine import RefineTrainConfig
+from surgcalib.perception.refine_train import RefineTrainConfig
 from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
 
 TINY = dict(input_size=(64, 64), widths=(8, 8, 12, 16, 16), blocks=(0, 0, 1, 1, 1), decoder_width=8)

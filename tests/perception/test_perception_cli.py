@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.cli import load_commands
 from surgcalib.data import Calibration, load_recording, write_calibration
+from surgcalib.dataclass_io import to_dict
 from surgcalib.eval.ground_truth import load_truth
 from surgcalib.perception.model import load_model
 from surgcalib.perception.prior import PriorConfig
@@ -25,7 +26,7 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump({"model": {k: list(v) if isinstance(v, tuple) else v for k, v in TINY.items()},
                                    "epochs": 2, "batch_size": 4, "frame_step": 3, "threads": 1,
-                                   "tip_refiner": {"epochs": 1, "refiner": TINY_REFINER.to_dict()}}))
+                                   "tip_refiner": {"epochs": 1, "refiner": to_dict(TINY_REFINER)}}))
     model = tmp_path / "m.pt"
     r = runner.invoke(app, ["train-perception", str(twin_recording), "--videos", "0", "--out", str(model),
                             "--config", str(cfg), "--no-progress"])

@@ -12,10 +12,8 @@ import torch
 import yaml
 from perception_helpers import TINY_REFINER, DrawnRecording, PeakRefiner, constant_model
 
-from surgcalib.perception import detect as detect_module
 from surgcalib.errors import DataError
 from surgcalib.perception.detect import (
-    PIVOT_MIN_CONFIDENCE,
     RAW_FILE,
     Detector,
     RawDetections,
@@ -25,8 +23,7 @@ from surgcalib.perception.detect import (
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import DETECTED_IDS
 from surgcalib.perception.model import ModelFile
-from surgcalib.perception.prior import TipPeaks
-from surgcalib.perception.refine import apply_affine, invert_affine, window_affine
+from surgcalib.perception.window import apply_affine, invert_affine, window_affine
 
 
 def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
@@ -99,33 +96,10 @@ def test_the_tip_refiner_replaces_the_tips_of_arms_in_view():
     np.testing.assert_array_equal(uv[others], uv0[others])
 
 
-def test_the_tip_refiner_gets_the_confident_jaw_pivots(monkeypatch):
-    """The detector hands the refiner each refined arm's jaw pivot (id 3 / 10), NaN where the main network
-    is less sure of it than PIVOT_MIN_CONFIDENCE (the window then stays upright)."""
-    seen = {}
-
-    def record(net, image, tips, input_size, **kw):
-        seen.update(kw)
-        return tips, kw["confidence"], TipPeaks.empty(len(tips))
-
-    monkeypatch.setattr(detect_module, "refine_frame_tips", record)
-    bias = [0.0] * 8
-    bias[3], bias[7] = 2.0, 2.0  # both arms in view
-    bias[2], bias[6] = 2.0, -6.0  # PSM1's pivot confident, PSM3's not
-    main = constant_model(bias)
-    img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), dtype=np.uint8)
-    (uv0, conf0, _, _), = Detector(main).predict([img])
-    assert conf0[DETECTED_IDS.index(3)] >= PIVOT_MIN_CONFIDENCE > conf0[DETECTED_IDS.index(10)]
-    Detector(ModelFile(main.model, main.config, refiner=PeakRefiner([(20, 9)]).eval())).predict([img])
-    np.testing.assert_array_equal(seen["pivots"][0], uv0[DETECTED_IDS.index(3)])
-    assert np.isnan(seen["pivots"][1]).all()
-
-
-def test_the_tip_refiner_sees_each_arms_own_mask_and_the_other_arms():
+def test_the_tip_refiner_sees_each_arms_own_mask():
     """The window's fourth channel is the main network's mask probability of the arm it refines: with
     PSM3's class everywhere, PSM1's window shows no mask and PSM3's a full one (inside the frame); with
-    ``mirror_tips`` the refiner also sees both windows mirrored. With ``other_mask`` the fifth channel is
-    the other arms' mask probability: PSM3's in PSM1's window, none in PSM3's."""
+    ``mirror_tips`` the refiner also sees both windows mirrored."""
 
     class Recorder(PeakRefiner):
         def forward(self, window):
@@ -144,12 +118,6 @@ def test_the_tip_refiner_sees_each_arms_own_mask_and_the_other_arms():
     assert ref.seen.shape == (2, 4, 32, 32)
     inside = ref.seen[:, 3, 16:24, 16:24]  # the tips are at the frame's corner: this part is on the frame
     assert inside[0].max() < 0.01 and inside[1].min() > 0.95  # softmax(5, 0, 0) = 0.987
-    ref.config = dataclasses.replace(ref.config, other_mask=True)  # PeakRefiner ignores its (4-channel) stem
-    Detector(ModelFile(main.model, main.config, refiner=ref), mirror_tips=False).predict([img])
-    assert ref.seen.shape == (2, 5, 32, 32)
-    torch.testing.assert_close(ref.seen[:, 3, 16:24, 16:24], inside)
-    other = ref.seen[:, 4, 16:24, 16:24]
-    assert other[0].min() > 0.95 and other[1].max() < 0.01
 
 
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 from perception_helpers import TINY_REFINER
 
+from surgcalib.dataclass_io import from_dict, to_dict
 from surgcalib.errors import ConfigError
 from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
 from surgcalib.perception.model import FORMAT, ModelConfig, PerceptionNet, load_model, save_model
@@ -40,8 +41,8 @@ def test_config_validation():
         ModelConfig(input_size=(100, 64))
     with pytest.raises(ConfigError, match="head_stride"):
         ModelConfig(head_stride=8)
-    with pytest.raises(ConfigError, match="unknown model config keys"):
-        ModelConfig.from_dict({"width": 3})
+    with pytest.raises(ConfigError, match=r"m.pt: config: unknown field\(s\) \['config.width'\]"):
+        from_dict(ModelConfig, {"width": 3}, "m.pt", "config.")
 
 
 def test_save_load_round_trip(tmp_path, tiny_config):
@@ -75,12 +76,12 @@ def test_malformed_model_files(tmp_path, tiny_config):
         load_model(other)
     good = PerceptionNet(tiny_config)
     newer = tmp_path / "newer.pt"
-    torch.save({"format": FORMAT, "version": 99, "config": tiny_config.to_dict(),
+    torch.save({"format": FORMAT, "version": 99, "config": to_dict(tiny_config),
                 "state_dict": good.state_dict()}, newer)
     with pytest.raises(ConfigError, match="version 99"):
         load_model(newer)
     wrong = tmp_path / "wrong.pt"
-    cfg = tiny_config.to_dict()
+    cfg = to_dict(tiny_config)
     cfg["decoder_width"] = 16
     torch.save({"format": FORMAT, "version": 1, "config": cfg, "state_dict": good.state_dict()}, wrong)
     with pytest.raises(ConfigError, match="wrong.pt: weights do not match"):
@@ -99,7 +100,7 @@ def test_model_file_with_a_tip_refiner_and_version_1_files(tmp_path, tiny_config
         for a, b in zip(ref(x), mf.refiner(x)):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
     v1 = tmp_path / "v1.pt"  # as written before the tip refiner existed
-    torch.save({"format": FORMAT, "version": 1, "config": tiny_config.to_dict(), "state_dict": net.state_dict(),
+    torch.save({"format": FORMAT, "version": 1, "config": to_dict(tiny_config), "state_dict": net.state_dict(),
                 "train_info": {}}, v1)
     assert load_model(v1).refiner is None
     blob = torch.load(tmp_path / "m.pt", weights_only=True)
@@ -112,8 +113,34 @@ def test_model_file_with_a_tip_refiner_and_version_1_files(tmp_path, tiny_config
     with pytest.raises(ConfigError, match="bad2.pt: 'tip_refiner' must hold"):
         load_model(tmp_path / "bad2.pt")
     rgb = TipRefiner(dataclasses.replace(TINY_REFINER, arm_mask=False))  # as saved before the arm-mask input
-    cfg = rgb.config.to_dict()
+    cfg = to_dict(rgb.config)
     del cfg["arm_mask"]
     blob["tip_refiner"] = {"config": cfg, "state_dict": rgb.state_dict()}
     torch.save(blob, tmp_path / "rgb.pt")
     assert load_model(tmp_path / "rgb.pt").refiner.in_channels == 3
+    blob["config"]["head_stride"] = "2"
+    torch.save(blob, tmp_path / "typed.pt")
+    with pytest.raises(ConfigError, match=r"typed.pt: config.head_stride: expected an integer"):
+        load_model(tmp_path / "typed.pt")
+
+
+def test_a_refiner_saved_with_the_removed_options_loads_where_they_are_off(tmp_path, tiny_config):
+    """``orient`` and ``other_mask`` (docs/decisions/0002): a model file that stores them off loads the same
+    refiner; one that stores either on is rejected, naming the file and the field and what to do."""
+    torch.manual_seed(3)
+    ref = TipRefiner(TINY_REFINER).eval()
+    save_model(tmp_path / "m.pt", PerceptionNet(tiny_config).eval(), {}, refiner=ref)
+    blob = torch.load(tmp_path / "m.pt", weights_only=True)
+    blob["tip_refiner"]["config"].update(orient=False, other_mask=False)  # as saved while the options existed
+    torch.save(blob, tmp_path / "old.pt")
+    old = load_model(tmp_path / "old.pt").refiner
+    assert old.config == TINY_REFINER
+    x = torch.rand(1, 4, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(old(x)[0], ref(x)[0], rtol=0, atol=0)
+    for name in ("orient", "other_mask"):
+        blob["tip_refiner"]["config"].update({"orient": False, "other_mask": False, name: True})
+        torch.save(blob, tmp_path / f"{name}.pt")
+        with pytest.raises(ConfigError, match=rf"{name}.pt: tip_refiner.config.{name} is True, an option that was "
+                                              r"removed .*retrain the refiner"):
+            load_model(tmp_path / f"{name}.pt")

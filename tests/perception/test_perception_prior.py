@@ -36,7 +36,8 @@ from surgcalib.perception.prior import (
     peak_candidates,
     prior_agrees,
 )
-from surgcalib.perception.refine import apply_affine, invert_affine, refine_frame_tips, refine_tips, window_affine
+from surgcalib.perception.refine import refine_frame_tips, refine_tips
+from surgcalib.perception.window import apply_affine, invert_affine, window_affine
 from surgcalib.perception.tipnet import TipRefinerConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "data"))

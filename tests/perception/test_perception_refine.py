@@ -10,27 +10,19 @@ import pytest
 import torch
 from perception_helpers import NO_AUG, DrawnRecording, PeakRefiner
 
+from surgcalib.dataclass_io import from_dict, to_dict
 from surgcalib.errors import ConfigError
 from surgcalib.perception.layout import mask_values_to_classes
-from surgcalib.perception.refine import (
-    RefineTrainConfig,
-    TipRefiner,
-    TipRefinerConfig,
+from surgcalib.perception.refine import refine_frame_tips, refine_tips, refiner_outputs, split_merged
+from surgcalib.perception.refine_train import RefineTrainConfig, sample_window, train_refiner
+from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
+from surgcalib.perception.window import (
     apply_affine,
     crop,
-    epoch_order,
     frame_scale,
     frame_size,
     invert_affine,
-    jaw_angle,
     mask_window,
-    other_instruments,
-    refine_frame_tips,
-    refine_tips,
-    refiner_outputs,
-    sample_window,
-    split_merged,
-    train_refiner,
     window_affine,
 )
 
@@ -91,13 +83,16 @@ def test_refiner_shapes_gradients_and_config():
     assert heat.shape == (2, 1, 32, 32) and off.shape == (2, 1, 2, 32, 32)
     (heat.mean() + off.square().mean()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())
-    assert TipRefinerConfig.from_dict(SMALL.to_dict()) == SMALL
+    assert from_dict(TipRefinerConfig, to_dict(SMALL)) == SMALL
     with pytest.raises(ConfigError, match="multiple of 16"):
         TipRefinerConfig(crop_size=40)
     with pytest.raises(ConfigError, match="mask_blur"):
         TipRefinerConfig(mask_blur=-1.0)
-    with pytest.raises(ConfigError, match="unknown tip-refiner keys"):
-        TipRefinerConfig.from_dict({"size": 3})
+    with pytest.raises(ConfigError, match=r"c.yaml: refiner: unknown field\(s\) \['refiner.size'\]"):
+        from_dict(TipRefinerConfig, {"size": 3}, "c.yaml", "refiner.")
+    for name in ("mask_drop", "far_share"):
+        with pytest.raises(ConfigError, match=f"tip_refiner.{name}"):
+            RefineTrainConfig(**{name: 1.5})
 
 
 def test_refiner_outputs_with_mirror_are_mirror_equivariant():
@@ -154,54 +149,6 @@ def test_refine_tips_takes_a_second_tip_near_the_main_networks_far_tip():
         refine_tips(PeakRefiner([strong], SMALL), img, main, base)
 
 
-def test_jaw_angle_turns_the_pivot_to_centre_direction_up_the_window():
-    rng = np.random.default_rng(3)
-    for _ in range(20):
-        pivot, centre = rng.uniform(0, 100, 2), rng.uniform(0, 100, 2)
-        A = window_affine(centre, 1.7, jaw_angle(pivot, centre), 64)
-        d = apply_affine(A, centre) - apply_affine(A, pivot)
-        np.testing.assert_allclose(d, [0.0, -1.7 * np.linalg.norm(centre - pivot)], atol=1e-9)
-    assert jaw_angle(None, np.zeros(2)) is None
-    assert jaw_angle(np.array([np.nan, 3.0]), np.zeros(2)) is None
-    assert jaw_angle(np.ones(2), np.ones(2)) is None
-
-
-def test_refine_tips_turns_an_oriented_refiners_windows_along_the_jaw_axis():
-    """With ``orient``, the window peaks map back through the window turned by :func:`jaw_angle`; an
-    unseen pivot leaves the window upright, and a refiner without ``orient`` ignores the pivots."""
-    img = np.zeros((70, 90, 3), np.uint8)
-    tips = np.array([[[30.0, 20.0], [40.0, 24.0]], [[60.0, 50.0], [64.0, 44.0]]])
-    pivots = np.array([[20.0, 40.0], [np.nan, np.nan]])
-    peaks, base = [(20, 9), (5, 27)], 1.5
-    oriented = dataclasses.replace(SMALL, orient=True)
-    uv, _, _ = refine_tips(PeakRefiner(peaks, oriented), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
-    angles = [jaw_angle(pivots[0], tips[0].mean(0)), 0.0]
-    for a in range(2):
-        A = window_affine(tips[a].mean(0), base, angles[a], 32)
-        np.testing.assert_allclose(uv[a], apply_affine(invert_affine(A), np.array(peaks, float)), atol=1e-5)
-    upright, _, _ = refine_tips(PeakRefiner(peaks, SMALL), img, tips, base, np.zeros((2, 35, 45)), pivots=pivots)
-    np.testing.assert_allclose(upright, refine_tips(PeakRefiner(peaks, SMALL), img, tips, base,
-                                                    np.zeros((2, 35, 45)))[0])
-    assert not np.allclose(upright[0], uv[0]) and np.allclose(upright[1], uv[1])
-
-
-def test_refine_frame_tips_maps_tips_and_pivots_to_the_refiners_frame_and_back():
-    """A frame twice the refiner's size: the tips and the pivot are taken to the refiner's frame (pixel-centre
-    rule), the window is turned there and the peaks come back at the frame's size."""
-    oriented = dataclasses.replace(SMALL, orient=True)  # zoom 2 behind a 45x35 input: a 90x70 frame
-    peaks = [(20, 9), (5, 27)]
-    big = np.zeros((140, 180, 3), np.uint8)
-    tips = np.array([[[60.0, 40.0], [80.0, 48.0]]])
-    pivot = np.array([[40.0, 80.0]])
-    uv, _, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)), pivots=pivot)
-    small = (tips + 0.5) / 2 - 0.5
-    want, _, _ = refine_tips(PeakRefiner(peaks, oriented), np.zeros((70, 90, 3), np.uint8), small, 1.0,
-                          np.zeros((1, 35, 45)), pivots=(pivot + 0.5) / 2 - 0.5)
-    np.testing.assert_allclose(uv, (want + 0.5) * 2 - 0.5, atol=1e-5)
-    upright, _, _ = refine_frame_tips(PeakRefiner(peaks, oriented), big, tips, (45, 35), np.zeros((1, 35, 45)))
-    assert not np.allclose(upright, uv)
-
-
 def test_refine_frame_tips_at_a_zoom_below_two():
     """Zoom 1.5 behind a 40x32 input: the refiner's frame is 60x48, so a 120x96 frame is halved, and the
     peaks come back at the frame's size (pixel-centre rule both ways)."""
@@ -244,37 +191,6 @@ def test_sample_window_keeps_labels_on_the_image_and_the_arm_mask_under_them():
     assert sample_window(np.random.default_rng(0), img, kp[[3, 4]], rgb, 1.0)[0].shape == (32, 32, 3)
 
 
-def test_sample_window_mirrors_the_window_its_mask_and_its_labels_together():
-    img, kp, arm = _one_frame()
-    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
-                            far_share=0.0, mask_drop=0.0)
-    plain, p = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, arm)
-    mirrored, q = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, mirror=1.0), 1.0, arm)
-    np.testing.assert_array_equal(mirrored, plain[:, ::-1])
-    np.testing.assert_allclose(q, np.stack([31.0 - p[:, 0], p[:, 1]], 1), atol=1e-5)
-    np.testing.assert_array_equal(sample_window(np.random.default_rng(0), img, kp[[3, 4]],
-                                                dataclasses.replace(cfg, mirror=1e-9), 1.0, arm)[0], plain)
-
-
-def test_sample_window_turns_an_oriented_window_along_the_labelled_jaw_axis():
-    img, kp, arm = _one_frame()
-    cfg = RefineTrainConfig(refiner=dataclasses.replace(SMALL, orient=True), augment=NO_AUG, centre_sigma=0.0,
-                            rotate_deg=0.0, scale=1.0, far_share=0.0, mask_drop=0.0)
-    tips, pivot = kp[[3, 4]], kp[2]
-    _, p = sample_window(np.random.default_rng(0), img, tips, cfg, 1.0, arm, pivot)
-    A = window_affine(tips.mean(0), 1.0, jaw_angle(pivot, tips.mean(0)), 32)
-    np.testing.assert_allclose(p, apply_affine(A, tips), atol=1e-4)
-    axis = p.mean(0) - apply_affine(A, pivot)
-    assert abs(axis[0]) < 1e-4 and axis[1] < 0  # the jaws point up the window
-    angles = set()  # an unlabelled pivot: a random turn about the tips' midpoint
-    for seed in range(5):
-        _, q = sample_window(np.random.default_rng(seed), img, tips, cfg, 1.0, arm, np.full(2, np.nan))
-        np.testing.assert_allclose(q.mean(0), [15.5, 15.5], atol=1e-4)
-        d = q[1] - q[0]
-        angles.add(round(float(np.arctan2(d[1], d[0])), 3))
-    assert len(angles) == 5
-
-
 def test_sample_window_moves_a_far_window_within_its_radius():
     img, kp, arm = _one_frame()
     cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, centre_sigma=0.0, rotate_deg=0.0, scale=1.0,
@@ -314,7 +230,7 @@ def test_train_refiner_lowers_its_loss():
     masks = _input_classes(rec)
     cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, epochs=12, batch_size=4, lr=1e-2)
     net, hist = train_refiner(imgs, tips, cfg, base_scale=1.0, progress=False, masks=masks)
-    assert RefineTrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert from_dict(RefineTrainConfig, to_dict(cfg)) == cfg
     assert len(hist) == 12 and not net.training
     assert hist[-1]["heat"] < 0.7 * hist[0]["heat"]
     with pytest.raises(ConfigError, match="no labelled jaw tips"):
@@ -323,19 +239,14 @@ def test_train_refiner_lowers_its_loss():
         train_refiner(imgs, tips, cfg, 1.0, progress=False, masks=masks, has_mask=np.zeros(len(imgs), bool))
     with pytest.raises(ConfigError, match="arm-mask input"):
         train_refiner(imgs, tips, cfg, 1.0, progress=False)
-    with pytest.raises(ConfigError, match="jaw pivots"):
-        train_refiner(imgs, tips, dataclasses.replace(cfg, refiner=dataclasses.replace(SMALL, orient=True)), 1.0,
-                      progress=False, masks=masks)
 
 
-@pytest.mark.parametrize("options", [{}, {"hard_share": 0.5, "refiner": dataclasses.replace(SMALL, other_mask=True)}])
-def test_train_refiner_resumes_exactly(tmp_path, options):
+def test_train_refiner_resumes_exactly(tmp_path):
     rec = DrawnRecording(n_frames=4, size=(96, 80))
     imgs = np.stack(rec.images)
     tips = np.stack([rec.kp_left[:, [3, 4]], rec.kp_left[:, [10, 11]]], 1)
     m = _input_classes(rec)
-    # default augmentation: its rng is resumed too; with hard_share, the pairs' losses as well
-    cfg = RefineTrainConfig(**{"refiner": SMALL, "epochs": 3, "batch_size": 3, **options})
+    cfg = RefineTrainConfig(refiner=SMALL, epochs=3, batch_size=3)  # default augmentation: its rng is resumed too
     full, h_full = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "a.ckpt", progress=False,
                                  masks=m)
     _, h_part = train_refiner(imgs, tips, cfg, 1.0, seed=2, checkpoint=tmp_path / "b.ckpt", stop_after=1,
@@ -359,76 +270,32 @@ def test_train_refiner_resumes_exactly(tmp_path, options):
                       checkpoint=tmp_path / "b.ckpt", resume=True, progress=False, masks=m)
 
 
-def test_epoch_order_draws_the_hard_share_by_loss():
-    rng = np.random.default_rng(0)
-    n = 40
-    assert sorted(epoch_order(rng, np.full(n, np.nan), 0.5)) == list(range(n))  # nothing seen: a permutation
-    hard = np.full(n, 1e-6)
-    hard[7] = 1.0
-    assert sorted(epoch_order(rng, hard, 0.0)) == list(range(n))
-    order = epoch_order(rng, hard, 0.5)
-    assert len(order) == n and set(range(n)) - set(order)  # the same length; some pairs left out
-    assert (order == 7).sum() >= 15  # most of the 20 drawn windows are the hard pair's
-    unseen = np.full(n, np.nan)
-    unseen[:20] = 1.0  # the others get the mean of the seen ones
-    order = epoch_order(rng, unseen, 1.0)
-    assert 10 <= (order >= 20).sum() <= 30
-
-
-def test_sample_window_gives_the_other_instruments_a_fifth_channel_and_swaps_erased_jaws_into_it():
-    rec = DrawnRecording(n_frames=1, size=(96, 80))
-    img, kp, classes = rec.images[0], rec.kp_left[0], _input_classes(rec)[0]
-    own, other = classes == 1, (classes > 0) & (classes != 1)
-    cfg = RefineTrainConfig(refiner=dataclasses.replace(SMALL, mask_blur=0.0, other_mask=True), augment=NO_AUG,
-                            centre_sigma=0.0, rotate_deg=0.0, scale=1.0, far_share=0.0, mask_drop=0.0)
-    win, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, own, other_mask=other)
-    assert win.shape == (32, 32, 5)
-    A = window_affine(kp[[3, 4]].mean(0), 1.0, 0.0, 32)
-    near = cv2.dilate(mask_window(other, A, 2.0, 32), np.ones((5, 5), np.uint8))
-    assert not win[..., 4][near == 0].any()
-    with pytest.raises(ConfigError, match="other-instruments input"):
-        sample_window(np.random.default_rng(0), img, kp[[3, 4]], cfg, 1.0, own)
-    drop = dict(mask_drop=1.0, mask_drop_radius=40.0)  # the disc covers the whole arm in the window
-    kept, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, **drop, mask_swap=0.0),
-                            1.0, own, other_mask=other)
-    swapped, _ = sample_window(np.random.default_rng(0), img, kp[[3, 4]], dataclasses.replace(cfg, **drop, mask_swap=1.0),
-                               1.0, own, other_mask=other)
-    assert not kept[..., 3].any() and not swapped[..., 3].any()
-    np.testing.assert_array_equal(kept[..., :3], swapped[..., :3])
-    gained = (swapped[..., 4] > 0) & (kept[..., 4] == 0)
-    assert gained.sum() > 20  # the erased arm now counts as the other instrument
-
-
-def test_refine_tips_windows_the_other_instruments_mask_as_the_fifth_channel():
-    class Recorder(PeakRefiner):
-        def forward(self, window):
-            self.seen = window.clone()
-            return super().forward(window)
-
-    cfg = dataclasses.replace(SMALL, mask_blur=0.0, other_mask=True)
-    net = Recorder([(20, 9)], cfg).eval()
-    img = np.zeros((70, 90, 3), np.uint8)
-    tips = np.array([[[30.0, 20.0], [40.0, 24.0]], [[60.0, 50.0], [60.0, 50.0]]])
-    arm = np.zeros((2, 35, 45))
-    arm[0, :, :20], arm[1, :, 25:] = 1.0, 1.0
-    other = other_instruments(arm)
-    np.testing.assert_array_equal(other, arm[::-1])
-    refine_tips(net, img, tips, 1.5, arm_masks=arm, other_masks=other)
-    for a in range(2):
-        A = window_affine(tips[a].mean(0), 1.5, 0.0, 32)
-        for c, m in ((3, arm[a]), (4, other[a])):
-            np.testing.assert_allclose(net.seen[a, c].numpy(), mask_window(m, A, 2.0, 32) / 255.0, atol=1e-6)
-    with pytest.raises(ConfigError, match="other instruments' mask"):
-        refine_tips(net, img, tips, 1.5, arm_masks=arm)
-
-
-def test_refiner_config_checks_its_shares_and_the_fifth_channel():
-    assert TipRefiner(dataclasses.replace(SMALL, other_mask=True)).in_channels == 5
-    with pytest.raises(ConfigError, match="other_mask needs arm_mask"):
-        TipRefinerConfig(arm_mask=False, other_mask=True)
-    for name in ("hard_share", "mask_drop", "mask_swap", "far_share", "mirror"):
-        with pytest.raises(ConfigError, match=f"tip_refiner.{name}"):
-            RefineTrainConfig(**{name: 1.5})
+def test_train_refiner_resumes_a_checkpoint_saved_with_the_removed_options_off(tmp_path):
+    """A tip-refiner checkpoint from while ``mirror``, ``hard_share``, ``mask_swap``, ``orient`` and
+    ``other_mask`` existed resumes where they were off; one with an option on is rejected, naming the
+    file and the field and what to do."""
+    rec = DrawnRecording(n_frames=4, size=(96, 80))
+    imgs = np.stack(rec.images)
+    tips = np.stack([rec.kp_left[:, [3, 4]], rec.kp_left[:, [10, 11]]], 1)
+    m = _input_classes(rec)
+    cfg = RefineTrainConfig(refiner=SMALL, augment=NO_AUG, epochs=2, batch_size=3)
+    full, h_full = train_refiner(imgs, tips, cfg, 1.0, seed=1, progress=False, masks=m)
+    train_refiner(imgs, tips, cfg, 1.0, seed=1, checkpoint=tmp_path / "a.ckpt", stop_after=1, progress=False, masks=m)
+    ck = torch.load(tmp_path / "a.ckpt", weights_only=False)
+    ck["config"].update(mirror=0.0, hard_share=0.0, mask_swap=0.5)
+    ck["config"]["refiner"].update(orient=False, other_mask=False)
+    torch.save(ck, tmp_path / "a.ckpt")
+    rest, h_rest = train_refiner(imgs, tips, cfg, 1.0, seed=1, checkpoint=tmp_path / "a.ckpt", resume=True,
+                                 progress=False, masks=m)
+    assert [h["heat"] for h in h_rest] == [h["heat"] for h in h_full]
+    for k, v in full.state_dict().items():
+        torch.testing.assert_close(v, rest.state_dict()[k], rtol=0, atol=0)
+    ck["config"]["hard_share"] = 0.5
+    torch.save(ck, tmp_path / "b.ckpt")
+    with pytest.raises(ConfigError, match=r"b.ckpt: hard_share is 0.5, an option that was removed .*delete the "
+                                          "tip-refiner checkpoint"):
+        train_refiner(imgs, tips, cfg, 1.0, seed=1, checkpoint=tmp_path / "b.ckpt", resume=True, progress=False,
+                      masks=m)
 
 
 @pytest.mark.parametrize("d, angle", [(0.0, 0.0), (3.0, 0.3), (5.0, 1.2), (6.0, -0.7), (8.0, 2.0)])

@@ -9,13 +9,14 @@ import pytest
 import torch
 from perception_helpers import NO_AUG, NO_REFINER, TINY, TINY_REFINER, DrawnRecording
 
+from surgcalib.dataclass_io import from_dict, to_dict
 from surgcalib.errors import ConfigError
 from surgcalib.perception.dataset import frames_from_recordings
-from surgcalib.perception.detect import Detector
 from surgcalib.perception.model import ModelConfig, load_model
-from surgcalib.perception.refine import RefineTrainConfig
+from surgcalib.perception.refine_train import RefineTrainConfig
 from surgcalib.perception.train import (
     PerceptionTrainConfig,
+    saved_train_config,
     tip_checkpoint_path,
     tip_size,
     train_perception,
@@ -100,13 +101,37 @@ def test_config_from_file(tmp_path):
     assert cfg.loss_weights == (1.0, 2.0, 1.0, 1.0)
     assert cfg.tip_refiner.epochs == 2 and cfg.tip_refiner.refiner.crop_size == 64
     assert cfg.tip_refiner.augment.blur_prob == 0 and tip_size(cfg) == (200, 160)  # the default zoom 1.25
-    assert PerceptionTrainConfig.from_dict(cfg.to_dict()) == cfg
-    f.write_text("epoch: 3\n")
-    with pytest.raises(ConfigError, match="c.yaml: unknown training config keys"):
-        PerceptionTrainConfig.from_file(f)
-    f.write_text("tip_refiner: {epoch: 3}\n")
-    with pytest.raises(ConfigError, match="unknown tip_refiner keys"):
-        PerceptionTrainConfig.from_file(f)
+    assert from_dict(PerceptionTrainConfig, to_dict(cfg)) == cfg
+    for text, error in (("epoch: 3", r"c.yaml: top level: unknown field\(s\) \['epoch'\]"),
+                        ("tip_refiner: {epoch: 3}", r"c.yaml: tip_refiner: unknown field\(s\) \['tip_refiner.epoch'\]"),
+                        ("tip_refiner: {mirror: 0.5}", r"unknown field\(s\) \['tip_refiner.mirror'\]"),
+                        ("tip_refiner: {refiner: {crop_size: 40}}", "c.yaml: TipRefinerConfig.crop_size"),
+                        ("loss_weights: [1, 2]", "c.yaml: loss_weights: expected 4 values"),
+                        ("epochs: three", "c.yaml: epochs: expected an integer")):
+        f.write_text(text + "\n")
+        with pytest.raises(ConfigError, match=error):
+            PerceptionTrainConfig.from_file(f)
+    with pytest.raises(ConfigError, match="missing.yaml: config file not found"):
+        PerceptionTrainConfig.from_file(tmp_path / "missing.yaml")
+
+
+def test_a_saved_training_config_with_the_removed_options_reads_where_they_are_off():
+    """A model file's ``train_info`` config from while ``mirror``, ``hard_share``, ``mask_swap``, ``orient``
+    and ``other_mask`` existed reads as today's config where they are off (``mask_swap``: at any value);
+    one that set any of them is rejected, naming the source and the field."""
+    cfg = PerceptionTrainConfig(tip_refiner=RefineTrainConfig(refiner=TINY_REFINER, epochs=3))
+    old = to_dict(cfg)
+    old["tip_refiner"].update(mirror=0.0, hard_share=0.0, mask_swap=0.5)
+    old["tip_refiner"]["refiner"].update(orient=False, other_mask=False)
+    assert saved_train_config(old, "m.pt") == cfg
+    for where, key, value in (("tip_refiner", "mirror", 0.5), ("tip_refiner", "hard_share", 0.5),
+                              ("refiner", "orient", True), ("refiner", "other_mask", True)):
+        bad = to_dict(cfg)
+        part = bad["tip_refiner"] if where == "tip_refiner" else bad["tip_refiner"]["refiner"]
+        part[key] = value
+        field = f"tip_refiner.{key}" if where == "tip_refiner" else f"tip_refiner.refiner.{key}"
+        with pytest.raises(ConfigError, match=rf"m.pt: {field} is {value!r}, an option that was removed"):
+            saved_train_config(bad, "m.pt")
 
 
 def test_time_limit_stops_after_one_epoch_and_resumes(tmp_path):
@@ -126,10 +151,6 @@ def test_frames_keep_the_tips_at_the_refiners_size():
     uv = rec.kp_left[1, 10]  # PSM3's first tip (id 11)
     want = ((uv[0] + 0.5) * 96 / 128 - 0.5, (uv[1] + 0.5) * 80 / 96 - 0.5)
     np.testing.assert_allclose(fs.tip_points[1, 1, 0], want, atol=1e-4)
-    uv = rec.kp_left[1, 9]  # PSM3's jaw pivot (id 10)
-    want = ((uv[0] + 0.5) * 96 / 128 - 0.5, (uv[1] + 0.5) * 80 / 96 - 0.5)
-    assert fs.tip_pivots.shape == (2, 2, 2)
-    np.testing.assert_allclose(fs.tip_pivots[1, 1], want, atol=1e-4)
     assert frames_from_recordings([rec], (64, 64), progress=False).tip_images is None
 
 
@@ -162,22 +183,6 @@ def test_tip_refiner_stage_trains_saves_and_resumes(tmp_path):
     with pytest.raises(ConfigError, match="tip refiner trains on frames at 128x128"):
         train_perception(frames_from_recordings([DrawnRecording(n_frames=2)], (64, 64), progress=False), cfg,
                          tmp_path / "x.pt", progress=False)
-
-
-def test_a_refiner_along_the_jaw_axis_trains_saves_and_detects(tmp_path):
-    """``orient``: the training frames' pivots reach the refiner, the model file keeps the option, and the
-    detector runs it with the main network's pivots."""
-    oriented = dataclasses.replace(TINY_REFINER, orient=True)
-    cfg = PerceptionTrainConfig(model=ModelConfig(**TINY), augment=NO_AUG, epochs=1, batch_size=3, threads=1,
-                                tip_refiner=RefineTrainConfig(refiner=oriented, augment=NO_AUG, epochs=1,
-                                                              batch_size=4, parallel=False))
-    rec = DrawnRecording(n_frames=4)
-    fs = frames_from_recordings([rec], (64, 64), progress=False, tip_size=tip_size(cfg))
-    train_perception(fs, cfg, tmp_path / "o.pt", progress=False)
-    mf = load_model(tmp_path / "o.pt")
-    assert mf.refiner.config.orient
-    (uv, conf, _, _), = Detector(mf).predict([rec.images[0]])
-    assert np.isfinite(uv).all() and np.isfinite(conf).all()
 
 
 def test_a_failing_main_stage_stops_the_refiner_process(tmp_path, monkeypatch):

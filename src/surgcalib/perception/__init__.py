@@ -6,6 +6,10 @@ What this subpackage owns:
   logits + keypoint heatmaps with sub-pixel offsets) and its saved-model file format.
 - :mod:`~surgcalib.perception.train`: training from recordings (labels from the keypoint YAML files,
   masks from ``masks_left/`` or a user's mask folder), with endoscope-style augmentation.
+- :mod:`~surgcalib.perception.tipnet`, :mod:`~surgcalib.perception.window`,
+  :mod:`~surgcalib.perception.refine_train`, :mod:`~surgcalib.perception.refine`: the jaw-tip refiner
+  (a second network on a zoomed window about each arm's jaws): its network, its windows, its training
+  and its inference.
 - :mod:`~surgcalib.perception.detect`: running a model over a recording and writing SurgPose-format
   keypoint YAML (+ a confidence sidecar) and ``masks_left/``-format PNGs.
 - :mod:`~surgcalib.perception.sam2`: an adapter that drives a user's SAM 2 video predictor with keypoint

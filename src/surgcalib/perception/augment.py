@@ -14,13 +14,10 @@ when missing; they leave the frame -> NaN.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from surgcalib.errors import ConfigError
 
 
 @dataclass
@@ -53,15 +50,6 @@ class AugmentConfig:
     """Blur sigma, uniform in [0.3, blur_sigma] px."""
     noise_std: float = 5.0
     """Sensor noise std, uniform in [0, noise_std] grey levels (0-255)."""
-
-    @classmethod
-    def from_dict(cls, d: dict | None, source: str = "config") -> AugmentConfig:
-        """Build from a (possibly partial) dict; unknown keys raise :class:`ConfigError` naming ``source``."""
-        d = d or {}
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ConfigError(f"{source}: unknown augment keys {sorted(unknown)}")
-        return cls(**d)
 
 
 def random_affine(rng: np.random.Generator, size: tuple[int, int], cfg: AugmentConfig) -> np.ndarray:

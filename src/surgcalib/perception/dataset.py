@@ -4,7 +4,7 @@ Keypoint labels come from the recording (its ``keypoints_left.yaml``, via the lo
 recording's ``masks_left/`` where present (the twin writes them) or else from a user's mask folder
 (what ``surgcalib segment`` or ``detect`` wrote: ``masks_left/frame{N}.png`` at the raw size).
 Frames are decoded once, resized to the input size (``INTER_AREA``) and kept as ``uint8``: 320x256
-costs 0.25 MB a frame. For the jaw-tip refiner (:mod:`~surgcalib.perception.refine`) a second copy is
+costs 0.25 MB a frame. For the jaw-tip refiner (:mod:`~surgcalib.perception.refine_train`) a second copy is
 kept at ``tip_size`` (its zoom times the input size: 400x320 at the default zoom costs 0.4 MB a frame)
 with the tips there.
 """
@@ -21,7 +21,6 @@ from tqdm import tqdm
 from surgcalib.perception.io import read_mask
 from surgcalib.perception.layout import (
     DETECTED_IDS,
-    PIVOT_IDS,
     TIP_IDS,
     channel_peaks,
     mask_values_to_classes,
@@ -42,8 +41,6 @@ class FrameSet:
         tip_images: ``uint8 [N, H2, W2, 3]`` at ``tip_size``, or None when not collected.
         tip_points: ``float32 [N, 2, 2, 2]`` per frame, arm (PSM1, PSM3) and tip the labelled jaw tips at
             ``tip_size`` (NaN = missing), or None.
-        tip_pivots: ``float32 [N, 2, 2]`` per frame and arm the labelled jaw pivot at ``tip_size`` (NaN =
-            missing), or None.
     """
 
     images: np.ndarray
@@ -53,7 +50,6 @@ class FrameSet:
     source: np.ndarray
     tip_images: np.ndarray | None = None
     tip_points: np.ndarray | None = None
-    tip_pivots: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.images)
@@ -85,7 +81,7 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
     """
     mask_dirs = mask_dirs or {}
     tip_size = None if tip_size is None else (int(tip_size[0]), int(tip_size[1]))
-    images, masks, has, peaks, src, tip_images, tip_points, tip_pivots = [], [], [], [], [], [], [], []
+    images, masks, has, peaks, src, tip_images, tip_points = [], [], [], [], [], [], []
     ids0 = np.asarray(DETECTED_IDS) - 1
     w, h = input_size
     for rec in recordings:
@@ -111,7 +107,6 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
                 tip_images.append(np.ascontiguousarray(big))
                 t = rescale_points(kp[n].astype(np.float32), (fw, fh), tip_size)
                 tip_points.append(np.stack([t[[a - 1, b - 1]] for a, b in TIP_IDS]))
-                tip_pivots.append(t[np.asarray(PIVOT_IDS) - 1])
             if (fw, fh) != (w, h):
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
             images.append(np.ascontiguousarray(img))
@@ -127,5 +122,5 @@ def frames_from_recordings(recordings, input_size: tuple[int, int], mask_dirs: d
     if not images:
         return FrameSet(np.zeros((0, h, w, 3), np.uint8), np.zeros((0, h, w), np.uint8), np.zeros(0, bool),
                         np.zeros((0, 8, 2, 2), np.float32), np.zeros((0, 2), int))
-    tips = (np.stack(tip_images), np.stack(tip_points), np.stack(tip_pivots)) if tip_size is not None else (None,) * 3
+    tips = (np.stack(tip_images), np.stack(tip_points)) if tip_size is not None else (None, None)
     return FrameSet(np.stack(images), np.stack(masks), np.asarray(has), np.stack(peaks), np.asarray(src), *tips)

@@ -62,7 +62,6 @@ from surgcalib.perception.io import (
 from surgcalib.perception.layout import (
     ARMS,
     DETECTED_IDS,
-    PIVOT_SLOTS,
     TIP_SLOTS,
     classes_to_mask_values,
     rescale_points,
@@ -76,20 +75,13 @@ from surgcalib.perception.prior import (
     apply_prior,
     kinematic_tips,
 )
-from surgcalib.perception.refine import other_instruments, refine_frame_tips
+from surgcalib.perception.refine import refine_frame_tips
 
 #: the detector's own output in a detection folder (:class:`RawDetections`)
 RAW_FILE = "detections.npz"
 #: an arm whose main-network tips are both less confident than this is taken to be out of view, and its
 #: tips are not refined (the refiner would look for them in a window placed at random)
 REFINE_MIN_CONFIDENCE = 0.1
-#: a jaw pivot less confident than this does not turn the arm's refiner window (``TipRefinerConfig.orient``)
-PIVOT_MIN_CONFIDENCE = 0.3
-
-
-def seen_pivots(uv: np.ndarray, confidence: np.ndarray) -> np.ndarray:
-    """Jaw pivots ``uv [A, 2]`` with NaN where their ``confidence [A]`` is below :data:`PIVOT_MIN_CONFIDENCE`."""
-    return np.where((np.asarray(confidence) >= PIVOT_MIN_CONFIDENCE)[:, None], uv, np.nan)
 
 
 @dataclass
@@ -160,13 +152,11 @@ class Detector:
         seen = TipPeaks.empty(len(TIP_SLOTS))
         arms = np.flatnonzero(conf[TIP_SLOTS].max(1) >= REFINE_MIN_CONFIDENCE)  # the arms in view
         if len(arms):
-            slots, pivots = TIP_SLOTS[arms], PIVOT_SLOTS[arms]
-            other = other_instruments(arm_prob)[arms] if self.refiner.config.other_mask else None
+            slots = TIP_SLOTS[arms]
             uv[slots], conf[slots], got = refine_frame_tips(
                 self.refiner, image, uv[slots], self.config.input_size,
                 arm_masks=None if arm_prob is None else arm_prob[arms], confidence=conf[slots],
-                mirror=self.mirror_tips, pivots=seen_pivots(uv[pivots], conf[pivots]), other_masks=other,
-                device=self.device)
+                mirror=self.mirror_tips, device=self.device)
             seen.own[arms], seen.candidates[arms] = got.own, got.candidates
         return seen
 

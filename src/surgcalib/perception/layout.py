@@ -28,14 +28,10 @@ KEYPOINT_CHANNELS: tuple[tuple[int, ...], ...] = (
 TIP_CHANNELS: tuple[int, ...] = (3, 7)
 #: each arm's two tip ids, in the order of :data:`ARMS`
 TIP_IDS: tuple[tuple[int, int], ...] = ((4, 5), (11, 12))
-#: each arm's jaw-pivot id, in the order of :data:`ARMS`
-PIVOT_IDS: tuple[int, ...] = (3, 10)
 #: every id the network predicts, in order
 DETECTED_IDS: tuple[int, ...] = tuple(i for ids in KEYPOINT_CHANNELS for i in ids)
 #: per arm the positions of its two tips in :data:`DETECTED_IDS` (the detector's output order), ``[arm, 2]``
 TIP_SLOTS = np.array([(DETECTED_IDS.index(a), DETECTED_IDS.index(b)) for a, b in TIP_IDS])
-#: per arm the position of its jaw pivot in :data:`DETECTED_IDS`, ``[arm]``
-PIVOT_SLOTS = np.array([DETECTED_IDS.index(i) for i in PIVOT_IDS])
 N_CLASSES = len(MASK_VALUES)
 N_CHANNELS = len(KEYPOINT_CHANNELS)
 MAX_PEAKS = 2

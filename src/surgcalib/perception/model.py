@@ -15,7 +15,8 @@ The model file is ``torch.save`` of a plain dict (no pickled classes)::
      "state_dict": {...}, "train_info": {...},
      "tip_refiner": {"config": {...TipRefinerConfig...}, "state_dict": {...}}}   # optional
 
-Version 1 files (before the tip refiner) have no ``tip_refiner`` and still load.
+Version 1 files (before the tip refiner) have no ``tip_refiner`` and still load, and so does a refiner
+config that names options since removed, where they are off (:mod:`~surgcalib.perception.removed`).
 
 :func:`load_model` checks every part and raises :class:`~surgcalib.errors.ConfigError` naming the file
 and what was wrong.
@@ -23,7 +24,6 @@ and what was wrong.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,11 +33,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from surgcalib.dataclass_io import from_dict, to_dict
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
 from surgcalib.perception.blocks import ResSep, SepConv, UpBlock, bn_act
 from surgcalib.perception.layout import N_CHANNELS, N_CLASSES
-from surgcalib.perception.tipnet import TipRefiner, TipRefinerConfig
+from surgcalib.perception.tipnet import TipRefiner, saved_refiner_config
 
 FORMAT = "surgcalib-perception"
 VERSION = 2
@@ -50,11 +51,9 @@ class ModelConfig:
     input_size: tuple[int, int] = (320, 256)
     """Network input (W, H) in pixels; frames are resized to it. Both must be multiples of 32."""
     widths: tuple[int, ...] = (16, 32, 64, 128, 192)
-    """Channels of the encoder stages at strides 2, 4, 8, 16, 32. The deep stages are the wide ones because
-    their grids are small, where channels cost least: (16, 32, 64, 128, 192) against (16, 32, 48, 72, 96), the
-    default before 2026-12-19, places the tips better (main network alone: tips PCK@5px 0.768 against
-    0.748 on an unseen session) for about a fifth more training time (``benchmarks/results/perception.md``,
-    fourteenth session). Model files keep the widths they were trained with."""
+    """Channels of the encoder stages at strides 2, 4, 8, 16, 32: the deep stages are the wide ones because
+    their grids are small, where channels cost least (docs/decisions/0010-perception-network-defaults.md).
+    Model files keep the widths they were trained with."""
     blocks: tuple[int, ...] = (1, 1, 2, 2, 2)
     """Residual blocks per encoder stage (after the strided one)."""
     decoder_width: int = 32
@@ -72,19 +71,6 @@ class ModelConfig:
             raise ConfigError(f"ModelConfig.widths and .blocks need 5 entries; got {self.widths}, {self.blocks}")
         if self.head_stride not in (2, 4):
             raise ConfigError(f"ModelConfig.head_stride must be 2 or 4; got {self.head_stride}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-python dict (lists, ints) for saving."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "config") -> "ModelConfig":
-        """Build from a dict; unknown keys raise :class:`ConfigError` naming ``source``."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ConfigError(f"{source}: unknown model config keys {sorted(unknown)}; expected some of {sorted(names)}")
-        return cls(**d)
 
 
 class PerceptionOutput(NamedTuple):
@@ -184,12 +170,12 @@ def save_model(path: str | Path, model: PerceptionNet, train_info: dict[str, Any
     blob = {
         "format": FORMAT,
         "version": VERSION,
-        "config": model.config.to_dict(),
+        "config": to_dict(model.config),
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "train_info": dict(train_info or {}),
     }
     if refiner is not None:
-        blob["tip_refiner"] = {"config": refiner.config.to_dict(),
+        blob["tip_refiner"] = {"config": to_dict(refiner.config),
                                "state_dict": {k: v.detach().cpu() for k, v in refiner.state_dict().items()}}
     with atomic_path(path) as tmp:
         torch.save(blob, tmp)
@@ -218,7 +204,7 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Mo
     for key in ("config", "state_dict"):
         if not isinstance(blob.get(key), dict):
             raise ConfigError(f"{path}: model file lacks a '{key}' dict")
-    config = ModelConfig.from_dict(blob["config"], source=str(path))
+    config = from_dict(ModelConfig, blob["config"], str(path), "config.")
     model = PerceptionNet(config)
     try:
         model.load_state_dict(blob["state_dict"], strict=True)
@@ -231,8 +217,7 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> Mo
         if not isinstance(part, dict) or not isinstance(part.get("config"), dict) \
                 or not isinstance(part.get("state_dict"), dict):
             raise ConfigError(f"{path}: 'tip_refiner' must hold a 'config' and a 'state_dict' dict")
-        rc = {"arm_mask": False, **part["config"]}  # refiners saved before the arm-mask input had none
-        refiner = TipRefiner(TipRefinerConfig.from_dict(rc, source=f"{path} [tip_refiner]"))
+        refiner = TipRefiner(saved_refiner_config(part["config"], str(path)))
         try:
             refiner.load_state_dict(part["state_dict"], strict=True)
         except RuntimeError as exc:

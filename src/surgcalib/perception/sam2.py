@@ -230,7 +230,7 @@ def resolve_device(device: str) -> str:
         return "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"--device {device}: no usable CUDA device here (torch {torch.__version__}); "
-                          f"use --device cpu (slow: see benchmarks/results/sam2_check.md)")
+                          "use --device cpu (much slower)")
     return device
 
 

@@ -1,7 +1,7 @@
 """Training the perception network from recordings.
 
 Two stages: the main network (:class:`~surgcalib.perception.model.PerceptionNet`) and the jaw-tip
-refiner (:mod:`~surgcalib.perception.refine`) on the tips' windows, when ``tip_refiner.epochs > 0``. The
+refiner (:mod:`~surgcalib.perception.refine_train`) on the tips' windows, when ``tip_refiner.epochs > 0``. The
 refiner trains on labelled windows, not on the main network's output, so with ``tip_refiner.parallel``
 it trains in a second process (one torch thread) while the main network trains, and a run takes about
 as long as the longer of the two. That process is a fresh interpreter (``spawn``) that gets a copy of the
@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from surgcalib.dataclass_io import from_dict, load_mapping, to_dict
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
 from surgcalib.perception.augment import AugmentConfig, augment
@@ -45,12 +46,8 @@ from surgcalib.perception.model import (
     load_model,
     save_model,
 )
-from surgcalib.perception.refine import (
-    RefineTrainConfig,
-    frame_scale,
-    frame_size,
-    train_refiner,
-)
+from surgcalib.perception.refine_train import RefineTrainConfig, saved_refine_config, train_refiner
+from surgcalib.perception.window import frame_scale, frame_size
 from surgcalib.runtime import retain_freed_memory
 
 
@@ -63,8 +60,7 @@ class PerceptionTrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Augmentation strengths."""
     epochs: int = 12
-    """Passes over the training frames (12: tips PCK@5px 0.727 vs 0.652 with 6, masks 0.930 / 0.941 vs 0.916 / 0.926,
-    ~38 CPU-minutes on 1050 frames: `benchmarks/results/perception.md`)."""
+    """Passes over the training frames (docs/decisions/0010-perception-network-defaults.md)."""
     batch_size: int = 8
     """Frames per optimiser step."""
     lr: float = 3e-3
@@ -81,8 +77,7 @@ class PerceptionTrainConfig:
     """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
     mask_tip_weight: float = 1.0
     """Cross-entropy weight of the mask pixels within ``mask_tip_radius`` of a labelled jaw tip (1: none;
-    10 gave better masks on both test sessions but tips PCK@5px 0.891 / 0.874 against 0.885 / 0.880,
-    ``benchmarks/results/perception.md``)."""
+    a higher weight trades tip accuracy for the masks, docs/decisions/0010-perception-network-defaults.md)."""
     mask_tip_radius: float = 6.0
     """That radius, in input pixels."""
     frame_step: int = 1
@@ -99,45 +94,21 @@ class PerceptionTrainConfig:
     tip_refiner: RefineTrainConfig = field(default_factory=RefineTrainConfig)
     """The jaw-tip second stage, trained after the main network (``epochs: 0`` for none)."""
 
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-python dict (JSON-able)."""
-        d = dataclasses.asdict(self)
-        d["model"] = self.model.to_dict()
-        d["loss_weights"] = list(self.loss_weights)
-        d["tip_refiner"] = self.tip_refiner.to_dict()
-        return d
-
     @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "config") -> "PerceptionTrainConfig":
-        """Build from a (possibly partial) dict; unknown keys raise :class:`ConfigError`."""
-        d = dict(d)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ConfigError(f"{source}: unknown training config keys {sorted(unknown)}; expected some of {sorted(names)}")
-        model = ModelConfig.from_dict(d.pop("model", {}) or {}, source=f"{source} [model]")
-        augment = AugmentConfig.from_dict(d.pop("augment", None), source=source)
-        if "loss_weights" in d:
-            d["loss_weights"] = tuple(float(v) for v in d["loss_weights"])
-        d["tip_refiner"] = RefineTrainConfig.from_dict(d.get("tip_refiner") or {}, source=f"{source} [tip_refiner]")
-        try:
-            return cls(model=model, augment=augment, **d)
-        except TypeError as exc:
-            raise ConfigError(f"{source}: {exc}") from exc
+    def from_file(cls, path: str | Path) -> PerceptionTrainConfig:
+        """Read a YAML or JSON file holding (part of) the config; errors name the file and the field."""
+        return from_dict(cls, load_mapping(path), str(path))
 
-    @classmethod
-    def from_file(cls, path: str | Path) -> "PerceptionTrainConfig":
-        """Read a YAML or JSON file holding (part of) the config."""
-        import yaml
 
-        path = Path(path)
-        try:
-            d = yaml.safe_load(path.read_text()) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            raise ConfigError(f"{path}: cannot read the training config ({exc})") from exc
-        if not isinstance(d, dict):
-            raise ConfigError(f"{path}: the training config must be a mapping of field -> value")
-        return cls.from_dict(d, source=str(path))
+def saved_train_config(data: dict[str, Any], source: str) -> PerceptionTrainConfig:
+    """The :class:`PerceptionTrainConfig` a model file's ``train_info`` or a checkpoint stores (``source``
+    names it in errors), its tip refiner's read by :func:`~surgcalib.perception.refine_train.saved_refine_config`."""
+    data = dict(data)
+    tip = data.pop("tip_refiner", None)
+    config = from_dict(PerceptionTrainConfig, data, source)
+    if tip is None:
+        return config
+    return dataclasses.replace(config, tip_refiner=saved_refine_config(tip, source, "tip_refiner."))
 
 
 @dataclass
@@ -229,7 +200,8 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         if not ckpt_path.is_file():
             raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if _main_stage(ck.get("config")) != _main_stage(config.to_dict()) or ck.get("n_frames") != len(frames):
+        if _main_stage(ck.get("config"), str(ckpt_path)) != _main_stage(to_dict(config), "config") \
+                or ck.get("n_frames") != len(frames):
             raise ConfigError(f"{ckpt_path}: the checkpoint was made with another config or data "
                               f"({ck.get('n_frames')} frames); resume with the same settings")
     start = None
@@ -260,7 +232,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
             restore_training_state(ck, model, opt, sched, rng)
             epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
             cpu = float(ck.get("cpu_time_s", 0.0))
-        info_base = {"config": config.to_dict(), "data": data_info or {}, "n_frames": len(frames),
+        info_base = {"config": to_dict(config), "data": data_info or {}, "n_frames": len(frames),
                      "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
                      "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
                      "init_from": str(init_from) if init_from else None}
@@ -303,7 +275,7 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
                                     "train_wall_time_s": elapsed, "train_cpu_time_s": cpu,
                                     "history": history, "date": _now()})
             with atomic_path(ckpt_path) as tmp:
-                torch.save({"config": config.to_dict(), "n_frames": len(frames), "epoch": epoch + 1,
+                torch.save({"config": to_dict(config), "n_frames": len(frames), "epoch": epoch + 1,
                             **training_state(model, opt, sched, rng), "wall_time_s": elapsed, "cpu_time_s": cpu,
                             "history": history}, tmp)
     except BaseException:
@@ -339,14 +311,14 @@ def _refiner_process(frames: FrameSet, config: PerceptionTrainConfig, out: Path,
     fit_refiner(frames, config, out, resume, progress, position=1)
 
 
-def _main_stage(config: dict[str, Any] | None) -> dict[str, Any] | None:
+def _main_stage(config: dict[str, Any] | None, source: str) -> dict[str, Any] | None:
     """The fields of a config dict that decide the main network's training (all but the tip refiner's,
     which its own checkpoint checks, and the thread count), with the defaults of fields it lacks (a
     checkpoint from before an option existed): a finished main stage can be resumed to add or retrain a
     refiner, and a run can go on with another number of threads."""
     if config is None:
         return None
-    full = PerceptionTrainConfig.from_dict({k: v for k, v in config.items() if k != "tip_refiner"}).to_dict()
+    full = to_dict(from_dict(PerceptionTrainConfig, {k: v for k, v in config.items() if k != "tip_refiner"}, source))
     return {k: v for k, v in full.items() if k not in ("tip_refiner", "threads")}
 
 
@@ -364,7 +336,7 @@ def _check_tip_frames(frames: FrameSet, config: PerceptionTrainConfig) -> None:
 
 def fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool,
                 position: int = 0):
-    """:func:`~surgcalib.perception.refine.train_refiner` on ``frames`` (collected with
+    """:func:`~surgcalib.perception.refine_train.train_refiner` on ``frames`` (collected with
     ``tip_size=tip_size(config)``) by ``config.tip_refiner``, seeded by ``config.seed``, with its checkpoint
     beside ``out`` (:func:`tip_checkpoint_path`); returns (the refiner, its per-epoch history)."""
     _check_tip_frames(frames, config)
@@ -372,7 +344,7 @@ def fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resu
     base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], tip_size(config)[0])
     return train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
                          checkpoint=tip_checkpoint_path(out), resume=resume, progress=progress,
-                         masks=frames.masks, has_mask=frames.has_mask, pivots=frames.tip_pivots, position=position)
+                         masks=frames.masks, has_mask=frames.has_mask, position=position)
 
 
 def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: PerceptionNet, out: Path, resume: bool,
@@ -392,4 +364,4 @@ def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: Per
 
 def config_json(config: PerceptionTrainConfig) -> str:
     """The config as pretty JSON (for printing / saving beside a run)."""
-    return json.dumps(config.to_dict(), indent=2)
+    return json.dumps(to_dict(config), indent=2)
