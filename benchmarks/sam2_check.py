@@ -269,7 +269,7 @@ def main() -> None:
         found = re.findall(r"wrote \d+ masks[^\r\n]*", r.output)
         assert found, f"no 'wrote N masks' line in the command's output: {r.output[-2000:]!r}"
         cli_line = found[-1]
-        cli_masks = _read_masks(tmp / "cli" / "masks_left", args.frames)
+        cli_masks = _read_masks(tmp / "cli" / "000000" / "masks_left", args.frames)
         _check_masks(cli_masks, size, "CLI run")
         same = all(np.array_equal(a, b) for a, b in zip(api_masks, cli_masks))
         assert same, "the segment command's masks differ from the API run's (same weights, same frames)"

@@ -27,7 +27,7 @@ DEMO_FPS = 6.0
 """The twin's frame rate for the demo: 150 frames at 6 fps show 25 s of motion, what every 5th frame of a
 750-frame SurgPose video (30 fps) shows. At 30 fps, 150 frames are 5 s of motion: too little spread for
 any hand-eye fit (the reported positions of such a clip span ~1-2 mm along their thinnest axis)."""
-DEMO_STRIDE = 3
+DEMO_FRAMES_SLICE = "::3"
 DEMO_CONFIG = {"phase1": {"epochs": 2, "steps": 8}, "phase2": {"max_iters": 12, "patience": 4},
                "render_size": [320, 256]}
 """Overrides of :class:`CalibConfig` for the demo: fewer iterations (and every 3rd frame of video 0)."""
@@ -35,9 +35,10 @@ DEMO_CONFIG = {"phase1": {"epochs": 2, "steps": 8}, "phase2": {"max_iters": 12, 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m surgcalib.demo", description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
-    ap.add_argument("--frames", type=int, default=DEMO_FRAMES, help="frames per twin video")
-    ap.add_argument("--stride", type=int, default=DEMO_STRIDE, help="calibrate on every Nth frame")
+    ap.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    ap.add_argument("--n-frames", type=int, default=DEMO_FRAMES, help=f"frames per twin video (default {DEMO_FRAMES})")
+    ap.add_argument("--frames", default=DEMO_FRAMES_SLICE,
+                    help="frames of video 0 to calibrate on, start:stop:step (default every 3rd)")
     ap.add_argument("--seed", type=int, default=0, help="twin seed")
     ap.add_argument("--fps", type=float, default=DEMO_FPS, help="twin frame rate (motion is in seconds)")
     args = ap.parse_args(argv)
@@ -49,18 +50,18 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     have = all((data / f"{v:06d}" / "ground_truth.json").is_file() for v in (0, 1))
     gt = json.loads((data / "000000" / "ground_truth.json").read_text()) if have else {}
-    if (gt.get("n_frames"), gt.get("fps"), gt.get("seed")) == (args.frames, args.fps, args.seed):
+    if (gt.get("n_frames"), gt.get("fps"), gt.get("seed")) == (args.n_frames, args.fps, args.seed):
         print(f"[1/4] twin: reusing {data}")
     else:
         from surgcalib.data.synth import write_twin
 
-        print(f"[1/4] twin: writing 2 videos x {args.frames} frames at 640x512, {args.fps:g} fps "
+        print(f"[1/4] twin: writing 2 videos x {args.n_frames} frames at 640x512, {args.fps:g} fps "
               f"(realistic noise) to {data}")
-        write_twin(data, videos=(0, 1), frames=args.frames, size=(640, 512), seed=args.seed,
+        write_twin(data, videos=(0, 1), frames=args.n_frames, size=(640, 512), seed=args.seed,
                    noise="realistic", fps=args.fps)
     times["twin"] = time.perf_counter() - t0
 
-    frames = f"0:{args.frames}:{args.stride}"
+    frames = args.frames
     cals = {}
     for i, method in enumerate(("surgcalib", "pnp-kabsch")):
         t0 = time.perf_counter()

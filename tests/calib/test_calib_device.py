@@ -32,7 +32,8 @@ def test_cuda_without_a_gpu_is_a_clear_error(tmp_path):
 
 @no_cuda
 def test_cli_device_cuda_exits_with_the_message(tmp_path):
-    res = CliRunner().invoke(load_commands(), ["calibrate", str(tmp_path), "--out", str(tmp_path / "o"), "--device", "cuda"])
+    res = CliRunner().invoke(load_commands(), ["calibrate", str(tmp_path), "--video", "0", "--out", str(tmp_path / "o"),
+                                                "--device", "cuda"])
     assert res.exit_code == 2
     assert "--device cuda" in res.output and "no CUDA device" in res.output
 

@@ -49,7 +49,7 @@ def test_parse_frames():
 def test_commands_report_bad_values_by_option(tmp_path):
     app = load_commands()
     runner = CliRunner()
-    res = runner.invoke(app, ["synth", str(tmp_path / "t"), "--videos", "3-1"])
+    res = runner.invoke(app, ["synth", "--out", str(tmp_path / "t"), "--videos", "3-1"])
     assert res.exit_code == 2 and "--videos" in res.output
-    res = runner.invoke(app, ["synth", str(tmp_path / "t"), "--size", "64x"])
+    res = runner.invoke(app, ["synth", "--out", str(tmp_path / "t"), "--size", "64x"])
     assert res.exit_code == 2 and "WxH" in res.output

@@ -203,7 +203,7 @@ def test_evaluate_cli(twin_recording_clean, tmp_path):
     assert (tmp_path / "two" / "mine" / "metrics.json").is_file() and (tmp_path / "two" / "comparison.md").is_file()
     r = CliRunner().invoke(app, ["evaluate", str(twin_recording_clean), "-c", str(tmp_path / "missing.json"),
                                  "--videos", "0", "--out", str(tmp_path / "o2")])
-    assert r.exit_code == 2 and "calibration file not found" in r.output
+    assert r.exit_code == 1 and "calibration file not found" in r.output  # a data error
 
 
 def test_triangulation_repairs_swapped_tips_along_the_epipolar_line():

@@ -41,36 +41,36 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
                             "--config", str(cfg), "--resume", "--no-progress"])
     assert r.exit_code == 0, r.output
 
-    out = tmp_path / "det"
+    out = tmp_path / "det"  # a root: this video's files go to det/000001/
     r = runner.invoke(app, ["detect", str(twin_recording), "--video", "1", "--model", str(model), "--out", str(out),
                             "--frames", "0:24:2", "--ids", "all", "--no-progress"])
     assert r.exit_code == 0, r.output
     rec = load_recording(twin_recording, 1, size=(640, 512))  # calibrate's working size, not the raw 320x256
-    kp = keypoints_from_file(out / "keypoints_left.yaml", rec)
+    kp = keypoints_from_file(out / "000001" / "keypoints_left.yaml", rec)
     assert kp.shape == (rec.n_frames, 14, 2)
-    det = yaml.safe_load((out / "keypoints_left.yaml").read_text())
+    det = yaml.safe_load((out / "000001" / "keypoints_left.yaml").read_text())
     assert sorted(det) == list(range(0, 24, 2))
-    conf = yaml.safe_load((out / "keypoints_left_confidence.yaml").read_text())
+    conf = yaml.safe_load((out / "000001" / "keypoints_left_confidence.yaml").read_text())
     for f, ids in det.items():  # nulls exactly where confidence < threshold; coordinates rescaled 2x
         for i, uv in ids.items():
             assert (uv is None) == (conf[f][i] < 0.3)
             if uv is not None:
                 np.testing.assert_allclose(kp[f, i - 1], [(uv[0] + 0.5) * 2 - 0.5, (uv[1] + 0.5) * 2 - 0.5])
-    m = mask_reader(out / "masks_left", rec)(4)
+    m = mask_reader(out / "000001" / "masks_left", rec)(4)
     assert m.shape == (512, 640) and set(np.unique(m).tolist()) <= {0, 1, 3}
-    report = json.loads((out / "detect.json").read_text())
+    report = json.loads((out / "000001" / "detect.json").read_text())
     assert report["n_frames"] == 12 and report["tip_refiner"] and report["mirror_tips"]
     # without mirrored windows; every point written (threshold 0), then the tips alone (the default)
     base = ["detect", str(twin_recording), "--video", "1", "--model", str(model), "--frames", "0:4", "--no-mirror-tips",
             "--threshold", "0", "--no-progress"]
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det2"), "--ids", "all"])
     assert r.exit_code == 0, r.output
-    assert not json.loads((tmp_path / "det2" / "detect.json").read_text())["mirror_tips"]
+    assert not json.loads((tmp_path / "det2" / "000001" / "detect.json").read_text())["mirror_tips"]
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det3")])
     assert r.exit_code == 0, r.output
-    every = yaml.safe_load((tmp_path / "det2" / "keypoints_left.yaml").read_text())
-    tips = yaml.safe_load((tmp_path / "det3" / "keypoints_left.yaml").read_text())
-    assert json.loads((tmp_path / "det3" / "detect.json").read_text())["ids"] == [4, 5, 11, 12]
+    every = yaml.safe_load((tmp_path / "det2" / "000001" / "keypoints_left.yaml").read_text())
+    tips = yaml.safe_load((tmp_path / "det3" / "000001" / "keypoints_left.yaml").read_text())
+    assert json.loads((tmp_path / "det3" / "000001" / "detect.json").read_text())["ids"] == [4, 5, 11, 12]
     for f in every:
         assert all(every[f][i] is not None for i in every[f])
         assert tips[f] == {i: (uv if i in (4, 5, 11, 12) else None) for i, uv in every[f].items()}
@@ -81,7 +81,7 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det5"), "--calibration", str(cal), "--prior-sigma", "12",
                                    "--prior-sigma-rel", "6"])
     assert r.exit_code == 0, r.output
-    info = json.loads((tmp_path / "det5" / "detect.json").read_text())["tip_prior"]
+    info = json.loads((tmp_path / "det5" / "000001" / "detect.json").read_text())["tip_prior"]
     assert sorted(info.pop("shift_px")) == ["PSM1", "PSM3"] and info.pop("prior_s") >= 0
     assert sorted(info.pop("chosen")) == ["PSM1", "PSM3"]
     assert info == {"calibration": str(cal), "arms": ["PSM1", "PSM3"], "sigma": 12.0, "sigma_rel": 6.0, "place": True,
@@ -94,9 +94,9 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
              "--prior-sigma-rel", "6"]
     r = runner.invoke(app, again)
     assert r.exit_code == 0 and "(detected at" in r.output, r.output
-    kp5, kp7 = (tmp_path / d / "keypoints_left.yaml" for d in ("det5", "det7"))
+    kp5, kp7 = (tmp_path / d / "000001" / "keypoints_left.yaml" for d in ("det5", "det7"))
     assert kp7.read_text() == kp5.read_text()
-    assert sorted(p.name for p in (tmp_path / "det7" / "masks_left").iterdir()) == [f"frame{n}.png" for n in range(4)]
+    assert sorted(p.name for p in (tmp_path / "det7" / "000001" / "masks_left").iterdir()) == [f"frame{n}.png" for n in range(4)]
     r = runner.invoke(app, again + ["--model", str(model)])
     assert r.exit_code != 0 and "give --model (detect) or --from" in r.output
 
@@ -113,8 +113,8 @@ def test_segment_command_with_a_stand_in_predictor(twin_recording, tmp_path, mon
 
     app = load_commands()
     r = runner.invoke(app, ["segment", str(twin_recording), "--video", "0", "--checkpoint", str(tmp_path / "no.pt"),
-                            "--no-progress"])
-    assert r.exit_code == 1 and "checkpoint not found" in r.output
+                            "--out", str(tmp_path / "seg0"), "--no-progress"])
+    assert r.exit_code == 2 and "checkpoint not found" in r.output  # a ConfigError: usage
     rec = load_recording(twin_recording, 0, size=None)
     true = [rec.mask(n) for n in range(rec.n_frames)]
     monkeypatch.setattr(sam2_mod, "build_sam2_predictor", lambda ckpt, cfg, device: FakeVideoPredictor(true))
@@ -123,7 +123,7 @@ def test_segment_command_with_a_stand_in_predictor(twin_recording, tmp_path, mon
     r = runner.invoke(app, ["segment", str(twin_recording), "--video", "0", "--checkpoint", str(ckpt),
                             "--out", str(tmp_path / "seg"), "--min-area", "0", "--no-progress"])
     assert r.exit_code == 0, r.output
-    read = mask_reader(tmp_path / "seg" / "masks_left", rec)
+    read = mask_reader(tmp_path / "seg" / "000000" / "masks_left", rec)
     for n in (0, 5, rec.n_frames - 1):
         want = true[n].copy()
         want[0:2, 0:2] = np.where(want[0:2, 0:2] == 3, 3, 1)  # the stand-in's speck for PSM1 (kept: min-area 0)

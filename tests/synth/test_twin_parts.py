@@ -165,11 +165,11 @@ def test_cli_writes_a_recording_and_rejects_bad_options(tmp_path) -> None:
     from surgcalib.cli import load_commands
 
     app = load_commands()
-    r = CliRunner().invoke(app, ["synth", str(tmp_path / "out"), "--videos", "0-1", "--frames", "2", "--size",
+    r = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "out"), "--videos", "0-1", "--n-frames", "2", "--size",
                                  "96x80", "--noise", "severe", "--seed", "4"])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "out" / "000001" / "regular" / "right_video.mp4").is_file()
-    r = CliRunner().invoke(app, ["synth", str(tmp_path / "bad"), "--frames", "2", "--noise", "huge"])
+    r = CliRunner().invoke(app, ["synth", "--out", str(tmp_path / "bad"), "--n-frames", "2", "--noise", "huge"])
     assert r.exit_code == 2 and "noise" in r.output
 
 

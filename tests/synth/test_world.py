@@ -239,20 +239,20 @@ def test_cli_vary_and_world_file(tmp_path: Path) -> None:
     from surgcalib.cli import load_commands
 
     app = load_commands()
-    args = ["synth", "--frames", "3", "--size", "96x80", "--images", "none", "--seed", "2"]
-    r = CliRunner().invoke(app, [*args[:1], str(tmp_path / "v"), *args[1:], "--vary", "severe",
+    args = ["synth", "--n-frames", "3", "--size", "96x80", "--images", "none", "--seed", "2"]
+    r = CliRunner().invoke(app, [*args[:1], "--out", str(tmp_path / "v"), *args[1:], "--vary", "severe",
                                  "--vary-axes", "geometry,lag"])
     assert r.exit_code == 0, r.output
     gt = json.loads((tmp_path / "v" / "000000" / "ground_truth.json").read_text())
     assert gt["world"] == _draw("severe", ["geometry", "lag"], seed=2).to_dict()
     (tmp_path / "w.json").write_text(json.dumps(gt["world"]))
-    r = CliRunner().invoke(app, [*args[:1], str(tmp_path / "w"), *args[1:], "--world", str(tmp_path / "w.json")])
+    r = CliRunner().invoke(app, [*args[:1], "--out", str(tmp_path / "w"), *args[1:], "--world", str(tmp_path / "w.json")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "w" / "000000" / "ground_truth.json").read_bytes() == (
         tmp_path / "v" / "000000" / "ground_truth.json").read_bytes()
     (tmp_path / "bad.yaml").write_text("camera: {focal: 1.1}\n")
-    r = CliRunner().invoke(app, [*args[:1], str(tmp_path / "b"), *args[1:], "--world", str(tmp_path / "bad.yaml")])
+    r = CliRunner().invoke(app, [*args[:1], "--out", str(tmp_path / "b"), *args[1:], "--world", str(tmp_path / "bad.yaml")])
     assert r.exit_code == 2 and "bad.yaml" in r.output and "focal" in r.output
-    r = CliRunner().invoke(app, [*args[:1], str(tmp_path / "c"), *args[1:], "--vary", "low", "--world",
+    r = CliRunner().invoke(app, [*args[:1], "--out", str(tmp_path / "c"), *args[1:], "--vary", "low", "--world",
                                  str(tmp_path / "w.json")])
     assert r.exit_code == 2 and "not both" in r.output

@@ -1,12 +1,40 @@
-"""Parsers of the option values the commands share (image sizes, lists of videos, frame slices).
+"""The options every command shares (one definition each) and the parsers of their values.
 
 Not a command module (the leading underscore keeps :func:`surgcalib.cli.load_commands` from treating
-it as one). Errors are :class:`typer.BadParameter` naming the option and the expected form.
+it as one). Parse errors are :class:`typer.BadParameter` naming the option and the expected form (exit
+code 2). Use the aliases as ``data: DataArg``, ``video: VideoOpt``, ``frames: FramesOpt = None``.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated, Optional
+
 import typer
+
+MASKS_HELP = ("Root of instrument masks laid out as a data root: MASKS/<video:06d>/masks_left/frame{N}.png "
+              "(0 background, value = arm number; what detect and segment write with --out MASKS). "
+              "Default: the recording's own masks_left/.")
+
+DataArg = Annotated[Path, typer.Argument(
+    help="SurgPose-format data root (holds 000000/, 000001/, ...).", metavar="DATA", show_default=False)]
+VideoOpt = Annotated[int, typer.Option("--video", help="Trajectory number: DATA/<video:06d>/.")]
+VideosOpt = Annotated[str, typer.Option("--videos", help="Trajectory numbers, e.g. 1-4 or 1,3,5-7.")]
+FramesOpt = Annotated[Optional[str], typer.Option(
+    "--frames", help="Frames as a slice start:stop:step (any part optional, e.g. 0:1000:5); default all.")]
+MasksOpt = Annotated[Optional[Path], typer.Option("--masks", help=MASKS_HELP)]
+ArmsOpt = Annotated[Optional[str], typer.Option("--arms", help="Comma-separated arms, e.g. PSM1,PSM3 (default: all).")]
+ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show progress bars.")]
+
+
+def out_option(help: str) -> typer.models.OptionInfo:
+    """The ``--out`` option with the command's own description of what it writes."""
+    return typer.Option("--out", help=help)
+
+
+def size_option(help: str = "Working image size WxH.") -> typer.models.OptionInfo:
+    """The ``--size WxH`` option (parse with :func:`parse_size`)."""
+    return typer.Option("--size", help=help)
 
 
 def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
@@ -42,6 +70,16 @@ def parse_ids(text: str, option: str = "--videos") -> list[int]:
     return sorted(set(out))
 
 
+def parse_arms(text: str | None) -> list[str] | None:
+    """``"PSM1, PSM3"`` -> ``["PSM1", "PSM3"]``; None (every arm) stays None."""
+    if text is None:
+        return None
+    arms = [a.strip() for a in text.split(",") if a.strip()]
+    if not arms:
+        raise typer.BadParameter(f"--arms: no arm in {text!r}")
+    return arms
+
+
 def parse_frames(text: str | None, n: int, option: str = "--frames") -> list[int]:
     """:func:`surgcalib.data.frames.parse_frames` as a list, a bad spec as a usage error."""
     from surgcalib.data.frames import parse_frames as parse
@@ -51,6 +89,11 @@ def parse_frames(text: str | None, n: int, option: str = "--frames") -> list[int
         return parse(text, n, option).tolist()
     except ConfigError as exc:
         raise typer.BadParameter(str(exc)) from None
+
+
+def mask_folder(masks: Path | None, video: int) -> Path | None:
+    """The ``masks_left/`` folder of ``video`` under a ``--masks`` root (None: the recording's own)."""
+    return None if masks is None else masks / f"{video:06d}" / "masks_left"
 
 
 def parse_keypoint_ids(text: str, option: str = "--ids") -> list[int] | None:

@@ -9,8 +9,19 @@ from typing import Annotated, Optional
 import typer
 
 from surgcalib.cli import app
-from surgcalib.cli._options import parse_size
-from surgcalib.errors import SurgcalibError
+from surgcalib.cli._errors import reported_errors
+from surgcalib.cli._options import (
+    ArmsOpt,
+    DataArg,
+    FramesOpt,
+    MasksOpt,
+    VideoOpt,
+    mask_folder,
+    out_option,
+    parse_arms,
+    parse_size,
+    size_option,
+)
 
 
 class Method(str, Enum):
@@ -25,39 +36,39 @@ class Device(str, Enum):
     cuda = "cuda"
 
 
-
 @app.command("calibrate")
 def calibrate_cmd(
-    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (holding 000000/, 000001/, ...).")],
-    out: Annotated[Path, typer.Option("--out", help="Output folder (calibration.json, diagnostics/).")],
-    video: Annotated[int, typer.Option("--video", help="Trajectory to calibrate on.")] = 0,
-    arms: Annotated[Optional[str], typer.Option("--arms", help="Comma-separated arms, e.g. PSM1,PSM3.")] = None,
+    data: DataArg,
+    video: VideoOpt,
+    out: Annotated[Path, out_option("Output folder (calibration.json, dvrk_base_frame_<arm>.json, diagnostics/).")],
+    arms: ArmsOpt = None,
     keypoints: Annotated[str, typer.Option(
         "--keypoints", help="'labels' (the recording's) or a SurgPose-format keypoint YAML of detections.")] = "labels",
-    masks: Annotated[Optional[Path], typer.Option(
-        "--masks", help="Folder of frame{N}.png masks (0 background, value = arm number).")] = None,
+    masks: MasksOpt = None,
     method: Annotated[Optional[Method], typer.Option(
         "--method", help="surgcalib (default), or the keypoint-only baseline pnp-kabsch; overrides the config file's.")] = None,
-    size: Annotated[str, typer.Option("--size", help="Working image size WxH.")] = "640x512",
-    frames: Annotated[Optional[str], typer.Option("--frames", help="start:stop:step, e.g. 0:1000:5.")] = None,
+    size: Annotated[str, size_option()] = "640x512",
+    frames: FramesOpt = None,
     device: Annotated[Device, typer.Option(
         "--device", help="cpu (numba renderer) or cuda (gsplat renderer; needs a GPU and surgcalib[cuda]).")] = Device.cpu,
     config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig sections in JSON or YAML (docs/calibration.md).")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from DIR/checkpoint/.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from OUT/checkpoint/.")] = False,
 ) -> None:
-    """Estimate T_cam_base per arm (arm's reported frame -> left OpenCV camera) and write DIR/calibration.json."""
+    """Estimate T_cam_base per arm (arm's reported frame -> left OpenCV camera) and write OUT/calibration.json."""
     from surgcalib.calib.config import CalibConfig, load_config
     from surgcalib.calib.run import run_calibration
 
-    try:
+    with reported_errors():
         flags = {} if method is None else {"method": method.value}
         cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method")
-        res = run_calibration(data, video, out, arms=arms.split(",") if arms else None, keypoints=keypoints,
-                              masks=masks, config=cfg, size=parse_size(size), frames=frames, resume=resume,
-                              device=device.value)
-    except SurgcalibError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        res = run_calibration(data, video, out, arms=parse_arms(arms), keypoints=keypoints,
+                              masks=mask_folder(masks, video), config=cfg, size=parse_size(size), frames=frames,
+                              resume=resume, device=device.value)
+    _report(res)
+
+
+def _report(res) -> None:
+    """Print what the run found per arm and what it wrote."""
     typer.echo(res.keypoint_note)
     for arm, r in res.result.arms.items():
         t = r.T_cam_base[:3, 3] * 1e3

@@ -7,13 +7,11 @@ from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
-import torch
 import typer
 
 from surgcalib.cli import app
+from surgcalib.cli._errors import reported_errors
 from surgcalib.errors import SurgcalibError
-from surgcalib.geometry.se3 import matrix_to_quat
-from surgcalib.kinematics import KEYPOINTS, PSM, keypoint_ids
 
 
 class ArmKind(str, Enum):
@@ -59,19 +57,27 @@ def fk(
 ) -> None:
     """Print local/measured_cp (the tool-tip pose relative to the RCM), the jaw tips and the SurgPose
     keypoints for one joint vector. Positions are printed in mm (JSON output: metres)."""
+    import torch
+
+    from surgcalib.geometry.se3 import matrix_to_quat
+    from surgcalib.kinematics import PSM, keypoint_ids
+
     values = _parse_q(q)
     if (arm_json is None) != (tool_json is None):
         raise typer.BadParameter("--arm-json and --tool-json go together")
-    try:
+    with reported_errors():
         psm = PSM.from_dvrk_json(arm_json, tool_json) if arm_json else (
             PSM.classic_lnd() if arm is ArmKind.classic else PSM.si_lnd()
         )
+    try:
         ids = keypoint_ids(surgpose_arm)
+    except SurgcalibError as exc:
+        raise typer.BadParameter(str(exc), param_hint="'--surgpose-arm'") from None
+    try:
         pose = psm.forward(torch.tensor(values, dtype=torch.float64), torch.tensor(jaw, dtype=torch.float64),
                            check_limits=check_limits)
-    except SurgcalibError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
+    except SurgcalibError as exc:  # a joint of --q outside the arm's limits
+        raise typer.BadParameter(str(exc), param_hint="'--q'") from None
     T = pose.T_rcm_tip
     quat = matrix_to_quat(T[:3, :3])
     if as_json:
@@ -82,8 +88,16 @@ def fk(
             "keypoints": {str(i): p.tolist() for i, p in zip(ids, pose.keypoints)},
         }, indent=2))
         return
+    _print_text(psm.name, values, jaw, pose, quat, ids, surgpose_arm)
+
+
+def _print_text(name: str, values: list[float], jaw: float, pose, quat, ids: list[int], surgpose_arm: str) -> None:
+    """The text output of ``fk``: the pose in mm, the jaw tips and the keypoints."""
+    from surgcalib.kinematics import KEYPOINTS
+
+    T = pose.T_rcm_tip
     mm = 1000.0
-    typer.echo(f"{psm.name}")
+    typer.echo(f"{name}")
     typer.echo(f"q = ({', '.join(f'{v:.6g}' for v in values)})  jaw = {jaw:.6g} rad (geometry: {float(pose.jaw):.6g})")
     typer.echo("local/measured_cp = T_rcm_tip (rotation | translation in mm):")
     for r in range(3):
@@ -98,5 +112,6 @@ def fk(
         typer.echo(f"  {kp_id:>2} {k.name:<12}{_fmt_mm(p)}")
 
 
-def _fmt_mm(p: torch.Tensor) -> str:
+def _fmt_mm(p) -> str:
+    """A position in metres as mm columns."""
     return "  ".join(f"{float(v) * 1000.0:+10.4f}" for v in p)

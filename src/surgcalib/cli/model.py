@@ -7,14 +7,12 @@ from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
-import torch
 import typer
 
 from surgcalib.cli import app
-from surgcalib.cli._options import parse_frames, parse_size
-from surgcalib.errors import DataError, SurgcalibError
-from surgcalib.io import atomic_write_json
+from surgcalib.cli._errors import reported_errors
+from surgcalib.cli._options import DataArg, VideoOpt, out_option, parse_frames, parse_size, size_option
+from surgcalib.errors import DataError
 
 model_app = typer.Typer(help="Articulated Gaussian instrument models: build, fit appearance.", no_args_is_help=True)
 app.add_typer(model_app, name="model")
@@ -33,7 +31,7 @@ class PoseSource(str, Enum):
 
 @model_app.command("build")
 def build(
-    out: Annotated[Path, typer.Option(help="Output model file (.ply, 3DGS layout + part labels).")],
+    out: Annotated[Path, out_option("Output model file (.ply, 3DGS layout + part labels).")],
     from_meshes: Annotated[Optional[Path], typer.Option(
         help="Folder of instrument meshes (e.g. the dVRK ROS model's meshes/psm); placed by its layout.json "
              "or the dVRK URDF layout. Without it the procedural LND is built.")] = None,
@@ -48,21 +46,21 @@ def build(
     from surgcalib.instrument import from_meshes as build_from_meshes
 
     geometry = LNDGeometry(shaft_length=shaft_length / 1000.0)
-    try:
+    with reported_errors():
         if from_meshes is None:
             model = procedural(n, seed=seed, geometry=geometry)
         else:
             model = build_from_meshes(from_meshes, layout=layout, n_gaussians=n, seed=seed, geometry=geometry,
                                       jaw_length=jaw_length / 1000.0 if jaw_length > 0 else None)
         model.save_ply(out)
-    except SurgcalibError as e:
-        raise typer.BadParameter(str(e)) from None
     counts = ", ".join(f"{k} {v}" for k, v in model.counts().items())
     typer.echo(f"wrote {out}: {model.n} Gaussians ({counts}), builder {model.metadata.get('builder')}")
 
 
 def _true_parts(folder: Path, arm: str, frames: list[int]) -> torch.Tensor:
     """Part poses from a twin recording's ground_truth.json (true joints, true RCM in the camera)."""
+    import torch
+
     from surgcalib.instrument import pose_from_joints
     from surgcalib.kinematics import PSM
 
@@ -84,6 +82,8 @@ def _true_parts(folder: Path, arm: str, frames: list[int]) -> torch.Tensor:
 
 def _reported_parts(rec, arm: str, frames: list[int], calibration: Path) -> torch.Tensor:
     """Part poses from the reported kinematics mapped by a calibration: T_cam_rcm = T_cam_base cp FK^-1."""
+    import torch
+
     from surgcalib.data import read_calibration
     from surgcalib.geometry import invert
     from surgcalib.instrument import pose_from_joints
@@ -104,18 +104,18 @@ def _reported_parts(rec, arm: str, frames: list[int], calibration: Path) -> torc
 
 @model_app.command("fit")
 def fit(
-    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (or a twin written by `surgcalib synth`).")],
-    out: Annotated[Path, typer.Option(help="Output fitted model (.ply).")],
-    video: Annotated[int, typer.Option(help="Trajectory number.")] = 0,
+    data: DataArg,
+    video: VideoOpt,
+    out: Annotated[Path, out_option("Output fitted model (.ply; the report goes beside it as .fit.json).")],
     arm: Annotated[str, typer.Option(help="Arm whose instrument to fit (PSM1 or PSM3).")] = "PSM1",
     model: Annotated[Optional[Path], typer.Option(help="Starting model (.ply); default: the procedural LND.")] = None,
     poses: Annotated[PoseSource, typer.Option(
         help="truth: the twin's ground_truth.json; kinematics: reported joints mapped by --calibration.")
     ] = PoseSource.truth,
     calibration: Annotated[Optional[Path], typer.Option(help="calibration.json (for --poses kinematics).")] = None,
-    frames: Annotated[str, typer.Option(help="Frames START:STOP[:STEP].")] = "0:200:4",
+    frames: Annotated[str, typer.Option(help="Frames as a slice start:stop:step.")] = "0:200:4",
     holdout: Annotated[int, typer.Option(help="Every HOLDOUT-th selected frame is held out for the report.")] = 5,
-    size: Annotated[str, typer.Option(help="Working size WIDTHxHEIGHT (frames and masks are resized).")] = "320x256",
+    size: Annotated[str, size_option("Working size WxH (frames and masks are resized).")] = "320x256",
     iters: Annotated[int, typer.Option(help="Adam steps.")] = 200,
     batch: Annotated[int, typer.Option(help="Frames per step.")] = 4,
     sh_degree: Annotated[int, typer.Option(help="SH degree of the fitted colour (0..3).")] = 1,
@@ -126,57 +126,66 @@ def fit(
     Frames are undistorted to the renderer's pinhole. Reports the masked L1 colour error of the
     starting and the fitted model on held-out frames, and writes it beside the model (.fit.json).
     """
+    import torch
+
     from surgcalib.data import load_recording
     from surgcalib.instrument import InstrumentModel, procedural
     from surgcalib.instrument.fit import FitConfig, fit_appearance, photometric_error
+    from surgcalib.io import atomic_write_json
     from surgcalib.render import PinholeCamera
 
     if arm not in ARM_NUMBERS:
         raise typer.BadParameter(f"--arm must be one of {sorted(ARM_NUMBERS)}, got {arm!r}")
     if poses is PoseSource.kinematics and calibration is None:
         raise typer.BadParameter("--poses kinematics needs --calibration CAL.json")
-    try:
+    with reported_errors():
         rec = load_recording(data, video, size=parse_size(size), undistort=True, arms=[arm])
-        idx = parse_frames(frames, rec.n_frames)
-        masks_np, imgs_np, kept = [], [], []
-        for n in idx:
-            m = rec.mask(n)
-            if m is None or (poses is PoseSource.kinematics and not rec.valid[arm][n]):
-                continue
-            sel = m == ARM_NUMBERS[arm]
-            if sel.sum() < 20:
-                continue
-            kept.append(n)
-            masks_np.append(sel)
-            imgs_np.append(rec.frame(n))
-        if len(kept) < 2:
-            raise DataError(f"{rec.folder}: fewer than 2 of the {len(idx)} selected frames have a usable "
-                            f"mask of {arm} (masks_left/, value {ARM_NUMBERS[arm]})")
+        kept, images, masks = _fit_frames(rec, arm, parse_frames(frames, rec.n_frames), poses)
         T = _true_parts(rec.folder, arm, kept) if poses is PoseSource.truth else \
             _reported_parts(rec, arm, kept, calibration)  # type: ignore[arg-type]
         start = InstrumentModel.load_ply(model) if model is not None else procedural()
-        images = torch.from_numpy(np.stack(imgs_np))
-        masks_t = torch.from_numpy(np.stack(masks_np))
         test = torch.zeros(len(kept), dtype=torch.bool)
         test[::holdout] = True
         W, H = rec.size
         cam = PinholeCamera(torch.tensor(rec.camera.K_left, dtype=torch.float32), W, H)
         T = T.to(torch.float32)
-        res = fit_appearance(start, images[~test], T[~test], masks_t[~test], cam,
+        res = fit_appearance(start, images[~test], T[~test], masks[~test], cam,
                              FitConfig(iters=iters, batch_size=batch, sh_degree=sh_degree, fit_opacity=fit_opacity))
-        before = photometric_error(start, images[test], T[test], masks_t[test], cam)
-        after = photometric_error(res.model, images[test], T[test], masks_t[test], cam)
+        before = photometric_error(start, images[test], T[test], masks[test], cam)
+        after = photometric_error(res.model, images[test], T[test], masks[test], cam)
         res.model.save_ply(out)
-    except SurgcalibError as e:
-        raise typer.BadParameter(str(e)) from None
-    report = {"data": str(data), "video": video, "arm": arm, "poses": poses.value,
-              "calibration": None if calibration is None else str(calibration), "size": [W, H],
-              "frames_train": [n for n, t in zip(kept, test) if not t], "frames_heldout": [n for n, t in zip(kept, test) if t],
-              "iters": iters, "sh_degree": sh_degree, "heldout_l1_before": float(before.mean()),
-              "heldout_l1_after": float(after.mean()), "train_l1_before": float(res.initial_error.mean()),
-              "train_l1_after": float(res.final_error.mean()), "loss_history": res.history}
-    report_path = out.with_suffix(".fit.json")
-    atomic_write_json(report_path, report, end="", indent=1)
+        report = {"data": str(data), "video": video, "arm": arm, "poses": poses.value,
+                  "calibration": None if calibration is None else str(calibration), "size": [W, H],
+                  "frames_train": [n for n, t in zip(kept, test) if not t],
+                  "frames_heldout": [n for n, t in zip(kept, test) if t],
+                  "iters": iters, "sh_degree": sh_degree, "heldout_l1_before": float(before.mean()),
+                  "heldout_l1_after": float(after.mean()), "train_l1_before": float(res.initial_error.mean()),
+                  "train_l1_after": float(res.final_error.mean()), "loss_history": res.history}
+        report_path = out.with_suffix(".fit.json")
+        atomic_write_json(report_path, report, end="", indent=1)
     typer.echo(f"wrote {out} and {report_path}")
     typer.echo(f"held-out masked L1 colour error ({int(test.sum())} frames, 0..255 scale): "
                f"{255 * report['heldout_l1_before']:.1f} before -> {255 * report['heldout_l1_after']:.1f} after")
+
+
+def _fit_frames(rec, arm: str, idx: list[int], poses: PoseSource):
+    """The selected frames with a usable mask of ``arm`` (and valid kinematics for ``--poses kinematics``):
+    ``(kept frame numbers, images [N, H, W, 3], masks [N, H, W] bool)`` as torch tensors."""
+    import numpy as np
+    import torch
+
+    masks_np, imgs_np, kept = [], [], []
+    for n in idx:
+        m = rec.mask(n)
+        if m is None or (poses is PoseSource.kinematics and not rec.valid[arm][n]):
+            continue
+        sel = m == ARM_NUMBERS[arm]
+        if sel.sum() < 20:
+            continue
+        kept.append(n)
+        masks_np.append(sel)
+        imgs_np.append(rec.frame(n))
+    if len(kept) < 2:
+        raise DataError(f"{rec.folder}: fewer than 2 of the {len(idx)} selected frames have a usable "
+                        f"mask of {arm} (masks_left/, value {ARM_NUMBERS[arm]})")
+    return kept, torch.from_numpy(np.stack(imgs_np)), torch.from_numpy(np.stack(masks_np))

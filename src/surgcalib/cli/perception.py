@@ -14,48 +14,57 @@ from typing import Annotated, Optional
 import typer
 
 from surgcalib.cli import app
-from surgcalib.cli._options import parse_frames, parse_ids, parse_keypoint_ids
-from surgcalib.errors import ConfigError, SurgcalibError
+from surgcalib.cli._errors import reported_errors
+from surgcalib.cli._options import (
+    DataArg,
+    FramesOpt,
+    MasksOpt,
+    ProgressOpt,
+    VideoOpt,
+    VideosOpt,
+    mask_folder,
+    out_option,
+    parse_frames,
+    parse_ids,
+    parse_keypoint_ids,
+)
+from surgcalib.errors import ConfigError
 
-
-def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(1)
+OUT_ROOT_HELP = ("Output root laid out as a data root: this video's files go to OUT/<video:06d>/ ({}), so "
+                 "that OUT serves as --masks of calibrate and train-perception.")
 
 
 @app.command("train-perception")
 def train_perception_cmd(
-    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (000000/, 000001/, ...).")],
-    videos: Annotated[str, typer.Option(help="Training videos, e.g. '5-7,30-33'.")],
-    out: Annotated[Path, typer.Option(help="Model file to write (MODEL.pt; the checkpoint goes to MODEL.ckpt).")],
+    data: DataArg,
+    videos: VideosOpt,
+    out: Annotated[Path, out_option("Model file to write (MODEL.pt; the checkpoint goes to MODEL.ckpt).")],
     config: Annotated[Optional[Path], typer.Option(help="YAML/JSON file with PerceptionTrainConfig fields.")] = None,
     epochs: Annotated[Optional[int], typer.Option(help="Override the config's epochs.")] = None,
     seed: Annotated[Optional[int], typer.Option(help="Override the config's seed.")] = None,
     threads: Annotated[Optional[int], typer.Option(help="Override the config's torch threads.")] = None,
     max_frames: Annotated[Optional[int], typer.Option(help="At most this many frames per video.")] = None,
-    masks: Annotated[Optional[Path], typer.Option(
-        help="Folder with DIR/<video:06d>/masks_left/frame{N}.png (what segment/detect write) for recordings "
-             "without their own masks_left/.")] = None,
+    masks: MasksOpt = None,
     init: Annotated[Optional[Path], typer.Option(help="Start from this model file's weights (same architecture).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue from the checkpoint beside --out.")] = False,
     time_limit: Annotated[Optional[float], typer.Option(
         help="Stop after the epoch that passes this many minutes of training (resume later with --resume).")] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Train the built-in mask + keypoint network on recordings (labels + masks_left/)."""
     from surgcalib.data import load_recording
     from surgcalib.perception.dataset import frames_from_recordings
     from surgcalib.perception.train import PerceptionTrainConfig, tip_size, train_perception
 
-    try:
+    vids = parse_ids(videos)
+    with reported_errors():
         cfg = PerceptionTrainConfig.from_file(config) if config else PerceptionTrainConfig()
         over = {k: v for k, v in {"epochs": epochs, "seed": seed, "threads": threads,
                                    "max_frames_per_video": max_frames}.items() if v is not None}
         cfg = dataclasses.replace(cfg, **over)
-        vids = parse_ids(videos)
         t0 = time.perf_counter()
         recs = [load_recording(data, v, size=None) for v in vids]  # raw: the tip refiner trains on its zoom
-        mask_dirs = {v: masks / f"{v:06d}" / "masks_left" for v in vids} if masks else None
+        mask_dirs = {v: mask_folder(masks, v) for v in vids} if masks else None
         frames = frames_from_recordings(recs, cfg.model.input_size, mask_dirs, cfg.frame_step,
                                         cfg.max_frames_per_video, progress, tip_size=tip_size(cfg))
         for r in recs:
@@ -67,8 +76,6 @@ def train_perception_cmd(
                                time_limit_s=None if time_limit is None else 60.0 * time_limit,
                                data_info={"root": str(data), "videos": vids, "data_load_s": t_data,
                                           "masks": str(masks) if masks else None})
-    except SurgcalibError as exc:
-        _fail(exc)
     last = res.history[-1] if res.history else {}
     typer.echo(f"wrote {res.model_path} after {res.epochs_done}/{cfg.epochs} epochs, training wall time "
                f"{res.wall_time_s / 60:.1f} min" + (f", last loss {last['loss']:.3f}" if last else ""))
@@ -76,20 +83,22 @@ def train_perception_cmd(
 
 @app.command("detect")
 def detect_cmd(
-    data: Annotated[Path, typer.Argument(help="SurgPose-format data root.")],
-    video: Annotated[int, typer.Option(help="Video (trajectory) number.")],
+    data: DataArg,
+    video: VideoOpt,
+    out: Annotated[Path, out_option(OUT_ROOT_HELP.format("keypoints_left.yaml, confidences, detections.npz, "
+                                                         "masks_left/"))],
     model: Annotated[Optional[Path], typer.Option(help="Model file from train-perception.")] = None,
     from_dir: Annotated[Optional[Path], typer.Option(
-        "--from", help="Instead of --model: an earlier detect folder of this video, written again without "
-                       "the network (its detections.npz) with --calibration, another threshold or ids.")] = None,
-    out: Annotated[Optional[Path], typer.Option(help="Output folder (default detections/<video:06d>).")] = None,
+        "--from", help="Instead of --model: the --out root of an earlier detect of this video, written "
+                       "again without the network (its detections.npz) with --calibration, another "
+                       "threshold or ids.")] = None,
     threshold: Annotated[float, typer.Option(help="Confidence below which a point is written as null.")] = 0.3,
     ids: Annotated[str, typer.Option(
         help="Ids whose points are written: 'tips' (4, 5, 11, 12), 'all' (1-5, 8-12) or a list like "
              "'3-5,10-12'; the others are written as null. 'tips' calibrated better on unmarked "
              "instruments and as well on marked ones (docs/perception.md).")] = "tips",
-    frames: Annotated[Optional[str], typer.Option(help="Frames as start:stop[:step] (default all).")] = None,
-    write_masks: Annotated[bool, typer.Option("--masks/--no-masks", help="Also write masks_left/.")] = True,
+    frames: FramesOpt = None,
+    write_masks: Annotated[bool, typer.Option("--write-masks/--no-write-masks", help="Also write masks_left/.")] = True,
     batch: Annotated[int, typer.Option(help="Frames per network call.")] = 4,
     mirror_tips: Annotated[bool, typer.Option(
         "--mirror-tips/--no-mirror-tips",
@@ -104,7 +113,7 @@ def detect_cmd(
         help="Expected error of the vector between them, px (default 8).")] = None,
     threads: Annotated[Optional[int], typer.Option(help="torch CPU threads.")] = None,
     device: Annotated[str, typer.Option(help="torch device.")] = "cpu",
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video."""
     from surgcalib.data import load_recording
@@ -113,25 +122,23 @@ def detect_cmd(
     from surgcalib.perception.model import load_model
     from surgcalib.perception.prior import PriorConfig
 
-    try:
+    with reported_errors():
         if (model is None) == (from_dir is None):
             raise ConfigError("give --model (detect) or --from (write an earlier detection again), one of them")
         trust = {k: v for k, v in (("sigma", prior_sigma), ("sigma_rel", prior_sigma_rel)) if v is not None}
         prior = PriorConfig(**trust)
         rec = load_recording(data, video, size=None)
         cal = None if calibration is None else read_calibration(calibration)
-        out_dir = out or Path("detections") / f"{video:06d}"
+        out_dir = out / f"{video:06d}"
         common = dict(frames=None if frames is None else parse_frames(frames, rec.n_frames), threshold=threshold,
                       write_masks=write_masks, ids=parse_keypoint_ids(ids), calibration=cal, prior=prior)
         if from_dir is not None:
-            res = redetect_recording(rec, from_dir, out_dir, **common)
+            res = redetect_recording(rec, from_dir / f"{video:06d}", out_dir, **common)
         else:
             det = Detector(load_model(model, map_location=device), threads=threads, device=device,
                            mirror_tips=mirror_tips)
             res = detect_recording(det, rec, out_dir, batch_size=batch, model_path=str(model), progress=progress,
                                    **common)
-    except SurgcalibError as exc:
-        _fail(exc)
     worst = max(((i, res.null_fraction[i]) for i in res.ids), key=lambda kv: kv[1])
     speed = f" (detected at {res.frames_per_s:.1f} frames/s)" if from_dir is not None else \
         f" at {res.frames_per_s:.1f} frames/s"
@@ -148,8 +155,9 @@ class Backend(str, Enum):
 
 @app.command("segment")
 def segment_cmd(
-    data: Annotated[Path, typer.Argument(help="SurgPose-format data root.")],
-    video: Annotated[int, typer.Option(help="Video (trajectory) number.")],
+    data: DataArg,
+    video: VideoOpt,
+    out: Annotated[Path, out_option(OUT_ROOT_HELP.format("masks_left/ and a summary"))],
     checkpoint: Annotated[Path, typer.Option(help="SAM 2 checkpoint file (never downloaded).")],
     backend: Annotated[Backend, typer.Option(help="Segmentation back-end.")] = Backend.sam2,
     model_cfg: Annotated[Optional[str], typer.Option(
@@ -159,12 +167,11 @@ def segment_cmd(
         help="'labels' (the video's keypoints_left.yaml) or a SurgPose-format YAML (e.g. detect's output).")] = "labels",
     every: Annotated[int, typer.Option(help="Re-prompt every N frames (0 = once).")] = 0,
     min_area: Annotated[int, typer.Option(help="Drop mask components under this many pixels.")] = 50,
-    out: Annotated[Optional[Path], typer.Option(help="Output folder (default segment/<video:06d>).")] = None,
     device: Annotated[str, typer.Option(help="torch device for SAM 2: auto (cuda if usable, else cpu), cuda, cpu.")] =
         "auto",
     chunk: Annotated[int, typer.Option(
         help="Frames per SAM 2 session (0 = whole video); SAM 2 holds 12.6 MB per frame of a session.")] = 0,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Segment the instruments with SAM 2 from keypoint prompts; writes masks_left/ PNGs."""
     from surgcalib.data import load_recording
@@ -175,15 +182,13 @@ def segment_cmd(
         segment_video,
     )
 
-    try:
+    with reported_errors():
         rec = load_recording(data, video, size=None)
         kp = rec.kp_left if prompts == "labels" else read_keypoints_yaml(prompts, rec.n_frames)
         predictor = build_sam2_predictor(checkpoint, model_cfg, device)
-        out_dir = out or Path("segment") / f"{video:06d}"
+        out_dir = out / f"{video:06d}"
         arms = [a for a in rec.arms if a in ARM_NUMBERS]
         res = segment_video(predictor, rec.iter_frames(), kp, out_dir, arms=arms, every=every,
                             min_area=min_area, progress=progress, chunk=chunk)
-    except SurgcalibError as exc:
-        _fail(exc)
     typer.echo(f"wrote {res.n_frames} masks to {res.masks_dir}/ (prompt frames "
                f"{sorted({p.frame for p in res.prompts})}; empty frames per arm {res.empty_frames})")

@@ -27,4 +27,6 @@ def parse_frames(spec: str | None, n_frames: int, option: str = "--frames") -> n
         if vals[0] is None:
             return np.arange(n_frames)
         return np.array([vals[0]]) if 0 <= vals[0] < n_frames else np.array([], int)
+    if len(vals) == 3 and vals[2] == 0:
+        raise ConfigError(f"{option} {spec!r}: the step must not be 0")
     return np.arange(n_frames)[slice(*vals)]
