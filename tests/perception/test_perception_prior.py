@@ -18,6 +18,7 @@ from surgcalib.data import load_recording
 from surgcalib.data.calibration_file import Calibration
 from surgcalib.errors import ConfigError
 from surgcalib.perception import detect as detect_module
+from surgcalib.perception import detector as detector_module
 from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import TIP_SLOTS
@@ -226,8 +227,8 @@ def test_detect_with_a_calibration_chooses_the_tips_from_the_kept_peaks_in_one_r
     prior[:, 0] = [weak + 1.0, strong + 1.0]  # the midpoint 1.4 px off, the vector exact
     asked, calls = [], []
     monkeypatch.setattr(detect_module, "kinematic_tips", lambda r, T: asked.append(sorted(T)) or prior)
-    real = detect_module.refine_frame_tips
-    monkeypatch.setattr(detect_module, "refine_frame_tips", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = detector_module.refine_frame_tips
+    monkeypatch.setattr(detector_module, "refine_frame_tips", lambda *a, **k: calls.append(1) or real(*a, **k))
     trusted, real_apply = [], detect_module.apply_prior
     monkeypatch.setattr(detect_module, "apply_prior", lambda *a: trusted.append(a[-1]) or real_apply(*a))
     cal = Calibration.from_transforms({"PSM1": np.eye(4)})

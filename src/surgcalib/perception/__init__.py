@@ -10,6 +10,8 @@ What this subpackage owns:
   :mod:`~surgcalib.perception.refine_train`, :mod:`~surgcalib.perception.refine`: the jaw-tip refiner
   (a second network on a zoomed window about each arm's jaws): its network, its windows, its training
   and its inference.
+- :mod:`~surgcalib.perception.detector`: a loaded model run on frames (the main network, then the
+  tip refiner).
 - :mod:`~surgcalib.perception.detect`: running a model over a recording and writing SurgPose-format
   keypoint YAML (+ a confidence sidecar) and ``masks_left/``-format PNGs.
 - :mod:`~surgcalib.perception.sam2`: an adapter that drives a user's SAM 2 video predictor with keypoint

@@ -8,7 +8,7 @@ network's two tips, and predicts that arm's two tips there (one two-peak heatmap
 sub-pixel offsets, the same targets and losses as the main network). With ``arm_mask`` the window has a
 fourth channel, the main network's mask probability for that arm, which tells the refiner which
 instrument's tips to find when both are in the window. Its tips and their confidences replace the main
-network's (:mod:`~surgcalib.perception.detect`).
+network's (:mod:`~surgcalib.perception.detector`).
 
 The refiner can also look at each window mirrored left-right (its one tip channel has no handedness) and
 average the two heatmaps (:func:`refiner_outputs`). Where it sees one tip but the main network saw two

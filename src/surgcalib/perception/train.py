@@ -42,6 +42,7 @@ from surgcalib.perception.dataset import FrameSet
 from surgcalib.perception.losses import perception_loss
 from surgcalib.perception.model import (
     ModelConfig,
+    ModelFile,
     PerceptionNet,
     load_model,
     save_model,
@@ -189,13 +190,44 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         :class:`TrainResult`.
     """
     out = Path(out)
-    ckpt_path = checkpoint_path(out)
+    ck, start = _checked_start(frames, config, checkpoint_path(out), resume, init_from)
+    worker = None
+    if _refiner_alongside(config, stop_after, time_limit_s):
+        _check_tip_frames(frames, config)
+        worker = multiprocessing.get_context("spawn").Process(
+            target=_refiner_process, args=(frames, config, out, resume, progress), name="surgcalib-tip-refiner")
+        worker.start()
+    try:  # from here on, a failure stops the refiner process too
+        torch.set_num_threads(max(1, int(config.threads) - (worker is not None)))
+        run = _main_run(frames, config, ck, start)
+        info_base = {"config": to_dict(config), "data": data_info or {}, "n_frames": len(frames),
+                     "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
+                     "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
+                     "init_from": str(init_from) if init_from else None}
+        out_of_time = _train_main(frames, config, out, run, info_base, stop_after, time_limit_s, progress)
+    except BaseException:
+        if worker is not None:  # do not leave the refiner training on its own
+            worker.terminate()
+            worker.join()
+        raise
+    waited = None if worker is None else _join_refiner(worker, out)
+    if len(run.history) == config.epochs and config.tip_refiner.epochs > 0 and not out_of_time:
+        run.elapsed, run.cpu = _train_tip_stage(frames, config, run.model, out, resume or worker is not None, progress,
+                                                {**info_base, "epochs_done": len(run.history), "history": run.history},
+                                                run.elapsed, run.cpu, waited)
+    return TrainResult(out, checkpoint_path(out), len(run.history), run.elapsed, run.history)
+
+
+def _checked_start(frames: FrameSet, config: PerceptionTrainConfig, ckpt_path: Path, resume: bool,
+                   init_from: str | Path | None) -> tuple[dict[str, Any] | None, ModelFile | None]:
+    """The checkpoint to resume from and the model file to start from, each checked against ``config``
+    and ``frames`` (before the refiner process starts, so that a refusal does not leave it running)."""
     if len(frames) == 0:
         raise ConfigError("no training frames: the recordings have no labelled keypoints or masks")
     if frames.images.shape[1:3] != (config.model.input_size[1], config.model.input_size[0]):
         raise ConfigError(f"frames are {frames.images.shape[2]}x{frames.images.shape[1]}, the model input is "
                           f"{config.model.input_size[0]}x{config.model.input_size[1]}")
-    ck = None  # the checkpoint and the --init file are checked before the refiner process starts
+    ck = None
     if resume:
         if not ckpt_path.is_file():
             raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
@@ -209,95 +241,106 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
         start = load_model(init_from)
         if start.config != config.model:
             raise ConfigError(f"{init_from}: its architecture {start.config} differs from the config's {config.model}")
-    worker = None
-    if _refiner_alongside(config, stop_after, time_limit_s):
-        _check_tip_frames(frames, config)
-        worker = multiprocessing.get_context("spawn").Process(
-            target=_refiner_process, args=(frames, config, out, resume, progress), name="surgcalib-tip-refiner")
-        worker.start()
-    try:  # from here on, a failure stops the refiner process too
-        torch.set_num_threads(max(1, int(config.threads) - (worker is not None)))
-        torch.manual_seed(config.seed)
-        rng = np.random.default_rng(config.seed)
-        model = PerceptionNet(config.model)
-        if start is not None:
-            model.load_state_dict(start.model.state_dict())
-        opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-        steps_per_epoch = int(np.ceil(len(frames) / config.batch_size))
-        total = steps_per_epoch * config.epochs
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, total))
-        history: list[dict[str, float]] = []
-        epoch0, elapsed, cpu = 0, 0.0, 0.0
-        if ck is not None:
-            restore_training_state(ck, model, opt, sched, rng)
-            epoch0, elapsed, history = ck["epoch"], ck["wall_time_s"], ck["history"]
-            cpu = float(ck.get("cpu_time_s", 0.0))
-        info_base = {"config": to_dict(config), "data": data_info or {}, "n_frames": len(frames),
-                     "n_frames_with_mask": int(frames.has_mask.sum()), "torch": str(torch.__version__),
-                     "machine": f"{platform.machine()} {platform.processor()} threads={config.threads}",
-                     "init_from": str(init_from) if init_from else None}
-        t_call = 0.0
-        last_epoch = config.epochs if stop_after is None else min(config.epochs, epoch0 + int(stop_after))
-        for epoch in range(epoch0, last_epoch):
-            if time_limit_s is not None and t_call >= time_limit_s and epoch > epoch0:
-                break  # at least one epoch per call
-            t0, c0 = time.perf_counter(), time.process_time()
-            model.train()
-            order = rng.permutation(len(frames))
-            sums = {"loss": 0.0, "heat": 0.0, "offset": 0.0, "ce": 0.0, "dice": 0.0}
-            bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress)
-            for s in bar:
-                idx = order[s * config.batch_size:(s + 1) * config.batch_size]
-                x, peaks, classes, has = _batch(frames, idx, rng, config)
-                outp = model(x)
-                terms = perception_loss(outp, peaks, classes, has, config.model.head_stride, config.heatmap_sigma,
-                                        config.loss_weights, config.mask_tip_weight, config.mask_tip_radius)
-                opt.zero_grad(set_to_none=True)
-                terms.total.backward()
-                opt.step()
-                sched.step()
-                for k, v in zip(sums, terms):
-                    sums[k] += float(v.detach())
-                bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.3f}")
-            dt = time.perf_counter() - t0
-            elapsed += dt
-            cpu += time.process_time() - c0
-            t_call += dt
-            history.append({"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
-                            "lr": float(sched.get_last_lr()[0]), "wall_time_s": elapsed,
-                            "cpu_time_s": cpu})
-            done = epoch + 1 == config.epochs
-            stopping = epoch + 1 == last_epoch or (time_limit_s is not None and t_call >= time_limit_s)
-            if not (done or stopping or (epoch + 1) % max(1, config.checkpoint_every) == 0):
-                continue
-            save_model(out, model, {**info_base, "epochs_done": epoch + 1,
-                                    "complete": done and config.tip_refiner.epochs <= 0,
-                                    "train_wall_time_s": elapsed, "train_cpu_time_s": cpu,
-                                    "history": history, "date": _now()})
-            with atomic_path(ckpt_path) as tmp:
+    return ck, start
+
+
+@dataclass
+class _MainRun:
+    """The state of the main network's training that its checkpoint holds."""
+
+    model: PerceptionNet
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    rng: np.random.Generator
+    steps: int
+    history: list[dict[str, float]] = field(default_factory=list)
+    epoch0: int = 0
+    elapsed: float = 0.0
+    cpu: float = 0.0
+
+
+def _main_run(frames: FrameSet, config: PerceptionTrainConfig, ck: dict[str, Any] | None,
+              start: ModelFile | None) -> _MainRun:
+    """A fresh run seeded by ``config.seed`` (from ``start``'s weights where given), or the one in ``ck``."""
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    model = PerceptionNet(config.model)
+    if start is not None:
+        model.load_state_dict(start.model.state_dict())
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    steps = int(np.ceil(len(frames) / config.batch_size))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(config, steps * config.epochs))
+    run = _MainRun(model, opt, sched, rng, steps)
+    if ck is not None:
+        restore_training_state(ck, model, opt, sched, rng)
+        run.epoch0, run.elapsed, run.history = ck["epoch"], ck["wall_time_s"], ck["history"]
+        run.cpu = float(ck.get("cpu_time_s", 0.0))
+    return run
+
+
+def _main_epoch(run: _MainRun, frames: FrameSet, config: PerceptionTrainConfig, epoch: int,
+                progress: bool) -> dict[str, float]:
+    """One pass over ``frames`` in a random order; returns the mean loss terms."""
+    run.model.train()
+    order = run.rng.permutation(len(frames))
+    sums = {"loss": 0.0, "heat": 0.0, "offset": 0.0, "ce": 0.0, "dice": 0.0}
+    bar = tqdm(range(run.steps), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress)
+    for s in bar:
+        idx = order[s * config.batch_size:(s + 1) * config.batch_size]
+        x, peaks, classes, has = _batch(frames, idx, run.rng, config)
+        outp = run.model(x)
+        terms = perception_loss(outp, peaks, classes, has, config.model.head_stride, config.heatmap_sigma,
+                                config.loss_weights, config.mask_tip_weight, config.mask_tip_radius)
+        run.opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        run.opt.step()
+        run.sched.step()
+        for k, v in zip(sums, terms):
+            sums[k] += float(v.detach())
+        bar.set_postfix(loss=f"{sums['loss'] / (s + 1):.3f}")
+    return {k: v / run.steps for k, v in sums.items()}
+
+
+def _train_main(frames: FrameSet, config: PerceptionTrainConfig, out: Path, run: _MainRun, info: dict[str, Any],
+                stop_after: int | None, time_limit_s: float | None, progress: bool) -> bool:
+    """The main network's epochs from where ``run`` stands, the model file and checkpoint written every
+    ``config.checkpoint_every`` epochs and at the end; returns whether this call ran out of ``time_limit_s``."""
+    t_call = 0.0
+    last_epoch = config.epochs if stop_after is None else min(config.epochs, run.epoch0 + int(stop_after))
+    for epoch in range(run.epoch0, last_epoch):
+        if time_limit_s is not None and t_call >= time_limit_s and epoch > run.epoch0:
+            break  # at least one epoch per call
+        t0, c0 = time.perf_counter(), time.process_time()
+        losses = _main_epoch(run, frames, config, epoch, progress)
+        dt = time.perf_counter() - t0
+        run.elapsed += dt
+        run.cpu += time.process_time() - c0
+        t_call += dt
+        run.history.append({"epoch": epoch + 1, **losses, "lr": float(run.sched.get_last_lr()[0]),
+                            "wall_time_s": run.elapsed, "cpu_time_s": run.cpu})
+        done = epoch + 1 == config.epochs
+        stopping = epoch + 1 == last_epoch or (time_limit_s is not None and t_call >= time_limit_s)
+        if done or stopping or (epoch + 1) % max(1, config.checkpoint_every) == 0:
+            save_model(out, run.model, {**info, "epochs_done": epoch + 1,
+                                        "complete": done and config.tip_refiner.epochs <= 0,
+                                        "train_wall_time_s": run.elapsed, "train_cpu_time_s": run.cpu,
+                                        "history": run.history, "date": _now()})
+            with atomic_path(checkpoint_path(out)) as tmp:
                 torch.save({"config": to_dict(config), "n_frames": len(frames), "epoch": epoch + 1,
-                            **training_state(model, opt, sched, rng), "wall_time_s": elapsed, "cpu_time_s": cpu,
-                            "history": history}, tmp)
-    except BaseException:
-        if worker is not None:  # do not leave the refiner training on its own
-            worker.terminate()
-            worker.join()
-        raise
-    waited = None
-    if worker is not None:
-        t0 = time.perf_counter()
-        worker.join()
-        waited = time.perf_counter() - t0
-        if worker.exitcode != 0:
-            raise RuntimeError(f"the tip-refiner process failed (exit code {worker.exitcode}; its error is above); "
-                               f"the main network is saved in {out} and {tip_checkpoint_path(out)} holds the "
-                               "refiner's finished epochs: run again with resume to go on")
-    out_of_time = time_limit_s is not None and t_call >= time_limit_s
-    if len(history) == config.epochs and config.tip_refiner.epochs > 0 and not out_of_time:
-        elapsed, cpu = _train_tip_stage(frames, config, model, out, resume or worker is not None, progress,
-                                        {**info_base, "epochs_done": len(history), "history": history}, elapsed, cpu,
-                                        waited)
-    return TrainResult(out, ckpt_path, len(history), elapsed, history)
+                            **training_state(run.model, run.opt, run.sched, run.rng), "wall_time_s": run.elapsed,
+                            "cpu_time_s": run.cpu, "history": run.history}, tmp)
+    return time_limit_s is not None and t_call >= time_limit_s
+
+
+def _join_refiner(worker: multiprocessing.process.BaseProcess, out: Path) -> float:
+    """Wait for the refiner process; returns the seconds waited, or raises where it failed."""
+    t0 = time.perf_counter()
+    worker.join()
+    if worker.exitcode != 0:
+        raise RuntimeError(f"the tip-refiner process failed (exit code {worker.exitcode}; its error is above); "
+                           f"the main network is saved in {out} and {tip_checkpoint_path(out)} holds the "
+                           "refiner's finished epochs: run again with resume to go on")
+    return time.perf_counter() - t0
 
 
 def _refiner_alongside(config: PerceptionTrainConfig, stop_after: int | None, time_limit_s: float | None) -> bool:
