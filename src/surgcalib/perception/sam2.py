@@ -368,13 +368,7 @@ def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keyp
                 results = _run_session(predictor, tmp, n, prompts, offload_video_to_cpu)
             else:
                 results = ((f, [], np.zeros((0, 1, size[1], size[0]), np.float32)) for f in range(n))
-            for f, obj_ids, lg in results:
-                mask = masks_from_logits(lg, obj_ids, min_area)
-                write_mask(masks_dir, first + f, mask)
-                for a in arms:
-                    frac = float((mask == ARM_NUMBERS[a]).mean())
-                    area[a] += frac
-                    empty[a] += frac == 0.0
+            _write_masks(results, masks_dir, first, min_area, area, empty)
             all_prompts += [Prompt(p.frame + first, p.arm, p.obj_id, p.points, p.labels) for p in prompts]
         first += n
         n_frames = first
@@ -385,11 +379,30 @@ def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keyp
     if not all_prompts:
         raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
     res = SegmentResult(masks_dir, n_frames, all_prompts, {a: area[a] / n_frames for a in arms}, empty)
-    summary = {"n_frames": n_frames, "image_size": list(size), "arms": arms, "min_area": min_area, "chunk": chunk,
-               "prompt_frames": sorted({p.frame for p in all_prompts}),
+    _write_summary(out_dir, res, size, arms, min_area, chunk)
+    return res
+
+
+def _write_masks(results: Iterable[tuple[int, list[int], np.ndarray]], masks_dir: Path, first: int, min_area: int,
+                 area: dict[str, float], empty: dict[str, int]) -> None:
+    """Write one session's masks (its frame ``f`` as ``first + f``), adding per arm (the keys of ``area``)
+    its share of each frame to ``area`` and the frames without it to ``empty``."""
+    for f, obj_ids, lg in results:
+        mask = masks_from_logits(lg, obj_ids, min_area)
+        write_mask(masks_dir, first + f, mask)
+        for a in area:
+            frac = float((mask == ARM_NUMBERS[a]).mean())
+            area[a] += frac
+            empty[a] += frac == 0.0
+
+
+def _write_summary(out_dir: Path, res: SegmentResult, size: tuple[int, int], arms: list[str], min_area: int,
+                   chunk: int) -> None:
+    """``out_dir/segment.json``: the run's settings, its prompts and per arm its mask area and empty frames."""
+    summary = {"n_frames": res.n_frames, "image_size": list(size), "arms": arms, "min_area": min_area,
+               "chunk": chunk, "prompt_frames": sorted({p.frame for p in res.prompts}),
                "prompts": [{"frame": p.frame, "arm": p.arm, "points": p.points.tolist(), "labels": p.labels.tolist()}
-                           for p in all_prompts],
-               "area_fraction": res.area_fraction, "empty_frames": empty}
+                           for p in res.prompts],
+               "area_fraction": res.area_fraction, "empty_frames": res.empty_frames}
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "segment.json", summary, end="", indent=2)
-    return res
