@@ -8,7 +8,7 @@ import torch
 
 from surgcalib.calib.handeye import fit_hand_eye
 from surgcalib.calib.rcm import estimate_rcm, line_distance_sq
-from surgcalib.errors import DataError
+from surgcalib.errors import DataError, SurgcalibError
 from surgcalib.geometry.se3 import so3_exp
 
 
@@ -68,3 +68,33 @@ def test_kabsch_rule_keeps_at_least_half():
     p_cam = p_base @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 5e-3, (10, 3))
     fit = fit_hand_eye(p_base, p_cam, mad_k=0.01)
     assert fit.inliers.sum() >= 5 and not fit.well_posed  # 5 inliers: flagged as poorly posed
+
+
+def test_shaft_axes_fix_the_rotation_about_a_line_of_pivots():
+    """Pivots moving along a line leave the rotation about it free; the shaft directions fix it."""
+    from surgcalib.calib.handeye import ShaftAxes
+    from surgcalib.geometry.se3 import rotation_angle, so3_exp
+
+    rng = np.random.default_rng(4)
+    n = 60
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(torch.tensor([0.5, -0.2, 0.3], dtype=torch.float64)).numpy()
+    T[:3, 3] = [0.02, 0.0, 0.11]
+    s = np.linspace(-0.02, 0.02, n)
+    p_base = np.stack([s, np.zeros(n), np.zeros(n)], 1)  # a straight line
+    a = rng.uniform(-0.4, 0.4, (n, 2))
+    d_base = np.stack([np.sin(a[:, 0]), np.sin(a[:, 1]), -np.cos(a[:, 0]) * np.cos(a[:, 1])], 1)
+    d_base /= np.linalg.norm(d_base, axis=1, keepdims=True)
+    p_cam = p_base @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0005, (n, 3))
+    d_cam = d_base @ T[:3, :3].T + rng.normal(0, 0.01, (n, 3))
+    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    with pytest.raises(SurgcalibError, match="collinear"):
+        fit_hand_eye(p_base, p_cam)
+    with_axes = fit_hand_eye(p_base, p_cam, axes=ShaftAxes(d_base, d_cam))
+    err = float(np.degrees(rotation_angle(torch.as_tensor(with_axes.T_cam_base[:3, :3]), torch.as_tensor(T[:3, :3]))))
+    assert err < 1.0 and with_axes.axis_weight > 1e-6 and with_axes.axis_rms_deg < 2.0
+    # with the points well spread, the axes change the fit by little
+    p_wide = rng.uniform(-0.02, 0.02, (n, 3))
+    c_wide = p_wide @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0005, (n, 3))
+    a, b = fit_hand_eye(p_wide, c_wide), fit_hand_eye(p_wide, c_wide, axes=ShaftAxes(d_base, d_cam))
+    assert np.abs(a.T_cam_base - b.T_cam_base)[:3, 3].max() < 0.0005

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
+from surgcalib.calib.handeye import HandEyeFit, ShaftAxes, fit_hand_eye
 
 #: Cross-validation folds and bootstrap blocks (contiguous: neighbouring frames are correlated).
 FOLDS = 5
@@ -125,16 +125,18 @@ def identify_scale(p: np.ndarray, c: np.ndarray, seed: int = 0) -> DepthScale:
 
 def fit_with_depth_scale(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
                          weights: np.ndarray | None = None, mad_k: float = 3.0, seed: int = 0,
-                         context: str = "hand-eye") -> tuple[HandEyeFit, DepthScale]:
+                         context: str = "hand-eye", axes: ShaftAxes | None = None) -> tuple[HandEyeFit, DepthScale]:
     """The robust rigid fit, and where a common depth scale is identified, the fit of ``p_cam / λ``.
 
-    The tests run on the inliers of the rigid fit (``p_cam`` rows NaN where a frame has no estimate).
+    The tests run on the inliers of the rigid fit (``p_cam`` rows NaN where a frame has no estimate);
+    ``axes`` go to both fits (a depth scale moves points along their rays, not the shaft directions).
     """
-    fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, weights=weights, mad_k=mad_k, context=context)
+    fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, weights=weights, mad_k=mad_k, context=context,
+                        axes=axes)
     inl = fit0.inliers
     est = identify_scale(p_base[inl], p_cam[inl], seed)
     if not est.accepted:
         return fit0, est
     fit = fit_hand_eye(p_base, p_cam / est.scale, candidates=candidates, weights=weights, mad_k=mad_k,
-                       context=context)
+                       context=context, axes=axes)
     return fit, est

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surgcalib.calib.handeye import fit_hand_eye
+from surgcalib.calib.handeye import ShaftAxes, fit_hand_eye
 
 #: Keypoint indices (0-based within an arm's 1..7) scored on held-out frames: the pivot, then the tips.
 PIVOT, TIPS = 2, (3, 4)
@@ -28,12 +28,17 @@ PIVOT, TIPS = 2, (3, 4)
 
 @dataclass
 class Candidate:
-    """One estimate: per-frame pivots in the camera and how the hand-eye fit treats them."""
+    """One estimate: per-frame pivots (and shaft axes) in the camera and how the hand-eye fit treats them."""
 
     name: str
     p_cam: np.ndarray
     candidates: np.ndarray
     weights: np.ndarray | None = None
+    axes_cam: np.ndarray | None = None
+
+    def axes(self, axes_base: np.ndarray | None) -> ShaftAxes | None:
+        """The shaft axes of the fit (None without both the reported and the estimated ones)."""
+        return None if axes_base is None or self.axes_cam is None else ShaftAxes(axes_base, self.axes_cam)
 
 
 def keypoint_error(proj: np.ndarray, kp: np.ndarray) -> np.ndarray:
@@ -58,11 +63,11 @@ def keypoint_error(proj: np.ndarray, kp: np.ndarray) -> np.ndarray:
 
 
 def cross_validated_errors(cand: Candidate, p_base: np.ndarray, predict: Callable[[np.ndarray], np.ndarray],
-                           folds: np.ndarray, mad_k: float) -> np.ndarray:
+                           folds: np.ndarray, mad_k: float, axes_base: np.ndarray | None = None) -> np.ndarray:
     """``[N]`` held-out keypoint error of every frame under the fit of the other folds (NaN: not scored).
 
     ``predict(T_cam_base) -> [N]`` is the per-frame error of a transform; ``folds`` ``[N]`` the fold of
-    each frame.
+    each frame; ``axes_base`` ``[N, 3]`` the reported shaft axes (used with the candidate's own).
     """
     out = np.full(len(p_base), np.nan)
     for f in np.unique(folds):
@@ -70,7 +75,7 @@ def cross_validated_errors(cand: Candidate, p_base: np.ndarray, predict: Callabl
         if int((train & np.isfinite(cand.p_cam).all(1)).sum()) < 3:
             continue
         fit = fit_hand_eye(p_base, cand.p_cam, candidates=train, weights=cand.weights, mad_k=mad_k,
-                           context=f"{cand.name} cross-validation")
+                           context=f"{cand.name} cross-validation", axes=cand.axes(axes_base))
         held = folds == f
         out[held] = predict(fit.T_cam_base)[held]
     return out

@@ -74,6 +74,20 @@ class ArmContext:
         """``[N, 3]`` reported jaw pivots (measured_cp origins) of the frames."""
         return self.inputs.cp[self.frames][:, :3, 3]
 
+    def axes_base(self) -> np.ndarray | None:
+        """``[N, 3]`` reported shaft directions of the frames in the arm's reported frame (None: not used)."""
+        if not (self.cfg.handeye.shaft_axes and self.cfg.method == "surgcalib"):
+            return None
+        from surgcalib.calib.reported import fk, valid_frames
+
+        cp, q = self.inputs.cp[self.frames], self.inputs.joints[self.frames]
+        out = np.full((len(self.frames), 3), np.nan)
+        ok = valid_frames(cp, q)
+        if ok.any():
+            T_tip_rcm, T_rcm_shaft, _ = fk(self.psm, q[ok], None if self.jaw is None else self.jaw[ok])
+            out[ok] = (cp[ok] @ T_tip_rcm @ T_rcm_shaft)[:, :3, 2]
+        return out
+
 
 @dataclass
 class ArmState:
@@ -113,6 +127,12 @@ class ArmState:
     def _pivots(self, stage: str) -> np.ndarray:
         out = np.full((len(self.init.ok), 3), np.nan)
         out[self.used] = self.pivots[stage]
+        return out
+
+    def axes_cam(self, stage: str) -> np.ndarray:
+        """``[N, 3]`` the shaft directions in the camera after ``stage`` (NaN where unused)."""
+        out = np.full((len(self.init.ok), 3), np.nan)
+        out[self.used] = self.shaft[stage][:, :3, 2]
         return out
 
 
@@ -307,20 +327,22 @@ def own_candidate(ctx: ArmContext, st: ArmState) -> Candidate:
         return Candidate(ctx.cfg.method, st.p_cam(), st.used.copy())
     iou = frame_iou(st)
     weights = np.where(np.isfinite(iou), iou, 0.0) if cfg.weighting == "iou" else None
-    return Candidate("surgcalib", st.p_cam(), st.used & relative_iou_frames(iou, cfg.iou_mad_k), weights)
+    return Candidate("surgcalib", st.p_cam(), st.used & relative_iou_frames(iou, cfg.iou_mad_k), weights,
+                     st.axes_cam("phase2"))
 
 
 def fit_candidate(ctx: ArmContext, st: ArmState, c: Candidate) -> None:
     """The hand-eye fit of candidate ``c`` into ``st.fit`` (with the depth scale where configured)."""
     cfg = ctx.cfg.handeye
     context = f"{ctx.inputs.arm} hand-eye" + ("" if c.name == ctx.cfg.method else f" ({c.name})")
+    axes = c.axes(ctx.axes_base())
     if cfg.depth_scale and ctx.cfg.method == "surgcalib":
         st.fit, scale = fit_with_depth_scale(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights,
-                                             mad_k=cfg.mad_k, seed=ctx.cfg.seed, context=context)
+                                             mad_k=cfg.mad_k, seed=ctx.cfg.seed, context=context, axes=axes)
         st.depth_scale = scale.to_dict()
     else:
         st.fit = fit_hand_eye(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights, mad_k=cfg.mad_k,
-                              context=context)
+                              context=context, axes=axes)
 
 
 def stage_handeye(ctx: ArmContext, st: ArmState) -> None:
@@ -334,14 +356,14 @@ def baseline_candidates(ctx: ArmContext, st: ArmState) -> list[Candidate]:
     """The simpler estimates the method's own is compared with: its initial poses, and per-frame EPnP."""
     from surgcalib.calib.pnp import pnp_init
 
-    out = [Candidate("init", np.where(st.used[:, None], st.p_cam_init(), np.nan), st.used.copy())]
+    out = [Candidate("init", st.p_cam_init(), st.used.copy(), axes_cam=st.axes_cam("init"))]
     if ctx.cfg.init_method != "pnp":
         inp, fr = ctx.inputs, ctx.frames
         pnp = pnp_init(ctx.psm, inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, ctx.cfg.init, seed=ctx.cfg.seed)
         if int(pnp.ok.sum()) >= 3:
             p = np.full((len(fr), 3), np.nan)
             p[pnp.ok] = ctx.psm.ee_from_paper(_paper(pnp, pnp.ok))[:, :3, 3].numpy()
-            out.append(Candidate("pnp-kabsch", p, pnp.ok.copy()))
+            out.append(Candidate("pnp-kabsch", p, pnp.ok.copy(), axes_cam=pnp.T_cam_shaft[:, :3, 2]))
     return out
 
 
@@ -360,7 +382,8 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
     own = own_candidate(ctx, st)
     cands = [own] + baseline_candidates(ctx, st)
     folds = fold_ids(len(fr), cfg.select_folds)
-    errors = {c.name: cross_validated_errors(c, ctx.p_base, predict, folds, cfg.mad_k) for c in cands}
+    axes_base = ctx.axes_base()
+    errors = {c.name: cross_validated_errors(c, ctx.p_base, predict, folds, cfg.mad_k, axes_base) for c in cands}
     best, st.selection = choose(errors, own.name, cfg.select_z)
     if best != own.name:
         fit_candidate(ctx, st, next(c for c in cands if c.name == best))
