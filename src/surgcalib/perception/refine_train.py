@@ -78,10 +78,6 @@ class RefineTrainConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"tip_refiner.{name} is a share: it must be in [0, 1]; got {getattr(self, name)}")
 
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form (:func:`~surgcalib.dataclass_io.to_dict`)."""
-        return to_dict(self)
-
 
 def saved_refine_config(data: dict[str, Any], source: str, prefix: str = "") -> RefineTrainConfig:
     """The :class:`RefineTrainConfig` a checkpoint or a model file's ``train_info`` stores at ``prefix``
@@ -192,7 +188,7 @@ def _start(cfg: RefineTrainConfig, n_pairs: int, seed: int, checkpoint: str | Pa
     if resume and checkpoint is not None and Path(checkpoint).is_file():
         ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
         saved = ck.get("config")
-        if _outcome(saved, str(checkpoint)) != _outcome(cfg.to_dict(), "config") or ck.get("n_pairs") != n_pairs:
+        if _outcome(saved, str(checkpoint)) != _outcome(to_dict(cfg), "config") or ck.get("n_pairs") != n_pairs:
             raise ConfigError(f"{checkpoint}: the tip-refiner checkpoint was made with another config or data; "
                               "resume with the same settings, or delete it to train the refiner afresh")
         restore_training_state(ck, net, opt, sched, rng)
@@ -205,7 +201,7 @@ def _outcome(config: dict[str, Any] | None, source: str) -> dict[str, Any] | Non
     defaults of fields it lacks."""
     if config is None:
         return None
-    return {k: v for k, v in saved_refine_config(config, source).to_dict().items() if k != "parallel"}
+    return {k: v for k, v in to_dict(saved_refine_config(config, source)).items() if k != "parallel"}
 
 
 def _epoch(run: _Run, images: np.ndarray, tips: np.ndarray, masks: np.ndarray | None, pairs: list[tuple[int, int]],
@@ -274,7 +270,7 @@ def train_refiner(images: np.ndarray, tips: np.ndarray, cfg: RefineTrainConfig, 
                             "wall_time_s": run.elapsed, "cpu_time_s": run.cpu})
         if checkpoint is not None:
             with atomic_path(Path(checkpoint)) as tmp:
-                torch.save({"config": cfg.to_dict(), "n_pairs": len(pairs),
+                torch.save({"config": to_dict(cfg), "n_pairs": len(pairs),
                             **training_state(run.net, run.opt, run.sched, run.rng), "history": run.history,
                             "wall_time_s": run.elapsed, "cpu_time_s": run.cpu}, tmp)
     return run.net.eval(), run.history
