@@ -30,6 +30,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from surgcalib.calib.axxb import METHODS as AXXB_METHODS
+from surgcalib.calib.axxb import classical_hand_eye
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 from surgcalib.data.calibration_file import Calibration, write_calibration
@@ -153,8 +155,6 @@ def calibrate(case: Case, method: str, root: Path, d: Path, args) -> dict:
 
 def axxb(method: str, poses_path: Path, d: Path) -> dict:
     """A classical AX=XB calibration (``method``) on the pnp-kabsch run's poses, written to ``d``."""
-    from surgcalib.calib.axxb import classical_hand_eye
-
     if not poses_path.is_file():
         why = f"no PnP poses: the pnp-kabsch calibration failed ({poses_path} missing)"
         return {"failed": {a: why for a in ARMS}, "arms": {}, "wall_s": 0.0}
@@ -163,7 +163,7 @@ def axxb(method: str, poses_path: Path, d: Path) -> dict:
     for arm, p in poses.items():
         try:
             Ts[arm] = np.asarray(classical_hand_eye(p["T_base_tip"], p["T_cam_tool"], method).T_cam_base)
-        except SurgcalibError as exc:
+        except DataError as exc:  # too few or too similar poses: the arm fails, as it would for a user
             failed[arm] = str(exc)
     out = {"failed": failed, "arms": {a: {"tried": int(p["tried"]), "used": int(len(p["frames"])),
                                           "kept": int(len(p["frames"]))} for a, p in poses.items() if a in Ts}}
@@ -187,9 +187,11 @@ def score(root: Path, runs: dict[str, dict], args) -> None:
                       progress=False)
         for m, ev in evs.items():
             got, floor = method_metrics(ev.metrics)[arm], oracle_metrics(ev.metrics)[arm]["tip_3d_mm_mean"]
-            runs[m]["arms"][arm].update(tip_3d_mm=got["tip_3d_mm_mean"], floor_mm=floor,
-                                        ratio=got["tip_3d_mm_mean"] / floor, rot_deg=got["rot_deg"],
-                                        trans_mm=got["trans_mm"])
+            runs[m]["arms"][arm].update(rot_deg=got["rot_deg"], trans_mm=got["trans_mm"], floor_mm=floor)
+            if got["tip_3d_mm_mean"] is None:  # no evaluation frame has a tip this transform puts in view
+                runs[m]["failed"][arm] = "evaluation: no tip error measurable (the tips fall outside the view)"
+            else:
+                runs[m]["arms"][arm].update(tip_3d_mm=got["tip_3d_mm_mean"], ratio=got["tip_3d_mm_mean"] / floor)
 
 
 def run_case(case: Case, args, pbar) -> dict[str, dict]:
@@ -241,14 +243,11 @@ def samples(cells: list[dict], method: str, key: str) -> list[float]:
     return out
 
 
-def mean_worst(v: list[float], fmt: str = "{:.2f}") -> str:
-    if not v:
-        return "–"
-    a = np.asarray(v)
-    bad = int((~np.isfinite(a)).sum())
-    ok = a[np.isfinite(a)]
-    s = "–" if not ok.size else f"{fmt.format(ok.mean())} ({fmt.format(ok.max())})"
-    return s + (f", {bad} failed" if bad else "")
+def mean_worst(v: list[float]) -> str:
+    """``mean (worst)`` of the finite values, and how many failed."""
+    a = np.asarray(v, dtype=float)
+    ok, bad = a[np.isfinite(a)], int((~np.isfinite(a)).sum())
+    return ("–" if not ok.size else f"{ok.mean():.2f} ({ok.max():.2f})") + (f", {bad} failed" if bad else "")
 
 
 def accuracy_table(cells: list[dict], names: list[str], rows: list[tuple[str, str]]) -> list[str]:
@@ -308,6 +307,12 @@ def goals(cells: list[dict], names: list[str], longest: int) -> list[str]:
     return lines
 
 
+def failures(cells: list[dict]) -> list[str]:
+    """One line per failed arm of a cell, with the reason."""
+    return [f"- {c['seed']} / {c['axis']} / {c['level']} / {c['frames']} frames, {c['method']}, {arm}: {why[:200]}"
+            for c in cells for arm, why in sorted(c["failed"].items())]
+
+
 def page(cells: list[dict], args, wall: float) -> list[str]:
     names = list(args.methods) + [f"axxb-{m}" for m in args.axxb]
     rows = [(a, lv) for a in args.axes for lv in args.levels]
@@ -336,7 +341,8 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
         text += ["", "Frames kept (hand-eye inliers / tried, mean over seeds and arms), the estimate surgcalib "
                  "returned (arm-seeds), lag (true → applied per arm), mean wall time of a calibration:", ""]
         text += detail_table(sel, names, rows)
-    return text
+    failed = failures(cells)
+    return text + (["", "## Failed arms (seed / axis / level / frames, method, arm)", ""] + failed if failed else [])
 
 
 def parse_args(argv=None):
@@ -350,7 +356,8 @@ def parse_args(argv=None):
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--size", default="640x512", help="WxH of the twin's images (also the working size)")
     ap.add_argument("--methods", default=",".join(METHODS))
-    ap.add_argument("--axxb", default=",".join(AXXB), help="classical AX=XB methods ('' for none)")
+    ap.add_argument("--axxb", default=",".join(AXXB),
+                    help=f"classical hand-eye methods of {', '.join(AXXB_METHODS)} ('' for none)")
     ap.add_argument("--config", default="{}", help="JSON nested CalibConfig overrides (every calibration)")
     ap.add_argument("--lag", default="estimate", choices=("estimate", "truth"), help="video 0's lag")
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
@@ -367,7 +374,7 @@ def parse_args(argv=None):
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     args.config = json.loads(args.config)
     bad = ([a for a in args.axes if a not in AXES + ("all",)] + [lv for lv in args.levels if lv not in VARY_LEVELS]
-           + [m for m in args.methods if m not in METHODS] + [m for m in args.axxb if m not in AXXB])
+           + [m for m in args.methods if m not in METHODS] + [m for m in args.axxb if m not in AXXB_METHODS])
     if bad or len(args.size) != 2 or args.videos < 2:
         ap.error(f"unknown names {bad}, or --size not WxH, or --videos < 2")
     if args.axxb and "pnp-kabsch" not in args.methods:
