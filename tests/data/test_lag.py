@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from surgcalib.cli import app, load_commands
@@ -15,6 +16,24 @@ from surgcalib.data.lag_file import LAG_FILE_NAME, read_lag_file
 from surgcalib.errors import DataError
 
 LAG = 5
+#: a realistic-noise twin (seed 5, 90 frames, lag -4) on which a search of ±90 with overlaps down to 12
+#: frames answered +77 for PSM1
+TWIN90 = {"frames": 90, "size": (320, 256), "lag": -4, "seed": 5}
+
+
+@pytest.fixture(scope="module")
+def twin90(tmp_path_factory):
+    from surgcalib.data.synth import write_twin
+
+    root = tmp_path_factory.mktemp("twin_lag90")
+    write_twin(root, videos=[0], images=False, progress=False, **TWIN90)
+    return root
+
+
+def _check(est, lag):
+    """The estimate is the lag; when it says it is confident, it must be."""
+    assert est.lag == lag, (est.arm, est.lag, est.reason)
+    assert est.confident == (est.reason == "")
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +84,7 @@ def test_lag_cli_writes_a_file_the_loader_applies(twin_lagged):
 def test_too_few_labels_is_an_error(twin_lagged):
     rec = load_recording(twin_lagged, 0, size=None, lag=0)
     rec.kp_left[10:] = np.nan
-    with pytest.raises(DataError, match="only 10 frames have the pivot or both tips labelled"):
+    with pytest.raises(DataError, match="only 10 frames have labels of the arm"):
         estimate_lag(rec, "PSM3")
 
 
@@ -77,3 +96,58 @@ def test_monocular_labels_suffice(twin_lagged):
     assert all(abs(e.lag - LAG) <= 1 for e in ests), [(e.arm, e.lag) for e in ests]
     assert any(e.confident and e.lag == LAG for e in ests)
     assert all(np.isnan(e.residual_mm).all() for e in ests)  # no stereo: no 3D residual
+
+
+def test_default_search_needs_overlap_and_finds_the_lag(twin90):
+    rec = load_recording(twin90, 0, size=None, lag=0)
+    ests = [estimate_lag(rec, arm) for arm in rec.arms]  # max_lag 90 requested
+    for est in ests:
+        assert est.min_overlap == 54 and est.searched == (-36, 36) and est.clamped
+        assert np.isnan(est.score_px[np.abs(est.lags) > 36]).all()
+        _check(est, TWIN90["lag"])
+    assert any(e.confident for e in ests)
+
+
+def test_short_recording_is_not_confident(twin90):
+    rec = load_recording(twin90, 0, size=None, lag=0)
+    rec.kp_left[25:] = np.nan
+    est = estimate_lag(rec, "PSM3")
+    assert not est.confident and "only 25 labelled frames" in est.reason
+
+
+def test_motionless_recording_is_not_confident(twin90):
+    rec = load_recording(twin90, 0, size=None, lag=0)
+    n = int(np.argmax(np.isfinite(rec.kp_left[:, :7]).all(-1).sum(-1)))  # PSM1's best-labelled frame
+    for arm in rec.arms:
+        for raw in (rec.raw_joints, rec.raw_jaw, rec.raw_cp):
+            raw[arm][:] = raw[arm][n + TWIN90["lag"]]
+    rec.kp_left[:] = rec.kp_left[n]
+    rec.kp_right[:] = rec.kp_right[n]
+    est = estimate_lag(rec, "PSM1", max_lag=20)
+    assert not est.confident and est.sharpness < 1.1, (est.sharpness, est.reason)
+
+
+def test_dot_pair_labels_swapped(twin90, tmp_path):
+    """A labeller who calls either dot of a pair by the first id (e.g. the one facing the camera)."""
+    import shutil
+
+    root = tmp_path / "swapped"
+    shutil.copytree(twin90, root)
+    path = root / "000000" / "keypoints_left.yaml"
+    labels = yaml.safe_load(path.read_text())
+    rng = np.random.default_rng(0)
+    pairs = [(1, 7), (2, 6), (8, 14), (9, 13)]
+    swapped = 0
+    for frame, points in labels.items():
+        if rng.random() < 0.5:
+            for a, b in pairs:
+                pa, pb = points.get(a), points.get(b)
+                points[a], points[b] = pb, pa
+                swapped += pa is not None or pb is not None
+    assert swapped > 50
+    path.write_text(yaml.safe_dump(labels))
+    rec = load_recording(root, 0, size=None, lag=0)
+    ests = [estimate_lag(rec, arm) for arm in rec.arms]
+    for est in ests:
+        _check(est, TWIN90["lag"])
+    assert any(e.confident for e in ests)

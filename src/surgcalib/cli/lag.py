@@ -33,7 +33,7 @@ def lag_cmd(
     data: Annotated[Path, typer.Argument(help="SurgPose-format data root (holds 000000/, ...).")],
     video: Annotated[int, typer.Option(help="Trajectory number.")],
     arms: Annotated[Optional[str], typer.Option(help="Comma-separated arms (default: all).")] = None,
-    max_lag: Annotated[int, typer.Option(help="Search lags -MAX..MAX frames.")] = 90,
+    max_lag: Annotated[int, typer.Option(help="Search lags -MAX..MAX frames (only those that pair enough of the labelled frames).")] = 90,
     write: Annotated[bool, typer.Option(
         help="Write DATA/<video>/surgcalib_lag.json, which load_recording (and so calibrate/evaluate) then "
              "applies by default.")] = False,
@@ -53,10 +53,13 @@ def lag_cmd(
         raise typer.Exit(2) from None
     for arm, est in estimates.items():
         best = int(np.flatnonzero(est.lags == est.lag)[0])
-        verdict = "confident" if est.confident else "NOT confident (flat curve: check the data)"
+        verdict = "confident" if est.confident else f"NOT confident ({est.reason}): do not apply it blindly"
+        lo, hi = est.searched
+        clamp = (f" (not ±{max_lag}: larger lags pair fewer than {est.min_overlap} of the "
+                 f"{est.n_frames_observed} labelled frames)") if est.clamped else ""
         typer.echo(f"{arm}: lag {est.lag:+d} frames ({est.lag / 30.0:+.2f} s at 30 fps), residual "
-                   f"{est.score_px[best]:.2f} px RMS, sharpness {est.sharpness:.2f}: {verdict}; "
-                   f"{est.n_frames_observed} labelled frames")
+                   f"{est.score_px[best]:.2f} px RMS, sharpness {est.sharpness:.2f} (needs {est.threshold:.2f}): "
+                   f"{verdict}; {est.n_frames_observed} labelled frames; searched {lo:+d}..{hi:+d}{clamp}")
         typer.echo(_curve(est.lags, est.score_px, est.lag))
     if write or out is not None:
         path = out if out is not None else rec.folder / LAG_FILE_NAME

@@ -3,45 +3,64 @@
 Lag ``L``: image frame ``n`` pairs with kinematics sample ``n + L`` (``docs/conventions.md``). SurgPose
 has such lags of up to ~71 frames (``surgpose-format.md``), and a wrong pairing biases any calibration.
 
-Method (labels, no calibration needed): per image frame, the labelled points whose position in the
-measured_cp frame follows from the kinematics alone (forward kinematics of the reported joints and jaw,
-Classic PSM + LND, keypoints of ``docs/conventions.md``):
+Method (labels, no calibration needed). The arm's keypoints follow from the reported kinematics alone
+(forward kinematics of the joints and jaw, Classic PSM + LND, keypoints of ``docs/conventions.md``),
+and for each candidate lag one rigid ``T_cam_ref`` maps the reported points ``cp[n + L] · p_local`` of
+all paired frames onto the left-image labels (:mod:`surgcalib.data.lag_fit`: convention-free, the dot
+and tip pairs unordered; one camera suffices).
 
-- the shaft dots (ids 1, 7 / 8, 14), the wrist dots (2, 6 / 9, 13) and the jaw-pivot dot (3 / 10);
-- the midpoint of the two jaw tips: taking the midpoint of the labelled tips in each image makes it
-  immune to swapped tip labels.
+The candidates are compared on a fair basis:
 
-For each candidate lag one rigid ``T_cam_ref`` maps the reported points ``cp[n + L] · p_local`` of all
-frames onto the left-image labels: a PnP over every frame at once, initialised by Kabsch-Umeyama on the
-stereo-triangulated points (or SQPnP without right labels, so one camera suffices), refined by
-Levenberg-Marquardt with trimming (points beyond 3x the median residual dropped). Each fit is scored by
-the **RMS reprojection residual of its inliers in the left image** (px), which stereo depth noise
-(several mm) does not enter. (The median was tried first: with whole-pixel labels it is too coarse to
-separate neighbouring lags at low resolution.) The lag with the smallest score wins. ``sharpness`` = best score outside ±3 frames of the
-winner / winner's score: near 1 means the curve is flat (no motion, no labels) and the lag is unreliable.
+- **overlap**: a lag is searched only when it pairs at least ``max(MIN_OVERLAP_FRAMES,
+  MIN_OVERLAP_FRACTION · n)`` of the ``n`` labelled frames; a fit of a few frames reaches a small
+  residual at any lag, so the range is clamped to these lags (and the estimate says so);
+- **score**: the reprojection RMS of the best-fitting ``KEEP_FRACTION`` of the points, with the pose's
+  6 degrees of freedom taken out (``sqrt(SSR / (2 n_points - 6))``), on the candidate's own frames;
+- **fair comparison**: the leader is then compared with every other candidate on the frames *both*
+  pair (each refitted there), its neighbours within ±:data:`SHARPNESS_WINDOW` on the frames all of them
+  pair; a candidate that beats the leader there becomes the leader.
+
+``sharpness`` = the smallest ratio ``score(other) / score(winner)`` over the candidates more than
+:data:`SHARPNESS_WINDOW` frames away, each on the frames common to both. The estimate is *confident*
+only when that ratio clears a threshold that grows as fewer points are compared, the recording has
+:data:`MIN_OVERLAP_FRAMES` labelled frames, and the winner is not at an end of the searched range (the
+minimum could lie beyond), and the minimum of a parabola through the mean squared residuals of the
+winner and its two neighbours lies within :data:`MAX_SUBFRAME_OFFSET` of it (not between two frames);
+otherwise ``reason`` says why, and the lag is a best guess not to be applied blindly.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from surgcalib.data.recording import ARM_KEYPOINT_IDS, TIP_IDS, Recording
-from surgcalib.errors import DataError, SurgcalibError
-from surgcalib.geometry.registration import kabsch_umeyama
-from surgcalib.geometry.triangulate import triangulate_points
+from surgcalib.data.lag_fit import Observations, RigidFit, fit_rigid, observations
+from surgcalib.data.recording import Recording
+from surgcalib.errors import DataError
 from surgcalib.kinematics import PSM
 
-#: minimum number of frames a candidate lag must pair to be scored
+#: labelled frames below which there is nothing to estimate
 MIN_FRAMES = 12
+#: a candidate lag must pair at least this many labelled frames (and a confident estimate needs as many)
+MIN_OVERLAP_FRAMES = 30
+#: ... and at least this share of the labelled frames
+MIN_OVERLAP_FRACTION = 0.6
 #: frames around the winner ignored when measuring sharpness
 SHARPNESS_WINDOW = 3
-#: sharpness above which an estimate is called confident
+#: own-frame score ratio beyond which a candidate is not refitted on the frames it shares with the leader
+REFIT_RATIO = 4.0
+#: largest sub-frame offset of the minimum from the winner for a confident (exact) lag
+MAX_SUBFRAME_OFFSET = 0.25
+#: leaders tried by the fair comparison before it settles (a cycle means no lag beats all others)
+MAX_LEADS = 4
+#: sharpness above which an estimate with many compared points is confident
 CONFIDENT_SHARPNESS = 1.5
+#: the threshold is ``max(CONFIDENT_SHARPNESS, 1 + SHARPNESS_POINTS / sqrt(points compared))``
+SHARPNESS_POINTS = 8.0
 
 
 @dataclass
@@ -51,13 +70,22 @@ class LagEstimate:
     Attributes:
         arm: arm name.
         lag: the estimate (frames): image ``n`` ↔ kinematics ``n + lag``.
-        lags: ``[K]`` candidates tried.
-        score_px: ``[K]`` inlier RMS left-image residual (px) per candidate (NaN: too few frames paired).
-        residual_mm: ``[K]`` median 3D residual (mm) of the fit vs the triangulated points (NaN: no stereo).
-        n_pairs: ``[K]`` frames paired per candidate.
-        sharpness: best score away from the winner / winner's score (≥ 1; larger = clearer minimum).
-        confident: ``sharpness >= CONFIDENT_SHARPNESS``.
-        n_frames_observed: frames with the pivot or both tips labelled in the left image.
+        lags: ``[K]`` candidates ``-max_lag .. max_lag``.
+        score_px: ``[K]`` the score (trimmed, 6-dof-corrected RMS left-image residual, px) on each
+            candidate's own frames (NaN: not searched, too little overlap, or the fit failed).
+        residual_mm: ``[K]`` median 3D residual (mm) of the fit vs the triangulated pivot and tip
+            midpoint (NaN: no stereo or not searched).
+        n_pairs: ``[K]`` labelled frames each candidate pairs.
+        searched: ``(lo, hi)`` the lags searched: those of ``±max_lag`` that pair ``min_overlap`` frames.
+        min_overlap: labelled frames a searched lag pairs at least.
+        sharpness: smallest score ratio of a candidate away from the winner vs the winner, on their
+            common frames (≥ 1 when the winner wins everywhere; larger = clearer minimum).
+        threshold: sharpness needed to be confident (grows with fewer compared points).
+        offset: sub-frame position of the minimum relative to ``lag`` (parabola through the mean squared
+            residuals of ``lag - 1 .. lag + 1``; NaN when undefined).
+        confident: whether the estimate can be applied (module docstring).
+        reason: why it is not confident ("" when confident).
+        n_frames_observed: frames with at least one label of the arm in the left image.
     """
 
     arm: str
@@ -66,88 +94,151 @@ class LagEstimate:
     score_px: np.ndarray
     residual_mm: np.ndarray
     n_pairs: np.ndarray
+    searched: tuple[int, int]
+    min_overlap: int
     sharpness: float
+    threshold: float
+    offset: float
     confident: bool
+    reason: str
     n_frames_observed: int
+
+    @property
+    def clamped(self) -> bool:
+        """True when the searched range is narrower than ``±max_lag`` (too little overlap beyond it)."""
+        return self.searched[0] > self.lags[0] or self.searched[1] < self.lags[-1]
 
     def to_dict(self) -> dict:
         """JSON-friendly form (stored in the lag file's ``estimate``)."""
-        return {"arm": self.arm, "lag": self.lag, "sharpness": self.sharpness, "confident": self.confident,
-                "n_frames_observed": self.n_frames_observed, "lags": self.lags.tolist(),
-                "score_px": [None if not np.isfinite(s) else float(s) for s in self.score_px],
-                "residual_mm": [None if not np.isfinite(s) else float(s) for s in self.residual_mm],
-                "n_pairs": self.n_pairs.tolist()}
+        def floats(a):
+            return [None if not np.isfinite(s) else float(s) for s in a]
+        return {"arm": self.arm, "lag": self.lag, "sharpness": self.sharpness, "offset": floats([self.offset])[0],
+                "threshold": floats([self.threshold])[0],
+                "confident": self.confident, "reason": self.reason, "searched": list(self.searched),
+                "min_overlap": self.min_overlap, "n_frames_observed": self.n_frames_observed,
+                "lags": self.lags.tolist(), "score_px": floats(self.score_px),
+                "residual_mm": floats(self.residual_mm), "n_pairs": self.n_pairs.tolist()}
 
 
-#: local keypoint indices (0-based, ids 1..7 of an arm) used besides the tip midpoint: shaft dots,
-#: wrist dots and the jaw-pivot dot
-_POINTS = (0, 1, 2, 5, 6)
-
-
-def _local_points(joints: np.ndarray, jaw: np.ndarray | None) -> np.ndarray:
-    """``[M, 6, 3]`` points of :data:`_POINTS` and the tip midpoint in each sample's tool-tip frame (FK)."""
-    q = torch.as_tensor(joints, dtype=torch.float64)
+def _reported_points(recording: Recording, arm: str) -> np.ndarray:
+    """``[M, 7, 3]`` the arm's keypoints of every kinematics sample in the reported frame (FK)."""
+    q = torch.as_tensor(recording.raw_joints[arm], dtype=torch.float64)
+    jaw = recording.raw_jaw[arm]
     j = None if jaw is None else torch.as_tensor(np.clip(jaw, 0.0, None), dtype=torch.float64)
     pose = PSM.classic_lnd().forward(q, j)
-    kp = pose.keypoints  # [M, 7, 3] relative to the RCM
-    pts = torch.cat([kp[:, list(_POINTS)], kp[:, 3:5].mean(dim=1, keepdim=True)], dim=1)
     T_tip_rcm = torch.linalg.inv(pose.T_rcm_tip)
-    return (pts @ T_tip_rcm[:, :3, :3].transpose(-1, -2) + T_tip_rcm[:, None, :3, 3]).numpy()
+    local = (pose.keypoints @ T_tip_rcm[:, :3, :3].transpose(-1, -2) + T_tip_rcm[:, None, :3, 3]).numpy()
+    cp = recording.raw_cp[arm]
+    return np.einsum("mij,mkj->mki", cp[:, :3, :3], local) + cp[:, None, :3, 3]
 
 
-def _observations(recording: Recording, arm: str) -> tuple[np.ndarray, np.ndarray]:
-    """Triangulated ``[N, 6, 3]`` points (:data:`_POINTS`, tip midpoint) and left pixels ``[N, 6, 2]`` (NaN = none)."""
-    cam = recording.camera
-    ids = np.asarray(ARM_KEYPOINT_IDS[arm]) - 1
-    tips = np.asarray(TIP_IDS[arm]) - 1
-    uv = {}
-    for side, kp in (("left", recording.kp_left), ("right", recording.kp_right)):
-        uv[side] = np.concatenate([kp[:, ids[list(_POINTS)]], kp[:, tips].mean(axis=1, keepdims=True)], axis=1)
-    N, P = recording.n_frames, len(_POINTS) + 1
-    obs2d = uv["left"]
-    ok = np.isfinite(uv["left"]).all(-1) & np.isfinite(uv["right"]).all(-1)
-    X = np.full((N, P, 3), np.nan)
-    if ok.any():
-        ul = cv2.undistortPoints(uv["left"][ok].reshape(-1, 1, 2), cam.K_left, cam.dist_left, P=cam.K_left)
-        ur = cv2.undistortPoints(uv["right"][ok].reshape(-1, 1, 2), cam.K_right, cam.dist_right, P=cam.K_right)
-        X[ok] = np.asarray(triangulate_points(cam.P_left, cam.P_right, ul.reshape(-1, 2), ur.reshape(-1, 2)))
-    X[~(X[..., 2] > 0)] = np.nan
-    return X, obs2d
+class _Scorer:
+    """Fits of candidate lags on chosen image frames, cached by (lag, frames)."""
+
+    def __init__(self, obs: Observations, P_ref: np.ndarray, cam):
+        self.obs, self.P_ref, self.cam = obs, P_ref, cam
+        self.frames = np.flatnonzero(obs.seen)
+        self._cache: dict[tuple, RigidFit | None] = {}
+
+    def paired(self, L: int) -> np.ndarray:
+        """Labelled image frames that lag ``L`` pairs with a kinematics sample."""
+        k = self.frames + L
+        return self.frames[(k >= 0) & (k < len(self.P_ref))]
+
+    def common(self, lags) -> np.ndarray:
+        """Labelled image frames that every lag of ``lags`` pairs."""
+        lo, hi = min(lags), max(lags)
+        k = self.frames
+        return k[(k + lo >= 0) & (k + hi < len(self.P_ref))]
+
+    def fit(self, L: int, frames: np.ndarray) -> RigidFit | None:
+        key = (int(L), frames.tobytes())
+        if key not in self._cache:
+            self._cache[key] = fit_rigid(self.P_ref[frames + L], self.obs.select(frames), self.cam)
+        return self._cache[key]
+
+    def score(self, L: int, frames: np.ndarray) -> float:
+        fit = self.fit(L, frames)
+        return float("nan") if fit is None else fit.rms
 
 
-def _fit(src: np.ndarray, uv: np.ndarray, X: np.ndarray, cam) -> tuple[float, float] | None:
-    """Rigid ``T_cam_ref`` from reported points ``src [P, 3]`` to left pixels ``uv [P, 2]``.
+def _best_neighbour(scorer: _Scorer, lead: int, searched: np.ndarray) -> int:
+    """The best of ``lead`` and its searched neighbours within ±SHARPNESS_WINDOW, on their common frames."""
+    near = [int(L) for L in searched if abs(L - lead) <= SHARPNESS_WINDOW]
+    frames = scorer.common(near)
+    if len(frames) < MIN_FRAMES:
+        return lead
+    scores = np.array([scorer.score(L, frames) for L in near])
+    return near[int(np.nanargmin(scores))] if np.isfinite(scores).any() else lead
 
-    Initialised by Kabsch on the triangulated points ``X [P, 3]`` (NaN where the right label is
-    missing) when there are enough, else by SQPnP; refined by Levenberg-Marquardt on the reprojection
-    error, once more after dropping points beyond 3x the median residual. Returns (inlier RMS px, median
-    mm 3D residual vs ``X``) or None when the fit fails.
-    """
-    stereo = np.isfinite(X).all(-1)
-    K, dist = cam.K_left, cam.dist_left
-    try:
-        if stereo.sum() >= MIN_FRAMES:
-            T = np.asarray(kabsch_umeyama(src[stereo], X[stereo]).T)
-            rvec, tvec = cv2.Rodrigues(T[:3, :3])[0], T[:3, 3].reshape(3, 1).copy()
+
+def _subframe_offset(scorer: _Scorer, lead: int, searched: np.ndarray) -> float:
+    """Vertex of the parabola through the mean squared residuals at ``lead - 1, lead, lead + 1`` (on their
+    common frames), relative to ``lead``: near 0 for a clear integer lag, near ±0.5 when the minimum lies
+    between two frames; NaN when a neighbour is not searched or the curve is not convex there."""
+    near = [lead - 1, lead, lead + 1]
+    frames = scorer.common(near)
+    if not set(near) <= set(searched.tolist()) or len(frames) < MIN_FRAMES:
+        return float("nan")
+    m_lo, m_0, m_hi = (scorer.score(L, frames) ** 2 for L in near)
+    curvature = m_lo - 2.0 * m_0 + m_hi
+    return float(0.5 * (m_lo - m_hi) / curvature) if curvature > 0 else float("nan")
+
+
+def _pairwise(scorer: _Scorer, lead: int, searched: np.ndarray, stage1: dict[int, float]):
+    """Ratios ``score(L) / score(lead)`` on the frames both pair, for every searched ``L`` away from
+    ``lead``, and the fewest points any comparison used. Pairs sharing fewer than :data:`MIN_FRAMES`
+    frames, or whose own-frame scores differ by :data:`REFIT_RATIO` or more, are compared by those."""
+    own = scorer.fit(lead, scorer.paired(lead))
+    ratios, n_points = {}, math.inf if own is None else own.n_points
+    for L in searched:
+        L = int(L)
+        if abs(L - lead) <= SHARPNESS_WINDOW or not np.isfinite(stage1[L]):
+            continue
+        frames = scorer.common([lead, L])
+        close = stage1[L] < REFIT_RATIO * stage1[lead]
+        a = scorer.fit(lead, frames) if close and len(frames) >= MIN_FRAMES else None
+        b = scorer.fit(L, frames) if a is not None else None
+        if a is not None and b is not None:
+            ratios[L] = b.rms / max(a.rms, 1e-9)
+            n_points = min(n_points, a.n_points)
         else:
-            ok, rvec, tvec = cv2.solvePnP(src, uv, K, dist, flags=cv2.SOLVEPNP_SQPNP)
-            if not ok:
-                return None
-        keep = np.ones(len(src), bool)
-        for _ in range(2):
-            ok, rvec, tvec = cv2.solvePnP(src[keep], uv[keep], K, dist, rvec, tvec, useExtrinsicGuess=True,
-                                          flags=cv2.SOLVEPNP_ITERATIVE)
-            if not ok:
-                return None
-            proj, _ = cv2.projectPoints(src, rvec, tvec, K, dist)
-            err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
-            keep = err <= 3.0 * np.median(err) + 1e-9
-    except (SurgcalibError, cv2.error):
-        return None
-    R = cv2.Rodrigues(rvec)[0]
-    pred = src @ R.T + tvec.reshape(3)
-    mm = float(np.median(np.linalg.norm(pred[stereo] - X[stereo], axis=1))) * 1000.0 if stereo.any() else float("nan")
-    return float(np.sqrt(np.mean(err[keep] ** 2))), mm
+            ratios[L] = stage1[L] / max(stage1[lead], 1e-9)
+    return ratios, n_points
+
+
+def _choose(scorer: _Scorer, searched: np.ndarray, stage1: dict[int, float]):
+    """Winner, sharpness and points compared (module docstring: the fair comparison)."""
+    lead = min((L for L in stage1 if np.isfinite(stage1[L])), key=stage1.get)
+    tried = set()
+    for _ in range(MAX_LEADS):
+        lead = _best_neighbour(scorer, lead, searched)
+        tried.add(lead)
+        ratios, n_points = _pairwise(scorer, lead, searched, stage1)
+        if not ratios:
+            return lead, 1.0, n_points
+        other = min(ratios, key=ratios.get)
+        if ratios[other] >= 1.0 or other in tried:
+            break
+        lead = other
+    return lead, float(ratios[other]), n_points
+
+
+def _verdict(lag: int, sharpness: float, threshold: float, offset: float, n_obs: int,
+             searched: tuple[int, int]) -> str:
+    """Why the estimate is not confident, or ""."""
+    if n_obs < MIN_OVERLAP_FRAMES:
+        return f"only {n_obs} labelled frames (a confident lag needs {MIN_OVERLAP_FRAMES})"
+    if lag in (searched[0], searched[1]) and searched[0] != searched[1]:
+        return (f"the best lag is at the end of the searched range {searched[0]:+d}..{searched[1]:+d}: "
+                "the minimum may lie beyond")
+    if sharpness < threshold:
+        return (f"flat curve: the best lag away from {lag:+d} scores only {sharpness:.2f}x worse "
+                f"(needs {threshold:.2f}x): too little motion or too few labels")
+    if not abs(offset) <= MAX_SUBFRAME_OFFSET:
+        return (f"the minimum lies between two frames (sub-frame offset {offset:+.2f} from {lag:+d}, "
+                f"at most ±{MAX_SUBFRAME_OFFSET} for an exact lag)")
+    return ""
 
 
 def estimate_lag(recording: Recording, arm: str, max_lag: int = 90, progress: bool = False) -> LagEstimate:
@@ -156,46 +247,45 @@ def estimate_lag(recording: Recording, arm: str, max_lag: int = 90, progress: bo
     Args:
         recording: any :func:`~surgcalib.data.load_recording` result (its raw kinematics are used).
         arm: ``"PSM1"`` or ``"PSM3"``.
-        max_lag: candidates ``-max_lag .. max_lag``.
+        max_lag: candidates ``-max_lag .. max_lag``, of which only those with enough overlap are searched.
         progress: show a progress bar over candidates.
 
     Raises:
-        DataError: fewer than :data:`MIN_FRAMES` frames with stereo labels of the pivot and both tips.
+        DataError: the arm is not loaded, fewer than :data:`MIN_FRAMES` frames have its labels, or no
+            candidate lag pairs enough of them.
     """
     if arm not in recording.arms:
         raise DataError(f"{recording.folder}: arm {arm} not loaded (have {list(recording.arms)})")
-    X, obs2d = _observations(recording, arm)
-    seen = np.isfinite(obs2d).all(-1)  # [N, 6] labelled in the left image
-    n_obs = int(seen.any(-1).sum())
+    obs = observations(recording, arm)
+    n_obs = int(obs.seen.sum())
     if n_obs < MIN_FRAMES:
-        raise DataError(f"{recording.folder}: {arm}: only {n_obs} frames have the pivot or both tips labelled; "
+        raise DataError(f"{recording.folder}: {arm}: only {n_obs} frames have labels of the arm; "
                         f"the lag needs at least {MIN_FRAMES}")
-    cp = recording.raw_cp[arm]
-    M = len(cp)
-    local = _local_points(recording.raw_joints[arm], recording.raw_jaw[arm])
-    P_ref = np.einsum("mij,mkj->mki", cp[:, :3, :3], local) + cp[:, None, :3, 3]  # [M, 6, 3] reported frame
-    cam = recording.camera
+    min_overlap = max(MIN_FRAMES if n_obs < MIN_OVERLAP_FRAMES else MIN_OVERLAP_FRAMES,
+                      math.ceil(MIN_OVERLAP_FRACTION * n_obs))
+    scorer = _Scorer(obs, _reported_points(recording, arm), recording.camera)
     lags = np.arange(-int(max_lag), int(max_lag) + 1)
-    score = np.full(len(lags), np.nan)
-    resid = np.full(len(lags), np.nan)
-    n_pairs = np.zeros(len(lags), dtype=int)
-    frames = np.arange(recording.n_frames)
-    for i, L in enumerate(tqdm(lags, desc=f"lag {arm}", disable=not progress)):
-        k = frames + L
-        ok = (k >= 0) & (k < M)
-        n_idx, k_idx = frames[ok], k[ok]
-        sel = seen[n_idx]
-        n_pairs[i] = int(sel.any(-1).sum())
-        if n_pairs[i] < MIN_FRAMES:
-            continue
-        fit = _fit(P_ref[k_idx][sel], obs2d[n_idx][sel], X[n_idx][sel], cam)
+    n_pairs = np.array([len(scorer.paired(L)) for L in lags])
+    searched = lags[n_pairs >= min_overlap]
+    if not searched.size:
+        raise DataError(f"{recording.folder}: {arm}: no candidate lag in ±{max_lag} pairs {min_overlap} of the "
+                        f"{n_obs} labelled frames")
+    score, resid = np.full(len(lags), np.nan), np.full(len(lags), np.nan)
+    stage1 = {}
+    for L in tqdm(searched, desc=f"lag {arm}", disable=not progress):
+        fit = scorer.fit(int(L), scorer.paired(L))
+        i = int(L - lags[0])
         if fit is not None:
-            score[i], resid[i] = fit
+            score[i], resid[i] = fit.rms, fit.residual_mm
+        stage1[int(L)] = score[i]
     if not np.isfinite(score).any():
-        raise DataError(f"{recording.folder}: {arm}: no candidate lag in ±{max_lag} pairs {MIN_FRAMES} frames")
-    best = int(np.nanargmin(score))
-    away = np.abs(lags - lags[best]) > SHARPNESS_WINDOW
-    others = score[away & np.isfinite(score)]
-    sharpness = float(others.min() / max(score[best], 1e-9)) if others.size else 1.0
-    return LagEstimate(arm=arm, lag=int(lags[best]), lags=lags, score_px=score, residual_mm=resid, n_pairs=n_pairs,
-                       sharpness=sharpness, confident=sharpness >= CONFIDENT_SHARPNESS, n_frames_observed=n_obs)
+        raise DataError(f"{recording.folder}: {arm}: the rigid fit failed at every searched lag")
+    lag, sharpness, n_points = _choose(scorer, searched, stage1)
+    threshold = max(CONFIDENT_SHARPNESS, 1.0 + SHARPNESS_POINTS / math.sqrt(n_points)) if math.isfinite(n_points) \
+        else math.inf
+    rng = (int(searched[0]), int(searched[-1]))
+    offset = _subframe_offset(scorer, lag, searched)
+    reason = _verdict(lag, sharpness, threshold, offset, n_obs, rng)
+    return LagEstimate(arm=arm, lag=int(lag), lags=lags, score_px=score, residual_mm=resid, n_pairs=n_pairs,
+                       searched=rng, min_overlap=int(min_overlap), sharpness=float(sharpness),
+                       threshold=float(threshold), offset=offset, confident=not reason, reason=reason, n_frames_observed=n_obs)
