@@ -5,15 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
 import typer
 
 from surgcalib.cli import app
-from surgcalib.errors import SurgcalibError
+from surgcalib.cli._errors import reported_errors
+from surgcalib.cli._options import ArmsOpt, DataArg, VideoOpt, parse_arms
 
 
-def _curve(lags: np.ndarray, score: np.ndarray, best: int, half_width: int = 10) -> str:
+def _curve(lags, score, best: int, half_width: int = 10) -> str:
     """A small text plot of the score around the winner."""
+    import numpy as np
+
     sel = np.flatnonzero(np.abs(lags - best) <= half_width)
     vals = score[sel]
     finite = vals[np.isfinite(vals)]
@@ -30,27 +32,27 @@ def _curve(lags: np.ndarray, score: np.ndarray, best: int, half_width: int = 10)
 
 @app.command("lag")
 def lag_cmd(
-    data: Annotated[Path, typer.Argument(help="SurgPose-format data root (holds 000000/, ...).")],
-    video: Annotated[int, typer.Option(help="Trajectory number.")],
-    arms: Annotated[Optional[str], typer.Option(help="Comma-separated arms (default: all).")] = None,
+    data: DataArg,
+    video: VideoOpt,
+    arms: ArmsOpt = None,
     max_lag: Annotated[int, typer.Option(help="Search lags -MAX..MAX frames (only those that pair enough of the labelled frames).")] = 90,
     write: Annotated[bool, typer.Option(
         help="Write DATA/<video>/surgcalib_lag.json, which load_recording (and so calibrate/evaluate) then "
              "applies by default.")] = False,
-    out: Annotated[Optional[Path], typer.Option(help="Write the lag file here instead.")] = None,
+    out: Annotated[Optional[Path], typer.Option(
+        "--out", help="Write the lag file here instead of DATA/<video>/surgcalib_lag.json.")] = None,
 ) -> None:
     """Estimate, per arm, the lag L (image frame n pairs with kinematics sample n + L) from the labels."""
+    import numpy as np
+
     from surgcalib.data import load_recording
     from surgcalib.data.lag import estimate_lag
     from surgcalib.data.lag_file import LAG_FILE_NAME, write_lag_file
 
-    arm_list = None if arms is None else [a.strip() for a in arms.split(",") if a.strip()]
-    try:
+    arm_list = parse_arms(arms)
+    with reported_errors():
         rec = load_recording(data, video, size=None, lag=0, arms=arm_list)
         estimates = {arm: estimate_lag(rec, arm, max_lag=max_lag, progress=True) for arm in rec.arms}
-    except SurgcalibError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
     for arm, est in estimates.items():
         best = int(np.flatnonzero(est.lags == est.lag)[0])
         verdict = "confident" if est.confident else f"NOT confident ({est.reason}): do not apply it blindly"
@@ -63,6 +65,7 @@ def lag_cmd(
         typer.echo(_curve(est.lags, est.score_px, est.lag))
     if write or out is not None:
         path = out if out is not None else rec.folder / LAG_FILE_NAME
-        write_lag_file(path, {a: e.lag for a, e in estimates.items()},
-                       {a: e.to_dict() for a, e in estimates.items()})
+        with reported_errors():
+            write_lag_file(path, {a: e.lag for a, e in estimates.items()},
+                           {a: e.to_dict() for a, e in estimates.items()})
         typer.echo(f"wrote {path}" + ("" if out is not None else " (load_recording applies it when lag is not given)"))
