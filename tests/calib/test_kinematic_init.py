@@ -183,7 +183,7 @@ def test_fit_insertion_recovers_and_accepts_a_constant_insertion_error(synth):
     u = insertion_directions(g.psm, cp, q_rep, g.jaw)
     fit, est = fit_insertion(cp[:, :3, 3], u, p_cam, prior_mm=20.0)
     assert est.accepted and est.offset_m == est.estimate_m and abs(est.offset_m - 5e-3) < 0.5e-3
-    assert est.ci_m[0] < 5e-3 < est.ci_m[1] and est.cv_gain_m2 > 2 * est.cv_se_m2 and len(est.fold_m) == 5
+    assert est.ci_m[0] < 5e-3 < est.ci_m[1] and est.cv_gain_m2 > 2 * est.cv_se_m2
     assert est.reason.startswith("identified")
     assert _rot_err_deg(fit.T_cam_base, T_cam_ref) < 0.3
     c = cp[:, :3, 3].mean(0)
@@ -198,12 +198,13 @@ def test_fit_insertion_recovers_and_accepts_a_constant_insertion_error(synth):
     np.testing.assert_allclose(fit0.T_cam_base, fit_hand_eye(cp[:, :3, 3], rigid_cam).T_cam_base)
 
 
-def _joint_error_scene(synth, offset, n=60, seed=12):
-    """``n`` frames whose reported joints are off by the constant ``offset [3]`` (q1, q2 rad; q3 m) plus
-    3 mrad noise on q1/q2; labels with 0.5 px noise."""
+def _joint_error_scene(synth, offset, n=60, seed=12, gain=(0.0, 0.0)):
+    """``n`` frames whose reported joints are off by the constant ``offset [3]`` (q1, q2 rad; q3 m) and by
+    ``gain`` times the q1/q2 readings, plus 3 mrad noise on q1/q2; labels with 0.5 px noise."""
     rng = np.random.default_rng(5)
     off = np.zeros((n, 6))
     off[:, :3] = offset
+    off[:, :2] += np.asarray(gain) * synth(n, seed).q[:, :2]  # the true joints of the scene below
     off[:, :2] += rng.normal(0, 0.003, (n, 2))
     g, q_rep, cp, _ = _scene(synth, n, seed=seed, q_true_offset=off)
     return g, q_rep, cp, g.uv + rng.normal(0, 0.5, g.uv.shape)
@@ -222,9 +223,12 @@ def test_kinematic_init_with_insertion_removes_the_depth_bias_of_a_constant_q3_e
     assert bias[True] < 0.5 * bias[False]
 
 
-@pytest.mark.parametrize("offset", [[0.035, -0.035, 0.0], [0.0, 0.05, 0.0], [0.02, 0.05, 0.0]])
-def test_a_q1_q2_offset_with_exact_insertion_gives_no_insertion_correction(synth, offset):
-    g, q_rep, cp, uv = _joint_error_scene(synth, offset)
+@pytest.mark.parametrize(("offset", "gain"), [([0.035, -0.035, 0.0], (0.0, 0.0)), ([0.0, 0.05, 0.0], (0.0, 0.0)),
+                                              ([0.0, 0.0, 0.0], (0.1, 0.1)), ([0.0, 0.04, 0.0], (0.15, 0.0))])
+def test_a_q1_q2_error_with_exact_insertion_gives_no_insertion_correction(synth, offset, gain):
+    # a gain error of q1/q2 (1-3 deg over the workspace) moves the pivots as an insertion error would, to
+    # first order: a free insertion fit takes 8-13 mm from it
+    g, q_rep, cp, uv = _joint_error_scene(synth, offset, gain=gain)
     res = kinematic_init(g.psm, cp, q_rep, g.jaw, uv, g.K, INS)
     assert not res.insertion.accepted and res.insertion.offset_m == 0.0, res.insertion
     np.testing.assert_allclose(res.T_prior, kinematic_prior(g.psm, res.T_cam_ref, cp, q_rep, g.jaw))

@@ -3,17 +3,17 @@
 A constant insertion error is not rigid (a spherical warp about the RCM): a rigid hand-eye fit alone
 leaves it in the poses it predicts. :func:`fit_insertion` fits ``T`` and a correction ``d`` with
 ``p_cam ≈ T · (p_base + d · u)`` (``u``: :func:`insertion_directions`). A free ``d`` also absorbs
-part of any error it does not model (joint offsets of q1/q2, a depth bias of the per-frame poses), so
-it is accepted only when two relative, statistical tests agree that the data identify it:
+errors it does not model: a gain error of the q1/q2 readings moves every pivot sideways in proportion
+to its distance from the RCM, which is, to first order, what a change of insertion does. So ``d`` is
+accepted only when the data identify it:
 
 - cross-validation over blocks of consecutive frames: ``T`` and ``d`` fitted on the other blocks must
   lower the held-out squared residuals of the rigid fit by more than twice the standard error of that
-  mean improvement;
-- the 95 % interval of ``d`` from the curvature of the cost (residual variance from the fit itself)
-  must be narrow: its half-width at most half of ``|d|`` (so it excludes 0);
-- the estimates of the blocks fitted on their own must agree with one constant ``d`` (a chi-square
-  test of their spread against their own standard errors): an error that ``d`` only partly absorbs
-  gives different values in different parts of the workspace.
+  mean decrease;
+- with the confounders (:func:`confounder_directions`: the displacements of a q1 or q2 gain error)
+  fitted beside it, ``d`` must lie at least ``MIN_Z`` of its standard deviations from 0 (from the
+  Jacobian of the fit, residual variance from the fit itself: its 95 % interval, ±1.96 σ, is then at
+  most 2/3 of ``|d|``), and that interval must contain the estimate made without them.
 
 Otherwise ``d`` is 0 and the rigid fit is returned; :class:`InsertionEstimate` holds the evidence.
 """
@@ -23,8 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
-from scipy.optimize import minimize_scalar
+from scipy.optimize import least_squares, minimize_scalar
 
 from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
 from surgcalib.calib.reported import fk, valid_frames
@@ -38,8 +37,8 @@ MAX_MM = 30.0
 """Bound of the search for ``d`` (mm); a minimum at the bound is not a determined one."""
 POINT_MM = 1.0
 """Floor of the point noise (mm) that scales the prior of ``d`` against the residuals."""
-_CONSISTENCY_P = 0.01
-"""The block estimates disagree when the chi-square test of their spread has p below this."""
+MIN_Z = 3.0
+"""``d``, fitted beside the confounders, must be at least this many of its standard deviations from 0."""
 
 
 @dataclass
@@ -51,11 +50,9 @@ class InsertionEstimate:
         accepted: the tests identified it.
         reason: why it was accepted or not, in words.
         estimate_m: the fitted ``d`` before the tests (m; 0 when it could not be fitted).
-        ci_m: ``(lo, hi)`` 95 % interval of ``d`` from the curvature of the cost (m).
+        joint_estimate_m: ``d`` fitted with the confounders beside it (m); ``ci_m``: its 95 % interval.
         cv_gain_m2: mean held-out decrease of the squared residual (m²) with ``d`` against the rigid fit;
             ``cv_se_m2``: its standard error.
-        fold_m: ``[FOLDS]`` the estimate of each block on its own (m); ``consistency_p``: the p-value of
-            their agreement with one constant.
         n_frames: inlier frames of the rigid fit the tests used.
     """
 
@@ -63,30 +60,43 @@ class InsertionEstimate:
     accepted: bool = False
     reason: str = "not estimated"
     estimate_m: float = 0.0
+    joint_estimate_m: float = np.nan
     ci_m: tuple[float, float] = (np.nan, np.nan)
     cv_gain_m2: float = np.nan
     cv_se_m2: float = np.nan
-    fold_m: tuple[float, ...] = ()
-    consistency_p: float = np.nan
     n_frames: int = 0
 
 
-def corrected_kinematics(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None,
-                         dq3: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(cp', joints')`` with ``dq3`` (m) added to the insertion q3, the reported RCM frame held fixed."""
+def _shifted(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, joint: int,
+             delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(cp', joints')`` with ``delta`` added to joint ``joint`` (0-based), the reported RCM frame held fixed."""
     cp = np.asarray(cp, dtype=np.float64)
     joints = np.asarray(joints, dtype=np.float64).copy()
-    if dq3 == 0:
+    if delta == 0:
         return cp, joints
     ok = valid_frames(cp, joints)
     out = cp.copy()
     if ok.any():
         j = None if jaw is None else np.asarray(jaw)[ok]
         q2 = joints[ok]
-        q2[:, 2] += dq3
+        q2[:, joint] += delta
         out[ok] = cp[ok] @ fk(psm, joints[ok], j)[0] @ np.linalg.inv(fk(psm, q2, j)[0])
         joints[ok] = q2
     return out, joints
+
+
+def corrected_kinematics(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None,
+                         dq3: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(cp', joints')`` with ``dq3`` (m) added to the insertion q3, the reported RCM frame held fixed."""
+    return _shifted(psm, cp, joints, jaw, 2, dq3)
+
+
+def _direction(psm, cp, joints, jaw, joint: int, h: float) -> np.ndarray:
+    cp = np.asarray(cp, dtype=np.float64)
+    joints = np.asarray(joints, dtype=np.float64)
+    out = (_shifted(psm, cp, joints, jaw, joint, h)[0][:, :3, 3] - cp[:, :3, 3]) / h
+    out[~valid_frames(cp, joints)] = np.nan
+    return out
 
 
 def insertion_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None = None,
@@ -96,12 +106,15 @@ def insertion_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarra
     The reported RCM frame ``cp_n · T_tip_rcm(q_n)`` is held fixed and q3 moved by ``h``: a unit
     vector along the shaft (the insertion axis), NaN where the kinematics are not finite.
     """
-    cp = np.asarray(cp, dtype=np.float64)
+    return _direction(psm, cp, joints, jaw, 2, h)
+
+
+def confounder_directions(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None = None,
+                          h: float = 1e-4) -> np.ndarray:
+    """``[N, 2, 3]`` displacement of the reported jaw pivots per unit gain error of the q1 and q2 readings
+    (``q_j · ∂p/∂q_j``, the RCM frame held fixed); a constant offset of q1 or q2 is nearly rigid and needs none."""
     joints = np.asarray(joints, dtype=np.float64)
-    cp_h, _ = corrected_kinematics(psm, cp, joints, jaw, h)
-    out = (cp_h[:, :3, 3] - cp[:, :3, 3]) / h
-    out[~valid_frames(cp, joints)] = np.nan
-    return out
+    return np.stack([joints[:, j, None] * _direction(psm, cp, joints, jaw, j, h) for j in (0, 1)], axis=1)
 
 
 def _residuals(p: np.ndarray, u: np.ndarray, c: np.ndarray, d: float) -> np.ndarray:
@@ -119,12 +132,22 @@ def _fit_d(p: np.ndarray, u: np.ndarray, c: np.ndarray, sigma: float, prior_mm: 
     return None if abs(d) > 0.98 * MAX_MM * 1e-3 else d
 
 
-def _curvature_sd(p: np.ndarray, u: np.ndarray, c: np.ndarray, d: float, h: float = 1e-4) -> float:
-    """Standard deviation of ``d`` from the curvature of ``Σ r²`` at ``d`` (variance from the residuals)."""
-    f = lambda x: float((_residuals(p, u, c, x) ** 2).sum())  # noqa: E731
-    curv = (f(d + h) - 2 * f(d) + f(d - h)) / h ** 2
-    var_r = f(d) / max(3 * len(p) - 7, 1)
-    return float(np.sqrt(2 * var_r / curv)) if curv > 0 else np.inf
+def _profile_fit(p: np.ndarray, D: np.ndarray, c: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` minimising ``Σ‖T(p + Σ_k x_k D_k) − c‖²`` over ``x`` and the rigid ``T`` (Kabsch inside), and
+    the standard deviations of ``x`` (residual variance from the fit, Jacobian of the profiled residuals).
+
+    Args:
+        D: ``[N, K, 3]`` displacement per unit of each parameter.
+    """
+    def resid(x):
+        q = p + np.einsum("k,nkj->nj", x, D)
+        T = np.asarray(kabsch_umeyama(q, c).T)
+        return (q @ T[:3, :3].T + T[:3, 3] - c).ravel()
+
+    sol = least_squares(resid, x0, x_scale=1e-3, diff_step=1e-4)
+    dof = max(sol.fun.size - 6 - len(x0), 1)
+    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * (sol.fun ** 2).sum() / dof
+    return sol.x, np.sqrt(np.clip(np.diag(cov), 0, None))
 
 
 def _blocks(n: int) -> list[np.ndarray]:
@@ -148,52 +171,38 @@ def _cross_validate(p, u, c, sigma, prior_mm) -> tuple[float, float]:
     return float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g)))
 
 
-def _consistency(p, u, c) -> tuple[tuple[float, ...], float]:
-    """Each block's own ``d`` (no prior) and the p-value of their agreement with one constant."""
-    est, var = [], []
-    for b in _blocks(len(p)):
-        d = _fit_d(p[b], u[b], c[b], 1.0, 1e6)
-        sd = np.inf if d is None or len(b) < 4 else _curvature_sd(p[b], u[b], c[b], d)
-        if np.isfinite(sd) and sd > 0:
-            est.append(d)
-            var.append(sd ** 2)
-    if len(est) < 2:
-        return tuple(est), np.nan
-    est_a, w = np.asarray(est), 1.0 / np.asarray(var)
-    mean = float((w * est_a).sum() / w.sum())
-    chi2 = float((w * (est_a - mean) ** 2).sum())
-    return tuple(est), float(stats.chi2.sf(chi2, len(est) - 1))
-
-
-def _identify(p, u, c, sigma, prior_mm) -> InsertionEstimate:
-    """The tests of the module docstring on the inlier frames ``p, u, c`` (time order)."""
+def _identify(p, u, W, c, sigma, prior_mm) -> InsertionEstimate:
+    """The tests of the module docstring on the inlier frames ``p, u, W, c`` (time order)."""
     n = len(p)
     if n < MIN_FRAMES:
         return InsertionEstimate(reason=f"{n} inlier frames, need {MIN_FRAMES}", n_frames=n)
     d = _fit_d(p, u, c, sigma, prior_mm)
     if d is None:
         return InsertionEstimate(reason=f"no minimum within ±{MAX_MM:g} mm", n_frames=n)
-    half = 1.96 * _curvature_sd(p, u, c, d)
+    scale = np.sqrt((W ** 2).sum(-1).mean(0))  # [K] the confounders in metres of displacement
+    D = np.concatenate([u[:, None], W / np.where(scale > 0, scale, 1.0)[None, :, None]], axis=1)
+    x, sd = _profile_fit(p, D, c, np.r_[d, np.zeros(W.shape[1])])
+    half = 1.96 * float(sd[0])
     gain, se = _cross_validate(p, u, c, sigma, prior_mm)
-    folds, p_cons = _consistency(p, u, c)
-    ev = dict(estimate_m=d, ci_m=(d - half, d + half), cv_gain_m2=gain, cv_se_m2=se, fold_m=folds,
-              consistency_p=p_cons, n_frames=n)
+    ev = dict(estimate_m=d, joint_estimate_m=float(x[0]), ci_m=(x[0] - half, x[0] + half), cv_gain_m2=gain,
+              cv_se_m2=se, n_frames=n)
     fails = []
     if not gain > 2 * se:
         fails.append("it does not lower the held-out residuals by more than 2 standard errors")
-    if not half <= 0.5 * abs(d):
-        fails.append(f"its 95 % interval ±{half * 1e3:.2f} mm is wide against |d| = {abs(d) * 1e3:.2f} mm")
-    if not p_cons >= _CONSISTENCY_P:
-        fails.append(f"the blocks' estimates {[round(v * 1e3, 2) for v in folds]} mm disagree "
-                     f"(p = {p_cons:.2g})")
+    if not abs(x[0]) >= MIN_Z * sd[0]:
+        fails.append(f"with the q1/q2 gain errors fitted beside it, d = {x[0] * 1e3:+.2f} ± {half * 1e3:.2f} mm "
+                     f"is {abs(x[0]) / sd[0]:.1f} < {MIN_Z:g} standard deviations from 0")
+    elif not abs(d - x[0]) <= half:
+        fails.append(f"its estimate {d * 1e3:+.2f} mm is outside {x[0] * 1e3:+.2f} ± {half * 1e3:.2f} mm, the "
+                     "interval with the q1/q2 gain errors fitted beside it")
     if fails:
         return InsertionEstimate(reason="not identified: " + "; ".join(fails), **ev)
     return InsertionEstimate(offset_m=d, accepted=True, reason=f"identified: {d * 1e3:+.2f} mm, 95 % interval "
                              f"±{half * 1e3:.2f} mm, held-out gain {gain / se:.1f} standard errors", **ev)
 
 
-def fit_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
-                  mad_k: float = 3.0, prior_mm: float = 10.0,
+def fit_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray, confounders: np.ndarray | None = None,
+                  candidates: np.ndarray | None = None, mad_k: float = 3.0, prior_mm: float = 10.0,
                   context: str = "hand-eye") -> tuple[HandEyeFit, InsertionEstimate]:
     """Rigid ``T`` and, where identified, a constant insertion correction ``d``: ``p_cam ≈ T · (p_base + d · u)``.
 
@@ -206,6 +215,8 @@ def fit_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray, candidat
     Args:
         p_base: ``[N, 3]`` reported jaw pivots; ``u``: ``[N, 3]`` their derivative w.r.t. q3
             (:func:`insertion_directions`); ``p_cam``: ``[N, 3]`` estimated pivots in the camera (m).
+        confounders: ``[N, K, 3]`` displacements of errors that ``d`` must not absorb
+            (:func:`confounder_directions`); None: none.
         candidates, mad_k, context: as :func:`~surgcalib.calib.handeye.fit_hand_eye`.
     """
     p_base = np.asarray(p_base, dtype=np.float64)
@@ -214,7 +225,8 @@ def fit_insertion(p_base: np.ndarray, u: np.ndarray, p_cam: np.ndarray, candidat
     fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, mad_k=mad_k, context=context)
     inl = fit0.inliers
     sigma = max(POINT_MM * 1e-3, fit0.rms)
-    est = _identify(p_base[inl], u[inl], p_cam[inl], sigma, prior_mm)
+    W = np.zeros((len(p_base), 0, 3)) if confounders is None else np.nan_to_num(np.asarray(confounders, float))
+    est = _identify(p_base[inl], u[inl], W[inl], p_cam[inl], sigma, prior_mm)
     if not est.accepted:
         return fit0, est
     d = est.offset_m

@@ -22,7 +22,13 @@ import torch
 from surgcalib.calib.config import InitConfig
 from surgcalib.calib.global_pnp import GlobalPnP, global_pnp
 from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
-from surgcalib.calib.insertion import InsertionEstimate, corrected_kinematics, fit_insertion, insertion_directions
+from surgcalib.calib.insertion import (
+    InsertionEstimate,
+    confounder_directions,
+    corrected_kinematics,
+    fit_insertion,
+    insertion_directions,
+)
 from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.prior import PriorInit, init_from_prior
 from surgcalib.geometry.se3 import rotation_angle
@@ -117,12 +123,13 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
     centre = np.nanmean(p_base, axis=0)
     use_ins = cfg.use_insertion(len(joints))
     u = insertion_directions(psm, cp, joints, jaw) if use_ins else None
+    W = confounder_directions(psm, cp, joints, jaw) if use_ins else None
     T, fit, est, history = glob.T_cam_ref, None, InsertionEstimate(), []
     for _ in range(_n_rounds(p_base, cfg)):
         cand = cur.refined if int(cur.refined.sum()) >= MIN_REFINED else cur.init.ok
         ctx = f"{psm.name} kinematic init"
         if use_ins:
-            fit, new = fit_insertion(p_base, u, jaw_pivots(psm, cur.init), candidates=cand, mad_k=MAD_K,
+            fit, new = fit_insertion(p_base, u, jaw_pivots(psm, cur.init), W, candidates=cand, mad_k=MAD_K,
                                      prior_mm=cfg.insertion_prior_mm, context=ctx)
         else:
             fit, new = fit_hand_eye(p_base, jaw_pivots(psm, cur.init), candidates=cand, mad_k=MAD_K,
