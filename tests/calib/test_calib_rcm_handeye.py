@@ -70,31 +70,55 @@ def test_kabsch_rule_keeps_at_least_half():
     assert fit.inliers.sum() >= 5 and not fit.well_posed  # 5 inliers: flagged as poorly posed
 
 
-def test_shaft_axes_fix_the_rotation_about_a_line_of_pivots():
-    """Pivots moving along a line leave the rotation about it free; the shaft directions fix it."""
-    from surgcalib.calib.handeye import ShaftAxes
-    from surgcalib.geometry.se3 import rotation_angle, so3_exp
+def _line_scene(n=60, seed=4, constant_direction=False):
+    from surgcalib.geometry.se3 import so3_exp
 
-    rng = np.random.default_rng(4)
-    n = 60
+    rng = np.random.default_rng(seed)
     T = np.eye(4)
     T[:3, :3] = so3_exp(torch.tensor([0.5, -0.2, 0.3], dtype=torch.float64)).numpy()
     T[:3, 3] = [0.02, 0.0, 0.11]
-    s = np.linspace(-0.02, 0.02, n)
-    p_base = np.stack([s, np.zeros(n), np.zeros(n)], 1)  # a straight line
-    a = rng.uniform(-0.4, 0.4, (n, 2))
-    d_base = np.stack([np.sin(a[:, 0]), np.sin(a[:, 1]), -np.cos(a[:, 0]) * np.cos(a[:, 1])], 1)
-    d_base /= np.linalg.norm(d_base, axis=1, keepdims=True)
+    p_base = np.stack([np.linspace(-0.02, 0.02, n), np.zeros(n), np.zeros(n)], 1)  # a straight line
+    if constant_direction:  # pure insertion: the shaft keeps its direction, only the roll changes
+        R_base = np.stack([so3_exp(torch.tensor([0.0, 0.0, r], dtype=torch.float64)).numpy()
+                           for r in rng.uniform(-1.5, 1.5, n)])
+    else:
+        R_base = np.stack([so3_exp(torch.tensor([*rng.uniform(-0.4, 0.4, 2), 0.0], dtype=torch.float64)).numpy()
+                           for _ in range(n)])
     p_cam = p_base @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0005, (n, 3))
-    d_cam = d_base @ T[:3, :3].T + rng.normal(0, 0.01, (n, 3))
-    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    base = np.swapaxes(R_base, 1, 2)  # rows: the frame's x, y, z axes
+    cam = base @ T[:3, :3].T
+    cam = cam + rng.normal(0, 1, cam.shape) * np.array([0.08, 0.08, 0.015])[None, :, None]  # roll is noisier
+    cam /= np.linalg.norm(cam, axis=-1, keepdims=True)
+    return T, p_base, p_cam, base, cam, rng
+
+
+def _rot_err(fit, T):
+    from surgcalib.geometry.se3 import rotation_angle
+
+    return float(np.degrees(rotation_angle(torch.as_tensor(fit.T_cam_base[:3, :3]), torch.as_tensor(T[:3, :3]))))
+
+
+def test_frame_axes_fix_the_rotation_about_a_line_of_pivots():
+    """Pivots moving along a line leave the rotation about it free; the shaft directions fix it."""
+    from surgcalib.calib.handeye import FrameAxes
+
+    T, p_base, p_cam, base, cam, rng = _line_scene()
     with pytest.raises(SurgcalibError, match="collinear"):
         fit_hand_eye(p_base, p_cam)
-    with_axes = fit_hand_eye(p_base, p_cam, axes=ShaftAxes(d_base, d_cam))
-    err = float(np.degrees(rotation_angle(torch.as_tensor(with_axes.T_cam_base[:3, :3]), torch.as_tensor(T[:3, :3]))))
-    assert err < 1.0 and with_axes.axis_weight > 1e-6 and with_axes.axis_rms_deg < 2.0
+    shaft_only = fit_hand_eye(p_base, p_cam, axes=FrameAxes(base[:, 2:], cam[:, 2:]))
+    assert _rot_err(shaft_only, T) < 1.0 and shaft_only.axis_weights[0] > 1e-6 and shaft_only.axis_rms_deg[0] < 2
     # with the points well spread, the axes change the fit by little
-    p_wide = rng.uniform(-0.02, 0.02, (n, 3))
-    c_wide = p_wide @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0005, (n, 3))
-    a, b = fit_hand_eye(p_wide, c_wide), fit_hand_eye(p_wide, c_wide, axes=ShaftAxes(d_base, d_cam))
+    p_wide = rng.uniform(-0.02, 0.02, (len(p_base), 3))
+    c_wide = p_wide @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0005, p_wide.shape)
+    a, b = fit_hand_eye(p_wide, c_wide), fit_hand_eye(p_wide, c_wide, axes=FrameAxes(base, cam))
     assert np.abs(a.T_cam_base - b.T_cam_base)[:3, 3].max() < 0.0005
+
+
+def test_the_roll_axes_fix_a_pure_insertion_and_count_by_their_noise():
+    from surgcalib.calib.handeye import FrameAxes
+
+    T, p_base, p_cam, base, cam, _ = _line_scene(seed=5, constant_direction=True)
+    fit = fit_hand_eye(p_base, p_cam, axes=FrameAxes(base, cam))
+    assert _rot_err(fit, T) < 3.0
+    lam_x, lam_y, lam_z = fit.axis_weights
+    assert lam_z > 5 * max(lam_x, lam_y)  # the shaft direction is 5x less noisy than the roll axes

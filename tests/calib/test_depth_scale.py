@@ -46,3 +46,5 @@ def test_no_scale_without_evidence():
     est = identify_scale(p, 1.03 * c + rng.normal(0, 0.0005, c.shape))
     assert not est.accepted and est.scale == 1.0
     assert not identify_scale(p[:10], c[:10]).accepted
+    fit, est = fit_with_depth_scale(p, 1.03 * c + rng.normal(0, 0.0005, c.shape))
+    assert not est.accepted and "poorly posed" in est.reason

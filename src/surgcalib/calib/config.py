@@ -195,8 +195,8 @@ class HandEyeConfig:
     """A frame is excluded when its final mask IoU is below the arm's median IoU - k · 1.4826 · MAD."""
     weighting: str = "iou"
     """Weights of the fit: ``iou`` (each frame's final mask IoU) or ``uniform``."""
-    shaft_axes: bool = True
-    """Fit the rotation to the frames' shaft directions too, each term weighted by its own residual scale
+    frame_axes: bool = True
+    """Fit the rotation to the frames' shaft-frame axes too, each axis weighted by its own residual scale
     (:mod:`surgcalib.calib.handeye`): it fixes what a clip whose pivots barely move leaves free."""
     depth_scale: bool = True
     """Estimate a depth scale common to all frames against the kinematics and fit with it where the data

@@ -9,7 +9,8 @@ kinematics are metric, so the hand-eye similarity fit ``p_cam ≈ λ (R p_base +
 ``λ`` is used only where the data identify it, by the same three kinds of test as the insertion correction
 (:mod:`surgcalib.calib.insertion`): its block-bootstrap 95 % interval excludes 1 and is narrow against
 ``|λ − 1|``, and it lowers the held-out residuals of a K-fold cross-validation by more than two standard
-errors. Then ``T_cam_base`` is the robust rigid fit of the reported pivots onto ``p_cam / λ``.
+errors; and only on a well-posed rigid fit (:attr:`HandEyeFit.well_posed`: a workspace spread over every
+axis). Then ``T_cam_base`` is the robust rigid fit of the reported pivots onto ``p_cam / λ``.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surgcalib.calib.handeye import HandEyeFit, ShaftAxes, fit_hand_eye
+from surgcalib.calib.handeye import HandEyeFit, FrameAxes, fit_hand_eye
 
 #: Cross-validation folds and bootstrap blocks (contiguous: neighbouring frames are correlated).
 FOLDS = 5
@@ -125,15 +126,18 @@ def identify_scale(p: np.ndarray, c: np.ndarray, seed: int = 0) -> DepthScale:
 
 def fit_with_depth_scale(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
                          weights: np.ndarray | None = None, mad_k: float = 3.0, seed: int = 0,
-                         context: str = "hand-eye", axes: ShaftAxes | None = None) -> tuple[HandEyeFit, DepthScale]:
+                         context: str = "hand-eye", axes: FrameAxes | None = None) -> tuple[HandEyeFit, DepthScale]:
     """The robust rigid fit, and where a common depth scale is identified, the fit of ``p_cam / λ``.
 
     The tests run on the inliers of the rigid fit (``p_cam`` rows NaN where a frame has no estimate);
-    ``axes`` go to both fits (a depth scale moves points along their rays, not the shaft directions).
+    ``axes`` go to both fits (a depth scale moves points along their rays, not the axes).
     """
     fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, weights=weights, mad_k=mad_k, context=context,
                         axes=axes)
     inl = fit0.inliers
+    if not fit0.well_posed:
+        return fit0, DepthScale(reason="not estimated: the rigid fit is poorly posed (inlier spread "
+                                f"{', '.join(f'{v * 1e3:.1f}' for v in fit0.spread)} mm)", n_frames=int(inl.sum()))
     est = identify_scale(p_base[inl], p_cam[inl], seed)
     if not est.accepted:
         return fit0, est

@@ -4,10 +4,11 @@ Points: the refined end-effector origins (the jaw pivot, origin of the dVRK tool
 camera, against the reported ``measured_cp`` origins in the arm's reported frame, so that
 ``p_cam ≈ T_cam_base · p_base`` (docs/conventions.md).
 
-Shaft axes (optional): the shaft direction of every frame, reported (from the kinematics) and estimated
-(from the images), joins the points in the rotation fit, ``Σ w ‖R p_base + t − p_cam‖² + λ Σ w ‖R d_base −
-d_cam‖²`` (closed form, one SVD). ``λ`` is the ratio of the two residuals' robust scales, re-estimated each
-iteration, so each term counts by its own noise. The directions fix the rotation where the points alone
+Frame axes (optional): the axes of every frame's shaft frame, reported (from the kinematics) and estimated
+(from the images), join the points in the rotation fit, ``Σ w ‖R p_base + t − p_cam‖² + Σ_k λ_k Σ w ‖R d_k,base
+− d_k,cam‖²`` (closed form, one SVD). Each ``λ_k`` is the ratio of the point residuals' robust scale to that
+axis' own, re-estimated each iteration, so every term counts by its own noise: the shaft direction, well
+seen in the images, weighs more than the roll about it. The axes fix the rotation where the points alone
 cannot: a clip whose pivots move along a line leaves the rotation about that line free.
 
 Outlier rule (iterated until the inlier set stops changing): a frame is excluded when its residual
@@ -52,10 +53,10 @@ class HandEyeFit:
     iterations: int
     spread: np.ndarray
 
-    axis_weight: float = 0.0
-    """``λ`` (m² per unit of squared direction difference) of the shaft-axis term (0: points only)."""
-    axis_rms_deg: float = float("nan")
-    """RMS angle (deg) between the mapped reported and the estimated shaft axes over the inliers."""
+    axis_weights: tuple[float, ...] = ()
+    """``λ_k`` (m² per unit of squared direction difference) of each axis term (empty: points only)."""
+    axis_rms_deg: tuple[float, ...] = ()
+    """Per axis, the RMS angle (deg) between the mapped reported and the estimated axes over the inliers."""
 
     @property
     def well_posed(self) -> bool:
@@ -64,11 +65,11 @@ class HandEyeFit:
 
 
 LAMBDA_START = 1e-12
-"""Starting ``λ`` (m²) of the shaft-axis term, before the residuals give its scale."""
+"""Starting ``λ_k`` (m²) of the axis terms, before the residuals give their scale."""
 
 
-class ShaftAxes(NamedTuple):
-    """Unit shaft directions ``[N, 3]`` per frame: in the arm's reported frame and in the camera (NaN: none)."""
+class FrameAxes(NamedTuple):
+    """Unit axes ``[N, K, 3]`` per frame, in the arm's reported frame and in the camera (NaN: none)."""
 
     base: np.ndarray
     cam: np.ndarray
@@ -79,13 +80,14 @@ def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.asarray(fit.T, dtype=np.float64)
 
 
-def _fit_axes(src, dst, w, d_src, d_dst, lam: float) -> np.ndarray:
-    """Weighted rigid fit of points plus directions (``λ`` weighs the directions; NaN directions ignored)."""
+def _fit_axes(src, dst, w, d_src, d_dst, lam: np.ndarray) -> np.ndarray:
+    """Weighted rigid fit of points plus axes ``[n, K, 3]`` (``λ [K]`` weighs them; NaN axes ignored)."""
     ws = w / w.sum()
     cs, cd = ws @ src, ws @ dst
-    has = np.isfinite(d_src).all(1) & np.isfinite(d_dst).all(1)
     H = ((dst - cd) * ws[:, None]).T @ (src - cs)
-    H = H + lam * ((d_dst[has] * ws[has, None]).T @ d_src[has])
+    for k in range(d_src.shape[1]):
+        has = np.isfinite(d_src[:, k]).all(1) & np.isfinite(d_dst[:, k]).all(1)
+        H = H + lam[k] * ((d_dst[has, k] * ws[has, None]).T @ d_src[has, k])
     U, _, Vt = np.linalg.svd(H)
     R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     T = np.eye(4)
@@ -93,22 +95,24 @@ def _fit_axes(src, dst, w, d_src, d_dst, lam: float) -> np.ndarray:
     return T
 
 
-def _axis_residuals(T: np.ndarray, axes: ShaftAxes) -> np.ndarray:
-    """``[N]`` norm of ``R d_base − d_cam`` (≈ the angle in radians; NaN without both directions)."""
-    return np.linalg.norm(axes.base @ T[:3, :3].T - axes.cam, axis=1)
+def _axis_residuals(T: np.ndarray, axes: FrameAxes) -> np.ndarray:
+    """``[N, K]`` norm of ``R d_base − d_cam`` (≈ the angle in radians; NaN without both axes)."""
+    return np.linalg.norm(axes.base @ T[:3, :3].T - axes.cam, axis=-1)
 
 
-def _axis_weight(res_p: np.ndarray, res_d: np.ndarray, current: float) -> float:
-    """``λ``: the squared robust scale of the point residuals over that of the direction residuals."""
-    d = res_d[np.isfinite(res_d)]
-    if len(d) < 3:
-        return current
-    return float(np.median(res_p) ** 2 / max(np.median(d) ** 2, 1e-12))
+def _axis_weights(res_p: np.ndarray, res_d: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """``λ [K]``: the squared robust scale of the point residuals over that of each axis' residuals."""
+    out = current.copy()
+    for k in range(res_d.shape[1]):
+        d = res_d[np.isfinite(res_d[:, k]), k]
+        if len(d) >= 3:
+            out[k] = float(np.median(res_p) ** 2 / max(np.median(d) ** 2, 1e-12))
+    return out
 
 
 def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
                  weights: np.ndarray | None = None, mad_k: float = 3.0, max_iters: int = 20,
-                 context: str = "hand-eye", axes: ShaftAxes | None = None) -> HandEyeFit:
+                 context: str = "hand-eye", axes: FrameAxes | None = None) -> HandEyeFit:
     """Robust weighted rigid fit ``p_cam ≈ T_cam_base · p_base``.
 
     Args:
@@ -116,7 +120,7 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
         candidates: ``[N]`` bool, frames allowed in the fit (default: all finite ones).
         weights: ``[N]`` non-negative weights w_n (default 1).
         mad_k: the k of the residual rule ``median + k · 1.4826 · MAD``.
-        axes: the frames' shaft directions, to fit the rotation with (module docstring), or None.
+        axes: the frames' axes, to fit the rotation with (module docstring), or None.
     """
     p_base = np.asarray(p_base, dtype=np.float64)
     p_cam = np.asarray(p_cam, dtype=np.float64)
@@ -130,7 +134,8 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
         raise DataError(f"{context}: {int(cand.sum())} usable frames, need at least 3 for a rigid fit")
     inl = cand.copy()
     # with axes, the first fit weighs a direction's radian as a micrometre: enough to fix a degenerate set
-    thr, lam = np.inf, (0.0 if axes is None else LAMBDA_START)
+    thr = np.inf
+    lam = np.zeros(0) if axes is None else np.full(axes.base.shape[1], LAMBDA_START)
 
     def fit(sel: np.ndarray) -> np.ndarray:
         if axes is None:
@@ -147,14 +152,14 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
         med = np.median(r_in)
         mad = np.median(np.abs(r_in - med))
         thr = med + mad_k * 1.4826 * max(mad, 1e-9)
-        lam_new = 0.0 if axes is None else _axis_weight(r_in, _axis_residuals(T, axes)[inl], lam)
+        lam_new = lam if axes is None else _axis_weights(r_in, _axis_residuals(T, axes)[inl], lam)
         new = cand & (res <= thr)
         if new.sum() < max(3, (cand.sum() + 1) // 2):
             keep = np.argsort(np.where(cand, res, np.inf))[: max(3, (cand.sum() + 1) // 2)]
             new = np.zeros(n, bool)
             new[keep] = True
             thr = float(res[keep].max())
-        if np.array_equal(new, inl) and abs(lam_new - lam) <= 1e-3 * max(lam, 1e-12):
+        if np.array_equal(new, inl) and np.all(np.abs(lam_new - lam) <= 1e-3 * np.maximum(lam, 1e-12)):
             break
         inl, lam = new, lam_new
     T = fit(inl)
@@ -163,8 +168,8 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
     rms = float(np.sqrt(np.average(res[inl] ** 2, weights=w[inl])))
     centred = p_base[inl] - p_base[inl].mean(0)
     spread = np.linalg.svd(centred, compute_uv=False) / np.sqrt(max(int(inl.sum()) - 1, 1))
-    axis_rms = float("nan")
+    axis_rms: tuple[float, ...] = ()
     if axes is not None:
         r_d = _axis_residuals(T, axes)[inl]
-        axis_rms = float(np.degrees(np.sqrt(np.nanmean(r_d ** 2))))
-    return HandEyeFit(T, res, inl, rms, float(thr), it, spread, lam, axis_rms)
+        axis_rms = tuple(float(v) for v in np.degrees(np.sqrt(np.nanmean(r_d ** 2, axis=0))))
+    return HandEyeFit(T, res, inl, rms, float(thr), it, spread, tuple(float(v) for v in lam), axis_rms)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surgcalib.calib.handeye import ShaftAxes, fit_hand_eye
+from surgcalib.calib.handeye import FrameAxes, fit_hand_eye
 
 #: Keypoint indices (0-based within an arm's 1..7) scored on held-out frames: the pivot, then the tips.
 PIVOT, TIPS = 2, (3, 4)
@@ -28,7 +28,8 @@ PIVOT, TIPS = 2, (3, 4)
 
 @dataclass
 class Candidate:
-    """One estimate: per-frame pivots (and shaft axes) in the camera and how the hand-eye fit treats them."""
+    """One estimate: per-frame pivots (and shaft-frame axes ``[N, 3, 3]``) in the camera, and how the hand-eye
+    fit treats them."""
 
     name: str
     p_cam: np.ndarray
@@ -36,9 +37,9 @@ class Candidate:
     weights: np.ndarray | None = None
     axes_cam: np.ndarray | None = None
 
-    def axes(self, axes_base: np.ndarray | None) -> ShaftAxes | None:
-        """The shaft axes of the fit (None without both the reported and the estimated ones)."""
-        return None if axes_base is None or self.axes_cam is None else ShaftAxes(axes_base, self.axes_cam)
+    def axes(self, axes_base: np.ndarray | None) -> FrameAxes | None:
+        """The frame axes of the fit (None without both the reported and the estimated ones)."""
+        return None if axes_base is None or self.axes_cam is None else FrameAxes(axes_base, self.axes_cam)
 
 
 def keypoint_error(proj: np.ndarray, kp: np.ndarray) -> np.ndarray:
@@ -67,7 +68,7 @@ def cross_validated_errors(cand: Candidate, p_base: np.ndarray, predict: Callabl
     """``[N]`` held-out keypoint error of every frame under the fit of the other folds (NaN: not scored).
 
     ``predict(T_cam_base) -> [N]`` is the per-frame error of a transform; ``folds`` ``[N]`` the fold of
-    each frame; ``axes_base`` ``[N, 3]`` the reported shaft axes (used with the candidate's own).
+    each frame; ``axes_base`` ``[N, 3, 3]`` the reported shaft-frame axes (used with the candidate's own).
     """
     out = np.full(len(p_base), np.nan)
     for f in np.unique(folds):

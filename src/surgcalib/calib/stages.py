@@ -75,17 +75,17 @@ class ArmContext:
         return self.inputs.cp[self.frames][:, :3, 3]
 
     def axes_base(self) -> np.ndarray | None:
-        """``[N, 3]`` reported shaft directions of the frames in the arm's reported frame (None: not used)."""
-        if not (self.cfg.handeye.shaft_axes and self.cfg.method == "surgcalib"):
+        """``[N, 3, 3]`` the reported shaft frames' axes (rows x, y, z) in the arm's reported frame (None: not used)."""
+        if not (self.cfg.handeye.frame_axes and self.cfg.method == "surgcalib"):
             return None
         from surgcalib.calib.reported import fk, valid_frames
 
         cp, q = self.inputs.cp[self.frames], self.inputs.joints[self.frames]
-        out = np.full((len(self.frames), 3), np.nan)
+        out = np.full((len(self.frames), 3, 3), np.nan)
         ok = valid_frames(cp, q)
         if ok.any():
             T_tip_rcm, T_rcm_shaft, _ = fk(self.psm, q[ok], None if self.jaw is None else self.jaw[ok])
-            out[ok] = (cp[ok] @ T_tip_rcm @ T_rcm_shaft)[:, :3, 2]
+            out[ok] = np.swapaxes((cp[ok] @ T_tip_rcm @ T_rcm_shaft)[:, :3, :3], 1, 2)
         return out
 
 
@@ -130,9 +130,9 @@ class ArmState:
         return out
 
     def axes_cam(self, stage: str) -> np.ndarray:
-        """``[N, 3]`` the shaft directions in the camera after ``stage`` (NaN where unused)."""
-        out = np.full((len(self.init.ok), 3), np.nan)
-        out[self.used] = self.shaft[stage][:, :3, 2]
+        """``[N, 3, 3]`` the shaft frames' axes (rows x, y, z) in the camera after ``stage`` (NaN where unused)."""
+        out = np.full((len(self.init.ok), 3, 3), np.nan)
+        out[self.used] = np.swapaxes(self.shaft[stage][:, :3, :3], 1, 2)
         return out
 
 
@@ -363,7 +363,7 @@ def baseline_candidates(ctx: ArmContext, st: ArmState) -> list[Candidate]:
         if int(pnp.ok.sum()) >= 3:
             p = np.full((len(fr), 3), np.nan)
             p[pnp.ok] = ctx.psm.ee_from_paper(_paper(pnp, pnp.ok))[:, :3, 3].numpy()
-            out.append(Candidate("pnp-kabsch", p, pnp.ok.copy(), axes_cam=pnp.T_cam_shaft[:, :3, 2]))
+            out.append(Candidate("pnp-kabsch", p, pnp.ok.copy(), axes_cam=np.swapaxes(pnp.T_cam_shaft[:, :3, :3], 1, 2)))
     return out
 
 
