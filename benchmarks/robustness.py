@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from tqdm.auto import tqdm
@@ -161,14 +162,14 @@ def axxb(method: str, poses_path: Path, d: Path) -> dict:
     t0 = time.perf_counter()
     poses, Ts, failed = load_poses(poses_path), {}, {}
     for arm, p in poses.items():
-        try:
-            Ts[arm] = np.asarray(classical_hand_eye(p["T_base_tip"], p["T_cam_tool"], method).T_cam_base)
-        except DataError as exc:  # too few or too similar poses: the arm fails, as it would for a user
-            failed[arm] = str(exc)
+        try:  # too few or too similar poses, no convergence, or a result that is not rigid: the arm fails
+            T = classical_hand_eye(p["T_base_tip"], p["T_cam_tool"], method).T_cam_base
+            Ts[arm] = Calibration.from_transforms({arm: T}).arms[arm].T_cam_base
+        except (DataError, cv2.error) as exc:
+            failed[arm] = " ".join(str(exc).split())
     out = {"failed": failed, "arms": {a: {"tried": int(p["tried"]), "used": int(len(p["frames"])),
                                           "kept": int(len(p["frames"]))} for a, p in poses.items() if a in Ts}}
     if Ts:
-        d.mkdir(parents=True, exist_ok=True)
         out["calibration"] = str(write_calibration(d / "calibration.json",
                                                    Calibration.from_transforms(Ts, method=f"axxb-{method}")))
     out["wall_s"] = time.perf_counter() - t0
@@ -216,6 +217,7 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     score(root, runs, args)
     for m, r in runs.items():
         cell = {**vars(case), "method": m, "synth_s": synth_s, "lag": lag, **r}
+        (cells / m).mkdir(parents=True, exist_ok=True)
         atomic_write_json(cells / m / "cell.json", cell, indent=1)
         done[m] = cell
         pbar.update(1)
