@@ -100,6 +100,9 @@ def test_commands_exit_with_the_documented_codes(tmp_path):
     assert r.exit_code == 1 and "trajectory folder not found" in r.output
     r = runner.invoke(app, ["calibrate", str(tmp_path), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "--video" in r.output
+    r = runner.invoke(app, ["calibrate", str(tmp_path), "--video", "3", "--out", str(tmp_path / "o"),
+                            "--frames", "0:10:0"])
+    assert r.exit_code == 2 and "--frames" in r.output
     bad = tmp_path / "cfg.yaml"
     bad.write_text("phase1: {epochs: -1}\n")
     r = runner.invoke(app, ["calibrate", str(tmp_path), "--video", "0", "--out", str(tmp_path / "o"),

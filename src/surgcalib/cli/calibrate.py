@@ -19,6 +19,7 @@ from surgcalib.cli._options import (
     mask_folder,
     out_option,
     parse_arms,
+    parse_frames,
     parse_size,
     size_option,
 )
@@ -58,6 +59,7 @@ def calibrate_cmd(
     from surgcalib.calib.config import CalibConfig, load_config
     from surgcalib.calib.run import run_calibration
 
+    parse_frames(frames, 0)  # the slice's form, checked before any data is read
     with reported_errors():
         flags = {} if method is None else {"method": method.value}
         cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method")
