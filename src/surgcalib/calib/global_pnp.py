@@ -3,9 +3,10 @@
 Every labelled keypoint of every frame is placed by the forward kinematics of the reported joints in
 the arm's reported frame (``p_ref = cp_n · T_tip_rcm(q_n) · p_rcm(q_n)``), which spans the whole
 workspace, and a single ``T_cam_ref`` is solved for by EPnP + RANSAC (OpenCV) and Levenberg-Marquardt
-on the inliers. RANSAC sees only what no labelling convention changes: the jaw-pivot dot and the
-midpoint of each interchangeable pair labelled in full (:mod:`surgcalib.calib.pairs`); the refinement
-then resolves every frame's pair assignment under the current pose and uses every label.
+on the inliers. RANSAC runs twice: on what no labelling convention changes (the jaw-pivot dot and the
+midpoint of each interchangeable pair labelled in full, :mod:`surgcalib.calib.pairs`), and on the labels
+as given (tips as their midpoint); each start is refined by rounds that resolve every frame's pair
+assignment under the current pose and use every label, and the result with more inliers is kept.
 ``T_cam_ref`` is itself a hand-eye estimate (the reported frame is the arm's ``base_frame``).
 """
 
@@ -65,20 +66,27 @@ def _to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     return T
 
 
-def _ransac_set(P: np.ndarray, kp2d: np.ndarray, have: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Convention-free correspondences: the pivot dot, and each fully labelled pair's midpoint."""
+def _ransac_sets(P: np.ndarray, kp2d: np.ndarray, have: np.ndarray):
+    """The two RANSAC inputs ``(obj, img)``: the labels as given (tips as their midpoint), and the
+    convention-free points (the pivot dot, each fully labelled pair's midpoint)."""
+    tips = list(PAIRS[0])
+    body = have.copy()
+    body[:, tips] = False
+    both = have[:, tips].all(1)
+    yield (np.concatenate([P[body], P[both][:, tips].mean(1)]),
+           np.concatenate([kp2d[body], kp2d[both][:, tips].mean(1)]))
     obj, img = [P[have[:, _PIVOT], _PIVOT]], [kp2d[have[:, _PIVOT], _PIVOT]]
     for a, b in PAIRS:
         both = have[:, a] & have[:, b]
         obj.append(P[both][:, [a, b]].mean(1))
         img.append(kp2d[both][:, [a, b]].mean(1))
-    return np.concatenate(obj), np.concatenate(img)
+    yield np.concatenate(obj), np.concatenate(img)
 
 
 def _ransac(obj: np.ndarray, img: np.ndarray, K: np.ndarray, reproj_px: float, seed: int):
     if len(obj) < 6:
-        raise DataError(f"global PnP: {len(obj)} usable correspondences (labelled pivot dots and midpoints of "
-                        f"fully labelled tip and dot pairs on frames with valid kinematics), need at least 6")
+        raise DataError(f"global PnP: {len(obj)} usable correspondences (labelled keypoints on frames with "
+                        f"valid kinematics), need at least 6")
     cv2.setRNGSeed(seed)
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
@@ -94,6 +102,38 @@ def _ransac(obj: np.ndarray, img: np.ndarray, K: np.ndarray, reproj_px: float, s
 
 def _resolve(P, kp2d, have, rvec, tvec, K):
     return resolve_pairs(project_rigid_np(_to_T(rvec, tvec), np.nan_to_num(P), K), kp2d, have)
+
+
+def _refine_rounds(P, kp2d, have, rvec, tvec, K, reproj_px: float):
+    """Rounds of (pair assignment, inlier set, LM) from a RANSAC pose: ``(rvec, tvec, assignment)``."""
+    for _ in range(REFINE_ROUNDS):
+        res = _resolve(P, kp2d, have, rvec, tvec, K)
+        inl_m = res.err < reproj_px  # model order
+        if inl_m.sum() < 6:
+            raise DataError(f"global PnP: only {int(inl_m.sum())} inliers after refinement (threshold "
+                            f"{reproj_px} px); the labels and the kinematics disagree")
+        uv = apply_order(kp2d, res.order)
+        rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(P[inl_m]), np.ascontiguousarray(uv[inl_m]), K,
+                                          None, rvec, tvec)
+    return rvec, tvec, _resolve(P, kp2d, have, rvec, tvec, K)
+
+
+def _best_start(P, kp2d, have, K, reproj_px: float, seed: int):
+    """:func:`_refine_rounds` from each RANSAC set; the most inliers, then the lowest error, wins."""
+    best, key, error = None, None, None
+    for obj, img in _ransac_sets(P, kp2d, have):
+        try:
+            sol = _refine_rounds(P, kp2d, have, *_ransac(obj, img, K, reproj_px, seed), K, reproj_px)
+        except DataError as exc:
+            error = error or exc
+            continue
+        inl = sol[2].err < reproj_px
+        k = (int(inl.sum()), -float((sol[2].err[inl] ** 2).sum()))
+        if best is None or k > key:
+            best, key = sol, k
+    if best is None:
+        raise error
+    return best
 
 
 def global_pnp(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray,
@@ -120,17 +160,7 @@ def global_pnp(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, 
         P[frame_ok] = reference_keypoints(psm, cp[frame_ok], joints[frame_ok],
                                           None if jaw is None else jaw[frame_ok])
     have = keypoint_mask(cfg.keypoints) & np.isfinite(kp2d).all(-1) & frame_ok[:, None]
-    rvec, tvec = _ransac(*_ransac_set(P, kp2d, have), K, cfg.reproj_px, seed)
-    for _ in range(REFINE_ROUNDS):
-        res = _resolve(P, kp2d, have, rvec, tvec, K)
-        inl_m = res.err < cfg.reproj_px  # model order
-        if inl_m.sum() < 6:
-            raise DataError(f"global PnP: only {int(inl_m.sum())} inliers after refinement (threshold "
-                            f"{cfg.reproj_px} px); the labels and the kinematics disagree")
-        uv = apply_order(kp2d, res.order)
-        rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(P[inl_m]), np.ascontiguousarray(uv[inl_m]), K,
-                                          None, rvec, tvec)
-    res = _resolve(P, kp2d, have, rvec, tvec, K)
+    rvec, tvec, res = _best_start(P, kp2d, have, K, cfg.reproj_px, seed)
     inl_m = res.err < cfg.reproj_px
     e2 = np.where(inl_m, res.err, 0.0) ** 2
     cnt = inl_m.sum(1)
