@@ -54,7 +54,7 @@ SHARPNESS_WINDOW = 3
 #: own-frame score ratio beyond which a candidate is not refitted on the frames it shares with the leader
 REFIT_RATIO = 4.0
 #: largest sub-frame offset of the minimum from the winner for a confident (exact) lag
-MAX_SUBFRAME_OFFSET = 0.25
+MAX_SUBFRAME_OFFSET = 0.2
 #: leaders tried by the fair comparison before it settles (a cycle means no lag beats all others)
 MAX_LEADS = 4
 #: sharpness above which an estimate with many compared points is confident
