@@ -152,12 +152,14 @@ class _Scorer:
         return k[(k + lo >= 0) & (k + hi < len(self.P_ref))]
 
     def fit(self, L: int, frames: np.ndarray) -> RigidFit | None:
+        """The rigid fit pairing image frames ``frames`` with kinematics samples ``frames + L``."""
         key = (int(L), frames.tobytes())
         if key not in self._cache:
             self._cache[key] = fit_rigid(self.P_ref[frames + L], self.obs.select(frames), self.cam)
         return self._cache[key]
 
     def score(self, L: int, frames: np.ndarray) -> float:
+        """That fit's score (px), NaN when it failed."""
         fit = self.fit(L, frames)
         return float("nan") if fit is None else fit.rms
 
