@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from surgcalib.calib.depth_scale import fit_with_depth_scale, identify_scale, similarity
+from surgcalib.calib.depth_scale import fit_with_depth_scale, identify_scale, scale_with_rotation
 from surgcalib.calib.handeye import fit_hand_eye
 from surgcalib.geometry.se3 import so3_exp
 
@@ -20,11 +20,10 @@ def _pivots(n=120, seed=0, spread=0.02):
     return T, p_base, p_base @ T[:3, :3].T + T[:3, 3], rng
 
 
-def test_similarity_recovers_scale_rotation_translation():
+def test_scale_with_a_known_rotation_is_exact():
     T, p, c, _ = _pivots()
-    lam, R, t = similarity(p, 1.07 * c)
+    lam, t = scale_with_rotation(p @ T[:3, :3].T, 1.07 * c)
     assert abs(lam - 1.07) < 1e-9
-    np.testing.assert_allclose(R, T[:3, :3], atol=1e-9)
     np.testing.assert_allclose(t, T[:3, 3], atol=1e-9)
 
 
@@ -40,11 +39,19 @@ def test_a_common_depth_factor_is_identified_and_removed():
 
 def test_no_scale_without_evidence():
     _, p, c, rng = _pivots(seed=1)
-    est = identify_scale(p, c + rng.normal(0, 0.0005, c.shape))
+    T, p, c, rng = _pivots(seed=1)
+    R = T[:3, :3]
+    est = identify_scale(p, c + rng.normal(0, 0.0005, c.shape), R)
     assert not est.accepted and est.scale == 1.0 and "contains 1" in est.reason
     _, p, c, rng = _pivots(seed=2, spread=0.001)  # a still clip: 1 mm of motion says nothing about scale
-    est = identify_scale(p, 1.03 * c + rng.normal(0, 0.0005, c.shape))
+    est = identify_scale(p, 1.03 * c + rng.normal(0, 0.0005, c.shape), R)
     assert not est.accepted and est.scale == 1.0
-    assert not identify_scale(p[:10], c[:10]).accepted
-    fit, est = fit_with_depth_scale(p, 1.03 * c + rng.normal(0, 0.0005, c.shape))
-    assert not est.accepted and "poorly posed" in est.reason
+    assert not identify_scale(p[:10], c[:10], R).accepted
+
+
+def test_a_line_of_motion_is_enough_for_the_scale():
+    T, p, c, rng = _pivots(seed=3)
+    p_line = np.stack([np.linspace(-0.015, 0.015, len(p)), np.zeros(len(p)), np.zeros(len(p))], 1)
+    c_line = p_line @ T[:3, :3].T + T[:3, 3]
+    est = identify_scale(p_line, 1.06 * c_line + rng.normal(0, 0.0004, c.shape), T[:3, :3])
+    assert est.accepted and abs(est.scale - 1.06) < 0.01, est.reason

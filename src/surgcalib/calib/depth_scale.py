@@ -4,13 +4,13 @@ An instrument imaged at depth ``z`` looks exactly like the same instrument scale
 ``s z``: perspective cannot tell size from distance. So where the instrument model's dimensions differ
 from the real instrument's (a slimmer wrist, longer jaws, other masks), the poses fitted to the images
 are pushed along their viewing rays by a factor common to all frames, ``p_cam ≈ λ · p_true``. The reported
-kinematics are metric, so the hand-eye similarity fit ``p_cam ≈ λ (R p_base + t)`` measures ``λ``.
+kinematics are metric, so with the rotation ``R`` of the rigid fit held, ``p_cam ≈ λ (R p_base + t)`` measures
+``λ`` from the motion along any one axis (a clip that moves along a line suffices).
 
 ``λ`` is used only where the data identify it, by the same three kinds of test as the insertion correction
 (:mod:`surgcalib.calib.insertion`): its block-bootstrap 95 % interval excludes 1 and is narrow against
 ``|λ − 1|``, and it lowers the held-out residuals of a K-fold cross-validation by more than two standard
-errors; and only on a well-posed rigid fit (:attr:`HandEyeFit.well_posed`: a workspace spread over every
-axis). Then ``T_cam_base`` is the robust rigid fit of the reported pivots onto ``p_cam / λ``.
+errors. Then ``T_cam_base`` is the robust rigid fit of the reported pivots onto ``p_cam / λ``.
 """
 
 from __future__ import annotations
@@ -59,57 +59,47 @@ class DepthScale:
                 "frames": self.n_frames}
 
 
-def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """``(λ, R, t)`` minimising ``Σ‖dst − λ (R src + t)‖²`` (Umeyama's similarity with the scale outside)."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    lam = float(np.trace(np.diag(S) @ D) / (a ** 2).sum())
-    return lam, R, md / lam - R @ ms
+def scale_with_rotation(q: np.ndarray, c: np.ndarray) -> tuple[float, np.ndarray]:
+    """``(λ, t)`` minimising ``Σ‖c − λ (q + t)‖²`` for rotated reported pivots ``q = R p`` (R held fixed)."""
+    qm, cm = q.mean(0), c.mean(0)
+    lam = float(((c - cm) * (q - qm)).sum() / max(((q - qm) ** 2).sum(), 1e-18))
+    return lam, cm / lam - qm
 
 
-def similarity_rigid(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """``(1, R, t)``: the rigid (Kabsch) fit in the form of :func:`similarity`."""
-    ms, md = src.mean(0), dst.mean(0)
-    U, _, Vt = np.linalg.svd((dst - md).T @ (src - ms))
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    return 1.0, R, md - R @ ms
-
-
-def _held_out_gain(p: np.ndarray, c: np.ndarray) -> tuple[float, float]:
+def _held_out_gain(q: np.ndarray, c: np.ndarray) -> tuple[float, float]:
     """Held-out decrease (mm²) of ``‖c − prediction‖²`` with the scale against the rigid prediction."""
     gain = []
-    for test in np.array_split(np.arange(len(p)), FOLDS):
-        train = np.setdiff1d(np.arange(len(p)), test)
-        _, R0, t0 = similarity_rigid(p[train], c[train])
-        lam, R, t = similarity(p[train], c[train])
-        e0 = ((p[test] @ R0.T + t0 - c[test]) ** 2).sum(1)
-        e1 = ((lam * (p[test] @ R.T + t) - c[test]) ** 2).sum(1)
+    for test in np.array_split(np.arange(len(q)), FOLDS):
+        train = np.setdiff1d(np.arange(len(q)), test)
+        t0 = c[train].mean(0) - q[train].mean(0)
+        lam, t = scale_with_rotation(q[train], c[train])
+        e0 = ((q[test] + t0 - c[test]) ** 2).sum(1)
+        e1 = ((lam * (q[test] + t) - c[test]) ** 2).sum(1)
         gain.append((e0 - e1) * 1e6)
     g = np.concatenate(gain)
     return float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g)))
 
 
-def _bootstrap(p: np.ndarray, c: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
-    blocks = [b for b in np.array_split(np.arange(len(p)), BLOCKS) if len(b)]
+def _bootstrap(q: np.ndarray, c: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
+    blocks = [b for b in np.array_split(np.arange(len(q)), BLOCKS) if len(b)]
     lams = []
     for _ in range(RESAMPLES):
         idx = np.concatenate([blocks[i] for i in rng.integers(0, len(blocks), len(blocks))])
-        lams.append(similarity(p[idx], c[idx])[0])
+        lams.append(scale_with_rotation(q[idx], c[idx])[0])
     lo, hi = np.percentile(lams, [2.5, 97.5])
     return float(lo), float(hi)
 
 
-def identify_scale(p: np.ndarray, c: np.ndarray, seed: int = 0) -> DepthScale:
-    """The tests of the module docstring on inlier pivots ``p`` (reported, m) and ``c`` (camera, m), time order."""
+def identify_scale(p: np.ndarray, c: np.ndarray, R: np.ndarray, seed: int = 0) -> DepthScale:
+    """The tests of the module docstring on inlier pivots ``p`` (reported, m) and ``c`` (camera, m), in time
+    order, with the rotation ``R`` of the rigid fit held fixed (the scale needs motion along one axis only)."""
     n = len(p)
     if n < MIN_FRAMES:
         return DepthScale(reason=f"{n} inlier frames, need {MIN_FRAMES}", n_frames=n)
-    lam = similarity(p, c)[0]
-    lo, hi = _bootstrap(p, c, np.random.default_rng(seed))
-    gain, se = _held_out_gain(p, c)
+    q = p @ R.T
+    lam = scale_with_rotation(q, c)[0]
+    lo, hi = _bootstrap(q, c, np.random.default_rng(seed))
+    gain, se = _held_out_gain(q, c)
     ev = dict(estimate=lam, ci=(lo, hi), cv_gain_mm2=gain, cv_se_mm2=se, n_frames=n)
     fails = []
     if lo <= 1.0 <= hi:
@@ -135,10 +125,7 @@ def fit_with_depth_scale(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.n
     fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, weights=weights, mad_k=mad_k, context=context,
                         axes=axes)
     inl = fit0.inliers
-    if not fit0.well_posed:
-        return fit0, DepthScale(reason="not estimated: the rigid fit is poorly posed (inlier spread "
-                                f"{', '.join(f'{v * 1e3:.1f}' for v in fit0.spread)} mm)", n_frames=int(inl.sum()))
-    est = identify_scale(p_base[inl], p_cam[inl], seed)
+    est = identify_scale(p_base[inl], p_cam[inl], fit0.T_cam_base[:3, :3], seed)
     if not est.accepted:
         return fit0, est
     fit = fit_hand_eye(p_base, p_cam / est.scale, candidates=candidates, weights=weights, mad_k=mad_k,
