@@ -86,3 +86,20 @@ def test_bad_inputs(world):
         classical_hand_eye(T_base_tip, skew, "tsai")
     with pytest.raises(ConfigError, match="expected one of tsai"):
         classical_hand_eye(T_base_tip, T_cam_tool, "kabsch")
+
+
+def test_a_solver_failure_or_a_reflection_is_a_data_error(world, monkeypatch):
+    import surgcalib.calib.axxb as axxb
+
+    _, _, A, B = world
+
+    def fails(*args, **kwargs):
+        raise cv2.error("determinant(R) is null")
+
+    monkeypatch.setattr(axxb.cv2, "calibrateHandEye", fails)
+    with pytest.raises(DataError, match="OpenCV found no solution"):
+        classical_hand_eye(A, B, "andreff")
+    flip = np.diag([1.0, 1.0, -1.0])
+    monkeypatch.setattr(axxb.cv2, "calibrateHandEye", lambda *a, **k: (flip, np.zeros((3, 1))))
+    with pytest.raises(DataError, match="reflection"):
+        classical_hand_eye(A, B, "park")

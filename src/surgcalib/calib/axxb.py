@@ -133,16 +133,25 @@ def classical_hand_eye(T_base_tip: np.ndarray, T_cam_tool: np.ndarray, method: s
     if len(A) < 3:
         raise DataError(f"hand-eye calibration needs at least 3 pose pairs, got {len(A)}")
     _check_rotation_diversity(A)
+    try:
+        T_cam_base, T_tip_tool = _solve(A, B, method)
+    except cv2.error as exc:
+        raise DataError(f"hand-eye method {method!r}: OpenCV found no solution for these {len(A)} poses "
+                        f"({str(exc).strip().splitlines()[-1]})") from None
+    R = T_cam_base[:3, :3]
+    if not (np.isfinite(T_cam_base).all() and np.isfinite(T_tip_tool).all()) or np.linalg.det(R) < 0.5:
+        raise DataError(f"hand-eye method {method!r} returned no proper rotation for these {len(A)} poses "
+                        "(not finite, or a reflection)")
+    return AXXBResult(T_cam_base=T_cam_base, T_tip_tool=T_tip_tool, method=method)
+
+
+def _solve(A: np.ndarray, B: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_cam_base, T_tip_tool)`` of one OpenCV solver on checked poses."""
     if method in HAND_EYE_METHODS:
         T_tip_base = _invert(A)
         R, t = cv2.calibrateHandEye(*_lists(T_tip_base), *_lists(B), method=HAND_EYE_METHODS[method])
         T_base_cam = _make_T(R, t)
         T_cam_base = _invert(T_base_cam)
-        T_tip_tool = _mean_transform(T_tip_base @ T_base_cam @ B)
-    else:
-        R_x, t_x, R_z, t_z = cv2.calibrateRobotWorldHandEye(*_lists(B), *_lists(A), method=ROBOT_WORLD_METHODS[method])
-        T_cam_base = _make_T(R_z, t_z)
-        T_tip_tool = _invert(_make_T(R_x, t_x))
-    if not (np.isfinite(T_cam_base).all() and np.isfinite(T_tip_tool).all()):
-        raise DataError(f"hand-eye method {method!r} returned no finite solution for these poses")
-    return AXXBResult(T_cam_base=T_cam_base, T_tip_tool=T_tip_tool, method=method)
+        return T_cam_base, _mean_transform(T_tip_base @ T_base_cam @ B)
+    R_x, t_x, R_z, t_z = cv2.calibrateRobotWorldHandEye(*_lists(B), *_lists(A), method=ROBOT_WORLD_METHODS[method])
+    return _make_T(R_z, t_z), _invert(_make_T(R_x, t_x))

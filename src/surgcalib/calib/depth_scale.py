@@ -8,8 +8,8 @@ kinematics are metric, so with the rotation ``R`` of the rigid fit held, ``p_cam
 ``λ`` from the motion along any one axis (a clip that moves along a line suffices).
 
 ``λ`` is used only where the data identify it, by the same three kinds of test as the insertion correction
-(:mod:`surgcalib.calib.insertion`): its block-bootstrap 95 % interval excludes 1 and is narrow against
-``|λ − 1|``, and it lowers the held-out residuals of a K-fold cross-validation by more than two standard
+(:mod:`surgcalib.calib.insertion`): its block-bootstrap interval puts it at least 3 standard deviations from
+1, and it lowers the held-out residuals of a K-fold cross-validation by more than two standard
 errors. Then ``T_cam_base`` is the robust rigid fit of the reported pivots onto ``p_cam / λ``.
 """
 
@@ -26,6 +26,8 @@ FOLDS = 5
 BLOCKS = 10
 #: Bootstrap resamples of the interval.
 RESAMPLES = 200
+#: Standard deviations by which λ must differ from 1 (as the insertion correction's ``d`` from 0).
+SIGMAS = 3.0
 #: Fewest inlier frames on which a scale is estimated.
 MIN_FRAMES = 15
 
@@ -104,8 +106,9 @@ def identify_scale(p: np.ndarray, c: np.ndarray, R: np.ndarray, seed: int = 0) -
     fails = []
     if lo <= 1.0 <= hi:
         fails.append(f"its 95 % interval [{lo:.4f}, {hi:.4f}] contains 1")
-    elif not (hi - lo) / 2 <= 0.5 * abs(lam - 1.0):
-        fails.append(f"its 95 % interval [{lo:.4f}, {hi:.4f}] is wide against |λ - 1| = {abs(lam - 1):.4f}")
+    elif not (hi - lo) / 2 <= (1.96 / SIGMAS) * abs(lam - 1.0):
+        fails.append(f"|λ - 1| = {abs(lam - 1):.4f} is less than {SIGMAS:g} standard deviations "
+                     f"(95 % interval [{lo:.4f}, {hi:.4f}])")
     if not gain > 2 * se:
         fails.append("it does not lower the held-out residuals by more than 2 standard errors")
     if fails:
