@@ -95,7 +95,7 @@ def _line_scene(n=60, seed=4, constant_direction=False):
 def _rot_err(fit, T):
     from surgcalib.geometry.se3 import rotation_angle
 
-    return float(np.degrees(rotation_angle(torch.as_tensor(fit.T_cam_base[:3, :3]), torch.as_tensor(T[:3, :3]))))
+    return float(np.degrees(float(rotation_angle(torch.as_tensor(fit.T_cam_base[:3, :3]), torch.as_tensor(T[:3, :3])))))
 
 
 def test_frame_axes_fix_the_rotation_about_a_line_of_pivots():

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surgcalib.calib.handeye import HandEyeFit, FrameAxes, fit_hand_eye
+from surgcalib.calib.handeye import FrameAxes, HandEyeFit, fit_hand_eye
 
 #: Cross-validation folds and bootstrap blocks (contiguous: neighbouring frames are correlated).
 FOLDS = 5

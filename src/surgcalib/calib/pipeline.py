@@ -18,7 +18,8 @@ from tqdm.auto import tqdm
 from surgcalib.calib.checkpoint import Checkpointer, checkpoint_path, run_stages
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.result import ArmResult, CalibrationResult
-from surgcalib.calib.stages import ArmContext, ArmInputs, ArmState, arm_stages
+from surgcalib.calib.stages import arm_stages
+from surgcalib.calib.state import ArmContext, ArmInputs, ArmState
 from surgcalib.data.frames import parse_frames
 from surgcalib.errors import ConfigError, DataError, SurgcalibError
 from surgcalib.kinematics import PSM

@@ -16,7 +16,13 @@ import numpy as np
 import torch
 
 from surgcalib.calib.config import LossConfig
-from surgcalib.calib.losses import keypoint_chamfer, mask_iou, photometric_l1, rcm_loss, silhouette_l1
+from surgcalib.calib.losses import (
+    keypoint_chamfer,
+    mask_iou,
+    photometric_l1,
+    rcm_loss,
+    silhouette_l1,
+)
 from surgcalib.calib.rcm import line_distance_sq
 from surgcalib.geometry.camera import project_points
 from surgcalib.geometry.se3 import so3_exp

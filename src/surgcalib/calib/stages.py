@@ -1,139 +1,40 @@
-"""The stages of one arm's calibration, as functions over one state object.
+"""The stages of one arm's calibration, as functions over one state object (:mod:`.state`).
 
-:class:`ArmContext` holds what an arm's run reads (recording, inputs, config, model); :class:`ArmState`
-what the stages produce, and is what a checkpoint stores. :func:`arm_stages` lists the stages of a
-method: ``init``, then for ``surgcalib`` ``phase1``, ``phase2`` and ``final``, then ``handeye``, and for
-``surgcalib`` ``select`` (the comparison with simpler estimates on held-out frames). docs/calibration.md describes the method.
+:func:`arm_stages` lists the stages of a method: ``init``, then for ``surgcalib`` ``phase1``, ``phase2`` and
+``final``, then ``handeye``, and for ``surgcalib`` ``select`` (the comparison with simpler estimates on
+held-out frames). docs/calibration.md describes the method.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
-from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.depth_scale import fit_with_depth_scale
-from surgcalib.calib.handeye import HandEyeFit, fit_hand_eye
-from surgcalib.calib.pnp import PnPInit
+from surgcalib.calib.handeye import fit_hand_eye
+from surgcalib.calib.observations import problem
 from surgcalib.calib.phases import final_terms, run_phase1, run_phase2
-from surgcalib.calib.problem import N_PARAMS, ArmObservations, ArmProblem
+from surgcalib.calib.pnp import PnPInit
+from surgcalib.calib.problem import N_PARAMS
 from surgcalib.calib.rcm import RCMEstimate, estimate_rcm
-from surgcalib.calib.select import Candidate, choose, cross_validated_errors, fold_ids, keypoint_error
+from surgcalib.calib.select import (
+    Candidate,
+    choose,
+    cross_validated_errors,
+    fold_ids,
+    keypoint_error,
+)
+from surgcalib.calib.state import ArmContext, ArmState
 from surgcalib.errors import DataError
-from surgcalib.geometry.camera import project_rigid_np, scale_intrinsics
-from surgcalib.kinematics import PSM, PaperPose
+from surgcalib.geometry.camera import project_rigid_np
+from surgcalib.kinematics import PaperPose
 
 #: Frames kept for the diagnostics' silhouette overlays.
 N_OVERLAYS = 6
-
-
-@dataclass
-class ArmInputs:
-    """One arm's inputs on the frames of the recording (all ``[F, ...]``, F = recording frames).
-
-    ``kp``: ``[F, 7, 2]`` this arm's keypoints 1..7 (left camera, working size, undistorted).
-    """
-
-    arm: str
-    joints: np.ndarray
-    jaw: np.ndarray | None
-    cp: np.ndarray
-    valid: np.ndarray
-    kp: np.ndarray
-
-
-@dataclass
-class ArmContext:
-    """What the stages of one arm read; ``frames`` are recording indices with valid kinematics."""
-
-    recording: Any
-    inputs: ArmInputs
-    frames: np.ndarray
-    cfg: CalibConfig
-    psm: PSM
-    K_work: np.ndarray
-    work_size: tuple[int, int]
-    model: Any = None
-    mask_fn: Callable[[int], np.ndarray | None] | None = None
-    device: str = "cpu"
-    _problem: ArmProblem | None = None
-
-    @property
-    def jaw(self) -> np.ndarray | None:
-        return None if self.inputs.jaw is None else self.inputs.jaw[self.frames]
-
-    @property
-    def p_base(self) -> np.ndarray:
-        """``[N, 3]`` reported jaw pivots (measured_cp origins) of the frames."""
-        return self.inputs.cp[self.frames][:, :3, 3]
-
-    def axes_base(self) -> np.ndarray | None:
-        """``[N, 3, 3]`` the reported shaft frames' axes (rows x, y, z) in the arm's reported frame (None: not used)."""
-        if not (self.cfg.handeye.frame_axes and self.cfg.method == "surgcalib"):
-            return None
-        from surgcalib.calib.reported import fk, valid_frames
-
-        cp, q = self.inputs.cp[self.frames], self.inputs.joints[self.frames]
-        out = np.full((len(self.frames), 3, 3), np.nan)
-        ok = valid_frames(cp, q)
-        if ok.any():
-            T_tip_rcm, T_rcm_shaft, _ = fk(self.psm, q[ok], None if self.jaw is None else self.jaw[ok])
-            out[ok] = np.swapaxes((cp[ok] @ T_tip_rcm @ T_rcm_shaft)[:, :3, :3], 1, 2)
-        return out
-
-
-@dataclass
-class ArmState:
-    """What the stages of one arm have produced so far (checkpointed after each stage)."""
-
-    done: list[str] = field(default_factory=list)
-    timings: dict[str, float] = field(default_factory=dict)
-    init: PnPInit | None = None
-    init_summary: dict[str, Any] = field(default_factory=dict)
-    x: torch.Tensor | None = None
-    epoch: int = 0
-    adam: dict | None = None
-    rcm: dict[str, RCMEstimate] = field(default_factory=dict)
-    shaft: dict[str, np.ndarray] = field(default_factory=dict)
-    pivots: dict[str, np.ndarray] = field(default_factory=dict)
-    history: dict[str, list] = field(default_factory=dict)
-    iterations: np.ndarray | None = None
-    terms: dict[str, np.ndarray] = field(default_factory=dict)
-    overlays: dict[int, np.ndarray] = field(default_factory=dict)
-    renders: int = 0
-    fit: HandEyeFit | None = None
-    depth_scale: dict[str, Any] = field(default_factory=dict)
-    selection: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def used(self) -> np.ndarray:
-        return self.init.ok
-
-    def p_cam(self) -> np.ndarray:
-        """``[N, 3]`` the current jaw-pivot estimate of every frame in the camera (NaN where unused)."""
-        return self._pivots("phase2" if "phase2" in self.pivots else "init")
-
-    def p_cam_init(self) -> np.ndarray:
-        """``[N, 3]`` the initialisation's jaw-pivot estimate of every frame (NaN where unused)."""
-        return self._pivots("init")
-
-    def _pivots(self, stage: str) -> np.ndarray:
-        out = np.full((len(self.init.ok), 3), np.nan)
-        out[self.used] = self.pivots[stage]
-        return out
-
-    def axes_cam(self, stage: str) -> np.ndarray:
-        """``[N, 3, 3]`` the shaft frames' axes (rows x, y, z) in the camera after ``stage`` (NaN where unused)."""
-        out = np.full((len(self.init.ok), 3, 3), np.nan)
-        out[self.used] = np.swapaxes(self.shaft[stage][:, :3, :3], 1, 2)
-        return out
 
 
 def _paper(init: PnPInit, sel: np.ndarray) -> PaperPose:
@@ -154,8 +55,8 @@ def kinematic_summary(kin) -> dict[str, Any]:
 
 def stage_init(ctx: ArmContext, st: ArmState) -> None:
     """Step 1: per-frame poses (kinematic init or per-frame EPnP); at least 3 frames must succeed."""
-    from surgcalib.calib.pnp import TOO_FEW_POINTS, pnp_init
     from surgcalib.calib.kinematic_init import kinematic_init
+    from surgcalib.calib.pnp import TOO_FEW_POINTS, pnp_init
 
     cfg, inp, fr = ctx.cfg, ctx.inputs, ctx.frames
     t0 = time.perf_counter()
@@ -178,67 +79,6 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    if img.shape[1] == size[0] and img.shape[0] == size[1]:
-        return img
-    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-
-
-def arm_number(arm: str) -> int:
-    """Mask value / SurgPose arm number of ``"PSM1"`` / ``"PSM3"``."""
-    digits = "".join(c for c in arm if c.isdigit())
-    if not digits:
-        raise DataError(f"arm {arm!r}: expected a name like PSM1 or PSM3")
-    return int(digits)
-
-
-def build_observations(ctx: ArmContext, init: PnPInit) -> ArmObservations:
-    """Masks (this arm / other arms), keypoints and images of the used frames at ``cfg.render_size``."""
-    W, H = ctx.cfg.render_size
-    sx, sy = W / ctx.work_size[0], H / ctx.work_size[1]
-    number = arm_number(ctx.inputs.arm)
-    sel = init.ok
-    masks, valid, images = [], [], []
-    get_mask = ctx.mask_fn or ctx.recording.mask
-    for n in tqdm(ctx.frames[sel], desc=f"{ctx.inputs.arm}: masks", leave=False, unit="frame"):
-        m = get_mask(int(n))
-        if m is None:
-            raise DataError(f"frame {int(n)}: no instrument mask for {ctx.inputs.arm}; the surgcalib method "
-                            "needs masks (masks_left/frame{N}.png or --masks DIR), or use --method pnp-kabsch")
-        masks.append(_resize((m == number).astype(np.float32), (W, H)))
-        other = _resize(((m > 0) & (m != number)).astype(np.float32), (W, H))
-        valid.append(np.clip(1.0 - other, 0.0, 1.0))
-        if ctx.cfg.loss.px > 0:
-            images.append(_resize(ctx.recording.frame(int(n)), (W, H)).astype(np.float32) / 255.0)
-    kp = ctx.inputs.kp[ctx.frames][sel].copy()
-    kp[..., 0] = (kp[..., 0] + 0.5) * sx - 0.5
-    kp[..., 1] = (kp[..., 1] + 0.5) * sy - 0.5
-    q = np.stack([init.alpha, init.theta_l, init.theta_r], 1)[sel]
-    return ArmObservations(
-        frames=ctx.frames[sel], T_init=torch.as_tensor(init.T_cam_shaft[sel]), q_init=torch.as_tensor(q),
-        kp=torch.as_tensor(kp), mask=torch.as_tensor(np.stack(masks)), valid=torch.as_tensor(np.stack(valid)),
-        image=torch.as_tensor(np.stack(images)) if images else None)
-
-
-def render_camera(K_work: np.ndarray, work_size: tuple[int, int], render_size: tuple[int, int]):
-    """The pinhole camera of the working intrinsics scaled to ``render_size``."""
-    from surgcalib.render import PinholeCamera
-
-    W, H = render_size
-    K = scale_intrinsics(torch.as_tensor(K_work, dtype=torch.float64), W / work_size[0], H / work_size[1])
-    return PinholeCamera(K=K.to(torch.float32), width=W, height=H, near=0.005, far=1.0)
-
-
-def problem(ctx: ArmContext, st: ArmState) -> ArmProblem:
-    """The render-and-compare problem of the used frames (built once per run, also after a resume)."""
-    if ctx._problem is None:
-        t0 = time.perf_counter()
-        obs = build_observations(ctx, st.init)
-        st.timings["load_observations"] = time.perf_counter() - t0
-        cam = render_camera(ctx.K_work, ctx.work_size, ctx.cfg.render_size)
-        ctx._problem = ArmProblem(ctx.model, ctx.psm, cam, obs, ctx.cfg.loss, device=ctx.device)
-        ctx._problem.n_renders = st.renders
-    return ctx._problem
 
 
 # --------------------------------------------------------------------------------------------------
