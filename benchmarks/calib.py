@@ -1,6 +1,6 @@
 """Calibration benchmark (issue 7): twin recordings with realistic kinematic error, calibrate on video 0,
 evaluate on the other videos, both arms, several seeds: surgcalib vs pnp-kabsch vs the oracle floor,
-plus wall time per stage and render counts. Writes ``benchmarks/results/calib.md`` (and a JSON beside).
+plus wall time per stage and render counts. Writes ``benchmarks/results/calib/default.md`` (and a JSON beside).
 
 Full protocol: ``python benchmarks/calib.py --seeds 0,1,2 --videos 5 --frames 1000 --stride 5``.
 On the shared 2-core machine a reduced run is what fits; the results file records the exact command.
@@ -188,7 +188,7 @@ def main() -> int:
     ap.add_argument("--render-eval-videos", action="store_true",
                     help="render videos 1.. too (default: evaluation-only twin videos, no images)")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: a temp dir)")
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "calib.md")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "calib" / "default.md")
     args = ap.parse_args()
     cfg_over = json.loads(args.config)
     variants = json.loads(args.variants)

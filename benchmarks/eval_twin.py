@@ -4,7 +4,7 @@ Writes a realistic twin session, then evaluates (with :func:`surgcalib.eval.comp
 nominal ``T_cam_base`` and the oracle transform, so the numbers a calibration is judged by can be read
 against (a) label/triangulation noise, (b) the floor no rigid transform beats, (c) how far the nominal
 transform is from the oracle once constant joint offsets are absorbed. Results:
-``benchmarks/results/eval_twin.md`` (the comparison table and the per-video report).
+``benchmarks/results/eval_twin/protocol.md`` (the comparison table and the per-video report).
 
     nice python benchmarks/eval_twin.py                        # 2 videos x 80 frames at 640x512
     python benchmarks/eval_twin.py --frames 30 --out -
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).resolve().parent / "results" / "eval_twin.md"
+RESULTS = Path(__file__).resolve().parent / "results" / "eval_twin" / "protocol.md"
 
 
 def main() -> None:

@@ -162,7 +162,7 @@ def _init_grid() -> dict[str, dict] | None:
     mod = importlib.util.module_from_spec(spec)
     try:
         spec.loader.exec_module(mod)
-    except Exception as exc:  # the index must still be written; the verdict says why it is missing
+    except (ImportError, AttributeError) as exc:  # the index is still written, these pages undetermined
         print(f"init_compare.py does not import ({exc}); its grid pages are 'not determined'", file=sys.stderr)
         return None
     return mod.GRID

@@ -17,7 +17,7 @@ For each seed and arm, on every ``--stride``-th frame of video 0 (the calibratio
 Reported: the fraction of frames each gives a pose for, the per-frame ``T_cam_shaft`` error against the
 twin's truth (``ground_truth.json``: true joints and ``T_cam_tip``), and, through
 :func:`surgcalib.eval.evaluate.compare` on video 1, ``T_cam_base`` vs the oracle and the mean 3D tip
-error against the twin's true tips. Writes ``benchmarks/results/init_compare.md`` (and a JSON beside).
+error against the twin's true tips. Writes ``benchmarks/results/init_compare/pnp_methods.md`` (and a JSON beside).
 
 ``python benchmarks/init_compare.py --seeds 0,1,2 --frames 150 --stride 5 --work /tmp/initcmp``
 """
@@ -247,7 +247,7 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
     video 0; T_cam_base error against the oracle of videos 1-4 (rotation, translation at the
     centroid); the depth error (along the viewing ray) of the per-frame jaw pivots against the truth:
     mean (bias) and standard deviation. No rendering: the render-and-compare phases move these by
-    little (benchmarks/results/calib.md), so this ranks the settings on many more seeds than the
+    little (benchmarks/results/calib/), so this ranks the settings on many more seeds than the
     pipeline benchmark can afford.
     """
     from surgcalib.eval.ground_truth import load_truth
@@ -338,7 +338,7 @@ def _seeds(text: str) -> list[int]:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--grid", action="store_true", help="compare kinematic-init settings (GRID) on many "
-                   "evaluation-only twins; writes results/init_compare_grid.md")
+                   "evaluation-only twins; writes results/init_compare/grid.md")
     p.add_argument("--fps", type=float, default=6.0, help="twin frame rate for --grid")
     p.add_argument("--settings", default="", help="--grid: ';'-separated GRID names to run (default all)")
     p.add_argument("--per-seed", action="store_true", help="--grid: also list every arm-seed")
@@ -347,7 +347,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--noise", default="realistic")
     p.add_argument("--work", default="/tmp/initcmp")
-    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "init_compare.md"))
+    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "init_compare" / "pnp_methods.md"))
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     work = Path(args.work)
@@ -369,8 +369,8 @@ def main(argv: list[str] | None = None) -> None:
                           "of videos 1-4; depth = error of the per-frame jaw pivots along the viewing ray "
                           "(bias = mean per arm-seed, sd = spread per arm-seed).", ""] + lines) + "\n"
         out = Path(args.out)
-        if out.name == "init_compare.md":
-            out = out.with_name("init_compare_grid.md")
+        if out.name == "pnp_methods.md":
+            out = out.with_name("grid.md")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         out.with_suffix(".json").write_text(json.dumps(rows, indent=1))

@@ -8,7 +8,7 @@
    procedural model) and after, with (a) the twin's true poses and (b) the reported kinematics mapped by
    the true T_cam_base (poses off by the twin's kinematic errors, as on real data).
 
-Usage: ``python benchmarks/instrument.py [--frames 24] [--iters 60] [--out benchmarks/results/instrument.md]``
+Usage: ``python benchmarks/instrument.py [--frames 24] [--iters 60] [--out benchmarks/results/instrument/model.md]``
 """
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--iters", type=int, default=60)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "instrument.md")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "instrument" / "model.md")
     a = ap.parse_args()
     torch.set_num_threads(2)
     sil = silhouette_table()

@@ -4,7 +4,7 @@ For each (length, seed, lag, noise) it writes the labels and kinematics of one t
 (``surgcalib.data.synth.write_twin`` with ``images=False``: nothing is rendered), estimates the lag of
 every arm with :func:`surgcalib.data.lag.estimate_lag` (stereo labels, and optionally left labels only),
 and records the estimate, the searched range, its sharpness, sub-frame offset, verdict and the time.
-Results: ``benchmarks/results/lag.md``. A confident wrong lag is the failure that matters; a correct lag
+Results: ``benchmarks/results/lag/estimation.md``. A confident wrong lag is the failure that matters; a correct lag
 flagged "not confident" is a miss.
 
     nice python benchmarks/lag.py                                  # defaults below
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).resolve().parent / "results" / "lag.md"
+RESULTS = Path(__file__).resolve().parent / "results" / "lag" / "estimation.md"
 
 
 def run(seeds: list[int], lags: list[int], noises: list[str], lengths: list[int], size: tuple[int, int],

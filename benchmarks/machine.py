@@ -2,7 +2,7 @@
 
 The CPU model matters for comparing figures across sessions: the default perception config, trained
 with the same commands on an AMD EPYC and on an earlier session's machine, gave jaw-tip figures 0.02
-apart, with training losses that differed from the first epoch (``results/perception.md``, eleventh
+apart, with training losses that differed from the first epoch (``results/perception/detector.md``, eleventh
 session).
 """
 

@@ -6,7 +6,7 @@ trajectories): keypoint PCK at 3/5/10 px, detection rate and mean/median error p
 detector frames/s on this machine, and the training wall time. Ground truth = the twin's labels
 (true projections + ~0.5-1 px label noise, rounded) and its ``masks_left/``.
 
-Usage (writes ``benchmarks/results/perception.md`` and ``.json``)::
+Usage (writes ``benchmarks/results/perception/detector.md`` and ``.json``)::
 
     nice python benchmarks/perception.py --train-root TRAIN --train-videos 0-3 \\
         --test-root TEST --test-videos 0-1 --epochs 6 --out out/perception_bench/model.pt
@@ -164,7 +164,7 @@ def main() -> None:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights (same architecture)")
     ap.add_argument("--time-limit", type=float, default=None, help="minutes of training (stops after that epoch)")
-    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception.md"))
+    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception/detector.md"))
     args = ap.parse_args()
     cmd = "python " + " ".join(sys.argv)
     torch.set_num_threads(args.threads)

@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--ids", default="tips", help="ids the detector writes: tips (as detect), all, or a list like 3-5,10-12")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("out/perception_e2e"))
-    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception_e2e.md"))
+    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception_e2e/calib_from_detections.md"))
     ap.add_argument("--labels-only", action="store_true",
                     help="only the two calibrations from labels (they do not need the model); a later run reuses them")
     args = ap.parse_args()

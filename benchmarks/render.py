@@ -9,7 +9,7 @@ Every configuration (backend x mode x size x N) runs in its own subprocess so th
 (``resource.getrusage``, minus the RSS before the first render) is its own; the time is the median of
 ``--runs`` steps after warm-up (numba's compile is excluded, it is cached on disk).
 
-    nice python benchmarks/render.py                       # full grid -> benchmarks/results/render.md
+    nice python benchmarks/render.py                       # full grid -> benchmarks/results/render/forward_backward.md
     python benchmarks/render.py --backends numba --counts 20000 --sizes 320x256 --out -
 """
 
@@ -28,7 +28,7 @@ from pathlib import Path
 
 from machine import machine  # benchmarks/machine.py, beside this script
 
-RESULTS = Path(__file__).resolve().parent / "results" / "render.md"
+RESULTS = Path(__file__).resolve().parent / "results" / "render" / "forward_backward.md"
 
 
 def build_scene(n: int, width: int, height: int, seed: int = 0):

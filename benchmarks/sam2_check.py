@@ -35,7 +35,7 @@ fetch another torch; ``SAM2_BUILD_CUDA=0`` skips its optional CUDA extension, wh
 holes in masks.)
 
 Usage: ``nice -n 5 /tmp/sam2venv/bin/python benchmarks/sam2_check.py [--frames 6] [--size 320x256]
-[--config configs/sam2.1/sam2.1_hiera_t.yaml] [--chunk 3] [--out benchmarks/results/sam2_check.md]``
+[--config configs/sam2.1/sam2.1_hiera_t.yaml] [--chunk 3] [--out benchmarks/results/sam2_check/adapter.md]``
 """
 
 from __future__ import annotations

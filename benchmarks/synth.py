@@ -5,7 +5,7 @@ shading) and writing one video of ``--frames`` stereo frames end to end (ray cas
 noise, labels with occlusion rays, masks, mp4 encoding, YAML/JSON), then reports seconds per stereo
 pair, plus the per-stage split measured on the same frames. numba compile time is excluded (warm-up).
 
-    nice python benchmarks/synth.py                  # 640x512 and 1400x986 -> benchmarks/results/synth.md
+    nice python benchmarks/synth.py                  # 640x512 and 1400x986 -> benchmarks/results/synth/twin.md
     python benchmarks/synth.py --sizes 320x256 --frames 10 --out -
     python benchmarks/synth.py --demo                # also the demo's 2 videos x 150 frames at 640x512
     python benchmarks/synth.py --difficulty          # only the "how hard is the twin" section
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).resolve().parent / "results" / "synth.md"
+RESULTS = Path(__file__).resolve().parent / "results" / "synth" / "twin.md"
 
 
 def stage_split(size: tuple[int, int], frames: int) -> dict[str, float]:
