@@ -93,3 +93,22 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any, *, end: str = "\n"
         **json_kw: passed to :func:`json.dumps` (``indent``, ``default``, ``allow_nan``, ...).
     """
     return atomic_write_text(path, json.dumps(obj, **json_kw) + end)
+
+
+def json_safe(obj: Any) -> Any:
+    """A strict-JSON copy of ``obj``: arrays to lists, numpy scalars to Python, NaN/inf to None, paths to str."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj

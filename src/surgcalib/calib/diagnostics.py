@@ -20,23 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from surgcalib.io import atomic_path, atomic_write_json
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.floating, float)):
-        return None if not np.isfinite(v) else float(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    return v
+from surgcalib.io import atomic_path, atomic_write_json, json_safe
 
 
 def frame_table(r) -> list[dict[str, Any]]:
@@ -93,7 +77,7 @@ def write_diagnostics(result, out: str | Path, recording=None, plots: bool = Tru
     d = Path(out) / "diagnostics"
     d.mkdir(parents=True, exist_ok=True)
     atomic_write_json(d / "config.json", result.config.to_dict(), indent=2)
-    atomic_write_json(d / "summary.json", _jsonable(summary(result)), indent=2)
+    atomic_write_json(d / "summary.json", json_safe(summary(result)), indent=2)
     for name, r in result.arms.items():
         rows = frame_table(r)
         if rows:

@@ -28,7 +28,7 @@ from surgcalib.errors import DataError
 from surgcalib.eval.ground_truth import Truth, load_truth
 from surgcalib.eval.oracle import OracleFit, fit_oracle, transform_error
 from surgcalib.eval.tips import TipErrors, summarize, tip_errors
-from surgcalib.io import atomic_write_json, atomic_write_text
+from surgcalib.io import atomic_write_json, atomic_write_text, json_safe
 
 CalibrationLike = str | os.PathLike | Calibration
 FORMAT = "surgcalib-metrics"
@@ -162,23 +162,6 @@ def _metrics(name: str, cal: Calibration, data: _Data, errors: dict[str, dict[in
     return m
 
 
-def _plain(obj: Any) -> Any:
-    """JSON-safe copy: arrays to lists, numpy scalars to Python, NaN/inf to None (strict JSON has no NaN)."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 _CSV_COLUMNS = ("video", "frame", "tip", "px", "mm2d", "mm3d", "lateral_mm", "along_ray_mm", "mm3d_true",
                 "pred_u", "pred_v", "label_u", "label_v")
 
@@ -222,7 +205,7 @@ def _evaluate_one(cal: Calibration, name: str, data: _Data, out: Path | None, pl
         from surgcalib.eval.report import metrics_markdown
 
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / "metrics.json", _plain(metrics), indent=2, allow_nan=False)
+        atomic_write_json(out / "metrics.json", json_safe(metrics), indent=2, allow_nan=False)
         for arm in data.arms:
             _write_csv(out / f"errors_{arm}.csv", errors[arm])
         figures = []
