@@ -4,12 +4,9 @@
 at most 32 MB as large blocks are freed) with its own ``mmap``, returns it to the kernel with ``munmap``
 when it is freed, and gives back the top of its heap beyond another threshold. A training step
 allocates and frees activations of several MB, so each step can map fresh pages, which the kernel
-zero-fills on first touch. The tip refiner's training (``perception.train.fit_refiner``) calls it.
-Measured on the shared 2-core AMD EPYC (``python benchmarks/refiner_epoch.py ROOT --videos 2,3 [--crop
-160] [--plain]``, one tip-refiner epoch over two twin videos at one torch thread, beside two trainings;
-``benchmarks/results/perception.md``, eighteenth session): the default 128 px window 68.1 -> 64.3 s
-(system time 4.3 -> 1.0 s), a 160 px window 173.9 -> 95.6 s (48.2 -> 2.3 s). The main network's epoch
-and the detector showed no change (throw-away scripts), so they do not call it.
+zero-fills on first touch. The tip refiner's training (``perception.train.fit_refiner``) calls it: its
+epoch runs 6 % faster at the default 128 px window, 1.8x at 160 px; the main network's training and the
+detector gain nothing from it (``docs/decisions/0020-retain-freed-memory.md``).
 """
 
 from __future__ import annotations

@@ -107,10 +107,8 @@ def gaussians_on_meshes(meshes: Mapping[str, trimesh.Trimesh], n_gaussians: int 
         size_factor: in-plane standard deviation in units of the part's mean sample spacing
             ``sqrt(area / n_part)``. 0.7 leaves no holes at 20k Gaussians on the LND.
         inset: centres sit this many in-plane standard deviations inside the surface (along the
-            inward normal). Splats composited over many layers at a silhouette edge widen it (by
-            ~1.1-1.7 px at 20k Gaussians, 320x256); 0.5 brings the mean edge offset of the
-            alpha = 0.5 contour to +0.5..+0.9 px for 5k-50k Gaussians at 70-150 mm (measured
-            against exact ray casting: benchmarks/results/instrument.md).
+            inward normal), against the widening of the silhouette by splats composited over many
+            layers at its edge (``docs/decisions/0021-gaussian-surface-inset.md``).
         flatness: normal standard deviation relative to the in-plane one (0 < flatness <= 1).
         sh_degree: SH degree of the colour (higher bands start at zero).
         metadata: recorded in the model (and its PLY header).
