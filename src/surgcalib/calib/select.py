@@ -1,16 +1,19 @@
-"""Which estimate to return: the method's own, or a simpler one that explains held-out frames better.
+"""Which estimate to return: the method's own, or the keypoint-only one where it explains held-out frames better.
 
 Render-and-compare can only help where the instrument model, the masks and the keypoints agree with the
 images; on a recording where they do not, its poses can be worse than the keypoints alone. So the
-pipeline scores every candidate estimate of ``T_cam_base`` (the refined poses, the initialisation's
-poses, and the keypoint-only per-frame EPnP baseline) the same way, on frames it did not fit:
+pipeline scores the method's estimate of ``T_cam_base`` and the keypoint-only baseline on the same inputs
+(per-frame EPnP + Kabsch) the same way, on frames they did not fit:
 
 - K-fold cross-validation over the calibration frames: each candidate's hand-eye fit on the other folds
   predicts the held-out frames' keypoints from the reported kinematics alone (``T · FK(q)``);
 - the score of a frame is its reprojection error against the labels or detections of the points that
   follow no labelling convention: the jaw pivot (id 3) and the two tips taken order-free (ids 4, 5);
-- the method's own estimate is kept unless another is better on the same frames by more than
+- the method's own estimate is kept unless the other is better on the same frames by more than
   ``z`` standard errors of the paired difference (a decision rule without a tuned threshold).
+
+The kinematic initialisation's own poses are not a candidate: they are fitted to the same keypoints through
+the same kinematics as this score, which cannot see depth, so they would always look best on it.
 """
 
 from __future__ import annotations

@@ -192,19 +192,17 @@ def stage_handeye(ctx: ArmContext, st: ArmState) -> None:
     st.timings["handeye"] = time.perf_counter() - t0
 
 
-def baseline_candidates(ctx: ArmContext, st: ArmState) -> list[Candidate]:
-    """The simpler estimates the method's own is compared with: its initial poses, and per-frame EPnP."""
+def baseline_candidate(ctx: ArmContext, st: ArmState) -> Candidate | None:
+    """The keypoint-only estimate on the same inputs: per-frame EPnP pivots (None when EPnP fails)."""
     from surgcalib.calib.pnp import pnp_init
 
-    out = [Candidate("init", st.p_cam_init(), st.used.copy(), axes_cam=st.axes_cam("init"))]
-    if ctx.cfg.init_method != "pnp":
-        inp, fr = ctx.inputs, ctx.frames
-        pnp = pnp_init(ctx.psm, inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, ctx.cfg.init, seed=ctx.cfg.seed)
-        if int(pnp.ok.sum()) >= 3:
-            p = np.full((len(fr), 3), np.nan)
-            p[pnp.ok] = ctx.psm.ee_from_paper(_paper(pnp, pnp.ok))[:, :3, 3].numpy()
-            out.append(Candidate("pnp-kabsch", p, pnp.ok.copy(), axes_cam=np.swapaxes(pnp.T_cam_shaft[:, :3, :3], 1, 2)))
-    return out
+    inp, fr = ctx.inputs, ctx.frames
+    pnp = pnp_init(ctx.psm, inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, ctx.cfg.init, seed=ctx.cfg.seed)
+    if int(pnp.ok.sum()) < 3:
+        return None
+    p = np.full((len(fr), 3), np.nan)
+    p[pnp.ok] = ctx.psm.ee_from_paper(_paper(pnp, pnp.ok))[:, :3, 3].numpy()
+    return Candidate("pnp-kabsch", p, pnp.ok.copy(), axes_cam=np.swapaxes(pnp.T_cam_shaft[:, :3, :3], 1, 2))
 
 
 def stage_select(ctx: ArmContext, st: ArmState) -> None:
@@ -220,7 +218,8 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
         return keypoint_error(project_rigid_np(T, P_ref, ctx.K_work), kp)
 
     own = own_candidate(ctx, st)
-    cands = [own] + baseline_candidates(ctx, st)
+    base = baseline_candidate(ctx, st)
+    cands = [own] + ([] if base is None else [base])
     folds = fold_ids(len(fr), cfg.select_folds)
     axes_base = ctx.axes_base()
     errors = {c.name: cross_validated_errors(c, ctx.p_base, predict, folds, cfg.mad_k, axes_base) for c in cands}

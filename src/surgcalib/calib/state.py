@@ -104,10 +104,6 @@ class ArmState:
         """``[N, 3]`` the current jaw-pivot estimate of every frame in the camera (NaN where unused)."""
         return self._pivots("phase2" if "phase2" in self.pivots else "init")
 
-    def p_cam_init(self) -> np.ndarray:
-        """``[N, 3]`` the initialisation's jaw-pivot estimate of every frame (NaN where unused)."""
-        return self._pivots("init")
-
     def _pivots(self, stage: str) -> np.ndarray:
         out = np.full((len(self.init.ok), 3), np.nan)
         out[self.used] = self.pivots[stage]
