@@ -111,3 +111,29 @@ def test_per_frame_pnp_from_the_jaw_tips_alone_says_what_it_needs(twin_recording
     tips_only[:, [3, 4, 10, 11]] = rec.kp_left[:, [3, 4, 10, 11]]
     with pytest.raises(DataError, match=r"too few keypoints.*needs 4 of the arm's keypoints.*--ids all"):
         pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch").updated({"init": {"method": "pnp"}}), arms=["PSM1"], kp_left=tips_only)
+
+
+def test_a_failed_refinement_falls_back_to_the_keypoint_baseline(twin_recording, monkeypatch):
+    """When the refined poses are wrong (here: moved 6 mm sideways after phase 2), the held-out
+    comparison returns the keypoint-only estimate and says so; with the rule off it would not."""
+    real_final = stages.stage_final
+
+    def corrupted_final(ctx, st):
+        real_final(ctx, st)
+        st.pivots["phase2"] = st.pivots["phase2"] + np.array([0.006, 0.0, 0.0])
+
+    monkeypatch.setattr(stages, "stage_final", corrupted_final)
+    rec = load_recording(twin_recording, 0, size=(320, 256), undistort=True)
+    res = pipeline.calibrate(rec, small(), arms=["PSM1"], frames="0:24:2")
+    r = res.arms["PSM1"]
+    assert r.selection["returned"] == "pnp-kabsch", r.selection
+    base = pipeline.calibrate(rec, CalibConfig(method="pnp-kabsch"), arms=["PSM1"], frames="0:24:2").arms["PSM1"]
+    off = pipeline.calibrate(rec, small().updated({"handeye": {"select": False}}), arms=["PSM1"],
+                             frames="0:24:2").arms["PSM1"]
+
+    def moved(a, b):  # largest distance (m) between the workspace points a and b map to
+        p = r.p_base[np.isfinite(r.p_base).all(1)]
+        return float(np.linalg.norm((p @ a[:3, :3].T + a[:3, 3]) - (p @ b[:3, :3].T + b[:3, 3]), axis=1).max())
+
+    assert moved(r.T_cam_base, base.T_cam_base) < 0.003  # the baseline's pivots (fitted with the frame axes)
+    assert not off.selection and moved(off.T_cam_base, base.T_cam_base) > 0.005
