@@ -3,7 +3,7 @@ levels and all axes at once, with surgcalib, the keypoint-only pnp-kabsch and th
 on 60- and 200-frame calibration videos. Writes a markdown page (``--out``) and a JSON beside it.
 
     nice python benchmarks/robustness.py --seeds 20-22 --role report --work /tmp/robust \\
-        --out benchmarks/results/robustness.md
+        --out benchmarks/results/robustness/axes_severe_60f.md
 
 A *case* is one twin, ``(seed, axis, level, frames)``: video 0 is the rendered calibration video of
 ``frames`` frames, videos 1.. are evaluation-only (labels, kinematics and truth, no images) of
@@ -365,7 +365,7 @@ def parse_args(argv=None):
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
     ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
     ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "robustness.md")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "robustness" / "page.md")
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     split = lambda s: [v.strip() for v in s.split(",") if v.strip()]  # noqa: E731
