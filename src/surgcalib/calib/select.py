@@ -106,7 +106,8 @@ def choose(errors: dict[str, np.ndarray], preferred: str, z: float = 2.0) -> tup
         if name != preferred and n > 1 and d.mean() > z * se and (best_mean is None or mean < best_mean):
             best, best_mean = name, mean
     if best == preferred:
-        reason = (f"{preferred}: no other estimate predicts the held-out frames' keypoints better by more than "
+        others = ", ".join(n for n in errors if n != preferred) or "no other estimate"
+        reason = (f"{preferred}: {others} does not predict the held-out frames' keypoints better by more than "
                   f"{z:g} standard errors")
     else:
         g = scores[best]

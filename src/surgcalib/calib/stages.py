@@ -79,9 +79,6 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-
-
-# --------------------------------------------------------------------------------------------------
 def stage_phase1(ctx: ArmContext, st: ArmState, save: Callable[[], None]) -> None:
     """Steps 2-3: the RCM of the initial shaft lines, then phase 1 (resumable per epoch)."""
     cfg = ctx.cfg
@@ -206,7 +203,7 @@ def baseline_candidate(ctx: ArmContext, st: ArmState) -> Candidate | None:
 
 
 def stage_select(ctx: ArmContext, st: ArmState) -> None:
-    """Keep the method's estimate unless a simpler one predicts held-out frames better (:mod:`.select`)."""
+    """Keep the method's estimate unless the keypoint-only one predicts held-out frames better (:mod:`.select`)."""
     from surgcalib.calib.reported import reference_keypoints
 
     cfg, inp, fr = ctx.cfg.handeye, ctx.inputs, ctx.frames
