@@ -136,6 +136,27 @@ def load_poses(path: Path) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
+def own_floor(root: Path, d: Path) -> dict:
+    """The rigid fit of the twin's *true* jaw pivots of the calibration frames onto the reported ones (the
+    applied lag): what a calibration that recovered every calibration-frame pose exactly would give."""
+    from surgcalib.eval.ground_truth import load_truth
+    from surgcalib.geometry.registration import kabsch_umeyama
+
+    t0 = time.perf_counter()
+    rec = load_recording(root, 0, size=None)
+    truth, Ts = load_truth(rec), {}
+    for arm in rec.arms:
+        p = np.asarray(rec.cp[arm])[:, :3, 3]
+        ok = np.asarray(rec.valid[arm], bool) & np.isfinite(p).all(axis=1)
+        Ts[arm] = np.asarray(kabsch_umeyama(torch.as_tensor(p[ok]), torch.as_tensor(truth.ee[arm][ok])).T,
+                             dtype=np.float64)
+    rec.close()
+    d.mkdir(parents=True, exist_ok=True)
+    cal = write_calibration(d / "calibration.json", Calibration.from_transforms(Ts, method="own-floor"))
+    return {"failed": {}, "arms": {a: {"tried": 0, "used": 0, "kept": 0} for a in Ts}, "calibration": str(cal),
+            "wall_s": time.perf_counter() - t0}
+
+
 def calibrate(case: Case, method: str, root: Path, d: Path, args) -> dict:
     """One surgcalib / pnp-kabsch calibration of the case (its ``calibration.json`` in ``d``)."""
     cfg = CalibConfig(seed=case.seed).updated(merge(args.config, {"method": method}), "--config")
@@ -198,7 +219,7 @@ def score(root: Path, runs: dict[str, dict], args) -> None:
 def run_case(case: Case, args, pbar) -> dict[str, dict]:
     """Every cell of ``case`` (read where done, else computed and written atomically)."""
     root, cells = args.work / "twins" / case.name, args.work / "cells" / case.name
-    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb]
+    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
     done = {m: json.loads((cells / m / "cell.json").read_text()) for m in names
             if (cells / m / "cell.json").is_file()}
     todo = [m for m in names if m not in done]
@@ -210,7 +231,9 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     lag = set_lag(root, args.lag)
     runs = {}
     for m in todo:
-        if m.startswith("axxb-"):
+        if m == "own-floor":
+            runs[m] = own_floor(root, cells / m)
+        elif m.startswith("axxb-"):
             runs[m] = axxb(m[5:], cells / "pnp-kabsch" / POSES, cells / m)
         else:
             runs[m] = calibrate(case, m, root, cells / m, args)
@@ -316,7 +339,7 @@ def failures(cells: list[dict]) -> list[str]:
 
 
 def page(cells: list[dict], args, wall: float) -> list[str]:
-    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb]
+    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
     rows = [(a, lv) for a in args.axes for lv in args.levels]
     role = (f"**choose**: seeds {args.seeds_text} were used to choose settings; nothing on this page is a "
             "held-out figure" if args.role == "choose" else
