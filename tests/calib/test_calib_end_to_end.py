@@ -137,3 +137,17 @@ def test_a_failed_refinement_falls_back_to_the_keypoint_baseline(twin_recording,
 
     assert moved(r.T_cam_base, base.T_cam_base) < 0.003  # the baseline's pivots (fitted with the frame axes)
     assert not off.selection and moved(off.T_cam_base, base.T_cam_base) > 0.005
+
+
+def test_a_failed_kinematic_initialisation_falls_back_to_per_frame_pnp(twin_recording, monkeypatch):
+    import surgcalib.calib.kinematic_init as kinematic_init
+
+    def fails(*args, **kwargs):
+        raise DataError("global PnP: RANSAC found no pose")
+
+    monkeypatch.setattr(kinematic_init, "kinematic_init", fails)
+    rec = load_recording(twin_recording, 0, size=(320, 256), undistort=True)
+    res = pipeline.calibrate(rec, small().updated({"handeye": {"select": False}}), arms=["PSM1"], frames="0:24:2")
+    r = res.arms["PSM1"]
+    assert "RANSAC found no pose" in r.init_summary["init_fallback"] and r.used.sum() >= 3
+    assert "init_fallback" in res.to_calibration().arms["PSM1"].extra

@@ -60,11 +60,15 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
 
     cfg, inp, fr = ctx.cfg, ctx.inputs, ctx.frames
     t0 = time.perf_counter()
+    st.init = None
     if cfg.init_method == "kinematic":
-        kin = kinematic_init(ctx.psm, inp.cp[fr], inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init,
-                             seed=cfg.seed)
-        st.init, st.init_summary = kin.init, kinematic_summary(kin)
-    else:
+        try:
+            kin = kinematic_init(ctx.psm, inp.cp[fr], inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init,
+                                 seed=cfg.seed)
+            st.init, st.init_summary = kin.init, kinematic_summary(kin)
+        except DataError as exc:  # no global fit (too few or contradictory keypoints): per-frame EPnP instead
+            st.init_summary = {"init_fallback": f"per-frame EPnP, since the kinematic initialisation failed: {exc}"}
+    if st.init is None:
         st.init = pnp_init(ctx.psm, inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init, seed=cfg.seed)
     st.timings["init"] = time.perf_counter() - t0
     n_ok = int(st.init.ok.sum())

@@ -69,6 +69,20 @@ def calibrate_cmd(
     _report(res)
 
 
+def _decisions(r) -> list[tuple[str, str]]:
+    """The decisions a calibration made that change its result, in words (``calibration.json`` has them too)."""
+    out = []
+    if "init_fallback" in r.init_summary:
+        out.append(("initialisation", r.init_summary["init_fallback"]))
+    if "init_insertion" in r.init_summary:
+        out.append(("insertion correction", r.init_summary["init_insertion"]["reason"]))
+    if r.depth_scale:
+        out.append(("depth scale", r.depth_scale["reason"]))
+    if r.selection:
+        out.append((f"returned the {r.selection['returned']} estimate", r.selection["reason"]))
+    return out
+
+
 def _report(res) -> None:
     """Print what the run found per arm and what it wrote."""
     typer.echo(res.keypoint_note)
@@ -78,6 +92,8 @@ def _report(res) -> None:
                    f"(PnP failures {r.init.failures or 'none'}), {int(r.fit.inliers.sum())} hand-eye inliers, "
                    f"Kabsch rms {r.fit.rms * 1e3:.2f} mm, t = [{t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}] mm, "
                    f"{r.renders} renders, {sum(r.timings.values()):.0f} s")
+        for what, note in _decisions(r):
+            typer.echo(f"{arm}: {what}: {note}")
         if not r.fit.well_posed:
             typer.echo(f"{arm}: WARNING: the fit is poorly conditioned ({int(r.fit.inliers.sum())} inliers, "
                        f"spread {', '.join(f'{v * 1e3:.1f}' for v in r.fit.spread)} mm): use more frames "
