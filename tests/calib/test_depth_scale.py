@@ -22,9 +22,20 @@ def _pivots(n=120, seed=0, spread=0.02):
 
 def test_scale_with_a_known_rotation_is_exact():
     T, p, c, _ = _pivots()
-    lam, t = scale_with_rotation(p @ T[:3, :3].T, 1.07 * c)
-    assert abs(lam - 1.07) < 1e-9
-    np.testing.assert_allclose(t, T[:3, 3], atol=1e-9)
+    assert abs(scale_with_rotation(p @ T[:3, :3].T, 1.07 * c) - 1.07) < 1e-9
+
+
+def test_a_gain_error_of_the_readings_is_not_taken_for_a_scale():
+    """Pivots whose lateral motion is 8 % too large (a q1/q2 gain error) look like a depth scale unless the
+    gain's displacement is fitted beside it."""
+    T, p, c, rng = _pivots(seed=6)
+    gain_dir = np.stack([np.stack([p[:, 0], np.zeros(len(p)), np.zeros(len(p))], 1),
+                         np.stack([np.zeros(len(p)), p[:, 1], np.zeros(len(p))], 1)], axis=1)  # [N, 2, 3]
+    p_err = p + 0.08 * gain_dir[:, 0] + 0.08 * gain_dir[:, 1]  # the reported pivots carry the gain error
+    noisy = c + rng.normal(0, 0.0003, c.shape)
+    fooled = identify_scale(p_err, noisy, T[:3, :3])
+    told_apart = identify_scale(p_err, noisy, T[:3, :3], confounders=gain_dir)
+    assert fooled.accepted and not told_apart.accepted, (fooled.reason, told_apart.reason)
 
 
 def test_a_common_depth_factor_is_identified_and_removed():

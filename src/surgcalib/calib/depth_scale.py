@@ -5,7 +5,9 @@ An instrument imaged at depth ``z`` looks exactly like the same instrument scale
 from the real instrument's (a slimmer wrist, longer jaws, other masks), the poses fitted to the images
 are pushed along their viewing rays by a factor common to all frames, ``p_cam ≈ λ · p_true``. The reported
 kinematics are metric, so with the rotation ``R`` of the rigid fit held, ``p_cam ≈ λ (R p_base + t)`` measures
-``λ`` from the motion along any one axis (a clip that moves along a line suffices).
+``λ`` from the motion along any one axis (a clip that moves along a line suffices). A gain error of the
+q1/q2 readings and an insertion offset can move the pivots the same way, so their displacements are
+fitted beside ``λ`` and its interval includes what they leave undetermined.
 
 ``λ`` is used only where the data identify it, by the same three kinds of test as the insertion correction
 (:mod:`surgcalib.calib.insertion`): its block-bootstrap interval puts it at least 3 standard deviations from
@@ -61,47 +63,74 @@ class DepthScale:
                 "frames": self.n_frames}
 
 
-def scale_with_rotation(q: np.ndarray, c: np.ndarray) -> tuple[float, np.ndarray]:
-    """``(λ, t)`` minimising ``Σ‖c − λ (q + t)‖²`` for rotated reported pivots ``q = R p`` (R held fixed)."""
-    qm, cm = q.mean(0), c.mean(0)
-    lam = float(((c - cm) * (q - qm)).sum() / max(((q - qm) ** 2).sum(), 1e-18))
-    return lam, cm / lam - qm
+def _design(q: np.ndarray, v: np.ndarray | None, scaled: bool) -> np.ndarray:
+    """Rows ``[3n, k]`` of ``c = λ q + Σ_j a_j v_j + b``: the scale column (if ``scaled``), one column per
+    confounder direction ``v [n, K, 3]`` (camera frame), and the translation."""
+    n = len(q)
+    cols = [q.reshape(-1, 1)] if scaled else []
+    if v is not None:
+        cols += [v[:, k].reshape(-1, 1) for k in range(v.shape[1])]
+    cols.append(np.tile(np.eye(3), (n, 1)))
+    return np.concatenate(cols, axis=1)
 
 
-def _held_out_gain(q: np.ndarray, c: np.ndarray) -> tuple[float, float]:
-    """Held-out decrease (mm²) of ``‖c − prediction‖²`` with the scale against the rigid prediction."""
+def _solve(q: np.ndarray, c: np.ndarray, v: np.ndarray | None, scaled: bool) -> np.ndarray:
+    """Least-squares coefficients of :func:`_design` (the first one is λ when ``scaled``)."""
+    A = _design(q, v, scaled)
+    rhs = (c - (0.0 if scaled else q)).reshape(-1)
+    return np.linalg.lstsq(A, rhs, rcond=None)[0]
+
+
+def _predict(q: np.ndarray, v: np.ndarray | None, x: np.ndarray, scaled: bool) -> np.ndarray:
+    return (_design(q, v, scaled) @ x).reshape(-1, 3) + (0.0 if scaled else q)
+
+
+def scale_with_rotation(q: np.ndarray, c: np.ndarray, v: np.ndarray | None = None) -> float:
+    """``λ`` of ``c ≈ λ q + Σ_j a_j v_j + b`` for rotated reported pivots ``q = R p`` (R held fixed), with the
+    displacements ``v`` of the kinematic errors that can mimic a scale fitted beside it."""
+    return float(_solve(q, c, v, True)[0])
+
+
+def _held_out_gain(q: np.ndarray, c: np.ndarray, v: np.ndarray | None) -> tuple[float, float]:
+    """Held-out decrease (mm²) of ``‖c − prediction‖²`` with the scale against the same model without it."""
     gain = []
     for test in np.array_split(np.arange(len(q)), FOLDS):
         train = np.setdiff1d(np.arange(len(q)), test)
-        t0 = c[train].mean(0) - q[train].mean(0)
-        lam, t = scale_with_rotation(q[train], c[train])
-        e0 = ((q[test] + t0 - c[test]) ** 2).sum(1)
-        e1 = ((lam * (q[test] + t) - c[test]) ** 2).sum(1)
+        vt, vs = (None, None) if v is None else (v[train], v[test])
+        e0 = ((_predict(q[test], vs, _solve(q[train], c[train], vt, False), False) - c[test]) ** 2).sum(1)
+        e1 = ((_predict(q[test], vs, _solve(q[train], c[train], vt, True), True) - c[test]) ** 2).sum(1)
         gain.append((e0 - e1) * 1e6)
     g = np.concatenate(gain)
     return float(g.mean()), float(g.std(ddof=1) / np.sqrt(len(g)))
 
 
-def _bootstrap(q: np.ndarray, c: np.ndarray, rng: np.random.Generator) -> tuple[float, float]:
+def _bootstrap(q: np.ndarray, c: np.ndarray, v: np.ndarray | None, rng: np.random.Generator) -> tuple[float, float]:
     blocks = [b for b in np.array_split(np.arange(len(q)), BLOCKS) if len(b)]
     lams = []
     for _ in range(RESAMPLES):
         idx = np.concatenate([blocks[i] for i in rng.integers(0, len(blocks), len(blocks))])
-        lams.append(scale_with_rotation(q[idx], c[idx])[0])
+        lams.append(scale_with_rotation(q[idx], c[idx], None if v is None else v[idx]))
     lo, hi = np.percentile(lams, [2.5, 97.5])
     return float(lo), float(hi)
 
 
-def identify_scale(p: np.ndarray, c: np.ndarray, R: np.ndarray, seed: int = 0) -> DepthScale:
+def identify_scale(p: np.ndarray, c: np.ndarray, R: np.ndarray, seed: int = 0,
+                   confounders: np.ndarray | None = None) -> DepthScale:
     """The tests of the module docstring on inlier pivots ``p`` (reported, m) and ``c`` (camera, m), in time
-    order, with the rotation ``R`` of the rigid fit held fixed (the scale needs motion along one axis only)."""
+    order, with the rotation ``R`` of the rigid fit held fixed (the scale needs motion along one axis only).
+
+    ``confounders`` ``[n, K, 3]`` (reported frame): displacements of the pivots per unit of a kinematic error
+    that can look like a scale (a gain error of the q1/q2 readings, an insertion offset); they are fitted
+    beside ``λ``, so ``λ`` is identified only as far as the data tell it from them.
+    """
     n = len(p)
     if n < MIN_FRAMES:
         return DepthScale(reason=f"{n} inlier frames, need {MIN_FRAMES}", n_frames=n)
     q = p @ R.T
-    lam = scale_with_rotation(q, c)[0]
-    lo, hi = _bootstrap(q, c, np.random.default_rng(seed))
-    gain, se = _held_out_gain(q, c)
+    v = None if confounders is None else confounders @ R.T
+    lam = scale_with_rotation(q, c, v)
+    lo, hi = _bootstrap(q, c, v, np.random.default_rng(seed))
+    gain, se = _held_out_gain(q, c, v)
     ev = dict(estimate=lam, ci=(lo, hi), cv_gain_mm2=gain, cv_se_mm2=se, n_frames=n)
     fails = []
     if lo <= 1.0 <= hi:
@@ -119,16 +148,19 @@ def identify_scale(p: np.ndarray, c: np.ndarray, R: np.ndarray, seed: int = 0) -
 
 def fit_with_depth_scale(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
                          weights: np.ndarray | None = None, mad_k: float = 3.0, seed: int = 0,
-                         context: str = "hand-eye", axes: FrameAxes | None = None) -> tuple[HandEyeFit, DepthScale]:
+                         context: str = "hand-eye", axes: FrameAxes | None = None,
+                         confounders: np.ndarray | None = None) -> tuple[HandEyeFit, DepthScale]:
     """The robust rigid fit, and where a common depth scale is identified, the fit of ``p_cam / λ``.
 
     The tests run on the inliers of the rigid fit (``p_cam`` rows NaN where a frame has no estimate);
-    ``axes`` go to both fits (a depth scale moves points along their rays, not the axes).
+    ``axes`` go to both fits (a depth scale moves points along their rays, not the axes); ``confounders``
+    ``[N, K, 3]`` as :func:`identify_scale`.
     """
     fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, weights=weights, mad_k=mad_k, context=context,
                         axes=axes)
     inl = fit0.inliers
-    est = identify_scale(p_base[inl], p_cam[inl], fit0.T_cam_base[:3, :3], seed)
+    est = identify_scale(p_base[inl], p_cam[inl], fit0.T_cam_base[:3, :3], seed,
+                         None if confounders is None else np.nan_to_num(confounders[inl]))
     if not est.accepted:
         return fit0, est
     fit = fit_hand_eye(p_base, p_cam / est.scale, candidates=candidates, weights=weights, mad_k=mad_k,

@@ -179,7 +179,8 @@ def fit_candidate(ctx: ArmContext, st: ArmState, c: Candidate) -> None:
     axes = c.axes(ctx.axes_base())
     if cfg.depth_scale and ctx.cfg.method == "surgcalib":
         st.fit, scale = fit_with_depth_scale(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights,
-                                             mad_k=cfg.mad_k, seed=ctx.cfg.seed, context=context, axes=axes)
+                                             mad_k=cfg.mad_k, seed=ctx.cfg.seed, context=context, axes=axes,
+                                             confounders=ctx.scale_confounders())
         st.depth_scale = scale.to_dict()
     else:
         st.fit = fit_hand_eye(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights, mad_k=cfg.mad_k,

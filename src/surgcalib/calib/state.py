@@ -58,6 +58,15 @@ class ArmContext:
         """``[N, 3]`` reported jaw pivots (measured_cp origins) of the frames."""
         return self.inputs.cp[self.frames][:, :3, 3]
 
+    def scale_confounders(self) -> np.ndarray:
+        """``[N, 3, 3]`` pivot displacements per unit q1 gain, q2 gain and insertion error (reported frame):
+        the kinematic errors a depth scale is told apart from (:mod:`surgcalib.calib.depth_scale`)."""
+        from surgcalib.calib.insertion import confounder_directions, insertion_directions
+
+        cp, q = self.inputs.cp[self.frames], self.inputs.joints[self.frames]
+        gains = confounder_directions(self.psm, cp, q, self.jaw)
+        return np.concatenate([gains, insertion_directions(self.psm, cp, q, self.jaw)[:, None]], axis=1)
+
     def axes_base(self) -> np.ndarray | None:
         """``[N, 3, 3]`` the reported shaft frames' axes (rows x, y, z) in the arm's reported frame (None: not used)."""
         if not (self.cfg.handeye.frame_axes and self.cfg.method == "surgcalib"):
