@@ -58,6 +58,8 @@ def test_no_scale_without_evidence():
     est = identify_scale(p, 1.03 * c + rng.normal(0, 0.0005, c.shape), R)
     assert not est.accepted and est.scale == 1.0
     assert not identify_scale(p[:10], c[:10], R).accepted
+    fit, est = fit_with_depth_scale(p, 1.05 * c + rng.normal(0, 0.0002, c.shape))
+    assert not est.accepted and "not estimated" in est.reason
 
 
 def test_a_line_of_motion_is_enough_for_the_scale():

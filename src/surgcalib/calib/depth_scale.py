@@ -5,9 +5,11 @@ An instrument imaged at depth ``z`` looks exactly like the same instrument scale
 from the real instrument's (a slimmer wrist, longer jaws, other masks), the poses fitted to the images
 are pushed along their viewing rays by a factor common to all frames, ``p_cam ≈ λ · p_true``. The reported
 kinematics are metric, so with the rotation ``R`` of the rigid fit held, ``p_cam ≈ λ (R p_base + t)`` measures
-``λ`` from the motion along any one axis (a clip that moves along a line suffices). A gain error of the
+``λ`` from the motion along the axes. A gain error of the
 q1/q2 readings and an insertion offset can move the pivots the same way, so their displacements are
-fitted beside ``λ`` and its interval includes what they leave undetermined.
+fitted beside ``λ`` and its interval includes what they leave undetermined. It is not estimated on a fit
+that is not well posed (:attr:`HandEyeFit.well_posed`: 5 mm of motion along every axis): with less, the
+kinematics' pose-dependent errors (about 1 mm at the tip) are as large as the motion.
 
 ``λ`` is used only where the data identify it, by the same three kinds of test as the insertion correction
 (:mod:`surgcalib.calib.insertion`): its block-bootstrap interval puts it at least 3 standard deviations from
@@ -159,6 +161,11 @@ def fit_with_depth_scale(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.n
     fit0 = fit_hand_eye(p_base, p_cam, candidates=candidates, weights=weights, mad_k=mad_k, context=context,
                         axes=axes)
     inl = fit0.inliers
+    if not fit0.well_posed:
+        return fit0, DepthScale(reason="not estimated: the pivots span "
+                                f"{', '.join(f'{v * 1e3:.1f}' for v in fit0.spread)} mm along their principal "
+                                "axes; below 5 mm on one the kinematics' own non-rigid error is as large as "
+                                "the motion that would show a scale", n_frames=int(inl.sum()))
     est = identify_scale(p_base[inl], p_cam[inl], fit0.T_cam_base[:3, :3], seed,
                          None if confounders is None else np.nan_to_num(confounders[inl]))
     if not est.accepted:
