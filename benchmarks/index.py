@@ -184,6 +184,7 @@ def flag_issues(command: str) -> list[str]:
 
 def command_issues(bench: str, command: str) -> list[str] | None:
     """The settings of a page's command that are not today's defaults (None: cannot tell)."""
+    command = command.replace("'{", "{").replace("}'", "}")  # a shell-quoted JSON argument
     if bench == "init_compare":
         return grid_issues(command)
     issues = calib_issues(command) if "--config {" in command or "--variants {" in command else []
