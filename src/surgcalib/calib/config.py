@@ -58,6 +58,9 @@ class InitConfig:
     """Kinematic init: ... and the rotation less than this (deg)."""
     insertion: bool = True
     """Kinematic init: estimate a constant insertion (q3) correction for the prior."""
+    jaw_length: bool = True
+    """Kinematic init: measure the instrument's jaw length against the kinematics and use it where the data
+    identify it (:mod:`surgcalib.calib.jaw_length`)."""
     insertion_min_frames: int = 100
     """The insertion correction is estimated only on calibrations of at least this many frames."""
     insertion_prior_mm: float = 10.0

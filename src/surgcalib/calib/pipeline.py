@@ -55,6 +55,7 @@ def calibrate_arm(ctx: ArmContext, out: Path | None = None, resume: bool = False
     ck = Checkpointer(checkpoint_path(out, ctx.inputs.arm) if out is not None else None, ctx.cfg.to_dict(),
                       ctx.frames.tolist())
     st = (ck.load() if resume else None) or ArmState()
+    ctx.use_jaw_length(st.jaw_length)
     run_stages(arm_stages(ctx, st, lambda: ck.save(st)), st.done, lambda: ck.save(st))
     return ArmResult(ctx.inputs.arm, st.fit.T_cam_base, ctx.frames, st.init, st.used.copy(), st.p_cam(),
                      ctx.p_base, st.fit, init_summary=st.init_summary, rcm=st.rcm, shaft=st.shaft,

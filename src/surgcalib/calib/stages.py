@@ -16,6 +16,7 @@ import torch
 
 from surgcalib.calib.depth_scale import fit_with_depth_scale
 from surgcalib.calib.handeye import fit_hand_eye
+from surgcalib.calib.jaw_length import fit_jaw_length
 from surgcalib.calib.observations import problem
 from surgcalib.calib.phases import final_terms, run_phase1, run_phase2
 from surgcalib.calib.pnp import PnPInit
@@ -61,13 +62,20 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
     cfg, inp, fr = ctx.cfg, ctx.inputs, ctx.frames
     t0 = time.perf_counter()
     st.init = None
+    if cfg.init_method == "kinematic" and cfg.init.jaw_length:
+        jl = fit_jaw_length(ctx.psm, inp.cp[fr], inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init,
+                            seed=cfg.seed)
+        st.jaw_length = jl.length_m if jl.accepted else None
+        ctx.use_jaw_length(st.jaw_length)
+        st.init_summary["jaw_length"] = jl.to_dict()
     if cfg.init_method == "kinematic":
         try:
             kin = kinematic_init(ctx.psm, inp.cp[fr], inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init,
                                  seed=cfg.seed)
-            st.init, st.init_summary = kin.init, kinematic_summary(kin)
+            st.init = kin.init
+            st.init_summary.update(kinematic_summary(kin))
         except DataError as exc:  # no global fit (too few or contradictory keypoints): per-frame EPnP instead
-            st.init_summary = {"init_fallback": f"per-frame EPnP, since the kinematic initialisation failed: {exc}"}
+            st.init_summary["init_fallback"] = f"per-frame EPnP, since the kinematic initialisation failed: {exc}"
     if st.init is None:
         st.init = pnp_init(ctx.psm, inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init, seed=cfg.seed)
     st.timings["init"] = time.perf_counter() - t0

@@ -58,6 +58,13 @@ class ArmContext:
         """``[N, 3]`` reported jaw pivots (measured_cp origins) of the frames."""
         return self.inputs.cp[self.frames][:, :3, 3]
 
+    def use_jaw_length(self, length: float | None) -> None:
+        """Use kinematics whose jaw tips sit ``length`` m from the pivot (None: the model's own)."""
+        from surgcalib.calib.jaw_length import with_jaw_length
+
+        if length is not None:
+            self.psm = with_jaw_length(self.psm, length)
+
     def scale_confounders(self) -> np.ndarray:
         """``[N, 3, 3]`` pivot displacements per unit q1 gain, q2 gain and insertion error (reported frame):
         the kinematic errors a depth scale is told apart from (:mod:`surgcalib.calib.depth_scale`)."""
@@ -90,6 +97,7 @@ class ArmState:
     timings: dict[str, float] = field(default_factory=dict)
     init: PnPInit | None = None
     init_summary: dict[str, Any] = field(default_factory=dict)
+    jaw_length: float | None = None
     x: torch.Tensor | None = None
     epoch: int = 0
     adam: dict | None = None
