@@ -1,12 +1,13 @@
 """The SurgCalib calibration pipeline: T_cam_base per arm from monocular video + raw joints.
 
-Owns the method of ``docs/calibration.md``, one module per step: :mod:`.init` (EPnP + RANSAC),
-:mod:`.rcm` (RCM from shaft lines), :mod:`.losses` and :mod:`.problem` (render-and-compare terms),
-:mod:`.optim` (per-frame Adam and Levenberg-Marquardt), :mod:`.phases` (phase 1 and phase 2),
-:mod:`.handeye` (robust weighted Kabsch-Umeyama), :mod:`.pipeline` (:func:`calibrate`), :mod:`.run`
-(files in, files out), :mod:`.sources` (detections files, mask folders), :mod:`.checkpoint` (resume),
-:mod:`.diagnostics` (tables and pictures) and :mod:`.config` (:class:`CalibConfig`).
-Conventions: ``docs/conventions.md``.
+The method of ``docs/calibration.md``, one module per stage: :mod:`.config` (:class:`CalibConfig`, one
+section per stage), :mod:`.state` and :mod:`.stages` (the stages over one state), :mod:`.checkpoint`
+(resume), the initialisation (:mod:`.pnp`, :mod:`.global_pnp`, :mod:`.jaw_length`, :mod:`.prior`,
+:mod:`.insertion`, :mod:`.kinematic_init`, :mod:`.pairs`, :mod:`.reported`), render-and-compare
+(:mod:`.observations`, :mod:`.problem`, :mod:`.losses`, :mod:`.optim`, :mod:`.phases`, :mod:`.rcm`), the
+hand-eye step (:mod:`.handeye`, :mod:`.depth_scale`, :mod:`.select`, and :mod:`.axxb` for comparison),
+:mod:`.pipeline` (:func:`calibrate`), :mod:`.result`, :mod:`.run` (files in, files out), :mod:`.sources`
+(detections files, mask folders) and :mod:`.diagnostics`. Conventions: ``docs/conventions.md``.
 """
 
 from surgcalib.calib.config import CalibConfig, load_config
