@@ -4,12 +4,12 @@ An instrument imaged at depth ``z`` looks exactly like the same instrument scale
 ``s z``: perspective cannot tell size from distance. So where the instrument model's dimensions differ
 from the real instrument's (a slimmer wrist, longer jaws, other masks), the poses fitted to the images
 are pushed along their viewing rays by a factor common to all frames, ``p_cam ≈ λ · p_true``. The reported
-kinematics are metric, so with the rotation ``R`` of the rigid fit held, ``p_cam ≈ λ (R p_base + t)`` measures
-``λ`` from the motion along the axes. A gain error of the
-q1/q2 readings and an insertion offset can move the pivots the same way, so their displacements are
-fitted beside ``λ`` and its interval includes what they leave undetermined. It is not estimated on a fit
-that is not well posed (:attr:`HandEyeFit.well_posed`: 5 mm of motion along every axis): with less, the
-kinematics' pose-dependent errors (about 1 mm at the tip) are as large as the motion.
+kinematics are metric, so with the rotation ``R`` of the rigid fit held, ``p_cam ≈ λ (R p_base + t)``
+measures ``λ`` from the pivots' motion. A gain error of the q1/q2 readings and an insertion offset can move
+the pivots the same way, so their displacements are fitted beside ``λ`` and its interval includes what they
+leave undetermined. It is not estimated on a fit that is not well posed (:attr:`HandEyeFit.well_posed`:
+5 mm of motion along every axis): with less, the kinematics' pose-dependent errors (about 1 mm at the tip)
+are as large as the motion.
 
 ``λ`` is used only where the data identify it, by the same three kinds of test as the insertion correction
 (:mod:`surgcalib.calib.insertion`): its block-bootstrap interval puts it at least 3 standard deviations from
