@@ -5,7 +5,7 @@ section per stage), :mod:`.state` and :mod:`.stages` (the stages over one state)
 (resume), the initialisation (:mod:`.pnp`, :mod:`.global_pnp`, :mod:`.jaw_length`, :mod:`.prior`,
 :mod:`.insertion`, :mod:`.kinematic_init`, :mod:`.pairs`, :mod:`.reported`), render-and-compare
 (:mod:`.observations`, :mod:`.problem`, :mod:`.losses`, :mod:`.optim`, :mod:`.phases`, :mod:`.rcm`), the
-hand-eye step (:mod:`.handeye`, :mod:`.depth_scale`, :mod:`.select`, and :mod:`.axxb` for comparison),
+hand-eye step (:mod:`.handeye`, :mod:`.select`, and :mod:`.axxb` for comparison),
 :mod:`.pipeline` (:func:`calibrate`), :mod:`.result`, :mod:`.run` (files in, files out), :mod:`.sources`
 (detections files, mask folders) and :mod:`.diagnostics`. Conventions: ``docs/conventions.md``.
 """

@@ -201,9 +201,6 @@ class HandEyeConfig:
     frame_axes: bool = True
     """Fit the rotation to the frames' shaft-frame axes too, each axis weighted by its own residual scale
     (:mod:`surgcalib.calib.handeye`): it fixes what a clip whose pivots barely move leaves free."""
-    depth_scale: bool = True
-    """Estimate a depth scale common to all frames against the kinematics and fit with it where the data
-    identify it (:mod:`surgcalib.calib.depth_scale`)."""
     select: bool = True
     """Compare the method's estimate with simpler ones on held-out frames and return the better
     (:mod:`surgcalib.calib.select`)."""

@@ -60,8 +60,7 @@ def calibrate_arm(ctx: ArmContext, out: Path | None = None, resume: bool = False
     return ArmResult(ctx.inputs.arm, st.fit.T_cam_base, ctx.frames, st.init, st.used.copy(), st.p_cam(),
                      ctx.p_base, st.fit, init_summary=st.init_summary, rcm=st.rcm, shaft=st.shaft,
                      pivots=st.pivots, terms=st.terms, history=st.history, iterations=st.iterations,
-                     timings=st.timings, renders=st.renders, overlays=st.overlays, depth_scale=st.depth_scale,
-                     selection=st.selection)
+                     timings=st.timings, renders=st.renders, overlays=st.overlays, selection=st.selection)
 
 
 def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | None = None,

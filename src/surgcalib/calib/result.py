@@ -34,7 +34,6 @@ class ArmResult:
         history: phase -> per-epoch/iteration records; ``iterations``: phase-2 iterations per used frame.
         timings: stage -> seconds; ``renders``: number of frame renders.
         overlays: frame -> rendered alpha at the final pose (a few frames, for the diagnostics).
-        depth_scale: the common depth scale and whether it was applied (:mod:`surgcalib.calib.depth_scale`).
         selection: which estimate was returned and why (:mod:`surgcalib.calib.select`), JSON-ready.
     """
 
@@ -56,7 +55,6 @@ class ArmResult:
     timings: dict[str, float] = field(default_factory=dict)
     renders: int = 0
     overlays: dict[int, np.ndarray] = field(default_factory=dict)
-    depth_scale: dict[str, Any] = field(default_factory=dict)
     selection: dict[str, Any] = field(default_factory=dict)
 
 
@@ -93,8 +91,6 @@ class CalibrationResult:
             extra["well_posed"] = r.fit.well_posed
             if "phase2" in r.rcm:
                 extra["rcm_cam"] = r.rcm["phase2"].point.tolist()
-            if r.depth_scale:
-                extra["depth_scale"] = r.depth_scale
             if r.selection:
                 extra["selection"] = r.selection
         cal.camera = self.camera

@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from surgcalib.calib.depth_scale import fit_with_depth_scale
 from surgcalib.calib.handeye import fit_hand_eye
 from surgcalib.calib.jaw_length import fit_jaw_length
 from surgcalib.calib.observations import problem
@@ -181,18 +180,11 @@ def own_candidate(ctx: ArmContext, st: ArmState) -> Candidate:
 
 
 def fit_candidate(ctx: ArmContext, st: ArmState, c: Candidate) -> None:
-    """The hand-eye fit of candidate ``c`` into ``st.fit`` (with the depth scale where configured)."""
+    """The hand-eye fit of candidate ``c`` into ``st.fit``."""
     cfg = ctx.cfg.handeye
     context = f"{ctx.inputs.arm} hand-eye" + ("" if c.name == ctx.cfg.method else f" ({c.name})")
-    axes = c.axes(ctx.axes_base())
-    if cfg.depth_scale and ctx.cfg.method == "surgcalib":
-        st.fit, scale = fit_with_depth_scale(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights,
-                                             mad_k=cfg.mad_k, seed=ctx.cfg.seed, context=context, axes=axes,
-                                             confounders=ctx.scale_confounders())
-        st.depth_scale = scale.to_dict()
-    else:
-        st.fit = fit_hand_eye(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights, mad_k=cfg.mad_k,
-                              context=context, axes=axes)
+    st.fit = fit_hand_eye(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights, mad_k=cfg.mad_k,
+                          context=context, axes=c.axes(ctx.axes_base()))
 
 
 def stage_handeye(ctx: ArmContext, st: ArmState) -> None:

@@ -65,15 +65,6 @@ class ArmContext:
         if length is not None:
             self.psm = with_jaw_length(self.psm, length)
 
-    def scale_confounders(self) -> np.ndarray:
-        """``[N, 3, 3]`` pivot displacements per unit q1 gain, q2 gain and insertion error (reported frame):
-        the kinematic errors a depth scale is told apart from (:mod:`surgcalib.calib.depth_scale`)."""
-        from surgcalib.calib.insertion import confounder_directions, insertion_directions
-
-        cp, q = self.inputs.cp[self.frames], self.inputs.joints[self.frames]
-        gains = confounder_directions(self.psm, cp, q, self.jaw)
-        return np.concatenate([gains, insertion_directions(self.psm, cp, q, self.jaw)[:, None]], axis=1)
-
     def axes_base(self) -> np.ndarray | None:
         """``[N, 3, 3]`` the reported shaft frames' axes (rows x, y, z) in the arm's reported frame (None: not used)."""
         if not (self.cfg.handeye.frame_axes and self.cfg.method == "surgcalib"):
@@ -110,7 +101,6 @@ class ArmState:
     overlays: dict[int, np.ndarray] = field(default_factory=dict)
     renders: int = 0
     fit: HandEyeFit | None = None
-    depth_scale: dict[str, Any] = field(default_factory=dict)
     selection: dict[str, Any] = field(default_factory=dict)
 
     @property

@@ -76,8 +76,6 @@ def _decisions(r) -> list[tuple[str, str]]:
         out.append(("initialisation", r.init_summary["init_fallback"]))
     if "init_insertion" in r.init_summary:
         out.append(("insertion correction", r.init_summary["init_insertion"]["reason"]))
-    if r.depth_scale:
-        out.append(("depth scale", r.depth_scale["reason"]))
     if r.selection:
         out.append((f"returned the {r.selection['returned']} estimate", r.selection["reason"]))
     return out
