@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from surgcalib.calib.config import CalibConfig, InitConfig
-from surgcalib.dataclass_io import to_dict
+from surgcalib.dataclass_io import flatten, to_dict
 from surgcalib.io import atomic_write_text
 from surgcalib.perception.prior import PriorConfig
 
@@ -81,15 +81,6 @@ class Page:
     status: str
 
 
-def flat(d: dict, prefix: str = "") -> dict[str, object]:
-    """A nested mapping as ``{"a.b": value}``."""
-    out: dict[str, object] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        out.update(flat(v, key + ".") if isinstance(v, dict) else {key: v})
-    return out
-
-
 def dotted(key: str, today: dict[str, object]) -> str | None:
     """Today's dotted name of a config key written flat (``init_rounds``) or nested (``init.rounds``)."""
     if key in today:
@@ -117,7 +108,7 @@ def json_after(command: str, flag: str) -> dict:
 def override_issues(over: dict, today: dict[str, object], section: str = "") -> list[str]:
     """The overrides that are not today's defaults (budget keys excepted)."""
     issues = []
-    for key, value in flat(over).items():
+    for key, value in flatten(over).items():
         name = dotted(section + key, today)
         if name is None:
             issues.append(f"{section}{key} (option removed)")
@@ -131,7 +122,7 @@ def _norm(v: object) -> object:
 
 
 def calib_issues(command: str) -> list[str]:
-    today = flat(to_dict(CalibConfig()))
+    today = flatten(to_dict(CalibConfig()))
     issues = override_issues(json_after(command, "--config"), today)
     for name, over in json_after(command, "--variants").items():
         found = override_issues(over, today)

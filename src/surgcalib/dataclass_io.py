@@ -105,6 +105,15 @@ def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested mapping as ``{"a.b": value}`` (the dotted names errors use)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.update(flatten(v, key + ".") if isinstance(v, dict) else {key: v})
+    return out
+
+
 def load_mapping(path: str | Path) -> dict[str, Any]:
     """The top-level mapping of a JSON (``.json``) or YAML (anything else) file; ``{}`` when empty."""
     import yaml

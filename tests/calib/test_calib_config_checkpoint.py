@@ -81,7 +81,7 @@ def test_checkpointer_roundtrip_and_refusals(tmp_path):
     assert Checkpointer(tmp_path / "none.pt", cfg, [0]).load() is None
     assert Checkpointer(None, cfg, [0]).load() is None
     other = CalibConfig().updated({"phase1": {"epochs": 9}}).to_dict()
-    with pytest.raises(ConfigError, match="different config"):
+    with pytest.raises(ConfigError, match=r"different config \(fields \[.phase1.epochs.\]\)"):
         Checkpointer(p, other, [0, 5]).load()
     with pytest.raises(ConfigError, match="different frames"):
         Checkpointer(p, cfg, [0, 6]).load()

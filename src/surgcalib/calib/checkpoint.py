@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 
+from surgcalib.dataclass_io import flatten
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
 
@@ -33,8 +34,10 @@ class Checkpointer:
             return None
         stored = torch.load(self.path, map_location="cpu", weights_only=False)
         if stored.get("config") != self.config:
-            raise ConfigError(f"{self.path}: checkpoint was made with a different config; rerun without "
-                              "--resume or with the same --config")
+            old, new = flatten(stored.get("config", {})), flatten(self.config)
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise ConfigError(f"{self.path}: checkpoint was made with a different config (fields {diff}); "
+                              "rerun without --resume or with the same --config")
         if list(stored.get("frames", [])) != self.frames:
             raise ConfigError(f"{self.path}: checkpoint was made on different frames; rerun without --resume "
                               "or with the same --frames")
