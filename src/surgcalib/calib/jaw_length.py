@@ -46,15 +46,12 @@ class JawLength:
     Attributes:
         length_m: the length used (the model's unless ``accepted``); ``model_m``: the model's.
         accepted: the test identified another length; ``reason``: in words.
-        lengths_m, costs: the lengths tried and their truncated reprojection cost (px²).
     """
 
     length_m: float
     model_m: float
     accepted: bool
     reason: str
-    lengths_m: tuple[float, ...] = ()
-    costs: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         return {"length_mm": self.length_m * 1e3, "model_mm": self.model_m * 1e3, "accepted": self.accepted,
@@ -77,15 +74,18 @@ def _cost(psm: PSM, cp, joints, jaw, kp2d, K, cfg: InitConfig, seed: int) -> tup
     return float(e2.sum()), int(have.sum()), float(e2[inl].mean()) if inl.any() else np.inf
 
 
-def _minimum(psm: PSM, grid: np.ndarray, data: tuple, cfg: InitConfig, seed: int) -> tuple[float | None, np.ndarray]:
-    """The length of lowest cost on ``grid`` (parabola through its neighbours; None at an end) and the costs."""
-    costs = np.array([_cost(with_jaw_length(psm, L), *data, cfg, seed)[0] for L in grid])
+def _minimum(psm: PSM, grid: np.ndarray, data: tuple, cfg: InitConfig,
+             seed: int) -> tuple[float | None, list[tuple[float, int, float]]]:
+    """The length of lowest cost on ``grid`` (parabola through its neighbours; None at an end) and
+    :func:`_cost` of every length on it."""
+    res = [_cost(with_jaw_length(psm, L), *data, cfg, seed) for L in grid]
+    costs = np.array([r[0] for r in res])
     i = int(np.argmin(costs))
     if i in (0, len(grid) - 1):
-        return None, costs
+        return None, res
     a, b, c = costs[i - 1:i + 2]
     den = a - 2 * b + c
-    return float(grid[i] + (0.5 * (grid[1] - grid[0]) * (a - c) / den if den > 0 else 0.0)), costs
+    return float(grid[i] + (0.5 * (grid[1] - grid[0]) * (a - c) / den if den > 0 else 0.0)), res
 
 
 def _block_estimates(psm: PSM, grid: np.ndarray, data: tuple, cfg: InitConfig, seed: int) -> np.ndarray:
@@ -103,28 +103,26 @@ def _block_estimates(psm: PSM, grid: np.ndarray, data: tuple, cfg: InitConfig, s
 def fit_jaw_length(psm: PSM, cp, joints, jaw, kp2d, K, cfg: InitConfig, seed: int = 0) -> JawLength:
     """The jaw length of the module docstring for one arm's frames (inputs as :func:`global_pnp`)."""
     L0 = psm.jaw_length
-    grid = L0 * (1.0 + np.linspace(-SPAN, SPAN, STEPS))
+    grid = L0 * (1.0 + np.linspace(-SPAN, SPAN, STEPS))  # odd STEPS: the middle one is the model's length
     data = (cp, joints, jaw, kp2d, K)
     try:
-        best, costs = _minimum(psm, grid, data, cfg, seed)
-        ev = dict(lengths_m=tuple(float(v) for v in grid), costs=tuple(float(v) for v in costs))
+        best, res = _minimum(psm, grid, data, cfg, seed)
         if best is None:
-            return JawLength(L0, L0, False, "not identified: the cost is lowest at the end of the searched range", **ev)
+            return JawLength(L0, L0, False, "not identified: the cost is lowest at the end of the searched range")
         c_best = _cost(with_jaw_length(psm, best), *data, cfg, seed)[0]
-        c0 = _cost(psm, *data, cfg, seed)
+        c0 = res[STEPS // 2]
     except DataError as exc:
         return JawLength(L0, L0, False, f"not estimated: {exc}")
     lr = (c0[0] - c_best) / max(c0[2], 1e-9)
     if not lr > stats.chi2.ppf(1 - ALPHA, 1):
         return JawLength(L0, L0, False, f"not identified: {best * 1e3:.2f} mm lowers the cost by {lr:.1f} "
-                         f"(noise-scaled), below the test's {stats.chi2.ppf(1 - ALPHA, 1):.1f}", **ev)
+                         f"(noise-scaled), below the test's {stats.chi2.ppf(1 - ALPHA, 1):.1f}")
     blocks = _block_estimates(psm, grid, data, cfg, seed)
     ok = blocks[np.isfinite(blocks)]
     t = (ok.mean() - L0) / (ok.std(ddof=1) / np.sqrt(len(ok))) if len(ok) >= 3 else 0.0
     mm = ", ".join("-" if not np.isfinite(v) else f"{v * 1e3:.2f}" for v in blocks)
     if not abs(t) >= SIGMAS:
         return JawLength(L0, L0, False, f"not identified: the blocks' own lengths [{mm}] mm are {abs(t):.1f} < "
-                         f"{SIGMAS:g} standard errors from the model's", **ev)
+                         f"{SIGMAS:g} standard errors from the model's")
     return JawLength(best, L0, True, f"identified: {best * 1e3:.2f} mm (model {L0 * 1e3:.2f} mm; blocks [{mm}] mm, "
-                     f"{abs(t):.1f} standard errors), the cost lower by {lr:.1f} (noise-scaled) over {c0[1]} labels",
-                     **ev)
+                     f"{abs(t):.1f} standard errors), the cost lower by {lr:.1f} (noise-scaled) over {c0[1]} labels")

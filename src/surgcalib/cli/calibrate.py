@@ -74,6 +74,8 @@ def _decisions(r) -> list[tuple[str, str]]:
     out = []
     if "init_fallback" in r.init_summary:
         out.append(("initialisation", r.init_summary["init_fallback"]))
+    if "jaw_length" in r.init_summary:
+        out.append(("jaw length", r.init_summary["jaw_length"]["reason"]))
     if "init_insertion" in r.init_summary:
         out.append(("insertion correction", r.init_summary["init_insertion"]["reason"]))
     if r.selection:
