@@ -19,11 +19,10 @@ import numpy as np
 
 from surgcalib.calib.config import InitConfig
 from surgcalib.calib.pairs import PAIRS, apply_order, resolve_pairs, swapped
-from surgcalib.calib.pnp import keypoint_mask
+from surgcalib.calib.pnp import keypoint_mask, pose_from_rvec
 from surgcalib.calib.reported import check_inputs, reference_keypoints, valid_frames
 from surgcalib.errors import DataError
 from surgcalib.geometry.camera import project_rigid_np
-from surgcalib.geometry.se3 import so3_exp
 
 RANSAC_ITERS = 500
 """RANSAC iterations of the global PnP (thousands of correspondences, a small outlier share)."""
@@ -57,13 +56,6 @@ class GlobalPnP:
     n_inliers: int
     per_frame_rms: np.ndarray
     points_ref: np.ndarray
-
-
-def _to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = so3_exp(np.ravel(rvec).astype(np.float64))
-    T[:3, 3] = np.ravel(tvec)
-    return T
 
 
 def _ransac_sets(P: np.ndarray, kp2d: np.ndarray, have: np.ndarray):
@@ -101,7 +93,7 @@ def _ransac(obj: np.ndarray, img: np.ndarray, K: np.ndarray, reproj_px: float, s
 
 
 def _resolve(P, kp2d, have, rvec, tvec, K):
-    return resolve_pairs(project_rigid_np(_to_T(rvec, tvec), np.nan_to_num(P), K), kp2d, have)
+    return resolve_pairs(project_rigid_np(pose_from_rvec(rvec, tvec), np.nan_to_num(P), K), kp2d, have)
 
 
 def _refine_rounds(P, kp2d, have, rvec, tvec, K, reproj_px: float):
@@ -168,5 +160,5 @@ def global_pnp(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, 
     rms = float(np.sqrt(e2.sum() / max(int(inl_m.sum()), 1)))
     inliers = np.zeros_like(inl_m)
     np.put_along_axis(inliers, res.order, inl_m, axis=1)  # label order
-    return GlobalPnP(_to_T(rvec, tvec), inliers, swapped(res.order), res.order, rms, int(have.sum()),
+    return GlobalPnP(pose_from_rvec(rvec, tvec), inliers, swapped(res.order), res.order, rms, int(have.sum()),
                      int(inl_m.sum()), per_frame, P)

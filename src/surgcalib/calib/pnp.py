@@ -76,6 +76,13 @@ def shaft_keypoints(psm, alpha: np.ndarray, theta_l: np.ndarray, theta_r: np.nda
     return psm.keypoints_from_paper(pose).detach().cpu().numpy()
 
 
+def pose_from_rvec(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """``[4, 4]`` pose of OpenCV's ``(rvec, tvec)`` (a rotation vector and a translation)."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))[0], np.ravel(tvec)
+    return T
+
+
 def keypoint_mask(keypoints: tuple[int, ...]) -> np.ndarray:
     """``[7]`` bool: which of the per-arm keypoints 1..7 may be used."""
     use = np.zeros(7, bool)
@@ -163,8 +170,7 @@ def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, 
             fail["PnP found no solution"] += 1
             continue
         (rvec, tvec, inl, err), order[i] = best
-        Ti = np.eye(4)
-        Ti[:3, :3], Ti[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        Ti = pose_from_rvec(rvec, tvec)
         rms[i], n_inl[i] = err, len(inl)
         if not cfg.depth_range[0] <= Ti[2, 3] <= cfg.depth_range[1]:
             fail["depth out of range"] += 1
