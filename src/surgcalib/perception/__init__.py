@@ -5,7 +5,9 @@ What this subpackage owns:
 - :mod:`~surgcalib.perception.model`: the built-in compact multi-task network (per-arm instrument mask
   logits + keypoint heatmaps with sub-pixel offsets) and its saved-model file format.
 - :mod:`~surgcalib.perception.train`: training from recordings (labels from the keypoint YAML files,
-  masks from ``masks_left/`` or a user's mask folder), with endoscope-style augmentation.
+  masks from ``masks_left/`` or a user's mask folder), with endoscope-style augmentation; its
+  configuration and checkpoint files in :mod:`~surgcalib.perception.train_config`, the tip refiner's
+  stage in :mod:`~surgcalib.perception.train_tips`.
 - :mod:`~surgcalib.perception.tipnet`, :mod:`~surgcalib.perception.window`,
   :mod:`~surgcalib.perception.refine_train`, :mod:`~surgcalib.perception.refine`: the jaw-tip refiner
   (a second network on a zoomed window about each arm's jaws): its network, its windows, its training

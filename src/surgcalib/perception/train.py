@@ -1,27 +1,21 @@
 """Training the perception network from recordings.
 
-Two stages: the main network (:class:`~surgcalib.perception.model.PerceptionNet`) and the jaw-tip
-refiner (:mod:`~surgcalib.perception.refine_train`) on the tips' windows, when ``tip_refiner.epochs > 0``. The
-refiner trains on labelled windows, not on the main network's output, so with ``tip_refiner.parallel``
-it trains in a second process (one torch thread) while the main network trains, and a run takes about
-as long as the longer of the two. That process is a fresh interpreter (``spawn``) that gets a copy of the
-frames through a pipe, not a fork: a forked child of a process that runs other threads (tqdm's monitor, a
-test runner's) inherits every lock they held at that instant, held for ever. Otherwise, and in a call that
-stops before the main stage ends (``stop_after``, ``time_limit_s``), it trains after the main network.
+Two stages: the main network (:class:`~surgcalib.perception.model.PerceptionNet`) and, when
+``tip_refiner.epochs > 0``, the jaw-tip refiner on the tips' windows (:mod:`~surgcalib.perception.train_tips`:
+in a second process alongside the main network with ``tip_refiner.parallel``, so that a run takes about as
+long as the longer of the two; otherwise, and in a call that stops before the main stage ends
+(``stop_after``, ``time_limit_s``), after it).
 
 One epoch is one pass over the training frames in a seeded random order. Each sample is augmented
 (:mod:`~surgcalib.perception.augment`), the batch loss is :func:`~surgcalib.perception.losses.perception_loss`,
 the optimiser AdamW with a linear warm-up and a cosine decay over all steps. After every epoch the
 trainer writes, atomically, a checkpoint ``MODEL.ckpt`` (weights, optimiser, scheduler, random states,
 history, wall time so far) and the model file itself, so a killed run leaves a usable model and
-``resume=True`` continues where it stopped with the same result as an uninterrupted run. The refiner
-stage checkpoints after each of its epochs to ``MODEL.tips.ckpt`` in the same way.
+``resume=True`` continues where it stopped with the same result as an uninterrupted run.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import multiprocessing
 import platform
 import time
@@ -33,83 +27,33 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from surgcalib.dataclass_io import from_dict, load_mapping, to_dict
+from surgcalib.dataclass_io import from_dict, to_dict
 from surgcalib.errors import ConfigError
 from surgcalib.io import atomic_path
-from surgcalib.perception.augment import AugmentConfig, augment
+from surgcalib.perception.augment import augment
 from surgcalib.perception.checkpoint import restore_training_state, training_state
 from surgcalib.perception.dataset import FrameSet
 from surgcalib.perception.losses import perception_loss
-from surgcalib.perception.model import (
-    ModelConfig,
-    ModelFile,
-    PerceptionNet,
-    load_model,
-    save_model,
+from surgcalib.perception.model import ModelFile, PerceptionNet, load_model, save_model
+from surgcalib.perception.train_config import (
+    PerceptionTrainConfig,
+    checkpoint_path,
+    date_stamp,
+    saved_train_config,
+    tip_checkpoint_path,
+    tip_size,
 )
-from surgcalib.perception.refine_train import RefineTrainConfig, saved_refine_config, train_refiner
-from surgcalib.perception.window import frame_scale, frame_size
-from surgcalib.runtime import retain_freed_memory
+from surgcalib.perception.train_tips import (
+    check_tip_frames,
+    fit_refiner,
+    join_refiner,
+    refiner_alongside,
+    refiner_process,
+    train_tip_stage,
+)
 
-
-@dataclass
-class PerceptionTrainConfig:
-    """Everything that decides a training run (stored in the model file's ``train_info``)."""
-
-    model: ModelConfig = field(default_factory=ModelConfig)
-    """Network architecture and input size."""
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
-    """Augmentation strengths."""
-    epochs: int = 12
-    """Passes over the training frames (docs/decisions/0010-perception-network-defaults.md)."""
-    batch_size: int = 8
-    """Frames per optimiser step."""
-    lr: float = 3e-3
-    """Peak AdamW learning rate (after warm-up, then cosine to ``lr * final_lr_fraction``)."""
-    final_lr_fraction: float = 0.02
-    """Learning rate at the end of the cosine, as a fraction of ``lr``."""
-    warmup_steps: int = 100
-    """Linear warm-up steps (at most a tenth of all steps, so that short runs still anneal)."""
-    weight_decay: float = 1e-4
-    """AdamW weight decay."""
-    heatmap_sigma: float = 1.5
-    """Std of the target Gaussians, in heatmap cells."""
-    loss_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    """Weights of (heatmap focal, offset L1, mask cross-entropy, mask Dice)."""
-    mask_tip_weight: float = 1.0
-    """Cross-entropy weight of the mask pixels within ``mask_tip_radius`` of a labelled jaw tip (1: none;
-    a higher weight trades tip accuracy for the masks, docs/decisions/0010-perception-network-defaults.md)."""
-    mask_tip_radius: float = 6.0
-    """That radius, in input pixels."""
-    frame_step: int = 1
-    """Use every ``frame_step``-th frame of each training video (before the ``max_frames_per_video`` cap)."""
-    max_frames_per_video: int | None = 150
-    """Cap on frames per video, evenly spread over the video (at 30 fps neighbours are near-duplicates:
-    150 of a 1000-frame SurgPose video are every ~7th frame); None = no cap."""
-    seed: int = 0
-    """Seed of initialisation, sample order and augmentation."""
-    threads: int = 2
-    """torch CPU threads."""
-    checkpoint_every: int = 1
-    """Write the checkpoint and the model file every this many epochs (and always after the last)."""
-    tip_refiner: RefineTrainConfig = field(default_factory=RefineTrainConfig)
-    """The jaw-tip second stage, trained after the main network (``epochs: 0`` for none)."""
-
-    @classmethod
-    def from_file(cls, path: str | Path) -> PerceptionTrainConfig:
-        """Read a YAML or JSON file holding (part of) the config; errors name the file and the field."""
-        return from_dict(cls, load_mapping(path), str(path))
-
-
-def saved_train_config(data: dict[str, Any], source: str) -> PerceptionTrainConfig:
-    """The :class:`PerceptionTrainConfig` a model file's ``train_info`` or a checkpoint stores (``source``
-    names it in errors), its tip refiner's read by :func:`~surgcalib.perception.refine_train.saved_refine_config`."""
-    data = dict(data)
-    tip = data.pop("tip_refiner", None)
-    config = from_dict(PerceptionTrainConfig, data, source)
-    if tip is None:
-        return config
-    return dataclasses.replace(config, tip_refiner=saved_refine_config(tip, source, "tip_refiner."))
+__all__ = ["PerceptionTrainConfig", "TrainResult", "checkpoint_path", "fit_refiner", "saved_train_config",
+           "tip_checkpoint_path", "tip_size", "train_perception"]
 
 
 @dataclass
@@ -121,23 +65,6 @@ class TrainResult:
     epochs_done: int
     wall_time_s: float
     history: list[dict[str, float]]
-
-
-def checkpoint_path(model_path: str | Path) -> Path:
-    """The checkpoint beside a model file: ``MODEL.pt`` -> ``MODEL.ckpt``."""
-    return Path(model_path).with_suffix(".ckpt")
-
-
-def tip_checkpoint_path(model_path: str | Path) -> Path:
-    """The tip refiner's checkpoint beside a model file: ``MODEL.pt`` -> ``MODEL.tips.ckpt``."""
-    return Path(model_path).with_suffix(".tips.ckpt")
-
-
-def tip_size(config: PerceptionTrainConfig) -> tuple[int, int] | None:
-    """The frame size (W, H) the tip refiner trains on (its zoom times the input), or None without one."""
-    if config.tip_refiner.epochs <= 0:
-        return None
-    return frame_size(config.tip_refiner.refiner, config.model.input_size)
 
 
 def _batch(frames: FrameSet, idx: np.ndarray, rng: np.random.Generator, cfg: PerceptionTrainConfig):
@@ -192,10 +119,10 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
     out = Path(out)
     ck, start = _checked_start(frames, config, checkpoint_path(out), resume, init_from)
     worker = None
-    if _refiner_alongside(config, stop_after, time_limit_s):
-        _check_tip_frames(frames, config)
+    if refiner_alongside(config, stop_after, time_limit_s):
+        check_tip_frames(frames, config)
         worker = multiprocessing.get_context("spawn").Process(
-            target=_refiner_process, args=(frames, config, out, resume, progress), name="surgcalib-tip-refiner")
+            target=refiner_process, args=(frames, config, out, resume, progress), name="surgcalib-tip-refiner")
         worker.start()
     try:  # from here on, a failure stops the refiner process too
         torch.set_num_threads(max(1, int(config.threads) - (worker is not None)))
@@ -210,9 +137,9 @@ def train_perception(frames: FrameSet, config: PerceptionTrainConfig, out: str |
             worker.terminate()
             worker.join()
         raise
-    waited = None if worker is None else _join_refiner(worker, out)
+    waited = None if worker is None else join_refiner(worker, out)
     if len(run.history) == config.epochs and config.tip_refiner.epochs > 0 and not out_of_time:
-        run.elapsed, run.cpu = _train_tip_stage(frames, config, run.model, out, resume or worker is not None, progress,
+        run.elapsed, run.cpu = train_tip_stage(frames, config, run.model, out, resume or worker is not None, progress,
                                                 {**info_base, "epochs_done": len(run.history), "history": run.history},
                                                 run.elapsed, run.cpu, waited)
     return TrainResult(out, checkpoint_path(out), len(run.history), run.elapsed, run.history)
@@ -324,34 +251,12 @@ def _train_main(frames: FrameSet, config: PerceptionTrainConfig, out: Path, run:
             save_model(out, run.model, {**info, "epochs_done": epoch + 1,
                                         "complete": done and config.tip_refiner.epochs <= 0,
                                         "train_wall_time_s": run.elapsed, "train_cpu_time_s": run.cpu,
-                                        "history": run.history, "date": _now()})
+                                        "history": run.history, "date": date_stamp()})
             with atomic_path(checkpoint_path(out)) as tmp:
                 torch.save({"config": to_dict(config), "n_frames": len(frames), "epoch": epoch + 1,
                             **training_state(run.model, run.opt, run.sched, run.rng), "wall_time_s": run.elapsed,
                             "cpu_time_s": run.cpu, "history": run.history}, tmp)
     return time_limit_s is not None and t_call >= time_limit_s
-
-
-def _join_refiner(worker: multiprocessing.process.BaseProcess, out: Path) -> float:
-    """Wait for the refiner process; returns the seconds waited, or raises where it failed."""
-    t0 = time.perf_counter()
-    worker.join()
-    if worker.exitcode != 0:
-        raise RuntimeError(f"the tip-refiner process failed (exit code {worker.exitcode}; its error is above); "
-                           f"the main network is saved in {out} and {tip_checkpoint_path(out)} holds the "
-                           "refiner's finished epochs: run again with resume to go on")
-    return time.perf_counter() - t0
-
-
-def _refiner_alongside(config: PerceptionTrainConfig, stop_after: int | None, time_limit_s: float | None) -> bool:
-    """Whether this call trains the tip refiner in a second process while the main network trains."""
-    return config.tip_refiner.epochs > 0 and config.tip_refiner.parallel and stop_after is None and time_limit_s is None
-
-
-def _refiner_process(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool) -> None:
-    """The second process's work: train the refiner, leaving it in its checkpoint beside ``out``."""
-    torch.set_num_threads(1)
-    fit_refiner(frames, config, out, resume, progress, position=1)
 
 
 def _main_stage(config: dict[str, Any] | None, source: str) -> dict[str, Any] | None:
@@ -365,46 +270,3 @@ def _main_stage(config: dict[str, Any] | None, source: str) -> dict[str, Any] | 
     return {k: v for k, v in full.items() if k not in ("tip_refiner", "threads")}
 
 
-def _now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-
-
-def _check_tip_frames(frames: FrameSet, config: PerceptionTrainConfig) -> None:
-    size = tip_size(config)
-    if frames.tip_images is None or frames.tip_points is None or frames.tip_images.shape[1:3] != (size[1], size[0]):
-        got = None if frames.tip_images is None else f"{frames.tip_images.shape[2]}x{frames.tip_images.shape[1]}"
-        raise ConfigError(f"the tip refiner trains on frames at {size[0]}x{size[1]} (got {got}): collect them with "
-                          f"frames_from_recordings(..., tip_size={size}), or set tip_refiner.epochs: 0")
-
-
-def fit_refiner(frames: FrameSet, config: PerceptionTrainConfig, out: Path, resume: bool, progress: bool,
-                position: int = 0):
-    """:func:`~surgcalib.perception.refine_train.train_refiner` on ``frames`` (collected with
-    ``tip_size=tip_size(config)``) by ``config.tip_refiner``, seeded by ``config.seed``, with its checkpoint
-    beside ``out`` (:func:`tip_checkpoint_path`); returns (the refiner, its per-epoch history)."""
-    _check_tip_frames(frames, config)
-    retain_freed_memory()
-    base = frame_scale(config.tip_refiner.refiner, config.model.input_size[0], tip_size(config)[0])
-    return train_refiner(frames.tip_images, frames.tip_points, config.tip_refiner, base, seed=config.seed,
-                         checkpoint=tip_checkpoint_path(out), resume=resume, progress=progress,
-                         masks=frames.masks, has_mask=frames.has_mask, position=position)
-
-
-def _train_tip_stage(frames: FrameSet, config: PerceptionTrainConfig, model: PerceptionNet, out: Path, resume: bool,
-                     progress: bool, info: dict[str, Any], wall: float, cpu: float,
-                     waited: float | None = None) -> tuple[float, float]:
-    """Train the tip refiner after the main network (or, ``waited`` seconds after the main network
-    finished, collect the one a second process trained alongside it) and write the model file with both;
-    returns the total (wall, CPU) training seconds."""
-    refiner, hist = fit_refiner(frames, config, out, resume, progress)
-    wall += hist[-1]["wall_time_s"] if waited is None else waited
-    cpu += hist[-1]["cpu_time_s"]
-    save_model(out, model, {**info, "complete": True, "tip_refiner_history": hist, "train_wall_time_s": wall,
-                            "train_cpu_time_s": cpu, "tip_refiner_alongside": waited is not None,
-                            "date": _now()}, refiner)
-    return wall, cpu
-
-
-def config_json(config: PerceptionTrainConfig) -> str:
-    """The config as pretty JSON (for printing / saving beside a run)."""
-    return json.dumps(to_dict(config), indent=2)
