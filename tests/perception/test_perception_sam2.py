@@ -215,7 +215,7 @@ def fake_sam2_package(tmp_path, monkeypatch):
 
 
 def test_config_from_checkpoint_name_and_checked_names(fake_sam2_package, tmp_path):
-    from surgcalib.perception.sam2 import packaged_configs, resolve_model_cfg
+    from surgcalib.perception.sam2_build import packaged_configs, resolve_model_cfg
 
     assert packaged_configs() == ["configs/sam2.1/sam2.1_hiera_l.yaml", "configs/sam2.1/sam2.1_hiera_t.yaml",
                                   "configs/sam2/sam2_hiera_l.yaml"]  # training configs are not model configs

@@ -17,7 +17,8 @@ What this subpackage owns:
 - :mod:`~surgcalib.perception.detect`: running a model over a recording and writing SurgPose-format
   keypoint YAML (+ a confidence sidecar) and ``masks_left/``-format PNGs.
 - :mod:`~surgcalib.perception.sam2`: an adapter that drives a user's SAM 2 video predictor with keypoint
-  prompts and writes its masks in the same format.
+  prompts and writes its masks in the same format (the predictor built by
+  :mod:`~surgcalib.perception.sam2_build`).
 - :mod:`~surgcalib.perception.metrics`: PCK, per-id error and mask IoU used by the benchmark.
 
 Image coordinates follow ``docs/conventions.md`` (pixel centres at integers). Design notes:

@@ -2,8 +2,8 @@
 
 For users who have SAM 2 (``pip install 'surgcalib[sam2]'`` on a machine where torch and torchvision
 builds match, and a checkpoint such as ``sam2.1_hiera_large.pt``). ``sam2`` is imported only inside
-:func:`build_sam2_predictor` and its helpers; everything else talks to any object with the
-``SAM2VideoPredictor`` interface (``init_state``, ``add_new_points_or_box``, ``propagate_in_video``).
+:func:`~surgcalib.perception.sam2_build.build_sam2_predictor` and its helpers; everything here talks to
+any object with the ``SAM2VideoPredictor`` interface (``init_state``, ``add_new_points_or_box``, ``propagate_in_video``).
 The project's tests use a stand-in with that interface; ``benchmarks/sam2_check.py`` runs the real
 SAM 2 code (a model built from its packaged config, random weights) where ``sam2`` is installed.
 
@@ -39,12 +39,19 @@ from tqdm import tqdm
 
 from surgcalib.errors import ConfigError, SurgcalibError
 from surgcalib.io import atomic_write_json
+from surgcalib.kinematics.keypoints import KEYPOINT_IDS
 from surgcalib.perception.io import write_mask
+from surgcalib.perception.sam2_build import (
+    build_sam2_predictor,
+    packaged_configs,
+    resolve_model_cfg,
+)
 
+__all__ = ["ARM_NUMBERS", "Prompt", "SegmentResult", "build_prompts", "build_sam2_predictor", "masks_from_logits",
+           "packaged_configs", "resolve_model_cfg", "segment_video"]
+
+#: SAM 2 object id of each arm, which is also its value in a ``masks_left/`` mask.
 ARM_NUMBERS = {"PSM1": 1, "PSM3": 3}
-ARM_IDS = {"PSM1": (1, 2, 3, 4, 5, 6, 7), "PSM3": (8, 9, 10, 11, 12, 13, 14)}
-DEFAULT_MODEL_CFG = "configs/sam2.1/sam2.1_hiera_l.yaml"
-"""The config of ``sam2.1_hiera_large.pt`` (kept for callers; :func:`build_sam2_predictor` infers the config)."""
 
 
 @dataclass
@@ -91,38 +98,50 @@ def build_prompts(keypoints: np.ndarray, size: tuple[int, int], arms: Iterable[s
         if a not in ARM_NUMBERS:
             raise ConfigError(f"SAM 2 prompts: unknown arm {a!r}; expected one of {sorted(ARM_NUMBERS)}")
     kp = np.asarray(keypoints, dtype=np.float64)
-    n = kp.shape[0]
     out: list[Prompt] = []
     for arm in arms:
-        idx = np.asarray(ARM_IDS[arm]) - 1
-        pts_ok = np.isfinite(kp[:, idx]).all(-1)  # [N, 7]
-        count = pts_ok.sum(1)
-        if frames is not None:
-            chosen = [int(f) for f in frames if 0 <= int(f) < n and count[int(f)] > 0]
-        else:
-            good = np.flatnonzero(count >= min(min_points, max(int(count.max(initial=0)), 1)))
-            later = good[good >= 1]
-            first = int(later[0]) if len(later) else (int(good[0]) if len(good) else None)
-            chosen = [] if first is None else [first]
-            if first is not None and every > 0:
-                chosen += [int(f) for f in good if f > first and (f - first) % every == 0]
-        for f in chosen:
-            pos = [kp[f, i] for i in idx if np.isfinite(kp[f, i]).all()]
-            shaft, pivot = kp[f, idx[0]], kp[f, idx[2]]
-            if shaft_point and np.isfinite(shaft).all() and np.isfinite(pivot).all():
-                extra = shaft + 1.5 * (shaft - pivot)
-                if _inside(extra, size):
-                    pos.append(extra)
-            neg = []
-            if negatives:
-                for other in arms:
-                    if other != arm:
-                        neg += [kp[f, i - 1] for i in ARM_IDS[other] if np.isfinite(kp[f, i - 1]).all()]
-            pts = np.asarray(pos + neg, dtype=np.float32).reshape(-1, 2)
-            labels = np.asarray([1] * len(pos) + [0] * len(neg), dtype=np.int32)
-            out.append(Prompt(f, arm, ARM_NUMBERS[arm], pts, labels))
+        idx = np.asarray(KEYPOINT_IDS[arm]) - 1
+        count = np.isfinite(kp[:, idx]).all(-1).sum(1)  # [N]: the arm's points per frame
+        for f in _prompt_frames(count, frames, every, min_points):
+            out.append(_frame_prompt(kp[f], f, arm, arms, size, negatives, shaft_point))
     out.sort(key=lambda p: (p.frame, p.obj_id))
     return out
+
+
+def _prompt_frames(count: np.ndarray, frames: Iterable[int] | None, every: int, min_points: int) -> list[int]:
+    """An arm's prompt frames from its point count per frame (the rules of :func:`build_prompts`)."""
+    if frames is not None:
+        return [int(f) for f in frames if 0 <= int(f) < len(count) and count[int(f)] > 0]
+    good = np.flatnonzero(count >= min(min_points, max(int(count.max(initial=0)), 1)))
+    later = good[good >= 1]
+    first = int(later[0]) if len(later) else (int(good[0]) if len(good) else None)
+    if first is None:
+        return []
+    chosen = [first]
+    if every > 0:
+        chosen += [int(f) for f in good if f > first and (f - first) % every == 0]
+    return chosen
+
+
+def _frame_prompt(kp: np.ndarray, f: int, arm: str, arms: list[str], size: tuple[int, int], negatives: bool,
+                  shaft_point: bool) -> Prompt:
+    """The clicks for ``arm`` on frame ``f`` from that frame's keypoints ``kp [14, 2]``: its own points, the
+    point up the shaft and the other arms' points as negatives."""
+    idx = np.asarray(KEYPOINT_IDS[arm]) - 1
+    pos = [kp[i] for i in idx if np.isfinite(kp[i]).all()]
+    shaft, pivot = kp[idx[0]], kp[idx[2]]
+    if shaft_point and np.isfinite(shaft).all() and np.isfinite(pivot).all():
+        extra = shaft + 1.5 * (shaft - pivot)
+        if _inside(extra, size):
+            pos.append(extra)
+    neg = []
+    if negatives:
+        for other in arms:
+            if other != arm:
+                neg += [kp[i - 1] for i in KEYPOINT_IDS[other] if np.isfinite(kp[i - 1]).all()]
+    pts = np.asarray(pos + neg, dtype=np.float32).reshape(-1, 2)
+    labels = np.asarray([1] * len(pos) + [0] * len(neg), dtype=np.int32)
+    return Prompt(f, arm, ARM_NUMBERS[arm], pts, labels)
 
 
 def masks_from_logits(logits: np.ndarray, obj_ids: list[int], min_area: int = 50) -> np.ndarray:
@@ -152,115 +171,6 @@ def masks_from_logits(logits: np.ndarray, obj_ids: list[int], min_area: int = 50
             if stats[c, cv2.CC_STAT_AREA] >= min_area:
                 out[lab == c] = oid
     return out
-
-
-def _import_sam2():
-    try:
-        from sam2 import build_sam
-    except Exception as exc:  # ImportError, or torchvision's operator errors at import time
-        raise SurgcalibError(f"SAM 2 is not usable here ({type(exc).__name__}: {exc}). Install it with "
-                             f"pip install 'surgcalib[sam2]' next to matching torch/torchvision builds "
-                             f"(docs/perception.md, SAM 2).") from exc
-    return build_sam
-
-
-def packaged_configs() -> list[str]:
-    """The model config names the installed ``sam2`` package ships (``configs/sam2.1/sam2.1_hiera_l.yaml``, ...).
-
-    Raises:
-        SurgcalibError: sam2 is not installed / not importable.
-    """
-    import importlib.resources
-
-    _import_sam2()
-    root = importlib.resources.files("sam2")
-    out: list[str] = []
-
-    def walk(node, prefix: str) -> None:
-        for child in node.iterdir():
-            name = f"{prefix}{child.name}"
-            if child.is_dir():
-                walk(child, name + "/")
-            elif name.endswith(".yaml") and name.startswith("configs/") and "_training" not in name:
-                out.append(name)
-
-    walk(root / "configs", "configs/")
-    return sorted(out)
-
-
-def resolve_model_cfg(model_cfg: str | None, checkpoint: str | Path) -> str:
-    """The SAM 2 config name for ``build_sam2_video_predictor``.
-
-    ``None`` infers it from the checkpoint's file name as released by SAM 2 (``sam2.1_hiera_tiny.pt`` ->
-    ``configs/sam2.1/sam2.1_hiera_t.yaml``, from the installed package's own table). A name is one of
-    :func:`packaged_configs` (with or without ``.yaml``) or its file name alone (``sam2.1_hiera_t.yaml``).
-
-    Raises:
-        ConfigError: the config cannot be inferred or is not shipped by the installed ``sam2``.
-        SurgcalibError: sam2 is not installed / not importable.
-    """
-    build_sam = _import_sam2()
-    known = packaged_configs()
-    if model_cfg is None:
-        table = {ckpt: cfg for cfg, ckpt in getattr(build_sam, "HF_MODEL_ID_TO_FILENAMES", {}).values()}
-        name = Path(checkpoint).name
-        if name not in table:
-            raise ConfigError(f"cannot tell the SAM 2 config from the checkpoint name {name!r} (released names: "
-                              f"{sorted(table)}); give --model-cfg, one of {known}")
-        model_cfg = table[name]
-    cfg = model_cfg if model_cfg.endswith(".yaml") else model_cfg + ".yaml"
-    if cfg in known:
-        return cfg
-    by_name = [k for k in known if k.rsplit("/", 1)[-1] == cfg]
-    if len(by_name) == 1:
-        return by_name[0]
-    raise ConfigError(f"SAM 2 config {model_cfg!r} is not one the installed sam2 package ships; "
-                      f"expected one of {known}")
-
-
-def resolve_device(device: str) -> str:
-    """``"auto"`` -> ``"cuda"`` when a CUDA device is usable, else ``"cpu"``; other names are checked.
-
-    Raises:
-        ConfigError: a CUDA device was asked for and none is usable.
-    """
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: no usable CUDA device here (torch {torch.__version__}); "
-                          "use --device cpu (much slower)")
-    return device
-
-
-def build_sam2_predictor(checkpoint: str | Path, model_cfg: str | None = None, device: str = "auto"):
-    """Build SAM 2's video predictor from its config and a local checkpoint (no downloads).
-
-    Args:
-        checkpoint: a SAM 2 checkpoint file (a dict with the model's state under ``"model"``, as SAM 2
-            releases them, or as written by ``torch.save({"model": predictor.state_dict()}, path)``).
-        model_cfg: see :func:`resolve_model_cfg` (``None``: from the checkpoint's file name).
-        device: see :func:`resolve_device`.
-
-    Raises:
-        ConfigError: the checkpoint is missing, the config unknown, or the device unusable.
-        SurgcalibError: sam2 is not installed / not importable, or the checkpoint does not load into
-            the config's model.
-    """
-    checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise ConfigError(f"{checkpoint}: SAM 2 checkpoint not found (download one from the SAM 2 "
-                          f"release page yourself; surgcalib never downloads weights)")
-    build_sam = _import_sam2()
-    cfg = resolve_model_cfg(model_cfg, checkpoint)
-    device = resolve_device(device)
-    try:
-        return build_sam.build_sam2_video_predictor(cfg, str(checkpoint), device=device)
-    except Exception as exc:  # torch.load's UnpicklingError, load_state_dict's RuntimeError, KeyError 'model'
-        msg = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else "(no message; see the log above)"
-        raise SurgcalibError(f"SAM 2 could not build {cfg} from {checkpoint} on {device}: {type(exc).__name__}: "
-                             f"{msg}. Is it a SAM 2 checkpoint, and does --model-cfg match it?") from exc
 
 
 @dataclass
@@ -351,8 +261,7 @@ def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keyp
     if chunk < 0:
         raise ConfigError(f"SAM 2 segmentation: chunk must be >= 0 frames, got {chunk}")
     it = iter(frames)
-    area = {a: 0.0 for a in arms}
-    empty = {a: 0 for a in arms}
+    area, empty = dict.fromkeys(arms, 0.0), dict.fromkeys(arms, 0)
     all_prompts: list[Prompt] = []
     n_frames, size, first = 0, (0, 0), 0
     while True:
@@ -364,23 +273,33 @@ def segment_video(predictor: Any, frames: Iterable[tuple[int, np.ndarray]], keyp
             prompts = build_prompts(keypoints[first:first + n], size, arms, every=every)
             if not prompts and not chunk:
                 raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
-            if prompts:
-                results = _run_session(predictor, tmp, n, prompts, offload_video_to_cpu)
-            else:
-                results = ((f, [], np.zeros((0, 1, size[1], size[0]), np.float32)) for f in range(n))
+            results = _chunk_results(predictor, tmp, n, size, prompts, offload_video_to_cpu)
             _write_masks(results, masks_dir, first, min_area, area, empty)
             all_prompts += [Prompt(p.frame + first, p.arm, p.obj_id, p.points, p.labels) for p in prompts]
         first += n
         n_frames = first
         if not chunk or n < chunk:
             break
-    if n_frames == 0:
-        raise SurgcalibError("SAM 2 segmentation: the video has no frames")
-    if not all_prompts:
-        raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
+    _check_segmented(n_frames, all_prompts)
     res = SegmentResult(masks_dir, n_frames, all_prompts, {a: area[a] / n_frames for a in arms}, empty)
     _write_summary(out_dir, res, size, arms, min_area, chunk)
     return res
+
+
+def _check_segmented(n_frames: int, prompts: list[Prompt]) -> None:
+    """Refuse a video without frames, or one where no chunk had a prompt."""
+    if n_frames == 0:
+        raise SurgcalibError("SAM 2 segmentation: the video has no frames")
+    if not prompts:
+        raise SurgcalibError("SAM 2 segmentation: no frame has enough keypoints of any arm to prompt from")
+
+
+def _chunk_results(predictor: Any, folder: str, n: int, size: tuple[int, int], prompts: list[Prompt],
+                   offload_video_to_cpu: bool) -> Iterable[tuple[int, list[int], np.ndarray]]:
+    """A chunk's per-frame ``(frame, obj_ids, logits)``: SAM 2's, or no object on any frame without prompts."""
+    if prompts:
+        return _run_session(predictor, folder, n, prompts, offload_video_to_cpu)
+    return ((f, [], np.zeros((0, 1, size[1], size[0]), np.float32)) for f in range(n))
 
 
 def _write_masks(results: Iterable[tuple[int, list[int], np.ndarray]], masks_dir: Path, first: int, min_area: int,
