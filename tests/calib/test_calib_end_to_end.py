@@ -68,7 +68,7 @@ def test_end_to_end_beats_naive_and_is_near_truth(twin_recording, run):
         assert (diag / name).is_file(), name
     assert "labels" in json.loads((diag / "summary.json").read_text())["keypoints"]
     snippet = json.loads((out / "dvrk_base_frame_PSM1.json").read_text())
-    assert np.asarray(snippet["base_frame"]["transform"]).shape == (4, 4)
+    assert np.asarray(snippet["base-frame"]["transform"]).shape == (4, 4)
 
 
 def test_killed_run_resumes_to_the_same_result(twin_recording, run, tmp_path, monkeypatch):

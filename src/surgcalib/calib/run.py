@@ -3,8 +3,8 @@
 :func:`run_calibration` is what ``surgcalib calibrate`` and ``surgcalib.demo`` call: it loads the
 recording (undistorted, at the working size), picks keypoints (the recording's labels or a detections
 file) and masks (``masks_left/`` or a folder), runs :func:`~surgcalib.calib.pipeline.calibrate`, and
-writes ``DIR/calibration.json`` (docs/calibration-format.md), ``DIR/dvrk_base_frame_<arm>.json`` and
-``DIR/diagnostics/``.
+writes ``DIR/calibration.json`` (docs/calibration-format.md), the dVRK snippets
+(``DIR/dvrk_base_frame_<arm>.json``, :mod:`surgcalib.calib.dvrk_output`) and ``DIR/diagnostics/``.
 """
 
 from __future__ import annotations
@@ -12,15 +12,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.diagnostics import write_diagnostics
+from surgcalib.calib.dvrk_output import DvrkOptions, apply_base_frames, plan_dvrk_output, write_dvrk_outputs
 from surgcalib.calib.pipeline import CalibrationResult, calibrate, check_device
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.data import load_recording, write_calibration
 from surgcalib.errors import DataError
-from surgcalib.io import atomic_write_json
 
 LABELS_WARNING = ("keypoints: the recording's own labels of the calibration video. The paper calibrates "
                   "from a detector's keypoints (never from labels of the calibration video): use "
@@ -33,31 +31,27 @@ class RunOutput:
 
     result: CalibrationResult
     calibration: Path
-    dvrk_snippets: dict[str, Path]
+    dvrk_snippets: dict[str, list[Path]]
     diagnostics: Path
     keypoint_note: str
-
-
-def dvrk_snippet(arm: str, T_cam_base: np.ndarray) -> dict:
-    """A dVRK-console-style ``base_frame`` entry for ``arm``: ``diag(-1,-1,1,1) @ T_cam_base``."""
-    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
-    return {"name": arm, "base_frame": {"reference_frame": "camera (dVRK convention: x left, y up, z forward)",
-                                        "transform": (flip @ T_cam_base).tolist()},
-            "note": "base_frame = diag(-1,-1,1,1) @ T_cam_base: the OpenCV camera (x right, y down) "
-                    "turned into the dVRK camera convention (x left, y up); metres"}
+    dvrk_notes: dict[str, str]
 
 
 def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[str] | None = None,
                     keypoints: str = "labels", masks: str | Path | None = None,
                     config: CalibConfig | None = None, size: tuple[int, int] = (640, 512),
                     frames: str | None = None, resume: bool = False, device: str = "cpu",
-                    plots: bool = True) -> RunOutput:
-    """Calibrate ``data``'s trajectory ``video`` and write the results into ``out``."""
+                    plots: bool = True, dvrk: DvrkOptions | None = None) -> RunOutput:
+    """Calibrate ``data``'s trajectory ``video`` and write the results into ``out``.
+
+    ``dvrk``: the recorded base frames and names the dVRK snippets are computed with (docs/dvrk-output.md).
+    """
     cfg = config or CalibConfig()
     check_device(device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rec = load_recording(data, video, size=size, undistort=True, arms=arms)
+    dvrk_plan = plan_dvrk_output(rec.folder, list(rec.arms), dvrk)
     if keypoints == "labels":
         kp, kp_note, kp_src = None, LABELS_WARNING, "labels (keypoints_left.yaml of the calibration video)"
     else:
@@ -78,12 +72,10 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
     cal.extra["device"] = device
     cal.extra["data"] = {"root": str(data), "video": int(video), "frames": frames or "all",
                          "lag": {a: int(rec.lag[a]) for a in result.arms}}
+    apply_base_frames(cal, dvrk_plan)
     cal_path = write_calibration(out / "calibration.json", cal)
-    snippets = {}
-    for arm, r in result.arms.items():
-        p = out / f"dvrk_base_frame_{arm}.json"
-        atomic_write_json(p, dvrk_snippet(arm, r.T_cam_base), indent=2)
-        snippets[arm] = p
+    snippets = write_dvrk_outputs(out, cal, dvrk_plan)
     diag = write_diagnostics(result, out, rec, plots=plots)
     rec.close()
-    return RunOutput(result, cal_path, snippets, diag, kp_note)
+    notes = {arm: dvrk_plan.arms[arm].assumption for arm in cal.arms}
+    return RunOutput(result, cal_path, snippets, diag, kp_note, notes)

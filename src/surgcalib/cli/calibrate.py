@@ -54,9 +54,20 @@ def calibrate_cmd(
         "--device", help="cpu (numba renderer) or cuda (gsplat renderer; needs a GPU and surgcalib[cuda]).")] = Device.cpu,
     config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig sections in JSON or YAML (docs/calibration.md).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from OUT/checkpoint/.")] = False,
+    recorded_base_frame: Annotated[Optional[Path], typer.Option(
+        "--recorded-base-frame", help="JSON of each arm's dVRK base frame in effect while recording (a 4x4 list or "
+        "{\"reference-frame\": ..., \"transform\": 4x4}; {\"PSM1\": ..., ...} for several arms): the pasted "
+        "base-frame is then diag(-1,-1,1,1) @ T_cam_base @ it. Not needed for local/measured_cp recordings. "
+        "docs/dvrk-output.md.")] = None,
+    camera_frame: Annotated[str, typer.Option(
+        "--camera-frame", help="The reference-frame name of the written base-frame.")] = "camera",
+    ecm_local_cp: Annotated[Optional[Path], typer.Option(
+        "--ecm-local-cp", help="JSON 4x4 of the ECM's local/measured_cp while recording: also writes "
+        "suj_fixed_<arm>.json, the arm's entry for a suj-fixed.json.")] = None,
 ) -> None:
     """Estimate T_cam_base per arm (arm's reported frame -> left OpenCV camera) and write OUT/calibration.json."""
     from surgcalib.calib.config import CalibConfig, load_config
+    from surgcalib.calib.dvrk_output import DvrkOptions
     from surgcalib.calib.run import run_calibration
 
     parse_frames(frames, 0)  # the slice's form, checked before any data is read
@@ -65,7 +76,8 @@ def calibrate_cmd(
         cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method")
         res = run_calibration(data, video, out, arms=parse_arms(arms), keypoints=keypoints,
                               masks=mask_folder(masks, video), config=cfg, size=parse_size(size), frames=frames,
-                              resume=resume, device=device.value)
+                              resume=resume, device=device.value,
+                              dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp))
     _report(res)
 
 
@@ -100,5 +112,7 @@ def _report(res) -> None:
                        "or a video with more motion")
     for arm, why in res.result.failed.items():
         typer.echo(f"{arm}: NOT calibrated: {why}")
-    typer.echo(f"wrote {res.calibration}, {', '.join(str(p) for p in res.dvrk_snippets.values())} "
-               f"and {res.diagnostics}/")
+    for arm, note in res.dvrk_notes.items():
+        typer.echo(f"{arm}: dVRK base-frame: {note}")
+    files = [str(p) for paths in res.dvrk_snippets.values() for p in paths]
+    typer.echo(f"wrote {res.calibration}, {', '.join(files)} and {res.diagnostics}/")
