@@ -6,9 +6,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 import torch
 
+from surgcalib.data.working import WorkingGeometry
 from surgcalib.perception.augment import AugmentConfig
 from surgcalib.perception.model import ModelConfig, ModelFile, PerceptionNet
 from surgcalib.perception.refine_train import RefineTrainConfig
@@ -92,6 +92,7 @@ class DrawnRecording:
         self.images = [s[0] for s in scenes]
         self.masks = [s[1] for s in scenes] if masks else None
         self.kp_left = np.stack([s[2] for s in scenes])
+        self.geometry = WorkingGeometry(native_size=size, size=size, undistort=False, intrinsics={})
 
     def frame(self, n: int, side: str = "left") -> np.ndarray:
         return self.images[n]

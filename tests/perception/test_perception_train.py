@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 import torch
 from perception_helpers import NO_AUG, NO_REFINER, TINY, TINY_REFINER, DrawnRecording
 
 from surgcalib.dataclass_io import from_dict, to_dict
-from surgcalib.errors import ConfigError
+from surgcalib.errors import ConfigError, DataError
 from surgcalib.perception.dataset import frames_from_recordings
+from surgcalib.perception.io import write_mask
+from surgcalib.perception.layout import mask_values_to_classes
 from surgcalib.perception.model import ModelConfig, load_model
 from surgcalib.perception.refine_train import RefineTrainConfig
 from surgcalib.perception.train import (
@@ -38,6 +41,19 @@ def test_frames_from_recordings_rescales_labels_and_masks():
     np.testing.assert_allclose(fs.peaks[0, 2, 0], want, atol=1e-5)
     assert np.isnan(fs.peaks[0, 2, 1]).all()
     assert fs.source.tolist() == [[7, 0], [7, 1], [7, 2]]
+
+
+def test_frames_from_recordings_reads_a_mask_folder_at_the_raw_size(tmp_path):
+    rec = DrawnRecording(n_frames=2, size=(128, 96), masks=False)
+    raw = DrawnRecording(n_frames=2, size=(128, 96)).masks[1]  # the same scene's mask, written to a folder
+    write_mask(tmp_path, 1, raw)
+    fs = frames_from_recordings([rec], (64, 64), mask_dirs={7: tmp_path}, progress=False)
+    assert fs.has_mask.tolist() == [False, True]
+    want = mask_values_to_classes(cv2.resize(raw, (64, 64), interpolation=cv2.INTER_NEAREST_EXACT))
+    np.testing.assert_array_equal(fs.masks[1], want)
+    write_mask(tmp_path, 0, np.zeros((10, 12), np.uint8))
+    with pytest.raises(DataError, match=r"frame0\.png: mask is 12x10"):
+        frames_from_recordings([rec], (64, 64), mask_dirs={7: tmp_path}, progress=False)
 
 
 def test_overfits_a_tiny_batch(tmp_path):
