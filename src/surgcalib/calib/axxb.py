@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from surgcalib.errors import ConfigError, DataError
+from surgcalib.geometry.se3 import invert, make_T
 
 HAND_EYE_METHODS = {"tsai": cv2.CALIB_HAND_EYE_TSAI, "park": cv2.CALIB_HAND_EYE_PARK,
                     "horaud": cv2.CALIB_HAND_EYE_HORAUD, "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
@@ -82,22 +83,6 @@ def _check_rotation_diversity(T_base_tip: np.ndarray) -> None:
                         "about at least two different axes")
 
 
-def _invert(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms ``[..., 4, 4]``."""
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ T[..., :3, 3:])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def _make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, np.asarray(t).reshape(3)
-    return T
-
-
 def _lists(T: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Rotations ``[3, 3]`` and translations ``[3, 1]`` as the lists OpenCV's hand-eye functions take."""
     return [R.copy() for R in T[:, :3, :3]], [t.reshape(3, 1).copy() for t in T[:, :3, 3]]
@@ -108,7 +93,7 @@ def _mean_transform(T: np.ndarray) -> np.ndarray:
     (SVD, det +1), the mean translation."""
     U, _, Vt = np.linalg.svd(T[:, :3, :3].mean(axis=0))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return _make_T(U @ D @ Vt, T[:, :3, 3].mean(axis=0))
+    return make_T(U @ D @ Vt, T[:, :3, 3].mean(axis=0))
 
 
 def classical_hand_eye(T_base_tip: np.ndarray, T_cam_tool: np.ndarray, method: str) -> AXXBResult:
@@ -148,10 +133,10 @@ def classical_hand_eye(T_base_tip: np.ndarray, T_cam_tool: np.ndarray, method: s
 def _solve(A: np.ndarray, B: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
     """``(T_cam_base, T_tip_tool)`` of one OpenCV solver on checked poses."""
     if method in HAND_EYE_METHODS:
-        T_tip_base = _invert(A)
+        T_tip_base = invert(A)
         R, t = cv2.calibrateHandEye(*_lists(T_tip_base), *_lists(B), method=HAND_EYE_METHODS[method])
-        T_base_cam = _make_T(R, t)
-        T_cam_base = _invert(T_base_cam)
+        T_base_cam = make_T(R, t.reshape(3))
+        T_cam_base = invert(T_base_cam)
         return T_cam_base, _mean_transform(T_tip_base @ T_base_cam @ B)
     R_x, t_x, R_z, t_z = cv2.calibrateRobotWorldHandEye(*_lists(B), *_lists(A), method=ROBOT_WORLD_METHODS[method])
-    return _make_T(R_z, t_z), _invert(_make_T(R_x, t_x))
+    return make_T(R_z, t_z.reshape(3)), invert(make_T(R_x, t_x.reshape(3)))
