@@ -7,7 +7,7 @@ and wrist dots as unordered pairs whose assignment (as labelled or swapped) is r
 the current pose, as tips get swapped and a labeller may call either dot of a pair by the first id
 (e.g. the one facing the camera). Initial pose: Kabsch-Umeyama on the stereo-triangulated pair
 midpoints and pivot (exact whichever dot is which), else SQPnP pairing each left label with its pair's
-midpoint; then Levenberg-Marquardt on the left reprojection error, once more on the best-fitting
+midpoint; then Levenberg-Marquardt (scipy) on the left reprojection error, once more on the best-fitting
 :data:`KEEP_FRACTION` of the points (the same share at every lag, so that trimming cannot favour one).
 Stereo depth noise (several mm) does not enter the score.
 """
@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 from surgcalib.data.recording import ARM_KEYPOINT_IDS, Recording
 from surgcalib.errors import SurgcalibError
@@ -74,11 +75,15 @@ def observations(recording: Recording, arm: str) -> Observations:
 
 @dataclass
 class RigidFit:
-    """A candidate's fit: trimmed 6-dof-corrected RMS (px), points scored, median 3D residual (mm)."""
+    """A candidate's fit: trimmed 6-dof-corrected RMS (px), points scored, median 3D residual (mm), and
+    the reprojection error ``err_px [n]`` of every labelled point with the index ``frame [n]`` (into the
+    fitted frames) of its frame, from which the lag's comparisons build per-frame costs."""
 
     rms: float
     n_points: int
     residual_mm: float
+    err_px: np.ndarray
+    frame: np.ndarray
 
 
 def _project(P: np.ndarray, uv: np.ndarray, active: np.ndarray, x: np.ndarray, cam):
@@ -99,26 +104,21 @@ def _project(P: np.ndarray, uv: np.ndarray, active: np.ndarray, x: np.ndarray, c
     return proj[f, m] - uv[f, k], J[f, m]
 
 
-def _lm(P: np.ndarray, uv: np.ndarray, active: np.ndarray, x: np.ndarray, cam, iters: int = 40) -> np.ndarray:
-    """Levenberg-Marquardt on the reprojection error of the active labels from pose ``x``."""
-    r, J = _project(P, uv, active, x, cam)
-    cost, lam = float((r ** 2).sum()), 1e-3
-    for _ in range(iters):
-        Jf, rf = J.reshape(-1, 6), r.reshape(-1)
-        H = Jf.T @ Jf
-        step = np.linalg.solve(H + lam * np.diag(np.diag(H)) + 1e-12 * np.eye(6), -Jf.T @ rf)
-        r2, J2 = _project(P, uv, active, x + step, cam)
-        c2 = float((r2 ** 2).sum())
-        if c2 < cost:
-            done = cost - c2 < 1e-10 * cost
-            x, r, J, cost, lam = x + step, r2, J2, c2, max(lam / 3.0, 1e-9)
-            if done:
-                break
-        else:
-            lam *= 4.0
-            if lam > 1e8:
-                break
-    return x
+def _refine(P: np.ndarray, uv: np.ndarray, active: np.ndarray, x: np.ndarray, cam) -> np.ndarray:
+    """Levenberg-Marquardt (``scipy.optimize.least_squares``) on the reprojection error of the active
+    labels from pose ``x``, each pair's assignment re-chosen at every evaluation."""
+    cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def project(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = p.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = _project(P, uv, active, p, cam)
+        return cache[key]
+
+    sol = least_squares(lambda p: project(p)[0].reshape(-1), x, jac=lambda p: project(p)[1].reshape(-1, 6),
+                        method="lm", xtol=1e-10, ftol=1e-10, max_nfev=80)
+    return sol.x
 
 
 def _initial_pose(P: np.ndarray, obs: Observations, cam) -> np.ndarray | None:
@@ -153,13 +153,13 @@ def fit_rigid(P: np.ndarray, obs: Observations, cam) -> RigidFit | None:
         labelled = np.isfinite(obs.uv).all(-1)
         active = labelled
         for _ in range(2):
-            x = _lm(P, obs.uv, active, x, cam)
+            x = _refine(P, obs.uv, active, x, cam)
             r, _ = _project(P, obs.uv, labelled, x, cam)
             err = np.linalg.norm(r, axis=1)
             keep = err <= np.quantile(err, KEEP_FRACTION)
             active = labelled.copy()
             active[np.nonzero(labelled)] = keep
-    except (SurgcalibError, cv2.error, np.linalg.LinAlgError):
+    except (SurgcalibError, cv2.error, np.linalg.LinAlgError, ValueError):
         return None
     n = int(keep.sum())
     if n < 4:
@@ -168,4 +168,4 @@ def fit_rigid(P: np.ndarray, obs: Observations, cam) -> RigidFit | None:
     stereo = np.isfinite(obs.X).all(-1)
     pred = Pm[stereo] @ cv2.Rodrigues(x[:3])[0].T + x[3:]
     mm = float(np.median(np.linalg.norm(pred - obs.X[stereo], axis=1))) * 1e3 if stereo.any() else float("nan")
-    return RigidFit(rms=rms, n_points=n, residual_mm=mm)
+    return RigidFit(rms=rms, n_points=n, residual_mm=mm, err_px=err, frame=np.nonzero(labelled)[0])
