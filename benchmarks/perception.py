@@ -28,6 +28,7 @@ import torch
 
 from machine import machine  # benchmarks/machine.py, beside this script
 
+from surgcalib.arms import N_KEYPOINT_IDS
 from surgcalib.cli._options import parse_ids as parse_videos
 from surgcalib.data import load_recording
 from surgcalib.io import atomic_write_json, atomic_write_text
@@ -51,7 +52,7 @@ def evaluate(model_path: Path, root: Path, videos: list[int], threshold: float, 
     n_frames, t_det = 0, 0.0
     for v in videos:
         rec = load_recording(root, v, size=None)
-        pred = np.full((rec.n_frames, 14, 2), np.nan)
+        pred = np.full((rec.n_frames, N_KEYPOINT_IDS, 2), np.nan)
         t0 = time.perf_counter()
         for d in det.run(rec.iter_frames(), batch_size=4):
             t_det += time.perf_counter() - t0

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import torch
 
+from surgcalib.arms import N_KEYPOINT_IDS
 from surgcalib.data import load_recording
 from surgcalib.perception.decode import arm_probabilities, decode_keypoints
 from surgcalib.perception.layout import (
@@ -84,7 +85,7 @@ def main() -> None:
         kp = decode_keypoints(H, off, mf.config.head_stride, second_peak=sp)
         uv = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
         conf = kp.confidence.numpy()
-        pred = np.full((len(gt), 14, 2), np.nan)
+        pred = np.full((len(gt), N_KEYPOINT_IDS, 2), np.nan)
         for k, i in enumerate(DETECTED_IDS):
             ok = conf[:, k] >= args.threshold
             pred[ok, i - 1] = uv[ok, k]
@@ -97,7 +98,7 @@ def main() -> None:
               f" median {np.median(t[np.isfinite(t)]):.2f} px; other points PCK@5 {(nt <= 5).mean():.3f}")
     kp = decode_keypoints(H, O, mf.config.head_stride)
     pred = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
-    full = np.full((len(gt), 14, 2), np.nan)
+    full = np.full((len(gt), N_KEYPOINT_IDS, 2), np.nan)
     for k, i in enumerate(DETECTED_IDS):
         full[:, i - 1] = pred[:, k]
     d = match_tips(full, gt) - gt
@@ -124,7 +125,7 @@ def main() -> None:
     sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
     sep = sep[np.isfinite(sep)]
     print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
-    full_conf = np.full((len(gt), 14), np.nan)
+    full_conf = np.full((len(gt), N_KEYPOINT_IDS), np.nan)
     full_conf[:, np.array(DETECTED_IDS) - 1] = kp.confidence.numpy()
     by_separation("main network", np.where((full_conf >= args.threshold)[..., None], full, np.nan), gt)
     if mf.refiner is not None:
@@ -141,7 +142,7 @@ def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, 
     pairs = np.array(TIP_IDS) - 1  # [arm, 2] indices into the 14 ids
 
     def run(second_peak=0.3, passes=1, guide=True, masks=arm_probs, mirror=True, labelled_centre=False):
-        pred = np.full((len(gt), 14, 2), np.nan)
+        pred = np.full((len(gt), N_KEYPOINT_IDS, 2), np.nan)
         for f, im in enumerate(raws):
             uv, c = main_uv[f][pairs], main_conf[f][pairs]
             if labelled_centre:  # each arm's window on its labelled tips (the main network's where unlabelled)

@@ -29,7 +29,7 @@ def test_basic_fields_and_units(tmp_path, scene):
     np.testing.assert_allclose(rec.joints["PSM3"], scene.jp["PSM3"], atol=1e-12)
     np.testing.assert_allclose(rec.camera.T, scene.T, atol=1e-12)  # mm in the ini -> m
     np.testing.assert_allclose(rec.camera.K_left, scene.K_l)
-    assert rec.kp_left.shape == (8, 14, 2)
+    assert rec.kp_left.shape == (8, 21, 2)  # every arm's ids: PSM1 1-7, PSM3 8-14, PSM2 15-21
     # labels are the exact projections, ids at index id - 1
     X = scene.points_cam("PSM3", 2)[11]
     np.testing.assert_allclose(rec.kp_left[2, 10], scene.project(X, "left")[0], atol=1e-9)
@@ -65,15 +65,74 @@ def test_flow_style_yaml(tmp_path, scene):
     np.testing.assert_allclose(rec.cp["PSM3"], scene.cp["PSM3"], atol=1e-12)
 
 
-@pytest.mark.parametrize("n_images", [7, 9])
-def test_one_frame_difference_is_aligned_and_reported(tmp_path, n_images):
+@pytest.mark.parametrize("n_images", [6, 7, 9, 10])
+def test_a_difference_of_up_to_two_frames_is_aligned_and_reported(tmp_path, n_images):
     scene = make_scene(n=8)
     write_folder(tmp_path, scene, frames="png", n_images=n_images)
     rec = load_recording(tmp_path, 0, size=None)
-    assert rec.n_frames == 7 if n_images == 7 else rec.n_frames == 8
-    assert len(rec.report.dropped) >= 1
+    assert rec.n_frames == min(n_images, 8)
     text = " ".join(rec.report.dropped)
-    assert ("one frame fewer" in text) if n_images == 7 else ("one frame more" in text)
+    if n_images < 8:
+        cut = "kinematics sample 7" if n_images == 7 else "kinematics samples 6..7"
+        assert f"{cut}: no image frame" in text
+    else:
+        assert ("image frame 8 " if n_images == 9 else "image frames 8..9 ") in text
+    np.testing.assert_allclose(rec.cp["PSM1"], scene.cp["PSM1"][:rec.n_frames], atol=1e-12)
+
+
+def test_61_samples_60_frames_59_gripper_angles_load_with_notes(tmp_path):
+    scene = make_scene(n=8)
+    folder = write_folder(tmp_path, scene, frames="png", n_images=7)
+    grip = {arm: scene.jaw[arm][1:-1].tolist() for arm in scene.arms}  # one short of SurgPose's M - 1
+    (folder / "gripper_angle.yaml").write_text(yaml.dump(grip))
+    rec = load_recording(tmp_path, 0, size=None)
+    assert rec.n_frames == 7
+    np.testing.assert_allclose(rec.jaw["PSM1"][1:], scene.jaw["PSM1"][1:7])
+    assert np.isnan(rec.raw_jaw["PSM1"][7]) and np.isfinite(rec.jaw["PSM1"]).all()
+    assert "no angle for sample 7 (NaN)" in rec.report.arms["PSM3"].jaw_source
+    long = {arm: scene.jaw[arm].tolist() + [0.1, 0.2] for arm in scene.arms}
+    (folder / "gripper_angle.yaml").write_text(yaml.dump(long))
+    rec = load_recording(tmp_path, 0, size=None)
+    assert "2 trailing value(s) past the kinematics dropped" in rec.report.arms["PSM1"].jaw_source
+    np.testing.assert_allclose(rec.raw_jaw["PSM1"], scene.jaw["PSM1"])
+
+
+def test_no_labels_loads_with_a_flag_and_a_note(tmp_path, scene):
+    folder = write_folder(tmp_path, scene, frames="png")
+    for side in ("left", "right"):
+        (folder / f"keypoints_{side}.yaml").unlink()
+    rec = load_recording(tmp_path, 0, size=None)
+    assert not rec.has_labels and not rec.report.has_labels and rec.report.to_dict()["has_labels"] is False
+    assert np.isnan(rec.kp_left).all() and np.isnan(rec.kp_right).all() and rec.kp_left.shape == (8, 21, 2)
+    assert "no keypoints_left.yaml" in " ".join(rec.report.lines())
+    assert rec.report.arms["PSM1"].n_no_labels_left == 8
+    with pytest.raises(DataError, match=r"000000: no keypoints_left\.yaml: evaluate needs the recording's keypoint labels"):
+        rec.require_labels("evaluate")
+    assert load_recording(tmp_path, 0, size=None, undistort=True).has_labels is False
+    write_folder(tmp_path, scene, frames="png")
+    load_recording(tmp_path, 0).require_labels("evaluate")  # labelled: no error
+
+
+def test_psm2_loads_with_its_own_ids_and_other_arms_are_left_out(tmp_path):
+    scene = make_scene(n=8, arms=("PSM1", "PSM2"))
+    folder = write_folder(tmp_path, scene, frames="png")
+    rec = load_recording(tmp_path, 0, size=None)
+    assert rec.arms == ("PSM1", "PSM2") and rec.keypoint_ids("PSM2") == tuple(range(15, 22))
+    assert rec.tip_ids("PSM2") == (18, 19)
+    X = scene.points_cam("PSM2", 2)[18]
+    np.testing.assert_allclose(rec.kp_left[2, 17], scene.project(X, "left")[0], atol=1e-9)
+    assert np.isnan(rec.kp_left[:, 7:14]).all()
+    assert rec.report.arms["PSM2"].n_tips_left == 8
+    # an arm without keypoints (an ECM) in the kinematics is left out with a note, refused when asked for
+    for name in ("api_cp_data.yaml", "api_jp_data.yaml"):
+        data = yaml.safe_load((folder / name).read_text())
+        for entry in data.values():
+            entry["ECM"] = entry["PSM1"]
+        (folder / name).write_text(yaml.dump(data))
+    rec = load_recording(tmp_path, 0, size=None)
+    assert rec.arms == ("PSM1", "PSM2") and "not loaded: ECM" in " ".join(rec.report.notes)
+    with pytest.raises(DataError, match="'ECM' is not an instrument arm surgcalib knows"):
+        load_recording(tmp_path, 0, size=None, arms=["ECM"])
 
 
 @pytest.mark.parametrize("transpose", [False, True])
@@ -239,7 +298,13 @@ def test_mismatched_kinematics_lengths(tmp_path, scene):
     jp = yaml.safe_load((folder / "api_jp_data.yaml").read_text())
     del jp["7"]
     (folder / "api_jp_data.yaml").write_text(yaml.dump(jp))
-    with pytest.raises(DataError, match="api_cp_data.yaml has 8 frames but api_jp_data.yaml has 7"):
+    rec = load_recording(tmp_path, 0)  # one sample short: cut and reported
+    assert rec.n_frames == 7
+    assert "sample 7 of api_cp_data.yaml (api_cp_data.yaml has 8, api_jp_data.yaml 7)" in rec.report.dropped
+    for k in ("6", "5"):
+        del jp[k]
+    (folder / "api_jp_data.yaml").write_text(yaml.dump(jp))
+    with pytest.raises(DataError, match="api_cp_data.yaml has 8 frames but api_jp_data.yaml has 5"):
         load_recording(tmp_path, 0)
     del jp["3"]
     (folder / "api_jp_data.yaml").write_text(yaml.dump(jp))
@@ -334,8 +399,5 @@ def test_right_labels_optional(tmp_path, scene):
     folder = write_folder(tmp_path, scene, frames="png")
     (folder / "keypoints_right.yaml").unlink()
     rec = load_recording(tmp_path, 0, size=None)
-    assert np.isnan(rec.kp_right).all() and np.isfinite(rec.kp_left).any()
+    assert np.isnan(rec.kp_right).all() and np.isfinite(rec.kp_left).any() and rec.has_labels
     assert rec.report.stereo.n_pairs == 0 and "no keypoints_right.yaml" in " ".join(rec.report.notes)
-    (folder / "keypoints_left.yaml").unlink()
-    with pytest.raises(DataError, match=r"keypoints_left\.yaml: file not found"):
-        load_recording(tmp_path, 0)

@@ -41,8 +41,8 @@ def _errors(tmp_path, rec, path) -> list[str]:
 
 BAD = {
     "id outside the arm tables": (
-        lambda lab: lab[3].update({15: [1.0, 2.0]}),
-        r"frame 3: keypoint id 15 is not a SurgPose id \(expected PSM1 1\.\.7, PSM3 8\.\.14\)"),
+        lambda lab: lab[3].update({22: [1.0, 2.0]}),
+        r"frame 3: keypoint id 22 is not an arm's keypoint id \(expected PSM1 1\.\.7, PSM2 15\.\.21, PSM3 8\.\.14\)"),
     "frame past the video": (lambda lab: lab.update({8: {4: [1.0, 2.0]}}),
                              r"frame 8 is past the video \(expected frames 0\.\.7: the video has 8\)"),
     "one coordinate": (lambda lab: lab[2].update({4: [1.0]}), r"frame 2, id 4: expected \[x, y\], got \[1\.0\]"),

@@ -67,7 +67,7 @@ class TinyScene:
     def points_cam(self, arm: str, k: int) -> dict[int, np.ndarray]:
         """SurgPose id -> 3D point in the left camera for kinematics sample ``k``."""
         T = self.T_cam_base[arm] @ self.cp[arm][k]
-        off = 0 if arm == "PSM1" else 7
+        off = {"PSM1": 0, "PSM3": 7, "PSM2": 14}[arm]
         local = dict(LOCAL_POINTS)
         tl = tips_local(self.jaw[arm][k])
         local[4], local[5] = tuple(tl[0]), tuple(tl[1])
@@ -96,7 +96,7 @@ def make_scene(n: int = 8, size: tuple[int, int] = (280, 200), distortion: bool 
     T = np.array([-0.0059, -0.00008, -0.0008])
     T_cam_base, cp, jp, jaw = {}, {}, {}, {}
     for i, arm in enumerate(arms):
-        side = -1 if arm == "PSM3" else 1
+        side = 1 if arm == "PSM1" else -1
         T_cam_base[arm] = make_T(rot("y", 10 * side) @ rot("x", -20), [0.01 * side, -0.02, 0.05 + 0.01 * i])
         poses, qs = [], []
         inv = np.linalg.inv(T_cam_base[arm])

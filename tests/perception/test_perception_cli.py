@@ -10,6 +10,7 @@ from perception_helpers import TINY, TINY_REFINER
 from test_perception_sam2 import FakeVideoPredictor
 from typer.testing import CliRunner
 
+from surgcalib.arms import N_KEYPOINT_IDS
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.cli import load_commands
 from surgcalib.data import Calibration, load_recording, write_calibration
@@ -47,7 +48,7 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
     assert r.exit_code == 0, r.output
     rec = load_recording(twin_recording, 1, size=(640, 512))  # calibrate's working size, not the raw 320x256
     kp = keypoints_from_file(out / "000001" / "keypoints_left.yaml", rec)
-    assert kp.shape == (rec.n_frames, 14, 2)
+    assert kp.shape == (rec.n_frames, N_KEYPOINT_IDS, 2)
     det = yaml.safe_load((out / "000001" / "keypoints_left.yaml").read_text())
     assert sorted(det) == list(range(0, 24, 2))
     conf = yaml.safe_load((out / "000001" / "keypoints_left_confidence.yaml").read_text())

@@ -12,6 +12,7 @@ import torch
 import yaml
 from perception_helpers import TINY_REFINER, DrawnRecording, PeakRefiner, constant_model
 
+from surgcalib.arms import N_KEYPOINT_IDS
 from surgcalib.errors import DataError
 from surgcalib.perception.detect import (
     RAW_FILE,
@@ -41,7 +42,7 @@ def test_detect_writes_surgpose_yaml_at_raw_size(tmp_path):
     assert conf[0][2] == pytest.approx(torch.sigmoid(torch.tensor(-4.0)).item(), abs=1e-3)
     assert conf[0][1] == pytest.approx(torch.sigmoid(torch.tensor(4.0)).item(), abs=1e-3)
     arr = read_keypoints_yaml(res.keypoints_path, 3)
-    assert arr.shape == (3, 14, 2) and np.isnan(arr[:, 1]).all() and np.isfinite(arr[:, 0]).all()
+    assert arr.shape == (3, N_KEYPOINT_IDS, 2) and np.isnan(arr[:, 1]).all() and np.isfinite(arr[:, 0]).all()
     m = cv2.imread(str(res.masks_dir / "frame2.png"), cv2.IMREAD_UNCHANGED)
     assert m.shape == (80, 96) and m.dtype == np.uint8 and set(np.unique(m).tolist()) == {1}
     report = json.loads((tmp_path / "det" / "detect.json").read_text())

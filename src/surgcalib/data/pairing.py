@@ -1,8 +1,11 @@
 """Pairing a trajectory's image frames with its kinematics samples: lengths, lag, per-arm arrays.
 
-Frame counts: image frames ``n < n_frames = min(video frames, kinematics samples)``; a difference of
-one (SurgPose's 1000 vs 1001) is aligned by index and reported, a larger one is an error (a truncated
-video or mismatched files). Lag ``L`` of an arm: image frame ``n`` is paired with kinematics sample
+Frame counts: image frames ``n < n_frames = min(left frames, right frames, kinematics samples)``. Streams
+are paired by index from the start; when their lengths differ by up to ``MAX_LENGTH_GAP`` (2) entries
+(SurgPose's 1000 frames vs 1001 samples; a recorder that stopped one stream a frame early) the longer
+streams' trailing entries are dropped and reported; a larger difference is an error (a truncated video
+or files of different recordings). The same rule pairs the two kinematics files and the gripper angles
+(:mod:`surgcalib.data.surgpose`). Lag ``L`` of an arm: image frame ``n`` is paired with kinematics sample
 ``n + L``; frames whose sample falls outside the recording are marked invalid (NaN in the arrays).
 """
 
@@ -17,7 +20,7 @@ import numpy as np
 
 from surgcalib.data.lag_file import LAG_FILE_NAME, read_lag_file
 from surgcalib.data.report import ArmReport
-from surgcalib.data.surgpose import ARM_KEYPOINT_IDS, TIP_IDS
+from surgcalib.data.surgpose import ARM_KEYPOINT_IDS, MAX_LENGTH_GAP, TIP_IDS, span_text
 from surgcalib.data.video import FrameSource
 from surgcalib.errors import DataError
 
@@ -52,25 +55,30 @@ def resolve_lag(lag: LagSpec, folder: Path, arms: Iterable[str]) -> tuple[dict[s
 
 def count_frames(left: FrameSource, right: FrameSource | None, n_kin: int, folder: Path,
                  dropped: list[str]) -> int:
-    """``n_frames`` of the recording; what the one-frame alignments cut is appended to ``dropped``."""
+    """``n_frames`` of the recording (the shortest of the videos and the kinematics); what was cut from
+    the longer streams is appended to ``dropped``."""
     n_img = left.n_frames
     if right is not None and right.n_frames != left.n_frames:
-        if abs(right.n_frames - left.n_frames) > 1:
+        if abs(right.n_frames - left.n_frames) > MAX_LENGTH_GAP:
             raise DataError(f"{right.path}: {right.n_frames} frames but {left.path} has {left.n_frames} "
-                            f"(mismatched lengths)")
-        dropped.append(f"last frame of the longer video (left {left.n_frames}, right {right.n_frames} frames)")
+                            f"(mismatched lengths: expected at most {MAX_LENGTH_GAP} frames of difference)")
         n_img = min(n_img, right.n_frames)
+        longer = left if left.n_frames > n_img else right
+        dropped.append(f"{span_text(n_img, longer.n_frames, 'frame')} of {longer.path} (left {left.n_frames}, right "
+                       f"{right.n_frames} frames)")
     image_path = str(left.path)
-    if n_img < n_kin - 1:
+    if n_img < n_kin - MAX_LENGTH_GAP:
         raise DataError(f"{image_path}: {n_img} frames but {n_kin} kinematics samples in {folder}: truncated video "
-                        f"(expected {n_kin} or {n_kin - 1} frames)")
-    if n_img > n_kin + 1:
+                        f"(expected {n_kin}, within {MAX_LENGTH_GAP} frames)")
+    if n_img > n_kin + MAX_LENGTH_GAP:
         raise DataError(f"{folder}: api_cp_data.yaml / api_jp_data.yaml hold {n_kin} samples but {image_path} has "
-                        f"{n_img} frames (mismatched lengths: expected at most one frame of difference)")
-    if n_img == n_kin + 1:
-        dropped.append(f"image frame {n_img - 1} ({image_path} has one frame more than the kinematics)")
-    elif n_img == n_kin - 1:
-        dropped.append(f"kinematics sample {n_kin - 1} has no image frame ({image_path} has one frame fewer)")
+                        f"{n_img} frames (mismatched lengths: expected at most {MAX_LENGTH_GAP} frames of difference)")
+    if n_img > n_kin:
+        dropped.append(f"{span_text(n_kin, n_img, 'image frame')} ({image_path} has {n_img} frames, the kinematics "
+                       f"{n_kin} samples)")
+    elif n_img < n_kin:
+        dropped.append(f"{span_text(n_img, n_kin, 'kinematics sample')}: no image frame ({image_path} has {n_img} "
+                       f"frames, the kinematics {n_kin} samples)")
     return min(n_img, n_kin)
 
 

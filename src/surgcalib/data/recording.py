@@ -5,8 +5,11 @@ What is read (format: ``../shared/docs/surgpose-format.md``; conventions: ``docs
 - ``StereoCalibrationDVRK.ini`` → :class:`~surgcalib.data.stereo.StereoCamera` (T mm → m). ``R`` vs
   ``Rᵀ`` is decided by the epipolar error of the labelled left/right keypoint pairs and recorded.
 - the kinematics, keypoint, gripper-angle and mask files, by the readers and rules of
-  :mod:`surgcalib.data.surgpose` (``keypoints_right.yaml`` and ``gripper_angle.yaml`` are optional:
-  without them there are no stereo labels / no jaw angle, and the report says so).
+  :mod:`surgcalib.data.surgpose`. The keypoint files and ``gripper_angle.yaml`` are optional: without
+  ``keypoints_left.yaml`` the labels are all NaN and ``has_labels`` is False (what needs ground truth
+  calls :meth:`Recording.require_labels`), without ``keypoints_right.yaml`` there are no stereo labels,
+  without the gripper file no jaw angle; the report says so.
+- arms: every instrument arm (PSM1, PSM2, PSM3: :mod:`surgcalib.arms`) of the kinematics files.
 - frames: see :mod:`surgcalib.data.video` for the layouts; ``masks_left/`` / ``masks_right/`` optional.
 
 Working size and undistortion: frames, masks and labels are mapped to the working pixels by one
@@ -23,9 +26,21 @@ from pathlib import Path
 
 import numpy as np
 
-from surgcalib.data.pairing import LagSpec, arm_report, count_frames, pair_arm, resolve_lag
+from surgcalib.arms import check_arm
+from surgcalib.data.pairing import (
+    LagSpec,
+    arm_report,
+    count_frames,
+    pair_arm,
+    resolve_lag,
+)
 from surgcalib.data.report import ArmReport, LoadReport
-from surgcalib.data.stereo import INI_NAME, StereoCamera, decide_rotation, read_stereo_ini
+from surgcalib.data.stereo import (
+    INI_NAME,
+    StereoCamera,
+    decide_rotation,
+    read_stereo_ini,
+)
 from surgcalib.data.surgpose import (
     ARM_KEYPOINT_IDS,
     N_KEYPOINT_IDS,
@@ -46,6 +61,9 @@ __all__ = ["ARM_KEYPOINT_IDS", "DEFAULT_SIZE", "TIP_IDS", "ArmReport", "LagSpec"
            "load_recording", "video_folder_name"]
 
 DEFAULT_SIZE = (640, 512)
+LABELS_NAME = "keypoints_left.yaml"
+NO_LABELS_NOTE = (f"no {LABELS_NAME}: no labels (keypoints all missing); detection, segmentation and "
+                  "calibration from a detections file work, evaluation and calibration from labels do not")
 
 
 @dataclass
@@ -64,12 +82,15 @@ class Recording:
         n_frames: ``N``.
         arms: arm names loaded.
         joints: arm -> ``[N, 6]`` reported q1..q6 (rad, q3 in m).
-        jaw: arm -> ``[N]`` jaw opening (rad, as recorded, not clamped) or ``None`` without gripper_angle.
+        jaw: arm -> ``[N]`` jaw opening (rad, as recorded, not clamped; NaN for a sample the gripper file
+            has no value for) or ``None`` without gripper_angle.
         cp: arm -> ``[N, 4, 4]`` reported measured_cp (m).
         valid: arm -> ``[N]`` bool, kinematics paired after the lag.
         lag: arm -> lag in frames.
         raw_joints, raw_jaw, raw_cp: the same as recorded (``M`` samples, before pairing).
-        kp_left, kp_right: ``[N, 14, 2]`` labels at the working size, NaN when missing (index id - 1).
+        kp_left, kp_right: ``[N, N_KEYPOINT_IDS, 2]`` labels at the working size, NaN when missing (index
+            id - 1; every arm's ids, :mod:`surgcalib.arms`); all NaN without the keypoint file.
+        has_labels: whether the folder has ``keypoints_left.yaml`` (see :meth:`require_labels`).
         report: :class:`LoadReport`.
         geometry: the native -> working mapping of points, masks and frames.
     """
@@ -94,6 +115,7 @@ class Recording:
     raw_cp: dict[str, np.ndarray]
     kp_left: np.ndarray
     kp_right: np.ndarray
+    has_labels: bool
     report: LoadReport
     geometry: WorkingGeometry = field(repr=False)
     _sources: dict[str, FrameSource | None] = field(repr=False, default_factory=dict)
@@ -115,19 +137,26 @@ class Recording:
         return None if m is None else self.geometry.mask(m, side, path)
 
     def read_keypoints(self, path: str | os.PathLike, side: str = "left") -> np.ndarray:
-        """``[N, 14, 2]`` working pixels of a keypoint file of ``side``'s camera (labels or detections).
+        """``[N, N_KEYPOINT_IDS, 2]`` working pixels of a keypoint file of ``side``'s camera (labels or detections).
 
         The file is checked against that camera's video (:func:`~surgcalib.data.surgpose.read_keypoints`);
         frames of the video past the recording (the one-frame alignment) are left out.
         """
         return _working_keypoints(Path(path), self.report.n_images, self.n_frames, self.geometry, side)[0]
 
+    def require_labels(self, what: str) -> None:
+        """Raise a :class:`DataError` naming the folder and the missing file unless the recording has
+        hand labels; ``what`` is the step that needs them (e.g. ``"evaluate"``)."""
+        if not self.has_labels:
+            raise DataError(f"{self.folder}: no {LABELS_NAME}: {what} needs the recording's keypoint labels "
+                            "(ground truth); this recording has none")
+
     def has_masks(self, side: str = "left") -> bool:
         """Whether a ``masks_{side}/`` folder exists."""
         return (self.folder / f"masks_{side}").is_dir()
 
     def keypoint_ids(self, arm: str) -> tuple[int, ...]:
-        """SurgPose ids of ``arm`` (1..7 for PSM1, 8..14 for PSM3)."""
+        """Keypoint ids of ``arm`` (PSM1 1..7, PSM3 8..14, PSM2 15..21: :mod:`surgcalib.arms`)."""
         return ARM_KEYPOINT_IDS[arm]
 
     def tip_ids(self, arm: str) -> tuple[int, int]:
@@ -163,14 +192,24 @@ def _trajectory_folder(root: str | os.PathLike, video: int | str) -> tuple[Path,
     return root, video, folder
 
 
-def _select_arms(kin: Kinematics, arms: Iterable[str] | None, folder: Path) -> list[str]:
+def _select_arms(kin: Kinematics, arms: Iterable[str] | None, folder: Path, notes: list[str]) -> list[str]:
+    """The arms to load: those asked for (each must be in the kinematics and be an instrument arm), or
+    every instrument arm of the kinematics (others, e.g. an ECM, are left out with a note)."""
     available = kin.arms
-    arm_list = list(available) if arms is None else [str(a) for a in arms]
+    if arms is None:
+        others = [a for a in available if a not in ARM_KEYPOINT_IDS]
+        if others:
+            notes.append(f"not loaded: {', '.join(others)} (not instrument arms: {', '.join(ARM_KEYPOINT_IDS)})")
+        arm_list = [a for a in available if a in ARM_KEYPOINT_IDS]
+        if not arm_list:
+            raise DataError(f"{folder}: api_cp_data.yaml/api_jp_data.yaml hold no instrument arm (have {available}, "
+                            f"expected some of {', '.join(ARM_KEYPOINT_IDS)})")
+        return arm_list
+    arm_list = [str(a) for a in arms]
     for arm in arm_list:
         if arm not in available:
             raise DataError(f"{folder}: arm {arm} not in api_cp_data.yaml/api_jp_data.yaml (have {available})")
-        if arm not in ARM_KEYPOINT_IDS:
-            raise DataError(f"{folder}: arm {arm} has no SurgPose keypoint ids (expected {sorted(ARM_KEYPOINT_IDS)})")
+        check_arm(arm, f"{folder}: arm")
     return arm_list
 
 
@@ -200,21 +239,22 @@ def _video_length(n_images: dict[str, int], side: str) -> int:
 
 def _working_keypoints(path: Path, n_images: dict[str, int], n_frames: int, geometry: WorkingGeometry,
                        side: str) -> tuple[np.ndarray, np.ndarray, int]:
-    """``(working [N, 14, 2], native [n_video, 14, 2], span)`` of one camera's keypoint file."""
+    """``(working [N, ids, 2], native [n_video, ids, 2], span)`` of one camera's keypoint file."""
     native, span = read_keypoints(path, _video_length(n_images, side))
     return geometry.points(native[:n_frames], side), native, span
 
 
 def _labels(folder: Path, n_images: dict[str, int], n_frames: int, geometry: WorkingGeometry, dropped: list[str],
             notes: list[str]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, int]]:
-    """Working labels, native labels and the frames each file spans, per side."""
+    """Working labels, native labels and the frames each file spans, per side (all NaN without the file)."""
     working, native, spans = {}, {}, {}
     for side in SIDES:
         path = folder / f"keypoints_{side}.yaml"
-        if side == "right" and not path.is_file():
+        if not path.is_file():
             native[side] = np.full((_video_length(n_images, side), N_KEYPOINT_IDS, 2), np.nan)
             working[side], spans[side] = native[side][:n_frames], 0
-            notes.append("no keypoints_right.yaml: no stereo labels (no triangulation, stereo R as written)")
+            notes.append(NO_LABELS_NOTE if side == "left" else
+                         "no keypoints_right.yaml: no stereo labels (no triangulation, stereo R as written)")
             continue
         working[side], native[side], spans[side] = _working_keypoints(path, n_images, n_frames, geometry, side)
         if spans[side] > n_frames:
@@ -241,24 +281,25 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
         undistort: undistort frames, masks and labels (the returned camera then has zero distortion).
         lag: ``None`` (the folder's ``surgcalib_lag.json`` if present, else 0), an int for every arm,
             ``{arm: int}``, or the path of a lag file (:mod:`surgcalib.data.lag_file`).
-        arms: arms to load (default: every arm in ``api_cp_data.yaml``).
+        arms: arms to load (default: every instrument arm in ``api_cp_data.yaml``).
 
     Returns:
         The :class:`Recording`; ``recording.report`` says what was decided and dropped.
 
     Raises:
-        DataError: a missing file, truncated video, malformed YAML (with its line), mismatched lengths,
-            NaN in the kinematics, a wrong-size rotation, an unknown arm; messages name file and frame.
+        DataError: a missing file, truncated video, malformed YAML (with its line), lengths that differ by
+            more than :data:`~surgcalib.data.surgpose.MAX_LENGTH_GAP`, NaN in the kinematics, a wrong-size
+            rotation, an unknown arm; messages name file and frame.
     """
     root, video, folder = _trajectory_folder(root, video)
     native_camera = read_stereo_ini(folder / INI_NAME)
     size = native_camera.size if size is None else (int(size[0]), int(size[1]))
     kin = read_kinematics(folder)
-    arm_list = _select_arms(kin, arms, folder)
+    dropped: list[str] = list(kin.dropped)
+    notes: list[str] = []
+    arm_list = _select_arms(kin, arms, folder, notes)
     geometry = WorkingGeometry.of(native_camera, size, undistort)
     sources = _open_sources(folder, geometry)
-    dropped: list[str] = []
-    notes: list[str] = []
     n_frames = count_frames(sources["left"], sources["right"], kin.n_samples, folder, dropped)
     n_images = {s: v.n_frames for s, v in sources.items() if v is not None}
     kp, native, spans = _labels(folder, n_images, n_frames, geometry, dropped, notes)
@@ -272,7 +313,7 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
         folder=folder, frame_sources={s: (None if v is None else str(v.path)) for s, v in sources.items()},
         n_images=n_images, n_kinematics=kin.n_samples, n_labelled_frames=spans, n_frames=n_frames,
         dropped=dropped, stereo=decision, lag_source=lag_source, size=size, raw_size=geometry.native_size,
-        undistorted=undistort, notes=notes,
+        undistorted=undistort, notes=notes, has_labels=(folder / LABELS_NAME).is_file(),
         arms={a: arm_report(a, paired[a], lags[a], kin.n_samples, kp["left"], kp["right"], jaw_sources[a])
               for a in arm_list})
     camera = raw_camera.resized(size)
@@ -283,4 +324,4 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
         jaw={a: p.jaw for a, p in paired.items()}, cp={a: p.cp for a, p in paired.items()},
         valid={a: p.valid for a, p in paired.items()}, lag=lags, raw_joints={a: kin.jp[a] for a in arm_list},
         raw_jaw={a: jaws[a] for a in arm_list}, raw_cp={a: kin.cp[a] for a in arm_list}, kp_left=kp["left"],
-        kp_right=kp["right"], report=report, geometry=geometry, _sources=sources)
+        kp_right=kp["right"], has_labels=report.has_labels, report=report, geometry=geometry, _sources=sources)

@@ -51,6 +51,7 @@ class LoadReport:
         arms: arm -> :class:`ArmReport`.
         size, raw_size, undistorted: the working size, the ini's size, whether images were undistorted.
         notes: anything else worth telling a user.
+        has_labels: whether the folder has ``keypoints_left.yaml`` (without it the labels are all NaN).
     """
 
     folder: Path
@@ -67,6 +68,7 @@ class LoadReport:
     raw_size: tuple[int, int]
     undistorted: bool
     notes: list[str] = field(default_factory=list)
+    has_labels: bool = True
 
     def lines(self) -> list[str]:
         """Human-readable summary, one decision per line."""
@@ -93,4 +95,4 @@ class LoadReport:
                            "epipolar_px_RT": self.stereo.epipolar_px_RT, "n_pairs": self.stereo.n_pairs},
                 "lag_source": self.lag_source, "arms": {a: vars(r) for a, r in self.arms.items()},
                 "size": list(self.size), "raw_size": list(self.raw_size), "undistorted": self.undistorted,
-                "notes": self.notes}
+                "notes": self.notes, "has_labels": self.has_labels}

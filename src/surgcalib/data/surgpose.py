@@ -7,9 +7,12 @@ was expected. The rules, the same for the loader, ``calibrate``'s detections and
 - keypoints (``keypoints_{left,right}.yaml``, ``surgcalib detect`` output): ``{frame: {id: [x, y] | null} | null}``,
   str or int keys; an id outside :data:`ARM_KEYPOINT_IDS` and a frame past the video are errors.
 - kinematics: ``api_cp_data.yaml`` (``R`` 9 values row-major, a rotation; ``t`` 3 values, m) and
-  ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``, finite, the same ``M`` in both.
+  ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``, finite.
 - ``gripper_angle.yaml`` (optional): ``{arm: [M-1 or M values]}`` in the folder, or at the data root
   keyed by video (``"000003"``, ``3`` or ``"3"``); ``M-1`` values get the first value prepended.
+- lengths: two streams (the kinematics files, the gripper angles against the kinematics) may differ by
+  up to :data:`MAX_LENGTH_GAP` entries: they pair by index from the start, the longer one's trailing
+  entries are dropped and missing trailing gripper angles are NaN, all reported; more is an error.
 - masks: ``masks_{side}/frame{N}.png``, first channel, 0 background, value = arm number.
 """
 
@@ -23,17 +26,18 @@ from typing import Any
 import cv2
 import numpy as np
 
+from surgcalib.arms import IDS_TEXT, KEYPOINT_IDS, N_KEYPOINT_IDS, TIP_IDS
 from surgcalib.data.yaml_io import contiguous_frames, frame_mapping, int_key, load_yaml
 from surgcalib.errors import DataError
 
-#: SurgPose keypoint ids of each arm (index into a ``[..., N_KEYPOINT_IDS, 2]`` array is ``id - 1``).
-ARM_KEYPOINT_IDS: dict[str, tuple[int, ...]] = {"PSM1": tuple(range(1, 8)), "PSM3": tuple(range(8, 15))}
-#: The two jaw-tip ids of each arm (left jaw, right jaw; labels swap on some frames).
-TIP_IDS: dict[str, tuple[int, int]] = {"PSM1": (4, 5), "PSM3": (11, 12)}
-#: Rows of a keypoint array: every id of :data:`ARM_KEYPOINT_IDS` at index ``id - 1``.
-N_KEYPOINT_IDS = max(max(ids) for ids in ARM_KEYPOINT_IDS.values())
+#: Keypoint ids of each arm and the arrays' width: the one table, :mod:`surgcalib.arms`.
+ARM_KEYPOINT_IDS = KEYPOINT_IDS
+__all__ = ["ARM_KEYPOINT_IDS", "MAX_LENGTH_GAP", "N_KEYPOINT_IDS", "TIP_IDS", "Kinematics", "mask_path",
+           "read_gripper_angles", "read_keypoints", "read_kinematics", "read_mask_png", "span_text", "video_folder_name"]
+#: Entries by which two streams of one recording may differ in length: the longer one's trailing entries
+#: are dropped (and reported); a larger difference is an error.
+MAX_LENGTH_GAP = 2
 _IDS = frozenset(i for ids in ARM_KEYPOINT_IDS.values() for i in ids)
-_IDS_TEXT = ", ".join(f"{arm} {ids[0]}..{ids[-1]}" for arm, ids in ARM_KEYPOINT_IDS.items())
 _NO_JAW = "assumed closed where needed"
 
 
@@ -71,7 +75,7 @@ def _keypoint_entry(entry: Any, path: Path, frame: int, row: np.ndarray) -> None
     for key, value in entry.items():
         kid = int_key(key, path, f"frame {frame} keypoint id")
         if kid not in _IDS:
-            raise DataError(f"{path}: frame {frame}: keypoint id {kid} is not a SurgPose id (expected {_IDS_TEXT})")
+            raise DataError(f"{path}: frame {frame}: keypoint id {kid} is not an arm's keypoint id (expected {IDS_TEXT})")
         if value is None:
             continue
         try:
@@ -90,12 +94,14 @@ class Kinematics:
     Attributes:
         cp: arm -> ``[M, 4, 4]`` measured_cp (m).
         jp: arm -> ``[M, 6]`` measured_jp q1..q6 (rad, q3 in m).
-        n_samples: ``M``.
+        n_samples: ``M`` (the shorter file's count when they differ by up to :data:`MAX_LENGTH_GAP`).
+        dropped: what was cut to pair the two files, one sentence each.
     """
 
     cp: dict[str, np.ndarray]
     jp: dict[str, np.ndarray]
     n_samples: int
+    dropped: tuple[str, ...] = ()
 
     @property
     def arms(self) -> list[str]:
@@ -104,13 +110,24 @@ class Kinematics:
 
 
 def read_kinematics(folder: Path) -> Kinematics:
-    """Both kinematics files of ``folder``; their sample counts must agree."""
+    """Both kinematics files of ``folder``, cut to the shorter one's samples (see :data:`MAX_LENGTH_GAP`)."""
     cp, n_cp = read_measured_cp(folder / "api_cp_data.yaml")
     jp, n_jp = read_measured_jp(folder / "api_jp_data.yaml")
-    if n_cp != n_jp:
+    if abs(n_cp - n_jp) > MAX_LENGTH_GAP:
         raise DataError(f"{folder}: api_cp_data.yaml has {n_cp} frames but api_jp_data.yaml has {n_jp} "
-                        f"(mismatched lengths: expected the same count)")
-    return Kinematics(cp, jp, n_cp)
+                        f"(mismatched lengths: expected counts within {MAX_LENGTH_GAP} of each other)")
+    n = min(n_cp, n_jp)
+    dropped = ()
+    if n_cp != n_jp:
+        longer = "api_cp_data.yaml" if n_cp > n else "api_jp_data.yaml"
+        dropped = ((f"{span_text(n, max(n_cp, n_jp), 'sample')} of {longer} (api_cp_data.yaml has {n_cp}, "
+                    f"api_jp_data.yaml {n_jp})"),)
+    return Kinematics({a: v[:n] for a, v in cp.items()}, {a: v[:n] for a, v in jp.items()}, n, dropped)
+
+
+def span_text(start: int, stop: int, what: str) -> str:
+    """``"sample 60"`` or ``"samples 59..60"``: the entries ``start..stop-1`` in words."""
+    return f"{what} {start}" if stop == start + 1 else f"{what}s {start}..{stop - 1}"
 
 
 def read_measured_cp(path: Path) -> tuple[dict[str, np.ndarray], int]:
@@ -192,15 +209,32 @@ def read_gripper_angles(root: Path, folder: Path, video: int, arms: Iterable[str
             jaws[arm], sources[arm] = None, f"none ({arm} not in {source}); {_NO_JAW}"
             continue
         values = _floats(table[arm], path, -1, arm, "gripper angles")
-        if values.size == n_samples - 1:
-            jaws[arm] = np.concatenate([values[:1], values])
-            sources[arm] = f"{source} ({values.size} values, first value prepended)"
-        elif values.size == n_samples:
-            jaws[arm], sources[arm] = values, f"{source} ({values.size} values)"
-        else:
-            raise DataError(f"{path}: {arm} has {values.size} gripper angles, expected {n_samples - 1} "
-                            f"(kinematics samples minus one) or {n_samples}")
+        jaws[arm], sources[arm] = _jaw_samples(values, n_samples, path, arm, source)
     return jaws, sources
+
+
+def _jaw_samples(values: np.ndarray, n_samples: int, path: Path, arm: str, source: str) -> tuple[np.ndarray, str]:
+    """One arm's gripper angles as ``[n_samples]`` and how they were paired.
+
+    ``M`` values pair one to one; ``M - 1`` (SurgPose's files) get the first value prepended; up to
+    :data:`MAX_LENGTH_GAP` fewer than that leave the last samples without an angle (NaN), up to as many
+    more are dropped from the end.
+    """
+    n = values.size
+    if n <= n_samples - 1:
+        values, how = np.concatenate([values[:1], values]), f"{n} values, first value prepended"
+    else:
+        how = f"{n} values"
+    if not n_samples - MAX_LENGTH_GAP <= values.size <= n_samples + MAX_LENGTH_GAP:
+        raise DataError(f"{path}: {arm} has {n} gripper angles, expected {n_samples - 1} (kinematics samples "
+                        f"minus one) or {n_samples}, within {MAX_LENGTH_GAP} (mismatched lengths)")
+    if values.size < n_samples:
+        how += f"; no angle for {span_text(values.size, n_samples, 'sample')} (NaN)"
+        values = np.concatenate([values, np.full(n_samples - values.size, np.nan)])
+    elif values.size > n_samples:
+        how += f"; {values.size - n_samples} trailing value(s) past the kinematics dropped"
+        values = values[:n_samples]
+    return values, f"{source} ({how})"
 
 
 def _gripper_table(root: Path, folder: Path, video: int) -> tuple[Any, str, Path | None]:

@@ -1,8 +1,8 @@
 """The SurgPose keypoints of the Large Needle Driver, fixed in the instrument's frames.
 
-The table is the contract in ``docs/conventions.md`` ("Keypoints"): PSM1 uses ids 1-7, PSM3 ids 8-14
-(the same points, id + 7). Each point is a constant position (metres) in one instrument frame:
-``shaft`` (DH frame 4), ``wrist`` (DH frame 5), ``dh6`` (DH frame 6, before the tool-tip rotation),
+The table is the contract in ``docs/conventions.md`` ("Keypoints"). Each arm's ids (SurgPose's PSM1
+1-7, PSM3 8-14; PSM2 15-21) come from the one arm table, :mod:`surgcalib.arms`. Each point is a constant
+position (metres) in one instrument frame: ``shaft`` (DH frame 4), ``wrist`` (DH frame 5), ``dh6`` (DH frame 6, before the tool-tip rotation),
 ``jaw_left`` / ``jaw_right`` (the tool-tip frame turned to each jaw).
 """
 
@@ -12,7 +12,20 @@ from dataclasses import dataclass
 
 import torch
 
+from surgcalib.arms import (
+    ARM_ID_OFFSETS,
+    KEYPOINT_IDS,
+    N_KEYPOINT_IDS,
+    TIP_IDS,
+    TIP_INDEX,
+    arm_of_id,
+    check_arm,
+)
 from surgcalib.errors import SurgcalibError
+
+__all__ = ["JAW_LENGTH", "KEYPOINTS", "KEYPOINT_FRAMES", "KEYPOINT_IDS", "N_KEYPOINTS", "N_KEYPOINT_IDS", "PARTS",
+           "TIP_IDS", "TIP_INDEX", "Keypoint", "arm_of_id", "global_id", "keypoint_ids", "keypoint_of_id",
+           "keypoint_positions", "keypoints_in_frames"]
 
 #: The rigid parts of the instrument, in the order of every ``[..., 4, ...]`` part axis.
 PARTS: tuple[str, ...] = ("shaft", "wrist", "jaw_left", "jaw_right")
@@ -29,7 +42,7 @@ class Keypoint:
     """One SurgPose keypoint of one instrument.
 
     Attributes:
-        index: 1..7, the PSM1 id (PSM3's id is ``index + 7``).
+        index: 1..7, the PSM1 id (another arm's id is ``index`` + its offset, :mod:`surgcalib.arms`).
         name: short name.
         frame: one of :data:`KEYPOINT_FRAMES`.
         position: ``(x, y, z)`` in that frame, metres.
@@ -57,44 +70,19 @@ KEYPOINTS: tuple[Keypoint, ...] = (
 
 N_KEYPOINTS = len(KEYPOINTS)
 
-#: SurgPose keypoint ids per arm.
-KEYPOINT_IDS: dict[str, tuple[int, ...]] = {
-    "PSM1": tuple(range(1, 8)),
-    "PSM3": tuple(range(8, 15)),
-}
-
-#: SurgPose ids of the (left, right) jaw tips per arm.
-TIP_IDS: dict[str, tuple[int, int]] = {"PSM1": (4, 5), "PSM3": (11, 12)}
-
-#: Index (0-based, into the 7 keypoints of one arm) of the left and right tips.
-TIP_INDEX: tuple[int, int] = (3, 4)
-
-_ID_OFFSET = {"PSM1": 0, "PSM3": 7}
-
 
 def keypoint_ids(arm: str) -> tuple[int, ...]:
-    """SurgPose ids (1-7 or 8-14) of an arm's keypoints, in the order of :data:`KEYPOINTS`."""
-    try:
-        return KEYPOINT_IDS[arm]
-    except KeyError:
-        raise SurgcalibError(f"unknown arm {arm!r}: SurgPose keypoints exist for {sorted(KEYPOINT_IDS)}") from None
-
-
-def arm_of_id(kp_id: int) -> str:
-    """The arm (``"PSM1"`` or ``"PSM3"``) a SurgPose keypoint id belongs to."""
-    for arm, ids in KEYPOINT_IDS.items():
-        if kp_id in ids:
-            return arm
-    raise SurgcalibError(f"SurgPose keypoint id must be in 1..14, got {kp_id!r}")
+    """Keypoint ids of an arm's keypoints (PSM1 1-7, PSM3 8-14, PSM2 15-21), in the order of :data:`KEYPOINTS`."""
+    return KEYPOINT_IDS[check_arm(arm)]
 
 
 def keypoint_of_id(kp_id: int) -> Keypoint:
-    """The table entry of a SurgPose id (1..14)."""
-    return KEYPOINTS[kp_id - 1 - _ID_OFFSET[arm_of_id(kp_id)]]
+    """The table entry of a keypoint id (any arm's)."""
+    return KEYPOINTS[kp_id - 1 - ARM_ID_OFFSETS[arm_of_id(kp_id)]]
 
 
 def global_id(arm: str, index: int) -> int:
-    """SurgPose id of keypoint ``index`` (1..7) of ``arm``."""
+    """Keypoint id of keypoint ``index`` (1..7) of ``arm``."""
     if not 1 <= index <= N_KEYPOINTS:
         raise SurgcalibError(f"keypoint index must be in 1..{N_KEYPOINTS}, got {index!r}")
     return keypoint_ids(arm)[index - 1]
