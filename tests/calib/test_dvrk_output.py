@@ -231,3 +231,10 @@ def test_twin_suj_fixed_form(recorded_with_base_frame, tmp_path):
     entry = json.loads((tmp_path / "out" / "suj_fixed_PSM1.json").read_text())
     assert entry["name"] == "PSM1"
     np.testing.assert_allclose(entry["measured_cp"], ecm @ F)
+
+
+def test_version_option_prints_the_installed_version():
+    from importlib.metadata import version
+
+    r = CliRunner().invoke(load_commands(), ["--version"])
+    assert r.exit_code == 0 and r.output.strip() == f"surgcalib {version('surgcalib')}"

@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as package_version
+from typing import Annotated
 
 import typer
 
@@ -41,8 +44,20 @@ segment write with --out.""",
 )
 
 
+def _print_version(value: bool) -> None:
+    """``--version``: the installed package's version (its metadata), then exit."""
+    if not value:
+        return
+    try:
+        typer.echo(f"surgcalib {package_version('surgcalib')}")
+    except PackageNotFoundError:
+        typer.echo("surgcalib: no package metadata (not installed; run `pip install -e .`)")
+    raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(version: Annotated[bool, typer.Option(
+        "--version", callback=_print_version, is_eager=True, help="Print the version and exit.")] = False) -> None:
     """The group of commands (registered by the modules of this package)."""
 
 
