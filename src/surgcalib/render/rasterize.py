@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
@@ -112,14 +112,50 @@ def rasterize(
         >>> out.alpha.shape
         torch.Size([48, 64])
     """
+    _check_options(mode, alpha_min, transmittance_min)
+    unbatched = means.dim() == 2
+    scene = _checked_scene(means[None] if unbatched else means, quats[None] if unbatched else quats, scales,
+                           opacities, colors, camera, labels, n_labels)
+    name = pick_backend(backend, scene.means.device)
+    color, depth_acc, alpha, label = _render(name, scene, camera, mode, alpha_min, transmittance_min)
+    depth = None
+    if depth_acc is not None:
+        covered = alpha > 0
+        depth = torch.where(covered, depth_acc / torch.where(covered, alpha, torch.ones_like(alpha)), depth_acc)
+    out = RenderOutput(color, alpha, depth, label, name)
+    if unbatched:
+        out = RenderOutput(*(None if x is None else x[0] for x in out[:4]), name)
+    return out
+
+
+class _Scene(NamedTuple):
+    """:func:`rasterize`'s inputs checked and batched: ``[B, N, ...]`` Gaussians, ``K [B, 3, 3]``."""
+
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    colors: Tensor | None
+    K: Tensor
+    W: int
+    H: int
+    labels: Tensor | None
+    n_labels: int
+
+
+def _check_options(mode: str, alpha_min: float, transmittance_min: float) -> None:
+    """SurgcalibError for an unknown ``mode`` or a cut-off outside [0, 1)."""
     if mode not in ("full", "silhouette", "alpha"):
         raise SurgcalibError(f"rasterize: mode must be 'full', 'silhouette' or 'alpha', got {mode!r}")
     if not (0.0 <= alpha_min < 1.0) or not (0.0 <= transmittance_min < 1.0):
         raise SurgcalibError(f"rasterize: alpha_min and transmittance_min must be in [0, 1), got "
                              f"{alpha_min}, {transmittance_min}")
-    unbatched = means.dim() == 2
-    if unbatched:
-        means, quats = means[None], quats[None]
+
+
+def _checked_scene(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor | None,
+                   camera: PinholeCamera, labels: Tensor | None, n_labels: int | None) -> _Scene:
+    """The inputs, ``means`` and ``quats`` already batched, checked and brought to ``[B, N, ...]`` in
+    ``means``' dtype and device."""
     if means.dim() != 3 or means.shape[-1] != 3:
         raise ShapeError(f"rasterize: means must be [N, 3] or [B, N, 3], got {list(means.shape)}")
     B, N = means.shape[:2]
@@ -143,56 +179,51 @@ def rasterize(
     if W <= 0 or H <= 0 or not (0 < camera.near < camera.far):
         raise SurgcalibError(f"rasterize: need width, height > 0 and 0 < near < far, got "
                              f"{W}x{H}, near={camera.near}, far={camera.far}")
-    if labels is not None:
-        if labels.shape != (N,) or labels.dtype.is_floating_point:
-            raise ShapeError(f"rasterize: labels must be an int [N={N}] tensor, got {labels.dtype} {list(labels.shape)}")
-        labels = labels.to(device=dev, dtype=torch.int64)
-        if n_labels is None:
-            n_labels = int(labels.max()) + 1 if N else 0
-        if N and (int(labels.min()) < 0 or int(labels.max()) >= n_labels):
-            raise SurgcalibError(f"rasterize: labels must lie in [0, n_labels={n_labels}), got "
-                                 f"[{int(labels.min())}, {int(labels.max())}]")
-    n_lab = int(n_labels or 0) if labels is not None else 0
+    labels, n_lab = _checked_labels(labels, n_labels, N, dev)
+    return _Scene(means, quats, scales, opacities, colors, K, W, H, labels, n_lab)
 
-    name = pick_backend(backend, dev)
+
+def _checked_labels(labels: Tensor | None, n_labels: int | None, N: int,
+                    dev: torch.device) -> tuple[Tensor | None, int]:
+    """``labels`` as int64 on ``dev`` and the number of label channels (0 without labels)."""
+    if labels is None:
+        return None, 0
+    if labels.shape != (N,) or labels.dtype.is_floating_point:
+        raise ShapeError(f"rasterize: labels must be an int [N={N}] tensor, got {labels.dtype} {list(labels.shape)}")
+    labels = labels.to(device=dev, dtype=torch.int64)
+    if n_labels is None:
+        n_labels = int(labels.max()) + 1 if N else 0
+    if N and (int(labels.min()) < 0 or int(labels.max()) >= n_labels):
+        raise SurgcalibError(f"rasterize: labels must lie in [0, n_labels={n_labels}), got "
+                             f"[{int(labels.min())}, {int(labels.max())}]")
+    return labels, int(n_labels or 0)
+
+
+def _render(name: str, s: _Scene, camera: PinholeCamera, mode: str, alpha_min: float,
+            transmittance_min: float) -> tuple[Tensor | None, Tensor | None, Tensor, Tensor | None]:
+    """``(color, accumulated depth, alpha, label)`` of backend ``name`` (None where ``mode`` leaves it out)."""
     full = mode == "full"
+    labels, n_lab, cols = s.labels, s.n_labels, s.colors if full else None
     if mode == "alpha":
-        labels, n_lab, colors = None, 0, None
+        labels, n_lab, cols = None, 0, None
         if name != "gsplat":
-            alpha = _order_free_alpha(name, means, quats, scales, opacities, K, W, H, camera, alpha_min)
-            out = RenderOutput(None, alpha, None, None, name)
-            return RenderOutput(None, alpha[0], None, None, name) if unbatched else out
-    cols = colors if full else None
+            alpha = _order_free_alpha(name, s.means, s.quats, s.scales, s.opacities, s.K, s.W, s.H, camera, alpha_min)
+            return None, None, alpha, None
     if name == "gsplat":
         from surgcalib.render.gsplat_backend import rasterize_gsplat
 
-        color, depth_acc, alpha, label = rasterize_gsplat(
-            means, quats, scales, opacities, cols, labels, n_lab, K, W, H, camera.near, camera.far,
-            alpha_min, transmittance_min, full,
-        )
-    else:
-        if name == "numba":
-            from surgcalib.render.numba_backend import rasterize_numba
-            from surgcalib.render.numba_projection import project_gaussians_numba
+        return rasterize_gsplat(s.means, s.quats, s.scales, s.opacities, cols, labels, n_lab, s.K, s.W, s.H,
+                                camera.near, camera.far, alpha_min, transmittance_min, full)
+    if name == "numba":
+        from surgcalib.render.numba_backend import rasterize_numba
+        from surgcalib.render.numba_projection import project_gaussians_numba
 
-            proj = project_gaussians_numba(means, quats, scales, opacities, K, W, H, camera.near, camera.far,
-                                           alpha_min)
-            color, depth_acc, alpha, label = rasterize_numba(
-                proj, opacities, cols, labels, n_lab, W, H, alpha_min, transmittance_min, full
-            )
-        else:
-            proj = project_gaussians(means, quats, scales, opacities, K, W, H, camera.near, camera.far, alpha_min)
-            color, depth_acc, alpha, label = _torch_composite(
-                proj, opacities, cols, labels, n_lab, W, H, alpha_min, transmittance_min, full
-            )
-    depth = None
-    if depth_acc is not None:
-        covered = alpha > 0
-        depth = torch.where(covered, depth_acc / torch.where(covered, alpha, torch.ones_like(alpha)), depth_acc)
-    out = RenderOutput(color, alpha, depth, label, name)
-    if unbatched:
-        out = RenderOutput(*(None if x is None else x[0] for x in out[:4]), name)
-    return out
+        proj = project_gaussians_numba(s.means, s.quats, s.scales, s.opacities, s.K, s.W, s.H, camera.near,
+                                       camera.far, alpha_min)
+        return rasterize_numba(proj, s.opacities, cols, labels, n_lab, s.W, s.H, alpha_min, transmittance_min, full)
+    proj = project_gaussians(s.means, s.quats, s.scales, s.opacities, s.K, s.W, s.H, camera.near, camera.far,
+                             alpha_min)
+    return _torch_composite(proj, s.opacities, cols, labels, n_lab, s.W, s.H, alpha_min, transmittance_min, full)
 
 
 def _order_free_alpha(name, means, quats, scales, opacities, K, W, H, camera, alpha_min) -> Tensor:
