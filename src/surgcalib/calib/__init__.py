@@ -7,7 +7,8 @@ section per stage), :mod:`.state` and :mod:`.stages` (the stages over one state)
 (:mod:`.observations`, :mod:`.problem`, :mod:`.losses`, :mod:`.optim`, :mod:`.phases`, :mod:`.rcm`), the
 hand-eye step (:mod:`.handeye`, :mod:`.select`, and :mod:`.axxb` for comparison),
 :mod:`.pipeline` (:func:`calibrate`), :mod:`.result`, :mod:`.run` (files in, files out), :mod:`.sources`
-(detections files, mask folders) and :mod:`.diagnostics`. Conventions: ``docs/conventions.md``.
+(detections files, mask folders), :mod:`.dvrk_output` (the dVRK base frame to paste) and :mod:`.diagnostics`.
+Conventions: ``docs/conventions.md``.
 """
 
 from surgcalib.calib.config import CalibConfig, load_config
