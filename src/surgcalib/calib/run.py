@@ -16,6 +16,7 @@ from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.diagnostics import write_diagnostics
 from surgcalib.calib.dvrk_output import DvrkOptions, apply_base_frames, plan_dvrk_output, write_dvrk_outputs
 from surgcalib.calib.pipeline import CalibrationResult, calibrate, check_device
+from surgcalib.calib.reprojection import calibration_band
 from surgcalib.calib.sources import keypoints_from_file, mask_reader
 from surgcalib.data import load_recording, write_calibration
 from surgcalib.errors import DataError
@@ -69,6 +70,8 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
     result = calibrate(rec, cfg, arms=arms, frames=frames, out=out, resume=resume, keypoint_source=kp_src,
                        kp_left=kp, mask_source=mask_src, mask_fn=mask_fn, device=device)
     cal = result.to_calibration()
+    for arm, r in result.arms.items():
+        cal.arms[arm].extra["reprojection"] = calibration_band(rec, arm, r.T_cam_base, r.frames, kp)
     cal.extra["device"] = device
     cal.extra["data"] = {"root": str(data), "video": int(video), "frames": frames or "all",
                          "lag": {a: int(rec.lag[a]) for a in result.arms}}

@@ -26,7 +26,7 @@ Exit codes:
   0  ok
   1  data error: a missing or malformed file, values that cannot be used
   2  usage error: a bad option value, a malformed config file
-  3  check failed (reserved for a check command)"""
+  3  check failed (surgcalib check: an arm needs recalibrating)"""
 
 app = typer.Typer(
     name="surgcalib",

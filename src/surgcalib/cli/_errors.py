@@ -8,7 +8,7 @@ Exit codes (documented in ``surgcalib --help`` and the README):
   read or written (:class:`OSError`).
 - 2: usage error: a bad option value (Click/Typer's own usage errors, :class:`typer.BadParameter`) and
   :class:`~surgcalib.errors.ConfigError` (a malformed config file or option combination).
-- 3: a check that ran and failed (reserved for a ``check`` command).
+- 3: a check that ran and failed (``surgcalib check``: an arm needs recalibrating).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from surgcalib.errors import ConfigError, SurgcalibError
 EXIT_OK = 0
 EXIT_DATA = 1
 EXIT_USAGE = 2
+EXIT_CHECK_FAILED = 3
 
 
 def exit_code(exc: BaseException) -> int:
