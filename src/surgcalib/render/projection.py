@@ -92,16 +92,7 @@ def project_gaussians(
     zs = torch.where(in_depth, z, torch.ones_like(z))  # keeps culled ones finite (no NaN gradients)
     xn, yn = x / zs, y / zs
 
-    # Perspective Jacobian at the mean clamped to a margin outside the frame (as gsplat).
-    half_x, half_y = 0.5 * width / fx, 0.5 * height / fy
-    lim_xp, lim_xn = (width - cx) / fx + FOV_MARGIN * half_x, cx / fx + FOV_MARGIN * half_x
-    lim_yp, lim_yn = (height - cy) / fy + FOV_MARGIN * half_y, cy / fy + FOV_MARGIN * half_y
-    txn = torch.minimum(torch.maximum(xn, -lim_xn), lim_xp)
-    tyn = torch.minimum(torch.maximum(yn, -lim_yn), lim_yp)
-    zero = torch.zeros_like(zs)
-    J = torch.stack(
-        [fx / zs, zero, -fx * txn / zs, zero, fy / zs, -fy * tyn / zs], dim=-1
-    ).reshape(z.shape + (2, 3))
+    J = _clamped_jacobian(xn, yn, zs, fx, fy, cx, cy, width, height)
 
     R = quat_xyzw_to_matrix(quats)
     M = J @ (R * scales[..., None, :])  # [B, N, 2, 3] = J R S
@@ -113,27 +104,49 @@ def project_gaussians(
     conics = torch.stack([cc / det, -cb / det, ca / det], dim=-1)
     means2d = torch.stack([fx * xn + cx, fy * yn + cy], dim=-1)
 
-    with torch.no_grad():
-        if alpha_min > 0:
-            log_thresh = torch.log(opacities.clamp_min(1e-30) / alpha_min).clamp_max(SIGMA_MAX)
-        else:
-            log_thresh = torch.full_like(opacities, SIGMA_MAX)
-        t = torch.sqrt(2.0 * log_thresh.clamp_min(0.0))
-        u, v = means2d.detach().unbind(-1)
-        rx, ry = t * ca.detach().sqrt(), t * cc.detach().sqrt()
-        u0 = torch.ceil(u - rx).clamp(-1, width).nan_to_num(width)
-        u1 = torch.floor(u + rx).clamp(-1, width).nan_to_num(-1)
-        v0 = torch.ceil(v - ry).clamp(-1, height).nan_to_num(height)
-        v1 = torch.floor(v + ry).clamp(-1, height).nan_to_num(-1)
-        visible = (
-            in_depth
-            & (log_thresh >= 0)
-            & (det.detach() > 0)
-            & (u0 <= width - 1) & (u1 >= 0) & (v0 <= height - 1) & (v1 >= 0)
-            & (u0 <= u1) & (v0 <= v1)
-        )
-        bbox = torch.stack(
-            [u0.clamp(0, width - 1), u1.clamp(0, width - 1), v0.clamp(0, height - 1), v1.clamp(0, height - 1)],
-            dim=-1,
-        ).to(torch.int64)
+    log_thresh, bbox, visible = _extent(means2d, ca, cc, det, opacities, in_depth, width, height, alpha_min)
     return Projected(means2d, conics, zs, log_thresh, bbox, visible)
+
+
+def _clamped_jacobian(xn: Tensor, yn: Tensor, zs: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor,
+                      width: int, height: int) -> Tensor:
+    """``[B, N, 2, 3]`` perspective Jacobian at the means, their normalised coordinates clamped to a margin
+    outside the frame (as gsplat), so that Gaussians far off-screen do not blow up."""
+    half_x, half_y = 0.5 * width / fx, 0.5 * height / fy
+    lim_xp, lim_xn = (width - cx) / fx + FOV_MARGIN * half_x, cx / fx + FOV_MARGIN * half_x
+    lim_yp, lim_yn = (height - cy) / fy + FOV_MARGIN * half_y, cy / fy + FOV_MARGIN * half_y
+    txn = torch.minimum(torch.maximum(xn, -lim_xn), lim_xp)
+    tyn = torch.minimum(torch.maximum(yn, -lim_yn), lim_yp)
+    zero = torch.zeros_like(zs)
+    return torch.stack(
+        [fx / zs, zero, -fx * txn / zs, zero, fy / zs, -fy * tyn / zs], dim=-1
+    ).reshape(zs.shape + (2, 3))
+
+
+@torch.no_grad()
+def _extent(means2d: Tensor, ca: Tensor, cc: Tensor, det: Tensor, opacities: Tensor, in_depth: Tensor, width: int,
+            height: int, alpha_min: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``(log_thresh, bbox, visible)``: where each Gaussian's alpha falls to ``alpha_min`` (no gradients)."""
+    if alpha_min > 0:
+        log_thresh = torch.log(opacities.clamp_min(1e-30) / alpha_min).clamp_max(SIGMA_MAX)
+    else:
+        log_thresh = torch.full_like(opacities, SIGMA_MAX)
+    t = torch.sqrt(2.0 * log_thresh.clamp_min(0.0))
+    u, v = means2d.detach().unbind(-1)
+    rx, ry = t * ca.detach().sqrt(), t * cc.detach().sqrt()
+    u0 = torch.ceil(u - rx).clamp(-1, width).nan_to_num(width)
+    u1 = torch.floor(u + rx).clamp(-1, width).nan_to_num(-1)
+    v0 = torch.ceil(v - ry).clamp(-1, height).nan_to_num(height)
+    v1 = torch.floor(v + ry).clamp(-1, height).nan_to_num(-1)
+    visible = (
+        in_depth
+        & (log_thresh >= 0)
+        & (det.detach() > 0)
+        & (u0 <= width - 1) & (u1 >= 0) & (v0 <= height - 1) & (v1 >= 0)
+        & (u0 <= u1) & (v0 <= v1)
+    )
+    bbox = torch.stack(
+        [u0.clamp(0, width - 1), u1.clamp(0, width - 1), v0.clamp(0, height - 1), v1.clamp(0, height - 1)],
+        dim=-1,
+    ).to(torch.int64)
+    return log_thresh, bbox, visible

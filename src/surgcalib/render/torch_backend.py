@@ -7,6 +7,8 @@ per pixel is the dense formula (``alpha``, exclusive ``cumprod`` for the transmi
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
 
@@ -89,14 +91,8 @@ def rasterize_torch(
     uniq, counts = torch.unique_consecutive(tile_ids, return_counts=True)
     starts = torch.cumsum(counts, 0) - counts
     by_count = torch.argsort(counts, descending=True)  # chunks of similar length, little padding
-    mean2d = proj.means2d.reshape(B * N, 2)
-    conic = proj.conics.reshape(B * N, 3)
-    opac = opacities.reshape(B * N)
-    log_thr = proj.log_thresh.reshape(B * N)
-    feat = features.reshape(B * N, F)
-    pix = torch.arange(P, device=dev)
-    py_local, px_local = (pix // TILE).to(dt), (pix % TILE).to(dt)
-
+    flat = _Flat(proj.means2d.reshape(B * N, 2), proj.conics.reshape(B * N, 3), opacities.reshape(B * N),
+                 proj.log_thresh.reshape(B * N), features.reshape(B * N, F))
     results, done_tiles = [], []
     i = 0
     counts_l = counts[by_count].tolist()
@@ -105,30 +101,47 @@ def rasterize_torch(
         c = max(1, min(len(counts_l) - i, CHUNK_ELEMENTS // (k_max * P)))
         sel = by_count[i : i + c]
         i += c
-        t = uniq[sel]
         k = torch.arange(k_max, device=dev)
         valid = k[None, :] < counts[sel][:, None]  # [c, K]
         idx = gauss_ids[(starts[sel][:, None] + k[None, :]).clamp_max(gauss_ids.numel() - 1)]
-        r = t % (ntx * nty)
-        px = (r % ntx * TILE).to(dt)[:, None] + px_local[None, :]  # [c, P]
-        py = (r // ntx * TILE).to(dt)[:, None] + py_local[None, :]
-        dx = px[:, None, :] - mean2d[idx, 0][:, :, None]  # [c, K, P]
-        dy = py[:, None, :] - mean2d[idx, 1][:, :, None]
-        a, b, cc = (conic[idx, j][:, :, None] for j in range(3))
-        sigma = 0.5 * (a * dx * dx + cc * dy * dy) + b * dx * dy
-        alpha = (opac[idx][:, :, None] * torch.exp(-sigma)).clamp(max=ALPHA_MAX)
-        keep = valid[:, :, None] & (alpha >= alpha_min) & (sigma <= log_thr[idx][:, :, None])
-        alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
-        one_minus = 1.0 - alpha
-        T = torch.cat([torch.ones_like(one_minus[:, :1]), torch.cumprod(one_minus, dim=1)[:, :-1]], dim=1)
-        w = alpha * T
-        if transmittance_min > 0:
-            w = torch.where(T * one_minus > transmittance_min, w, torch.zeros_like(w))
-        comp = torch.einsum("ckp,ckf->cpf", w, feat[idx])
-        results.append(torch.cat([comp, w.sum(1)[:, :, None]], dim=-1))
-        done_tiles.append(t)
+        results.append(_composite_tiles(flat, uniq[sel] % (ntx * nty), idx, valid, ntx, alpha_min, transmittance_min))
+        done_tiles.append(uniq[sel])
     out = out.index_copy(0, torch.cat(done_tiles), torch.cat(results))
     return _untile(out, B, ntx, nty, width, height)
+
+
+class _Flat(NamedTuple):
+    """The projected Gaussians of the whole batch, flattened to ``[B * N, ...]``."""
+
+    mean2d: Tensor
+    conic: Tensor
+    opac: Tensor
+    log_thr: Tensor
+    feat: Tensor
+
+
+def _composite_tiles(g: _Flat, r: Tensor, idx: Tensor, valid: Tensor, ntx: int, alpha_min: float,
+                     transmittance_min: float) -> Tensor:
+    """``[c, P, F + 1]`` (features, alpha) of ``c`` tiles (``r``: their index within an image) from their
+    depth-sorted Gaussians ``idx [c, K]`` (``valid`` marks the real ones of a shorter list)."""
+    dt = g.feat.dtype
+    pix = torch.arange(TILE * TILE, device=g.feat.device)
+    px = (r % ntx * TILE).to(dt)[:, None] + (pix % TILE).to(dt)[None, :]  # [c, P]
+    py = (r // ntx * TILE).to(dt)[:, None] + (pix // TILE).to(dt)[None, :]
+    dx = px[:, None, :] - g.mean2d[idx, 0][:, :, None]  # [c, K, P]
+    dy = py[:, None, :] - g.mean2d[idx, 1][:, :, None]
+    a, b, cc = (g.conic[idx, j][:, :, None] for j in range(3))
+    sigma = 0.5 * (a * dx * dx + cc * dy * dy) + b * dx * dy
+    alpha = (g.opac[idx][:, :, None] * torch.exp(-sigma)).clamp(max=ALPHA_MAX)
+    keep = valid[:, :, None] & (alpha >= alpha_min) & (sigma <= g.log_thr[idx][:, :, None])
+    alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
+    one_minus = 1.0 - alpha
+    T = torch.cat([torch.ones_like(one_minus[:, :1]), torch.cumprod(one_minus, dim=1)[:, :-1]], dim=1)
+    w = alpha * T
+    if transmittance_min > 0:
+        w = torch.where(T * one_minus > transmittance_min, w, torch.zeros_like(w))
+    comp = torch.einsum("ckp,ckf->cpf", w, g.feat[idx])
+    return torch.cat([comp, w.sum(1)[:, :, None]], dim=-1)
 
 
 def _untile(out: Tensor, B: int, ntx: int, nty: int, width: int, height: int) -> tuple[Tensor, Tensor]:
