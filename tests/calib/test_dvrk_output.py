@@ -24,7 +24,12 @@ from surgcalib.calib.dvrk_output import (
 )
 from surgcalib.cli import load_commands
 from surgcalib.data import load_recording
-from surgcalib.data.calibration_file import ArmCalibration, Calibration, read_calibration, write_calibration
+from surgcalib.data.calibration_file import (
+    ArmCalibration,
+    Calibration,
+    read_calibration,
+    write_calibration,
+)
 from surgcalib.errors import ConfigError, DataError
 from surgcalib.geometry.se3 import so3_exp
 from surgcalib.kinematics import PSM

@@ -1,9 +1,8 @@
 """What to paste into a dVRK configuration: the arm's ``base-frame``, and the ECM form for ``suj-fixed.json``.
 
 The dVRK prepends an arm's ``base-frame`` B to its whole kinematic chain: ``measured_cp = B @ local``
-(``local/measured_cp`` is the chain alone; ``/work/shared/docs/dvrk-recordings.md``). ``T_cam_base``, which
-``calibrate`` estimates, maps the frame the recorded poses are expressed in into the left OpenCV camera,
-so the camera <- arm's own base transform is ``T_cam_base @ B_recorded``, with ``B_recorded`` the base frame
+(``local/measured_cp`` is the chain alone). ``T_cam_base``, which ``calibrate`` estimates, maps the frame
+the recorded poses are expressed in into the left OpenCV camera, so the camera <- arm's own base transform is ``T_cam_base @ B_recorded``, with ``B_recorded`` the base frame
 in effect while recording (the identity when the recording holds ``local/measured_cp``). The base frame
 to paste is that transform in the dVRK camera convention (x left, y up):
 ``diag(-1,-1,1,1) @ T_cam_base @ B_recorded``. Which form to use for which set-up: docs/dvrk-output.md.
@@ -19,13 +18,15 @@ from typing import Any
 import numpy as np
 
 from surgcalib.data.calibration_file import Calibration, check_rigid
-from surgcalib.errors import ConfigError, DataError, SurgcalibError
+from surgcalib.errors import ConfigError, DataError
 from surgcalib.io import atomic_write_json
 from surgcalib.kinematics.dvrk_json import strip_json_comments
 
 #: the file beside an imported recording that says which poses it holds (key ``cp``)
 IMPORT_FILE = "import.json"
 CP_KINDS = ("reported", "local")
+#: the keys that make a JSON object one base frame rather than a mapping of arms to base frames
+_SINGLE_KEYS = {"transform", "base-frame", "base_frame"}
 ASSUMED_NO_BASE_FRAME = (
     "ASSUMED: measured_cp was recorded without a base frame (identity), so base-frame = "
     "diag(-1,-1,1,1) @ T_cam_base. If the arm had one while recording (set-up joints, an earlier "
@@ -84,14 +85,17 @@ def _base_frame(value: Any, where: str) -> BaseFrame:
 def _matrix(value: Any, where: str) -> np.ndarray:
     try:
         T = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: not a 4x4 list of numbers") from e
+    try:
         return check_rigid(T, where, "the transform")
-    except (TypeError, ValueError, DataError) as e:
-        detail = str(e) if isinstance(e, SurgcalibError) else f"{where}: not a 4x4 list of numbers"
-        raise ConfigError(detail) from e
+    except DataError as e:
+        raise ConfigError(str(e)) from e
 
 
 def _is_single(obj: Any) -> bool:
-    return isinstance(obj, list) or (isinstance(obj, dict) and bool({"transform", "base-frame", "base_frame"} & set(obj)))
+    """Whether ``obj`` is one base frame (not a mapping of arms to base frames)."""
+    return isinstance(obj, list) or (isinstance(obj, dict) and bool(_SINGLE_KEYS & set(obj)))
 
 
 def read_base_frames(path: str | Path, arms: list[str]) -> dict[str, BaseFrame]:
