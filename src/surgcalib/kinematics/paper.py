@@ -150,29 +150,11 @@ def joints_from_paper(
     like = dict(dtype=T_cam_shaft.dtype, device=T_cam_shaft.device)
     T_cam_rcm = _check_T(T_cam_rcm, "T_cam_rcm").to(**like)
     T_rcm_shaft = invert(T_cam_rcm) @ T_cam_shaft
-    j1, j2, j3 = psm.arm.joints
+    j3 = psm.arm.joints[2]
     j4 = psm.tool.joints[0]
     o, d = shaft_line(T_rcm_shaft)
 
-    # q1, q2 from d = Rx(a1) Rz(t1) Rx(a2) Rz(t2) Rx(a3) e_z  (t_i = theta_i + offset_i + q_i).
-    s1, c1 = math.sin(j1.alpha), math.cos(j1.alpha)
-    s2, c2 = math.sin(j2.alpha), math.cos(j2.alpha)
-    s3, c3 = math.sin(j3.alpha), math.cos(j3.alpha)
-    dx = d[..., 0]
-    dy = c1 * d[..., 1] + s1 * d[..., 2]  # Rx(a1)^T d
-    dz = -s1 * d[..., 1] + c1 * d[..., 2]
-    cos_t2 = torch.clamp((c2 * c3 - dz) / (s2 * s3), -1.0, 1.0)
-    t2a = torch.acos(cos_t2)
-    base2 = j2.theta + j2.offset
-    mid2 = _mid(j2)
-    qa, qb = _wrap(t2a - base2 - mid2) + mid2, _wrap(-t2a - base2 - mid2) + mid2
-    q2 = torch.where((qa - mid2).abs() <= (qb - mid2).abs(), qa, qb)
-    t2 = q2 + base2
-    ux = s3 * torch.sin(t2)
-    uy = -c2 * s3 * torch.cos(t2) - s2 * c3
-    t1 = torch.atan2(dy, dx) - torch.atan2(uy, ux)
-    mid1 = _mid(j1)
-    q1 = _wrap(t1 - j1.theta - j1.offset - mid1) + mid1
+    q1, q2 = _pitch_yaw(psm, d)
 
     # q3: projection of the shaft origin onto the shaft direction through the RCM.
     s = (o * d).sum(-1)
@@ -194,6 +176,32 @@ def joints_from_paper(
         [q1, q2, q3, q4, alpha.expand(batch), (0.5 * (theta_l + theta_r)).expand(batch)], dim=-1
     )
     return JointsFromPaper(q=q, jaw=(theta_l - theta_r).expand(batch), rcm_distance=rcm_distance)
+
+
+def _pitch_yaw(psm: PSM, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(q1, q2)`` that point the shaft along ``d [..., 3]`` (RCM frame), in closed form from
+    ``d = Rx(a1) Rz(t1) Rx(a2) Rz(t2) Rx(a3) e_z`` (``t_i = theta_i + offset_i + q_i``); of q2's two
+    solutions the one nearer the middle of its range."""
+    j1, j2, j3 = psm.arm.joints
+    s1, c1 = math.sin(j1.alpha), math.cos(j1.alpha)
+    s2, c2 = math.sin(j2.alpha), math.cos(j2.alpha)
+    s3, c3 = math.sin(j3.alpha), math.cos(j3.alpha)
+    dx = d[..., 0]
+    dy = c1 * d[..., 1] + s1 * d[..., 2]  # Rx(a1)^T d
+    dz = -s1 * d[..., 1] + c1 * d[..., 2]
+    cos_t2 = torch.clamp((c2 * c3 - dz) / (s2 * s3), -1.0, 1.0)
+    t2a = torch.acos(cos_t2)
+    base2 = j2.theta + j2.offset
+    mid2 = _mid(j2)
+    qa, qb = _wrap(t2a - base2 - mid2) + mid2, _wrap(-t2a - base2 - mid2) + mid2
+    q2 = torch.where((qa - mid2).abs() <= (qb - mid2).abs(), qa, qb)
+    t2 = q2 + base2
+    ux = s3 * torch.sin(t2)
+    uy = -c2 * s3 * torch.cos(t2) - s2 * c3
+    t1 = torch.atan2(dy, dx) - torch.atan2(uy, ux)
+    mid1 = _mid(j1)
+    q1 = _wrap(t1 - j1.theta - j1.offset - mid1) + mid1
+    return q1, q2
 
 
 def _wrap(a: torch.Tensor) -> torch.Tensor:
