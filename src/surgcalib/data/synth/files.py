@@ -52,6 +52,17 @@ def _mat_list(T: np.ndarray) -> dict[str, list[float]]:
     return {"R": [float(x) for x in T[:3, :3].reshape(-1)], "t": [float(x) for x in T[:3, 3]]}
 
 
+def write_kinematics(folder: Path, cp: dict[str, np.ndarray], jp: dict[str, np.ndarray],
+                     jaw: dict[str, np.ndarray], n: int) -> None:
+    """``api_cp_data.yaml`` (``cp[arm] [>=n, 4, 4]``), ``api_jp_data.yaml`` (``jp[arm] [>=n, 6]``) for
+    samples ``0..n-1``, and ``gripper_angle.yaml`` with ``jaw[arm]`` as given (arms without a jaw left out)."""
+    arms = list(cp)
+    _dump_yaml(folder / "api_cp_data.yaml", {str(k): {a: _mat_list(cp[a][k]) for a in arms} for k in range(n)})
+    _dump_yaml(folder / "api_jp_data.yaml",
+               {str(k): {a: [float(x) for x in jp[a][k]] for a in arms} for k in range(n)})
+    _dump_yaml(folder / "gripper_angle.yaml", {a: [float(x) for x in values] for a, values in jaw.items()})
+
+
 def write_files(folder: Path, session: Session, video: int, frames: int, lag: int,
                 truth: dict[str, VideoTruth], labels: VideoLabels) -> None:
     """Every file of one video except the videos and masks."""
@@ -60,11 +71,8 @@ def write_files(folder: Path, session: Session, video: int, frames: int, lag: in
         _dump_yaml(folder / f"keypoints_{side}.yaml", labels.keypoints[side])
         if labels.boxes is not None:
             (folder / f"bbox_{side}.json").write_text(json.dumps(labels.boxes[side]))
-    _dump_yaml(folder / "api_cp_data.yaml",
-               {str(k): {a: _mat_list(truth[a].cp[k]) for a in arms} for k in range(frames)})
-    _dump_yaml(folder / "api_jp_data.yaml",
-               {str(k): {a: [float(x) for x in truth[a].q_rep[k]] for a in arms} for k in range(frames)})
-    _dump_yaml(folder / "gripper_angle.yaml", {a: [float(x) for x in truth[a].jaw_rep[1:]] for a in arms})
+    write_kinematics(folder, {a: truth[a].cp for a in arms}, {a: truth[a].q_rep for a in arms},
+                     {a: truth[a].jaw_rep[1:] for a in arms}, frames)
     (folder / "StereoCalibrationDVRK.ini").write_text(ini_text(session.rig))
     gt = ground_truth(session, video, frames, lag, truth, labels)
     (folder / "ground_truth.json").write_text(json.dumps(gt))
