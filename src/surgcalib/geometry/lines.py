@@ -82,22 +82,7 @@ def intersect_lines(origins: torch.Tensor, dirs: torch.Tensor, weights: torch.Te
         ShapeError: mismatched shapes.
         SurgcalibError: negative weights, or lines that do not define a point (parallel, too few).
     """
-    check_shape(origins, "origins", (None, 3))
-    check_shape(dirs, "dirs", (None, 3))
-    if origins.shape != dirs.shape:
-        raise ShapeError(f"origins, dirs: expected the same shape [..., N, 3], got {list(origins.shape)} "
-                         f"and {list(dirs.shape)}")
-    if weights is None:
-        weights = torch.ones_like(origins[..., 0])
-    if weights.shape != origins.shape[:-1]:
-        raise ShapeError(f"weights: expected shape {list(origins.shape[:-1])} (one per line), "
-                         f"got {list(weights.shape)}")
-    if bool((weights < 0).any()):
-        raise SurgcalibError("weights: expected non-negative line weights, got negative values")
-    valid = torch.isfinite(origins).all(-1) & torch.isfinite(dirs).all(-1) & torch.isfinite(weights)
-    origins = torch.where(valid[..., None], origins, torch.zeros_like(origins))
-    dirs = torch.where(valid[..., None], dirs, torch.ones_like(dirs))
-    weights = torch.where(valid, weights, torch.zeros_like(weights))
+    origins, dirs, weights, valid = _checked_lines(origins, dirs, weights)
 
     x = dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True)
     eye = torch.eye(3, dtype=origins.dtype, device=origins.device)
@@ -126,3 +111,27 @@ def intersect_lines(origins: torch.Tensor, dirs: torch.Tensor, weights: torch.Te
     point = _solve(M, origins, weights * inliers)
     residuals = torch.where(valid, distances(point), torch.full_like(weights, float("nan")))
     return LineIntersection(point, residuals, inliers, thr, n_iters)
+
+
+def _checked_lines(origins: torch.Tensor, dirs: torch.Tensor,
+                   weights: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(origins, dirs, weights, valid)`` checked, the lines with NaN entries (``~valid``) replaced by
+    finite stand-ins of zero weight."""
+    check_shape(origins, "origins", (None, 3))
+    check_shape(dirs, "dirs", (None, 3))
+    if origins.shape != dirs.shape:
+        raise ShapeError(f"origins, dirs: expected the same shape [..., N, 3], got {list(origins.shape)} "
+                         f"and {list(dirs.shape)}")
+    if weights is None:
+        weights = torch.ones_like(origins[..., 0])
+    if weights.shape != origins.shape[:-1]:
+        raise ShapeError(f"weights: expected shape {list(origins.shape[:-1])} (one per line), "
+                         f"got {list(weights.shape)}")
+    if bool((weights < 0).any()):
+        raise SurgcalibError("weights: expected non-negative line weights, got negative values")
+    valid = torch.isfinite(origins).all(-1) & torch.isfinite(dirs).all(-1) & torch.isfinite(weights)
+    origins = torch.where(valid[..., None], origins, torch.zeros_like(origins))
+    dirs = torch.where(valid[..., None], dirs, torch.ones_like(dirs))
+    weights = torch.where(valid, weights, torch.zeros_like(weights))
+
+    return origins, dirs, weights, valid
