@@ -138,6 +138,20 @@ def photometric_error(model: InstrumentModel, images: Tensor | np.ndarray, T_cam
     return torch.cat(out)
 
 
+def _parameters(start: InstrumentModel, cfg: FitConfig) -> tuple[Tensor, Tensor, Tensor, torch.optim.Optimizer]:
+    """``(sh_dc, sh_rest, opacity logits, Adam)``: the fitted tensors from ``start``, each with its learning
+    rate (the logits fixed unless ``cfg.fit_opacity``)."""
+    sh_dc = start.sh[:, :1].clone().requires_grad_(True)
+    sh_rest = start.sh[:, 1:].clone().requires_grad_(True)
+    logits = start.opacity_logits.clone().requires_grad_(cfg.fit_opacity)
+    groups: list[dict] = [{"params": [sh_dc], "lr": cfg.lr}]
+    if sh_rest.shape[1]:
+        groups.append({"params": [sh_rest], "lr": cfg.lr * cfg.lr_rest_factor})
+    if cfg.fit_opacity:
+        groups.append({"params": [logits], "lr": cfg.lr_opacity})
+    return sh_dc, sh_rest, logits, torch.optim.Adam(groups, eps=1e-15)
+
+
 def fit_appearance(model: InstrumentModel, images: Tensor | np.ndarray, T_cam_parts: Tensor,
                    masks: Tensor | np.ndarray, camera: object, config: FitConfig | None = None, *,
                    progress: bool = True) -> FitResult:
@@ -172,15 +186,7 @@ def fit_appearance(model: InstrumentModel, images: Tensor | np.ndarray, T_cam_pa
     start = model.detach().with_sh_degree(cfg.sh_degree)
     initial = photometric_error(start, images, T_cam_parts, masks, camera, coverage=cfg.coverage,
                                 backend=cfg.backend)
-    sh_dc = start.sh[:, :1].clone().requires_grad_(True)
-    sh_rest = start.sh[:, 1:].clone().requires_grad_(True)
-    logits = start.opacity_logits.clone().requires_grad_(cfg.fit_opacity)
-    groups: list[dict] = [{"params": [sh_dc], "lr": cfg.lr}]
-    if sh_rest.shape[1]:
-        groups.append({"params": [sh_rest], "lr": cfg.lr * cfg.lr_rest_factor})
-    if cfg.fit_opacity:
-        groups.append({"params": [logits], "lr": cfg.lr_opacity})
-    opt = torch.optim.Adam(groups, eps=1e-15)
+    sh_dc, sh_rest, logits, opt = _parameters(start, cfg)
     gen = torch.Generator().manual_seed(cfg.seed)
     order = torch.randperm(F, generator=gen)
     pos = 0
@@ -201,10 +207,9 @@ def fit_appearance(model: InstrumentModel, images: Tensor | np.ndarray, T_cam_pa
         opt.step()
         history.append(float(loss.detach()))
         bar.set_postfix(loss=f"{history[-1]:.4f}")
+    fit = {"iters": cfg.iters, "frames": F, "sh_degree": cfg.sh_degree, "fit_opacity": cfg.fit_opacity}
     fitted = replace(start, sh=torch.cat([sh_dc, sh_rest], dim=1).detach(), opacity_logits=logits.detach().clone(),
-                     metadata={**start.metadata, "appearance_fit": {"iters": cfg.iters, "frames": F,
-                                                                    "sh_degree": cfg.sh_degree,
-                                                                    "fit_opacity": cfg.fit_opacity}})
+                     metadata={**start.metadata, "appearance_fit": fit})
     final = photometric_error(fitted, images, T_cam_parts, masks, camera, coverage=cfg.coverage,
                               backend=cfg.backend)
     return FitResult(fitted, history, initial, final, cfg)

@@ -24,11 +24,11 @@ from plyfile import PlyData, PlyElement, PlyParseError
 
 from surgcalib.errors import DataError
 from surgcalib.instrument.model import InstrumentModel
-from surgcalib.io import atomic_path
 from surgcalib.instrument.sh import MAX_SH_DEGREE
+from surgcalib.io import atomic_path
 from surgcalib.kinematics import PARTS
 
-__all__ = ["PLY_VERSION", "save_ply", "load_ply"]
+__all__ = ["PLY_VERSION", "load_ply", "save_ply"]
 
 PLY_VERSION = 1
 _VERSION_KEY = "surgcalib_instrument_version"
@@ -117,23 +117,8 @@ def _header(ply: PlyData, path: Path) -> tuple[int, dict]:
     return version, meta
 
 
-def load_ply(path: str | Path) -> InstrumentModel:
-    """Read a model written by :func:`save_ply` (float32 tensors on the CPU).
-
-    Raises:
-        DataError: the file is missing or not a PLY, is not a surgcalib instrument file, has an
-            unsupported version, lacks a property or has one of the wrong type, has a number of
-            ``f_rest_*`` that is no SH degree, non-finite values, zero quaternions, or part labels
-            out of range. The message names the file and what was expected.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: instrument model file not found")
-    try:
-        ply = PlyData.read(str(path))
-    except (PlyParseError, ValueError, OSError, IndexError, KeyError, EOFError) as e:
-        raise DataError(f"{path}: not a readable PLY file: {e}") from e
-    _, meta = _header(ply, path)
+def _vertex_layout(ply: PlyData, path: Path) -> tuple[PlyElement, int, int, list[str]]:
+    """``(vertex element, number of f_rest_*, SH degree, float properties read)`` of a checked layout."""
     if "vertex" not in [el.name for el in ply.elements]:
         raise DataError(f"{path}: expected a 'vertex' element (one row per Gaussian), found "
                         f"{[el.name for el in ply.elements]}")
@@ -152,16 +137,43 @@ def load_ply(path: str | Path) -> InstrumentModel:
             raise DataError(f"{path}: property '{name}' must be float or double, got {kinds[name]}")
     if kinds["part"] not in _INT_KINDS:
         raise DataError(f"{path}: property 'part' must be an integer type, got {kinds['part']}")
+    return el, n_rest, degree, required
+
+
+def _part_labels(el: PlyElement, n: int, path: Path) -> np.ndarray:
+    """``int64 [n]`` part labels of the vertices, each checked to name one of :data:`PARTS`."""
+    part = np.asarray(el["part"]).astype(np.int64)
+    if n and (part.min() < 0 or part.max() >= len(PARTS)):
+        bad = int(np.flatnonzero((part < 0) | (part >= len(PARTS)))[0])
+        raise DataError(f"{path}: vertex {bad} has part {int(part[bad])}, expected 0..{len(PARTS) - 1} {PARTS}")
+    return part
+
+
+def load_ply(path: str | Path) -> InstrumentModel:
+    """Read a model written by :func:`save_ply` (float32 tensors on the CPU).
+
+    Raises:
+        DataError: the file is missing or not a PLY, is not a surgcalib instrument file, has an
+            unsupported version, lacks a property or has one of the wrong type, has a number of
+            ``f_rest_*`` that is no SH degree, non-finite values, zero quaternions, or part labels
+            out of range. The message names the file and what was expected.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: instrument model file not found")
+    try:
+        ply = PlyData.read(str(path))
+    except (PlyParseError, ValueError, OSError, IndexError, KeyError, EOFError) as e:
+        raise DataError(f"{path}: not a readable PLY file: {e}") from e
+    _, meta = _header(ply, path)
+    el, n_rest, degree, required = _vertex_layout(ply, path)
     col = {name: np.asarray(el[name]) for name in required}
     n = len(el.data)
     floats = np.stack([col[name] for name in required], axis=1) if n else np.zeros((0, len(required)))
     if not np.isfinite(floats).all():
         bad = int(np.flatnonzero(~np.isfinite(floats).all(axis=1))[0])
         raise DataError(f"{path}: vertex {bad} holds NaN or inf")
-    part = np.asarray(el["part"]).astype(np.int64)
-    if n and (part.min() < 0 or part.max() >= len(PARTS)):
-        bad = int(np.flatnonzero((part < 0) | (part >= len(PARTS)))[0])
-        raise DataError(f"{path}: vertex {bad} has part {int(part[bad])}, expected 0..{len(PARTS) - 1} {PARTS}")
+    part = _part_labels(el, n, path)
 
     def t(names: list[str]) -> torch.Tensor:
         if not names:

@@ -90,6 +90,19 @@ def _allocate(areas: dict[str, float], weights: Mapping[str, float], n: int) -> 
     return counts
 
 
+def _check_options(meshes: Mapping[str, trimesh.Trimesh], n_gaussians: int, opacity: float, flatness: float) -> None:
+    """SurgcalibError naming the first of :func:`gaussians_on_meshes`' arguments that is out of range."""
+    missing = [p for p in PARTS if p not in meshes]
+    if missing:
+        raise SurgcalibError(f"gaussians_on_meshes: expected a mesh for every part {PARTS}, missing {missing}")
+    if n_gaussians < len(PARTS):
+        raise SurgcalibError(f"gaussians_on_meshes: n_gaussians must be >= {len(PARTS)}, got {n_gaussians}")
+    if not 0.0 < opacity < 1.0:
+        raise SurgcalibError(f"gaussians_on_meshes: opacity must be in (0, 1), got {opacity}")
+    if not 0.0 < flatness <= 1.0:
+        raise SurgcalibError(f"gaussians_on_meshes: flatness must be in (0, 1], got {flatness}")
+
+
 def gaussians_on_meshes(meshes: Mapping[str, trimesh.Trimesh], n_gaussians: int = 20000, *, seed: int = 0,
                         colors: Mapping[str, tuple[float, float, float]] | None = None,
                         part_weights: Mapping[str, float] | None = None, opacity: float = 0.95,
@@ -116,15 +129,7 @@ def gaussians_on_meshes(meshes: Mapping[str, trimesh.Trimesh], n_gaussians: int 
     Returns:
         The model, float32 on the CPU.
     """
-    missing = [p for p in PARTS if p not in meshes]
-    if missing:
-        raise SurgcalibError(f"gaussians_on_meshes: expected a mesh for every part {PARTS}, missing {missing}")
-    if n_gaussians < len(PARTS):
-        raise SurgcalibError(f"gaussians_on_meshes: n_gaussians must be >= {len(PARTS)}, got {n_gaussians}")
-    if not 0.0 < opacity < 1.0:
-        raise SurgcalibError(f"gaussians_on_meshes: opacity must be in (0, 1), got {opacity}")
-    if not 0.0 < flatness <= 1.0:
-        raise SurgcalibError(f"gaussians_on_meshes: flatness must be in (0, 1], got {flatness}")
+    _check_options(meshes, n_gaussians, opacity, flatness)
     colors = {**DEFAULT_COLORS, **(colors or {})}
     weights = {**DEFAULT_PART_WEIGHTS, **(part_weights or {})}
     rng = np.random.default_rng(seed)
