@@ -134,6 +134,10 @@ def find_topics(types: Mapping[str, str], bag: Path, arms: list[str] | None = No
     table = {arm: _arm_topics(arm, found.get(arm), arm_overrides.get(arm) or {}, types, bag, cp) for arm in names}
     left = _camera(types, bag, "left", overrides.get("left") or {}, None)
     right = _camera(types, bag, "right", overrides.get("right") or {}, _namespace(left.image))
+    if right is not None and right.rectified != left.rectified:
+        kinds = ("raw", "rectified")
+        raise DataError(f"{bag}: the left images are {kinds[left.rectified]} but the right ones "
+                        f"{kinds[right.rectified]} ({left.image}, {right.image}); name both with --topics")
     topic_map = TopicMap(table, left, right)
     pairs = topic_map.pairs()
     for topic, role in pairs:
