@@ -44,8 +44,8 @@ def camera_infos(rec) -> dict[str, dict]:
     c = rec.raw_camera
     R1, R2, P1, P2, *_ = cv2.stereoRectify(c.K_left, c.dist_left, c.K_right, c.dist_right, c.size, c.R, c.T.reshape(3, 1),
                                            alpha=0)
-    return {"left": dict(K=c.K_left, D=c.dist_left, R=R1, P=P1, size=c.size),
-            "right": dict(K=c.K_right, D=c.dist_right, R=R2, P=P2, size=c.size)}
+    return {"left": {"K": c.K_left, "D": c.dist_left, "R": R1, "P": P1, "size": c.size},
+            "right": {"K": c.K_right, "D": c.dist_right, "R": R2, "P": P2, "size": c.size}}
 
 
 def samples(rec, arm: str, dt_ns: int) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
@@ -66,7 +66,8 @@ class BagWriter:
 
     def __init__(self, path: Path, ros: str) -> None:
         from rosbags.rosbag1 import Writer as Writer1
-        from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+        from rosbags.rosbag2 import StoragePlugin
+        from rosbags.rosbag2 import Writer as Writer2
         from rosbags.typesys import Stores, get_typestore
 
         self.ros1 = ros == "ros1"
@@ -114,7 +115,7 @@ class BagWriter:
         return self.T(g + "PoseStamped")(header=self.header(stamp, "ECM"), pose=pose)
 
     def compressed(self, stamp: int, rgb: np.ndarray, fmt: str) -> object:
-        ok, buf = cv2.imencode(f".{fmt}", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        _, buf = cv2.imencode(f".{fmt}", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         return self.T("sensor_msgs/msg/CompressedImage")(header=self.header(stamp), format=fmt,
                                                          data=np.frombuffer(buf.tobytes(), np.uint8))
 
@@ -132,7 +133,7 @@ def write_bag(path: Path, folder_root: Path, ros: str, skip=lambda topic, k: Fal
               info_size: tuple[int, int] | None = None) -> Path:
     """The twin video 0 of ``folder_root`` as a dVRK-style bag; ``skip(topic, k)`` leaves messages out."""
     rec = load_recording(folder_root, 0, size=None)
-    dt = int(round(1e9 / 6.0))
+    dt = round(1e9 / 6.0)
     w = BagWriter(path, ros)
     for arm in ARMS:
         for k, (t, q, T, jaw) in enumerate(samples(rec, arm, dt)):

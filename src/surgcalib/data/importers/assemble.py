@@ -50,7 +50,7 @@ class FramePlan:
 def plan_frames(source: ImportSource, mode: str, tolerance_ms: float) -> FramePlan:
     """The frames to write: left images (stamp order, repeated stamps once) with a right image (when the
     recording has them) and every stream of every arm within the tolerance."""
-    tol = int(round(float(tolerance_ms) * 1e6))
+    tol = round(float(tolerance_ms) * 1e6)
     if tol < 0:
         raise ConfigError(f"--tolerance-ms must be >= 0, got {tolerance_ms}")
     t_left = source.stamps["left"]

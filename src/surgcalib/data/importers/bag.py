@@ -18,7 +18,13 @@ from tqdm import tqdm
 
 from surgcalib.data.importers.assemble import write_import
 from surgcalib.data.importers.camera import stereo_from_infos
-from surgcalib.data.importers.messages import camera_info, decode_image, joint_positions, pose_matrix, stamp_ns
+from surgcalib.data.importers.messages import (
+    camera_info,
+    decode_image,
+    joint_positions,
+    pose_matrix,
+    stamp_ns,
+)
 from surgcalib.data.importers.source import ImportSource
 from surgcalib.data.importers.sync import Stream
 from surgcalib.data.importers.topics import TopicMap, find_topics, read_topics_file
@@ -42,7 +48,7 @@ class BagReader:
         try:
             self._reader = AnyReader([path], default_typestore=store)
             self._reader.open()
-        except Exception as exc:  # rosbags, sqlite3 and struct errors alike: the bag cannot be opened
+        except Exception as exc:  # noqa: BLE001 - rosbags, sqlite3 and struct errors alike: the bag cannot be opened
             raise DataError(f"{path}: cannot open the bag ({type(exc).__name__}: {exc}); truncated, unindexed "
                             f"or not a ROS bag") from None
         self.types = {c.topic: c.msgtype for c in self._reader.connections}
@@ -70,7 +76,7 @@ class BagReader:
                 con, _, raw = item
                 topic = con.topic
                 msg = self._reader.deserialize(raw, con.msgtype)
-            except Exception as exc:  # rosbags, sqlite3 and struct errors alike: the bag's data is bad
+            except Exception as exc:  # noqa: BLE001 - rosbags, sqlite3 and struct errors alike: bad data
                 raise DataError(f"{self.path}: topic {topic}: cannot read a message ({type(exc).__name__}: "
                                 f"{exc}); the bag may be truncated") from None
             yield topic, msg

@@ -22,6 +22,7 @@ from surgcalib.data.importers.assemble import write_import
 from surgcalib.data.importers.camera import read_camera_file
 from surgcalib.data.importers.source import ImportSource
 from surgcalib.data.importers.sync import Stream
+from surgcalib.data.stereo import StereoCamera
 from surgcalib.data.video import VideoSource
 from surgcalib.errors import DataError
 
@@ -100,6 +101,19 @@ def _frame_times(video: VideoSource, frame_times: Path | None, offset_s: float) 
     return np.round(t * 1e9).astype(np.int64)
 
 
+def _open_videos(left: Path, right: Path | None, stereo: StereoCamera, camera: Path) -> dict[str, VideoSource]:
+    """Both videos, checked against each other (frame count) and the camera file (size)."""
+    sources = {"left": VideoSource(left)} | ({} if right is None else {"right": VideoSource(right)})
+    if right is not None and sources["right"].n_frames != sources["left"].n_frames:
+        raise DataError(f"{right}: {sources['right'].n_frames} frames but {left} has {sources['left'].n_frames} "
+                        f"(the right video shares the left's frame times)")
+    for src in sources.values():
+        if src.size != stereo.size:
+            raise DataError(f"{src.path}: frames are {src.size[0]}x{src.size[1]} but {camera} is for "
+                            f"{stereo.size[0]}x{stereo.size[1]}")
+    return sources
+
+
 def import_csv(video: str | os.PathLike, csv_path: str | os.PathLike, camera: str | os.PathLike,
                out: str | os.PathLike, number: int, right_video: str | os.PathLike | None = None,
                frame_times: str | os.PathLike | None = None, time_offset_s: float = 0.0,
@@ -123,17 +137,8 @@ def import_csv(video: str | os.PathLike, csv_path: str | os.PathLike, camera: st
     names = arms or sorted(h[:-3] for h in table if h.endswith("_q1"))
     if not names:
         raise DataError(f"{path}: no arm columns (expected e.g. PSM1_q1 .. PSM1_q6, docs/importing.md)")
-    sources = {"left": VideoSource(Path(video))}
-    if right_video is not None:
-        sources["right"] = VideoSource(Path(right_video))
-    if right_video is not None and sources["right"].n_frames != sources["left"].n_frames:
-        raise DataError(f"{right_video}: {sources['right'].n_frames} frames but {video} has "
-                        f"{sources['left'].n_frames} (the right video shares the left's frame times)")
     stereo = read_camera_file(Path(camera))
-    for side, src in sources.items():
-        if src.size != stereo.size:
-            raise DataError(f"{src.path}: frames are {src.size[0]}x{src.size[1]} but {camera} is for "
-                            f"{stereo.size[0]}x{stereo.size[1]}")
+    sources = _open_videos(Path(video), None if right_video is None else Path(right_video), stereo, Path(camera))
     stamps = _frame_times(sources["left"], None if frame_times is None else Path(frame_times), time_offset_s)
 
     def frames(side: str, indices: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:
