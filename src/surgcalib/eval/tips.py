@@ -173,6 +173,16 @@ def tip_errors(recording: Recording, arm: str, T_cam_base: np.ndarray,
     X_for_2d = np.where(swap2d[:, None, None], X_lab[:, _SWAP], X_lab)
     mm2d = px * X_for_2d[..., 2] / cam.K_left[0, 0] * 1000.0
 
+    mm3d, lateral, along = _errors_3d(pred, X_lab)
+    mm3d_true, px_true = _true_errors(pred, pred_uv, true_tips, frames, cam)
+    return TipErrors(arm=arm, video=recording.video, frames=frames, px=px, mm2d=mm2d, mm3d=mm3d,
+                     lateral=lateral, along=along, mm3d_true=mm3d_true, px_true=px_true, pred_uv=pred_uv,
+                     label_uv=label_uv, pred_cam=pred, skipped=skipped, notes=notes)
+
+
+def _errors_3d(pred: np.ndarray, X_lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(mm3d, lateral, along) [F, 2]`` mm: each predicted tip against the nearer triangulated label,
+    split across and along the camera ray."""
     d3, X_match = match_pairs(pred, X_lab)
     e = pred - X_match
     ray = X_match / np.linalg.norm(X_match, axis=-1, keepdims=True)
@@ -181,6 +191,13 @@ def tip_errors(recording: Recording, arm: str, T_cam_base: np.ndarray,
     lateral = np.linalg.norm(e - along_signed[..., None] * ray, axis=-1) * 1000.0
     mm3d = d3 * 1000.0
 
+    return mm3d, lateral, along
+
+
+def _true_errors(pred: np.ndarray, pred_uv: np.ndarray, true_tips: np.ndarray | None, frames: np.ndarray,
+                 cam: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
+    """``(mm3d_true, px_true) [F, 2]``: the predicted tips against the true ones where known (NaN elsewhere)."""
+    F = len(frames)
     mm3d_true = np.full((F, 2), np.nan)
     px_true = np.full((F, 2), np.nan)
     if true_tips is not None:
@@ -191,9 +208,7 @@ def tip_errors(recording: Recording, arm: str, T_cam_base: np.ndarray,
             mm3d_true[ok] = d * 1000.0
             d_uv, _ = match_pairs(pred_uv[ok], project(Xt[ok], cam.K_left, cam.dist_left))
             px_true[ok] = d_uv
-    return TipErrors(arm=arm, video=recording.video, frames=frames, px=px, mm2d=mm2d, mm3d=mm3d,
-                     lateral=lateral, along=along, mm3d_true=mm3d_true, px_true=px_true, pred_uv=pred_uv,
-                     label_uv=label_uv, pred_cam=pred, skipped=skipped, notes=notes)
+    return mm3d_true, px_true
 
 
 def summarize(errors: list[TipErrors]) -> dict[str, float | int]:
