@@ -110,6 +110,21 @@ def project_forward(
         bbox[g, 3] = np.int64(min(max(v1, 0.0), height - 1))
 
 
+@numba.njit(inline="always", cache=True)
+def _quat_backward(gR0, gR1, gR2, gR3, gR4, gR5, gR6, gR7, gR8, x, y, z, w, qn, qnc):  # pragma: no cover - compiled
+    """Chain rule of :func:`_rotation`: gradients of the rotation's entries (row-major) -> the normalised
+    quaternion ``(x, y, z, w)`` -> the raw quaternion of norm ``qn`` (``qnc``: the clamped norm of a
+    near-zero one)."""
+    dx = 2.0 * (gR1 * y + gR2 * z + gR3 * y - 2.0 * gR4 * x - gR5 * w + gR6 * z + gR7 * w - 2.0 * gR8 * x)
+    dy = 2.0 * (-2.0 * gR0 * y + gR1 * x + gR2 * w + gR3 * x + gR5 * z - gR6 * w + gR7 * z - 2.0 * gR8 * y)
+    dz = 2.0 * (-2.0 * gR0 * z - gR1 * w + gR2 * x + gR3 * w - 2.0 * gR4 * z + gR5 * y + gR6 * x + gR7 * y)
+    dw = 2.0 * (-gR1 * z + gR2 * y + gR3 * z - gR5 * x - gR6 * y + gR7 * x)
+    if qn > 1e-12:
+        dot = dx * x + dy * y + dz * z + dw * w
+        return (dx - x * dot) / qn, (dy - y * dot) / qn, (dz - z * dot) / qn, (dw - w * dot) / qn
+    return dx / qnc, dy / qnc, dz / qnc, dw / qnc
+
+
 @_jit(parallel=True)
 def project_backward(
     means, quats, scales, cam, n_per_item, width, height, near, far,
@@ -164,20 +179,8 @@ def project_backward(
         g_means[g, 0] = g_xn / zs
         g_means[g, 1] = g_yn / zs
         g_means[g, 2] = g_zs if in_depth else 0.0
-        # rotation entries -> normalised quaternion -> quaternion
-        x, y, z, w = qx, qy, qz, qw
-        dx = 2.0 * (gR1 * y + gR2 * z + gR3 * y - 2.0 * gR4 * x - gR5 * w + gR6 * z + gR7 * w - 2.0 * gR8 * x)
-        dy = 2.0 * (-2.0 * gR0 * y + gR1 * x + gR2 * w + gR3 * x + gR5 * z - gR6 * w + gR7 * z - 2.0 * gR8 * y)
-        dz = 2.0 * (-2.0 * gR0 * z - gR1 * w + gR2 * x + gR3 * w - 2.0 * gR4 * z + gR5 * y + gR6 * x + gR7 * y)
-        dw = 2.0 * (-gR1 * z + gR2 * y + gR3 * z - gR5 * x - gR6 * y + gR7 * x)
-        if qn > 1e-12:
-            dot = dx * x + dy * y + dz * z + dw * w
-            g_quats[g, 0] = (dx - x * dot) / qn
-            g_quats[g, 1] = (dy - y * dot) / qn
-            g_quats[g, 2] = (dz - z * dot) / qn
-            g_quats[g, 3] = (dw - w * dot) / qn
-        else:
-            g_quats[g, 0], g_quats[g, 1], g_quats[g, 2], g_quats[g, 3] = dx / qnc, dy / qnc, dz / qnc, dw / qnc
+        g_quats[g, 0], g_quats[g, 1], g_quats[g, 2], g_quats[g, 3] = _quat_backward(
+            gR0, gR1, gR2, gR3, gR4, gR5, gR6, gR7, gR8, qx, qy, qz, qw, qn, qnc)
 
 
 def _np(t: Tensor) -> np.ndarray:
