@@ -28,6 +28,8 @@ from pathlib import Path
 
 from machine import machine  # benchmarks/machine.py, beside this script
 
+from surgcalib.io import atomic_write_text
+
 RESULTS = Path(__file__).resolve().parent / "results" / "render" / "forward_backward.md"
 
 
@@ -144,6 +146,17 @@ def child(cfg: dict) -> dict:
 
 
 def main() -> None:
+    args = _parser().parse_args()
+    if args.child:
+        print(json.dumps(child(json.loads(args.child))))
+        return
+    text = _page(args, _run_configs(_configs(args), args.timeout))
+    print(text)
+    if args.out != "-":
+        atomic_write_text(Path(args.out), text)
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backends", default="numba,torch", help="comma list; gsplat is added when importable with CUDA")
     ap.add_argument("--modes", default="full,silhouette,alpha")
@@ -159,13 +172,11 @@ def main() -> None:
     ap.add_argument("--timeout", type=int, default=300, help="seconds per configuration")
     ap.add_argument("--out", default=str(RESULTS), help="results markdown, or - for stdout only")
     ap.add_argument("--child", help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.child:
-        print(json.dumps(child(json.loads(args.child))))
-        return
+    return ap
 
-    from tqdm import tqdm
 
+def _configs(args: argparse.Namespace) -> list[dict]:
+    """One configuration per size, count, backend and mode (gsplat added where it runs)."""
     backends = args.backends.split(",")
     try:
         import gsplat  # noqa: F401
@@ -181,13 +192,20 @@ def main() -> None:
              runs=args.torch_runs if b == "torch" else args.runs, warmup=0 if b == "torch" else args.warmup)
         for s in args.sizes.split(",") for n in args.counts.split(",") for b in backends for m in args.modes.split(",")
     ]
+    return cfgs
+
+
+def _run_configs(cfgs: list[dict], timeout: int) -> list[dict]:
+    """Each configuration timed in a fresh process; a row per configuration (``error`` where it failed)."""
+    from tqdm import tqdm
+
     rows = []
     for cfg in tqdm(cfgs, desc="render benchmark"):
         try:
             r = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)], capture_output=True, text=True,
-                               timeout=args.timeout)
+                               timeout=timeout)
         except subprocess.TimeoutExpired:
-            rows.append(dict(cfg, error=f"over {args.timeout} s"))
+            rows.append(dict(cfg, error=f"over {timeout} s"))
             tqdm.write(json.dumps(rows[-1]))
             continue
         if r.returncode != 0:
@@ -195,6 +213,11 @@ def main() -> None:
         else:
             rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
         tqdm.write(json.dumps(rows[-1]))
+    return rows
+
+
+def _page(args: argparse.Namespace, rows: list[dict]) -> str:
+    """The results page in markdown."""
     lines = [
         "# Renderer benchmark (forward + backward w.r.t. a 6-DoF pose + 3 joints)",
         "",
@@ -224,13 +247,7 @@ def main() -> None:
             lines.append(f"| {r['backend']} | {r['mode']} | {size} | {r['n']} | {r['batch']} | {r['coverage']:.0%} | "
                          f"{r['ms_median']:.1f} | {r['ms_min']:.1f} | {r['cpu_ms']:.1f} | {r['load']:.1f} | "
                          f"{r['peak_rss_mb']:.0f} | {r['render_rss_mb']:.0f} |")
-    text = "\n".join(lines) + "\n"
-    print(text)
-    if args.out != "-":
-        out = Path(args.out)
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out)
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
