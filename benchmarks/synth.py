@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from surgcalib.io import atomic_write_text
+
 RESULTS = Path(__file__).resolve().parent / "results" / "synth" / "twin.md"
 
 
@@ -128,9 +130,7 @@ def _write_section(path: Path, name: str, body: str) -> None:
         text = text[:text.index(start)] + block + text[text.index(end) + len(end):]
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def run(size: tuple[int, int], frames: int, videos: int = 1, threads: int = 1) -> dict[str, float]:
@@ -150,44 +150,65 @@ def run(size: tuple[int, int], frames: int, videos: int = 1, threads: int = 1) -
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", default="640x512,1400x986")
-    ap.add_argument("--frames", type=int, default=30)
-    ap.add_argument("--demo", action="store_true", help="also time 2 videos x 150 frames at 640x512")
-    ap.add_argument("--difficulty", action="store_true", help="only measure how hard the twin is")
-    ap.add_argument("--out", default=str(RESULTS), help="results file, or - for stdout")
-    args = ap.parse_args()
+    args = _parser().parse_args()
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     import torch
 
     torch.set_num_threads(1)
     if args.difficulty:
         load0 = os.getloadavg()[0]
-        rows = difficulty()
-        body = "\n".join([
-            "## How hard the twin is (seed 0, videos 0-1, 300 frames each, 160x128)", "",
-            "- Command: `nice python benchmarks/synth.py --difficulty`; "
-            f"date {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; 2-core CPU, no GPU.",
-            "- *nominal*: mean 3D jaw-tip error of FK(reported joints) mapped by the twin's own T_cam_base, vs the "
-            "true tips. *oracle*: after the best rigid transform fitted on the true end-effector origins of both "
-            "videos (Kabsch), the end-effector (ee) and tip errors that no rigid calibration can remove. "
-            "*labelled*: share of ids 1-5 (8-12) not null in the left labels; *swapped*: share of frames with "
-            "the left-camera tips swapped.", "",
-            "| noise | arm | nominal tip (mm) | oracle ee (mm) | oracle tip mean (mm) | oracle tip p95 (mm) | "
-            "labelled | swapped |",
-            "|---|---|---|---|---|---|---|---|",
-            *rows,
-            "",
-            f"(load average {load0:.1f} during the run; the figures do not depend on it.)",
-        ])
-        if args.out == "-":
-            print(body)
-        else:
-            _write_section(Path(args.out), "difficulty", body)
-            print(f"wrote {args.out}")
+        _emit(args.out, "difficulty", _difficulty_page(difficulty(), load0))
         return
-    sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     load0 = os.getloadavg()[0]
+    rows, splits = _speed_rows(args)
+    _emit(args.out, "speed", _speed_page(args, rows, splits, load0, os.getloadavg()[0]))
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="640x512,1400x986")
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--demo", action="store_true", help="also time 2 videos x 150 frames at 640x512")
+    ap.add_argument("--difficulty", action="store_true", help="only measure how hard the twin is")
+    ap.add_argument("--out", default=str(RESULTS), help="results file, or - for stdout")
+    return ap
+
+
+def _emit(out: str, section: str, text: str) -> None:
+    """``text`` printed (``out`` = ``-``) or written as ``section`` of the results file ``out``."""
+    if out == "-":
+        print(text)
+        return
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_section(path, section, text)
+    print(f"wrote {path}")
+
+
+def _difficulty_page(rows: list[str], load0: float) -> str:
+    """The section on how hard the twin is, from :func:`difficulty`'s rows."""
+    return "\n".join([
+        "## How hard the twin is (seed 0, videos 0-1, 300 frames each, 160x128)", "",
+        "- Command: `nice python benchmarks/synth.py --difficulty`; "
+        f"date {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; 2-core CPU, no GPU.",
+        "- *nominal*: mean 3D jaw-tip error of FK(reported joints) mapped by the twin's own T_cam_base, vs the "
+        "true tips. *oracle*: after the best rigid transform fitted on the true end-effector origins of both "
+        "videos (Kabsch), the end-effector (ee) and tip errors that no rigid calibration can remove. "
+        "*labelled*: share of ids 1-5 (8-12) not null in the left labels; *swapped*: share of frames with "
+        "the left-camera tips swapped.", "",
+        "| noise | arm | nominal tip (mm) | oracle ee (mm) | oracle tip mean (mm) | oracle tip p95 (mm) | "
+        "labelled | swapped |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        f"(load average {load0:.1f} during the run; the figures do not depend on it.)",
+    ])
+
+
+def _speed_rows(args: argparse.Namespace) -> tuple[list[tuple], list[tuple]]:
+    """``(rows, splits)``: the generation times per size and thread count (and the demo's), and the
+    per-stage split per size."""
+    sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
     rows, splits = [], []
     for size in sizes:
         for threads in (1, 2):
@@ -199,7 +220,11 @@ def main() -> None:
         r = run((640, 512), 150, videos=2, threads=2)
         rows.append(("640x512", "2 x 150 (demo)", 2, r))
         print(rows[-1], flush=True)
-    load1 = os.getloadavg()[0]
+    return rows, splits
+
+
+def _speed_page(args: argparse.Namespace, rows: list[tuple], splits: list[tuple], load0: float, load1: float) -> str:
+    """The generation-speed section."""
     lines = [
         "## Generation speed",
         "",
@@ -225,14 +250,7 @@ def main() -> None:
               "| size | " + " | ".join(splits[0][1]) + " |", "|---|" + "---|" * len(splits[0][1])]
     for size, sp in splits:
         lines.append(f"| {size[0]}x{size[1]} | " + " | ".join(f"{v:.3f}" for v in sp.values()) + " |")
-    text = "\n".join(lines) + "\n"
-    if args.out == "-":
-        print(text)
-    else:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        _write_section(out, "speed", text)
-        print(f"wrote {out}")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
