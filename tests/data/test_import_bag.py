@@ -226,13 +226,14 @@ def test_frames_without_kinematics_are_dropped_and_counted(original, tmp_path):
         np.testing.assert_allclose(imported.cp[arm], orig.cp[arm][kept], atol=1e-12)
 
 
-def test_truncated_bag_names_the_bag(original, tmp_path):
-    bag = write_bag(tmp_path / "rec.bag", original, "ros1")
-    data = bag.read_bytes()
-    cut = tmp_path / "cut.bag"
-    cut.write_bytes(data[: len(data) // 2])
-    with pytest.raises(DataError, match="cut.bag"):
-        import_bag(cut, tmp_path / "out", 0, progress=False)
+@pytest.mark.parametrize("ros", ["ros1", "ros2", "ros2-mcap"])
+def test_truncated_bag_names_the_bag(original, tmp_path, ros):
+    bag = write_bag(tmp_path / ("cut.bag" if ros == "ros1" else "cut"), original, ros)
+    storage = bag if ros == "ros1" else next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
+    data = storage.read_bytes()
+    storage.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError, match=f"{bag}: cannot open the bag"):
+        import_bag(bag, tmp_path / "out", 0, progress=False)
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
 

@@ -115,6 +115,9 @@ def _streams(reader: BagReader, topic_map: TopicMap, samples: dict) -> dict[str,
             if not samples[topic]:
                 raise DataError(f"{reader.path}: topic {topic} ({arm} {role}) has no messages")
             stamps, values = zip(*samples[topic])
+            if not any(stamps):
+                raise DataError(f"{reader.path}: topic {topic}: every header stamp is 0 (the publisher does not "
+                                f"set them); kinematics are paired with the images by header stamp")
             out[arm][role] = Stream.of(stamps, values, pose=role == "measured_cp")
     return out
 
@@ -128,6 +131,9 @@ def read_bag(reader: BagReader, arms: list[str] | None = None, cp: str = "report
     for side, cam in (("left", topic_map.left), ("right", topic_map.right)):
         if cam is not None and not stamps[side]:
             raise DataError(f"{reader.path}: topic {cam.image} ({side} images) has no messages")
+        if cam is not None and not any(stamps[side]):
+            raise DataError(f"{reader.path}: topic {cam.image}: every header stamp is 0 (the publisher does not "
+                            f"set them); images are paired with the kinematics by header stamp")
         if cam is not None and side not in infos:
             raise DataError(f"{reader.path}: topic {cam.camera_info} ({side} camera_info) has no messages")
     if "right" not in infos:
@@ -141,6 +147,9 @@ def read_bag(reader: BagReader, arms: list[str] | None = None, cp: str = "report
         wanted, topic = set(indices), images[side]
         for k, (_, msg) in enumerate(reader.messages([topic])):
             if k in wanted:
+                if k >= len(stamps[side]) or stamp_ns(msg) != stamps[side][k]:
+                    raise DataError(f"{reader.path}: topic {topic}: image {k} is not the one read before "
+                                    f"(the bag's message order changed between two reads)")
                 yield k, decode_image(msg, reader.types[topic], f"{reader.path}: topic {topic}")
                 wanted.discard(k)
                 if not wanted:
