@@ -48,20 +48,7 @@ from surgcalib.perception.model import load_model
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="twin root the model never saw")
-    ap.add_argument("--model", type=Path, required=True)
-    ap.add_argument("--video", type=int, default=0, help="calibration video")
-    ap.add_argument("--eval-videos", default="1")
-    ap.add_argument("--frames", default="0:150:3", help="calibration frames start:stop:step")
-    ap.add_argument("--threshold", type=float, default=0.3)
-    ap.add_argument("--ids", default="tips", help="ids the detector writes: tips (as detect), all, or a list like 3-5,10-12")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=Path("out/perception_e2e"))
-    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception_e2e/calib_from_detections.md"))
-    ap.add_argument("--labels-only", action="store_true",
-                    help="only the two calibrations from labels (they do not need the model); a later run reuses them")
-    args = ap.parse_args()
+    args = _parser().parse_args()
     cmd = "python " + " ".join(sys.argv)
     torch.set_num_threads(args.threads)
     out: Path = args.out
@@ -78,7 +65,46 @@ def main() -> None:
                                threshold=args.threshold, model_path=str(args.model), ids=ids)
         rec.close()
         times["detect"] = time.perf_counter() - t0
+    cals, notes, failed = _calibrations(args, kp_file, times)
+    if args.labels_only:
+        print(json.dumps({"notes": notes, "times_s": times}, indent=2))
+        return
+    t0 = time.perf_counter()
+    results = compare(args.data, cals, videos=args.eval_videos, out=out / "report", plots=False)
+    times["evaluate"] = time.perf_counter() - t0
+    load["end"] = os.getloadavg()[0]
+    md = _page(args, cmd, det, times, load, format_comparison(results), failed, notes)
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.results, md)
+    js = {"command": cmd, "times_s": times, "load": load, "detector_frames_per_s": det.frames_per_s,
+          "null_fraction": det.null_fraction, "frames_used": notes, "failed": failed,
+          "metrics": {name: ev.metrics for name, ev in results.items()}}
+    atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
+    print(md)
 
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="twin root the model never saw")
+    ap.add_argument("--model", type=Path, required=True)
+    ap.add_argument("--video", type=int, default=0, help="calibration video")
+    ap.add_argument("--eval-videos", default="1")
+    ap.add_argument("--frames", default="0:150:3", help="calibration frames start:stop:step")
+    ap.add_argument("--threshold", type=float, default=0.3)
+    ap.add_argument("--ids", default="tips", help="ids the detector writes: tips (as detect), all, or a list like 3-5,10-12")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=Path("out/perception_e2e"))
+    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception_e2e/calib_from_detections.md"))
+    ap.add_argument("--labels-only", action="store_true",
+                    help="only the two calibrations from labels (they do not need the model); a later run reuses them")
+    return ap
+
+
+def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float]) -> tuple[dict, dict, dict]:
+    """``(calibrations, notes, failed)`` by name: the four calibrations (labels or detections, surgcalib or
+    pnp-kabsch), each one's wall time added to ``times``; one from labels is reused where a run with the
+    same data, video and frames left it."""
+    out: Path = args.out
     runs = {
         "surgcalib, labels + true masks": ("surgcalib", "labels", None, "labels"),
         "surgcalib, detections + predicted masks": ("surgcalib", kp_file, out / "detections" / "masks_left", "detected"),
@@ -111,15 +137,12 @@ def main() -> None:
         times[name] = time.perf_counter() - t0
         atomic_write_json(done, {"frames": args.frames, "data": str(args.data), "video": args.video,
                                  "notes": notes[name], "wall_s": times[name]})
-    if args.labels_only:
-        print(json.dumps({"notes": notes, "times_s": times}, indent=2))
-        return
-    t0 = time.perf_counter()
-    results = compare(args.data, cals, videos=args.eval_videos, out=out / "report", plots=False)
-    times["evaluate"] = time.perf_counter() - t0
-    load["end"] = os.getloadavg()[0]
-    table = format_comparison(results)
+    return cals, notes, failed
 
+
+def _page(args: argparse.Namespace, cmd: str, det, times: dict[str, float], load: dict[str, float], table: str,
+          failed: dict[str, str], notes: dict) -> str:
+    """The results page in markdown."""
     L = ["# Perception end to end: calibration from detections vs from labels (digital twin)", "",
          f"- Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; 2-core CPU shared with other jobs "
          f"(load average {load['start']:.1f} at the start, {load['end']:.1f} at the end)",
@@ -138,14 +161,7 @@ def main() -> None:
     for name, arms in notes.items():
         for arm, n in arms.items():
             L.append(f"| {name} | {arm} | {n['frames_used']}/{n['frames']} | {n['inliers']} | {n['kabsch_rms_mm']:.2f} |")
-    md = "\n".join(L) + "\n"
-    args.results.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.results, md)
-    js = {"command": cmd, "times_s": times, "load": load, "detector_frames_per_s": det.frames_per_s,
-          "null_fraction": det.null_fraction, "frames_used": notes, "failed": failed,
-          "metrics": {name: ev.metrics for name, ev in results.items()}}
-    atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
-    print(md)
+    return "\n".join(L) + "\n"
 
 
 if __name__ == "__main__":

@@ -111,6 +111,43 @@ def calibrate_once(data: Path, video: int, det_dir: Path, out: Path, frames: str
 
 
 def main() -> None:
+    args = _parser().parse_args()
+    cmd = "python " + " ".join(sys.argv)
+    torch.set_num_threads(args.threads)
+    t_start, load0 = time.perf_counter(), os.getloadavg()[0]
+    trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place, args.gate, args.merge)
+    detector = Detector(load_model(args.model), threads=args.threads)
+    move = bool(args.move_mm or args.turn_deg)
+    tag = (f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}_gate{trust.gate:g}_merge{trust.merge:g}"
+           + ("" if trust.place else "_noplace") + (f"_moved{args.move_mm:g}mm{args.turn_deg:g}deg"
+                                                    if move else ""))
+    rows, errs = {}, {"pass 1": [], "pass 2": [], "predicted tips alone": []}
+    cals = {}
+    for v in parse_videos(args.videos):
+        per, cal1, pass2 = _video_errors(args, detector, v, trust, tag, move)
+        rows[v] = {k: pck(e) for k, e in per.items()}
+        for k, e in per.items():
+            errs[k].append(e)
+        if args.calibrate_again:
+            cals[f"video {v}, from pass 1"] = cal1
+            cals[f"video {v}, from pass 2"] = calibrate_once(args.data, v, pass2, pass2.with_name(f"cal2_{tag}"),
+                                                             args.frames)
+        print(f"video {v}: " + "; ".join(f"{k} PCK@5 {r['@5']:.3f}" for k, r in rows[v].items()), flush=True)
+    total = {k: pck(np.concatenate(e)) for k, e in errs.items()}
+    wall = time.perf_counter() - t_start
+    L = _page(args, cmd, trust, move, rows, total, load0, wall)
+    if cals:
+        results = compare(args.data, cals, videos=args.eval_videos, out=args.out / "report", plots=False)
+        L += ["", f"## Calibrations from each pass, evaluated on video(s) {args.eval_videos}", "",
+              format_comparison(results)]
+    atomic_write_text(args.results, "\n".join(L) + "\n")
+    atomic_write_json(args.results.with_suffix(".json"),
+                      {"command": cmd, "machine": machine(), "prior": dataclasses.asdict(trust), "arms": list(ARMS),
+                       "per_video": {str(k): r for k, r in rows.items()}, "all": total, "wall_s": wall})
+    print("\n".join(L))
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, required=True, help="twin root the model never saw")
     ap.add_argument("--videos", default="0-1")
@@ -129,48 +166,37 @@ def main() -> None:
     ap.add_argument("--eval-videos", default="1")
     ap.add_argument("--out", type=Path, default=Path("out/perception_prior"))
     ap.add_argument("--results", type=Path, default=Path("out/perception_prior/perception_prior.md"))
-    args = ap.parse_args()
-    cmd = "python " + " ".join(sys.argv)
-    torch.set_num_threads(args.threads)
-    t_start, load0 = time.perf_counter(), os.getloadavg()[0]
-    trust = PriorConfig(args.sigma, args.sigma_rel, not args.no_place, args.gate, args.merge)
-    detector = Detector(load_model(args.model), threads=args.threads)
-    move = bool(args.move_mm or args.turn_deg)
-    tag = (f"sigma{trust.sigma:g}_rel{trust.sigma_rel:g}_gate{trust.gate:g}_merge{trust.merge:g}"
-           + ("" if trust.place else "_noplace") + (f"_moved{args.move_mm:g}mm{args.turn_deg:g}deg"
-                                                    if move else ""))
-    rows, errs = {}, {"pass 1": [], "pass 2": [], "predicted tips alone": []}
-    cals = {}
-    for v in parse_videos(args.videos):
-        base = args.out / f"{v:06d}"
-        kp1 = detect_once(detector, args.data, v, base / "pass1", args.model)
-        cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
-        calibration = read_calibration(cal1)
-        if move:
-            calibration = moved(calibration, args.move_mm, args.turn_deg)
-        pass2 = base / f"pass2_{tag}"
-        kp2 = redetect_once(args.data, v, base / "pass1", pass2, calibration, trust)
-        rec = load_recording(args.data, v, size=None)
-        gt = rec.kp_left
-        pred_prior = np.full_like(gt, np.nan)
-        prior = kinematic_tips(rec, {a: c.T_cam_base for a, c in calibration.arms.items()})
-        for a, ids in enumerate(TIP_IDS):
-            pred_prior[:, np.array(ids) - 1] = prior[:, a]
-        rec.close()
-        per = {"pass 1": tip_errors_px(read_keypoints_yaml(kp1, len(gt)), gt),
-               "pass 2": tip_errors_px(read_keypoints_yaml(kp2, len(gt)), gt),
-               "predicted tips alone": tip_errors_px(pred_prior, gt)}
-        rows[v] = {k: pck(e) for k, e in per.items()}
-        for k, e in per.items():
-            errs[k].append(e)
-        if args.calibrate_again:
-            cals[f"video {v}, from pass 1"] = cal1
-            cals[f"video {v}, from pass 2"] = calibrate_once(args.data, v, pass2, pass2.with_name(f"cal2_{tag}"),
-                                                             args.frames)
-        print(f"video {v}: " + "; ".join(f"{k} PCK@5 {r['@5']:.3f}" for k, r in rows[v].items()), flush=True)
-    total = {k: pck(np.concatenate(e)) for k, e in errs.items()}
-    wall = time.perf_counter() - t_start
+    return ap
 
+
+def _video_errors(args: argparse.Namespace, detector: Detector, v: int, trust: PriorConfig, tag: str,
+                  move: bool) -> tuple[dict[str, np.ndarray], Path, Path]:
+    """``(tip errors by pass, pass 1's calibration, pass 2's folder)`` of video ``v``: pass 1, its
+    calibration (moved where asked), pass 2 with that calibration's prior, and the prior's tips alone."""
+    base = args.out / f"{v:06d}"
+    kp1 = detect_once(detector, args.data, v, base / "pass1", args.model)
+    cal1 = calibrate_once(args.data, v, base / "pass1", base / "cal1", args.frames)
+    calibration = read_calibration(cal1)
+    if move:
+        calibration = moved(calibration, args.move_mm, args.turn_deg)
+    pass2 = base / f"pass2_{tag}"
+    kp2 = redetect_once(args.data, v, base / "pass1", pass2, calibration, trust)
+    rec = load_recording(args.data, v, size=None)
+    gt = rec.kp_left
+    pred_prior = np.full_like(gt, np.nan)
+    prior = kinematic_tips(rec, {a: c.T_cam_base for a, c in calibration.arms.items()})
+    for a, ids in enumerate(TIP_IDS):
+        pred_prior[:, np.array(ids) - 1] = prior[:, a]
+    rec.close()
+    per = {"pass 1": tip_errors_px(read_keypoints_yaml(kp1, len(gt)), gt),
+           "pass 2": tip_errors_px(read_keypoints_yaml(kp2, len(gt)), gt),
+           "predicted tips alone": tip_errors_px(pred_prior, gt)}
+    return per, cal1, pass2
+
+
+def _page(args: argparse.Namespace, cmd: str, trust: PriorConfig, move: bool, rows: dict, total: dict, load0: float,
+          wall: float) -> list[str]:
+    """The results page's lines: the settings and the PCK table per video and over all."""
     L = ["# Two-pass detection: the tips with a calibration's kinematic prior (digital twin)", "",
          f"- Command: `{cmd}`",
          f"- Machine: {machine()}; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; load average "
@@ -188,15 +214,7 @@ def main() -> None:
     for v, r in list(rows.items()) + [("all", total)]:
         L.append(f"| {v} | {r['pass 1']['n']} | {cells(r['pass 1'])} | {cells(r['pass 2'])} | "
                  f"{cells(r['predicted tips alone'])} |")
-    if cals:
-        results = compare(args.data, cals, videos=args.eval_videos, out=args.out / "report", plots=False)
-        L += ["", f"## Calibrations from each pass, evaluated on video(s) {args.eval_videos}", "",
-              format_comparison(results)]
-    atomic_write_text(args.results, "\n".join(L) + "\n")
-    atomic_write_json(args.results.with_suffix(".json"),
-                      {"command": cmd, "machine": machine(), "prior": dataclasses.asdict(trust), "arms": list(ARMS),
-                       "per_video": {str(k): r for k, r in rows.items()}, "all": total, "wall_s": wall})
-    print("\n".join(L))
+    return L
 
 
 if __name__ == "__main__":
