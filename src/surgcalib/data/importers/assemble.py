@@ -3,8 +3,9 @@
 Written into ``OUT/.<N:06d>.importing-<pid>/`` and renamed to ``OUT/<N:06d>/`` only once every file is
 complete (a failed import leaves nothing that looks like a recording). Files: ``regular/left_video.mp4``
 (and ``right_video.mp4``), ``api_jp_data.yaml``, ``api_cp_data.yaml``, ``gripper_angle.yaml`` (one jaw
-value per frame, arms with a jaw topic), ``StereoCalibrationDVRK.ini`` (the MATLAB export convention
-SurgPose uses: ``R`` stored transposed, ``T`` in mm) and ``import.json`` (``docs/importing.md``).
+value per frame, arms with a jaw topic), ``StereoCalibrationDVRK.ini`` (``T`` in mm; ``R`` stored as it is,
+not transposed as MATLAB exports it, since an imported recording has no labels by which the loader could
+decide between the two, and it then reads ``R`` as written) and ``import.json`` (``docs/importing.md``).
 """
 
 from __future__ import annotations
@@ -121,8 +122,8 @@ def write_import(source: ImportSource, out: str | os.PathLike, video: int, mode:
         write_kinematics(tmp, {a: r["measured_cp"].values for a, r in p.items()},
                          {a: r["measured_js"].values for a, r in p.items()},
                          {a: r["jaw"].values[:, 0] for a, r in p.items() if "jaw" in r}, len(plan.stamps))
-        c = source.camera
-        rig = StereoRig(c.size, c.K_left, c.K_right, _eight(c.dist_left), _eight(c.dist_right), c.R, c.T)
+        c = source.camera  # ini_text stores rig.R transposed (MATLAB's export); given Rᵀ it stores R itself
+        rig = StereoRig(c.size, c.K_left, c.K_right, _eight(c.dist_left), _eight(c.dist_right), c.R.T, c.T)
         (tmp / "StereoCalibrationDVRK.ini").write_text(ini_text(rig))
         atomic_write_json(tmp / "import.json", json_safe(_description(source, plan, mode, tolerance_ms, fps)),
                           indent=1)
@@ -151,8 +152,8 @@ def _description(source: ImportSource, plan: FramePlan, mode: str, tolerance_ms:
                    "dropped_note": "a frame may count under several reasons; total counts each frame once"},
         "frame_stamps_ns": plan.stamps, "source_index": {"left": plan.left, "right": plan.right},
         "offsets_ms": offsets, "right_image_offset_ms": plan.right_offset_ms,
-        "ini_R": "StereoCalibrationDVRK.ini stores R transposed (R_0..R_8 = R.T row-major, the MATLAB export "
-                 "SurgPose uses); X_right = R X_left + T",
+        "ini_R": "StereoCalibrationDVRK.ini stores R itself (R_0..R_8 row-major, X_right = R X_left + T), not "
+                 "MATLAB's transpose: without labels the loader reads R as written",
     }
 
 
