@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import yaml
 
 TWIN_SIZE = (320, 256)  # as the twin_recording fixture in tests/conftest.py
@@ -163,3 +164,27 @@ def test_evaluation_only_videos_have_the_same_labels_kinematics_and_truth(tmp_pa
     assert rb.n_frames == ra.n_frames == 4 and not rb.has_masks("left")
     np.testing.assert_array_equal(rb.kp_left, ra.kp_left)
     assert np.ptp(rb.frame(2)) <= 8  # flat grey (up to the codec)
+
+
+def test_a_psm2_twin_has_its_ids_masks_and_place(tmp_path: Path) -> None:
+    from surgcalib.data.synth import write_twin
+    from surgcalib.errors import SurgcalibError
+
+    write_twin(tmp_path / "p2", videos=[0], frames=3, size=(160, 128), seed=4, arms=("PSM1", "PSM2"), progress=False)
+    write_twin(tmp_path / "p3", videos=[0], frames=3, size=(160, 128), seed=4, progress=False)
+    folder = tmp_path / "p2" / "000000"
+    ids = {i for frame in _load(folder / "keypoints_left.yaml").values() for i in frame}
+    assert ids <= set(range(1, 8)) | set(range(15, 22)) and {18, 19} & ids
+    values = set()
+    for n in range(3):
+        values |= set(np.unique(cv2.imread(str(folder / "masks_left" / f"frame{n}.png"), cv2.IMREAD_UNCHANGED)).tolist())
+    assert values == {0, 1, 2}
+    assert set(_load(folder / "api_jp_data.yaml")["0"]) == {"PSM1", "PSM2"}
+    g2 = json.loads((folder / "ground_truth.json").read_text())["arms"]
+    g3 = json.loads((tmp_path / "p3" / "000000" / "ground_truth.json").read_text())["arms"]
+    assert g2["PSM1"]["T_cam_base"] == g3["PSM1"]["T_cam_base"]  # adding PSM2 leaves the seed's PSM1 as it was
+    assert g2["PSM2"]["hand"] == g3["PSM3"]["hand"] == "left" and g2["PSM2"]["label"] == 2
+    with pytest.raises(SurgcalibError, match="PSM2 and PSM3 are both placed as the left-hand instrument"):
+        write_twin(tmp_path / "x", videos=[0], frames=3, size=(160, 128), arms=("PSM1", "PSM2", "PSM3"), progress=False)
+    with pytest.raises(SurgcalibError, match="arms must be distinct arms of PSM1, PSM2, PSM3"):
+        write_twin(tmp_path / "x", videos=[0], frames=3, size=(160, 128), arms=("PSM4",), progress=False)

@@ -9,6 +9,7 @@ docs/calibration.md describes the method and its settings.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +68,7 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
               frames: str | np.ndarray | None = None, out: str | Path | None = None, resume: bool = False,
               keypoint_source: str = "labels", kp_left: np.ndarray | None = None,
               mask_source: str = "masks_left", mask_fn=None,
-              psm: PSM | None = None, model=None, device: str = "cpu") -> CalibrationResult:
+              psm: PSM | Mapping[str, PSM] | None = None, model=None, device: str = "cpu") -> CalibrationResult:
     """Calibrate every arm of ``recording`` (loaded with ``undistort=True``).
 
     Args:
@@ -81,14 +82,17 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         keypoint_source, mask_source: what the keypoints/masks are (written into the result).
         kp_left: ``[N, 14, 2]`` keypoints replacing the recording's labels (see :mod:`.sources`).
         mask_fn: ``n -> uint8 [H, W]`` mask at the working size, instead of ``recording.mask``.
-        psm, model: kinematics (default Classic + LND) and Gaussian model (default procedural).
+        psm: the kinematic model of every arm, or ``{arm: PSM}`` (an arm not in it, and None: the Classic
+            PSM + LND 400006).
+        model: the Gaussian model (default procedural).
         device: ``"cpu"`` or ``"cuda"`` (render on the GPU with the gsplat backend; checked by
             :func:`check_device`).
     """
     cfg = config or CalibConfig()
     check_device(device)
     torch.set_num_threads(cfg.threads)
-    psm = psm or PSM.classic_lnd()
+    arm_psm = dict(psm) if isinstance(psm, Mapping) else {}
+    default_psm = psm if isinstance(psm, PSM) else PSM.classic_lnd()
     arms = list(arms or recording.arms)
     cam = recording.camera
     K_work = np.asarray(cam.K_left, dtype=np.float64)
@@ -109,7 +113,7 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         try:
             if len(use) < 3:
                 raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
-            ctx = ArmContext(recording, inputs, use, cfg, psm, K_work, work_size, model=model,
+            ctx = ArmContext(recording, inputs, use, cfg, arm_psm.get(arm, default_psm), K_work, work_size, model=model,
                              mask_fn=mask_fn, device=device)
             results[arm] = calibrate_arm(ctx, out=Path(out) if out else None, resume=resume)
         except DataError as exc:  # one arm out of view must not sink the other

@@ -9,6 +9,7 @@ writes ``DIR/calibration.json`` (docs/calibration-format.md), the dVRK snippets
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,9 +18,14 @@ from surgcalib.calib.diagnostics import write_diagnostics
 from surgcalib.calib.dvrk_output import DvrkOptions, apply_base_frames, plan_dvrk_output, write_dvrk_outputs
 from surgcalib.calib.pipeline import CalibrationResult, calibrate, check_device
 from surgcalib.calib.reprojection import calibration_band
-from surgcalib.calib.sources import keypoints_from_file, mask_reader
+from surgcalib.calib.sources import (
+    keypoints_from_file,
+    kinematics_from_files,
+    mask_reader,
+)
 from surgcalib.data import load_recording, write_calibration
 from surgcalib.errors import DataError
+from surgcalib.kinematics import PSM
 
 LABELS_WARNING = ("keypoints: the recording's own labels of the calibration video. The paper calibrates "
                   "from a detector's keypoints (never from labels of the calibration video): use "
@@ -42,18 +48,26 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
                     keypoints: str = "labels", masks: str | Path | None = None,
                     config: CalibConfig | None = None, size: tuple[int, int] = (640, 512),
                     frames: str | None = None, resume: bool = False, device: str = "cpu",
-                    plots: bool = True, dvrk: DvrkOptions | None = None) -> RunOutput:
+                    plots: bool = True, dvrk: DvrkOptions | None = None, arm_json: str | None = None,
+                    tool_json: str | None = None) -> RunOutput:
     """Calibrate ``data``'s trajectory ``video`` and write the results into ``out``.
 
     ``dvrk``: the recorded base frames and names the dVRK snippets are computed with (docs/dvrk-output.md).
+
+    ``arm_json``, ``tool_json``: the dVRK's own arm and tool files, for every arm or per arm
+    (:func:`~surgcalib.calib.sources.kinematics_from_files`); default the Classic PSM + LND 400006.
+
+    ``out`` is created once the inputs have loaded, and removed again when the run fails before
+    writing anything into it.
     """
     cfg = config or CalibConfig()
     check_device(device)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     rec = load_recording(data, video, size=size, undistort=True, arms=arms)
     dvrk_plan = plan_dvrk_output(rec.folder, list(rec.arms), dvrk)
     if keypoints == "labels":
+        rec.require_labels("calibrate with --keypoints labels (the default; or --keypoints FILE of detections, "
+                           "e.g. from `surgcalib detect`)")
         kp, kp_note, kp_src = None, LABELS_WARNING, "labels (keypoints_left.yaml of the calibration video)"
     else:
         kp = keypoints_from_file(keypoints, rec)
@@ -67,12 +81,22 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
             raise DataError(f"{rec.folder}: no masks_left/ folder; the surgcalib method needs instrument "
                             "masks (--masks DIR, e.g. from `surgcalib detect` or `segment`), or use "
                             "--method pnp-kabsch")
-    result = calibrate(rec, cfg, arms=arms, frames=frames, out=out, resume=resume, keypoint_source=kp_src,
-                       kp_left=kp, mask_source=mask_src, mask_fn=mask_fn, device=device)
+    models = kinematics_from_files(arm_json, tool_json, list(rec.arms))
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        result = calibrate(rec, cfg, arms=arms, frames=frames, out=out, resume=resume, keypoint_source=kp_src,
+                           kp_left=kp, mask_source=mask_src, mask_fn=mask_fn, device=device, psm=models)
+    except BaseException:
+        if created and not any(p.is_file() for p in out.rglob("*")):
+            shutil.rmtree(out)
+        raise
     cal = result.to_calibration()
     for arm, r in result.arms.items():
         cal.arms[arm].extra["reprojection"] = calibration_band(rec, arm, r.T_cam_base, r.frames, kp)
     cal.extra["device"] = device
+    default = PSM.classic_lnd().name
+    cal.extra["kinematics"] = {a: (models[a].name if a in models else default) for a in result.arms}
     cal.extra["data"] = {"root": str(data), "video": int(video), "frames": frames or "all",
                          "lag": {a: int(rec.lag[a]) for a in result.arms}}
     apply_base_frames(cal, dvrk_plan)

@@ -64,6 +64,13 @@ def calibrate_cmd(
     ecm_local_cp: Annotated[Optional[Path], typer.Option(
         "--ecm-local-cp", help="JSON 4x4 of the ECM's local/measured_cp while recording: also writes "
         "suj_fixed_<arm>.json, the arm's entry for a suj-fixed.json.")] = None,
+    arm_json: Annotated[Optional[str], typer.Option(
+        "--arm-json", help="The dVRK's arm file (e.g. PSM.json, PSM_Si.json) of every arm, or per arm: "
+        "PSM1=a.json,PSM2=b.json (a file without ARM= is for the arms not named). Needs --tool-json for the "
+        "same arms. Default: the Classic PSM.")] = None,
+    tool_json: Annotated[Optional[str], typer.Option(
+        "--tool-json", help="The dVRK's tool file (e.g. LARGE_NEEDLE_DRIVER_420006.json), as --arm-json: one "
+        "for every arm or ARM=FILE per arm. Default: the LND 400006.")] = None,
 ) -> None:
     """Estimate T_cam_base per arm (arm's reported frame -> left OpenCV camera) and write OUT/calibration.json."""
     from surgcalib.calib.config import CalibConfig, load_config
@@ -77,7 +84,8 @@ def calibrate_cmd(
         res = run_calibration(data, video, out, arms=parse_arms(arms), keypoints=keypoints,
                               masks=mask_folder(masks, video), config=cfg, size=parse_size(size), frames=frames,
                               resume=resume, device=device.value,
-                              dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp))
+                              dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp),
+                              arm_json=arm_json, tool_json=tool_json)
     _report(res)
 
 

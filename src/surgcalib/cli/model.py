@@ -5,19 +5,28 @@ from __future__ import annotations
 import json
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
+from surgcalib.arms import ARM_NUMBERS
 from surgcalib.cli import app
 from surgcalib.cli._errors import reported_errors
-from surgcalib.cli._options import DataArg, VideoOpt, out_option, parse_frames, parse_size, size_option
+from surgcalib.cli._options import (
+    DataArg,
+    VideoOpt,
+    out_option,
+    parse_frames,
+    parse_size,
+    size_option,
+)
 from surgcalib.errors import DataError
+
+if TYPE_CHECKING:
+    import torch
 
 model_app = typer.Typer(help="Articulated Gaussian instrument models: build, fit appearance.", no_args_is_help=True)
 app.add_typer(model_app, name="model")
-
-ARM_NUMBERS = {"PSM1": 1, "PSM3": 3}
 
 
 class PoseSource(str, Enum):
@@ -25,8 +34,6 @@ class PoseSource(str, Enum):
 
     truth = "truth"
     kinematics = "kinematics"
-
-
 
 
 @model_app.command("build")
@@ -107,7 +114,7 @@ def fit(
     data: DataArg,
     video: VideoOpt,
     out: Annotated[Path, out_option("Output fitted model (.ply; the report goes beside it as .fit.json).")],
-    arm: Annotated[str, typer.Option(help="Arm whose instrument to fit (PSM1 or PSM3).")] = "PSM1",
+    arm: Annotated[str, typer.Option(help="Arm whose instrument to fit (PSM1, PSM2 or PSM3).")] = "PSM1",
     model: Annotated[Optional[Path], typer.Option(help="Starting model (.ply); default: the procedural LND.")] = None,
     poses: Annotated[PoseSource, typer.Option(
         help="truth: the twin's ground_truth.json; kinematics: reported joints mapped by --calibration.")

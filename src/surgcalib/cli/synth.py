@@ -53,7 +53,7 @@ def synth(
         help="Frame rate (SurgPose: 30). Motion is defined in seconds, so 6 fps shows in N frames what every "
              "5th frame of a 5N-frame 30 fps video shows.")] = 30.0,
     size: Annotated[str, size_option("Image size WxH (SurgPose's native size is 1400x986).")] = "640x512",
-    arms: Annotated[str, typer.Option(help="Arms: PSM1 (right-hand instrument), PSM3 (left-hand).")] = "PSM1,PSM3",
+    arms: Annotated[str, typer.Option(help="Arms: PSM1 (right-hand instrument), PSM3 or PSM2 (left-hand).")] = "PSM1,PSM3",
     seed: Annotated[int, typer.Option(help="Random seed: the same seed writes the same bytes (videos aside).")] = 0,
     noise: Annotated[Level, typer.Option(help="Kinematic error.")] = Level.realistic,
     lag: Annotated[Optional[int], typer.Option(

@@ -108,7 +108,7 @@ def ground_truth(session: Session, video: int, frames: int, lag: int, truth: dic
         "kinematic_model": "Classic PSM + LND 400006 (surgcalib.kinematics.PSM.classic_lnd)",
         "dots": session.dots,
         "markers": session.markers,
-        "dot_offsets_note": "per arm, offset (m) of each painted dot (ids 1..7 / 8..14) from the keypoint table "
+        "dot_offsets_note": "per arm, offset (m) of each painted dot (by the arm's ids) from the keypoint table "
                             "of docs/conventions.md, in that keypoint's frame; keypoints_cam include it",
         "bbox_objects": {f"obj{i + 1}": a for i, a in enumerate(session.arms)},
         "labels": {"sigma_px": session.labels.sigma_px, "first_frame_factor": session.labels.first_frame_factor,
@@ -120,6 +120,6 @@ def ground_truth(session: Session, video: int, frames: int, lag: int, truth: dic
     if session.world != World():
         gt["world"] = session.world.to_dict()
         gt["labels"] |= {"dot_ids_left": labels.dot_ids["left"], "dot_ids_right": labels.dot_ids["right"],
-                         "dot_ids_note": "frames and arms whose dot pairs (shaft ids 1/7, wrist 2/6; +7 for PSM3) "
+                         "dot_ids_note": "frames and arms whose dot pairs (shaft ids 1/7, wrist 2/6; + the arm's offset) "
                                          "are labelled the other way round from docs/conventions.md's azimuths"}
     return gt

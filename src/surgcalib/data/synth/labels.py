@@ -3,8 +3,9 @@
 Labels are the true projected (distorted) keypoint positions of each camera, plus labelling noise
 (``sigma_px``, four times larger on the first frame), rounded to whole pixels; ``null`` when the dot is
 occluded (a ray cast from the camera hits something more than ``tol`` in front of it) or out of the image;
-the two tips of an arm swapped on ~5 % of frames, independently per camera; the second dots (ids 6, 7,
-13, 14) labelled only on a few frames. Ids per arm: ``docs/conventions.md``; which dot of a pair gets
+the two tips of an arm swapped on ~5 % of frames, independently per camera; the second dots (index 6
+and 7 of each arm: PSM1's ids 6, 7) labelled only on a few frames. Ids per arm (:mod:`surgcalib.arms`):
+``docs/conventions.md``; which dot of a pair gets
 the lower id may follow another convention (:func:`dot_order`).
 """
 
@@ -14,12 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Keypoint id offset per arm (PSM1 ids 1-7, PSM3 ids 8-14).
-ID_OFFSET = {"PSM1": 0, "PSM3": 7}
+from surgcalib.arms import ARM_ID_OFFSETS
+
 #: Occlusion tolerance per keypoint index (m): the tips and the pivot sit at edges, the dots on faces
 #: (a tip is never hidden by its own jaw: see ``Scene.visible``).
 OCCLUSION_TOL = np.array([1.0, 1.0, 1.2, 1.5, 1.5, 1.0, 1.0]) * 1e-3
-#: The painted dot pairs by keypoint index and name: shaft ids 1/7, wrist ids 2/6 (+7 for PSM3).
+#: The painted dot pairs by keypoint index and name: shaft ids 1/7, wrist ids 2/6 (PSM1's; other arms + offset).
 DOT_PAIRS = {"shaft": (0, 6), "wrist": (1, 5)}
 
 
@@ -31,7 +32,7 @@ class LabelStyle:
         sigma_px: labelling noise (px, per coordinate).
         first_frame_factor: noise multiplier on frame 0.
         swap_rate: share of frames with the two tips swapped (per camera and arm).
-        extra_rate: share of frames on which ids 6/7 (13/14) are labelled when visible.
+        extra_rate: share of frames on which the second dots (index 6/7) are labelled when visible.
     """
 
     sigma_px: float = 0.7
@@ -67,7 +68,7 @@ def label_frame(arm_uv: dict[str, np.ndarray], arm_visible: dict[str, np.ndarray
             swapped.append(arm)
         extra = rng.uniform() < style.extra_rate
         for k in range(7):
-            kid = k + 1 + ID_OFFSET[arm]
+            kid = k + 1 + ARM_ID_OFFSETS[arm]
             if k >= 5 and not (extra and vis[k]):
                 continue  # the second dots are labelled on a few frames only
             points[kid] = [float(r[k, 0]), float(r[k, 1])] if vis[k] else None
@@ -75,8 +76,8 @@ def label_frame(arm_uv: dict[str, np.ndarray], arm_visible: dict[str, np.ndarray
 
 
 def dot_order(keypoints: np.ndarray, origin: np.ndarray, facing: bool, swap: bool) -> np.ndarray:
-    """The keypoint index ``[7]`` a labeller gives each id of one arm: id ``k + 1`` (``+7``) goes to
-    keypoint ``order[k]``.
+    """The keypoint index ``[7]`` a labeller gives each id of one arm: id ``k + 1`` (+ the arm's offset)
+    goes to keypoint ``order[k]``.
 
     Args:
         keypoints: ``[7, 3]`` the arm's keypoints (m, any frame shared with ``origin``).

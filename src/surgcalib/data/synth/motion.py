@@ -1,7 +1,8 @@
 """Where the twin's arms stand and how they move: RCM placement, hand-eye frames, smooth trajectories.
 
 Per session (one seed), each arm gets an RCM 100-150 mm from the camera, outside the view on its side
-(PSM1 is the right-hand instrument, PSM3 the left-hand one), an RCM orientation pointing the shaft into
+(PSM1 is the right-hand instrument, PSM3 the left-hand one, as in SurgPose; PSM2 is placed as the
+left-hand one too, as in the PSM1 + PSM2 set-ups of most dVRK labs), an RCM orientation pointing the shaft into
 the workspace, and a reported reference frame ``ref`` (ECM-tip-like: the dVRK camera convention, a few mm
 and degrees away from the camera, different per arm). The true hand-eye transform is then
 ``T_cam_base = T_cam_rcm @ inv(T_ref_rcm)`` (``docs/conventions.md``: ``T_cam_base`` maps the frame of
@@ -20,13 +21,14 @@ import numpy as np
 import torch
 from scipy.interpolate import PchipInterpolator
 
+from surgcalib.arms import ARM_NUMBERS
 from surgcalib.data.synth.camera import StereoRig
 from surgcalib.data.synth.tissue import Tissue
 from surgcalib.geometry.se3 import invert, make_T, so3_exp
 from surgcalib.kinematics import PSM
 
-#: Arm numbers written into masks.
-ARM_LABELS = {"PSM1": 1, "PSM3": 3}
+#: The right-hand instrument (SurgPose's PSM1); every other arm (PSM3, PSM2) is placed as the left-hand one.
+RIGHT_HAND_ARM = "PSM1"
 #: dVRK camera frame from the OpenCV camera frame (docs/conventions.md).
 T_DVRK_CV = np.diag([-1.0, -1.0, 1.0, 1.0])
 #: Distance RCM -> wrist-pitch axis is q3 + this (Classic PSM + LND 400006; dvrk-kinematics.md).
@@ -40,8 +42,8 @@ class ArmSetup:
     """One arm's fixed placement for a session.
 
     Attributes:
-        name: "PSM1" or "PSM3".
-        label: mask value (1 or 3).
+        name: "PSM1", "PSM2" or "PSM3".
+        label: mask value (the arm's number).
         T_cam_rcm: ``[4, 4]`` true RCM (PSM base) frame in the left OpenCV camera.
         T_ref_rcm: ``[4, 4]`` the RCM in the reported reference frame (what the dVRK's SUJ chain says).
         T_cam_base: ``[4, 4]`` true hand-eye transform (reported frame -> left camera).
@@ -79,7 +81,7 @@ def joints_to_point(p_rcm: np.ndarray) -> tuple[float, float, float]:
 
 def setup_arm(name: str, psm: PSM, rig: StereoRig, rng: np.random.Generator, workspace_depth: float) -> ArmSetup:
     """Place one arm: RCM outside the view on its side, oriented into the workspace; draw its ref frame."""
-    side = 1.0 if name == "PSM1" else -1.0
+    side = 1.0 if name == RIGHT_HAND_ARM else -1.0
     az = side * np.deg2rad(rng.uniform(36.0, 50.0))
     el = np.deg2rad(rng.uniform(-28.0, -8.0))
     dist = rng.uniform(0.10, 0.15)
@@ -104,7 +106,7 @@ def setup_arm(name: str, psm: PSM, rig: StereoRig, rng: np.random.Generator, wor
     shaft = T_cam_rcm @ forward(psm, q, np.zeros(len(rolls)))["frames"][:, 4]
     facing = -np.einsum("ni,ni->n", shaft[:, :3, 0], shaft[:, :3, 3] / np.linalg.norm(shaft[:, :3, 3], axis=1)[:, None])
     roll_centre = float(rolls[np.argmax(facing)])
-    return ArmSetup(name=name, label=ARM_LABELS[name], T_cam_rcm=T_cam_rcm, T_ref_rcm=T_ref_rcm,
+    return ArmSetup(name=name, label=ARM_NUMBERS[name], T_cam_rcm=T_cam_rcm, T_ref_rcm=T_ref_rcm,
                     T_cam_base=T_cam_ref, side=side, roll_centre=roll_centre)
 
 

@@ -29,19 +29,40 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from surgcalib.arms import ARM_NUMBERS
+from surgcalib.arms import ARMS as ALL_ARMS
 from surgcalib.data.synth.camera import StereoRig, ini_rig, surgpose_rig
 from surgcalib.data.synth.errors import LEVELS, ErrorModel, sample_error_model
-from surgcalib.data.synth.files import VideoLabels, write_files
-from surgcalib.data.synth.labels import DOT_PAIRS, OCCLUSION_TOL, LabelStyle, bbox, dot_order, label_frame
+from surgcalib.data.synth.files import write_files
+from surgcalib.data.synth.labels import LabelStyle
 from surgcalib.data.synth.lnd import keypoint_shift
-from surgcalib.data.synth.motion import FPS, SHAFT_OFFSET, ArmSetup, forward, setup_arm, trajectory
-from surgcalib.data.synth.scene import ArmState, Imperfections, Scene, finish, noise_bank
+from surgcalib.data.synth.motion import (
+    FPS,
+    SHAFT_OFFSET,
+    ArmSetup,
+    forward,
+    setup_arm,
+    trajectory,
+)
+from surgcalib.data.synth.scene import (
+    Imperfections,
+    Scene,
+)
 from surgcalib.data.synth.tissue import make_tissue
-from surgcalib.data.synth.world import (ConventionsAxis, World, apply_camera, apply_kinematics, apply_tissue,
-                                        imperfections, materials, sample_world)
+from surgcalib.data.synth.views import SIDES, Found, Views, video_writers
+from surgcalib.data.synth.world import (
+    World,
+    apply_camera,
+    apply_kinematics,
+    apply_tissue,
+    imperfections,
+    materials,
+    sample_world,
+)
 from surgcalib.errors import SurgcalibError
 from surgcalib.kinematics import PSM
 
+#: SurgPose's arms: the twin's default, drawn from every session's stream.
 ARMS = ("PSM1", "PSM3")
 
 
@@ -102,6 +123,33 @@ def _dot_offsets(rng: np.random.Generator) -> np.ndarray:
     return off
 
 
+def _check_arms(arms: Sequence[str]) -> None:
+    """A twin holds one or more arms of :data:`surgcalib.arms.ARMS`; PSM2 and PSM3 would share the
+    left-hand place (:mod:`.motion`), so they do not go together."""
+    bad = [a for a in arms if a not in ALL_ARMS]
+    if bad or not arms or len(set(arms)) != len(arms):
+        raise SurgcalibError(f"arms must be distinct arms of {', '.join(ALL_ARMS)}, got {list(arms)}")
+    if "PSM2" in arms and "PSM3" in arms:
+        raise SurgcalibError("arms: PSM2 and PSM3 are both placed as the left-hand instrument; give one of them")
+
+
+def _draw_arms(seed: int, rng: np.random.Generator, arms: Sequence[str], psm: PSM, rig: StereoRig, depth: float,
+               noise: str, world: World) -> tuple[dict[str, ArmSetup], dict[str, ErrorModel], dict[str, np.ndarray]]:
+    """Placement, error model and dot offsets of each arm. SurgPose's two arms are drawn from the session
+    stream ``rng`` whether asked for or not (a seed's PSM1 is the same with or without PSM3); any other
+    arm from its own stream, after them."""
+    setups = {a: setup_arm(a, psm, rig, rng, depth) for a in ARMS}
+    errs = {a: apply_kinematics(sample_error_model(noise, rng), world.kinematics) for a in ARMS}
+    offsets = {a: _dot_offsets(rng) for a in ARMS}
+    for a in arms:
+        if a not in ARMS:
+            own = np.random.default_rng(np.random.SeedSequence([seed, 0, ARM_NUMBERS[a]]))
+            setups[a] = setup_arm(a, psm, rig, own, depth)
+            errs[a] = apply_kinematics(sample_error_model(noise, own), world.kinematics)
+            offsets[a] = _dot_offsets(own)
+    return setups, errs, offsets
+
+
 def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequence[str] = ARMS,
                  noise: str = "realistic", dots: str = "exact", fps: float = FPS,
                  markers: str = "uv", world: World | None = None) -> Session:
@@ -116,9 +164,7 @@ def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequen
         raise SurgcalibError(f"markers must be one of {', '.join(MARKERS)}, got {markers!r}")
     if noise not in LEVELS:
         raise SurgcalibError(f"noise must be one of {', '.join(LEVELS)}, got {noise!r}")
-    bad = [a for a in arms if a not in ARMS]
-    if bad or not arms:
-        raise SurgcalibError(f"arms must be a non-empty subset of {', '.join(ARMS)}, got {list(arms)}")
+    _check_arms(arms)
     if not 1.0 <= fps <= 120.0:
         raise SurgcalibError(f"fps must be within 1..120, got {fps}")
     W, H = size
@@ -130,11 +176,9 @@ def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequen
     tissue = apply_tissue(tissue, world.appearance)
     psm = PSM.classic_lnd()
     depth = rng.uniform(0.10, 0.14)
-    setups = {a: setup_arm(a, psm, rig, rng, depth) for a in ARMS}
-    errs = {a: apply_kinematics(sample_error_model(noise, rng), world.kinematics) for a in ARMS}
-    offsets = {a: _dot_offsets(rng) for a in ARMS}
+    setups, errs, offsets = _draw_arms(seed, rng, arms, psm, rig, depth, noise, world)
     if dots == "exact":
-        offsets = {a: np.zeros((7, 3)) for a in ARMS}
+        offsets = {a: np.zeros((7, 3)) for a in offsets}
     scene = Scene(rig, tissue, paint_dots=markers == "visible", materials=materials(world.appearance),
                   falloff=world.appearance.falloff)
     return Session(seed=seed, noise=noise, size=(W, H), fps=float(fps), rig=rig, scene=scene,
@@ -204,32 +248,6 @@ def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> d
     return out
 
 
-def _image_motion(uv: np.ndarray, n: int, exposure: float = 0.5) -> np.ndarray:
-    """Pixel motion ``[2]`` of a track ``uv [N, 2]`` during the exposure of frame ``n`` (``exposure`` in
-    frame intervals)."""
-    a, b = max(n - 1, 0), min(n + 1, len(uv) - 1)
-    if b == a:
-        return np.zeros(2)
-    return exposure * (uv[b] - uv[a]) / (b - a)
-
-
-def _label_order(session: Session, truth: dict[str, VideoTruth], video: int, n: int, si: int) -> dict[str, np.ndarray]:
-    """Per arm, the keypoint each id is given on frame ``n`` of camera ``si`` (the world's conventions:
-    the dots' azimuth or the one facing the camera; the labeller's swaps per video or per frame, each
-    from its own stream)."""
-    conv = session.world.conventions
-    if conv == ConventionsAxis():
-        return {a: np.arange(7) for a in session.arms}
-    if conv.pair_swap == "none":
-        draw = np.ones(len(ARMS))
-    else:
-        key = [session.seed, 7, 1, video] if conv.pair_swap == "video" else [session.seed, 7, 2, video, n, si]
-        draw = np.random.default_rng(np.random.SeedSequence(key)).uniform(size=len(ARMS))
-    origin = session.scene.grids[("left", "right")[si]].origin
-    return {a: dot_order(truth[a].keypoints[n], origin, conv.dots == "facing", bool(draw[ARMS.index(a)] < conv.swap_rate))
-            for a in session.arms}
-
-
 def write_video(session: Session, out: Path, video: int, frames: int, lag: int = 0,
                 pbar: tqdm | None = None, threads: int = 1, images: bool = True) -> Path:
     """Write one ``OUT/<video:06d>/`` folder (atomically: built beside it, then moved into place).
@@ -247,76 +265,25 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
         shutil.rmtree(tmp)
     (tmp / "regular").mkdir(parents=True)
     if images:
-        for side in ("left", "right"):
+        for side in SIDES:
             (tmp / f"masks_{side}").mkdir()
-    truth = simulate_video(session, video, frames, lag)
-    rng = np.random.default_rng(np.random.SeedSequence([session.seed, 2, video]))
-    rig, scene = session.rig, session.scene
-    W, H = session.size
-    arms = list(session.arms)
-    # pixel tracks of every keypoint (true, distorted) for labels and motion blur
-    tracks = {side: {a: rig.project(truth[a].keypoints.reshape(-1, 3), side).reshape(frames, 7, 2) for a in arms}
-              for side in ("left", "right")}
-    fourcc = cv2.VideoWriter_fourcc(*"mp4v")
-    writers = {s: cv2.VideoWriter(str(tmp / "regular" / f"{s}_video.mp4"), fourcc, session.fps, (W, H)) for s in ("left", "right")}
-    for s, w in writers.items():
-        if not w.isOpened():
-            raise SurgcalibError(f"{tmp / 'regular' / f'{s}_video.mp4'}: OpenCV cannot open an mp4v video writer")
-    kp_files = {"left": {}, "right": {}}
-    bbox_files = {"left": {}, "right": {}}
-    swapped = {"left": [], "right": []}
-    visible = {a: np.zeros((frames, 2, 7), bool) for a in arms}
-    scale = W / 640.0
-    exposure = 0.5 * session.fps / FPS  # a 1/60 s exposure, in frame intervals
-    banks = [noise_bank((W, H), rng) for _ in range(2)] if images else None
-    grey = np.full((H, W, 3), 128, np.uint8)
-    dot_ids = {"left": [], "right": []}
-
-    def render_view(n: int, si: int):
-        """Image, mask, visibility and labels of frame ``n`` in camera ``si`` (own random streams for
-        the image and for the labels, so the labels do not depend on whether images are made)."""
-        side = ("left", "right")[si]
-        states = [ArmState(label=session.arms[a].label, parts=truth[a].parts[n], keypoints=truth[a].keypoints[n],
-                           shaft_length=float(truth[a].shaft_len[n]),
-                           image_motion={side: _image_motion(tracks[side][a][:, 2], n, exposure)},
-                           geometry=session.world.geometry) for a in arms]
-        img = mask = None
-        if images:
-            r = np.random.default_rng(np.random.SeedSequence([session.seed, 3, video, n, si]))
-            view = scene.render(states, side)
-            img = finish(view, scene.grids[side], states, side, session.imperfections, r, scale, banks[si])
-            mask = view.mask
-        vis = {a: scene.visible(states, i, side, OCCLUSION_TOL) for i, a in enumerate(arms)}
-        r_lab = np.random.default_rng(np.random.SeedSequence([session.seed, 4, video, n, si]))
-        order = _label_order(session, truth, video, n, si)
-        lab = label_frame({a: tracks[side][a][n][order[a]] for a in arms}, {a: vis[a][order[a]] for a in arms},
-                          (W, H), n, session.labels, r_lab)
-        return img, mask, vis, lab, order
-
+    views = Views.of(session, video, frames, simulate_video(session, video, frames, lag), images)
+    writers = video_writers(tmp, session)
+    found = Found.empty(list(session.arms), frames)
     pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
     try:
         for n in range(frames):
             if pool is None:
-                results = [render_view(n, 0), render_view(n, 1)]
+                results = [views.render(n, 0), views.render(n, 1)]
             else:
-                results = [f.result() for f in [pool.submit(render_view, n, si) for si in (0, 1)]]
-            for si, (side, (img, mask, vis, lab, order)) in enumerate(zip(("left", "right"), results)):
+                results = [f.result() for f in [pool.submit(views.render, n, si) for si in (0, 1)]]
+            for si, (side, (img, mask, vis, lab, order)) in enumerate(zip(SIDES, results)):
                 if images:
                     writers[side].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
                     cv2.imwrite(str(tmp / f"masks_{side}" / f"frame{n}.png"), mask)
-                    bbox_files[side][str(n)] = {f"obj{i + 1}": bbox(mask, session.arms[a].label)
-                                                for i, a in enumerate(arms)}
                 else:
-                    writers[side].write(grey)
-                for a in arms:
-                    visible[a][n, si] = vis[a]
-                kp_files[side][n] = lab.points
-                if lab.swapped:
-                    swapped[side].append({"frame": n, "arms": lab.swapped})
-                for a in arms:
-                    pairs = [p for p, (i, _) in DOT_PAIRS.items() if order[a][i] != i]
-                    if pairs:
-                        dot_ids[side].append({"frame": n, "arm": a, "pairs": pairs})
+                    writers[side].write(views.grey)
+                found.add(session, n, si, mask, vis, lab, order)
             if pbar is not None:
                 pbar.update(1)
     finally:
@@ -324,8 +291,7 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
             pool.shutdown()
         for w in writers.values():
             w.release()
-    labels = VideoLabels(kp_files, bbox_files if images else None, visible, swapped, dot_ids)
-    write_files(tmp, session, video, frames, lag, truth, labels)
+    write_files(tmp, session, video, frames, lag, views.truth, found.labels(images))
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
@@ -344,7 +310,7 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         videos: video indices (each its own trajectories; the session is shared).
         frames: frames per video (>= 2).
         size: ``(W, H)`` of the images.
-        arms: subset of ``("PSM1", "PSM3")``.
+        arms: arms to write: PSM1 (the right-hand instrument) and PSM3 or PSM2 (the left-hand one).
         seed: the same seed writes the same bytes (videos aside: encoders may differ).
         noise: kinematic error level, one of ``none``, ``realistic``, ``severe``.
         lag: image frame ``n`` pairs with kinematics sample ``n + lag``; None: the world's lag (0 unless
