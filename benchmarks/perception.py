@@ -147,35 +147,11 @@ def _md(args, cfg, info, ev, cmd, variants: dict) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--train-root", type=Path, required=True)
-    ap.add_argument("--train-videos", default="0-3")
-    ap.add_argument("--test-root", type=Path, required=True)
-    ap.add_argument("--test-videos", default="0-1")
-    ap.add_argument("--synth", action="store_true", help="write missing twin roots (train seed 0, test seed 1)")
-    ap.add_argument("--synth-frames", type=int, default=250)
-    ap.add_argument("--config", type=Path, default=None, help="PerceptionTrainConfig YAML/JSON")
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--frame-step", type=int, default=None)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--threshold", type=float, default=0.3)
-    ap.add_argument("--out", type=Path, default=Path("out/perception_bench/model.pt"))
-    ap.add_argument("--skip-train", action="store_true", help="evaluate an existing --out model")
-    ap.add_argument("--no-variants", action="store_true", help="score only the default detector, not its variants")
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights (same architecture)")
-    ap.add_argument("--time-limit", type=float, default=None, help="minutes of training (stops after that epoch)")
-    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception/detector.md"))
-    args = ap.parse_args()
+    args = _parser().parse_args()
     cmd = "python " + " ".join(sys.argv)
     torch.set_num_threads(args.threads)
     if args.synth:
-        from surgcalib.data.synth import write_twin
-
-        for root, vids, seed in ((args.train_root, args.train_videos, 0), (args.test_root, args.test_videos, 1)):
-            missing = [v for v in parse_videos(vids) if not (root / f"{v:06d}").is_dir()]
-            if missing:
-                write_twin(root, videos=missing, frames=args.synth_frames, size=(640, 512), seed=seed)
+        _write_missing_twins(args)
     cfg = PerceptionTrainConfig.from_file(args.config) if args.config else PerceptionTrainConfig()
     over = {k: v for k, v in {"epochs": args.epochs, "frame_step": args.frame_step, "threads": args.threads}.items()
             if v is not None}
@@ -198,16 +174,53 @@ def main() -> None:
     args.results.parent.mkdir(parents=True, exist_ok=True)
     md = _md(args, cfg, info, ev, cmd, variants)
     atomic_write_text(args.results, md)
-    rep = ev["ids"]
-    js = {"command": cmd, "train_wall_time_s": info.get("train_wall_time_s"), "epochs_done": info.get("epochs_done"),
-          "config": info["config"], "frames_per_s": ev["frames_per_s"], "mask_iou": {str(k): v for k, v in ev["iou"].items()},
-          "tips": ev["tips"],
-          **{f"{field}_{key}": variants[key][field] if key in variants else None
-             for field in ("tips", "frames_per_s") for key, _, _ in VARIANTS},
-          "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
-                                                  "median_px": rep.median_px[i], "n": rep.n_labelled[i]} for i in rep.ids}}
-    atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
+    atomic_write_json(args.results.with_suffix(".json"), _summary(cmd, info, ev, variants), indent=2, default=str)
     print(md)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--train-root", type=Path, required=True)
+    ap.add_argument("--train-videos", default="0-3")
+    ap.add_argument("--test-root", type=Path, required=True)
+    ap.add_argument("--test-videos", default="0-1")
+    ap.add_argument("--synth", action="store_true", help="write missing twin roots (train seed 0, test seed 1)")
+    ap.add_argument("--synth-frames", type=int, default=250)
+    ap.add_argument("--config", type=Path, default=None, help="PerceptionTrainConfig YAML/JSON")
+    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--frame-step", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threshold", type=float, default=0.3)
+    ap.add_argument("--out", type=Path, default=Path("out/perception_bench/model.pt"))
+    ap.add_argument("--skip-train", action="store_true", help="evaluate an existing --out model")
+    ap.add_argument("--no-variants", action="store_true", help="score only the default detector, not its variants")
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init", type=Path, default=None, help="start from this model file's weights (same architecture)")
+    ap.add_argument("--time-limit", type=float, default=None, help="minutes of training (stops after that epoch)")
+    ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception/detector.md"))
+    return ap
+
+
+def _write_missing_twins(args: argparse.Namespace) -> None:
+    """The twin videos the train and test roots lack (train seed 0, test seed 1)."""
+    from surgcalib.data.synth import write_twin
+
+    for root, vids, seed in ((args.train_root, args.train_videos, 0), (args.test_root, args.test_videos, 1)):
+        missing = [v for v in parse_videos(vids) if not (root / f"{v:06d}").is_dir()]
+        if missing:
+            write_twin(root, videos=missing, frames=args.synth_frames, size=(640, 512), seed=seed)
+
+
+def _summary(cmd: str, info: dict, ev: dict, variants: dict) -> dict:
+    """The page's figures as JSON (beside the markdown)."""
+    rep = ev["ids"]
+    return {"command": cmd, "train_wall_time_s": info.get("train_wall_time_s"), "epochs_done": info.get("epochs_done"),
+            "config": info["config"], "frames_per_s": ev["frames_per_s"],
+            "mask_iou": {str(k): v for k, v in ev["iou"].items()}, "tips": ev["tips"],
+            **{f"{field}_{key}": variants[key][field] if key in variants else None
+               for field in ("tips", "frames_per_s") for key, _, _ in VARIANTS},
+            "per_id": {str(i): {"pck": rep.pck[i], "detected": rep.detected[i], "mean_px": rep.mean_px[i],
+                                "median_px": rep.median_px[i], "n": rep.n_labelled[i]} for i in rep.ids}}
 
 
 if __name__ == "__main__":
