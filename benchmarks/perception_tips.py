@@ -44,7 +44,38 @@ from surgcalib.perception.model import load_model
 from surgcalib.perception.refine import refine_frame_tips
 
 
+#: indices (id - 1) of the jaw tips and of the other detected points
+TIPS, OTHERS = [3, 4, 10, 11], [0, 1, 2, 7, 8, 9]
+
+
 def main() -> None:
+    args = _parser().parse_args()
+    torch.set_num_threads(1)
+    mf = load_model(args.model)
+    w, h = mf.config.input_size
+    rec = load_recording(args.root, args.video, size=None)
+    raws, gt, true_masks = _frames(rec, (w, h))
+    H, O, P = _network(mf, [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in raws])
+    raw = (rec.size[0], rec.size[1])
+    _second_peaks(mf, H, O, gt, (w, h), raw, args.threshold)
+    kp = decode_keypoints(H, O, mf.config.head_stride)
+    pred = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
+    full = np.full((len(gt), N_KEYPOINT_IDS, 2), np.nan)
+    for k, i in enumerate(DETECTED_IDS):
+        full[:, i - 1] = pred[:, k]
+    _error_directions(match_tips(full, gt) - gt, gt)
+    sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
+    sep = sep[np.isfinite(sep)]
+    print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
+    full_conf = np.full((len(gt), N_KEYPOINT_IDS), np.nan)
+    full_conf[:, np.array(DETECTED_IDS) - 1] = kp.confidence.numpy()
+    by_separation("main network", np.where((full_conf >= args.threshold)[..., None], full, np.nan), gt)
+    if mf.refiner is not None:
+        labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None
+        refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick)
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("model")
     ap.add_argument("root")
@@ -53,22 +84,25 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true",
                     help="of the refiner's variants only the detector's own, the one with the labelled masks and the "
                          "two without the guide")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
-    mf = load_model(args.model)
-    w, h = mf.config.input_size
-    rec = load_recording(args.root, args.video, size=None)
-    imgs, raws, gts, true_masks = [], [], [], []
+    return ap
+
+
+def _frames(rec, size: tuple[int, int]) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
+    """``(raw frames, labels [N, ids, 2], labelled arm masks [2, h, w] at the input size, where present)``."""
+    w, h = size
+    raws, gts, true_masks = [], [], []
     for n, im in rec.iter_frames():
-        imgs.append(cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA))
         raws.append(im)
         gts.append(rec.kp_left[n])
         m = rec.mask(n)
         if m is not None:
             c = cv2.resize(mask_values_to_classes(m), (w, h), interpolation=cv2.INTER_NEAREST)
             true_masks.append(np.stack([c == 1, c == 2]).astype(np.float32))
-    raw = (rec.size[0], rec.size[1])
-    gt = np.stack(gts)
+    return raws, np.stack(gts), true_masks
+
+
+def _network(mf, imgs: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """``(heatmaps, offsets, arm probabilities)`` of the main network on the input-size frames."""
     heats, offs, arm_probs = [], [], []
     with torch.no_grad():
         for i in range(0, len(imgs), 8):
@@ -77,8 +111,14 @@ def main() -> None:
             heats.append(o.heatmap)
             offs.append(o.offset)
             arm_probs.append(arm_probabilities(o.mask).numpy())
-    H, O, P = torch.cat(heats), torch.cat(offs), np.concatenate(arm_probs)
-    tips, others = [3, 4, 10, 11], [0, 1, 2, 7, 8, 9]
+    return torch.cat(heats), torch.cat(offs), np.concatenate(arm_probs)
+
+
+def _second_peaks(mf, H: torch.Tensor, O: torch.Tensor, gt: np.ndarray, size: tuple[int, int], raw: tuple[int, int],
+                  threshold: float) -> None:
+    """Print the tips' and the other points' PCK per second-peak threshold, and without the offsets."""
+    w, h = size
+    tips, others = TIPS, OTHERS
     variants = [(f"second_peak {sp}", sp, O) for sp in (0.3, 0.2, 0.1, 0.05)]
     variants.append(("no offsets (cell centres), second_peak 0.3", 0.3, torch.zeros_like(O)))
     for name, sp, off in variants:
@@ -87,7 +127,7 @@ def main() -> None:
         conf = kp.confidence.numpy()
         pred = np.full((len(gt), N_KEYPOINT_IDS, 2), np.nan)
         for k, i in enumerate(DETECTED_IDS):
-            ok = conf[:, k] >= args.threshold
+            ok = conf[:, k] >= threshold
             pred[ok, i - 1] = uv[ok, k]
         e = keypoint_errors(pred, gt)
         t = e[:, tips].ravel()
@@ -96,13 +136,13 @@ def main() -> None:
         nt = nt[~np.isnan(nt)]
         print(f"{name}: tips PCK@3 {(t <= 3).mean():.3f} @5 {(t <= 5).mean():.3f} @10 {(t <= 10).mean():.3f}"
               f" median {np.median(t[np.isfinite(t)]):.2f} px; other points PCK@5 {(nt <= 5).mean():.3f}")
-    kp = decode_keypoints(H, O, mf.config.head_stride)
-    pred = rescale_points(kp.uv.numpy().astype(np.float64), (w, h), raw)
-    full = np.full((len(gt), N_KEYPOINT_IDS, 2), np.nan)
-    for k, i in enumerate(DETECTED_IDS):
-        full[:, i - 1] = pred[:, k]
-    d = match_tips(full, gt) - gt
+
+
+def _error_directions(d: np.ndarray, gt: np.ndarray) -> None:
+    """Print the matched errors ``d`` (prediction - label) by direction: mean signed, along pivot -> tip,
+    towards the other tip."""
     err = np.linalg.norm(d, axis=-1)
+    tips, others = TIPS, OTHERS
     for name, idx in (("tips", tips), ("other points", others)):
         dd, ee = d[:, idx].reshape(-1, 2), err[:, idx].ravel()
         m = np.isfinite(ee) & (ee < 15)
@@ -122,15 +162,6 @@ def main() -> None:
         towards = (d[:, [a, b]] * w).sum(-1).ravel()
         m = np.isfinite(towards) & (err[:, [a, b]].ravel() < 15)
         print(f"{arm} tips: error towards the other tip mean {towards[m].mean():.2f} px (n {m.sum()})")
-    sep = np.linalg.norm(gt[:, 3] - gt[:, 4], axis=-1)
-    sep = sep[np.isfinite(sep)]
-    print("labelled PSM1 tip separation, 10/50/90th percentile (px):", np.percentile(sep, [10, 50, 90]).round(1))
-    full_conf = np.full((len(gt), N_KEYPOINT_IDS), np.nan)
-    full_conf[:, np.array(DETECTED_IDS) - 1] = kp.confidence.numpy()
-    by_separation("main network", np.where((full_conf >= args.threshold)[..., None], full, np.nan), gt)
-    if mf.refiner is not None:
-        labelled = np.stack(true_masks) if len(true_masks) == len(raws) else None
-        refined(mf, raws, full, full_conf, P, labelled, gt, args.threshold, args.quick)
 
 
 def refined(mf, raws, main_uv, main_conf, arm_probs, true_masks, gt, threshold, quick=False) -> None:
