@@ -23,6 +23,7 @@ from surgcalib.calib.sources import (
     kinematics_from_files,
     mask_reader,
 )
+from surgcalib.calib.summary_page import write_summary_page
 from surgcalib.data import load_recording, write_calibration
 from surgcalib.errors import DataError
 from surgcalib.kinematics import PSM
@@ -103,6 +104,7 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
     cal_path = write_calibration(out / "calibration.json", cal)
     snippets = write_dvrk_outputs(out, cal, dvrk_plan)
     diag = write_diagnostics(result, out, rec, plots=plots)
+    write_summary_page(result, cal, diag, cal.extra["data"])
     rec.close()
     notes = {arm: dvrk_plan.arms[arm].assumption for arm in cal.arms}
     return RunOutput(result, cal_path, snippets, diag, kp_note, notes)

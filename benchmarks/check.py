@@ -1,0 +1,243 @@
+"""``surgcalib check`` benchmark (issue 30): does it flag a calibration perturbed by 2 deg or 3 mm on a new
+video of the same rig, and pass the correct one? Writes a markdown page (``--out``) and a JSON beside it.
+
+    nice python benchmarks/check.py --seeds 21-24 --work /tmp/check_bench \\
+        --out benchmarks/results/check/realistic_200f.md
+
+Per seed: a twin of the world drawn at ``--vary`` (video 0 rendered, ``--frames`` frames; videos 1-2 the
+new recordings, labels and kinematics only); each video's lag estimated as a user would
+(``surgcalib lag --write``: applied when confident, else 0). Video 0 is calibrated with each method (labels,
+true masks), which records its own band in ``calibration.json``. Each calibration, as made and perturbed,
+is then checked on videos 1 and 2 with their labels. Perturbations of ``T_cam_base`` (``--draws`` random
+axes each, drawn from the seed):
+
+- ``rot2_cam``: 2 deg about an axis through the camera centre (the endoscope turned in its holder);
+- ``rot2_centroid``: 2 deg about an axis through the workspace centroid (the smallest effect a 2 deg
+  error can have on the tips);
+- ``trans3``: 3 mm along a random direction; ``trans3_lateral`` / ``trans3_ray``: 3 mm perpendicular to /
+  along the viewing ray through the workspace centroid.
+
+Beside each check's verdict the page gives the mean 3D displacement of the tips that the perturbation
+causes on the new video (what a user would get wrong). ``--work`` is resumable: a twin or calibration on
+disk is read, not recomputed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from _twin import commit, ensure_twin, write_page  # beside this script
+from machine import machine  # beside this script
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.reprojection import calibration_band
+from surgcalib.calib.run import run_calibration
+from surgcalib.data.calibration_file import (
+    ArmCalibration,
+    Calibration,
+    read_calibration,
+    write_calibration,
+)
+from surgcalib.data.lag import estimate_lag
+from surgcalib.data.lag_file import LAG_FILE_NAME, read_lag_file, write_lag_file
+from surgcalib.data.recording import load_recording
+from surgcalib.dataclass_io import merge
+from surgcalib.errors import DataError
+from surgcalib.eval.evaluate import parse_videos
+from surgcalib.eval.ground_truth import load_truth
+from surgcalib.eval.oracle import fit_oracle
+from surgcalib.geometry.se3 import so3_exp
+from surgcalib.kinematics.tips import predict_tips
+
+NEW_VIDEOS = (1, 2)
+PERTURBATIONS = ("rot2_cam", "rot2_centroid", "trans3", "trans3_lateral", "trans3_ray")
+FAST = '{"phase1":{"epochs":2,"steps":8},"phase2":{"max_iters":12,"patience":4}}'
+
+
+def write_lag(root: Path, video: int) -> dict:
+    """Video ``video``'s lag file as ``surgcalib lag --write`` would (the estimate when confident, else 0)."""
+    path = root / f"{video:06d}" / LAG_FILE_NAME
+    if not path.is_file():
+        rec = load_recording(root, video, size=None, lag=0)
+        lags, notes = {}, {}
+        for a in rec.arms:
+            try:
+                e = estimate_lag(rec, a)
+            except DataError as exc:
+                lags[a], notes[a] = 0, {"error": str(exc)}
+                continue
+            lags[a] = e.lag if e.confident else 0
+            notes[a] = {"lag": e.lag, "confident": e.confident, "reason": e.reason}
+        rec.close()
+        write_lag_file(path, lags, notes)
+    true = json.loads((root / f"{video:06d}" / "ground_truth.json").read_text())["lag"]
+    return {"true": int(true), "applied": read_lag_file(path)}
+
+
+def write_oracle(root: Path, path: Path) -> None:
+    """The best rigid ``T_cam_base`` of video 0 (reported onto true end-effector positions) with its band
+    measured as ``calibrate`` measures its own (labels, every frame): a calibration that is right."""
+    rec = load_recording(root, 0, size=(640, 512), undistort=True)
+    truth = load_truth(rec)
+    Ts = {}
+    for a in rec.arms:
+        v = rec.valid[a]
+        Ts[a] = fit_oracle(rec.cp[a][v, :3, 3], truth.ee[a][v]).T_cam_base
+    cal = Calibration.from_transforms(Ts, method="oracle")
+    for a in rec.arms:
+        cal.arms[a].extra["reprojection"] = calibration_band(rec, a, Ts[a], np.arange(rec.n_frames))
+    cal.extra["data"] = {"root": str(root), "video": 0, "lag": {a: int(rec.lag[a]) for a in rec.arms}}
+    write_calibration(path, cal)
+    rec.close()
+
+
+def prepare(seed: int, args, work: Path) -> tuple[Path, dict[str, Calibration], dict]:
+    """The seed's twin, lag files and calibrations (module docstring)."""
+    root = work / f"s{seed}" / "data"
+    common = {"size": (640, 512), "seed": seed, "noise": "realistic", "fps": args.fps, "progress": False, "vary": args.vary}
+    ensure_twin(root, [0], frames=args.frames, images=True, **common)
+    ensure_twin(root, list(NEW_VIDEOS), frames=args.frames, images=False, **common)
+    lags = {v: write_lag(root, v) for v in (0, *NEW_VIDEOS)}
+    cals, wall = {}, {}
+    for method in args.methods:
+        out = work / f"s{seed}" / method
+        if method == "oracle" and not (out / "calibration.json").is_file():
+            write_oracle(root, out / "calibration.json")
+        elif not (out / "calibration.json").is_file():
+            overrides = json.loads(args.config) if method == "surgcalib" else {}
+            cfg = CalibConfig(seed=seed).updated(merge(overrides, {"method": method}), "--config")
+            t0 = time.perf_counter()
+            run_calibration(root, 0, out, config=cfg, plots=False)
+            wall[method] = time.perf_counter() - t0
+        cals[method] = read_calibration(out / "calibration.json")
+    return root, cals, {"lags": lags, "calibration_wall_s": wall}
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def perturbation(kind: str, T: np.ndarray, centroid_base: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``[4, 4]`` the left-multiplied change ``P`` (``T' = P T``, camera frame) of one perturbation."""
+    c = T[:3, :3] @ centroid_base + T[:3, 3]
+    P = np.eye(4)
+    if kind.startswith("rot2"):
+        R = so3_exp(__import__("torch").as_tensor(_unit(rng.normal(size=3)) * np.radians(2.0))).numpy()
+        P[:3, :3] = R
+        if kind == "rot2_centroid":
+            P[:3, 3] = c - R @ c
+        return P
+    ray = _unit(c)
+    d = _unit(rng.normal(size=3))
+    if kind == "trans3_ray":
+        d = ray * rng.choice([-1.0, 1.0])
+    elif kind == "trans3_lateral":
+        d = _unit(d - (d @ ray) * ray)
+    P[:3, 3] = d * 3e-3
+    return P
+
+
+def tip_shift_mm(rec, arm: str, T: np.ndarray, T2: np.ndarray) -> float:
+    """Mean 3D displacement (mm) of the predicted tips between ``T`` and ``T2`` on ``rec``'s paired frames."""
+    v = rec.valid[arm]
+    a = predict_tips(T, rec.cp[arm][v], None if rec.jaw[arm] is None else rec.jaw[arm][v])
+    b = predict_tips(T2, rec.cp[arm][v], None if rec.jaw[arm] is None else rec.jaw[arm][v])
+    return float(np.linalg.norm(a - b, axis=-1).mean() * 1e3)
+
+
+def perturbed(cal: Calibration, arm: str, P: np.ndarray) -> Calibration:
+    """``cal`` with ``arm``'s ``T_cam_base`` replaced by ``P @ T`` (its band and every other key kept)."""
+    arms = dict(cal.arms)
+    arms[arm] = ArmCalibration(P @ cal.arms[arm].T_cam_base, dict(cal.arms[arm].extra))
+    return Calibration(arms=arms, method=cal.method, camera=cal.camera, extra=dict(cal.extra), path=cal.path)
+
+
+def run_seed(seed: int, args, work: Path) -> list[dict]:
+    """Every check of one seed: rows ``{seed, method, video, arm, case, draw, holds, ...}``."""
+    from surgcalib.eval.check import check_loaded, load_check_recording
+
+    root, cals, info = prepare(seed, args, work)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for v in NEW_VIDEOS:
+        for method, cal in cals.items():
+            rec = load_check_recording(root, v, cal)
+            for arm in cal.arms:
+                if arm not in rec.arms:
+                    continue
+                T = cal.arms[arm].T_cam_base
+                centroid = np.nanmean(rec.cp[arm][rec.valid[arm], :3, 3], axis=0)
+                cases = [("as calibrated", 0, np.eye(4))]
+                cases += [(k, d, perturbation(k, T, centroid, rng)) for k in PERTURBATIONS for d in range(args.draws)]
+                for case, draw, P in cases:
+                    res = check_loaded(rec, perturbed(cal, arm, P), arms=[arm])
+                    a = res.arms[arm]
+                    rows.append({"seed": seed, "method": method, "video": v, "arm": arm, "case": case, "draw": draw,
+                                 "holds": a.holds, "level_px": a.level_px, "limit_px": a.limit_px,
+                                 "band_p50_px": a.band["p50_px"], "tip_shift_mm": tip_shift_mm(rec, arm, T, P @ T),
+                                 "verdict": a.verdict, "lag": info["lags"][v]})
+            rec.close()
+    return rows
+
+
+def _summary(rows: list[dict], methods: list[str]) -> list[str]:
+    lines = ["| calibration | case | checks | flagged | mean level px (band p95) | mean tip shift mm (min) |",
+             "|---|---|---|---|---|---|"]
+    for m in methods:
+        for case in ("as calibrated", *PERTURBATIONS):
+            sel = [r for r in rows if r["method"] == m and r["case"] == case]
+            if not sel:
+                continue
+            flagged = sum(r["holds"] is False for r in sel)
+            shift = [r["tip_shift_mm"] for r in sel]
+            lines.append(f"| {m} | {case} | {len(sel)} | {flagged} ({100 * flagged / len(sel):.0f} %) | "
+                         f"{np.mean([r['level_px'] for r in sel]):.1f} ({np.mean([r['limit_px'] for r in sel]):.1f}) | "
+                         f"{np.mean(shift):.2f} ({np.min(shift):.2f}) |")
+    return lines
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", default="21-24")
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--fps", type=float, default=6.0)
+    p.add_argument("--vary", default="realistic")
+    p.add_argument("--methods", default="oracle,surgcalib,pnp-kabsch",
+                   help="oracle: the true rigid transform of video 0 (a calibration that is right)")
+    p.add_argument("--config", default=FAST, help="CalibConfig overrides of the surgcalib calibrations (JSON).")
+    p.add_argument("--draws", type=int, default=3, help="random axes/directions per perturbation")
+    p.add_argument("--work", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args()
+    args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    t0 = time.perf_counter()
+    rows = [r for s in parse_videos(args.seeds) for r in run_seed(s, args, args.work)]
+    cmd = "python benchmarks/check.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    lines = ["# `surgcalib check`: perturbed calibrations on new videos of the same rig (issue 30)", "",
+             f"- Command: `{cmd}`",
+             (f"- Machine: {machine()}; {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; commit {commit()}; "
+             f"wall time {(time.perf_counter() - t0) / 60:.1f} min (twins and calibrations in --work are read)"),
+             (f"- Twin: 640x512 at {args.fps:g} fps, world variation `{args.vary}`, realistic kinematic error; "
+             f"calibration on video 0 ({args.frames} frames, labels, true masks), checks on videos "
+             f"{', '.join(map(str, NEW_VIDEOS))} ({args.frames} frames each, labels); every video's lag estimated "
+             f"(`surgcalib lag --write`); surgcalib config overrides `{args.config}`"),
+             (f"- Perturbations ({args.draws} random draws each per arm, video and calibration): see the "
+             "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3)."), "",
+             *_summary(rows, args.methods), "",
+             "Per check (seed, calibration, video, arm, case: level px / limit px, verdict):", ""]
+    lines += [f"- s{r['seed']} {r['method']} v{r['video']} {r['arm']} {r['case']}#{r['draw']}: "
+              f"{r['level_px']:.1f} / {r['limit_px']:.1f} px, tips moved {r['tip_shift_mm']:.2f} mm: {r['verdict']}"
+              for r in rows if r["draw"] == 0]
+    write_page(args.out, lines, {"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows})
+    print("\n".join(_summary(rows, args.methods)))
+
+
+if __name__ == "__main__":
+    main()
