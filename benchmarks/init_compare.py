@@ -250,10 +250,6 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
     little (benchmarks/results/calib/), so this ranks the settings on many more seeds than the
     pipeline benchmark can afford.
     """
-    from surgcalib.eval.ground_truth import load_truth
-    from surgcalib.eval.oracle import fit_oracle, transform_error
-    from surgcalib.geometry.registration import kabsch_umeyama
-
     seeds = _seeds(args.seeds)
     grid = {k: v for k, v in GRID.items() if not args.settings or k in args.settings.split(";")}
     rows: dict[str, list] = {k: [] for k in grid}
@@ -263,39 +259,54 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
         if not (root / "000004" / "ground_truth.json").is_file():
             write_twin(root, videos=range(5), frames=args.frames, size=(640, 512), seed=s, noise=args.noise,
                        fps=args.fps, images=False, progress=False)
-        rec0 = load_recording(root, 0, size=(640, 512), undistort=True)
-        t0 = load_truth(rec0)
-        recs = [load_recording(root, v, size=(640, 512)) for v in range(1, 5)]
-        truths = [load_truth(r) for r in recs]
-        fr = np.arange(0, rec0.n_frames, args.stride)
-        for arm in rec0.arms:
-            orc = fit_oracle(np.concatenate([r.cp[arm][r.valid[arm], :3, 3] for r in recs]),
-                             np.concatenate([t.ee[arm][r.valid[arm]] for r, t in zip(recs, truths)]))
-            inp = arm_inputs(rec0, arm)
-            use = fr[inp.valid[fr]]
-            true_piv = t0.ee[arm][use]
-            ray = true_piv / np.linalg.norm(true_piv, axis=1, keepdims=True)
-            te = transform_error(kabsch_umeyama(inp.cp[use][:, :3, 3], true_piv).T, orc)
-            rows["own floor (true pivots)"].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg,
-                                                     "trans_mm": te.translation_mm, "depth_bias_mm": 0.0,
-                                                     "depth_sd_mm": 0.0})
-            for name, kw in grid.items():
-                try:
-                    d = kinematic_init(psm, inp.cp[use], inp.joints[use], None if inp.jaw is None else inp.jaw[use],
-                                       inp.kp[use], rec0.camera.K_left, InitConfig(**{"insertion": False, **kw}),
-                                       seed=s)
-                except DataError as exc:
-                    rows[name].append({"seed": s, "arm": arm, "failed": str(exc)})
-                    continue
-                piv = jaw_pivots(psm, d.init)
-                ok = np.isfinite(piv).all(1)
-                depth = ((piv - true_piv) * ray).sum(1)[ok] * 1e3
-                te = transform_error(fit_hand_eye(inp.cp[use][:, :3, 3], piv).T_cam_base, orc)
-                rows[name].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg, "trans_mm": te.translation_mm,
-                                   "depth_bias_mm": float(depth.mean()), "depth_sd_mm": float(depth.std()),
-                                   "insertion_mm": d.insertion.offset_m * 1e3,
-                                   "insertion_reason": d.insertion.reason, "rounds": d.rounds,
-                                   "last_round_mm": d.history[-1][1] if d.history else None})
+        _seed_rows(root, s, args.stride, grid, psm, rows)
+    return _grid_table(rows, args.per_seed), rows
+
+
+def _seed_rows(root: Path, s: int, stride: int, grid: dict, psm: PSM, rows: dict[str, list]) -> None:
+    """Add to ``rows`` each arm's errors on the twin of seed ``s`` at ``root``: the own floor, then every
+    setting of ``grid``."""
+    from surgcalib.eval.ground_truth import load_truth
+    from surgcalib.eval.oracle import fit_oracle, transform_error
+    from surgcalib.geometry.registration import kabsch_umeyama
+
+    rec0 = load_recording(root, 0, size=(640, 512), undistort=True)
+    t0 = load_truth(rec0)
+    recs = [load_recording(root, v, size=(640, 512)) for v in range(1, 5)]
+    truths = [load_truth(r) for r in recs]
+    fr = np.arange(0, rec0.n_frames, stride)
+    for arm in rec0.arms:
+        orc = fit_oracle(np.concatenate([r.cp[arm][r.valid[arm], :3, 3] for r in recs]),
+                         np.concatenate([t.ee[arm][r.valid[arm]] for r, t in zip(recs, truths)]))
+        inp = arm_inputs(rec0, arm)
+        use = fr[inp.valid[fr]]
+        true_piv = t0.ee[arm][use]
+        ray = true_piv / np.linalg.norm(true_piv, axis=1, keepdims=True)
+        te = transform_error(kabsch_umeyama(inp.cp[use][:, :3, 3], true_piv).T, orc)
+        rows["own floor (true pivots)"].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg,
+                                                 "trans_mm": te.translation_mm, "depth_bias_mm": 0.0,
+                                                 "depth_sd_mm": 0.0})
+        for name, kw in grid.items():
+            try:
+                d = kinematic_init(psm, inp.cp[use], inp.joints[use], None if inp.jaw is None else inp.jaw[use],
+                                   inp.kp[use], rec0.camera.K_left, InitConfig(**{"insertion": False, **kw}),
+                                   seed=s)
+            except DataError as exc:
+                rows[name].append({"seed": s, "arm": arm, "failed": str(exc)})
+                continue
+            piv = jaw_pivots(psm, d.init)
+            ok = np.isfinite(piv).all(1)
+            depth = ((piv - true_piv) * ray).sum(1)[ok] * 1e3
+            te = transform_error(fit_hand_eye(inp.cp[use][:, :3, 3], piv).T_cam_base, orc)
+            rows[name].append({"seed": s, "arm": arm, "rot_deg": te.rotation_deg, "trans_mm": te.translation_mm,
+                               "depth_bias_mm": float(depth.mean()), "depth_sd_mm": float(depth.std()),
+                               "insertion_mm": d.insertion.offset_m * 1e3,
+                               "insertion_reason": d.insertion.reason, "rounds": d.rounds,
+                               "last_round_mm": d.history[-1][1] if d.history else None})
+
+
+def _grid_table(rows: dict[str, list], per_seed: bool) -> list[str]:
+    """The summary table per setting (and, with ``per_seed``, a row per seed and arm)."""
     lines = ["| setting | arm-seeds | R err deg mean / median / max | t err mm mean / median / max | "
              "share with t <= 1 mm | mean abs depth bias mm | depth sd mm |", "|---" * 7 + "|"]
     for name, rs in rows.items():
@@ -307,7 +318,7 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
         lines.append(f"| {name} | {len(good)}{'' if len(good) == len(rs) else f' ({len(rs) - len(good)} failed)'} | "
                      f"{R.mean():.2f} / {np.median(R):.2f} / {R.max():.2f} | {t.mean():.2f} / {np.median(t):.2f} / "
                      f"{t.max():.2f} | {np.mean(t <= 1.0):.2f} | {b.mean():.2f} | {sd.mean():.2f} |")
-    if args.per_seed:
+    if per_seed:
         lines += ["", "| setting | seed | arm | R err deg | t err mm | depth bias mm | depth sd mm | insertion "
                   "correction mm | rounds (last change mm) |", "|---" * 9 + "|"]
         for name, rs in rows.items():
@@ -321,7 +332,7 @@ def run_grid(args, work: Path, psm: PSM) -> tuple[list[str], dict]:
                                                        else f" ({r['last_round_mm']:.2f})")
                 lines.append(f"| {name} | {r['seed']} | {r['arm']} | {r['rot_deg']:.2f} | {r['trans_mm']:.2f} | "
                              f"{r['depth_bias_mm']:+.2f} | {r['depth_sd_mm']:.2f} | {jo} | {rd} |")
-    return lines, rows
+    return lines
 
 
 def _seeds(text: str) -> list[int]:
