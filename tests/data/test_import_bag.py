@@ -27,6 +27,8 @@ from surgcalib.errors import ConfigError, DataError
 
 ARMS = ("PSM1", "PSM3")
 T0_NS = 1_700_000_000 * 10**9
+#: The base frame the bag's measured_cp carries: local/measured_cp = inv(BASE) @ measured_cp.
+BASE = np.array([[0.0, -1, 0, 0.05], [1, 0, 0, -0.02], [0, 0, 1, 0.1], [0, 0, 0, 1]])
 
 
 @pytest.fixture(scope="module")
@@ -138,6 +140,7 @@ def write_bag(path: Path, folder_root: Path, ros: str, skip=lambda topic, k: Fal
     for arm in ARMS:
         for k, (t, q, T, jaw) in enumerate(samples(rec, arm, dt)):
             for topic, msg in ((f"/{arm}/measured_js", w.joint_state(t, q)), (f"/{arm}/measured_cp", w.pose(t, T)),
+                               (f"/{arm}/local/measured_cp", w.pose(t, np.linalg.inv(BASE) @ T)),
                                (f"/{arm}/jaw/measured_js", w.joint_state(t, [jaw]))):
                 if not skip(topic, k):
                     w.add(topic, msg, t)
@@ -224,6 +227,16 @@ def test_frames_without_kinematics_are_dropped_and_counted(original, tmp_path):
     for arm in ARMS:
         np.testing.assert_allclose(imported.jp[arm], orig.jp[arm][kept], atol=1e-12)
         np.testing.assert_allclose(imported.cp[arm], orig.cp[arm][kept], atol=1e-12)
+
+
+def test_local_poses_with_cp_local(original, tmp_path):
+    bag = write_bag(tmp_path / "rec.bag", original, "ros1")
+    folder = import_bag(bag, tmp_path / "out", 0, cp="local", progress=False)
+    info = json.loads((folder / "import.json").read_text())
+    assert info["cp"] == "local" and info["topics"]["arms"]["PSM3"]["measured_cp"] == "/PSM3/local/measured_cp"
+    imported, orig = read_kinematics(folder), read_kinematics(original / "000000")
+    for arm in ARMS:
+        np.testing.assert_allclose(BASE @ imported.cp[arm], orig.cp[arm], atol=1e-9)
 
 
 @pytest.mark.parametrize("ros", ["ros1", "ros2", "ros2-mcap"])

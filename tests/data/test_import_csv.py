@@ -8,11 +8,17 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 from scipy.spatial.transform import Rotation
-from test_import_bag import ARMS, assert_same_recording, camera_infos, original, samples, with_labels  # noqa: F401
+from test_import_bag import (  # noqa: F401
+    ARMS,
+    assert_same_recording,
+    camera_infos,
+    original,
+    samples,
+    with_labels,
+)
 from typer.testing import CliRunner
 
 from surgcalib.data import load_recording
@@ -25,7 +31,7 @@ OFFSET_S = 100.0
 def write_csv(path: Path, root: Path) -> Path:
     """The kinematics of video 0 of ``root`` as the documented CSV columns, times from ``OFFSET_S``."""
     rec = load_recording(root, 0, size=None)
-    dt = int(round(1e9 / 6.0))
+    dt = round(1e9 / 6.0)
     columns = ("q1", "q2", "q3", "q4", "q5", "q6", "jaw", "x", "y", "z", "qx", "qy", "qz", "qw")
     header = ["time"] + [f"{a}_{c}" for a in ARMS for c in columns]
     rows = {}
@@ -85,6 +91,9 @@ def test_an_ini_camera_and_frame_times(original, tmp_path):  # noqa: F811
                      pairing="interpolate", tolerance_ms=100.0, progress=False)  # samples 83 ms apart
     with_labels(out, original)
     assert_same_recording(tmp_path / "out", original)
+    ini = "StereoCalibrationDVRK.ini"
+    assert (out / ini).read_text() == (folder / ini).read_text()  # the same values, the same R convention
+    assert json.loads((out / "import.json").read_text())["ini_R"].startswith("R_0..R_8 as in")
 
 
 def test_bad_csv_cells_and_columns_name_the_file(original, tmp_path):  # noqa: F811

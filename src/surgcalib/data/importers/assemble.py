@@ -142,6 +142,8 @@ def _description(source: ImportSource, plan: FramePlan, mode: str, tolerance_ms:
     offsets = {a: {r: p.offset_ms for r, p in roles.items()} for a, roles in plan.paired.items()}
     return {
         "generator": f"surgcalib {surgcalib.__version__} import", "source": source.name, "kind": source.kind,
+        "ini_R": "StereoCalibrationDVRK.ini stores R itself (R_0..R_8 row-major, X_right = R X_left + T), not "
+                 "MATLAB's transpose: without labels the loader reads R as written",
         **source.described,
         "pairing": {"mode": mode, "tolerance_ms": float(tolerance_ms),
                     "offset": "stamp of the kinematics sample used minus the image stamp, ms (interpolate: "
@@ -152,8 +154,6 @@ def _description(source: ImportSource, plan: FramePlan, mode: str, tolerance_ms:
                    "dropped_note": "a frame may count under several reasons; total counts each frame once"},
         "frame_stamps_ns": plan.stamps, "source_index": {"left": plan.left, "right": plan.right},
         "offsets_ms": offsets, "right_image_offset_ms": plan.right_offset_ms,
-        "ini_R": "StereoCalibrationDVRK.ini stores R itself (R_0..R_8 row-major, X_right = R X_left + T), not "
-                 "MATLAB's transpose: without labels the loader reads R as written",
     }
 
 

@@ -150,6 +150,7 @@ def import_csv(video: str | os.PathLike, csv_path: str | os.PathLike, camera: st
         streams={arm: _arm_streams(table, arm, t_ns, path) for arm in names}, camera=stereo, frames=frames,
         described={"csv": str(path), "videos": {s: str(v.path) for s, v in sources.items()},
                    "camera": {"from": str(camera)},
+                   **({"ini_R": f"R_0..R_8 as in {camera}"} if Path(camera).suffix.lower() == ".ini" else {}),
                    "frame_times": str(frame_times) if frame_times else f"offset {time_offset_s} s + n / fps"})
     try:
         return write_import(source, out, number, pairing, tolerance_ms, progress)
