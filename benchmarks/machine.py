@@ -1,9 +1,8 @@
 """What the benchmark pages say about the machine they ran on (imported by the scripts beside it).
 
-The CPU model matters for comparing figures across sessions: the default perception config, trained
-with the same commands on an AMD EPYC and on an earlier session's machine, gave jaw-tip figures 0.02
-apart, with training losses that differed from the first epoch (``results/perception/detector.md``, eleventh
-session).
+The CPU model matters for comparing figures across machines: the default perception config, trained
+with the same commands on two CPU models, gives jaw-tip figures 0.02 apart, with training losses that
+differ from the first epoch (``results/perception/detector.md``).
 """
 
 from __future__ import annotations

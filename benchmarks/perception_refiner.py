@@ -7,7 +7,7 @@ exactly as ``train-perception`` does (one torch thread, the same data and calls;
 seed it gives the refiner that ``train-perception`` would train beside it), and writes a model file
 holding MAIN's network and the new refiner. Checkpoints after every epoch beside ``--out``
 (``OUT.tips.ckpt``); ``--resume`` continues. Two such runs fit on two cores at once (45-48 min each
-for the default 20 epochs on a 2-core AMD EPYC, fifteenth session), or one with ``--threads 2`` (then not
+for the default 20 epochs on a 2-core AMD EPYC), or one with ``--threads 2`` (then not
 bitwise the refiner that ``train-perception`` trains, which runs it on one thread). Usage::
 
     python benchmarks/perception_refiner.py MAIN.pt ROOT --videos 0-6 --config C.yaml --out D/model.pt
