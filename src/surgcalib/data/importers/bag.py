@@ -18,13 +18,7 @@ from tqdm import tqdm
 
 from surgcalib.data.importers.assemble import write_import
 from surgcalib.data.importers.camera import stereo_from_infos
-from surgcalib.data.importers.messages import (
-    camera_info,
-    decode_image,
-    joint_positions,
-    pose_matrix,
-    stamp_ns,
-)
+from surgcalib.data.importers.messages import camera_info, decode_image, joint_positions, pose_matrix, stamp_ns
 from surgcalib.data.importers.source import ImportSource
 from surgcalib.data.importers.sync import Stream
 from surgcalib.data.importers.topics import TopicMap, find_topics, read_topics_file
