@@ -20,6 +20,7 @@ METHODS = ("surgcalib", "pnp-kabsch")
 INIT_METHODS = ("auto", "pnp", "kinematic")
 OPTIMISERS = ("adam", "lm")
 WEIGHTINGS = ("iou", "uniform")
+VIEWS = ("auto", "left", "stereo")
 
 
 def _positive(section: str, obj: Any, names: tuple[str, ...], strict: bool = True) -> None:
@@ -246,6 +247,27 @@ class CalibConfig:
     rcm: RCMConfig = field(default_factory=RCMConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+@dataclass
+class StereoConfig:
+    """The right view in the render-and-compare refinement (``views: stereo``; :mod:`surgcalib.calib.stereo`)."""
+
+    weight: float = 1.0
+    """Weight of the right view's silhouette and keypoint terms relative to the left view's."""
+    depth: float = 1.0
+    """Weight of L_depth: the model's pivot and tips along the left camera's ray against the ones
+    triangulated from both views' keypoints (the left image alone sees depth only through the apparent
+    size, which a model slightly larger or smaller than the instrument biases)."""
+    depth_scale_mm: float = 2.0
+    """Distance along the ray (mm) that normalises L_depth and where its Huber turns linear."""
+    phase1: bool = True
+    """Render the right view in phase 1 too (else only in phase 2 and the read-out; the right keypoint term
+    and L_depth, which render nothing, are in both phases)."""
+
+    def __post_init__(self) -> None:
+        _positive("stereo", self, ("weight", "depth"), strict=False)
+        _positive("stereo", self, ("depth_scale_mm",))
+
+
     phase1: Phase1Config = field(default_factory=Phase1Config)
     phase2: Phase2Config = field(default_factory=Phase2Config)
     handeye: HandEyeConfig = field(default_factory=HandEyeConfig)
@@ -258,6 +280,9 @@ class CalibConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
+    views: str = "auto"
+    """``left`` (the left image only), ``stereo`` (each frame's pose refined against both images through the
+    stereo extrinsics) or ``auto`` (stereo when the recording has right frames and right masks or keypoints)."""
             raise ConfigError(f"method must be one of {METHODS}, got {self.method!r}")
         self.render_size = tuple(int(v) for v in self.render_size)  # type: ignore[assignment]
         if len(self.render_size) != 2 or min(self.render_size) < 16:
@@ -267,6 +292,7 @@ class CalibConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form (nested sections as mappings, tuples as lists)."""
         return to_dict(self)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
 
     def updated(self, changes: dict[str, Any], source: str = "overrides") -> CalibConfig:
         """A copy with the nested mapping ``changes`` applied (validated; errors name ``source``)."""
@@ -276,6 +302,8 @@ class CalibConfig:
         """A copy with top-level fields replaced (validated)."""
         return dataclasses.replace(self, **changes)
 
+        if self.views not in VIEWS:
+            raise ConfigError(f"views must be one of {VIEWS}, got {self.views!r}")
 
 def config_from_dict(data: dict[str, Any], source: str = "config") -> CalibConfig:
     """A :class:`CalibConfig` from a nested mapping; unknown keys and wrong types name ``source``."""

@@ -7,6 +7,8 @@
 - :func:`keypoint_chamfer`: L_kpt, order-free for the two jaw tips (symmetric Chamfer over the tip
   set), direct for the other ids, Huber-robust, normalised by a pixel scale.
 - :func:`rcm_loss`: L_rcm, squared orthogonal distance of the shaft line to the RCM, normalised.
+- :func:`ray_depth_loss` (stereo): L_depth, Huber distance along the left camera's ray between the model's
+  pivot and tips and the ones triangulated from both views' keypoints, normalised.
 - :func:`mask_iou`: the soft IoU used by the outlier rule and the diagnostics.
 """
 
@@ -95,6 +97,37 @@ def rcm_loss(T_cam_shaft: torch.Tensor, p_rcm: torch.Tensor, scale: float = 0.00
     """L_rcm per frame: squared orthogonal distance of the shaft line of ``T_cam_shaft [B,4,4]`` to
     ``p_rcm [3]``, divided by ``scale²``; ``[B]``."""
     return line_distance_sq(T_cam_shaft, p_rcm) / (scale * scale)
+
+
+def ray_offsets(pred: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """Signed offsets ``[B, 3]`` (m) along the left camera's ray of the model's pivot and tips from the
+    triangulated ones (NaN where not triangulated).
+
+    Args:
+        pred: ``[B, 7, 3]`` model keypoints 1..7 in the left camera.
+        tri: ``[B, 7, 3]`` triangulated keypoints (ids 3, 4, 5 used; NaN = missing).
+    Returns:
+        ``[B, 3]``: pivot, then the two tips matched order-free (the assignment of smaller 3D distance).
+    """
+    p, t = pred[:, 2:5], tri[:, 2:5]
+    swapped = t[:, [0, 2, 1]]
+    d_keep = (p - t).norm(dim=-1).nan_to_num(0).sum(1)
+    d_swap = (p - swapped).norm(dim=-1).nan_to_num(0).sum(1)
+    t = torch.where((d_swap < d_keep)[:, None, None], swapped, t)
+    have = torch.isfinite(t).all(-1)
+    t = torch.where(have[..., None], t, p.detach())  # NaN-free, so that no NaN reaches the gradients
+    ray = t / t.norm(dim=-1, keepdim=True)
+    off = ((p - t) * ray).sum(-1)
+    return torch.where(have, off, torch.full_like(off, float("nan")))
+
+
+def ray_depth_loss(pred: torch.Tensor, tri: torch.Tensor, scale: float = 0.002) -> torch.Tensor:
+    """L_depth per frame: mean Huber (corner ``scale``) of :func:`ray_offsets` over the triangulated points,
+    divided by ``scale`` (0 where none is triangulated); ``[B]``."""
+    r = ray_offsets(pred, tri)
+    have = torch.isfinite(r)
+    h = _huber(torch.where(have, r, torch.zeros_like(r)).abs(), scale) / scale
+    return (h * have).sum(1) / have.sum(1).clamp_min(1).to(r.dtype)
 
 
 def mask_iou(alpha: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:

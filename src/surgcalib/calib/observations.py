@@ -1,4 +1,5 @@
-"""The render-and-compare problem of one arm: masks, keypoints and images at the render size."""
+"""The render-and-compare problem of one arm: masks, keypoints and images at the render size (the left
+view, and with ``views: stereo`` the right view too)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from tqdm.auto import tqdm
 from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.problem import ArmObservations, ArmProblem
 from surgcalib.calib.state import ArmContext, ArmState
+from surgcalib.calib.stereo import RightView, triangulated_keypoints
 from surgcalib.errors import DataError
 from surgcalib.geometry.camera import scale_intrinsics
 
@@ -30,32 +32,69 @@ def arm_number(arm: str) -> int:
     return int(digits)
 
 
+def _to_render_px(kp: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Working-size pixels ``[..., 2]`` at the render size (pixel-centre rule, docs/conventions.md)."""
+    kp = kp.copy()
+    kp[..., 0] = (kp[..., 0] + 0.5) * sx - 0.5
+    kp[..., 1] = (kp[..., 1] + 0.5) * sy - 0.5
+    return kp
+
+
+def _masks(ctx: ArmContext, frames: np.ndarray, get_mask, side: str, missing: str
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """``[N, H, W]`` this arm's masks and the valid pixels (not another arm's) of ``side`` at the render size."""
+    W, H = ctx.cfg.render_size
+    number = arm_number(ctx.inputs.arm)
+    masks, valid = [], []
+    for n in tqdm(frames, desc=f"{ctx.inputs.arm}: {side} masks", leave=False, unit="frame"):
+        m = get_mask(int(n))
+        if m is None:
+            raise DataError(f"frame {int(n)}: no {side} instrument mask for {ctx.inputs.arm}; {missing}")
+        masks.append(_resize((m == number).astype(np.float32), (W, H)))
+        other = _resize(((m > 0) & (m != number)).astype(np.float32), (W, H))
+        valid.append(np.clip(1.0 - other, 0.0, 1.0))
+    return np.stack(masks), np.stack(valid)
+
+
 def build_observations(ctx: ArmContext, init: PnPInit) -> ArmObservations:
     """Masks (this arm / other arms), keypoints and images of the used frames at ``cfg.render_size``."""
     W, H = ctx.cfg.render_size
     sx, sy = W / ctx.work_size[0], H / ctx.work_size[1]
-    number = arm_number(ctx.inputs.arm)
     sel = init.ok
-    masks, valid, images = [], [], []
-    get_mask = ctx.mask_fn or ctx.recording.mask
-    for n in tqdm(ctx.frames[sel], desc=f"{ctx.inputs.arm}: masks", leave=False, unit="frame"):
-        m = get_mask(int(n))
-        if m is None:
-            raise DataError(f"frame {int(n)}: no instrument mask for {ctx.inputs.arm}; the surgcalib method "
-                            "needs masks (masks_left/frame{N}.png or --masks DIR), or use --method pnp-kabsch")
-        masks.append(_resize((m == number).astype(np.float32), (W, H)))
-        other = _resize(((m > 0) & (m != number)).astype(np.float32), (W, H))
-        valid.append(np.clip(1.0 - other, 0.0, 1.0))
-        if ctx.cfg.loss.px > 0:
-            images.append(_resize(ctx.recording.frame(int(n)), (W, H)).astype(np.float32) / 255.0)
-    kp = ctx.inputs.kp[ctx.frames][sel].copy()
-    kp[..., 0] = (kp[..., 0] + 0.5) * sx - 0.5
-    kp[..., 1] = (kp[..., 1] + 0.5) * sy - 0.5
+    frames = ctx.frames[sel]
+    masks, valid = _masks(ctx, frames, ctx.mask_fn or ctx.recording.mask, "left",
+                          "the surgcalib method needs masks (masks_left/frame{N}.png or --masks DIR), "
+                          "or use --method pnp-kabsch")
+    images = [_resize(ctx.recording.frame(int(n)), (W, H)).astype(np.float32) / 255.0
+              for n in frames] if ctx.cfg.loss.px > 0 else []
+    kp = _to_render_px(ctx.inputs.kp[ctx.frames][sel], sx, sy)
     q = np.stack([init.alpha, init.theta_l, init.theta_r], 1)[sel]
     return ArmObservations(
-        frames=ctx.frames[sel], T_init=torch.as_tensor(init.T_cam_shaft[sel]), q_init=torch.as_tensor(q),
-        kp=torch.as_tensor(kp), mask=torch.as_tensor(np.stack(masks)), valid=torch.as_tensor(np.stack(valid)),
+        frames=frames, T_init=torch.as_tensor(init.T_cam_shaft[sel]), q_init=torch.as_tensor(q),
+        kp=torch.as_tensor(kp), mask=torch.as_tensor(masks), valid=torch.as_tensor(valid),
         image=torch.as_tensor(np.stack(images)) if images else None)
+
+
+def build_right_view(ctx: ArmContext, init: PnPInit) -> RightView:
+    """The right view of the used frames at ``cfg.render_size`` (``ctx.stereo``: masks and/or keypoints)."""
+    stereo, cfg = ctx.stereo, ctx.cfg
+    W, H = cfg.render_size
+    frames = ctx.frames[init.ok]
+    mask = valid = kp = None
+    if stereo.mask_fn is not None:
+        mask, valid = _masks(ctx, frames, stereo.mask_fn, "right",
+                             "views: stereo needs a right mask for every frame (masks_right/ or --masks-right "
+                             "DIR), or use --views left")
+        mask, valid = torch.as_tensor(mask), torch.as_tensor(valid)
+    tri = None
+    if stereo.kp is not None:
+        ids = [i - 1 for i in ctx.recording.keypoint_ids(ctx.inputs.arm)]
+        kp_work = np.asarray(stereo.kp, np.float64)[frames][:, ids]
+        kp = torch.as_tensor(_to_render_px(kp_work, W / ctx.work_size[0], H / ctx.work_size[1]))
+        tri = torch.as_tensor(triangulated_keypoints(stereo.camera, ctx.inputs.kp[frames], kp_work))
+    return RightView(render_camera(stereo.K_right, ctx.work_size, cfg.render_size),
+                     torch.as_tensor(stereo.T_right_left, dtype=torch.float64), kp, mask, valid, tri,
+                     weight=cfg.stereo.weight, depth=cfg.stereo.depth, depth_scale=cfg.stereo.depth_scale_mm * 1e-3)
 
 
 def render_camera(K_work: np.ndarray, work_size: tuple[int, int], render_size: tuple[int, int]):
@@ -72,8 +111,9 @@ def problem(ctx: ArmContext, st: ArmState) -> ArmProblem:
     if ctx._problem is None:
         t0 = time.perf_counter()
         obs = build_observations(ctx, st.init)
+        right = None if ctx.stereo is None else build_right_view(ctx, st.init)
         st.timings["load_observations"] = time.perf_counter() - t0
         cam = render_camera(ctx.K_work, ctx.work_size, ctx.cfg.render_size)
-        ctx._problem = ArmProblem(ctx.model, ctx.psm, cam, obs, ctx.cfg.loss, device=ctx.device)
+        ctx._problem = ArmProblem(ctx.model, ctx.psm, cam, obs, ctx.cfg.loss, device=ctx.device, right=right)
         ctx._problem.n_renders = st.renders
     return ctx._problem

@@ -6,6 +6,8 @@ per batch, with λ_s L_silh + λ_p L_px + λ_k L_kpt (+ the weak joint prior); a
 re-estimated from the current shaft lines with outlier rejection. Phase 2 freezes p_rcm, adds
 λ_r L_rcm and iterates all still-active frames together; a frame stops after ``phase2.patience`` (K)
 iterations without a relative improvement of ``phase2.min_delta`` and keeps its best parameters.
+With a right view (``views: stereo``) both phases compare both images, phase 1 only when
+``stereo.phase1``.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ def run_phase1(problem: ArmProblem, x: torch.Tensor, cfg: CalibConfig, rcm: RCME
                history: list[dict] | None = None, desc: str = "phase 1") -> PhaseResult:
     """Phase 1 from ``start_epoch`` (resume) to ``cfg.phase1.epochs``; ``x`` is updated in place."""
     n = len(problem.obs)
+    problem.use_right = problem.right is not None and cfg.stereo.phase1
     adam = FrameAdam.for_config(n, cfg.optim)
     if adam_state is not None:
         adam.load_state_dict(adam_state)
@@ -87,6 +90,7 @@ def run_phase2(problem: ArmProblem, x: torch.Tensor, cfg: CalibConfig, rcm: RCME
                desc: str = "phase 2") -> PhaseResult:
     """Phase 2: per-frame refinement with the frozen p_rcm, vectorised over frames with stop flags."""
     n = len(problem.obs)
+    problem.use_right = problem.right is not None
     p = torch.as_tensor(rcm.point, dtype=torch.float64)
     adam = FrameAdam.for_config(n, cfg.optim)
     mu = torch.full((n,), cfg.optim.lm_damping, dtype=torch.float64)

@@ -21,6 +21,7 @@ from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.result import ArmResult, CalibrationResult
 from surgcalib.calib.stages import arm_stages
 from surgcalib.calib.state import ArmContext, ArmInputs, ArmState
+from surgcalib.calib.stereo import StereoInputs, resolve_views
 from surgcalib.data.frames import parse_frames
 from surgcalib.errors import ConfigError, DataError, SurgcalibError
 from surgcalib.kinematics import PSM
@@ -68,7 +69,8 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
               frames: str | np.ndarray | None = None, out: str | Path | None = None, resume: bool = False,
               keypoint_source: str = "labels", kp_left: np.ndarray | None = None,
               mask_source: str = "masks_left", mask_fn=None,
-              psm: PSM | Mapping[str, PSM] | None = None, model=None, device: str = "cpu") -> CalibrationResult:
+              psm: PSM | Mapping[str, PSM] | None = None, model=None, device: str = "cpu",
+              kp_right: np.ndarray | None = None, mask_right_fn=None) -> CalibrationResult:
     """Calibrate every arm of ``recording`` (loaded with ``undistort=True``).
 
     Args:
@@ -88,6 +90,9 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         device: ``"cpu"`` or ``"cuda"`` (render on the GPU with the gsplat backend; checked by
             :func:`check_device`).
     """
+        kp_right, mask_right_fn: the right view's keypoints ``[N, 14, 2]`` and masks (``n -> uint8 [H, W]``)
+            at the working size; default: the recording's right labels (only when the left keypoints are
+            its labels too) and ``masks_right/``. Used as ``config.views`` says (:mod:`.stereo`).
     cfg = config or CalibConfig()
     check_device(device)
     torch.set_num_threads(cfg.threads)
@@ -108,15 +113,17 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         model = default_model(cfg)
     failed: dict[str, str] = {}
     for arm in tqdm(arms, desc="arms", unit="arm", leave=False):
+    stereo, views = right_view_inputs(recording, cfg, kp_left, kp_right, mask_right_fn)
         inputs = arm_inputs(recording, arm, kp_left)
         use = idx[inputs.valid[idx]]
         try:
             if len(use) < 3:
                 raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
             ctx = ArmContext(recording, inputs, use, cfg, arm_psm.get(arm, default_psm), K_work, work_size, model=model,
-                             mask_fn=mask_fn, device=device)
+                             mask_fn=mask_fn, device=device, stereo=stereo)
             results[arm] = calibrate_arm(ctx, out=Path(out) if out else None, resume=resume)
         except DataError as exc:  # one arm out of view must not sink the other
+            results[arm].init_summary["views"] = views
             failed[arm] = str(exc)
     if not results:
         raise DataError(f"{recording.folder}: no arm could be calibrated: " +
@@ -127,6 +134,17 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
 
 
 def check_device(device: str) -> None:
+def right_view_inputs(recording, cfg: CalibConfig, kp_left: np.ndarray | None, kp_right: np.ndarray | None,
+                      mask_right_fn) -> tuple[StereoInputs | None, dict]:
+    """The right view's inputs (None: left only) and the decision for ``calibration.json`` (:func:`.stereo.resolve_views`)."""
+    if kp_right is None and kp_left is None:
+        kp_right = recording.kp_right
+    if mask_right_fn is None and recording.has_masks("right"):
+        mask_right_fn = lambda n: recording.mask(n, "right")  # noqa: E731
+    stereo, reason = resolve_views(cfg.views, cfg.method, recording, kp_right, mask_right_fn)
+    return stereo, stereo.summary() if stereo is not None else {"views": "left", "reason": reason}
+
+
     """Raise :class:`ConfigError` unless ``device`` can render: ``"cpu"`` always; ``"cuda"`` needs a
     CUDA device visible to torch and the optional gsplat package (``pip install 'surgcalib[cuda]'``)."""
     if device not in ("cpu", "cuda"):

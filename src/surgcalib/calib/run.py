@@ -49,9 +49,14 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
                     keypoints: str = "labels", masks: str | Path | None = None,
                     config: CalibConfig | None = None, size: tuple[int, int] = (640, 512),
                     frames: str | None = None, resume: bool = False, device: str = "cpu",
-                    plots: bool = True, dvrk: DvrkOptions | None = None, arm_json: str | None = None,
+                    plots: bool = True, dvrk: DvrkOptions | None = None, keypoints_right: str | None = None,
+                    masks_right: str | Path | None = None, arm_json: str | None = None,
                     tool_json: str | None = None) -> RunOutput:
     """Calibrate ``data``'s trajectory ``video`` and write the results into ``out``.
+
+    ``keypoints_right``, ``masks_right``: the right view's detections file and mask folder for
+    ``views: stereo`` (default: the recording's right labels, when the left keypoints are labels, and
+    ``masks_right/``).
 
     ``dvrk``: the recorded base frames and names the dVRK snippets are computed with (docs/dvrk-output.md).
 
@@ -82,12 +87,15 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
             raise DataError(f"{rec.folder}: no masks_left/ folder; the surgcalib method needs instrument "
                             "masks (--masks DIR, e.g. from `surgcalib detect` or `segment`), or use "
                             "--method pnp-kabsch")
+    kp_right = None if keypoints_right is None else keypoints_from_file(keypoints_right, rec, "right")
+    mask_right_fn = None if masks_right is None else mask_reader(masks_right, rec, "right")
     models = kinematics_from_files(arm_json, tool_json, list(rec.arms))
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:
         result = calibrate(rec, cfg, arms=arms, frames=frames, out=out, resume=resume, keypoint_source=kp_src,
-                           kp_left=kp, mask_source=mask_src, mask_fn=mask_fn, device=device, psm=models)
+                           kp_left=kp, mask_source=mask_src, mask_fn=mask_fn, device=device, kp_right=kp_right,
+                           mask_right_fn=mask_right_fn, psm=models)
     except BaseException:
         if created and not any(p.is_file() for p in out.rglob("*")):
             shutil.rmtree(out)

@@ -24,13 +24,14 @@ from surgcalib.errors import ConfigError, DataError
 from surgcalib.kinematics import PSM
 
 
-def keypoints_from_file(path: str | Path, recording) -> np.ndarray:
-    """``[N, 14, 2]`` keypoints (NaN = missing) of ``path`` in the recording's working pixels."""
-    return recording.read_keypoints(path, "left")
+def keypoints_from_file(path: str | Path, recording, side: str = "left") -> np.ndarray:
+    """``[N, 14, 2]`` keypoints (NaN = missing) of ``path`` (``side``'s camera) in the recording's working pixels."""
+    return recording.read_keypoints(path, side)
 
 
-def mask_reader(folder: str | Path, recording) -> Callable[[int], np.ndarray | None]:
-    """``n -> uint8 [H, W]`` reading ``folder/frame{n}.png`` into the recording's working geometry."""
+def mask_reader(folder: str | Path, recording, side: str = "left") -> Callable[[int], np.ndarray | None]:
+    """``n -> uint8 [H, W]`` reading ``folder/frame{n}.png`` (``side``'s camera) into the recording's working
+    geometry."""
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError(f"{folder}: mask folder not found")
@@ -38,7 +39,7 @@ def mask_reader(folder: str | Path, recording) -> Callable[[int], np.ndarray | N
     def read(n: int) -> np.ndarray | None:
         path = mask_path(folder, n)
         m = read_mask_png(path, n)
-        return None if m is None else recording.geometry.mask(m, "left", path)
+        return None if m is None else recording.geometry.mask(m, side, path)
 
     return read
 

@@ -15,6 +15,7 @@ from surgcalib.calib.handeye import HandEyeFit
 from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.problem import ArmProblem
 from surgcalib.calib.rcm import RCMEstimate
+from surgcalib.calib.stereo import StereoInputs
 from surgcalib.kinematics import PSM
 
 
@@ -35,7 +36,8 @@ class ArmInputs:
 
 @dataclass
 class ArmContext:
-    """What the stages of one arm read; ``frames`` are recording indices with valid kinematics."""
+    """What the stages of one arm read; ``frames`` are recording indices with valid kinematics; ``stereo``:
+    the right view's inputs when the calibration uses both views (None: left only)."""
 
     recording: Any
     inputs: ArmInputs
@@ -47,6 +49,7 @@ class ArmContext:
     model: Any = None
     mask_fn: Callable[[int], np.ndarray | None] | None = None
     device: str = "cpu"
+    stereo: StereoInputs | None = None
     _problem: ArmProblem | None = None
 
     @property

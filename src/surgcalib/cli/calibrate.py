@@ -32,6 +32,14 @@ class Method(str, Enum):
     pnp_kabsch = "pnp-kabsch"
 
 
+class Views(str, Enum):
+    """Which images the refinement compares."""
+
+    auto = "auto"
+    left = "left"
+    stereo = "stereo"
+
+
 class Device(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
@@ -54,6 +62,15 @@ def calibrate_cmd(
         "--device", help="cpu (numba renderer) or cuda (gsplat renderer; needs a GPU and surgcalib[cuda]).")] = Device.cpu,
     config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig sections in JSON or YAML (docs/calibration.md).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from OUT/checkpoint/.")] = False,
+    views: Annotated[Optional[Views], typer.Option(
+        "--views", help="left, stereo (each frame's pose refined in both images; docs/calibration.md) or auto "
+        "(stereo when the recording has right frames and right masks or keypoints); overrides the config file's.")] = None,
+    masks_right: Annotated[Optional[Path], typer.Option(
+        "--masks-right", help="Root of the right view's masks: MASKS/<video:06d>/masks_right/frame{N}.png "
+        "(default: the recording's masks_right/).")] = None,
+    keypoints_right: Annotated[Optional[str], typer.Option(
+        "--keypoints-right", help="A SurgPose-format keypoint YAML of the right view's detections (default: "
+        "keypoints_right.yaml when the left keypoints are the labels).")] = None,
     recorded_base_frame: Annotated[Optional[Path], typer.Option(
         "--recorded-base-frame", help="JSON of each arm's dVRK base frame in effect while recording (a 4x4 list or "
         "{\"reference-frame\": ..., \"transform\": 4x4}; {\"PSM1\": ..., ...} for several arms): the pasted "
@@ -79,11 +96,12 @@ def calibrate_cmd(
 
     parse_frames(frames, 0)  # the slice's form, checked before any data is read
     with reported_errors():
-        flags = {} if method is None else {"method": method.value}
-        cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method")
+        flags = ({} if method is None else {"method": method.value}) | ({} if views is None else {"views": views.value})
+        cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method/--views")
         res = run_calibration(data, video, out, arms=parse_arms(arms), keypoints=keypoints,
                               masks=mask_folder(masks, video), config=cfg, size=parse_size(size), frames=frames,
-                              resume=resume, device=device.value,
+                              resume=resume, device=device.value, keypoints_right=keypoints_right,
+                              masks_right=None if masks_right is None else masks_right / f"{video:06d}" / "masks_right",
                               dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp),
                               arm_json=arm_json, tool_json=tool_json)
     _report(res)
@@ -98,6 +116,8 @@ def _decisions(r) -> list[tuple[str, str]]:
         out.append(("jaw length", r.init_summary["jaw_length"]["reason"]))
     if "init_insertion" in r.init_summary:
         out.append(("insertion correction", r.init_summary["init_insertion"]["reason"]))
+    if "views" in r.init_summary:
+        out.append(("views", r.init_summary["views"]["reason"]))
     if r.selection:
         out.append((f"returned the {r.selection['returned']} estimate", r.selection["reason"]))
     return out

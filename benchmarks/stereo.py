@@ -1,0 +1,267 @@
+"""Stereo benchmark (issue 30): ``calibrate --views left`` against ``--views stereo`` (and other config
+variants) on twins, unvaried or of a varied world, scored on held-out videos. Writes a markdown page
+(``--out``) and a JSON beside it.
+
+    nice python benchmarks/stereo.py --seeds 11 --vary none,realistic --frames 60 --work /tmp/stereo \\
+        --out benchmarks/results/stereo/choose_s11.md
+
+A *case* is one twin ``(seed, vary, frames)`` written as :mod:`robustness` writes it (video 0 rendered for
+calibration, videos 1.. evaluation-only). A *cell* is a case and a *variant*: a name and the config
+overrides it adds to ``--config`` (``--variants`` JSON; default ``left`` = ``{"views": "left"}``,
+``stereo`` = ``{"views": "stereo"}``). Per arm the page gives the mean 3D tip error over the oracle's (the
+floor), the T error against the oracle transform, the evaluation's split of the 3D error into its part along
+the camera ray through the triangulated labelled tip and the lateral rest, and the *calibration's own* tip
+error: the tips the calibration predicts against those the oracle transform predicts from the same
+kinematics, split along the ray through the oracle's tip (no label noise, no kinematic error). Cost: the
+calibration's wall and CPU seconds and its renders. ``--work`` is resumable: a cell whose ``cell.json``
+exists is read, not recomputed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.run import run_calibration
+from surgcalib.data.synth.world import VARY_LEVELS
+from surgcalib.dataclass_io import merge
+from surgcalib.errors import DataError
+from surgcalib.eval.evaluate import compare, parse_videos
+from surgcalib.io import atomic_write_json
+
+from _twin import commit, cpu_s, method_metrics, oracle_metrics, write_page  # beside this script
+from machine import machine  # beside this script
+from robustness import ARMS, Case, check_work, set_lag, true_lag, write_case_twin  # beside this script
+
+DEFAULT_VARIANTS = '{"left": {"views": "left"}, "stereo": {"views": "stereo"}}'
+#: goals of issue 30: 3D tip error / floor, along-ray against left-only, T error (deg, mm), cost against left-only
+GOAL_RATIO, GOAL_ALONG, GOAL_DEG, GOAL_MM, GOAL_COST = 1.05, 0.5, 0.5, 0.5, 1.6
+
+
+def calibrate(case: Case, overrides: dict, root: Path, d: Path, args) -> dict:
+    """One calibration of the case with ``--config`` and ``overrides`` (its ``calibration.json`` in ``d``)."""
+    cfg = CalibConfig(seed=case.seed).updated(merge(args.config, overrides), "--variants")
+    t0, c0 = time.perf_counter(), cpu_s()
+    try:
+        res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.size, resume=True,
+                              plots=False)
+    except DataError as exc:
+        return {"wall_s": time.perf_counter() - t0, "failed": {a: str(exc) for a in ARMS}, "arms": {}}
+    arms = {a: {"tried": int(len(r.frames)), "used": int(r.used.sum()), "kept": int(r.fit.inliers.sum()),
+                "renders": int(r.renders), "views": r.init_summary.get("views", {}).get("views"),
+                "stage_s": {k: float(v) for k, v in r.timings.items()}}
+            for a, r in res.result.arms.items()}
+    return {"wall_s": time.perf_counter() - t0, "cpu_s": cpu_s() - c0, "failed": dict(res.result.failed),
+            "arms": arms, "calibration": str(res.calibration)}
+
+
+def own_tip_error(ev, arm: str) -> dict:
+    """Mean along-ray and lateral distance (mm) of the calibration's predicted tips from the oracle
+    transform's, over every evaluation frame both evaluate (the ray through the oracle's tip)."""
+    along, lateral = [], []
+    for v, e in ev.errors[arm].items():
+        o = ev.oracle_errors[arm][v]
+        _, ie, io = np.intersect1d(e.frames, o.frames, return_indices=True)
+        d = e.pred_cam[ie] - o.pred_cam[io]
+        ray = o.pred_cam[io] / np.linalg.norm(o.pred_cam[io], axis=-1, keepdims=True)
+        a = (d * ray).sum(-1)
+        along.append(np.abs(a).ravel())
+        lateral.append(np.linalg.norm(d - a[..., None] * ray, axis=-1).ravel())
+    return {"own_along_mm": float(np.concatenate(along).mean() * 1e3),
+            "own_lateral_mm": float(np.concatenate(lateral).mean() * 1e3)}
+
+
+def score(root: Path, runs: dict[str, dict], args) -> None:
+    """Add each run's per-arm figures from the evaluation videos (module docstring)."""
+    videos = list(range(1, args.videos))
+    lags = {v: true_lag(root, v) for v in videos}
+    for arm in ARMS:
+        cals = {m: r["calibration"] for m, r in runs.items() if arm in r["arms"] and "calibration" in r}
+        if not cals:
+            continue
+        evs = compare(root, cals, videos=videos, out=None, size=args.size, arms=[arm], lag=lags, plots=False,
+                      progress=False)
+        for m, ev in evs.items():
+            got, floor = method_metrics(ev.metrics)[arm], oracle_metrics(ev.metrics)[arm]["tip_3d_mm_mean"]
+            overall = ev.metrics[arm]["overall"]
+            entry = runs[m]["arms"][arm]
+            entry.update(rot_deg=got["rot_deg"], trans_mm=got["trans_mm"], floor_mm=floor,
+                         along_mm=overall["tip_3d_along_ray_mm_mean"], lateral_mm=overall["tip_3d_lateral_mm_mean"],
+                         floor_along_mm=ev.metrics["oracle"][arm]["overall"]["tip_3d_along_ray_mm_mean"],
+                         **own_tip_error(ev, arm))
+            if got["tip_3d_mm_mean"] is None:
+                runs[m]["failed"][arm] = "evaluation: no tip error measurable (the tips fall outside the view)"
+            else:
+                entry.update(tip_3d_mm=got["tip_3d_mm_mean"], ratio=got["tip_3d_mm_mean"] / floor)
+
+
+def run_case(case: Case, args, pbar) -> dict[str, dict]:
+    """Every cell of ``case`` (read where done, else computed and written atomically)."""
+    root, cells = args.work / "twins" / case.name, args.work / "cells" / case.name
+    done = {m: json.loads((cells / m / "cell.json").read_text()) for m in args.variants
+            if (cells / m / "cell.json").is_file()}
+    todo = [m for m in args.variants if m not in done]
+    pbar.update(len(done))
+    if not todo:
+        return done
+    pbar.set_postfix_str(case.name)
+    synth_s = write_case_twin(case, args, root)
+    lag = set_lag(root, args.lag)
+    runs = {m: calibrate(case, args.variants[m], root, cells / m, args) for m in todo}
+    score(root, runs, args)
+    for m, r in runs.items():
+        cell = {**vars(case), "variant": m, "overrides": args.variants[m], "synth_s": synth_s, "lag": lag, **r}
+        (cells / m).mkdir(parents=True, exist_ok=True)
+        atomic_write_json(cells / m / "cell.json", cell, indent=1)
+        done[m] = cell
+        pbar.update(1)
+    return done
+
+
+# ------------------------------------------------------------------------------------------------- the page
+def arm_values(cells: list[dict], variant: str, key: str) -> list[float]:
+    """``key`` of every arm of ``variant``'s cells (seeds in order); a failed arm counts as +inf."""
+    return [float(c["arms"][a][key]) if a in c["arms"] and key in c["arms"][a] else float("inf")
+            for c in cells if c["variant"] == variant for a in ARMS]
+
+
+def mean_worst(v: list[float]) -> str:
+    a = np.asarray(v, dtype=float)
+    ok, bad = a[np.isfinite(a)], int((~np.isfinite(a)).sum())
+    return ("–" if not ok.size else f"{ok.mean():.2f} ({ok.max():.2f})") + (f", {bad} failed" if bad else "")
+
+
+COLUMNS = (("ratio", "ratio"), ("T deg", "rot_deg"), ("T mm", "trans_mm"), ("3D mm", "tip_3d_mm"),
+           ("along mm", "along_mm"), ("lateral mm", "lateral_mm"), ("own along mm", "own_along_mm"),
+           ("own lateral mm", "own_lateral_mm"))
+
+
+def table(cells: list[dict], variants: list[str]) -> list[str]:
+    lines = ["| variant | " + " | ".join(h for h, _ in COLUMNS) + " | wall s | CPU s | renders |",
+             "|---" * (4 + len(COLUMNS)) + "|"]
+    for m in variants:
+        sel = [c for c in cells if c["variant"] == m]
+        if not sel:
+            continue
+        vals = [mean_worst(arm_values(sel, m, k)) for _, k in COLUMNS]
+        renders = [a["renders"] for c in sel for a in c["arms"].values()]
+        lines.append(f"| {m} | " + " | ".join(vals) + f" | {np.mean([c['wall_s'] for c in sel]):.0f} | "
+                     f"{np.mean([c.get('cpu_s', np.nan) for c in sel]):.0f} | {np.mean(renders):.0f} |")
+    floor = [float(c["arms"][a]["floor_mm"]) for c in cells for a in c["arms"] if "floor_mm" in c["arms"][a]]
+    floor_along = [float(c["arms"][a]["floor_along_mm"]) for c in cells for a in c["arms"]
+                   if "floor_along_mm" in c["arms"][a]]
+    if floor:
+        lines += ["", f"Oracle (floor): 3D {np.mean(floor):.2f} mm, along-ray {np.mean(floor_along):.2f} mm "
+                  "(mean over the arm-seeds)."]
+    return lines
+
+
+def goals(cells: list[dict], base: str, variant: str) -> list[str]:
+    """Per arm-seed, ``variant`` against the issue's goals and against ``base``."""
+    def v(m, k):
+        return np.asarray(arm_values([c for c in cells if c["variant"] == m], m, k))
+
+    ratio, deg, mm = v(variant, "ratio"), v(variant, "rot_deg"), v(variant, "trans_mm")
+    along, along0 = v(variant, "own_along_mm"), v(base, "own_along_mm")
+    ev_along, ev_along0 = v(variant, "along_mm"), v(base, "along_mm")
+    wall = np.mean([c["wall_s"] for c in cells if c["variant"] == variant])
+    wall0 = np.mean([c["wall_s"] for c in cells if c["variant"] == base])
+    n = len(ratio)
+    return [f"- **{variant}** (against **{base}**): ratio <= {GOAL_RATIO}: {int((ratio <= GOAL_RATIO).sum())}/{n}; "
+            f"own along-ray error <= {GOAL_ALONG} x {base}'s: {int((along <= GOAL_ALONG * along0).sum())}/{n} "
+            f"(mean {np.mean(along):.2f} vs {np.mean(along0):.2f} mm); evaluation's along-ray: mean "
+            f"{np.mean(ev_along):.2f} vs {np.mean(ev_along0):.2f} mm; T within {GOAL_DEG:g} deg / {GOAL_MM:g} mm: "
+            f"{int(((deg <= GOAL_DEG) & (mm <= GOAL_MM)).sum())}/{n}; cost {wall / wall0:.2f}x {base}'s wall time "
+            f"(goal <= {GOAL_COST})"]
+
+
+def page(cells: list[dict], args, wall: float) -> list[str]:
+    variants = list(args.variants)
+    role = (f"**choose**: seeds {args.seeds_text} were used to choose settings; nothing on this page is a "
+            "held-out figure" if args.role == "choose" else
+            f"**report**: seeds {args.seeds_text} were never used to choose settings"
+            + (f" (settings chosen on seeds {args.chosen_on})" if args.chosen_on else ""))
+    text = ["# Stereo benchmark (issue 30)", "",
+            f"- Command: `python benchmarks/stereo.py {shlex.join(args.argv)}`",
+            f"- Machine: {machine()}; {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; commit {commit()}; "
+            f"wall time of this run {wall / 60:.1f} min (cells already in --work are read, not recomputed)",
+            f"- Role: {role}",
+            f"- Twin: {args.size[0]}x{args.size[1]} at {args.fps:g} fps, realistic kinematic error; world variation "
+            f"{', '.join(args.vary)}; calibration on video 0 ({', '.join(map(str, args.frames))} frames, labels + "
+            f"true masks, both views), evaluation on videos 1-{args.videos - 1} ({args.eval_frames} frames each, "
+            f"true lag); lag of video 0: {args.lag}; config {args.config or 'defaults'}; variants {args.variants}",
+            "- Per arm-seed, mean (worst): ratio = mean 3D tip error / the oracle's; T error vs the oracle transform "
+            "(deg, mm at the workspace centroid); along / lateral: the evaluation's split of the 3D error against "
+            "the triangulated labels; own along / lateral: the calibration's predicted tips against the oracle "
+            "transform's from the same kinematics (what the calibration itself gets wrong). Wall / CPU s: one "
+            "calibration of both arms.", "", "## Goals", ""]
+    base = variants[0]
+    for f in args.frames:
+        for vary in args.vary:
+            sel = [c for c in cells if c["frames"] == f and c["level"] == vary]
+            text += [f"{f} frames, variation {vary}:"] + sum((goals(sel, base, m) for m in variants[1:]), []) + [""]
+    for f in args.frames:
+        for vary in args.vary:
+            sel = [c for c in cells if c["frames"] == f and c["level"] == vary]
+            text += ["", f"## {f}-frame calibration, world variation {vary}", ""] + table(sel, variants)
+    failed = [f"- {c['seed']} / {c['level']} / {c['frames']} frames, {c['variant']}, {arm}: {why[:200]}"
+              for c in cells for arm, why in sorted(c["failed"].items())]
+    return text + (["", "## Failed arms", ""] + failed if failed else [])
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", required=True, help="e.g. 21,22 or 20-22")
+    ap.add_argument("--vary", default="none,realistic", help="world variation levels (every axis at once)")
+    ap.add_argument("--frames", default="60,200", help="calibration video lengths")
+    ap.add_argument("--eval-frames", type=int, default=200, help="frames of each evaluation video")
+    ap.add_argument("--videos", type=int, default=3, help="videos per twin: the calibration video and V-1 evaluation")
+    ap.add_argument("--fps", type=float, default=6.0)
+    ap.add_argument("--size", default="640x512", help="WxH of the twin's images (also the working size)")
+    ap.add_argument("--config", default="{}", help="JSON nested CalibConfig overrides (every calibration)")
+    ap.add_argument("--variants", default=DEFAULT_VARIANTS,
+                    help="JSON {name: overrides}; the first is the baseline the others are compared with")
+    ap.add_argument("--lag", default="estimate", choices=("estimate", "truth"), help="video 0's lag")
+    ap.add_argument("--role", default="choose", choices=("choose", "report"))
+    ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
+    ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stereo" / "page.md")
+    args = ap.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args.seeds_text, args.seeds = args.seeds, parse_videos(args.seeds)
+    args.vary = [v.strip() for v in args.vary.split(",") if v.strip()]
+    args.frames = [int(v) for v in args.frames.split(",") if v.strip()]
+    args.size = tuple(int(v) for v in args.size.lower().split("x"))
+    args.config, args.variants = json.loads(args.config), json.loads(args.variants)
+    bad = [v for v in args.vary if v not in VARY_LEVELS]
+    if bad or len(args.size) != 2 or args.videos < 2 or len(args.variants) < 2:
+        ap.error(f"unknown --vary {bad}, or --size not WxH, or --videos < 2, or fewer than 2 variants")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    check_work(args.work, {"size": list(args.size), "fps": args.fps, "videos": args.videos,
+                           "eval_frames": args.eval_frames, "config": args.config, "lag": args.lag})
+    cases = [Case(s, "all", v, f) for f in args.frames for v in args.vary for s in args.seeds]
+    cells, t0 = [], time.perf_counter()
+    with tqdm(total=len(cases) * len(args.variants), desc="cells", unit="cell") as pbar:
+        for case in cases:
+            cells += list(run_case(case, args, pbar).values())
+    text = page(cells, args, time.perf_counter() - t0)
+    write_page(args.out, text, cells)
+    print("\n".join(text))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
