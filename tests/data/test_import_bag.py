@@ -247,7 +247,7 @@ def test_truncated_bag_names_the_bag(original, tmp_path, ros):
     storage.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError, match=f"{bag}: cannot open the bag"):
         import_bag(bag, tmp_path / "out", 0, progress=False)
-    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+    assert not (tmp_path / "out").exists()
 
 
 def test_missing_and_mistyped_topics_name_the_bag_and_topic(original, tmp_path):
@@ -271,7 +271,12 @@ def test_a_failed_import_leaves_no_folder(original, tmp_path):
     bag = write_bag(tmp_path / "rec.bag", original, "ros1", info_size=(200, 100))  # images are 160x128
     with pytest.raises(DataError, match="is 160x128 but the camera calibration is 200x100"):
         import_bag(bag, tmp_path / "out", 0, progress=False)
-    assert list((tmp_path / "out").iterdir()) == []
+    assert not (tmp_path / "out").exists()  # neither the trajectory nor the root this import made
+    (tmp_path / "root").mkdir()
+    (tmp_path / "root" / "notes.txt").write_text("kept")
+    with pytest.raises(DataError):
+        import_bag(bag, tmp_path / "root", 0, progress=False)
+    assert [p.name for p in (tmp_path / "root").iterdir()] == ["notes.txt"]
 
 
 def test_the_command_imports_and_reports_errors(original, tmp_path):

@@ -91,10 +91,12 @@ def _reasons(dropped: dict[str, int]) -> str:
 
 @contextmanager
 def staging(out: Path, video: int) -> Iterator[Path]:
-    """A temporary folder beside ``OUT/<video:06d>/``, renamed to it when the block completes."""
+    """A temporary folder beside ``OUT/<video:06d>/``, renamed to it when the block completes; on failure it
+    is removed, and so is ``OUT`` when this import created it and it is empty."""
     final = out / video_folder_name(video)
     if final.exists():
         raise ConfigError(f"{final} exists: remove it or import as another --video")
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / f".{final.name}.importing-{os.getpid()}"
     if tmp.exists():
@@ -106,6 +108,8 @@ def staging(out: Path, video: int) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
+        if created and not final.exists() and not any(out.iterdir()):
+            out.rmdir()
 
 
 def write_import(source: ImportSource, out: str | os.PathLike, video: int, mode: str = "nearest",
