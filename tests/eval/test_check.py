@@ -71,18 +71,18 @@ def test_trend_finds_a_step_and_not_noise():
 
 @pytest.fixture(scope="module")
 def twin(tmp_path_factory):
-    """Two 80-frame twin videos without images (labels, kinematics, truth), no kinematic error; a calibration
-    of the true T_cam_base with its band measured on video 0."""
+    """Two 80-frame twin videos without images (labels, kinematics, truth), no kinematic error, a lag of 4
+    frames and no lag file; a calibration of the true T_cam_base with its band measured on video 0."""
     from surgcalib.data.synth import write_twin
 
     root = tmp_path_factory.mktemp("check_twin")
     write_twin(root, videos=[0, 1], frames=80, size=(640, 512), seed=3, noise="none", images=False,
-               progress=False, threads=1)
+               progress=False, threads=1, lag=4)
     truth = json.loads((root / "000000" / "ground_truth.json").read_text())
     Ts = {a: np.asarray(truth["arms"][a]["T_cam_base"]) for a in truth["arms"]}
     lag = int(truth["lag"])
     rec = load_recording(root, 0, size=(640, 512), undistort=True, lag=lag)
-    cal = Calibration.from_transforms(Ts, method="truth")
+    cal = Calibration.from_transforms(Ts, method="truth", data={"video": 0, "lag": dict.fromkeys(Ts, lag)})
     for a in rec.arms:
         cal.arms[a].extra["reprojection"] = calibration_band(rec, a, Ts[a], np.arange(rec.n_frames))
     good = write_calibration(root / "good.json", cal)
@@ -126,3 +126,16 @@ def test_cli_exit_codes(twin, tmp_path):
     assert usage.exit_code == 2
     missing = runner.invoke(app, ["check", str(root), "--video", "1", "-c", str(tmp_path / "none.json")])
     assert missing.exit_code == 1 and "calibration file not found" in missing.output
+
+
+def test_lag_of_the_new_recording(twin):
+    """Without a lag file the recording is paired at 0 and the check says the calibration video had 4;
+    ``lag="estimate"`` applies the recording's own where the estimate is confident, else 0."""
+    root, good, _, lag = twin
+    res = check(root, 1, good, arms=["PSM1"])
+    assert res.lag == {"PSM1": 0} and any("lag was 4 frames" in n for n in res.notes)
+    res = check(root, 1, good, lag="estimate")
+    applied = [a for a in res.lag if f"{a}: lag estimated +4 frames, applied" in res.notes]
+    assert applied, res.notes
+    assert all(res.lag[a] == (lag if a in applied else 0) for a in res.lag)
+    assert all(res.arms[a].holds for a in applied)
