@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from surgcalib.calib.sources import kinematics_from_files
 from surgcalib.cli import load_commands
 from surgcalib.data import load_recording, read_calibration
-from surgcalib.errors import ConfigError
+from surgcalib.errors import ConfigError, DataError
 from surgcalib.kinematics import PSM
 
 runner = CliRunner()
@@ -113,3 +113,30 @@ def test_kinematics_files_refuse_what_does_not_go_together(unlabelled, tmp_path,
     r = _calibrate(root, tmp_path / "bad", "--keypoints", str(det), "--arm-json", str(tmp_path / "nope.json"),
                    "--tool-json", str(arm))
     assert r.exit_code == 2 and "nope.json" in r.output and not (tmp_path / "bad").exists()
+
+
+def test_evaluate_and_segment_from_labels_name_the_missing_file(unlabelled, tmp_path):
+    root, det = unlabelled
+    r = _calibrate(root, tmp_path / "cal", "--keypoints", str(det))
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(load_commands(), ["evaluate", str(root), "-c", str(tmp_path / "cal" / "calibration.json"),
+                                        "--videos", "0", "--out", str(tmp_path / "report")])
+    assert r.exit_code == 1 and "no keypoints_left.yaml: evaluate needs the recording's keypoint labels" in r.output
+    assert not (tmp_path / "report").exists()
+    r = runner.invoke(load_commands(), ["segment", str(root), "--video", "0", "--checkpoint", str(tmp_path / "s.pt"),
+                                        "--out", str(tmp_path / "masks")])
+    assert r.exit_code == 1 and "no keypoints_left.yaml: segment --prompts labels" in r.output
+    assert not (tmp_path / "masks").exists()
+
+
+def test_lag_from_a_keypoint_file_on_a_recording_without_labels(unlabelled, tmp_path):
+    root, det = unlabelled
+    r = runner.invoke(load_commands(), ["lag", str(root), "--video", "0", "--max-lag", "3"])
+    assert r.exit_code == 1 and "no keypoints_left.yaml: lag from the labels" in r.output
+    r = runner.invoke(load_commands(), ["lag", str(root), "--video", "0", "--max-lag", "3", "--keypoints", str(det),
+                                        "--out", str(tmp_path / "lag.json")])
+    assert r.exit_code == 0, r.output
+    assert "PSM2: lag" in r.output and json.loads((tmp_path / "lag.json").read_text())["lags"].keys() == {"PSM1", "PSM2"}
+    rec = load_recording(root, 0)
+    with pytest.raises(DataError, match=r"left keypoints of shape \(2, 3\)"):
+        rec.with_keypoints(np.zeros((2, 3)))

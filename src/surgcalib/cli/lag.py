@@ -41,8 +41,12 @@ def lag_cmd(
              "applies by default.")] = False,
     out: Annotated[Optional[Path], typer.Option(
         "--out", help="Write the lag file here instead of DATA/<video>/surgcalib_lag.json.")] = None,
+    keypoints: Annotated[Optional[Path], typer.Option(
+        "--keypoints", help="A SurgPose-format keypoint YAML of the left camera (e.g. from `surgcalib detect`) "
+        "to estimate from instead of the recording's labels (a recording without labels needs it).")] = None,
 ) -> None:
-    """Estimate, per arm, the lag L (image frame n pairs with kinematics sample n + L) from the labels."""
+    """Estimate, per arm, the lag L (image frame n pairs with kinematics sample n + L) from the labels
+    (or --keypoints)."""
     import numpy as np
 
     from surgcalib.data import load_recording
@@ -52,6 +56,10 @@ def lag_cmd(
     arm_list = parse_arms(arms)
     with reported_errors():
         rec = load_recording(data, video, size=None, lag=0, arms=arm_list)
+        if keypoints is not None:
+            rec = rec.with_keypoints(rec.read_keypoints(keypoints))
+        else:
+            rec.require_labels("lag from the labels (or --keypoints FILE of detections)")
         estimates = {arm: estimate_lag(rec, arm, max_lag=max_lag, progress=True) for arm in rec.arms}
     for arm, est in estimates.items():
         best = int(np.flatnonzero(est.lags == est.lag)[0])

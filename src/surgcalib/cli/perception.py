@@ -184,6 +184,8 @@ def segment_cmd(
 
     with reported_errors():
         rec = load_recording(data, video, size=None)
+        if prompts == "labels":
+            rec.require_labels("segment --prompts labels (the default; or --prompts FILE, e.g. detect's output)")
         kp = rec.kp_left if prompts == "labels" else read_keypoints_yaml(prompts, rec.n_frames)
         predictor = build_sam2_predictor(checkpoint, model_cfg, device)
         out_dir = out / f"{video:06d}"

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -143,6 +143,17 @@ class Recording:
         frames of the video past the recording (the one-frame alignment) are left out.
         """
         return _working_keypoints(Path(path), self.report.n_images, self.n_frames, self.geometry, side)[0]
+
+    def with_keypoints(self, left: np.ndarray, right: np.ndarray | None = None) -> Recording:
+        """The same recording with ``left`` (and ``right``; default all missing) ``[N, N_KEYPOINT_IDS, 2]``
+        working-pixel keypoints in place of its labels, e.g. detections (:meth:`read_keypoints`) for what
+        reads ``kp_left`` / ``kp_right`` such as the lag estimate. ``has_labels`` still describes the folder."""
+        shape = self.kp_left.shape
+        right = np.full(shape, np.nan) if right is None else right
+        for side, kp in (("left", left), ("right", right)):
+            if np.shape(kp) != shape:
+                raise DataError(f"{self.folder}: {side} keypoints of shape {np.shape(kp)}, expected {shape}")
+        return replace(self, kp_left=np.asarray(left, np.float64), kp_right=np.asarray(right, np.float64))
 
     def require_labels(self, what: str) -> None:
         """Raise a :class:`DataError` naming the folder and the missing file unless the recording has

@@ -108,6 +108,7 @@ def _load_data(root: Path, videos: list[int], size: tuple[int, int], arms: Itera
     for v in tqdm(videos, desc="load recordings", disable=not progress):
         lag_v = lag.get(v) if isinstance(lag, Mapping) and all(isinstance(k, int) for k in lag) else lag
         rec = load_recording(root, v, size=size, undistort=False, lag=lag_v, arms=arms)
+        rec.require_labels("evaluate")
         recs[v] = rec
         t = load_truth(rec)
         if t is not None:
