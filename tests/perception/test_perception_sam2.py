@@ -119,7 +119,7 @@ def test_prompts_per_arm_from_keypoints():
     kp[:, :7] = np.nan
     assert build_prompts(kp, rec.size, arms=["PSM1"]) == []
     with pytest.raises(ConfigError, match="unknown arm"):
-        build_prompts(rec.kp_left, rec.size, arms=["PSM2"])
+        build_prompts(rec.kp_left, rec.size, arms=["PSM4"])
 
 
 def test_masks_from_logits_resolves_overlap_and_specks():

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from surgcalib.arms import ARM_NUMBERS
 from surgcalib.errors import ConfigError, SurgcalibError
 from surgcalib.io import atomic_write_json
 from surgcalib.kinematics.keypoints import KEYPOINT_IDS
@@ -50,8 +51,7 @@ from surgcalib.perception.sam2_build import (
 __all__ = ["ARM_NUMBERS", "Prompt", "SegmentResult", "build_prompts", "build_sam2_predictor", "masks_from_logits",
            "packaged_configs", "resolve_model_cfg", "segment_video"]
 
-#: SAM 2 object id of each arm, which is also its value in a ``masks_left/`` mask.
-ARM_NUMBERS = {"PSM1": 1, "PSM3": 3}
+#: SAM 2's object id of an arm is its number (:data:`ARM_NUMBERS`), also its value in a ``masks_left/`` mask.
 
 
 @dataclass
