@@ -107,24 +107,10 @@ def calibrate_cmd(
     _report(res)
 
 
-def _decisions(r) -> list[tuple[str, str]]:
-    """The decisions a calibration made that change its result, in words (``calibration.json`` has them too)."""
-    out = []
-    if "init_fallback" in r.init_summary:
-        out.append(("initialisation", r.init_summary["init_fallback"]))
-    if "jaw_length" in r.init_summary:
-        out.append(("jaw length", r.init_summary["jaw_length"]["reason"]))
-    if "init_insertion" in r.init_summary:
-        out.append(("insertion correction", r.init_summary["init_insertion"]["reason"]))
-    if "views" in r.init_summary:
-        out.append(("views", r.init_summary["views"]["reason"]))
-    if r.selection:
-        out.append((f"returned the {r.selection['returned']} estimate", r.selection["reason"]))
-    return out
-
-
 def _report(res) -> None:
     """Print what the run found per arm and what it wrote."""
+    from surgcalib.calib.summary_page import decisions
+
     typer.echo(res.keypoint_note)
     for arm, r in res.result.arms.items():
         t = r.T_cam_base[:3, 3] * 1e3
@@ -132,7 +118,7 @@ def _report(res) -> None:
                    f"(PnP failures {r.init.failures or 'none'}), {int(r.fit.inliers.sum())} hand-eye inliers, "
                    f"Kabsch rms {r.fit.rms * 1e3:.2f} mm, t = [{t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}] mm, "
                    f"{r.renders} renders, {sum(r.timings.values()):.0f} s")
-        for what, note in _decisions(r):
+        for what, note in decisions({**r.init_summary, "selection": r.selection}):
             typer.echo(f"{arm}: {what}: {note}")
         if not r.fit.well_posed:
             typer.echo(f"{arm}: WARNING: the fit is poorly conditioned ({int(r.fit.inliers.sum())} inliers, "
@@ -143,4 +129,5 @@ def _report(res) -> None:
     for arm, note in res.dvrk_notes.items():
         typer.echo(f"{arm}: dVRK base-frame: {note}")
     files = [str(p) for paths in res.dvrk_snippets.values() for p in paths]
-    typer.echo(f"wrote {res.calibration}, {', '.join(files)} and {res.diagnostics}/")
+    typer.echo(f"wrote {res.calibration}, {', '.join(files)} and {res.diagnostics}/ (read first: "
+               f"{res.diagnostics}/index.md)")
