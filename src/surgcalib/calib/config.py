@@ -219,6 +219,22 @@ class HandEyeConfig:
 
 
 @dataclass
+class UncertaintyConfig:
+    """The uncertainty of T_cam_base: a moving-block bootstrap of the hand-eye fit (:mod:`surgcalib.calib.uncertainty`)."""
+
+    n_boot: int = 200
+    """Bootstrap replicates (0: no uncertainty)."""
+    block: int = 10
+    """Contiguous frames per resampled block (neighbouring frames share their errors)."""
+    seed: int = 0
+    """Seed of the resampling."""
+
+    def __post_init__(self) -> None:
+        _positive("uncertainty", self, ("n_boot", "seed"), strict=False)
+        _positive("uncertainty", self, ("block",))
+
+
+@dataclass
 class ModelConfig:
     """The procedural Gaussian model of the instrument that is rendered."""
 
@@ -231,22 +247,6 @@ class ModelConfig:
         _positive("model", self, ("n_gaussians", "size_factor"))
 
 
-@dataclass
-class CalibConfig:
-    """Settings of :func:`surgcalib.calib.calibrate` (SurgCalib, paper Sec. III and Algorithm 1)."""
-
-    method: str = "surgcalib"
-    """``surgcalib`` (init, RCM, phase 1, phase 2, hand-eye) or ``pnp-kabsch`` (keypoint-only baseline)."""
-    render_size: tuple[int, int] = (320, 256)
-    """(W, H) at which the model is rendered and compared with the masks and keypoints."""
-    seed: int = 0
-    """Seed of every random choice (RANSAC, model construction)."""
-    threads: int = 2
-    """torch CPU threads."""
-    init: InitConfig = field(default_factory=InitConfig)
-    rcm: RCMConfig = field(default_factory=RCMConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
 @dataclass
 class StereoConfig:
     """The right view in the render-and-compare refinement (``views: stereo``; :mod:`surgcalib.calib.stereo`)."""
@@ -268,10 +268,31 @@ class StereoConfig:
         _positive("stereo", self, ("depth_scale_mm",))
 
 
+@dataclass
+class CalibConfig:
+    """Settings of :func:`surgcalib.calib.calibrate` (SurgCalib, paper Sec. III and Algorithm 1)."""
+
+    method: str = "surgcalib"
+    """``surgcalib`` (init, RCM, phase 1, phase 2, hand-eye) or ``pnp-kabsch`` (keypoint-only baseline)."""
+    render_size: tuple[int, int] = (320, 256)
+    """(W, H) at which the model is rendered and compared with the masks and keypoints."""
+    seed: int = 0
+    """Seed of every random choice (RANSAC, model construction)."""
+    threads: int = 2
+    """torch CPU threads."""
+    views: str = "auto"
+    """``left`` (the left image only), ``stereo`` (each frame's pose refined against both images through the
+    stereo extrinsics) or ``auto`` (stereo when the recording has right frames and right masks or keypoints)."""
+    init: InitConfig = field(default_factory=InitConfig)
+    rcm: RCMConfig = field(default_factory=RCMConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
     phase1: Phase1Config = field(default_factory=Phase1Config)
     phase2: Phase2Config = field(default_factory=Phase2Config)
     handeye: HandEyeConfig = field(default_factory=HandEyeConfig)
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
 
     @property
     def init_method(self) -> str:
@@ -280,10 +301,9 @@ class StereoConfig:
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
-    views: str = "auto"
-    """``left`` (the left image only), ``stereo`` (each frame's pose refined against both images through the
-    stereo extrinsics) or ``auto`` (stereo when the recording has right frames and right masks or keypoints)."""
             raise ConfigError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.views not in VIEWS:
+            raise ConfigError(f"views must be one of {VIEWS}, got {self.views!r}")
         self.render_size = tuple(int(v) for v in self.render_size)  # type: ignore[assignment]
         if len(self.render_size) != 2 or min(self.render_size) < 16:
             raise ConfigError(f"render_size must be (W, H) >= 16 px, got {list(self.render_size)}")
@@ -292,7 +312,6 @@ class StereoConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form (nested sections as mappings, tuples as lists)."""
         return to_dict(self)
-    stereo: StereoConfig = field(default_factory=StereoConfig)
 
     def updated(self, changes: dict[str, Any], source: str = "overrides") -> CalibConfig:
         """A copy with the nested mapping ``changes`` applied (validated; errors name ``source``)."""
@@ -302,8 +321,6 @@ class StereoConfig:
         """A copy with top-level fields replaced (validated)."""
         return dataclasses.replace(self, **changes)
 
-        if self.views not in VIEWS:
-            raise ConfigError(f"views must be one of {VIEWS}, got {self.views!r}")
 
 def config_from_dict(data: dict[str, Any], source: str = "config") -> CalibConfig:
     """A :class:`CalibConfig` from a nested mapping; unknown keys and wrong types name ``source``."""

@@ -62,7 +62,8 @@ def calibrate_arm(ctx: ArmContext, out: Path | None = None, resume: bool = False
     return ArmResult(ctx.inputs.arm, st.fit.T_cam_base, ctx.frames, st.init, st.used.copy(), st.p_cam(),
                      ctx.p_base, st.fit, init_summary=st.init_summary, rcm=st.rcm, shaft=st.shaft,
                      pivots=st.pivots, terms=st.terms, history=st.history, iterations=st.iterations,
-                     timings=st.timings, renders=st.renders, overlays=st.overlays, selection=st.selection)
+                     timings=st.timings, renders=st.renders, overlays=st.overlays, selection=st.selection,
+                     uncertainty=st.uncertainty)
 
 
 def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | None = None,
@@ -89,10 +90,10 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         model: the Gaussian model (default procedural).
         device: ``"cpu"`` or ``"cuda"`` (render on the GPU with the gsplat backend; checked by
             :func:`check_device`).
-    """
         kp_right, mask_right_fn: the right view's keypoints ``[N, 14, 2]`` and masks (``n -> uint8 [H, W]``)
             at the working size; default: the recording's right labels (only when the left keypoints are
             its labels too) and ``masks_right/``. Used as ``config.views`` says (:mod:`.stereo`).
+    """
     cfg = config or CalibConfig()
     check_device(device)
     torch.set_num_threads(cfg.threads)
@@ -112,8 +113,8 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
     if model is None and cfg.method == "surgcalib":
         model = default_model(cfg)
     failed: dict[str, str] = {}
-    for arm in tqdm(arms, desc="arms", unit="arm", leave=False):
     stereo, views = right_view_inputs(recording, cfg, kp_left, kp_right, mask_right_fn)
+    for arm in tqdm(arms, desc="arms", unit="arm", leave=False):
         inputs = arm_inputs(recording, arm, kp_left)
         use = idx[inputs.valid[idx]]
         try:
@@ -122,8 +123,8 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
             ctx = ArmContext(recording, inputs, use, cfg, arm_psm.get(arm, default_psm), K_work, work_size, model=model,
                              mask_fn=mask_fn, device=device, stereo=stereo)
             results[arm] = calibrate_arm(ctx, out=Path(out) if out else None, resume=resume)
-        except DataError as exc:  # one arm out of view must not sink the other
             results[arm].init_summary["views"] = views
+        except DataError as exc:  # one arm out of view must not sink the other
             failed[arm] = str(exc)
     if not results:
         raise DataError(f"{recording.folder}: no arm could be calibrated: " +
@@ -133,7 +134,6 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
                              {"total": time.perf_counter() - t_all}, failed)
 
 
-def check_device(device: str) -> None:
 def right_view_inputs(recording, cfg: CalibConfig, kp_left: np.ndarray | None, kp_right: np.ndarray | None,
                       mask_right_fn) -> tuple[StereoInputs | None, dict]:
     """The right view's inputs (None: left only) and the decision for ``calibration.json`` (:func:`.stereo.resolve_views`)."""
@@ -145,6 +145,7 @@ def right_view_inputs(recording, cfg: CalibConfig, kp_left: np.ndarray | None, k
     return stereo, stereo.summary() if stereo is not None else {"views": "left", "reason": reason}
 
 
+def check_device(device: str) -> None:
     """Raise :class:`ConfigError` unless ``device`` can render: ``"cpu"`` always; ``"cuda"`` needs a
     CUDA device visible to torch and the optional gsplat package (``pip install 'surgcalib[cuda]'``)."""
     if device not in ("cpu", "cuda"):

@@ -11,6 +11,7 @@ from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.handeye import HandEyeFit
 from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.rcm import RCMEstimate
+from surgcalib.calib.uncertainty import Uncertainty
 from surgcalib.data.calibration_file import Calibration
 
 
@@ -35,6 +36,7 @@ class ArmResult:
         timings: stage -> seconds; ``renders``: number of frame renders.
         overlays: frame -> rendered alpha at the final pose (a few frames, for the diagnostics).
         selection: which estimate was returned and why (:mod:`surgcalib.calib.select`), JSON-ready.
+        uncertainty: the bootstrap of the hand-eye fit (:mod:`surgcalib.calib.uncertainty`), or None.
     """
 
     arm: str
@@ -56,6 +58,7 @@ class ArmResult:
     renders: int = 0
     overlays: dict[int, np.ndarray] = field(default_factory=dict)
     selection: dict[str, Any] = field(default_factory=dict)
+    uncertainty: Uncertainty | None = None
 
 
 @dataclass
@@ -93,5 +96,7 @@ class CalibrationResult:
                 extra["rcm_cam"] = r.rcm["phase2"].point.tolist()
             if r.selection:
                 extra["selection"] = r.selection
+            if r.uncertainty is not None:
+                extra["uncertainty"] = r.uncertainty.to_dict()
         cal.camera = self.camera
         return cal

@@ -231,6 +231,20 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
     st.timings["select"] = time.perf_counter() - t0
 
 
+def stage_uncertainty(ctx: ArmContext, st: ArmState) -> None:
+    """The bootstrap of the returned estimate's hand-eye fit (:mod:`.uncertainty`)."""
+    from surgcalib.calib.uncertainty import HandEyeProblem, bootstrap
+
+    cfg = ctx.cfg.uncertainty
+    own = own_candidate(ctx, st)
+    returned = st.selection.get("returned", own.name)
+    c = own if returned == own.name else baseline_candidate(ctx, st)
+    problem = HandEyeProblem(ctx.p_base, c.p_cam, c.candidates, c.weights, c.axes(ctx.axes_base()),
+                             ctx.cfg.handeye.mad_k)
+    st.uncertainty = bootstrap(problem, st.fit, cfg.n_boot, cfg.block, cfg.seed)
+    st.timings["uncertainty"] = st.uncertainty.seconds
+
+
 def arm_stages(ctx: ArmContext, st: ArmState, save: Callable[[], None]) -> list[tuple[str, Callable[[], None]]]:
     """The ``(name, run)`` stages of ``ctx.cfg.method`` over ``st``."""
     stages = [("init", lambda: stage_init(ctx, st))]
@@ -240,4 +254,6 @@ def arm_stages(ctx: ArmContext, st: ArmState, save: Callable[[], None]) -> list[
     stages.append(("handeye", lambda: stage_handeye(ctx, st)))
     if ctx.cfg.method == "surgcalib" and ctx.cfg.handeye.select:
         stages.append(("select", lambda: stage_select(ctx, st)))
+    if ctx.cfg.uncertainty.n_boot > 0:
+        stages.append(("uncertainty", lambda: stage_uncertainty(ctx, st)))
     return stages

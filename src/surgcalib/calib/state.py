@@ -105,6 +105,8 @@ class ArmState:
     renders: int = 0
     fit: HandEyeFit | None = None
     selection: dict[str, Any] = field(default_factory=dict)
+    uncertainty: Any = None
+    """The bootstrap of the hand-eye fit (:class:`surgcalib.calib.uncertainty.Uncertainty`), or None."""
 
     @property
     def used(self) -> np.ndarray:

@@ -1,0 +1,99 @@
+"""The bootstrap uncertainty of the hand-eye fit: coverage on synthetic problems with known noise, the
+numpy fit against the torch one, and the ``calibration.json`` round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.handeye import fit_hand_eye
+from surgcalib.calib.uncertainty import HandEyeProblem, block_indices, bootstrap
+from surgcalib.data.calibration_file import Calibration, read_calibration, write_calibration
+from surgcalib.errors import ConfigError
+from surgcalib.geometry.se3 import so3_exp
+
+
+def draw(rng: np.random.Generator, n: int = 40, sigma: float = 1e-3, rho: float = 0.0):
+    """A known ``T`` and pivots along a loop, observed with Gaussian AR(1) noise of correlation ``rho``."""
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(torch.as_tensor(rng.normal(size=3))).numpy()
+    T[:3, 3] = [0.01, -0.02, 0.12]
+    t = np.linspace(0, 2 * np.pi, n)
+    p_base = np.stack([0.03 * np.cos(t), 0.02 * np.sin(2 * t), 0.01 * np.sin(t)], 1) + 0.005 * rng.normal(size=(n, 3))
+    z = rng.normal(size=(n, 3)) * sigma
+    e = z.copy()
+    for i in range(1, n):
+        e[i] = rho * e[i - 1] + np.sqrt(1 - rho ** 2) * z[i]
+    return T, HandEyeProblem(p_base, p_base @ T[:3, :3].T + T[:3, 3] + e, np.ones(n, bool))
+
+
+def coverage(rho: float, block: int, draws: int, n_boot: int) -> np.ndarray:
+    """``[2]`` share of draws whose true ``T`` is inside the 95 % interval (rotation, translation)."""
+    rng = np.random.default_rng(3)
+    hits = []
+    for k in range(draws):
+        T, problem = draw(rng, rho=rho)
+        hits.append(bootstrap(problem, problem.fit(), n_boot=n_boot, block=block, seed=k).contains(T))
+    return np.mean(hits, axis=0)
+
+
+def test_interval_covers_the_truth_with_independent_noise():
+    cov = coverage(rho=0.0, block=1, draws=40, n_boot=60)
+    assert np.all(cov >= 0.85), cov
+
+
+def test_blocks_keep_correlated_frames_together():
+    # strongly correlated noise: single-frame resampling claims far too narrow intervals, blocks much less so
+    single, blocks = coverage(0.9, 1, 12, 40), coverage(0.9, 10, 12, 40)
+    assert single.mean() < 0.5
+    assert blocks.mean() > single.mean() + 0.2
+
+
+def test_numpy_fit_matches_the_hand_eye_fit():
+    rng = np.random.default_rng(0)
+    T, problem = draw(rng)
+    problem.p_cam[5] += 0.02  # an outlier the rule must drop the same way
+    problem.weights = rng.uniform(0.5, 1.0, len(problem.p_base))
+    ref = fit_hand_eye(problem.p_base, problem.p_cam, weights=problem.weights)
+    got = problem.fit()
+    np.testing.assert_allclose(got.T_cam_base, ref.T_cam_base, atol=1e-9)
+    assert np.array_equal(got.inliers, ref.inliers) and not got.inliers[5]
+
+
+def test_block_indices_are_contiguous_runs():
+    idx = block_indices(23, 5, np.random.default_rng(0))
+    assert len(idx) == 23 and idx.min() >= 0 and idx.max() < 23
+    runs = idx[:20].reshape(4, 5)
+    assert np.all(np.diff(runs, axis=1) == 1)
+
+
+def test_intervals_grow_with_the_level_and_the_tip_error_is_positive():
+    T, problem = draw(np.random.default_rng(1))
+    u = bootstrap(problem, problem.fit(), n_boot=50, block=5, seed=0)
+    assert 0 < u.rotation_deg(0.6827) < u.rotation_deg(0.95)
+    assert 0 < u.translation_mm(0.6827) < u.translation_mm(0.95)
+    assert 0 < u.tip_error_mm() < u.tip_error_mm(0.99)
+    assert u.covariance.shape == (6, 6)
+
+
+def test_calibration_json_round_trip(tmp_path):
+    T, problem = draw(np.random.default_rng(2))
+    fit = problem.fit()
+    u = bootstrap(problem, fit, n_boot=30, block=5, seed=0)
+    cal = Calibration.from_transforms({"PSM1": fit.T_cam_base}, method="surgcalib")
+    cal.arms["PSM1"].extra["uncertainty"] = u.to_dict()
+    back = read_calibration(write_calibration(tmp_path / "calibration.json", cal)).arms["PSM1"].extra["uncertainty"]
+    assert back["rotation_deg"]["95"] == pytest.approx(u.rotation_deg(0.95))
+    assert back["translation_mm"]["1sigma"] == pytest.approx(u.translation_mm(0.6827))
+    assert back["tip_error_mm"]["rms"] == pytest.approx(u.tip_error_mm())
+    np.testing.assert_allclose(back["covariance"], u.covariance)
+    assert back["n_boot"] == 30 and back["block"] == 5
+
+
+def test_config_section():
+    cfg = CalibConfig().updated({"uncertainty": {"n_boot": 0, "block": 3}})
+    assert cfg.uncertainty.n_boot == 0 and cfg.uncertainty.block == 3
+    with pytest.raises(ConfigError, match="uncertainty.block"):
+        CalibConfig().updated({"uncertainty": {"block": 0}})
