@@ -310,6 +310,80 @@ def _row_range(bbox, g, ty, tile):  # pragma: no cover - compiled
     return r0 * tile, (r1 + 1) * tile
 
 
+@_leaf("always")
+def _tile_pixels(tx, ty, tile, width, height, consts):  # pragma: no cover - compiled
+    """``(xs, ys, active, n_active)``: the pixel coordinates of tile ``(tx, ty)``, a float mask of those
+    inside the image (a float keeps the pixel loops vectorised) and their count."""
+    one, zero = consts[1], consts[2]
+    P = tile * tile
+    xs = np.empty(P, consts.dtype)
+    ys = np.empty(P, consts.dtype)
+    active = np.zeros(P, consts.dtype)
+    n_active = zero
+    for p in range(P):
+        x, y = tx * tile + p % tile, ty * tile + p // tile
+        xs[p], ys[p] = x, y
+        if x < width and y < height:
+            active[p] = one
+            n_active += one
+    return xs, ys, active, n_active
+
+
+@_leaf("always")
+def _write_tile(b, tx, ty, tile, A, last, D, C, L, nc, n_lab, do_depth, out_color, out_depth, out_alpha, out_label,
+                out_last):  # pragma: no cover - compiled
+    """Copy one tile's composited pixels into image ``b`` of the ``out_*`` images."""
+    height, width = out_alpha.shape[1], out_alpha.shape[2]
+    for p in range(tile * tile):
+        x, y = tx * tile + p % tile, ty * tile + p // tile
+        if x < width and y < height:
+            out_alpha[b, y, x] = A[p]
+            out_last[b, y, x] = last[p]
+            if do_depth:
+                out_depth[b, y, x] = D[p]
+            for ch in range(nc):
+                out_color[b, y, x, ch] = C[ch, p]
+            for lab in range(n_lab):
+                out_label[b, y, x, lab] = L[lab, p]
+
+
+@_leaf("always")
+def _read_tile(b, tx, ty, tile, s, nc, n_lab, do_depth, out_color, out_depth, out_alpha, out_label, out_last,
+               g_color, g_depth, g_alpha, g_label, consts):  # pragma: no cover - compiled
+    """One tile's pixels for the backward: ``(xs, ys, last, V, gA, gD, gC, gL, k_end)`` with each pixel's
+    end of walk, ``V`` = its upstream gradient dotted with its composited values, the gradients per
+    channel and the end of the longest walk (from ``s``, the tile's first entry)."""
+    P = tile * tile
+    height, width = out_alpha.shape[1], out_alpha.shape[2]
+    xs = np.empty(P, consts.dtype)
+    ys = np.empty(P, consts.dtype)
+    last = np.full(P, np.int32(s), np.int32)
+    V = np.zeros(P, consts.dtype)
+    gA = np.zeros(P, consts.dtype)
+    gD = np.zeros(P, consts.dtype)
+    gC = np.zeros((max(nc, 1), P), consts.dtype)
+    gL = np.zeros((max(n_lab, 1), P), consts.dtype)
+    k_end = s
+    for p in range(P):
+        x, y = tx * tile + p % tile, ty * tile + p // tile
+        xs[p], ys[p] = x, y
+        if x < width and y < height:
+            last[p] = out_last[b, y, x]
+            k_end = max(k_end, out_last[b, y, x])
+            gA[p] = g_alpha[b, y, x]
+            V[p] = gA[p] * out_alpha[b, y, x]
+            if do_depth:
+                gD[p] = g_depth[b, y, x]
+                V[p] += gD[p] * out_depth[b, y, x]
+            for ch in range(nc):
+                gC[ch, p] = g_color[b, y, x, ch]
+                V[p] += gC[ch, p] * out_color[b, y, x, ch]
+            for lab in range(n_lab):
+                gL[lab, p] = g_label[b, y, x, lab]
+                V[p] += gL[lab, p] * out_label[b, y, x, lab]
+    return xs, ys, last, V, gA, gD, gC, gL, k_end
+
+
 @_jit(parallel=True)
 def forward_kernel(
     starts, ids, means2d, conics, opac, log_thr, colors, depths, labels, bbox, consts,
@@ -335,16 +409,7 @@ def forward_kernel(
         b = t // n_tiles
         ty = (t % n_tiles) // ntx
         tx = (t % n_tiles) % ntx
-        xs = np.empty(P, consts.dtype)
-        ys = np.empty(P, consts.dtype)
-        active = np.zeros(P, consts.dtype)  # float mask: keeps the pixel loop vectorised
-        n_active = zero
-        for p in range(P):
-            x, y = tx * tile + p % tile, ty * tile + p // tile
-            xs[p], ys[p] = x, y
-            if x < width and y < height:
-                active[p] = one
-                n_active += one
+        xs, ys, active, n_active = _tile_pixels(tx, ty, tile, width, height, consts)
         T = np.ones(P, consts.dtype)
         W = np.empty(P, consts.dtype)
         A = np.zeros(P, consts.dtype)
@@ -378,17 +443,8 @@ def forward_kernel(
                 _axpy(p0, p1, L[labels[g]], W, one)
             if n_active <= zero:
                 break
-        for p in range(P):
-            x, y = tx * tile + p % tile, ty * tile + p // tile
-            if x < width and y < height:
-                out_alpha[b, y, x] = A[p]
-                out_last[b, y, x] = last[p]
-                if do_depth:
-                    out_depth[b, y, x] = D[p]
-                for ch in range(nc):
-                    out_color[b, y, x, ch] = C[ch, p]
-                for lab in range(n_lab):
-                    out_label[b, y, x, lab] = L[lab, p]
+        _write_tile(b, tx, ty, tile, A, last, D, C, L, nc, n_lab, do_depth, out_color, out_depth, out_alpha, out_label,
+                    out_last)
 
 
 @_jit(parallel=True)
@@ -404,9 +460,8 @@ def backward_kernel(
     Front to back again (vectorised over the tile's pixels, summed over them per Gaussian); each
     entry belongs to one tile, so parallel tiles never write the same memory.
     """
-    one, zero = consts[1], consts[2]
+    zero = consts[2]
     n_tiles = ntx * nty
-    height, width = out_alpha.shape[1], out_alpha.shape[2]
     nc = colors.shape[1]
     n_lab = out_label.shape[3]
     P = tile * tile
@@ -417,32 +472,9 @@ def backward_kernel(
         b = t // n_tiles
         ty = (t % n_tiles) // ntx
         tx = (t % n_tiles) % ntx
-        xs = np.empty(P, consts.dtype)
-        ys = np.empty(P, consts.dtype)
-        last = np.full(P, np.int32(s), np.int32)
-        V = np.zeros(P, consts.dtype)
-        gA = np.zeros(P, consts.dtype)
-        gD = np.zeros(P, consts.dtype)
-        gC = np.zeros((max(nc, 1), P), consts.dtype)
-        gL = np.zeros((max(n_lab, 1), P), consts.dtype)
-        k_end = s
-        for p in range(P):
-            x, y = tx * tile + p % tile, ty * tile + p // tile
-            xs[p], ys[p] = x, y
-            if x < width and y < height:
-                last[p] = out_last[b, y, x]
-                k_end = max(k_end, out_last[b, y, x])
-                gA[p] = g_alpha[b, y, x]
-                V[p] = gA[p] * out_alpha[b, y, x]
-                if do_depth:
-                    gD[p] = g_depth[b, y, x]
-                    V[p] += gD[p] * out_depth[b, y, x]
-                for ch in range(nc):
-                    gC[ch, p] = g_color[b, y, x, ch]
-                    V[p] += gC[ch, p] * out_color[b, y, x, ch]
-                for lab in range(n_lab):
-                    gL[lab, p] = g_label[b, y, x, lab]
-                    V[p] += gL[lab, p] * out_label[b, y, x, lab]
+        xs, ys, last, V, gA, gD, gC, gL, k_end = _read_tile(
+            b, tx, ty, tile, s, nc, n_lab, do_depth, out_color, out_depth, out_alpha, out_label, out_last,
+            g_color, g_depth, g_alpha, g_label, consts)
         T = np.ones(P, consts.dtype)
         acc = np.zeros(P, consts.dtype)
         W = np.empty(P, consts.dtype)
@@ -469,13 +501,9 @@ def backward_kernel(
                 p0, p1, xs, ys, T, W, acc, vc, V, gD, last, means2d[g, 0], means2d[g, 1], conics[g, 0],
                 conics[g, 1], conics[g, 2], opac[g], log_thr[g], np.int32(k), consts,
             )
-            e_mean[k, 0] = s_mx
-            e_mean[k, 1] = s_my
-            e_conic[k, 0] = s_a
-            e_conic[k, 1] = s_b
-            e_conic[k, 2] = s_c
-            e_opac[k] = s_o
-            e_depth[k] = s_z
+            e_mean[k, 0], e_mean[k, 1] = s_mx, s_my
+            e_conic[k, 0], e_conic[k, 1], e_conic[k, 2] = s_a, s_b, s_c
+            e_opac[k], e_depth[k] = s_o, s_z
             for ch in range(nc):
                 e_color[k, ch] = _dot(p0, p1, gC[ch], W, zero)
 
