@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from surgcalib.geometry.registration import kabsch_umeyama
 from surgcalib.io import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "results" / "synth" / "twin.md"
@@ -59,14 +60,6 @@ def stage_split(size: tuple[int, int], frames: int) -> dict[str, float]:
             t["finish (blur, noise, tone)"] += t2 - t1
             t["label occlusion rays"] += t3 - t2
     return {k: v / frames for k, v in t.items()}
-
-
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ms, md = src.mean(0), dst.mean(0)
-    U, _, Vt = np.linalg.svd((src - ms).T @ (dst - md))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, md - R @ ms
 
 
 def difficulty(levels=("none", "realistic", "severe"), frames: int = 300, size=(160, 128)) -> list[str]:
@@ -112,7 +105,8 @@ def difficulty(levels=("none", "realistic", "severe"), frames: int = 300, size=(
                 src, dst = np.concatenate(src_all), np.concatenate(dst_all)
                 tr, tt = np.concatenate(tips_rep), np.concatenate(tips_true)
                 nominal = np.linalg.norm(tr @ T_cam_base[:3, :3].T + T_cam_base[:3, 3] - tt, axis=-1).mean()
-                R, t = _kabsch(src, dst)
+                fit = kabsch_umeyama(src, dst)
+                R, t = fit.R, fit.t
                 ee = np.linalg.norm(src @ R.T + t - dst, axis=1).mean()
                 tip = np.linalg.norm(tr @ R.T + t - tt, axis=-1)
                 rows.append(f"| {level} | {arm} | {1e3 * nominal:.2f} | {1e3 * ee:.2f} | {1e3 * tip.mean():.2f} | "
