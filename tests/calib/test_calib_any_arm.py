@@ -140,3 +140,22 @@ def test_lag_from_a_keypoint_file_on_a_recording_without_labels(unlabelled, tmp_
     rec = load_recording(root, 0)
     with pytest.raises(DataError, match=r"left keypoints of shape \(2, 3\)"):
         rec.with_keypoints(np.zeros((2, 3)))
+
+
+def test_the_surgcalib_method_calibrates_psm2_on_a_tiny_clip(tmp_path):
+    from surgcalib.calib.config import CalibConfig
+    from surgcalib.calib.run import run_calibration
+    from surgcalib.data.synth import write_twin
+
+    small = {"render_size": [160, 128], "threads": 1, "model": {"n_gaussians": 1000},
+             "phase1": {"epochs": 2, "steps": 2}, "phase2": {"max_iters": 3, "patience": 2},
+             "optim": {"batch_size": 12}, "handeye": {"select": True}}
+    root = tmp_path / "twin"
+    write_twin(root, videos=[0], frames=24, size=(320, 256), seed=2, arms=("PSM1", "PSM2"), fps=6.0,
+               progress=False, threads=1)
+    res = run_calibration(root, 0, tmp_path / "cal", arms=["PSM2"], config=CalibConfig().updated(small, "small"),
+                          size=(320, 256), frames="0:24:2", plots=False)
+    r = res.result.arms["PSM2"]
+    assert r.renders > 0 and not res.result.failed
+    err, naive = _pivot_errors(root, read_calibration(res.calibration), "PSM2")
+    assert err < 0.2 * naive and err < 0.01, (err, naive)
