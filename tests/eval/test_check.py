@@ -11,7 +11,12 @@ from typer.testing import CliRunner
 
 from surgcalib.calib.reprojection import calibration_band, tip_reprojection_px
 from surgcalib.cli import app, load_commands
-from surgcalib.data import Calibration, load_recording, write_calibration
+from surgcalib.data import (
+    Calibration,
+    load_recording,
+    read_calibration,
+    write_calibration,
+)
 from surgcalib.errors import DataError
 from surgcalib.eval.check import band_at, check, trend
 
@@ -107,6 +112,10 @@ def test_true_transform_holds_and_shift_is_flagged(twin, tmp_path):
     assert res.holds is False
     for a in res.arms.values():
         assert a.verdict.startswith(f"recalibrate {a.arm}:") and a.level_px > 2 * a.limit_px
+        assert "poorly conditioned" not in a.verdict
+    cal = read_calibration(bad)
+    cal.arms["PSM1"].extra["well_posed"] = False
+    assert "calibration's own fit was poorly conditioned" in check(root, 1, cal, lag=lag).arms["PSM1"].verdict
 
 
 def test_cli_exit_codes(twin, tmp_path):

@@ -265,6 +265,9 @@ def check_arm(rec: Recording, cal: Calibration, arm: str, keypoints: np.ndarray 
     tr = trend(f, ef, b)
     level, mean = float(np.median(ef)), float(np.mean(ef))
     holds, text = verdict(arm, level, mean, len(f), limit, tr)
+    if cal.arms[arm].extra.get("well_posed") is False:
+        text += ("; note: the calibration's own fit was poorly conditioned (too little motion), so its "
+                 "transform may not carry over to other poses: recalibrate on a video with more motion")
     return ArmCheck(arm, f, ef, b, limit, level, mean, tr, holds, text)
 
 
