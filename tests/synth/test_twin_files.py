@@ -188,3 +188,4 @@ def test_a_psm2_twin_has_its_ids_masks_and_place(tmp_path: Path) -> None:
         write_twin(tmp_path / "x", videos=[0], frames=3, size=(160, 128), arms=("PSM1", "PSM2", "PSM3"), progress=False)
     with pytest.raises(SurgcalibError, match="arms must be distinct arms of PSM1, PSM2, PSM3"):
         write_twin(tmp_path / "x", videos=[0], frames=3, size=(160, 128), arms=("PSM4",), progress=False)
+    assert not (tmp_path / "x").exists()  # a refused twin leaves no folder behind

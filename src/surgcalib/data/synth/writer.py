@@ -263,6 +263,20 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
     tmp = out / f".{name}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
+    try:
+        _build_video(session, tmp, video, frames, lag, pbar, threads, images)
+    except BaseException:  # nothing half-written stays beside the finished videos
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+def _build_video(session: Session, tmp: Path, video: int, frames: int, lag: int, pbar: tqdm | None, threads: int,
+                 images: bool) -> None:
+    """Every file of one video into the folder ``tmp`` (see :func:`write_video`)."""
     (tmp / "regular").mkdir(parents=True)
     if images:
         for side in SIDES:
@@ -292,10 +306,6 @@ def write_video(session: Session, out: Path, video: int, frames: int, lag: int =
         for w in writers.values():
             w.release()
     write_files(tmp, session, video, frames, lag, views.truth, found.labels(images))
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    return final
 
 
 def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000, size: tuple[int, int] = (640, 512),
@@ -306,7 +316,7 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
     """Write twin recordings ``OUT/<video:06d>/`` (module docstring) and return their folders.
 
     Args:
-        out: root folder (created).
+        out: root folder (created once the session is drawn; removed again when no video was written).
         videos: video indices (each its own trajectories; the session is shared).
         frames: frames per video (>= 2).
         size: ``(W, H)`` of the images.
@@ -352,12 +362,18 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
     if threads is None:
         threads = min(2, os.cpu_count() or 1)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     session = make_session(seed, tuple(size), tuple(arms), noise, dots, fps, markers, world)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
     paths = []
-    with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
-        for v in videos:
-            pbar.set_postfix_str(f"video {v:06d}")
-            render = images if isinstance(images, bool) else v in set(images)
-            paths.append(write_video(session, out, v, frames, lag, pbar, threads, images=render))
+    try:
+        with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
+            for v in videos:
+                pbar.set_postfix_str(f"video {v:06d}")
+                render = images if isinstance(images, bool) else v in set(images)
+                paths.append(write_video(session, out, v, frames, lag, pbar, threads, images=render))
+    except BaseException:
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
     return paths
