@@ -177,12 +177,14 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
                 cases = [("as calibrated", 0, np.eye(4))]
                 cases += [(k, d, perturbation(k, T, centroid, rng)) for k in PERTURBATIONS for d in range(args.draws)]
                 for case, draw, P in cases:
+                    t0 = time.perf_counter()
                     res = check_loaded(rec, perturbed(cal, arm, P), arms=[arm])
+                    seconds = time.perf_counter() - t0
                     a = res.arms[arm]
                     rows.append({"seed": seed, "method": method, "video": v, "arm": arm, "case": case, "draw": draw,
                                  "holds": a.holds, "level_px": a.level_px, "limit_px": a.limit_px,
                                  "band_p50_px": a.band["p50_px"], "tip_shift_mm": tip_shift_mm(rec, arm, T, P @ T),
-                                 "verdict": a.verdict, "lag": info["lags"][v]})
+                                 "verdict": a.verdict, "lag": info["lags"][v], "check_s": seconds})
             rec.close()
     return rows
 
@@ -231,6 +233,10 @@ def main() -> None:
              (f"- Perturbations ({args.draws} random draws each per arm, video and calibration): see the "
              "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3)."), "",
              *_summary(rows, args.methods), "",
+             (f"One check (one arm, {args.frames} frames, the recording loaded): "
+             f"{np.mean([r['check_s'] for r in rows]) * 1e3:.0f} ms on average."), "",
+             "Lag per seed and video (true -> applied by the estimate): " + "; ".join(
+                 sorted({f"s{r['seed']} v{r['video']} {r['lag']['true']} -> {r['lag']['applied']}" for r in rows})), "",
              "Per check (seed, calibration, video, arm, case: level px / limit px, verdict):", ""]
     lines += [f"- s{r['seed']} {r['method']} v{r['video']} {r['arm']} {r['case']}#{r['draw']}: "
               f"{r['level_px']:.1f} / {r['limit_px']:.1f} px, tips moved {r['tip_shift_mm']:.2f} mm: {r['verdict']}"
