@@ -12,6 +12,7 @@ is then checked on videos 1 and 2 with their labels. Perturbations of ``T_cam_ba
 axes each, drawn from the seed):
 
 - ``rot2_cam``: 2 deg about an axis through the camera centre (the endoscope turned in its holder);
+- ``rot2_rcm``: 2 deg about an axis through the arm's remote centre of motion (the set-up joints moved);
 - ``rot2_centroid``: 2 deg about an axis through the workspace centroid (the smallest effect a 2 deg
   error can have on the tips);
 - ``trans3``: 3 mm along a random direction; ``trans3_lateral`` / ``trans3_ray``: 3 mm perpendicular to /
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from _twin import commit, ensure_twin, write_page  # beside this script
 from machine import machine  # beside this script
+from scipy.spatial.transform import Rotation
 
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.reprojection import calibration_band
@@ -53,11 +55,10 @@ from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import parse_videos
 from surgcalib.eval.ground_truth import load_truth
 from surgcalib.eval.oracle import fit_oracle
-from surgcalib.geometry.se3 import so3_exp
 from surgcalib.kinematics.tips import predict_tips
 
 NEW_VIDEOS = (1, 2)
-PERTURBATIONS = ("rot2_cam", "rot2_centroid", "trans3", "trans3_lateral", "trans3_ray")
+PERTURBATIONS = ("rot2_cam", "rot2_rcm", "rot2_centroid", "trans3", "trans3_lateral", "trans3_ray")
 FAST = '{"phase1":{"epochs":2,"steps":8},"phase2":{"max_iters":12,"patience":4}}'
 
 
@@ -124,15 +125,15 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def perturbation(kind: str, T: np.ndarray, centroid_base: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``[4, 4]`` the left-multiplied change ``P`` (``T' = P T``, camera frame) of one perturbation."""
-    c = T[:3, :3] @ centroid_base + T[:3, 3]
+def perturbation(kind: str, c: np.ndarray, rcm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``[4, 4]`` the left-multiplied change ``P`` (``T' = P T``, camera frame) of one perturbation, with the
+    workspace centroid ``c`` and the arm's RCM ``rcm`` in the camera (m)."""
     P = np.eye(4)
     if kind.startswith("rot2"):
-        R = so3_exp(__import__("torch").as_tensor(_unit(rng.normal(size=3)) * np.radians(2.0))).numpy()
+        R = Rotation.from_rotvec(_unit(rng.normal(size=3)) * np.radians(2.0)).as_matrix()
+        pivot = {"rot2_cam": np.zeros(3), "rot2_centroid": c, "rot2_rcm": rcm}[kind]
         P[:3, :3] = R
-        if kind == "rot2_centroid":
-            P[:3, 3] = c - R @ c
+        P[:3, 3] = pivot - R @ pivot
         return P
     ray = _unit(c)
     d = _unit(rng.normal(size=3))
@@ -169,13 +170,15 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
     for v in NEW_VIDEOS:
         for method, cal in cals.items():
             rec = load_check_recording(root, v, cal)
+            truth = json.loads((rec.folder / "ground_truth.json").read_text())
             for arm in cal.arms:
                 if arm not in rec.arms:
                     continue
                 T = cal.arms[arm].T_cam_base
-                centroid = np.nanmean(rec.cp[arm][rec.valid[arm], :3, 3], axis=0)
+                c = T[:3, :3] @ np.nanmean(rec.cp[arm][rec.valid[arm], :3, 3], axis=0) + T[:3, 3]
+                rcm = np.asarray(truth["arms"][arm]["T_cam_rcm"])[:3, 3]
                 cases = [("as calibrated", 0, np.eye(4))]
-                cases += [(k, d, perturbation(k, T, centroid, rng)) for k in PERTURBATIONS for d in range(args.draws)]
+                cases += [(k, d, perturbation(k, c, rcm, rng)) for k in PERTURBATIONS for d in range(args.draws)]
                 for case, draw, P in cases:
                     t0 = time.perf_counter()
                     res = check_loaded(rec, perturbed(cal, arm, P), arms=[arm])
