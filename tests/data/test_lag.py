@@ -31,9 +31,10 @@ def twin90(tmp_path_factory):
 
 
 def _check(est, lag):
-    """The estimate is the lag; when it says it is confident, it must be."""
-    assert est.lag == lag, (est.arm, est.lag, est.reason)
+    """A confident estimate is the lag; any estimate is within one frame of it (the twin's kinematic
+    errors can move the curve's minimum by most of a frame, which the estimate then reports)."""
     assert est.confident == (est.reason == "")
+    assert est.lag == lag if est.confident else abs(est.lag - lag) <= 1, (est.arm, est.lag, est.reason)
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +72,7 @@ def test_lag_cli_writes_a_file_the_loader_applies(twin_lagged):
     load_commands()
     r = CliRunner().invoke(app, ["lag", str(twin_lagged), "--video", "0", "--max-lag", "15", "--write"])
     assert r.exit_code == 0, r.output
-    assert "PSM1: lag +" in r.output and "sharpness" in r.output
+    assert "PSM1: lag +" in r.output and "margin over" in r.output
     path = twin_lagged / "000000" / LAG_FILE_NAME
     lags = read_lag_file(path)
     assert set(lags) == {"PSM1", "PSM3"} and all(abs(v - LAG) <= 1 for v in lags.values())
@@ -105,7 +106,6 @@ def test_default_search_needs_overlap_and_finds_the_lag(twin90):
         assert est.min_overlap == 54 and est.searched == (-36, 36) and est.clamped
         assert np.isnan(est.score_px[np.abs(est.lags) > 36]).all()
         _check(est, TWIN90["lag"])
-    assert any(e.confident for e in ests)
 
 
 def test_short_recording_is_not_confident(twin90):
@@ -124,7 +124,30 @@ def test_motionless_recording_is_not_confident(twin90):
     rec.kp_left[:] = rec.kp_left[n]
     rec.kp_right[:] = rec.kp_right[n]
     est = estimate_lag(rec, "PSM1", max_lag=20)
-    assert not est.confident and est.sharpness < 1.1, (est.sharpness, est.reason)
+    assert not est.confident and est.margin < 1.0, (est.margin, est.reason)
+
+
+def _half_sample_later(rec, arm):
+    """Replace the arm's kinematics by their midpoints between consecutive samples (the last repeated):
+    the images then lie half a frame between two lags, and no integer lag is exact."""
+    for raw in (rec.raw_joints, rec.raw_jaw):
+        raw[arm][:-1] = 0.5 * (raw[arm][:-1] + raw[arm][1:])
+    cp = rec.raw_cp[arm]
+    mid = 0.5 * (cp[:-1] + cp[1:])
+    u, _, vt = np.linalg.svd(mid[:, :3, :3])
+    mid[:, :3, :3] = u @ vt
+    cp[:-1] = mid
+
+
+def test_minimum_between_two_frames_is_not_confident(twin_lagged):
+    """The curve's minimum is at LAG - 0.5: on noise-free labels either neighbour fits far better than
+    any other lag, and only the minimum's interval says that neither is exact."""
+    rec = load_recording(twin_lagged, 0, size=None, lag=0)
+    for arm in rec.arms:
+        _half_sample_later(rec, arm)
+        est = estimate_lag(rec, arm, max_lag=15)
+        assert est.lag in (LAG - 1, LAG) and abs(est.offset) > 0.3, (arm, est.lag, est.offset)
+        assert not est.confident and "between two frames" in est.reason, (arm, est.reason)
 
 
 def test_dot_pair_labels_swapped(twin90, tmp_path):
@@ -150,4 +173,3 @@ def test_dot_pair_labels_swapped(twin90, tmp_path):
     ests = [estimate_lag(rec, arm) for arm in rec.arms]
     for est in ests:
         _check(est, TWIN90["lag"])
-    assert any(e.confident for e in ests)

@@ -67,9 +67,11 @@ def lag_cmd(
         lo, hi = est.searched
         clamp = (f" (not ±{max_lag}: larger lags pair fewer than {est.min_overlap} of the "
                  f"{est.n_frames_observed} labelled frames)") if est.clamped else ""
+        runner = "" if est.runner_up is None else (f", margin over {est.runner_up:+d}: t = {est.margin:.1f} "
+                                                  f"(needs {est.threshold:.1f})")
         typer.echo(f"{arm}: lag {est.lag:+d} frames ({est.lag / 30.0:+.2f} s at 30 fps), residual "
-                   f"{est.score_px[best]:.2f} px RMS, sharpness {est.sharpness:.2f} (needs {est.threshold:.2f}): "
-                   f"{verdict}; {est.n_frames_observed} labelled frames; searched {lo:+d}..{hi:+d}{clamp}")
+                   f"{est.score_px[best]:.2f} px RMS{runner}: {verdict}; {est.n_frames_observed} labelled "
+                   f"frames; searched {lo:+d}..{hi:+d}{clamp}")
         typer.echo(_curve(est.lags, est.score_px, est.lag))
     if write or out is not None:
         path = out if out is not None else rec.folder / LAG_FILE_NAME
