@@ -57,20 +57,11 @@ def _batched(name: str, x: Tensor, B: int, N: int, tail: tuple[int, ...]) -> Ten
                      f"rasterize: {name} must be [N] or [B, N] with B={B}, N={N}; got {list(x.shape)}")
 
 
-def rasterize(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    colors: Tensor | None,
-    camera: PinholeCamera,
-    labels: Tensor | None = None,
-    n_labels: int | None = None,
-    backend: Literal["auto", "torch", "numba", "gsplat"] = "auto",
-    mode: Literal["full", "silhouette", "alpha"] = "full",
-    alpha_min: float = ALPHA_MIN,
-    transmittance_min: float = TRANSMITTANCE_MIN,
-) -> RenderOutput:
+def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor | None,
+              camera: PinholeCamera, labels: Tensor | None = None, n_labels: int | None = None,
+              backend: Literal["auto", "torch", "numba", "gsplat"] = "auto",
+              mode: Literal["full", "silhouette", "alpha"] = "full", alpha_min: float = ALPHA_MIN,
+              transmittance_min: float = TRANSMITTANCE_MIN) -> RenderOutput:
     """Render 3D Gaussians given in the camera frame (differentiable).
 
     Geometry follows docs/conventions.md: OpenCV camera frame (z forward), quaternions (x, y, z, w),
