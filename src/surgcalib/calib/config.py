@@ -224,8 +224,9 @@ class UncertaintyConfig:
 
     n_boot: int = 200
     """Bootstrap replicates (0: no uncertainty)."""
-    block: int = 10
-    """Contiguous frames per resampled block (neighbouring frames share their errors)."""
+    block: int = 5
+    """Contiguous frames per resampled block (neighbouring frames share their errors; chosen on twin seeds,
+    benchmarks/results/uncertainty/)."""
     seed: int = 0
     """Seed of the resampling."""
 

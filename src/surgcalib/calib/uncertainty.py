@@ -150,7 +150,7 @@ def block_indices(n: int, block: int, rng: np.random.Generator) -> np.ndarray:
     return (starts[:, None] + np.arange(block)[None]).ravel()[:n]
 
 
-def bootstrap(problem: HandEyeProblem, fit: HandEyeFit, n_boot: int = 200, block: int = 10,
+def bootstrap(problem: HandEyeProblem, fit: HandEyeFit, n_boot: int = 200, block: int = 5,
               seed: int = 0) -> Uncertainty:
     """The moving-block bootstrap of ``problem`` around its fit ``fit`` (module docstring).
 
