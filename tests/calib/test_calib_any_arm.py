@@ -85,7 +85,12 @@ def test_the_dvrks_own_classic_files_give_the_builtin_result(unlabelled, tmp_pat
     assert own.extra["kinematics"]["PSM2"] == "PSM.json + LARGE_NEEDLE_DRIVER_400006.json"
 
 
-def test_per_arm_files_reach_each_arms_model(unlabelled, tmp_path, shared_dir):
+def test_per_arm_files_reach_each_arms_model(unlabelled, tmp_path, shared_dir, monkeypatch):
+    from surgcalib.calib import pipeline
+    from surgcalib.calib.config import CalibConfig
+    from surgcalib.calib.run import run_calibration
+    from surgcalib.calib.state import ArmContext
+
     root, det = unlabelled
     dvrk = shared_dir / "dvrk"
     si, lnd = dvrk / "PSM_Si.json", dvrk / "LARGE_NEEDLE_DRIVER_420006.json"
@@ -95,6 +100,17 @@ def test_per_arm_files_reach_each_arms_model(unlabelled, tmp_path, shared_dir):
     cal = read_calibration(tmp_path / "si" / "calibration.json")
     assert cal.extra["kinematics"] == {"PSM1": "PSM.json + LARGE_NEEDLE_DRIVER_400006.json",
                                        "PSM2": "PSM_Si.json + LARGE_NEEDLE_DRIVER_420006.json"}
+    # each arm's stages run with its own model
+    seen = {}
+
+    def context(recording, inputs, frames, cfg, psm, *args, **kw):
+        seen[inputs.arm] = psm.name
+        return ArmContext(recording, inputs, frames, cfg, psm, *args, **kw)
+
+    monkeypatch.setattr(pipeline, "ArmContext", context)
+    run_calibration(root, 0, tmp_path / "api", keypoints=str(det), config=CalibConfig(method="pnp-kabsch"),
+                    arm_json=f"PSM2={si}", tool_json=f"PSM2={lnd}", plots=False)
+    assert seen == {"PSM1": "Classic PSM + LND 400006", "PSM2": "PSM_Si.json + LARGE_NEEDLE_DRIVER_420006.json"}
     models = kinematics_from_files(f"PSM2={si}", f"PSM2={lnd}", ["PSM1", "PSM2"])
     assert list(models) == ["PSM2"]
     q = np.array([0.1, -0.2, 0.12, 0.3, 0.2, -0.1])
