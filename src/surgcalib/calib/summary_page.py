@@ -38,7 +38,7 @@ def decisions(extra: dict[str, Any]) -> list[tuple[str, str]]:
         out.append(("initialisation", extra["init_fallback"]))
     for key, what in (("jaw_length", "jaw length"), ("init_insertion", "insertion correction"), ("views", "views")):
         if isinstance(extra.get(key), dict) and "reason" in extra[key]:
-            out.append((what, extra[key]["reason"]))
+            out.append((what, str(extra[key]["reason"]).removeprefix(f"{what}: ")))
     sel = extra.get("selection")
     if sel:
         out.append((f"returned the {sel['returned']} estimate", sel["reason"]))
