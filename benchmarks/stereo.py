@@ -13,7 +13,7 @@ floor), the T error against the oracle transform, the evaluation's split of the 
 the camera ray through the triangulated labelled tip and the lateral rest, and the *calibration's own* tip
 error: the tips the calibration predicts against those the oracle transform predicts from the same
 kinematics, split along the ray through the oracle's tip (no label noise, no kinematic error). Cost: the
-calibration's wall and CPU seconds and its renders. ``--work`` is resumable: a cell whose ``cell.json``
+seconds of the calibration's stages and its renders. ``--work`` is resumable: a cell whose ``cell.json``
 exists is read, not recomputed.
 """
 
@@ -38,7 +38,7 @@ from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import compare, parse_videos
 from surgcalib.io import atomic_write_json
 
-from _twin import commit, cpu_s, method_metrics, oracle_metrics, write_page  # beside this script
+from _twin import commit, method_metrics, oracle_metrics, write_page  # beside this script
 from machine import machine  # beside this script
 from robustness import ARMS, Case, check_work, set_lag, true_lag, write_case_twin  # beside this script
 
@@ -50,7 +50,7 @@ GOAL_RATIO, GOAL_ALONG, GOAL_DEG, GOAL_MM, GOAL_COST = 1.05, 0.5, 0.5, 0.5, 1.6
 def calibrate(case: Case, overrides: dict, root: Path, d: Path, args) -> dict:
     """One calibration of the case with ``--config`` and ``overrides`` (its ``calibration.json`` in ``d``)."""
     cfg = CalibConfig(seed=case.seed).updated(merge(args.config, overrides), "--variants")
-    t0, c0 = time.perf_counter(), cpu_s()
+    t0 = time.perf_counter()
     try:
         res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.size, resume=True,
                               plots=False)
@@ -60,7 +60,7 @@ def calibrate(case: Case, overrides: dict, root: Path, d: Path, args) -> dict:
                 "renders": int(r.renders), "views": r.init_summary.get("views", {}).get("views"),
                 "stage_s": {k: float(v) for k, v in r.timings.items()}}
             for a, r in res.result.arms.items()}
-    return {"wall_s": time.perf_counter() - t0, "cpu_s": cpu_s() - c0, "failed": dict(res.result.failed),
+    return {"wall_s": time.perf_counter() - t0, "failed": dict(res.result.failed),
             "arms": arms, "calibration": str(res.calibration)}
 
 
@@ -116,10 +116,10 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     pbar.set_postfix_str(case.name)
     synth_s = write_case_twin(case, args, root)
     lag = set_lag(root, args.lag)
-    runs = {m: calibrate(case, args.variants[m], root, cells / m, args) for m in todo}
-    score(root, runs, args)
-    for m, r in runs.items():
-        cell = {**vars(case), "variant": m, "overrides": args.variants[m], "synth_s": synth_s, "lag": lag, **r}
+    for m in todo:  # each cell written as soon as it is scored, so that a stopped run keeps what it did
+        runs = {m: calibrate(case, args.variants[m], root, cells / m, args)}
+        score(root, runs, args)
+        cell = {**vars(case), "variant": m, "overrides": args.variants[m], "synth_s": synth_s, "lag": lag, **runs[m]}
         (cells / m).mkdir(parents=True, exist_ok=True)
         atomic_write_json(cells / m / "cell.json", cell, indent=1)
         done[m] = cell
@@ -145,17 +145,23 @@ COLUMNS = (("ratio", "ratio"), ("T deg", "rot_deg"), ("T mm", "trans_mm"), ("3D 
            ("own lateral mm", "own_lateral_mm"))
 
 
+def stage_seconds(cells: list[dict], variant: str) -> float:
+    """Mean over ``variant``'s cells of the seconds its calibration's stages took, both arms (kept in the
+    checkpoints, so a resumed cell still reports its whole calibration)."""
+    return float(np.mean([sum(sum(a["stage_s"].values()) for a in c["arms"].values())
+                          for c in cells if c["variant"] == variant]))
+
+
 def table(cells: list[dict], variants: list[str]) -> list[str]:
-    lines = ["| variant | " + " | ".join(h for h, _ in COLUMNS) + " | wall s | CPU s | renders |",
-             "|---" * (4 + len(COLUMNS)) + "|"]
+    lines = ["| variant | " + " | ".join(h for h, _ in COLUMNS) + " | stage s | renders |",
+             "|---" * (3 + len(COLUMNS)) + "|"]
     for m in variants:
         sel = [c for c in cells if c["variant"] == m]
         if not sel:
             continue
         vals = [mean_worst(arm_values(sel, m, k)) for _, k in COLUMNS]
         renders = [a["renders"] for c in sel for a in c["arms"].values()]
-        lines.append(f"| {m} | " + " | ".join(vals) + f" | {np.mean([c['wall_s'] for c in sel]):.0f} | "
-                     f"{np.mean([c.get('cpu_s', np.nan) for c in sel]):.0f} | {np.mean(renders):.0f} |")
+        lines.append(f"| {m} | " + " | ".join(vals) + f" | {stage_seconds(sel, m):.0f} | {np.mean(renders):.0f} |")
     floor = [float(c["arms"][a]["floor_mm"]) for c in cells for a in c["arms"] if "floor_mm" in c["arms"][a]]
     floor_along = [float(c["arms"][a]["floor_along_mm"]) for c in cells for a in c["arms"]
                    if "floor_along_mm" in c["arms"][a]]
@@ -173,15 +179,16 @@ def goals(cells: list[dict], base: str, variant: str) -> list[str]:
     ratio, deg, mm = v(variant, "ratio"), v(variant, "rot_deg"), v(variant, "trans_mm")
     along, along0 = v(variant, "own_along_mm"), v(base, "own_along_mm")
     ev_along, ev_along0 = v(variant, "along_mm"), v(base, "along_mm")
-    wall = np.mean([c["wall_s"] for c in cells if c["variant"] == variant])
-    wall0 = np.mean([c["wall_s"] for c in cells if c["variant"] == base])
+    cost, cost0 = stage_seconds(cells, variant), stage_seconds(cells, base)
+    renders = np.mean(arm_values([c for c in cells if c["variant"] == variant], variant, "renders"))
+    renders0 = np.mean(arm_values([c for c in cells if c["variant"] == base], base, "renders"))
     n = len(ratio)
     return [f"- **{variant}** (against **{base}**): ratio <= {GOAL_RATIO}: {int((ratio <= GOAL_RATIO).sum())}/{n}; "
             f"own along-ray error <= {GOAL_ALONG} x {base}'s: {int((along <= GOAL_ALONG * along0).sum())}/{n} "
             f"(mean {np.mean(along):.2f} vs {np.mean(along0):.2f} mm); evaluation's along-ray: mean "
             f"{np.mean(ev_along):.2f} vs {np.mean(ev_along0):.2f} mm; T within {GOAL_DEG:g} deg / {GOAL_MM:g} mm: "
-            f"{int(((deg <= GOAL_DEG) & (mm <= GOAL_MM)).sum())}/{n}; cost {wall / wall0:.2f}x {base}'s wall time "
-            f"(goal <= {GOAL_COST})"]
+            f"{int(((deg <= GOAL_DEG) & (mm <= GOAL_MM)).sum())}/{n}; cost {cost / cost0:.2f}x {base}'s stage "
+            f"seconds (goal <= {GOAL_COST}), renders {renders / renders0:.2f}x"]
 
 
 def page(cells: list[dict], args, wall: float) -> list[str]:
@@ -202,8 +209,9 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             "- Per arm-seed, mean (worst): ratio = mean 3D tip error / the oracle's; T error vs the oracle transform "
             "(deg, mm at the workspace centroid); along / lateral: the evaluation's split of the 3D error against "
             "the triangulated labels; own along / lateral: the calibration's predicted tips against the oracle "
-            "transform's from the same kinematics (what the calibration itself gets wrong). Wall / CPU s: one "
-            "calibration of both arms.", "", "## Goals", ""]
+            "transform's from the same kinematics (what the calibration itself gets wrong). Stage s: the "
+            "seconds of one calibration's stages, both arms (the machine is shared: renders are the load-free "
+            "measure of cost).", "", "## Goals", ""]
     base = variants[0]
     for f in args.frames:
         for vary in args.vary:
