@@ -31,7 +31,8 @@ def _commands() -> dict:
 
 def test_every_command_speaks_one_grammar():
     cmds = _commands()
-    assert {"calibrate", "evaluate", "detect", "segment", "train-perception", "model fit", "synth", "lag"} <= set(cmds)
+    assert {"calibrate", "evaluate", "detect", "segment", "train-perception", "model fit", "synth", "lag",
+            "check"} <= set(cmds)
     for name, cmd in cmds.items():
         params = {p.name: p for p in cmd.params}
         positional = [p.name for p in cmd.params if p.param_type_name == "argument"]
@@ -39,7 +40,7 @@ def test_every_command_speaks_one_grammar():
         assert "video" not in params or params["video"].required, name
         assert "videos" not in params or params["videos"].required or name == "synth", name
         assert "masks" not in params or "MASKS/<video:06d>/masks_left/" in params["masks"].help, name
-        if "out" in params and name != "lag":
+        if "out" in params and name not in ("lag", "check"):  # they print their result; --out also writes it
             assert params["out"].required, name
         if name not in ("fk", "lag"):
             assert "out" in params, name
