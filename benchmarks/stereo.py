@@ -56,7 +56,7 @@ def calibrate(case: Case, overrides: dict, root: Path, d: Path, args) -> dict:
                               plots=False)
     except DataError as exc:
         return {"wall_s": time.perf_counter() - t0, "failed": {a: str(exc) for a in ARMS}, "arms": {}}
-    arms = {a: {"tried": int(len(r.frames)), "used": int(r.used.sum()), "kept": int(r.fit.inliers.sum()),
+    arms = {a: {"tried": len(r.frames), "used": int(r.used.sum()), "kept": int(r.fit.inliers.sum()),
                 "renders": int(r.renders), "views": r.init_summary.get("views", {}).get("views"),
                 "stage_s": {k: float(v) for k, v in r.timings.items()}}
             for a, r in res.result.arms.items()}
@@ -216,7 +216,7 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
     for f in args.frames:
         for vary in args.vary:
             sel = [c for c in cells if c["frames"] == f and c["level"] == vary]
-            text += [f"{f} frames, variation {vary}:"] + sum((goals(sel, base, m) for m in variants[1:]), []) + [""]
+            text += [f"{f} frames, variation {vary}:"] + [g for m in variants[1:] for g in goals(sel, base, m)] + [""]
     for f in args.frames:
         for vary in args.vary:
             sel = [c for c in cells if c["frames"] == f and c["level"] == vary]

@@ -15,7 +15,12 @@ from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.losses import keypoint_chamfer, ray_depth_loss, ray_offsets
 from surgcalib.calib.observations import render_camera
 from surgcalib.calib.pipeline import calibrate
-from surgcalib.calib.problem import LOSS_KEYPOINTS, N_PARAMS, ArmObservations, ArmProblem
+from surgcalib.calib.problem import (
+    LOSS_KEYPOINTS,
+    N_PARAMS,
+    ArmObservations,
+    ArmProblem,
+)
 from surgcalib.calib.stereo import RightView, T_right_left, resolve_views
 from surgcalib.data import load_recording
 from surgcalib.errors import ConfigError, DataError
@@ -131,7 +136,7 @@ def test_right_view_adds_terms_and_leaves_the_left_ones_exactly():
     prob.use_right = False  # phase 1 without the right render: its keypoints stay
     assert "silh_right" not in prob.losses(idx, x) and "kpt_right" in prob.losses(idx, x)
     r_stereo, _ = prob.residuals(idx, x)
-    right, prob.right = prob.right, None
+    prob.right = None
     bare = prob.losses(idx, x, with_iou=True)
     assert set(bare) == {"silh", "kpt", "joint", "total", "iou"}
     for k in set(bare) - {"total"}:
@@ -143,7 +148,7 @@ def test_right_view_adds_terms_and_leaves_the_left_ones_exactly():
 
 def test_resolve_views_rules(twin_recording):
     rec = load_recording(twin_recording, 0, size=(320, 256), undistort=True)
-    masks = lambda n: rec.mask(n, "right")  # noqa: E731
+    masks = lambda n: rec.mask(n, "right")
     st, why = resolve_views("auto", "surgcalib", rec, rec.kp_right, masks)
     assert st is not None and "right masks and right keypoints" in why
     np.testing.assert_allclose(st.T_right_left[:3, :3], rec.camera.R)

@@ -140,7 +140,7 @@ def right_view_inputs(recording, cfg: CalibConfig, kp_left: np.ndarray | None, k
     if kp_right is None and kp_left is None:
         kp_right = recording.kp_right
     if mask_right_fn is None and recording.has_masks("right"):
-        mask_right_fn = lambda n: recording.mask(n, "right")  # noqa: E731
+        mask_right_fn = lambda n: recording.mask(n, "right")
     stereo, reason = resolve_views(cfg.views, cfg.method, recording, kp_right, mask_right_fn)
     return stereo, stereo.summary() if stereo is not None else {"views": "left", "reason": reason}
 
