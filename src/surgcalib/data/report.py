@@ -72,10 +72,10 @@ class LoadReport:
 
     def lines(self) -> list[str]:
         """Human-readable summary, one decision per line."""
-        out = [f"{self.folder}: {self.n_frames} frames at {self.size[0]}x{self.size[1]} "
-               f"(raw {self.raw_size[0]}x{self.raw_size[1]}, {'undistorted' if self.undistorted else 'distorted'})",
-               f"images {self.n_images}, kinematics {self.n_kinematics} samples, labelled frames "
-               f"{self.n_labelled_frames}",
+        out = [(f"{self.folder}: {self.n_frames} frames at {self.size[0]}x{self.size[1]} "
+                f"(raw {self.raw_size[0]}x{self.raw_size[1]}, {'undistorted' if self.undistorted else 'distorted'})"),
+               (f"images {self.n_images}, kinematics {self.n_kinematics} samples, labelled frames "
+                f"{self.n_labelled_frames}"),
                self.stereo.describe(), f"lag from {self.lag_source}"]
         out += [f"dropped: {d}" for d in self.dropped]
         for arm, r in self.arms.items():
