@@ -226,7 +226,7 @@ def test_detect_with_a_calibration_chooses_the_tips_from_the_kept_peaks_in_one_r
     prior = np.full((3, 2, 2, 2), np.nan)  # PSM3 not calibrated
     prior[:, 0] = [weak + 1.0, strong + 1.0]  # the midpoint 1.4 px off, the vector exact
     asked, calls = [], []
-    monkeypatch.setattr(detect_module, "kinematic_tips", lambda r, T: asked.append(sorted(T)) or prior)
+    monkeypatch.setattr(detect_module, "kinematic_tips", lambda r, T, arms: asked.append(sorted(T)) or prior)
     real = detector_module.refine_frame_tips
     monkeypatch.setattr(detector_module, "refine_frame_tips", lambda *a, **k: calls.append(1) or real(*a, **k))
     trusted, real_apply = [], detect_module.apply_prior

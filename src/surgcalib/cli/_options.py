@@ -8,7 +8,7 @@ code 2). Use the aliases as ``data: DataArg``, ``video: VideoOpt``, ``frames: Fr
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Optional, Sequence
 
 import typer
 
@@ -96,13 +96,11 @@ def mask_folder(masks: Path | None, video: int) -> Path | None:
     return None if masks is None else masks / f"{video:06d}" / "masks_left"
 
 
-def parse_keypoint_ids(text: str, option: str = "--ids") -> list[int] | None:
-    """``"all"`` -> None (every detected id), ``"tips"`` -> the jaw tips ``[4, 5, 11, 12]``, else a list of
-    ids as :func:`parse_ids` reads it (``"3-5,10-12"``)."""
+def parse_keypoint_ids(text: str, tips: Sequence[int], option: str = "--ids") -> list[int] | None:
+    """``"all"`` -> None (every detected id), ``"tips"`` -> ``tips`` (the recording's jaw-tip ids, e.g.
+    ``[4, 5, 11, 12]``), else a list of ids as :func:`parse_ids` reads it (``"3-5,10-12"``)."""
     if text == "all":
         return None
     if text == "tips":
-        from surgcalib.perception.layout import TIP_IDS
-
-        return [i for pair in TIP_IDS for i in pair]
+        return list(tips)
     return parse_ids(text, option)

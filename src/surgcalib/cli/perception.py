@@ -94,7 +94,8 @@ def detect_cmd(
                        "threshold or ids.")] = None,
     threshold: Annotated[float, typer.Option(help="Confidence below which a point is written as null.")] = 0.3,
     ids: Annotated[str, typer.Option(
-        help="Ids whose points are written: 'tips' (4, 5, 11, 12), 'all' (1-5, 8-12) or a list like "
+        help="Ids whose points are written, the recording's arms' ids: 'tips' (each arm's jaw tips: 4, 5 "
+             "for PSM1, 11, 12 for PSM3, 18, 19 for PSM2), 'all' (1-5 and 8-12 or 15-19) or a list like "
              "'3-5,10-12'; the others are written as null. 'tips' calibrated better on unmarked "
              "instruments and as well on marked ones (docs/perception.md).")] = "tips",
     frames: FramesOpt = None,
@@ -115,10 +116,13 @@ def detect_cmd(
     device: Annotated[str, typer.Option(help="torch device.")] = "cpu",
     progress: ProgressOpt = True,
 ) -> None:
-    """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video."""
+    """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video.
+
+    The network's right-hand and left-hand instruments are written as the recording's arms there: PSM1,
+    and PSM3 or PSM2 (ids 15-21, mask value 2)."""
     from surgcalib.data import load_recording
     from surgcalib.data.calibration_file import read_calibration
-    from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
+    from surgcalib.perception.detect import Detector, detect_recording, recording_layout, redetect_recording
     from surgcalib.perception.model import load_model
     from surgcalib.perception.prior import PriorConfig
 
@@ -131,7 +135,8 @@ def detect_cmd(
         cal = None if calibration is None else read_calibration(calibration)
         out_dir = out / f"{video:06d}"
         common = dict(frames=None if frames is None else parse_frames(frames, rec.n_frames), threshold=threshold,
-                      write_masks=write_masks, ids=parse_keypoint_ids(ids), calibration=cal, prior=prior)
+                      write_masks=write_masks, ids=parse_keypoint_ids(ids, recording_layout(rec).tip_ids),
+                      calibration=cal, prior=prior)
         if from_dir is not None:
             res = redetect_recording(rec, from_dir / f"{video:06d}", out_dir, **common)
         else:

@@ -4,13 +4,18 @@ Output folder (``DIR``)::
 
     DIR/keypoints_left.yaml             SurgPose format at the raw image size; low confidence -> null
     DIR/keypoints_left_confidence.yaml  the same layout, one confidence in [0, 1] per point
-    DIR/masks_left/frame{N}.png         uint8, 0 background, 1 = PSM1, 3 = PSM3, raw size
+    DIR/masks_left/frame{N}.png         uint8, 0 background, else the arm's number (1 = PSM1, 2 = PSM2,
+                                        3 = PSM3), raw size
     DIR/detect.json                     model, threshold, ids written, frames, speed, refiner use, tip prior,
                                         nulls per id
     DIR/detections.npz                  the detector's own output (:class:`RawDetections`): every point and
                                         confidence before the threshold, and the tip refiner's peaks
 
 ``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
+
+The network's right-hand and left-hand instruments are written as the recording's arms in those places
+(:func:`~surgcalib.perception.layout.arm_layout`): on a PSM1 + PSM2 recording the left-hand one gets
+PSM2's ids (15-19) and mask number 2; ``detections.npz`` keeps the network's own ids.
 
 The points come from a :class:`~surgcalib.perception.detector.Detector` (the main network and, with one in
 the model file, the jaw-tip refiner), whose tip ids follow each jaw through the video (consumers match
@@ -51,9 +56,10 @@ from surgcalib.perception.io import (
     write_mask,
 )
 from surgcalib.perception.layout import (
-    ARMS,
     DETECTED_IDS,
     TIP_SLOTS,
+    ArmLayout,
+    arm_layout,
 )
 from surgcalib.perception.prior import (
     PRIOR_REFERENCE_WIDTH,
@@ -67,10 +73,17 @@ from surgcalib.perception.detector import Detector
 
 #: the detector's own output in a detection folder (:class:`RawDetections`)
 RAW_FILE = "detections.npz"
+
+
+def recording_layout(recording) -> ArmLayout:
+    """The :class:`~surgcalib.perception.layout.ArmLayout` detections of ``recording`` are written in."""
+    return arm_layout(recording.arms, str(recording.folder))
+
+
 def calibrated_arms(recording, calibration: Calibration) -> list[str]:
     """The arms of ``recording`` that ``calibration`` calibrates (in the detector's order), or a
     :class:`~surgcalib.errors.ConfigError` that names both where there is none."""
-    arms = [a for a in ARMS if a in calibration.arms and a in recording.cp]
+    arms = [a for a in recording_layout(recording).arms if a in calibration.arms and a in recording.cp]
     if not arms:
         raise ConfigError(f"{calibration.path or 'the calibration'} calibrates none of this recording's arms "
                           f"({sorted(recording.cp)}; it has {sorted(calibration.arms)})")
@@ -96,8 +109,9 @@ def choose_with_calibration(recording, calibration: Calibration, idx: list[int],
         (uv, conf with the tips chosen again, the ``tip_prior`` entry of ``detect.json``).
     """
     arms = calibrated_arms(recording, calibration)
+    order = recording_layout(recording).arms
     t0 = time.perf_counter()
-    prior = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms})[idx]
+    prior = kinematic_tips(recording, {a: calibration.arms[a].T_cam_base for a in arms}, order)[idx]
     shift = align_prior(prior, uv[:, TIP_SLOTS], conf[:, TIP_SLOTS], threshold)
     prior = prior + shift[None, :, None, :]
     tips, tip_conf, used = apply_prior(uv[:, TIP_SLOTS], conf[:, TIP_SLOTS], peaks, prior,
@@ -106,8 +120,8 @@ def choose_with_calibration(recording, calibration: Calibration, idx: list[int],
     uv[:, TIP_SLOTS], conf[:, TIP_SLOTS] = tips, tip_conf
     report = ({"calibration": str(calibration.path or ""), "arms": arms} | dataclasses.asdict(config)
               | {"px_scale": recording.size[0] / PRIOR_REFERENCE_WIDTH,
-                 "shift_px": {a: shift[k].round(2).tolist() for k, a in enumerate(ARMS) if a in arms},
-                 "chosen": {a: float(used[:, k].mean()) for k, a in enumerate(ARMS) if a in arms},
+                 "shift_px": {a: shift[k].round(2).tolist() for k, a in enumerate(order) if a in arms},
+                 "chosen": {a: float(used[:, k].mean()) for k, a in enumerate(order) if a in arms},
                  "prior_s": time.perf_counter() - t0})
     return uv, conf, report
 
@@ -211,14 +225,16 @@ class DetectResult:
     """Frames per second of the whole loop (decode + resize + network + post-processing), not writing;
     that of the run reused by :func:`redetect_recording`."""
     null_fraction: dict[int, float] = field(default_factory=dict)
-    ids: list[int] = field(default_factory=lambda: list(DETECTED_IDS))
-    """The ids whose points were written (the others are all null)."""
+    ids: list[int] = field(default_factory=list)
+    """The ids whose points were written (the others are all null), the recording's arms' ids."""
 
 
-def _written_ids(ids: Iterable[int] | None) -> set[int]:
-    written = set(DETECTED_IDS if ids is None else (int(i) for i in ids))
-    if not written or not written <= set(DETECTED_IDS):
-        raise ConfigError(f"ids to write must be a non-empty subset of {list(DETECTED_IDS)}, got {sorted(written)}")
+def _written_ids(ids: Iterable[int] | None, layout: ArmLayout) -> set[int]:
+    """``ids`` (None: all) checked against the ids detections are written with on this recording."""
+    written = set(layout.ids if ids is None else (int(i) for i in ids))
+    if not written or not written <= set(layout.ids):
+        raise ConfigError(f"ids to write must be a non-empty subset of {list(layout.ids)} (the detected ids of "
+                          f"{', '.join(layout.arms)}), got {sorted(written)}")
     return written
 
 
@@ -248,7 +264,8 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         threshold: points with confidence below it are written as ``null``.
         write_masks: also write ``masks_left/``.
         batch_size: frames per network call.
-        ids: the ids whose points are written (default all of ``DETECTED_IDS``); the others are written
+        ids: the ids whose points are written, as the recording's arms number them (default all of its
+            layout's ``ids``, :func:`recording_layout`); the others are written
             as ``null`` (their confidences are kept). On unmarked instruments nothing shows where the
             shaft, wrist and pivot points are, they are found far less well than the tips, and a
             calibration from the tips alone did better (``docs/perception.md``).
@@ -262,7 +279,8 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         :class:`DetectResult`.
     """
     out_dir = Path(out_dir)
-    written = _written_ids(ids)
+    layout = recording_layout(recording)
+    written = _written_ids(ids, layout)
     _check_calibration(recording, calibration, detector.refiner is not None,
                        f"{model_path or 'the model'}: a calibration guides the tip refiner, and this model has "
                        "none (or it was turned off)")
@@ -280,7 +298,7 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
         if det.peaks is not None:
             peaks.own[k], peaks.candidates[k] = det.peaks.own, det.peaks.candidates
         if mask_dir is not None:
-            write_mask(mask_dir, det.frame, det.mask)
+            write_mask(mask_dir, det.frame, layout.relabel_mask(det.mask))
         t0 = time.perf_counter()
     raw = RawDetections(np.array(idx, int), uv, conf, peaks if detector.refiner is not None else None,
                         int(recording.video), tuple(recording.size))
@@ -300,7 +318,7 @@ def redetect_recording(recording, from_dir: str | Path, out_dir: str | Path, fra
     other ids. The arguments are :func:`detect_recording`'s; ``from_dir`` is the earlier folder, whose
     masks are copied where ``write_masks`` (and ``out_dir`` is another folder)."""
     from_dir, out_dir = Path(from_dir), Path(out_dir)
-    written = _written_ids(ids)
+    written = _written_ids(ids, recording_layout(recording))
     raw = RawDetections.load(from_dir / RAW_FILE, recording)
     if frames is not None:
         raw = raw.select(frames, from_dir / RAW_FILE)
@@ -339,12 +357,13 @@ def _write(recording, raw: RawDetections, out_dir: Path, threshold: float, writt
     if calibration is not None:
         uv, conf, prior_report = choose_with_calibration(recording, calibration, idx, uv, conf, raw.peaks, prior,
                                                          threshold)
+    out_ids = recording_layout(recording).ids
     kp_out: dict[int, dict[int, list[float] | None]] = {}
     conf_out: dict[int, dict[int, float]] = {}
-    nulls = np.zeros(len(DETECTED_IDS))
+    nulls = np.zeros(len(out_ids))
     for k, n in enumerate(idx):
         kp_out[n], conf_out[n] = {}, {}
-        for j, i in enumerate(DETECTED_IDS):
+        for j, i in enumerate(out_ids):
             c = float(conf[k, j])
             conf_out[n][i] = c
             ok = c >= threshold and i in written
@@ -354,9 +373,10 @@ def _write(recording, raw: RawDetections, out_dir: Path, threshold: float, writt
     conf_path = out_dir / "keypoints_left_confidence.yaml"
     write_keypoints_yaml(kp_path, kp_out)
     write_confidence_yaml(conf_path, conf_out)
-    null_fraction = {i: float(nulls[k] / max(1, len(idx))) for k, i in enumerate(DETECTED_IDS)}
+    null_fraction = {i: float(nulls[k] / max(1, len(idx))) for k, i in enumerate(out_ids)}
     report = ({"model": source.get("model"), "recording": str(recording.folder), "video": int(recording.video),
-               "image_size": list(recording.size), "threshold": threshold, "ids": sorted(written),
+               "image_size": list(recording.size), "arms": list(recording_layout(recording).arms),
+               "threshold": threshold, "ids": sorted(written),
                "n_frames": len(idx)} | source
               | {"tip_prior": prior_report, "null_fraction": null_fraction, "keypoints": kp_path.name,
                  "confidence": conf_path.name, "detections": RAW_FILE, "masks": "masks_left" if mask_dir else None})
