@@ -192,7 +192,8 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
         + coverage_table(cells, args.methods, blocks) \
         + ["", f"## What resampling cannot see (block {default})", ""] + floor_table(cells, args.methods, default) \
         + ["", "## Time of the bootstrap", ""] + timing_lines(cells, args.methods) \
-        + (["", "## Failed", ""] + failed if failed else [])
+        + (["", "## Failed", ""] + failed if failed else []) \
+        + (["", args.notes.read_text().rstrip()] if args.notes else [])
 
 
 def parse_args(argv=None):
@@ -210,6 +211,8 @@ def parse_args(argv=None):
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
     ap.add_argument("--chosen-on", default="")
     ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--only-done", action="store_true", help="write the page from the cells already in --work")
+    ap.add_argument("--notes", type=Path, help="a markdown file appended to the page (its reading)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "uncertainty" / "page.md")
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
@@ -228,6 +231,8 @@ def main(argv=None) -> None:
     cells = []
     for seed in args.seeds:
         for m in args.methods:
+            if args.only_done and not (args.work / "cells" / f"s{seed}" / f"{m}.json").is_file():
+                continue
             cells.append(run_cell(seed, m, args))
             write_page(args.out, page(cells, args, time.perf_counter() - t0), cells)
     print(args.out)
