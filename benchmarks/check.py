@@ -4,9 +4,10 @@ video of the same rig, and pass the correct one? Writes a markdown page (``--out
     nice python benchmarks/check.py --seeds 21-24 --work /tmp/check_bench \\
         --out benchmarks/results/check/realistic_200f.md
 
-Per seed: a twin of the world drawn at ``--vary`` (video 0 rendered, ``--frames`` frames; videos 1-2 the
-new recordings, labels and kinematics only); each video's lag estimated as a user would
-(``surgcalib lag --write``: applied when confident, else 0). Video 0 is calibrated with each method (labels,
+Per seed: a twin of the world drawn at ``--vary`` (video 0, ``--frames`` frames, rendered when a method
+needs images; videos 1-2 the new recordings, labels and kinematics only); each video's lag file written from the truth
+(``--lag truth``, the default: the check's own behaviour) or estimated as a user would (``--lag estimate``:
+``surgcalib lag --write``, applied when confident, else 0). Video 0 is calibrated with each method (labels,
 true masks), which records its own band in ``calibration.json``. Each calibration, as made and perturbed,
 is then checked on videos 1 and 2 with their labels. Perturbations of ``T_cam_base`` (``--draws`` random
 axes each, drawn from the seed):
@@ -62,10 +63,14 @@ PERTURBATIONS = ("rot2_cam", "rot2_rcm", "rot2_centroid", "trans3", "trans3_late
 FAST = '{"phase1":{"epochs":2,"steps":8},"phase2":{"max_iters":12,"patience":4}}'
 
 
-def write_lag(root: Path, video: int) -> dict:
-    """Video ``video``'s lag file as ``surgcalib lag --write`` would (the estimate when confident, else 0)."""
+def write_lag(root: Path, video: int, mode: str) -> dict:
+    """Video ``video``'s lag file: the truth (``mode="truth"``), or as ``surgcalib lag --write`` would
+    (``"estimate"``: the estimate when confident, else 0)."""
     path = root / f"{video:06d}" / LAG_FILE_NAME
-    if not path.is_file():
+    true = json.loads((root / f"{video:06d}" / "ground_truth.json").read_text())["lag"]
+    if mode == "truth" and not path.is_file():
+        write_lag_file(path, {a: int(true) for a in ("PSM1", "PSM3")})
+    elif not path.is_file():
         rec = load_recording(root, video, size=None, lag=0)
         lags, notes = {}, {}
         for a in rec.arms:
@@ -78,7 +83,6 @@ def write_lag(root: Path, video: int) -> dict:
             notes[a] = {"lag": e.lag, "confident": e.confident, "reason": e.reason}
         rec.close()
         write_lag_file(path, lags, notes)
-    true = json.loads((root / f"{video:06d}" / "ground_truth.json").read_text())["lag"]
     return {"true": int(true), "applied": read_lag_file(path)}
 
 
@@ -103,9 +107,9 @@ def prepare(seed: int, args, work: Path) -> tuple[Path, dict[str, Calibration], 
     """The seed's twin, lag files and calibrations (module docstring)."""
     root = work / f"s{seed}" / "data"
     common = {"size": (640, 512), "seed": seed, "noise": "realistic", "fps": args.fps, "progress": False, "vary": args.vary}
-    ensure_twin(root, [0], frames=args.frames, images=True, **common)
+    ensure_twin(root, [0], frames=args.frames, images="surgcalib" in args.methods, **common)
     ensure_twin(root, list(NEW_VIDEOS), frames=args.frames, images=False, **common)
-    lags = {v: write_lag(root, v) for v in (0, *NEW_VIDEOS)}
+    lags = {v: write_lag(root, v, args.lag) for v in (0, *NEW_VIDEOS)}
     cals, wall = {}, {}
     for method in args.methods:
         out = work / f"s{seed}" / method
@@ -208,6 +212,23 @@ def _summary(rows: list[dict], methods: list[str]) -> list[str]:
     return lines
 
 
+def _per_seed(rows: list[dict], methods: list[str]) -> list[str]:
+    """Flagged / checks per seed and case, with the band (median / 95 % px, mean over arms) of each seed."""
+    cases = ("as calibrated", *PERTURBATIONS)
+    lines = []
+    for m in methods:
+        lines += [f"{m}, per seed (flagged / checks):", "",
+                  "| seed | band p50 / p95 px | " + " | ".join(cases) + " |", "|---" * (len(cases) + 2) + "|"]
+        for seed in sorted({r["seed"] for r in rows if r["method"] == m}):
+            sel = [r for r in rows if r["method"] == m and r["seed"] == seed]
+            cells = [f"{sum(r['holds'] is False for r in sel if r['case'] == c)} / {sum(r['case'] == c for r in sel)}"
+                     for c in cases]
+            band = f"{np.mean([r['band_p50_px'] for r in sel]):.1f} / {np.mean([r['limit_px'] for r in sel]):.1f}"
+            lines.append(f"| {seed} | {band} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", default="21-24")
@@ -218,6 +239,8 @@ def main() -> None:
                    help="oracle: the true rigid transform of video 0 (a calibration that is right)")
     p.add_argument("--config", default=FAST, help="CalibConfig overrides of the surgcalib calibrations (JSON).")
     p.add_argument("--draws", type=int, default=3, help="random axes/directions per perturbation")
+    p.add_argument("--lag", choices=("truth", "estimate"), default="truth",
+                   help="every video's lag file: the true lag, or estimated as `surgcalib lag --write` would")
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
@@ -231,11 +254,11 @@ def main() -> None:
              f"wall time {(time.perf_counter() - t0) / 60:.1f} min (twins and calibrations in --work are read)"),
              (f"- Twin: 640x512 at {args.fps:g} fps, world variation `{args.vary}`, realistic kinematic error; "
              f"calibration on video 0 ({args.frames} frames, labels, true masks), checks on videos "
-             f"{', '.join(map(str, NEW_VIDEOS))} ({args.frames} frames each, labels); every video's lag estimated "
-             f"(`surgcalib lag --write`); surgcalib config overrides `{args.config}`"),
+             f"{', '.join(map(str, NEW_VIDEOS))} ({args.frames} frames each, labels); every video's lag file: "
+             f"{'the true lag' if args.lag == 'truth' else 'estimated (`surgcalib lag --write`)'}; surgcalib config overrides `{args.config}`"),
              (f"- Perturbations ({args.draws} random draws each per arm, video and calibration): see the "
              "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3)."), "",
-             *_summary(rows, args.methods), "",
+             *_summary(rows, args.methods), "", *_per_seed(rows, args.methods),
              (f"One check (one arm, {args.frames} frames, the recording loaded): "
              f"{np.mean([r['check_s'] for r in rows]) * 1e3:.0f} ms on average."), "",
              "Lag per seed and video (true -> applied by the estimate): " + "; ".join(
