@@ -7,8 +7,9 @@ code 2). Use the aliases as ``data: DataArg``, ``video: VideoOpt``, ``frames: Fr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Optional, Sequence
+from typing import Annotated, Optional
 
 import typer
 

@@ -19,8 +19,8 @@ over an image has its cell ``j`` centred at image coordinate ``s * (j + 0.5) - 0
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import numpy as np
 
