@@ -9,6 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from surgcalib.arms import ARMS, IDS_TEXT
 from surgcalib.cli import app
 from surgcalib.cli._errors import reported_errors
 from surgcalib.errors import SurgcalibError
@@ -51,7 +52,8 @@ def fk(
     tool_json: Annotated[
         Optional[Path], typer.Option(help="Your own dVRK tool file (e.g. LARGE_NEEDLE_DRIVER_400006.json).")
     ] = None,
-    surgpose_arm: Annotated[str, typer.Option(help="Label keypoints with the SurgPose ids of PSM1 or PSM3.")] = "PSM1",
+    surgpose_arm: Annotated[str, typer.Option(
+        help=f"Label keypoints with the ids of this arm, one of {', '.join(ARMS)} ({IDS_TEXT}).")] = "PSM1",
     check_limits: Annotated[bool, typer.Option(help="Fail when a joint is outside its limits.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (metres) instead of text.")] = False,
 ) -> None:
