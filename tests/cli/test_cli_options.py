@@ -28,11 +28,11 @@ def test_parse_ids():
 
 
 def test_parse_keypoint_ids():
-    assert parse_keypoint_ids("all") is None
-    assert parse_keypoint_ids("tips") == [4, 5, 11, 12]
-    assert parse_keypoint_ids("3-5,10") == [3, 4, 5, 10]
+    assert parse_keypoint_ids("all", (4, 5, 18, 19)) is None
+    assert parse_keypoint_ids("tips", (4, 5, 18, 19)) == [4, 5, 18, 19]
+    assert parse_keypoint_ids("3-5,10", (4, 5, 11, 12)) == [3, 4, 5, 10]
     with pytest.raises(typer.BadParameter, match="--ids"):
-        parse_keypoint_ids("tip")
+        parse_keypoint_ids("tip", (4, 5, 11, 12))
 
 
 def test_parse_frames():
