@@ -45,13 +45,12 @@ from machine import machine  # benchmarks/machine.py, beside this script
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
 from surgcalib.cli._options import parse_ids as parse_videos
-from surgcalib.cli._options import parse_keypoint_ids
 from surgcalib.data import Calibration, load_recording, read_calibration
 from surgcalib.demo import DEMO_CONFIG
 from surgcalib.eval.evaluate import compare
 from surgcalib.eval.report import format_comparison
 from surgcalib.io import atomic_write_json, atomic_write_text
-from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
+from surgcalib.perception.detect import Detector, detect_recording, recording_layout, redetect_recording
 from surgcalib.perception.io import read_keypoints_yaml
 from surgcalib.perception.layout import ARMS, TIP_IDS
 from surgcalib.perception.metrics import keypoint_errors
@@ -77,7 +76,7 @@ def detect_once(detector: Detector, data: Path, video: int, out: Path, model: Pa
     ``out``, and return its keypoint file."""
     if not (out / "detect.json").is_file():
         rec = load_recording(data, video, size=None)
-        detect_recording(detector, rec, out, model_path=str(model), ids=parse_keypoint_ids("tips"))
+        detect_recording(detector, rec, out, model_path=str(model), ids=recording_layout(rec).tip_ids)
         rec.close()
     return out / "keypoints_left.yaml"
 
@@ -86,7 +85,7 @@ def redetect_once(data: Path, video: int, pass1: Path, out: Path, calibration, p
     """Pass 2 from pass 1's detections (``surgcalib detect --from``), or reuse it in ``out``."""
     if not (out / "detect.json").is_file():
         rec = load_recording(data, video, size=None)
-        redetect_recording(rec, pass1, out, calibration=calibration, prior=prior, ids=parse_keypoint_ids("tips"))
+        redetect_recording(rec, pass1, out, calibration=calibration, prior=prior, ids=recording_layout(rec).tip_ids)
         rec.close()
     return out / "keypoints_left.yaml"
 
