@@ -49,7 +49,9 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
     "init": [
         ("2026-12-13 12:56", "3678d7f", "insertion correction from 100 calibrated frames"),
     ],
-    "lag": [],
+    "lag": [
+        ("2026-12-24 00:37", "7c36729", "lag confidence: margins and the minimum's interval in the recording's own noise"),
+    ],
 }
 # The parts of the pipeline whose defaults a benchmark's figures depend on.
 PARTS: dict[str, tuple[str, ...]] = {

@@ -12,6 +12,8 @@ further off. Results: ``benchmarks/results/lag/``.
 
     nice python benchmarks/lag.py --seeds 10 11 --out benchmarks/results/lag/worlds.md
     python benchmarks/lag.py --seeds 0 --axes motion --levels severe --frames 60 --out -
+    nice python benchmarks/lag.py --seeds 10 --frames 200 --rows f200.json   # one length per process, then
+    python benchmarks/lag.py --from-rows f60.json f200.json --out benchmarks/results/lag/worlds.md
 """
 
 from __future__ import annotations
@@ -130,7 +132,8 @@ def markdown(rows: list[dict], size: str) -> str:
     lines = ["# Lag estimation on the twin's family of worlds", "",
              f"Command: `{cmds[0]}`" + "".join(f"; `{c}`" for c in cmds[1:]), "",
              ("Pages of several lengths were run as one process per length, each writing its rows with "
-              "`--rows`, and merged with `--from-rows`."), "",
+              "`--rows`, and merged with `--from-rows`. The confidence rule was designed on seeds 0 and 1 "
+              "(`docs/decisions/0008-lag-confidence.md`)."), "",
              (f"Machine: 2-core CPU, no GPU ({platform.processor() or platform.machine()}), shared with other "
               f"jobs (times are wall-clock under that load); date {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC."),
              "",

@@ -167,11 +167,6 @@ class _Scorer:
             self._cache[key] = fit_rigid(self.P_ref[frames + L], self.obs.select(frames), self.cam)
         return self._cache[key]
 
-    def score(self, L: int, frames: np.ndarray) -> float:
-        """That fit's score (px), NaN when it failed."""
-        fit = self.fit(L, frames)
-        return float("nan") if fit is None else fit.rms
-
 
 @dataclass(frozen=True)
 class Margin:
