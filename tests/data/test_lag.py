@@ -59,7 +59,7 @@ def test_recovers_injected_lag(twin_lagged):
         assert abs(est.lag - LAG) <= 1, (arm, est.lag, est.score_px)
         if est.confident:
             confident += 1
-            assert est.lag == LAG, (arm, est.lag, est.sharpness)
+            assert est.lag == LAG, (arm, est.lag, est.margin)
             best = est.score_px[est.lags == LAG][0]
             assert best < 0.7 * np.nanmin(est.score_px[np.abs(est.lags - LAG) >= 4])
     assert confident >= 1
@@ -173,3 +173,20 @@ def test_dot_pair_labels_swapped(twin90, tmp_path):
     ests = [estimate_lag(rec, arm) for arm in rec.arms]
     for est in ests:
         _check(est, TWIN90["lag"])
+
+
+def test_periodic_motion_is_not_confident(twin_lagged):
+    """Motion that repeats every 20 frames fits lags 20 frames apart equally well: the margin over the
+    candidates further away finds the other minimum."""
+    period = 20
+    rec = load_recording(twin_lagged, 0, size=None, lag=0)
+    n = np.arange(rec.n_frames)
+    rec.kp_left[:] = rec.kp_left[n % period]
+    rec.kp_right[:] = rec.kp_right[n % period]
+    k = np.arange(len(rec.raw_cp["PSM1"]))
+    source = (k - LAG) % period + LAG
+    for raw in (rec.raw_joints, rec.raw_jaw, rec.raw_cp):
+        raw["PSM1"][:] = raw["PSM1"][source]
+    est = estimate_lag(rec, "PSM1", max_lag=20)
+    assert est.lag % period == LAG % period and not est.confident, (est.lag, est.reason)
+    assert est.runner_up % period == LAG % period and est.margin < est.threshold, (est.runner_up, est.margin)
