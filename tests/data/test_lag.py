@@ -161,7 +161,7 @@ def test_dot_pair_labels_swapped(twin90, tmp_path):
     rng = np.random.default_rng(0)
     pairs = [(1, 7), (2, 6), (8, 14), (9, 13)]
     swapped = 0
-    for frame, points in labels.items():
+    for points in labels.values():
         if rng.random() < 0.5:
             for a, b in pairs:
                 pa, pb = points.get(a), points.get(b)
