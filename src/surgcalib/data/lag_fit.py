@@ -76,13 +76,13 @@ def observations(recording: Recording, arm: str) -> Observations:
 @dataclass
 class RigidFit:
     """A candidate's fit: trimmed 6-dof-corrected RMS (px), points scored, median 3D residual (mm), and
-    the reprojection error ``err_px [n]`` of every labelled point with the index ``frame [n]`` (into the
-    fitted frames) of its frame, from which the lag's comparisons build per-frame costs."""
+    the reprojection residual ``resid_px [n, 2]`` of every labelled point (all of them, in frame order)
+    with the index ``frame [n]`` (into the fitted frames) of its frame, which the lag's comparisons use."""
 
     rms: float
     n_points: int
     residual_mm: float
-    err_px: np.ndarray
+    resid_px: np.ndarray
     frame: np.ndarray
 
 
@@ -168,4 +168,4 @@ def fit_rigid(P: np.ndarray, obs: Observations, cam) -> RigidFit | None:
     stereo = np.isfinite(obs.X).all(-1)
     pred = Pm[stereo] @ cv2.Rodrigues(x[:3])[0].T + x[3:]
     mm = float(np.median(np.linalg.norm(pred - obs.X[stereo], axis=1))) * 1e3 if stereo.any() else float("nan")
-    return RigidFit(rms=rms, n_points=n, residual_mm=mm, err_px=err, frame=np.nonzero(labelled)[0])
+    return RigidFit(rms=rms, n_points=n, residual_mm=mm, resid_px=r, frame=np.nonzero(labelled)[0])
