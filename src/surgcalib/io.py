@@ -1,4 +1,5 @@
-"""Atomic file writes: the one place surgcalib writes a file so that no reader ever sees half of it.
+"""Atomic file writes: the one place surgcalib writes a file so that no reader ever sees half of it;
+and :func:`read_json`, the one reader of the JSON files it writes.
 
 Every writer here puts the data in a temporary file in the destination's own folder (so on the same
 file system) and then ``os.replace``s it onto the destination. The destination therefore holds either
@@ -29,6 +30,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+from surgcalib.errors import DataError
 
 
 def _temp_path(path: Path, keep_suffix: bool) -> Path:
@@ -112,3 +115,19 @@ def json_safe(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     return obj
+
+
+def read_json(path: str | os.PathLike[str], what: str = "file") -> Any:
+    """The parsed JSON of ``path``.
+
+    Raises:
+        DataError: the file is missing (``"<path>: <what> not found"``) or not valid JSON (the message
+            names the file, line and column).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: {what} not found")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc

@@ -10,7 +10,6 @@ from it (``dvrk_base_frame``) also needs the base frame that was in effect while
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from surgcalib.errors import DataError
-from surgcalib.io import atomic_write_json
+from surgcalib.io import atomic_write_json, read_json
 
 FORMAT = "surgcalib-calibration"
 VERSION = 1
@@ -145,12 +144,7 @@ def read_calibration(path: str | os.PathLike[str]) -> Calibration:
             not a 4x4 rigid transform (the message names the file and the arm).
     """
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: calibration file not found")
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
+    obj = read_json(path, "calibration file")
     if not isinstance(obj, dict) or not isinstance(obj.get("arms"), dict) or not obj["arms"]:
         raise DataError(f"{path}: expected an object with a non-empty 'arms' mapping")
     fmt = obj.get("format", FORMAT)

@@ -10,12 +10,11 @@ passed as ``lag=``::
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from surgcalib.errors import DataError
-from surgcalib.io import atomic_write_json
+from surgcalib.io import atomic_write_json, read_json
 
 LAG_FILE_NAME = "surgcalib_lag.json"
 FORMAT = "surgcalib-lag"
@@ -27,12 +26,7 @@ def read_lag_file(path: Path) -> dict[str, int]:
     Raises:
         DataError: missing file, invalid JSON, or a lag that is not an integer.
     """
-    if not path.is_file():
-        raise DataError(f"{path}: lag file not found")
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: invalid JSON at line {exc.lineno}: {exc.msg}") from exc
+    obj = read_json(path, "lag file")
     if not isinstance(obj, dict) or obj.get("format", FORMAT) != FORMAT or not isinstance(obj.get("lags"), dict):
         raise DataError(f"{path}: expected {{'format': '{FORMAT}', 'lags': {{arm: int}}}}")
     lags = {}

@@ -7,13 +7,13 @@ camera (``frames.keypoints_cam``, local ids 1..7, tips at 4 and 5); the true ``T
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
 
 from surgcalib.data.recording import Recording
 from surgcalib.errors import DataError
+from surgcalib.io import read_json
 
 GROUND_TRUTH_NAME = "ground_truth.json"
 
@@ -42,10 +42,7 @@ def load_truth(recording: Recording) -> Truth | None:
     path = recording.folder / GROUND_TRUTH_NAME
     if not path.is_file():
         return None
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: invalid JSON at line {exc.lineno}: {exc.msg}") from exc
+    obj = read_json(path, "ground truth")
     ee, tips, T = {}, {}, {}
     n = recording.n_frames
     for arm in recording.arms:
