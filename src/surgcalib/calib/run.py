@@ -24,7 +24,7 @@ from surgcalib.calib.sources import (
     mask_reader,
 )
 from surgcalib.calib.summary_page import write_summary_page
-from surgcalib.data import load_recording, write_calibration
+from surgcalib.data import Calibration, load_recording, write_calibration
 from surgcalib.errors import DataError
 from surgcalib.kinematics import PSM
 
@@ -71,22 +71,7 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
     out = Path(out)
     rec = load_recording(data, video, size=size, undistort=True, arms=arms)
     dvrk_plan = plan_dvrk_output(rec.folder, list(rec.arms), dvrk)
-    if keypoints == "labels":
-        rec.require_labels("calibrate with --keypoints labels (the default; or --keypoints FILE of detections, "
-                           "e.g. from `surgcalib detect`)")
-        kp, kp_note, kp_src = None, LABELS_WARNING, "labels (keypoints_left.yaml of the calibration video)"
-    else:
-        kp = keypoints_from_file(keypoints, rec)
-        kp_src = f"detections file {keypoints}"
-        kp_note = f"keypoints: {kp_src}"
-    if masks is not None:
-        mask_fn, mask_src = mask_reader(masks, rec), f"folder {masks}"
-    else:
-        mask_fn, mask_src = None, "masks_left/ of the recording"
-        if cfg.method == "surgcalib" and not rec.has_masks("left"):
-            raise DataError(f"{rec.folder}: no masks_left/ folder; the surgcalib method needs instrument "
-                            "masks (--masks DIR, e.g. from `surgcalib detect` or `segment`), or use "
-                            "--method pnp-kabsch")
+    kp, kp_src, kp_note, mask_fn, mask_src = _left_sources(rec, keypoints, masks, cfg)
     kp_right = None if keypoints_right is None else keypoints_from_file(keypoints_right, rec, "right")
     mask_right_fn = None if masks_right is None else mask_reader(masks_right, rec, "right")
     models = kinematics_from_files(arm_json, tool_json, list(rec.arms))
@@ -100,14 +85,8 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
         if created and not any(p.is_file() for p in out.rglob("*")):
             shutil.rmtree(out)
         raise
-    cal = result.to_calibration()
-    for arm, r in result.arms.items():
-        cal.arms[arm].extra["reprojection"] = calibration_band(rec, arm, r.T_cam_base, r.frames, kp)
-    cal.extra["device"] = device
-    default = PSM.classic_lnd().name
-    cal.extra["kinematics"] = {a: (models[a].name if a in models else default) for a in result.arms}
-    cal.extra["data"] = {"root": str(data), "video": int(video), "frames": frames or "all",
-                         "lag": {a: int(rec.lag[a]) for a in result.arms}}
+    run = {"root": str(data), "video": int(video), "frames": frames or "all"}
+    cal = _calibration(result, rec, kp, models, device, run)
     apply_base_frames(cal, dvrk_plan)
     cal_path = write_calibration(out / "calibration.json", cal)
     snippets = write_dvrk_outputs(out, cal, dvrk_plan)
@@ -116,3 +95,36 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
     rec.close()
     notes = {arm: dvrk_plan.arms[arm].assumption for arm in cal.arms}
     return RunOutput(result, cal_path, snippets, diag, kp_note, notes)
+
+
+def _left_sources(rec, keypoints: str, masks: str | Path | None, cfg: CalibConfig):
+    """``(kp, kp_source, kp_note, mask_fn, mask_source)`` of the left view: labels or a detections file,
+    ``masks_left/`` or a mask root (the surgcalib method refuses a recording with neither)."""
+    if keypoints == "labels":
+        rec.require_labels("calibrate with --keypoints labels (the default; or --keypoints FILE of detections, "
+                           "e.g. from `surgcalib detect`)")
+        kp, kp_note, kp_src = None, LABELS_WARNING, "labels (keypoints_left.yaml of the calibration video)"
+    else:
+        kp = keypoints_from_file(keypoints, rec)
+        kp_src = f"detections file {keypoints}"
+        kp_note = f"keypoints: {kp_src}"
+    if masks is not None:
+        return kp, kp_src, kp_note, mask_reader(masks, rec), f"folder {masks}"
+    if cfg.method == "surgcalib" and not rec.has_masks("left"):
+        raise DataError(f"{rec.folder}: no masks_left/ folder; the surgcalib method needs instrument "
+                        "masks (--masks DIR, e.g. from `surgcalib detect` or `segment`), or use "
+                        "--method pnp-kabsch")
+    return kp, kp_src, kp_note, None, "masks_left/ of the recording"
+
+
+def _calibration(result: CalibrationResult, rec, kp, models: dict, device: str, data: dict) -> Calibration:
+    """The calibration file's content: the result, each arm's reprojection band and kinematics, the run's
+    device and data (``data`` gains the applied lags)."""
+    cal = result.to_calibration()
+    for arm, r in result.arms.items():
+        cal.arms[arm].extra["reprojection"] = calibration_band(rec, arm, r.T_cam_base, r.frames, kp)
+    cal.extra["device"] = device
+    default = PSM.classic_lnd().name
+    cal.extra["kinematics"] = {a: (models[a].name if a in models else default) for a in result.arms}
+    cal.extra["data"] = {**data, "lag": {a: int(rec.lag[a]) for a in result.arms}}
+    return cal
