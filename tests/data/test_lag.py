@@ -190,3 +190,14 @@ def test_periodic_motion_is_not_confident(twin_lagged):
     est = estimate_lag(rec, "PSM1", max_lag=20)
     assert est.lag % period == LAG % period and not est.confident, (est.lag, est.reason)
     assert est.runner_up % period == LAG % period and est.margin < est.threshold, (est.runner_up, est.margin)
+
+
+def test_far_candidates_that_are_no_contenders_leave_the_estimate_confident():
+    """Every candidate two or more frames away fitting REFIT_RATIO times worse (margin +inf) is the clearest
+    case; only a comparison that could not be made (NaN) withholds confidence."""
+    from surgcalib.data.lag import Margin, Vertex, _verdict
+
+    good = Vertex(0.05, 0.01, 8)
+    assert _verdict(-1, -79, Margin(float("inf"), 0), good, 200, (-79, 83)) == ""
+    assert "could not be compared" in _verdict(-1, -79, Margin(float("nan"), 0), good, 200, (-79, 83))
+    assert "fits about as well" in _verdict(-1, 5, Margin(2.0, 8), good, 200, (-79, 83))

@@ -292,7 +292,7 @@ def _verdict(lag: int, runner_up: int | None, margin: Margin | None, vertex: Ver
     if not reach < 0.5:
         return (f"the minimum lies between two frames: {vertex.offset:+.2f} ± {vertex.se:.2f} frames from "
                 f"{lag:+d} (its interval reaches {reach:.2f}, an exact lag needs under 0.5)")
-    if margin is not None and not np.isfinite(margin.t):
+    if margin is not None and math.isnan(margin.t):
         return f"lag {runner_up:+d} could not be compared with {lag:+d} (too few common frames or a failed fit)"
     if margin is not None and margin.t < _threshold(margin.blocks):
         return (f"lag {runner_up:+d} fits about as well as {lag:+d}: margin t = {margin.t:.1f} over "
