@@ -36,6 +36,7 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
         ("2026-12-23 22:01", "889901f", "hand-eye depth scale"),
         ("2026-12-23 22:15", "b7e8c32", "hand-eye rotation fit over every shaft axis"),
         ("2026-12-23 22:28", "b6865e9", "depth scale applied at 3 standard deviations from 1"),
+        ("2026-12-24 00:32", "c9dafb6", "views auto: the right view refines the pose where the recording has one"),
     ],
     "detector": [
         ("2026-12-19 23:27", "c76ecda", "wider deep stages of the network and the tip refiner"),
@@ -56,7 +57,9 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
 # The parts of the pipeline whose defaults a benchmark's figures depend on.
 PARTS: dict[str, tuple[str, ...]] = {
     "calib": ("calibration", "init"),
-    "robustness": ("calibration", "init"),
+    "robustness": ("calibration", "init", "lag"),
+    "stereo": ("calibration", "init", "lag"),
+    "uncertainty": ("calibration", "init"),
     "init_compare": ("init",),
     "perception": ("detector",),
     "perception_e2e": ("detector", "calibration", "init"),
