@@ -63,7 +63,10 @@ def calibrate(data: str | os.PathLike, video: int, out: str | os.PathLike, *,
               config: CalibConfig | str | os.PathLike | None = None, method: str | None = None,
               arms: list[str] | None = None, keypoints: str | os.PathLike = "labels",
               masks: str | os.PathLike | None = None, frames: str | None = None,
-              size: tuple[int, int] = (640, 512), device: str = "cpu", resume: bool = False) -> Calibration:
+              size: tuple[int, int] = (640, 512), device: str = "cpu", resume: bool = False,
+              arm_json: str | None = None, tool_json: str | None = None,
+              recorded_base_frame: str | os.PathLike | None = None, camera_frame: str = "camera",
+              ecm_local_cp: str | os.PathLike | None = None) -> Calibration:
     """Calibrate each arm of trajectory ``video`` of the data root ``data``, as ``surgcalib calibrate`` does.
 
     Args:
@@ -80,6 +83,10 @@ def calibrate(data: str | os.PathLike, video: int, out: str | os.PathLike, *,
         size: working image size ``(W, H)``.
         device: ``"cpu"`` or ``"cuda"``.
         resume: continue a killed run from ``out/checkpoint/``.
+        arm_json, tool_json: the dVRK's own arm and tool files, one for every arm or ``"ARM=FILE,..."``
+            per arm (as ``calibrate --arm-json/--tool-json``); default the Classic PSM + LND 400006.
+        recorded_base_frame, camera_frame, ecm_local_cp: the dVRK output's inputs (as the command's
+            options of the same names; ``docs/dvrk-output.md``).
 
     Returns:
         The :class:`Calibration` written to ``out/calibration.json`` (its ``path`` set).
@@ -90,6 +97,7 @@ def calibrate(data: str | os.PathLike, video: int, out: str | os.PathLike, *,
     from pathlib import Path
 
     from surgcalib.calib.config import CalibConfig, load_config
+    from surgcalib.calib.dvrk_output import DvrkOptions
     from surgcalib.calib.run import run_calibration
     from surgcalib.data.calibration_file import read_calibration
 
@@ -100,5 +108,6 @@ def calibrate(data: str | os.PathLike, video: int, out: str | os.PathLike, *,
         cfg = load_config(config, flags) if config is not None else CalibConfig().updated(flags, "method")
     mask_dir = None if masks is None else Path(masks) / f"{int(video):06d}" / "masks_left"
     res = run_calibration(data, video, out, arms=arms, keypoints=str(keypoints), masks=mask_dir, config=cfg,
-                          size=size, frames=frames, resume=resume, device=device)
+                          size=size, frames=frames, resume=resume, device=device, arm_json=arm_json,
+                          tool_json=tool_json, dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp))
     return read_calibration(res.calibration)

@@ -46,3 +46,28 @@ def test_api_names_are_lazy():
             "assert callable(surgcalib.load_recording) and callable(surgcalib.calibrate)\n"
             "try:\n    surgcalib.nothing\nexcept AttributeError:\n    pass\nelse:\n    raise SystemExit(1)\n")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_api_takes_the_dvrk_files_and_the_recorded_base_frame(tmp_path, shared_dir):
+    """``surgcalib.calibrate`` passes the kinematics files and the dVRK output's inputs on as the command does."""
+    import json
+
+    import surgcalib
+    from surgcalib.data.synth import write_twin
+
+    write_twin(tmp_path / "data", videos=[0], frames=24, size=(160, 128), fps=6.0, seed=0, progress=False,
+               threads=1)
+    B = np.eye(4)
+    B[:3, 3] = [0.1, -0.05, 0.2]
+    (tmp_path / "B.json").write_text(json.dumps({"PSM1": B.tolist()}))
+    dvrk = shared_dir / "dvrk"
+    cal = surgcalib.calibrate(tmp_path / "data", 0, tmp_path / "cal", method="pnp-kabsch", arms=["PSM1"],
+                              arm_json=str(dvrk / "PSM.json"),
+                              tool_json=str(dvrk / "LARGE_NEEDLE_DRIVER_400006.json"),
+                              recorded_base_frame=tmp_path / "B.json", camera_frame="ECM")
+    assert cal.extra["kinematics"]["PSM1"] == "PSM.json + LARGE_NEEDLE_DRIVER_400006.json"
+    np.testing.assert_allclose(cal.arms["PSM1"].recorded_base_frame, B)
+    snippet = json.loads((tmp_path / "cal" / "dvrk_base_frame_PSM1.json").read_text())
+    assert snippet["base-frame"]["reference-frame"] == "ECM"
+    expect = np.diag([-1.0, -1.0, 1.0, 1.0]) @ cal.arms["PSM1"].T_cam_base @ B
+    np.testing.assert_allclose(np.asarray(snippet["base-frame"]["transform"]), expect, atol=1e-9)
