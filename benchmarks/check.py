@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from _twin import commit, ensure_twin, write_page  # beside this script
 from machine import machine  # beside this script
+from robustness import set_lag  # beside this script
 from scipy.spatial.transform import Rotation
 
 from surgcalib.calib.config import CalibConfig
@@ -48,11 +49,8 @@ from surgcalib.data.calibration_file import (
     read_calibration,
     write_calibration,
 )
-from surgcalib.data.lag import estimate_lag
-from surgcalib.data.lag_file import LAG_FILE_NAME, read_lag_file, write_lag_file
 from surgcalib.data.recording import load_recording
 from surgcalib.dataclass_io import merge
-from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import parse_videos
 from surgcalib.eval.ground_truth import load_truth
 from surgcalib.eval.oracle import fit_oracle
@@ -61,29 +59,6 @@ from surgcalib.kinematics.tips import predict_tips
 NEW_VIDEOS = (1, 2)
 PERTURBATIONS = ("rot2_cam", "rot2_rcm", "rot2_centroid", "trans3", "trans3_lateral", "trans3_ray")
 FAST = '{"phase1":{"epochs":2,"steps":8},"phase2":{"max_iters":12,"patience":4}}'
-
-
-def write_lag(root: Path, video: int, mode: str) -> dict:
-    """Video ``video``'s lag file: the truth (``mode="truth"``), or as ``surgcalib lag --write`` would
-    (``"estimate"``: the estimate when confident, else 0)."""
-    path = root / f"{video:06d}" / LAG_FILE_NAME
-    true = json.loads((root / f"{video:06d}" / "ground_truth.json").read_text())["lag"]
-    if mode == "truth" and not path.is_file():
-        write_lag_file(path, {a: int(true) for a in ("PSM1", "PSM3")})
-    elif not path.is_file():
-        rec = load_recording(root, video, size=None, lag=0)
-        lags, notes = {}, {}
-        for a in rec.arms:
-            try:
-                e = estimate_lag(rec, a)
-            except DataError as exc:
-                lags[a], notes[a] = 0, {"error": str(exc)}
-                continue
-            lags[a] = e.lag if e.confident else 0
-            notes[a] = {"lag": e.lag, "confident": e.confident, "reason": e.reason}
-        rec.close()
-        write_lag_file(path, lags, notes)
-    return {"true": int(true), "applied": read_lag_file(path)}
 
 
 def write_oracle(root: Path, path: Path) -> None:
@@ -109,7 +84,7 @@ def prepare(seed: int, args, work: Path) -> tuple[Path, dict[str, Calibration], 
     common = {"size": (640, 512), "seed": seed, "noise": "realistic", "fps": args.fps, "progress": False, "vary": args.vary}
     ensure_twin(root, [0], frames=args.frames, images="surgcalib" in args.methods, **common)
     ensure_twin(root, list(NEW_VIDEOS), frames=args.frames, images=False, **common)
-    lags = {v: write_lag(root, v, args.lag) for v in (0, *NEW_VIDEOS)}
+    lags = {v: set_lag(root, args.lag, v) for v in (0, *NEW_VIDEOS)}
     cals, wall = {}, {}
     for method in args.methods:
         out = work / f"s{seed}" / method

@@ -83,15 +83,15 @@ def true_lag(root: Path, video: int) -> int:
     return int(json.loads((root / f"{video:06d}" / "ground_truth.json").read_text())["lag"])
 
 
-def set_lag(root: Path, mode: str) -> dict:
-    """Write video 0's lag file (the estimate, or the truth with ``mode="truth"``) unless it is there."""
-    path = root / "000000" / LAG_FILE_NAME
-    truth = true_lag(root, 0)
+def set_lag(root: Path, mode: str, video: int = 0) -> dict:
+    """Write ``video``'s lag file (the estimate, or the truth with ``mode="truth"``) unless it is there."""
+    path = root / f"{video:06d}" / LAG_FILE_NAME
+    truth = true_lag(root, video)
     if not path.is_file():
         if mode == "truth":
             write_lag_file(path, {a: truth for a in ARMS})
         else:
-            rec = load_recording(root, 0, size=None, lag=0)
+            rec = load_recording(root, video, size=None, lag=0)
             lags, notes = {}, {}
             for a in rec.arms:
                 try:
@@ -197,8 +197,9 @@ def axxb(method: str, poses_path: Path, d: Path) -> dict:
     return out
 
 
-def score(root: Path, runs: dict[str, dict], args) -> None:
-    """Add each run's per-arm figures (3D tip error, floor, ratio, T error) from the evaluation videos."""
+def score(root: Path, runs: dict[str, dict], args, extra=None) -> None:
+    """Add each run's per-arm figures (3D tip error, floor, ratio, T error) from the evaluation videos;
+    ``extra(ev, arm)``, when given, returns more figures of an arm's evaluation to add."""
     videos = list(range(1, args.videos))
     lags = {v: true_lag(root, v) for v in videos}
     for arm in ARMS:
@@ -209,7 +210,8 @@ def score(root: Path, runs: dict[str, dict], args) -> None:
                       progress=False)
         for m, ev in evs.items():
             got, floor = method_metrics(ev.metrics)[arm], oracle_metrics(ev.metrics)[arm]["tip_3d_mm_mean"]
-            runs[m]["arms"][arm].update(rot_deg=got["rot_deg"], trans_mm=got["trans_mm"], floor_mm=floor)
+            runs[m]["arms"][arm].update(rot_deg=got["rot_deg"], trans_mm=got["trans_mm"], floor_mm=floor,
+                                        **({} if extra is None else extra(ev, arm)))
             if got["tip_3d_mm_mean"] is None:  # no evaluation frame has a tip this transform puts in view
                 runs[m]["failed"][arm] = "evaluation: no tip error measurable (the tips fall outside the view)"
             else:

@@ -35,12 +35,12 @@ from surgcalib.calib.run import run_calibration
 from surgcalib.data.synth.world import VARY_LEVELS
 from surgcalib.dataclass_io import merge
 from surgcalib.errors import DataError
-from surgcalib.eval.evaluate import compare, parse_videos
+from surgcalib.eval.evaluate import parse_videos
 from surgcalib.io import atomic_write_json
 
-from _twin import commit, method_metrics, oracle_metrics, write_page  # beside this script
+from _twin import commit, write_page  # beside this script
 from machine import machine  # beside this script
-from robustness import ARMS, Case, check_work, set_lag, true_lag, write_case_twin  # beside this script
+from robustness import ARMS, Case, check_work, score, set_lag, write_case_twin  # beside this script
 
 DEFAULT_VARIANTS = '{"left": {"views": "left"}, "stereo": {"views": "stereo"}}'
 #: goals of issue 30: 3D tip error / floor, along-ray against left-only, T error (deg, mm), cost against left-only
@@ -80,28 +80,13 @@ def own_tip_error(ev, arm: str) -> dict:
             "own_lateral_mm": float(np.concatenate(lateral).mean() * 1e3)}
 
 
-def score(root: Path, runs: dict[str, dict], args) -> None:
-    """Add each run's per-arm figures from the evaluation videos (module docstring)."""
-    videos = list(range(1, args.videos))
-    lags = {v: true_lag(root, v) for v in videos}
-    for arm in ARMS:
-        cals = {m: r["calibration"] for m, r in runs.items() if arm in r["arms"] and "calibration" in r}
-        if not cals:
-            continue
-        evs = compare(root, cals, videos=videos, out=None, size=args.size, arms=[arm], lag=lags, plots=False,
-                      progress=False)
-        for m, ev in evs.items():
-            got, floor = method_metrics(ev.metrics)[arm], oracle_metrics(ev.metrics)[arm]["tip_3d_mm_mean"]
-            overall = ev.metrics[arm]["overall"]
-            entry = runs[m]["arms"][arm]
-            entry.update(rot_deg=got["rot_deg"], trans_mm=got["trans_mm"], floor_mm=floor,
-                         along_mm=overall["tip_3d_along_ray_mm_mean"], lateral_mm=overall["tip_3d_lateral_mm_mean"],
-                         floor_along_mm=ev.metrics["oracle"][arm]["overall"]["tip_3d_along_ray_mm_mean"],
-                         **own_tip_error(ev, arm))
-            if got["tip_3d_mm_mean"] is None:
-                runs[m]["failed"][arm] = "evaluation: no tip error measurable (the tips fall outside the view)"
-            else:
-                entry.update(tip_3d_mm=got["tip_3d_mm_mean"], ratio=got["tip_3d_mm_mean"] / floor)
+def split_figures(ev, arm: str) -> dict:
+    """The evaluation's along-ray / lateral split of ``arm``'s 3D tip error, the oracle's along-ray, and the
+    calibration's own split (:func:`own_tip_error`), added to each run's figures by ``robustness.score``."""
+    overall = ev.metrics[arm]["overall"]
+    return {"along_mm": overall["tip_3d_along_ray_mm_mean"], "lateral_mm": overall["tip_3d_lateral_mm_mean"],
+            "floor_along_mm": ev.metrics["oracle"][arm]["overall"]["tip_3d_along_ray_mm_mean"],
+            **own_tip_error(ev, arm)}
 
 
 def run_case(case: Case, args, pbar) -> dict[str, dict]:
@@ -118,7 +103,7 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     lag = set_lag(root, args.lag)
     for m in todo:  # each cell written as soon as it is scored, so that a stopped run keeps what it did
         runs = {m: calibrate(case, args.variants[m], root, cells / m, args)}
-        score(root, runs, args)
+        score(root, runs, args, extra=split_figures)
         cell = {**vars(case), "variant": m, "overrides": args.variants[m], "synth_s": synth_s, "lag": lag, **runs[m]}
         (cells / m).mkdir(parents=True, exist_ok=True)
         atomic_write_json(cells / m / "cell.json", cell, indent=1)
