@@ -44,6 +44,23 @@ def twin_recording(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def unlabelled_psm2_twin(tmp_path_factory) -> tuple[Path, Path]:
+    """``(root, labels)``: a PSM1 + PSM2 twin (30 frames at 320x256, kinematics and labels, no images) whose
+    folder has no keypoint files; its left labels sit beside it as ``labels``, to be read as detections."""
+    import shutil
+
+    from surgcalib.data.synth import write_twin
+
+    root = tmp_path_factory.mktemp("psm2_unlabelled")
+    write_twin(root, videos=[0], frames=30, size=(320, 256), seed=2, arms=("PSM1", "PSM2"), fps=6.0,
+               images=False, progress=False, threads=1)
+    labels = root / "labels_left.yaml"
+    shutil.move(root / "000000" / "keypoints_left.yaml", labels)
+    (root / "000000" / "keypoints_right.yaml").unlink()
+    return root, labels
+
+
+@pytest.fixture(scope="session")
 def twin_recording_clean(tmp_path_factory) -> Path:
     """As :func:`twin_recording` but with no kinematic error (``noise="none"``): reported = true joints."""
     from surgcalib.data.synth import write_twin

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -16,22 +15,6 @@ from surgcalib.errors import ConfigError, DataError
 from surgcalib.kinematics import PSM
 
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def unlabelled(tmp_path_factory):
-    """A PSM1 + PSM2 twin (labels and kinematics only: the keypoint-only method reads no images) whose
-    folder has no keypoint files; the left labels sit outside it as a detections file."""
-    from surgcalib.data.synth import write_twin
-
-    root = tmp_path_factory.mktemp("psm2")
-    write_twin(root, videos=[0], frames=30, size=(320, 256), seed=2, arms=("PSM1", "PSM2"), fps=6.0,
-               images=False, progress=False, threads=1)
-    folder = root / "000000"
-    det = root / "detections.yaml"
-    shutil.move(folder / "keypoints_left.yaml", det)
-    (folder / "keypoints_right.yaml").unlink()
-    return root, det
 
 
 def _pivot_errors(root, cal, arm):
@@ -49,8 +32,8 @@ def _calibrate(root, out, *extra):
                                            "--method", "pnp-kabsch", *extra])
 
 
-def test_psm2_without_labels_calibrates_from_a_keypoint_file(unlabelled, tmp_path):
-    root, det = unlabelled
+def test_psm2_without_labels_calibrates_from_a_keypoint_file(unlabelled_psm2_twin, tmp_path):
+    root, det = unlabelled_psm2_twin
     rec = load_recording(root, 0)
     assert rec.arms == ("PSM1", "PSM2") and not rec.has_labels
     r = _calibrate(root, tmp_path / "cal", "--keypoints", str(det))
@@ -63,16 +46,16 @@ def test_psm2_without_labels_calibrates_from_a_keypoint_file(unlabelled, tmp_pat
     assert (tmp_path / "cal" / "dvrk_base_frame_PSM2.json").is_file()
 
 
-def test_calibrating_from_missing_labels_says_so_and_leaves_no_folder(unlabelled, tmp_path):
-    root, _ = unlabelled
+def test_calibrating_from_missing_labels_says_so_and_leaves_no_folder(unlabelled_psm2_twin, tmp_path):
+    root, _ = unlabelled_psm2_twin
     r = _calibrate(root, tmp_path / "cal")
     assert r.exit_code == 1
     assert "000000: no keypoints_left.yaml: calibrate with --keypoints labels" in r.output
     assert not (tmp_path / "cal").exists()
 
 
-def test_the_dvrks_own_classic_files_give_the_builtin_result(unlabelled, tmp_path, shared_dir):
-    root, det = unlabelled
+def test_the_dvrks_own_classic_files_give_the_builtin_result(unlabelled_psm2_twin, tmp_path, shared_dir):
+    root, det = unlabelled_psm2_twin
     dvrk = shared_dir / "dvrk"
     r = _calibrate(root, tmp_path / "own", "--keypoints", str(det), "--arm-json", str(dvrk / "PSM.json"),
                    "--tool-json", str(dvrk / "LARGE_NEEDLE_DRIVER_400006.json"))
@@ -85,13 +68,13 @@ def test_the_dvrks_own_classic_files_give_the_builtin_result(unlabelled, tmp_pat
     assert own.extra["kinematics"]["PSM2"] == "PSM.json + LARGE_NEEDLE_DRIVER_400006.json"
 
 
-def test_per_arm_files_reach_each_arms_model(unlabelled, tmp_path, shared_dir, monkeypatch):
+def test_per_arm_files_reach_each_arms_model(unlabelled_psm2_twin, tmp_path, shared_dir, monkeypatch):
     from surgcalib.calib import pipeline
     from surgcalib.calib.config import CalibConfig
     from surgcalib.calib.run import run_calibration
     from surgcalib.calib.state import ArmContext
 
-    root, det = unlabelled
+    root, det = unlabelled_psm2_twin
     dvrk = shared_dir / "dvrk"
     si, lnd = dvrk / "PSM_Si.json", dvrk / "LARGE_NEEDLE_DRIVER_420006.json"
     r = _calibrate(root, tmp_path / "si", "--keypoints", str(det), "--arm-json", f"PSM2={si},{dvrk / 'PSM.json'}",
@@ -117,8 +100,8 @@ def test_per_arm_files_reach_each_arms_model(unlabelled, tmp_path, shared_dir, m
     np.testing.assert_allclose(models["PSM2"].measured_cp(q).numpy(), PSM.si_lnd().measured_cp(q).numpy(), atol=1e-12)
 
 
-def test_kinematics_files_refuse_what_does_not_go_together(unlabelled, tmp_path, shared_dir):
-    root, det = unlabelled
+def test_kinematics_files_refuse_what_does_not_go_together(unlabelled_psm2_twin, tmp_path, shared_dir):
+    root, det = unlabelled_psm2_twin
     arm = shared_dir / "dvrk" / "PSM.json"
     with pytest.raises(ConfigError, match="--arm-json gives PSM1 a file but --tool-json does not"):
         kinematics_from_files(str(arm), None, ["PSM1"])
@@ -131,8 +114,8 @@ def test_kinematics_files_refuse_what_does_not_go_together(unlabelled, tmp_path,
     assert r.exit_code == 2 and "nope.json" in r.output and not (tmp_path / "bad").exists()
 
 
-def test_evaluate_and_segment_from_labels_name_the_missing_file(unlabelled, tmp_path):
-    root, det = unlabelled
+def test_evaluate_and_segment_from_labels_name_the_missing_file(unlabelled_psm2_twin, tmp_path):
+    root, det = unlabelled_psm2_twin
     r = _calibrate(root, tmp_path / "cal", "--keypoints", str(det))
     assert r.exit_code == 0, r.output
     r = runner.invoke(load_commands(), ["evaluate", str(root), "-c", str(tmp_path / "cal" / "calibration.json"),
@@ -145,8 +128,8 @@ def test_evaluate_and_segment_from_labels_name_the_missing_file(unlabelled, tmp_
     assert not (tmp_path / "masks").exists()
 
 
-def test_lag_from_a_keypoint_file_on_a_recording_without_labels(unlabelled, tmp_path):
-    root, det = unlabelled
+def test_lag_from_a_keypoint_file_on_a_recording_without_labels(unlabelled_psm2_twin, tmp_path):
+    root, det = unlabelled_psm2_twin
     r = runner.invoke(load_commands(), ["lag", str(root), "--video", "0", "--max-lag", "3"])
     assert r.exit_code == 1 and "no keypoints_left.yaml: lag from the labels" in r.output
     r = runner.invoke(load_commands(), ["lag", str(root), "--video", "0", "--max-lag", "3", "--keypoints", str(det),

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import cv2
 import numpy as np
@@ -24,21 +23,6 @@ from surgcalib.perception.model import save_model
 
 runner = CliRunner()
 PSM1_IDS, PSM2_IDS = [1, 2, 3, 4, 5], [15, 16, 17, 18, 19]
-
-
-@pytest.fixture(scope="module")
-def psm2_twin(tmp_path_factory):
-    """A PSM1 + PSM2 twin without labels in its folder (grey frames); the left labels sit beside it."""
-    from surgcalib.data.synth import write_twin
-
-    root = tmp_path_factory.mktemp("psm2det")
-    write_twin(root, videos=[0], frames=30, size=(320, 256), seed=2, arms=("PSM1", "PSM2"), fps=6.0,
-               images=False, progress=False, threads=1)
-    folder = root / "000000"
-    labels = root / "labels_left.yaml"
-    shutil.move(folder / "keypoints_left.yaml", labels)
-    (folder / "keypoints_right.yaml").unlink()
-    return root, labels
 
 
 def _mask_values(folder, frame):
@@ -64,8 +48,8 @@ def test_arm_layouts():
         arm_layout(["PSM1", "PSM2", "PSM3"], "rec/000001")
 
 
-def test_detect_writes_psm2_ids_and_mask_value(psm2_twin, tmp_path):
-    root, _ = psm2_twin
+def test_detect_writes_psm2_ids_and_mask_value(unlabelled_psm2_twin, tmp_path):
+    root, _ = unlabelled_psm2_twin
     app = load_commands()
     model = tmp_path / "m.pt"
     mf = constant_model([4.0] * 8, mask_class=2)  # every point confident; every pixel the left-hand instrument
@@ -92,11 +76,11 @@ def test_detect_writes_psm2_ids_and_mask_value(psm2_twin, tmp_path):
     assert r.exit_code != 0 and "subset of [1, 2, 3, 4, 5, 15, 16, 17, 18, 19]" in r.output
 
 
-def test_calibrate_takes_psm2_detections_as_written(psm2_twin, tmp_path, monkeypatch):
+def test_calibrate_takes_psm2_detections_as_written(unlabelled_psm2_twin, tmp_path, monkeypatch):
     """A detector that sees the true points (the twin's labels, put into the network's own order: the
     right-hand instrument at ids 1-5, the left-hand at 8-12) and right-/left-hand masks: what detect
     writes calibrates PSM2."""
-    root, labels = psm2_twin
+    root, labels = unlabelled_psm2_twin
     n = load_recording(root, 0, size=None).n_frames
     truth = read_keypoints_yaml(labels, n)[:, np.array(PSM1_IDS + PSM2_IDS) - 1]
 
