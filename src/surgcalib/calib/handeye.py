@@ -110,6 +110,54 @@ def _axis_weights(res_p: np.ndarray, res_d: np.ndarray, current: np.ndarray) -> 
     return out
 
 
+def _candidates(p_base, p_cam, candidates, weights, context: str) -> tuple[np.ndarray, np.ndarray]:
+    """The frames allowed in the fit (finite, flagged in, positive weight) and their weights ``w``."""
+    n = len(p_base)
+    cand = np.isfinite(p_base).all(1) & np.isfinite(p_cam).all(1)
+    if candidates is not None:
+        cand &= np.asarray(candidates, dtype=bool)
+    w = np.ones(n) if weights is None else np.nan_to_num(np.asarray(weights, dtype=np.float64))
+    cand &= w > 0
+    if cand.sum() < 3:
+        raise DataError(f"{context}: {int(cand.sum())} usable frames, need at least 3 for a rigid fit")
+    return cand, w
+
+
+def _point_residuals(T: np.ndarray, p_base, p_cam, cand: np.ndarray) -> np.ndarray:
+    """``[N]`` distance of each candidate's mapped reported origin to its estimated one (NaN elsewhere)."""
+    res = np.full(len(p_base), np.nan)
+    res[cand] = np.linalg.norm(p_base[cand] @ T[:3, :3].T + T[:3, 3] - p_cam[cand], axis=1)
+    return res
+
+
+def _inlier_rule(res: np.ndarray, inl: np.ndarray, cand: np.ndarray, mad_k: float) -> tuple[np.ndarray, float]:
+    """The next inlier set and its threshold: ``median + k · 1.4826 · MAD``, keeping at least the best half."""
+    r_in = res[inl]
+    med = np.median(r_in)
+    mad = np.median(np.abs(r_in - med))
+    thr = med + mad_k * 1.4826 * max(mad, 1e-9)
+    new = cand & (res <= thr)
+    floor = max(3, (int(cand.sum()) + 1) // 2)
+    if new.sum() < floor:
+        keep = np.argsort(np.where(cand, res, np.inf))[:floor]
+        new = np.zeros(len(res), bool)
+        new[keep] = True
+        thr = float(res[keep].max())
+    return new, float(thr)
+
+
+def _summary(T, res, inl, w, thr, it, p_base, lam, axes: FrameAxes | None) -> HandEyeFit:
+    """The :class:`HandEyeFit` of a final transform: RMS, spread of the inliers, per-axis RMS angles."""
+    rms = float(np.sqrt(np.average(res[inl] ** 2, weights=w[inl])))
+    centred = p_base[inl] - p_base[inl].mean(0)
+    spread = np.linalg.svd(centred, compute_uv=False) / np.sqrt(max(int(inl.sum()) - 1, 1))
+    axis_rms: tuple[float, ...] = ()
+    if axes is not None:
+        r_d = _axis_residuals(T, axes)[inl]
+        axis_rms = tuple(float(v) for v in np.degrees(np.sqrt(np.nanmean(r_d ** 2, axis=0))))
+    return HandEyeFit(T, res, inl, rms, float(thr), it, spread, tuple(float(v) for v in lam), axis_rms)
+
+
 def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
                  weights: np.ndarray | None = None, mad_k: float = 3.0, max_iters: int = 20,
                  context: str = "hand-eye", axes: FrameAxes | None = None) -> HandEyeFit:
@@ -124,14 +172,7 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
     """
     p_base = np.asarray(p_base, dtype=np.float64)
     p_cam = np.asarray(p_cam, dtype=np.float64)
-    n = len(p_base)
-    cand = np.isfinite(p_base).all(1) & np.isfinite(p_cam).all(1)
-    if candidates is not None:
-        cand &= np.asarray(candidates, dtype=bool)
-    w = np.ones(n) if weights is None else np.nan_to_num(np.asarray(weights, dtype=np.float64))
-    cand &= w > 0
-    if cand.sum() < 3:
-        raise DataError(f"{context}: {int(cand.sum())} usable frames, need at least 3 for a rigid fit")
+    cand, w = _candidates(p_base, p_cam, candidates, weights, context)
     inl = cand.copy()
     # with axes, the first fit weighs a direction's radian as a micrometre: enough to fix a degenerate set
     thr = np.inf
@@ -145,31 +186,12 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
     it = 0
     for it in range(1, max_iters + 1):
         T = fit(inl)
-        res = np.full(n, np.nan)
-        mapped = p_base[cand] @ T[:3, :3].T + T[:3, 3]
-        res[cand] = np.linalg.norm(mapped - p_cam[cand], axis=1)
-        r_in = res[inl]
-        med = np.median(r_in)
-        mad = np.median(np.abs(r_in - med))
-        thr = med + mad_k * 1.4826 * max(mad, 1e-9)
-        lam_new = lam if axes is None else _axis_weights(r_in, _axis_residuals(T, axes)[inl], lam)
-        new = cand & (res <= thr)
-        if new.sum() < max(3, (cand.sum() + 1) // 2):
-            keep = np.argsort(np.where(cand, res, np.inf))[: max(3, (cand.sum() + 1) // 2)]
-            new = np.zeros(n, bool)
-            new[keep] = True
-            thr = float(res[keep].max())
+        res = _point_residuals(T, p_base, p_cam, cand)
+        lam_new = lam if axes is None else _axis_weights(res[inl], _axis_residuals(T, axes)[inl], lam)
+        new, thr = _inlier_rule(res, inl, cand, mad_k)
         if np.array_equal(new, inl) and np.all(np.abs(lam_new - lam) <= 1e-3 * np.maximum(lam, 1e-12)):
             break
         inl, lam = new, lam_new
     T = fit(inl)
-    res = np.full(n, np.nan)
-    res[cand] = np.linalg.norm(p_base[cand] @ T[:3, :3].T + T[:3, 3] - p_cam[cand], axis=1)
-    rms = float(np.sqrt(np.average(res[inl] ** 2, weights=w[inl])))
-    centred = p_base[inl] - p_base[inl].mean(0)
-    spread = np.linalg.svd(centred, compute_uv=False) / np.sqrt(max(int(inl.sum()) - 1, 1))
-    axis_rms: tuple[float, ...] = ()
-    if axes is not None:
-        r_d = _axis_residuals(T, axes)[inl]
-        axis_rms = tuple(float(v) for v in np.degrees(np.sqrt(np.nanmean(r_d ** 2, axis=0))))
-    return HandEyeFit(T, res, inl, rms, float(thr), it, spread, tuple(float(v) for v in lam), axis_rms)
+    res = _point_residuals(T, p_base, p_cam, cand)
+    return _summary(T, res, inl, w, thr, it, p_base, lam, axes)
