@@ -85,19 +85,32 @@ def intersect(solid: Convex, T: np.ndarray, origin: np.ndarray, dirs: np.ndarray
     R, p = T[:3, :3], T[:3, 3]
     o = (np.asarray(origin) - p) @ R  # R.T (o - p)
     d = dirs @ R
+    o = np.broadcast_to(o, (d.shape[0], 3))
+    t_in, t_out, which, ok = _clip_planes(solid.planes, o, d)
+    for ci, cyl in enumerate(solid.cylinders):
+        _clip_cylinder(cyl, len(solid.planes) + ci, o, d, t_in, t_out, which, ok)
+    hit = ok & (t_in < t_out) & (t_in > 0)
+    normal = np.zeros((d.shape[0], 3))
+    idx = np.flatnonzero(hit)
+    if len(idx):
+        normal[idx] = _local_normals(solid, which[idx], o[idx] + t_in[idx, None] * d[idx]) @ R.T
+    return t_in, hit, normal
+
+
+def _clip_planes(planes: np.ndarray, o: np.ndarray, d: np.ndarray):
+    """Clip rays ``o + t d`` (part frame) by the half-spaces: ``(t_in, t_out, which, ok)`` per ray,
+    ``which`` the plane that gave the entry (-1: none), ``ok`` False where a parallel ray lies outside."""
     M = d.shape[0]
-    o = np.broadcast_to(o, (M, 3))
     t_in = np.full(M, -np.inf)
     t_out = np.full(M, np.inf)
-    which = np.full(M, -1, dtype=np.int64)  # constraint that gave the entry
-    nP = len(solid.planes)
-    n_loc = solid.planes[:, :3]
+    which = np.full(M, -1, dtype=np.int64)
+    n_loc = planes[:, :3]
     a = d @ n_loc.T  # [M, P]
-    b = solid.planes[:, 3][None, :] - o @ n_loc.T
+    b = planes[:, 3][None, :] - o @ n_loc.T
     with np.errstate(divide="ignore", invalid="ignore"):
         tt = b / a
     ok = np.ones(M, dtype=bool)
-    for k in range(nP):
+    for k in range(len(planes)):
         ak, bk, tk = a[:, k], b[:, k], tt[:, k]
         par = np.abs(ak) < _EPS
         ok &= ~(par & (bk < 0))
@@ -106,43 +119,51 @@ def intersect(solid: Convex, T: np.ndarray, origin: np.ndarray, dirs: np.ndarray
         which = np.where(ent, k, which)
         ex = ak > _EPS
         t_out = np.where(ex & (tk < t_out), tk, t_out)
-    cyl_normals = []
+    return t_in, t_out, which, ok
+
+
+def _clip_cylinder(cyl: Cylinder, index: int, o: np.ndarray, d: np.ndarray, t_in: np.ndarray, t_out: np.ndarray,
+                   which: np.ndarray, ok: np.ndarray) -> None:
+    """Clip the rays' ``(t_in, t_out)`` by one cylinder in place, ``which = index`` where it gives the entry."""
+    i, j = _cross_axes(cyl)
+    oi, oj = o[:, i] - cyl.centre[0], o[:, j] - cyl.centre[1]
+    di, dj = d[:, i], d[:, j]
+    A = di * di + dj * dj
+    B = 2.0 * (oi * di + oj * dj)
+    C = oi * oi + oj * oj - cyl.radius**2
+    disc = B * B - 4.0 * A * C
+    par = A < _EPS
+    ok &= ~(par & (C > 0))
+    ok &= par | (disc >= 0)
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = np.where(par, -np.inf, (-B - sq) / (2.0 * A))
+        t1 = np.where(par, np.inf, (-B + sq) / (2.0 * A))
+    ent = t0 > t_in
+    t_in[ent] = t0[ent]
+    which[ent] = index
+    np.minimum(t_out, t1, out=t_out)
+
+
+def _cross_axes(cyl: Cylinder) -> tuple[int, int]:
+    """The two local axes across a cylinder's axis."""
+    i, j = [k for k in range(3) if k != cyl.axis]
+    return i, j
+
+
+def _local_normals(solid: Convex, which: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Outward unit normals (part frame) at entry points ``q`` given by constraint ``which``."""
+    nP = len(solid.planes)
+    nl = np.zeros((len(which), 3))
+    pl = which < nP
+    nl[pl] = solid.planes[which[pl], :3]
     for ci, cyl in enumerate(solid.cylinders):
-        i, j = [k for k in range(3) if k != cyl.axis]
-        oi, oj = o[:, i] - cyl.centre[0], o[:, j] - cyl.centre[1]
-        di, dj = d[:, i], d[:, j]
-        A = di * di + dj * dj
-        B = 2.0 * (oi * di + oj * dj)
-        C = oi * oi + oj * oj - cyl.radius**2
-        disc = B * B - 4.0 * A * C
-        par = A < _EPS
-        ok &= ~(par & (C > 0))
-        ok &= par | (disc >= 0)
-        sq = np.sqrt(np.maximum(disc, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t0 = np.where(par, -np.inf, (-B - sq) / (2.0 * A))
-            t1 = np.where(par, np.inf, (-B + sq) / (2.0 * A))
-        ent = t0 > t_in
-        t_in = np.where(ent, t0, t_in)
-        which = np.where(ent, nP + ci, which)
-        t_out = np.minimum(t_out, t1)
-        cyl_normals.append((i, j, cyl))
-    hit = ok & (t_in < t_out) & (t_in > 0)
-    normal = np.zeros((M, 3))
-    idx = np.flatnonzero(hit)
-    if len(idx):
-        w = which[idx]
-        nl = np.zeros((len(idx), 3))
-        pl = w < nP
-        nl[pl] = n_loc[w[pl]]
-        for ci, (i, j, cyl) in enumerate(cyl_normals):
-            sel = w == nP + ci
-            if sel.any():
-                q = o[idx[sel]] + t_in[idx[sel], None] * d[idx[sel]]
-                nl[np.flatnonzero(sel), i] = (q[:, i] - cyl.centre[0]) / cyl.radius
-                nl[np.flatnonzero(sel), j] = (q[:, j] - cyl.centre[1]) / cyl.radius
-        normal[idx] = nl @ R.T
-    return t_in, hit, normal
+        sel = which == nP + ci
+        if sel.any():
+            i, j = _cross_axes(cyl)
+            nl[sel, i] = (q[sel, i] - cyl.centre[0]) / cyl.radius
+            nl[sel, j] = (q[sel, j] - cyl.centre[1]) / cyl.radius
+    return nl
 
 
 def _corners(solid: Convex) -> np.ndarray:

@@ -347,6 +347,15 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
             ``ground_truth.json`` holds the world under ``"world"`` unless it is ``World()``.
     """
     videos = list(videos)
+    world, lag = _check_twin_args(videos, frames, seed, lag, vary, vary_axes, world)
+    session = make_session(seed, tuple(size), tuple(arms), noise, dots, fps, markers, world)
+    threads = min(2, os.cpu_count() or 1) if threads is None else threads
+    return _write_videos(session, Path(out), videos, frames, lag, progress, threads, images)
+
+
+def _check_twin_args(videos: list[int], frames: int, seed: int, lag: int | None, vary: str,
+                     vary_axes: str | Sequence[str], world: World | None) -> tuple[World, int]:
+    """Check :func:`write_twin`'s counts and return its world (given or drawn from ``seed``) and lag."""
     if frames < 2:
         raise SurgcalibError(f"frames must be >= 2, got {frames}")
     if not videos or min(videos) < 0:
@@ -359,18 +368,21 @@ def write_twin(out: str | Path, videos: Iterable[int] = (0,), frames: int = 1000
         lag = int(np.clip(world.lag.frames, 1 - frames, frames - 1))
     if abs(lag) >= frames:
         raise SurgcalibError(f"|lag| must be smaller than the number of frames ({frames}), got {lag}")
-    if threads is None:
-        threads = min(2, os.cpu_count() or 1)
-    out = Path(out)
-    session = make_session(seed, tuple(size), tuple(arms), noise, dots, fps, markers, world)
+    return world, lag
+
+
+def _write_videos(session: Session, out: Path, videos: list[int], frames: int, lag: int, progress: bool,
+                  threads: int, images: bool | Iterable[int]) -> list[Path]:
+    """Write each video of ``session`` under ``out`` (created here; removed again if none was written)."""
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    rendered = None if isinstance(images, bool) else set(images)
     paths = []
     try:
         with tqdm(total=frames * len(videos), desc="synth", unit="frame", disable=not progress) as pbar:
             for v in videos:
                 pbar.set_postfix_str(f"video {v:06d}")
-                render = images if isinstance(images, bool) else v in set(images)
+                render = images if rendered is None else v in rendered
                 paths.append(write_video(session, out, v, frames, lag, pbar, threads, images=render))
     except BaseException:
         if created and not any(out.iterdir()):
