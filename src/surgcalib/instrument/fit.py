@@ -12,6 +12,7 @@ fitted too, with an L1 silhouette term that keeps them from fading out.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -174,42 +175,58 @@ def fit_appearance(model: InstrumentModel, images: Tensor | np.ndarray, T_cam_pa
         >>> res.final_error.mean() < res.initial_error.mean()
     """
     cfg = config or FitConfig()
-    images = _as_images(images)
-    masks = (torch.as_tensor(np.asarray(masks)) if isinstance(masks, np.ndarray) else masks).bool()
-    _check_inputs(model, images, T_cam_parts, masks, camera)
-    F = images.shape[0]
-    if F == 0:
-        raise SurgcalibError("fit_appearance: no frames given")
-    if int(masks.sum()) == 0:
-        raise SurgcalibError("fit_appearance: every mask is empty; nothing to fit")
-    T_cam_parts = T_cam_parts.detach().to(model.dtype)
+    images, masks, T_cam_parts = _fit_inputs(model, images, T_cam_parts, masks, camera)
     start = model.detach().with_sh_degree(cfg.sh_degree)
     initial = photometric_error(start, images, T_cam_parts, masks, camera, coverage=cfg.coverage,
                                 backend=cfg.backend)
     sh_dc, sh_rest, logits, opt = _parameters(start, cfg)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    order = torch.randperm(F, generator=gen)
-    pos = 0
     history: list[float] = []
     bar = tqdm(range(cfg.iters), desc="fit appearance", unit="it", disable=not progress)
-    for _ in bar:
-        if pos + cfg.batch_size > F:
-            order, pos = torch.randperm(F, generator=gen), 0
-        idx = order[pos:pos + cfg.batch_size]
-        pos += cfg.batch_size
+    for _, idx in zip(bar, _batch_order(images.shape[0], cfg.batch_size, cfg.seed)):
         current = replace(start, sh=torch.cat([sh_dc, sh_rest], dim=1), opacity_logits=logits)
-        r = render_scene([(current, T_cam_parts[idx], None)], camera, backend=cfg.backend)
-        loss = _masked_l1(r.rgb, r.alpha, _float_images(images[idx], sh_dc.dtype), masks[idx], cfg.coverage).mean()
-        if cfg.fit_opacity:
-            loss = loss + cfg.silhouette_weight * (r.alpha - masks[idx].to(r.alpha.dtype)).abs().mean()
+        loss = _batch_loss(current, images[idx], T_cam_parts[idx], masks[idx], camera, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         history.append(float(loss.detach()))
         bar.set_postfix(loss=f"{history[-1]:.4f}")
-    fit = {"iters": cfg.iters, "frames": F, "sh_degree": cfg.sh_degree, "fit_opacity": cfg.fit_opacity}
+    fit = {"iters": cfg.iters, "frames": images.shape[0], "sh_degree": cfg.sh_degree, "fit_opacity": cfg.fit_opacity}
     fitted = replace(start, sh=torch.cat([sh_dc, sh_rest], dim=1).detach(), opacity_logits=logits.detach().clone(),
                      metadata={**start.metadata, "appearance_fit": fit})
     final = photometric_error(fitted, images, T_cam_parts, masks, camera, coverage=cfg.coverage,
                               backend=cfg.backend)
     return FitResult(fitted, history, initial, final, cfg)
+
+
+def _fit_inputs(model: InstrumentModel, images: Tensor | np.ndarray, T_cam_parts: Tensor, masks: Tensor | np.ndarray,
+                camera: object) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`fit_appearance`'s frames checked: ``(images, bool masks, detached poses in the model's dtype)``."""
+    images = _as_images(images)
+    masks = (torch.as_tensor(np.asarray(masks)) if isinstance(masks, np.ndarray) else masks).bool()
+    _check_inputs(model, images, T_cam_parts, masks, camera)
+    if images.shape[0] == 0:
+        raise SurgcalibError("fit_appearance: no frames given")
+    if int(masks.sum()) == 0:
+        raise SurgcalibError("fit_appearance: every mask is empty; nothing to fit")
+    return images, masks, T_cam_parts.detach().to(model.dtype)
+
+
+def _batch_order(n: int, batch_size: int, seed: int) -> Iterator[Tensor]:
+    """The frames of each step: a random order of the ``n`` frames, drawn again when it runs out."""
+    gen = torch.Generator().manual_seed(seed)
+    order, pos = torch.randperm(n, generator=gen), 0
+    while True:
+        if pos + batch_size > n:
+            order, pos = torch.randperm(n, generator=gen), 0
+        yield order[pos:pos + batch_size]
+        pos += batch_size
+
+
+def _batch_loss(current: InstrumentModel, images: Tensor, T_cam_parts: Tensor, masks: Tensor, camera: object,
+                cfg: FitConfig) -> Tensor:
+    """One step's loss: the masked L1 colour error, plus the silhouette term when fitting opacities."""
+    r = render_scene([(current, T_cam_parts, None)], camera, backend=cfg.backend)
+    loss = _masked_l1(r.rgb, r.alpha, _float_images(images, current.sh.dtype), masks, cfg.coverage).mean()
+    if cfg.fit_opacity:
+        loss = loss + cfg.silhouette_weight * (r.alpha - masks.to(r.alpha.dtype)).abs().mean()
+    return loss
