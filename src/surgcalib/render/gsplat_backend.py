@@ -49,24 +49,14 @@ def gsplat_available() -> bool:
     return True
 
 
-def rasterize_gsplat(
-    means: Tensor,  # [B, N, 3]
-    quats: Tensor,  # [B, N, 4] xyzw
-    scales: Tensor,  # [B, N, 3]
-    opacities: Tensor,  # [B, N]
-    colors: Tensor | None,  # [B, N, C]
-    labels: Tensor | None,  # [N]
-    n_labels: int,
-    K: Tensor,  # [B, 3, 3]
-    width: int,
-    height: int,
-    near: float,
-    far: float,
-    alpha_min: float,
-    transmittance_min: float,
-    do_depth: bool,
-) -> tuple[Tensor | None, Tensor | None, Tensor, Tensor | None]:
+def rasterize_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor | None,
+                     labels: Tensor | None, n_labels: int, K: Tensor, width: int, height: int, near: float, far: float,
+                     alpha_min: float, transmittance_min: float,
+                     do_depth: bool) -> tuple[Tensor | None, Tensor | None, Tensor, Tensor | None]:
     """Render with gsplat, one call per batch item (the caller checks that tensors are on CUDA).
+
+    Gaussians ``[B, N, ...]`` (quaternions x, y, z, w), ``colors [B, N, C]``, ``labels [N]`` and ``K [B, 3, 3]``
+    as :func:`surgcalib.render.projection.project_gaussians` and :func:`surgcalib.render.rasterize` take them.
 
     Returns:
         ``(color [B,H,W,C] | None, depth_acc [B,H,W] | None, alpha [B,H,W], label [B,H,W,L] | None)``.

@@ -164,6 +164,9 @@ def _bwd_window(nl, w0, u1, b, y, height, width_p, mx, ca, by, qy, o, thr, const
 def _bwd_gauss(g, b, means2d, conics, opac, log_thr, bbox, consts, Qf, height, width_p):  # pragma: no cover
     """Gaussian g's gradient sums (mean x, y, conic a, b, c, opacity) over its box.
 
+    Deliberate kernel variant of :func:`surgcalib.render.numba_kernels._bwd_gauss` for the order-free alpha
+    mode: per Gaussian over its box in row windows (no tiles, no transmittance order), same gradient sums.
+
     Per row (``dy`` fixed) only ``sum d_sigma``, ``sum d_sigma dx``, ``sum d_sigma dx^2`` and
     ``sum d_alpha G`` run over the pixels; the row's terms follow from them (measured ~1.7x faster
     than six per-pixel sums).

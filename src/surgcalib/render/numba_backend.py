@@ -60,18 +60,9 @@ class TilePlan:
     do_depth: bool
 
 
-def make_plan(
-    proj: Projected,
-    labels: Tensor | None,  # [N]
-    n_labels: int,
-    width: int,
-    height: int,
-    alpha_min: float,
-    transmittance_min: float,
-    do_depth: bool,
-    tile: int = TILE,
-) -> TilePlan:
-    """Sort the visible Gaussians by depth and bin them into tiles."""
+def make_plan(proj: Projected, labels: Tensor | None, n_labels: int, width: int, height: int, alpha_min: float,
+              transmittance_min: float, do_depth: bool, tile: int = TILE) -> TilePlan:
+    """Sort the visible Gaussians by depth and bin them into tiles (``labels [N]``: :func:`rasterize_numba`'s)."""
     B, N = proj.depths.shape
     depth = np.where(proj.visible.numpy(), proj.depths.detach().numpy(), np.inf)
     order = np.argsort(depth, axis=1, kind="stable")

@@ -138,7 +138,10 @@ def _leaf(inline: str):
 
 @_leaf("never")
 def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr, k1, consts):  # pragma: no cover
-    """Composite one Gaussian over a tile's pixels; returns how many pixels stopped."""
+    """Composite one Gaussian over a tile's pixels; returns how many pixels stopped.
+
+    Deliberate kernel variant: the any-channel path (colours added by :func:`_axpy` after it); the 3-colour
+    path is :func:`_fwd_gauss_rgb`, because numba vectorises a pixel loop only over scalar accumulators."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
     n_stop = zero
     for i in range(p0, p1):
@@ -165,7 +168,10 @@ def _fwd_gauss(p0, p1, xs, ys, T, W, A, active, last, mx, my, ca, cb, cc, o, thr
 def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, lab, active, last, mx, my, ca, cb, cc, o, thr, k1, z, c0, c1,
                    c2, lw, consts):  # pragma: no cover - compiled
     """:func:`_fwd_gauss` fused with the depth, 3 colour and label row ``lab`` of ``L`` (weight ``lw``)
-    accumulations."""
+    accumulations.
+
+    Deliberate kernel variant of :func:`_fwd_gauss`: one scalar accumulator per channel in one pixel loop
+    (numba vectorises only that form), for the RGB renders the calibration runs."""
     half, one, zero, amax, amin, tmin = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
     n_stop = zero
     for i in range(p0, p1):
@@ -196,6 +202,9 @@ def _fwd_gauss_rgb(p0, p1, xs, ys, T, W, A, D, C0, C1, C2, L, lab, active, last,
 def _bwd_gauss_rgb(p0, p1, xs, ys, T, acc, V, gA, gD, gC0, gC1, gC2, gLr, last, mx, my, ca, cb, cc, o, thr, k32, z, c0,
                    c1, c2, consts):  # pragma: no cover - compiled
     """:func:`_bwd_gauss` for 3 colour channels, depth and a label row, fused in one pixel loop.
+
+    Deliberate kernel variant of :func:`_bwd_gauss`: scalar per-channel sums in the one loop (numba
+    vectorises only that form) instead of its per-pixel ``vc`` array and :func:`_dot` per channel.
 
     Returns the sums (mean x, y, conic a, b, c, opacity, depth, colour r, g, b).
     """
@@ -266,7 +275,10 @@ def _bwd_init(vc, gA, gD, z, gL):  # pragma: no cover - compiled
 
 @_leaf("always")
 def _bwd_gauss(p0, p1, xs, ys, T, W, acc, vc, V, gD, last, mx, my, ca, cb, cc, o, thr, k32, consts):  # pragma: no cover
-    """One Gaussian's gradient summed over a tile's pixels: (mean x, y, conic a, b, c, opacity, depth)."""
+    """One Gaussian's gradient summed over a tile's pixels: (mean x, y, conic a, b, c, opacity, depth).
+
+    Deliberate kernel variant: the any-channel path (``vc`` prepared by :func:`_bwd_init` and :func:`_axpy`,
+    colour gradients by :func:`_dot` from ``W``); the 3-colour path is the fused :func:`_bwd_gauss_rgb`."""
     half, one, zero, amax, amin = consts[0], consts[1], consts[2], consts[3], consts[4]
     s_mx = zero
     s_my = zero

@@ -221,18 +221,8 @@ class _Project(torch.autograd.Function):
         return (torch.from_numpy(gm), torch.from_numpy(gq), torch.from_numpy(gs)) + (None,) * 8
 
 
-def project_gaussians_numba(
-    means: Tensor,  # [B, N, 3]
-    quats: Tensor,  # [B, N, 4]
-    scales: Tensor,  # [B, N, 3]
-    opacities: Tensor,  # [B, N]
-    K: Tensor,  # [B, 3, 3]
-    width: int,
-    height: int,
-    near: float,
-    far: float,
-    alpha_min: float,
-) -> Projected:
+def project_gaussians_numba(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, K: Tensor, width: int,
+                            height: int, near: float, far: float, alpha_min: float) -> Projected:
     """:func:`surgcalib.render.projection.project_gaussians` computed by the numba kernels.
 
     Same arguments and result; differentiable (hand-written backward) w.r.t. means, quats, scales.
