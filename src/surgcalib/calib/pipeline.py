@@ -9,7 +9,7 @@ docs/calibration.md describes the method and its settings.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -97,15 +97,9 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
     cfg = config or CalibConfig()
     check_device(device)
     torch.set_num_threads(cfg.threads)
-    arm_psm = dict(psm) if isinstance(psm, Mapping) else {}
-    default_psm = psm if isinstance(psm, PSM) else PSM.classic_lnd()
+    psm_of = _psm_per_arm(psm)
     arms = list(arms or recording.arms)
-    cam = recording.camera
-    K_work = np.asarray(cam.K_left, dtype=np.float64)
-    dist = getattr(cam, "dist_left", None)
-    if dist is not None and np.any(np.abs(np.asarray(dist)) > 0):
-        raise DataError("calibrate: the recording still has lens distortion; load it with undistort=True "
-                        "(the renderer is a pinhole camera)")
+    K_work = _pinhole_K(recording)
     work_size = _work_size(recording)
     idx = frames if isinstance(frames, np.ndarray) else parse_frames(frames, recording.n_frames)
     results: dict[str, ArmResult] = {}
@@ -120,18 +114,34 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         try:
             if len(use) < 3:
                 raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
-            ctx = ArmContext(recording, inputs, use, cfg, arm_psm.get(arm, default_psm), K_work, work_size, model=model,
+            ctx = ArmContext(recording, inputs, use, cfg, psm_of(arm), K_work, work_size, model=model,
                              mask_fn=mask_fn, device=device, stereo=stereo)
             results[arm] = calibrate_arm(ctx, out=Path(out) if out else None, resume=resume)
             results[arm].init_summary["views"] = views
         except DataError as exc:  # one arm out of view must not sink the other
             failed[arm] = str(exc)
     if not results:
-        raise DataError(f"{recording.folder}: no arm could be calibrated: " +
-                        "; ".join(failed.values()))
+        raise DataError(f"{recording.folder}: no arm could be calibrated: " + "; ".join(failed.values()))
     cam_info = {"K_left_working": K_work.tolist(), "working_size": list(work_size), "undistorted": True}
     return CalibrationResult(results, cfg, keypoint_source, mask_source, cam_info,
                              {"total": time.perf_counter() - t_all}, failed)
+
+
+def _psm_per_arm(psm: PSM | Mapping[str, PSM] | None) -> Callable[[str], PSM]:
+    """Each arm's kinematic model: ``psm``'s entry for it, else ``psm`` itself, else the Classic PSM + LND."""
+    arm_psm = dict(psm) if isinstance(psm, Mapping) else {}
+    default_psm = psm if isinstance(psm, PSM) else PSM.classic_lnd()
+    return lambda arm: arm_psm.get(arm, default_psm)
+
+
+def _pinhole_K(recording) -> np.ndarray:
+    """The working left intrinsics, after checking that the recording is undistorted (the renderer's pinhole)."""
+    cam = recording.camera
+    dist = getattr(cam, "dist_left", None)
+    if dist is not None and np.any(np.abs(np.asarray(dist)) > 0):
+        raise DataError("calibrate: the recording still has lens distortion; load it with undistort=True "
+                        "(the renderer is a pinhole camera)")
+    return np.asarray(cam.K_left, dtype=np.float64)
 
 
 def right_view_inputs(recording, cfg: CalibConfig, kp_left: np.ndarray | None, kp_right: np.ndarray | None,

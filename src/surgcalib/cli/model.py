@@ -133,13 +133,10 @@ def fit(
     Frames are undistorted to the renderer's pinhole. Reports the masked L1 colour error of the
     starting and the fitted model on held-out frames, and writes it beside the model (.fit.json).
     """
-    import torch
-
     from surgcalib.data import load_recording
     from surgcalib.instrument import InstrumentModel, procedural
-    from surgcalib.instrument.fit import FitConfig, fit_appearance, photometric_error
+    from surgcalib.instrument.fit import FitConfig
     from surgcalib.io import atomic_write_json
-    from surgcalib.render import PinholeCamera
 
     if arm not in ARM_NUMBERS:
         raise typer.BadParameter(f"--arm must be one of {sorted(ARM_NUMBERS)}, got {arm!r}")
@@ -151,18 +148,11 @@ def fit(
         T = _true_parts(rec.folder, arm, kept) if poses is PoseSource.truth else \
             _reported_parts(rec, arm, kept, calibration)  # type: ignore[arg-type]
         start = InstrumentModel.load_ply(model) if model is not None else procedural()
-        test = torch.zeros(len(kept), dtype=torch.bool)
-        test[::holdout] = True
-        W, H = rec.size
-        cam = PinholeCamera(torch.tensor(rec.camera.K_left, dtype=torch.float32), W, H)
-        T = T.to(torch.float32)
-        res = fit_appearance(start, images[~test], T[~test], masks[~test], cam,
-                             FitConfig(iters=iters, batch_size=batch, sh_degree=sh_degree, fit_opacity=fit_opacity))
-        before = photometric_error(start, images[test], T[test], masks[test], cam)
-        after = photometric_error(res.model, images[test], T[test], masks[test], cam)
+        cfg = FitConfig(iters=iters, batch_size=batch, sh_degree=sh_degree, fit_opacity=fit_opacity)
+        res, test, before, after = _fit_and_measure(rec, start, images, T, masks, holdout, cfg)
         res.model.save_ply(out)
         report = {"data": str(data), "video": video, "arm": arm, "poses": poses.value,
-                  "calibration": None if calibration is None else str(calibration), "size": [W, H],
+                  "calibration": None if calibration is None else str(calibration), "size": list(rec.size),
                   "frames_train": [n for n, t in zip(kept, test) if not t],
                   "frames_heldout": [n for n, t in zip(kept, test) if t],
                   "iters": iters, "sh_degree": sh_degree, "heldout_l1_before": float(before.mean()),
@@ -173,6 +163,25 @@ def fit(
     typer.echo(f"wrote {out} and {report_path}")
     typer.echo(f"held-out masked L1 colour error ({int(test.sum())} frames, 0..255 scale): "
                f"{255 * report['heldout_l1_before']:.1f} before -> {255 * report['heldout_l1_after']:.1f} after")
+
+
+def _fit_and_measure(rec, start, images: torch.Tensor, T: torch.Tensor, masks: torch.Tensor, holdout: int, cfg):
+    """Fit ``start``'s appearance on all but every ``holdout``-th frame and measure both models on those:
+    ``(FitResult, held-out flags [N], held-out error before [M], after [M])``."""
+    import torch
+
+    from surgcalib.instrument.fit import fit_appearance, photometric_error
+    from surgcalib.render import PinholeCamera
+
+    test = torch.zeros(len(images), dtype=torch.bool)
+    test[::holdout] = True
+    W, H = rec.size
+    cam = PinholeCamera(torch.tensor(rec.camera.K_left, dtype=torch.float32), W, H)
+    T = T.to(torch.float32)
+    res = fit_appearance(start, images[~test], T[~test], masks[~test], cam, cfg)
+    before = photometric_error(start, images[test], T[test], masks[test], cam)
+    after = photometric_error(res.model, images[test], T[test], masks[test], cam)
+    return res, test, before, after
 
 
 def _fit_frames(rec, arm: str, idx: list[int], poses: PoseSource):
