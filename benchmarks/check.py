@@ -166,7 +166,8 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
                     rows.append({"seed": seed, "method": method, "video": v, "arm": arm, "case": case, "draw": draw,
                                  "holds": a.holds, "level_px": a.level_px, "limit_px": a.limit_px,
                                  "band_p50_px": a.band["p50_px"], "tip_shift_mm": tip_shift_mm(rec, arm, T, P @ T),
-                                 "verdict": a.verdict, "lag": info["lags"][v], "check_s": seconds})
+                                 "verdict": a.verdict, "lag": info["lags"][v], "check_s": seconds,
+                                 "views": a.views, "bias_z": {k: b["z"] for k, b in a.bias.items()}})
             rec.close()
     return rows
 

@@ -13,8 +13,20 @@ measure the calibration recorded on its own frames (:mod:`surgcalib.calib.reproj
   :data:`CHANGE_MIN_SHARE` of the frames), kept when the two levels differ by
   more than the band's own spread (p95 - p50, at least :data:`MIN_SHIFT_PX`) and a rank test says
   p < :data:`CHANGE_P`; a running median for the figure;
-- **verdict**: it holds when the level is within the limit and no change point leaves the later part of
-  the recording above it; otherwise "recalibrate", with how many times the limit, and since when.
+- **bias**: the mean signed residual (observed minus predicted tip, px) of the left view's x and y and,
+  where both the calibration video and the new recording are stereo, of the disparity (left minus right
+  residual in x: a shift of ``T_cam_base`` along the viewing ray barely moves the left image but changes
+  the disparity), each against the calibration's own mean; the shift is scaled by the two videos'
+  standard errors of the mean (blocks of consecutive frames, :func:`surgcalib.calib.reprojection.bias`)
+  and flagged beyond :data:`BIAS_Z` (per component). A changed calibration moves every frame the same way, which the
+  error's spread hides but the mean shows;
+- **verdict**: it holds when the level is within the limit, no change point leaves the later part of the
+  recording above it and no component is biased; otherwise "recalibrate", with how many times the limit
+  (or the standard error), and since when.
+
+A calibration file whose band has no ``bias`` (written before it was recorded) is checked on the level
+and trend alone, and the result's notes say so; without right keypoints (or a band without the
+disparity) the bias is the left view's, also noted.
 
 An arm with fewer than :data:`MIN_FRAMES` measurable frames is not checked (``holds`` None).
 The lag of the new recording is its own (``load_recording``'s lag file, else 0; or estimated here
@@ -31,58 +43,27 @@ from typing import Any
 
 import numpy as np
 
-from surgcalib.calib.reprojection import BAND_QUANTILES, recording_reprojection_px
+from surgcalib.calib.reprojection import (
+    BAND_QUANTILES,
+    TESTED,
+    bias,
+    bias_shift,
+    recording_residuals,
+)
 from surgcalib.data.calibration_file import Calibration, read_calibration
 from surgcalib.data.frames import parse_frames
 from surgcalib.data.recording import DEFAULT_SIZE, Recording, load_recording
 from surgcalib.errors import DataError
+from surgcalib.eval.check_trend import MIN_FRAMES, Trend, trend
 
-#: measurable frames an arm needs to be checked
-MIN_FRAMES = 10
-#: frames of the running median
-RUNNING_WINDOW = 15
-#: p-value a change point's rank test must reach
-CHANGE_P = 1e-3
-#: share of the checked frames each side of a change point holds at least
-CHANGE_MIN_SHARE = 0.2
-#: smallest level shift (px) a change point must show
-MIN_SHIFT_PX = 1.0
-#: points the slope and the change point are computed on at most (evenly subsampled beyond)
-MAX_POINTS = 400
-
-
-@dataclass
-class Trend:
-    """How an arm's per-frame error evolves over the recording.
-
-    Attributes:
-        slope_px_per_100: Theil-Sen slope (px per 100 frames); ``slope_ci``: its 95 % interval.
-        rise_px: the slope's change over the checked frames (px).
-        change_frame: recording frame where the error's level changes, or None.
-        before_px, after_px: median error before / from ``change_frame`` (None without a change).
-        change_p: the rank test's p-value of the best split (None when too few frames to split).
-        running_median: ``[F]`` running median of the per-frame error (px).
-        direction: ``"growing"``, ``"falling"`` or ``"steady"``.
-    """
-
-    slope_px_per_100: float
-    slope_ci: tuple[float, float]
-    rise_px: float
-    change_frame: int | None
-    before_px: float | None
-    after_px: float | None
-    change_p: float | None
-    running_median: np.ndarray
-    direction: str
-
-    def describe(self) -> str:
-        """The trend in words."""
-        if self.change_frame is not None:
-            word = "growing" if self.after_px > self.before_px else "falling"
-            return f"{word} since frame {self.change_frame} ({self.before_px:.1f} px before, {self.after_px:.1f} px after)"
-        if self.direction != "steady":
-            return f"{self.direction} by {self.slope_px_per_100:+.2f} px per 100 frames"
-        return f"steady ({self.slope_px_per_100:+.2f} px per 100 frames)"
+#: standard errors a mean signed residual may lie from the calibration's own before it is flagged, per
+#: component: the left view's means also move with the new video's poses (the kinematics' pose-dependent
+#: errors), the disparity's barely (they move both views alike). Chosen on twin seeds 11-16
+#: (benchmarks/results/check/realistic_200f.md)
+BIAS_Z = {"left_x": 5.0, "left_y": 5.0, "disparity_x": 3.0}
+#: what each tested component's offset means, for the verdict
+COMPONENT_WORDS = {"left_x": "left x", "left_y": "left y",
+                   "disparity_x": "disparity (a depth error along the viewing ray)"}
 
 
 @dataclass
@@ -95,6 +76,10 @@ class ArmCheck:
         band: the calibration's band at this working size (``calibration.json`` keys).
         limit_px: the band's 95 % value; level_px / mean_px: median / mean per-frame error (None: not checked).
         trend: :class:`Trend` (None: not checked).
+        bias: per tested component (:data:`~surgcalib.calib.reprojection.TESTED` that both have) its
+            :func:`~surgcalib.calib.reprojection.bias_shift`; empty for a band without one.
+        views: ``"stereo"`` (the disparity tested), ``"left"`` (the left view's bias only) or
+            ``"level only"`` (a band without a bias).
         holds: True / False, None when not checked.
         verdict: one sentence a person can act on.
     """
@@ -109,10 +94,13 @@ class ArmCheck:
     trend: Trend | None
     holds: bool | None
     verdict: str
+    bias: dict[str, dict[str, Any]] = field(default_factory=dict)
+    views: str = "level only"
 
     def to_dict(self) -> dict[str, Any]:
         """``check.json``'s entry of the arm."""
-        out = {k: getattr(self, k) for k in ("arm", "band", "limit_px", "level_px", "mean_px", "holds", "verdict")}
+        out = {k: getattr(self, k) for k in ("arm", "band", "limit_px", "level_px", "mean_px", "holds", "verdict",
+                                           "bias", "views")}
         out["ratio"] = None if self.level_px is None else self.level_px / self.limit_px
         out["n_frames"] = len(self.frames)
         if self.trend is not None:
@@ -169,11 +157,21 @@ def band_at(cal: Calibration, arm: str, size: tuple[int, int]) -> dict[str, Any]
     if any(not isinstance(v, (int, float)) for v in values.values()):
         raise DataError(f"{where}: the calibration had no measurable frame (p95_px is {values['p95_px']!r})")
     scale = size[0] / w
-    out = dict(b)
-    out.update({k: float(v) * scale for k, v in values.items()})
-    if isinstance(b.get("mean_px"), (int, float)):
-        out["mean_px"] = float(b["mean_px"]) * scale
+    out = _scaled(b, scale)
     out["size"] = [int(size[0]), int(size[1])]
+    return out
+
+
+def _scaled(d: dict[str, Any], scale: float) -> dict[str, Any]:
+    """``d`` with every number under a ``*_px`` key (nested too) times ``scale``."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[k] = _scaled(v, scale)
+        elif k.endswith("_px") and isinstance(v, (int, float)):
+            out[k] = float(v) * scale
+        else:
+            out[k] = v
     return out
 
 
@@ -186,75 +184,80 @@ def default_size(cal: Calibration) -> tuple[int, int]:
     return DEFAULT_SIZE
 
 
-def running_median(e: np.ndarray, window: int = RUNNING_WINDOW) -> np.ndarray:
-    """``[F]`` centred running median (shorter windows at the ends)."""
-    h = window // 2
-    return np.array([np.median(e[max(0, i - h): i + h + 1]) for i in range(len(e))])
+def bias_shifts(band: dict[str, Any], series: dict[str, np.ndarray]) -> dict[str, dict[str, Any]]:
+    """Per tested component that the band and the new recording's ``series`` both have, its
+    :func:`~surgcalib.calib.reprojection.bias_shift` (block length: the band's)."""
+    recorded = band.get("bias")
+    if not isinstance(recorded, dict):
+        return {}
+    block = int(recorded.get("block_frames", 20))
+    out = {}
+    for k in TESTED:
+        if isinstance(recorded.get(k), dict) and k in series:
+            shift = bias_shift(recorded[k], bias(series[k], block))
+            if shift is not None:
+                out[k] = shift
+    return out
 
 
-def _subsample(n: int) -> np.ndarray:
-    return np.unique(np.linspace(0, n - 1, min(n, MAX_POINTS)).round().astype(int))
-
-
-def change_point(e: np.ndarray, min_segment: int) -> tuple[int, float] | None:
-    """``(k, p)``: the split ``e[:k] | e[k:]`` of least summed absolute deviation from the two medians, and
-    the Mann-Whitney p-value of the two parts; None when ``e`` is too short to split."""
-    from scipy.stats import mannwhitneyu
-
-    n = len(e)
-    if n < 2 * min_segment:
+def _worst_bias(shifts: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]] | None:
+    """The component whose offset is largest against its limit, or None without any."""
+    if not shifts:
         return None
-    candidates = np.unique(np.linspace(min_segment, n - min_segment, min(n, MAX_POINTS)).round().astype(int))
-    cost = [np.abs(e[:k] - np.median(e[:k])).sum() + np.abs(e[k:] - np.median(e[k:])).sum() for k in candidates]
-    k = int(candidates[int(np.argmin(cost))])
-    return k, float(mannwhitneyu(e[:k], e[k:]).pvalue)
+    return max(shifts.items(), key=lambda kv: abs(kv[1]["z"]) / BIAS_Z[kv[0]])
 
 
-def trend(frames: np.ndarray, e: np.ndarray, band: dict[str, Any]) -> Trend:
-    """The :class:`Trend` of per-frame errors ``e`` at recording ``frames`` against ``band``."""
-    from scipy.stats import theilslopes
-
-    spread = max(band["p95_px"] - band["p50_px"], MIN_SHIFT_PX)
-    idx = _subsample(len(e))
-    slope, _, lo, hi = theilslopes(e[idx], frames[idx], 0.95)
-    rise = float(slope * (frames[-1] - frames[0]))
-    direction = "steady"
-    if (lo > 0 or hi < 0) and abs(rise) >= spread:
-        direction = "growing" if slope > 0 else "falling"
-    split = change_point(e, max(MIN_FRAMES, int(CHANGE_MIN_SHARE * len(e))))
-    at, before, after, p = None, None, None, None
-    if split is not None:
-        k, p = split
-        b, a = float(np.median(e[:k])), float(np.median(e[k:]))
-        if p < CHANGE_P and abs(a - b) >= spread:
-            at, before, after = int(frames[k]), b, a
-    return Trend(float(slope * 100), (float(lo * 100), float(hi * 100)), rise, at, before, after, p,
-                 running_median(e), direction)
+def _bias_words(shifts: dict[str, dict[str, Any]]) -> str:
+    """The largest offset in words when it is beyond its limit, else each offset in standard errors."""
+    worst = _worst_bias(shifts)
+    if worst is None:
+        return ""
+    k, s = worst
+    if abs(s["z"]) > BIAS_Z[k]:
+        return (f"a consistent offset of {s['shift_px']:+.2f} px in {COMPONENT_WORDS[k]} against the "
+                f"calibration's own mean, {abs(s['z']):.1f}x its standard error ({s['se_px']:.2f} px; "
+                f"limit {BIAS_Z[k]:g}x)")
+    each = ", ".join(f"{COMPONENT_WORDS[c].split(' (')[0]} {abs(v['z']):.1f}x" for c, v in shifts.items())
+    return f"no bias (mean offsets in standard errors: {each})"
 
 
-def verdict(arm: str, level: float, mean: float, n: int, limit: float, tr: Trend) -> tuple[bool, str]:
+def verdict(arm: str, level: float, mean: float, n: int, limit: float, tr: Trend,
+            shifts: dict[str, dict[str, Any]] | None = None) -> tuple[bool, str]:
     """Whether ``arm`` holds and the sentence that says so (module docstring)."""
+    shifts = shifts or {}
     late = tr.change_frame is not None and tr.after_px > limit >= tr.before_px
+    biased = any(abs(s["z"]) > BIAS_Z[k] for k, s in shifts.items())
+    words = _bias_words(shifts)
     if level <= limit and not late:
-        return True, (f"{arm} holds: {level:.1f} px median (mean {mean:.1f} px, {n} frames), within the "
-                      f"calibration's own 95 % band ({limit:.1f} px); {tr.describe()}")
+        inside = (f"{level:.1f} px median (mean {mean:.1f} px, {n} frames), within the calibration's own "
+                  f"95 % band ({limit:.1f} px)")
+        if not biased:
+            return True, f"{arm} holds: {inside}{'; ' + words if words else ''}; {tr.describe()}"
+        return False, f"recalibrate {arm}: {words}; {inside}; {tr.describe()}"
     worst = tr.after_px if late else level
     since = f" since frame {tr.change_frame}" if late else ""
     return False, (f"recalibrate {arm}: {worst:.1f} px median{since}, "
                    f"{worst / limit:.1f}x its band (95 % of the calibration's own frames within {limit:.1f} px; "
-                   f"{n} frames, mean {mean:.1f} px); {tr.describe()}")
+                   f"{n} frames, mean {mean:.1f} px){'; ' + words if words else ''}; {tr.describe()}")
+
+
+def _views(shifts: dict[str, dict[str, Any]]) -> str:
+    if "disparity_x" in shifts:
+        return "stereo"
+    return "left" if shifts else "level only"
 
 
 def check_arm(rec: Recording, cal: Calibration, arm: str, keypoints: np.ndarray | None = None,
-              frames: np.ndarray | None = None) -> ArmCheck:
+              frames: np.ndarray | None = None, keypoints_right: np.ndarray | None = None) -> ArmCheck:
     """The check of ``arm`` on the loaded recording ``rec`` (module docstring)."""
     b = band_at(cal, arm, rec.size)
-    e = recording_reprojection_px(rec, arm, cal.arms[arm].T_cam_base, keypoints)
-    use = np.isfinite(e)
+    res = recording_residuals(rec, arm, cal.arms[arm].T_cam_base, keypoints, keypoints_right)
+    e = res.error
+    sel = np.ones(len(e), bool)
     if frames is not None:
-        sel = np.zeros(len(e), bool)
+        sel[:] = False
         sel[frames] = True
-        use &= sel
+    use = np.isfinite(e) & sel
     f = np.flatnonzero(use)
     ef = e[f]
     limit = float(b["p95_px"])
@@ -264,11 +267,29 @@ def check_arm(rec: Recording, cal: Calibration, arm: str, keypoints: np.ndarray 
                         f"(needs {MIN_FRAMES})")
     tr = trend(f, ef, b)
     level, mean = float(np.median(ef)), float(np.mean(ef))
-    holds, text = verdict(arm, level, mean, len(f), limit, tr)
+    shifts = bias_shifts(b, {k: np.where(sel, v, np.nan) for k, v in res.components().items()})
+    holds, text = verdict(arm, level, mean, len(f), limit, tr, shifts)
     if cal.arms[arm].extra.get("well_posed") is False:
         text += ("; note: the calibration's own fit was poorly conditioned (too little motion), so its "
                  "transform may not carry over to other poses: recalibrate on a video with more motion")
-    return ArmCheck(arm, f, ef, b, limit, level, mean, tr, holds, text)
+    return ArmCheck(arm, f, ef, b, limit, level, mean, tr, holds, text, shifts, _views(shifts))
+
+
+def _view_notes(checks: dict[str, ArmCheck]) -> list[str]:
+    """What each arm's check could not use: a band without a bias, or no right view."""
+    notes = []
+    for arm, c in checks.items():
+        if c.trend is None:
+            continue
+        if "bias" not in c.band:
+            notes.append(f"{arm}: the calibration's band has no signed residuals (written by an older "
+                         "surgcalib): checked on the left view's error level and trend only; calibrate again "
+                         "for the bias and right-view check")
+        elif c.views == "left":
+            why = ("the calibration's band has no right view" if "disparity_x" not in c.band["bias"]
+                   else "this recording has no right keypoints (labels, or --keypoints-right)")
+            notes.append(f"{arm}: left-only check ({why}): a shift along the viewing ray is barely seen")
+    return notes
 
 
 def _lag_notes(rec: Recording, cal: Calibration) -> list[str]:
@@ -310,27 +331,32 @@ def load_check_recording(root: str | os.PathLike, video: int, calibration: Calib
 
 def check_loaded(rec: Recording, calibration: Calibration, keypoints: np.ndarray | None = None,
                  keypoint_source: str = "labels", arms: list[str] | None = None,
-                 frames: str | None = None) -> CheckResult:
-    """Check every arm of ``arms`` (default: those the calibration and the recording share) on ``rec``."""
+                 frames: str | None = None, keypoints_right: np.ndarray | None = None) -> CheckResult:
+    """Check every arm of ``arms`` (default: those the calibration and the recording share) on ``rec``;
+    the right view with ``keypoints_right``, else with the right labels when ``keypoints`` is None."""
     names = arms if arms is not None else [a for a in rec.arms if a in calibration.arms]
     missing = [a for a in names if a not in calibration.arms or a not in rec.arms]
     if missing or not names:
         raise DataError(f"{_where(calibration)}: cannot check arm(s) {missing or names}: the calibration has "
                         f"{sorted(calibration.arms)}, the recording {list(rec.arms)}")
     sel = None if frames is None else parse_frames(frames, rec.n_frames)
-    checks = {a: check_arm(rec, calibration, a, keypoints, sel) for a in names}
+    checks = {a: check_arm(rec, calibration, a, keypoints, sel, keypoints_right) for a in names}
     return CheckResult(rec.video, checks, rec.size, keypoint_source, _where(calibration),
-                       {a: int(rec.lag[a]) for a in names}, rec.report.lag_source, _lag_notes(rec, calibration))
+                       {a: int(rec.lag[a]) for a in names}, rec.report.lag_source,
+                       _lag_notes(rec, calibration) + _view_notes(checks))
 
 
 def check(root: str | os.PathLike, video: int, calibration: str | os.PathLike | Calibration,
           keypoints: str | os.PathLike = "labels", arms: list[str] | None = None, frames: str | None = None,
           size: tuple[int, int] | None = None, lag: int | str | None = None,
-          out: str | os.PathLike | None = None, plots: bool = True) -> CheckResult:
+          out: str | os.PathLike | None = None, plots: bool = True,
+          keypoints_right: str | os.PathLike | None = None) -> CheckResult:
     """Check ``calibration`` on trajectory ``video`` of ``root`` (module docstring); write ``out`` if given.
 
     Args:
-        keypoints: ``"labels"`` (the recording's) or a SurgPose-format keypoint YAML of detections.
+        keypoints: ``"labels"`` (the recording's, both views) or a SurgPose-format keypoint YAML of detections.
+        keypoints_right: the right view's detections file (with detections for ``keypoints``; without
+            it such a check is left-only).
         size: working size (default: the one the calibration's bands were recorded at).
         lag: None (the recording's lag file, else 0), frames for every arm, or ``"estimate"`` (from the
             recording's keypoints, applied when confident).
@@ -346,8 +372,11 @@ def check(root: str | os.PathLike, video: int, calibration: str | os.PathLike | 
         raise DataError(f"lag: expected an integer number of frames or 'estimate', got {lag!r}")
     rec = load_check_recording(root, video, cal, size, lag, arms)
     kp = None if kp_file is None else rec.read_keypoints(kp_file, "left")
-    source = "labels (keypoints_left.yaml)" if kp_file is None else f"detections file {kp_file}"
-    result = check_loaded(rec, cal, kp, source, arms, frames)
+    kp_r = None if keypoints_right is None else rec.read_keypoints(Path(keypoints_right), "right")
+    source = "labels (keypoints_left.yaml, keypoints_right.yaml)" if kp_file is None else f"detections file {kp_file}"
+    if kp_r is not None:
+        source += f", right view {keypoints_right}"
+    result = check_loaded(rec, cal, kp, source, arms, frames, kp_r)
     result.notes = notes + result.notes
     rec.close()
     if out is not None:
