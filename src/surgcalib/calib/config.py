@@ -39,10 +39,15 @@ class InitConfig:
     """``pnp``, ``kinematic`` or ``auto`` (kinematic for the surgcalib method, pnp for pnp-kabsch)."""
     keypoints: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7)
     """Per-arm keypoint numbers (1..7) the initialisation may use."""
-    reproj_px: float = 8.0
-    """RANSAC / inlier reprojection threshold (px at the working size)."""
-    max_rms_px: float = 6.0
-    """Per-frame PnP: a solution whose inlier RMS exceeds this is a failure."""
+    inlier_mm: float = 1.0
+    """A label is an inlier (of RANSAC, of the per-frame refinement, of the global PnP at the least)
+    within this many millimetres of its model point at the instrument's depth: ``inlier_mm · f / depth``
+    pixels, so the setting holds at any resolution, focal length and instrument distance."""
+    mad_k: float = 3.0
+    """Relative gates: a frame's reprojection RMS (mm at its depth) is an outlier above the median +
+    k · 1.4826 · MAD over the arm's frames, and the global PnP's inlier threshold widens to that of the
+    labels' errors, so a model that is not exactly the instrument lowers every frame's fit without
+    removing frames wholesale."""
     min_points: int = 4
     """Per-frame PnP: frames with fewer keypoints are skipped."""
     depth_range: tuple[float, float] = (0.02, 0.40)
@@ -86,7 +91,7 @@ class InitConfig:
         lo, hi = self.depth_range = tuple(float(v) for v in self.depth_range)  # type: ignore[assignment]
         if not 0 < lo < hi:
             raise ConfigError(f"init.depth_range must be 0 < lo < hi, got {list(self.depth_range)}")
-        _positive("init", self, ("reproj_px", "max_rms_px", "prior_trans_mm", "prior_rot_deg", "round_tol_mm",
+        _positive("init", self, ("inlier_mm", "mad_k", "prior_trans_mm", "prior_rot_deg", "round_tol_mm",
                                  "round_tol_deg", "insertion_prior_mm", "min_points", "rounds"))
 
 
@@ -220,7 +225,8 @@ class HandEyeConfig:
 
 @dataclass
 class UncertaintyConfig:
-    """The uncertainty of T_cam_base: a moving-block bootstrap of the hand-eye fit (:mod:`surgcalib.calib.uncertainty`)."""
+    """The uncertainty of T_cam_base: a moving-block bootstrap of the hand-eye fit plus the spread of its fits on
+    disjoint segments (:mod:`surgcalib.calib.uncertainty`)."""
 
     n_boot: int = 200
     """Bootstrap replicates (0: no uncertainty)."""
@@ -229,10 +235,16 @@ class UncertaintyConfig:
     benchmarks/results/uncertainty/)."""
     seed: int = 0
     """Seed of the resampling."""
+    segments: int = 3
+    """Disjoint contiguous parts of the recording fitted on their own: their spread is the systematic term
+    that resampling frames cannot see."""
+    scale: float = 1.0
+    """Factor on the segments' spread added to the bootstrap's (0: the bootstrap alone); calibrated on twin
+    seeds, benchmarks/results/uncertainty/."""
 
     def __post_init__(self) -> None:
-        _positive("uncertainty", self, ("n_boot", "seed"), strict=False)
-        _positive("uncertainty", self, ("block",))
+        _positive("uncertainty", self, ("n_boot", "seed", "scale"), strict=False)
+        _positive("uncertainty", self, ("block", "segments"))
 
 
 @dataclass
@@ -263,10 +275,15 @@ class StereoConfig:
     phase1: bool = True
     """Render the right view in phase 1 too (else only in phase 2 and the read-out; the right keypoint term
     and L_depth, which render nothing, are in both phases)."""
+    render_scale: float = 1.0
+    """The right silhouette is rendered and compared at this fraction of ``render_size`` (its keypoints stay
+    at ``render_size``); the right view's image work costs about its square."""
 
     def __post_init__(self) -> None:
         _positive("stereo", self, ("weight", "depth"), strict=False)
-        _positive("stereo", self, ("depth_scale_mm",))
+        _positive("stereo", self, ("depth_scale_mm", "render_scale"))
+        if self.render_scale > 1:
+            raise ConfigError(f"stereo.render_scale must be in (0, 1], got {self.render_scale}")
 
 
 @dataclass
@@ -323,8 +340,22 @@ class CalibConfig:
         return dataclasses.replace(self, **changes)
 
 
+INIT_RENAMED = {
+    "reproj_px": "init.inlier_mm (the inlier threshold in mm at the instrument's depth; 1 mm is about 8 px on "
+                 "the 640x512 twin)",
+    "max_rms_px": "init.mad_k (a frame's RMS is rejected only as an outlier among the frames: median + k MAD)",
+}
+"""Fields of :class:`InitConfig` that were replaced by scale-free ones: old name -> the field to use."""
+
+
 def config_from_dict(data: dict[str, Any], source: str = "config") -> CalibConfig:
-    """A :class:`CalibConfig` from a nested mapping; unknown keys and wrong types name ``source``."""
+    """A :class:`CalibConfig` from a nested mapping; unknown keys and wrong types name ``source``, and a
+    replaced field (:data:`INIT_RENAMED`) names the one to use."""
+    init = data.get("init") if isinstance(data, dict) else None
+    replaced = sorted(set(init) & set(INIT_RENAMED)) if isinstance(init, dict) else []
+    if replaced:
+        raise ConfigError(f"{source}: init.{replaced[0]} is no longer a setting (pixel gates do not carry over "
+                          f"between recordings); use {INIT_RENAMED[replaced[0]]}")
     return from_dict(CalibConfig, data, source)
 
 

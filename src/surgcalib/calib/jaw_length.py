@@ -23,7 +23,7 @@ from scipy import stats
 from surgcalib.calib.config import InitConfig
 from surgcalib.calib.global_pnp import global_pnp
 from surgcalib.calib.pairs import resolve_pairs
-from surgcalib.calib.pnp import keypoint_mask
+from surgcalib.calib.pnp import keypoint_mask, point_depths, px_per_mm
 from surgcalib.errors import DataError
 from surgcalib.geometry.camera import project_rigid_np
 from surgcalib.kinematics import PSM
@@ -64,13 +64,17 @@ def with_jaw_length(psm: PSM, length: float) -> PSM:
 
 
 def _cost(psm: PSM, cp, joints, jaw, kp2d, K, cfg: InitConfig, seed: int) -> tuple[float, int, float]:
-    """``(Σ min(e², thr²), labels, σ²)`` of the global fit with ``psm``'s jaws over every usable label."""
+    """``(Σ min(e², thr²), labels, σ²)`` of the global fit with ``psm``'s jaws over every usable label, the
+    errors ``e`` in mm at the label's depth and ``thr`` = ``cfg.inlier_mm`` (the same for every length)."""
     glob = global_pnp(psm, cp, joints, jaw, kp2d, K, cfg, seed=seed)
     have = keypoint_mask(cfg.keypoints) & np.isfinite(kp2d).all(-1) & np.isfinite(glob.points_ref).all(-1)
-    proj = project_rigid_np(glob.T_cam_ref, np.nan_to_num(glob.points_ref), K)
-    err = resolve_pairs(proj, kp2d, have).err
-    e2 = np.minimum(np.where(np.isfinite(err), err, cfg.reproj_px) ** 2, cfg.reproj_px ** 2)[have]
-    inl = e2 < cfg.reproj_px ** 2
+    P = np.nan_to_num(glob.points_ref)
+    proj = project_rigid_np(glob.T_cam_ref, P, K)
+    with np.errstate(invalid="ignore"):
+        err = resolve_pairs(proj, kp2d, have).err / px_per_mm(K, point_depths(glob.T_cam_ref, P))
+    thr = cfg.inlier_mm
+    e2 = np.minimum(np.where(np.isfinite(err), err, thr) ** 2, thr ** 2)[have]
+    inl = e2 < thr ** 2
     return float(e2.sum()), int(have.sum()), float(e2[inl].mean()) if inl.any() else np.inf
 
 

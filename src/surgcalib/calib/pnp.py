@@ -6,6 +6,12 @@ frame (they depend only on the wrist and jaw joints, α = q5, θ_l/θ_r = q6 ± 
 ``T_cam_shaft``. The labels of the jaw tips and of the two dot pairs are interchangeable
 (:mod:`surgcalib.calib.pairs`), so every assignment of each labelled pair is tried and the one with the
 most inliers (then the lowest RMS) kept. Frames where this fails are excluded and counted by reason.
+
+No gate is in pixels: a label is an inlier within ``InitConfig.inlier_mm`` millimetres at the
+instrument's depth (:func:`px_per_mm`), so the same setting holds at any resolution, focal length and
+instrument distance, and a frame's solution is rejected for its RMS only when that RMS is an outlier
+among the frames (:func:`robust_limit`), so a model that is not exactly the instrument, which raises
+every frame's RMS, does not remove frames wholesale.
 Conventions: docs/conventions.md (OpenCV camera, ``T_cam_shaft`` maps shaft into camera coordinates).
 """
 
@@ -27,6 +33,17 @@ TIP_IDS = (4, 5)
 """Per-arm keypoint numbers of the jaw tips (left, right), whose labels may be swapped."""
 TOO_FEW_POINTS = "too few keypoints"
 """The failure counted for a frame with fewer than ``min_points`` usable keypoints (``PnPInit.failures``)."""
+RMS_OUTLIER = "reprojection RMS an outlier among the frames"
+"""The failure counted for a frame whose RMS exceeds :func:`robust_limit` of all frames' RMS."""
+MAD_SIGMA = 1.4826
+"""Standard deviations per median absolute deviation of a normal distribution."""
+RMS_SPREAD = 0.25
+"""The spread of the frames' RMS that the RMS gate assumes at the least, as a share of ``inlier_mm`` (the
+label noise of a labeller or detector): exact labels give a MAD near 0, which alone would reject every
+frame with any noise."""
+RANSAC_SLACK = 2.0
+"""RANSAC's threshold is this times ``inlier_mm`` at the frame's apparent scale (:func:`apparent_px_per_mm`,
+a lower bound of the true scale where the instrument is foreshortened); the final inliers use the solved depth."""
 
 
 @dataclass
@@ -90,9 +107,44 @@ def keypoint_mask(keypoints: tuple[int, ...]) -> np.ndarray:
     return use
 
 
-def _solve(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray | None, thr: float,
-           seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
-    """EPnP-RANSAC then LM refinement; (rvec, tvec, inlier idx, rms) or None."""
+def px_per_mm(K: np.ndarray, depth_m: np.ndarray | float) -> np.ndarray:
+    """Pixels per millimetre at camera depth ``depth_m`` (m): the image scale of an object there (mean
+    focal length / depth); NaN where the depth is not positive."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(d > 0, 0.5 * (K[0, 0] + K[1, 1]) / d * 1e-3, np.nan)
+
+
+def point_depths(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Camera depth (m) of points ``P [..., 3]`` under ``T [..., 4, 4]`` (broadcast)."""
+    return np.einsum("...j,...j->...", T[..., 2, :3], P) + T[..., 2, 3]
+
+
+def apparent_px_per_mm(obj: np.ndarray, img: np.ndarray) -> float:
+    """Pixels per millimetre from the spread of labels ``img [M, 2]`` (px) against that of their model
+    points ``obj [M, 3]`` (m) before any pose is known; foreshortening makes it at most the true scale."""
+    s3 = np.sqrt(((obj - obj.mean(0)) ** 2).sum(1).mean()) * 1e3
+    s2 = np.sqrt(((img - img.mean(0)) ** 2).sum(1).mean())
+    return float(s2 / s3) if s3 > 0 else np.nan
+
+
+def robust_limit(values: np.ndarray, k: float, min_spread: float = 0.0) -> float:
+    """``median + k · max(1.4826 · MAD, min_spread)`` of the finite ``values`` (inf when none): a value
+    above it is an outlier among its peers, however large they all are."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return np.inf
+    med = float(np.median(v))
+    return med + k * max(MAD_SIGMA * float(np.median(np.abs(v - med))), float(min_spread))
+
+
+def _solve(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray | None, inlier_mm: float,
+           seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float] | None:
+    """EPnP-RANSAC then LM refinement; (rvec, tvec, inlier idx, rms px, px per mm of the inliers) or None."""
+    thr = RANSAC_SLACK * inlier_mm * apparent_px_per_mm(obj, img)
+    if not np.isfinite(thr) or thr <= 0:
+        return None
     cv2.setRNGSeed(seed)
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
@@ -106,23 +158,24 @@ def _solve(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray | N
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, dist, rvec, tvec)
     proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
     err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
-    # Re-collect inliers after refinement (refinement can bring an outlier back in).
-    inl = np.flatnonzero(err < thr)
+    # Re-collect inliers after refinement at the solved depth (refinement can bring an outlier back in).
+    scale = px_per_mm(K, point_depths(pose_from_rvec(rvec, tvec), obj))
+    inl = np.flatnonzero(err < inlier_mm * scale)
     if len(inl) < 4:
         return None
-    return rvec, tvec, inl, float(np.sqrt(np.mean(err[inl] ** 2)))
+    return rvec, tvec, inl, float(np.sqrt(np.mean(err[inl] ** 2))), float(scale[inl].mean())
 
 
 def _best_assignment(model: np.ndarray, kp: np.ndarray, have: np.ndarray, K: np.ndarray,
-                     dist: np.ndarray | None, thr: float, seed: int):
+                     dist: np.ndarray | None, inlier_mm: float, seed: int):
     """One frame: EPnP of every pair assignment (:func:`~surgcalib.calib.pairs.pair_orders`); the
-    solution with the most inliers, then the lowest RMS: ``((rvec, tvec, inl, rms), order)`` or None."""
+    solution with the most inliers, then the lowest RMS: ``((rvec, tvec, inl, rms, scale), order)`` or None."""
     best = None
     for order in pair_orders(have):
         h = have[order]
         obj = np.ascontiguousarray(model[h])
         img = np.ascontiguousarray(kp[order][h])
-        sol = _solve(obj, img, K, dist, thr, seed)
+        sol = _solve(obj, img, K, dist, inlier_mm, seed)
         if sol is not None and (best is None or (len(sol[2]), -sol[3]) > (len(best[0][2]), -best[0][3])):
             best = (sol, order)
     return best
@@ -138,7 +191,9 @@ def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, 
         kp2d: ``[N, 7, 2]`` this arm's keypoints 1..7 in pixels (NaN = missing), undistorted when
             ``dist`` is None.
         K: ``[3, 3]`` intrinsics of the image the keypoints are in.
-        cfg: ``keypoints``, ``reproj_px`` (RANSAC threshold), ``max_rms_px``, ``min_points``, ``depth_range``.
+        cfg: ``keypoints``, ``inlier_mm`` (inlier threshold at the instrument's depth), ``mad_k`` (a
+            frame whose RMS in mm at its depth exceeds :func:`robust_limit` of all frames' fails),
+            ``min_points``, ``depth_range``.
         seed: RANSAC seed (frame i uses ``seed + i``).
     Returns:
         :class:`PnPInit`; frames that fail are flagged, never dropped silently.
@@ -158,6 +213,7 @@ def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, 
     n_pts = np.zeros(n, int)
     n_inl = np.zeros(n, int)
     order = np.tile(np.arange(7), (n, 1))
+    rms_mm = np.full(n, np.nan)
     fail: Counter[str] = Counter()
     for i in range(n):
         have = use & np.isfinite(kp2d[i]).all(axis=1)
@@ -165,18 +221,20 @@ def pnp_init(psm, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray, 
         if n_pts[i] < cfg.min_points:
             fail[TOO_FEW_POINTS] += 1
             continue
-        best = _best_assignment(model[i], kp2d[i], have, K, dist, cfg.reproj_px, seed + i)
+        best = _best_assignment(model[i], kp2d[i], have, K, dist, cfg.inlier_mm, seed + i)
         if best is None:
             fail["PnP found no solution"] += 1
             continue
-        (rvec, tvec, inl, err), order[i] = best
+        (rvec, tvec, inl, err, scale), order[i] = best
         Ti = pose_from_rvec(rvec, tvec)
         rms[i], n_inl[i] = err, len(inl)
         if not cfg.depth_range[0] <= Ti[2, 3] <= cfg.depth_range[1]:
             fail["depth out of range"] += 1
             continue
-        if err > cfg.max_rms_px:
-            fail["reprojection RMS too high"] += 1
-            continue
-        T[i], ok[i] = Ti, True
+        T[i], ok[i], rms_mm[i] = Ti, True, err / scale
+    high = ok & (rms_mm > robust_limit(rms_mm[ok], cfg.mad_k, RMS_SPREAD * cfg.inlier_mm))
+    if high.any():
+        fail[RMS_OUTLIER] += int(high.sum())
+        ok &= ~high
+        T[high] = np.nan
     return PnPInit(T, alpha, th_l, th_r, ok, rms, n_pts, n_inl, swapped(order), order, dict(fail))
