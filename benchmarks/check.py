@@ -167,7 +167,8 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
                                  "holds": a.holds, "level_px": a.level_px, "limit_px": a.limit_px,
                                  "band_p50_px": a.band["p50_px"], "tip_shift_mm": tip_shift_mm(rec, arm, T, P @ T),
                                  "verdict": a.verdict, "lag": info["lags"][v], "check_s": seconds,
-                                 "views": a.views, "bias_z": {k: b["z"] for k, b in a.bias.items()}})
+                                 "views": a.views, "bias_z": {k: b["z"] for k, b in a.bias.items()},
+                                 "bias_sd": {k: b["shift_sd"] for k, b in a.bias.items()}})
             rec.close()
     return rows
 

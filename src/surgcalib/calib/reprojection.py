@@ -159,20 +159,22 @@ def recording_residuals(recording, arm: str, T_cam_base: np.ndarray, keypoints: 
 
 
 def bias(values: np.ndarray, block: int = BLOCK_FRAMES) -> dict[str, Any]:
-    """``{mean_px, se_px, n_frames, n_blocks}`` of the per-frame series ``values`` ``[N]`` (NaN: no value):
-    the mean of the clipped values (module docstring), and its standard error from the means of blocks of ``block`` consecutive frames
+    """``{mean_px, se_px, sd_px, n_frames, n_blocks}`` of the per-frame series ``values`` ``[N]`` (NaN: no
+    value): the mean of the clipped values (module docstring), their standard deviation, and the mean's
+    standard error from the means of blocks of ``block`` consecutive frames
     (None with fewer than :data:`MIN_BLOCKS` blocks)."""
     v = np.asarray(values, np.float64)
     f = np.flatnonzero(np.isfinite(v))
     if not f.size:
-        return {"mean_px": None, "se_px": None, "n_frames": 0, "n_blocks": 0}
+        return {"mean_px": None, "se_px": None, "sd_px": None, "n_frames": 0, "n_blocks": 0}
     med = np.median(v[f])
     spread = CLIP_MADS * 1.4826 * np.median(np.abs(v[f] - med))
     v = np.clip(v, med - spread, med + spread) if spread > 0 else v
     ids = f // block
     means = np.array([v[f[ids == b]].mean() for b in np.unique(ids)])
     se = float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) >= MIN_BLOCKS else None
-    return {"mean_px": float(v[f].mean()), "se_px": se, "n_frames": int(f.size), "n_blocks": len(means)}
+    return {"mean_px": float(v[f].mean()), "se_px": se, "sd_px": float(v[f].std()), "n_frames": int(f.size),
+            "n_blocks": len(means)}
 
 
 def _quantiles(errors_px: np.ndarray) -> dict[str, Any]:
@@ -234,11 +236,14 @@ def calibration_band(recording, arm: str, T_cam_base: np.ndarray, frames: np.nda
 
 def bias_shift(recorded: dict[str, Any], now: dict[str, Any]) -> dict[str, Any] | None:
     """How far a component's mean ``now`` (:func:`bias` of a new recording) lies from the ``recorded`` one
-    (the calibration's band): ``{mean_px, band_mean_px, shift_px, se_px, z}`` with the two standard errors
-    combined; None when either lacks a mean or a standard error."""
+    (the calibration's band): ``{mean_px, band_mean_px, shift_px, se_px, z, sd_px, shift_sd}`` with the two
+    standard errors combined, and the shift in the band's per-frame standard deviations (``shift_sd``;
+    None when the band has none); None when either lacks a mean or a standard error."""
     if any(not isinstance(d.get(k), (int, float)) for d in (recorded, now) for k in ("mean_px", "se_px")):
         return None
     se = max(float(np.hypot(recorded["se_px"], now["se_px"])), 1e-9)
     shift = float(now["mean_px"] - recorded["mean_px"])
+    sd = recorded.get("sd_px")
     return {"mean_px": float(now["mean_px"]), "band_mean_px": float(recorded["mean_px"]), "shift_px": shift,
-            "se_px": se, "z": shift / se}
+            "se_px": se, "z": shift / se, "sd_px": sd,
+            "shift_sd": shift / sd if isinstance(sd, (int, float)) and sd > 0 else None}

@@ -57,10 +57,12 @@ from surgcalib.errors import DataError
 from surgcalib.eval.check_trend import MIN_FRAMES, Trend, trend
 
 #: standard errors a mean signed residual may lie from the calibration's own before it is flagged, per
-#: component: the left view's means also move with the new video's poses (the kinematics' pose-dependent
-#: errors), the disparity's barely (they move both views alike). Chosen on twin seeds 11-16
-#: (benchmarks/results/check/realistic_200f.md)
-BIAS_Z = {"left_x": 5.0, "left_y": 5.0, "disparity_x": 3.0}
+#: component. The left view's mean also moves with the new video's poses (the kinematics' pose-dependent
+#: errors do not average out over a different set of poses: up to 9.8 standard errors for a right
+#: calibration on the choosing seeds), the disparity's barely (those errors move both views alike: at most
+#: 1.9), so the disparity's limit is that of a calibrated z (0.3 % false alarms) and the left's above what
+#: the poses alone gave. Chosen on twin seeds 11-16 (benchmarks/results/check/realistic_200f.md).
+BIAS_Z = {"left_x": 10.0, "left_y": 10.0, "disparity_x": 3.0}
 #: what each tested component's offset means, for the verdict
 COMPONENT_WORDS = {"left_x": "left x", "left_y": "left y",
                    "disparity_x": "disparity (a depth error along the viewing ray)"}
