@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import subprocess
 import sys
+from typing import get_args
 
 import pytest
 import typer
@@ -59,8 +60,8 @@ def test_synth_choices_are_the_twins():
     from surgcalib.data.synth.world import VARY_LEVELS
     from surgcalib.data.synth.writer import DOTS, MARKERS
 
-    assert tuple(v.value for v in Level) == LEVELS == VARY_LEVELS
-    assert tuple(v.value for v in Dots) == DOTS and tuple(v.value for v in Markers) == MARKERS
+    assert get_args(Level) == LEVELS == VARY_LEVELS
+    assert get_args(Dots) == DOTS and get_args(Markers) == MARKERS
 
 
 def test_help_lists_exit_codes_and_keeps_brackets():

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
@@ -25,24 +24,12 @@ from surgcalib.cli._options import (
 )
 
 
-class Method(str, Enum):
-    """Calibration methods."""
-
-    surgcalib = "surgcalib"
-    pnp_kabsch = "pnp-kabsch"
-
-
-class Views(str, Enum):
-    """Which images the refinement compares."""
-
-    auto = "auto"
-    left = "left"
-    stereo = "stereo"
-
-
-class Device(str, Enum):
-    cpu = "cpu"
-    cuda = "cuda"
+#: Calibration methods.
+Method = Literal["surgcalib", "pnp-kabsch"]
+#: Which images the refinement compares.
+Views = Literal["auto", "left", "stereo"]
+#: Where the renderer runs.
+Device = Literal["cpu", "cuda"]
 
 
 @app.command("calibrate")
@@ -59,7 +46,7 @@ def calibrate_cmd(
     size: Annotated[str, size_option()] = "640x512",
     frames: FramesOpt = None,
     device: Annotated[Device, typer.Option(
-        "--device", help="cpu (numba renderer) or cuda (gsplat renderer; needs a GPU and surgcalib[cuda]).")] = Device.cpu,
+        "--device", help="cpu (numba renderer) or cuda (gsplat renderer; needs a GPU and surgcalib[cuda]).")] = "cpu",
     config: Annotated[Optional[Path], typer.Option("--config", help="CalibConfig sections in JSON or YAML (docs/calibration.md).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue a killed run from OUT/checkpoint/.")] = False,
     views: Annotated[Optional[Views], typer.Option(
@@ -96,11 +83,11 @@ def calibrate_cmd(
 
     parse_frames(frames, 0)  # the slice's form, checked before any data is read
     with reported_errors():
-        flags = ({} if method is None else {"method": method.value}) | ({} if views is None else {"views": views.value})
+        flags = ({} if method is None else {"method": method}) | ({} if views is None else {"views": views})
         cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method/--views")
         res = run_calibration(data, video, out, arms=parse_arms(arms), keypoints=keypoints,
                               masks=mask_folder(masks, video), config=cfg, size=parse_size(size), frames=frames,
-                              resume=resume, device=device.value, keypoints_right=keypoints_right,
+                              resume=resume, device=device, keypoints_right=keypoints_right,
                               masks_right=None if masks_right is None else masks_right / f"{video:06d}" / "masks_right",
                               dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp),
                               arm_json=arm_json, tool_json=tool_json)

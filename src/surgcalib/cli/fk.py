@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import json
-from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
@@ -15,11 +14,8 @@ from surgcalib.cli._errors import reported_errors
 from surgcalib.errors import SurgcalibError
 
 
-class ArmKind(str, Enum):
-    """Built-in arm + tool pairs."""
-
-    classic = "classic"
-    si = "si"
+#: Built-in arm + tool pairs.
+ArmKind = Literal["classic", "si"]
 
 
 def _parse_q(text: str) -> list[float]:
@@ -45,7 +41,7 @@ def fk(
     jaw: Annotated[float, typer.Option(help="Total jaw opening (rad); clamped at 0 for the geometry.")] = 0.0,
     arm: Annotated[
         ArmKind, typer.Option(help="Built-in pair: classic = Classic PSM + LND 400006, si = Si PSM + LND 420006.")
-    ] = ArmKind.classic,
+    ] = "classic",
     arm_json: Annotated[
         Optional[Path], typer.Option(help="Your own dVRK arm file (e.g. PSM.json); needs --tool-json.")
     ] = None,
@@ -69,7 +65,7 @@ def fk(
         raise typer.BadParameter("--arm-json and --tool-json go together")
     with reported_errors():
         psm = PSM.from_dvrk_json(arm_json, tool_json) if arm_json else (
-            PSM.classic_lnd() if arm is ArmKind.classic else PSM.si_lnd()
+            PSM.classic_lnd() if arm == "classic" else PSM.si_lnd()
         )
     try:
         ids = keypoint_ids(surgpose_arm)

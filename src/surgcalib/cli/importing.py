@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
@@ -13,19 +12,10 @@ from surgcalib.cli._errors import reported_errors
 from surgcalib.cli._options import ArmsOpt, ProgressOpt, VideoOpt, out_option, parse_arms
 
 
-class Pairing(str, Enum):
-    """How kinematics are paired with an image (``surgcalib.data.importers.sync``)."""
-
-    nearest = "nearest"
-    interpolate = "interpolate"
-
-
-class CpFrame(str, Enum):
-    """Which pose topic fills ``api_cp_data.yaml``."""
-
-    reported = "reported"
-    local = "local"
-
+#: How kinematics are paired with an image (``surgcalib.data.importers.sync``).
+Pairing = Literal["nearest", "interpolate"]
+#: Which pose topic fills ``api_cp_data.yaml``.
+CpFrame = Literal["reported", "local"]
 
 SourceArg = Annotated[Path, typer.Argument(
     help="A ROS 1 .bag, a ROS 2 bag folder (or its .db3/.mcap), or with --csv the left camera's video.",
@@ -40,13 +30,13 @@ def import_command(
     arms: ArmsOpt = None,
     cp: Annotated[CpFrame, typer.Option(
         help="api_cp_data.yaml from /ARM/measured_cp (reported: with the recording's base frame) or "
-             "/ARM/local/measured_cp (local: the arm's own base). Bags only.")] = CpFrame.reported,
+             "/ARM/local/measured_cp (local: the arm's own base). Bags only.")] = "reported",
     topics: Annotated[Optional[Path], typer.Option(
         help="JSON/YAML file naming topics (arms.ARM.measured_js|jaw|measured_cp, left|right.image|camera_info); "
              "the rest are found by their dVRK names. Bags only.")] = None,
     pairing: Annotated[Pairing, typer.Option(
         help="Kinematics at an image's stamp: the nearest sample, or interpolated between the two around it.")]
-    = Pairing.nearest,
+    = "nearest",
     tolerance_ms: Annotated[float, typer.Option(
         "--tolerance-ms", help="Largest stamp difference paired across; images without kinematics within it "
                                "are dropped (counted in import.json).")] = 20.0,
@@ -74,15 +64,15 @@ def import_command(
         if given:
             raise typer.BadParameter(f"{', '.join(given)} go with --csv (a video + CSV import)")
         with reported_errors():
-            folder = import_bag(data, out, video, arms=arm_list, cp=cp.value, topics=topics,
-                                pairing=pairing.value, tolerance_ms=tolerance_ms, progress=progress)
+            folder = import_bag(data, out, video, arms=arm_list, cp=cp, topics=topics,
+                                pairing=pairing, tolerance_ms=tolerance_ms, progress=progress)
     else:
-        if topics is not None or cp is not CpFrame.reported:
+        if topics is not None or cp != "reported":
             raise typer.BadParameter("--topics and --cp are for bags; a CSV names its own columns")
         if camera is None:
             raise typer.BadParameter("--csv needs --camera (the stereo calibration)")
         with reported_errors():
             folder = import_csv(data, csv, camera, out, video, right_video=right_video, frame_times=frame_times,
-                                time_offset_s=time_offset, arms=arm_list, pairing=pairing.value,
+                                time_offset_s=time_offset, arms=arm_list, pairing=pairing,
                                 tolerance_ms=tolerance_ms, progress=progress)
     typer.echo(f"wrote {folder} (what was paired and dropped: {folder / 'import.json'})")

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import json
-from enum import Enum
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Literal, Optional
 
 import typer
 
@@ -29,11 +28,8 @@ model_app = typer.Typer(help="Articulated Gaussian instrument models: build, fit
 app.add_typer(model_app, name="model")
 
 
-class PoseSource(str, Enum):
-    """Where `model fit` takes the instrument poses from."""
-
-    truth = "truth"
-    kinematics = "kinematics"
+#: Where ``model fit`` takes the instrument poses from.
+PoseSource = Literal["truth", "kinematics"]
 
 
 @model_app.command("build")
@@ -118,7 +114,7 @@ def fit(
     model: Annotated[Optional[Path], typer.Option(help="Starting model (.ply); default: the procedural LND.")] = None,
     poses: Annotated[PoseSource, typer.Option(
         help="truth: the twin's ground_truth.json; kinematics: reported joints mapped by --calibration.")
-    ] = PoseSource.truth,
+    ] = "truth",
     calibration: Annotated[Optional[Path], typer.Option(help="calibration.json (for --poses kinematics).")] = None,
     frames: Annotated[str, typer.Option(help="Frames as a slice start:stop:step.")] = "0:200:4",
     holdout: Annotated[int, typer.Option(help="Every HOLDOUT-th selected frame is held out for the report.")] = 5,
@@ -140,18 +136,18 @@ def fit(
 
     if arm not in ARM_NUMBERS:
         raise typer.BadParameter(f"--arm must be one of {sorted(ARM_NUMBERS)}, got {arm!r}")
-    if poses is PoseSource.kinematics and calibration is None:
+    if poses == "kinematics" and calibration is None:
         raise typer.BadParameter("--poses kinematics needs --calibration CAL.json")
     with reported_errors():
         rec = load_recording(data, video, size=parse_size(size), undistort=True, arms=[arm])
         kept, images, masks = _fit_frames(rec, arm, parse_frames(frames, rec.n_frames), poses)
-        T = _true_parts(rec.folder, arm, kept) if poses is PoseSource.truth else \
+        T = _true_parts(rec.folder, arm, kept) if poses == "truth" else \
             _reported_parts(rec, arm, kept, calibration)  # type: ignore[arg-type]
         start = InstrumentModel.load_ply(model) if model is not None else procedural()
         cfg = FitConfig(iters=iters, batch_size=batch, sh_degree=sh_degree, fit_opacity=fit_opacity)
         res, test, before, after = _fit_and_measure(rec, start, images, T, masks, holdout, cfg)
         res.model.save_ply(out)
-        report = {"data": str(data), "video": video, "arm": arm, "poses": poses.value,
+        report = {"data": str(data), "video": video, "arm": arm, "poses": poses,
                   "calibration": None if calibration is None else str(calibration), "size": list(rec.size),
                   "frames_train": [n for n, t in zip(kept, test) if not t],
                   "frames_heldout": [n for n, t in zip(kept, test) if t],
@@ -193,7 +189,7 @@ def _fit_frames(rec, arm: str, idx: list[int], poses: PoseSource):
     masks_np, imgs_np, kept = [], [], []
     for n in idx:
         m = rec.mask(n)
-        if m is None or (poses is PoseSource.kinematics and not rec.valid[arm][n]):
+        if m is None or (poses == "kinematics" and not rec.valid[arm][n]):
             continue
         sel = m == ARM_NUMBERS[arm]
         if sel.sum() < 20:

@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
@@ -121,8 +120,7 @@ def detect_cmd(
     The network's right-hand and left-hand instruments are written as the recording's arms there: PSM1,
     and PSM3 or PSM2 (ids 15-21, mask value 2)."""
     from surgcalib.data import load_recording
-    from surgcalib.data.calibration_file import read_calibration
-    from surgcalib.perception.detect import Detector, detect_recording, recording_layout, redetect_recording
+    from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
     from surgcalib.perception.model import load_model
     from surgcalib.perception.prior import PriorConfig
 
@@ -132,11 +130,8 @@ def detect_cmd(
         trust = {k: v for k, v in (("sigma", prior_sigma), ("sigma_rel", prior_sigma_rel)) if v is not None}
         prior = PriorConfig(**trust)
         rec = load_recording(data, video, size=None)
-        cal = None if calibration is None else read_calibration(calibration)
+        common = _detect_writing(rec, frames, threshold, write_masks, ids, calibration, prior)
         out_dir = out / f"{video:06d}"
-        common = dict(frames=None if frames is None else parse_frames(frames, rec.n_frames), threshold=threshold,
-                      write_masks=write_masks, ids=parse_keypoint_ids(ids, recording_layout(rec).tip_ids),
-                      calibration=cal, prior=prior)
         if from_dir is not None:
             res = redetect_recording(rec, from_dir / f"{video:06d}", out_dir, **common)
         else:
@@ -144,18 +139,33 @@ def detect_cmd(
                            mirror_tips=mirror_tips)
             res = detect_recording(det, rec, out_dir, batch_size=batch, model_path=str(model), progress=progress,
                                    **common)
+    typer.echo(_detect_summary(res, redetected=from_dir is not None))
+
+
+def _detect_writing(rec, frames: str | None, threshold: float, write_masks: bool, ids: str,
+                    calibration: Path | None, prior) -> dict:
+    """The arguments that detecting and writing an earlier detection again share: what is written and how."""
+    from surgcalib.data.calibration_file import read_calibration
+    from surgcalib.perception.detect import recording_layout
+
+    cal = None if calibration is None else read_calibration(calibration)
+    return dict(frames=None if frames is None else parse_frames(frames, rec.n_frames), threshold=threshold,
+                write_masks=write_masks, ids=parse_keypoint_ids(ids, recording_layout(rec).tip_ids),
+                calibration=cal, prior=prior)
+
+
+def _detect_summary(res, redetected: bool) -> str:
+    """One line: frames and speed, the files written and the id most often written as null."""
     worst = max(((i, res.null_fraction[i]) for i in res.ids), key=lambda kv: kv[1])
-    speed = f" (detected at {res.frames_per_s:.1f} frames/s)" if from_dir is not None else \
+    speed = f" (detected at {res.frames_per_s:.1f} frames/s)" if redetected else \
         f" at {res.frames_per_s:.1f} frames/s"
-    typer.echo(f"{res.n_frames} frames{speed}; wrote {res.keypoints_path}, "
-               f"{res.confidence_path}" + (f", {res.masks_dir}/" if res.masks_dir else "")
-               + f"; most nulls: id {worst[0]} ({100 * worst[1]:.0f}%)")
+    return (f"{res.n_frames} frames{speed}; wrote {res.keypoints_path}, "
+            f"{res.confidence_path}" + (f", {res.masks_dir}/" if res.masks_dir else "")
+            + f"; most nulls: id {worst[0]} ({100 * worst[1]:.0f}%)")
 
 
-class Backend(str, Enum):
-    """Segmentation back-ends."""
-
-    sam2 = "sam2"
+#: Segmentation back-ends.
+Backend = Literal["sam2"]
 
 
 @app.command("segment")
@@ -164,7 +174,7 @@ def segment_cmd(
     video: VideoOpt,
     out: Annotated[Path, out_option(OUT_ROOT_HELP.format("masks_left/ and a summary"))],
     checkpoint: Annotated[Path, typer.Option(help="SAM 2 checkpoint file (never downloaded).")],
-    backend: Annotated[Backend, typer.Option(help="Segmentation back-end.")] = Backend.sam2,
+    backend: Annotated[Backend, typer.Option(help="Segmentation back-end.")] = "sam2",
     model_cfg: Annotated[Optional[str], typer.Option(
         help="SAM 2 config matching the checkpoint, e.g. configs/sam2.1/sam2.1_hiera_l.yaml "
              "(default: from the checkpoint's released file name).")] = None,

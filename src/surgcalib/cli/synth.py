@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
@@ -14,27 +13,12 @@ from surgcalib.cli._options import out_option, parse_arms, parse_ids, parse_size
 from surgcalib.errors import SurgcalibError
 
 
-class Level(str, Enum):
-    """Kinematic error and world variation levels (``surgcalib.data.synth.errors.LEVELS``)."""
-
-    none = "none"
-    low = "low"
-    realistic = "realistic"
-    severe = "severe"
-
-
-class Dots(str, Enum):
-    """Keypoint dot placement (``surgcalib.data.synth.writer.DOTS``)."""
-
-    exact = "exact"
-    jittered = "jittered"
-
-
-class Markers(str, Enum):
-    """Keypoint markers in the images (``surgcalib.data.synth.writer.MARKERS``)."""
-
-    uv = "uv"
-    visible = "visible"
+#: Kinematic error and world variation levels (``surgcalib.data.synth.errors.LEVELS``).
+Level = Literal["none", "low", "realistic", "severe"]
+#: Keypoint dot placement (``surgcalib.data.synth.writer.DOTS``).
+Dots = Literal["exact", "jittered"]
+#: Keypoint markers in the images (``surgcalib.data.synth.writer.MARKERS``).
+Markers = Literal["uv", "visible"]
 
 
 def _render_list(images: str) -> bool | list[int]:
@@ -55,22 +39,22 @@ def synth(
     size: Annotated[str, size_option("Image size WxH (SurgPose's native size is 1400x986).")] = "640x512",
     arms: Annotated[str, typer.Option(help="Arms: PSM1 (right-hand instrument), PSM3 or PSM2 (left-hand).")] = "PSM1,PSM3",
     seed: Annotated[int, typer.Option(help="Random seed: the same seed writes the same bytes (videos aside).")] = 0,
-    noise: Annotated[Level, typer.Option(help="Kinematic error.")] = Level.realistic,
+    noise: Annotated[Level, typer.Option(help="Kinematic error.")] = "realistic",
     lag: Annotated[Optional[int], typer.Option(
         help="Video/kinematics lag L: image frame n pairs with kinematics sample n + L. Default 0, or the "
              "world's lag when the lag axis is varied.")] = None,
     dots: Annotated[Dots, typer.Option(
         help="Keypoint dots: exact (at the keypoint table of docs/conventions.md) or jittered "
-             "(shaft/wrist/pivot dots moved by sub-mm to mm, tips fixed).")] = Dots.exact,
+             "(shaft/wrist/pivot dots moved by sub-mm to mm, tips fixed).")] = "exact",
     markers: Annotated[Markers, typer.Option(
         help="Keypoint markers in the images: uv (none seen: SurgPose paints them with UV-reactive paint that "
              "its white-light videos do not show; the keypoints are labelled all the same) or visible "
-             "(coloured dots).")] = Markers.uv,
+             "(coloured dots).")] = "uv",
     images: Annotated[str, typer.Option(
         help="Videos to render: 'all', 'none' or indices like '0'. The others are evaluation-only: same "
              "labels, kinematics and truth, grey frames, no masks.")] = "all",
     vary: Annotated[Level, typer.Option(
-        help="World variation, drawn from --seed (docs/twin.md); none: the twin's own world.")] = Level.none,
+        help="World variation, drawn from --seed (docs/twin.md); none: the twin's own world.")] = "none",
     vary_axes: Annotated[str, typer.Option(
         help="Axes to vary: 'all' or a comma list of geometry, conventions, appearance, camera, motion, "
              "kinematics, labels, lag.")] = "all",
@@ -83,7 +67,7 @@ def synth(
     from surgcalib.data.synth.world import load_world, parse_axes
 
     vids, wh, render = parse_ids(videos, "--videos"), parse_size(size), _render_list(images)
-    if world is not None and vary is not Level.none:
+    if world is not None and vary != "none":
         raise typer.BadParameter("give --world or --vary, not both")
     try:
         parse_axes(vary_axes)
@@ -91,8 +75,8 @@ def synth(
         raise typer.BadParameter(str(exc), param_hint="'--vary-axes'") from None
     with reported_errors():
         paths = write_twin(out, videos=vids, frames=n_frames, size=wh, arms=parse_arms(arms), seed=seed,
-                           noise=noise.value, lag=lag, dots=dots.value, fps=fps, images=render,
-                           markers=markers.value, vary=vary.value, vary_axes=vary_axes,
+                           noise=noise, lag=lag, dots=dots, fps=fps, images=render,
+                           markers=markers, vary=vary, vary_axes=vary_axes,
                            world=None if world is None else load_world(world))
     for p in paths:
         typer.echo(f"wrote {p}")
