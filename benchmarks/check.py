@@ -165,6 +165,7 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
                     a = res.arms[arm]
                     rows.append({"seed": seed, "method": method, "video": v, "arm": arm, "case": case, "draw": draw,
                                  "holds": a.holds, "level_px": a.level_px, "limit_px": a.limit_px,
+                                 "over_level": a.level_px is not None and a.level_px > a.limit_px,
                                  "band_p50_px": a.band["p50_px"], "tip_shift_mm": tip_shift_mm(rec, arm, T, P @ T),
                                  "verdict": a.verdict, "lag": info["lags"][v], "check_s": seconds,
                                  "views": a.views, "bias_z": {k: b["z"] for k, b in a.bias.items()},
@@ -173,9 +174,17 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
     return rows
 
 
+def _biased(row: dict, comps: tuple[str, ...]) -> bool:
+    """Whether one of ``comps`` of the check in ``row`` was beyond its bias limit."""
+    from surgcalib.eval.check import BIAS_Z
+
+    return any(abs(row["bias_z"].get(k, 0.0)) > BIAS_Z[k] for k in comps)
+
+
 def _summary(rows: list[dict], methods: list[str]) -> list[str]:
-    lines = ["| calibration | case | checks | flagged | mean level px (band p95) | mean tip shift mm (min) |",
-             "|---|---|---|---|---|---|"]
+    head = ("| calibration | case | checks | flagged | level over band p95 | left bias | disparity bias | "
+            "mean level px (band p95) | mean tip shift mm (min) |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
         for case in ("as calibrated", *PERTURBATIONS):
             sel = [r for r in rows if r["method"] == m and r["case"] == case]
@@ -183,7 +192,9 @@ def _summary(rows: list[dict], methods: list[str]) -> list[str]:
                 continue
             flagged = sum(r["holds"] is False for r in sel)
             shift = [r["tip_shift_mm"] for r in sel]
+            by = [sum(_biased(r, comps) for r in sel) for comps in (("left_x", "left_y"), ("disparity_x",))]
             lines.append(f"| {m} | {case} | {len(sel)} | {flagged} ({100 * flagged / len(sel):.0f} %) | "
+                         f"{sum(r['over_level'] for r in sel)} | {by[0]} | {by[1]} | "
                          f"{np.mean([r['level_px'] for r in sel]):.1f} ({np.mean([r['limit_px'] for r in sel]):.1f}) | "
                          f"{np.mean(shift):.2f} ({np.min(shift):.2f}) |")
     return lines
@@ -218,6 +229,8 @@ def main() -> None:
     p.add_argument("--draws", type=int, default=3, help="random axes/directions per perturbation")
     p.add_argument("--lag", choices=("truth", "estimate"), default="truth",
                    help="every video's lag file: the true lag, or estimated as `surgcalib lag --write` would")
+    p.add_argument("--role", choices=("choose", "report"), default="report")
+    p.add_argument("--chosen-on", default="11-16", help="seeds the check's limits were chosen on")
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
@@ -233,8 +246,12 @@ def main() -> None:
              f"calibration on video 0 ({args.frames} frames, labels, true masks), checks on videos "
              f"{', '.join(map(str, NEW_VIDEOS))} ({args.frames} frames each, labels); every video's lag file: "
              f"{'the true lag' if args.lag == 'truth' else 'estimated (`surgcalib lag --write`)'}; surgcalib config overrides `{args.config}`"),
+             (f"- Role: {args.role}; the check's limits (`surgcalib.eval.check.BIAS_Z`) chosen on seeds "
+              f"{args.chosen_on}"),
              (f"- Perturbations ({args.draws} random draws each per arm, video and calibration): see the "
-             "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3)."), "",
+             "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3); it is flagged when the "
+              "level is over the band's 95 % value (or a change point), or a mean signed residual is beyond its "
+              "limit (left view x/y, disparity: the columns count each)."), "",
              *_summary(rows, args.methods), "", *_per_seed(rows, args.methods),
              (f"One check (one arm, {args.frames} frames, the recording loaded): "
              f"{np.mean([r['check_s'] for r in rows]) * 1e3:.0f} ms on average."), "",
