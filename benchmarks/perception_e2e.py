@@ -5,8 +5,10 @@ On a twin root the perception model never saw (another seed):
 1. ``detect`` on the calibration video (every frame, raw size): keypoints YAML + ``masks_left/``.
 2. ``calibrate`` that video twice with the same settings: from the recording's labels and true masks,
    and from the detected keypoints and predicted masks (``--keypoints DIR/keypoints_left.yaml --masks
-   DIR/masks_left``); the keypoint-only ``pnp-kabsch`` baseline both ways too (seconds).
-3. ``evaluate`` all four on the held-out video(s) with the paper's protocol (tool-tip errors, and on
+   DIR/masks_left``); the keypoint-only ``pnp-kabsch`` baseline both ways too (seconds). The detector
+   sees the left image only, so the calibration from detections uses the left view only (``views: left``),
+   and the one from labels is run left-only too beside the config's own views.
+3. ``evaluate`` them all on the held-out video(s) with the paper's protocol (tool-tip errors, and on
    the twin the error of T_cam_base against the oracle).
 
 Equivalent commands (what this script runs through the same library calls)::
@@ -136,31 +138,35 @@ def _parse_args() -> argparse.Namespace:
 
 
 def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float]) -> tuple[dict, dict, dict]:
-    """``(calibrations, notes, failed)`` by name: the four calibrations (labels or detections, surgcalib or
-    pnp-kabsch), each one's wall time added to ``times``; one from labels is reused where a run with the
+    """``(calibrations, notes, failed)`` by name: the five calibrations (labels or detections, surgcalib or
+    pnp-kabsch; surgcalib from labels also left-only, as the detections are), each one's wall time added to ``times``; one from labels is reused where a run with the
     same data, video and frames left it."""
     out: Path = args.out
-    runs = {
-        "surgcalib, labels + true masks": ("surgcalib", "labels", None, "labels"),
-        "surgcalib, detections + predicted masks": ("surgcalib", kp_file, out / "detections" / "masks_left", "detected"),
-        "pnp-kabsch, labels": ("pnp-kabsch", "labels", None, "pnp_labels"),
-        "pnp-kabsch, detections": ("pnp-kabsch", kp_file, None, "pnp_detected"),
+    masks_det = out / "detections" / "masks_left"
+    runs = {  # name: (method, keypoints, masks, folder, views); the detector sees the left image only, so a
+        # calibration from detections is left-only: on a stereo twin ``views: auto`` would add the true right masks
+        "surgcalib, labels + true masks": ("surgcalib", "labels", None, "labels", None),
+        "surgcalib, labels + true masks, left view": ("surgcalib", "labels", None, "labels_left", "left"),
+        "surgcalib, detections + predicted masks (left view)": ("surgcalib", kp_file, masks_det, "detected", "left"),
+        "pnp-kabsch, labels": ("pnp-kabsch", "labels", None, "pnp_labels", None),
+        "pnp-kabsch, detections": ("pnp-kabsch", kp_file, None, "pnp_detected", None),
     }
     cals, notes, failed = {}, {}, {}
-    for name, (method, kp, masks, sub) in runs.items():
+    for name, (method, kp, masks, sub, views) in runs.items():
         if args.labels_only and kp != "labels":
             continue
         done = out / sub / "e2e_run.json"
         if kp == "labels" and done.is_file():  # from an earlier --labels-only call with the same settings
             prev = json.loads(done.read_text())
-            if (prev["frames"], prev["data"], prev["video"], prev.get("config")) == (
-                    args.frames, str(args.data), args.video, args.config):
+            if (prev["frames"], prev["data"], prev["video"], prev.get("config"), prev.get("views")) == (
+                    args.frames, str(args.data), args.video, args.config, views):
                 cals[name] = out / sub / "calibration.json"
                 notes[name], times[name] = prev["notes"], prev["wall_s"]
                 continue
         t0 = time.perf_counter()
         base = CalibConfig() if args.seed is None else CalibConfig(seed=args.seed)
-        cfg = base.updated({**args.config_overrides, "method": method}, "--config")
+        cfg = base.updated({**args.config_overrides, "method": method, **({"views": views} if views else {})},
+                           "--config")
         try:
             res = run_calibration(args.data, args.video, out / sub, keypoints=kp, masks=masks, config=cfg,
                                   size=args.size, frames=args.frames, plots=False)
@@ -174,7 +180,7 @@ def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float
                        for arm, r in res.result.arms.items()}
         times[name] = time.perf_counter() - t0
         atomic_write_json(done, {"frames": args.frames, "data": str(args.data), "video": args.video,
-                                 "config": args.config, "notes": notes[name], "wall_s": times[name]})
+                                 "config": args.config, "views": views, "notes": notes[name], "wall_s": times[name]})
     return cals, notes, failed
 
 
