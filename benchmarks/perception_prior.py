@@ -49,6 +49,7 @@ from surgcalib.data import Calibration, load_recording, read_calibration
 from surgcalib.demo import DEMO_CONFIG
 from surgcalib.eval.evaluate import compare
 from surgcalib.eval.report import format_comparison
+from surgcalib.geometry.se3 import make_T
 from surgcalib.io import atomic_write_json, atomic_write_text
 from surgcalib.perception.detect import Detector, detect_recording, recording_layout, redetect_recording
 from surgcalib.perception.io import read_keypoints_yaml
@@ -92,10 +93,9 @@ def redetect_once(data: Path, video: int, pass1: Path, out: Path, calibration, p
 
 def moved(calibration: Calibration, move_mm: float, turn_deg: float) -> Calibration:
     """``calibration`` with every arm's ``T_cam_base`` moved in the camera frame (module docstring)."""
-    delta = np.eye(4)
     a = np.radians(turn_deg)
-    delta[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
-    delta[0, 3] = move_mm / 1000
+    delta = make_T(np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]),
+                   np.array([move_mm / 1000, 0.0, 0.0]))
     return Calibration.from_transforms({arm: delta @ c.T_cam_base for arm, c in calibration.arms.items()},
                                        method="moved")
 

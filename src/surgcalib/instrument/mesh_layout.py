@@ -31,6 +31,7 @@ import numpy as np
 import trimesh
 
 from surgcalib.errors import ConfigError, DataError
+from surgcalib.geometry.se3 import make_T
 from surgcalib.kinematics import PARTS
 
 __all__ = ["MeshPlacement", "urdf_origin", "DVRK_CAUDIER_LAYOUT", "TOOLTIP_OFFSET", "load_layout",
@@ -49,10 +50,7 @@ def urdf_origin(xyz: Sequence[float], rpy: Sequence[float]) -> np.ndarray:
     Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
     Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    T = np.eye(4)
-    T[:3, :3] = Rz @ Ry @ Rx
-    T[:3, 3] = [float(v) for v in xyz]
-    return T
+    return make_T(Rz @ Ry @ Rx, np.array([float(v) for v in xyz]))
 
 
 def _dh(alpha: float, a: float, theta: float, d: float) -> np.ndarray:

@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from surgcalib.errors import DataError
+from surgcalib.geometry.se3 import make_T
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -61,10 +62,7 @@ def pose_matrix(msg: Any) -> np.ndarray:
         p, q = msg.pose.position, msg.pose.orientation
     else:
         p, q = msg.transform.translation, msg.transform.rotation
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = (p.x, p.y, p.z)
-    return T
+    return make_T(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), np.array([p.x, p.y, p.z], np.float64))
 
 
 def decode_image(msg: Any, msgtype: str, where: str) -> np.ndarray:
