@@ -340,18 +340,24 @@ def failures(cells: list[dict]) -> list[str]:
             for c in cells for arm, why in sorted(c["failed"].items())]
 
 
-def page(cells: list[dict], args, wall: float) -> list[str]:
-    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
-    rows = [(a, lv) for a in args.axes for lv in args.levels]
+def page_head(title: str, script: str, args, wall: float) -> list[str]:
+    """A results page's title and its command, machine, date, commit and role lines (``args``: the run's
+    parsed arguments, with ``argv``, ``seeds_text``, ``role`` and ``chosen_on``)."""
     role = (f"**choose**: seeds {args.seeds_text} were used to choose settings; nothing on this page is a "
             "held-out figure" if args.role == "choose" else
             f"**report**: seeds {args.seeds_text} were never used to choose settings"
             + (f" (settings chosen on seeds {args.chosen_on})" if args.chosen_on else ""))
-    text = ["# Robustness benchmark (issue 28)", "",
-            f"- Command: `python benchmarks/robustness.py {shlex.join(args.argv)}`",
+    return [f"# {title}", "",
+            f"- Command: `python benchmarks/{script} {shlex.join(args.argv)}`",
             f"- Machine: {machine()}; {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; commit {commit()}; "
             f"wall time of this run {wall / 60:.1f} min (cells already in --work are read, not recomputed)",
-            f"- Role: {role}",
+            f"- Role: {role}"]
+
+
+def page(cells: list[dict], args, wall: float) -> list[str]:
+    names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
+    rows = [(a, lv) for a in args.axes for lv in args.levels]
+    text = page_head("Robustness benchmark (issue 28)", "robustness.py", args, wall) + [
             f"- Twin: {args.size[0]}x{args.size[1]} at {args.fps:g} fps, realistic kinematic error plus the world's "
             f"variation; calibration on video 0 ({', '.join(map(str, args.frames))} frames, labels + true masks), "
             f"evaluation on videos 1-{args.videos - 1} ({args.eval_frames} frames each, with their true lag); "
@@ -409,17 +415,23 @@ def parse_args(argv=None):
     return args
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
+def run_cells(args, cases: list[Case], run_case, per_case: int) -> tuple[list[dict], float]:
+    """Every cell of ``cases`` in ``args.work`` (checked against the run's twin and calibration settings;
+    ``run_case(case, args, pbar)`` returns a case's cells by name) and the wall seconds it took."""
     check_work(args.work, {"size": list(args.size), "fps": args.fps, "videos": args.videos,
                            "eval_frames": args.eval_frames, "config": args.config, "lag": args.lag})
-    cases = [Case(s, a, lv, f) for f in args.frames for s in args.seeds for a in args.axes for lv in args.levels]
-    per_case = len(args.methods) + len(args.axxb)
     cells, t0 = [], time.perf_counter()
     with tqdm(total=len(cases) * per_case, desc="cells", unit="cell") as pbar:
         for case in cases:
             cells += list(run_case(case, args, pbar).values())
-    text = page(cells, args, time.perf_counter() - t0)
+    return cells, time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    cases = [Case(s, a, lv, f) for f in args.frames for s in args.seeds for a in args.axes for lv in args.levels]
+    cells, wall = run_cells(args, cases, run_case, len(args.methods) + len(args.axxb))
+    text = page(cells, args, wall)
     write_page(args.out, text, cells)
     print("\n".join(text))
     return 0

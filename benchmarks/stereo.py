@@ -20,15 +20,12 @@ exists is read, not recomputed.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
@@ -38,9 +35,9 @@ from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import parse_videos
 from surgcalib.io import atomic_write_json
 
-from _twin import commit, write_page  # beside this script
-from machine import machine  # beside this script
-from robustness import ARMS, Case, check_work, score, set_lag, write_case_twin  # beside this script
+from _twin import write_page  # beside this script
+from robustness import ARMS, Case, page_head, run_cells, score, set_lag, write_case_twin  # beside this script
+from stereo_step import step_cost  # beside this script
 
 DEFAULT_VARIANTS = '{"left": {"views": "left"}, "stereo": {"views": "stereo"}}'
 #: goals of issue 30: 3D tip error / floor, along-ray against left-only, T error (deg, mm), cost against left-only
@@ -50,17 +47,18 @@ GOAL_RATIO, GOAL_ALONG, GOAL_DEG, GOAL_MM, GOAL_COST = 1.05, 0.5, 0.5, 0.5, 1.6
 def calibrate(case: Case, overrides: dict, root: Path, d: Path, args) -> dict:
     """One calibration of the case with ``--config`` and ``overrides`` (its ``calibration.json`` in ``d``)."""
     cfg = CalibConfig(seed=case.seed).updated(merge(args.config, overrides), "--variants")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.size, resume=True,
                               plots=False)
     except DataError as exc:
         return {"wall_s": time.perf_counter() - t0, "failed": {a: str(exc) for a in ARMS}, "arms": {}}
+    cpu = time.process_time() - c0  # this process's CPU time (all its threads): the cost on a shared machine
     arms = {a: {"tried": len(r.frames), "used": int(r.used.sum()), "kept": int(r.fit.inliers.sum()),
                 "renders": int(r.renders), "views": r.init_summary.get("views", {}).get("views"),
                 "stage_s": {k: float(v) for k, v in r.timings.items()}}
             for a, r in res.result.arms.items()}
-    return {"wall_s": time.perf_counter() - t0, "failed": dict(res.result.failed),
+    return {"wall_s": time.perf_counter() - t0, "cpu_s": cpu, "failed": dict(res.result.failed),
             "arms": arms, "calibration": str(res.calibration)}
 
 
@@ -137,16 +135,28 @@ def stage_seconds(cells: list[dict], variant: str) -> float:
                           for c in cells if c["variant"] == variant]))
 
 
+def cpu_seconds(cells: list[dict], variant: str) -> float | None:
+    """Mean over ``variant``'s cells of its calibration's process CPU seconds, or None where a cell has none
+    (a cell computed before the benchmark recorded them)."""
+    sel = [c.get("cpu_s") for c in cells if c["variant"] == variant]
+    return None if not sel or None in sel else float(np.mean(sel))
+
+
+def _cpu(v: float | None) -> str:
+    return "–" if v is None else f"{v:.0f}"
+
+
 def table(cells: list[dict], variants: list[str]) -> list[str]:
-    lines = ["| variant | " + " | ".join(h for h, _ in COLUMNS) + " | stage s | renders |",
-             "|---" * (3 + len(COLUMNS)) + "|"]
+    lines = ["| variant | " + " | ".join(h for h, _ in COLUMNS) + " | stage s | CPU s | renders |",
+             "|---" * (4 + len(COLUMNS)) + "|"]
     for m in variants:
         sel = [c for c in cells if c["variant"] == m]
         if not sel:
             continue
         vals = [mean_worst(arm_values(sel, m, k)) for _, k in COLUMNS]
         renders = [a["renders"] for c in sel for a in c["arms"].values()]
-        lines.append(f"| {m} | " + " | ".join(vals) + f" | {stage_seconds(sel, m):.0f} | {np.mean(renders):.0f} |")
+        lines.append(f"| {m} | " + " | ".join(vals) + f" | {stage_seconds(sel, m):.0f} | {_cpu(cpu_seconds(sel, m))} "
+                     f"| {np.mean(renders):.0f} |")
     floor = [float(c["arms"][a]["floor_mm"]) for c in cells for a in c["arms"] if "floor_mm" in c["arms"][a]]
     floor_along = [float(c["arms"][a]["floor_along_mm"]) for c in cells for a in c["arms"]
                    if "floor_along_mm" in c["arms"][a]]
@@ -164,7 +174,9 @@ def goals(cells: list[dict], base: str, variant: str) -> list[str]:
     ratio, deg, mm = v(variant, "ratio"), v(variant, "rot_deg"), v(variant, "trans_mm")
     along, along0 = v(variant, "own_along_mm"), v(base, "own_along_mm")
     ev_along, ev_along0 = v(variant, "along_mm"), v(base, "along_mm")
-    cost, cost0 = stage_seconds(cells, variant), stage_seconds(cells, base)
+    cpu, cpu0 = cpu_seconds(cells, variant), cpu_seconds(cells, base)
+    cost = (f"cost {cpu / cpu0:.2f}x {base}'s CPU seconds" if cpu is not None and cpu0 is not None else
+            f"cost {stage_seconds(cells, variant) / stage_seconds(cells, base):.2f}x {base}'s stage seconds")
     renders = np.mean(arm_values([c for c in cells if c["variant"] == variant], variant, "renders"))
     renders0 = np.mean(arm_values([c for c in cells if c["variant"] == base], base, "renders"))
     n = len(ratio)
@@ -172,21 +184,13 @@ def goals(cells: list[dict], base: str, variant: str) -> list[str]:
             f"own along-ray error <= {GOAL_ALONG} x {base}'s: {int((along <= GOAL_ALONG * along0).sum())}/{n} "
             f"(mean {np.mean(along):.2f} vs {np.mean(along0):.2f} mm); evaluation's along-ray: mean "
             f"{np.mean(ev_along):.2f} vs {np.mean(ev_along0):.2f} mm; T within {GOAL_DEG:g} deg / {GOAL_MM:g} mm: "
-            f"{int(((deg <= GOAL_DEG) & (mm <= GOAL_MM)).sum())}/{n}; cost {cost / cost0:.2f}x {base}'s stage "
-            f"seconds (goal <= {GOAL_COST}), renders {renders / renders0:.2f}x"]
+            f"{int(((deg <= GOAL_DEG) & (mm <= GOAL_MM)).sum())}/{n}; {cost} (goal <= {GOAL_COST}), renders "
+            f"{renders / renders0:.2f}x"]
 
 
 def page(cells: list[dict], args, wall: float) -> list[str]:
     variants = list(args.variants)
-    role = (f"**choose**: seeds {args.seeds_text} were used to choose settings; nothing on this page is a "
-            "held-out figure" if args.role == "choose" else
-            f"**report**: seeds {args.seeds_text} were never used to choose settings"
-            + (f" (settings chosen on seeds {args.chosen_on})" if args.chosen_on else ""))
-    text = ["# Stereo benchmark (issue 30)", "",
-            f"- Command: `python benchmarks/stereo.py {shlex.join(args.argv)}`",
-            f"- Machine: {machine()}; {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC; commit {commit()}; "
-            f"wall time of this run {wall / 60:.1f} min (cells already in --work are read, not recomputed)",
-            f"- Role: {role}",
+    text = page_head("Stereo benchmark (issue 30)", "stereo.py", args, wall) + [
             f"- Twin: {args.size[0]}x{args.size[1]} at {args.fps:g} fps, realistic kinematic error; world variation "
             f"{', '.join(args.vary)}; calibration on video 0 ({', '.join(map(str, args.frames))} frames, labels + "
             f"true masks, both views), evaluation on videos 1-{args.videos - 1} ({args.eval_frames} frames each, "
@@ -195,8 +199,9 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             "(deg, mm at the workspace centroid); along / lateral: the evaluation's split of the 3D error against "
             "the triangulated labels; own along / lateral: the calibration's predicted tips against the oracle "
             "transform's from the same kinematics (what the calibration itself gets wrong). Stage s: the "
-            "seconds of one calibration's stages, both arms (the machine is shared: renders are the load-free "
-            "measure of cost).", "", "## Goals", ""]
+            "wall seconds of one calibration's stages, both arms; CPU s: the CPU seconds of the process that ran "
+            "the calibration (all its threads; on the shared machine the measure of cost, with the renders).",
+            "", "## Goals", ""]
     base = variants[0]
     for f in args.frames:
         for vary in args.vary:
@@ -228,6 +233,8 @@ def parse_args(argv=None):
     ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
     ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stereo" / "page.md")
+    ap.add_argument("--step-reps", type=int, default=0,
+                    help="also measure the CPU seconds of one phase-1 step per variant this many times (stereo_step.py)")
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     args.seeds_text, args.seeds = args.seeds, parse_videos(args.seeds)
@@ -243,14 +250,11 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    check_work(args.work, {"size": list(args.size), "fps": args.fps, "videos": args.videos,
-                           "eval_frames": args.eval_frames, "config": args.config, "lag": args.lag})
     cases = [Case(s, "all", v, f) for f in args.frames for v in args.vary for s in args.seeds]
-    cells, t0 = [], time.perf_counter()
-    with tqdm(total=len(cases) * len(args.variants), desc="cells", unit="cell") as pbar:
-        for case in cases:
-            cells += list(run_case(case, args, pbar).values())
-    text = page(cells, args, time.perf_counter() - t0)
+    cells, wall = run_cells(args, cases, run_case, len(args.variants))
+    text = page(cells, args, wall)
+    if args.step_reps > 0:
+        text += step_cost(args.variants, args.config, args.step_reps)
     write_page(args.out, text, cells)
     print("\n".join(text))
     return 0

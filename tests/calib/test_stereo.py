@@ -13,7 +13,7 @@ import torch
 
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.losses import keypoint_chamfer, ray_depth_loss, ray_offsets
-from surgcalib.calib.observations import render_camera
+from surgcalib.calib.observations import render_camera, silhouette_size
 from surgcalib.calib.pipeline import calibrate
 from surgcalib.calib.problem import (
     LOSS_KEYPOINTS,
@@ -144,6 +144,34 @@ def test_right_view_adds_terms_and_leaves_the_left_ones_exactly():
     r_bare, _ = prob.residuals(idx, x)
     assert torch.equal(r_stereo[:, :r_bare.shape[1] - 3], r_bare[:, :-3])  # left residuals first, joints last
     assert torch.equal(r_stereo[:, -3:], r_bare[:, -3:])
+
+
+def test_right_silhouette_at_a_lower_size_reads_the_same_and_keeps_the_keypoints():
+    """``stereo.render_scale``: the right silhouette rendered and compared at half the size gives L_silh
+    within a few per cent of the full-size one (normalised by the mask's area); the right keypoints are
+    still projected at the render size."""
+    full = _problem(n=2, seed=5, with_right_mask=True)
+    half_size = silhouette_size(SIZE, 0.5)
+    assert half_size == (SIZE[0] // 2, SIZE[1] // 2)
+    r = full.right
+    half = _problem(n=2, seed=5)
+    half.right = RightView(render_camera(K_RIGHT, (640, 512), half_size), r.T_right_left, r.kp,
+                           torch.zeros(2, half_size[1], half_size[0]), torch.ones(2, half_size[1], half_size[0]),
+                           K_keypoints=r.K)
+    idx, x0 = torch.arange(2), torch.zeros(2, N_PARAMS, dtype=torch.float64)
+    shifted = x0.clone()
+    shifted[:, 0] = 0.0015
+    with torch.no_grad():  # each size's right mask: the model's own silhouette 1.5 mm off along x
+        for prob in (full, half):
+            prob.right.mask[:] = prob.render(idx, shifted, view="right").alpha.round()
+        assert half.render(idx, x0, view="right").alpha.shape == (2, half_size[1], half_size[0])
+        l_full, l_half = full.losses(idx, x0), half.losses(idx, x0)
+    assert (l_full["silh_right"] > 0.1).all()
+    np.testing.assert_allclose(l_half["silh_right"].numpy(), l_full["silh_right"].numpy(), rtol=0.1)
+    assert torch.equal(half.project_keypoints(idx, x0, "right"), full.project_keypoints(idx, x0, "right"))
+    assert torch.equal(l_half["silh"], l_full["silh"])
+    with pytest.raises(ConfigError, match="render_scale"):
+        CalibConfig().updated({"stereo": {"render_scale": 1.5}})
 
 
 def test_resolve_views_rules(twin_recording):

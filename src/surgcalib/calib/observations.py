@@ -40,10 +40,10 @@ def _to_render_px(kp: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return kp
 
 
-def _masks(ctx: ArmContext, frames: np.ndarray, get_mask, side: str, missing: str
+def _masks(ctx: ArmContext, frames: np.ndarray, get_mask, side: str, missing: str, size: tuple[int, int]
            ) -> tuple[np.ndarray, np.ndarray]:
-    """``[N, H, W]`` this arm's masks and the valid pixels (not another arm's) of ``side`` at the render size."""
-    W, H = ctx.cfg.render_size
+    """``[N, H, W]`` this arm's masks and the valid pixels (not another arm's) of ``side`` at ``size`` (W, H)."""
+    W, H = size
     number = arm_number(ctx.inputs.arm)
     masks, valid = [], []
     for n in tqdm(frames, desc=f"{ctx.inputs.arm}: {side} masks", leave=False, unit="frame"):
@@ -64,7 +64,7 @@ def build_observations(ctx: ArmContext, init: PnPInit) -> ArmObservations:
     frames = ctx.frames[sel]
     masks, valid = _masks(ctx, frames, ctx.mask_fn or ctx.recording.mask, "left",
                           "the surgcalib method needs masks (masks_left/frame{N}.png or --masks DIR), "
-                          "or use --method pnp-kabsch")
+                          "or use --method pnp-kabsch", ctx.cfg.render_size)
     images = [_resize(ctx.recording.frame(int(n)), (W, H)).astype(np.float32) / 255.0
               for n in frames] if ctx.cfg.loss.px > 0 else []
     kp = _to_render_px(ctx.inputs.kp[ctx.frames][sel], sx, sy)
@@ -76,15 +76,17 @@ def build_observations(ctx: ArmContext, init: PnPInit) -> ArmObservations:
 
 
 def build_right_view(ctx: ArmContext, init: PnPInit) -> RightView:
-    """The right view of the used frames at ``cfg.render_size`` (``ctx.stereo``: masks and/or keypoints)."""
+    """The right view of the used frames (``ctx.stereo``: masks and/or keypoints): keypoints at
+    ``cfg.render_size``, the silhouette at ``stereo.render_scale`` of it."""
     stereo, cfg = ctx.stereo, ctx.cfg
     W, H = cfg.render_size
+    silh_size = silhouette_size(cfg.render_size, cfg.stereo.render_scale)
     frames = ctx.frames[init.ok]
     mask = valid = kp = None
     if stereo.mask_fn is not None:
         mask, valid = _masks(ctx, frames, stereo.mask_fn, "right",
                              "views: stereo needs a right mask for every frame (masks_right/ or --masks-right "
-                             "DIR), or use --views left")
+                             "DIR), or use --views left", silh_size)
         mask, valid = torch.as_tensor(mask), torch.as_tensor(valid)
     tri = None
     if stereo.kp is not None:
@@ -92,9 +94,16 @@ def build_right_view(ctx: ArmContext, init: PnPInit) -> RightView:
         kp_work = np.asarray(stereo.kp, np.float64)[frames][:, ids]
         kp = torch.as_tensor(_to_render_px(kp_work, W / ctx.work_size[0], H / ctx.work_size[1]))
         tri = torch.as_tensor(triangulated_keypoints(stereo.camera, ctx.inputs.kp[frames], kp_work))
-    return RightView(render_camera(stereo.K_right, ctx.work_size, cfg.render_size),
+    K_kpt = render_camera(stereo.K_right, ctx.work_size, cfg.render_size).K
+    return RightView(render_camera(stereo.K_right, ctx.work_size, silh_size),
                      torch.as_tensor(stereo.T_right_left, dtype=torch.float64), kp, mask, valid, tri,
-                     weight=cfg.stereo.weight, depth=cfg.stereo.depth, depth_scale=cfg.stereo.depth_scale_mm * 1e-3)
+                     weight=cfg.stereo.weight, depth=cfg.stereo.depth, depth_scale=cfg.stereo.depth_scale_mm * 1e-3,
+                     K_keypoints=torch.as_tensor(K_kpt, dtype=torch.float64))
+
+
+def silhouette_size(render_size: tuple[int, int], scale: float) -> tuple[int, int]:
+    """(W, H) the right silhouette is rendered at: ``render_size`` times ``scale``, at least 1 pixel."""
+    return max(1, round(render_size[0] * scale)), max(1, round(render_size[1] * scale))
 
 
 def render_camera(K_work: np.ndarray, work_size: tuple[int, int], render_size: tuple[int, int]):

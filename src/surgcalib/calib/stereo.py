@@ -27,14 +27,13 @@ import torch
 from surgcalib.data.stereo import StereoCamera
 from surgcalib.errors import ConfigError, DataError
 from surgcalib.geometry.camera import project_points
+from surgcalib.geometry.se3 import make_T
 from surgcalib.geometry.triangulate import triangulate_points
 
 
 def T_right_left(R: np.ndarray, T: np.ndarray) -> np.ndarray:
     """``[4, 4]`` the left-camera → right-camera transform of a stereo pair (``X_right = R X_left + T``)."""
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = np.asarray(R, np.float64), np.asarray(T, np.float64).reshape(3)
-    return out
+    return make_T(np.asarray(R, np.float64), np.asarray(T, np.float64).reshape(3))
 
 
 def to_right(T_rl: torch.Tensor, T_left: torch.Tensor) -> torch.Tensor:
@@ -102,17 +101,24 @@ def triangulated_keypoints(camera: StereoCamera, kp_left: np.ndarray, kp_right: 
 
 @dataclass
 class RightView:
-    """The right view in one arm's problem: its camera at the render size, the extrinsics, what it observes.
+    """The right view in one arm's problem: its render camera, the extrinsics, what it observes.
+
+    The silhouette may be rendered and compared at a fraction of the render size (``stereo.render_scale``):
+    the mask's area normalises L_silh, so the term reads the same at any size, and the right render, its
+    backward and the loss cost about that fraction squared; the keypoints stay at the render size.
 
     Attributes:
-        camera: the :class:`surgcalib.render.PinholeCamera` of the right camera at the render size.
+        camera: the :class:`surgcalib.render.PinholeCamera` of the right camera at the silhouette's size.
         T_right_left: ``[4, 4]`` float64 left → right camera.
         kp: ``[N, 7, 2]`` this arm's right keypoints at the render size (NaN = missing), or None.
-        mask, valid: ``[N, H, W]`` float32 right mask of the arm and 0 on the other arm's pixels, or None.
+        mask, valid: ``[N, h, w]`` float32 right mask of the arm and 0 on the other arm's pixels at
+            ``camera``'s size, or None.
         tri: ``[N, 7, 3]`` the loss keypoints triangulated from both views' keypoints (left camera, m;
             NaN = not in both), or None (no depth term).
         weight: factor on the right image terms (``stereo.weight``).
         depth, depth_scale: weight of L_depth and its scale (m).
+        K_keypoints: ``[3, 3]`` intrinsics of ``kp`` (the render size) when ``camera`` has another size;
+            None: ``camera``'s.
     """
 
     camera: Any
@@ -124,10 +130,13 @@ class RightView:
     weight: float = 1.0
     depth: float = 1.0
     depth_scale: float = 0.002
+    K_keypoints: torch.Tensor | None = None
 
     @property
     def K(self) -> torch.Tensor:
-        return torch.as_tensor(self.camera.K, dtype=torch.float64)
+        """``[3, 3]`` float64 intrinsics the right keypoints are projected with (the render size)."""
+        K = self.camera.K if self.K_keypoints is None else self.K_keypoints
+        return torch.as_tensor(K, dtype=torch.float64)
 
 
 def _has_right_frames(recording) -> bool:
