@@ -148,3 +148,22 @@ def test_lag_of_the_new_recording(twin):
     assert applied, res.notes
     assert all(res.lag[a] == (lag if a in applied else 0) for a in res.lag)
     assert all(res.arms[a].holds for a in applied)
+
+
+def test_detections_with_and_without_the_right_view(twin, tmp_path):
+    """A detections file for the left view alone gives a left-only check (said in the notes); with the
+    right view's file the disparity is tested too, as with the labels."""
+    root, good, _, lag = twin
+    left, right = root / "000001" / "keypoints_left.yaml", root / "000001" / "keypoints_right.yaml"
+    mono = check(root, 1, good, keypoints=left, lag=lag, arms=["PSM3"])
+    assert mono.arms["PSM3"].views == "left" and "disparity_x" not in mono.arms["PSM3"].bias
+    assert any("this recording has no right keypoints" in n for n in mono.notes)
+    both = check(root, 1, good, keypoints=left, keypoints_right=right, lag=lag, arms=["PSM3"])
+    assert both.arms["PSM3"].views == "stereo" and both.holds is True, both.arms["PSM3"].verdict
+    assert check(root, 1, good, lag=lag, arms=["PSM3"]).arms["PSM3"].views == "stereo"
+    load_commands()
+    out = CliRunner().invoke(app, ["check", str(root), "--video", "1", "-c", str(good), "--lag", str(lag),
+                                   "--arms", "PSM3", "--keypoints", str(left), "--keypoints-right", str(right),
+                                   "--out", str(tmp_path / "o")])
+    assert out.exit_code == 0, out.output
+    assert "| stereo | left_x" in (tmp_path / "o" / "check.md").read_text()

@@ -38,6 +38,9 @@ def check_cmd(
     keypoints: Annotated[str, typer.Option(
         "--keypoints", help="'labels' (the recording's) or a SurgPose-format keypoint YAML of detections "
                             "(what `surgcalib detect` writes).")] = "labels",
+    keypoints_right: Annotated[Path | None, typer.Option(
+        "--keypoints-right", help="The right view's detections file, with --keypoints FILE: the check then "
+                                  "also tests the disparity (with labels the right labels are used).")] = None,
     arms: ArmsOpt = None,
     frames: FramesOpt = None,
     out: Annotated[Path | None, typer.Option(
@@ -49,7 +52,8 @@ def check_cmd(
              "confident); default: the recording's surgcalib_lag.json, else 0.")] = None,
 ) -> None:
     """Compare the tip reprojection error of VIDEO's kinematics under the calibration with the band the
-    calibration achieved on its own frames, per arm: level, trend and a verdict. Exit 0 when every arm
+    calibration achieved on its own frames, per arm: level, trend, the mean signed residual of the left view
+    and (stereo) of the disparity, and a verdict. Exit 0 when every arm
     holds, 3 when one needs recalibrating, 1 when an arm cannot be checked."""
     from surgcalib.eval.check import check
 
@@ -58,7 +62,7 @@ def check_cmd(
     lag_value = _lag(lag)
     with reported_errors():
         res = check(data, video, calibration, keypoints=keypoints, arms=parse_arms(arms), frames=frames,
-                    size=wh, lag=lag_value, out=out)
+                    size=wh, lag=lag_value, out=out, keypoints_right=keypoints_right)
     for note in res.notes:
         typer.echo(f"note: {note}")
     for c in res.arms.values():

@@ -45,6 +45,7 @@ import numpy as np
 
 from surgcalib.calib.reprojection import (
     BAND_QUANTILES,
+    MIN_BLOCKS,
     TESTED,
     bias,
     bias_shift,
@@ -287,6 +288,10 @@ def _view_notes(checks: dict[str, ArmCheck]) -> list[str]:
             notes.append(f"{arm}: the calibration's band has no signed residuals (written by an older "
                          "surgcalib): checked on the left view's error level and trend only; calibrate again "
                          "for the bias and right-view check")
+        elif not c.bias:
+            notes.append(f"{arm}: too few frames for a mean signed residual's standard error (blocks of "
+                         f"{c.band['bias'].get('block_frames')} frames, at least {MIN_BLOCKS} with a tip observed): "
+                         "checked on the error level and trend only")
         elif c.views == "left":
             why = ("the calibration's band has no right view" if "disparity_x" not in c.band["bias"]
                    else "this recording has no right keypoints (labels, or --keypoints-right)")

@@ -1,7 +1,8 @@
 """What ``surgcalib check --out DIR`` writes: ``check.json``, ``check.md`` and ``check_<arm>.png``.
 
 ``check.json`` is :meth:`surgcalib.eval.check.CheckResult.to_dict` (per arm the band, limit, level,
-trend, verdict and the per-frame errors); ``check.md`` the verdicts and the figures; ``check_<arm>.png``
+trend, the mean signed residuals' offsets, verdict and the per-frame errors); ``check.md`` the verdicts,
+the figures and per arm the views used and the offsets; ``check_<arm>.png``
 the per-frame error against the frame with its running median, the calibration's band (median and 95 %)
 and the change point.
 """
@@ -40,23 +41,29 @@ def plot_arm(c, video: int, path: Path) -> Path:
     return path
 
 
+def _offsets(c) -> str:
+    """The tested components' mean offsets, each with its size in standard errors."""
+    return ", ".join(f"{k} {b['shift_px']:+.2f} ({b['z']:+.1f})" for k, b in c.bias.items()) or "none recorded"
+
+
 def markdown(result, figures: dict[str, str]) -> str:
     """``check.md``: the verdict per arm, the numbers behind it and the figures."""
     state = {True: "HOLDS", False: "RECALIBRATE", None: "NOT CHECKED"}[result.holds]
     lines = [f"# check of {result.calibration} on video {result.video}: {state}", "",
              (f"- keypoints: {result.keypoints}; working size {result.size[0]}x{result.size[1]}; lag "
              f"{result.lag} (from {result.lag_source})"), *[f"- {n}" for n in result.notes], "",
-             "| arm | verdict | median px | mean px | band p50 / p95 px | slope px/100 frames (95 %) | change |",
-             "|---|---|---|---|---|---|---|"]
+             ("| arm | verdict | median px | mean px | band p50 / p95 px | slope px/100 frames (95 %) | change | "
+              "views | mean offset px (x standard error): left x, left y, disparity |"),
+             "|---|---|---|---|---|---|---|---|---|"]
     for arm, c in result.arms.items():
         if c.trend is None:
-            lines.append(f"| {arm} | not checked | | | {c.band['p50_px']:.1f} / {c.limit_px:.1f} | | |")
+            lines.append(f"| {arm} | not checked | | | {c.band['p50_px']:.1f} / {c.limit_px:.1f} | | | | |")
             continue
         t = c.trend
         change = "none" if t.change_frame is None else f"frame {t.change_frame}: {t.before_px:.1f} -> {t.after_px:.1f} px"
         lines.append(f"| {arm} | {'holds' if c.holds else 'recalibrate'} | {c.level_px:.1f} | {c.mean_px:.1f} | "
                      f"{c.band['p50_px']:.1f} / {c.limit_px:.1f} | {t.slope_px_per_100:+.2f} "
-                     f"({t.slope_ci[0]:+.2f}, {t.slope_ci[1]:+.2f}) | {change} |")
+                     f"({t.slope_ci[0]:+.2f}, {t.slope_ci[1]:+.2f}) | {change} | {c.views} | {_offsets(c)} |")
     lines.append("")
     for arm, c in result.arms.items():
         lines.append(f"- {c.verdict}")
