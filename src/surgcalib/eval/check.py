@@ -8,25 +8,22 @@ measure the calibration recorded on its own frames (:mod:`surgcalib.calib.reproj
 - **level**: the median per-frame error over the recording (robust to a detector's occasional miss);
 - **limit**: the calibration's own 95 % band, the per-frame error that 95 % of its own frames stayed
   within: what the kinematics' pose-dependent errors and the keypoint noise alone produce;
-- **trend**: a robust slope (Theil-Sen, px per 100 frames, 95 % interval) and the one change point that
-  best splits the series into two levels (least absolute deviations; each side at least
-  :data:`CHANGE_MIN_SHARE` of the frames), kept when the two levels differ by
-  more than the band's own spread (p95 - p50, at least :data:`MIN_SHIFT_PX`) and a rank test says
-  p < :data:`CHANGE_P`; a running median for the figure;
+- **trend**: a robust slope and the one change point that splits the series into two levels, kept when
+  they differ by more than the band's own spread (:mod:`surgcalib.eval.check_trend`);
 - **bias**: the mean signed residual (observed minus predicted tip, px) of the left view's x and y and,
   where both the calibration video and the new recording are stereo, of the disparity (left minus right
   residual in x: a shift of ``T_cam_base`` along the viewing ray barely moves the left image but changes
   the disparity), each against the calibration's own mean; the shift is scaled by the two videos'
   standard errors of the mean (blocks of consecutive frames, :func:`surgcalib.calib.reprojection.bias`)
-  and flagged beyond :data:`BIAS_Z` (per component). A changed calibration moves every frame the same way, which the
-  error's spread hides but the mean shows;
+  and flagged beyond :data:`BIAS_Z` (per component). A changed calibration moves every frame the same
+  way, which the error's spread hides but the mean shows;
 - **verdict**: it holds when the level is within the limit, no change point leaves the later part of the
   recording above it and no component is biased; otherwise "recalibrate", with how many times the limit
   (or the standard error), and since when.
 
-A calibration file whose band has no ``bias`` (written before it was recorded) is checked on the level
-and trend alone, and the result's notes say so; without right keypoints (or a band without the
-disparity) the bias is the left view's, also noted.
+A band without ``bias`` (an older ``calibration.json``) is checked on the level and trend alone, and
+the result's notes say so; without right keypoints (or a band without the disparity) the bias is the
+left view's, also noted.
 
 An arm with fewer than :data:`MIN_FRAMES` measurable frames is not checked (``holds`` None).
 The lag of the new recording is its own (``load_recording``'s lag file, else 0; or estimated here
