@@ -73,18 +73,13 @@ def main() -> None:
     det, scores = None, None
     kp_file = str(out / "detections" / "keypoints_left.yaml")
     lag = set_lag(args.data, "estimate", args.video) if args.lag == "estimate" else None
+    reused = False
     if not args.labels_only:
-        t0 = time.perf_counter()
-        rec = load_recording(args.data, args.video, size=None)
-        ids = parse_keypoint_ids(args.ids, recording_layout(rec).tip_ids)
-        det = detect_recording(Detector(load_model(args.model), threads=args.threads), rec, out / "detections",
-                               threshold=args.threshold, model_path=str(args.model), ids=ids)
-        rec.close()
-        times["detect"] = time.perf_counter() - t0
+        det, reused = _detections(args, times)
         scores = _detector_scores(args, out / "detections")
         if lag is not None:
             lag["from detections"] = _detection_lags(args, kp_file)
-    cals, notes, failed = _calibrations(args, kp_file, times)
+    cals, notes, failed = _calibrations(args, kp_file, times, reused)
     if args.labels_only:
         print(json.dumps({"notes": notes, "times_s": times}, indent=2))
         return
@@ -98,8 +93,8 @@ def main() -> None:
                failed, notes, lag, scores)
     args.results.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.results, md)
-    js = {"command": cmd, "times_s": times, "load": load, "detector_frames_per_s": det.frames_per_s,
-          "null_fraction": det.null_fraction, "frames_used": notes, "failed": failed, "lag": lag,
+    js = {"command": cmd, "times_s": times, "load": load, "detector_frames_per_s": det["frames_per_s"],
+          "null_fraction": det["null_fraction"], "frames_used": notes, "failed": failed, "lag": lag,
           "detector_scores": scores,
           "metrics": {name: ev.metrics for name, ev in results.items()}}
     atomic_write_json(args.results.with_suffix(".json"), js, indent=2, default=str)
@@ -125,6 +120,10 @@ def _parser() -> argparse.ArgumentParser:
                          "confident, as benchmarks/robustness.py) and evaluate at each video's true lag")
     ap.add_argument("--out", type=Path, default=Path("out/perception_e2e"))
     ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception_e2e/calib_from_detections.md"))
+    ap.add_argument("--only", default=None,
+                    help="comma list of the calibrations to run, by folder: labels, labels_left, detected, "
+                         "pnp_labels, pnp_detected (default all); one from labels left by an earlier call is "
+                         "still shown")
     ap.add_argument("--labels-only", action="store_true",
                     help="only the two calibrations from labels (they do not need the model); a later run reuses them")
     return ap
@@ -134,10 +133,36 @@ def _parse_args() -> argparse.Namespace:
     args = _parser().parse_args()
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     args.config_overrides = json.loads(args.config)
+    args.only = None if args.only is None else [v.strip() for v in args.only.split(",") if v.strip()]
     return args
 
 
-def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float]) -> tuple[dict, dict, dict]:
+def _detections(args: argparse.Namespace, times: dict[str, float]) -> tuple[dict, bool]:
+    """Detect on the calibration video into ``OUT/detections`` unless a call with the same model, data,
+    video, ids and threshold left them there; returns the detector's summary and whether it was reused."""
+    path = args.out / "detections" / "e2e_detect.json"
+    key = {"model": str(args.model), "data": str(args.data), "video": args.video, "ids": args.ids,
+           "threshold": args.threshold}
+    if path.is_file():
+        prev = json.loads(path.read_text())
+        if prev["key"] == key:
+            times["detect"] = prev["wall_s"]
+            return prev["summary"], True
+    t0 = time.perf_counter()
+    rec = load_recording(args.data, args.video, size=None)
+    ids = parse_keypoint_ids(args.ids, recording_layout(rec).tip_ids)
+    det = detect_recording(Detector(load_model(args.model), threads=args.threads), rec, args.out / "detections",
+                           threshold=args.threshold, model_path=str(args.model), ids=ids)
+    rec.close()
+    times["detect"] = time.perf_counter() - t0
+    summary = {"frames_per_s": det.frames_per_s, "n_frames": det.n_frames,
+               "null_fraction": {str(i): float(v) for i, v in det.null_fraction.items()}}
+    atomic_write_json(path, {"key": key, "summary": summary, "wall_s": times["detect"]})
+    return summary, False
+
+
+def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float],
+                  detections_reused: bool = False) -> tuple[dict, dict, dict]:
     """``(calibrations, notes, failed)`` by name: the five calibrations (labels or detections, surgcalib or
     pnp-kabsch; surgcalib from labels also left-only, as the detections are), each one's wall time added to ``times``; one from labels is reused where a run with the
     same data, video and frames left it."""
@@ -156,7 +181,9 @@ def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float
         if args.labels_only and kp != "labels":
             continue
         done = out / sub / "e2e_run.json"
-        if kp == "labels" and done.is_file():  # from an earlier --labels-only call with the same settings
+        if args.only is not None and sub not in args.only and not done.is_file():
+            continue
+        if done.is_file() and (kp == "labels" or detections_reused):  # an earlier call's, with the same settings
             prev = json.loads(done.read_text())
             if (prev["frames"], prev["data"], prev["video"], prev.get("config"), prev.get("views")) == (
                     args.frames, str(args.data), args.video, args.config, views):
@@ -244,8 +271,8 @@ def _page(args: argparse.Namespace, cmd: str, det, times: dict[str, float], load
          (f"- Data: `{args.data}` (never seen by the model), calibration on video {args.video} frames "
          f"{args.frames}, evaluation on video(s) {args.eval_videos}"),
          f"- Model: `{args.model}`; detection threshold {args.threshold}; ids written {args.ids}; detector "
-         f"{det.frames_per_s:.2f} frames/s on {det.n_frames} frames; nulls per id "
-         + ", ".join(f"{i}: {v:.2f}" for i, v in det.null_fraction.items()),
+         f"{det['frames_per_s']:.2f} frames/s on {det['n_frames']} frames; nulls per id "
+         + ", ".join(f"{i}: {v:.2f}" for i, v in det["null_fraction"].items()),
          (f"- Calibration settings: `CalibConfig(seed={args.seed}).updated({args.config} + method)` at working size "
          f"{args.size[0]}x{args.size[1]}, identical for both inputs"),
          "- Lag: " + ("none applied" if lag is None else
