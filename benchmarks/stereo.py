@@ -37,7 +37,7 @@ from surgcalib.io import atomic_write_json
 
 from _twin import write_page  # beside this script
 from robustness import ARMS, Case, page_head, run_cells, score, set_lag, write_case_twin  # beside this script
-from stereo_step import step_cost  # beside this script
+from stereo_step import section as step_section  # beside this script
 
 DEFAULT_VARIANTS = '{"left": {"views": "left"}, "stereo": {"views": "stereo"}}'
 #: goals of issue 30: 3D tip error / floor, along-ray against left-only, T error (deg, mm), cost against left-only
@@ -233,8 +233,7 @@ def parse_args(argv=None):
     ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
     ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stereo" / "page.md")
-    ap.add_argument("--step-reps", type=int, default=0,
-                    help="also measure the CPU seconds of one phase-1 step per variant this many times (stereo_step.py)")
+    ap.add_argument("--step-cost", type=Path, help="a benchmarks/stereo_step.py JSON to add as the page's step-cost section")
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     args.seeds_text, args.seeds = args.seeds, parse_videos(args.seeds)
@@ -253,8 +252,8 @@ def main(argv=None) -> int:
     cases = [Case(s, "all", v, f) for f in args.frames for v in args.vary for s in args.seeds]
     cells, wall = run_cells(args, cases, run_case, len(args.variants))
     text = page(cells, args, wall)
-    if args.step_reps > 0:
-        text += step_cost(args.variants, args.config, args.step_reps)
+    if args.step_cost is not None:
+        text += step_section(json.loads(args.step_cost.read_text()))
     write_page(args.out, text, cells)
     print("\n".join(text))
     return 0

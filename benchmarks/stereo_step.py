@@ -1,4 +1,7 @@
-"""The CPU cost of one phase-1 Adam step per stereo variant (``benchmarks/stereo.py --step-reps``).
+"""The CPU cost of one phase-1 Adam step per stereo variant (its JSON read by ``benchmarks/stereo.py --step-cost``).
+
+    nice python benchmarks/stereo_step.py --variants '{"left": {"views": "left"}, "stereo": {"views": "stereo"}}' \\
+        --reps 2 --out /tmp/stereo/step.json
 
 A calibration's cost is its optimiser steps, so the step is where the right view's cost shows without the
 rest of a run's noise: one Adam step on a batch of ``optim.batch_size`` frames at ``render_size`` with the
@@ -10,7 +13,13 @@ each variant measured ``reps`` times in turn, after two warm-up steps.
 
 from __future__ import annotations
 
+import argparse
+import datetime as dt
+import json
+import shlex
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,7 +32,11 @@ from surgcalib.calib.problem import N_PARAMS, ArmObservations, ArmProblem
 from surgcalib.calib.stereo import RightView, T_right_left
 from surgcalib.dataclass_io import merge
 from surgcalib.geometry.se3 import so3_exp
+from surgcalib.io import atomic_write_json
 from surgcalib.kinematics import PSM
+
+from _twin import commit  # beside this script
+from machine import machine  # beside this script
 
 WORK_SIZE = (640, 512)
 K_WORK = np.array([[830.0, 0.0, 320.0], [0.0, 830.0, 256.0], [0.0, 0.0, 1.0]])
@@ -76,23 +89,53 @@ def _step_cpu_s(prob: ArmProblem, cfg: CalibConfig) -> float:
     return (time.process_time() - c0) / STEPS
 
 
-def step_cost(variants: dict[str, dict], config: dict, reps: int) -> list[str]:
-    """The page's section: CPU seconds per phase-1 step of each variant, ``reps`` times, and against the first."""
+def measure(variants: dict[str, dict], config: dict, reps: int) -> dict[str, list[float]]:
+    """CPU seconds per phase-1 step ``{variant: [reps]}``, the variants measured in turn."""
     cfgs = {m: CalibConfig().updated(merge(config, ov), "--variants") for m, ov in variants.items()}
-    torch.set_num_threads(next(iter(cfgs.values())).threads)
-    model = default_model(next(iter(cfgs.values())))
+    first = next(iter(cfgs.values()))
+    torch.set_num_threads(first.threads)
+    model = default_model(first)
     probs = {m: _problem(c, model) for m, c in cfgs.items()}
-    cpu = {m: [] for m in variants}
+    cpu: dict[str, list[float]] = {m: [] for m in variants}
     for _ in range(reps):
         for m in variants:
             cpu[m].append(_step_cpu_s(probs[m], cfgs[m]))
-    base = np.mean(cpu[next(iter(variants))])
-    c0 = next(iter(cfgs.values()))
+    return cpu
+
+
+def section(data: dict) -> list[str]:
+    """The stereo page's section on a :func:`main` measurement (``data``: its JSON)."""
+    cpu = data["cpu_s"]
+    base = float(np.mean(next(iter(cpu.values()))))
     lines = ["", "## CPU seconds of one phase-1 step", "",
-             f"One Adam step on {c0.optim.batch_size} frames at {c0.render_size[0]}x{c0.render_size[1]}, "
-             f"{c0.model.n_gaussians} Gaussians (benchmarks/stereo_step.py); mean of {STEPS} steps, measured "
-             f"{reps} times in turn.", "",
+             f"- Command: `python benchmarks/stereo_step.py {data['command']}`",
+             f"- Machine: {data['machine']}; {data['date']} UTC; commit {data['commit']}",
+             f"- One Adam step on {data['batch']} frames at {data['size'][0]}x{data['size'][1]}, {data['gaussians']} "
+             f"Gaussians, {data['threads']} torch threads (benchmarks/stereo_step.py); mean of {STEPS} steps, "
+             f"measured {len(next(iter(cpu.values())))} times in turn.", "",
              "| variant | CPU s per step | x first |", "|---|---|---|"]
     for m, v in cpu.items():
         lines.append(f"| {m} | {' / '.join(f'{s:.3f}' for s in v)} | {np.mean(v) / base:.2f} |")
     return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", required=True, help="JSON {name: CalibConfig overrides}; the first is the base")
+    ap.add_argument("--config", default="{}", help="JSON CalibConfig overrides of every variant")
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True, help="JSON of the measurement (benchmarks/stereo.py --step-cost)")
+    args = ap.parse_args(argv)
+    variants, config = json.loads(args.variants), json.loads(args.config)
+    cfg = CalibConfig().updated(merge(config, next(iter(variants.values()))), "--variants")
+    data = {"command": shlex.join(sys.argv[1:] if argv is None else argv), "machine": machine(),
+            "date": f"{dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M}", "commit": commit(),
+            "batch": cfg.optim.batch_size, "size": list(cfg.render_size), "gaussians": cfg.model.n_gaussians,
+            "threads": cfg.threads, "cpu_s": measure(variants, config, args.reps)}
+    atomic_write_json(args.out, data, indent=1)
+    print("\n".join(section(data)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
