@@ -75,36 +75,74 @@ def arm_figures(r, oracle: np.ndarray, own: np.ndarray, blocks: list[int], n_boo
            "kabsch_rms_mm": r.fit.rms * 1e3, "inliers": int(r.fit.inliers.sum()), "boot_s": u.seconds,
            "tip_rms_mm": u.tip_error_mm(), "blocks": {}}
     for b in blocks:
-        ub = u if b == u.block else bootstrap(u.problem, r.fit, n_boot, b, seed)
-        out["blocks"][str(b)] = {"rot68": ub.rotation_deg(0.6827), "rot95": ub.rotation_deg(LEVEL),
-                                 "trans68": ub.translation_mm(0.6827), "trans95": ub.translation_mm(LEVEL),
-                                 "tip_rms_mm": ub.tip_error_mm()}
+        out["blocks"][str(b)] = interval(bootstrap(u.problem, r.fit, n_boot, b, seed))
     return out
+
+
+def interval(u) -> dict:
+    """The claimed 68 % / 95 % intervals and predicted tip error of one :class:`Uncertainty`."""
+    return {"rot68": u.rotation_deg(0.6827), "rot95": u.rotation_deg(LEVEL), "trans68": u.translation_mm(0.6827),
+            "trans95": u.translation_mm(LEVEL), "tip_rms_mm": u.tip_error_mm()}
+
+
+def systematic_figures(problem, fit, args, unc) -> dict:
+    """Per ``segments/scale`` of the grid, the intervals of the bootstrap (the config's block) plus the
+    segments' systematic term; with the CPU seconds of the default setting."""
+    out = {}
+    for k in args.segments:
+        u = bootstrap(problem, fit, unc.n_boot, unc.block, unc.seed, k, 0.0)
+        if k == unc.segments:
+            out["cpu_s"] = u.seconds
+        for sc in args.scales:
+            for inf in args.inflations:
+                out[f"{k}/{sc:g}/{inf:g}"] = interval(u.with_scale(sc, inf))
+    return out
+
+
+def add_systematic(cell: dict, args) -> bool:
+    """Score the systematic grid of every arm of ``cell`` from its calibration's checkpoints (the stored
+    hand-eye inputs and fit), where missing or made with another grid; whether anything was added."""
+    unc = CalibConfig().uncertainty
+    keys = {f"{k}/{sc:g}/{inf:g}" for k in args.segments for sc in args.scales for inf in args.inflations}
+    added = False
+    for arm, fig in cell["arms"].items():
+        if keys <= set(fig.get("systematic", {})):
+            continue
+        ck = args.work / "cells" / f"s{cell['seed']}" / cell["method"] / "checkpoint" / f"{arm}.pt"
+        st = torch.load(ck, map_location="cpu", weights_only=False)["state"]
+        fig["systematic"] = systematic_figures(st.uncertainty.problem, st.fit, args, unc)
+        added = True
+    return added
 
 
 def run_cell(seed: int, method: str, args) -> dict:
     """Calibrate seed's video 0 with ``method`` and score its intervals (read from ``--work`` when done)."""
     path = args.work / "cells" / f"s{seed}" / f"{method}.json"
     if path.is_file():
-        return json.loads(path.read_text())
+        cell = json.loads(path.read_text())
+        if add_systematic(cell, args):
+            atomic_write_json(path, cell, indent=1)
+        return cell
     case = Case(seed, "all", args.vary, args.frames)
     root = args.work / "twins" / case.name
     write_case_twin(case, args, root)
     set_lag(root, "truth")
     cfg = CalibConfig(seed=seed).updated(merge(args.config, {"method": method}), "--config")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = run_calibration(root, 0, path.parent / method, config=cfg, frames=f"0:{args.frames}:1",
                               size=args.size, resume=True, plots=False)
     except DataError as exc:
         cell = {"seed": seed, "method": method, "failed": str(exc), "arms": {}}
     else:
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         oracle, own = rigid_fits(root, list(range(1, args.videos))), rigid_fits(root, [0])
         arms = {a: arm_figures(r, oracle[a], own[a], args.blocks, cfg.uncertainty.n_boot, cfg.uncertainty.seed)
                 for a, r in res.result.arms.items()}
-        cell = {"seed": seed, "method": method, "wall_s": wall, "block": cfg.uncertainty.block, "arms": arms,
-                "failed": dict(res.result.failed)}
+        cell = {"seed": seed, "method": method, "wall_s": wall, "cpu_s": cpu, "block": cfg.uncertainty.block,
+                "uncertainty_cpu_s": {a: r.uncertainty.seconds for a, r in res.result.arms.items()},
+                "arms": arms, "failed": dict(res.result.failed)}
+        add_systematic(cell, args)
     atomic_write_json(path, cell, indent=1)
     return cell
 
@@ -157,17 +195,37 @@ def floor_table(cells: list[dict], methods: list[str], block: str) -> list[str]:
     return lines
 
 
+def systematic_table(cells: list[dict], methods: list[str], args) -> list[str]:
+    """Coverage of the bootstrap (times the inflation) plus the segments' systematic term, per method (both
+    arms) and setting of the grid."""
+    lines = ["| method | segments | scale | inflation | rotation covered | translation covered | mean 95 % "
+             "interval deg / mm | mean tip error predicted (RMS) mm |", "|---" * 8 + "|"]
+    grid = [(k, sc, inf) for k in args.segments for sc in args.scales for inf in args.inflations]
+    for m in methods:
+        rows = [c["arms"][a] for c in cells if c["method"] == m for a in ARMS if a in c["arms"]]
+        for k, sc, inf in grid if rows else []:
+            key, n = f"{k}/{sc:g}/{inf:g}", len(rows)
+            rot = sum(r["rot_deg"] <= r["systematic"][key]["rot95"] for r in rows)
+            tr = sum(r["trans_mm"] <= r["systematic"][key]["trans95"] for r in rows)
+            mean = {q: float(np.mean([r["systematic"][key][q] for r in rows])) for q in ("rot95", "trans95",
+                                                                                           "tip_rms_mm")}
+            lines.append(f"| {m} | {k} | {sc:g} | {inf:g} | {rot}/{n} ({rot / n:.2f}) | {tr}/{n} ({tr / n:.2f}) | "
+                         f"{mean['rot95']:.2f} / {mean['trans95']:.2f} | {mean['tip_rms_mm']:.2f} |")
+    return lines
+
+
 def timing_lines(cells: list[dict], methods: list[str]) -> list[str]:
+    """The uncertainty's CPU time against the calibration's (process time), where the cell measured it."""
     out = []
     for m in methods:
-        sel = [c for c in cells if c["method"] == m and c["arms"]]
+        sel = [c for c in cells if c["method"] == m and c["arms"] and "cpu_s" in c]
         if not sel:
             continue
-        boot = sum(a["boot_s"] for c in sel for a in c["arms"].values())
-        wall = sum(c["wall_s"] for c in sel)
-        out.append(f"- **{m}**: bootstrap {boot:.1f} s of {wall:.1f} s calibration wall time over {len(sel)} "
-                   f"calibrations: {100 * boot / max(wall - boot, 1e-9):.0f} % extra")
-    return out
+        unc = sum(sum(c["uncertainty_cpu_s"].values()) for c in sel)
+        cpu = sum(c["cpu_s"] for c in sel)
+        out.append(f"- **{m}**: the uncertainty stage {unc:.1f} s of {cpu:.1f} s calibration CPU time over "
+                   f"{len(sel)} calibrations: {100 * unc / max(cpu - unc, 1e-9):.0f} % extra")
+    return out or ["- no cell of this page measured CPU time (cells computed before it was recorded)"]
 
 
 def page(cells: list[dict], args, wall: float) -> list[str]:
@@ -187,11 +245,15 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             f"from videos 1-{args.videos - 1} ({args.eval_frames} frames each); config overrides "
             f"{args.config or 'none'}",
             f"- Covered: the oracle's rotation angle / centroid displacement from the estimate is within the "
-            f"claimed 95 % interval. Block: frames per bootstrap block ({default} is the default).", "",
-            f"## Coverage of the 95 % interval (goal {GOAL[0]}-{GOAL[1]})", ""] \
+            f"claimed 95 % interval. Block: frames per bootstrap block ({default} is the default). Defaults of "
+            f"the uncertainty: {CalibConfig().uncertainty.segments} segments, scale "
+            f"{CalibConfig().uncertainty.scale:g}, inflation {CalibConfig().uncertainty.inflation:g}.", "",
+            f"## The bootstrap alone, per block: coverage of the 95 % interval (goal {GOAL[0]}-{GOAL[1]})", ""] \
         + coverage_table(cells, args.methods, blocks) \
         + ["", f"## What resampling cannot see (block {default})", ""] + floor_table(cells, args.methods, default) \
-        + ["", "## Time of the bootstrap", ""] + timing_lines(cells, args.methods) \
+        + ["", "## The claimed interval: the bootstrap times the inflation, plus the segments' term", ""] \
+        + systematic_table(cells, args.methods, args) \
+        + ["", "## CPU time of the uncertainty", ""] + timing_lines(cells, args.methods) \
         + (["", "## Failed", ""] + failed if failed else []) \
         + (["", args.notes.read_text().rstrip()] if args.notes else [])
 
@@ -207,6 +269,9 @@ def parse_args(argv=None):
     ap.add_argument("--vary", default="none", help="world variation level of every axis (none, low, realistic)")
     ap.add_argument("--methods", default="pnp-kabsch,surgcalib")
     ap.add_argument("--blocks", default="1,5,10,20", help="bootstrap block lengths to score")
+    ap.add_argument("--segments", default="3", help="segment counts of the systematic term to score")
+    ap.add_argument("--scales", default="0,1,2", help="factors of the systematic term to score")
+    ap.add_argument("--inflations", default="1,1.5,2,2.5", help="factors of the bootstrap's spread to score")
     ap.add_argument("--config", default="{}", help="JSON nested CalibConfig overrides")
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
     ap.add_argument("--chosen-on", default="")
@@ -219,6 +284,9 @@ def parse_args(argv=None):
     args.seeds_text, args.seeds = args.seeds, parse_videos(args.seeds)
     args.methods = [m for m in args.methods.split(",") if m]
     args.blocks = [int(b) for b in args.blocks.split(",") if b]
+    args.segments = [int(k) for k in args.segments.split(",") if k]
+    args.scales = [float(v) for v in args.scales.split(",") if v]
+    args.inflations = [float(v) for v in args.inflations.split(",") if v]
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     args.config = json.loads(args.config)
     return args

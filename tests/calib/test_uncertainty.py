@@ -1,5 +1,6 @@
-"""The bootstrap uncertainty of the hand-eye fit: coverage on synthetic problems with known noise, the
-numpy fit against the torch one, and the ``calibration.json`` round trip."""
+"""The uncertainty of the hand-eye fit: coverage on synthetic problems with known noise (independent, correlated,
+and an error shared along the trajectory), the numpy fit against the torch one, and the ``calibration.json``
+round trip."""
 
 from __future__ import annotations
 
@@ -51,6 +52,49 @@ def test_blocks_keep_correlated_frames_together():
     assert blocks.mean() > single.mean() + 0.2
 
 
+def drifting(rng: np.random.Generator, n: int = 60, drift: float = 1.5e-3):
+    """:func:`draw` plus an error common to stretches of ~20 frames: slow sinusoids of random phase per axis
+    (a pose-dependent bias the rigid fit of one stretch absorbs differently from another's)."""
+    T, problem = draw(rng, n=n)
+    k = rng.uniform(0.5, 1.5, size=3) * np.pi / 20
+    problem.p_cam = problem.p_cam + drift * np.sin(np.arange(n)[:, None] * k + rng.uniform(0, 2 * np.pi, 3))
+    return T, problem
+
+
+def drift_coverage(scale: float, inflation: float, draws: int = 20) -> np.ndarray:
+    """``[2]`` coverage of the true ``T`` under the drifting error: default block and segments, the factors
+    ``scale`` (systematic term) and ``inflation`` (bootstrap)."""
+    unc = CalibConfig().uncertainty
+    rng = np.random.default_rng(5)
+    hits = []
+    for k in range(draws):
+        T, problem = drifting(rng)
+        u = bootstrap(problem, problem.fit(), n_boot=40, block=unc.block, seed=k, segments=unc.segments,
+                      scale=scale, inflation=inflation)
+        hits.append(u.contains(T))
+    return np.mean(hits, axis=0)
+
+
+def test_the_segments_term_covers_an_error_shared_along_the_trajectory():
+    # the bootstrap alone cannot see an error common to stretches longer than its blocks
+    unc = CalibConfig().uncertainty
+    plain, with_segments = drift_coverage(0.0, 1.0), drift_coverage(unc.scale, unc.inflation)
+    assert plain[0] < 0.7, plain
+    assert np.all(with_segments >= 0.75) and with_segments[0] >= plain[0] + 0.2, (plain, with_segments)
+
+
+def test_the_segments_term_is_what_the_interval_adds_to_the_bootstrap():
+    T, problem = drifting(np.random.default_rng(4))
+    u = bootstrap(problem, problem.fit(), n_boot=60, block=5, seed=0, segments=3, scale=1.0)
+    assert len(u.segment_deltas) == 3
+    assert np.trace(u.systematic[:3, :3]) > np.trace(np.cov(u.boot, rowvar=False)[:3, :3])
+    expected = np.trace((np.cov(u.boot, rowvar=False) + u.systematic)[:3, :3])
+    assert np.trace(u.covariance[:3, :3]) == pytest.approx(expected, rel=0.5)
+    plain = u.with_scale(0.0)
+    np.testing.assert_array_equal(plain.deltas, u.boot)
+    assert plain.rotation_deg(0.95) < u.rotation_deg(0.95) < u.with_scale(2.0).rotation_deg(0.95)
+
+
 def test_numpy_fit_matches_the_hand_eye_fit():
     rng = np.random.default_rng(0)
     T, problem = draw(rng)
@@ -90,10 +134,14 @@ def test_calibration_json_round_trip(tmp_path):
     assert back["tip_error_mm"]["rms"] == pytest.approx(u.tip_error_mm())
     np.testing.assert_allclose(back["covariance"], u.covariance)
     assert back["n_boot"] == 30 and back["block"] == 5
+    np.testing.assert_allclose(back["systematic_covariance"], u.systematic)
 
 
 def test_config_section():
-    cfg = CalibConfig().updated({"uncertainty": {"n_boot": 0, "block": 3}})
+    cfg = CalibConfig().updated({"uncertainty": {"n_boot": 0, "block": 3, "segments": 2, "scale": 0.5}})
     assert cfg.uncertainty.n_boot == 0 and cfg.uncertainty.block == 3
+    assert cfg.uncertainty.segments == 2 and cfg.uncertainty.scale == 0.5
+    with pytest.raises(ConfigError, match="uncertainty.segments"):
+        CalibConfig().updated({"uncertainty": {"segments": 0}})
     with pytest.raises(ConfigError, match="uncertainty.block"):
         CalibConfig().updated({"uncertainty": {"block": 0}})

@@ -241,10 +241,12 @@ class UncertaintyConfig:
     scale: float = 1.0
     """Factor on the segments' spread added to the bootstrap's (0: the bootstrap alone); calibrated on twin
     seeds, benchmarks/results/uncertainty/."""
+    inflation: float = 1.5
+    """Factor on the bootstrap's replicates (1: as resampled); calibrated on twin seeds as ``scale``."""
 
     def __post_init__(self) -> None:
         _positive("uncertainty", self, ("n_boot", "seed", "scale"), strict=False)
-        _positive("uncertainty", self, ("block", "segments"))
+        _positive("uncertainty", self, ("block", "segments", "inflation"))
 
 
 @dataclass

@@ -185,6 +185,7 @@ def fit_candidate(ctx: ArmContext, st: ArmState, c: Candidate) -> None:
     context = f"{ctx.inputs.arm} hand-eye" + ("" if c.name == ctx.cfg.method else f" ({c.name})")
     st.fit = fit_hand_eye(ctx.p_base, c.p_cam, candidates=c.candidates, weights=c.weights, mad_k=cfg.mad_k,
                           context=context, axes=c.axes(ctx.axes_base()))
+    st.candidate = c
 
 
 def stage_handeye(ctx: ArmContext, st: ArmState) -> None:
@@ -232,16 +233,16 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
 
 
 def stage_uncertainty(ctx: ArmContext, st: ArmState) -> None:
-    """The bootstrap of the returned estimate's hand-eye fit (:mod:`.uncertainty`)."""
+    """The bootstrap of the returned estimate's hand-eye fit (:mod:`.uncertainty`), on the candidate that fit
+    used, so no per-frame pose is recomputed."""
     from surgcalib.calib.uncertainty import HandEyeProblem, bootstrap
 
     cfg = ctx.cfg.uncertainty
-    own = own_candidate(ctx, st)
-    returned = st.selection.get("returned", own.name)
-    c = own if returned == own.name else baseline_candidate(ctx, st)
+    c = st.candidate
     problem = HandEyeProblem(ctx.p_base, c.p_cam, c.candidates, c.weights, c.axes(ctx.axes_base()),
                              ctx.cfg.handeye.mad_k)
-    st.uncertainty = bootstrap(problem, st.fit, cfg.n_boot, cfg.block, cfg.seed)
+    st.uncertainty = bootstrap(problem, st.fit, cfg.n_boot, cfg.block, cfg.seed, cfg.segments, cfg.scale,
+                               cfg.inflation)
     st.timings["uncertainty"] = st.uncertainty.seconds
 
 

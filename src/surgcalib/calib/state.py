@@ -104,6 +104,8 @@ class ArmState:
     overlays: dict[int, np.ndarray] = field(default_factory=dict)
     renders: int = 0
     fit: HandEyeFit | None = None
+    candidate: Any = None
+    """The estimate ``fit`` was fitted on (:class:`surgcalib.calib.select.Candidate`), for the uncertainty."""
     selection: dict[str, Any] = field(default_factory=dict)
     uncertainty: Any = None
     """The bootstrap of the hand-eye fit (:class:`surgcalib.calib.uncertainty.Uncertainty`), or None."""

@@ -1,4 +1,5 @@
-"""The uncertainty of ``T_cam_base``: a moving-block bootstrap over the frames of the hand-eye fit.
+"""The uncertainty of ``T_cam_base``: a moving-block bootstrap over the frames of the hand-eye fit, plus the
+spread of its fits on disjoint segments of the recording.
 
 The per-frame refinements are the expensive part of a calibration; the hand-eye fit that turns them into
 ``T_cam_base`` is milliseconds. So the bootstrap resamples the frames' camera-side pivots (and shaft axes,
@@ -14,24 +15,41 @@ vector of ``R_b Rᵀ`` and the displacement ``T_b c − T c`` of the **workspace
 reported position of the fit's inliers; the reference frame's origin is far away, where a rotation error
 becomes a meaningless translation). From the replicates: the 6x6 covariance, and intervals on the
 rotation angle (deg) and the centroid's displacement (mm) at 68.3 % ("1-sigma") and 95 %, the quantiles of
-the replicates' magnitudes. The predicted tip error is the displacement ``(T_b − T) p_n`` of the reported
-positions of the fit, RMS and 95 % quantile over replicates and frames.
+the replicates' magnitudes. The predicted tip error is the displacement a replicate's 6-vector implies for
+each reported position of the fit (to first order in the rotation), RMS and 95 % quantile over replicates
+and frames.
 
-What resampling cannot see: an error common to every frame of the recording, e.g. a depth bias along the
-viewing ray from an instrument model of the wrong size, moves every pivot together and no replicate
-differs in it. The intervals are the estimation error of this fit given its per-frame poses.
+What resampling cannot see: an error shared by a stretch of the trajectory longer than any block, e.g. the
+kinematic error's dependence on the pose (the best rigid map of one part of the workspace is not that of
+another) or a depth bias along the viewing ray that drifts with the instrument's pose. Every replicate
+contains most of the same frames and so the same error, and the bootstrap interval is too narrow. The
+recording measures this term itself: it is cut into ``segments`` disjoint contiguous parts, each part is
+fitted on its own, and the spread of these fits about the full fit (the sample covariance of their
+6-vectors, ``S``) is what the map changes by when the trajectory changes. Part of that spread is each
+segment's own estimation noise (fewer frames, a smaller workspace), which the bootstrap already accounts
+for; each segment is bootstrapped too, and only the share of ``S`` (per 3-block, rotation and
+translation) their mean own covariance does not explain is kept. The claimed spread adds ``scale²`` times
+that excess to the bootstrap's: each replicate's 6-vector is the bootstrap's plus an independent Gaussian
+draw of that covariance (``systematic``). How a segment's excess disagreement translates into the error
+against the map of a whole, different workspace is not derivable from one recording, so ``scale`` is a
+calibrated constant, chosen on twin seeds (``UncertaintyConfig.scale``, benchmarks/results/uncertainty/),
+as is ``inflation``, a factor on the bootstrap's replicates for the correlated per-frame error that
+neither blocks nor segments resolve in a short recording.
+An error common to every frame alike (a constant depth bias) moves every segment together and stays
+unseen.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 import torch
 
 from surgcalib.calib.handeye import FrameAxes, HandEyeFit, fit_hand_eye
-from surgcalib.errors import DataError
+from surgcalib.errors import DataError, SurgcalibError
 from surgcalib.geometry.se3 import so3_log
 
 #: Confidence levels of the intervals: "1-sigma" (68.27 %) and 95 %.
@@ -70,27 +88,82 @@ class HandEyeProblem:
 
 @dataclass
 class Uncertainty:
-    """The bootstrap's account of one arm's ``T_cam_base`` (module docstring).
+    """The account of one arm's ``T_cam_base``: bootstrap plus the segments' systematic term (module docstring).
 
     Attributes:
         T_cam_base: ``[4, 4]`` the estimate the replicates are compared with (m).
         centroid_base: ``[3]`` the workspace centroid (m, reported frame).
-        deltas: ``[B, 6]`` per replicate, rotation vector (rad) and centroid displacement (m), camera frame.
-        tip_mm: ``[B, n]`` per replicate, the displacement (mm) of each inlier's reported position.
-        n_boot, block, seed: the settings; ``failed``: replicates whose fit failed (too few frames).
-        problem: what was resampled, so the bootstrap can be re-run with other settings.
+        points_base: ``[n, 3]`` the fit's inlier reported positions (m), where the tip error is predicted.
+        boot: ``[B, 6]`` per bootstrap replicate, rotation vector (rad) and centroid displacement (m), camera frame.
+        segment_deltas: ``[K, 6]`` the same 6-vector of each segment's own fit (K segments that could be fitted).
+        segment_noise: ``[6, 6]`` the segments' mean own bootstrap covariance (their estimation noise).
+        draws: ``[B, K]`` standard normal draws that turn the segments' spread into the systematic term.
+        scale: the systematic term's calibrated factor; inflation: the bootstrap's; n_boot, block, segments,
+        seed: the settings; failed: replicates whose fit failed (too few frames); problem: what was resampled.
     """
 
     T_cam_base: np.ndarray
     centroid_base: np.ndarray
-    deltas: np.ndarray
-    tip_mm: np.ndarray
+    points_base: np.ndarray
+    boot: np.ndarray
+    segment_deltas: np.ndarray
+    segment_noise: np.ndarray
+    draws: np.ndarray
+    scale: float
+    inflation: float
     n_boot: int
     block: int
+    segments: int
     seed: int
     failed: int = 0
     seconds: float = 0.0
     problem: HandEyeProblem | None = None
+
+    def with_scale(self, scale: float, inflation: float = 1.0) -> Uncertainty:
+        """The same bootstrap and segment fits with other calibrated factors (no refit)."""
+        return replace(self, scale=float(scale), inflation=float(inflation))
+
+    def _excess(self) -> np.ndarray:
+        """``[6]`` per component, ``sqrt(f)`` of its 3-block: the share ``f = 1 − tr(noise) / tr(S)`` (>= 0) of
+        the segments' spread ``S`` that their own estimation noise does not explain."""
+        k = len(self.segment_deltas)
+        if k < 2 or self.scale == 0:
+            return np.zeros(6)
+        S = np.diag(self.segment_deltas.T @ self.segment_deltas) / (k - 1)
+        out = []
+        for sl in (slice(0, 3), slice(3, 6)):
+            f = 1.0 - np.trace(self.segment_noise[sl, sl]) / max(S[sl].sum(), 1e-300)
+            out += [np.sqrt(max(f, 0.0))] * 3
+        return np.asarray(out)
+
+    @property
+    def systematic(self) -> np.ndarray:
+        """``[6, 6]`` the systematic term: ``scale² · F S F``, S the segment fits' covariance about the full fit
+        and F the diagonal of :meth:`_excess` (zero with fewer than 2 segments)."""
+        k = len(self.segment_deltas)
+        if k < 2:
+            return np.zeros((6, 6))
+        F = self._excess()
+        return self.scale ** 2 * np.outer(F, F) * (self.segment_deltas.T @ self.segment_deltas) / (k - 1)
+
+    @property
+    def deltas(self) -> np.ndarray:
+        """``[B, 6]`` the claimed spread: each bootstrap replicate times ``inflation`` plus its draw of the
+        systematic term."""
+        k = len(self.segment_deltas)
+        if k < 2 or self.scale == 0:
+            return self.inflation * self.boot
+        systematic = (self.draws @ self.segment_deltas) * self._excess() / np.sqrt(k - 1)
+        return self.inflation * self.boot + self.scale * systematic
+
+    @property
+    def tip_mm(self) -> np.ndarray:
+        """``[B, n]`` per replicate, the displacement (mm) of each inlier's reported position: ``w × (q − c) + t``
+        for the replicate's rotation vector ``w`` and centroid displacement ``t``, ``q`` the point in the camera."""
+        R = self.T_cam_base[:3, :3]
+        lever = (self.points_base - self.centroid_base) @ R.T
+        d = self.deltas
+        return np.linalg.norm(np.cross(d[:, None, :3], lever[None]) + d[:, None, 3:], axis=2) * 1e3
 
     @property
     def covariance(self) -> np.ndarray:
@@ -108,9 +181,8 @@ class Uncertainty:
     def tip_error_mm(self, level: float | None = None) -> float:
         """Predicted tip error (mm) from the calibration alone: RMS over replicates and frames (``level``
         None) or the quantile ``level`` of the displacements."""
-        if level is None:
-            return float(np.sqrt(np.mean(self.tip_mm ** 2)))
-        return float(np.quantile(self.tip_mm, level))
+        tip = self.tip_mm
+        return float(np.sqrt(np.mean(tip ** 2))) if level is None else float(np.quantile(tip, level))
 
     def error(self, T: np.ndarray) -> tuple[float, float]:
         """``(rotation deg, centroid displacement mm)`` of ``T`` against the estimate."""
@@ -125,10 +197,15 @@ class Uncertainty:
     def to_dict(self) -> dict[str, Any]:
         """The ``uncertainty`` entry of ``calibration.json`` (docs/calibration-format.md)."""
         c_cam = self.T_cam_base[:3, :3] @ self.centroid_base + self.T_cam_base[:3, 3]
-        return {"method": f"moving-block bootstrap over frames of the hand-eye fit (blocks of {self.block})",
-                "n_boot": self.n_boot, "block": self.block, "seed": self.seed, "failed": self.failed,
-                "centroid_base_m": self.centroid_base.tolist(), "centroid_cam_m": c_cam.tolist(),
-                "covariance": self.covariance.tolist(),
+        return {"method": f"moving-block bootstrap over frames of the hand-eye fit (blocks of {self.block}) times "
+                          f"{self.inflation:g}, plus {self.scale:g}^2 x the excess covariance of {self.segments} "
+                          "disjoint segments' own fits",
+                "n_boot": self.n_boot, "block": self.block, "segments": self.segments,
+                "segments_fitted": len(self.segment_deltas), "scale": self.scale, "inflation": self.inflation,
+                "seed": self.seed,
+                "failed": self.failed, "centroid_base_m": self.centroid_base.tolist(), "centroid_cam_m": c_cam.tolist(),
+                "covariance": self.covariance.tolist(), "systematic_covariance": self.systematic.tolist(),
+                "bootstrap_covariance": np.cov(self.boot, rowvar=False).tolist(),
                 "covariance_units": "rotation vector (rad), centroid displacement (m), camera frame",
                 "rotation_deg": {k: self.rotation_deg(v) for k, v in LEVELS.items()},
                 "translation_mm": {k: self.translation_mm(v) for k, v in LEVELS.items()},
@@ -150,30 +227,58 @@ def block_indices(n: int, block: int, rng: np.random.Generator) -> np.ndarray:
     return (starts[:, None] + np.arange(block)[None]).ravel()[:n]
 
 
+def replicate_deltas(problem: HandEyeProblem, frames: np.ndarray, T: np.ndarray, centroid: np.ndarray,
+                     n_boot: int, block: int, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """``([B, 6], failed)``: the 6-vectors against ``T`` of ``n_boot`` moving-block resamples of ``frames``."""
+    out, failed = [], 0
+    for _ in range(n_boot):
+        try:
+            Tb = problem.fit(frames[block_indices(len(frames), block, rng)]).T_cam_base
+        except SurgcalibError:  # a resample with fewer than 3 usable or non-collinear frames
+            failed += 1
+            continue
+        out.append(delta(Tb, T, centroid))
+    return np.asarray(out).reshape(-1, 6), failed
+
+
+def segment_fits(problem: HandEyeProblem, centroid: np.ndarray, segments: int, n_boot: int, block: int,
+                 rng: np.random.Generator, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``([K, 6], [6, 6])``: the 6-vector (:func:`delta`) against ``T`` of each of ``segments`` disjoint
+    contiguous parts of the recording fitted on its own (parts with too few usable frames are left out),
+    and the mean of their own bootstrap covariances (``n_boot`` resamples each): the spread their
+    estimation noise alone would give."""
+    edges = np.linspace(0, len(problem.p_base), segments + 1).round().astype(int)
+    out, noise = [], []
+    for a, b in zip(edges[:-1], edges[1:]):
+        frames = np.arange(a, b)
+        try:
+            Tk = problem.fit(frames).T_cam_base
+        except SurgcalibError:  # a part with fewer than 3 usable or non-collinear frames
+            continue
+        out.append(delta(Tk, T, centroid))
+        reps, _ = replicate_deltas(problem, frames, Tk, centroid, n_boot, block, rng)
+        if len(reps) > 1:
+            noise.append(np.cov(reps, rowvar=False))
+    return np.asarray(out).reshape(-1, 6), np.mean(noise, axis=0) if noise else np.zeros((6, 6))
+
+
 def bootstrap(problem: HandEyeProblem, fit: HandEyeFit, n_boot: int = 200, block: int = 5,
-              seed: int = 0) -> Uncertainty:
-    """The moving-block bootstrap of ``problem`` around its fit ``fit`` (module docstring).
+              seed: int = 0, segments: int = 3, scale: float = 0.0, inflation: float = 1.0) -> Uncertainty:
+    """The moving-block bootstrap of ``problem`` around its fit ``fit``, with the systematic term of
+    ``segments`` disjoint parts at factor ``scale``, the bootstrap's spread times ``inflation`` (module docstring).
 
     Raises:
         DataError: fewer than 10 replicates could be fitted.
     """
-    import time
-
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     T = np.asarray(fit.T_cam_base, dtype=np.float64)
-    c = problem.p_base[fit.inliers].mean(axis=0)
     pts = problem.p_base[fit.inliers]
+    c = pts.mean(axis=0)
     rng = np.random.default_rng(seed)
-    deltas, tips, failed = [], [], 0
-    for _ in range(n_boot):
-        try:
-            Tb = problem.fit(block_indices(len(problem.p_base), block, rng)).T_cam_base
-        except DataError:  # a resample with fewer than 3 usable frames
-            failed += 1
-            continue
-        deltas.append(delta(Tb, T, c))
-        tips.append(np.linalg.norm(pts @ (Tb[:3, :3] - T[:3, :3]).T + Tb[:3, 3] - T[:3, 3], axis=1) * 1e3)
-    if len(deltas) < 10:
-        raise DataError(f"bootstrap: only {len(deltas)} of {n_boot} resamples could be fitted")
-    return Uncertainty(T, c, np.asarray(deltas), np.asarray(tips), n_boot, int(block), int(seed), failed,
-                       time.perf_counter() - t0, problem)
+    boot, failed = replicate_deltas(problem, np.arange(len(problem.p_base)), T, c, n_boot, block, rng)
+    if len(boot) < 10:
+        raise DataError(f"bootstrap: only {len(boot)} of {n_boot} resamples could be fitted")
+    seg, noise = segment_fits(problem, c, segments, max(n_boot // max(segments, 1), 10), block, rng, T)
+    draws = rng.standard_normal((len(boot), len(seg)))
+    return Uncertainty(T, c, pts, boot, seg, noise, draws, float(scale), float(inflation), n_boot, int(block),
+                       int(segments), int(seed), failed, time.process_time() - t0, problem)

@@ -1,0 +1,33 @@
+"""The uncertainty stage bootstraps the estimate the hand-eye fit used, without recomputing per-frame poses."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+from test_uncertainty import draw  # beside this file
+
+from surgcalib.calib import pnp
+from surgcalib.calib.config import CalibConfig
+from surgcalib.calib.select import Candidate
+from surgcalib.calib.stages import fit_candidate, stage_uncertainty
+from surgcalib.calib.state import ArmState
+
+
+def test_the_returned_baseline_is_bootstrapped_without_rerunning_epnp(monkeypatch):
+    _, problem = draw(np.random.default_rng(0))
+    cfg = CalibConfig().updated({"method": "surgcalib", "uncertainty": {"n_boot": 20}})
+    ctx = SimpleNamespace(cfg=cfg, p_base=problem.p_base, inputs=SimpleNamespace(arm="PSM1"),
+                          axes_base=lambda: None)
+    st = ArmState(selection={"returned": "pnp-kabsch"})
+    baseline = Candidate("pnp-kabsch", problem.p_cam, problem.candidates)
+    fit_candidate(ctx, st, baseline)
+
+    def no_epnp(*a, **k):
+        raise AssertionError("the uncertainty stage re-ran per-frame EPnP")
+
+    monkeypatch.setattr(pnp, "pnp_init", no_epnp)
+    stage_uncertainty(ctx, st)
+    np.testing.assert_array_equal(st.uncertainty.problem.p_cam, baseline.p_cam)
+    np.testing.assert_allclose(st.uncertainty.T_cam_base, st.fit.T_cam_base)
+    assert st.timings["uncertainty"] == st.uncertainty.seconds
