@@ -122,3 +122,19 @@ def test_the_roll_axes_fix_a_pure_insertion_and_count_by_their_noise():
     assert _rot_err(fit, T) < 3.0
     lam_x, lam_y, lam_z = fit.axis_weights
     assert lam_z > 5 * max(lam_x, lam_y)  # the shaft direction is 5x less noisy than the roll axes
+
+
+def test_well_spread_points_are_not_pulled_by_biased_frame_axes():
+    """A roll offset of the reported shaft frames (a roll-joint error the pivots do not see) must not bias the
+    rotation when the points alone fix it; the axes are used only where the points are not well posed."""
+    from surgcalib.calib.handeye import FrameAxes
+
+    T, _, _, base, _, rng = _line_scene(seed=3)
+    n = len(base)
+    p_base = rng.uniform(-0.02, 0.02, (n, 3))
+    p_cam = p_base @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.0002, (n, 3))
+    roll = np.stack([so3_exp(torch.tensor(np.radians(3.0) * z, dtype=torch.float64)).numpy() for z in base[:, 2]])
+    cam = np.einsum("nij,nkj->nki", roll, base) @ T[:3, :3].T  # every frame turned 3 deg about its own shaft
+    fit = fit_hand_eye(p_base, p_cam, axes=FrameAxes(base, cam))
+    assert fit.well_posed and fit.axis_weights == ()
+    assert _rot_err(fit, T) < 0.3

@@ -4,12 +4,18 @@ Points: the refined end-effector origins (the jaw pivot, origin of the dVRK tool
 camera, against the reported ``measured_cp`` origins in the arm's reported frame, so that
 ``p_cam ≈ T_cam_base · p_base`` (docs/conventions.md).
 
-Frame axes (optional): the axes of every frame's shaft frame, reported (from the kinematics) and estimated
-(from the images), join the points in the rotation fit, ``Σ w ‖R p_base + t − p_cam‖² + Σ_k λ_k Σ w ‖R d_k,base
-− d_k,cam‖²`` (closed form, one SVD). Each ``λ_k`` is the ratio of the point residuals' robust scale to that
-axis' own, re-estimated each iteration, so every term counts by its own noise: the shaft direction, well
-seen in the images, weighs more than the roll about it. The axes fix the rotation where the points alone
-cannot: a clip whose pivots move along a line leaves the rotation about that line free.
+Frame axes (optional): where the points alone do not fix the rotation (the fit is not
+:attr:`HandEyeFit.well_posed`: fewer than 10 inliers, or under 5 mm of spread along a principal axis, as in a
+clip whose pivots move along a line, which leaves the rotation about that line free), the axes of every
+frame's shaft frame, reported (from the kinematics) and estimated (from the images), join the points in the
+rotation fit, ``Σ w ‖R p_base + t − p_cam‖² + Σ_k λ_k Σ w ‖R d_k,base − d_k,cam‖²`` (closed form, one SVD).
+Each ``λ_k`` is the ratio of the point residuals' robust scale to that axis' own, re-estimated each
+iteration, so every term counts by its own noise: the shaft direction, well seen in the images, weighs more
+than the roll about it. Where the points are well posed they are fitted alone: the reported axes carry joint
+errors the jaw pivot does not see (the roll joint's offset, play and gain turn the shaft frame about the
+shaft), which do not average out over frames and, weighted by their noise, outweigh the points; with the
+twin's exact pivots they moved the rotation 0.2-0.6 deg away from the points' own fit
+(docs/decisions/0011-hand-eye-rotation.md).
 
 Outlier rule (iterated until the inlier set stops changing): a frame is excluded when its residual
 exceeds ``median + k · 1.4826 · MAD`` of the current inliers' residuals (a robust 3-sigma for k = 3), or
@@ -25,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from surgcalib.errors import DataError
+from surgcalib.errors import DataError, SurgcalibError
 from surgcalib.geometry.registration import kabsch_umeyama
 
 
@@ -158,21 +164,8 @@ def _summary(T, res, inl, w, thr, it, p_base, lam, axes: FrameAxes | None) -> Ha
     return HandEyeFit(T, res, inl, rms, float(thr), it, spread, tuple(float(v) for v in lam), axis_rms)
 
 
-def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
-                 weights: np.ndarray | None = None, mad_k: float = 3.0, max_iters: int = 20,
-                 context: str = "hand-eye", axes: FrameAxes | None = None) -> HandEyeFit:
-    """Robust weighted rigid fit ``p_cam ≈ T_cam_base · p_base``.
-
-    Args:
-        p_base: ``[N, 3]`` reported end-effector origins (m); ``p_cam``: ``[N, 3]`` estimated ones.
-        candidates: ``[N]`` bool, frames allowed in the fit (default: all finite ones).
-        weights: ``[N]`` non-negative weights w_n (default 1).
-        mad_k: the k of the residual rule ``median + k · 1.4826 · MAD``.
-        axes: the frames' axes, to fit the rotation with (module docstring), or None.
-    """
-    p_base = np.asarray(p_base, dtype=np.float64)
-    p_cam = np.asarray(p_cam, dtype=np.float64)
-    cand, w = _candidates(p_base, p_cam, candidates, weights, context)
+def _robust_fit(p_base, p_cam, cand, w, mad_k: float, max_iters: int, axes: FrameAxes | None) -> HandEyeFit:
+    """The iterated outlier rule of the module docstring over the candidate frames, with or without axes."""
     inl = cand.copy()
     # with axes, the first fit weighs a direction's radian as a micrometre: enough to fix a degenerate set
     thr = np.inf
@@ -195,3 +188,30 @@ def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray |
     T = fit(inl)
     res = _point_residuals(T, p_base, p_cam, cand)
     return _summary(T, res, inl, w, thr, it, p_base, lam, axes)
+
+
+def fit_hand_eye(p_base: np.ndarray, p_cam: np.ndarray, candidates: np.ndarray | None = None,
+                 weights: np.ndarray | None = None, mad_k: float = 3.0, max_iters: int = 20,
+                 context: str = "hand-eye", axes: FrameAxes | None = None) -> HandEyeFit:
+    """Robust weighted rigid fit ``p_cam ≈ T_cam_base · p_base``.
+
+    Args:
+        p_base: ``[N, 3]`` reported end-effector origins (m); ``p_cam``: ``[N, 3]`` estimated ones.
+        candidates: ``[N]`` bool, frames allowed in the fit (default: all finite ones).
+        weights: ``[N]`` non-negative weights w_n (default 1).
+        mad_k: the k of the residual rule ``median + k · 1.4826 · MAD``.
+        axes: the frames' axes, fitted with the points where the points alone are not well posed (module
+            docstring), or None. The result's ``axis_weights`` is empty when they were not used.
+    """
+    p_base = np.asarray(p_base, dtype=np.float64)
+    p_cam = np.asarray(p_cam, dtype=np.float64)
+    cand, w = _candidates(p_base, p_cam, candidates, weights, context)
+    if axes is None:
+        return _robust_fit(p_base, p_cam, cand, w, mad_k, max_iters, None)
+    try:
+        points = _robust_fit(p_base, p_cam, cand, w, mad_k, max_iters, None)
+    except SurgcalibError:  # collinear or coincident points: only the axes can fix the rotation
+        points = None
+    if points is not None and points.well_posed:
+        return points
+    return _robust_fit(p_base, p_cam, cand, w, mad_k, max_iters, axes)
