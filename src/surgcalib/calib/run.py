@@ -86,7 +86,7 @@ def run_calibration(data: str | Path, video: int, out: str | Path, arms: list[st
             shutil.rmtree(out)
         raise
     run = {"root": str(data), "video": int(video), "frames": frames or "all"}
-    cal = _calibration(result, rec, kp, models, device, run)
+    cal = _calibration(result, rec, (kp, kp_right), models, device, run)
     apply_base_frames(cal, dvrk_plan)
     cal_path = write_calibration(out / "calibration.json", cal)
     snippets = write_dvrk_outputs(out, cal, dvrk_plan)
@@ -117,12 +117,15 @@ def _left_sources(rec, keypoints: str, masks: str | Path | None, cfg: CalibConfi
     return kp, kp_src, kp_note, None, "masks_left/ of the recording"
 
 
-def _calibration(result: CalibrationResult, rec, kp, models: dict, device: str, data: dict) -> Calibration:
-    """The calibration file's content: the result, each arm's reprojection band and kinematics, the run's
-    device and data (``data`` gains the applied lags)."""
+def _calibration(result: CalibrationResult, rec, keypoints: tuple, models: dict, device: str,
+                 data: dict) -> Calibration:
+    """The calibration file's content: the result, each arm's reprojection band (from the ``(left, right)``
+    keypoints the calibration used; ``None``: the labels) and kinematics, the run's device and data
+    (``data`` gains the applied lags)."""
+    kp, kp_right = keypoints
     cal = result.to_calibration()
     for arm, r in result.arms.items():
-        cal.arms[arm].extra["reprojection"] = calibration_band(rec, arm, r.T_cam_base, r.frames, kp)
+        cal.arms[arm].extra["reprojection"] = calibration_band(rec, arm, r.T_cam_base, r.frames, kp, kp_right)
     cal.extra["device"] = device
     default = PSM.classic_lnd().name
     cal.extra["kinematics"] = {a: (models[a].name if a in models else default) for a in result.arms}
