@@ -35,3 +35,17 @@ def test_the_model_length_is_kept_when_it_is_right(synth):
     psm, cp, q, jaw, uv, K = _labels(synth, psm_length := 0.0102)
     est = fit_jaw_length(psm, cp, q, jaw, uv, K, InitConfig())
     assert not est.accepted and est.length_m == psm_length == psm.jaw_length, est.reason
+
+
+def test_an_insertion_error_is_not_taken_for_a_jaw_length(synth):
+    """A constant q3 error biases every block's global fit alike; the per-frame refinements see the true shape."""
+    g = synth(120, 2)
+    rng = np.random.default_rng(2)
+    T_ref_rcm = np.eye(4)
+    T_ref_rcm[:3, :3] = so3_exp(torch.tensor(rng.normal(0, 1.0, 3))).numpy()
+    q_rep = g.q.copy()
+    q_rep[:, 2] -= 0.003  # the reported insertion is 3 mm short; the jaws are the model's
+    cp = T_ref_rcm @ g.psm.forward(torch.as_tensor(q_rep), torch.as_tensor(g.jaw)).T_rcm_tip.numpy()
+    uv = g.uv + rng.normal(0, 0.5, g.uv.shape)
+    est = fit_jaw_length(g.psm, cp, q_rep, g.jaw, uv, g.K, InitConfig())
+    assert not est.accepted and est.length_m == g.psm.jaw_length, est.reason

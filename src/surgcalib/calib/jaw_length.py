@@ -9,8 +9,12 @@ within ±:data:`SPAN` of the model's, and the length with the lowest truncated r
 labels is used where the data identify it: the minimum inside the searched range, a likelihood-ratio test
 against the model's length at 1 %, and the estimates of :data:`BLOCKS` blocks of consecutive frames on their
 own at least 3 standard errors from the model's length (the kinematics' errors are correlated over
-neighbouring frames, which the likelihood ratio alone takes for evidence). Otherwise the model's length is
-kept.
+neighbouring frames, which the likelihood ratio alone takes for evidence), and the per-frame refinement of
+each frame's pose from the global fit (:func:`~surgcalib.calib.prior.init_from_prior`, which absorbs what
+the kinematics get wrong frame by frame) fitting the labels better with that length than with the model's
+by 3 standard errors of the paired per-frame costs: a constant joint error biases every block's global
+fit alike, but it does not change the instrument's shape that one frame's labels show. Otherwise the
+model's length is kept.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ from scipy import stats
 
 from surgcalib.calib.config import InitConfig
 from surgcalib.calib.global_pnp import global_pnp
-from surgcalib.calib.pairs import resolve_pairs
-from surgcalib.calib.pnp import keypoint_mask, point_depths, px_per_mm
+from surgcalib.calib.pairs import apply_order, resolve_pairs
+from surgcalib.calib.pnp import keypoint_mask, point_depths, px_per_mm, shaft_keypoints
+from surgcalib.calib.prior import init_from_prior
 from surgcalib.errors import DataError
 from surgcalib.geometry.camera import project_rigid_np
 from surgcalib.kinematics import PSM
@@ -78,6 +83,32 @@ def _cost(psm: PSM, cp, joints, jaw, kp2d, K, cfg: InitConfig, seed: int) -> tup
     return float(e2.sum()), int(have.sum()), float(e2[inl].mean()) if inl.any() else np.inf
 
 
+def _frame_costs(psm: PSM, cp, joints, jaw, kp2d, K, cfg: InitConfig, seed: int) -> np.ndarray:
+    """``[N]`` per frame ``Σ min(e², inlier_mm²)`` (``e`` in mm at the label's depth) of the labels under the
+    per-frame refinement from the global fit with ``psm``'s jaws; NaN where the frame has no pose."""
+    glob = global_pnp(psm, cp, joints, jaw, kp2d, K, cfg, seed=seed)
+    init = init_from_prior(psm, glob.T_cam_ref, cp, joints, jaw, kp2d, K, cfg).init
+    T = np.where(init.ok[:, None, None], init.T_cam_shaft, np.eye(4))[:, None]
+    model = shaft_keypoints(psm, init.alpha, init.theta_l, init.theta_r)
+    uv = apply_order(kp2d, init.order)
+    have = apply_order(keypoint_mask(cfg.keypoints) & np.isfinite(kp2d).all(-1), init.order)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        e = np.linalg.norm(project_rigid_np(T, model, K) - uv, axis=-1) / px_per_mm(K, point_depths(T, model))
+    e2 = np.where(have, np.minimum(np.nan_to_num(e, nan=cfg.inlier_mm), cfg.inlier_mm) ** 2, 0.0)
+    return np.where(init.ok, e2.sum(1), np.nan)
+
+
+def _per_frame_t(psm: PSM, length: float, data: tuple, cfg: InitConfig, seed: int) -> float:
+    """How many standard errors the per-frame cost (:func:`_frame_costs`) is lower with jaws ``length``
+    long than with the model's, paired over the frames with a pose in both (0 with fewer than 3)."""
+    d = _frame_costs(psm, *data, cfg, seed) - _frame_costs(with_jaw_length(psm, length), *data, cfg, seed)
+    d = d[np.isfinite(d)]
+    if len(d) < 3:
+        return 0.0
+    sd = d.std(ddof=1)
+    return float(d.mean() / (sd / np.sqrt(len(d)))) if sd > 0 else (np.inf if d.mean() > 0 else 0.0)
+
+
 def _minimum(psm: PSM, grid: np.ndarray, data: tuple, cfg: InitConfig,
              seed: int) -> tuple[float | None, list[tuple[float, int, float]]]:
     """The length of lowest cost on ``grid`` (parabola through its neighbours; None at an end) and
@@ -128,5 +159,11 @@ def fit_jaw_length(psm: PSM, cp, joints, jaw, kp2d, K, cfg: InitConfig, seed: in
     if not abs(t) >= SIGMAS:
         return JawLength(L0, L0, False, f"not identified: the blocks' own lengths [{mm}] mm are {abs(t):.1f} < "
                          f"{SIGMAS:g} standard errors from the model's")
+    t_frame = _per_frame_t(psm, best, data, cfg, seed)
+    if not t_frame >= SIGMAS:
+        return JawLength(L0, L0, False, f"not identified: {best * 1e3:.2f} mm fits the global PnP better, but the "
+                         f"per-frame refinements fit the labels better by {t_frame:.1f} < {SIGMAS:g} standard errors "
+                         f"(an error of the kinematics, not of the jaws)")
     return JawLength(best, L0, True, f"identified: {best * 1e3:.2f} mm (model {L0 * 1e3:.2f} mm; blocks [{mm}] mm, "
-                     f"{abs(t):.1f} standard errors), the cost lower by {lr:.1f} (noise-scaled) over {c0[1]} labels")
+                     f"{abs(t):.1f} standard errors; per frame {t_frame:.1f}), the cost lower by {lr:.1f} "
+                     f"(noise-scaled) over {c0[1]} labels")
