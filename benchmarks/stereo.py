@@ -233,7 +233,8 @@ def parse_args(argv=None):
     ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
     ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stereo" / "page.md")
-    ap.add_argument("--step-cost", type=Path, help="a benchmarks/stereo_step.py JSON to add as the page's step-cost section")
+    ap.add_argument("--step-cost", type=Path, nargs="*", default=[],
+                    help="benchmarks/stereo_step.py JSON files, each added to the page as a step-cost section")
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     args.seeds_text, args.seeds = args.seeds, parse_videos(args.seeds)
@@ -252,8 +253,8 @@ def main(argv=None) -> int:
     cases = [Case(s, "all", v, f) for f in args.frames for v in args.vary for s in args.seeds]
     cells, wall = run_cells(args, cases, run_case, len(args.variants))
     text = page(cells, args, wall)
-    if args.step_cost is not None:
-        text += step_section(json.loads(args.step_cost.read_text()))
+    for path in args.step_cost:
+        text += step_section(json.loads(path.read_text()))
     write_page(args.out, text, cells)
     print("\n".join(text))
     return 0
