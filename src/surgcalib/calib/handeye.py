@@ -13,8 +13,8 @@ Each ``λ_k`` is the ratio of the point residuals' robust scale to that axis' ow
 iteration, so every term counts by its own noise: the shaft direction, well seen in the images, weighs more
 than the roll about it. Where the points are well posed they are fitted alone: the reported axes carry joint
 errors the jaw pivot does not see (the roll joint's offset, play and gain turn the shaft frame about the
-shaft), which do not average out over frames and, weighted by their noise, outweigh the points; with the
-twin's exact pivots they moved the rotation 0.2-0.6 deg away from the points' own fit
+shaft), which do not average out over frames and, weighted by their noise, outweigh the points; on the
+twin, with exact pivots, adding them made the rotation 0.2-0.6 deg worse on every well-posed arm
 (docs/decisions/0011-hand-eye-rotation.md).
 
 Outlier rule (iterated until the inlier set stops changing): a frame is excluded when its residual
