@@ -205,8 +205,10 @@ class HandEyeConfig:
     weighting: str = "iou"
     """Weights of the fit: ``iou`` (each frame's final mask IoU) or ``uniform``."""
     frame_axes: bool = True
-    """Fit the rotation to the frames' shaft-frame axes too, each axis weighted by its own residual scale
-    (:mod:`surgcalib.calib.handeye`): it fixes what a clip whose pivots barely move leaves free."""
+    """Fit the rotation to the frames' shaft-frame axes too, each axis weighted by its own residual scale,
+    where the points alone are not well posed (:meth:`~surgcalib.calib.handeye.HandEyeFit.well_posed`): the
+    axes fix what a clip whose pivots barely move leaves free, and elsewhere would bias the rotation with
+    the roll joint's errors (decision 0011)."""
     select: bool = True
     """Compare the method's estimate with simpler ones on held-out frames and return the better
     (:mod:`surgcalib.calib.select`)."""
