@@ -14,7 +14,7 @@ import torch
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.losses import keypoint_chamfer, ray_depth_loss, ray_offsets
 from surgcalib.calib.observations import render_camera, silhouette_size
-from surgcalib.calib.pipeline import calibrate
+from surgcalib.calib.pipeline import calibrate, right_view_inputs
 from surgcalib.calib.problem import (
     LOSS_KEYPOINTS,
     N_PARAMS,
@@ -189,6 +189,20 @@ def test_resolve_views_rules(twin_recording):
         resolve_views("stereo", "pnp-kabsch", rec, rec.kp_right, masks)
     with pytest.raises(ConfigError, match="views"):
         CalibConfig(views="both")
+
+
+def test_right_view_defaults_follow_the_left_views_source(twin_recording):
+    """The recording's right labels and masks_right/ stand in only for a left view that is the recording's
+    own: a calibration from detections and predicted masks does not take the right view's ground truth."""
+    rec = load_recording(twin_recording, 0, size=(320, 256), undistort=True)
+    cfg = CalibConfig()
+    st, _ = right_view_inputs(rec, cfg, (None, None), None, None)
+    assert st is not None and st.mask_fn is not None and st.kp is not None
+    detections, predicted = rec.kp_left.copy(), lambda n: rec.mask(n, "left")
+    st, why = right_view_inputs(rec, cfg, (detections, predicted), None, None)
+    assert st is None and why["views"] == "left"
+    st, _ = right_view_inputs(rec, cfg, (None, predicted), None, None)
+    assert st is not None and st.mask_fn is None and st.kp is not None
 
 
 # --------------------------------------------------------------------------------------------- tiny twin

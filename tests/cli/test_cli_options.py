@@ -7,7 +7,7 @@ import typer
 from typer.testing import CliRunner
 
 from surgcalib.cli import load_commands
-from surgcalib.cli._options import parse_frames, parse_ids, parse_keypoint_ids, parse_size
+from surgcalib.cli._options import parse_frames, parse_ids, parse_keypoint_ids, parse_size, right_mask_folder
 
 
 def test_parse_size():
@@ -53,3 +53,12 @@ def test_commands_report_bad_values_by_option(tmp_path):
     assert res.exit_code == 2 and "--videos" in res.output
     res = runner.invoke(app, ["synth", "--out", str(tmp_path / "t"), "--size", "64x"])
     assert res.exit_code == 2 and "WxH" in res.output
+
+
+def test_right_mask_folder_follows_the_masks_root(tmp_path):
+    (tmp_path / "det" / "000003" / "masks_right").mkdir(parents=True)
+    (tmp_path / "bare" / "000003" / "masks_left").mkdir(parents=True)
+    assert right_mask_folder(None, tmp_path / "det", 3) == tmp_path / "det" / "000003" / "masks_right"
+    assert right_mask_folder(None, tmp_path / "bare", 3) is None
+    assert right_mask_folder(None, None, 3) is None
+    assert right_mask_folder(tmp_path / "r", tmp_path / "det", 3) == tmp_path / "r" / "000003" / "masks_right"

@@ -91,8 +91,9 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
         device: ``"cpu"`` or ``"cuda"`` (render on the GPU with the gsplat backend; checked by
             :func:`check_device`).
         kp_right, mask_right_fn: the right view's keypoints ``[N, 14, 2]`` and masks (``n -> uint8 [H, W]``)
-            at the working size; default: the recording's right labels (only when the left keypoints are
-            its labels too) and ``masks_right/``. Used as ``config.views`` says (:mod:`.stereo`).
+            at the working size; default: the recording's right labels and ``masks_right/``, each only when
+            the left keypoints / masks are the recording's own too. Used as ``config.views`` says
+            (:mod:`.stereo`).
     """
     cfg = config or CalibConfig()
     check_device(device)
@@ -107,7 +108,7 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
     if model is None and cfg.method == "surgcalib":
         model = default_model(cfg)
     failed: dict[str, str] = {}
-    stereo, views = right_view_inputs(recording, cfg, kp_left, kp_right, mask_right_fn)
+    stereo, views = right_view_inputs(recording, cfg, (kp_left, mask_fn), kp_right, mask_right_fn)
     for arm in tqdm(arms, desc="arms", unit="arm", leave=False):
         inputs = arm_inputs(recording, arm, kp_left)
         use = idx[inputs.valid[idx]]
@@ -144,12 +145,17 @@ def _pinhole_K(recording) -> np.ndarray:
     return np.asarray(cam.K_left, dtype=np.float64)
 
 
-def right_view_inputs(recording, cfg: CalibConfig, kp_left: np.ndarray | None, kp_right: np.ndarray | None,
+def right_view_inputs(recording, cfg: CalibConfig, left: tuple, kp_right: np.ndarray | None,
                       mask_right_fn) -> tuple[StereoInputs | None, dict]:
-    """The right view's inputs (None: left only) and the decision for ``calibration.json`` (:func:`.stereo.resolve_views`)."""
+    """The right view's inputs (None: left only) and the decision for ``calibration.json`` (:func:`.stereo.resolve_views`).
+
+    ``left`` is ``(kp_left, mask_fn)`` of the left view; the recording's own right labels and ``masks_right/``
+    stand in for a right input not given only where the left one is the recording's own too, so that a
+    calibration from detections never takes the other view's ground truth."""
+    kp_left, mask_fn = left
     if kp_right is None and kp_left is None:
         kp_right = recording.kp_right
-    if mask_right_fn is None and recording.has_masks("right"):
+    if mask_right_fn is None and mask_fn is None and recording.has_masks("right"):
         mask_right_fn = lambda n: recording.mask(n, "right")
     stereo, reason = resolve_views(cfg.views, cfg.method, recording, kp_right, mask_right_fn)
     return stereo, stereo.summary() if stereo is not None else {"views": "left", "reason": reason}

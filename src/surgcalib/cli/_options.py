@@ -92,9 +92,18 @@ def parse_frames(text: str | None, n: int, option: str = "--frames") -> list[int
         raise typer.BadParameter(str(exc)) from None
 
 
-def mask_folder(masks: Path | None, video: int) -> Path | None:
-    """The ``masks_left/`` folder of ``video`` under a ``--masks`` root (None: the recording's own)."""
-    return None if masks is None else masks / f"{video:06d}" / "masks_left"
+def mask_folder(masks: Path | None, video: int, side: str = "left") -> Path | None:
+    """The ``masks_<side>/`` folder of ``video`` under a ``--masks`` root (None: the recording's own)."""
+    return None if masks is None else masks / f"{video:06d}" / f"masks_{side}"
+
+
+def right_mask_folder(masks_right: Path | None, masks: Path | None, video: int) -> Path | None:
+    """The right view's mask folder: ``--masks-right``'s, else the ``--masks`` root's ``masks_right/`` where
+    it has one (None: the recording's own, which the calibration takes only with its own left masks)."""
+    if masks_right is not None:
+        return mask_folder(masks_right, video, "right")
+    folder = mask_folder(masks, video, "right")
+    return folder if folder is not None and folder.is_dir() else None
 
 
 def parse_keypoint_ids(text: str, tips: Sequence[int], option: str = "--ids") -> list[int] | None:

@@ -20,6 +20,7 @@ from surgcalib.cli._options import (
     parse_arms,
     parse_frames,
     parse_size,
+    right_mask_folder,
     size_option,
 )
 
@@ -54,7 +55,7 @@ def calibrate_cmd(
         "(stereo when the recording has right frames and right masks or keypoints); overrides the config file's.")] = None,
     masks_right: Annotated[Optional[Path], typer.Option(
         "--masks-right", help="Root of the right view's masks: MASKS/<video:06d>/masks_right/frame{N}.png "
-        "(default: the recording's masks_right/).")] = None,
+        "(default: the --masks root's masks_right/ where it has one; without --masks, the recording's).")] = None,
     keypoints_right: Annotated[Optional[str], typer.Option(
         "--keypoints-right", help="A SurgPose-format keypoint YAML of the right view's detections (default: "
         "keypoints_right.yaml when the left keypoints are the labels).")] = None,
@@ -88,7 +89,7 @@ def calibrate_cmd(
         res = run_calibration(data, video, out, arms=parse_arms(arms), keypoints=keypoints,
                               masks=mask_folder(masks, video), config=cfg, size=parse_size(size), frames=frames,
                               resume=resume, device=device, keypoints_right=keypoints_right,
-                              masks_right=None if masks_right is None else masks_right / f"{video:06d}" / "masks_right",
+                              masks_right=right_mask_folder(masks_right, masks, video),
                               dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp),
                               arm_json=arm_json, tool_json=tool_json)
     _report(res)
