@@ -53,13 +53,16 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
     "lag": [
         ("2026-12-24 00:37", "7c36729", "lag confidence: margins and the minimum's interval in the recording's own noise"),
     ],
+    "uncertainty": [
+        ("2026-12-24 03:37", "1975a88", "uncertainty: bootstrap x 1.5 plus the excess spread of 3 segments' own fits"),
+    ],
 }
 # The parts of the pipeline whose defaults a benchmark's figures depend on.
 PARTS: dict[str, tuple[str, ...]] = {
     "calib": ("calibration", "init"),
     "robustness": ("calibration", "init", "lag"),
     "stereo": ("calibration", "init", "lag"),
-    "uncertainty": ("calibration", "init"),
+    "uncertainty": ("calibration", "init", "uncertainty"),
     "init_compare": ("init",),
     "perception": ("detector",),
     "perception_e2e": ("detector", "calibration", "init"),
