@@ -278,8 +278,8 @@ class StereoConfig:
     """Distance along the ray (mm) that normalises L_depth and where its Huber turns linear."""
     phase1: bool = False
     """Render the right view in phase 1 too (else only in phase 2 and the read-out; the right keypoint term
-    and L_depth, which render nothing, are in both phases). Off: the same accuracy at 1.56x the left-only
-    CPU instead of 1.91x (benchmarks/results/stereo/cost_report_s21_22_60f.md)."""
+    and L_depth, which render nothing, are in both phases). Off by default: phase 2 fixes the depth with
+    the same accuracy, and the right render is half of a stereo run's cost."""
     render_scale: float = 1.0
     """The right silhouette is rendered and compared at this fraction of ``render_size`` (its keypoints stay
     at ``render_size``); the right view's image work costs about its square."""
