@@ -7,7 +7,14 @@ import typer
 from typer.testing import CliRunner
 
 from surgcalib.cli import load_commands
-from surgcalib.cli._options import parse_frames, parse_ids, parse_keypoint_ids, parse_size, right_mask_folder
+from surgcalib.cli._options import (
+    parse_frames,
+    parse_ids,
+    parse_keypoint_ids,
+    parse_size,
+    right_keypoints_file,
+    right_mask_folder,
+)
 
 
 def test_parse_size():
@@ -62,3 +69,35 @@ def test_right_mask_folder_follows_the_masks_root(tmp_path):
     assert right_mask_folder(None, tmp_path / "bare", 3) is None
     assert right_mask_folder(None, None, 3) is None
     assert right_mask_folder(tmp_path / "r", tmp_path / "det", 3) == tmp_path / "r" / "000003" / "masks_right"
+
+
+def test_detect_views_need_a_right_video_only_when_asked():
+    from surgcalib.cli.perception import _detect_right
+    from surgcalib.errors import DataError
+
+    class Rec:
+        folder = "rec"
+
+        def __init__(self, right):
+            self.right = right
+
+        def has_frames(self, side):
+            return side == "left" or self.right
+
+    assert _detect_right("auto", Rec(True)) and not _detect_right("auto", Rec(False))
+    assert not _detect_right("left", Rec(True)) and _detect_right("stereo", Rec(True))
+    with pytest.raises(DataError, match="no right video"):
+        _detect_right("stereo", Rec(False))
+
+
+def test_right_keypoints_file_is_the_one_detect_wrote_beside_the_left(tmp_path):
+    left = tmp_path / "det" / "000000" / "keypoints_left.yaml"
+    left.parent.mkdir(parents=True)
+    left.write_text("{}")
+    assert right_keypoints_file(None, str(left)) is None  # detect --views left: no right file
+    (left.parent / "keypoints_right.yaml").write_text("{}")
+    assert right_keypoints_file(None, str(left)) == str(left.parent / "keypoints_right.yaml")
+    assert right_keypoints_file(None, "labels") is None
+    assert right_keypoints_file("r.yaml", str(left)) == "r.yaml"
+    other = tmp_path / "mine.yaml"
+    assert right_keypoints_file(None, str(other)) is None

@@ -61,11 +61,18 @@ def test_train_then_detect_feeds_calibrate(twin_recording, tmp_path):
     assert m.shape == (512, 640) and set(np.unique(m).tolist()) <= {0, 1, 3}
     report = json.loads((out / "000001" / "detect.json").read_text())
     assert report["n_frames"] == 12 and report["tip_refiner"] and report["mirror_tips"]
+    # --views auto: the twin has a right video, detected into its own files for calibrate's right view
+    right = yaml.safe_load((out / "000001" / "keypoints_right.yaml").read_text())
+    right_conf = yaml.safe_load((out / "000001" / "keypoints_right_confidence.yaml").read_text())
+    assert sorted(right) == sorted(det) and right_conf != conf  # the other image, not a copy of the left
+    assert json.loads((out / "000001" / "detect_right.json").read_text())["side"] == "right"
+    assert mask_reader(out / "000001" / "masks_right", rec, "right")(4).shape == (512, 640)
     # without mirrored windows; every point written (threshold 0), then the tips alone (the default)
     base = ["detect", str(twin_recording), "--video", "1", "--model", str(model), "--frames", "0:4", "--no-mirror-tips",
             "--threshold", "0", "--no-progress"]
-    r = runner.invoke(app, base + ["--out", str(tmp_path / "det2"), "--ids", "all"])
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "det2"), "--ids", "all", "--views", "left"])
     assert r.exit_code == 0, r.output
+    assert not (tmp_path / "det2" / "000001" / "keypoints_right.yaml").exists()
     assert not json.loads((tmp_path / "det2" / "000001" / "detect.json").read_text())["mirror_tips"]
     r = runner.invoke(app, base + ["--out", str(tmp_path / "det3")])
     assert r.exit_code == 0, r.output

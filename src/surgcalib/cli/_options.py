@@ -97,6 +97,16 @@ def mask_folder(masks: Path | None, video: int, side: str = "left") -> Path | No
     return None if masks is None else masks / f"{video:06d}" / f"masks_{side}"
 
 
+def right_keypoints_file(keypoints_right: str | None, keypoints: str) -> str | None:
+    """The right view's detections: ``--keypoints-right``'s, else a ``keypoints_right.yaml`` beside a
+    ``--keypoints .../keypoints_left.yaml`` (what ``detect`` writes; None: the labels' rule)."""
+    if keypoints_right is not None or keypoints == "labels":
+        return keypoints_right
+    left = Path(keypoints)
+    right = left.with_name("keypoints_right.yaml")
+    return str(right) if left.name == "keypoints_left.yaml" and right.is_file() else None
+
+
 def right_mask_folder(masks_right: Path | None, masks: Path | None, video: int) -> Path | None:
     """The right view's mask folder: ``--masks-right``'s, else the ``--masks`` root's ``masks_right/`` where
     it has one (None: the recording's own, which the calibration takes only with its own left masks)."""

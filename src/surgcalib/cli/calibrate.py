@@ -20,6 +20,7 @@ from surgcalib.cli._options import (
     parse_arms,
     parse_frames,
     parse_size,
+    right_keypoints_file,
     right_mask_folder,
     size_option,
 )
@@ -57,8 +58,9 @@ def calibrate_cmd(
         "--masks-right", help="Root of the right view's masks: MASKS/<video:06d>/masks_right/frame{N}.png "
         "(default: the --masks root's masks_right/ where it has one; without --masks, the recording's).")] = None,
     keypoints_right: Annotated[Optional[str], typer.Option(
-        "--keypoints-right", help="A SurgPose-format keypoint YAML of the right view's detections (default: "
-        "keypoints_right.yaml when the left keypoints are the labels).")] = None,
+        "--keypoints-right", help="A SurgPose-format keypoint YAML of the right view's detections (default: the "
+        "keypoints_right.yaml beside a --keypoints keypoints_left.yaml, as detect writes them; with the labels, "
+        "the recording's).")] = None,
     recorded_base_frame: Annotated[Optional[Path], typer.Option(
         "--recorded-base-frame", help="JSON of each arm's dVRK base frame in effect while recording (a 4x4 list or "
         "{\"reference-frame\": ..., \"transform\": 4x4}; {\"PSM1\": ..., ...} for several arms): the pasted "
@@ -88,7 +90,8 @@ def calibrate_cmd(
         cfg = load_config(config, flags) if config else CalibConfig().updated(flags, "--method/--views")
         res = run_calibration(data, video, out, arms=parse_arms(arms), keypoints=keypoints,
                               masks=mask_folder(masks, video), config=cfg, size=parse_size(size), frames=frames,
-                              resume=resume, device=device, keypoints_right=keypoints_right,
+                              resume=resume, device=device,
+                              keypoints_right=right_keypoints_file(keypoints_right, keypoints),
                               masks_right=right_mask_folder(masks_right, masks, video),
                               dvrk=DvrkOptions(recorded_base_frame, camera_frame, ecm_local_cp),
                               arm_json=arm_json, tool_json=tool_json)

@@ -27,7 +27,7 @@ from surgcalib.cli._options import (
     parse_ids,
     parse_keypoint_ids,
 )
-from surgcalib.errors import ConfigError
+from surgcalib.errors import ConfigError, DataError
 
 OUT_ROOT_HELP = ("Output root laid out as a data root: this video's files go to OUT/<video:06d>/ ({}), so "
                  "that OUT serves as --masks of calibrate and train-perception.")
@@ -80,6 +80,10 @@ def train_perception_cmd(
                f"{res.wall_time_s / 60:.1f} min" + (f", last loss {last['loss']:.3f}" if last else ""))
 
 
+#: Views ``detect`` runs on.
+DetectViews = Literal["auto", "left", "stereo"]
+
+
 @app.command("detect")
 def detect_cmd(
     data: DataArg,
@@ -93,12 +97,13 @@ def detect_cmd(
                        "threshold or ids.")] = None,
     threshold: Annotated[float, typer.Option(help="Confidence below which a point is written as null.")] = 0.3,
     ids: Annotated[str, typer.Option(
-        help="Ids whose points are written, the recording's arms' ids: 'tips' (each arm's jaw tips: 4, 5 "
-             "for PSM1, 11, 12 for PSM3, 18, 19 for PSM2), 'all' (1-5 and 8-12 or 15-19) or a list like "
-             "'3-5,10-12'; the others are written as null. 'tips' calibrated better on unmarked "
-             "instruments and as well on marked ones (docs/perception.md).")] = "tips",
+        help="Ids written (the others as null): 'tips' (each arm's jaw tips, e.g. 4, 5, 11, 12; best on unmarked "
+             "instruments, docs/perception.md), 'all' (1-5 and 8-12 or 15-19) or a list like '3-5,10-12'.")] = "tips",
     frames: FramesOpt = None,
     write_masks: Annotated[bool, typer.Option("--write-masks/--no-write-masks", help="Also write masks_left/.")] = True,
+    views: Annotated[DetectViews, typer.Option(
+        help="'left', 'stereo' (the right video too: keypoints_right.yaml, masks_right/, for calibrate's "
+             "right view) or 'auto' (stereo where the recording has a right video; --from: left).")] = "auto",
     batch: Annotated[int, typer.Option(help="Frames per network call.")] = 4,
     mirror_tips: Annotated[bool, typer.Option(
         "--mirror-tips/--no-mirror-tips",
@@ -115,39 +120,62 @@ def detect_cmd(
     device: Annotated[str, typer.Option(help="torch device.")] = "cpu",
     progress: ProgressOpt = True,
 ) -> None:
-    """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video.
+    """Detect keypoints (SurgPose YAML + confidences) and instrument masks (masks_left/) on a video, and
+    on its right video too where it has one (keypoints_right.yaml, masks_right/; --views).
 
     The network's right-hand and left-hand instruments are written as the recording's arms there: PSM1,
     and PSM3 or PSM2 (ids 15-21, mask value 2)."""
     from surgcalib.data import load_recording
-    from surgcalib.perception.detect import Detector, detect_recording, redetect_recording
+    from surgcalib.perception.detect import Detector, redetect_recording
     from surgcalib.perception.model import load_model
-    from surgcalib.perception.prior import PriorConfig
 
     with reported_errors():
         if (model is None) == (from_dir is None):
             raise ConfigError("give --model (detect) or --from (write an earlier detection again), one of them")
-        trust = {k: v for k, v in (("sigma", prior_sigma), ("sigma_rel", prior_sigma_rel)) if v is not None}
-        prior = PriorConfig(**trust)
+        if from_dir is not None and views == "stereo":
+            raise ConfigError("detect --from writes the left view again; --views stereo needs --model")
         rec = load_recording(data, video, size=None)
-        common = _detect_writing(rec, frames, threshold, write_masks, ids, calibration, prior)
+        common = _detect_writing(rec, frames, threshold, write_masks, ids, calibration,
+                                 (prior_sigma, prior_sigma_rel))
         out_dir = out / f"{video:06d}"
         if from_dir is not None:
             res = redetect_recording(rec, from_dir / f"{video:06d}", out_dir, **common)
         else:
             det = Detector(load_model(model, map_location=device), threads=threads, device=device,
                            mirror_tips=mirror_tips)
-            res = detect_recording(det, rec, out_dir, batch_size=batch, model_path=str(model), progress=progress,
-                                   **common)
+            res = _detect_views(det, rec, out_dir, views, common | dict(batch_size=batch, model_path=str(model),
+                                                                          progress=progress))
     typer.echo(_detect_summary(res, redetected=from_dir is not None))
 
 
+def _detect_views(det, rec, out_dir: Path, views: str, args: dict):
+    """Detect the left video and, as ``views`` says, the right one (without a calibration's prior, which
+    predicts left-camera tips); returns the left's result and prints the right's."""
+    from surgcalib.perception.detect import detect_recording
+
+    res = detect_recording(det, rec, out_dir, **args)
+    if _detect_right(views, rec):
+        right = detect_recording(det, rec, out_dir, **(args | {"calibration": None}), side="right")
+        typer.echo("right view: " + _detect_summary(right, redetected=False))
+    return res
+
+
+def _detect_right(views: str, rec) -> bool:
+    """Whether ``detect`` also runs on the right video (``stereo`` refuses a recording without one)."""
+    if views == "stereo" and not rec.has_frames("right"):
+        raise DataError(f"{rec.folder}: detect --views stereo: the recording has no right video")
+    return views == "stereo" or (views == "auto" and rec.has_frames("right"))
+
+
 def _detect_writing(rec, frames: str | None, threshold: float, write_masks: bool, ids: str,
-                    calibration: Path | None, prior) -> dict:
-    """The arguments that detecting and writing an earlier detection again share: what is written and how."""
+                    calibration: Path | None, trust: tuple) -> dict:
+    """The arguments that detecting and writing an earlier detection again share: what is written and how
+    (``trust``: the tip prior's ``(sigma, sigma_rel)``, None for the default)."""
     from surgcalib.data.calibration_file import read_calibration
     from surgcalib.perception.detect import recording_layout
+    from surgcalib.perception.prior import PriorConfig
 
+    prior = PriorConfig(**{k: v for k, v in zip(("sigma", "sigma_rel"), trust) if v is not None})
     cal = None if calibration is None else read_calibration(calibration)
     return dict(frames=None if frames is None else parse_frames(frames, rec.n_frames), threshold=threshold,
                 write_masks=write_masks, ids=parse_keypoint_ids(ids, recording_layout(rec).tip_ids),

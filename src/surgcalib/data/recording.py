@@ -162,6 +162,10 @@ class Recording:
             raise DataError(f"{self.folder}: no {LABELS_NAME}: {what} needs the recording's keypoint labels "
                             "(ground truth); this recording has none")
 
+    def has_frames(self, side: str = "left") -> bool:
+        """Whether the recording has ``side``'s video or frame folder."""
+        return self._sources.get(check_side(side)) is not None
+
     def has_masks(self, side: str = "left") -> bool:
         """Whether a ``masks_{side}/`` folder exists."""
         return (self.folder / f"masks_{side}").is_dir()

@@ -11,6 +11,10 @@ Output folder (``DIR``)::
     DIR/detections.npz                  the detector's own output (:class:`RawDetections`): every point and
                                         confidence before the threshold, and the tip refiner's peaks
 
+The right view (``side="right"``) writes the same under its own names (:func:`side_files`):
+``keypoints_right.yaml``, ``keypoints_right_confidence.yaml``, ``masks_right/``, ``detect_right.json``,
+``detections_right.npz``; ``calibrate`` then refines in both views from detections alone.
+
 ``calibrate --keypoints DIR/keypoints_left.yaml --masks DIR/masks_left`` takes them as they are.
 
 The network's right-hand and left-hand instruments are written as the recording's arms in those places
@@ -37,7 +41,6 @@ import dataclasses
 import json
 import shutil
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
@@ -69,10 +72,8 @@ from surgcalib.perception.prior import (
     apply_prior,
     kinematic_tips,
 )
+from surgcalib.perception.detections import RAW_FILE, RawDetections, side_files
 from surgcalib.perception.detector import Detector
-
-#: the detector's own output in a detection folder (:class:`RawDetections`)
-RAW_FILE = "detections.npz"
 
 
 def recording_layout(recording) -> ArmLayout:
@@ -127,92 +128,6 @@ def choose_with_calibration(recording, calibration: Calibration, idx: list[int],
 
 
 @dataclass
-class RawDetections:
-    """The detector's own output on a run of frames: before a calibration's prior, a threshold or ids.
-
-    Kept in a detection folder as :data:`RAW_FILE`, so that the tips can be chosen again with a
-    calibration, or written with another threshold, without running the network again
-    (:func:`redetect_recording`).
-    """
-
-    frames: np.ndarray
-    """``[n]`` the frames detected."""
-    uv: np.ndarray
-    """``[n, K, 2]`` points (px of the raw images), K = ``len(DETECTED_IDS)``."""
-    confidence: np.ndarray
-    """``[n, K]``."""
-    peaks: TipPeaks | None
-    """``own [n, A, 2, 2]``, ``candidates [n, A, C, 3]``: the tip refiner's peaks; None without a refiner."""
-    video: int
-    image_size: tuple[int, int]
-    """(W, H) of the images detected."""
-
-    def save(self, path: str | Path) -> None:
-        """Write to ``path`` (``.npz``), atomically."""
-        arrays = {"frames": self.frames, "uv": self.uv, "confidence": self.confidence,
-                  "video": np.array(self.video), "image_size": np.array(self.image_size),
-                  "detected_ids": np.array(DETECTED_IDS)}
-        if self.peaks is not None:
-            arrays |= {"tip_own": self.peaks.own, "tip_candidates": self.peaks.candidates}
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp, open(tmp, "xb") as fh:
-            np.savez_compressed(fh, **arrays)
-
-    @classmethod
-    def load(cls, path: str | Path, recording) -> RawDetections:
-        """Read ``path`` and check that it is of ``recording`` (its video, image size and frames), with a
-        :class:`~surgcalib.errors.DataError` that names the file where it is not."""
-        path = Path(path)
-        if not path.is_file():
-            raise DataError(f"{path}: no such file; it is written by `surgcalib detect` (detect that video "
-                            "again to make one)")
-        try:
-            with np.load(path) as z:
-                a = {k: z[k] for k in z.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise DataError(f"{path}: not a detections file ({exc})") from exc
-        need = {"frames", "uv", "confidence", "video", "image_size", "detected_ids"}
-        if "tip_own" in a or "tip_candidates" in a:
-            need |= {"tip_own", "tip_candidates"}
-        if not need <= set(a):
-            raise DataError(f"{path}: lacks {sorted(need - set(a))}; expected what `surgcalib detect` writes")
-        n, k = len(a["frames"]), len(DETECTED_IDS)
-        if a["detected_ids"].tolist() != list(DETECTED_IDS):
-            raise DataError(f"{path}: its ids are {a['detected_ids'].tolist()}, expected {list(DETECTED_IDS)}")
-        shapes = {"uv": (n, k, 2), "confidence": (n, k)}
-        if "tip_own" in need:
-            c = a["tip_candidates"].shape[-2] if a["tip_candidates"].ndim == 4 else -1
-            shapes |= {"tip_own": (n, len(TIP_SLOTS), 2, 2), "tip_candidates": (n, len(TIP_SLOTS), c, 3)}
-        for key, shape in shapes.items():
-            if a[key].shape != shape:
-                raise DataError(f"{path}: {key} has shape {a[key].shape}, expected {shape} ({n} frames)")
-        size = tuple(int(x) for x in a["image_size"])
-        if int(a["video"]) != int(recording.video) or size != tuple(recording.size):
-            raise DataError(f"{path}: is of video {int(a['video'])} at {size[0]}x{size[1]}, not of video "
-                            f"{recording.video} at {recording.size[0]}x{recording.size[1]}")
-        frames = a["frames"].astype(int)
-        bad = frames[(frames < 0) | (frames >= recording.n_frames)]
-        if len(bad):
-            raise DataError(f"{path}: frame {int(bad[0])} is not in video {recording.video} "
-                            f"({recording.n_frames} frames)")
-        peaks = TipPeaks(a["tip_own"], a["tip_candidates"]) if "tip_own" in need else None
-        return cls(frames, a["uv"], a["confidence"], peaks, int(a["video"]), size)
-
-    def select(self, frames: Iterable[int], path: str | Path) -> RawDetections:
-        """The same for ``frames`` only, each of which must have been detected (``path`` names the file
-        in the error where one was not)."""
-        where = {int(n): k for k, n in enumerate(self.frames)}
-        missing = [int(n) for n in frames if int(n) not in where]
-        if missing:
-            raise DataError(f"{path}: frame {missing[0]} was not detected ({len(missing)} of the frames asked for "
-                            f"were not)")
-        k = np.array([where[int(n)] for n in frames], int)
-        peaks = None if self.peaks is None else TipPeaks(self.peaks.own[k], self.peaks.candidates[k])
-        return dataclasses.replace(self, frames=self.frames[k], uv=self.uv[k], confidence=self.confidence[k],
-                                   peaks=peaks)
-
-
-@dataclass
 class DetectResult:
     """What :func:`detect_recording` wrote and measured."""
 
@@ -252,7 +167,8 @@ def _check_calibration(recording, calibration: Calibration | None, has_refiner: 
 def detect_recording(detector: Detector, recording, out_dir: str | Path, frames: Iterable[int] | None = None,
                      threshold: float = 0.3, write_masks: bool = True, batch_size: int = 4,
                      model_path: str = "", progress: bool = True, ids: Iterable[int] | None = None,
-                     calibration: Calibration | None = None, prior: PriorConfig = PriorConfig()) -> DetectResult:
+                     calibration: Calibration | None = None, prior: PriorConfig = PriorConfig(),
+                     side: str = "left") -> DetectResult:
     """Detect keypoints and masks on every (or the given) frame of a recording and write them.
 
     Args:
@@ -274,40 +190,54 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
             kinematics predict (:func:`choose_with_calibration`). Needs a model with a tip refiner.
         prior: how far those predicted tips are trusted (px of a 640-px-wide image, scaled to the
             recording's width).
+        side: the view detected (``"right"``: the recording's right video, written under
+            :func:`side_files`' names; a calibration guides the left view only).
 
     Returns:
         :class:`DetectResult`.
     """
-    out_dir = Path(out_dir)
+    out_dir, names = Path(out_dir), side_files(side)
+    if calibration is not None and side != "left":
+        raise ConfigError("detect: a calibration guides the left view's tips only (it predicts them in the left camera)")
     layout = recording_layout(recording)
     written = _written_ids(ids, layout)
     _check_calibration(recording, calibration, detector.refiner is not None,
                        f"{model_path or 'the model'}: a calibration guides the tip refiner, and this model has "
                        "none (or it was turned off)")
     idx = list(range(recording.n_frames)) if frames is None else [int(n) for n in frames]
-    uv = np.zeros((len(idx), len(DETECTED_IDS), 2))
-    conf = np.zeros((len(idx), len(DETECTED_IDS)))
-    peaks = TipPeaks.empty(len(idx), len(TIP_SLOTS))
-    mask_dir = out_dir / "masks_left" if write_masks else None
-    t_run = 0.0
-    t0 = time.perf_counter()
-    it = detector.run(recording.iter_frames(idx), batch_size=batch_size)
-    for k, det in enumerate(tqdm(it, total=len(idx), desc=f"detect video {recording.video}", disable=not progress)):
-        t_run += time.perf_counter() - t0
-        uv[k], conf[k] = det.uv, det.confidence
-        if det.peaks is not None:
-            peaks.own[k], peaks.candidates[k] = det.peaks.own, det.peaks.candidates
-        if mask_dir is not None:
-            write_mask(mask_dir, det.frame, layout.relabel_mask(det.mask))
-        t0 = time.perf_counter()
+    mask_dir = out_dir / names["masks"] if write_masks else None
+    uv, conf, peaks, t_run = _run_network(detector, recording, idx, side, batch_size, progress,
+                                          lambda det: write_mask(mask_dir, det.frame, layout.relabel_mask(det.mask))
+                                          if mask_dir is not None else None)
     raw = RawDetections(np.array(idx, int), uv, conf, peaks if detector.refiner is not None else None,
                         int(recording.video), tuple(recording.size))
-    raw.save(out_dir / RAW_FILE)
+    raw.save(out_dir / names["raw"])
     fps = len(idx) / t_run if t_run > 0 else float("nan")
     source = {"model": model_path, "frames_per_s": fps, "threads": torch.get_num_threads(),
               "tip_refiner": detector.refiner is not None,
               "mirror_tips": detector.refiner is not None and detector.mirror_tips}
-    return _write(recording, raw, out_dir, threshold, written, calibration, prior, mask_dir, source)
+    return _write(recording, raw, out_dir, threshold, written, calibration, prior, mask_dir, source, side)
+
+
+def _run_network(detector: Detector, recording, idx: list[int], side: str, batch_size: int, progress: bool,
+                 on_frame) -> tuple[np.ndarray, np.ndarray, TipPeaks, float]:
+    """``(uv, confidence, tip peaks, seconds)`` of the network over frames ``idx`` of ``side``'s video;
+    ``on_frame(detection)`` is called on each (the masks' writing, not timed)."""
+    uv = np.zeros((len(idx), len(DETECTED_IDS), 2))
+    conf = np.zeros((len(idx), len(DETECTED_IDS)))
+    peaks = TipPeaks.empty(len(idx), len(TIP_SLOTS))
+    t_run = 0.0
+    t0 = time.perf_counter()
+    it = detector.run(recording.iter_frames(idx, side), batch_size=batch_size)
+    desc = f"detect video {recording.video}" + ("" if side == "left" else f" ({side})")
+    for k, det in enumerate(tqdm(it, total=len(idx), desc=desc, disable=not progress)):
+        t_run += time.perf_counter() - t0
+        uv[k], conf[k] = det.uv, det.confidence
+        if det.peaks is not None:
+            peaks.own[k], peaks.candidates[k] = det.peaks.own, det.peaks.candidates
+        on_frame(det)
+        t0 = time.perf_counter()
+    return uv, conf, peaks, t_run
 
 
 def redetect_recording(recording, from_dir: str | Path, out_dir: str | Path, frames: Iterable[int] | None = None,
@@ -349,9 +279,11 @@ def redetect_recording(recording, from_dir: str | Path, out_dir: str | Path, fra
 
 
 def _write(recording, raw: RawDetections, out_dir: Path, threshold: float, written: set[int],
-           calibration: Calibration | None, prior: PriorConfig, mask_dir: Path | None, source: dict) -> DetectResult:
-    """Choose the tips with a calibration where there is one, then write the keypoint and confidence
-    YAMLs and ``detect.json`` (``source``: how ``raw`` was detected)."""
+           calibration: Calibration | None, prior: PriorConfig, mask_dir: Path | None, source: dict,
+           side: str = "left") -> DetectResult:
+    """Choose the tips with a calibration where there is one, then write ``side``'s keypoint and confidence
+    YAMLs and report (``detect.json``; ``source``: how ``raw`` was detected)."""
+    names = side_files(side)
     idx = [int(n) for n in raw.frames]
     uv, conf, prior_report = raw.uv, raw.confidence, None
     if calibration is not None:
@@ -369,8 +301,8 @@ def _write(recording, raw: RawDetections, out_dir: Path, threshold: float, writt
             ok = c >= threshold and i in written
             nulls[j] += not ok
             kp_out[n][i] = [round(float(uv[k, j, 0]), 2), round(float(uv[k, j, 1]), 2)] if ok else None
-    kp_path = out_dir / "keypoints_left.yaml"
-    conf_path = out_dir / "keypoints_left_confidence.yaml"
+    kp_path = out_dir / names["keypoints"]
+    conf_path = out_dir / names["confidence"]
     write_keypoints_yaml(kp_path, kp_out)
     write_confidence_yaml(conf_path, conf_out)
     null_fraction = {i: float(nulls[k] / max(1, len(idx))) for k, i in enumerate(out_ids)}
@@ -379,7 +311,8 @@ def _write(recording, raw: RawDetections, out_dir: Path, threshold: float, writt
                "threshold": threshold, "ids": sorted(written),
                "n_frames": len(idx)} | source
               | {"tip_prior": prior_report, "null_fraction": null_fraction, "keypoints": kp_path.name,
-                 "confidence": conf_path.name, "detections": RAW_FILE, "masks": "masks_left" if mask_dir else None})
-    atomic_write_json(out_dir / "detect.json", report, end="", indent=2)
+                 "confidence": conf_path.name, "detections": names["raw"], "masks": names["masks"] if mask_dir else None,
+                 "side": side})
+    atomic_write_json(out_dir / names["report"], report, end="", indent=2)
     return DetectResult(out_dir, kp_path, conf_path, mask_dir, len(idx), source.get("frames_per_s") or float("nan"),
                         null_fraction, report["ids"])
