@@ -37,6 +37,8 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
         ("2026-12-23 22:15", "b7e8c32", "hand-eye rotation fit over every shaft axis"),
         ("2026-12-23 22:28", "b6865e9", "depth scale applied at 3 standard deviations from 1"),
         ("2026-12-24 00:32", "c9dafb6", "views auto: the right view refines the pose where the recording has one"),
+        ("2026-12-24 03:38", "9b8259a", "hand-eye: frame axes only where the points alone are not well posed"),
+        ("2026-12-24 04:09", "546cffe", "stereo.phase1 off: the right view in phase 2 and the read-out only"),
     ],
     "detector": [
         ("2026-12-19 23:27", "c76ecda", "wider deep stages of the network and the tip refiner"),
@@ -49,6 +51,8 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
     ],
     "init": [
         ("2026-12-13 12:56", "3678d7f", "insertion correction from 100 calibrated frames"),
+        ("2026-12-24 03:09", "b0db357", "scale-free PnP and refinement gates (inlier_mm, median + k MAD)"),
+        ("2026-12-24 03:42", "cf9c9ab", "jaw length only where the per-frame refinements confirm it"),
     ],
     "lag": [
         ("2026-12-24 00:37", "7c36729", "lag confidence: margins and the minimum's interval in the recording's own noise"),

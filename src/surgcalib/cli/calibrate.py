@@ -113,8 +113,8 @@ def _report(res) -> None:
             typer.echo(f"{arm}: {what}: {note}")
         if r.uncertainty is not None:
             u = r.uncertainty
-            typer.echo(f"{arm}: uncertainty (bootstrap over frames, 1-sigma / 95 %): rotation "
-                       f"{u.rotation_deg(0.6827):.2f} / {u.rotation_deg(0.95):.2f} deg, translation at the "
+            typer.echo(f"{arm}: uncertainty (bootstrap over frames and segments' spread, 1-sigma / 95 %): "
+                       f"rotation {u.rotation_deg(0.6827):.2f} / {u.rotation_deg(0.95):.2f} deg, translation at the "
                        f"workspace centroid {u.translation_mm(0.6827):.2f} / {u.translation_mm(0.95):.2f} mm, "
                        f"predicted tip error {u.tip_error_mm():.2f} mm RMS (an error common to every frame, "
                        "e.g. a depth bias of the instrument model, is not in it)")
