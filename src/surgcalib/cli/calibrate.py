@@ -58,9 +58,8 @@ def calibrate_cmd(
         "--masks-right", help="Root of the right view's masks: MASKS/<video:06d>/masks_right/frame{N}.png "
         "(default: the --masks root's masks_right/ where it has one; without --masks, the recording's).")] = None,
     keypoints_right: Annotated[Optional[str], typer.Option(
-        "--keypoints-right", help="A SurgPose-format keypoint YAML of the right view's detections (default: the "
-        "keypoints_right.yaml beside a --keypoints keypoints_left.yaml, as detect writes them; with the labels, "
-        "the recording's).")] = None,
+        "--keypoints-right", help="The right view's detections, SurgPose YAML (default: keypoints_right.yaml "
+        "beside a --keypoints keypoints_left.yaml, as detect writes; with the labels, the recording's).")] = None,
     recorded_base_frame: Annotated[Optional[Path], typer.Option(
         "--recorded-base-frame", help="JSON of each arm's dVRK base frame in effect while recording (a 4x4 list or "
         "{\"reference-frame\": ..., \"transform\": 4x4}; {\"PSM1\": ..., ...} for several arms): the pasted "

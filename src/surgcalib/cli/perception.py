@@ -92,9 +92,8 @@ def detect_cmd(
                                                          "masks_left/"))],
     model: Annotated[Optional[Path], typer.Option(help="Model file from train-perception.")] = None,
     from_dir: Annotated[Optional[Path], typer.Option(
-        "--from", help="Instead of --model: the --out root of an earlier detect of this video, written "
-                       "again without the network (its detections.npz) with --calibration, another "
-                       "threshold or ids.")] = None,
+        "--from", help="Instead of --model: an earlier detect's --out root, written again without the network "
+                       "(its detections.npz) with --calibration, another threshold or ids.")] = None,
     threshold: Annotated[float, typer.Option(help="Confidence below which a point is written as null.")] = 0.3,
     ids: Annotated[str, typer.Option(
         help="Ids written (the others as null): 'tips' (each arm's jaw tips, e.g. 4, 5, 11, 12; best on unmarked "
