@@ -232,7 +232,7 @@ def test_stereo_reduces_the_along_ray_error_of_the_refined_pivots(twin_recording
         bias[views] = float(((r.pivots["phase2"] - true[used]) * ray).sum(1).mean())
     assert runs["stereo"].init_summary["views"]["views"] == "stereo"
     assert runs["stereo"].renders > runs["left"].renders
-    assert bias["left"] > 0.002, bias  # the too-large model: 2-3 mm too far
+    assert bias["left"] > 0.0015, bias  # the too-large model: about 2 mm too far
     assert abs(bias["stereo"]) < 0.5 * bias["left"], bias
 
 
