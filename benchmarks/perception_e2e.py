@@ -5,19 +5,20 @@ On a twin root the perception model never saw (another seed):
 1. ``detect`` on the calibration video (every frame, raw size): keypoints YAML + ``masks_left/``.
 2. ``calibrate`` that video twice with the same settings: from the recording's labels and true masks,
    and from the detected keypoints and predicted masks (``--keypoints DIR/keypoints_left.yaml --masks
-   DIR/masks_left``); the keypoint-only ``pnp-kabsch`` baseline both ways too (seconds). The detector
-   sees the left image only, so the calibration from detections uses the left view only (``views: left``),
-   and the one from labels is run left-only too beside the config's own views.
+   DIR/masks_left``); the keypoint-only ``pnp-kabsch`` baseline both ways too (seconds). ``detect`` runs on
+   the right video too where the twin has one, so the calibration from detections refines in both views
+   from the right detections (never the twin's true right masks), and once left-only (``views: left``)
+   beside the same from labels.
 3. ``evaluate`` them all on the held-out video(s) with the paper's protocol (tool-tip errors, and on
    the twin the error of T_cam_base against the oracle).
 
 Equivalent commands (what this script runs through the same library calls)::
 
-    surgcalib detect DATA --video 0 --model MODEL.pt --out OUT/detections
+    surgcalib detect DATA --video 0 --model MODEL.pt --out DET   # DET/000000/: both videos where there are two
     surgcalib calibrate DATA --video 0 --frames 0:150:3 --config CFG.json --out OUT/labels
-    surgcalib calibrate DATA --video 0 --frames 0:150:3 --config CFG.json --out OUT/detected \\
-        --keypoints OUT/detections/keypoints_left.yaml --masks OUT/detections/masks_left
-    surgcalib evaluate DATA -c labels=OUT/labels/calibration.json -c detected=OUT/detected/calibration.json \\
+    surgcalib calibrate DATA --video 0 --frames 0:150:3 --config CFG.json --out OUT/detected_both \
+        --keypoints DET/000000/keypoints_left.yaml --masks DET   # takes DET's right view beside them
+    surgcalib evaluate DATA -c labels=OUT/labels/calibration.json -c detected=OUT/detected_both/calibration.json \
         --videos 1
 
 On a twin with world variation (``surgcalib synth --vary``, whose lag axis shifts the kinematics against
@@ -121,7 +122,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, default=Path("out/perception_e2e"))
     ap.add_argument("--results", type=Path, default=Path("benchmarks/results/perception_e2e/calib_from_detections.md"))
     ap.add_argument("--only", default=None,
-                    help="comma list of the calibrations to run, by folder: labels, labels_left, detected, "
+                    help="comma list of the calibrations to run, by folder: labels, labels_left, detected_both, detected, "
                          "pnp_labels, pnp_detected (default all); one from labels left by an earlier call is "
                          "still shown")
     ap.add_argument("--labels-only", action="store_true",
@@ -151,8 +152,12 @@ def _detections(args: argparse.Namespace, times: dict[str, float]) -> tuple[dict
     t0 = time.perf_counter()
     rec = load_recording(args.data, args.video, size=None)
     ids = parse_keypoint_ids(args.ids, recording_layout(rec).tip_ids)
-    det = detect_recording(Detector(load_model(args.model), threads=args.threads), rec, args.out / "detections",
-                           threshold=args.threshold, model_path=str(args.model), ids=ids)
+    detector = Detector(load_model(args.model), threads=args.threads)
+    det = detect_recording(detector, rec, args.out / "detections", threshold=args.threshold,
+                           model_path=str(args.model), ids=ids)
+    if rec.has_frames("right"):
+        detect_recording(detector, rec, args.out / "detections", threshold=args.threshold,
+                         model_path=str(args.model), ids=ids, side="right")
     rec.close()
     times["detect"] = time.perf_counter() - t0
     summary = {"frames_per_s": det.frames_per_s, "n_frames": det.n_frames,
@@ -163,21 +168,24 @@ def _detections(args: argparse.Namespace, times: dict[str, float]) -> tuple[dict
 
 def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float],
                   detections_reused: bool = False) -> tuple[dict, dict, dict]:
-    """``(calibrations, notes, failed)`` by name: the five calibrations (labels or detections, surgcalib or
-    pnp-kabsch; surgcalib from labels also left-only, as the detections are), each one's wall time added to ``times``; one from labels is reused where a run with the
+    """``(calibrations, notes, failed)`` by name: the six calibrations (labels or detections, surgcalib or
+    pnp-kabsch; surgcalib both ways also left-only), each one's wall time added to ``times``; one from labels is reused where a run with the
     same data, video and frames left it."""
     out: Path = args.out
-    masks_det = out / "detections" / "masks_left"
-    runs = {  # name: (method, keypoints, masks, folder, views); the detector sees the left image only, so a
-        # calibration from detections is left-only: on a stereo twin ``views: auto`` would add the true right masks
-        "surgcalib, labels + true masks": ("surgcalib", "labels", None, "labels", None),
-        "surgcalib, labels + true masks, left view": ("surgcalib", "labels", None, "labels_left", "left"),
-        "surgcalib, detections + predicted masks (left view)": ("surgcalib", kp_file, masks_det, "detected", "left"),
-        "pnp-kabsch, labels": ("pnp-kabsch", "labels", None, "pnp_labels", None),
-        "pnp-kabsch, detections": ("pnp-kabsch", kp_file, None, "pnp_detected", None),
+    det = out / "detections"
+    right = (str(det / "keypoints_right.yaml"), det / "masks_right") if (det / "masks_right").is_dir() else None
+    runs = {  # name: (method, keypoints, masks, folder, views, the right view's detections or None)
+        "surgcalib, labels + true masks": ("surgcalib", "labels", None, "labels", None, None),
+        "surgcalib, labels + true masks, left view": ("surgcalib", "labels", None, "labels_left", "left", None),
+        "surgcalib, detections + predicted masks": ("surgcalib", kp_file, det / "masks_left", "detected_both",
+                                                     None if right else "left", right),
+        "surgcalib, detections + predicted masks (left view)": ("surgcalib", kp_file, det / "masks_left", "detected",
+                                                                 "left", None),
+        "pnp-kabsch, labels": ("pnp-kabsch", "labels", None, "pnp_labels", None, None),
+        "pnp-kabsch, detections": ("pnp-kabsch", kp_file, None, "pnp_detected", None, None),
     }
     cals, notes, failed = {}, {}, {}
-    for name, (method, kp, masks, sub, views) in runs.items():
+    for name, (method, kp, masks, sub, views, right_det) in runs.items():
         if args.labels_only and kp != "labels":
             continue
         done = out / sub / "e2e_run.json"
@@ -195,8 +203,10 @@ def _calibrations(args: argparse.Namespace, kp_file: str, times: dict[str, float
         cfg = base.updated({**args.config_overrides, "method": method, **({"views": views} if views else {})},
                            "--config")
         try:
+            kp_right, masks_right = right_det or (None, None)
             res = run_calibration(args.data, args.video, out / sub, keypoints=kp, masks=masks, config=cfg,
-                                  size=args.size, frames=args.frames, plots=False)
+                                  size=args.size, frames=args.frames, plots=False, keypoints_right=kp_right,
+                                  masks_right=masks_right)
         except DataError as e:  # e.g. pnp-kabsch from the tips alone: EPnP needs more points a frame
             failed[name] = str(e)
             continue
