@@ -113,3 +113,15 @@ def test_a_config_with_the_replaced_pixel_gates_names_the_new_field():
         InitConfig(inlier_mm=0.0)
     with pytest.raises(ConfigError, match=r"init.mad_k must be > 0"):
         InitConfig(mad_k=-1.0)
+
+
+def test_global_pnp_from_the_jaw_tips_alone(synth):
+    """Two labels a frame (the jaw tips, ``detect``'s default) still give the global fit its image scale."""
+    g = synth(60, seed=7)
+    cp, T_cam_ref = _reported(g, seed=12)
+    uv = _mismatched(g, mm=0.3, noise_px=0.4, seed=8)
+    tips = np.full_like(uv, np.nan)
+    tips[:, 3:5] = uv[:, 3:5]
+    glob = global_pnp(g.psm, cp, g.q, g.jaw, tips, g.K, CFG)
+    assert glob.n_inliers >= 0.9 * glob.n_points
+    assert np.degrees(rotation_angle(glob.T_cam_ref[:3, :3], T_cam_ref[:3, :3])) < 1.0

@@ -92,12 +92,16 @@ def _ransac_sets(P: np.ndarray, kp2d: np.ndarray, have: np.ndarray):
 
 
 def _apparent_scale(P: np.ndarray, kp2d: np.ndarray, have: np.ndarray) -> float:
-    """Median over frames with >= 3 labels of :func:`~surgcalib.calib.pnp.apparent_px_per_mm` (px per mm)."""
+    """Median over frames with >= 3 labels of :func:`~surgcalib.calib.pnp.apparent_px_per_mm` (px per mm);
+    where no frame has 3 (the jaw tips alone, as ``detect`` writes them), the same of every label of every
+    frame together, whose spread is the workspace's."""
     s = [apparent_px_per_mm(P[i, h], kp2d[i, h]) for i, h in enumerate(have) if h.sum() >= 3]
+    if not s and have.sum() >= 3:
+        s = [apparent_px_per_mm(P[have], kp2d[have])]
     s = np.asarray(s, dtype=np.float64)
     s = s[np.isfinite(s) & (s > 0)]
     if not len(s):
-        raise DataError("global PnP: no frame has 3 labelled keypoints with valid kinematics")
+        raise DataError("global PnP: fewer than 3 labelled keypoints with valid kinematics")
     return float(np.median(s))
 
 
