@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 from surgcalib.calib.checkpoint import Checkpointer, checkpoint_path, run_stages
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.result import ArmResult, CalibrationResult
+from surgcalib.calib.sources import right_keypoints
 from surgcalib.calib.stages import arm_stages
 from surgcalib.calib.state import ArmContext, ArmInputs, ArmState
 from surgcalib.calib.stereo import StereoInputs, resolve_views
@@ -153,8 +154,7 @@ def right_view_inputs(recording, cfg: CalibConfig, left: tuple, kp_right: np.nda
     stand in for a right input not given only where the left one is the recording's own too, so that a
     calibration from detections never takes the other view's ground truth."""
     kp_left, mask_fn = left
-    if kp_right is None and kp_left is None:
-        kp_right = recording.kp_right
+    kp_right = right_keypoints(recording, kp_left, kp_right)
     if mask_right_fn is None and mask_fn is None and recording.has_masks("right"):
         mask_right_fn = lambda n: recording.mask(n, "right")
     stereo, reason = resolve_views(cfg.views, cfg.method, recording, kp_right, mask_right_fn)

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from surgcalib.calib.sources import right_keypoints
 from surgcalib.data.surgpose import TIP_IDS
 from surgcalib.kinematics.tips import predict_tips
 
@@ -151,7 +152,7 @@ def recording_residuals(recording, arm: str, T_cam_base: np.ndarray, keypoints: 
     cam = recording.camera
     args = (T_cam_base, recording.cp[arm], recording.jaw[arm], recording.valid[arm])
     out = Residuals(*tip_residuals(*args, arm_tips_uv(kp, arm), cam.K_left, cam.dist_left))
-    kp_r = keypoints_right if keypoints_right is not None else (recording.kp_right if keypoints is None else None)
+    kp_r = right_keypoints(recording, keypoints, keypoints_right)
     if right and kp_r is not None:
         out.error_right, out.residual_right = tip_residuals(*args, arm_tips_uv(kp_r, arm), cam.K_right,
                                                             cam.dist_right, cam.R, cam.T)

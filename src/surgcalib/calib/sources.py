@@ -7,6 +7,7 @@ and masks:
 - :func:`keypoints_from_file`: a detections file in the SurgPose keypoint YAML format (native pixels of
   the left camera, e.g. written by ``surgcalib detect``).
 - :func:`mask_reader`: ``DIR/frame{N}.png`` masks (0 background, value = arm number) at the native size.
+- :func:`right_keypoints`: which right keypoints go with the left ones.
 - :func:`kinematics_from_files`: each arm's kinematic model from the dVRK's own arm and tool JSON files
   (``--arm-json`` / ``--tool-json``), instead of the Classic PSM + LND 400006.
 """
@@ -22,6 +23,15 @@ from surgcalib.arms import ARMS
 from surgcalib.data.surgpose import mask_path, read_mask_png
 from surgcalib.errors import ConfigError, DataError
 from surgcalib.kinematics import PSM
+
+
+def right_keypoints(recording, kp_left: np.ndarray | None, kp_right: np.ndarray | None) -> np.ndarray | None:
+    """The right view's keypoints: ``kp_right`` where given, else the recording's right labels where the left
+    keypoints are its labels too (``kp_left`` None), else None: detections are never paired with the other
+    view's labels."""
+    if kp_right is not None:
+        return kp_right
+    return recording.kp_right if kp_left is None else None
 
 
 def keypoints_from_file(path: str | Path, recording, side: str = "left") -> np.ndarray:

@@ -139,10 +139,6 @@ class RightView:
         return torch.as_tensor(K, dtype=torch.float64)
 
 
-def _has_right_frames(recording) -> bool:
-    return getattr(recording, "report", None) is not None and recording.report.frame_sources.get("right") is not None
-
-
 def resolve_views(views: str, method: str, recording, kp_right: np.ndarray | None,
                   mask_right_fn: Callable[[int], np.ndarray | None] | None) -> tuple[StereoInputs | None, str]:
     """The right view a calibration uses (None: left only) and why, for ``views`` of the config.
@@ -172,7 +168,7 @@ def resolve_views(views: str, method: str, recording, kp_right: np.ndarray | Non
             raise DataError(f"{recording.folder}: views: stereo needs right observations: masks_right/ "
                             "(or --masks-right DIR) or right keypoints (keypoints_right.yaml or --keypoints-right)")
         return None, "views: left (auto: no right masks or keypoints)"
-    if views == "auto" and not _has_right_frames(recording):
+    if views == "auto" and not recording.has_frames("right"):
         return None, "views: left (auto: the recording has no right frames)"
     reason = f"views: stereo ({views}: {' and '.join(what)} through the stereo calibration)"
     return StereoInputs(recording.camera, mask_right_fn, kp_right if has_kp else None, reason), reason
