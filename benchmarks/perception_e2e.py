@@ -57,7 +57,7 @@ from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import compare
 from surgcalib.eval.report import format_comparison
 from surgcalib.io import atomic_write_json, atomic_write_text
-from surgcalib.perception.detect import Detector, detect_recording, recording_layout
+from surgcalib.perception.detect import Detector, detect_views, recording_layout
 from surgcalib.perception.io import read_mask
 from surgcalib.perception.metrics import MaskIoU, keypoint_errors
 from surgcalib.perception.model import load_model
@@ -153,11 +153,8 @@ def _detections(args: argparse.Namespace, times: dict[str, float]) -> tuple[dict
     rec = load_recording(args.data, args.video, size=None)
     ids = parse_keypoint_ids(args.ids, recording_layout(rec).tip_ids)
     detector = Detector(load_model(args.model), threads=args.threads)
-    det = detect_recording(detector, rec, args.out / "detections", threshold=args.threshold,
-                           model_path=str(args.model), ids=ids)
-    if rec.has_frames("right"):
-        detect_recording(detector, rec, args.out / "detections", threshold=args.threshold,
-                         model_path=str(args.model), ids=ids, side="right")
+    det, _ = detect_views(detector, rec, args.out / "detections", threshold=args.threshold,
+                          model_path=str(args.model), ids=ids)
     rec.close()
     times["detect"] = time.perf_counter() - t0
     summary = {"frames_per_s": det.frames_per_s, "n_frames": det.n_frames,

@@ -71,9 +71,11 @@ def test_right_mask_folder_follows_the_masks_root(tmp_path):
     assert right_mask_folder(tmp_path / "r", tmp_path / "det", 3) == tmp_path / "r" / "000003" / "masks_right"
 
 
-def test_detect_views_need_a_right_video_only_when_asked():
-    from surgcalib.cli.perception import _detect_right
+def test_detect_views_need_a_right_video_only_when_asked(monkeypatch):
+    import surgcalib.perception.detect as detect
     from surgcalib.errors import DataError
+
+    monkeypatch.setattr(detect, "detect_recording", lambda det, rec, out, side="left", **kw: side)
 
     class Rec:
         folder = "rec"
@@ -84,10 +86,14 @@ def test_detect_views_need_a_right_video_only_when_asked():
         def has_frames(self, side):
             return side == "left" or self.right
 
-    assert _detect_right("auto", Rec(True)) and not _detect_right("auto", Rec(False))
-    assert not _detect_right("left", Rec(True)) and _detect_right("stereo", Rec(True))
+    def right(views, rec):
+        return detect.detect_views(None, rec, "out", views)[1] is not None
+
+    assert right("auto", Rec(True)) and not right("auto", Rec(False))
+    assert not right("left", Rec(True)) and right("stereo", Rec(True))
     with pytest.raises(DataError, match="no right video"):
-        _detect_right("stereo", Rec(False))
+        right("stereo", Rec(False))
+
 
 
 def test_right_keypoints_file_is_the_one_detect_wrote_beside_the_left(tmp_path):

@@ -27,7 +27,7 @@ from surgcalib.cli._options import (
     parse_ids,
     parse_keypoint_ids,
 )
-from surgcalib.errors import ConfigError, DataError
+from surgcalib.errors import ConfigError
 
 OUT_ROOT_HELP = ("Output root laid out as a data root: this video's files go to OUT/<video:06d>/ ({}), so "
                  "that OUT serves as --masks of calibrate and train-perception.")
@@ -125,7 +125,7 @@ def detect_cmd(
     The network's right-hand and left-hand instruments are written as the recording's arms there: PSM1,
     and PSM3 or PSM2 (ids 15-21, mask value 2)."""
     from surgcalib.data import load_recording
-    from surgcalib.perception.detect import Detector, redetect_recording
+    from surgcalib.perception.detect import Detector, detect_views, redetect_recording
     from surgcalib.perception.model import load_model
 
     with reported_errors():
@@ -138,32 +138,13 @@ def detect_cmd(
                                  (prior_sigma, prior_sigma_rel))
         out_dir = out / f"{video:06d}"
         if from_dir is not None:
-            res = redetect_recording(rec, from_dir / f"{video:06d}", out_dir, **common)
+            res, right = redetect_recording(rec, from_dir / f"{video:06d}", out_dir, **common), None
         else:
             det = Detector(load_model(model, map_location=device), threads=threads, device=device,
                            mirror_tips=mirror_tips)
-            res = _detect_views(det, rec, out_dir, views, common | dict(batch_size=batch, model_path=str(model),
-                                                                          progress=progress))
-    typer.echo(_detect_summary(res, redetected=from_dir is not None))
-
-
-def _detect_views(det, rec, out_dir: Path, views: str, args: dict):
-    """Detect the left video and, as ``views`` says, the right one (without a calibration's prior, which
-    predicts left-camera tips); returns the left's result and prints the right's."""
-    from surgcalib.perception.detect import detect_recording
-
-    res = detect_recording(det, rec, out_dir, **args)
-    if _detect_right(views, rec):
-        right = detect_recording(det, rec, out_dir, **(args | {"calibration": None}), side="right")
-        typer.echo("right view: " + _detect_summary(right, redetected=False))
-    return res
-
-
-def _detect_right(views: str, rec) -> bool:
-    """Whether ``detect`` also runs on the right video (``stereo`` refuses a recording without one)."""
-    if views == "stereo" and not rec.has_frames("right"):
-        raise DataError(f"{rec.folder}: detect --views stereo: the recording has no right video")
-    return views == "stereo" or (views == "auto" and rec.has_frames("right"))
+            res, right = detect_views(det, rec, out_dir, views, batch_size=batch, model_path=str(model),
+                                      progress=progress, **common)
+    typer.echo(_detect_summary(res, redetected=from_dir is not None, right=right))
 
 
 def _detect_writing(rec, frames: str | None, threshold: float, write_masks: bool, ids: str,
@@ -181,14 +162,15 @@ def _detect_writing(rec, frames: str | None, threshold: float, write_masks: bool
                 calibration=cal, prior=prior)
 
 
-def _detect_summary(res, redetected: bool) -> str:
-    """One line: frames and speed, the files written and the id most often written as null."""
+def _detect_summary(res, redetected: bool, right=None) -> str:
+    """One line per view: frames and speed, the files written and the id most often written as null."""
     worst = max(((i, res.null_fraction[i]) for i in res.ids), key=lambda kv: kv[1])
     speed = f" (detected at {res.frames_per_s:.1f} frames/s)" if redetected else \
         f" at {res.frames_per_s:.1f} frames/s"
-    return (f"{res.n_frames} frames{speed}; wrote {res.keypoints_path}, "
+    line = (f"{res.n_frames} frames{speed}; wrote {res.keypoints_path}, "
             f"{res.confidence_path}" + (f", {res.masks_dir}/" if res.masks_dir else "")
             + f"; most nulls: id {worst[0]} ({100 * worst[1]:.0f}%)")
+    return line if right is None else line + "\nright view: " + _detect_summary(right, redetected=False)
 
 
 #: Segmentation back-ends.

@@ -219,6 +219,22 @@ def detect_recording(detector: Detector, recording, out_dir: str | Path, frames:
     return _write(recording, raw, out_dir, threshold, written, calibration, prior, mask_dir, source, side)
 
 
+def detect_views(detector: Detector, recording, out_dir: str | Path, views: str = "auto",
+                 **kwargs) -> tuple[DetectResult, DetectResult | None]:
+    """:func:`detect_recording` (``kwargs``) of the left video and, as ``views`` says, of the right one:
+    ``auto`` where the recording has one, ``stereo`` always (a :class:`~surgcalib.errors.DataError` without
+    one), ``left`` never. The right view is detected without a calibration's prior, which predicts
+    left-camera tips. Returns ``(left, right or None)``."""
+    if views not in ("auto", "left", "stereo"):
+        raise ConfigError(f"detect: views must be auto, left or stereo, got {views!r}")
+    if views == "stereo" and not recording.has_frames("right"):
+        raise DataError(f"{recording.folder}: detect --views stereo: the recording has no right video")
+    left = detect_recording(detector, recording, out_dir, **kwargs)
+    if views == "left" or not recording.has_frames("right"):
+        return left, None
+    return left, detect_recording(detector, recording, out_dir, **(kwargs | {"calibration": None}), side="right")
+
+
 def _run_network(detector: Detector, recording, idx: list[int], side: str, batch_size: int, progress: bool,
                  on_frame) -> tuple[np.ndarray, np.ndarray, TipPeaks, float]:
     """``(uv, confidence, tip peaks, seconds)`` of the network over frames ``idx`` of ``side``'s video;
