@@ -283,6 +283,9 @@ class StereoConfig:
     render_scale: float = 1.0
     """The right silhouette is rendered and compared at this fraction of ``render_size`` (its keypoints stay
     at ``render_size``); the right view's image work costs about its square."""
+    init: bool = True
+    """The kinematic initialisation uses the right keypoints too (:mod:`surgcalib.calib.stereo_init`):
+    its global PnP and per-frame refinements then see depth through the disparity, not the model's size."""
 
     def __post_init__(self) -> None:
         _positive("stereo", self, ("weight", "depth"), strict=False)

@@ -29,10 +29,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-import torch
 
 from surgcalib.errors import DataError, SurgcalibError
-from surgcalib.geometry.registration import kabsch_umeyama
 
 
 @dataclass
@@ -81,11 +79,6 @@ class FrameAxes(NamedTuple):
     cam: np.ndarray
 
 
-def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
-    fit = kabsch_umeyama(torch.as_tensor(src), torch.as_tensor(dst), weights=torch.as_tensor(w))
-    return np.asarray(fit.T, dtype=np.float64)
-
-
 def _fit_axes(src, dst, w, d_src, d_dst, lam: np.ndarray) -> np.ndarray:
     """Weighted rigid fit of points plus axes ``[n, K, 3]`` (``λ [K]`` weighs them; NaN axes ignored)."""
     ws = w / w.sum()
@@ -99,6 +92,22 @@ def _fit_axes(src, dst, w, d_src, d_dst, lam: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, cd - R @ cs
     return T
+
+
+def _fit_points(src, dst, w) -> np.ndarray:
+    """Weighted Kabsch of the points alone (the closed form of :func:`_fit_axes` without axis terms).
+
+    Raises:
+        SurgcalibError: the points of either side are collinear or coincide (the rotation about their line is free).
+    """
+    for name, x in (("reported", src), ("estimated", dst)):
+        c = x - (w / w.sum()) @ x
+        ev = np.linalg.eigvalsh((c * w[:, None]).T @ c)  # ascending
+        if ev[1] <= 1e-12 * max(ev[2], np.finfo(float).tiny):
+            raise SurgcalibError(f"hand-eye: the {name} points are collinear or coincide; a rotation needs at "
+                                 "least 3 non-collinear points with positive weight")
+    none = np.zeros((len(src), 0, 3))
+    return _fit_axes(src, dst, w, none, none, np.zeros(0))
 
 
 def _axis_residuals(T: np.ndarray, axes: FrameAxes) -> np.ndarray:
@@ -173,7 +182,7 @@ def _robust_fit(p_base, p_cam, cand, w, mad_k: float, max_iters: int, axes: Fram
 
     def fit(sel: np.ndarray) -> np.ndarray:
         if axes is None:
-            return _fit(p_base[sel], p_cam[sel], w[sel])
+            return _fit_points(p_base[sel], p_cam[sel], w[sel])
         return _fit_axes(p_base[sel], p_cam[sel], w[sel], axes.base[sel], axes.cam[sel], lam)
 
     it = 0

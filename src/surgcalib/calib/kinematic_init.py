@@ -14,7 +14,7 @@ Conventions (OpenCV camera, ``T_a_b`` maps b-coordinates into a): docs/conventio
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -31,6 +31,16 @@ from surgcalib.calib.insertion import (
 )
 from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.prior import PriorInit, init_from_prior
+from surgcalib.calib.reported import check_inputs
+from surgcalib.calib.stereo_init import (
+    DepthScale,
+    RightLabels,
+    convention_free_points,
+    depth_scale,
+    scale_depth,
+    shift_reference,
+)
+from surgcalib.errors import ShapeError
 from surgcalib.geometry.se3 import rotation_angle
 from surgcalib.kinematics import PaperPose
 
@@ -58,6 +68,7 @@ class KinematicInitResult:
         history: per round, ``(rotation change deg, translation change mm at the centroid)`` of ``T_cam_ref``.
         rounds: rounds run (``len(history)``).
         insertion: the insertion correction of the last round and its evidence (not estimated: default).
+        depth: the depth scale from the right view applied to the final poses (not measured: default).
     """
 
     init: PnPInit
@@ -70,6 +81,7 @@ class KinematicInitResult:
     history: list[tuple[float, float]]
     rounds: int
     insertion: InsertionEstimate = field(default_factory=InsertionEstimate)
+    depth: DepthScale = field(default_factory=DepthScale)
 
 
 def jaw_pivots(psm, init: PnPInit) -> np.ndarray:
@@ -100,7 +112,7 @@ def _change(T_new: np.ndarray, T: np.ndarray, centre: np.ndarray) -> tuple[float
 
 def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None, kp2d: np.ndarray,
                    K: np.ndarray, cfg: InitConfig, dist: np.ndarray | None = None,
-                   seed: int = 0) -> KinematicInitResult:
+                   seed: int = 0, right: RightLabels | None = None) -> KinematicInitResult:
     """Global PnP, refinement from its prior, then up to ``cfg.rounds`` of (hand-eye fit, refinement).
 
     Each round fits ``T_cam_ref`` by :func:`~surgcalib.calib.handeye.fit_hand_eye` of the jaw pivots of
@@ -114,17 +126,25 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
     Args:
         psm, cp, joints, jaw, kp2d, K, dist, seed: as :func:`surgcalib.calib.global_pnp.global_pnp`.
         cfg: the initialisation settings.
+        right: the right image's labels of the same frames, or None. With them, the global PnP's
+            transform and every round's poses are scaled along the viewing rays to where the labels
+            triangulate (:mod:`surgcalib.calib.stereo_init`).
     Raises:
-        ShapeError, DataError: as :func:`~surgcalib.calib.global_pnp.global_pnp`.
+        ShapeError, DataError: as :func:`~surgcalib.calib.global_pnp.global_pnp`; ShapeError also when
+            ``right`` has another number of frames.
     """
+    if right is not None and len(right.kp) != len(joints):
+        raise ShapeError(f"right keypoints: expected [{len(joints)}, 7, 2] like the joints, got {list(right.kp.shape)}")
     glob = global_pnp(psm, cp, joints, jaw, kp2d, K, cfg, dist, seed=seed)
-    cur = init_from_prior(psm, glob.T_cam_ref, cp, joints, jaw, kp2d, K, cfg, dist)
+    tri = None if right is None else right.triangulated(check_inputs(cp, joints, jaw, kp2d, K, dist)[3])
+    T = _stereo_reference(psm, glob.T_cam_ref, cp, joints, jaw, kp2d, K, cfg, dist, tri)
+    cur, depth = _stereo_scaled(psm, init_from_prior(psm, T, cp, joints, jaw, kp2d, K, cfg, dist), tri)
     p_base = np.asarray(cp, dtype=np.float64)[:, :3, 3]
     centre = np.nanmean(p_base, axis=0)
     use_ins = cfg.use_insertion(len(joints))
     u = insertion_directions(psm, cp, joints, jaw) if use_ins else None
     W = confounder_directions(psm, cp, joints, jaw) if use_ins else None
-    T, fit, est, history = glob.T_cam_ref, None, InsertionEstimate(), []
+    fit, est, history = None, InsertionEstimate(), []
     for _ in range(_n_rounds(p_base, cfg)):
         cand = cur.refined if int(cur.refined.sum()) >= MIN_REFINED else cur.init.ok
         ctx = f"{psm.name} kinematic init"
@@ -139,13 +159,33 @@ def kinematic_init(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | No
         history.append((dR, dt))
         T, est = fit.T_cam_base, new
         cp_c, joints_c = corrected_kinematics(psm, cp, joints, jaw, est.offset_m)
-        cur = init_from_prior(psm, T, cp_c, joints_c, jaw, kp2d, K, cfg, dist)
+        cur, depth = _stereo_scaled(psm, init_from_prior(psm, T, cp_c, joints_c, jaw, kp2d, K, cfg, dist), tri)
         if dR < cfg.round_tol_deg and dt < cfg.round_tol_mm and dd < cfg.round_tol_mm:
             break
-    return _result(cur, glob, T, fit, history, est)
-
-
-def _result(cur: PriorInit, glob: GlobalPnP, T: np.ndarray, fit: HandEyeFit | None,
-            history: list[tuple[float, float]], est: InsertionEstimate) -> KinematicInitResult:
     return KinematicInitResult(cur.init, cur.T_prior, cur.refined, cur.prior_rms_px, glob, T, fit, history,
-                               len(history), est)
+                               len(history), est, depth)
+
+
+def _stereo_reference(psm, T_cam_ref, cp, joints, jaw, kp2d, K, cfg: InitConfig, dist,
+                      tri: np.ndarray | None) -> np.ndarray:
+    """``T_cam_ref`` moved along the viewing ray by the depth scale of its kinematic prior against the
+    triangulated labels (unchanged without them, or where too few measure it)."""
+    if tri is None:
+        return T_cam_ref
+    prior = init_from_prior(psm, T_cam_ref, cp, joints, jaw, kp2d, K, cfg, dist, refine=False).init
+    posed = convention_free_points(psm, prior)
+    depth = depth_scale(posed, tri)
+    if not depth.applied:
+        return T_cam_ref
+    return shift_reference(T_cam_ref, np.nanmedian(posed[:, 0], axis=0), depth.scale)
+
+
+def _stereo_scaled(psm, cur: PriorInit, tri: np.ndarray | None) -> tuple[PriorInit, DepthScale]:
+    """The per-frame poses of ``cur`` scaled along their rays by their depth scale against the
+    triangulated labels (:mod:`surgcalib.calib.stereo_init`; unchanged without them)."""
+    if tri is None:
+        return cur, DepthScale()
+    depth = depth_scale(convention_free_points(psm, cur.init), tri)
+    if not depth.applied:
+        return cur, depth
+    return replace(cur, init=scale_depth(cur.init, depth.scale)), depth

@@ -90,8 +90,7 @@ def build_right_view(ctx: ArmContext, init: PnPInit) -> RightView:
         mask, valid = torch.as_tensor(mask), torch.as_tensor(valid)
     tri = None
     if stereo.kp is not None:
-        ids = [i - 1 for i in ctx.recording.keypoint_ids(ctx.inputs.arm)]
-        kp_work = np.asarray(stereo.kp, np.float64)[frames][:, ids]
+        kp_work = ctx.right_keypoints()[init.ok]
         kp = torch.as_tensor(_to_render_px(kp_work, W / ctx.work_size[0], H / ctx.work_size[1]))
         tri = torch.as_tensor(triangulated_keypoints(stereo.camera, ctx.inputs.kp[frames], kp_work))
     K_kpt = render_camera(stereo.K_right, ctx.work_size, cfg.render_size).K

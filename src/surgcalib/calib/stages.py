@@ -47,6 +47,7 @@ def kinematic_summary(kin) -> dict[str, Any]:
     """What the kinematic initialisation decided, for ``calibration.json``: rounds and the insertion."""
     ins = kin.insertion
     return {"init_rounds": int(kin.rounds),
+            "init_depth_scale": kin.depth.to_dict(),
             "init_insertion_correction_mm": float(ins.offset_m) * 1e3,
             "init_insertion": {"accepted": bool(ins.accepted), "reason": ins.reason,
                                "estimate_mm": float(ins.estimate_m) * 1e3,
@@ -70,7 +71,7 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
     if cfg.init_method == "kinematic":
         try:
             kin = kinematic_init(ctx.psm, inp.cp[fr], inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init,
-                                 seed=cfg.seed)
+                                 seed=cfg.seed, right=ctx.right_labels())
             st.init = kin.init
             st.init_summary.update(kinematic_summary(kin))
         except DataError as exc:  # no global fit (too few or contradictory keypoints): per-frame EPnP instead

@@ -61,6 +61,23 @@ class ArmContext:
         """``[N, 3]`` reported jaw pivots (measured_cp origins) of the frames."""
         return self.inputs.cp[self.frames][:, :3, 3]
 
+    def right_keypoints(self) -> np.ndarray | None:
+        """``[N, 7, 2]`` this arm's right keypoints of the frames (working size; None: no right keypoints)."""
+        if self.stereo is None or self.stereo.kp is None:
+            return None
+        ids = [i - 1 for i in self.recording.keypoint_ids(self.inputs.arm)]
+        return np.asarray(self.stereo.kp, np.float64)[self.frames][:, ids]
+
+    def right_labels(self):
+        """The right view for the kinematic initialisation (:class:`~surgcalib.calib.stereo_init.RightLabels`),
+        or None (no right keypoints, or ``stereo.init`` off)."""
+        kp = self.right_keypoints()
+        if kp is None or not self.cfg.stereo.init:
+            return None
+        from surgcalib.calib.stereo_init import RightLabels
+
+        return RightLabels(kp, self.stereo.camera)
+
     def use_jaw_length(self, length: float | None) -> None:
         """Use kinematics whose jaw tips sit ``length`` m from the pivot (None: the model's own)."""
         from surgcalib.calib.jaw_length import with_jaw_length
