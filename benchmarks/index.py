@@ -53,6 +53,7 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
         ("2026-12-13 12:56", "3678d7f", "insertion correction from 100 calibrated frames"),
         ("2026-12-24 03:09", "b0db357", "scale-free PnP and refinement gates (inlier_mm, median + k MAD)"),
         ("2026-12-24 03:42", "cf9c9ab", "jaw length only where the per-frame refinements confirm it"),
+        ("2026-12-24 05:59", "276779f", "stereo depth scale: the initialisation's depth from the triangulated labels"),
     ],
     "lag": [
         ("2026-12-24 00:37", "7c36729", "lag confidence: margins and the minimum's interval in the recording's own noise"),
