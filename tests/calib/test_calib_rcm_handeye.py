@@ -138,3 +138,21 @@ def test_well_spread_points_are_not_pulled_by_biased_frame_axes():
     fit = fit_hand_eye(p_base, p_cam, axes=FrameAxes(base, cam))
     assert fit.well_posed and fit.axis_weights == ()
     assert _rot_err(fit, T) < 0.3
+
+
+def test_points_only_fit_equals_the_weighted_kabsch_umeyama_of_roma():
+    """The hand-eye fit's numpy closed form against the library's roma-based Kabsch on the same weighted set."""
+    from surgcalib.geometry.registration import kabsch_umeyama
+
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        T = np.eye(4)
+        T[:3, :3] = so3_exp(torch.tensor(rng.normal(0, 1.0, 3))).numpy()
+        T[:3, 3] = rng.normal(0, 0.1, 3)
+        p_base = rng.uniform(-0.03, 0.03, (40, 3)) + rng.normal(0, 0.2, 3)
+        p_cam = p_base @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.001, p_base.shape)
+        w = rng.uniform(0.2, 1.0, 40)
+        fit = fit_hand_eye(p_base, p_cam, weights=w, mad_k=1e6)  # no frame is an outlier
+        ref = kabsch_umeyama(torch.as_tensor(p_base), torch.as_tensor(p_cam), weights=torch.as_tensor(w))
+        assert fit.inliers.all()
+        assert np.allclose(fit.T_cam_base, np.asarray(ref.T), atol=1e-10)
