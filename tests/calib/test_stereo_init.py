@@ -45,6 +45,7 @@ def test_depth_scale_is_the_median_ratio_along_the_rays_and_needs_enough_points(
     few = np.full_like(tri, np.nan)
     few[: MIN_POINTS // 2 - 1] = tri[: MIN_POINTS // 2 - 1]
     assert not depth_scale(posed, few).applied and depth_scale(posed, few).scale == 1.0
+    assert depth_scale(posed, few).reason == f"not applied: {2 * (MIN_POINTS // 2 - 1)} points labelled in both views, need {MIN_POINTS}"
     with pytest.raises(ShapeError, match="differ"):
         depth_scale(posed, tri[:, :1])
 
@@ -99,6 +100,8 @@ def test_right_labels_remove_the_depth_bias_of_a_model_of_the_wrong_size(synth, 
     assert abs(_depth_error_mm(g, both.init)) < 1.5  # what is left is the disparity's noise
     assert both.depth.applied and not left.depth.applied
     assert both.depth.n_points >= 2 * 50
+    assert both.depth.to_dict()["reason"].startswith(f"scale {both.depth.scale:.4f}")
+    assert left.depth.to_dict()["reason"].startswith("not measured")
 
 
 def test_right_labels_of_an_exact_model_change_nothing_that_matters(synth):

@@ -13,9 +13,11 @@ from surgcalib.calib.summary_page import decisions, frames_lines, uncertainty_li
 
 def test_decisions_in_words():
     extra = {"init_fallback": "per-frame EPnP, since ...", "jaw_length": {"reason": "not identified"},
+             "init_depth_scale": {"reason": "scale 0.92"},
              "init_insertion": {"reason": "kept at 0"}, "views": {"reason": "views: stereo (auto)"},
              "selection": {"returned": "surgcalib", "reason": "better"}}
     assert decisions(extra) == [("initialisation", "per-frame EPnP, since ..."), ("jaw length", "not identified"),
+                                ("initial depth", "scale 0.92"),
                                 ("insertion correction", "kept at 0"), ("views", "stereo (auto)"),
                                 ("returned the surgcalib estimate", "better")]
     assert decisions({}) == []

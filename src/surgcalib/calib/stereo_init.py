@@ -71,8 +71,19 @@ class DepthScale:
     se: float = float("nan")
     applied: bool = False
 
+    @property
+    def reason(self) -> str:
+        """What was done, in words (for ``calibration.json`` and the summary page)."""
+        if self.applied:
+            return (f"scale {self.scale:.4f} ± {self.se:.4f} from {self.n_points} points labelled in both views: "
+                    "the initial poses moved along their viewing rays to where the labels triangulate")
+        if self.n_points:
+            return f"not applied: {self.n_points} points labelled in both views, need {MIN_POINTS}"
+        return "not measured (no right keypoints, or stereo.init off)"
+
     def to_dict(self) -> dict:
-        return {"scale": self.scale, "points": self.n_points, "se": self.se, "applied": self.applied}
+        return {"scale": self.scale, "points": self.n_points, "se": self.se, "applied": self.applied,
+                "reason": self.reason}
 
 
 def convention_free_points(psm, init: PnPInit) -> np.ndarray:

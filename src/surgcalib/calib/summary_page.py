@@ -36,7 +36,8 @@ def decisions(extra: dict[str, Any]) -> list[tuple[str, str]]:
     out = []
     if "init_fallback" in extra:
         out.append(("initialisation", extra["init_fallback"]))
-    for key, what in (("jaw_length", "jaw length"), ("init_insertion", "insertion correction"), ("views", "views")):
+    for key, what in (("jaw_length", "jaw length"), ("init_depth_scale", "initial depth"),
+                      ("init_insertion", "insertion correction"), ("views", "views")):
         if isinstance(extra.get(key), dict) and "reason" in extra[key]:
             out.append((what, str(extra[key]["reason"]).removeprefix(f"{what}: ")))
     sel = extra.get("selection")
