@@ -15,7 +15,7 @@ than the few pixels of disparity it costs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -124,8 +124,7 @@ def scale_depth(init: PnPInit, scale: float) -> PnPInit:
     """``init`` with every pose's translation times ``scale`` (each pose moved along its viewing ray)."""
     T = init.T_cam_shaft.copy()
     T[:, :3, 3] *= scale
-    return PnPInit(T, init.alpha, init.theta_l, init.theta_r, init.ok, init.rms_px, init.n_points, init.n_inliers,
-                   init.swapped, init.order, init.failures)
+    return replace(init, T_cam_shaft=T)
 
 
 def shift_reference(T_cam_ref: np.ndarray, centre_cam: np.ndarray, scale: float) -> np.ndarray:
