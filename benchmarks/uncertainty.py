@@ -85,17 +85,24 @@ def interval(u) -> dict:
             "trans95": u.translation_mm(LEVEL), "tip_rms_mm": u.tip_error_mm()}
 
 
+def grid_keys(args) -> list[tuple[int, float, float, float, float, str]]:
+    """The ``(segments, scale, inflation, coherent mm, coherent axis deg, key)`` settings of the claimed
+    interval's grid."""
+    return [(k, sc, inf, co, ca, f"{k}/{sc:g}/{inf:g}/{co:g}/{ca:g}") for k in args.segments for sc in args.scales
+            for inf in args.inflations for co in args.coherent for ca in args.coherent_axis]
+
+
 def systematic_figures(problem, fit, args, unc) -> dict:
-    """Per ``segments/scale`` of the grid, the intervals of the bootstrap (the config's block) plus the
-    segments' systematic term; with the CPU seconds of the default setting."""
-    out = {}
-    for k in args.segments:
-        u = bootstrap(problem, fit, unc.n_boot, unc.block, unc.seed, k, 0.0)
-        if k == unc.segments:
-            out["cpu_s"] = u.seconds
-        for sc in args.scales:
-            for inf in args.inflations:
-                out[f"{k}/{sc:g}/{inf:g}"] = interval(u.with_scale(sc, inf))
+    """Per setting of the grid (:func:`grid_keys`), the intervals of the bootstrap (the config's block) times
+    the inflation plus the segments' systematic and the coherent terms; with the CPU seconds of the default
+    setting."""
+    out, fits = {}, {}
+    for k, sc, inf, co, ca, key in grid_keys(args):
+        if k not in fits:
+            fits[k] = bootstrap(problem, fit, unc.n_boot, unc.block, unc.seed, k, 0.0)
+            if k == unc.segments:
+                out["cpu_s"] = fits[k].seconds
+        out[key] = interval(fits[k].with_scale(sc, inf, co, ca))
     return out
 
 
@@ -103,7 +110,7 @@ def add_systematic(cell: dict, args) -> bool:
     """Score the systematic grid of every arm of ``cell`` from its calibration's checkpoints (the stored
     hand-eye inputs and fit), where missing or made with another grid; whether anything was added."""
     unc = CalibConfig().uncertainty
-    keys = {f"{k}/{sc:g}/{inf:g}" for k in args.segments for sc in args.scales for inf in args.inflations}
+    keys = {key for *_, key in grid_keys(args)}
     added = False
     for arm, fig in cell["arms"].items():
         if keys <= set(fig.get("systematic", {})):
@@ -196,20 +203,21 @@ def floor_table(cells: list[dict], methods: list[str], block: str) -> list[str]:
 
 
 def systematic_table(cells: list[dict], methods: list[str], args) -> list[str]:
-    """Coverage of the bootstrap (times the inflation) plus the segments' systematic term, per method (both
-    arms) and setting of the grid."""
-    lines = ["| method | segments | scale | inflation | rotation covered | translation covered | mean 95 % "
-             "interval deg / mm | mean tip error predicted (RMS) mm |", "|---" * 8 + "|"]
-    grid = [(k, sc, inf) for k in args.segments for sc in args.scales for inf in args.inflations]
+    """Coverage of the bootstrap (times the inflation) plus the segments' systematic and the coherent terms,
+    per method (both arms) and setting of the grid."""
+    lines = ["| method | segments | scale | inflation | coherent mm / deg | rotation covered | translation covered | "
+             "mean 95 % interval deg / mm | mean tip error predicted (RMS) mm |", "|---" * 9 + "|"]
+    unc = CalibConfig().uncertainty
+    default = (unc.segments, unc.scale, unc.inflation, unc.coherent_mm, unc.coherent_axis_deg)
     for m in methods:
         rows = [c["arms"][a] for c in cells if c["method"] == m for a in ARMS if a in c["arms"]]
-        for k, sc, inf in grid if rows else []:
-            key, n = f"{k}/{sc:g}/{inf:g}", len(rows)
+        for k, sc, inf, co, ca, key in grid_keys(args) if rows else []:
+            n, mark = len(rows), " (default)" if (k, sc, inf, co, ca) == default else ""
             rot = sum(r["rot_deg"] <= r["systematic"][key]["rot95"] for r in rows)
             tr = sum(r["trans_mm"] <= r["systematic"][key]["trans95"] for r in rows)
             mean = {q: float(np.mean([r["systematic"][key][q] for r in rows])) for q in ("rot95", "trans95",
                                                                                            "tip_rms_mm")}
-            lines.append(f"| {m} | {k} | {sc:g} | {inf:g} | {rot}/{n} ({rot / n:.2f}) | {tr}/{n} ({tr / n:.2f}) | "
+            lines.append(f"| {m}{mark} | {k} | {sc:g} | {inf:g} | {co:g} / {ca:g} | {rot}/{n} ({rot / n:.2f}) | {tr}/{n} ({tr / n:.2f}) | "
                          f"{mean['rot95']:.2f} / {mean['trans95']:.2f} | {mean['tip_rms_mm']:.2f} |")
     return lines
 
@@ -247,11 +255,14 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             f"- Covered: the oracle's rotation angle / centroid displacement from the estimate is within the "
             f"claimed 95 % interval. Block: frames per bootstrap block ({default} is the default). Defaults of "
             f"the uncertainty: {CalibConfig().uncertainty.segments} segments, scale "
-            f"{CalibConfig().uncertainty.scale:g}, inflation {CalibConfig().uncertainty.inflation:g}.", "",
+            f"{CalibConfig().uncertainty.scale:g}, inflation {CalibConfig().uncertainty.inflation:g}, coherent "
+            f"{CalibConfig().uncertainty.coherent_mm:g} mm / {CalibConfig().uncertainty.coherent_axis_deg:g} deg.",
+            "",
             f"## The bootstrap alone, per block: coverage of the 95 % interval (goal {GOAL[0]}-{GOAL[1]})", ""] \
         + coverage_table(cells, args.methods, blocks) \
         + ["", f"## What resampling cannot see (block {default})", ""] + floor_table(cells, args.methods, default) \
-        + ["", "## The claimed interval: the bootstrap times the inflation, plus the segments' term", ""] \
+        + ["", "## The claimed interval: the bootstrap times the inflation, plus the segments' and the coherent "
+              "terms", ""] \
         + systematic_table(cells, args.methods, args) \
         + ["", "## CPU time of the uncertainty", ""] + timing_lines(cells, args.methods) \
         + (["", "## Failed", ""] + failed if failed else []) \
@@ -272,6 +283,8 @@ def parse_args(argv=None):
     ap.add_argument("--segments", default="3", help="segment counts of the systematic term to score")
     ap.add_argument("--scales", default="0,1,2", help="factors of the systematic term to score")
     ap.add_argument("--inflations", default="1,1.5,2,2.5", help="factors of the bootstrap's spread to score")
+    ap.add_argument("--coherent", default="0", help="sizes (mm, at the pivots) of the coherent term to score")
+    ap.add_argument("--coherent-axis", default="0", help="sizes (deg, on the axes) of the coherent term to score")
     ap.add_argument("--config", default="{}", help="JSON nested CalibConfig overrides")
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
     ap.add_argument("--chosen-on", default="")
@@ -287,6 +300,8 @@ def parse_args(argv=None):
     args.segments = [int(k) for k in args.segments.split(",") if k]
     args.scales = [float(v) for v in args.scales.split(",") if v]
     args.inflations = [float(v) for v in args.inflations.split(",") if v]
+    args.coherent = [float(v) for v in args.coherent.split(",") if v]
+    args.coherent_axis = [float(v) for v in args.coherent_axis.split(",") if v]
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     args.config = json.loads(args.config)
     return args

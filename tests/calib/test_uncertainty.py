@@ -1,5 +1,6 @@
 """The uncertainty of the hand-eye fit: coverage on synthetic problems with known noise (independent, correlated,
-and an error shared along the trajectory), the numpy fit against the torch one, and the ``calibration.json``
+an error shared along the trajectory, one shared by every frame), the coherent term's normal matrix against
+the fit's own Monte-Carlo covariance, the numpy fit against the torch one, and the ``calibration.json``
 round trip."""
 
 from __future__ import annotations
@@ -9,8 +10,8 @@ import pytest
 import torch
 
 from surgcalib.calib.config import CalibConfig
-from surgcalib.calib.handeye import fit_hand_eye
-from surgcalib.calib.uncertainty import HandEyeProblem, block_indices, bootstrap
+from surgcalib.calib.handeye import FrameAxes, fit_hand_eye
+from surgcalib.calib.uncertainty import HandEyeProblem, block_indices, bootstrap, delta
 from surgcalib.data.calibration_file import Calibration, read_calibration, write_calibration
 from surgcalib.errors import ConfigError
 from surgcalib.geometry.se3 import so3_exp
@@ -76,9 +77,9 @@ def drift_coverage(scale: float, inflation: float, draws: int = 20) -> np.ndarra
 
 
 def test_the_segments_term_covers_an_error_shared_along_the_trajectory():
-    # the bootstrap alone cannot see an error common to stretches longer than its blocks
-    unc = CalibConfig().uncertainty
-    plain, with_segments = drift_coverage(0.0, 1.0), drift_coverage(unc.scale, unc.inflation)
+    # the bootstrap alone cannot see an error common to stretches longer than its blocks (the segments'
+    # term is an option: the defaults carry the coherent term instead, docs/decisions/0013)
+    plain, with_segments = drift_coverage(0.0, 1.0), drift_coverage(1.0, 1.5)
     assert plain[0] < 0.7, plain
     assert np.all(with_segments >= 0.75) and with_segments[0] >= plain[0] + 0.2, (plain, with_segments)
 
@@ -93,6 +94,76 @@ def test_the_segments_term_is_what_the_interval_adds_to_the_bootstrap():
     plain = u.with_scale(0.0)
     np.testing.assert_array_equal(plain.deltas, u.boot)
     assert plain.rotation_deg(0.95) < u.rotation_deg(0.95) < u.with_scale(2.0).rotation_deg(0.95)
+
+
+def warped(rng: np.random.Generator, size: float = 1.5e-3):
+    """:func:`draw` with an error shared by every frame: a random affine warp of the pivots about their
+    centroid and a common offset, both about ``size`` at the pivots (an instrument model of the wrong size,
+    a constant kinematic error), which no resampling of the frames can see."""
+    T, problem = draw(rng)
+    c = problem.p_base.mean(axis=0)
+    lever = np.sqrt(np.mean(np.sum((problem.p_base - c) ** 2, axis=1)))
+    A = rng.normal(size=(3, 3)) * size / lever / np.sqrt(3)
+    problem.p_cam = problem.p_cam + (problem.p_base - c) @ A.T + rng.normal(size=3) * size
+    return T, problem
+
+
+def test_the_coherent_term_covers_an_error_shared_by_every_frame():
+    rng = np.random.default_rng(11)
+    plain, coherent = [], []
+    for k in range(20):
+        T, problem = warped(rng)
+        u = bootstrap(problem, problem.fit(), n_boot=40, block=5, seed=k, segments=3, coherent_mm=1.5)
+        plain.append(u.with_scale(0.0).contains(T))
+        coherent.append(u.contains(T))
+    plain, coherent = np.mean(plain, axis=0), np.mean(coherent, axis=0)
+    assert np.all(plain < 0.6), plain
+    assert np.all(coherent >= 0.85), coherent
+
+
+def test_the_coherent_rotation_is_a_single_frames_fit_covariance():
+    # σ² M_p⁻¹ is N times the covariance of the fit of N frames under independent noise σ: the normal
+    # matrix is the fit's own (Monte Carlo of the numpy fit, no outliers at this noise)
+    rng = np.random.default_rng(12)
+    T, problem = draw(rng, n=60, sigma=0.0)
+    fit = problem.fit()
+    sigma = 2e-4
+    u = bootstrap(problem, fit, n_boot=20, block=5, seed=0, coherent_mm=sigma * 1e3)
+    exact = problem.p_cam.copy()
+    reps = []
+    for _ in range(400):
+        problem.p_cam = exact + rng.normal(size=exact.shape) * sigma
+        reps.append(delta(problem.fit().T_cam_base, fit.T_cam_base, u.centroid_base))
+    mc = np.cov(np.asarray(reps), rowvar=False) * len(exact)
+    np.testing.assert_allclose(u.coherent[:3, :3], mc[:3, :3], rtol=0.25, atol=0.1 * np.abs(mc[:3, :3]).max())
+    np.testing.assert_allclose(u.coherent[3:, 3:], mc[3:, 3:], rtol=0.25, atol=0.1 * np.abs(mc[3:, 3:]).max())
+
+
+def thin(rng: np.random.Generator, width: float, n: int = 40):
+    """Pivots along a line ``width`` wide across it, with each frame's shaft axis (exact) for the fit."""
+    T, _ = draw(rng, n=n)
+    p_base = np.stack([np.linspace(-0.02, 0.02, n), width * rng.normal(size=n), width * rng.normal(size=n)], 1)
+    d = np.stack([np.zeros(n), np.sin(np.linspace(0, 1, n)), np.cos(np.linspace(0, 1, n))], 1)[:, None]
+    axes = FrameAxes(d, d @ T[:3, :3].T)
+    p_cam = p_base @ T[:3, :3].T + T[:3, 3] + 1e-4 * rng.normal(size=(n, 3))
+    return HandEyeProblem(p_base, p_cam, np.ones(n, bool), axes=axes)
+
+
+def test_the_coherent_rotation_follows_the_levers_and_the_axes_bound_it():
+    rng = np.random.default_rng(13)
+    wide, narrow = (thin(rng, w, 40) for w in (4e-3, 1e-3))
+    rot = {}
+    for name, problem in (("wide", wide), ("narrow", narrow)):
+        fit = problem.fit()
+        u = bootstrap(problem, fit, n_boot=200, block=5, seed=0, coherent_mm=0.3)
+        rot[name] = u.with_scale(0.0, 0.0, 0.3).rotation_deg(0.95)  # the coherent term alone
+        if name == "narrow":
+            assert fit.axis_weights, "a 1 mm wide clip is fitted with its axes"
+            rot["axes"] = u.with_scale(0.0, 0.0, 0.3, 1.0).rotation_deg(0.95)
+    # a four times thinner workspace: the rotation about its long axis is about four times less certain
+    assert 2.5 < rot["narrow"] / rot["wide"] < 6.0, rot
+    # the axes' shared error (1 deg) bounds it near the 2.8 deg a 3-D Gaussian of 1 deg per axis has at 95 %
+    assert rot["axes"] < 3.5 < rot["narrow"] / 5, rot
 
 
 def test_numpy_fit_matches_the_hand_eye_fit():
@@ -135,6 +206,9 @@ def test_calibration_json_round_trip(tmp_path):
     np.testing.assert_allclose(back["covariance"], u.covariance)
     assert back["n_boot"] == 30 and back["block"] == 5
     np.testing.assert_allclose(back["systematic_covariance"], u.systematic)
+    coherent = u.with_scale(1.0, 1.5, 0.3, 1.0).to_dict()
+    assert coherent["coherent_mm"] == 0.3 and coherent["coherent_axis_deg"] == 1.0
+    assert np.trace(coherent["coherent_covariance"]) > 0 == np.trace(back["coherent_covariance"])
 
 
 def test_config_section():
@@ -145,3 +219,5 @@ def test_config_section():
         CalibConfig().updated({"uncertainty": {"segments": 0}})
     with pytest.raises(ConfigError, match="uncertainty.block"):
         CalibConfig().updated({"uncertainty": {"block": 0}})
+    with pytest.raises(ConfigError, match="uncertainty.coherent_mm"):
+        CalibConfig().updated({"uncertainty": {"coherent_mm": -0.1}})

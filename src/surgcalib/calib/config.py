@@ -228,7 +228,7 @@ class HandEyeConfig:
 @dataclass
 class UncertaintyConfig:
     """The uncertainty of T_cam_base: a moving-block bootstrap of the hand-eye fit plus the spread of its fits on
-    disjoint segments (:mod:`surgcalib.calib.uncertainty`)."""
+    disjoint segments and an error shared by every frame (:mod:`surgcalib.calib.uncertainty`)."""
 
     n_boot: int = 200
     """Bootstrap replicates (0: no uncertainty)."""
@@ -240,14 +240,22 @@ class UncertaintyConfig:
     segments: int = 3
     """Disjoint contiguous parts of the recording fitted on their own: their spread is the systematic term
     that resampling frames cannot see."""
-    scale: float = 1.0
-    """Factor on the segments' spread added to the bootstrap's (0: the bootstrap alone); calibrated on twin
-    seeds, benchmarks/results/uncertainty/."""
-    inflation: float = 1.5
+    scale: float = 0.0
+    """Factor on the segments' spread added to the bootstrap's (0: none); calibrated on twin seeds,
+    docs/decisions/0013-uncertainty-shared-error.md."""
+    inflation: float = 1.0
     """Factor on the bootstrap's replicates (1: as resampled); calibrated on twin seeds as ``scale``."""
+    coherent_mm: float = 0.4
+    """Size (mm per axis, at the pivots) of the error shared by every frame, which neither resampling nor
+    segments see; its rotation follows from the workspace's levers (0: no such term); calibrated on twin seeds
+    as ``scale``."""
+    coherent_axis_deg: float = 1.0
+    """The same shared error's size (deg) on the frame axes, where the hand-eye fit used them (0: the axes
+    are not credited, the points alone bound the rotation)."""
 
     def __post_init__(self) -> None:
-        _positive("uncertainty", self, ("n_boot", "seed", "scale"), strict=False)
+        _positive("uncertainty", self, ("n_boot", "seed", "scale", "coherent_mm", "coherent_axis_deg"),
+                  strict=False)
         _positive("uncertainty", self, ("block", "segments", "inflation"))
 
 

@@ -243,7 +243,7 @@ def stage_uncertainty(ctx: ArmContext, st: ArmState) -> None:
     problem = HandEyeProblem(ctx.p_base, c.p_cam, c.candidates, c.weights, c.axes(ctx.axes_base()),
                              ctx.cfg.handeye.mad_k)
     st.uncertainty = bootstrap(problem, st.fit, cfg.n_boot, cfg.block, cfg.seed, cfg.segments, cfg.scale,
-                               cfg.inflation)
+                               cfg.inflation, cfg.coherent_mm, cfg.coherent_axis_deg)
     st.timings["uncertainty"] = st.uncertainty.seconds
 
 

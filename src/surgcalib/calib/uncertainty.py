@@ -36,7 +36,20 @@ calibrated constant, chosen on twin seeds (``UncertaintyConfig.scale``, benchmar
 as is ``inflation``, a factor on the bootstrap's replicates for the correlated per-frame error that
 neither blocks nor segments resolve in a short recording.
 An error common to every frame alike (a constant depth bias) moves every segment together and stays
-unseen.
+unseen by both.
+
+The third term, ``coherent``, stands for that: an error shared by the whole recording (the instrument
+model's mismatch with the real one, the kinematic error over this one workspace, the roll joint's offset in
+the reported shaft frames), which the fit turns into an error of ``T_cam_base`` as it would a rigid
+displacement of everything it fits. Its sizes are two calibrated constants: ``σ`` (``coherent_mm``) per
+axis at the pivots and ``σ_a`` (``coherent_axis_deg``) on the frame axes, where the fit used them. The
+centroid moves by ``σ`` per axis; the rotation vector has the covariance of a rigid fit of a *single* frame
+with that noise, ``(M_p / σ² + M_a / σ_a²)⁻¹``, ``M_p = mean w [l]ₓᵀ[l]ₓ`` over the inliers' levers ``l``
+from the centroid and ``M_a = mean w [d]ₓᵀ[d]ₓ`` over their frame axes ``d`` (camera frame). One frame,
+because the same error on every frame does not average out over ``N`` of them. A compact or thin
+workspace (short levers) gets the wide rotation interval it deserves, a large one a narrow one, and where
+the axes fix the rotation their own shared error bounds it. ``σ`` and ``σ_a`` are chosen on twin seeds
+with model and kinematic variation, like ``scale``.
 """
 
 from __future__ import annotations
@@ -88,7 +101,8 @@ class HandEyeProblem:
 
 @dataclass
 class Uncertainty:
-    """The account of one arm's ``T_cam_base``: bootstrap plus the segments' systematic term (module docstring).
+    """The account of one arm's ``T_cam_base``: bootstrap, the segments' systematic term and the coherent term
+    (module docstring).
 
     Attributes:
         T_cam_base: ``[4, 4]`` the estimate the replicates are compared with (m).
@@ -98,8 +112,12 @@ class Uncertainty:
         segment_deltas: ``[K, 6]`` the same 6-vector of each segment's own fit (K segments that could be fitted).
         segment_noise: ``[6, 6]`` the segments' mean own bootstrap covariance (their estimation noise).
         draws: ``[B, K]`` standard normal draws that turn the segments' spread into the systematic term.
-        scale: the systematic term's calibrated factor; inflation: the bootstrap's; n_boot, block, segments,
-        seed: the settings; failed: replicates whose fit failed (too few frames); problem: what was resampled.
+        normals: ``([3, 3], [3, 3])`` ``M_p`` (m²) and ``M_a`` (zero where the fit used no axes), camera frame.
+        coherent_draws: ``[B, 6]`` standard normal draws of the coherent term.
+        scale: the systematic term's calibrated factor; inflation: the bootstrap's; coherent_mm and
+        coherent_axis_deg: ``σ`` (mm) and ``σ_a`` (deg);
+        n_boot, block, segments, seed: the settings; failed: replicates whose fit failed (too few frames);
+        problem: what was resampled.
     """
 
     T_cam_base: np.ndarray
@@ -109,8 +127,12 @@ class Uncertainty:
     segment_deltas: np.ndarray
     segment_noise: np.ndarray
     draws: np.ndarray
+    normals: tuple[np.ndarray, np.ndarray]
+    coherent_draws: np.ndarray
     scale: float
     inflation: float
+    coherent_mm: float
+    coherent_axis_deg: float
     n_boot: int
     block: int
     segments: int
@@ -119,9 +141,11 @@ class Uncertainty:
     seconds: float = 0.0
     problem: HandEyeProblem | None = None
 
-    def with_scale(self, scale: float, inflation: float = 1.0) -> Uncertainty:
+    def with_scale(self, scale: float, inflation: float = 1.0, coherent_mm: float = 0.0,
+                   coherent_axis_deg: float = 0.0) -> Uncertainty:
         """The same bootstrap and segment fits with other calibrated factors (no refit)."""
-        return replace(self, scale=float(scale), inflation=float(inflation))
+        return replace(self, scale=float(scale), inflation=float(inflation), coherent_mm=float(coherent_mm),
+                       coherent_axis_deg=float(coherent_axis_deg))
 
     def _excess(self) -> np.ndarray:
         """``[6]`` per component, ``sqrt(f)`` of its 3-block: the share ``f = 1 − tr(noise) / tr(S)`` (>= 0) of
@@ -147,14 +171,32 @@ class Uncertainty:
         return self.scale ** 2 * np.outer(F, F) * (self.segment_deltas.T @ self.segment_deltas) / (k - 1)
 
     @property
+    def coherent(self) -> np.ndarray:
+        """``[6, 6]`` the coherent term's covariance: ``(M_p / σ² + M_a / σ_a²)⁻¹`` for the rotation vector,
+        ``σ² I`` for the centroid (module docstring; zero when ``σ`` is)."""
+        out = np.zeros((6, 6))
+        sigma = self.coherent_mm * 1e-3
+        if sigma <= 0:
+            return out
+        info = self.normals[0] / sigma ** 2
+        if self.coherent_axis_deg > 0:
+            info = info + self.normals[1] / np.radians(self.coherent_axis_deg) ** 2
+        out[:3, :3] = floored_inverse(info, (LEVER_FLOOR_M / sigma) ** 2)
+        out[3:, 3:] = sigma ** 2 * np.eye(3)
+        return out
+
+    @property
     def deltas(self) -> np.ndarray:
-        """``[B, 6]`` the claimed spread: each bootstrap replicate times ``inflation`` plus its draw of the
-        systematic term."""
+        """``[B, 6]`` the claimed spread: each bootstrap replicate times ``inflation`` plus its draws of the
+        systematic and the coherent terms."""
+        out = self.inflation * self.boot
         k = len(self.segment_deltas)
-        if k < 2 or self.scale == 0:
-            return self.inflation * self.boot
-        systematic = (self.draws @ self.segment_deltas) * self._excess() / np.sqrt(k - 1)
-        return self.inflation * self.boot + self.scale * systematic
+        if k >= 2 and self.scale != 0:
+            out = out + self.scale * (self.draws @ self.segment_deltas) * self._excess() / np.sqrt(k - 1)
+        if self.coherent_mm > 0:
+            w, V = np.linalg.eigh(self.coherent)
+            out = out + (self.coherent_draws * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+        return out
 
     @property
     def tip_mm(self) -> np.ndarray:
@@ -199,9 +241,12 @@ class Uncertainty:
         c_cam = self.T_cam_base[:3, :3] @ self.centroid_base + self.T_cam_base[:3, 3]
         return {"method": f"moving-block bootstrap over frames of the hand-eye fit (blocks of {self.block}) times "
                           f"{self.inflation:g}, plus {self.scale:g}^2 x the excess covariance of {self.segments} "
-                          "disjoint segments' own fits",
+                          f"disjoint segments' own fits, plus an error shared by every frame of "
+                          f"{self.coherent_mm:g} mm at the pivots and {self.coherent_axis_deg:g} deg on the axes",
                 "n_boot": self.n_boot, "block": self.block, "segments": self.segments,
                 "segments_fitted": len(self.segment_deltas), "scale": self.scale, "inflation": self.inflation,
+                "coherent_mm": self.coherent_mm, "coherent_axis_deg": self.coherent_axis_deg,
+                "coherent_covariance": self.coherent.tolist(),
                 "seed": self.seed,
                 "failed": self.failed, "centroid_base_m": self.centroid_base.tolist(), "centroid_cam_m": c_cam.tolist(),
                 "covariance": self.covariance.tolist(), "systematic_covariance": self.systematic.tolist(),
@@ -217,6 +262,45 @@ def delta(T: np.ndarray, T_ref: np.ndarray, centroid: np.ndarray) -> np.ndarray:
     """``[6]`` rotation vector of ``R R_refᵀ`` (rad) and ``T c − T_ref c`` (m), both in the camera frame."""
     w = so3_log(torch.as_tensor(T[:3, :3] @ T_ref[:3, :3].T)).numpy()
     return np.concatenate([w, (T[:3, :3] - T_ref[:3, :3]) @ centroid + T[:3, 3] - T_ref[:3, 3]])
+
+
+def _cross(v: np.ndarray) -> np.ndarray:
+    """``[..., 3, 3]`` the cross-product matrices ``[v]ₓ`` of ``v [..., 3]``."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+#: The shortest lever (m) a rotation is credited with: a workspace under ~1 mm across in some direction, with
+#: no axes to fix the rotation about it, gets the rotation variance of a 1 mm lever there, not an infinite one.
+LEVER_FLOOR_M = 1e-3
+
+
+def normal_matrices(problem: HandEyeProblem, fit: HandEyeFit, centroid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(M_p [3, 3] m², M_a [3, 3])`` in the camera frame: the weighted means over the inliers of
+    ``[l]ₓᵀ[l]ₓ``, ``l = R (p − c)`` their levers from the centroid ``c``, and of ``[d]ₓᵀ[d]ₓ`` over the frame
+    axes ``d`` the fit used (their mean over axis kinds; zero where it used none)."""
+    inl = np.asarray(fit.inliers, bool)
+    R = np.asarray(fit.T_cam_base, dtype=np.float64)[:3, :3]
+    w = np.ones(len(inl)) if problem.weights is None else np.asarray(problem.weights, dtype=np.float64)
+    w = w[inl]
+    L = _cross((problem.p_base[inl] - centroid) @ R.T)
+    Mp = np.einsum("n,nji,njk->ik", w, L, L) / max(float(w.sum()), 1e-300)
+    Ma = np.zeros((3, 3))
+    kinds = len(fit.axis_weights) if problem.axes is not None else 0
+    for k in range(kinds):
+        d = problem.axes.base[inl, k] @ R.T
+        has = np.isfinite(d).all(axis=1) & np.isfinite(problem.axes.cam[inl, k]).all(axis=1)
+        if has.any():
+            D = _cross(d[has])
+            Ma += np.einsum("n,nji,njk->ik", w[has], D, D) / max(float(w[has].sum()), 1e-300) / kinds
+    return Mp, Ma
+
+
+def floored_inverse(info: np.ndarray, floor: float) -> np.ndarray:
+    """``info⁻¹`` of a symmetric information matrix, its eigenvalues floored at ``floor``."""
+    w, V = np.linalg.eigh(0.5 * (info + info.T))
+    return (V / np.maximum(w, floor)) @ V.T
 
 
 def block_indices(n: int, block: int, rng: np.random.Generator) -> np.ndarray:
@@ -263,9 +347,11 @@ def segment_fits(problem: HandEyeProblem, centroid: np.ndarray, segments: int, n
 
 
 def bootstrap(problem: HandEyeProblem, fit: HandEyeFit, n_boot: int = 200, block: int = 5,
-              seed: int = 0, segments: int = 3, scale: float = 0.0, inflation: float = 1.0) -> Uncertainty:
+              seed: int = 0, segments: int = 3, scale: float = 0.0, inflation: float = 1.0,
+              coherent_mm: float = 0.0, coherent_axis_deg: float = 0.0) -> Uncertainty:
     """The moving-block bootstrap of ``problem`` around its fit ``fit``, with the systematic term of
-    ``segments`` disjoint parts at factor ``scale``, the bootstrap's spread times ``inflation`` (module docstring).
+    ``segments`` disjoint parts at factor ``scale``, the bootstrap's spread times ``inflation`` and the
+    coherent term of sizes ``coherent_mm`` and ``coherent_axis_deg`` (module docstring).
 
     Raises:
         DataError: fewer than 10 replicates could be fitted.
@@ -280,5 +366,7 @@ def bootstrap(problem: HandEyeProblem, fit: HandEyeFit, n_boot: int = 200, block
         raise DataError(f"bootstrap: only {len(boot)} of {n_boot} resamples could be fitted")
     seg, noise = segment_fits(problem, c, segments, max(n_boot // max(segments, 1), 10), block, rng, T)
     draws = rng.standard_normal((len(boot), len(seg)))
-    return Uncertainty(T, c, pts, boot, seg, noise, draws, float(scale), float(inflation), n_boot, int(block),
-                       int(segments), int(seed), failed, time.process_time() - t0, problem)
+    coherent_draws = rng.standard_normal((len(boot), 6))
+    return Uncertainty(T, c, pts, boot, seg, noise, draws, normal_matrices(problem, fit, c), coherent_draws,
+                       float(scale), float(inflation), float(coherent_mm), float(coherent_axis_deg), n_boot,
+                       int(block), int(segments), int(seed), failed, time.process_time() - t0, problem)
