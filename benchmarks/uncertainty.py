@@ -30,7 +30,7 @@ import torch
 
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.run import run_calibration
-from surgcalib.calib.uncertainty import bootstrap, delta
+from surgcalib.calib.uncertainty import SharedError, bootstrap, delta
 from surgcalib.data.recording import load_recording
 from surgcalib.dataclass_io import merge
 from surgcalib.errors import DataError
@@ -85,24 +85,30 @@ def interval(u) -> dict:
             "trans95": u.translation_mm(LEVEL), "tip_rms_mm": u.tip_error_mm()}
 
 
-def grid_keys(args) -> list[tuple[int, float, float, float, float, str]]:
-    """The ``(segments, scale, inflation, coherent mm, coherent axis deg, key)`` settings of the claimed
-    interval's grid."""
-    return [(k, sc, inf, co, ca, f"{k}/{sc:g}/{inf:g}/{co:g}/{ca:g}") for k in args.segments for sc in args.scales
-            for inf in args.inflations for co in args.coherent for ca in args.coherent_axis]
+def grid_keys(args) -> list[tuple[int, float, float, SharedError, str]]:
+    """The ``(segments, scale, inflation, shared sizes, key)`` settings of the claimed interval's grid."""
+    return [(k, sc, inf, SharedError(o, w, a), f"{k}/{sc:g}/{inf:g}/{o:g}/{w:g}/{a:g}") for k in args.segments
+            for sc in args.scales for inf in args.inflations for o in args.shared_offset for w in args.shared_warp
+            for a in args.shared_axis]
+
+
+def default_shared() -> SharedError:
+    """The shared term's sizes of today's defaults."""
+    unc = CalibConfig().uncertainty
+    return SharedError(unc.shared_offset_mm, unc.shared_warp_mm, unc.shared_axis_deg)
 
 
 def systematic_figures(problem, fit, args, unc) -> dict:
     """Per setting of the grid (:func:`grid_keys`), the intervals of the bootstrap (the config's block) times
-    the inflation plus the segments' systematic and the coherent terms; with the CPU seconds of the default
+    the inflation plus the segments' systematic and the shared terms; with the CPU seconds of the default
     setting."""
     out, fits = {}, {}
-    for k, sc, inf, co, ca, key in grid_keys(args):
+    for k, sc, inf, shared, key in grid_keys(args):
         if k not in fits:
             fits[k] = bootstrap(problem, fit, unc.n_boot, unc.block, unc.seed, k, 0.0)
             if k == unc.segments:
                 out["cpu_s"] = fits[k].seconds
-        out[key] = interval(fits[k].with_scale(sc, inf, co, ca))
+        out[key] = interval(fits[k].with_scale(sc, inf, shared))
     return out
 
 
@@ -203,21 +209,22 @@ def floor_table(cells: list[dict], methods: list[str], block: str) -> list[str]:
 
 
 def systematic_table(cells: list[dict], methods: list[str], args) -> list[str]:
-    """Coverage of the bootstrap (times the inflation) plus the segments' systematic and the coherent terms,
+    """Coverage of the bootstrap (times the inflation) plus the segments' systematic and the shared terms,
     per method (both arms) and setting of the grid."""
-    lines = ["| method | segments | scale | inflation | coherent mm / deg | rotation covered | translation covered | "
-             "mean 95 % interval deg / mm | mean tip error predicted (RMS) mm |", "|---" * 9 + "|"]
+    lines = ["| method | segments | scale | inflation | shared offset mm / warp mm / axis deg | rotation covered | "
+             "translation covered | mean 95 % interval deg / mm | mean tip error predicted (RMS) mm |", "|---" * 9 + "|"]
     unc = CalibConfig().uncertainty
-    default = (unc.segments, unc.scale, unc.inflation, unc.coherent_mm, unc.coherent_axis_deg)
+    default = (unc.segments, unc.scale, unc.inflation, default_shared())
     for m in methods:
         rows = [c["arms"][a] for c in cells if c["method"] == m for a in ARMS if a in c["arms"]]
-        for k, sc, inf, co, ca, key in grid_keys(args) if rows else []:
-            n, mark = len(rows), " (default)" if (k, sc, inf, co, ca) == default else ""
+        for k, sc, inf, shared, key in grid_keys(args) if rows else []:
+            n, mark = len(rows), " (default)" if (k, sc, inf, shared) == default else ""
             rot = sum(r["rot_deg"] <= r["systematic"][key]["rot95"] for r in rows)
             tr = sum(r["trans_mm"] <= r["systematic"][key]["trans95"] for r in rows)
             mean = {q: float(np.mean([r["systematic"][key][q] for r in rows])) for q in ("rot95", "trans95",
                                                                                            "tip_rms_mm")}
-            lines.append(f"| {m}{mark} | {k} | {sc:g} | {inf:g} | {co:g} / {ca:g} | {rot}/{n} ({rot / n:.2f}) | {tr}/{n} ({tr / n:.2f}) | "
+            lines.append(f"| {m}{mark} | {k} | {sc:g} | {inf:g} | {shared.offset_mm:g} / {shared.warp_mm:g} / "
+                         f"{shared.axis_deg:g} | {rot}/{n} ({rot / n:.2f}) | {tr}/{n} ({tr / n:.2f}) | "
                          f"{mean['rot95']:.2f} / {mean['trans95']:.2f} | {mean['tip_rms_mm']:.2f} |")
     return lines
 
@@ -255,13 +262,12 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             f"- Covered: the oracle's rotation angle / centroid displacement from the estimate is within the "
             f"claimed 95 % interval. Block: frames per bootstrap block ({default} is the default). Defaults of "
             f"the uncertainty: {CalibConfig().uncertainty.segments} segments, scale "
-            f"{CalibConfig().uncertainty.scale:g}, inflation {CalibConfig().uncertainty.inflation:g}, coherent "
-            f"{CalibConfig().uncertainty.coherent_mm:g} mm / {CalibConfig().uncertainty.coherent_axis_deg:g} deg.",
-            "",
+            f"{CalibConfig().uncertainty.scale:g}, inflation {CalibConfig().uncertainty.inflation:g}, shared error "
+            f"{default_shared()}.", "",
             f"## The bootstrap alone, per block: coverage of the 95 % interval (goal {GOAL[0]}-{GOAL[1]})", ""] \
         + coverage_table(cells, args.methods, blocks) \
         + ["", f"## What resampling cannot see (block {default})", ""] + floor_table(cells, args.methods, default) \
-        + ["", "## The claimed interval: the bootstrap times the inflation, plus the segments' and the coherent "
+        + ["", "## The claimed interval: the bootstrap times the inflation, plus the segments' and the shared "
               "terms", ""] \
         + systematic_table(cells, args.methods, args) \
         + ["", "## CPU time of the uncertainty", ""] + timing_lines(cells, args.methods) \
@@ -283,8 +289,9 @@ def parse_args(argv=None):
     ap.add_argument("--segments", default="3", help="segment counts of the systematic term to score")
     ap.add_argument("--scales", default="0,1,2", help="factors of the systematic term to score")
     ap.add_argument("--inflations", default="1,1.5,2,2.5", help="factors of the bootstrap's spread to score")
-    ap.add_argument("--coherent", default="0", help="sizes (mm, at the pivots) of the coherent term to score")
-    ap.add_argument("--coherent-axis", default="0", help="sizes (deg, on the axes) of the coherent term to score")
+    ap.add_argument("--shared-offset", default="0", help="shared shifts of the centroid (mm per axis) to score")
+    ap.add_argument("--shared-warp", default="0", help="shared warps at the pivots (mm per axis) to score")
+    ap.add_argument("--shared-axis", default="0", help="shared errors of the frame axes (deg) to score")
     ap.add_argument("--config", default="{}", help="JSON nested CalibConfig overrides")
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
     ap.add_argument("--chosen-on", default="")
@@ -300,8 +307,8 @@ def parse_args(argv=None):
     args.segments = [int(k) for k in args.segments.split(",") if k]
     args.scales = [float(v) for v in args.scales.split(",") if v]
     args.inflations = [float(v) for v in args.inflations.split(",") if v]
-    args.coherent = [float(v) for v in args.coherent.split(",") if v]
-    args.coherent_axis = [float(v) for v in args.coherent_axis.split(",") if v]
+    for name in ("shared_offset", "shared_warp", "shared_axis"):
+        setattr(args, name, [float(v) for v in getattr(args, name).split(",") if v])
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     args.config = json.loads(args.config)
     return args

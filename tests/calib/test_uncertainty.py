@@ -1,5 +1,5 @@
 """The uncertainty of the hand-eye fit: coverage on synthetic problems with known noise (independent, correlated,
-an error shared along the trajectory, one shared by every frame), the coherent term's normal matrix against
+an error shared along the trajectory, one shared by every frame), the shared term's normal matrix against
 the fit's own Monte-Carlo covariance, the numpy fit against the torch one, and the ``calibration.json``
 round trip."""
 
@@ -11,7 +11,7 @@ import torch
 
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.handeye import FrameAxes, fit_hand_eye
-from surgcalib.calib.uncertainty import HandEyeProblem, block_indices, bootstrap, delta
+from surgcalib.calib.uncertainty import HandEyeProblem, SharedError, block_indices, bootstrap, delta
 from surgcalib.data.calibration_file import Calibration, read_calibration, write_calibration
 from surgcalib.errors import ConfigError
 from surgcalib.geometry.se3 import so3_exp
@@ -78,7 +78,7 @@ def drift_coverage(scale: float, inflation: float, draws: int = 20) -> np.ndarra
 
 def test_the_segments_term_covers_an_error_shared_along_the_trajectory():
     # the bootstrap alone cannot see an error common to stretches longer than its blocks (the segments'
-    # term is an option: the defaults carry the coherent term instead, docs/decisions/0013)
+    # term is an option: the defaults carry the shared term instead, docs/decisions/0013)
     plain, with_segments = drift_coverage(0.0, 1.0), drift_coverage(1.0, 1.5)
     assert plain[0] < 0.7, plain
     assert np.all(with_segments >= 0.75) and with_segments[0] >= plain[0] + 0.2, (plain, with_segments)
@@ -108,35 +108,37 @@ def warped(rng: np.random.Generator, size: float = 1.5e-3):
     return T, problem
 
 
-def test_the_coherent_term_covers_an_error_shared_by_every_frame():
+def test_the_shared_term_covers_an_error_every_frame_shares():
     rng = np.random.default_rng(11)
-    plain, coherent = [], []
+    plain, shared = [], []
     for k in range(20):
         T, problem = warped(rng)
-        u = bootstrap(problem, problem.fit(), n_boot=40, block=5, seed=k, segments=3, coherent_mm=1.5)
+        u = bootstrap(problem, problem.fit(), n_boot=40, block=5, seed=k, segments=3,
+                      shared=SharedError(1.5, 1.5))
         plain.append(u.with_scale(0.0).contains(T))
-        coherent.append(u.contains(T))
-    plain, coherent = np.mean(plain, axis=0), np.mean(coherent, axis=0)
+        shared.append(u.contains(T))
+    plain, shared = np.mean(plain, axis=0), np.mean(shared, axis=0)
     assert np.all(plain < 0.6), plain
-    assert np.all(coherent >= 0.85), coherent
+    assert np.all(shared >= 0.85), shared
 
 
-def test_the_coherent_rotation_is_a_single_frames_fit_covariance():
-    # σ² M_p⁻¹ is N times the covariance of the fit of N frames under independent noise σ: the normal
+def test_the_shared_rotation_is_a_single_frames_fit_covariance():
+    # warp² M_p⁻¹ is N times the covariance of the fit of N frames under independent noise σ: the normal
     # matrix is the fit's own (Monte Carlo of the numpy fit, no outliers at this noise)
     rng = np.random.default_rng(12)
     T, problem = draw(rng, n=60, sigma=0.0)
     fit = problem.fit()
     sigma = 2e-4
-    u = bootstrap(problem, fit, n_boot=20, block=5, seed=0, coherent_mm=sigma * 1e3)
+    u = bootstrap(problem, fit, n_boot=20, block=5, seed=0, shared=SharedError(sigma * 1e3, sigma * 1e3))
     exact = problem.p_cam.copy()
     reps = []
     for _ in range(400):
         problem.p_cam = exact + rng.normal(size=exact.shape) * sigma
         reps.append(delta(problem.fit().T_cam_base, fit.T_cam_base, u.centroid_base))
     mc = np.cov(np.asarray(reps), rowvar=False) * len(exact)
-    np.testing.assert_allclose(u.coherent[:3, :3], mc[:3, :3], rtol=0.25, atol=0.1 * np.abs(mc[:3, :3]).max())
-    np.testing.assert_allclose(u.coherent[3:, 3:], mc[3:, 3:], rtol=0.25, atol=0.1 * np.abs(mc[3:, 3:]).max())
+    cov = u.shared_covariance
+    np.testing.assert_allclose(cov[:3, :3], mc[:3, :3], rtol=0.25, atol=0.1 * np.abs(mc[:3, :3]).max())
+    np.testing.assert_allclose(cov[3:, 3:], mc[3:, 3:], rtol=0.25, atol=0.1 * np.abs(mc[3:, 3:]).max())
 
 
 def thin(rng: np.random.Generator, width: float, n: int = 40):
@@ -149,17 +151,17 @@ def thin(rng: np.random.Generator, width: float, n: int = 40):
     return HandEyeProblem(p_base, p_cam, np.ones(n, bool), axes=axes)
 
 
-def test_the_coherent_rotation_follows_the_levers_and_the_axes_bound_it():
+def test_the_shared_rotation_follows_the_levers_and_the_axes_bound_it():
     rng = np.random.default_rng(13)
     wide, narrow = (thin(rng, w, 40) for w in (4e-3, 1e-3))
     rot = {}
     for name, problem in (("wide", wide), ("narrow", narrow)):
         fit = problem.fit()
-        u = bootstrap(problem, fit, n_boot=200, block=5, seed=0, coherent_mm=0.3)
-        rot[name] = u.with_scale(0.0, 0.0, 0.3).rotation_deg(0.95)  # the coherent term alone
+        u = bootstrap(problem, fit, n_boot=200, block=5, seed=0)
+        rot[name] = u.with_scale(0.0, 0.0, SharedError(0.0, 0.3)).rotation_deg(0.95)  # the shared term alone
         if name == "narrow":
             assert fit.axis_weights, "a 1 mm wide clip is fitted with its axes"
-            rot["axes"] = u.with_scale(0.0, 0.0, 0.3, 1.0).rotation_deg(0.95)
+            rot["axes"] = u.with_scale(0.0, 0.0, SharedError(0.0, 0.3, 1.0)).rotation_deg(0.95)
     # a four times thinner workspace: the rotation about its long axis is about four times less certain
     assert 2.5 < rot["narrow"] / rot["wide"] < 6.0, rot
     # the axes' shared error (1 deg) bounds it near the 2.8 deg a 3-D Gaussian of 1 deg per axis has at 95 %
@@ -206,9 +208,9 @@ def test_calibration_json_round_trip(tmp_path):
     np.testing.assert_allclose(back["covariance"], u.covariance)
     assert back["n_boot"] == 30 and back["block"] == 5
     np.testing.assert_allclose(back["systematic_covariance"], u.systematic)
-    coherent = u.with_scale(1.0, 1.5, 0.3, 1.0).to_dict()
-    assert coherent["coherent_mm"] == 0.3 and coherent["coherent_axis_deg"] == 1.0
-    assert np.trace(coherent["coherent_covariance"]) > 0 == np.trace(back["coherent_covariance"])
+    shared = u.with_scale(1.0, 1.5, SharedError(0.2, 0.3, 1.0)).to_dict()
+    assert shared["shared"] == {"offset_mm": 0.2, "warp_mm": 0.3, "axis_deg": 1.0}
+    assert np.trace(shared["shared_covariance"]) > 0 == np.trace(back["shared_covariance"])
 
 
 def test_config_section():
@@ -219,5 +221,5 @@ def test_config_section():
         CalibConfig().updated({"uncertainty": {"segments": 0}})
     with pytest.raises(ConfigError, match="uncertainty.block"):
         CalibConfig().updated({"uncertainty": {"block": 0}})
-    with pytest.raises(ConfigError, match="uncertainty.coherent_mm"):
-        CalibConfig().updated({"uncertainty": {"coherent_mm": -0.1}})
+    with pytest.raises(ConfigError, match="uncertainty.shared_warp_mm"):
+        CalibConfig().updated({"uncertainty": {"shared_warp_mm": -0.1}})

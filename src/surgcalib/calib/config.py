@@ -243,18 +243,22 @@ class UncertaintyConfig:
     scale: float = 0.0
     """Factor on the segments' spread added to the bootstrap's (0: none); calibrated on twin seeds,
     docs/decisions/0013-uncertainty-shared-error.md."""
-    inflation: float = 1.0
+    inflation: float = 1.5
     """Factor on the bootstrap's replicates (1: as resampled); calibrated on twin seeds as ``scale``."""
-    coherent_mm: float = 0.4
-    """Size (mm per axis, at the pivots) of the error shared by every frame, which neither resampling nor
-    segments see; its rotation follows from the workspace's levers (0: no such term); calibrated on twin seeds
-    as ``scale``."""
-    coherent_axis_deg: float = 1.0
+    shared_offset_mm: float = 1.0
+    """Size (mm per axis) of the shift of the workspace centroid that every frame shares (a depth bias of the
+    instrument model, the kinematic error over this workspace), which neither resampling nor segments see;
+    calibrated on twin seeds as ``scale``."""
+    shared_warp_mm: float = 0.1
+    """Size (mm per axis at the pivots) of the shared non-rigid error that turns the fit through the
+    workspace's levers (0: none); calibrated on twin seeds as ``scale``."""
+    shared_axis_deg: float = 3.0
     """The same shared error's size (deg) on the frame axes, where the hand-eye fit used them (0: the axes
-    are not credited, the points alone bound the rotation)."""
+    are not credited, the pivots alone bound the rotation)."""
 
     def __post_init__(self) -> None:
-        _positive("uncertainty", self, ("n_boot", "seed", "scale", "coherent_mm", "coherent_axis_deg"),
+        _positive("uncertainty", self, ("n_boot", "seed", "scale", "shared_offset_mm", "shared_warp_mm",
+                                       "shared_axis_deg"),
                   strict=False)
         _positive("uncertainty", self, ("block", "segments", "inflation"))
 

@@ -236,14 +236,15 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
 def stage_uncertainty(ctx: ArmContext, st: ArmState) -> None:
     """The bootstrap of the returned estimate's hand-eye fit (:mod:`.uncertainty`), on the candidate that fit
     used, so no per-frame pose is recomputed."""
-    from surgcalib.calib.uncertainty import HandEyeProblem, bootstrap
+    from surgcalib.calib.uncertainty import HandEyeProblem, SharedError, bootstrap
 
     cfg = ctx.cfg.uncertainty
     c = st.candidate
     problem = HandEyeProblem(ctx.p_base, c.p_cam, c.candidates, c.weights, c.axes(ctx.axes_base()),
                              ctx.cfg.handeye.mad_k)
     st.uncertainty = bootstrap(problem, st.fit, cfg.n_boot, cfg.block, cfg.seed, cfg.segments, cfg.scale,
-                               cfg.inflation, cfg.coherent_mm, cfg.coherent_axis_deg)
+                               cfg.inflation,
+                               SharedError(cfg.shared_offset_mm, cfg.shared_warp_mm, cfg.shared_axis_deg))
     st.timings["uncertainty"] = st.uncertainty.seconds
 
 

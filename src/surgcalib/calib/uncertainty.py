@@ -38,18 +38,20 @@ neither blocks nor segments resolve in a short recording.
 An error common to every frame alike (a constant depth bias) moves every segment together and stays
 unseen by both.
 
-The third term, ``coherent``, stands for that: an error shared by the whole recording (the instrument
-model's mismatch with the real one, the kinematic error over this one workspace, the roll joint's offset in
-the reported shaft frames), which the fit turns into an error of ``T_cam_base`` as it would a rigid
-displacement of everything it fits. Its sizes are two calibrated constants: ``σ`` (``coherent_mm``) per
-axis at the pivots and ``σ_a`` (``coherent_axis_deg``) on the frame axes, where the fit used them. The
-centroid moves by ``σ`` per axis; the rotation vector has the covariance of a rigid fit of a *single* frame
-with that noise, ``(M_p / σ² + M_a / σ_a²)⁻¹``, ``M_p = mean w [l]ₓᵀ[l]ₓ`` over the inliers' levers ``l``
-from the centroid and ``M_a = mean w [d]ₓᵀ[d]ₓ`` over their frame axes ``d`` (camera frame). One frame,
-because the same error on every frame does not average out over ``N`` of them. A compact or thin
-workspace (short levers) gets the wide rotation interval it deserves, a large one a narrow one, and where
-the axes fix the rotation their own shared error bounds it. ``σ`` and ``σ_a`` are chosen on twin seeds
-with model and kinematic variation, like ``scale``.
+The third term, ``shared``, stands for that: an error shared by the whole recording (the instrument
+model's mismatch with the real one, which moves every pivot along its ray alike; the kinematic error over
+this one workspace; the roll joint's offset in the reported shaft frames), which the fit turns into an
+error of ``T_cam_base`` as it would a rigid displacement of everything it fits. Its three sizes are
+calibrated constants (:class:`SharedError`): ``offset`` (mm per axis), by which the centroid moves;
+``warp`` (mm per axis at the pivots), a shared non-rigid displacement whose rotation has the covariance of
+a rigid fit of a *single* frame with that noise, ``(M_p / warp² + M_a / axis²)⁻¹`` with
+``M_p = mean w [l]ₓᵀ[l]ₓ`` over the inliers' levers ``l`` from the centroid and ``M_a = mean w [d]ₓᵀ[d]ₓ``
+over the frame axes ``d`` where the fit used them (camera frame); and ``axis`` (deg), the axes' own shared
+error. One frame, because the same error on every frame does not average out over ``N`` of them: a
+compact or thin workspace (short levers) gets the wide rotation interval it deserves, a large one a
+narrow one, and where the axes fix the rotation their shared error bounds it. The sizes are chosen on
+twin seeds with model and kinematic variation, like ``scale``
+(docs/decisions/0013-uncertainty-shared-error.md).
 """
 
 from __future__ import annotations
@@ -67,6 +69,28 @@ from surgcalib.geometry.se3 import so3_log
 
 #: Confidence levels of the intervals: "1-sigma" (68.27 %) and 95 %.
 LEVELS = {"1sigma": 0.6827, "95": 0.95}
+
+
+@dataclass(frozen=True)
+class SharedError:
+    """The sizes of the error every frame of a recording shares (module docstring): ``offset_mm`` (mm per axis)
+    moves the workspace centroid, ``warp_mm`` (mm per axis at the pivots) turns the fit through the
+    workspace's levers, ``axis_deg`` (deg) turns the frame axes where the fit used them."""
+
+    offset_mm: float = 0.0
+    warp_mm: float = 0.0
+    axis_deg: float = 0.0
+
+    @property
+    def any(self) -> bool:
+        return self.offset_mm > 0 or self.warp_mm > 0
+
+    def to_dict(self) -> dict[str, float]:
+        return {"offset_mm": self.offset_mm, "warp_mm": self.warp_mm, "axis_deg": self.axis_deg}
+
+    def __str__(self) -> str:
+        return (f"{self.offset_mm:g} mm at the centroid, {self.warp_mm:g} mm of warp at the pivots, "
+                f"{self.axis_deg:g} deg on the axes")
 
 
 @dataclass
@@ -101,7 +125,7 @@ class HandEyeProblem:
 
 @dataclass
 class Uncertainty:
-    """The account of one arm's ``T_cam_base``: bootstrap, the segments' systematic term and the coherent term
+    """The account of one arm's ``T_cam_base``: bootstrap, the segments' systematic term and the shared term
     (module docstring).
 
     Attributes:
@@ -113,9 +137,9 @@ class Uncertainty:
         segment_noise: ``[6, 6]`` the segments' mean own bootstrap covariance (their estimation noise).
         draws: ``[B, K]`` standard normal draws that turn the segments' spread into the systematic term.
         normals: ``([3, 3], [3, 3])`` ``M_p`` (m²) and ``M_a`` (zero where the fit used no axes), camera frame.
-        coherent_draws: ``[B, 6]`` standard normal draws of the coherent term.
-        scale: the systematic term's calibrated factor; inflation: the bootstrap's; coherent_mm and
-        coherent_axis_deg: ``σ`` (mm) and ``σ_a`` (deg);
+        shared_draws: ``[B, 6]`` standard normal draws of the shared term.
+        scale: the systematic term's calibrated factor; inflation: the bootstrap's; shared: the shared
+        term's sizes;
         n_boot, block, segments, seed: the settings; failed: replicates whose fit failed (too few frames);
         problem: what was resampled.
     """
@@ -128,11 +152,10 @@ class Uncertainty:
     segment_noise: np.ndarray
     draws: np.ndarray
     normals: tuple[np.ndarray, np.ndarray]
-    coherent_draws: np.ndarray
+    shared_draws: np.ndarray
     scale: float
     inflation: float
-    coherent_mm: float
-    coherent_axis_deg: float
+    shared: SharedError
     n_boot: int
     block: int
     segments: int
@@ -141,11 +164,9 @@ class Uncertainty:
     seconds: float = 0.0
     problem: HandEyeProblem | None = None
 
-    def with_scale(self, scale: float, inflation: float = 1.0, coherent_mm: float = 0.0,
-                   coherent_axis_deg: float = 0.0) -> Uncertainty:
-        """The same bootstrap and segment fits with other calibrated factors (no refit)."""
-        return replace(self, scale=float(scale), inflation=float(inflation), coherent_mm=float(coherent_mm),
-                       coherent_axis_deg=float(coherent_axis_deg))
+    def with_scale(self, scale: float, inflation: float = 1.0, shared: SharedError | None = None) -> Uncertainty:
+        """The same bootstrap and segment fits with other calibrated factors (no refit; None: no shared term)."""
+        return replace(self, scale=float(scale), inflation=float(inflation), shared=shared or SharedError())
 
     def _excess(self) -> np.ndarray:
         """``[6]`` per component, ``sqrt(f)`` of its 3-block: the share ``f = 1 − tr(noise) / tr(S)`` (>= 0) of
@@ -171,31 +192,30 @@ class Uncertainty:
         return self.scale ** 2 * np.outer(F, F) * (self.segment_deltas.T @ self.segment_deltas) / (k - 1)
 
     @property
-    def coherent(self) -> np.ndarray:
-        """``[6, 6]`` the coherent term's covariance: ``(M_p / σ² + M_a / σ_a²)⁻¹`` for the rotation vector,
-        ``σ² I`` for the centroid (module docstring; zero when ``σ`` is)."""
+    def shared_covariance(self) -> np.ndarray:
+        """``[6, 6]`` the shared term's covariance: ``(M_p / warp² + M_a / axis²)⁻¹`` for the rotation vector
+        (zero when ``warp`` is), ``offset² I`` for the centroid (module docstring)."""
         out = np.zeros((6, 6))
-        sigma = self.coherent_mm * 1e-3
-        if sigma <= 0:
-            return out
-        info = self.normals[0] / sigma ** 2
-        if self.coherent_axis_deg > 0:
-            info = info + self.normals[1] / np.radians(self.coherent_axis_deg) ** 2
-        out[:3, :3] = floored_inverse(info, (LEVER_FLOOR_M / sigma) ** 2)
-        out[3:, 3:] = sigma ** 2 * np.eye(3)
+        warp = self.shared.warp_mm * 1e-3
+        if warp > 0:
+            info = self.normals[0] / warp ** 2
+            if self.shared.axis_deg > 0:
+                info = info + self.normals[1] / np.radians(self.shared.axis_deg) ** 2
+            out[:3, :3] = floored_inverse(info, (LEVER_FLOOR_M / warp) ** 2)
+        out[3:, 3:] = (self.shared.offset_mm * 1e-3) ** 2 * np.eye(3)
         return out
 
     @property
     def deltas(self) -> np.ndarray:
         """``[B, 6]`` the claimed spread: each bootstrap replicate times ``inflation`` plus its draws of the
-        systematic and the coherent terms."""
+        systematic and the shared terms."""
         out = self.inflation * self.boot
         k = len(self.segment_deltas)
         if k >= 2 and self.scale != 0:
             out = out + self.scale * (self.draws @ self.segment_deltas) * self._excess() / np.sqrt(k - 1)
-        if self.coherent_mm > 0:
-            w, V = np.linalg.eigh(self.coherent)
-            out = out + (self.coherent_draws * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+        if self.shared.any:
+            w, V = np.linalg.eigh(self.shared_covariance)
+            out = out + (self.shared_draws * np.sqrt(np.clip(w, 0.0, None))) @ V.T
         return out
 
     @property
@@ -241,12 +261,10 @@ class Uncertainty:
         c_cam = self.T_cam_base[:3, :3] @ self.centroid_base + self.T_cam_base[:3, 3]
         return {"method": f"moving-block bootstrap over frames of the hand-eye fit (blocks of {self.block}) times "
                           f"{self.inflation:g}, plus {self.scale:g}^2 x the excess covariance of {self.segments} "
-                          f"disjoint segments' own fits, plus an error shared by every frame of "
-                          f"{self.coherent_mm:g} mm at the pivots and {self.coherent_axis_deg:g} deg on the axes",
+                          f"disjoint segments' own fits, plus an error every frame shares ({self.shared})",
                 "n_boot": self.n_boot, "block": self.block, "segments": self.segments,
                 "segments_fitted": len(self.segment_deltas), "scale": self.scale, "inflation": self.inflation,
-                "coherent_mm": self.coherent_mm, "coherent_axis_deg": self.coherent_axis_deg,
-                "coherent_covariance": self.coherent.tolist(),
+                "shared": self.shared.to_dict(), "shared_covariance": self.shared_covariance.tolist(),
                 "seed": self.seed,
                 "failed": self.failed, "centroid_base_m": self.centroid_base.tolist(), "centroid_cam_m": c_cam.tolist(),
                 "covariance": self.covariance.tolist(), "systematic_covariance": self.systematic.tolist(),
@@ -348,10 +366,10 @@ def segment_fits(problem: HandEyeProblem, centroid: np.ndarray, segments: int, n
 
 def bootstrap(problem: HandEyeProblem, fit: HandEyeFit, n_boot: int = 200, block: int = 5,
               seed: int = 0, segments: int = 3, scale: float = 0.0, inflation: float = 1.0,
-              coherent_mm: float = 0.0, coherent_axis_deg: float = 0.0) -> Uncertainty:
+              shared: SharedError | None = None) -> Uncertainty:
     """The moving-block bootstrap of ``problem`` around its fit ``fit``, with the systematic term of
     ``segments`` disjoint parts at factor ``scale``, the bootstrap's spread times ``inflation`` and the
-    coherent term of sizes ``coherent_mm`` and ``coherent_axis_deg`` (module docstring).
+    shared term of sizes ``shared`` (module docstring; None: none).
 
     Raises:
         DataError: fewer than 10 replicates could be fitted.
@@ -366,7 +384,7 @@ def bootstrap(problem: HandEyeProblem, fit: HandEyeFit, n_boot: int = 200, block
         raise DataError(f"bootstrap: only {len(boot)} of {n_boot} resamples could be fitted")
     seg, noise = segment_fits(problem, c, segments, max(n_boot // max(segments, 1), 10), block, rng, T)
     draws = rng.standard_normal((len(boot), len(seg)))
-    coherent_draws = rng.standard_normal((len(boot), 6))
-    return Uncertainty(T, c, pts, boot, seg, noise, draws, normal_matrices(problem, fit, c), coherent_draws,
-                       float(scale), float(inflation), float(coherent_mm), float(coherent_axis_deg), n_boot,
+    shared_draws = rng.standard_normal((len(boot), 6))
+    return Uncertainty(T, c, pts, boot, seg, noise, draws, normal_matrices(problem, fit, c), shared_draws,
+                       float(scale), float(inflation), shared or SharedError(), n_boot,
                        int(block), int(segments), int(seed), failed, time.process_time() - t0, problem)

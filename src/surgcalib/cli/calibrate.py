@@ -112,11 +112,11 @@ def _report(res) -> None:
             typer.echo(f"{arm}: {what}: {note}")
         if r.uncertainty is not None:
             u = r.uncertainty
-            typer.echo(f"{arm}: uncertainty (bootstrap over frames and segments' spread, 1-sigma / 95 %): "
+            typer.echo(f"{arm}: uncertainty (bootstrap over frames plus an error every frame shares, "
+                       f"1-sigma / 95 %): "
                        f"rotation {u.rotation_deg(0.6827):.2f} / {u.rotation_deg(0.95):.2f} deg, translation at the "
                        f"workspace centroid {u.translation_mm(0.6827):.2f} / {u.translation_mm(0.95):.2f} mm, "
-                       f"predicted tip error {u.tip_error_mm():.2f} mm RMS (an error common to every frame, "
-                       "e.g. a depth bias of the instrument model, is not in it)")
+                       f"predicted tip error {u.tip_error_mm():.2f} mm RMS (on this video's workspace)")
         if not r.fit.well_posed:
             typer.echo(f"{arm}: WARNING: the fit is poorly conditioned ({int(r.fit.inliers.sum())} inliers, "
                        f"spread {', '.join(f'{v * 1e3:.1f}' for v in r.fit.spread)} mm): use more frames "
