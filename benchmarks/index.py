@@ -60,6 +60,8 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
     ],
     "uncertainty": [
         ("2026-12-24 03:37", "1975a88", "uncertainty: bootstrap x 1.5 plus the excess spread of 3 segments' own fits"),
+        ("2026-12-24 08:59", "4e185c3", "uncertainty: bootstrap x 1.5 plus an error every frame shares (1 mm offset, "
+                                        "0.1 mm warp, 3 deg axes), no segments' term"),
     ],
 }
 # The parts of the pipeline whose defaults a benchmark's figures depend on.
