@@ -259,9 +259,10 @@ class Uncertainty:
     def to_dict(self) -> dict[str, Any]:
         """The ``uncertainty`` entry of ``calibration.json`` (docs/calibration-format.md)."""
         c_cam = self.T_cam_base[:3, :3] @ self.centroid_base + self.T_cam_base[:3, 3]
+        segments = (f", plus {self.scale:g}^2 x the excess covariance of {self.segments} disjoint segments' own "
+                    "fits") if self.scale else ""
         return {"method": f"moving-block bootstrap over frames of the hand-eye fit (blocks of {self.block}) times "
-                          f"{self.inflation:g}, plus {self.scale:g}^2 x the excess covariance of {self.segments} "
-                          f"disjoint segments' own fits, plus an error every frame shares ({self.shared})",
+                          f"{self.inflation:g}{segments}, plus an error every frame shares ({self.shared})",
                 "n_boot": self.n_boot, "block": self.block, "segments": self.segments,
                 "segments_fitted": len(self.segment_deltas), "scale": self.scale, "inflation": self.inflation,
                 "shared": self.shared.to_dict(), "shared_covariance": self.shared_covariance.tolist(),
