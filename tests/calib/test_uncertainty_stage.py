@@ -31,3 +31,24 @@ def test_the_returned_baseline_is_bootstrapped_without_rerunning_epnp(monkeypatc
     np.testing.assert_array_equal(st.uncertainty.problem.p_cam, baseline.p_cam)
     np.testing.assert_allclose(st.uncertainty.T_cam_base, st.fit.T_cam_base)
     assert st.timings["uncertainty"] == st.uncertainty.seconds
+
+
+def test_the_stage_claims_the_configured_shared_error():
+    _, problem = draw(np.random.default_rng(1))
+    sizes = {"shared_offset_mm": 0.7, "shared_warp_mm": 0.2, "shared_axis_deg": 2.0}
+    out = {}
+    for name, unc in (("default", {}), ("set", sizes), ("none", {"shared_offset_mm": 0, "shared_warp_mm": 0})):
+        cfg = CalibConfig().updated({"method": "surgcalib", "uncertainty": {"n_boot": 30, **unc}})
+        ctx = SimpleNamespace(cfg=cfg, p_base=problem.p_base, inputs=SimpleNamespace(arm="PSM1"),
+                              axes_base=lambda: None)
+        st = ArmState(selection={"returned": "surgcalib"})
+        fit_candidate(ctx, st, Candidate("surgcalib", problem.p_cam, problem.candidates))
+        stage_uncertainty(ctx, st)
+        out[name] = st.uncertainty.to_dict()
+    assert out["set"]["shared"] == {"offset_mm": 0.7, "warp_mm": 0.2, "axis_deg": 2.0}
+    d = CalibConfig().uncertainty
+    assert out["default"]["shared"] == {"offset_mm": d.shared_offset_mm, "warp_mm": d.shared_warp_mm,
+                                        "axis_deg": d.shared_axis_deg}
+    # the shared offset widens the translation interval beyond the bootstrap's
+    assert out["none"]["translation_mm"]["95"] < out["set"]["translation_mm"]["95"]
+    assert np.trace(out["none"]["shared_covariance"]) == 0
