@@ -65,7 +65,7 @@ import torch
 
 from surgcalib.calib.handeye import FrameAxes, HandEyeFit, fit_hand_eye
 from surgcalib.errors import DataError, SurgcalibError
-from surgcalib.geometry.se3 import so3_log
+from surgcalib.geometry.se3 import hat, so3_log
 
 #: Confidence levels of the intervals: "1-sigma" (68.27 %) and 95 %.
 LEVELS = {"1sigma": 0.6827, "95": 0.95}
@@ -283,13 +283,6 @@ def delta(T: np.ndarray, T_ref: np.ndarray, centroid: np.ndarray) -> np.ndarray:
     return np.concatenate([w, (T[:3, :3] - T_ref[:3, :3]) @ centroid + T[:3, 3] - T_ref[:3, 3]])
 
 
-def _cross(v: np.ndarray) -> np.ndarray:
-    """``[..., 3, 3]`` the cross-product matrices ``[v]ₓ`` of ``v [..., 3]``."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
 #: The shortest lever (m) a rotation is credited with: a workspace under ~1 mm across in some direction, with
 #: no axes to fix the rotation about it, gets the rotation variance of a 1 mm lever there, not an infinite one.
 LEVER_FLOOR_M = 1e-3
@@ -303,7 +296,7 @@ def normal_matrices(problem: HandEyeProblem, fit: HandEyeFit, centroid: np.ndarr
     R = np.asarray(fit.T_cam_base, dtype=np.float64)[:3, :3]
     w = np.ones(len(inl)) if problem.weights is None else np.asarray(problem.weights, dtype=np.float64)
     w = w[inl]
-    L = _cross((problem.p_base[inl] - centroid) @ R.T)
+    L = hat((problem.p_base[inl] - centroid) @ R.T)
     Mp = np.einsum("n,nji,njk->ik", w, L, L) / max(float(w.sum()), 1e-300)
     Ma = np.zeros((3, 3))
     kinds = len(fit.axis_weights) if problem.axes is not None else 0
@@ -311,7 +304,7 @@ def normal_matrices(problem: HandEyeProblem, fit: HandEyeFit, centroid: np.ndarr
         d = problem.axes.base[inl, k] @ R.T
         has = np.isfinite(d).all(axis=1) & np.isfinite(problem.axes.cam[inl, k]).all(axis=1)
         if has.any():
-            D = _cross(d[has])
+            D = hat(d[has])
             Ma += np.einsum("n,nji,njk->ik", w[has], D, D) / max(float(w[has].sum()), 1e-300) / kinds
     return Mp, Ma
 
