@@ -182,9 +182,9 @@ def _biased(row: dict, comps: tuple[str, ...]) -> bool:
 
 
 def _summary(rows: list[dict], methods: list[str]) -> list[str]:
-    head = ("| calibration | case | checks | flagged | level over band p95 | left bias | disparity bias | "
-            "mean level px (band p95) | mean tip shift mm (min) |")
-    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
+    head = ("| calibration | case | checks | flagged | level over band p95 | left bias | left bias at the poses | "
+            "disparity bias | mean level px (band p95) | mean tip shift mm (min) |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
         for case in ("as calibrated", *PERTURBATIONS):
             sel = [r for r in rows if r["method"] == m and r["case"] == case]
@@ -192,9 +192,10 @@ def _summary(rows: list[dict], methods: list[str]) -> list[str]:
                 continue
             flagged = sum(r["holds"] is False for r in sel)
             shift = [r["tip_shift_mm"] for r in sel]
-            by = [sum(_biased(r, comps) for r in sel) for comps in (("left_x", "left_y"), ("disparity_x",))]
+            by = [sum(_biased(r, comps) for r in sel)
+                  for comps in (("left_x", "left_y"), ("left_x_pose", "left_y_pose"), ("disparity_x",))]
             lines.append(f"| {m} | {case} | {len(sel)} | {flagged} ({100 * flagged / len(sel):.0f} %) | "
-                         f"{sum(r['over_level'] for r in sel)} | {by[0]} | {by[1]} | "
+                         f"{sum(r['over_level'] for r in sel)} | {by[0]} | {by[1]} | {by[2]} | "
                          f"{np.mean([r['level_px'] for r in sel]):.1f} ({np.mean([r['limit_px'] for r in sel]):.1f}) | "
                          f"{np.mean(shift):.2f} ({np.min(shift):.2f}) |")
     return lines
@@ -251,7 +252,8 @@ def main() -> None:
              (f"- Perturbations ({args.draws} random draws each per arm, video and calibration): see the "
              "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3); it is flagged when the "
               "level is over the band's 95 % value (or a change point), or a mean signed residual is beyond its "
-              "limit (left view x/y, disparity: the columns count each)."), "",
+              "limit (left view x/y; left view x/y minus what the calibration's pose model predicts at the new "
+              "poses; disparity: the columns count each)."), "",
              *_summary(rows, args.methods), "", *_per_seed(rows, args.methods),
              (f"One check (one arm, {args.frames} frames, the recording loaded): "
              f"{np.mean([r['check_s'] for r in rows]) * 1e3:.0f} ms on average."), "",

@@ -22,6 +22,11 @@ left image, but changes the disparity: the left minus the right residual (``disp
 neighbouring frames' residuals alike: the spread of independent frames would understate the error of
 the mean. The values are first clipped to :data:`CLIP_MADS` robust standard deviations (MAD) about their
 median, so that one mislabelled or misdetected tip does not move the mean.
+
+The left view's mean also moves with the poses a recording covers, because the kinematics' errors depend
+on the pose. For :data:`POSED` components the band also records a pose model
+(:mod:`surgcalib.calib.pose_bias`) and :func:`pose_bias_shift` compares a new recording's residuals with
+what that model predicts at its poses.
 """
 
 from __future__ import annotations
@@ -31,6 +36,13 @@ from typing import Any
 
 import numpy as np
 
+from surgcalib.calib.pose_bias import (
+    FEATURE,
+    fit_pose_model,
+    predicted_px,
+    prediction_se_px,
+    tip_midpoints,
+)
 from surgcalib.calib.sources import right_keypoints
 from surgcalib.data.surgpose import TIP_IDS
 from surgcalib.kinematics.tips import predict_tips
@@ -47,6 +59,9 @@ MIN_BLOCKS = 3
 COMPONENTS = ("left_x", "left_y", "right_x", "right_y", "disparity_x", "disparity_y")
 #: the components ``check`` tests: the left view's, and the disparity that shows a shift along the ray
 TESTED = ("left_x", "left_y", "disparity_x")
+#: the components whose mean ``check`` also tests against a pose model: the left view's, whose mean the
+#: poses move; the disparity's barely moves with them (both views see the kinematics' error alike)
+POSED = ("left_x", "left_y")
 
 
 def _project(X: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
@@ -122,12 +137,14 @@ class Residuals:
     Attributes:
         error: ``[N]`` left-view error (px); ``residual``: ``[N, 2]`` left signed residual (px).
         error_right, residual_right: the same in the right view, or None without right keypoints.
+        pose: ``[N, 3]`` the pose feature (:func:`~surgcalib.calib.pose_bias.tip_midpoints`), or None.
     """
 
     error: np.ndarray
     residual: np.ndarray
     error_right: np.ndarray | None = None
     residual_right: np.ndarray | None = None
+    pose: np.ndarray | None = None
 
     @property
     def stereo(self) -> bool:
@@ -151,7 +168,8 @@ def recording_residuals(recording, arm: str, T_cam_base: np.ndarray, keypoints: 
     kp = recording.kp_left if keypoints is None else keypoints
     cam = recording.camera
     args = (T_cam_base, recording.cp[arm], recording.jaw[arm], recording.valid[arm])
-    out = Residuals(*tip_residuals(*args, arm_tips_uv(kp, arm), cam.K_left, cam.dist_left))
+    out = Residuals(*tip_residuals(*args, arm_tips_uv(kp, arm), cam.K_left, cam.dist_left),
+                    pose=tip_midpoints(*args[1:]))
     kp_r = right_keypoints(recording, keypoints, keypoints_right)
     if right and kp_r is not None:
         out.error_right, out.residual_right = tip_residuals(*args, arm_tips_uv(kp_r, arm), cam.K_right,
@@ -159,18 +177,27 @@ def recording_residuals(recording, arm: str, T_cam_base: np.ndarray, keypoints: 
     return out
 
 
+def clipped(values: np.ndarray) -> np.ndarray:
+    """``values`` ``[N]`` (NaN: no value) clipped to :data:`CLIP_MADS` robust standard deviations about
+    their median (NaN kept)."""
+    v = np.asarray(values, np.float64)
+    f = np.isfinite(v)
+    if not f.any():
+        return v
+    med = np.median(v[f])
+    spread = CLIP_MADS * 1.4826 * np.median(np.abs(v[f] - med))
+    return np.clip(v, med - spread, med + spread) if spread > 0 else v
+
+
 def bias(values: np.ndarray, block: int = BLOCK_FRAMES) -> dict[str, Any]:
     """``{mean_px, se_px, sd_px, n_frames, n_blocks}`` of the per-frame series ``values`` ``[N]`` (NaN: no
-    value): the mean of the clipped values (module docstring), their standard deviation, and the mean's
-    standard error from the means of blocks of ``block`` consecutive frames
+    value): the mean of the :func:`clipped` values, their standard deviation, and the mean's standard
+    error from the means of blocks of ``block`` consecutive frames
     (None with fewer than :data:`MIN_BLOCKS` blocks)."""
-    v = np.asarray(values, np.float64)
+    v = clipped(values)
     f = np.flatnonzero(np.isfinite(v))
     if not f.size:
         return {"mean_px": None, "se_px": None, "sd_px": None, "n_frames": 0, "n_blocks": 0}
-    med = np.median(v[f])
-    spread = CLIP_MADS * 1.4826 * np.median(np.abs(v[f] - med))
-    v = np.clip(v, med - spread, med + spread) if spread > 0 else v
     ids = f // block
     means = np.array([v[f[ids == b]].mean() for b in np.unique(ids)])
     se = float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) >= MIN_BLOCKS else None
@@ -209,10 +236,26 @@ def band(errors_px: np.ndarray, size: tuple[int, int], frames: np.ndarray | None
                        "observed tips matched order-free", "size": [int(size[0]), int(size[1])], **_quantiles(e)}
 
 
+def pose_models(res: Residuals, keep: np.ndarray | None = None) -> dict[str, Any] | None:
+    """``{feature, <component>: {...model, residual}}`` for the :data:`POSED` components of ``res`` on the
+    frames ``keep`` (default all): each one's :func:`~surgcalib.calib.pose_bias.fit_pose_model` and the
+    :func:`bias` of its values minus the model's prediction. None without a pose or with too few blocks."""
+    if res.pose is None:
+        return None
+    out: dict[str, Any] = {"feature": FEATURE}
+    comps = res.components()
+    for k in POSED:
+        v = clipped(_only(comps[k], keep))
+        model = fit_pose_model(res.pose, v, BLOCK_FRAMES)
+        if model is not None:
+            out[k] = {**model, "residual": bias(v - predicted_px(model, res.pose))}
+    return out if len(out) > 1 else None
+
+
 def residual_band(res: Residuals, size: tuple[int, int], frames: np.ndarray | None = None) -> dict[str, Any]:
     """:func:`band` of ``res`` on ``frames`` (default all), with ``right`` (the right view's quantiles, with
-    stereo) and ``bias`` (``block_frames`` and per component of :meth:`Residuals.components` its
-    :func:`bias`)."""
+    stereo) and ``bias`` (``block_frames``, per component of :meth:`Residuals.components` its :func:`bias`
+    and, with enough frames, ``pose``: the :func:`pose_models`)."""
     keep = None
     if frames is not None:
         keep = np.zeros(len(res.error), bool)
@@ -222,6 +265,9 @@ def residual_band(res: Residuals, size: tuple[int, int], frames: np.ndarray | No
         out["right"] = _quantiles(_only(res.error_right, keep))
     out["bias"] = {"block_frames": BLOCK_FRAMES,
                    **{k: bias(_only(v, keep)) for k, v in res.components().items()}}
+    models = pose_models(res, keep)
+    if models is not None:
+        out["bias"]["pose"] = models
     return out
 
 
@@ -248,3 +294,19 @@ def bias_shift(recorded: dict[str, Any], now: dict[str, Any]) -> dict[str, Any] 
     return {"mean_px": float(now["mean_px"]), "band_mean_px": float(recorded["mean_px"]), "shift_px": shift,
             "se_px": se, "z": shift / se, "sd_px": sd,
             "shift_sd": shift / sd if isinstance(sd, (int, float)) and sd > 0 else None}
+
+
+def pose_bias_shift(recorded: dict[str, Any], pose: np.ndarray, values: np.ndarray,
+                    block: int) -> dict[str, Any] | None:
+    """:func:`bias_shift` of a new recording's ``values [N]`` minus what the band's pose model ``recorded``
+    (one component of :func:`pose_models`) predicts at its ``pose [N, 3]``, against the calibration's own
+    such residual; the standard error also holds the prediction's (at the new recording's mean pose)."""
+    v = np.asarray(values, np.float64)
+    use = np.isfinite(v) & np.isfinite(pose).all(axis=1)
+    if not use.any():
+        return None
+    shift = bias_shift(recorded["residual"], bias(np.where(use, v - predicted_px(recorded, pose), np.nan), block))
+    if shift is None:
+        return None
+    se = float(np.hypot(shift["se_px"], prediction_se_px(recorded, pose[use])))
+    return {**shift, "se_px": se, "z": shift["shift_px"] / se}

@@ -17,6 +17,11 @@ measure the calibration recorded on its own frames (:mod:`surgcalib.calib.reproj
   standard errors of the mean (blocks of consecutive frames, :func:`surgcalib.calib.reprojection.bias`)
   and flagged beyond :data:`BIAS_Z` (per component). A changed calibration moves every frame the same
   way, which the error's spread hides but the mean shows;
+- **pose-corrected bias**: the left view's mean also moves with the new recording's poses (the
+  kinematics' errors depend on the pose), so its raw limit is wide. Where the band has a pose model
+  (:mod:`surgcalib.calib.pose_bias`: how the calibration video's residuals change with the pose), the
+  left x and y residuals minus what the model predicts at the new poses are tested too, with a standard
+  error that holds the prediction's (components ``left_x_pose``, ``left_y_pose``);
 - **verdict**: it holds when the level is within the limit, no change point leaves the later part of the
   recording above it and no component is biased; otherwise "recalibrate", with how many times the limit
   (or the standard error), and since when.
@@ -40,12 +45,15 @@ from typing import Any
 
 import numpy as np
 
+from surgcalib.calib.pose_bias import MIN_BLOCKS as POSE_MIN_BLOCKS
 from surgcalib.calib.reprojection import (
     BAND_QUANTILES,
     MIN_BLOCKS,
+    POSED,
     TESTED,
     bias,
     bias_shift,
+    pose_bias_shift,
     recording_residuals,
 )
 from surgcalib.data.calibration_file import Calibration, read_calibration
@@ -59,11 +67,15 @@ from surgcalib.eval.check_trend import MIN_FRAMES, Trend, trend
 #: errors do not average out over a different set of poses: up to 9.8 standard errors for a right
 #: calibration on the choosing seeds), the disparity's barely (those errors move both views alike: at most
 #: 1.9), so the disparity's limit is that of a calibrated z (0.3 % false alarms) and the left's above what
-#: the poses alone gave. Chosen on twin seeds 11-16 (benchmarks/results/check/realistic_200f.md).
-BIAS_Z = {"left_x": 10.0, "left_y": 10.0, "disparity_x": 3.0}
+#: the poses alone gave. The pose-corrected left components (``*_pose``) had at most 3.3 standard errors
+#: for a right calibration; their limit is 1.5 times that. Chosen on twin seeds 11-16
+#: (benchmarks/results/check/, docs/decisions/0014-check-pose-corrected-bias.md).
+BIAS_Z = {"left_x": 10.0, "left_y": 10.0, "disparity_x": 3.0, "left_x_pose": 5.0, "left_y_pose": 5.0}
 #: what each tested component's offset means, for the verdict
 COMPONENT_WORDS = {"left_x": "left x", "left_y": "left y",
-                   "disparity_x": "disparity (a depth error along the viewing ray)"}
+                   "disparity_x": "disparity (a depth error along the viewing ray)",
+                   "left_x_pose": "left x at these poses (beyond what the kinematics' error there explains)",
+                   "left_y_pose": "left y at these poses (beyond what the kinematics' error there explains)"}
 
 
 @dataclass
@@ -163,13 +175,15 @@ def band_at(cal: Calibration, arm: str, size: tuple[int, int]) -> dict[str, Any]
 
 
 def _scaled(d: dict[str, Any], scale: float) -> dict[str, Any]:
-    """``d`` with every number under a ``*_px`` key (nested too) times ``scale``."""
+    """``d`` with every number (or list of numbers) under a ``*_px`` key, nested too, times ``scale``, and
+    under a ``*_px2`` key (a variance) times ``scale`` squared."""
     out = {}
     for k, v in d.items():
         if isinstance(v, dict):
             out[k] = _scaled(v, scale)
-        elif k.endswith("_px") and isinstance(v, (int, float)):
-            out[k] = float(v) * scale
+        elif k.endswith(("_px", "_px2")) and v is not None and not isinstance(v, (str, bool)):
+            s = scale ** 2 if k.endswith("_px2") else scale
+            out[k] = (np.asarray(v, np.float64) * s).tolist() if isinstance(v, list) else float(v) * s
         else:
             out[k] = v
     return out
@@ -184,9 +198,12 @@ def default_size(cal: Calibration) -> tuple[int, int]:
     return DEFAULT_SIZE
 
 
-def bias_shifts(band: dict[str, Any], series: dict[str, np.ndarray]) -> dict[str, dict[str, Any]]:
+def bias_shifts(band: dict[str, Any], series: dict[str, np.ndarray],
+                pose: np.ndarray | None = None) -> dict[str, dict[str, Any]]:
     """Per tested component that the band and the new recording's ``series`` both have, its
-    :func:`~surgcalib.calib.reprojection.bias_shift` (block length: the band's)."""
+    :func:`~surgcalib.calib.reprojection.bias_shift` (block length: the band's); with the new recording's
+    ``pose`` and the band's pose models, also ``<component>_pose``, its
+    :func:`~surgcalib.calib.reprojection.pose_bias_shift`."""
     recorded = band.get("bias")
     if not isinstance(recorded, dict):
         return {}
@@ -197,6 +214,13 @@ def bias_shifts(band: dict[str, Any], series: dict[str, np.ndarray]) -> dict[str
             shift = bias_shift(recorded[k], bias(series[k], block))
             if shift is not None:
                 out[k] = shift
+    models = recorded.get("pose")
+    if pose is not None and isinstance(models, dict):
+        for k in POSED:
+            if isinstance(models.get(k), dict) and k in series:
+                shift = pose_bias_shift(models[k], pose, series[k], block)
+                if shift is not None:
+                    out[f"{k}_pose"] = shift
     return out
 
 
@@ -267,7 +291,7 @@ def check_arm(rec: Recording, cal: Calibration, arm: str, keypoints: np.ndarray 
                         f"(needs {MIN_FRAMES})")
     tr = trend(f, ef, b)
     level, mean = float(np.median(ef)), float(np.mean(ef))
-    shifts = bias_shifts(b, {k: np.where(sel, v, np.nan) for k, v in res.components().items()})
+    shifts = bias_shifts(b, {k: np.where(sel, v, np.nan) for k, v in res.components().items()}, res.pose)
     holds, text = verdict(arm, level, mean, len(f), limit, tr, shifts)
     if cal.arms[arm].extra.get("well_posed") is False:
         text += ("; note: the calibration's own fit was poorly conditioned (too little motion), so its "
@@ -276,7 +300,7 @@ def check_arm(rec: Recording, cal: Calibration, arm: str, keypoints: np.ndarray 
 
 
 def _view_notes(checks: dict[str, ArmCheck]) -> list[str]:
-    """What each arm's check could not use: a band without a bias, or no right view."""
+    """What each arm's check could not use: a band without a bias or a pose model, or no right view."""
     notes = []
     for arm, c in checks.items():
         if c.trend is None:
@@ -285,11 +309,18 @@ def _view_notes(checks: dict[str, ArmCheck]) -> list[str]:
             notes.append(f"{arm}: the calibration's band has no signed residuals (written by an older "
                          "surgcalib): checked on the left view's error level and trend only; calibrate again "
                          "for the bias and right-view check")
-        elif not c.bias:
+            continue
+        block = c.band["bias"].get("block_frames")
+        if not c.bias:
             notes.append(f"{arm}: too few frames for a mean signed residual's standard error (blocks of "
-                         f"{c.band['bias'].get('block_frames')} frames, at least {MIN_BLOCKS} with a tip observed): "
+                         f"{block} frames, at least {MIN_BLOCKS} with a tip observed): "
                          "checked on the error level and trend only")
-        elif c.views == "left":
+            continue
+        if not isinstance(c.band["bias"].get("pose"), dict):
+            notes.append(f"{arm}: the calibration's band has no pose model (fewer than {POSE_MIN_BLOCKS} blocks of "
+                         f"{block} frames with a tip observed, or written by an older surgcalib): the left "
+                         "view's mean is tested as it is, against its wide limit")
+        if c.views == "left":
             why = ("the calibration's band has no right view" if "disparity_x" not in c.band["bias"]
                    else "this recording has no right keypoints (labels, or --keypoints-right)")
             notes.append(f"{arm}: left-only check ({why}): a shift along the viewing ray is barely seen")
