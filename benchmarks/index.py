@@ -63,6 +63,9 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
         ("2026-12-24 08:59", "4e185c3", "uncertainty: bootstrap x 1.5 plus an error every frame shares (1 mm offset, "
                                         "0.1 mm warp, 3 deg axes), no segments' term"),
     ],
+    "check": [
+        ("2026-12-24 10:32", "ee07831", "check: the left view's mean also tested against the band's pose model (limit 5)"),
+    ],
 }
 # The parts of the pipeline whose defaults a benchmark's figures depend on.
 PARTS: dict[str, tuple[str, ...]] = {
@@ -75,6 +78,7 @@ PARTS: dict[str, tuple[str, ...]] = {
     "perception_e2e": ("detector", "calibration", "init"),
     "perception_prior": ("detector", "prior", "calibration", "init"),
     "lag": ("lag",),
+    "check": ("check",),
 }
 # Calibration overrides that only shorten a run (a reduced budget, not another method).
 BUDGET = {"phase1.epochs", "phase1.steps", "phase2.max_iters", "phase2.patience", "render_size"}
