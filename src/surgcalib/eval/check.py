@@ -89,7 +89,8 @@ class ArmCheck:
         limit_px: the band's 95 % value; level_px / mean_px: median / mean per-frame error (None: not checked).
         trend: :class:`Trend` (None: not checked).
         bias: per tested component (:data:`~surgcalib.calib.reprojection.TESTED` that both have) its
-            :func:`~surgcalib.calib.reprojection.bias_shift`; empty for a band without one.
+            :func:`~surgcalib.calib.reprojection.bias_shift`, and per pose model of the band
+            ``<component>_pose`` (:func:`bias_shifts`); empty for a band without a bias.
         views: ``"stereo"`` (the disparity tested), ``"left"`` (the left view's bias only) or
             ``"level only"`` (a band without a bias).
         holds: True / False, None when not checked.
