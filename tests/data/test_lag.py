@@ -201,3 +201,22 @@ def test_far_candidates_that_are_no_contenders_leave_the_estimate_confident():
     assert _verdict(-1, -79, Margin(float("inf"), 0), good, 200, (-79, 83)) == ""
     assert "could not be compared" in _verdict(-1, -79, Margin(float("nan"), 0), good, 200, (-79, 83))
     assert "fits about as well" in _verdict(-1, 5, Margin(2.0, 8), good, 200, (-79, 83))
+
+
+def test_gaps_in_the_kinematics_pair_no_frame(twin_lagged, tmp_path):
+    """Kinematics samples written as null (a recorder's missed messages) are left out of every candidate's
+    pairing; the lag is still found."""
+    import shutil
+
+    root = tmp_path / "gaps"
+    shutil.copytree(twin_lagged, root)
+    path = root / "000000" / "api_jp_data.yaml"
+    jp = yaml.safe_load(path.read_text())
+    for k in (10, 11, 12, 30):
+        jp[str(k) if str(k) in jp else k]["PSM1"] = None
+    path.write_text(yaml.safe_dump(jp))
+    rec = load_recording(root, 0, size=None, lag=0)
+    assert not rec.valid["PSM1"][[10, 11, 12, 30]].any()
+    est = estimate_lag(rec, "PSM1", max_lag=20)
+    assert abs(est.lag - LAG) <= 1 and np.isfinite(est.score_px[est.lags == LAG][0])
+    assert est.lag == LAG or not est.confident

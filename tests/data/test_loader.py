@@ -312,13 +312,63 @@ def test_mismatched_kinematics_lengths(tmp_path, scene):
         load_recording(tmp_path, 0)
 
 
-def test_nan_in_kinematics(tmp_path, scene):
+def test_gaps_in_kinematics_unpair_their_frames(tmp_path, scene):
+    """A NaN joint or a null pose is a gap: that frame unpaired and reported; inf is still an error."""
     folder = _folder(tmp_path, scene)
     jp = yaml.safe_load((folder / "api_jp_data.yaml").read_text())
+    cp = yaml.safe_load((folder / "api_cp_data.yaml").read_text())
     jp["4"]["PSM3"][2] = float("nan")
+    cp["6"]["PSM1"] = None
     (folder / "api_jp_data.yaml").write_text(yaml.dump(jp))
-    with pytest.raises(DataError, match=r"api_jp_data\.yaml: frame 4, PSM3: joints holds NaN"):
+    (folder / "api_cp_data.yaml").write_text(yaml.dump(cp))
+    rec = load_recording(tmp_path, 0)
+    assert not rec.valid["PSM3"][4] and rec.valid["PSM3"].sum() == rec.n_frames - 1
+    assert not rec.valid["PSM1"][6] and np.isnan(rec.cp["PSM1"][6]).all()
+    assert any(n.startswith("PSM3: 1 kinematics sample(s) without a value") and "first 4" in n for n in rec.report.notes)
+    assert any(n.startswith("PSM1: 1 kinematics sample(s) without a value") for n in rec.report.notes)
+    shifted = load_recording(tmp_path, 0, lag=1)  # the gap moves with the pairing
+    assert not shifted.valid["PSM3"][3] and shifted.valid["PSM3"][4]
+    jp["4"]["PSM3"][2] = float("inf")
+    (folder / "api_jp_data.yaml").write_text(yaml.dump(jp))
+    with pytest.raises(DataError, match=r"api_jp_data\.yaml: frame 4, PSM3: joints holds inf"):
         load_recording(tmp_path, 0)
+
+
+def test_ecm_and_one_file_arms_are_left_out_with_a_note(tmp_path, scene):
+    """An ECM entry (4 joints) is not read; an arm in one kinematics file only is not loaded; both said."""
+    folder = _folder(tmp_path, scene)
+    jp = yaml.safe_load((folder / "api_jp_data.yaml").read_text())
+    cp = yaml.safe_load((folder / "api_cp_data.yaml").read_text())
+    for k in jp:
+        jp[k]["ECM"] = [0.1, 0.2, 0.05, 0.3]
+        cp[k]["ECM"] = {"R": [1, 0, 0, 0, 1, 0, 0, 0, 1], "t": [0, 0, 0]}
+        del jp[k]["PSM3"]
+    (folder / "api_jp_data.yaml").write_text(yaml.dump(jp))
+    (folder / "api_cp_data.yaml").write_text(yaml.dump(cp))
+    rec = load_recording(tmp_path, 0)
+    assert rec.arms == ("PSM1",)
+    assert "not loaded: ECM (not instrument arms: PSM1, PSM2, PSM3)" in rec.report.notes
+    assert "not loaded: PSM3 (only in api_cp_data.yaml; an arm needs both kinematics files)" in rec.report.notes
+    with pytest.raises(DataError, match="arm PSM3 not in api_cp_data.yaml/api_jp_data.yaml"):
+        load_recording(tmp_path, 0, arms=["PSM3"])
+
+
+def test_gripper_gaps_take_the_nearest_value(tmp_path, scene):
+    folder = _folder(tmp_path, scene)
+    grip = yaml.safe_load((folder / "gripper_angle.yaml").read_text())
+    values = list(grip["PSM1"])
+    values[2] = None
+    values[3] = float("nan")
+    grip["PSM1"] = values
+    (folder / "gripper_angle.yaml").write_text(yaml.dump(grip))
+    rec = load_recording(tmp_path, 0)
+    raw = rec.raw_jaw["PSM1"]
+    assert np.isfinite(raw).all() and "2 NaN value(s) took their nearest recorded neighbour's" in (
+        rec.report.arms["PSM1"].jaw_source)
+    grip["PSM1"] = [None] * len(values)
+    (folder / "gripper_angle.yaml").write_text(yaml.dump(grip))
+    rec = load_recording(tmp_path, 0)
+    assert rec.raw_jaw["PSM1"] is None and "every PSM1 value" in rec.report.arms["PSM1"].jaw_source
 
 
 def test_wrong_size_rotation(tmp_path, scene):

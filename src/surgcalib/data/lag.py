@@ -130,15 +130,20 @@ class LagEstimate:
 
 
 def _reported_points(recording: Recording, arm: str) -> np.ndarray:
-    """``[M, 7, 3]`` the arm's keypoints of every kinematics sample in the reported frame (FK)."""
-    q = torch.as_tensor(recording.raw_joints[arm], dtype=torch.float64)
+    """``[M, 7, 3]`` the arm's keypoints of every kinematics sample in the reported frame (FK); NaN for a
+    sample that is a gap of the recording (a missing jaw angle counts as closed)."""
+    joints, cp = recording.raw_joints[arm], recording.raw_cp[arm]
+    gap = ~(np.isfinite(joints).all(axis=1) & np.isfinite(cp).all(axis=(1, 2)))
+    q = torch.as_tensor(np.nan_to_num(joints), dtype=torch.float64)
     jaw = recording.raw_jaw[arm]
-    j = None if jaw is None else torch.as_tensor(np.clip(jaw, 0.0, None), dtype=torch.float64)
+    j = None if jaw is None else torch.as_tensor(np.clip(np.nan_to_num(jaw), 0.0, None), dtype=torch.float64)
     pose = PSM.classic_lnd().forward(q, j)
     T_tip_rcm = torch.linalg.inv(pose.T_rcm_tip)
     local = (pose.keypoints @ T_tip_rcm[:, :3, :3].transpose(-1, -2) + T_tip_rcm[:, None, :3, 3]).numpy()
-    cp = recording.raw_cp[arm]
-    return np.einsum("mij,mkj->mki", cp[:, :3, :3], local) + cp[:, None, :3, 3]
+    cp = np.nan_to_num(cp)
+    out = np.einsum("mij,mkj->mki", cp[:, :3, :3], local) + cp[:, None, :3, 3]
+    out[gap] = np.nan
+    return out
 
 
 class _Scorer:
@@ -147,18 +152,26 @@ class _Scorer:
     def __init__(self, obs: Observations, P_ref: np.ndarray, cam):
         self.obs, self.P_ref, self.cam = obs, P_ref, cam
         self.frames = np.flatnonzero(obs.seen)
+        self.sample_ok = np.isfinite(P_ref).all(axis=(1, 2))   # False: a gap of the kinematics
         self._cache: dict[tuple, RigidFit | None] = {}
+
+    def _pairs(self, L: int) -> np.ndarray:
+        """``[len(frames)]`` whether lag ``L`` pairs each labelled frame with a recorded sample."""
+        k = self.frames + L
+        ok = (k >= 0) & (k < len(self.P_ref))
+        ok[ok] &= self.sample_ok[k[ok]]
+        return ok
 
     def paired(self, L: int) -> np.ndarray:
         """Labelled image frames that lag ``L`` pairs with a kinematics sample."""
-        k = self.frames + L
-        return self.frames[(k >= 0) & (k < len(self.P_ref))]
+        return self.frames[self._pairs(L)]
 
     def common(self, lags) -> np.ndarray:
         """Labelled image frames that every lag of ``lags`` pairs."""
-        lo, hi = min(lags), max(lags)
-        k = self.frames
-        return k[(k + lo >= 0) & (k + hi < len(self.P_ref))]
+        ok = np.ones(len(self.frames), bool)
+        for L in set(lags):
+            ok &= self._pairs(int(L))
+        return self.frames[ok]
 
     def fit(self, L: int, frames: np.ndarray) -> RigidFit | None:
         """The rigid fit pairing image frames ``frames`` with kinematics samples ``frames + L``."""

@@ -94,11 +94,12 @@ class PairedArm:
 
 
 def pair_arm(cp: np.ndarray, jp: np.ndarray, jaw: np.ndarray | None, lag: int, n_frames: int) -> PairedArm:
-    """Image frame ``n`` <- kinematics sample ``n + lag`` of one arm's ``[M, ...]`` arrays."""
+    """Image frame ``n`` <- kinematics sample ``n + lag`` of one arm's ``[M, ...]`` arrays (a sample with NaN
+    in ``cp`` or ``jp``, a gap of the recording, pairs no frame)."""
     n_kin = len(cp)
     k = np.arange(n_frames) + lag
-    ok = (k >= 0) & (k < n_kin)
     kk = np.clip(k, 0, n_kin - 1)
+    ok = (k >= 0) & (k < n_kin) & np.isfinite(cp[kk]).all(axis=(1, 2)) & np.isfinite(jp[kk]).all(axis=1)
     return PairedArm(joints=np.where(ok[:, None], jp[kk], np.nan), cp=np.where(ok[:, None, None], cp[kk], np.nan),
                      jaw=None if jaw is None else np.where(ok, jaw[kk], np.nan), valid=ok, samples=k)
 

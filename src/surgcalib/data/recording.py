@@ -209,22 +209,31 @@ def _trajectory_folder(root: str | os.PathLike, video: int | str) -> tuple[Path,
 
 def _select_arms(kin: Kinematics, arms: Iterable[str] | None, folder: Path, notes: list[str]) -> list[str]:
     """The arms to load: those asked for (each must be in the kinematics and be an instrument arm), or
-    every instrument arm of the kinematics (others, e.g. an ECM, are left out with a note)."""
+    every instrument arm of the kinematics. What is left out (an ECM, an arm in one file only) and the
+    arms' gaps go into ``notes``."""
     available = kin.arms
+    if kin.others:
+        notes.append(f"not loaded: {', '.join(kin.others)} (not instrument arms: {', '.join(ARM_KEYPOINT_IDS)})")
+    for arm, where in kin.one_file_only.items():
+        notes.append(f"not loaded: {arm} (only in {where}; an arm needs both kinematics files)")
     if arms is None:
-        others = [a for a in available if a not in ARM_KEYPOINT_IDS]
-        if others:
-            notes.append(f"not loaded: {', '.join(others)} (not instrument arms: {', '.join(ARM_KEYPOINT_IDS)})")
-        arm_list = [a for a in available if a in ARM_KEYPOINT_IDS]
+        arm_list = list(available)
         if not arm_list:
-            raise DataError(f"{folder}: api_cp_data.yaml/api_jp_data.yaml hold no instrument arm (have {available}, "
-                            f"expected some of {', '.join(ARM_KEYPOINT_IDS)})")
-        return arm_list
-    arm_list = [str(a) for a in arms]
+            raise DataError(f"{folder}: api_cp_data.yaml/api_jp_data.yaml hold no instrument arm in both files "
+                            f"(have {sorted(set(kin.cp) | set(kin.jp) | set(kin.others))}, expected some of "
+                            f"{', '.join(ARM_KEYPOINT_IDS)})")
+    else:
+        arm_list = [str(a) for a in arms]
+        for arm in arm_list:
+            check_arm(arm, f"{folder}: arm")
+            if arm not in available:
+                raise DataError(f"{folder}: arm {arm} not in api_cp_data.yaml/api_jp_data.yaml (have {available}"
+                                " in both files)")
     for arm in arm_list:
-        if arm not in available:
-            raise DataError(f"{folder}: arm {arm} not in api_cp_data.yaml/api_jp_data.yaml (have {available})")
-        check_arm(arm, f"{folder}: arm")
+        gaps = np.flatnonzero(kin.gaps.get(arm, ()))
+        if gaps.size:
+            notes.append(f"{arm}: {gaps.size} kinematics sample(s) without a value (null or NaN in "
+                         f"api_cp_data.yaml/api_jp_data.yaml, first {gaps[0]}): the frames they pair are unpaired")
     return arm_list
 
 
@@ -303,8 +312,9 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
 
     Raises:
         DataError: a missing file, truncated video, malformed YAML (with its line), lengths that differ by
-            more than :data:`~surgcalib.data.surgpose.MAX_LENGTH_GAP`, NaN in the kinematics, a wrong-size
-            rotation, an unknown arm; messages name file and frame.
+            more than :data:`~surgcalib.data.surgpose.MAX_LENGTH_GAP`, inf or a non-number in the
+            kinematics, a matrix that is not a rotation, an unknown arm; messages name file and frame.
+            A ``null`` or NaN sample of an arm is a gap (its frames unpaired, noted in the report).
     """
     root, video, folder = _trajectory_folder(root, video)
     native_camera = read_stereo_ini(folder / INI_NAME)

@@ -7,9 +7,13 @@ was expected. The rules, the same for the loader, ``calibrate``'s detections and
 - keypoints (``keypoints_{left,right}.yaml``, ``surgcalib detect`` output): ``{frame: {id: [x, y] | null} | null}``,
   str or int keys; an id outside :data:`ARM_KEYPOINT_IDS` and a frame past the video are errors.
 - kinematics: ``api_cp_data.yaml`` (``R`` 9 values row-major, a rotation; ``t`` 3 values, m) and
-  ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``, finite.
+  ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``. Only the instrument arms (:mod:`surgcalib.arms`)
+  are read; another entry (an ECM, with its own joint count) is named in :attr:`Kinematics.others` and
+  not validated. An arm's entry that is ``null`` or holds NaN is a gap (that sample NaN, reported in
+  :attr:`Kinematics.gaps`), as a recorder that missed a message writes it; malformed values are errors.
 - ``gripper_angle.yaml`` (optional): ``{arm: [M-1 or M values]}`` in the folder, or at the data root
-  keyed by video (``"000003"``, ``3`` or ``"3"``); ``M-1`` values get the first value prepended.
+  keyed by video (``"000003"``, ``3`` or ``"3"``); ``M-1`` values get the first value prepended; a NaN
+  or ``null`` value takes its nearest recorded neighbour's (reported).
 - lengths: two streams (the kinematics files, the gripper angles against the kinematics) may differ by
   up to :data:`MAX_LENGTH_GAP` entries: they pair by index from the start, the longer one's trailing
   entries are dropped and missing trailing gripper angles are NaN, all reported; more is an error.
@@ -19,14 +23,14 @@ was expected. The rules, the same for the loader, ``calibrate``'s detections and
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from surgcalib.arms import IDS_TEXT, KEYPOINT_IDS, N_KEYPOINT_IDS, TIP_IDS
+from surgcalib.arms import ARMS, IDS_TEXT, KEYPOINT_IDS, N_KEYPOINT_IDS, TIP_IDS
 from surgcalib.data.yaml_io import contiguous_frames, frame_mapping, int_key, load_yaml
 from surgcalib.errors import DataError
 
@@ -96,23 +100,34 @@ class Kinematics:
         jp: arm -> ``[M, 6]`` measured_jp q1..q6 (rad, q3 in m).
         n_samples: ``M`` (the shorter file's count when they differ by up to :data:`MAX_LENGTH_GAP`).
         dropped: what was cut to pair the two files, one sentence each.
+        others: entries of frame 0 that are not instrument arms (e.g. ``ECM``), not read.
+        gaps: arm -> ``[M]`` True where a file had no value for the sample (NaN in ``cp`` / ``jp``).
     """
 
     cp: dict[str, np.ndarray]
     jp: dict[str, np.ndarray]
     n_samples: int
     dropped: tuple[str, ...] = ()
+    others: tuple[str, ...] = ()
+    gaps: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def arms(self) -> list[str]:
-        """Arms present in both files."""
+        """Instrument arms present in both files."""
         return [a for a in self.cp if a in self.jp]
+
+    @property
+    def one_file_only(self) -> dict[str, str]:
+        """Instrument arms found in one of the two files only -> the file they are in."""
+        out = {a: "api_cp_data.yaml" for a in self.cp if a not in self.jp}
+        out.update({a: "api_jp_data.yaml" for a in self.jp if a not in self.cp})
+        return out
 
 
 def read_kinematics(folder: Path) -> Kinematics:
     """Both kinematics files of ``folder``, cut to the shorter one's samples (see :data:`MAX_LENGTH_GAP`)."""
-    cp, n_cp = read_measured_cp(folder / "api_cp_data.yaml")
-    jp, n_jp = read_measured_jp(folder / "api_jp_data.yaml")
+    cp, n_cp, others_cp = read_measured_cp(folder / "api_cp_data.yaml")
+    jp, n_jp, others_jp = read_measured_jp(folder / "api_jp_data.yaml")
     if abs(n_cp - n_jp) > MAX_LENGTH_GAP:
         raise DataError(f"{folder}: api_cp_data.yaml has {n_cp} frames but api_jp_data.yaml has {n_jp} "
                         f"(mismatched lengths: expected counts within {MAX_LENGTH_GAP} of each other)")
@@ -122,7 +137,10 @@ def read_kinematics(folder: Path) -> Kinematics:
         longer = "api_cp_data.yaml" if n_cp > n else "api_jp_data.yaml"
         dropped = ((f"{span_text(n, max(n_cp, n_jp), 'sample')} of {longer} (api_cp_data.yaml has {n_cp}, "
                     f"api_jp_data.yaml {n_jp})"),)
-    return Kinematics({a: v[:n] for a, v in cp.items()}, {a: v[:n] for a, v in jp.items()}, n, dropped)
+    cp = {a: v[:n] for a, v in cp.items()}
+    jp = {a: v[:n] for a, v in jp.items()}
+    gaps = {a: ~(np.isfinite(cp[a]).all(axis=(1, 2)) & np.isfinite(jp[a]).all(axis=1)) for a in cp if a in jp}
+    return Kinematics(cp, jp, n, dropped, tuple(sorted(set(others_cp) | set(others_jp))), gaps)
 
 
 def span_text(start: int, stop: int, what: str) -> str:
@@ -130,66 +148,83 @@ def span_text(start: int, stop: int, what: str) -> str:
     return f"{what} {start}" if stop == start + 1 else f"{what}s {start}..{stop - 1}"
 
 
-def read_measured_cp(path: Path) -> tuple[dict[str, np.ndarray], int]:
-    """``api_cp_data.yaml`` as arm -> ``[M, 4, 4]`` and ``M``."""
-    frames, count, arms = _arm_frames(path)
+def read_measured_cp(path: Path) -> tuple[dict[str, np.ndarray], int, list[str]]:
+    """``api_cp_data.yaml`` as instrument arm -> ``[M, 4, 4]`` (NaN where a sample is a gap), ``M`` and the
+    other entries of frame 0."""
+    frames, count, arms, others = _arm_frames(path)
     out = {arm: np.tile(np.eye(4), (count, 1, 1)) for arm in arms}
     for f in range(count):
         entry = frames[f]
         for arm in arms:
             pose = entry.get(arm) if isinstance(entry, dict) else None
+            if pose is None and isinstance(entry, dict) and arm in entry:
+                out[arm][f] = np.nan
+                continue
             if not isinstance(pose, dict) or "R" not in pose or "t" not in pose:
                 raise DataError(f"{path}: frame {f}: expected {arm}: {{R: [9 floats], t: [3 floats]}}")
-            out[arm][f, :3, :3] = _rotation(pose["R"], path, f, arm)
+            R = _floats(pose["R"], path, f, arm, "R")
             t = _floats(pose["t"], path, f, arm, "t")
+            if R.size != 9:
+                raise DataError(f"{path}: frame {f}, {arm}: R has {R.size} values, expected 9 (row-major 3x3)")
             if t.size != 3:
                 raise DataError(f"{path}: frame {f}, {arm}: t has {t.size} values, expected 3 (metres)")
+            if not (np.isfinite(R).all() and np.isfinite(t).all()):
+                out[arm][f] = np.nan
+                continue
+            out[arm][f, :3, :3] = _rotation(R, path, f, arm)
             out[arm][f, :3, 3] = t
-    return out, count
+    return out, count, others
 
 
-def _rotation(value: Any, path: Path, frame: int, arm: str) -> np.ndarray:
-    R = _floats(value, path, frame, arm, "R")
-    if R.size != 9:
-        raise DataError(f"{path}: frame {frame}, {arm}: R has {R.size} values, expected 9 (row-major 3x3)")
+def _rotation(R: np.ndarray, path: Path, frame: int, arm: str) -> np.ndarray:
+    """The 9 row-major values ``R`` as a 3x3 rotation, else a :class:`DataError`."""
     R = R.reshape(3, 3)
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
         raise DataError(f"{path}: frame {frame}, {arm}: R is not a rotation matrix (RᵀR ≠ I)")
     return R
 
 
-def read_measured_jp(path: Path) -> tuple[dict[str, np.ndarray], int]:
-    """``api_jp_data.yaml`` as arm -> ``[M, 6]`` and ``M``."""
-    frames, count, arms = _arm_frames(path)
+def read_measured_jp(path: Path) -> tuple[dict[str, np.ndarray], int, list[str]]:
+    """``api_jp_data.yaml`` as instrument arm -> ``[M, 6]`` (NaN where a sample is a gap), ``M`` and the
+    other entries of frame 0."""
+    frames, count, arms, others = _arm_frames(path)
     out = {arm: np.zeros((count, 6)) for arm in arms}
     for f in range(count):
         entry = frames[f]
+        if not isinstance(entry, dict) or any(arm not in entry for arm in arms):
+            missing = [a for a in arms if not isinstance(entry, dict) or a not in entry]
+            raise DataError(f"{path}: frame {f}: {', '.join(missing)} missing (expected 6 joint values each)")
         for arm in arms:
-            if not isinstance(entry, dict) or arm not in entry:
-                raise DataError(f"{path}: frame {f}: {arm} missing (expected 6 joint values)")
+            if entry[arm] is None:
+                out[arm][f] = np.nan
+                continue
             q = _floats(entry[arm], path, f, arm, "joints")
             if q.size != 6:
                 raise DataError(f"{path}: frame {f}, {arm}: {q.size} joint values, expected 6 (q1..q6)")
             out[arm][f] = q
-    return out, count
+    return out, count, others
 
 
-def _arm_frames(path: Path) -> tuple[dict[int, Any], int, list[str]]:
-    """A per-arm kinematics file's frames (every one of ``0..M-1``), ``M`` and the arms of frame 0."""
+def _arm_frames(path: Path) -> tuple[dict[int, Any], int, list[str], list[str]]:
+    """A per-arm kinematics file's frames (every one of ``0..M-1``), ``M``, the instrument arms of
+    frame 0 and its other entries."""
     frames = frame_mapping(load_yaml(path), path)
     count = contiguous_frames(frames, path)
     if not isinstance(frames[0], dict) or not frames[0]:
         raise DataError(f"{path}: frame 0: expected a mapping from arm name (PSM1, PSM3) to values")
-    return frames, count, sorted(str(k) for k in frames[0])
+    names = sorted(str(k) for k in frames[0])
+    return frames, count, [a for a in names if a in ARMS], [a for a in names if a not in ARMS]
 
 
-def _floats(value: Any, path: Path, frame: int, arm: str, what: str) -> np.ndarray:
+def _floats(value: Any, path: Path, frame: int | None, arm: str, what: str) -> np.ndarray:
+    """``value`` as a flat float array (``null`` -> NaN); inf or a non-number is a :class:`DataError`."""
+    where = f"{path}: {arm}" if frame is None else f"{path}: frame {frame}, {arm}"
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError) as exc:
-        raise DataError(f"{path}: frame {frame}, {arm}: {what} is not a list of numbers: {value!r}") from exc
-    if not np.all(np.isfinite(arr)):
-        raise DataError(f"{path}: frame {frame}, {arm}: {what} holds NaN or inf")
+        raise DataError(f"{where}: {what} is not a list of numbers: {value!r}") from exc
+    if np.isinf(arr).any():
+        raise DataError(f"{where}: {what} holds inf")
     return arr
 
 
@@ -208,9 +243,29 @@ def read_gripper_angles(root: Path, folder: Path, video: int, arms: Iterable[str
         if arm not in table:
             jaws[arm], sources[arm] = None, f"none ({arm} not in {source}); {_NO_JAW}"
             continue
-        values = _floats(table[arm], path, -1, arm, "gripper angles")
+        values, filled = _filled(_floats(table[arm], path, None, arm, "gripper angles"))
+        if values is None:
+            jaws[arm], sources[arm] = None, f"none (every {arm} value of {source} is NaN); {_NO_JAW}"
+            continue
         jaws[arm], sources[arm] = _jaw_samples(values, n_samples, path, arm, source)
+        if filled:
+            sources[arm] += f"; {filled} NaN value(s) took their nearest recorded neighbour's"
     return jaws, sources
+
+
+def _filled(values: np.ndarray) -> tuple[np.ndarray | None, int]:
+    """``values`` with each NaN replaced by the nearest finite value (the earlier one on a tie), and how
+    many were; None when none is finite."""
+    ok = np.isfinite(values)
+    if ok.all():
+        return values, 0
+    if not ok.any():
+        return None, int(values.size)
+    idx = np.flatnonzero(ok)
+    pos = np.searchsorted(idx, np.arange(values.size))
+    before, after = idx[np.clip(pos - 1, 0, idx.size - 1)], idx[np.clip(pos, 0, idx.size - 1)]
+    nearest = np.where(np.abs(np.arange(values.size) - before) <= np.abs(after - np.arange(values.size)), before, after)
+    return values[nearest], int((~ok).sum())
 
 
 def _jaw_samples(values: np.ndarray, n_samples: int, path: Path, arm: str, source: str) -> tuple[np.ndarray, str]:
