@@ -451,3 +451,56 @@ def test_right_labels_optional(tmp_path, scene):
     rec = load_recording(tmp_path, 0, size=None)
     assert np.isnan(rec.kp_right).all() and np.isfinite(rec.kp_left).any() and rec.has_labels
     assert rec.report.stereo.n_pairs == 0 and "no keypoints_right.yaml" in " ".join(rec.report.notes)
+
+
+def test_second_arm_labelled_with_surgpose_ids_is_psm2(tmp_path, scene):
+    """A PSM1 + PSM2 rig whose labeller followed SurgPose's table (ids 8-14 for the other arm): the ids are
+    read as PSM2's, and the report says so; PSM2's own ids are read as they are."""
+    folder = _folder(tmp_path, scene)
+    for name in ("api_cp_data.yaml", "api_jp_data.yaml", "gripper_angle.yaml"):
+        text = (folder / name).read_text()
+        (folder / name).write_text(text.replace("PSM3", "PSM2"))
+    rec = load_recording(tmp_path, 0)
+    assert rec.arms == ("PSM1", "PSM2")
+    psm2 = np.asarray(rec.keypoint_ids("PSM2")) - 1
+    assert np.isfinite(rec.kp_left[:, psm2, 0]).any() and not np.isfinite(rec.kp_left[:, 7:14]).any()
+    assert any("ids 8-14 read as PSM2's" in n for n in rec.report.notes)
+    assert rec.report.arms["PSM2"].n_tips_left > 0
+    own = _folder(tmp_path / "own", scene)  # labels already at PSM2's ids: unchanged, no note
+    for name in ("api_cp_data.yaml", "api_jp_data.yaml", "gripper_angle.yaml"):
+        (own / name).write_text((folder / name).read_text())
+    lab = yaml.safe_load((own / "keypoints_left.yaml").read_text())
+    for frame in lab.values():
+        for kid in [k for k in (frame or {}) if 8 <= int(k) <= 14]:
+            frame[int(kid) + 7] = frame.pop(kid)
+    (own / "keypoints_left.yaml").write_text(yaml.dump(lab))
+    rec2 = load_recording(tmp_path / "own", 0)
+    assert not any("read as PSM2's" in n and "keypoints_left" in n for n in rec2.report.notes)
+    assert np.allclose(np.nan_to_num(rec2.kp_left[:, psm2]), np.nan_to_num(rec.kp_left[:, psm2]))
+
+
+def test_ini_with_a_byte_order_mark_loads(tmp_path, scene):
+    folder = _folder(tmp_path, scene)
+    ini = folder / "StereoCalibrationDVRK.ini"
+    plain = load_recording(tmp_path, 0).camera.K_left
+    ini.write_bytes(b"\xef\xbb\xbf" + ini.read_bytes())
+    assert np.allclose(load_recording(tmp_path, 0).camera.K_left, plain)
+
+
+def test_incomplete_frame_folder_gives_way_to_the_video(tmp_path):
+    """Only some frames extracted beside the mp4 (a labeller's subset): the video is read, the report says
+    why the folder was skipped; a right video that cannot be read is left out with its reason."""
+    scene = make_scene(n=8)
+    folder = write_folder(tmp_path, scene, frames="mp4")
+    part = folder / "regular" / "left"
+    part.mkdir(parents=True, exist_ok=True)
+    for n in (0, 3):
+        cv2.imwrite(str(part / f"frame{n}.png"), np.zeros((scene.size[1], scene.size[0], 3), np.uint8))
+    rec = load_recording(tmp_path, 0)
+    assert rec.report.frame_sources["left"].endswith("left_video.mp4") and rec.n_frames == 8
+    assert any(n.startswith("left frames: skipped") and "frame1.png is missing" in n for n in rec.report.notes)
+    right = next(p for p in (folder / "regular" / "right_video.mp4", folder / "right_video.mp4") if p.is_file())
+    right.write_bytes(b"not a video")
+    rec = load_recording(tmp_path, 0)
+    assert rec.report.frame_sources["right"] is None
+    assert any(n.startswith("right frames not used:") for n in rec.report.notes)

@@ -43,8 +43,9 @@ BAD = {
     "id outside the arm tables": (
         lambda lab: lab[3].update({22: [1.0, 2.0]}),
         r"frame 3: keypoint id 22 is not an arm's keypoint id \(expected PSM1 1\.\.7, PSM2 15\.\.21, PSM3 8\.\.14\)"),
-    "frame past the video": (lambda lab: lab.update({8: {4: [1.0, 2.0]}}),
-                             r"frame 8 is past the video \(expected frames 0\.\.7: the video has 8\)"),
+    "frame past the video": (lambda lab: lab.update({10: {4: [1.0, 2.0]}}),
+                             r"frame 10 is past the video \(expected frames 0\.\.7: the video has 8; up to 2 "
+                             r"more are left out\)"),
     "one coordinate": (lambda lab: lab[2].update({4: [1.0]}), r"frame 2, id 4: expected \[x, y\], got \[1\.0\]"),
     "not a mapping": (lambda lab: lab.update({5: [1.0, 2.0]}), r"frame 5: expected a mapping from keypoint id"),
     "id not an integer": (lambda lab: lab[1].update({"tip": [1.0, 2.0]}),
@@ -148,3 +149,15 @@ def test_a_frame_blob_lands_where_its_point_does(undistort):
     yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
     centroid = np.array([(img * xx).sum(), (img * yy).sum()]) / img.sum()
     np.testing.assert_allclose(centroid, geometry.points(uv[None], "left")[0], atol=0.15)
+
+
+def test_labels_a_frame_or_two_past_the_video_are_left_out(tmp_path):
+    """A labels file one or two frames longer than the video (1001 against 1000) loads; they are reported."""
+    scene = make_scene(n=8)
+    folder = write_folder(tmp_path, scene, frames="png")
+    path = folder / "keypoints_left.yaml"
+    lab = yaml.safe_load(path.read_text())
+    lab[9] = {4: [10.0, 20.0]}
+    path.write_text(yaml.dump(lab))
+    rec = load_recording(tmp_path, 0, size=SIZE, undistort=True)
+    assert rec.n_frames == 8 and "labels of frames 8..9 in keypoints_left.yaml" in " ".join(rec.report.dropped)

@@ -53,7 +53,7 @@ from surgcalib.data.surgpose import (
     read_mask_png,
     video_folder_name,
 )
-from surgcalib.data.video import FrameSource, VideoSource, open_frames
+from surgcalib.data.video import FrameSource, VideoSource, find_frames, open_frames
 from surgcalib.data.working import SIDES, WorkingGeometry, check_side
 from surgcalib.errors import DataError
 
@@ -142,7 +142,11 @@ class Recording:
         The file is checked against that camera's video (:func:`~surgcalib.data.surgpose.read_keypoints`);
         frames of the video past the recording (the one-frame alignment) are left out.
         """
-        return _working_keypoints(Path(path), self.report.n_images, self.n_frames, self.geometry, side)[0]
+        working, _, _, note = _working_keypoints(Path(path), self.report.n_images, self.n_frames, self.geometry,
+                                                 side, self.arms)
+        if note and note not in self.report.notes:
+            self.report.notes.append(note)
+        return working
 
     def with_keypoints(self, left: np.ndarray, right: np.ndarray | None = None) -> Recording:
         """The same recording with ``left`` (and ``right``; default all missing) ``[N, N_KEYPOINT_IDS, 2]``
@@ -237,15 +241,19 @@ def _select_arms(kin: Kinematics, arms: Iterable[str] | None, folder: Path, note
     return arm_list
 
 
-def _open_sources(folder: Path, geometry: WorkingGeometry) -> dict[str, FrameSource | None]:
-    """Both cameras' frames (the right one optional), checked against the ini's image size."""
+def _open_sources(folder: Path, geometry: WorkingGeometry, notes: list[str]) -> dict[str, FrameSource | None]:
+    """Both cameras' frames (the right one optional: a right source that cannot be opened is noted and
+    left out), checked against the ini's image size."""
     sources: dict[str, FrameSource | None] = {}
     for side in SIDES:
         try:
-            src = open_frames(folder, side, geometry.frame_transform(side))
-        except DataError:
+            src, skipped = open_frames(folder, side, geometry.frame_transform(side))
+            notes.extend(skipped)
+        except DataError as exc:
             if side == "left":
                 raise
+            if find_frames(folder, side):
+                notes.append(f"right frames not used: {exc}")
             src = None
         if src is not None and src.size != geometry.native_size:
             raise DataError(f"{src.path}: frames are {src.size[0]}x{src.size[1]}, but {INI_NAME} says "
@@ -262,14 +270,34 @@ def _video_length(n_images: dict[str, int], side: str) -> int:
 
 
 def _working_keypoints(path: Path, n_images: dict[str, int], n_frames: int, geometry: WorkingGeometry,
-                       side: str) -> tuple[np.ndarray, np.ndarray, int]:
-    """``(working [N, ids, 2], native [n_video, ids, 2], span)`` of one camera's keypoint file."""
+                       side: str, arms: Iterable[str]) -> tuple[np.ndarray, np.ndarray, int, str | None]:
+    """``(working [N, ids, 2], native [n_video, ids, 2], span, note)`` of one camera's keypoint file, its
+    ids read as :func:`second_arm_ids` says for the recording's ``arms``."""
     native, span = read_keypoints(path, _video_length(n_images, side))
-    return geometry.points(native[:n_frames], side), native, span
+    native, note = second_arm_ids(native, arms, path)
+    return geometry.points(native[:n_frames], side), native, span, note
+
+
+def second_arm_ids(kp: np.ndarray, arms: Iterable[str], path: Path) -> tuple[np.ndarray, str | None]:
+    """``kp [..., N_KEYPOINT_IDS, 2]`` with SurgPose's ids of "the other arm" (8-14) moved to PSM2's ids when
+    the recording's arms are PSM2 without PSM3 and the file labels ids 8-14 but none of PSM2's own; and
+    the note that says so (None when nothing moved). SurgPose has no PSM2, so another rig's labeller
+    following its table gives its second arm ids 8-14."""
+    arms = set(arms)
+    psm3 = np.asarray(ARM_KEYPOINT_IDS["PSM3"]) - 1
+    psm2 = np.asarray(ARM_KEYPOINT_IDS["PSM2"]) - 1
+    if "PSM2" not in arms or "PSM3" in arms or not np.isfinite(kp[..., psm3, :]).any() or \
+            np.isfinite(kp[..., psm2, :]).any():
+        return kp, None
+    out = kp.copy()
+    out[..., psm2, :] = kp[..., psm3, :]
+    out[..., psm3, :] = np.nan
+    return out, (f"{path.name}: ids 8-14 read as PSM2's (the recording's arms are {', '.join(sorted(arms))}, "
+                 "no PSM3; SurgPose's ids of the other arm)")
 
 
 def _labels(folder: Path, n_images: dict[str, int], n_frames: int, geometry: WorkingGeometry, dropped: list[str],
-            notes: list[str]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, int]]:
+            notes: list[str], arms: list[str]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], dict[str, int]]:
     """Working labels, native labels and the frames each file spans, per side (all NaN without the file)."""
     working, native, spans = {}, {}, {}
     for side in SIDES:
@@ -280,7 +308,10 @@ def _labels(folder: Path, n_images: dict[str, int], n_frames: int, geometry: Wor
             notes.append(NO_LABELS_NOTE if side == "left" else
                          "no keypoints_right.yaml: no stereo labels (no triangulation, stereo R as written)")
             continue
-        working[side], native[side], spans[side] = _working_keypoints(path, n_images, n_frames, geometry, side)
+        working[side], native[side], spans[side], note = _working_keypoints(path, n_images, n_frames, geometry,
+                                                                             side, arms)
+        if note:
+            notes.append(note)
         if spans[side] > n_frames:
             which = f"frame {n_frames}" if spans[side] == n_frames + 1 else f"frames {n_frames}..{spans[side] - 1}"
             dropped.append(f"labels of {which} in keypoints_{side}.yaml (beyond the last image frame)")
@@ -324,10 +355,10 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
     notes: list[str] = []
     arm_list = _select_arms(kin, arms, folder, notes)
     geometry = WorkingGeometry.of(native_camera, size, undistort)
-    sources = _open_sources(folder, geometry)
+    sources = _open_sources(folder, geometry, notes)
     n_frames = count_frames(sources["left"], sources["right"], kin.n_samples, folder, dropped)
     n_images = {s: v.n_frames for s, v in sources.items() if v is not None}
-    kp, native, spans = _labels(folder, n_images, n_frames, geometry, dropped, notes)
+    kp, native, spans = _labels(folder, n_images, n_frames, geometry, dropped, notes, arm_list)
     if sources["right"] is None:
         notes.append("no right frames: stereo images unavailable (labels still used)")
     raw_camera, decision = decide_rotation(native_camera, *_stereo_pairs(native))

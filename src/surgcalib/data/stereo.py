@@ -137,8 +137,8 @@ def read_stereo_ini(path: Path) -> StereoCamera:
     parser = configparser.ConfigParser(inline_comment_prefixes=(";", "#"))
     parser.optionxform = str  # keep key case
     try:
-        parser.read(path)
-    except configparser.Error as exc:
+        parser.read(path, encoding="utf-8-sig")  # a byte-order mark, as Windows editors write, is not a header
+    except (configparser.Error, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: malformed ini: {exc}") from exc
     for name in ("StereoLeft", "StereoRight"):
         if name not in parser:

@@ -5,7 +5,8 @@ working geometry. Errors are :class:`~surgcalib.errors.DataError` naming the fil
 was expected. The rules, the same for the loader, ``calibrate``'s detections and perception:
 
 - keypoints (``keypoints_{left,right}.yaml``, ``surgcalib detect`` output): ``{frame: {id: [x, y] | null} | null}``,
-  str or int keys; an id outside :data:`ARM_KEYPOINT_IDS` and a frame past the video are errors.
+  str or int keys; an id outside :data:`ARM_KEYPOINT_IDS` is an error, and so is a frame more than
+  :data:`MAX_LENGTH_GAP` past the video (closer ones are left out and reported).
 - kinematics: ``api_cp_data.yaml`` (``R`` 9 values row-major, a rotation; ``t`` 3 values, m) and
   ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``. Only the instrument arms (:mod:`surgcalib.arms`)
   are read; another entry (an ECM, with its own joint count) is named in :attr:`Kinematics.others` and
@@ -55,7 +56,8 @@ def read_keypoints(path: Path, n_video: int) -> tuple[np.ndarray, int]:
 
     Args:
         path: the ``keypoints_*.yaml`` file (labels or detections).
-        n_video: frames of the video the file belongs to; a frame at or past it is an error.
+        n_video: frames of the video the file belongs to; up to :data:`MAX_LENGTH_GAP` frames past it are
+            left out (the span says so), a frame further on is an error.
 
     Returns:
         The points and the frames the file spans (its last frame + 1; 0 when empty).
@@ -63,9 +65,11 @@ def read_keypoints(path: Path, n_video: int) -> tuple[np.ndarray, int]:
     frames = frame_mapping(load_yaml(path), path)
     out = np.full((n_video, N_KEYPOINT_IDS, 2), np.nan)
     for frame, entry in frames.items():
-        if frame >= n_video:
+        if frame >= n_video + MAX_LENGTH_GAP:
             raise DataError(f"{path}: frame {frame} is past the video (expected frames 0..{n_video - 1}: "
-                            f"the video has {n_video})")
+                            f"the video has {n_video}; up to {MAX_LENGTH_GAP} more are left out)")
+        if frame >= n_video:
+            continue
         if entry is not None:
             _keypoint_entry(entry, path, frame, out[frame])
     return out, (max(frames) + 1 if frames else 0)

@@ -13,7 +13,9 @@ Layouts searched, in this order, for side ``left`` / ``right`` of a trajectory f
 5. ``V/{side}_video.mp4``
 
 ``N`` starts at 0, without zero padding (``frame0.png``); zero-padded names (``frame000.png``) are also
-read. ``.jpg`` frames are accepted in the folder layouts.
+read. ``.jpg`` frames are accepted in the folder layouts. A layout that exists but cannot be used (a
+frame folder with gaps, say only the labelled frames extracted) gives way to the next one, and
+:func:`open_frames` says which it skipped and why.
 """
 
 from __future__ import annotations
@@ -175,29 +177,38 @@ class FolderSource(FrameSource):
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def find_frames(folder: Path, side: str) -> Path | None:
-    """The first existing frame source of ``side`` in ``folder`` (see the module docstring), or ``None``."""
+def find_frames(folder: Path, side: str) -> list[Path]:
+    """Every existing frame source of ``side`` in ``folder``, in the order of the module docstring."""
+    found = []
     for sub in (f"regular/{side}", side, f"{side}_frames"):
         cand = folder / sub
         if cand.is_dir() and any(_FRAME_RE.match(p.name) for p in cand.iterdir()):
-            return cand
+            found.append(cand)
     for sub in (f"regular/{side}_video.mp4", f"{side}_video.mp4"):
         cand = folder / sub
         if cand.is_file():
-            return cand
-    return None
+            found.append(cand)
+    return found
 
 
-def open_frames(folder: Path, side: str, transform: FrameTransform | None = None) -> FrameSource:
-    """Open ``side``'s frames of a trajectory folder.
+def open_frames(folder: Path, side: str, transform: FrameTransform | None = None) -> tuple[FrameSource, list[str]]:
+    """Open ``side``'s frames of a trajectory folder: the first layout of the module docstring that opens,
+    and one sentence per layout skipped before it.
 
     Raises:
-        DataError: no layout of the module docstring exists (the message lists what was looked for).
+        DataError: no layout exists (the message lists what was looked for), or none opens (the first
+            one's error, with the others').
     """
-    path = find_frames(folder, side)
-    if path is None:
+    found = find_frames(folder, side)
+    if not found:
         raise DataError(f"{folder}: no {side} frames: expected regular/{side}_video.mp4, {side}_video.mp4 or "
                         f"a frame{{N}}.png folder regular/{side}/, {side}/ or {side}_frames/")
-    if path.is_dir():
-        return FolderSource(path, transform)
-    return VideoSource(path, transform)
+    errors: list[str] = []
+    for path in found:
+        try:
+            src = FolderSource(path, transform) if path.is_dir() else VideoSource(path, transform)
+        except DataError as exc:
+            errors.append(str(exc))
+            continue
+        return src, [f"{side} frames: skipped {e}" for e in errors]
+    raise DataError(errors[0] + "".join(f"; and {e}" for e in errors[1:]))
