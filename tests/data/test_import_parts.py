@@ -103,3 +103,16 @@ def test_rectified_images_get_the_projection_and_the_baseline():
     assert not cam.dist_left.any()
     with pytest.raises(DataError, match="no stereo calibration"):
         stereo_from_infos(info(P1), info(P1), rectified=False, where="x")
+
+
+def test_camera_info_rotation_rounded_by_its_writer_is_accepted_and_orthonormalised():
+    """A rectification R written to 5 decimals (as calibration files round it) loads as the nearest
+    rotation; one that is not a rotation is still an error."""
+    from surgcalib.data.importers.messages import camera_info_arrays
+
+    K, P = [800, 0, 320, 0, 800, 256, 0, 0, 1], [800, 0, 320, 0, 0, 800, 256, 0, 0, 0, 1, 0]
+    R = Rotation.from_rotvec([0.01, -0.02, 0.03]).as_matrix()
+    info = camera_info_arrays((640, 512), K, [0.1, 0, 0, 0, 0], np.round(R, 5).ravel(), P, "plumb_bob", "cam.yaml")
+    assert np.allclose(info.R @ info.R.T, np.eye(3), atol=1e-12) and np.allclose(info.R, R, atol=1e-5)
+    with pytest.raises(DataError, match="cam.yaml: camera info R is not a rotation"):
+        camera_info_arrays((640, 512), K, [0.1, 0, 0, 0, 0], (1.01 * R).ravel(), P, "plumb_bob", "cam.yaml")

@@ -25,6 +25,9 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 #: Distortion models whose coefficients are OpenCV's (k1, k2, p1, p2, k3[, k4, k5, k6]).
 OPENCV_MODELS = ("plumb_bob", "rational_polynomial", "")
+#: How far ``R Rᵀ`` of a camera info may be from the identity: calibration files round R to a few
+#: decimals (the loader's tolerance for the kinematics' rotations too).
+ROTATION_TOLERANCE = 1e-3
 
 _BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2RGB, "bayer_bggr8": cv2.COLOR_BayerRG2RGB,
           "bayer_gbrg8": cv2.COLOR_BayerGR2RGB, "bayer_grbg8": cv2.COLOR_BayerGB2RGB}
@@ -130,6 +133,8 @@ def camera_info_arrays(size: tuple[int, int], K: Any, D: Any, R: Any, P: Any, mo
         raise DataError(f"{where}: camera info has no calibration (K = {K.tolist()}, size {size})")
     if D.size > 8:
         raise DataError(f"{where}: {D.size} distortion coefficients, expected at most 8 (OpenCV order)")
-    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-        raise DataError(f"{where}: camera info R is not a rotation")
-    return CameraInfo(size, K, np.concatenate([D, np.zeros(8 - D.size)]), R, P, model)
+    if np.abs(R @ R.T - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+        raise DataError(f"{where}: camera info R is not a rotation (RRᵀ differs from I by more than "
+                        f"{ROTATION_TOLERANCE:g})")
+    U, _, Vt = np.linalg.svd(R)   # the nearest rotation: calibration files round R to a few decimals
+    return CameraInfo(size, K, np.concatenate([D, np.zeros(8 - D.size)]), U @ Vt, P, model)
