@@ -504,3 +504,14 @@ def test_incomplete_frame_folder_gives_way_to_the_video(tmp_path):
     rec = load_recording(tmp_path, 0)
     assert rec.report.frame_sources["right"] is None
     assert any(n.startswith("right frames not used:") for n in rec.report.notes)
+
+
+def test_ini_rational_terms_may_skip_one(tmp_path, scene):
+    """kc_6 and kc_7 written without kc_5: the 8-term model with k4 = 0, not the 5-term one."""
+    folder = _folder(tmp_path, scene)
+    ini = folder / "StereoCalibrationDVRK.ini"
+    lines = [ln for ln in ini.read_text().splitlines() if not ln.startswith("kc_5")]
+    lines = [ln.replace("kc_6=0.0", "kc_6=0.01") for ln in lines]
+    ini.write_text("\n".join(lines))
+    d = load_recording(tmp_path, 0, size=None).camera.dist_left
+    assert len(d) == 8 and d[5] == 0.0 and d[6] == pytest.approx(0.01)

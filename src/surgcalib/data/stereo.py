@@ -108,15 +108,13 @@ def _intrinsics(section: configparser.SectionProxy, path: Path) -> tuple[np.ndar
     fx, fy = _get(section, "fc_x", path), _get(section, "fc_y", path)
     cx, cy = _get(section, "cc_x", path), _get(section, "cc_y", path)
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    kc = []
-    for i in range(8):
-        if f"kc_{i}" in section:
-            kc.append(_get(section, f"kc_{i}", path))
-        elif i < 5:
+    for i in range(5):
+        if f"kc_{i}" not in section:
             raise DataError(f"{path}: [{section.name}] has no 'kc_{i}' (expected kc_0..kc_4 at least)")
-        else:
-            break
-    dist = np.array(kc, dtype=np.float64)
+    # OpenCV's rational terms k4..k6: any of kc_5..kc_7 may be written, a missing one is 0
+    kc = [_get(section, f"kc_{i}", path) if f"kc_{i}" in section else 0.0 for i in range(8)]
+    last = max((i for i in range(8) if f"kc_{i}" in section), default=4)
+    dist = np.array(kc[:last + 1], dtype=np.float64)
     if len(dist) > 5 and not np.any(dist[5:]):
         dist = dist[:5]  # rational terms all zero: the plain 5-term model
     elif 5 < len(dist) < 8:
