@@ -1,6 +1,7 @@
 """check's pose-corrected bias on a synthetic rig whose kinematic error grows with the pose (a 4 % scale
-error in x): a new video over another part of the workspace moves the raw left mean, which the pose model
-explains, and a changed calibration whose shift the new poses happen to hide is still flagged."""
+error in x): a new video over another part of the workspace moves the raw left mean beyond its limit,
+which the pose model explains (the right calibration holds), and a changed calibration whose shift the
+new poses happen to hide is still flagged."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from surgcalib.calib.reprojection import calibration_band
 from surgcalib.data import Calibration
 from surgcalib.data.stereo import StereoCamera
 from surgcalib.data.surgpose import N_KEYPOINT_IDS, TIP_IDS
-from surgcalib.eval.check import BIAS_Z, band_at, check_loaded
+from surgcalib.eval.check import BIAS_Z, EXPLAINED_Z, band_at, check_loaded
 from surgcalib.kinematics.tips import predict_tips
 
 F = 800.0
@@ -49,6 +50,15 @@ def rig():
     return cal, recording(1, (-0.015, 0.015))
 
 
+def _without_pose_model(cal: Calibration) -> Calibration:
+    """``cal`` as an older surgcalib wrote it: its band without the pose models."""
+    band = dict(cal.arms["PSM1"].extra["reprojection"])
+    band["bias"] = {k: v for k, v in band["bias"].items() if k != "pose"}
+    out = Calibration.from_transforms({"PSM1": cal.arms["PSM1"].T_cam_base}, method="older")
+    out.arms["PSM1"].extra["reprojection"] = band
+    return out
+
+
 def _moved(cal: Calibration, dx: float) -> Calibration:
     T = np.eye(4)
     T[0, 3] = dx
@@ -67,10 +77,13 @@ def test_band_records_the_pose_models(rig):
 
 
 def test_pose_model_explains_the_new_poses(rig):
+    """The raw left mean moves beyond its limit with the new poses; the pose model predicts it, so the
+    right calibration holds. Without the model the same check says recalibrate."""
     cal, new = rig
     a = check_loaded(new, cal).arms["PSM1"]
-    assert abs(a.bias["left_x"]["z"]) > BIAS_Z["left_x_pose"]      # the raw mean moved with the poses ...
-    assert abs(a.bias["left_x_pose"]["z"]) < 3                       # ... as the pose model predicts
+    assert abs(a.bias["left_x"]["z"]) > BIAS_Z["left_x"] and abs(a.bias["left_x_pose"]["z"]) < EXPLAINED_Z
+    assert a.holds is True and "what the kinematics' error at these poses predicts" in a.verdict, a.verdict
+    assert check_loaded(new, _without_pose_model(cal)).arms["PSM1"].holds is False
 
 
 def test_change_hidden_by_the_new_poses_is_flagged(rig):
@@ -94,11 +107,7 @@ def test_pose_model_scales_with_the_working_size(rig):
 
 def test_band_without_a_pose_model_is_tested_raw_and_says_so(rig):
     cal, new = rig
-    band = dict(cal.arms["PSM1"].extra["reprojection"])
-    band["bias"] = {k: v for k, v in band["bias"].items() if k != "pose"}
-    old = Calibration.from_transforms({"PSM1": np.eye(4)}, method="older")
-    old.arms["PSM1"].extra["reprojection"] = band
-    res = check_loaded(new, old)
+    res = check_loaded(new, _without_pose_model(cal))
     assert "left_x" in res.arms["PSM1"].bias and "left_x_pose" not in res.arms["PSM1"].bias
     assert any("no pose model" in n for n in res.notes)
     assert not any("no pose model" in n for n in check_loaded(new, cal).notes)

@@ -21,7 +21,8 @@ measure the calibration recorded on its own frames (:mod:`surgcalib.calib.reproj
   kinematics' errors depend on the pose), so its raw limit is wide. Where the band has a pose model
   (:mod:`surgcalib.calib.pose_bias`: how the calibration video's residuals change with the pose), the
   left x and y residuals minus what the model predicts at the new poses are tested too, with a standard
-  error that holds the prediction's (components ``left_x_pose``, ``left_y_pose``);
+  error that holds the prediction's (components ``left_x_pose``, ``left_y_pose``). A raw left offset
+  that the model explains (both within :data:`EXPLAINED_Z`) is not flagged;
 - **verdict**: it holds when the level is within the limit, no change point leaves the later part of the
   recording above it and no component is biased; otherwise "recalibrate", with how many times the limit
   (or the standard error), and since when.
@@ -71,6 +72,9 @@ from surgcalib.eval.check_trend import MIN_FRAMES, Trend, trend
 #: for a right calibration; their limit is 1.5 times that. Chosen on twin seeds 11-16
 #: (benchmarks/results/check/, docs/decisions/0014-check-pose-corrected-bias.md).
 BIAS_Z = {"left_x": 10.0, "left_y": 10.0, "disparity_x": 3.0, "left_x_pose": 5.0, "left_y_pose": 5.0}
+#: a raw left offset beyond its limit is no change when both pose-corrected left components lie within
+#: this many standard errors: the new poses explain it (:func:`flagged`; docs/decisions/0014)
+EXPLAINED_Z = 2.0
 #: what each tested component's offset means, for the verdict
 COMPONENT_WORDS = {"left_x": "left x", "left_y": "left y",
                    "disparity_x": "disparity (a depth error along the viewing ray)",
@@ -225,25 +229,36 @@ def bias_shifts(band: dict[str, Any], series: dict[str, np.ndarray],
     return out
 
 
-def _worst_bias(shifts: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]] | None:
-    """The component whose offset is largest against its limit, or None without any."""
-    if not shifts:
-        return None
-    return max(shifts.items(), key=lambda kv: abs(kv[1]["z"]) / BIAS_Z[kv[0]])
+def explained(shifts: dict[str, dict[str, Any]]) -> bool:
+    """Whether the band's pose model explains the left view's offsets: every pose-corrected left component
+    was tested and lies within :data:`EXPLAINED_Z` standard errors."""
+    posed = [shifts.get(f"{k}_pose") for k in POSED]
+    return all(p is not None and abs(p["z"]) < EXPLAINED_Z for p in posed)
+
+
+def flagged(shifts: dict[str, dict[str, Any]]) -> list[str]:
+    """The components of ``shifts`` beyond their limit (:data:`BIAS_Z`), less the raw left ones where the
+    pose model :func:`explained` them: what the new poses alone move is no change of the calibration."""
+    out = [k for k, s in shifts.items() if abs(s["z"]) > BIAS_Z[k]]
+    return [k for k in out if k not in POSED] if explained(shifts) else out
 
 
 def _bias_words(shifts: dict[str, dict[str, Any]]) -> str:
-    """The largest offset in words when it is beyond its limit, else each offset in standard errors."""
-    worst = _worst_bias(shifts)
-    if worst is None:
+    """The largest flagged offset in words, else each offset in standard errors."""
+    if not shifts:
         return ""
-    k, s = worst
-    if abs(s["z"]) > BIAS_Z[k]:
+    hit = flagged(shifts)
+    if hit:
+        k = max(hit, key=lambda c: abs(shifts[c]["z"]) / BIAS_Z[c])
+        s = shifts[k]
         return (f"a consistent offset of {s['shift_px']:+.2f} px in {COMPONENT_WORDS[k]} against the "
                 f"calibration's own mean, {abs(s['z']):.1f}x its standard error ({s['se_px']:.2f} px; "
                 f"limit {BIAS_Z[k]:g}x)")
     each = ", ".join(f"{COMPONENT_WORDS[c].split(' (')[0]} {abs(v['z']):.1f}x" for c, v in shifts.items())
-    return f"no bias (mean offsets in standard errors: {each})"
+    text = f"no bias (mean offsets in standard errors: {each})"
+    if any(k in shifts and abs(shifts[k]["z"]) > BIAS_Z[k] for k in POSED):
+        text += "; the left view's raw offset is what the kinematics' error at these poses predicts"
+    return text
 
 
 def verdict(arm: str, level: float, mean: float, n: int, limit: float, tr: Trend,
@@ -251,7 +266,7 @@ def verdict(arm: str, level: float, mean: float, n: int, limit: float, tr: Trend
     """Whether ``arm`` holds and the sentence that says so (module docstring)."""
     shifts = shifts or {}
     late = tr.change_frame is not None and tr.after_px > limit >= tr.before_px
-    biased = any(abs(s["z"]) > BIAS_Z[k] for k, s in shifts.items())
+    biased = bool(flagged(shifts))
     words = _bias_words(shifts)
     if level <= limit and not late:
         inside = (f"{level:.1f} px median (mean {mean:.1f} px, {n} frames), within the calibration's own "
