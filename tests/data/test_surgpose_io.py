@@ -68,20 +68,26 @@ def test_the_same_bad_file_gives_the_same_error_everywhere(tmp_path, scene, case
     assert re.search(expected, messages[0]), messages[0]
 
 
-def test_a_good_file_reads_the_same_everywhere(tmp_path):
-    """Labels of a video frame past the recording (9 frames, 8 samples) are left out by every entry point."""
+@pytest.mark.parametrize("n_images, labelled, dropped", [
+    (9, 8, "labels of frame 8 in keypoints_left.yaml"),        # a video frame past the kinematics
+    (8, 9, "labels of frames 8..9 in keypoints_left.yaml"),    # labels two frames past the video
+])
+def test_a_good_file_reads_the_same_everywhere(tmp_path, n_images, labelled, dropped):
+    """Labels past the recording (a video frame without kinematics, or up to two frames past the video,
+    as a 1001-frame labels file beside a 1000-frame video) are left out by every entry point, reported."""
     scene = make_scene(n=8)
-    folder = write_folder(tmp_path, scene, frames="png", n_images=9)
+    folder = write_folder(tmp_path, scene, frames="png", n_images=n_images)
     path = folder / "keypoints_left.yaml"
     lab = yaml.safe_load(path.read_text())
-    lab[8] = {4: [10.0, 20.0]}
+    lab[labelled] = {4: [10.0, 20.0]}
     path.write_text(yaml.dump(lab))
     rec = load_recording(tmp_path, 0, size=SIZE, undistort=True)
-    assert rec.n_frames == 8 and "labels of frame 8 in keypoints_left.yaml" in " ".join(rec.report.dropped)
+    assert rec.n_frames == 8 and dropped in " ".join(rec.report.dropped)
     from_file = keypoints_from_file(path, rec)
     np.testing.assert_array_equal(from_file, rec.kp_left)
-    native = read_keypoints_yaml(path, 9)
-    np.testing.assert_array_equal(native[8, 3], [10.0, 20.0])  # the file's frame 8, in the 9-frame video
+    native = read_keypoints_yaml(path, n_images)
+    if labelled < n_images:
+        np.testing.assert_array_equal(native[labelled, 3], [10.0, 20.0])  # kept in the native, video-long array
     np.testing.assert_array_equal(rec.geometry.points(native[:8]), rec.kp_left)
 
 
@@ -149,15 +155,3 @@ def test_a_frame_blob_lands_where_its_point_does(undistort):
     yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
     centroid = np.array([(img * xx).sum(), (img * yy).sum()]) / img.sum()
     np.testing.assert_allclose(centroid, geometry.points(uv[None], "left")[0], atol=0.15)
-
-
-def test_labels_a_frame_or_two_past_the_video_are_left_out(tmp_path):
-    """A labels file one or two frames longer than the video (1001 against 1000) loads; they are reported."""
-    scene = make_scene(n=8)
-    folder = write_folder(tmp_path, scene, frames="png")
-    path = folder / "keypoints_left.yaml"
-    lab = yaml.safe_load(path.read_text())
-    lab[9] = {4: [10.0, 20.0]}
-    path.write_text(yaml.dump(lab))
-    rec = load_recording(tmp_path, 0, size=SIZE, undistort=True)
-    assert rec.n_frames == 8 and "labels of frames 8..9 in keypoints_left.yaml" in " ".join(rec.report.dropped)
