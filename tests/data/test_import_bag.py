@@ -96,6 +96,10 @@ class BagWriter:
         """Queue ``msg``; it is received 0-4 ms after its stamp (so receive order differs from stamp order)."""
         self.queue.append((stamp + int(self.rng.integers(0, 4_000_000)), topic, msg))
 
+    def declare(self, topic: str, msgtype: str) -> None:
+        """List ``topic`` in the bag without writing a message on it (as ``ros2 bag record -a`` does)."""
+        self.conns[topic] = self.writer.add_connection(topic, msgtype, typestore=self.ts)
+
     def close(self) -> None:
         for t, topic, msg in sorted(self.queue, key=lambda x: x[0]):
             if topic not in self.conns:
@@ -132,29 +136,34 @@ class BagWriter:
 
 
 def write_bag(path: Path, folder_root: Path, ros: str, skip=lambda topic, k: False, fmt: str = "jpg",
-              info_size: tuple[int, int] | None = None) -> Path:
-    """The twin video 0 of ``folder_root`` as a dVRK-style bag; ``skip(topic, k)`` leaves messages out."""
+              info_size: tuple[int, int] | None = None, edit=None, declare: dict[str, str] | None = None) -> Path:
+    """The twin video 0 of ``folder_root`` as a dVRK-style bag; ``skip(topic, k)`` leaves messages out,
+    ``edit(topic, k, msg)`` changes one (returns it), ``declare`` lists more topics without messages."""
     rec = load_recording(folder_root, 0, size=None)
     dt = round(1e9 / 6.0)
     w = BagWriter(path, ros)
+
+    def add(topic: str, k: int, msg, t: int) -> None:
+        if not skip(topic, k):
+            w.add(topic, msg if edit is None else edit(topic, k, msg), t)
+
     for arm in ARMS:
         for k, (t, q, T, jaw) in enumerate(samples(rec, arm, dt)):
             for topic, msg in ((f"/{arm}/measured_js", w.joint_state(t, q)), (f"/{arm}/measured_cp", w.pose(t, T)),
                                (f"/{arm}/local/measured_cp", w.pose(t, np.linalg.inv(BASE) @ T)),
                                (f"/{arm}/jaw/measured_js", w.joint_state(t, [jaw]))):
-                if not skip(topic, k):
-                    w.add(topic, msg, t)
+                add(topic, k, msg, t)
     infos = camera_infos(rec)
     for side in ("left", "right"):
         src = VideoSource(rec.folder / "regular" / f"{side}_video.mp4")
         info = dict(infos[side], size=info_size or infos[side]["size"])
         for n in range(rec.n_frames):
             t = T0_NS + n * dt
-            topic = f"/jhu_daVinci/{side}/image_raw/compressed"
-            if not skip(topic, n):
-                w.add(topic, w.compressed(t, np.array(src.frame(n)), fmt), t)
-            w.add(f"/jhu_daVinci/{side}/camera_info", w.info(t, info), t)
+            add(f"/jhu_daVinci/{side}/image_raw/compressed", n, w.compressed(t, np.array(src.frame(n)), fmt), t)
+            add(f"/jhu_daVinci/{side}/camera_info", n, w.info(t, info), t)
         src.close()
+    for topic, msgtype in (declare or {}).items():
+        w.declare(topic, msgtype)
     w.close()
     rec.close()
     return path
@@ -294,3 +303,60 @@ def test_the_command_imports_and_reports_errors(original, tmp_path):
     r = runner.invoke(load_commands(), ["import", str(tmp_path / "none.bag"), "--out", str(tmp_path / "o"),
                                         "--video", "0"])
     assert r.exit_code == 1 and "none.bag: bag not found" in r.output
+
+
+def test_a_bag_without_right_images_reads_the_right_camera_info(original, tmp_path):
+    """No right images (the right camera_info only): imported left-only, the stereo ini from both infos."""
+    bag = write_bag(tmp_path / "rec.bag", original, "ros1", skip=lambda t, k: t.endswith("right/image_raw/compressed"))
+    folder = import_bag(bag, tmp_path / "out", 0, progress=False)
+    info = json.loads((folder / "import.json").read_text())
+    assert info["topics"]["right"] == {"image": None, "camera_info": "/jhu_daVinci/right/camera_info",
+                                       "rectified": False}
+    assert not (folder / "regular" / "right_video.mp4").exists() and "right" not in info["images"]
+    rec, orig = load_recording(tmp_path / "out", 0, size=None), load_recording(original, 0, size=None)
+    np.testing.assert_allclose(rec.camera.T, orig.camera.T, atol=1e-9)
+
+
+def test_listed_topics_without_messages_are_not_fatal(original, tmp_path):
+    """A ROS 2 bag recorded with -a lists topics that never had a message: an empty jaw topic is no jaw,
+    an empty right image topic no right video; both are noted in import.json."""
+    bag = write_bag(tmp_path / "rec", original, "ros2",
+                    skip=lambda t, k: t == "/PSM1/jaw/measured_js" or t.endswith("right/image_raw/compressed"),
+                    declare={"/PSM1/jaw/measured_js": "sensor_msgs/msg/JointState",
+                             "/jhu_daVinci/right/image_raw/compressed": "sensor_msgs/msg/CompressedImage"})
+    folder = import_bag(bag, tmp_path / "out", 0, progress=False)
+    notes = json.loads((folder / "import.json").read_text())["notes"]
+    assert any("/PSM1/jaw/measured_js (PSM1 jaw) has no usable message" in n for n in notes)
+    assert any("right images) has no messages: no right video" in n for n in notes)
+    rec = load_recording(tmp_path / "out", 0, size=None)
+    assert rec.raw_jaw["PSM1"] is None and rec.raw_jaw["PSM3"] is not None
+
+
+def test_nan_samples_and_later_camera_infos(original, tmp_path):
+    """A joint message holding NaN is left out (its frame then has no sample within the tolerance) and
+    counted; a later camera_info without a calibration (K = 0) is not read: the first one is used."""
+    def edit(topic, k, msg):
+        if topic == "/PSM3/measured_js" and k == 8:
+            msg.position = np.full(6, np.nan)
+        if topic.endswith("right/camera_info") and k > 0:
+            setattr(msg, "k" if hasattr(msg, "k") else "K", np.zeros(9))   # the camera node without its calibration
+        return msg
+
+    bag = write_bag(tmp_path / "rec.bag", original, "ros1", edit=edit)
+    folder = import_bag(bag, tmp_path / "out", 0, tolerance_ms=20, progress=False)
+    info = json.loads((folder / "import.json").read_text())
+    assert "topic /PSM3/measured_js: 1 message(s) holding NaN left out" in info["notes"]
+    assert info["frames"]["dropped"]["no PSM3 measured_js within the tolerance"] == 1
+    assert np.isfinite(read_kinematics(folder).jp["PSM3"]).all()
+
+
+def test_a_zero_quaternion_names_the_bag_and_topic(original, tmp_path):
+    def edit(topic, k, msg):
+        if topic == "/PSM1/measured_cp" and k == 3:
+            q = msg.pose.orientation
+            q.x = q.y = q.z = q.w = 0.0
+        return msg
+
+    bag = write_bag(tmp_path / "rec.bag", original, "ros1", edit=edit)
+    with pytest.raises(DataError, match=r"rec\.bag: topic /PSM1/measured_cp: a pose with a zero quaternion"):
+        import_bag(bag, tmp_path / "out", 0, progress=False)

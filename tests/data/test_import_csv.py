@@ -110,3 +110,30 @@ def test_bad_csv_cells_and_columns_name_the_file(original, tmp_path):  # noqa: F
     with pytest.raises(DataError, match=r"bad.csv: PSM2 has no column PSM2_q1"):
         import_csv(*args, arms=["PSM2"], progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_csv_as_spreadsheets_and_loggers_write_it(original, tmp_path):  # noqa: F811
+    """A byte-order mark (Excel's CSV UTF-8) and ECM columns beside the arms import (the ECM noted, not an
+    arm); times in nanoseconds are an error that says so; --time-offset with --frame-times is refused."""
+    from surgcalib.errors import ConfigError
+
+    folder = original / "000000"
+    table = write_csv(tmp_path / "kin.csv", original)
+    lines = table.read_text().splitlines()
+    lines = [lines[0] + ",ECM_q1,ECM_q2,ECM_q3,ECM_q4"] + [ln + ",0.1,0.2,0.05,0.3" for ln in lines[1:]]
+    spread = tmp_path / "excel.csv"
+    spread.write_bytes(b"\xef\xbb\xbf" + ("\n".join(lines) + "\n").encode())
+    video, ini = folder / "regular" / "left_video.mp4", folder / "StereoCalibrationDVRK.ini"
+    out = import_csv(video, spread, ini, tmp_path / "out", 0, time_offset_s=OFFSET_S, progress=False)
+    info = json.loads((out / "import.json").read_text())
+    assert sorted(info["streams"]) == sorted(ARMS) and any("columns of ECM not imported" in n for n in info["notes"])
+    header, *rows = table.read_text().splitlines()
+    ns = tmp_path / "ns.csv"
+    ns.write_text("\n".join([header] + [f"{float(r.split(',')[0]) * 1e9 + 1.7e18!r}," + r.split(",", 1)[1]
+                                        for r in rows]) + "\n")
+    with pytest.raises(DataError, match=r"ns.csv: column time: times up to .* are not seconds"):
+        import_csv(video, ns, ini, tmp_path / "out2", 0, progress=False)
+    times = tmp_path / "times.csv"
+    times.write_text("time\n" + "".join(f"{OFFSET_S + n / 6.0!r}\n" for n in range(12)))
+    with pytest.raises(ConfigError, match="--time-offset"):
+        import_csv(video, table, ini, tmp_path / "out3", 0, frame_times=times, time_offset_s=1.0, progress=False)

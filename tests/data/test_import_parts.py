@@ -116,3 +116,21 @@ def test_camera_info_rotation_rounded_by_its_writer_is_accepted_and_orthonormali
     assert np.allclose(info.R @ info.R.T, np.eye(3), atol=1e-12) and np.allclose(info.R, R, atol=1e-5)
     with pytest.raises(DataError, match="cam.yaml: camera info R is not a rotation"):
         camera_info_arrays((640, 512), K, [0.1, 0, 0, 0, 0], (1.01 * R).ravel(), P, "plumb_bob", "cam.yaml")
+
+
+def test_compressed_bayer_is_demosaiced_like_the_raw_mosaic():
+    """compressed_image_transport compresses a Bayer image as its one-channel mosaic and says so in
+    ``format``: it decodes to the colours of the raw message, not a grey mosaic; an empty one is an error."""
+    import cv2
+
+    mosaic = np.zeros((8, 8), np.uint8)
+    mosaic[0::2, 0::2] = 200                       # RGGB: the red sites of a pure red image
+    raw = SimpleNamespace(encoding="bayer_rggb8", height=8, width=8, step=8, data=mosaic.reshape(-1))
+    expected = decode_image(raw, "sensor_msgs/msg/Image", "t")
+    png = cv2.imencode(".png", mosaic)[1].reshape(-1)
+    msg = SimpleNamespace(format="bayer_rggb8; png compressed ", data=png)
+    got = decode_image(msg, "sensor_msgs/msg/CompressedImage", "t")
+    np.testing.assert_array_equal(got, expected)
+    assert got[4, 4, 0] > 100 and got[4, 4, 1] < 50      # red, not grey
+    with pytest.raises(DataError, match="t: cannot decode a compressed image"):
+        decode_image(SimpleNamespace(format="jpeg", data=np.zeros(0, np.uint8)), "sensor_msgs/msg/CompressedImage", "t")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,13 @@ from tqdm import tqdm
 
 from surgcalib.data.importers.assemble import write_import
 from surgcalib.data.importers.camera import stereo_from_infos
-from surgcalib.data.importers.messages import camera_info, decode_image, joint_positions, pose_matrix, stamp_ns
+from surgcalib.data.importers.messages import (
+    camera_info,
+    decode_image,
+    joint_positions,
+    pose_matrix,
+    stamp_ns,
+)
 from surgcalib.data.importers.source import ImportSource
 from surgcalib.data.importers.sync import Stream
 from surgcalib.data.importers.topics import TopicMap, find_topics, read_topics_file
@@ -76,30 +83,37 @@ class BagReader:
             yield topic, msg
 
 
-def _first_pass(reader: BagReader, topic_map: TopicMap, progress: bool) -> tuple[dict, dict, dict]:
-    """``(samples, image_stamps, infos)``: per topic ``[(stamp, value)]``, per side ``[stamp]``, per side the
-    first CameraInfo."""
+def _first_pass(reader: BagReader, topic_map: TopicMap, progress: bool) -> tuple[dict, dict, dict, dict]:
+    """``(samples, image_stamps, infos, unusable)``: per topic ``[(stamp, value)]``, per side ``[stamp]``, per
+    side the first CameraInfo (later ones are not read), per kinematics topic the messages left out for
+    holding NaN (a sample the publisher did not have)."""
     roles = topic_map.roles()
     samples: dict[str, list] = {t: [] for t, r in roles.items() if r not in ("image", "camera_info")}
-    sides = {c.image: s for s, c in (("left", topic_map.left), ("right", topic_map.right)) if c is not None}
-    infos_of = {c.camera_info: s for s, c in (("left", topic_map.left), ("right", topic_map.right)) if c is not None}
+    cams = [(s, c) for s, c in (("left", topic_map.left), ("right", topic_map.right)) if c is not None]
+    sides = {c.image: s for s, c in cams if c.image is not None}
+    infos_of = {c.camera_info: s for s, c in cams}
     stamps: dict[str, list[int]] = {s: [] for s in sides.values()}
     infos: dict[str, Any] = {}
+    unusable = {t: 0 for t in samples}
     for topic, msg in tqdm(reader.messages(roles), total=reader.count(roles), desc="read bag", unit="msg",
                            disable=not progress):
         role, where = roles[topic], f"{reader.path}: topic {topic}"
         if role == "image":
             stamps[sides[topic]].append(stamp_ns(msg))
-        elif role == "camera_info":
-            infos.setdefault(infos_of[topic], camera_info(msg, where))
-        elif role == "measured_cp":
-            samples[topic].append((stamp_ns(msg), pose_matrix(msg)))
+            continue
+        if role == "camera_info":
+            if infos_of[topic] not in infos:
+                infos[infos_of[topic]] = camera_info(msg, where)
+            continue
+        value = pose_matrix(msg, where) if role == "measured_cp" else joint_positions(msg, _JOINTS[role], where)
+        if value is None or not np.isfinite(value).all():
+            unusable[topic] += 1
         else:
-            samples[topic].append((stamp_ns(msg), joint_positions(msg, _JOINTS[role], where)))
-    return samples, stamps, infos
+            samples[topic].append((stamp_ns(msg), value))
+    return samples, stamps, infos, unusable
 
 
-def _streams(reader: BagReader, topic_map: TopicMap, samples: dict) -> dict[str, dict[str, Stream]]:
+def _streams(reader: BagReader, topic_map: TopicMap, samples: dict, notes: list[str]) -> dict[str, dict[str, Stream]]:
     out: dict[str, dict[str, Stream]] = {}
     for arm, topics in topic_map.arms.items():
         out[arm] = {}
@@ -107,7 +121,10 @@ def _streams(reader: BagReader, topic_map: TopicMap, samples: dict) -> dict[str,
             if topic is None:
                 continue
             if not samples[topic]:
-                raise DataError(f"{reader.path}: topic {topic} ({arm} {role}) has no messages")
+                if role == "jaw":   # optional: a topic a recorder lists without messages is no jaw
+                    notes.append(f"topic {topic} ({arm} jaw) has no usable message: no jaw angles for {arm}")
+                    continue
+                raise DataError(f"{reader.path}: topic {topic} ({arm} {role}) has no usable messages")
             stamps, values = zip(*samples[topic])
             if not any(stamps):
                 raise DataError(f"{reader.path}: topic {topic}: every header stamp is 0 (the publisher does not "
@@ -121,13 +138,22 @@ def read_bag(reader: BagReader, arms: list[str] | None = None, cp: str = "report
     """The :class:`ImportSource` of an open bag (first pass; frames are read on demand)."""
     overrides = None if topics is None else read_topics_file(Path(topics))
     topic_map = find_topics(reader.types, reader.path, arms, cp, overrides)
-    samples, stamps, infos = _first_pass(reader, topic_map, progress)
+    samples, stamps, infos, unusable = _first_pass(reader, topic_map, progress)
+    notes = [f"topic {t}: {n} message(s) holding NaN left out" for t, n in unusable.items() if n]
+    right = topic_map.right
+    if right is not None and right.image is not None and not stamps["right"]:
+        notes.append(f"topic {right.image} (right images) has no messages: no right video")
+        topic_map = replace(topic_map, right=replace(right, image=None))
+        del stamps["right"]
     for side, cam in (("left", topic_map.left), ("right", topic_map.right)):
-        if cam is not None and not stamps[side]:
+        if cam is None or cam.image is None:
+            continue
+        if not stamps[side]:
             raise DataError(f"{reader.path}: topic {cam.image} ({side} images) has no messages")
-        if cam is not None and not any(stamps[side]):
+        if not any(stamps[side]):
             raise DataError(f"{reader.path}: topic {cam.image}: every header stamp is 0 (the publisher does not "
                             f"set them); images are paired with the kinematics by header stamp")
+    for side, cam in (("left", topic_map.left), ("right", topic_map.right)):
         if cam is not None and side not in infos:
             raise DataError(f"{reader.path}: topic {cam.camera_info} ({side} camera_info) has no messages")
     if "right" not in infos:
@@ -135,7 +161,9 @@ def read_bag(reader: BagReader, arms: list[str] | None = None, cp: str = "report
                         f"infos; name it with --topics (right: {{camera_info: TOPIC}})")
     camera = stereo_from_infos(infos["left"], infos["right"], topic_map.left.rectified,
                                f"{reader.path}: topics {topic_map.left.camera_info}, {_right_info(topic_map)}")
-    images = {"left": topic_map.left.image} | ({} if topic_map.right is None else {"right": topic_map.right.image})
+    images = {s: c.image for s, c in (("left", topic_map.left), ("right", topic_map.right))
+              if c is not None and c.image is not None}
+    streams = _streams(reader, topic_map, samples, notes)
 
     def frames(side: str, indices: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:
         wanted, topic = set(indices), images[side]
@@ -152,9 +180,9 @@ def read_bag(reader: BagReader, arms: list[str] | None = None, cp: str = "report
     return ImportSource(
         name=str(reader.path), kind="ros2 bag" if reader.ros2 else "ros1 bag",
         stamps={s: np.asarray(v, dtype=np.int64) for s, v in stamps.items()},
-        streams=_streams(reader, topic_map, samples), camera=camera, frames=frames,
+        streams=streams, camera=camera, frames=frames,
         described={"topics": topic_map.to_dict(), "cp": cp, "camera": {
-            "from": "camera_info", "rectified_images": topic_map.left.rectified}})
+            "from": "camera_info", "rectified_images": topic_map.left.rectified}, "notes": notes})
 
 
 def _right_info(topic_map: TopicMap) -> str:

@@ -59,22 +59,38 @@ def joint_positions(msg: Any, count: int, where: str) -> np.ndarray:
     return q
 
 
-def pose_matrix(msg: Any) -> np.ndarray:
-    """``[4, 4]`` pose of a PoseStamped or TransformStamped (metres; quaternion x, y, z, w)."""
+def pose_matrix(msg: Any, where: str) -> np.ndarray | None:
+    """``[4, 4]`` pose of a PoseStamped or TransformStamped (metres; quaternion x, y, z, w); None when it
+    holds NaN (a sample the publisher did not have). A zero quaternion is a :class:`DataError`."""
     if hasattr(msg, "pose"):
         p, q = msg.pose.position, msg.pose.orientation
     else:
         p, q = msg.transform.translation, msg.transform.rotation
-    return make_T(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), np.array([p.x, p.y, p.z], np.float64))
+    quat, t = np.array([q.x, q.y, q.z, q.w], np.float64), np.array([p.x, p.y, p.z], np.float64)
+    if not (np.isfinite(quat).all() and np.isfinite(t).all()):
+        return None
+    if np.linalg.norm(quat) < 1e-6:
+        raise DataError(f"{where}: a pose with a zero quaternion (x, y, z, w = {quat.tolist()}): not a rotation")
+    return make_T(Rotation.from_quat(quat).as_matrix(), t)
 
 
 def decode_image(msg: Any, msgtype: str, where: str) -> np.ndarray:
-    """An Image or CompressedImage as ``uint8 [H, W, 3]`` RGB."""
+    """An Image or CompressedImage as ``uint8 [H, W, 3]`` RGB. A compressed image whose ``format`` names a
+    Bayer encoding (``"bayer_rggb8; png compressed"``, as ``compressed_image_transport`` writes it) is the
+    mosaic, demosaiced like the raw one."""
     if msgtype == COMPRESSED_IMAGE:
-        bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise DataError(f"{where}: cannot decode a compressed image (format {msg.format!r})")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        data = np.frombuffer(bytes(msg.data), np.uint8)
+        fmt = str(getattr(msg, "format", "")).lower()
+        bayer = next((code for name, code in _BAYER.items() if name in fmt), None)
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED if bayer is not None else cv2.IMREAD_COLOR) if data.size else None
+        if img is None:
+            raise DataError(f"{where}: cannot decode a compressed image (format {msg.format!r}, {data.size} bytes)")
+        if bayer is not None:
+            if img.ndim != 2 or img.dtype != np.uint8:
+                raise DataError(f"{where}: a compressed {fmt.split(';')[0]} image that is not one 8-bit channel "
+                                f"(decoded as {img.shape} {img.dtype})")
+            return cv2.cvtColor(img, bayer)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     encoding = str(msg.encoding).lower()
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     rows = np.frombuffer(bytes(msg.data), np.uint8)

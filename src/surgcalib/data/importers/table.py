@@ -18,23 +18,26 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from surgcalib.arms import ARMS
 from surgcalib.data.importers.assemble import write_import
 from surgcalib.data.importers.camera import read_camera_file
 from surgcalib.data.importers.source import ImportSource
 from surgcalib.data.importers.sync import Stream
 from surgcalib.data.stereo import StereoCamera
 from surgcalib.data.video import VideoSource
-from surgcalib.errors import DataError
+from surgcalib.errors import ConfigError, DataError
 
 JOINT_COLUMNS = tuple(f"q{i}" for i in range(1, 7))
 POSE_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+#: The largest time (s) read as seconds: about 3000 years of epoch time; nanoseconds since 1970 are 1e18.
+MAX_SECONDS = 1e11
 
 
 def read_table(path: Path) -> dict[str, np.ndarray]:
     """The CSV as column -> ``[rows]`` floats (NaN for empty cells)."""
     if not path.is_file():
         raise DataError(f"{path}: file not found")
-    with path.open(newline="") as fh:
+    with path.open(newline="", encoding="utf-8-sig") as fh:   # a byte-order mark (Excel's CSV UTF-8) is no header
         rows = list(csv.reader(fh))
     if not rows:
         raise DataError(f"{path}: empty (expected a header row naming the columns)")
@@ -89,6 +92,17 @@ def _arm_streams(table: dict[str, np.ndarray], arm: str, t_ns: np.ndarray, path:
     return streams
 
 
+def seconds_to_ns(t: np.ndarray, where: str) -> np.ndarray:
+    """``t`` (s, NaN kept) as float ns; times that cannot be seconds (nanoseconds or microseconds since the
+    epoch, as loggers write) are a :class:`DataError` saying so."""
+    t = np.asarray(t, np.float64)
+    big = np.abs(t[np.isfinite(t)]) > MAX_SECONDS
+    if big.any():
+        raise DataError(f"{where}: times up to {np.nanmax(np.abs(t)):.6g} are not seconds (nanoseconds or "
+                        f"microseconds since the epoch?): give the 'time' column in seconds")
+    return np.where(np.isfinite(t), np.round(t * 1e9), np.nan)
+
+
 def _frame_times(video: VideoSource, frame_times: Path | None, offset_s: float) -> np.ndarray:
     if frame_times is None:
         if not video.fps > 0:
@@ -98,7 +112,7 @@ def _frame_times(video: VideoSource, frame_times: Path | None, offset_s: float) 
     if t is None or len(t) != video.n_frames or not np.all(np.isfinite(t)):
         raise DataError(f"{frame_times}: expected a 'time' column with one value per frame of {video.path} "
                         f"({video.n_frames})")
-    return np.round(t * 1e9).astype(np.int64)
+    return seconds_to_ns(t, f"{frame_times}: column time").astype(np.int64)
 
 
 def _open_videos(left: Path, right: Path | None, stereo: StereoCamera, camera: Path) -> dict[str, VideoSource]:
@@ -127,16 +141,24 @@ def import_csv(video: str | os.PathLike, csv_path: str | os.PathLike, camera: st
         camera: ``StereoCalibrationDVRK.ini`` or a YAML/JSON ``{left, right}`` camera file (:mod:`.camera`).
         out, number: data root and trajectory number written.
         frame_times, time_offset_s: image times (module docstring).
-        arms: arms to import (default: every arm with a ``_q1`` column); pairing, tolerance_ms: :mod:`.sync`.
+        arms: arms to import (default: every instrument arm with a ``_q1`` column; others, e.g. ``ECM_q1``,
+            are noted); pairing, tolerance_ms: :mod:`.sync`.
     """
+    if frame_times is not None and time_offset_s:
+        raise ConfigError("--time-offset applies to frame times from the video's rate; with --frame-times "
+                          "shift those times instead")
     path = Path(csv_path)
     table = read_table(path)
     if "time" not in table:
         raise DataError(f"{path}: no 'time' column (seconds)")
-    t_ns = np.where(np.isfinite(table["time"]), np.round(table["time"] * 1e9), np.nan)
-    names = arms or sorted(h[:-3] for h in table if h.endswith("_q1"))
+    t_ns = seconds_to_ns(table["time"], f"{path}: column time")
+    found = sorted(h[:-3] for h in table if h.endswith("_q1"))
+    names = arms or [a for a in found if a in ARMS]
     if not names:
-        raise DataError(f"{path}: no arm columns (expected e.g. PSM1_q1 .. PSM1_q6, docs/importing.md)")
+        raise DataError(f"{path}: no instrument arm columns (expected e.g. PSM1_q1 .. PSM1_q6, docs/importing.md; "
+                        f"found {found or 'none'})")
+    notes = [f"columns of {a} not imported (not an instrument arm: {', '.join(ARMS)})"
+             for a in found if a not in ARMS and not arms]
     stereo = read_camera_file(Path(camera))
     sources = _open_videos(Path(video), None if right_video is None else Path(right_video), stereo, Path(camera))
     stamps = _frame_times(sources["left"], None if frame_times is None else Path(frame_times), time_offset_s)
@@ -151,7 +173,8 @@ def import_csv(video: str | os.PathLike, csv_path: str | os.PathLike, camera: st
         described={"csv": str(path), "videos": {s: str(v.path) for s, v in sources.items()},
                    "camera": {"from": str(camera)},
                    **({"ini_R": f"R_0..R_8 as in {camera}"} if Path(camera).suffix.lower() == ".ini" else {}),
-                   "frame_times": str(frame_times) if frame_times else f"offset {time_offset_s} s + n / fps"})
+                   "frame_times": str(frame_times) if frame_times else f"offset {time_offset_s} s + n / fps",
+                   "notes": notes})
     try:
         return write_import(source, out, number, pairing, tolerance_ms, progress)
     finally:

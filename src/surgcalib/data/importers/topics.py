@@ -8,7 +8,8 @@ not arms):
   (``cp="local"``).
 - per camera side: ``.../left/image_raw``, ``.../left/image_rect_color``, ``.../left/image_rect`` (each
   also ``/compressed``; raw images preferred, uncompressed before compressed), and the
-  ``.../left/camera_info`` of the same namespace; the same for ``right`` (the right images optional).
+  ``.../left/camera_info`` of the same namespace; the same for ``right`` (the right images optional: without
+  them the right ``camera_info`` of the left images' namespace is still read, for the stereo calibration).
 
 The override file (JSON or YAML) gives any of these explicitly::
 
@@ -17,7 +18,7 @@ The override file (JSON or YAML) gives any of these explicitly::
     right: {image: ..., camera_info: ...}
 
 Arms named there are imported besides (or instead of) the discovered ones; a field not given is found
-by name.
+by name, and a field given as ``null`` (``jaw: null``, ``right: {image: null}``) is not read at all.
 """
 
 from __future__ import annotations
@@ -28,8 +29,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from surgcalib.data.importers.messages import (CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, JOINT_STATE, POSE_STAMPED,
-                                               TRANSFORM_STAMPED)
+from surgcalib.data.importers.messages import (
+    CAMERA_INFO,
+    COMPRESSED_IMAGE,
+    IMAGE,
+    JOINT_STATE,
+    POSE_STAMPED,
+    TRANSFORM_STAMPED,
+)
 from surgcalib.data.yaml_io import load_yaml
 from surgcalib.errors import ConfigError, DataError
 
@@ -57,16 +64,17 @@ class ArmTopics:
 
 @dataclass(frozen=True)
 class CameraTopics:
-    """One camera side's image and camera-info topics; ``rectified`` when the images are."""
+    """One camera side's image and camera-info topics (``image`` None: that side's camera_info only);
+    ``rectified`` when the images are (the right side without images: as the left)."""
 
-    image: str
+    image: str | None
     camera_info: str
     rectified: bool
 
 
 @dataclass(frozen=True)
 class TopicMap:
-    """The topics an import reads: per arm, per camera side (``right`` None without right images)."""
+    """The topics an import reads: per arm, per camera side (``right`` None without any right topic)."""
 
     arms: dict[str, ArmTopics]
     left: CameraTopics
@@ -81,7 +89,7 @@ class TopicMap:
                 out.append((arm.jaw, "jaw"))
         for cam in (self.left, self.right):
             if cam is not None:
-                out += [(cam.image, "image"), (cam.camera_info, "camera_info")]
+                out += ([] if cam.image is None else [(cam.image, "image")]) + [(cam.camera_info, "camera_info")]
         return out
 
     def roles(self) -> dict[str, str]:
@@ -134,6 +142,8 @@ def find_topics(types: Mapping[str, str], bag: Path, arms: list[str] | None = No
     table = {arm: _arm_topics(arm, found.get(arm), arm_overrides.get(arm) or {}, types, bag, cp) for arm in names}
     left = _camera(types, bag, "left", overrides.get("left") or {}, None)
     right = _camera(types, bag, "right", overrides.get("right") or {}, _namespace(left.image))
+    if right is not None and right.image is None:
+        right = CameraTopics(None, right.camera_info, left.rectified)
     if right is not None and right.rectified != left.rectified:
         kinds = ("raw", "rectified")
         raise DataError(f"{bag}: the left images are {kinds[left.rectified]} but the right ones "
@@ -165,7 +175,8 @@ def _arm_topics(arm: str, spaces: list[str] | None, given: dict, types: Mapping[
     cp_name = "measured_cp" if cp == "reported" else "local/measured_cp"
     js = given.get("measured_js") or (f"{base}/measured_js" if base else None)
     cp_topic = given.get("measured_cp") or (f"{base}/{cp_name}" if base else None)
-    jaw = given.get("jaw") or (f"{base}/jaw/measured_js" if base and f"{base}/jaw/measured_js" in types else None)
+    jaw = given.get("jaw") or (f"{base}/jaw/measured_js" if base and f"{base}/jaw/measured_js" in types
+                               and not _switched_off(given, "jaw") else None)
     for role, topic in (("measured_js", js), ("measured_cp", cp_topic)):
         if topic is None or topic not in types:
             want = topic or f".../{arm}/{cp_name if role == 'measured_cp' else role}"
@@ -175,21 +186,28 @@ def _arm_topics(arm: str, spaces: list[str] | None, given: dict, types: Mapping[
     return ArmTopics(js, jaw, cp_topic)
 
 
+def _switched_off(given: dict, key: str) -> bool:
+    """Whether the topics file gives ``key`` as ``null``: that topic is not read."""
+    return key in given and given[key] is None
+
+
 def _camera(types: Mapping[str, str], bag: Path, side: str, given: dict, ns_hint: str | None) -> CameraTopics | None:
-    """One side's topics; the right side is optional (None) unless the file names it."""
-    image = given.get("image") or _find_image(types, bag, side, ns_hint)
-    if image is None:
-        if side == "right":
-            return None
+    """One side's topics. The right side is optional: without right images its camera_info alone (found in
+    the left images' namespace ``ns_hint``), None without either."""
+    image = None if _switched_off(given, "image") else given.get("image") or _find_image(types, bag, side, ns_hint)
+    if image is None and side == "left":
         raise DataError(f"{bag}: no left image topic (.../left/image_raw[/compressed], .../left/image_rect_color, "
                         f".../left/image_rect; topics: {_listing(types)}); name it with --topics")
-    if image not in types:
+    if image is not None and image not in types:
         raise DataError(f"{bag}: topic {image} ({side} image) not in the bag (topics: {_listing(types)})")
-    info = given.get("camera_info") or f"{_namespace(image)}/{side}/camera_info"
-    if info not in types:
+    ns = _namespace(image) if image is not None else ns_hint
+    info = given.get("camera_info") or (None if ns is None else f"{ns}/{side}/camera_info")
+    if info is None or info not in types:
+        if image is None:
+            return None
         raise DataError(f"{bag}: topic {info} ({side} camera_info) not in the bag: the camera's calibration is "
                         f"needed for StereoCalibrationDVRK.ini; name it with --topics")
-    m = _IMAGE.match(image)
+    m = None if image is None else _IMAGE.match(image)
     return CameraTopics(image, info, rectified=bool(m) and m["kind"] != "image_raw")
 
 
