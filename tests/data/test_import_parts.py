@@ -134,3 +134,14 @@ def test_compressed_bayer_is_demosaiced_like_the_raw_mosaic():
     assert got[4, 4, 0] > 100 and got[4, 4, 1] < 50      # red, not grey
     with pytest.raises(DataError, match="t: cannot decode a compressed image"):
         decode_image(SimpleNamespace(format="jpeg", data=np.zeros(0, np.uint8)), "sensor_msgs/msg/CompressedImage", "t")
+
+
+def test_joint_states_named_in_another_order_are_put_in_the_dvrk_order():
+    from surgcalib.data.importers.messages import PSM_JOINT_NAMES, joint_positions
+
+    q = np.arange(6) * 0.1
+    order = [4, 0, 5, 2, 1, 3]
+    msg = SimpleNamespace(name=[PSM_JOINT_NAMES[i] for i in order], position=q[order])
+    np.testing.assert_allclose(joint_positions(msg, 6, "t"), q)
+    anon = SimpleNamespace(name=[f"j{i}" for i in range(6)], position=q[order])   # other names: as they come
+    np.testing.assert_allclose(joint_positions(anon, 6, "t"), q[order])

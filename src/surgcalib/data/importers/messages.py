@@ -25,6 +25,9 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 #: Distortion models whose coefficients are OpenCV's (k1, k2, p1, p2, k3[, k4, k5, k6]).
 OPENCV_MODELS = ("plumb_bob", "rational_polynomial", "")
+#: The dVRK's names of a PSM's six joints, in the order of q1..q6 (``/PSM1/measured_js``).
+PSM_JOINT_NAMES = ("outer_yaw", "outer_pitch", "outer_insertion", "outer_roll", "outer_wrist_pitch",
+                   "outer_wrist_yaw")
 #: How far ``R Rᵀ`` of a camera info may be from the identity: calibration files round R to a few
 #: decimals (the loader's tolerance for the kinematics' rotations too).
 ROTATION_TOLERANCE = 1e-3
@@ -51,11 +54,14 @@ def stamp_ns(msg: Any) -> int:
 
 
 def joint_positions(msg: Any, count: int, where: str) -> np.ndarray:
-    """``[count]`` positions of a JointState; another number of values is a :class:`DataError`."""
+    """``[count]`` positions of a JointState, in the dVRK's order (:data:`PSM_JOINT_NAMES`) when the message
+    names exactly those joints in another order; another number of values is a :class:`DataError`."""
     q = np.asarray(msg.position, dtype=np.float64).reshape(-1)
+    names = [str(n) for n in getattr(msg, "name", [])]
     if q.size != count:
-        names = list(getattr(msg, "name", []))
         raise DataError(f"{where}: a JointState with {q.size} positions {names}, expected {count}")
+    if count == len(PSM_JOINT_NAMES) and len(names) == count and set(names) == set(PSM_JOINT_NAMES):
+        q = q[[names.index(n) for n in PSM_JOINT_NAMES]]
     return q
 
 
