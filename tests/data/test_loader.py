@@ -477,6 +477,15 @@ def test_second_arm_labelled_with_surgpose_ids_is_psm2(tmp_path, scene):
     rec2 = load_recording(tmp_path / "own", 0)
     assert not any("read as PSM2's" in n and "keypoints_left" in n for n in rec2.report.notes)
     assert np.allclose(np.nan_to_num(rec2.kp_left[:, psm2]), np.nan_to_num(rec.kp_left[:, psm2]))
+    three = _folder(tmp_path / "three", scene)  # PSM1, PSM2 and PSM3 in the files; PSM3 not loaded
+    for name in ("api_cp_data.yaml", "api_jp_data.yaml"):
+        data = yaml.safe_load((three / name).read_text())
+        for frame in data.values():
+            frame["PSM2"] = frame["PSM3"]
+        (three / name).write_text(yaml.dump(data))
+    rec3 = load_recording(tmp_path / "three", 0, arms=["PSM1", "PSM2"])
+    assert np.isfinite(rec3.kp_left[:, 7:14]).any() and not np.isfinite(rec3.kp_left[:, psm2]).any()
+    assert not any("read as PSM2's" in n for n in rec3.report.notes)
 
 
 def test_ini_with_a_byte_order_mark_loads(tmp_path, scene):

@@ -24,19 +24,20 @@ N = 200
 SCALE_ERROR = 0.04
 
 
-def recording(seed: int, x_range: tuple[float, float]) -> SimpleNamespace:
+def recording(seed: int, x_range: tuple[float, float], scale_error: float = SCALE_ERROR,
+              noise_px: float = 1.0) -> SimpleNamespace:
     """PSM1 with the true ``T_cam_base = I``, reported positions with ``x`` in ``x_range`` whose true ``x``
-    is ``SCALE_ERROR`` larger (a pose-dependent kinematic error), left labels with 1 px noise."""
+    is ``scale_error`` larger (a pose-dependent kinematic error), left labels with ``noise_px`` noise."""
     rng = np.random.default_rng(seed)
     cp = np.tile(np.eye(4), (N, 1, 1))
     cp[:, :3, 3] = np.column_stack([rng.uniform(*x_range, N), rng.uniform(-0.02, 0.02, N),
                                     rng.uniform(0.115, 0.125, N)])
     jaw = np.full(N, 0.5)
     true_cp = cp.copy()
-    true_cp[:, 0, 3] *= 1 + SCALE_ERROR
+    true_cp[:, 0, 3] *= 1 + scale_error
     kp = np.full((N, N_KEYPOINT_IDS, 2), np.nan)
     tips = predict_tips(np.eye(4), true_cp, jaw)
-    kp[:, np.asarray(TIP_IDS["PSM1"]) - 1] = tips[..., :2] / tips[..., 2:] * F + K[:2, 2] + rng.normal(0, 1, (N, 2, 2))
+    kp[:, np.asarray(TIP_IDS["PSM1"]) - 1] = tips[..., :2] / tips[..., 2:] * F + K[:2, 2] + rng.normal(0, noise_px, (N, 2, 2))
     return SimpleNamespace(arms=("PSM1",), cp={"PSM1": cp}, jaw={"PSM1": jaw}, valid={"PSM1": np.ones(N, bool)},
                            kp_left=kp, kp_right=None, camera=CAMERA, size=(640, 512), lag={"PSM1": 0},
                            n_frames=N, video=1, report=SimpleNamespace(lag_source="lag file"))
@@ -111,3 +112,16 @@ def test_band_without_a_pose_model_is_tested_raw_and_says_so(rig):
     assert "left_x" in res.arms["PSM1"].bias and "left_x_pose" not in res.arms["PSM1"].bias
     assert any("no pose model" in n for n in res.notes)
     assert not any("no pose model" in n for n in check_loaded(new, cal).notes)
+
+
+def test_a_model_unsure_of_far_poses_explains_nothing():
+    """No kinematic error, noisy labels over a narrow workspace, new poses 30-50 mm away: the line's
+    prediction there is unsure, so a 1 mm change that the raw mean sees is still flagged."""
+    own = recording(0, (-0.004, 0.004), scale_error=0.0, noise_px=6.0)
+    cal = Calibration.from_transforms({"PSM1": np.eye(4)}, method="truth")
+    cal.arms["PSM1"].extra["reprojection"] = calibration_band(own, "PSM1", np.eye(4), np.arange(N))
+    new = recording(1, (0.03, 0.05), scale_error=0.0, noise_px=6.0)
+    moved = check_loaded(new, _moved(cal, 0.001)).arms["PSM1"]
+    assert abs(moved.bias["left_x"]["z"]) > BIAS_Z["left_x"]
+    assert moved.bias["left_x_pose"]["prediction_se_px"] > abs(moved.bias["left_x_pose"]["predicted_shift_px"]) / 2
+    assert moved.holds is False and "left x against" in moved.verdict, moved.verdict

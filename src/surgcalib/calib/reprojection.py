@@ -300,13 +300,21 @@ def pose_bias_shift(recorded: dict[str, Any], pose: np.ndarray, values: np.ndarr
                     block: int) -> dict[str, Any] | None:
     """:func:`bias_shift` of a new recording's ``values [N]`` minus what the band's pose model ``recorded``
     (one component of :func:`pose_models`) predicts at its ``pose [N, 3]``, against the calibration's own
-    such residual; the standard error also holds the prediction's (at the new recording's mean pose)."""
+    such residual; the standard error also holds the prediction's (at the new recording's mean pose,
+    ``prediction_se_px``). ``predicted_shift_px``: how far the model moves the mean from the
+    calibration's poses to these."""
     v = np.asarray(values, np.float64)
     use = np.isfinite(v) & np.isfinite(pose).all(axis=1)
     if not use.any():
         return None
-    shift = bias_shift(recorded["residual"], bias(np.where(use, v - predicted_px(recorded, pose), np.nan), block))
+    predicted = predicted_px(recorded, pose)
+    shift = bias_shift(recorded["residual"], bias(np.where(use, v - predicted, np.nan), block))
     if shift is None:
         return None
-    se = float(np.hypot(shift["se_px"], prediction_se_px(recorded, pose[use])))
-    return {**shift, "se_px": se, "z": shift["shift_px"] / se}
+    prediction_se = prediction_se_px(recorded, pose[use])
+    se = float(np.hypot(shift["se_px"], prediction_se))
+    # the move of the mean that the model predicts from the calibration's poses to these (its mean over
+    # the calibration's own frames is the intercept: the features are centred there)
+    moved = float(predicted[use].mean() - recorded["coef_px"][0])
+    return {**shift, "se_px": se, "z": shift["shift_px"] / se, "predicted_shift_px": moved,
+            "prediction_se_px": prediction_se}

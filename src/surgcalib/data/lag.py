@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from surgcalib.data.lag_fit import Observations, RigidFit, fit_rigid, observations
 from surgcalib.data.recording import Recording
+from surgcalib.data.surgpose import sample_gaps
 from surgcalib.errors import DataError
 from surgcalib.kinematics import PSM
 
@@ -133,7 +134,7 @@ def _reported_points(recording: Recording, arm: str) -> np.ndarray:
     """``[M, 7, 3]`` the arm's keypoints of every kinematics sample in the reported frame (FK); NaN for a
     sample that is a gap of the recording (a missing jaw angle counts as closed)."""
     joints, cp = recording.raw_joints[arm], recording.raw_cp[arm]
-    gap = ~(np.isfinite(joints).all(axis=1) & np.isfinite(cp).all(axis=(1, 2)))
+    gap = sample_gaps(cp, joints)
     q = torch.as_tensor(np.nan_to_num(joints), dtype=torch.float64)
     jaw = recording.raw_jaw[arm]
     j = None if jaw is None else torch.as_tensor(np.clip(np.nan_to_num(jaw), 0.0, None), dtype=torch.float64)

@@ -20,7 +20,7 @@ import numpy as np
 
 from surgcalib.data.lag_file import LAG_FILE_NAME, read_lag_file
 from surgcalib.data.report import ArmReport
-from surgcalib.data.surgpose import ARM_KEYPOINT_IDS, MAX_LENGTH_GAP, TIP_IDS, span_text
+from surgcalib.data.surgpose import ARM_KEYPOINT_IDS, MAX_LENGTH_GAP, TIP_IDS, sample_gaps, span_text
 from surgcalib.data.video import FrameSource
 from surgcalib.errors import DataError
 
@@ -99,7 +99,7 @@ def pair_arm(cp: np.ndarray, jp: np.ndarray, jaw: np.ndarray | None, lag: int, n
     n_kin = len(cp)
     k = np.arange(n_frames) + lag
     kk = np.clip(k, 0, n_kin - 1)
-    ok = (k >= 0) & (k < n_kin) & np.isfinite(cp[kk]).all(axis=(1, 2)) & np.isfinite(jp[kk]).all(axis=1)
+    ok = (k >= 0) & (k < n_kin) & ~sample_gaps(cp, jp)[kk]
     return PairedArm(joints=np.where(ok[:, None], jp[kk], np.nan), cp=np.where(ok[:, None, None], cp[kk], np.nan),
                      jaw=None if jaw is None else np.where(ok, jaw[kk], np.nan), valid=ok, samples=k)
 

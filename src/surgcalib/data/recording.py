@@ -87,7 +87,7 @@ class Recording:
         cp: arm -> ``[N, 4, 4]`` reported measured_cp (m).
         valid: arm -> ``[N]`` bool, kinematics paired after the lag.
         lag: arm -> lag in frames.
-        raw_joints, raw_jaw, raw_cp: the same as recorded (``M`` samples, before pairing).
+        raw_joints, raw_jaw, raw_cp: the same as recorded (``M`` samples, before pairing; a gap's sample NaN).
         kp_left, kp_right: ``[N, N_KEYPOINT_IDS, 2]`` labels at the working size, NaN when missing (index
             id - 1; every arm's ids, :mod:`surgcalib.arms`); all NaN without the keypoint file.
         has_labels: whether the folder has ``keypoints_left.yaml`` (see :meth:`require_labels`).
@@ -143,7 +143,7 @@ class Recording:
         frames of the video past the recording (the one-frame alignment) are left out.
         """
         working, _, _, note = _working_keypoints(Path(path), self.report.n_images, self.n_frames, self.geometry,
-                                                 side, self.arms)
+                                                 side, self.report.kinematics_arms or self.arms)
         if note and note not in self.report.notes:
             self.report.notes.append(note)
         return working
@@ -280,7 +280,8 @@ def _working_keypoints(path: Path, n_images: dict[str, int], n_frames: int, geom
 
 def second_arm_ids(kp: np.ndarray, arms: Iterable[str], path: Path) -> tuple[np.ndarray, str | None]:
     """``kp [..., N_KEYPOINT_IDS, 2]`` with SurgPose's ids of "the other arm" (8-14) moved to PSM2's ids when
-    the recording's arms are PSM2 without PSM3 and the file labels ids 8-14 but none of PSM2's own; and
+    the kinematics files' instrument ``arms`` are PSM2 without PSM3 and the file labels ids 8-14 but none
+    of PSM2's own; and
     the note that says so (None when nothing moved). SurgPose has no PSM2, so another rig's labeller
     following its table gives its second arm ids 8-14."""
     arms = set(arms)
@@ -292,7 +293,7 @@ def second_arm_ids(kp: np.ndarray, arms: Iterable[str], path: Path) -> tuple[np.
     out = kp.copy()
     out[..., psm2, :] = kp[..., psm3, :]
     out[..., psm3, :] = np.nan
-    return out, (f"{path.name}: ids 8-14 read as PSM2's (the recording's arms are {', '.join(sorted(arms))}, "
+    return out, (f"{path.name}: ids 8-14 read as PSM2's (the kinematics hold {', '.join(sorted(arms))}, "
                  "no PSM3; SurgPose's ids of the other arm)")
 
 
@@ -358,7 +359,7 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
     sources = _open_sources(folder, geometry, notes)
     n_frames = count_frames(sources["left"], sources["right"], kin.n_samples, folder, dropped)
     n_images = {s: v.n_frames for s, v in sources.items() if v is not None}
-    kp, native, spans = _labels(folder, n_images, n_frames, geometry, dropped, notes, arm_list)
+    kp, native, spans = _labels(folder, n_images, n_frames, geometry, dropped, notes, kin.arms)
     if sources["right"] is None:
         notes.append("no right frames: stereo images unavailable (labels still used)")
     raw_camera, decision = decide_rotation(native_camera, *_stereo_pairs(native))
@@ -370,6 +371,7 @@ def load_recording(root: str | os.PathLike, video: int | str, size: tuple[int, i
         n_images=n_images, n_kinematics=kin.n_samples, n_labelled_frames=spans, n_frames=n_frames,
         dropped=dropped, stereo=decision, lag_source=lag_source, size=size, raw_size=geometry.native_size,
         undistorted=undistort, notes=notes, has_labels=(folder / LABELS_NAME).is_file(),
+        kinematics_arms=tuple(kin.arms),
         arms={a: arm_report(a, paired[a], lags[a], kin.n_samples, kp["left"], kp["right"], jaw_sources[a])
               for a in arm_list})
     camera = raw_camera.resized(size)

@@ -16,7 +16,7 @@ class ArmReport:
     Attributes:
         lag: frames applied (image ``n`` ↔ kinematics ``n + lag``).
         n_valid: frames with a kinematics sample after the lag.
-        n_unpaired: frames whose sample ``n + lag`` is outside the kinematics (invalid).
+        n_unpaired: frames whose sample ``n + lag`` is outside the kinematics or a gap of it (invalid).
         n_unused_samples: kinematics samples no image frame is paired with.
         n_no_labels_left / n_no_labels_right: frames without any label of this arm in that camera.
         n_tips_left / n_tips_right: frames with both jaw tips labelled in that camera.
@@ -52,6 +52,8 @@ class LoadReport:
         size, raw_size, undistorted: the working size, the ini's size, whether images were undistorted.
         notes: anything else worth telling a user.
         has_labels: whether the folder has ``keypoints_left.yaml`` (without it the labels are all NaN).
+        kinematics_arms: every instrument arm of both kinematics files (loaded or not): what decides how
+            keypoint ids are read (:func:`~surgcalib.data.recording.second_arm_ids`).
     """
 
     folder: Path
@@ -69,6 +71,7 @@ class LoadReport:
     undistorted: bool
     notes: list[str] = field(default_factory=list)
     has_labels: bool = True
+    kinematics_arms: tuple[str, ...] = ()
 
     def lines(self) -> list[str]:
         """Human-readable summary, one decision per line."""

@@ -111,14 +111,11 @@ def _intrinsics(section: configparser.SectionProxy, path: Path) -> tuple[np.ndar
     for i in range(5):
         if f"kc_{i}" not in section:
             raise DataError(f"{path}: [{section.name}] has no 'kc_{i}' (expected kc_0..kc_4 at least)")
-    # OpenCV's rational terms k4..k6: any of kc_5..kc_7 may be written, a missing one is 0
-    kc = [_get(section, f"kc_{i}", path) if f"kc_{i}" in section else 0.0 for i in range(8)]
-    last = max((i for i in range(8) if f"kc_{i}" in section), default=4)
-    dist = np.array(kc[:last + 1], dtype=np.float64)
-    if len(dist) > 5 and not np.any(dist[5:]):
-        dist = dist[:5]  # rational terms all zero: the plain 5-term model
-    elif 5 < len(dist) < 8:
-        dist = np.concatenate([dist, np.zeros(8 - len(dist))])
+    # OpenCV's rational terms k4..k6: any of kc_5..kc_7 may be written, a missing one is 0; all of them 0
+    # is the plain 5-term model
+    dist = np.array([_get(section, f"kc_{i}", path) if f"kc_{i}" in section else 0.0 for i in range(8)])
+    if not dist[5:].any():
+        dist = dist[:5]
     size = (int(round(_get(section, "res_x", path))), int(round(_get(section, "res_y", path))))
     return K, dist, size
 

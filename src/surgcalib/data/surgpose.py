@@ -6,7 +6,8 @@ was expected. The rules, the same for the loader, ``calibrate``'s detections and
 
 - keypoints (``keypoints_{left,right}.yaml``, ``surgcalib detect`` output): ``{frame: {id: [x, y] | null} | null}``,
   str or int keys; an id outside :data:`ARM_KEYPOINT_IDS` is an error, and so is a frame more than
-  :data:`MAX_LENGTH_GAP` past the video (closer ones are left out and reported).
+  :data:`MAX_LENGTH_GAP` past the video (closer ones are left out; the span returned says how far the
+  file went, which the loader reports).
 - kinematics: ``api_cp_data.yaml`` (``R`` 9 values row-major, a rotation; ``t`` 3 values, m) and
   ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``. Only the instrument arms (:mod:`surgcalib.arms`)
   are read; another entry (an ECM, with its own joint count) is named in :attr:`Kinematics.others` and
@@ -42,6 +43,8 @@ __all__ = ["ARM_KEYPOINT_IDS", "MAX_LENGTH_GAP", "N_KEYPOINT_IDS", "TIP_IDS", "K
 #: Entries by which two streams of one recording may differ in length: the longer one's trailing entries
 #: are dropped (and reported); a larger difference is an error.
 MAX_LENGTH_GAP = 2
+#: How far ``RᵀR`` of a rotation read from a file may be from the identity (files round their values).
+ROTATION_TOLERANCE = 1e-3
 _IDS = frozenset(i for ids in ARM_KEYPOINT_IDS.values() for i in ids)
 _NO_JAW = "assumed closed where needed"
 
@@ -143,8 +146,13 @@ def read_kinematics(folder: Path) -> Kinematics:
                     f"api_jp_data.yaml {n_jp})"),)
     cp = {a: v[:n] for a, v in cp.items()}
     jp = {a: v[:n] for a, v in jp.items()}
-    gaps = {a: ~(np.isfinite(cp[a]).all(axis=(1, 2)) & np.isfinite(jp[a]).all(axis=1)) for a in cp if a in jp}
+    gaps = {a: sample_gaps(cp[a], jp[a]) for a in cp if a in jp}
     return Kinematics(cp, jp, n, dropped, tuple(sorted(set(others_cp) | set(others_jp))), gaps)
+
+
+def sample_gaps(cp: np.ndarray, jp: np.ndarray) -> np.ndarray:
+    """``[M]`` True where a kinematics sample is a gap: NaN in its pose ``cp [M, 4, 4]`` or joints ``jp [M, 6]``."""
+    return ~(np.isfinite(cp).all(axis=(1, 2)) & np.isfinite(jp).all(axis=1))
 
 
 def span_text(start: int, stop: int, what: str) -> str:
@@ -166,6 +174,9 @@ def read_measured_cp(path: Path) -> tuple[dict[str, np.ndarray], int, list[str]]
                 continue
             if not isinstance(pose, dict) or "R" not in pose or "t" not in pose:
                 raise DataError(f"{path}: frame {f}: expected {arm}: {{R: [9 floats], t: [3 floats]}}")
+            if pose["R"] is None or pose["t"] is None:
+                out[arm][f] = np.nan
+                continue
             R = _floats(pose["R"], path, f, arm, "R")
             t = _floats(pose["t"], path, f, arm, "t")
             if R.size != 9:
@@ -183,7 +194,7 @@ def read_measured_cp(path: Path) -> tuple[dict[str, np.ndarray], int, list[str]]
 def _rotation(R: np.ndarray, path: Path, frame: int, arm: str) -> np.ndarray:
     """The 9 row-major values ``R`` as a 3x3 rotation, else a :class:`DataError`."""
     R = R.reshape(3, 3)
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+    if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
         raise DataError(f"{path}: frame {frame}, {arm}: R is not a rotation matrix (RᵀR ≠ I)")
     return R
 

@@ -22,7 +22,7 @@ measure the calibration recorded on its own frames (:mod:`surgcalib.calib.reproj
   (:mod:`surgcalib.calib.pose_bias`: how the calibration video's residuals change with the pose), the
   left x and y residuals minus what the model predicts at the new poses are tested too, with a standard
   error that holds the prediction's (components ``left_x_pose``, ``left_y_pose``). A raw left offset
-  that the model explains (both within :data:`EXPLAINED_Z`) is not flagged;
+  that the model explains (:func:`explains`) is not flagged;
 - **verdict**: it holds when the level is within the limit, no change point leaves the later part of the
   recording above it and no component is biased; otherwise "recalibrate", with how many times the limit
   (or the standard error), and since when.
@@ -72,8 +72,9 @@ from surgcalib.eval.check_trend import MIN_FRAMES, Trend, trend
 #: for a right calibration; their limit is 1.5 times that. Chosen on twin seeds 11-16
 #: (benchmarks/results/check/, docs/decisions/0014-check-pose-corrected-bias.md).
 BIAS_Z = {"left_x": 10.0, "left_y": 10.0, "disparity_x": 3.0, "left_x_pose": 5.0, "left_y_pose": 5.0}
-#: a raw left offset beyond its limit is no change when both pose-corrected left components lie within
-#: this many standard errors: the new poses explain it (:func:`flagged`; docs/decisions/0014)
+#: a raw left offset beyond its limit is no change where the pose model is sure of a move (more than this
+#: many of its prediction's standard errors) and the pose-corrected offset lies within this many standard
+#: errors: the new poses explain it (:func:`explains`; docs/decisions/0014)
 EXPLAINED_Z = 2.0
 #: what each tested component's offset means, for the verdict
 COMPONENT_WORDS = {"left_x": "left x", "left_y": "left y",
@@ -229,18 +230,22 @@ def bias_shifts(band: dict[str, Any], series: dict[str, np.ndarray],
     return out
 
 
-def explained(shifts: dict[str, dict[str, Any]]) -> bool:
-    """Whether the band's pose model explains the left view's offsets: every pose-corrected left component
-    was tested and lies within :data:`EXPLAINED_Z` standard errors."""
-    posed = [shifts.get(f"{k}_pose") for k in POSED]
-    return all(p is not None and abs(p["z"]) < EXPLAINED_Z for p in posed)
+def explains(pose_shift: dict[str, Any] | None) -> bool:
+    """Whether a pose-corrected component accounts for its raw offset: the model moves the mean by more
+    than :data:`EXPLAINED_Z` of its own prediction's standard errors (it is sure of the move), and the
+    residual after that move lies within :data:`EXPLAINED_Z` standard errors."""
+    if pose_shift is None:
+        return False
+    sure = abs(pose_shift["predicted_shift_px"]) > EXPLAINED_Z * pose_shift["prediction_se_px"]
+    return sure and abs(pose_shift["z"]) < EXPLAINED_Z
 
 
 def flagged(shifts: dict[str, dict[str, Any]]) -> list[str]:
-    """The components of ``shifts`` beyond their limit (:data:`BIAS_Z`), less the raw left ones where the
-    pose model :func:`explained` them: what the new poses alone move is no change of the calibration."""
+    """The components of ``shifts`` beyond their limit (:data:`BIAS_Z`), less the raw left ones whose
+    pose-corrected counterpart :func:`explains` them: what the new poses alone move is no change of the
+    calibration."""
     out = [k for k, s in shifts.items() if abs(s["z"]) > BIAS_Z[k]]
-    return [k for k in out if k not in POSED] if explained(shifts) else out
+    return [k for k in out if not (k in POSED and explains(shifts.get(f"{k}_pose")))]
 
 
 def _bias_words(shifts: dict[str, dict[str, Any]]) -> str:
@@ -256,7 +261,7 @@ def _bias_words(shifts: dict[str, dict[str, Any]]) -> str:
                 f"limit {BIAS_Z[k]:g}x)")
     each = ", ".join(f"{COMPONENT_WORDS[c].split(' (')[0]} {abs(v['z']):.1f}x" for c, v in shifts.items())
     text = f"no bias (mean offsets in standard errors: {each})"
-    if any(k in shifts and abs(shifts[k]["z"]) > BIAS_Z[k] for k in POSED):
+    if any(k in shifts and abs(shifts[k]["z"]) > BIAS_Z[k] for k in POSED):   # beyond its limit, explained
         text += "; the left view's raw offset is what the kinematics' error at these poses predicts"
     return text
 

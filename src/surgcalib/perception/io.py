@@ -68,7 +68,8 @@ def read_keypoints_yaml(path: str | Path, n_frames: int) -> np.ndarray:
 
     Args:
         path: ``keypoints_left.yaml``-style file.
-        n_frames: frames of the video it belongs to (rows of the result); a frame past them is an error.
+        n_frames: frames of the video it belongs to (rows of the result); up to
+            :data:`~surgcalib.data.surgpose.MAX_LENGTH_GAP` frames past them are left out, more is an error.
 
     Returns:
         ``[n_frames, 14, 2]`` pixels as in the file, NaN where missing or null.

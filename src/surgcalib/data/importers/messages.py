@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from surgcalib.data.surgpose import ROTATION_TOLERANCE
 from surgcalib.errors import DataError
 from surgcalib.geometry.se3 import make_T
 
@@ -28,9 +29,6 @@ OPENCV_MODELS = ("plumb_bob", "rational_polynomial", "")
 #: The dVRK's names of a PSM's six joints, in the order of q1..q6 (``/PSM1/measured_js``).
 PSM_JOINT_NAMES = ("outer_yaw", "outer_pitch", "outer_insertion", "outer_roll", "outer_wrist_pitch",
                    "outer_wrist_yaw")
-#: How far ``R Rᵀ`` of a camera info may be from the identity: calibration files round R to a few
-#: decimals (the loader's tolerance for the kinematics' rotations too).
-ROTATION_TOLERANCE = 1e-3
 
 _BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2RGB, "bayer_bggr8": cv2.COLOR_BayerRG2RGB,
           "bayer_gbrg8": cv2.COLOR_BayerGR2RGB, "bayer_grbg8": cv2.COLOR_BayerGB2RGB}

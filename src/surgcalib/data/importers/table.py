@@ -98,8 +98,8 @@ def seconds_to_ns(t: np.ndarray, where: str) -> np.ndarray:
     t = np.asarray(t, np.float64)
     big = np.abs(t[np.isfinite(t)]) > MAX_SECONDS
     if big.any():
-        raise DataError(f"{where}: times up to {np.nanmax(np.abs(t)):.6g} are not seconds (nanoseconds or "
-                        f"microseconds since the epoch?): give the 'time' column in seconds")
+        raise DataError(f"{where}: times up to {np.nanmax(np.abs(t)):.6g} are not seconds (nanoseconds, "
+                        f"microseconds or milliseconds since the epoch?): give the 'time' column in seconds")
     return np.where(np.isfinite(t), np.round(t * 1e9), np.nan)
 
 

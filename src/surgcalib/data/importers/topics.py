@@ -18,7 +18,8 @@ The override file (JSON or YAML) gives any of these explicitly::
     right: {image: ..., camera_info: ...}
 
 Arms named there are imported besides (or instead of) the discovered ones; a field not given is found
-by name, and a field given as ``null`` (``jaw: null``, ``right: {image: null}``) is not read at all.
+by name. Two optional topics can be switched off with ``null``: an arm's ``jaw: null`` and
+``right: {image: null}`` (the right camera_info alone).
 """
 
 from __future__ import annotations
