@@ -360,3 +360,12 @@ def test_a_zero_quaternion_names_the_bag_and_topic(original, tmp_path):
     bag = write_bag(tmp_path / "rec.bag", original, "ros1", edit=edit)
     with pytest.raises(DataError, match=r"rec\.bag: topic /PSM1/measured_cp: a pose with a zero quaternion"):
         import_bag(bag, tmp_path / "out", 0, progress=False)
+
+
+def test_a_ros2_bag_folder_named_dot_bag_and_arms_that_are_not_instruments(original, tmp_path):
+    bag = write_bag(tmp_path / "session.bag", original, "ros2")   # a ROS 2 folder whose name ends in .bag
+    assert bag.is_dir()
+    folder = import_bag(bag, tmp_path / "out", 0, progress=False)
+    assert json.loads((folder / "import.json").read_text())["kind"] == "ros2 bag"
+    with pytest.raises(ConfigError, match="--arms / --topics: ECM not an instrument arm"):
+        import_bag(bag, tmp_path / "out2", 0, arms=["ECM"], progress=False)

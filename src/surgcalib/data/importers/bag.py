@@ -42,12 +42,12 @@ class BagReader:
         from rosbags.typesys import Stores, get_typestore
 
         self.path = path
-        self.ros2 = path.suffix != ".bag"
+        self.ros2 = path.is_dir() or path.suffix != ".bag"   # a ROS 2 bag is a folder, whatever its name
         store = get_typestore(Stores.ROS2_HUMBLE if self.ros2 else Stores.ROS1_NOETIC)
         if not path.exists():
             raise DataError(f"{path}: bag not found")
         try:
-            self._reader = AnyReader([path], default_typestore=store)
+            self._reader = AnyReader([_storage(path)], default_typestore=store)
             self._reader.open()
         except Exception as exc:  # noqa: BLE001 - rosbags, sqlite3 and struct errors alike: the bag cannot be opened
             raise DataError(f"{path}: cannot open the bag ({type(exc).__name__}: {exc}); truncated, unindexed "
@@ -81,6 +81,15 @@ class BagReader:
                 raise DataError(f"{self.path}: topic {topic}: cannot read a message ({type(exc).__name__}: "
                                 f"{exc}); the bag may be truncated") from None
             yield topic, msg
+
+
+def _storage(path: Path) -> Path:
+    """What ``rosbags`` opens for ``path``: the path itself, or for a ROS 2 folder named ``*.bag`` (which
+    ``rosbags`` would take for a ROS 1 file) its one storage file."""
+    if not (path.is_dir() and path.suffix == ".bag"):
+        return path
+    files = sorted(path.glob("*.db3")) + sorted(path.glob("*.mcap"))
+    return files[0] if len(files) == 1 else path
 
 
 def _first_pass(reader: BagReader, topic_map: TopicMap, progress: bool) -> tuple[dict, dict, dict, dict]:

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from surgcalib.arms import ARMS
 from surgcalib.data.importers.messages import (
     CAMERA_INFO,
     COMPRESSED_IMAGE,
@@ -136,7 +137,12 @@ def find_topics(types: Mapping[str, str], bag: Path, arms: list[str] | None = No
     overrides = overrides or {}
     arm_overrides = overrides.get("arms") or {}
     found = _find_arms(types)
-    names = list(arms) if arms is not None else sorted(set(found) | set(arm_overrides))
+    asked = list(arms) if arms is not None else list(arm_overrides)
+    unknown = [a for a in asked if a not in ARMS]
+    names = list(arms) if arms is not None else sorted({a for a in found if a in ARMS} | set(arm_overrides))
+    if unknown:
+        raise ConfigError(f"--arms / --topics: {', '.join(unknown)} not an instrument arm surgcalib imports "
+                          f"(expected some of {', '.join(ARMS)})")
     if not names:
         raise DataError(f"{bag}: no arm found: no topic .../PSM<n>/measured_js (topics: {_listing(types)}); "
                         f"name them with --topics")
