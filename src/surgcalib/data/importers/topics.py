@@ -137,12 +137,11 @@ def find_topics(types: Mapping[str, str], bag: Path, arms: list[str] | None = No
     overrides = overrides or {}
     arm_overrides = overrides.get("arms") or {}
     found = _find_arms(types)
-    asked = list(arms) if arms is not None else list(arm_overrides)
-    unknown = [a for a in asked if a not in ARMS]
-    names = list(arms) if arms is not None else sorted({a for a in found if a in ARMS} | set(arm_overrides))
+    unknown = [a for a in (arms if arms is not None else arm_overrides) if a not in ARMS]
     if unknown:
         raise ConfigError(f"--arms / --topics: {', '.join(unknown)} not an instrument arm surgcalib imports "
                           f"(expected some of {', '.join(ARMS)})")
+    names = list(arms) if arms is not None else sorted({a for a in found if a in ARMS} | set(arm_overrides))
     if not names:
         raise DataError(f"{bag}: no arm found: no topic .../PSM<n>/measured_js (topics: {_listing(types)}); "
                         f"name them with --topics")
