@@ -292,20 +292,23 @@ def normal_matrices(problem: HandEyeProblem, fit: HandEyeFit, centroid: np.ndarr
     """``(M_p [3, 3] m², M_a [3, 3])`` in the camera frame: the weighted means over the inliers of
     ``[l]ₓᵀ[l]ₓ``, ``l = R (p − c)`` their levers from the centroid ``c``, and of ``[d]ₓᵀ[d]ₓ`` over the frame
     axes ``d`` the fit used (their mean over axis kinds; zero where it used none)."""
+    def mean_normal(w: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The ``w``-weighted mean of ``[v]ₓᵀ[v]ₓ`` over the rows of ``v [n, 3]``."""
+        X = hat(v)
+        return np.einsum("n,nji,njk->ik", w, X, X) / max(float(w.sum()), 1e-300)
+
     inl = np.asarray(fit.inliers, bool)
     R = np.asarray(fit.T_cam_base, dtype=np.float64)[:3, :3]
     w = np.ones(len(inl)) if problem.weights is None else np.asarray(problem.weights, dtype=np.float64)
     w = w[inl]
-    L = hat((problem.p_base[inl] - centroid) @ R.T)
-    Mp = np.einsum("n,nji,njk->ik", w, L, L) / max(float(w.sum()), 1e-300)
+    Mp = mean_normal(w, (problem.p_base[inl] - centroid) @ R.T)
     Ma = np.zeros((3, 3))
     kinds = len(fit.axis_weights) if problem.axes is not None else 0
     for k in range(kinds):
         d = problem.axes.base[inl, k] @ R.T
         has = np.isfinite(d).all(axis=1) & np.isfinite(problem.axes.cam[inl, k]).all(axis=1)
         if has.any():
-            D = hat(d[has])
-            Ma += np.einsum("n,nji,njk->ik", w[has], D, D) / max(float(w[has].sum()), 1e-300) / kinds
+            Ma += mean_normal(w[has], d[has]) / kinds
     return Mp, Ma
 
 

@@ -51,6 +51,7 @@ from surgcalib.data.surgpose import (
     read_keypoints,
     read_kinematics,
     read_mask_png,
+    sample_gaps,
     video_folder_name,
 )
 from surgcalib.data.video import FrameSource, VideoSource, find_frames, open_frames
@@ -234,7 +235,7 @@ def _select_arms(kin: Kinematics, arms: Iterable[str] | None, folder: Path, note
                 raise DataError(f"{folder}: arm {arm} not in api_cp_data.yaml/api_jp_data.yaml (have {available}"
                                 " in both files)")
     for arm in arm_list:
-        gaps = np.flatnonzero(kin.gaps.get(arm, ()))
+        gaps = np.flatnonzero(sample_gaps(kin.cp[arm], kin.jp[arm]))
         if gaps.size:
             notes.append(f"{arm}: {gaps.size} kinematics sample(s) without a value (null or NaN in "
                          f"api_cp_data.yaml/api_jp_data.yaml, first {gaps[0]}): the frames they pair are unpaired")
@@ -281,9 +282,8 @@ def _working_keypoints(path: Path, n_images: dict[str, int], n_frames: int, geom
 def second_arm_ids(kp: np.ndarray, arms: Iterable[str], path: Path) -> tuple[np.ndarray, str | None]:
     """``kp [..., N_KEYPOINT_IDS, 2]`` with SurgPose's ids of "the other arm" (8-14) moved to PSM2's ids when
     the kinematics files' instrument ``arms`` are PSM2 without PSM3 and the file labels ids 8-14 but none
-    of PSM2's own; and
-    the note that says so (None when nothing moved). SurgPose has no PSM2, so another rig's labeller
-    following its table gives its second arm ids 8-14."""
+    of PSM2's own; and the note that says so (None when nothing moved). SurgPose has no PSM2, so another
+    rig's labeller following its table gives its second arm ids 8-14."""
     arms = set(arms)
     psm3 = np.asarray(ARM_KEYPOINT_IDS["PSM3"]) - 1
     psm2 = np.asarray(ARM_KEYPOINT_IDS["PSM2"]) - 1

@@ -12,7 +12,7 @@ was expected. The rules, the same for the loader, ``calibrate``'s detections and
   ``api_jp_data.yaml`` (q1..q6), every frame ``0..M-1``. Only the instrument arms (:mod:`surgcalib.arms`)
   are read; another entry (an ECM, with its own joint count) is named in :attr:`Kinematics.others` and
   not validated. An arm's entry that is ``null`` or holds NaN is a gap (that sample NaN, reported in
-  :attr:`Kinematics.gaps`), as a recorder that missed a message writes it; malformed values are errors.
+  :func:`sample_gaps`), as a recorder that missed a message writes it; malformed values are errors.
 - ``gripper_angle.yaml`` (optional): ``{arm: [M-1 or M values]}`` in the folder, or at the data root
   keyed by video (``"000003"``, ``3`` or ``"3"``); ``M-1`` values get the first value prepended; a NaN
   or ``null`` value takes its nearest recorded neighbour's (reported).
@@ -25,7 +25,7 @@ was expected. The rules, the same for the loader, ``calibrate``'s detections and
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +38,9 @@ from surgcalib.errors import DataError
 
 #: Keypoint ids of each arm and the arrays' width: the one table, :mod:`surgcalib.arms`.
 ARM_KEYPOINT_IDS = KEYPOINT_IDS
-__all__ = ["ARM_KEYPOINT_IDS", "MAX_LENGTH_GAP", "N_KEYPOINT_IDS", "TIP_IDS", "Kinematics", "mask_path",
-           "read_gripper_angles", "read_keypoints", "read_kinematics", "read_mask_png", "span_text", "video_folder_name"]
+__all__ = ["ARM_KEYPOINT_IDS", "MAX_LENGTH_GAP", "N_KEYPOINT_IDS", "ROTATION_TOLERANCE", "TIP_IDS", "Kinematics",
+           "mask_path", "read_gripper_angles", "read_keypoints", "read_kinematics", "read_mask_png", "sample_gaps",
+           "span_text", "video_folder_name"]
 #: Entries by which two streams of one recording may differ in length: the longer one's trailing entries
 #: are dropped (and reported); a larger difference is an error.
 MAX_LENGTH_GAP = 2
@@ -108,7 +109,6 @@ class Kinematics:
         n_samples: ``M`` (the shorter file's count when they differ by up to :data:`MAX_LENGTH_GAP`).
         dropped: what was cut to pair the two files, one sentence each.
         others: entries of frame 0 that are not instrument arms (e.g. ``ECM``), not read.
-        gaps: arm -> ``[M]`` True where a file had no value for the sample (NaN in ``cp`` / ``jp``).
     """
 
     cp: dict[str, np.ndarray]
@@ -116,7 +116,6 @@ class Kinematics:
     n_samples: int
     dropped: tuple[str, ...] = ()
     others: tuple[str, ...] = ()
-    gaps: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def arms(self) -> list[str]:
@@ -146,8 +145,7 @@ def read_kinematics(folder: Path) -> Kinematics:
                     f"api_jp_data.yaml {n_jp})"),)
     cp = {a: v[:n] for a, v in cp.items()}
     jp = {a: v[:n] for a, v in jp.items()}
-    gaps = {a: sample_gaps(cp[a], jp[a]) for a in cp if a in jp}
-    return Kinematics(cp, jp, n, dropped, tuple(sorted(set(others_cp) | set(others_jp))), gaps)
+    return Kinematics(cp, jp, n, dropped, tuple(sorted(set(others_cp) | set(others_jp))))
 
 
 def sample_gaps(cp: np.ndarray, jp: np.ndarray) -> np.ndarray:

@@ -98,9 +98,8 @@ def _first_pass(reader: BagReader, topic_map: TopicMap, progress: bool) -> tuple
     holding NaN (a sample the publisher did not have)."""
     roles = topic_map.roles()
     samples: dict[str, list] = {t: [] for t, r in roles.items() if r not in ("image", "camera_info")}
-    cams = [(s, c) for s, c in (("left", topic_map.left), ("right", topic_map.right)) if c is not None]
-    sides = {c.image: s for s, c in cams if c.image is not None}
-    infos_of = {c.camera_info: s for s, c in cams}
+    sides = {c.image: s for s, c in topic_map.cameras() if c.image is not None}
+    infos_of = {c.camera_info: s for s, c in topic_map.cameras()}
     stamps: dict[str, list[int]] = {s: [] for s in sides.values()}
     infos: dict[str, Any] = {}
     unusable = {t: 0 for t in samples}
@@ -154,24 +153,20 @@ def read_bag(reader: BagReader, arms: list[str] | None = None, cp: str = "report
         notes.append(f"topic {right.image} (right images) has no messages: no right video")
         topic_map = replace(topic_map, right=replace(right, image=None))
         del stamps["right"]
-    for side, cam in (("left", topic_map.left), ("right", topic_map.right)):
-        if cam is None or cam.image is None:
-            continue
-        if not stamps[side]:
+    for side, cam in topic_map.cameras():
+        if cam.image is not None and not stamps[side]:
             raise DataError(f"{reader.path}: topic {cam.image} ({side} images) has no messages")
-        if not any(stamps[side]):
+        if cam.image is not None and not any(stamps[side]):
             raise DataError(f"{reader.path}: topic {cam.image}: every header stamp is 0 (the publisher does not "
                             f"set them); images are paired with the kinematics by header stamp")
-    for side, cam in (("left", topic_map.left), ("right", topic_map.right)):
-        if cam is not None and side not in infos:
+        if side not in infos:
             raise DataError(f"{reader.path}: topic {cam.camera_info} ({side} camera_info) has no messages")
     if "right" not in infos:
         raise DataError(f"{reader.path}: no right camera_info topic: the stereo calibration needs both cameras' "
                         f"infos; name it with --topics (right: {{camera_info: TOPIC}})")
     camera = stereo_from_infos(infos["left"], infos["right"], topic_map.left.rectified,
                                f"{reader.path}: topics {topic_map.left.camera_info}, {_right_info(topic_map)}")
-    images = {s: c.image for s, c in (("left", topic_map.left), ("right", topic_map.right))
-              if c is not None and c.image is not None}
+    images = {s: c.image for s, c in topic_map.cameras() if c.image is not None}
     streams = _streams(reader, topic_map, samples, notes)
 
     def frames(side: str, indices: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:

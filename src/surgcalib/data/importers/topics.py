@@ -89,10 +89,13 @@ class TopicMap:
             out += [(arm.measured_js, "measured_js"), (arm.measured_cp, "measured_cp")]
             if arm.jaw is not None:
                 out.append((arm.jaw, "jaw"))
-        for cam in (self.left, self.right):
-            if cam is not None:
-                out += ([] if cam.image is None else [(cam.image, "image")]) + [(cam.camera_info, "camera_info")]
+        for _, cam in self.cameras():
+            out += ([] if cam.image is None else [(cam.image, "image")]) + [(cam.camera_info, "camera_info")]
         return out
+
+    def cameras(self) -> list[tuple[str, CameraTopics]]:
+        """``(side, topics)`` of each camera side the import reads (``right`` left out when None)."""
+        return [(s, c) for s, c in (("left", self.left), ("right", self.right)) if c is not None]
 
     def roles(self) -> dict[str, str]:
         """``{topic: role}`` (:meth:`pairs`; :func:`find_topics` makes sure no topic has two roles)."""
