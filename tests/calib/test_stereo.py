@@ -25,7 +25,7 @@ from surgcalib.calib.stereo import RightView, T_right_left, resolve_views
 from surgcalib.data import load_recording
 from surgcalib.errors import ConfigError, DataError
 from surgcalib.geometry.se3 import so3_exp
-from surgcalib.instrument import InstrumentModel
+from surgcalib.instrument import procedural
 from surgcalib.kinematics import PSM
 
 SIZE = (160, 128)
@@ -51,7 +51,7 @@ def _problem(n: int = 3, seed: int = 0, with_right_mask: bool = False) -> ArmPro
     zeros = torch.zeros(n, H, W)
     obs = ArmObservations(np.arange(n), torch.as_tensor(T), torch.as_tensor(rng.uniform(-0.3, 0.3, (n, 3))),
                           torch.full((n, 7, 2), float("nan"), dtype=torch.float64), zeros, torch.ones(n, H, W))
-    model = InstrumentModel.procedural(n_gaussians=400, seed=0)
+    model = procedural(n_gaussians=400, seed=0)
     cam = render_camera(K_WORK, (640, 512), SIZE)
     right = RightView(render_camera(K_RIGHT, (640, 512), SIZE), torch.as_tensor(T_right_left(R_STEREO, T_STEREO)),
                       torch.full((n, 7, 2), float("nan"), dtype=torch.float64),

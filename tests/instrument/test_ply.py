@@ -33,7 +33,7 @@ def test_roundtrip_is_exact(small_model, tmp_path, degree):
 def test_file_is_standard_3dgs_layout(small_model, tmp_path):
     m = _randomised(small_model, 1, 7)
     path = tmp_path / "m.ply"
-    m.save_ply(path)
+    save_ply(m, path)
     ply = PlyData.read(str(path))
     v = ply["vertex"]
     names = [p.name for p in v.properties]

@@ -47,10 +47,9 @@ def arm_inputs(recording, arm: str, kp_left: np.ndarray | None = None) -> ArmInp
 
 def default_model(cfg: CalibConfig):
     """The procedural LND Gaussian model the pipeline renders (``cfg.model``, ``cfg.seed``)."""
-    from surgcalib.instrument import InstrumentModel
+    from surgcalib.instrument import procedural
 
-    return InstrumentModel.procedural(n_gaussians=cfg.model.n_gaussians, seed=cfg.seed,
-                                      size_factor=cfg.model.size_factor)
+    return procedural(n_gaussians=cfg.model.n_gaussians, seed=cfg.seed, size_factor=cfg.model.size_factor)
 
 
 def calibrate_arm(ctx: ArmContext, out: Path | None = None, resume: bool = False) -> ArmResult:

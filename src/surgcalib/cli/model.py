@@ -45,7 +45,7 @@ def build(
     jaw_length: Annotated[float, typer.Option(help="Stretch mesh jaws to this length (mm); 0 keeps them.")] = 10.2,
 ) -> None:
     """Build an instrument model from the LND's geometry (default) or from meshes, and save it."""
-    from surgcalib.instrument import LNDGeometry, procedural
+    from surgcalib.instrument import LNDGeometry, procedural, save_ply
     from surgcalib.instrument import from_meshes as build_from_meshes
 
     geometry = LNDGeometry(shaft_length=shaft_length / 1000.0)
@@ -55,7 +55,7 @@ def build(
         else:
             model = build_from_meshes(from_meshes, layout=layout, n_gaussians=n, seed=seed, geometry=geometry,
                                       jaw_length=jaw_length / 1000.0 if jaw_length > 0 else None)
-        model.save_ply(out)
+        save_ply(model, out)
     counts = ", ".join(f"{k} {v}" for k, v in model.counts().items())
     typer.echo(f"wrote {out}: {model.n} Gaussians ({counts}), builder {model.metadata.get('builder')}")
 
@@ -130,7 +130,7 @@ def fit(
     starting and the fitted model on held-out frames, and writes it beside the model (.fit.json).
     """
     from surgcalib.data import load_recording
-    from surgcalib.instrument import InstrumentModel, procedural
+    from surgcalib.instrument import load_ply, procedural, save_ply
     from surgcalib.instrument.fit import FitConfig
     from surgcalib.io import atomic_write_json
 
@@ -143,10 +143,10 @@ def fit(
         kept, images, masks = _fit_frames(rec, arm, parse_frames(frames, rec.n_frames), poses)
         T = _true_parts(rec.folder, arm, kept) if poses == "truth" else \
             _reported_parts(rec, arm, kept, calibration)  # type: ignore[arg-type]
-        start = InstrumentModel.load_ply(model) if model is not None else procedural()
+        start = load_ply(model) if model is not None else procedural()
         cfg = FitConfig(iters=iters, batch_size=batch, sh_degree=sh_degree, fit_opacity=fit_opacity)
         res, test, before, after = _fit_and_measure(rec, start, images, T, masks, holdout, cfg)
-        res.model.save_ply(out)
+        save_ply(res.model, out)
         report = {"data": str(data), "video": video, "arm": arm, "poses": poses,
                   "calibration": None if calibration is None else str(calibration), "size": list(rec.size),
                   "frames_train": [n for n, t in zip(kept, test) if not t],

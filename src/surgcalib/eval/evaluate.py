@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,30 +27,13 @@ from surgcalib.data.recording import DEFAULT_SIZE, LagSpec, Recording, load_reco
 from surgcalib.errors import DataError
 from surgcalib.eval.ground_truth import Truth, load_truth
 from surgcalib.eval.oracle import OracleFit, fit_oracle, transform_error
+from surgcalib.eval.report import format_comparison, metrics_markdown
+from surgcalib.eval.result import Evaluation
 from surgcalib.eval.tips import TipErrors, summarize, tip_errors
 from surgcalib.io import atomic_write_json, atomic_write_text, json_safe
 
 CalibrationLike = str | os.PathLike | Calibration
 FORMAT = "surgcalib-metrics"
-
-
-@dataclass
-class Evaluation:
-    """The result of :func:`evaluate` for one calibration.
-
-    Attributes:
-        name: label of the calibration (its method or file name).
-        metrics: the ``metrics.json`` object.
-        errors: arm -> video -> :class:`TipErrors` under the calibration.
-        oracle_errors: the same under the oracle transform (twin), else empty.
-        out: the folder written, or None.
-    """
-
-    name: str
-    metrics: dict[str, Any]
-    errors: dict[str, dict[int, TipErrors]]
-    oracle_errors: dict[str, dict[int, TipErrors]] = field(default_factory=dict)
-    out: Path | None = None
 
 
 def parse_videos(spec: str | int | Iterable[int]) -> list[int]:
@@ -203,8 +186,6 @@ def _evaluate_one(cal: Calibration, name: str, data: _Data, out: Path | None, pl
     metrics = _metrics(name, cal, data, errors)
     ev = Evaluation(name, metrics, errors, data.oracle_errors, out)
     if out is not None:
-        from surgcalib.eval.report import metrics_markdown
-
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / "metrics.json", json_safe(metrics), indent=2, allow_nan=False)
         for arm in data.arms:
@@ -254,8 +235,6 @@ def compare(root: str | os.PathLike, calibrations: Mapping[str, CalibrationLike]
     :func:`surgcalib.eval.report.format_comparison`). Names are the mapping's keys, else each file's
     ``method`` (made unique).
     """
-    from surgcalib.eval.report import format_comparison
-
     if isinstance(calibrations, Mapping):
         cals = {str(k): _as_calibration(v) for k, v in calibrations.items()}
     else:

@@ -7,12 +7,10 @@ left-hand instrument (PSM3) and "R" the right-hand one (PSM1).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from surgcalib.eval.paper import OVERALL, PAPER_SIDE, TABLE_2D, TABLE_3D
-
-if TYPE_CHECKING:
-    from surgcalib.eval.evaluate import Evaluation
+from surgcalib.eval.result import Evaluation
 
 _ORDER = ("PSM3", "PSM1")  # the paper lists L (PSM3) before R (PSM1)
 

@@ -56,8 +56,11 @@ class InstrumentModel:
         part_index: index into :data:`PARTS` of each Gaussian's part (int64).  # [N]
         metadata: how the model was made (builder, parameters, source files); saved in the PLY header.
 
+    Built by :func:`~.build.procedural` or :func:`~.build.from_meshes`; read and written by
+    :func:`~.ply.load_ply` and :func:`~.ply.save_ply`.
+
     Example:
-        >>> model = InstrumentModel.procedural(n_gaussians=5000, seed=0)
+        >>> model = procedural(n_gaussians=5000, seed=0)  # surgcalib.instrument.procedural
         >>> posed = model.posed(T_cam_parts)          # T_cam_parts [B, 4, 4, 4]
         >>> out = model.render(T_cam_parts, camera)   # RenderOutput, label_alpha [B, H, W, 4]
     """
@@ -88,35 +91,6 @@ class InstrumentModel:
             raise ShapeError(f"InstrumentModel.part_index: expected values in 0..{N_PARTS - 1} "
                              f"(parts {PARTS}), got {int(self.part_index.min())}..{int(self.part_index.max())}")
         self.part_index = self.part_index.to(torch.int64)
-
-    # -- construction -------------------------------------------------------------------------------
-
-    @classmethod
-    def procedural(cls, **kwargs: Any) -> InstrumentModel:
-        """Build from the LND's geometry; see :func:`surgcalib.instrument.build.procedural`."""
-        from surgcalib.instrument.build import procedural
-
-        return procedural(**kwargs)
-
-    @classmethod
-    def from_meshes(cls, folder: Any, **kwargs: Any) -> InstrumentModel:
-        """Build from one mesh per part; see :func:`surgcalib.instrument.build.from_meshes`."""
-        from surgcalib.instrument.build import from_meshes
-
-        return from_meshes(folder, **kwargs)
-
-    @classmethod
-    def load_ply(cls, path: Any) -> InstrumentModel:
-        """Read a model written by :meth:`save_ply`; see :func:`surgcalib.instrument.ply.load_ply`."""
-        from surgcalib.instrument.ply import load_ply
-
-        return load_ply(path)
-
-    def save_ply(self, path: Any) -> None:
-        """Write the model as a 3DGS PLY plus part labels; see :func:`surgcalib.instrument.ply.save_ply`."""
-        from surgcalib.instrument.ply import save_ply
-
-        save_ply(self, path)
 
     # -- views --------------------------------------------------------------------------------------
 

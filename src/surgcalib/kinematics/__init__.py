@@ -1,9 +1,10 @@
 """Kinematics of the dVRK PSM + Large Needle Driver (torch, batched, differentiable).
 
 Owns: modified-DH chains (:mod:`.dh`), the reader for the dVRK's JSON configs (:mod:`.dvrk_json`, with
-copies of the dVRK files the package needs in ``configs/``), the PSM + tool model that turns joints
-into every instrument frame, jaw tip and SurgPose keypoint (:mod:`.psm`), the paper's instrument
-parameters and the maps to and from joints (:mod:`.paper`), and the keypoint table (:mod:`.keypoints`).
+copies of the dVRK files the package needs in ``configs/``), the PSM + tool model that turns joints or
+the paper's instrument parameters into every instrument frame, jaw tip and SurgPose keypoint
+(:mod:`.psm`), the maps between joints and the paper's parameters (:mod:`.paper`), and the keypoint
+table (:mod:`.keypoints`).
 Frames and the keypoint table: ``docs/conventions.md``.
 """
 
@@ -31,12 +32,11 @@ from surgcalib.kinematics.keypoints import (
 )
 from surgcalib.kinematics.paper import (
     JointsFromPaper,
-    PaperPose,
     joints_from_paper,
     paper_from_joints,
     shaft_line,
 )
-from surgcalib.kinematics.psm import PSM, InstrumentFrames, PSMPose
+from surgcalib.kinematics.psm import PSM, InstrumentFrames, PaperPose, PSMPose
 
 __all__ = [
     "DHChain",

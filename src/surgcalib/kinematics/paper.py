@@ -1,4 +1,4 @@
-"""The instrument in the SurgCalib paper's parameters, and the maps to and from dVRK joints.
+"""The maps between dVRK joints and the SurgCalib paper's instrument parameters (:class:`~.psm.PaperPose`).
 
 The paper writes the instrument's state as ``q = {theta_l, theta_r, alpha, T_cam_shaft}``:
 the shaft pose in the camera plus the wrist pitch and the two jaw angles. With dVRK joints
@@ -13,44 +13,14 @@ Our shaft axis is z (dVRK DH frame 4); the paper calls it x. Only the axis name 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import torch
 
 from surgcalib.errors import ConfigError, ShapeError
 from surgcalib.geometry.se3 import invert
 from surgcalib.kinematics.dh import DHJoint
-
-if TYPE_CHECKING:
-    from surgcalib.kinematics.psm import PSM
-
-
-@dataclass(frozen=True)
-class PaperPose:
-    """The paper's instrument parameters (one pose per batch element).
-
-    Attributes:
-        T_cam_shaft: ``[..., 4, 4]`` shaft frame (origin on the axis at the wrist-pitch axis, z distal).
-        alpha: ``[...]`` wrist pitch (rad) = q5.
-        theta_l: ``[...]`` left-jaw angle (rad) = q6 + jaw/2.
-        theta_r: ``[...]`` right-jaw angle (rad) = q6 - jaw/2.
-    """
-
-    T_cam_shaft: torch.Tensor
-    alpha: torch.Tensor
-    theta_l: torch.Tensor
-    theta_r: torch.Tensor
-
-    @property
-    def q6(self) -> torch.Tensor:
-        """``[...]`` wrist yaw of the jaw bisector, ``(theta_l + theta_r) / 2``."""
-        return 0.5 * (self.theta_l + self.theta_r)
-
-    @property
-    def jaw(self) -> torch.Tensor:
-        """``[...]`` jaw opening ``theta_l - theta_r`` (negative when the jaws cross)."""
-        return self.theta_l - self.theta_r
+from surgcalib.kinematics.psm import PSM, PaperPose
 
 
 def shaft_line(T_cam_shaft: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

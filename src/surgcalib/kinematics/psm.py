@@ -5,7 +5,8 @@ tool's ``tooltip_offset`` and the jaw geometry. :meth:`PSM.forward` gives, relat
 base frame), the DH frames, the dVRK ``local/measured_cp``, the four rigid parts of ``PARTS``, the jaw
 tips and the SurgPose keypoints. The wrist and jaws are built by one function,
 :meth:`PSM.instrument_frames`, from the shaft frame and the paper's articulation (alpha, theta_l,
-theta_r); :meth:`PSM.forward` and :meth:`PSM.parts_from_paper` both call it.
+theta_r); :meth:`PSM.forward` and :meth:`PSM.parts_from_paper` (from a :class:`PaperPose`, the paper's
+instrument parameters) both call it.
 
 Frames, the jaw split and the keypoint table: ``docs/conventions.md``. Constants:
 ``../shared/docs/dvrk-kinematics.md`` (copies of the dVRK files are in ``kinematics/configs/``).
@@ -31,7 +32,6 @@ from surgcalib.kinematics.dvrk_json import (
     tool_from_config,
 )
 from surgcalib.kinematics.keypoints import JAW_LENGTH, TIP_INDEX, keypoint_positions, keypoints_in_frames
-from surgcalib.kinematics.paper import PaperPose
 
 ARM_JOINTS = ("yaw", "pitch", "insertion")
 TOOL_JOINTS = ("roll", "wrist_pitch", "wrist_yaw")
@@ -73,6 +73,33 @@ class InstrumentFrames:
              "jaw_left": self.jaw_left, "jaw_right": self.jaw_right},
             local,
         )
+
+
+@dataclass(frozen=True)
+class PaperPose:
+    """The paper's instrument parameters (one pose per batch element).
+
+    Attributes:
+        T_cam_shaft: ``[..., 4, 4]`` shaft frame (origin on the axis at the wrist-pitch axis, z distal).
+        alpha: ``[...]`` wrist pitch (rad) = q5.
+        theta_l: ``[...]`` left-jaw angle (rad) = q6 + jaw/2.
+        theta_r: ``[...]`` right-jaw angle (rad) = q6 - jaw/2.
+    """
+
+    T_cam_shaft: torch.Tensor
+    alpha: torch.Tensor
+    theta_l: torch.Tensor
+    theta_r: torch.Tensor
+
+    @property
+    def q6(self) -> torch.Tensor:
+        """``[...]`` wrist yaw of the jaw bisector, ``(theta_l + theta_r) / 2``."""
+        return 0.5 * (self.theta_l + self.theta_r)
+
+    @property
+    def jaw(self) -> torch.Tensor:
+        """``[...]`` jaw opening ``theta_l - theta_r`` (negative when the jaws cross)."""
+        return self.theta_l - self.theta_r
 
 
 @dataclass(frozen=True)

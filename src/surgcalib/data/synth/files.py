@@ -10,16 +10,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
 
 from surgcalib.data.synth.camera import INI_R_CONVENTION, ini_text
+from surgcalib.data.synth.session import Session, VideoTruth
 from surgcalib.data.synth.world import World
-
-if TYPE_CHECKING:
-    from surgcalib.data.synth.writer import Session, VideoTruth
 
 _Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -24,11 +23,9 @@ from surgcalib.data.synth.labels import (
 )
 from surgcalib.data.synth.motion import FPS
 from surgcalib.data.synth.scene import ArmState, finish, noise_bank
+from surgcalib.data.synth.session import Session, VideoTruth
 from surgcalib.data.synth.world import ConventionsAxis
 from surgcalib.errors import SurgcalibError
-
-if TYPE_CHECKING:
-    from surgcalib.data.synth.writer import Session, VideoTruth
 
 #: The two cameras, in the order of the ``si`` index.
 SIDES = ("left", "right")

@@ -22,7 +22,6 @@ import os
 import shutil
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -34,7 +33,6 @@ from surgcalib.arms import ARMS as ALL_ARMS
 from surgcalib.data.synth.camera import StereoRig, ini_rig, surgpose_rig
 from surgcalib.data.synth.errors import LEVELS, ErrorModel, sample_error_model
 from surgcalib.data.synth.files import write_files
-from surgcalib.data.synth.labels import LabelStyle
 from surgcalib.data.synth.lnd import keypoint_shift
 from surgcalib.data.synth.motion import (
     FPS,
@@ -44,10 +42,8 @@ from surgcalib.data.synth.motion import (
     setup_arm,
     trajectory,
 )
-from surgcalib.data.synth.scene import (
-    Imperfections,
-    Scene,
-)
+from surgcalib.data.synth.scene import Scene
+from surgcalib.data.synth.session import Session, VideoTruth
 from surgcalib.data.synth.tissue import make_tissue
 from surgcalib.data.synth.views import SIDES, Found, Views, video_writers
 from surgcalib.data.synth.world import (
@@ -64,43 +60,6 @@ from surgcalib.kinematics import PSM
 
 #: SurgPose's arms: the twin's default, drawn from every session's stream.
 ARMS = ("PSM1", "PSM3")
-
-
-@dataclass
-class Session:
-    """What every video of one twin session shares.
-
-    Attributes:
-        seed, noise, size, fps: the arguments.
-        rig: the stereo camera (exactly as written to the ini).
-        scene: the tissue, light and ray grids.
-        arms: per arm its placement and true hand-eye transform.
-        errors: per arm its kinematic error model.
-        psm: the kinematic model (Classic PSM + LND 400006).
-        dots: "exact" (dots at the keypoint table of docs/conventions.md) or "jittered".
-        markers: "uv" (nothing marks the keypoints in the images: SurgPose's UV-reactive paint, which its
-            white-light videos do not show) or "visible" (coloured dots are painted into the images).
-        dot_offsets: per arm ``[7, 3]`` offset of each painted dot from its table position, in the
-            keypoint's own frame (zero when exact; tips never move).
-        world: the variation of instrument, look, camera, motion, errors and labeller
-            (:mod:`surgcalib.data.synth.world`; ``World()`` is the twin's own world).
-    """
-
-    seed: int
-    noise: str
-    size: tuple[int, int]
-    fps: float
-    rig: StereoRig
-    scene: Scene
-    arms: dict[str, ArmSetup]
-    errors: dict[str, ErrorModel]
-    psm: PSM
-    dots: str = "exact"
-    markers: str = "uv"
-    dot_offsets: dict[str, np.ndarray] = field(default_factory=dict)
-    imperfections: Imperfections = field(default_factory=Imperfections)
-    labels: LabelStyle = field(default_factory=LabelStyle)
-    world: World = field(default_factory=World)
 
 
 DOTS = ("exact", "jittered")
@@ -185,31 +144,6 @@ def make_session(seed: int = 0, size: tuple[int, int] = (640, 512), arms: Sequen
                    arms={a: setups[a] for a in arms}, errors={a: errs[a] for a in arms}, psm=psm,
                    dots=dots, markers=markers, dot_offsets={a: offsets[a] for a in arms},
                    imperfections=imperfections(world.appearance), labels=world.labels, world=world)
-
-
-@dataclass
-class VideoTruth:
-    """One video's motion, true and reported (per arm arrays).
-
-    Attributes:
-        q, jaw: true joints ``[N, 6]`` / jaw ``[N]`` at image frames 0..N-1.
-        keypoints: ``[N, 7, 3]`` true (painted-dot) keypoints in the left camera (m): what is labelled.
-        parts: ``[N, 4, 4, 4]`` true part frames in the left camera.
-        T_cam_tip: ``[N, 4, 4]`` true end-effector frame in the left camera.
-        shaft_len: ``[N]`` visible shaft length (m).
-        q_rep, jaw_rep: reported joints / jaw at kinematics samples 0..N-1.
-        cp: ``[N, 4, 4]`` reported measured_cp at kinematics samples 0..N-1.
-    """
-
-    q: np.ndarray
-    jaw: np.ndarray
-    keypoints: np.ndarray
-    parts: np.ndarray
-    T_cam_tip: np.ndarray
-    shaft_len: np.ndarray
-    q_rep: np.ndarray
-    jaw_rep: np.ndarray
-    cp: np.ndarray
 
 
 def simulate_video(session: Session, video: int, frames: int, lag: int = 0) -> dict[str, VideoTruth]:
