@@ -53,6 +53,8 @@ ARMS = ("PSM1", "PSM3")
 METHODS = ("surgcalib", "pnp-kabsch")
 AXXB = ("tsai", "park", "horaud", "andreff", "daniilidis")
 POSES = "hand_eye_poses.npz"
+#: the stages after the per-frame poses, which --redo-final recomputes from a cell's checkpoints
+FINAL_STAGES = ("handeye", "select", "uncertainty")
 #: goals of issue 28: mean 3D tip error / oracle floor, T error at the longest calibration (deg, mm)
 GOAL_RATIO, GOAL_DEG, GOAL_MM = 1.2, 1.0, 1.0
 
@@ -162,8 +164,8 @@ def calibrate(case: Case, method: str, root: Path, d: Path, args) -> dict:
     cfg = CalibConfig(seed=case.seed).updated(merge(args.config, {"method": method}), "--config")
     t0 = time.perf_counter()
     try:
-        res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.size, resume=True,
-                              plots=False)
+        res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.work_size,
+                              resume=True, plots=False)
     except DataError as exc:
         return {"wall_s": time.perf_counter() - t0, "failed": {a: str(exc) for a in ARMS}, "arms": {}}
     arms = {a: {"tried": int(len(r.frames)), "used": int(r.used.sum()), "kept": int(r.fit.inliers.sum()),
@@ -206,7 +208,7 @@ def score(root: Path, runs: dict[str, dict], args, extra=None) -> None:
         cals = {m: r["calibration"] for m, r in runs.items() if arm in r["arms"] and "calibration" in r}
         if not cals:
             continue
-        evs = compare(root, cals, videos=videos, out=None, size=args.size, arms=[arm], lag=lags, plots=False,
+        evs = compare(root, cals, videos=videos, out=None, size=args.work_size, arms=[arm], lag=lags, plots=False,
                       progress=False)
         for m, ev in evs.items():
             got, floor = method_metrics(ev.metrics)[arm], oracle_metrics(ev.metrics)[arm]["tip_3d_mm_mean"]
@@ -218,12 +220,27 @@ def score(root: Path, runs: dict[str, dict], args, extra=None) -> None:
                 runs[m]["arms"][arm].update(tip_3d_mm=got["tip_3d_mm_mean"], ratio=got["tip_3d_mm_mean"] / floor)
 
 
+def reopen_final_stages(d: Path) -> bool:
+    """Take :data:`FINAL_STAGES` out of the finished stages of the checkpoints in ``d``, so that a resumed
+    calibration recomputes them with today's code from the same per-frame poses (False: no checkpoint)."""
+    cks = sorted((d / "checkpoint").glob("*.pt"))
+    for ck in cks:
+        stored = torch.load(ck, map_location="cpu", weights_only=False)
+        stored["state"].done = [s for s in stored["state"].done if s not in FINAL_STAGES]
+        with atomic_path(ck) as tmp:
+            torch.save(stored, tmp)
+    return bool(cks)
+
+
 def run_case(case: Case, args, pbar) -> dict[str, dict]:
-    """Every cell of ``case`` (read where done, else computed and written atomically)."""
+    """Every cell of ``case`` (read where done, else computed and written atomically); with
+    ``--redo-final``, a surgcalib cell not yet redone at this commit has its final stages recomputed."""
     root, cells = args.work / "twins" / case.name, args.work / "cells" / case.name
     names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
     done = {m: json.loads((cells / m / "cell.json").read_text()) for m in names
             if (cells / m / "cell.json").is_file()}
+    redo = {m: done.pop(m) for m in list(done) if args.redo_final and m == "surgcalib"
+            and done[m].get("final_redone") != commit() and reopen_final_stages(cells / m)}
     todo = [m for m in names if m not in done]
     pbar.update(len(done))
     if not todo:
@@ -239,6 +256,8 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
             runs[m] = axxb(m[5:], cells / "pnp-kabsch" / POSES, cells / m)
         else:
             runs[m] = calibrate(case, m, root, cells / m, args)
+        if m in redo:  # the per-frame poses, and so the time, are the original run's
+            runs[m].update(wall_s=redo[m]["wall_s"], final_redone=commit())
     score(root, runs, args)
     for m, r in runs.items():
         cell = {**vars(case), "method": m, "synth_s": synth_s, "lag": lag, **r}
@@ -358,10 +377,14 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
     names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
     rows = [(a, lv) for a in args.axes for lv in args.levels]
     text = page_head("Robustness benchmark (issue 28)", "robustness.py", args, wall) + [
-            f"- Twin: {args.size[0]}x{args.size[1]} at {args.fps:g} fps, realistic kinematic error plus the world's "
+            f"- Twin: {args.size[0]}x{args.size[1]} at {args.fps:g} fps (calibrated and evaluated at "
+            f"{args.work_size[0]}x{args.work_size[1]}), realistic kinematic error plus the world's "
             f"variation; calibration on video 0 ({', '.join(map(str, args.frames))} frames, labels + true masks), "
             f"evaluation on videos 1-{args.videos - 1} ({args.eval_frames} frames each, with their true lag); "
             f"lag of video 0: {args.lag}; config overrides {args.config or 'none'}",
+            *([f"- `--redo-final`: the surgcalib cells' hand-eye, selection and uncertainty stages were recomputed "
+               f"at commit {commit()} from their checkpointed per-frame poses; everything before them, and the "
+               "wall times, are the original run's"] if args.redo_final else []),
             "- Per cell: ratio = mean 3D tip error / the rigid oracle's (the floor); T error vs the oracle transform "
             "(deg, mm at the workspace centroid). Each entry: mean over seeds and arms (worst arm-seed in "
             "brackets); a failed arm counts as failed, not in the mean. AX=XB: OpenCV's calibrateHandEye on "
@@ -387,7 +410,9 @@ def parse_args(argv=None):
     ap.add_argument("--eval-frames", type=int, default=200, help="frames of each evaluation video")
     ap.add_argument("--videos", type=int, default=3, help="videos per twin: the calibration video and V-1 evaluation")
     ap.add_argument("--fps", type=float, default=30.0)
-    ap.add_argument("--size", default="640x512", help="WxH of the twin's images (also the working size)")
+    ap.add_argument("--size", default="640x512", help="WxH of the twin's images")
+    ap.add_argument("--work-size", default=None,
+                    help="WxH the calibrations and evaluations work at (default: --size; `calibrate`'s is 640x512)")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--axxb", default=",".join(AXXB),
                     help=f"classical hand-eye methods of {', '.join(AXXB_METHODS)} ('' for none)")
@@ -396,6 +421,9 @@ def parse_args(argv=None):
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
     ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
     ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
+    ap.add_argument("--redo-final", action="store_true",
+                    help="recompute the hand-eye, selection and uncertainty stages of the surgcalib cells in "
+                         "--work from their checkpointed per-frame poses, with today's code")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "robustness" / "page.md")
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
@@ -405,11 +433,12 @@ def parse_args(argv=None):
                                                        split(args.axxb))
     args.frames = [int(v) for v in split(args.frames)]
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
+    args.work_size = args.size if args.work_size is None else tuple(int(v) for v in args.work_size.lower().split("x"))
     args.config = json.loads(args.config)
     bad = ([a for a in args.axes if a not in AXES + ("all",)] + [lv for lv in args.levels if lv not in VARY_LEVELS]
            + [m for m in args.methods if m not in METHODS] + [m for m in args.axxb if m not in AXXB_METHODS])
-    if bad or len(args.size) != 2 or args.videos < 2:
-        ap.error(f"unknown names {bad}, or --size not WxH, or --videos < 2")
+    if bad or len(args.size) != 2 or len(args.work_size) != 2 or args.videos < 2:
+        ap.error(f"unknown names {bad}, or --size / --work-size not WxH, or --videos < 2")
     if args.axxb and "pnp-kabsch" not in args.methods:
         ap.error("--axxb runs on the pnp-kabsch run's PnP poses: add pnp-kabsch to --methods")
     return args
@@ -418,8 +447,11 @@ def parse_args(argv=None):
 def run_cells(args, cases: list[Case], run_case, per_case: int) -> tuple[list[dict], float]:
     """Every cell of ``cases`` in ``args.work`` (checked against the run's twin and calibration settings;
     ``run_case(case, args, pbar)`` returns a case's cells by name) and the wall seconds it took."""
-    check_work(args.work, {"size": list(args.size), "fps": args.fps, "videos": args.videos,
-                           "eval_frames": args.eval_frames, "config": args.config, "lag": args.lag})
+    settings = {"size": list(args.size), "fps": args.fps, "videos": args.videos, "eval_frames": args.eval_frames,
+                "config": args.config, "lag": args.lag}
+    if args.work_size != args.size:
+        settings["work_size"] = list(args.work_size)
+    check_work(args.work, settings)
     cells, t0 = [], time.perf_counter()
     with tqdm(total=len(cases) * per_case, desc="cells", unit="cell") as pbar:
         for case in cases:

@@ -241,6 +241,7 @@ def parse_args(argv=None):
     args.vary = [v.strip() for v in args.vary.split(",") if v.strip()]
     args.frames = [int(v) for v in args.frames.split(",") if v.strip()]
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
+    args.work_size = args.size  # robustness.score evaluates at the working size
     args.config, args.variants = json.loads(args.config), json.loads(args.variants)
     bad = [v for v in args.vary if v not in VARY_LEVELS]
     if bad or len(args.size) != 2 or args.videos < 2 or len(args.variants) < 2:

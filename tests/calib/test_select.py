@@ -61,7 +61,7 @@ def test_held_out_choice_returns_the_better_estimate_and_says_why():
     ok = np.ones(n, bool)
     errors = {c.name: cross_validated_errors(c, p_base, predict, folds, 3.0)
               for c in (Candidate("surgcalib", bad, ok), Candidate("pnp-kabsch", good, ok))}
-    best, info = choose(errors, "surgcalib")
+    best, info = choose(errors, "surgcalib", folds)
     assert best == "pnp-kabsch" and info["returned"] == "pnp-kabsch" and "better" in info["reason"]
     assert info["scores"]["pnp-kabsch"]["mean_px"] < info["scores"]["surgcalib"]["mean_px"]
 
@@ -77,7 +77,27 @@ def test_held_out_choice_keeps_the_method_within_the_noise():
     ok = np.ones(n, bool)
     errors = {c.name: cross_validated_errors(c, p_base, predict, folds, 3.0)
               for c in (Candidate("surgcalib", a, ok), Candidate("init", b, ok))}
-    assert choose(errors, "surgcalib")[0] == "surgcalib"
+    assert choose(errors, "surgcalib", folds)[0] == "surgcalib"
+
+
+def test_held_out_choice_takes_its_standard_error_over_blocks_not_frames():
+    """A baseline better on some stretches of the video and worse on others is not better: per frame the
+    difference looks certain (60 frames, 0.05 px of noise), over the five blocks it does not."""
+    rng = np.random.default_rng(4)
+    folds = fold_ids(60, 5)
+    own = 5.0 + rng.normal(0, 0.05, 60)
+    per_block = np.array([1.0, 0.9, -0.5, 1.2, -0.3])  # the baseline's gain on each stretch
+    base = own - per_block[folds] + rng.normal(0, 0.05, 60)
+    d = own - base
+    assert d.mean() > 2.0 * d.std(ddof=1) / np.sqrt(60)  # the frames-as-draws test would switch
+    best, info = choose({"surgcalib": own, "pnp-kabsch": base}, "surgcalib", folds)
+    assert best == "surgcalib" and "5 blocks" in info["reason"]
+    g = info["scores"]["pnp-kabsch"]
+    assert g["blocks"] == 5 and abs(g["gain_vs_preferred_px"] - per_block.mean()) < 0.05
+    assert abs(g["needed_se"] - 2.87) < 0.01  # t(4) at 97.7 %
+    # the same gain on every stretch is
+    steady = own - 0.46 + rng.normal(0, 0.05, 60)
+    assert choose({"surgcalib": own, "pnp-kabsch": steady}, "surgcalib", folds)[0] == "pnp-kabsch"
 
 
 def test_folds_are_contiguous_blocks():

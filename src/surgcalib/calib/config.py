@@ -215,7 +215,8 @@ class HandEyeConfig:
     select_folds: int = 5
     """Cross-validation folds (contiguous blocks of frames) of that comparison."""
     select_z: float = 2.0
-    """Another estimate is returned only when it is better by more than this many standard errors."""
+    """Another estimate is returned only when it is better at the one-sided level this many normal standard
+    errors give (2: 97.7 %), tested with Student's t over the folds (its standard error is the folds')."""
 
     def __post_init__(self) -> None:
         if self.weighting not in WEIGHTINGS:

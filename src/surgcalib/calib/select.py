@@ -10,7 +10,12 @@ pipeline scores the method's estimate of ``T_cam_base`` and the keypoint-only ba
 - the score of a frame is its reprojection error against the labels or detections of the points that
   follow no labelling convention: the jaw pivot (id 3) and the two tips taken order-free (ids 4, 5);
 - the method's own estimate is kept unless the other is better on the same frames by more than
-  ``z`` standard errors of the paired difference (a decision rule without a tuned threshold).
+  Student's t (at the one-sided level of ``z`` normal standard errors) times the paired difference's
+  standard error, a decision rule without a tuned threshold. Neighbouring frames' errors are alike (the
+  kinematics' error changes smoothly along the trajectory), so that standard error is taken over the
+  folds, blocks of consecutive frames, not over frames: over frames it would count 60 frames of one
+  slow sweep as 60 independent draws and take a difference that one stretch of the video shows for a
+  significant one.
 
 The kinematic initialisation's own poses are not a candidate: they are fitted to the same keypoints through
 the same kinematics as this score, which cannot see depth, so they would always look best on it.
@@ -22,6 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import norm
+from scipy.stats import t as student_t
 
 from surgcalib.calib.handeye import FrameAxes, fit_hand_eye
 
@@ -85,35 +92,58 @@ def cross_validated_errors(cand: Candidate, p_base: np.ndarray, predict: Callabl
     return out
 
 
-def choose(errors: dict[str, np.ndarray], preferred: str, z: float = 2.0) -> tuple[str, dict]:
+def paired_gain(ref: np.ndarray, e: np.ndarray, blocks: np.ndarray) -> tuple[float, float, int]:
+    """``(gain, se, n_blocks)``: how much lower ``e`` is than ``ref`` (px), as the mean over blocks of the
+    per-block mean paired difference on the frames both scored, its standard error over those blocks
+    (inf with fewer than two), and how many blocks had such a frame."""
+    both = np.isfinite(e) & np.isfinite(ref)
+    means = np.array([(ref - e)[both & (blocks == b)].mean() for b in np.unique(blocks[both])])
+    if len(means) == 0:
+        return float("nan"), float("inf"), 0
+    se = float(means.std(ddof=1) / np.sqrt(len(means))) if len(means) > 1 else float("inf")
+    return float(means.mean()), se, len(means)
+
+
+def choose(errors: dict[str, np.ndarray], preferred: str, blocks: np.ndarray, z: float = 2.0) -> tuple[str, dict]:
     """The candidate to return and the evidence, from per-frame held-out errors of each candidate.
 
-    The preferred candidate is kept unless another's mean error is lower on the frames both scored by
-    more than ``z`` standard errors of the paired differences; among several such, the lowest mean wins.
+    ``blocks`` ``[N]``: the block of consecutive frames of each frame (the folds). The preferred candidate
+    is kept unless another's paired gain over it (:func:`paired_gain`) exceeds Student's t with
+    ``n_blocks - 1`` degrees of freedom at the one-sided level of ``z`` (normal) standard errors; among
+    several such, the lowest mean error wins.
     """
     ref = errors[preferred]
+    level = float(norm.cdf(z))
     scores, best, best_mean = {}, preferred, None
     for name, e in errors.items():
-        both = np.isfinite(e) & np.isfinite(ref)
-        d = ref[both] - e[both]
-        n = int(both.sum())
-        se = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else float("inf")
+        gain, se, n_blocks = paired_gain(ref, e, blocks)
+        needed = float(student_t.ppf(level, n_blocks - 1)) if n_blocks > 1 else float("inf")
         mean = float(np.nanmean(e)) if np.isfinite(e).any() else float("nan")
         scores[name] = {"mean_px": mean, "median_px": float(np.nanmedian(e)) if np.isfinite(e).any() else None,
                         "frames": int(np.isfinite(e).sum()),
-                        "gain_vs_preferred_px": float(d.mean()) if n else None,
-                        "gain_se_px": se if np.isfinite(se) else None}
-        if name != preferred and n > 1 and d.mean() > z * se and (best_mean is None or mean < best_mean):
+                        "gain_vs_preferred_px": gain if np.isfinite(gain) else None,
+                        "gain_se_px": se if np.isfinite(se) else None, "blocks": n_blocks,
+                        "needed_se": needed if np.isfinite(needed) else None}
+        if name != preferred and gain > needed * se and (best_mean is None or mean < best_mean):
             best, best_mean = name, mean
     if best == preferred:
-        others = ", ".join(n for n in errors if n != preferred) or "no other estimate"
-        reason = (f"{preferred}: {others} does not predict the held-out frames' keypoints better by more than "
-                  f"{z:g} standard errors")
+        others = "; ".join(_gain_words(n, scores[n]) for n in errors if n != preferred) or "no other estimate"
+        reason = (f"{preferred}: no other estimate predicts the held-out frames' keypoints significantly better "
+                  f"({others})")
     else:
         g = scores[best]
         reason = (f"{best}: predicts the held-out frames' keypoints {g['gain_vs_preferred_px']:.2f} px better "
-                  f"than {preferred} (standard error {g['gain_se_px']:.2f} px over {g['frames']} frames)")
-    return best, {"returned": best, "reason": reason, "scores": scores, "rule": f"paired, z = {z:g}"}
+                  f"than {preferred} (standard error {g['gain_se_px']:.2f} px over {g['blocks']} blocks of "
+                  f"frames; needed {g['needed_se']:.2f} of them)")
+    rule = f"paired over blocks of consecutive frames, Student's t at the one-sided level of z = {z:g}"
+    return best, {"returned": best, "reason": reason, "scores": scores, "rule": rule}
+
+
+def _gain_words(name: str, g: dict) -> str:
+    if g["gain_vs_preferred_px"] is None or g["gain_se_px"] is None:
+        return f"{name}: too few blocks of frames to compare"
+    return (f"{name}: {g['gain_vs_preferred_px']:+.2f} px, standard error {g['gain_se_px']:.2f} px over "
+            f"{g['blocks']} blocks of frames, needed {g['needed_se']:.2f} of them")
 
 
 def fold_ids(n: int, k: int) -> np.ndarray:

@@ -227,7 +227,7 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
     folds = fold_ids(len(fr), cfg.select_folds)
     axes_base = ctx.axes_base()
     errors = {c.name: cross_validated_errors(c, ctx.p_base, predict, folds, cfg.mad_k, axes_base) for c in cands}
-    best, st.selection = choose(errors, own.name, cfg.select_z)
+    best, st.selection = choose(errors, own.name, folds, cfg.select_z)
     if best != own.name:
         fit_candidate(ctx, st, next(c for c in cands if c.name == best))
     st.timings["select"] = time.perf_counter() - t0
