@@ -40,7 +40,7 @@ from surgcalib.data.lag import estimate_lag
 from surgcalib.data.lag_file import LAG_FILE_NAME, read_lag_file, write_lag_file
 from surgcalib.data.recording import load_recording
 from surgcalib.data.synth.world import AXES, VARY_LEVELS
-from surgcalib.dataclass_io import merge
+from surgcalib.dataclass_io import flatten, merge
 from surgcalib.errors import DataError, SurgcalibError
 from surgcalib.eval.evaluate import compare, parse_videos
 from surgcalib.io import atomic_path, atomic_write_json
@@ -159,9 +159,14 @@ def own_floor(root: Path, d: Path) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
+def case_config(case: Case, method: str, args) -> CalibConfig:
+    """The settings of the case's calibration with ``method`` (``--config`` over the defaults)."""
+    return CalibConfig(seed=case.seed).updated(merge(args.config, {"method": method}), "--config")
+
+
 def calibrate(case: Case, method: str, root: Path, d: Path, args) -> dict:
     """One surgcalib / pnp-kabsch calibration of the case (its ``calibration.json`` in ``d``)."""
-    cfg = CalibConfig(seed=case.seed).updated(merge(args.config, {"method": method}), "--config")
+    cfg = case_config(case, method, args)
     t0 = time.perf_counter()
     try:
         res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.work_size,
@@ -220,12 +225,20 @@ def score(root: Path, runs: dict[str, dict], args, extra=None) -> None:
                 runs[m]["arms"][arm].update(tip_3d_mm=got["tip_3d_mm_mean"], ratio=got["tip_3d_mm_mean"] / floor)
 
 
-def reopen_final_stages(d: Path) -> bool:
+def reopen_final_stages(d: Path, config: dict) -> bool:
     """Take :data:`FINAL_STAGES` out of the finished stages of the checkpoints in ``d``, so that a resumed
-    calibration recomputes them with today's code from the same per-frame poses (False: no checkpoint)."""
+    calibration recomputes them with today's code from the same per-frame poses (False: no checkpoint).
+    Settings of those stages alone (``handeye.select*``, ``uncertainty.*``) may differ from the checkpoint's
+    and take ``config``'s values; any other difference is refused."""
     cks = sorted((d / "checkpoint").glob("*.pt"))
     for ck in cks:
         stored = torch.load(ck, map_location="cpu", weights_only=False)
+        old, new = flatten(stored["config"]), flatten(config)
+        other = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k)
+                       and not k.startswith(("handeye.select", "uncertainty.")))
+        if other:
+            raise SurgcalibError(f"{ck}: made with other settings of the stages before the hand-eye fit ({other})")
+        stored["config"] = config
         stored["state"].done = [s for s in stored["state"].done if s not in FINAL_STAGES]
         with atomic_path(ck) as tmp:
             torch.save(stored, tmp)
@@ -240,7 +253,8 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     done = {m: json.loads((cells / m / "cell.json").read_text()) for m in names
             if (cells / m / "cell.json").is_file()}
     redo = {m: done.pop(m) for m in list(done) if args.redo_final and m == "surgcalib"
-            and done[m].get("final_redone") != commit() and reopen_final_stages(cells / m)}
+            and done[m].get("final_redone") != commit()
+            and reopen_final_stages(cells / m, case_config(case, m, args).to_dict())}
     todo = [m for m in names if m not in done]
     pbar.update(len(done))
     if not todo:
