@@ -7,7 +7,7 @@ video of the same rig, and pass the correct one? Writes a markdown page (``--out
 Per seed: a twin of the world drawn at ``--vary`` (video 0, ``--frames`` frames, rendered when a method
 needs images; videos 1-2 the new recordings, labels and kinematics only); each video's lag file written from the truth
 (``--lag truth``, the default: the check's own behaviour) or estimated as a user would (``--lag estimate``:
-``surgcalib lag --write``, applied when confident, else 0). Video 0 is calibrated with each method (labels,
+``surgcalib lag --write``: the best guess, confident or not). Video 0 is calibrated with each method (labels,
 true masks), which records its own band in ``calibration.json``. Each calibration, as made and perturbed,
 is then checked on videos 1 and 2 with their labels. Perturbations of ``T_cam_base`` (``--draws`` random
 axes each, drawn from the seed):

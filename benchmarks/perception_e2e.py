@@ -23,7 +23,7 @@ Equivalent commands (what this script runs through the same library calls)::
 
 On a twin with world variation (``surgcalib synth --vary``, whose lag axis shifts the kinematics against
 the images), ``--lag estimate`` first writes the calibration video's lag file as
-``benchmarks/robustness.py`` does (estimated from the labels, applied where confident) and evaluates with
+``benchmarks/robustness.py`` does (estimated from the labels, the best guess as `lag --write` writes it) and evaluates with
 each held-out video's true lag; the page also gives the lag estimated from the detections.
 
 Usage (writes ``--results`` .md and .json)::

@@ -8,7 +8,7 @@ on 60- and 200-frame calibration videos. Writes a markdown page (``--out``) and 
 A *case* is one twin, ``(seed, axis, level, frames)``: video 0 is the rendered calibration video of
 ``frames`` frames, videos 1.. are evaluation-only (labels, kinematics and truth, no images) of
 ``--eval-frames`` frames, the same for every calibration length. A *cell* is a case and a method. The lag
-of video 0 is estimated as a user would (``surgcalib lag``; applied when confident, else 0) unless
+of video 0 is estimated as a user would (``surgcalib lag --write``: the best guess, confident or not) unless
 ``--lag truth``; the evaluation pairs its videos with their true lag. The AX=XB methods
 (``surgcalib.calib.axxb.classical_hand_eye``) run on the pnp-kabsch run's per-frame PnP poses:
 ``T_cam_tool = T_cam_shaft · T_shaft_tip`` (reported wrist joints) against the reported ``T_base_tip``.
@@ -86,7 +86,8 @@ def true_lag(root: Path, video: int) -> int:
 
 
 def set_lag(root: Path, mode: str, video: int = 0) -> dict:
-    """Write ``video``'s lag file (the estimate, or the truth with ``mode="truth"``) unless it is there."""
+    """Write ``video``'s lag file unless it is there: the truth with ``mode="truth"``, else the estimate as
+    ``surgcalib lag --write`` writes it (the best guess, confident or not; the notes say which)."""
     path = root / f"{video:06d}" / LAG_FILE_NAME
     truth = true_lag(root, video)
     if not path.is_file():
@@ -101,7 +102,7 @@ def set_lag(root: Path, mode: str, video: int = 0) -> dict:
                 except DataError as exc:  # too few labelled frames: calibrate without a lag, as a user would
                     lags[a], notes[a] = 0, {"error": str(exc)}
                     continue
-                lags[a] = e.lag if e.confident else 0
+                lags[a] = e.lag
                 notes[a] = {"lag": e.lag, "confident": e.confident, "reason": e.reason}
             rec.close()
             write_lag_file(path, lags, notes)
