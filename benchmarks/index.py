@@ -39,6 +39,7 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
         ("2026-12-24 00:32", "c9dafb6", "views auto: the right view refines the pose where the recording has one"),
         ("2026-12-24 03:38", "9b8259a", "hand-eye: frame axes only where the points alone are not well posed"),
         ("2026-12-24 04:09", "546cffe", "stereo.phase1 off: the right view in phase 2 and the read-out only"),
+        ("2026-12-24 12:44", "fbb9ed2", "held-out selection: the gain's standard error over the folds, Student's t"),
     ],
     "detector": [
         ("2026-12-19 23:27", "c76ecda", "wider deep stages of the network and the tip refiner"),
@@ -57,6 +58,7 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
     ],
     "lag": [
         ("2026-12-24 00:37", "7c36729", "lag confidence: margins and the minimum's interval in the recording's own noise"),
+        ("2026-12-24 12:54", "4cb15e2", "benchmarks apply the estimated lag as `lag --write` writes it, confident or not"),
     ],
     "uncertainty": [
         ("2026-12-24 03:37", "1975a88", "uncertainty: bootstrap x 1.5 plus the excess spread of 3 segments' own fits"),
