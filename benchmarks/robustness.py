@@ -388,6 +388,15 @@ def page_head(title: str, script: str, args, wall: float) -> list[str]:
             f"- Role: {role}"]
 
 
+def redone_line(cells: list[dict]) -> list[str]:
+    """The page line that says which cells had their final stages recomputed (``--redo-final``), if any."""
+    at = sorted({c["final_redone"] for c in cells if c.get("final_redone")})
+    n = sum(bool(c.get("final_redone")) for c in cells)
+    return [f"- `--redo-final`: {n} surgcalib cells had their hand-eye, selection and uncertainty stages recomputed "
+            f"at commit {', '.join(at)} from their checkpointed per-frame poses; everything before those stages, "
+            "and the wall times, are the original run's"] if at else []
+
+
 def page(cells: list[dict], args, wall: float) -> list[str]:
     names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
     rows = [(a, lv) for a in args.axes for lv in args.levels]
@@ -397,9 +406,7 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             f"variation; calibration on video 0 ({', '.join(map(str, args.frames))} frames, labels + true masks), "
             f"evaluation on videos 1-{args.videos - 1} ({args.eval_frames} frames each, with their true lag); "
             f"lag of video 0: {args.lag}; config overrides {args.config or 'none'}",
-            *([f"- `--redo-final`: the surgcalib cells' hand-eye, selection and uncertainty stages were recomputed "
-               f"at commit {commit()} from their checkpointed per-frame poses; everything before them, and the "
-               "wall times, are the original run's"] if args.redo_final else []),
+            *redone_line(cells),
             "- Per cell: ratio = mean 3D tip error / the rigid oracle's (the floor); T error vs the oracle transform "
             "(deg, mm at the workspace centroid). Each entry: mean over seeds and arms (worst arm-seed in "
             "brackets); a failed arm counts as failed, not in the mean. AX=XB: OpenCV's calibrateHandEye on "
