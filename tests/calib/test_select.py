@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from surgcalib.calib.select import Candidate, choose, cross_validated_errors, fold_ids, keypoint_error
+from surgcalib.calib.select import (
+    Candidate,
+    choose,
+    cross_validated_errors,
+    fold_ids,
+    held_out_predictor,
+    keypoint_error,
+)
 from surgcalib.calib.stages import relative_iou_frames
 from surgcalib.geometry.camera import project_rigid_np
 from surgcalib.geometry.se3 import so3_exp
@@ -98,6 +105,31 @@ def test_held_out_choice_takes_its_standard_error_over_blocks_not_frames():
     # the same gain on every stretch is
     steady = own - 0.46 + rng.normal(0, 0.05, 60)
     assert choose({"surgcalib": own, "pnp-kabsch": steady}, "surgcalib", folds)[0] == "pnp-kabsch"
+
+
+def test_held_out_score_sees_depth_through_the_right_view():
+    """A short clip (points within +-1 mm, 0.1 m away): a transform 8 mm too deep along the viewing ray moves
+    the left image by a fraction of a pixel but the right image by the disparity's change: the held-out
+    score with the right view's keypoints sees several times the difference, and the choice rejects it."""
+    rng = np.random.default_rng(5)
+    n = 60
+    K = np.array([[500.0, 0, 320], [0, 500.0, 256], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0.004, -0.002, 0.1]
+    P = rng.uniform(-0.001, 0.001, (n, 7, 3))
+    T_rl = np.eye(4)
+    T_rl[0, 3] = -0.005  # a 5 mm baseline
+    kp = project_rigid_np(T, P, K) + rng.normal(0, 0.2, (n, 7, 2))
+    kp_r = project_rigid_np(T_rl @ T, P, K) + rng.normal(0, 0.2, (n, 7, 2))
+    deep = T.copy()
+    deep[:3, 3] *= 1.08
+    folds = fold_ids(n, 5)
+    left = held_out_predictor(P, kp, K)
+    both = held_out_predictor(P, kp, K, right=(kp_r, T_rl, K))
+    seen_left, seen_both = np.nanmean(left(deep) - left(T)), np.nanmean(both(deep) - both(T))
+    assert seen_left < 0.3 and seen_both > 4 * seen_left
+    best, info = choose({"surgcalib": both(deep), "pnp-kabsch": both(T)}, "surgcalib", folds)
+    assert best == "pnp-kabsch", info["reason"]
 
 
 def test_folds_are_contiguous_blocks():

@@ -8,7 +8,11 @@ pipeline scores the method's estimate of ``T_cam_base`` and the keypoint-only ba
 - K-fold cross-validation over the calibration frames: each candidate's hand-eye fit on the other folds
   predicts the held-out frames' keypoints from the reported kinematics alone (``T · FK(q)``);
 - the score of a frame is its reprojection error against the labels or detections of the points that
-  follow no labelling convention: the jaw pivot (id 3) and the two tips taken order-free (ids 4, 5);
+  follow no labelling convention: the jaw pivot (id 3) and the two tips taken order-free (ids 4, 5); in
+  the left image and, where the calibration has the right view's keypoints, in the right image too
+  (through the stereo extrinsics), averaged over the views. An estimate off along the left camera's
+  viewing ray moves its points little in the left image, so a keypoint-only estimate fitted to those
+  very points looks best there; the right camera sees that depth error from a baseline away;
 - the method's own estimate is kept unless the other is better on the same frames by more than
   Student's t (at the one-sided level of ``z`` normal standard errors) times the paired difference's
   standard error, a decision rule without a tuned threshold. Neighbouring frames' errors are alike (the
@@ -31,6 +35,7 @@ from scipy.stats import norm
 from scipy.stats import t as student_t
 
 from surgcalib.calib.handeye import FrameAxes, fit_hand_eye
+from surgcalib.geometry.camera import project_rigid_np
 
 #: Keypoint indices (0-based within an arm's 1..7) scored on held-out frames: the pivot, then the tips.
 PIVOT, TIPS = 2, (3, 4)
@@ -71,6 +76,25 @@ def keypoint_error(proj: np.ndarray, kp: np.ndarray) -> np.ndarray:
     err = np.concatenate([piv[:, None], tips], axis=1)
     n = np.isfinite(err).sum(1)
     return np.where(n > 0, np.nansum(err, axis=1) / np.maximum(n, 1), np.nan)
+
+
+def held_out_predictor(P_ref: np.ndarray, kp: np.ndarray, K: np.ndarray,
+                       right: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                       ) -> Callable[[np.ndarray], np.ndarray]:
+    """``T_cam_base -> [N]`` per-frame score of a transform (module docstring): :func:`keypoint_error` of the
+    reference points ``P_ref [N, 7, 3]`` (the arm's frame) against ``kp [N, 7, 2]`` through ``K``, and with
+    ``right = (kp_right, T_right_left, K_right)`` the mean of that and the right image's error (per frame,
+    over the views that scored it)."""
+    def predict(T: np.ndarray) -> np.ndarray:
+        left = keypoint_error(project_rigid_np(T, P_ref, K), kp)
+        if right is None:
+            return left
+        kp_r, T_rl, K_r = right
+        e = np.stack([left, keypoint_error(project_rigid_np(T_rl @ T, P_ref, K_r), kp_r)])
+        n = np.isfinite(e).sum(axis=0)
+        return np.where(n > 0, np.nansum(e, axis=0) / np.maximum(n, 1), np.nan)
+
+    return predict
 
 
 def cross_validated_errors(cand: Candidate, p_base: np.ndarray, predict: Callable[[np.ndarray], np.ndarray],

@@ -26,11 +26,10 @@ from surgcalib.calib.select import (
     choose,
     cross_validated_errors,
     fold_ids,
-    keypoint_error,
+    held_out_predictor,
 )
 from surgcalib.calib.state import ArmContext, ArmState
 from surgcalib.errors import DataError
-from surgcalib.geometry.camera import project_rigid_np
 from surgcalib.kinematics import PaperPose
 
 #: Frames kept for the diagnostics' silhouette overlays.
@@ -216,10 +215,9 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
     cfg, inp, fr = ctx.cfg.handeye, ctx.inputs, ctx.frames
     t0 = time.perf_counter()
     P_ref = reference_keypoints(ctx.psm, inp.cp[fr], inp.joints[fr], ctx.jaw)
-    kp = inp.kp[fr]
-
-    def predict(T: np.ndarray) -> np.ndarray:
-        return keypoint_error(project_rigid_np(T, P_ref, ctx.K_work), kp)
+    kp_right = ctx.right_keypoints()
+    right = None if kp_right is None else (kp_right, ctx.stereo.T_right_left, ctx.stereo.K_right)
+    predict = held_out_predictor(P_ref, inp.kp[fr], ctx.K_work, right)
 
     own = own_candidate(ctx, st)
     base = baseline_candidate(ctx, st)
@@ -228,6 +226,7 @@ def stage_select(ctx: ArmContext, st: ArmState) -> None:
     axes_base = ctx.axes_base()
     errors = {c.name: cross_validated_errors(c, ctx.p_base, predict, folds, cfg.mad_k, axes_base) for c in cands}
     best, st.selection = choose(errors, own.name, folds, cfg.select_z)
+    st.selection["views"] = "left" if kp_right is None else "left and right"
     if best != own.name:
         fit_candidate(ctx, st, next(c for c in cands if c.name == best))
     st.timings["select"] = time.perf_counter() - t0
