@@ -29,8 +29,9 @@ def commit() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                               cwd=Path(__file__).parent, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "src", "benchmarks"],
-                               capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
+        code = ["--", "src", "benchmarks", ":(exclude)benchmarks/results"]  # results pages are outputs, not code
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", *code], capture_output=True,
+                               text=True, cwd=Path(__file__).resolve().parent.parent).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
