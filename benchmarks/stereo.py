@@ -35,8 +35,18 @@ from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import parse_videos
 from surgcalib.io import atomic_write_json
 
-from _twin import write_page  # beside this script
-from robustness import ARMS, Case, page_head, run_cells, score, set_lag, write_case_twin  # beside this script
+from _twin import commit, write_page  # beside this script
+from robustness import (  # beside this script
+    ARMS,
+    Case,
+    page_head,
+    redone_line,
+    reopen_final_stages,
+    run_cells,
+    score,
+    set_lag,
+    write_case_twin,
+)
 from stereo_step import section as step_section  # beside this script
 
 DEFAULT_VARIANTS = '{"left": {"views": "left"}, "stereo": {"views": "stereo"}}'
@@ -44,9 +54,14 @@ DEFAULT_VARIANTS = '{"left": {"views": "left"}, "stereo": {"views": "stereo"}}'
 GOAL_RATIO, GOAL_ALONG, GOAL_DEG, GOAL_MM, GOAL_COST = 1.05, 0.5, 0.5, 0.5, 1.6
 
 
+def variant_config(case: Case, overrides: dict, args) -> CalibConfig:
+    """The settings of the case's calibration with ``--config`` and a variant's ``overrides``."""
+    return CalibConfig(seed=case.seed).updated(merge(args.config, overrides), "--variants")
+
+
 def calibrate(case: Case, overrides: dict, root: Path, d: Path, args) -> dict:
     """One calibration of the case with ``--config`` and ``overrides`` (its ``calibration.json`` in ``d``)."""
-    cfg = CalibConfig(seed=case.seed).updated(merge(args.config, overrides), "--variants")
+    cfg = variant_config(case, overrides, args)
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = run_calibration(root, 0, d, config=cfg, frames=f"0:{case.frames}:1", size=args.size, resume=True,
@@ -88,10 +103,14 @@ def split_figures(ev, arm: str) -> dict:
 
 
 def run_case(case: Case, args, pbar) -> dict[str, dict]:
-    """Every cell of ``case`` (read where done, else computed and written atomically)."""
+    """Every cell of ``case`` (read where done, else computed and written atomically); with
+    ``--redo-final``, a cell not yet redone at this commit has its final stages recomputed (its times are
+    the original run's)."""
     root, cells = args.work / "twins" / case.name, args.work / "cells" / case.name
     done = {m: json.loads((cells / m / "cell.json").read_text()) for m in args.variants
             if (cells / m / "cell.json").is_file()}
+    redo = {m: done.pop(m) for m in list(done) if args.redo_final and done[m].get("final_redone") != commit()
+            and reopen_final_stages(cells / m, variant_config(case, args.variants[m], args).to_dict())}
     todo = [m for m in args.variants if m not in done]
     pbar.update(len(done))
     if not todo:
@@ -101,6 +120,11 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     lag = set_lag(root, args.lag)
     for m in todo:  # each cell written as soon as it is scored, so that a stopped run keeps what it did
         runs = {m: calibrate(case, args.variants[m], root, cells / m, args)}
+        if m in redo:
+            old = redo[m]
+            runs[m].update(wall_s=old["wall_s"], cpu_s=old["cpu_s"], final_redone=commit())
+            for a, r in runs[m]["arms"].items():
+                r["stage_s"] = old["arms"].get(a, {}).get("stage_s", r["stage_s"])
         score(root, runs, args, extra=split_figures)
         cell = {**vars(case), "variant": m, "overrides": args.variants[m], "synth_s": synth_s, "lag": lag, **runs[m]}
         (cells / m).mkdir(parents=True, exist_ok=True)
@@ -195,6 +219,7 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             f"{', '.join(args.vary)}; calibration on video 0 ({', '.join(map(str, args.frames))} frames, labels + "
             f"true masks, both views), evaluation on videos 1-{args.videos - 1} ({args.eval_frames} frames each, "
             f"true lag); lag of video 0: {args.lag}; config {args.config or 'defaults'}; variants {args.variants}",
+            *redone_line(cells),
             "- Per arm-seed, mean (worst): ratio = mean 3D tip error / the oracle's; T error vs the oracle transform "
             "(deg, mm at the workspace centroid); along / lateral: the evaluation's split of the 3D error against "
             "the triangulated labels; own along / lateral: the calibration's predicted tips against the oracle "
@@ -232,6 +257,9 @@ def parse_args(argv=None):
     ap.add_argument("--role", default="choose", choices=("choose", "report"))
     ap.add_argument("--chosen-on", default="", help="with --role report: the seeds settings were chosen on")
     ap.add_argument("--work", type=Path, required=True, help="resumable scratch folder")
+    ap.add_argument("--redo-final", action="store_true",
+                    help="recompute the hand-eye, selection and uncertainty stages of the cells in --work from "
+                         "their checkpointed per-frame poses, with today's code")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "stereo" / "page.md")
     ap.add_argument("--step-cost", type=Path, nargs="*", default=[],
                     help="benchmarks/stereo_step.py JSON files, each added to the page as a step-cost section")
