@@ -40,6 +40,7 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
         ("2026-12-24 03:38", "9b8259a", "hand-eye: frame axes only where the points alone are not well posed"),
         ("2026-12-24 04:09", "546cffe", "stereo.phase1 off: the right view in phase 2 and the read-out only"),
         ("2026-12-24 12:44", "fbb9ed2", "held-out selection: the gain's standard error over the folds, Student's t"),
+        ("2026-12-24 13:16", "e3d0b4c", "held-out selection: the score in both views where the right keypoints are given"),
     ],
     "detector": [
         ("2026-12-19 23:27", "c76ecda", "wider deep stages of the network and the tip refiner"),
