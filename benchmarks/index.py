@@ -83,8 +83,8 @@ PARTS: dict[str, tuple[str, ...]] = {
     "lag": ("lag",),
     "check": ("check",),
 }
-# Calibration overrides that only shorten a run (a reduced budget, not another method).
-BUDGET = {"phase1.epochs", "phase1.steps", "phase2.max_iters", "phase2.patience", "render_size"}
+# Calibration overrides that only shorten a run or set its resources (a reduced budget, not another method).
+BUDGET = {"phase1.epochs", "phase1.steps", "phase2.max_iters", "phase2.patience", "render_size", "threads"}
 PRIOR_FLAGS = {"--sigma": "sigma", "--sigma-rel": "sigma_rel", "--gate": "gate", "--merge": "merge"}
 # Flags of an experiment rather than a setting (their neutral value; None: a bare switch).
 EXPERIMENT_FLAGS = {"--move-mm": 0.0, "--turn-deg": 0.0, "--no-place": None, "--epochs": None, "--frame-step": None}
