@@ -41,7 +41,14 @@ from surgcalib.io import atomic_write_json
 
 from _twin import commit, write_page  # beside this script
 from machine import machine  # beside this script
-from robustness import Case, set_lag, true_lag, write_case_twin  # beside this script
+from robustness import (  # beside this script
+    Case,
+    redone_line,
+    reopen_final_stages,
+    set_lag,
+    true_lag,
+    write_case_twin,
+)
 
 ARMS = ("PSM1", "PSM3")
 LEVEL = 0.95
@@ -131,16 +138,18 @@ def add_systematic(cell: dict, args) -> bool:
 def run_cell(seed: int, method: str, args) -> dict:
     """Calibrate seed's video 0 with ``method`` and score its intervals (read from ``--work`` when done)."""
     path = args.work / "cells" / f"s{seed}" / f"{method}.json"
-    if path.is_file():
-        cell = json.loads(path.read_text())
-        if add_systematic(cell, args):
-            atomic_write_json(path, cell, indent=1)
-        return cell
+    cfg = CalibConfig(seed=seed).updated(merge(args.config, {"method": method}), "--config")
+    old = json.loads(path.read_text()) if path.is_file() else None
+    redo = (old is not None and args.redo_final and method == "surgcalib" and old.get("final_redone") != commit()
+            and reopen_final_stages(path.parent / method, cfg.to_dict()))
+    if old is not None and not redo:
+        if add_systematic(old, args):
+            atomic_write_json(path, old, indent=1)
+        return old
     case = Case(seed, "all", args.vary, args.frames)
     root = args.work / "twins" / case.name
     write_case_twin(case, args, root)
     set_lag(root, "truth")
-    cfg = CalibConfig(seed=seed).updated(merge(args.config, {"method": method}), "--config")
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         res = run_calibration(root, 0, path.parent / method, config=cfg, frames=f"0:{args.frames}:1",
@@ -155,6 +164,8 @@ def run_cell(seed: int, method: str, args) -> dict:
         cell = {"seed": seed, "method": method, "wall_s": wall, "cpu_s": cpu, "block": cfg.uncertainty.block,
                 "uncertainty_cpu_s": {a: r.uncertainty.seconds for a, r in res.result.arms.items()},
                 "arms": arms, "failed": dict(res.result.failed)}
+        if redo:  # the per-frame poses, and so the calibration's times, are the original run's
+            cell.update(wall_s=old["wall_s"], cpu_s=old["cpu_s"], final_redone=commit())
         add_systematic(cell, args)
     atomic_write_json(path, cell, indent=1)
     return cell
@@ -259,6 +270,7 @@ def page(cells: list[dict], args, wall: float) -> list[str]:
             f"{args.vary}; calibration on video 0 ({args.frames} frames, labels + true masks, true lag), oracle "
             f"from videos 1-{args.videos - 1} ({args.eval_frames} frames each); config overrides "
             f"{args.config or 'none'}",
+            *redone_line(cells),
             f"- Covered: the oracle's rotation angle / centroid displacement from the estimate is within the "
             f"claimed 95 % interval. Block: frames per bootstrap block ({default} is the default). Defaults of "
             f"the uncertainty: {CalibConfig().uncertainty.segments} segments, scale "
@@ -297,6 +309,9 @@ def parse_args(argv=None):
     ap.add_argument("--chosen-on", default="")
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--only-done", action="store_true", help="write the page from the cells already in --work")
+    ap.add_argument("--redo-final", action="store_true",
+                    help="recompute the hand-eye, selection and uncertainty stages of the surgcalib cells in "
+                         "--work from their checkpointed per-frame poses, with today's code")
     ap.add_argument("--notes", type=Path, help="a markdown file appended to the page (its reading)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "uncertainty" / "page.md")
     args = ap.parse_args(argv)
