@@ -240,7 +240,9 @@ def reopen_final_stages(d: Path, config: dict) -> bool:
         if other:
             raise SurgcalibError(f"{ck}: made with other settings of the stages before the hand-eye fit ({other})")
         stored["config"] = config
-        stored["state"].done = [s for s in stored["state"].done if s not in FINAL_STAGES]
+        st = stored["state"]
+        st.done = [s for s in st.done if s not in FINAL_STAGES]
+        st.fit, st.candidate, st.selection, st.uncertainty = None, None, {}, None  # nothing stale if one is off
         with atomic_path(ck) as tmp:
             torch.save(stored, tmp)
     return bool(cks)
