@@ -4,7 +4,6 @@ results page written atomically."""
 
 from __future__ import annotations
 
-import json
 import resource
 import subprocess
 import time
