@@ -166,8 +166,9 @@ def choose(errors: dict[str, np.ndarray], preferred: str, blocks: np.ndarray, z:
 def _gain_words(name: str, g: dict) -> str:
     if g["gain_vs_preferred_px"] is None or g["gain_se_px"] is None:
         return f"{name}: too few blocks of frames to compare"
-    return (f"{name}: {g['gain_vs_preferred_px']:+.2f} px, standard error {g['gain_se_px']:.2f} px over "
-            f"{g['blocks']} blocks of frames, needed {g['needed_se']:.2f} of them")
+    gain = g["gain_vs_preferred_px"]
+    return (f"{name} {abs(gain):.2f} px {'better' if gain > 0 else 'worse'}, standard error {g['gain_se_px']:.2f} px "
+            f"over {g['blocks']} blocks of frames; better by {g['needed_se']:.2f} of them was needed")
 
 
 def fold_ids(n: int, k: int) -> np.ndarray:
