@@ -12,6 +12,7 @@ from surgcalib.calib.kinematic_init import jaw_pivots, kinematic_init
 from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.stereo_init import (
     MIN_POINTS,
+    DepthScale,
     RightLabels,
     convention_free_points,
     depth_scale,
@@ -45,7 +46,12 @@ def test_depth_scale_is_the_median_ratio_along_the_rays_and_needs_enough_points(
     few = np.full_like(tri, np.nan)
     few[: MIN_POINTS // 2 - 1] = tri[: MIN_POINTS // 2 - 1]
     assert not depth_scale(posed, few).applied and depth_scale(posed, few).scale == 1.0
-    assert depth_scale(posed, few).reason == f"not applied: {2 * (MIN_POINTS // 2 - 1)} points labelled in both views, need {MIN_POINTS}"
+    assert depth_scale(posed, few).reason.startswith(f"not applied: {2 * (MIN_POINTS // 2 - 1)} points (the jaw "
+                                                     f"pivot, the tips' midpoint) labelled in both views")
+    # a right view whose labels miss the pivot and the tips (a hidden jaw) is not "no right keypoints"
+    none = depth_scale(posed, np.full_like(tri, np.nan))
+    assert none.compared and "not applied: 0 points" in none.reason and "left view's alone" in none.reason
+    assert DepthScale().reason.startswith("not measured")
     with pytest.raises(ShapeError, match="differ"):
         depth_scale(posed, tri[:, :1])
 

@@ -64,12 +64,14 @@ class DepthScale:
         n_points: points that measured it.
         se: its standard error (robust: 1.4826 · MAD / sqrt(n); NaN when not measured).
         applied: ``scale`` was measured by at least :data:`MIN_POINTS` points.
+        compared: the poses were compared with triangulated labels at all (False: no right view to do so).
     """
 
     scale: float = 1.0
     n_points: int = 0
     se: float = float("nan")
     applied: bool = False
+    compared: bool = False
 
     @property
     def reason(self) -> str:
@@ -77,8 +79,9 @@ class DepthScale:
         if self.applied:
             return (f"scale {self.scale:.4f} ± {self.se:.4f} from {self.n_points} points labelled in both views: "
                     "the initial poses moved along their viewing rays to where the labels triangulate")
-        if self.n_points:
-            return f"not applied: {self.n_points} points labelled in both views, need {MIN_POINTS}"
+        if self.compared:
+            return (f"not applied: {self.n_points} points (the jaw pivot, the tips' midpoint) labelled in both views "
+                    f"on initialised frames, need {MIN_POINTS}: the initial depth is the left view's alone")
         return "not measured (no right keypoints, or stereo.init off)"
 
     def to_dict(self) -> dict:
@@ -114,10 +117,10 @@ def depth_scale(posed: np.ndarray, triangulated: np.ndarray) -> DepthScale:
         ratio = (tri * posed).sum(-1) / d ** 2  # the triangulated point's distance along the posed ray, over |posed|
     ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
     if len(ratio) < MIN_POINTS:
-        return DepthScale(n_points=len(ratio))
+        return DepthScale(n_points=len(ratio), compared=True)
     s = float(np.median(ratio))
     se = float(MAD_SIGMA * np.median(np.abs(ratio - s)) / np.sqrt(len(ratio)))
-    return DepthScale(s, len(ratio), se, True)
+    return DepthScale(s, len(ratio), se, True, compared=True)
 
 
 def scale_depth(init: PnPInit, scale: float) -> PnPInit:
