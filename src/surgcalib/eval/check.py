@@ -248,11 +248,11 @@ def flagged(shifts: dict[str, dict[str, Any]]) -> list[str]:
     return [k for k in out if not (k in POSED and explains(shifts.get(f"{k}_pose")))]
 
 
-def _bias_words(shifts: dict[str, dict[str, Any]]) -> str:
-    """The largest flagged offset in words, else each offset in standard errors."""
+def _bias_words(shifts: dict[str, dict[str, Any]], hit: list[str]) -> str:
+    """The largest of the flagged offsets ``hit`` (:func:`flagged`) in words, else each offset in standard
+    errors."""
     if not shifts:
         return ""
-    hit = flagged(shifts)
     if hit:
         k = max(hit, key=lambda c: abs(shifts[c]["z"]) / BIAS_Z[c])
         s = shifts[k]
@@ -271,8 +271,9 @@ def verdict(arm: str, level: float, mean: float, n: int, limit: float, tr: Trend
     """Whether ``arm`` holds and the sentence that says so (module docstring)."""
     shifts = shifts or {}
     late = tr.change_frame is not None and tr.after_px > limit >= tr.before_px
-    biased = bool(flagged(shifts))
-    words = _bias_words(shifts)
+    hit = flagged(shifts)
+    biased = bool(hit)
+    words = _bias_words(shifts, hit)
     if level <= limit and not late:
         inside = (f"{level:.1f} px median (mean {mean:.1f} px, {n} frames), within the calibration's own "
                   f"95 % band ({limit:.1f} px)")
