@@ -248,6 +248,18 @@ def reopen_final_stages(d: Path, config: dict) -> bool:
     return bool(cks)
 
 
+def redoing(args, cell: dict, d: Path, config: dict) -> bool:
+    """Whether ``--redo-final`` recomputes the final stages of the finished ``cell`` (calibrated in ``d`` with
+    ``config``): asked for, not yet redone at this commit, and with checkpoints, which are reopened."""
+    return bool(args.redo_final) and cell.get("final_redone") != commit() and reopen_final_stages(d, config)
+
+
+def redone(new: dict, old: dict) -> dict:
+    """``new``, a redone cell's figures, with ``old``'s times (the per-frame poses, and so the time, are the
+    original run's) and the commit it was redone at."""
+    return {**new, **{k: old[k] for k in ("wall_s", "cpu_s") if k in old}, "final_redone": commit()}
+
+
 def run_case(case: Case, args, pbar) -> dict[str, dict]:
     """Every cell of ``case`` (read where done, else computed and written atomically); with
     ``--redo-final``, a surgcalib cell not yet redone at this commit has its final stages recomputed."""
@@ -255,9 +267,8 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     names = list(args.methods) + [f"axxb-{m}" for m in args.axxb] + ["own-floor"]
     done = {m: json.loads((cells / m / "cell.json").read_text()) for m in names
             if (cells / m / "cell.json").is_file()}
-    redo = {m: done.pop(m) for m in list(done) if args.redo_final and m == "surgcalib"
-            and done[m].get("final_redone") != commit()
-            and reopen_final_stages(cells / m, case_config(case, m, args).to_dict())}
+    redo = {m: done.pop(m) for m in list(done)
+            if m == "surgcalib" and redoing(args, done[m], cells / m, case_config(case, m, args).to_dict())}
     todo = [m for m in names if m not in done]
     pbar.update(len(done))
     if not todo:
@@ -273,8 +284,8 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
             runs[m] = axxb(m[5:], cells / "pnp-kabsch" / POSES, cells / m)
         else:
             runs[m] = calibrate(case, m, root, cells / m, args)
-        if m in redo:  # the per-frame poses, and so the time, are the original run's
-            runs[m].update(wall_s=redo[m]["wall_s"], final_redone=commit())
+        if m in redo:
+            runs[m] = redone(runs[m], redo[m])
     score(root, runs, args)
     for m, r in runs.items():
         cell = {**vars(case), "method": m, "synth_s": synth_s, "lag": lag, **r}

@@ -35,13 +35,14 @@ from surgcalib.errors import DataError
 from surgcalib.eval.evaluate import parse_videos
 from surgcalib.io import atomic_write_json
 
-from _twin import commit, write_page  # beside this script
+from _twin import write_page  # beside this script
 from robustness import (  # beside this script
     ARMS,
     Case,
     page_head,
+    redoing,
+    redone,
     redone_line,
-    reopen_final_stages,
     run_cells,
     score,
     set_lag,
@@ -109,8 +110,8 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     root, cells = args.work / "twins" / case.name, args.work / "cells" / case.name
     done = {m: json.loads((cells / m / "cell.json").read_text()) for m in args.variants
             if (cells / m / "cell.json").is_file()}
-    redo = {m: done.pop(m) for m in list(done) if args.redo_final and done[m].get("final_redone") != commit()
-            and reopen_final_stages(cells / m, variant_config(case, args.variants[m], args).to_dict())}
+    redo = {m: done.pop(m) for m in list(done)
+            if redoing(args, done[m], cells / m, variant_config(case, args.variants[m], args).to_dict())}
     todo = [m for m in args.variants if m not in done]
     pbar.update(len(done))
     if not todo:
@@ -121,10 +122,9 @@ def run_case(case: Case, args, pbar) -> dict[str, dict]:
     for m in todo:  # each cell written as soon as it is scored, so that a stopped run keeps what it did
         runs = {m: calibrate(case, args.variants[m], root, cells / m, args)}
         if m in redo:
-            old = redo[m]
-            runs[m].update(wall_s=old["wall_s"], cpu_s=old["cpu_s"], final_redone=commit())
+            runs[m] = redone(runs[m], redo[m])
             for a, r in runs[m]["arms"].items():
-                r["stage_s"] = old["arms"].get(a, {}).get("stage_s", r["stage_s"])
+                r["stage_s"] = redo[m]["arms"].get(a, {}).get("stage_s", r["stage_s"])
         score(root, runs, args, extra=split_figures)
         cell = {**vars(case), "variant": m, "overrides": args.variants[m], "synth_s": synth_s, "lag": lag, **runs[m]}
         (cells / m).mkdir(parents=True, exist_ok=True)

@@ -43,8 +43,9 @@ from _twin import commit, write_page  # beside this script
 from machine import machine  # beside this script
 from robustness import (  # beside this script
     Case,
+    redoing,
+    redone,
     redone_line,
-    reopen_final_stages,
     set_lag,
     true_lag,
     write_case_twin,
@@ -140,8 +141,7 @@ def run_cell(seed: int, method: str, args) -> dict:
     path = args.work / "cells" / f"s{seed}" / f"{method}.json"
     cfg = CalibConfig(seed=seed).updated(merge(args.config, {"method": method}), "--config")
     old = json.loads(path.read_text()) if path.is_file() else None
-    redo = (old is not None and args.redo_final and method == "surgcalib" and old.get("final_redone") != commit()
-            and reopen_final_stages(path.parent / method, cfg.to_dict()))
+    redo = old is not None and method == "surgcalib" and redoing(args, old, path.parent / method, cfg.to_dict())
     if old is not None and not redo:
         if add_systematic(old, args):
             atomic_write_json(path, old, indent=1)
@@ -164,8 +164,8 @@ def run_cell(seed: int, method: str, args) -> dict:
         cell = {"seed": seed, "method": method, "wall_s": wall, "cpu_s": cpu, "block": cfg.uncertainty.block,
                 "uncertainty_cpu_s": {a: r.uncertainty.seconds for a, r in res.result.arms.items()},
                 "arms": arms, "failed": dict(res.result.failed)}
-        if redo:  # the per-frame poses, and so the calibration's times, are the original run's
-            cell.update(wall_s=old["wall_s"], cpu_s=old["cpu_s"], final_redone=commit())
+        if redo:
+            cell = redone(cell, old)
         add_systematic(cell, args)
     atomic_write_json(path, cell, indent=1)
     return cell
