@@ -1,5 +1,6 @@
 """The right view's depth scale in the kinematic initialisation: the scale itself, the poses it moves, and
-an instrument smaller than the model, whose left-only initialisation is too far away."""
+an instrument smaller than the model, whose left-only initialisation is too far away, with its jaw seen or
+hidden (then the dots measure it, whatever ids they carry)."""
 
 from __future__ import annotations
 
@@ -14,10 +15,11 @@ from surgcalib.calib.stereo_init import (
     MIN_POINTS,
     DepthScale,
     RightLabels,
-    convention_free_points,
+    compared_points,
     depth_scale,
     scale_depth,
     shift_reference,
+    triangulated_dot,
 )
 from surgcalib.data.stereo import StereoCamera
 from surgcalib.errors import ShapeError
@@ -123,5 +125,59 @@ def test_right_labels_of_another_length_are_refused(synth):
     g, cp, uv_l, right = _smaller_instrument(synth, n=20)
     with pytest.raises(ShapeError, match="right keypoints"):
         kinematic_init(g.psm, cp, g.q, g.jaw, uv_l, g.K, InitConfig(), right=RightLabels(right.kp[:10], right.camera))
-    posed = convention_free_points(g.psm, kinematic_init(g.psm, cp, g.q, g.jaw, uv_l, g.K, InitConfig()).init)
-    assert posed.shape == (20, 2, 3)
+    posed = compared_points(g.psm, kinematic_init(g.psm, cp, g.q, g.jaw, uv_l, g.K, InitConfig()).init)
+    assert posed.shape == (20, 4, 3)
+
+
+def test_triangulated_dot_takes_whatever_ids_the_views_give_and_keeps_the_facing_dot():
+    K = np.array([[600.0, 0, 320], [0, 600.0, 256], [0, 0, 1]])
+    cam = _camera(K)
+    near, far = np.array([0.004, -0.002, 0.100]), np.array([0.003, 0.001, 0.108])  # one pair's two dots
+    X = np.stack([near, far])
+    uv_l, uv_r = _project(K, X), _project(K, X + [-BASELINE_M, 0.0, 0.0])
+    nan = np.full(2, np.nan)
+    left = np.stack([uv_l, uv_l, uv_l, [uv_l[0], nan], [nan, nan]])
+    right = np.stack([uv_r, uv_r[::-1], [nan, uv_r[0]], [nan, uv_r[0]], uv_r])
+    got = triangulated_dot(cam, left, right)
+    assert np.allclose(got[:4], near, atol=1e-7)  # as labelled, exchanged in one view, id 1 here and id 7 there
+    assert np.isnan(got[4]).all()  # the left view labels neither
+
+
+def test_depth_scale_takes_the_dots_only_where_the_exact_points_are_too_few():
+    rng = np.random.default_rng(2)
+    posed = rng.normal(0, 0.01, (30, 4, 3)) + [0.0, 0.0, 0.12]
+    tri = posed.copy()
+    tri[:, :2] *= 1.05
+    tri[:, 2:] *= 1.10  # the dots' comparison made as biased as it may be, to tell which points were used
+    got = depth_scale(posed, tri, 2)
+    assert got.scale == pytest.approx(1.05) and got.n_points == 60 and not got.dots
+    assert "(the jaw pivot, the tips' midpoint)" in got.reason
+    tri[3:, :2] = np.nan  # the jaw hidden on all but three frames
+    got = depth_scale(posed, tri, 2)
+    assert got.applied and got.dots and got.n_points == 6 + 60 and got.scale == pytest.approx(1.10)
+    assert "shaft and wrist dots" in got.reason and got.to_dict()["dots"]
+    tri[:, 2:] = np.nan
+    assert not depth_scale(posed, tri, 2).applied and depth_scale(posed, tri, 2).n_points == 6
+
+
+def _facing_dots_only(kp: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``uv`` with the jaw's points removed and, of each dot pair, only the dot nearer the camera labelled,
+    always with the pair's first id (a labeller who names the dot the camera sees)."""
+    out = uv.copy()
+    out[:, 2:5] = np.nan
+    for a, b in ((0, 6), (1, 5)):
+        near_b = np.linalg.norm(kp[:, b], axis=-1) < np.linalg.norm(kp[:, a], axis=-1)
+        out[near_b, a] = uv[near_b, b]
+        out[:, b] = np.nan
+    return out
+
+
+def test_a_hidden_jaw_still_gets_its_depth_from_the_dots(synth):
+    g, cp, uv_l, right = _smaller_instrument(synth, shrink=0.9)
+    kp = g.kp[:, 2:3] + 0.9 * (g.kp - g.kp[:, 2:3])
+    uv_r = _facing_dots_only(kp, right.kp)
+    uv_r[:3] = right.kp[:3]  # the jaw seen in both views on three frames
+    cfg = InitConfig(insertion=False)
+    both = kinematic_init(g.psm, cp, g.q, g.jaw, uv_l, g.K, cfg, seed=0, right=RightLabels(uv_r, right.camera))
+    assert both.depth.applied and both.depth.dots and "dots" in both.depth.reason
+    assert abs(_depth_error_mm(g, both.init)) < 2.0  # left alone: more than 8 mm (the test above)

@@ -33,9 +33,10 @@ from surgcalib.calib.pnp import PnPInit
 from surgcalib.calib.prior import PriorInit, init_from_prior
 from surgcalib.calib.reported import check_inputs
 from surgcalib.calib.stereo_init import (
+    N_EXACT,
     DepthScale,
     RightLabels,
-    convention_free_points,
+    compared_points,
     depth_scale,
     scale_depth,
     shift_reference,
@@ -173,8 +174,8 @@ def _stereo_reference(psm, T_cam_ref, cp, joints, jaw, kp2d, K, cfg: InitConfig,
     if tri is None:
         return T_cam_ref
     prior = init_from_prior(psm, T_cam_ref, cp, joints, jaw, kp2d, K, cfg, dist, refine=False).init
-    posed = convention_free_points(psm, prior)
-    depth = depth_scale(posed, tri)
+    posed = compared_points(psm, prior)
+    depth = depth_scale(posed, tri, N_EXACT)
     if not depth.applied:
         return T_cam_ref
     return shift_reference(T_cam_ref, np.nanmedian(posed[:, 0], axis=0), depth.scale)
@@ -185,7 +186,7 @@ def _stereo_scaled(psm, cur: PriorInit, tri: np.ndarray | None) -> tuple[PriorIn
     triangulated labels (:mod:`surgcalib.calib.stereo_init`; unchanged without them)."""
     if tri is None:
         return cur, DepthScale()
-    depth = depth_scale(convention_free_points(psm, cur.init), tri)
+    depth = depth_scale(compared_points(psm, cur.init), tri, N_EXACT)
     if not depth.applied:
         return cur, depth
     return replace(cur, init=scale_depth(cur.init, depth.scale)), depth

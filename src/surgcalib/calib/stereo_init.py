@@ -8,6 +8,13 @@ views, where the poses put two points that no labelling convention changes (the 
 tips' midpoint) along the viewing ray with where the same labels triangulate; the median ratio ``s`` is
 that common depth error, and :func:`scale_depth` moves every pose along its viewing ray by it (its
 translation times ``s``, which leaves the left projections where they were to within the model's size).
+
+When the jaw is hidden on most frames (a short clip that keeps it turned away), those two points are too
+few, and the dots take their place: of each pair (shaft, wrist), whichever dot is labelled in both views,
+against the pair's dot that faces the camera under the pose. Which dot carries which id is a labelling
+convention, but only the camera-facing dot of a pair is visible, so this comparison needs no id; it is
+off by at most the pair's radius times the change in the dot's angle to the camera that a wrong roll
+makes (millimetres, against the centimetres a model of the wrong size puts the left view off).
 Fitting the right labels' reprojection instead does not remove the bias: under a model of the wrong
 size, a depth change that restores the apparent size lowers the reprojection cost in both views more
 than the few pixels of disparity it costs.
@@ -19,13 +26,19 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from surgcalib.calib.pairs import PAIRS
 from surgcalib.calib.pnp import MAD_SIGMA, PnPInit, shaft_keypoints
-from surgcalib.data.stereo import StereoCamera
+from surgcalib.data.stereo import StereoCamera, epipolar_error_px
 from surgcalib.errors import ShapeError
+from surgcalib.geometry.triangulate import triangulate_points
 
 MIN_POINTS = 10
-"""Points (pivots and tip midpoints labelled in both views) a depth scale needs; with fewer, none is applied."""
+"""Points labelled in both views a depth scale needs; with fewer, none is applied."""
 _PIVOT, _TIPS = 2, (3, 4)  # 0-based model indices
+_DOT_PAIRS = PAIRS[1:]  # the shaft dots, the wrist dots
+N_EXACT = 2
+"""The first columns of :meth:`RightLabels.triangulated` and :func:`compared_points` are exact (the jaw
+pivot, the tips' midpoint); the rest are the dot pairs', used only where those are too few."""
 
 
 @dataclass(frozen=True)
@@ -47,12 +60,54 @@ class RightLabels:
             raise ShapeError(f"right keypoints: expected [N, 7, 2], got {list(kp.shape)}")
 
     def triangulated(self, kp_left: np.ndarray) -> np.ndarray:
-        """``[N, 2, 3]`` the jaw pivot and the tips' midpoint triangulated in the left camera from both
-        views' labels (m; NaN where not labelled in both)."""
+        """``[N, 4, 3]`` triangulated in the left camera from both views' labels (m; NaN where not labelled
+        in both): the jaw pivot, the tips' midpoint, then per dot pair (shaft, wrist) one dot
+        (:func:`triangulated_dot`)."""
         from surgcalib.calib.stereo import triangulated_keypoints
 
-        tri = triangulated_keypoints(self.camera, np.asarray(kp_left, np.float64), np.asarray(self.kp, np.float64))
-        return np.stack([tri[:, _PIVOT], tri[:, list(_TIPS)].mean(1)], axis=1)
+        kp_l, kp_r = np.asarray(kp_left, np.float64), np.asarray(self.kp, np.float64)
+        tri = triangulated_keypoints(self.camera, kp_l, kp_r)
+        dots = [triangulated_dot(self.camera, kp_l[:, list(p)], kp_r[:, list(p)]) for p in _DOT_PAIRS]
+        return np.stack([tri[:, _PIVOT], tri[:, list(_TIPS)].mean(1), *dots], axis=1)
+
+
+def triangulated_dot(camera: StereoCamera, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
+    """``[N, 3]`` one dot of a pair triangulated from ``[N, 2, 2]`` left and right labels of the pair (NaN
+    where either view labels neither), whatever ids they carry.
+
+    With one label of the pair in a view, that label is the dot the view sees; the left and right labels
+    matched are those with the smaller epipolar error. With both labelled in both views, the pairing of
+    the two (as labelled or exchanged) with the smaller summed epipolar error is triangulated and the
+    dot nearer the camera kept: the one that faces it.
+    """
+    uv_left, uv_right = np.asarray(uv_left, np.float64), np.asarray(uv_right, np.float64)
+    N = len(uv_left)
+    out = np.full((N, 3), np.nan)
+    hl, hr = np.isfinite(uv_left).all(-1), np.isfinite(uv_right).all(-1)  # [N, 2]
+    a, b = np.meshgrid(np.arange(2), np.arange(2), indexing="ij")
+    a, b = a.ravel(), b.ravel()  # the four (left label, right label) combinations
+    have = hl[:, a] & hr[:, b]  # [N, 4]
+    n, c = np.nonzero(have)
+    if not len(n):
+        return out
+    X = np.full((N, 4, 3), np.nan)
+    epi = np.full((N, 4), np.inf)
+    ul, ur = uv_left[n, a[c]], uv_right[n, b[c]]
+    X[n, c] = np.asarray(triangulate_points(camera.P_left, camera.P_right, ul, ur, refine=True))
+    epi[n, c] = epipolar_error_px(camera, ul, ur)
+    best = np.argmin(epi, axis=1)
+    pick = X[np.arange(N), best]
+    both = hl.all(1) & hr.all(1)
+    if both.any():
+        same = epi[both][:, [0, 3]]  # (0, 0), (1, 1)
+        cross = epi[both][:, [1, 2]]  # (0, 1), (1, 0)
+        pairs = np.where((cross.sum(1) < same.sum(1))[:, None], [1, 2], [0, 3])
+        cand = np.take_along_axis(X[both], pairs[..., None], axis=1)  # [m, 2, 3]
+        near = np.argmin(np.linalg.norm(cand, axis=-1), axis=1)
+        pick[both] = cand[np.arange(len(cand)), near]
+    rows = np.isfinite(epi).any(1)
+    out[rows] = pick[rows]
+    return out
 
 
 @dataclass(frozen=True)
@@ -65,6 +120,7 @@ class DepthScale:
         se: its standard error (robust: 1.4826 · MAD / sqrt(n); NaN when not measured).
         applied: ``scale`` was measured by at least :data:`MIN_POINTS` points.
         compared: the poses were compared with triangulated labels at all (False: no right view to do so).
+        dots: the dots were among the points (the jaw's were too few).
     """
 
     scale: float = 1.0
@@ -72,42 +128,50 @@ class DepthScale:
     se: float = float("nan")
     applied: bool = False
     compared: bool = False
+    dots: bool = False
 
     @property
     def reason(self) -> str:
         """What was done, in words (for ``calibration.json`` and the summary page)."""
+        which = ("the jaw pivot, the tips' midpoint, the shaft and wrist dots (the jaw's points alone were "
+                 f"fewer than {MIN_POINTS})" if self.dots else "the jaw pivot, the tips' midpoint")
         if self.applied:
-            return (f"scale {self.scale:.4f} ± {self.se:.4f} from {self.n_points} points labelled in both views: "
-                    "the initial poses moved along their viewing rays to where the labels triangulate")
+            return (f"scale {self.scale:.4f} ± {self.se:.4f} from {self.n_points} points ({which}) labelled in both "
+                    "views: the initial poses moved along their viewing rays to where the labels triangulate")
         if self.compared:
-            return (f"not applied: {self.n_points} points (the jaw pivot, the tips' midpoint) labelled in both views "
-                    f"on initialised frames, need {MIN_POINTS}: the initial depth is the left view's alone")
+            return (f"not applied: {self.n_points} points ({which}) labelled in both views on initialised frames, "
+                    f"need {MIN_POINTS}: the initial depth is the left view's alone")
         return "not measured (no right keypoints, or stereo.init off)"
 
     def to_dict(self) -> dict:
         return {"scale": self.scale, "points": self.n_points, "se": self.se, "applied": self.applied,
-                "reason": self.reason}
+                "dots": self.dots, "reason": self.reason}
 
 
-def convention_free_points(psm, init: PnPInit) -> np.ndarray:
-    """``[N, 2, 3]`` the jaw pivot and the tips' midpoint of each pose of ``init`` in the left camera
-    (NaN where the frame is not ok)."""
-    out = np.full((len(init.ok), 2, 3), np.nan)
+def compared_points(psm, init: PnPInit) -> np.ndarray:
+    """``[N, 4, 3]`` what :meth:`RightLabels.triangulated` is compared with, under each pose of ``init`` in
+    the left camera (NaN where the frame is not ok): the jaw pivot, the tips' midpoint, then of each dot
+    pair (shaft, wrist) the dot nearer the camera."""
+    out = np.full((len(init.ok), N_EXACT + len(_DOT_PAIRS), 3), np.nan)
     ok = init.ok
     if ok.any():
         model = shaft_keypoints(psm, init.alpha[ok], init.theta_l[ok], init.theta_r[ok])  # [n, 7, 3]
-        pts = np.stack([model[:, _PIVOT], model[:, list(_TIPS)].mean(1)], axis=1)
         T = init.T_cam_shaft[ok]
-        out[ok] = np.einsum("nij,nkj->nki", T[:, :3, :3], pts) + T[:, None, :3, 3]
+        cam = np.einsum("nij,nkj->nki", T[:, :3, :3], model) + T[:, None, :3, 3]
+        dots = [cam[:, list(p)] for p in _DOT_PAIRS]  # [n, 2, 3] each
+        near = [d[np.arange(len(d)), np.argmin(np.linalg.norm(d, axis=-1), axis=1)] for d in dots]
+        out[ok] = np.stack([cam[:, _PIVOT], cam[:, list(_TIPS)].mean(1), *near], axis=1)
     return out
 
 
-def depth_scale(posed: np.ndarray, triangulated: np.ndarray) -> DepthScale:
+def depth_scale(posed: np.ndarray, triangulated: np.ndarray, n_exact: int | None = None) -> DepthScale:
     """The common factor between where the poses put points along their rays and where they triangulate.
 
     Args:
         posed: ``[N, P, 3]`` points under the poses (left camera, m; NaN: none).
         triangulated: ``[N, P, 3]`` the same points triangulated from both views (NaN: not labelled in both).
+        n_exact: the first ``n_exact`` of the ``P`` points are exact and the rest approximate: the rest
+            are used only when the exact ones number fewer than :data:`MIN_POINTS` (None: all exact).
     """
     posed, tri = np.asarray(posed, np.float64), np.asarray(triangulated, np.float64)
     if posed.shape != tri.shape:
@@ -115,12 +179,16 @@ def depth_scale(posed: np.ndarray, triangulated: np.ndarray) -> DepthScale:
     d = np.linalg.norm(posed, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = (tri * posed).sum(-1) / d ** 2  # the triangulated point's distance along the posed ray, over |posed|
-    ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+    valid = np.isfinite(ratio) & (ratio > 0)
+    dots = n_exact is not None and int(valid[:, :n_exact].sum()) < MIN_POINTS
+    if n_exact is not None and not dots:
+        valid[:, n_exact:] = False
+    ratio = ratio[valid]
     if len(ratio) < MIN_POINTS:
-        return DepthScale(n_points=len(ratio), compared=True)
+        return DepthScale(n_points=len(ratio), compared=True, dots=dots)
     s = float(np.median(ratio))
     se = float(MAD_SIGMA * np.median(np.abs(ratio - s)) / np.sqrt(len(ratio)))
-    return DepthScale(s, len(ratio), se, True, compared=True)
+    return DepthScale(s, len(ratio), se, True, compared=True, dots=dots)
 
 
 def scale_depth(init: PnPInit, scale: float) -> PnPInit:
