@@ -73,10 +73,15 @@ class Case:
         return f"s{self.seed}_{self.axis}_{self.level}_{self.frames}f"
 
 
+def twin_kwargs(case: Case, args) -> dict:
+    """What ``write_twin`` is given for every video of the case's twin (``args.size``, ``args.fps``)."""
+    return dict(size=args.size, seed=case.seed, noise="realistic", fps=args.fps, progress=False,
+                vary=case.level, vary_axes="all" if case.axis == "all" else [case.axis])
+
+
 def write_case_twin(case: Case, args, root: Path) -> float:
     """The case's twin (module docstring); returns the seconds spent writing it."""
-    common = dict(size=args.size, seed=case.seed, noise="realistic", fps=args.fps, progress=False,
-                  vary=case.level, vary_axes="all" if case.axis == "all" else [case.axis])
+    common = twin_kwargs(case, args)
     s = ensure_twin(root, [0], frames=case.frames, images=True, **common)
     return s + ensure_twin(root, list(range(1, args.videos)), frames=args.eval_frames, images=False, **common)
 
