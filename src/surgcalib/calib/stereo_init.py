@@ -9,15 +9,16 @@ tips' midpoint) along the viewing ray with where the same labels triangulate; th
 that common depth error, and :func:`scale_depth` moves every pose along its viewing ray by it (its
 translation times ``s``, which leaves the left projections where they were to within the model's size).
 
+Fitting the right labels' reprojection instead does not remove the bias: under a model of the wrong
+size, a depth change that restores the apparent size lowers the reprojection cost in both views more
+than the few pixels of disparity it costs.
+
 When the jaw is hidden on most frames (a short clip that keeps it turned away), those two points are too
 few, and the dots take their place: of each pair (shaft, wrist), whichever dot is labelled in both views,
 against the pair's dot that faces the camera under the pose. Which dot carries which id is a labelling
 convention, but only the camera-facing dot of a pair is visible, so this comparison needs no id; it is
 off by at most the pair's radius times the change in the dot's angle to the camera that a wrong roll
 makes (millimetres, against the centimetres a model of the wrong size puts the left view off).
-Fitting the right labels' reprojection instead does not remove the bias: under a model of the wrong
-size, a depth change that restores the apparent size lowers the reprojection cost in both views more
-than the few pixels of disparity it costs.
 """
 
 from __future__ import annotations
