@@ -2,9 +2,9 @@
 
 Reads a robustness/stereo benchmark cell (the twin's ``ground_truth.json`` and the calibration's
 ``checkpoint/<arm>.pt``) and prints, per stage (init, phase1, phase2), the mean along-ray error of the
-per-frame jaw pivots (mm; positive = too far), its spread, the median lateral error and the median depth
-ratio. A bias that the initialisation sets and the refinement keeps shows as the same along-ray figure at
-every stage.
+per-frame jaw pivots (mm; positive = too far), its spread, the median lateral error, the median depth
+ratio, and the median angle between each frame's shaft axis and the true one (deg). A bias that the
+initialisation sets and the refinement keeps shows as the same figure at every stage.
 
 Usage: ``python benchmarks/stage_depth.py TWIN_ROOT CELL_DIR`` with ``TWIN_ROOT`` = ``WORK/twins/<case>``
 and ``CELL_DIR`` = ``WORK/cells/<case>/surgcalib`` of ``benchmarks/robustness.py --work WORK``.
@@ -20,7 +20,17 @@ import torch
 
 from surgcalib.calib.checkpoint import checkpoint_path
 from surgcalib.data import load_recording
-from surgcalib.eval.ground_truth import load_truth
+from surgcalib.eval.ground_truth import GROUND_TRUTH_NAME, load_truth
+from surgcalib.io import read_json
+from surgcalib.kinematics import PSM
+
+
+def true_shaft_axes(twin: Path, arm: str) -> np.ndarray:
+    """``[N, 3]`` the true shaft axis (z of the shaft frame) of every image frame of video 0 in the left camera."""
+    gt = read_json(twin / "000000" / GROUND_TRUTH_NAME, "ground truth")["arms"][arm]
+    q = torch.as_tensor(np.asarray(gt["frames"]["joints"], np.float64))
+    T = torch.as_tensor(np.asarray(gt["T_cam_rcm"], np.float64)) @ PSM.classic_lnd().shaft_frame(q[:, :4])
+    return T[:, :3, 2].numpy()
 
 
 def stage_rows(twin: Path, cell: Path) -> list[str]:
@@ -35,6 +45,7 @@ def stage_rows(twin: Path, cell: Path) -> list[str]:
         st = torch.load(path, map_location="cpu", weights_only=False)["state"]
         used = np.flatnonzero(rec.valid[arm])[st.init.ok]
         true = truth.ee[arm][used]
+        axis = true_shaft_axes(twin, arm)[used]
         ray = true / np.linalg.norm(true, axis=1, keepdims=True)
         for stage in ("init", "phase1", "phase2"):
             if stage not in st.pivots:
@@ -43,9 +54,10 @@ def stage_rows(twin: Path, cell: Path) -> list[str]:
             along = ((p - true) * ray).sum(1)
             lateral = np.linalg.norm(p - true - along[:, None] * ray, axis=1)
             ratio = np.linalg.norm(p, axis=1) / np.linalg.norm(true, axis=1)
+            tilt = np.degrees(np.arccos(np.clip((st.shaft[stage][:, :3, 2] * axis).sum(1), -1.0, 1.0)))
             lines.append(f"{arm} {stage:7s} along-ray {along.mean() * 1e3:+.2f} mm (sd {along.std() * 1e3:.2f}), "
                          f"lateral {np.median(lateral) * 1e3:.2f} mm, depth ratio {np.median(ratio):.4f}, "
-                         f"depth {np.median(true[:, 2]) * 1e3:.0f} mm")
+                         f"depth {np.median(true[:, 2]) * 1e3:.0f} mm, shaft axis {np.median(tilt):.1f} deg")
     return lines
 
 
