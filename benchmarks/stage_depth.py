@@ -3,8 +3,10 @@
 Reads a robustness/stereo benchmark cell (the twin's ``ground_truth.json`` and the calibration's
 ``checkpoint/<arm>.pt``) and prints, per stage (init, phase1, phase2), the mean along-ray error of the
 per-frame jaw pivots (mm; positive = too far), its spread, the median lateral error, the median depth
-ratio, and the median angle between each frame's shaft axis and the true one (deg). A bias that the
-initialisation sets and the refinement keeps shows as the same figure at every stage.
+ratio, and the median angle between each frame's shaft axis and the true one (deg); then the median
+along-ray error of the frames whose jaw pivot or tips' midpoint is labelled in both views (their depth
+measured by triangulation) and of the others. A bias that the initialisation sets and the refinement keeps
+shows as the same figure at every stage.
 
 Usage: ``python benchmarks/stage_depth.py TWIN_ROOT CELL_DIR`` with ``TWIN_ROOT`` = ``WORK/twins/<case>``
 and ``CELL_DIR`` = ``WORK/cells/<case>/surgcalib`` of ``benchmarks/robustness.py --work WORK``.
@@ -18,7 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from surgcalib.arms import ARM_ID_OFFSETS
 from surgcalib.calib.checkpoint import checkpoint_path
+from surgcalib.calib.stereo_init import N_EXACT, RightLabels
 from surgcalib.data import load_recording
 from surgcalib.eval.ground_truth import GROUND_TRUTH_NAME, load_truth
 from surgcalib.io import read_json
@@ -31,6 +35,10 @@ def true_shaft_axes(twin: Path, arm: str) -> np.ndarray:
     q = torch.as_tensor(np.asarray(gt["frames"]["joints"], np.float64))
     T = torch.as_tensor(np.asarray(gt["T_cam_rcm"], np.float64)) @ PSM.classic_lnd().shaft_frame(q[:, :4])
     return T[:, :3, 2].numpy()
+
+
+def _median_mm(v: np.ndarray) -> str:
+    return f"{np.median(v) * 1e3:+.1f} mm" if len(v) else "-"
 
 
 def stage_rows(twin: Path, cell: Path) -> list[str]:
@@ -46,6 +54,9 @@ def stage_rows(twin: Path, cell: Path) -> list[str]:
         used = np.flatnonzero(rec.valid[arm])[st.init.ok]
         true = truth.ee[arm][used]
         axis = true_shaft_axes(twin, arm)[used]
+        off = ARM_ID_OFFSETS[arm]
+        tri = RightLabels(rec.kp_right[used, off:off + 7], rec.camera).triangulated(rec.kp_left[used, off:off + 7])
+        measured = np.isfinite(tri[:, :N_EXACT]).all(-1).any(1)
         ray = true / np.linalg.norm(true, axis=1, keepdims=True)
         for stage in ("init", "phase1", "phase2"):
             if stage not in st.pivots:
@@ -57,7 +68,9 @@ def stage_rows(twin: Path, cell: Path) -> list[str]:
             tilt = np.degrees(np.arccos(np.clip((st.shaft[stage][:, :3, 2] * axis).sum(1), -1.0, 1.0)))
             lines.append(f"{arm} {stage:7s} along-ray {along.mean() * 1e3:+.2f} mm (sd {along.std() * 1e3:.2f}), "
                          f"lateral {np.median(lateral) * 1e3:.2f} mm, depth ratio {np.median(ratio):.4f}, "
-                         f"depth {np.median(true[:, 2]) * 1e3:.0f} mm, shaft axis {np.median(tilt):.1f} deg")
+                         f"depth {np.median(true[:, 2]) * 1e3:.0f} mm, shaft axis {np.median(tilt):.1f} deg; "
+                         f"{_median_mm(along[measured])} on the {int(measured.sum())} frames with a measured depth, "
+                         f"{_median_mm(along[~measured])} on the {int((~measured).sum())} without")
     return lines
 
 
