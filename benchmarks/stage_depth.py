@@ -3,7 +3,8 @@
 Reads a robustness/stereo benchmark cell (the twin's ``ground_truth.json`` and the calibration's
 ``checkpoint/<arm>.pt``) and prints, per stage (init, phase1, phase2), the mean along-ray error of the
 per-frame jaw pivots (mm; positive = too far), its spread, the median lateral error, the median depth
-ratio, and the median angle between each frame's shaft axis and the true one (deg); then the median
+ratio, and the median angle between each frame's shaft axis and the true one (deg; in brackets the
+angle between the two axes' directions across the viewing ray, which the image shows); then the median
 along-ray error of the frames whose jaw pivot or tips' midpoint is labelled in both views (their depth
 measured by triangulation) and of the others. A bias that the initialisation sets and the refinement keeps
 shows as the same figure at every stage.
@@ -37,6 +38,12 @@ def true_shaft_axes(twin: Path, arm: str) -> np.ndarray:
     return T[:, :3, 2].numpy()
 
 
+def _across(v: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """``v [N, 3]`` without its component along ``ray [N, 3]`` (unit), normalised."""
+    w = v - (v * ray).sum(1, keepdims=True) * ray
+    return w / np.linalg.norm(w, axis=1, keepdims=True)
+
+
 def _median_mm(v: np.ndarray) -> str:
     return f"{np.median(v) * 1e3:+.1f} mm" if len(v) else "-"
 
@@ -65,10 +72,13 @@ def stage_rows(twin: Path, cell: Path) -> list[str]:
             along = ((p - true) * ray).sum(1)
             lateral = np.linalg.norm(p - true - along[:, None] * ray, axis=1)
             ratio = np.linalg.norm(p, axis=1) / np.linalg.norm(true, axis=1)
-            tilt = np.degrees(np.arccos(np.clip((st.shaft[stage][:, :3, 2] * axis).sum(1), -1.0, 1.0)))
+            est = st.shaft[stage][:, :3, 2]
+            tilt = np.degrees(np.arccos(np.clip((est * axis).sum(1), -1.0, 1.0)))
+            across = np.degrees(np.arccos(np.clip((_across(est, ray) * _across(axis, ray)).sum(1), -1.0, 1.0)))
             lines.append(f"{arm} {stage:7s} along-ray {along.mean() * 1e3:+.2f} mm (sd {along.std() * 1e3:.2f}), "
                          f"lateral {np.median(lateral) * 1e3:.2f} mm, depth ratio {np.median(ratio):.4f}, "
-                         f"depth {np.median(true[:, 2]) * 1e3:.0f} mm, shaft axis {np.median(tilt):.1f} deg; "
+                         f"depth {np.median(true[:, 2]) * 1e3:.0f} mm, shaft axis {np.median(tilt):.1f} deg "
+                         f"({np.median(across):.1f} across the ray); "
                          f"{_median_mm(along[measured])} on the {int(measured.sum())} frames with a measured depth, "
                          f"{_median_mm(along[~measured])} on the {int((~measured).sum())} without")
     return lines
