@@ -20,13 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from surgcalib.arms import ARM_ID_OFFSETS
@@ -37,8 +35,7 @@ from surgcalib.data.synth.world import AXES, VARY_LEVELS
 from surgcalib.eval.evaluate import parse_videos
 from surgcalib.kinematics import PSM
 
-from _twin import commit, ensure_twin, write_page  # beside this script
-from machine import machine  # beside this script
+from _twin import ensure_twin, run_lines, true_shaft_frames, write_page  # beside this script
 from robustness import Case, twin_kwargs  # beside this script
 
 
@@ -46,7 +43,7 @@ def true_init(psm: PSM, truth: dict, n: int) -> PnPInit:
     """The first ``n`` true poses and joint angles of one arm (``ground_truth.json``) as an initialisation."""
     q = np.asarray(truth["frames"]["joints"], np.float64)[:n]
     jaw = np.asarray(truth["frames"]["jaw"], np.float64)[:n]
-    T = (torch.tensor(truth["T_cam_rcm"], dtype=torch.float64) @ psm.shaft_frame(torch.as_tensor(q[:, :4]))).numpy()
+    T = true_shaft_frames(truth, psm, n)
     alpha, theta_l, theta_r = paper_joints(q, jaw)
     k = len(q)
     return PnPInit(T, alpha, theta_l, theta_r, np.ones(k, bool), np.zeros(k), np.full(k, 7), np.full(k, 7),
@@ -93,11 +90,9 @@ def summary(rows: list[dict]) -> str:
 
 
 def page(rows: list[dict], args, wall: float) -> list[str]:
-    when = time.strftime("%Y-%m-%d %H:%M", time.gmtime())
     lines = [
         "# The dots in place of the jaw's points: the stereo depth scale under the true poses", "",
-        f"- Command: `python benchmarks/depth_points.py {shlex.join(args.argv)}`",
-        f"- Machine: {machine()}; {when} UTC; commit {commit()}; wall time {wall / 60:.1f} min",
+        *run_lines("depth_points.py", args.argv, wall),
         (f"- Twins: {args.size[0]}x{args.size[1]} at {args.fps:g} fps, the calibration video (first "
          f"{', '.join(map(str, args.frames))} frames) with labels in both views, as `robustness.py` writes it"),
         ("- Per arm, the depth scale of the true poses (drawn with the model's dimensions) against the labels "

@@ -14,7 +14,6 @@ Usage: ``python benchmarks/handeye_subsets.py --work W --case s24_all_realistic_
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 import time
 import types
@@ -23,28 +22,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from surgcalib.arms import ARM_ID_OFFSETS
 from surgcalib.calib.checkpoint import checkpoint_path
 from surgcalib.calib.handeye import fit_hand_eye
-from surgcalib.calib.stereo_init import N_EXACT, RightLabels
 from surgcalib.data.calibration_file import Calibration, write_calibration
 from surgcalib.data.recording import load_recording
 
-from _twin import commit, write_page  # beside this script
-from machine import machine  # beside this script
+from _twin import depth_measured, run_lines, write_page  # beside this script
 from robustness import ARMS, score  # beside this script
 
 MAD_K = 3.0
 """The outlier rule of the fits (``handeye.mad_k``'s default)."""
 
 
-def arm_rows(twin: Path, cell: Path, arm: str, out: Path) -> list[dict]:
-    """The two fits of ``arm`` (module docstring), scored."""
+def arm_rows(twin: Path, rec, cell: Path, arm: str, out: Path) -> list[dict]:
+    """The two fits of ``arm`` (module docstring) of the twin's loaded video 0 ``rec``, scored."""
     st = torch.load(checkpoint_path(cell, arm), map_location="cpu", weights_only=False)["state"]
-    rec = load_recording(twin, 0, size=(640, 512), undistort=True)
-    frames, off = np.flatnonzero(rec.valid[arm]), ARM_ID_OFFSETS[arm]
-    tri = RightLabels(rec.kp_right[frames, off:off + 7], rec.camera).triangulated(rec.kp_left[frames, off:off + 7])
-    measured = np.isfinite(tri[:, :N_EXACT]).all(-1).any(1)
+    frames = np.flatnonzero(rec.valid[arm])
+    measured = depth_measured(rec, arm, frames)
     p_base = rec.cp[arm][frames][:, :3, 3]
     rows = []
     for name, cand in (("all refined frames", st.used.copy()), ("depth measured", st.used & measured)):
@@ -65,16 +59,16 @@ def main(argv=None) -> int:
     ap.add_argument("--case", required=True, help="a case of it, e.g. s24_all_realistic_90f")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "handeye_subsets" / "page.md")
     args = ap.parse_args(argv)
-    argv_text = shlex.join(sys.argv[1:] if argv is None else argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
     t0 = time.perf_counter()
     twin, cell = args.work / "twins" / args.case, args.work / "cells" / args.case / "surgcalib"
     scratch = args.work / "handeye_subsets" / args.case
     scratch.mkdir(parents=True, exist_ok=True)
-    rows = [r for arm in ARMS if checkpoint_path(cell, arm).is_file() for r in arm_rows(twin, cell, arm, scratch)]
+    rec = load_recording(twin, 0, size=(640, 512), undistort=True)
+    rows = [r for arm in ARMS if checkpoint_path(cell, arm).is_file()
+            for r in arm_rows(twin, rec, cell, arm, scratch)]
     lines = [f"# Hand-eye fits of {args.case}'s refined pivots on all frames and on those with a measured depth", "",
-             f"- Command: `python benchmarks/handeye_subsets.py {argv_text}`",
-             (f"- Machine: {machine()}; {time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC; commit {commit()}; "
-              f"wall time {(time.perf_counter() - t0) / 60:.1f} min"),
+             *run_lines("handeye_subsets.py", argv, time.perf_counter() - t0),
              ("- The plain point fit (`fit_hand_eye`, outlier rule k = 3, no frame axes or weights), scored on the "
               "twin's videos 1-2: ratio to the oracle floor, T error (deg, mm at the workspace centroid)."), "",
              "| arm | frames | tried | inliers | ratio | T deg | T mm |", "|---|---|---|---|---|---|---|"]

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 import types
@@ -32,8 +31,7 @@ from surgcalib.data.synth.lnd import DEFAULT_GEOMETRY
 from surgcalib.instrument.build import procedural
 from surgcalib.instrument.shapes import LNDGeometry
 
-from _twin import commit, write_page  # beside this script
-from machine import machine  # beside this script
+from _twin import run_lines, write_page  # beside this script
 from robustness import score  # beside this script
 
 #: the model's dimension -> the world's dimension whose ratio to the twin's default scales it
@@ -70,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="{}", help="JSON nested CalibConfig overrides")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "model_truth" / "page.md")
     args = ap.parse_args(argv)
-    argv_text = shlex.join(sys.argv[1:] if argv is None else argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
     rows, t0 = [], time.perf_counter()
     for case in [c.strip() for c in args.cases.split(",") if c.strip()]:
         twin = args.work / "twins" / case
@@ -82,9 +80,7 @@ def main(argv=None) -> int:
                                                 for k in ("ratio", "rot_deg", "trans_mm")}}
                  for arm in got["model"]]
     lines = ["# The model at the world's dimensions: what adapting its size could give", "",
-             f"- Command: `python benchmarks/model_truth.py {argv_text}`",
-             (f"- Machine: {machine()}; {time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC; commit {commit()}; "
-              f"wall time {(time.perf_counter() - t0) / 60:.1f} min"),
+             *run_lines("model_truth.py", argv, time.perf_counter() - t0),
              ("- Per arm: ratio to the oracle floor and T_cam_base error (deg, mm at the workspace centroid) "
               "with the model at its own dimensions and at the world's (read from the twin's truth)."), "",
              "| case | arm | ratio, model → world | T deg, model → world | T mm, model → world |",

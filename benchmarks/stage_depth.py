@@ -21,21 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from surgcalib.arms import ARM_ID_OFFSETS
 from surgcalib.calib.checkpoint import checkpoint_path
-from surgcalib.calib.stereo_init import N_EXACT, RightLabels
 from surgcalib.data import load_recording
 from surgcalib.eval.ground_truth import GROUND_TRUTH_NAME, load_truth
 from surgcalib.io import read_json
 from surgcalib.kinematics import PSM
 
-
-def true_shaft_axes(twin: Path, arm: str) -> np.ndarray:
-    """``[N, 3]`` the true shaft axis (z of the shaft frame) of every image frame of video 0 in the left camera."""
-    gt = read_json(twin / "000000" / GROUND_TRUTH_NAME, "ground truth")["arms"][arm]
-    q = torch.as_tensor(np.asarray(gt["frames"]["joints"], np.float64))
-    T = torch.as_tensor(np.asarray(gt["T_cam_rcm"], np.float64)) @ PSM.classic_lnd().shaft_frame(q[:, :4])
-    return T[:, :3, 2].numpy()
+from _twin import depth_measured, true_shaft_frames  # beside this script
 
 
 def _across(v: np.ndarray, ray: np.ndarray) -> np.ndarray:
@@ -52,6 +44,8 @@ def stage_rows(twin: Path, cell: Path) -> list[str]:
     """One line per arm and stage (see the module docstring)."""
     rec = load_recording(twin, 0, size=(640, 512), undistort=True)
     truth = load_truth(rec)
+    gt = read_json(twin / "000000" / GROUND_TRUTH_NAME, "ground truth")  # the true joints, for the shaft axes
+    psm = PSM.classic_lnd()
     lines = []
     for arm in rec.arms:
         path = checkpoint_path(cell, arm)
@@ -60,10 +54,8 @@ def stage_rows(twin: Path, cell: Path) -> list[str]:
         st = torch.load(path, map_location="cpu", weights_only=False)["state"]
         used = np.flatnonzero(rec.valid[arm])[st.init.ok]
         true = truth.ee[arm][used]
-        axis = true_shaft_axes(twin, arm)[used]
-        off = ARM_ID_OFFSETS[arm]
-        tri = RightLabels(rec.kp_right[used, off:off + 7], rec.camera).triangulated(rec.kp_left[used, off:off + 7])
-        measured = np.isfinite(tri[:, :N_EXACT]).all(-1).any(1)
+        axis = true_shaft_frames(gt["arms"][arm], psm)[used, :3, 2]
+        measured = depth_measured(rec, arm, used)
         ray = true / np.linalg.norm(true, axis=1, keepdims=True)
         for stage in ("init", "phase1", "phase2"):
             if stage not in st.pivots:
