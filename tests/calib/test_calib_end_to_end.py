@@ -62,6 +62,8 @@ def test_end_to_end_beats_naive_and_is_near_truth(twin_recording, run):
         np.testing.assert_allclose(cal.arms[arm].dvrk_base_frame, np.diag([-1, -1, 1, 1.0]) @ T)
         r = res.result.arms[arm]
         assert r.renders > 0 and set(r.rcm) >= {"init", "phase1", "phase2"}
+        turned = r.init_summary["shaft_from_mask"]  # the init's shafts were turned onto the masks' (a little)
+        assert turned["frames"] > 0 and turned["median_turn_deg"] < 5.0, turned
     diag = out / "diagnostics"
     for name in ("summary.json", "config.json", "frames_PSM1.csv", "trajectory_PSM1.png", "rcm_PSM1.png",
                  "overlay_PSM1.png"):

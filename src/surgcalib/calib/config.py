@@ -67,6 +67,9 @@ class InitConfig:
     jaw_length: bool = True
     """Kinematic init: measure the instrument's jaw length against the kinematics and use it where the data
     identify it (:mod:`surgcalib.calib.jaw_length`)."""
+    shaft_from_mask: bool = True
+    """surgcalib method: turn each initial pose about its jaw pivot's viewing ray until its shaft runs along
+    the mask's shaft in the image (:mod:`surgcalib.calib.shaft_mask`), before the RCM point is formed."""
     insertion_min_frames: int = 100
     """The insertion correction is estimated only on calibrations of at least this many frames."""
     insertion_prior_mm: float = 10.0

@@ -77,6 +77,8 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
             st.init_summary["init_fallback"] = f"per-frame EPnP, since the kinematic initialisation failed: {exc}"
     if st.init is None:
         st.init = pnp_init(ctx.psm, inp.joints[fr], ctx.jaw, inp.kp[fr], ctx.K_work, cfg.init, seed=cfg.seed)
+    if cfg.method == "surgcalib" and cfg.init.shaft_from_mask:
+        _align_to_masks(ctx, st)
     st.timings["init"] = time.perf_counter() - t0
     n_ok = int(st.init.ok.sum())
     if n_ok < 3:
@@ -87,6 +89,22 @@ def stage_init(ctx: ArmContext, st: ArmState) -> None:
                         f"({st.init.failures}); need at least 3{few}")
     st.shaft["init"] = st.init.T_cam_shaft[st.used]
     st.pivots["init"] = ctx.psm.ee_from_paper(_paper(st.init, st.used))[:, :3, 3].numpy()
+
+
+def _align_to_masks(ctx: ArmContext, st: ArmState) -> None:
+    """The initial poses' shafts turned onto the masks' shafts in the image (:mod:`.shaft_mask`)."""
+    from surgcalib.calib.kinematic_init import jaw_pivots
+    from surgcalib.calib.observations import arm_number
+    from surgcalib.calib.shaft_mask import align_to_masks
+
+    get, number = ctx.mask_fn or ctx.recording.mask, arm_number(ctx.inputs.arm)
+
+    def mask_of(i: int) -> np.ndarray | None:
+        m = get(int(ctx.frames[i]))
+        return None if m is None else m == number
+
+    st.init, alignment = align_to_masks(st.init, jaw_pivots(ctx.psm, st.init), mask_of, ctx.K_work)
+    st.init_summary["shaft_from_mask"] = alignment.to_dict()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -37,6 +37,7 @@ def decisions(extra: dict[str, Any]) -> list[tuple[str, str]]:
     if "init_fallback" in extra:
         out.append(("initialisation", extra["init_fallback"]))
     for key, what in (("jaw_length", "jaw length"), ("init_depth_scale", "initial depth"),
+                      ("shaft_from_mask", "shaft direction"),
                       ("init_insertion", "insertion correction"), ("views", "views")):
         if isinstance(extra.get(key), dict) and "reason" in extra[key]:
             out.append((what, str(extra[key]["reason"]).removeprefix(f"{what}: ")))
