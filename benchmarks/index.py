@@ -56,6 +56,7 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
         ("2026-12-24 03:09", "b0db357", "scale-free PnP and refinement gates (inlier_mm, median + k MAD)"),
         ("2026-12-24 03:42", "cf9c9ab", "jaw length only where the per-frame refinements confirm it"),
         ("2026-12-24 05:59", "276779f", "stereo depth scale: the initialisation's depth from the triangulated labels"),
+        ("2026-12-24 17:41", "ad90d4f", "the initial shafts turned onto the masks' shafts in the image"),
     ],
     "lag": [
         ("2026-12-24 00:37", "7c36729", "lag confidence: margins and the minimum's interval in the recording's own noise"),

@@ -3,9 +3,9 @@
 Where a still clip's keypoints barely constrain the shaft (a jaw turned away leaves the pivot and a dot or
 two near the shaft's end), the initialisation can put the shaft tens of degrees off in the image. The
 silhouette loss cannot turn it back from there: its gradient lives at the rendered edges, and the RCM
-point formed from those shaft lines holds them. The mask shows the shaft's whole visible length, and its
-principal axis, away from the wrist and jaws, is the shaft's image direction whatever the instrument's
-dimensions.
+point formed from those shaft lines holds them. The mask shows the shaft's whole visible length: the
+centre line of its band, away from the wrist and jaws, is the shaft's image direction whatever the
+instrument's dimensions.
 
 :func:`align_to_masks` turns every initial pose about the viewing ray through its jaw pivot (the point the
 keypoints fix best) until the projected shaft runs along the mask's shaft. A frame whose mask shows no band
@@ -30,9 +30,9 @@ SHAFT_RADIUS_M = 0.004
 """The dVRK's 8 mm instrument shafts: the band the mask's shaft should be as wide as, give or take
 :data:`WIDTH_RANGE`."""
 WIDTH_RANGE = (0.5, 2.0)
-"""The band's median width must be within these factors of the shaft's width at the pivot's depth (a shaft
-that recedes or approaches, and other instruments' dimensions, fit inside; a blob of wrist or a stub cut
-by the image border does not)."""
+"""The band's width must be within these factors of the shaft's width at the pivot's depth (a shaft that
+recedes or approaches, and other instruments' dimensions, fit inside; a blob of wrist or a stub cut by the
+image border does not)."""
 MIN_LENGTH = 1.0
 """The band's whole slices must span at least this many band widths along it."""
 FULL_SLICE = 0.15
@@ -49,7 +49,7 @@ class MaskAlignment:
     """What :func:`align_to_masks` did, per frame of the initialisation.
 
     Attributes:
-        turned_deg: ``[N]`` the turn about the pivot's ray (deg; NaN where the mask showed too little shaft
+        turned_deg: ``[N]`` the turn about the pivot's ray (deg; NaN where the mask shows no band of shaft
             or the frame has no pose).
     """
 
@@ -58,12 +58,11 @@ class MaskAlignment:
     def to_dict(self) -> dict:
         """JSON-ready summary for ``calibration.json``: frames turned, the median and largest turn, in words."""
         t = np.abs(self.turned_deg[np.isfinite(self.turned_deg)])
-        n_ok = int(np.isfinite(self.turned_deg).sum())
         if not len(t):
             return {"frames": 0, "median_turn_deg": None, "max_turn_deg": None,
-                    "reason": "no frame's mask shows enough shaft; the initial poses are kept"}
-        return {"frames": n_ok, "median_turn_deg": float(np.median(t)), "max_turn_deg": float(t.max()),
-                "reason": f"{n_ok} initial poses turned onto the mask's shaft (median {np.median(t):.1f} deg, "
+                    "reason": "no frame's mask shows a band of shaft; the initial poses are kept"}
+        return {"frames": len(t), "median_turn_deg": float(np.median(t)), "max_turn_deg": float(t.max()),
+                "reason": f"{len(t)} initial poses turned onto the mask's shaft (median {np.median(t):.1f} deg, "
                           f"largest {t.max():.1f} deg)"}
 
 
