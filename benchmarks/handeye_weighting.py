@@ -154,16 +154,17 @@ def main(argv=None) -> int:
         rec = load_recording(twin, 0, size=(640, 512), undistort=True)
         rows += [r for arm in ARMS if checkpoint_path(cell, arm).is_file()
                  for r in arm_rows(twin, rec, cell, arm, scratch, f"{Path(work).name}/{case}")]
-    lines = ["# The hand-eye fit's weighting: the pipeline's, along-ray residuals down-weighted, the shaft axis alone", "",
+    title = "# The hand-eye fit's weighting: the pipeline's, along-ray residuals down-weighted, the shaft axis alone"
+    lines = [title, "",
              *run_lines("handeye_weighting.py", argv, time.perf_counter() - t0),
-             "- Fits of the module docstring on each cell's refined poses, scored on the twin's videos 1-2: ratio to "
-             "the oracle floor, T error (deg, mm at the workspace centroid); `axes`: the pipeline fits the frame axes "
-             "there (the points alone are not well posed). Each cell is named by its work folder and case.", "",
+             ("- Fits of the module docstring on each cell's refined poses, scored on the twin's videos 1-2: ratio to "
+              "the oracle floor, T error (deg, mm at the workspace centroid); `axes`: the pipeline fits the frame axes "
+              "there (the points alone are not well posed). Each cell is named by its work folder and case."), "",
              "| cell | arm | axes | fit | ratio | T deg | T mm |", "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['case']} | {r['arm']} | {'yes' if r['axes'] else 'no'} | {r['fit']} | {r['ratio']:.3f} | "
               f"{r['rot_deg']:.2f} | {r['trans_mm']:.2f} |" for r in rows]
-    lines += ["", "Per fit, over the arms it was made on: mean figures, and the arms where its ratio is more than 1 % "
-              "better or worse than the pipeline's:", "",
+    lines += ["", ("Per fit, over the arms it was made on: mean figures, and the arms where its ratio is more than "
+                   "1 % better or worse than the pipeline's:"), "",
               "| fit | arms | ratio | T deg | T mm | better | worse |", "|---|---|---|---|---|---|---|"]
     pipeline = {(r["case"], r["arm"]): r["ratio"] for r in rows if r["fit"] == "pipeline"}
     for name, only_axes in [(n, False) for n in dict.fromkeys(r["fit"] for r in rows)] + [("pipeline", True),

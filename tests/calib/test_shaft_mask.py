@@ -6,7 +6,12 @@ import pytest
 import torch
 
 from surgcalib.calib.pnp import PnPInit
-from surgcalib.calib.shaft_mask import _model_direction, _turn_about_ray, align_to_masks, mask_shaft_direction
+from surgcalib.calib.shaft_mask import (
+    _model_direction,
+    _turn_about_ray,
+    align_to_masks,
+    mask_shaft_direction,
+)
 from surgcalib.geometry.camera import project_rigid_np
 from surgcalib.geometry.se3 import so3_exp
 

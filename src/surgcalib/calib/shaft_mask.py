@@ -125,7 +125,7 @@ def _turn_about_ray(T: np.ndarray, p: np.ndarray, angle: float) -> np.ndarray:
     return turn @ T
 
 
-def align_to_masks(init: PnPInit, pivots: np.ndarray, mask_of: Callable[[int], np.ndarray], K: np.ndarray
+def align_to_masks(init: PnPInit, pivots: np.ndarray, mask_of: Callable[[int], np.ndarray | None], K: np.ndarray
                    ) -> tuple[PnPInit, MaskAlignment]:
     """Turn each ok pose of ``init`` about its pivot's ray so that its shaft runs along the mask's shaft.
 
