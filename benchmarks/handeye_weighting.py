@@ -32,7 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from surgcalib.calib.checkpoint import checkpoint_path
 from surgcalib.calib.handeye import FrameAxes, _inlier_rule, fit_hand_eye
-from surgcalib.calib.reported import fk, valid_frames
+from surgcalib.calib.reported import shaft_axes
 from surgcalib.calib.stages import frame_iou, relative_iou_frames
 from surgcalib.data.calibration_file import Calibration, write_calibration
 from surgcalib.data.recording import load_recording
@@ -45,17 +45,6 @@ MAD_K = 3.0
 """``handeye.mad_k`` and ``handeye.iou_mad_k``'s defaults."""
 MEDIAN_2D, MEDIAN_1D = 1.1774, 0.6745
 """Median of the norm of a unit 2D normal vector and of the absolute value of a unit normal."""
-
-
-def reported_axes(rec, arm: str, frames: np.ndarray) -> np.ndarray:
-    """``[N, 3, 3]`` the reported shaft frames' axes (rows) in the arm's reported frame, as the pipeline's."""
-    cp, q = np.asarray(rec.cp[arm], np.float64)[frames], np.asarray(rec.joints[arm], np.float64)[frames]
-    jaw = None if rec.jaw[arm] is None else np.nan_to_num(np.asarray(rec.jaw[arm], np.float64))[frames]
-    out = np.full((len(frames), 3, 3), np.nan)
-    ok = valid_frames(cp, q)
-    T_tip_rcm, T_rcm_shaft, _ = fk(PSM.classic_lnd(), q[ok], None if jaw is None else jaw[ok])
-    out[ok] = np.swapaxes((cp[ok] @ T_tip_rcm @ T_rcm_shaft)[:, :3, :3], 1, 2)
-    return out
 
 
 def _solve(T0, pb, pc, w, lam, u, axes: FrameAxes | None, lam_axes) -> np.ndarray:
@@ -121,7 +110,9 @@ def arm_rows(twin: Path, rec, cell: Path, arm: str, scratch: Path, case: str) ->
     iou = frame_iou(st)
     w = np.where(np.isfinite(iou), iou, 0.0)
     cand = st.used & relative_iou_frames(iou, MAD_K)
-    axes = FrameAxes(reported_axes(rec, arm, frames), st.axes_cam("phase2"))
+    jaw = None if rec.jaw[arm] is None else np.asarray(rec.jaw[arm], np.float64)[frames]  # fk zeroes NaN
+    axes = FrameAxes(shaft_axes(PSM.classic_lnd(), np.asarray(rec.cp[arm], np.float64)[frames],
+                                np.asarray(rec.joints[arm], np.float64)[frames], jaw), st.axes_cam("phase2"))
     start = fit_hand_eye(p_base, p_cam, candidates=cand, weights=w, mad_k=MAD_K, axes=axes)
     fits = {"pipeline": start.T_cam_base,
             "lateral": lateral_fit(p_base, p_cam, cand, w, depth_measured(rec, arm, frames), start, axes)}

@@ -63,6 +63,17 @@ def fk(psm, joints: np.ndarray, jaw: np.ndarray | None):
     return np.linalg.inv(pose.T_rcm_tip.numpy()), pose.parts[:, 0].numpy(), pose.keypoints.numpy()
 
 
+def shaft_axes(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None) -> np.ndarray:
+    """``[N, 3, 3]`` the reported shaft frames' axes (rows x, y, z) in the arm's reported frame, ``cp_n ·
+    T_tip_shaft(q_n)`` (NaN where the kinematics are invalid)."""
+    out = np.full((len(cp), 3, 3), np.nan)
+    ok = valid_frames(cp, joints)
+    if ok.any():
+        T_tip_rcm, T_rcm_shaft, _ = fk(psm, joints[ok], None if jaw is None else jaw[ok])
+        out[ok] = np.swapaxes((cp[ok] @ T_tip_rcm @ T_rcm_shaft)[:, :3, :3], 1, 2)
+    return out
+
+
 def reference_keypoints(psm, cp: np.ndarray, joints: np.ndarray, jaw: np.ndarray | None) -> np.ndarray:
     """FK keypoints 1..7 in the arm's reported frame, ``[N, 7, 3]`` (m): ``cp_n · T_tip_rcm(q_n) · p_rcm(q_n)``.
 

@@ -89,15 +89,9 @@ class ArmContext:
         """``[N, 3, 3]`` the reported shaft frames' axes (rows x, y, z) in the arm's reported frame (None: not used)."""
         if not (self.cfg.handeye.frame_axes and self.cfg.method == "surgcalib"):
             return None
-        from surgcalib.calib.reported import fk, valid_frames
+        from surgcalib.calib.reported import shaft_axes
 
-        cp, q = self.inputs.cp[self.frames], self.inputs.joints[self.frames]
-        out = np.full((len(self.frames), 3, 3), np.nan)
-        ok = valid_frames(cp, q)
-        if ok.any():
-            T_tip_rcm, T_rcm_shaft, _ = fk(self.psm, q[ok], None if self.jaw is None else self.jaw[ok])
-            out[ok] = np.swapaxes((cp[ok] @ T_tip_rcm @ T_rcm_shaft)[:, :3, :3], 1, 2)
-        return out
+        return shaft_axes(self.psm, self.inputs.cp[self.frames], self.inputs.joints[self.frames], self.jaw)
 
 
 @dataclass
