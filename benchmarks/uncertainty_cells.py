@@ -100,8 +100,8 @@ def table(rows: list[dict]) -> list[str]:
         for g in ((r["fps"], r["frames"], "well posed" if r["well_posed"] else "poorly conditioned"),
                   (r["fps"], "all", "all"), ("all", "all", "all")):
             groups[g].append(r)
-    lines = ["| fps | frames | fit | arms | rotation in 95 % | translation in 95 % | rotation in 68 % | "
-             "translation in 68 % | mean error deg / mm | mean 95 % interval deg / mm |",
+    lines = [("| fps | frames | fit | arms | rotation in 95 % | translation in 95 % | rotation in 68 % | "
+              "translation in 68 % | mean error deg / mm | mean 95 % interval deg / mm |"),
              "|---|---|---|---|---|---|---|---|---|---|"]
     order = sorted(groups, key=lambda g: tuple((1, 0) if v == "all" else (0, v) for v in g[:2]) + (g[2],))
     for g in order:
