@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from surgcalib.calib.checkpoint import checkpoint_path
-from surgcalib.calib.handeye import FrameAxes, _inlier_rule, fit_hand_eye
+from surgcalib.calib.handeye import FrameAxes, fit_hand_eye, inlier_rule
 from surgcalib.calib.reported import shaft_axes
 from surgcalib.calib.stages import frame_iou, relative_iou_frames
 from surgcalib.data.calibration_file import Calibration, write_calibration
@@ -89,7 +89,7 @@ def lateral_fit(p_base, p_cam, cand, w, measured, start, axes: FrameAxes | None)
                 s_ray = np.median(np.abs(a[sel])) / MEDIAN_1D
                 lam_new[group] = np.clip((s_lat / max(s_ray, 1e-9)) ** 2, 1e-4, 1.0)
         z = np.where(cand, np.sqrt(lat ** 2 + lam_new * a ** 2), np.nan)
-        new, _ = _inlier_rule(z, inl, cand, MAD_K)
+        new, _ = inlier_rule(z, inl, cand, MAD_K)
         if np.array_equal(new, inl) and np.allclose(lam_new, lam, rtol=1e-3):
             break
         inl, lam = new, lam_new

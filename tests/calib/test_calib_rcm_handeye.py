@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from surgcalib.calib.handeye import fit_hand_eye
+from surgcalib.calib.handeye import fit_hand_eye, inlier_rule
 from surgcalib.calib.rcm import estimate_rcm, line_distance_sq
 from surgcalib.errors import DataError, SurgcalibError
 from surgcalib.geometry.se3 import so3_exp
@@ -68,6 +68,20 @@ def test_kabsch_rule_keeps_at_least_half():
     p_cam = p_base @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 5e-3, (10, 3))
     fit = fit_hand_eye(p_base, p_cam, mad_k=0.01)
     assert fit.inliers.sum() >= 5 and not fit.well_posed  # 5 inliers: flagged as poorly posed
+
+
+def test_inlier_rule_cuts_at_median_plus_k_mads_of_the_inliers_and_keeps_half_the_candidates():
+    res = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 30.0, 7.0, np.nan])
+    cand = np.isfinite(res)
+    # inliers' median 3.5, MAD 1.5: cut at 3.5 + 2 * 1.4826 * 1.5 = 7.95, which the 7 passes and the 30 not
+    new, thr = inlier_rule(res, cand & (res < 10), cand, 2.0)
+    assert thr == pytest.approx(3.5 + 2.0 * 1.4826 * 1.5)
+    np.testing.assert_array_equal(new, [True, True, True, True, True, False, True, False])
+    # a cut that would keep fewer than half of the 7 candidates (here the median 1.5 of two inliers keeps
+    # one) keeps their best 4 and reports its reach
+    new, thr = inlier_rule(res, np.arange(8) < 2, cand, 0.0)
+    np.testing.assert_array_equal(np.flatnonzero(new), [0, 1, 2, 3])
+    assert thr == 4.0
 
 
 def _line_scene(n=60, seed=4, constant_direction=False):

@@ -145,8 +145,10 @@ def _point_residuals(T: np.ndarray, p_base, p_cam, cand: np.ndarray) -> np.ndarr
     return res
 
 
-def _inlier_rule(res: np.ndarray, inl: np.ndarray, cand: np.ndarray, mad_k: float) -> tuple[np.ndarray, float]:
-    """The next inlier set and its threshold: ``median + k · 1.4826 · MAD``, keeping at least the best half."""
+def inlier_rule(res: np.ndarray, inl: np.ndarray, cand: np.ndarray, mad_k: float) -> tuple[np.ndarray, float]:
+    """The next inlier set of the robust fit and its threshold, from the per-frame residuals ``res``
+    (``[N]``), the current inliers ``inl`` and the candidates ``cand`` (``[N]`` bool): the candidates within
+    ``median + mad_k · 1.4826 · MAD`` of the inliers' residuals, and at least the best half of them."""
     r_in = res[inl]
     med = np.median(r_in)
     mad = np.median(np.abs(r_in - med))
@@ -190,7 +192,7 @@ def _robust_fit(p_base, p_cam, cand, w, mad_k: float, max_iters: int, axes: Fram
         T = fit(inl)
         res = _point_residuals(T, p_base, p_cam, cand)
         lam_new = lam if axes is None else _axis_weights(res[inl], _axis_residuals(T, axes)[inl], lam)
-        new, thr = _inlier_rule(res, inl, cand, mad_k)
+        new, thr = inlier_rule(res, inl, cand, mad_k)
         if np.array_equal(new, inl) and np.all(np.abs(lam_new - lam) <= 1e-3 * np.maximum(lam, 1e-12)):
             break
         inl, lam = new, lam_new
