@@ -169,7 +169,9 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
                                  "band_p50_px": a.band["p50_px"], "tip_shift_mm": tip_shift_mm(rec, arm, T, P @ T),
                                  "verdict": a.verdict, "lag": info["lags"][v], "check_s": seconds,
                                  "views": a.views, "bias_z": {k: b["z"] for k, b in a.bias.items()},
-                                 "bias_sd": {k: b["shift_sd"] for k, b in a.bias.items()}})
+                                 "bias_sd": {k: b["shift_sd"] for k, b in a.bias.items()},
+                                 "joint_chi2": None if a.joint is None else a.joint["chi2"],
+                                 "joint_flagged": bool(a.joint and a.joint["flagged"])})
             rec.close()
     return rows
 
@@ -183,8 +185,8 @@ def _biased(row: dict, comps: tuple[str, ...]) -> bool:
 
 def _summary(rows: list[dict], methods: list[str]) -> list[str]:
     head = ("| calibration | case | checks | flagged | level over band p95 | left bias | left bias at the poses | "
-            "disparity bias | mean level px (band p95) | mean tip shift mm (min) |")
-    lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
+            "disparity bias | joint bias | mean level px (band p95) | mean tip shift mm (min) |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
         for case in ("as calibrated", *PERTURBATIONS):
             sel = [r for r in rows if r["method"] == m and r["case"] == case]
@@ -196,6 +198,7 @@ def _summary(rows: list[dict], methods: list[str]) -> list[str]:
                   for comps in (("left_x", "left_y"), ("left_x_pose", "left_y_pose"), ("disparity_x",))]
             lines.append(f"| {m} | {case} | {len(sel)} | {flagged} ({100 * flagged / len(sel):.0f} %) | "
                          f"{sum(r['over_level'] for r in sel)} | {by[0]} | {by[1]} | {by[2]} | "
+                         f"{sum(r.get('joint_flagged', False) for r in sel)} | "
                          f"{np.mean([r['level_px'] for r in sel]):.1f} ({np.mean([r['limit_px'] for r in sel]):.1f}) | "
                          f"{np.mean(shift):.2f} ({np.min(shift):.2f}) |")
     return lines
@@ -247,13 +250,14 @@ def main() -> None:
              f"calibration on video 0 ({args.frames} frames, labels, true masks), checks on videos "
              f"{', '.join(map(str, NEW_VIDEOS))} ({args.frames} frames each, labels); every video's lag file: "
              f"{'the true lag' if args.lag == 'truth' else 'estimated (`surgcalib lag --write`)'}; surgcalib config overrides `{args.config}`"),
-             (f"- Role: {args.role}; the check's limits (`surgcalib.eval.check.BIAS_Z`) chosen on seeds "
-              f"{args.chosen_on}"),
+             (f"- Role: {args.role}; the check's limits (`surgcalib.eval.check.BIAS_Z`, `JOINT_ALPHA`) chosen on "
+              f"seeds {args.chosen_on}"),
              (f"- Perturbations ({args.draws} random draws each per arm, video and calibration): see the "
              "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3); it is flagged when the "
               "level is over the band's 95 % value (or a change point), or a mean signed residual is beyond its "
               "limit (left view x/y; left view x/y minus what the calibration's pose model predicts at the new "
-              "poses; disparity: the columns count each)."), "",
+              "poses; disparity), or those at the poses and the disparity are beyond their joint limit (the "
+              "columns count each)."), "",
              *_summary(rows, args.methods), "", *_per_seed(rows, args.methods),
              (f"One check (one arm, {args.frames} frames, the recording loaded): "
              f"{np.mean([r['check_s'] for r in rows]) * 1e3:.0f} ms on average."), "",

@@ -23,9 +23,14 @@ measure the calibration recorded on its own frames (:mod:`surgcalib.calib.reproj
   left x and y residuals minus what the model predicts at the new poses are tested too, with a standard
   error that holds the prediction's (components ``left_x_pose``, ``left_y_pose``). A raw left offset
   that the model explains (:func:`explains`) is not flagged;
+- **joint bias**: a change of ``T_cam_base`` can move each component by less than its own limit. The
+  components whose standard errors hold what moves them under a right calibration (:data:`JOINT`: the
+  left view's after the pose model, the disparity) are also tested together: their squared z's add up
+  to a chi-square with one degree per component, flagged beyond its ``1 -`` :data:`JOINT_ALPHA` quantile
+  (:func:`joint_shift`);
 - **verdict**: it holds when the level is within the limit, no change point leaves the later part of the
-  recording above it and no component is biased; otherwise "recalibrate", with how many times the limit
-  (or the standard error), and since when.
+  recording above it and no component is biased, alone or jointly; otherwise "recalibrate", with how many
+  times the limit (or the standard error), and since when.
 
 A band without ``bias`` (an older ``calibration.json``) is checked on the level and trend alone, and
 the result's notes say so; without right keypoints (or a band without the disparity) the bias is the
@@ -45,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.stats import chi2
 
 from surgcalib.calib.pose_bias import MIN_BLOCKS as POSE_MIN_BLOCKS
 from surgcalib.calib.reprojection import (
@@ -76,6 +82,13 @@ BIAS_Z = {"left_x": 10.0, "left_y": 10.0, "disparity_x": 3.0, "left_x_pose": 5.0
 #: many of its prediction's standard errors) and the pose-corrected offset lies within this many standard
 #: errors: the new poses explain it (:func:`explains`; docs/decisions/0014)
 EXPLAINED_Z = 2.0
+#: the components :func:`joint_shift` tests together: those whose standard errors hold what moves them
+#: under a right calibration (the pose-dependent kinematic error: the pose model's prediction; the
+#: disparity, which it barely moves), so that their squared z's add up to a chi-square
+JOINT = ("left_x_pose", "left_y_pose", "disparity_x")
+#: the joint test's false-alarm level. On twin seeds 11-16 a right calibration's chi-square reached 14.6
+#: over 3 components, under this level's limit of 16.3 (docs/decisions/0023-check-joint-bias.md)
+JOINT_ALPHA = 1e-3
 #: what each tested component's offset means, for the verdict
 COMPONENT_WORDS = {"left_x": "left x", "left_y": "left y",
                    "disparity_x": "disparity (a depth error along the viewing ray)",
@@ -98,6 +111,7 @@ class ArmCheck:
             ``<component>_pose`` (:func:`bias_shifts`); empty for a band without a bias.
         views: ``"stereo"`` (the disparity tested), ``"left"`` (the left view's bias only) or
             ``"level only"`` (a band without a bias).
+        joint: :func:`joint_shift` of ``bias`` (None: fewer than two of its components).
         holds: True / False, None when not checked.
         verdict: one sentence a person can act on.
     """
@@ -114,11 +128,12 @@ class ArmCheck:
     verdict: str
     bias: dict[str, dict[str, Any]] = field(default_factory=dict)
     views: str = "level only"
+    joint: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """``check.json``'s entry of the arm."""
         out = {k: getattr(self, k) for k in ("arm", "band", "limit_px", "level_px", "mean_px", "holds", "verdict",
-                                           "bias", "views")}
+                                           "bias", "views", "joint")}
         out["ratio"] = None if self.level_px is None else self.level_px / self.limit_px
         out["n_frames"] = len(self.frames)
         if self.trend is not None:
@@ -248,6 +263,24 @@ def flagged(shifts: dict[str, dict[str, Any]]) -> list[str]:
     return [k for k in out if not (k in POSED and explains(shifts.get(f"{k}_pose")))]
 
 
+def joint_shift(shifts: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """The :data:`JOINT` components of ``shifts`` tested together: ``{components, chi2, dof, limit,
+    flagged}``, the sum of their squared z's against the chi-square quantile at ``1 -`` :data:`JOINT_ALPHA`
+    with one degree per component; None with fewer than two of them."""
+    ks = [k for k in JOINT if k in shifts]
+    if len(ks) < 2:
+        return None
+    q = float(sum(shifts[k]["z"] ** 2 for k in ks))
+    limit = float(chi2.ppf(1.0 - JOINT_ALPHA, len(ks)))
+    return {"components": ks, "chi2": q, "dof": len(ks), "limit": limit, "flagged": q > limit}
+
+
+def _joint_words(joint: dict[str, Any], shifts: dict[str, dict[str, Any]]) -> str:
+    each = ", ".join(f"{COMPONENT_WORDS[k].split(' (')[0]} {shifts[k]['z']:+.1f}" for k in joint["components"])
+    return (f"consistent offsets together ({each} standard errors): chi-square {joint['chi2']:.1f} over "
+            f"{joint['dof']} components (limit {joint['limit']:.1f})")
+
+
 def _bias_words(shifts: dict[str, dict[str, Any]], hit: list[str]) -> str:
     """The largest of the flagged offsets ``hit`` (:func:`flagged`) in words, else each offset in standard
     errors."""
@@ -272,8 +305,9 @@ def verdict(arm: str, level: float, mean: float, n: int, limit: float, tr: Trend
     shifts = shifts or {}
     late = tr.change_frame is not None and tr.after_px > limit >= tr.before_px
     hit = flagged(shifts)
-    biased = bool(hit)
-    words = _bias_words(shifts, hit)
+    joint = joint_shift(shifts)
+    biased = bool(hit) or bool(joint and joint["flagged"])
+    words = _bias_words(shifts, hit) if hit or not biased else _joint_words(joint, shifts)
     if level <= limit and not late:
         inside = (f"{level:.1f} px median (mean {mean:.1f} px, {n} frames), within the calibration's own "
                   f"95 % band ({limit:.1f} px)")
@@ -318,7 +352,7 @@ def check_arm(rec: Recording, cal: Calibration, arm: str, keypoints: np.ndarray 
     if cal.arms[arm].extra.get("well_posed") is False:
         text += ("; note: the calibration's own fit was poorly conditioned (too little motion), so its "
                  "transform may not carry over to other poses: recalibrate on a video with more motion")
-    return ArmCheck(arm, f, ef, b, limit, level, mean, tr, holds, text, shifts, _views(shifts))
+    return ArmCheck(arm, f, ef, b, limit, level, mean, tr, holds, text, shifts, _views(shifts), joint_shift(shifts))
 
 
 def _view_notes(checks: dict[str, ArmCheck]) -> list[str]:

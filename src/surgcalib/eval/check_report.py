@@ -42,8 +42,11 @@ def plot_arm(c, video: int, path: Path) -> Path:
 
 
 def _offsets(c) -> str:
-    """The tested components' mean offsets, each with its size in standard errors."""
-    return ", ".join(f"{k} {b['shift_px']:+.2f} ({b['z']:+.1f})" for k, b in c.bias.items()) or "none recorded"
+    """The tested components' mean offsets, each with its size in standard errors, and their joint test."""
+    text = ", ".join(f"{k} {b['shift_px']:+.2f} ({b['z']:+.1f})" for k, b in c.bias.items()) or "none recorded"
+    if c.joint is not None:
+        text += f"; joint chi-square {c.joint['chi2']:.1f} (limit {c.joint['limit']:.1f})"
+    return text
 
 
 def markdown(result, figures: dict[str, str]) -> str:
@@ -53,7 +56,7 @@ def markdown(result, figures: dict[str, str]) -> str:
              (f"- keypoints: {result.keypoints}; working size {result.size[0]}x{result.size[1]}; lag "
              f"{result.lag} (from {result.lag_source})"), *[f"- {n}" for n in result.notes], "",
              ("| arm | verdict | median px | mean px | band p50 / p95 px | slope px/100 frames (95 %) | change | "
-              "views | mean offset px (x standard error): left x, left y, disparity |"),
+              "views | mean offset px (x standard error) per component; their joint test |"),
              "|---|---|---|---|---|---|---|---|---|"]
     for arm, c in result.arms.items():
         if c.trend is None:
