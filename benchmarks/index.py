@@ -69,6 +69,7 @@ CHANGES: dict[str, list[tuple[str, str, str]]] = {
     ],
     "check": [
         ("2026-12-24 10:32", "ee07831", "check: the left view's mean also tested against the band's pose model (limit 5)"),
+        ("2026-12-24 19:44", "453f718", "check: the offsets at the poses and the disparity also tested together (chi-square, 1e-3)"),
     ],
 }
 # The parts of the pipeline whose defaults a benchmark's figures depend on.
