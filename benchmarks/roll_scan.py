@@ -89,7 +89,7 @@ def arm_row(work: Path, case: str, arm: str, offsets: list[int], stride: int) ->
                                 for b in idx.split(BATCH)]).numpy()
     prob.obs.T_init = start
     rec.close()
-    row = {"cell": f"{work.name}/{case}", "arm": arm, "frames": int(len(idx)), "roll_error_deg": err, "scan": {}}
+    row = {"cell": f"{work.name}/{case}", "arm": arm, "frames": len(idx), "roll_error_deg": err, "scan": {}}
     for d in offsets:
         gain = iou[d] - iou[0]
         blocks = np.array([b.mean() for b in np.array_split(gain, max(len(gain) // BLOCK, 1))])
@@ -122,8 +122,8 @@ def main(argv=None) -> int:
               "the offset of the best mean mask IoU, its IoU gain and the gain in standard errors of "
               f"{BLOCK}-frame block means, the roll error after that offset, and the largest z of any other "
               "offset. See the module docstring."), "",
-             "| cell | arm | frames scanned | roll error deg | best offset deg | IoU gain | z | error after deg | "
-             "largest z elsewhere (offset) |", "|---|---|---|---|---|---|---|---|---|"]
+             ("| cell | arm | frames scanned | roll error deg | best offset deg | IoU gain | z | error after deg | "
+              "largest z elsewhere (offset) |"), "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         s = r["scan"][r["best"]]
         other = max((d for d in offsets if d not in (0, r["best"])), key=lambda d: r["scan"][d]["z"])
