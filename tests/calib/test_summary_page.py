@@ -8,7 +8,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from surgcalib.calib.summary_page import decisions, frames_lines, uncertainty_lines
+from surgcalib.calib.handeye import FrameAxes, fit_hand_eye
+from surgcalib.calib.summary_page import conditioning_warning, decisions, frames_lines, uncertainty_lines
 
 
 def test_decisions_in_words():
@@ -32,6 +33,25 @@ def test_frames_left_out_by_reason():
     text = "\n".join(frames_lines(r))
     assert "6 tried, 5 used" in text and "3 kept" in text and "too few keypoints: 1" in text
     assert "1 with a residual above the cut-off (2.00 mm" in text and "1 with a mask IoU below" in text
+
+
+def test_a_poorly_conditioned_fit_says_what_its_rotation_rests_on():
+    """A clip whose pivots lie on a 2 mm line: the fit takes its rotation from the frame axes, and the
+    warning says that a roll error every frame shares is beyond the recording, at the size assumed."""
+    rng = np.random.default_rng(3)
+    p_base = np.c_[np.linspace(0, 0.002, 30), np.zeros(30), np.zeros(30)] + rng.normal(0, 1e-5, (30, 3))
+    p_cam = p_base + [0.0, 0.0, 0.12]
+    axes = np.tile(np.eye(3), (30, 1, 1))
+    still = fit_hand_eye(p_base, p_cam, axes=FrameAxes(axes, axes))
+    assert not still.well_posed and still.axis_weights
+    text = conditioning_warning(still, {"shared": {"axis_deg": 3.0}})
+    assert text.startswith("poorly conditioned fit (30 inliers; spread of the kept positions 0.6,")
+    assert "roll read wrong alike in every frame" in text and text.endswith("the uncertainty assumes 3° of it")
+    assert "assumes" not in conditioning_warning(still, None)  # no uncertainty stage: no size to quote
+    points_only = fit_hand_eye(p_base, p_cam)
+    assert "roll" not in conditioning_warning(points_only, None)
+    wide = rng.normal(0, 0.02, (30, 3))
+    assert conditioning_warning(fit_hand_eye(wide, wide + [0.0, 0.0, 0.12]), None) is None
 
 
 def test_uncertainty_lines():

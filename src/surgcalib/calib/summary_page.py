@@ -99,6 +99,26 @@ def band_lines(b: dict[str, Any] | None) -> list[str]:
             "the band `surgcalib check` compares a new recording with")]
 
 
+def conditioning_warning(fit, uncertainty: dict[str, Any] | None) -> str | None:
+    """What a poorly conditioned hand-eye fit means for the user (None when it is well posed): the motion
+    was too small, and where the fit took its rotation from the frames' axes, that those axes' shared error
+    (a roll the images show consistently wrong) is beyond what the recording can check, so the uncertainty
+    holds only the size it assumes for it (``uncertainty.shared.axis_deg``)."""
+    if fit.well_posed:
+        return None
+    text = (f"poorly conditioned fit ({int(fit.inliers.sum())} inliers; spread of the kept positions "
+            f"{', '.join(f'{v * 1e3:.1f}' for v in fit.spread)} mm; needs 5 mm along every axis): use more frames "
+            "or a video with more motion")
+    if fit.axis_weights:
+        shared = (uncertainty or {}).get("shared") or {}
+        assumed = (f": the uncertainty assumes {_num(shared.get('axis_deg'), 'g')}° of it"
+                   if isinstance(shared.get("axis_deg"), (int, float)) else "")
+        text += ("; the rotation then rests on each frame's shaft axes as the images show them, and an error of "
+                 "them that every frame shares (the instrument's roll read wrong alike in every frame) is "
+                 f"beyond what this recording can check{assumed}")
+    return text
+
+
 def glance_row(name: str, r, extra: dict[str, Any], method: str) -> str:
     """One row of the page's first table: the arm's result at a glance."""
     sel = extra.get("selection") or {}
@@ -118,10 +138,9 @@ def arm_section(name: str, r, extra: dict[str, Any], folder: Path) -> list[str]:
     lines = [f"## {name}", "",
              (f"- T_cam_base: t = [{t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}] mm (the arm's reported frame -> left camera; "
              f"the 4x4 in `calibration.json`); hand-eye rms {r.fit.rms * 1e3:.2f} mm")]
-    if not r.fit.well_posed:
-        lines.append(f"- **WARNING: poorly conditioned fit** (spread of the kept positions "
-                     f"{', '.join(f'{v * 1e3:.1f}' for v in r.fit.spread)} mm; needs 5 mm along every axis): use more "
-                     "frames or a video with more motion")
+    warning = conditioning_warning(r.fit, extra.get("uncertainty"))
+    if warning:
+        lines.append(f"- **WARNING: {warning}**")
     lines += [f"- {what}: {why}" for what, why in decisions(extra)]
     lines += ["", *_selection_table(extra.get("selection") or {})]
     lines += frames_lines(r) + uncertainty_lines(extra.get("uncertainty")) + band_lines(extra.get("reprojection"))

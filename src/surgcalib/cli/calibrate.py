@@ -99,7 +99,7 @@ def calibrate_cmd(
 
 def _report(res) -> None:
     """Print what the run found per arm and what it wrote."""
-    from surgcalib.calib.summary_page import decisions
+    from surgcalib.calib.summary_page import conditioning_warning, decisions
 
     typer.echo(res.keypoint_note)
     for arm, r in res.result.arms.items():
@@ -117,10 +117,9 @@ def _report(res) -> None:
                        f"rotation {u.rotation_deg(0.6827):.2f} / {u.rotation_deg(0.95):.2f} deg, translation at the "
                        f"workspace centroid {u.translation_mm(0.6827):.2f} / {u.translation_mm(0.95):.2f} mm, "
                        f"predicted tip error {u.tip_error_mm():.2f} mm RMS (on this video's workspace)")
-        if not r.fit.well_posed:
-            typer.echo(f"{arm}: WARNING: the fit is poorly conditioned ({int(r.fit.inliers.sum())} inliers, "
-                       f"spread {', '.join(f'{v * 1e3:.1f}' for v in r.fit.spread)} mm): use more frames "
-                       "or a video with more motion")
+        warning = conditioning_warning(r.fit, None if r.uncertainty is None else {"shared": r.uncertainty.shared.to_dict()})
+        if warning:
+            typer.echo(f"{arm}: WARNING: {warning}")
     for arm, why in res.result.failed.items():
         typer.echo(f"{arm}: NOT calibrated: {why}")
     for arm, note in res.dvrk_notes.items():
