@@ -117,7 +117,8 @@ def _report(res) -> None:
                        f"rotation {u.rotation_deg(0.6827):.2f} / {u.rotation_deg(0.95):.2f} deg, translation at the "
                        f"workspace centroid {u.translation_mm(0.6827):.2f} / {u.translation_mm(0.95):.2f} mm, "
                        f"predicted tip error {u.tip_error_mm():.2f} mm RMS (on this video's workspace)")
-        warning = conditioning_warning(r.fit, None if r.uncertainty is None else {"shared": r.uncertainty.shared.to_dict()})
+        shared = None if r.uncertainty is None else {"shared": r.uncertainty.shared.to_dict()}
+        warning = conditioning_warning(r.fit, shared)
         if warning:
             typer.echo(f"{arm}: WARNING: {warning}")
     for arm, why in res.result.failed.items():
