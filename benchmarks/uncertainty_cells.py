@@ -46,7 +46,8 @@ PAGES = Path(__file__).parent / "results" / "robustness"
 def source_pages(work: Path) -> list[str]:
     """The robustness pages whose command ran with ``--work`` ``work``: how its cells were made."""
     return sorted(f"robustness/{p.name}" for p in PAGES.glob("*.md")
-                  if f"--work {work} " in p.read_text().split("\n", 3)[2] + " ")
+                  if any(line.startswith("- Command:") and f"--work {work} " in line + " "
+                         for line in p.read_text().splitlines()))
 
 
 def oracles(twin: Path, videos: list[int], size: tuple[int, int]) -> dict[str, np.ndarray]:
