@@ -178,7 +178,7 @@ def run_seed(seed: int, args, work: Path) -> list[dict]:
 
 def _biased(row: dict, comps: tuple[str, ...]) -> bool:
     """Whether one of ``comps`` of the check in ``row`` was beyond its bias limit."""
-    from surgcalib.eval.check import BIAS_Z
+    from surgcalib.eval.check_bias import BIAS_Z
 
     return any(abs(row["bias_z"].get(k, 0.0)) > BIAS_Z[k] for k in comps)
 
@@ -250,7 +250,7 @@ def main() -> None:
              f"calibration on video 0 ({args.frames} frames, labels, true masks), checks on videos "
              f"{', '.join(map(str, NEW_VIDEOS))} ({args.frames} frames each, labels); every video's lag file: "
              f"{'the true lag' if args.lag == 'truth' else 'estimated (`surgcalib lag --write`)'}; surgcalib config overrides `{args.config}`"),
-             (f"- Role: {args.role}; the check's limits (`surgcalib.eval.check.BIAS_Z`, `JOINT_ALPHA`) chosen on "
+             (f"- Role: {args.role}; the check's limits (`surgcalib.eval.check_bias.BIAS_Z`, `JOINT_ALPHA`) chosen on "
               f"seeds {args.chosen_on}"),
              (f"- Perturbations ({args.draws} random draws each per arm, video and calibration): see the "
              "docstring of `benchmarks/check.py`. flagged = `check` says recalibrate (exit 3); it is flagged when the "

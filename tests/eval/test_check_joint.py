@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from surgcalib.eval.check import BIAS_Z, JOINT_ALPHA, flagged, joint_shift, verdict
+from surgcalib.eval.check import verdict
+from surgcalib.eval.check_bias import BIAS_Z, JOINT_ALPHA, flagged, joint_shift
 from surgcalib.eval.check_trend import Trend
 
 STEADY = Trend(0.1, (-0.2, 0.4), 0.2, None, None, None, None, np.zeros(3), "steady")

@@ -14,7 +14,8 @@ from surgcalib.calib.reprojection import calibration_band
 from surgcalib.data import Calibration
 from surgcalib.data.stereo import StereoCamera
 from surgcalib.data.surgpose import N_KEYPOINT_IDS, TIP_IDS
-from surgcalib.eval.check import BIAS_Z, EXPLAINED_Z, band_at, check_loaded
+from surgcalib.eval.check import band_at, check_loaded
+from surgcalib.eval.check_bias import BIAS_Z, EXPLAINED_Z
 from surgcalib.kinematics.tips import predict_tips
 
 F = 800.0
