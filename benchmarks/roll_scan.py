@@ -27,8 +27,7 @@ from surgcalib.calib.checkpoint import checkpoint_path
 from surgcalib.calib.config import CalibConfig
 from surgcalib.calib.losses import mask_iou
 from surgcalib.calib.observations import problem
-from surgcalib.calib.pipeline import _pinhole_K, _work_size, arm_inputs, default_model, right_view_inputs
-from surgcalib.calib.state import ArmContext
+from surgcalib.calib.pipeline import arm_context, default_model, right_view_inputs
 from surgcalib.data import load_recording
 from surgcalib.eval.ground_truth import GROUND_TRUTH_NAME
 from surgcalib.io import read_json
@@ -69,8 +68,7 @@ def arm_row(work: Path, case: str, arm: str, offsets: list[int], stride: int) ->
     rec = load_recording(twin, 0, size=(640, 512), undistort=True)
     stereo, _ = right_view_inputs(rec, cfg, (None, None), None, None)
     frames = np.asarray(stored["frames"])
-    ctx = ArmContext(rec, arm_inputs(rec, arm, None), frames, cfg, PSM.classic_lnd(), _pinhole_K(rec), _work_size(rec),
-                     model=default_model(cfg), stereo=stereo)
+    ctx = arm_context(rec, arm, frames, cfg, PSM.classic_lnd(), model=default_model(cfg), stereo=stereo)
     ctx.use_jaw_length(st.jaw_length)
     prob = problem(ctx, st)
     shaft = prob.shaft_poses(st.x).double()

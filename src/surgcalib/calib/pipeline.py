@@ -110,13 +110,9 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
     failed: dict[str, str] = {}
     stereo, views = right_view_inputs(recording, cfg, (kp_left, mask_fn), kp_right, mask_right_fn)
     for arm in tqdm(arms, desc="arms", unit="arm", leave=False):
-        inputs = arm_inputs(recording, arm, kp_left)
-        use = idx[inputs.valid[idx]]
         try:
-            if len(use) < 3:
-                raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
-            ctx = ArmContext(recording, inputs, use, cfg, psm_of(arm), K_work, work_size, model=model,
-                             mask_fn=mask_fn, device=device, stereo=stereo)
+            ctx = arm_context(recording, arm, idx, cfg, psm_of(arm), kp_left, model=model, mask_fn=mask_fn,
+                              device=device, stereo=stereo)
             results[arm] = calibrate_arm(ctx, out=Path(out) if out else None, resume=resume)
             results[arm].init_summary["views"] = views
         except DataError as exc:  # one arm out of view must not sink the other
@@ -126,6 +122,22 @@ def calibrate(recording, config: CalibConfig | None = None, arms: list[str] | No
     cam_info = {"K_left_working": K_work.tolist(), "working_size": list(work_size), "undistorted": True}
     return CalibrationResult(results, cfg, keypoint_source, mask_source, cam_info,
                              {"total": time.perf_counter() - t_all}, failed)
+
+
+def arm_context(recording, arm: str, frames: np.ndarray, cfg: CalibConfig, psm: PSM,
+                kp_left: np.ndarray | None = None, model=None, mask_fn=None, device: str = "cpu",
+                stereo: StereoInputs | None = None) -> ArmContext:
+    """One arm's calibration context on the ``frames`` of ``recording`` that have valid kinematics.
+
+    Raises:
+        DataError: fewer than 3 of those frames, or a recording that still has lens distortion.
+    """
+    inputs = arm_inputs(recording, arm, kp_left)
+    use = frames[inputs.valid[frames]]
+    if len(use) < 3:
+        raise DataError(f"{arm}: only {len(use)} of the requested frames have valid kinematics")
+    return ArmContext(recording, inputs, use, cfg, psm, _pinhole_K(recording), _work_size(recording), model=model,
+                      mask_fn=mask_fn, device=device, stereo=stereo)
 
 
 def _psm_per_arm(psm: PSM | Mapping[str, PSM] | None) -> Callable[[str], PSM]:
